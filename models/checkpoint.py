@@ -1,0 +1,133 @@
+"""Checkpoints: weights plus a JSON header saying what they are, loaded without unpickling code.
+
+A checkpoint is a ``torch.save`` dict of tensors and plain values read back with
+``torch.load(weights_only=True)`` (no arbitrary objects are unpickled). Its ``meta`` (a JSON string)
+names the model, preset and input size, so a wrong pairing is a clear error, not a shape crash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import zipfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from stlstm.models.registry import UnknownModelError, build_model, model_spec
+
+FORMAT = "stlstm-checkpoint/1"
+
+
+class CheckpointError(ValueError):
+    """A file that is not a checkpoint of this project, or not the one expected."""
+
+
+@dataclass
+class CheckpointMeta:
+    """The header of a checkpoint (all plain values; written as JSON)."""
+
+    model: str
+    preset: str
+    height_px: int
+    width_px: int
+    clip_len: int
+    data_spec: str = ""
+    epoch: int = 0  # epochs completed
+    epochs: int = 0  # epochs asked for
+    seed: int = 0
+    frame_rate_hz: float = 20.0
+    steering_min_deg: float = -25.0
+    steering_max_deg: float = 25.0
+    crop_top_frac: float = 0.0
+    crop_bottom_frac: float = 0.0
+    resize_interp: str = "area"
+    metrics: dict[str, float] = field(default_factory=dict)
+    package_version: str = ""
+    train_seconds: float = 0.0
+
+
+def save_checkpoint(
+    path: str | os.PathLike, model: nn.Module, meta: CheckpointMeta, optimizer_state: dict | None = None
+) -> None:
+    """Write atomically (a temporary file renamed), so a killed run never leaves half a file."""
+    path = Path(path)
+    payload: dict[str, Any] = {
+        "format": FORMAT,
+        "meta": json.dumps(asdict(meta), sort_keys=True),
+        "model": model.state_dict(),
+    }
+    if optimizer_state is not None:
+        payload["optimizer"] = optimizer_state
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[CheckpointMeta, dict[str, Any]]:
+    """(meta, raw payload); raises CheckpointError for anything that is not our checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a stlstm checkpoint (not a torch.save zip archive)")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError) as e:
+        first = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: not a stlstm checkpoint ({first})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: not a stlstm checkpoint (format {found!r}, expected {FORMAT!r})")
+    try:
+        raw = json.loads(payload["meta"])
+        meta = CheckpointMeta(**raw)
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: checkpoint header unreadable ({e})") from None
+    return meta, payload
+
+
+def load_checkpoint(
+    path: str | os.PathLike, model: str | None = None, preset: str | None = None
+) -> tuple[nn.Module, CheckpointMeta, dict[str, Any]]:
+    """The model with its weights, its meta and the raw payload (for resuming the optimizer).
+
+    ``model``/``preset``, when given, must match the checkpoint's; the input size stored in the
+    checkpoint must match the code's preset. Raises CheckpointError otherwise.
+    """
+    meta, payload = read_checkpoint(path)
+    if model is not None and model != meta.model:
+        raise CheckpointError(f"{path}: checkpoint of model {meta.model!r}, expected {model!r}")
+    if preset is not None and preset != meta.preset:
+        raise CheckpointError(f"{path}: checkpoint of preset {meta.preset!r}, expected {preset!r}")
+    try:
+        spec = model_spec(meta.model, meta.preset)
+    except UnknownModelError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    stored = (meta.height_px, meta.width_px, meta.clip_len)
+    code = (spec.height_px, spec.width_px, spec.clip_len)
+    if stored != code:
+        raise CheckpointError(
+            f"{path}: {meta.model}/{meta.preset} input (H, W, T) is {stored} in the checkpoint "
+            f"but {code} in this code's preset"
+        )
+    net = build_model(meta.model, meta.preset)
+    try:
+        net.load_state_dict(payload["model"])
+    except (KeyError, RuntimeError) as e:
+        first = str(e).strip().splitlines()[0]
+        raise CheckpointError(f"{path}: weights do not fit {meta.model}/{meta.preset} ({first})") from None
+    return net, meta, payload
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,72 @@
+"""Every trainable model and its presets, by name: the one place that maps (model, preset) to a
+module, so training, evaluation, export and the tests agree on what a preset is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import nn
+
+from stlstm.models.hotz import HotzCNN, HotzConfig
+from stlstm.models.pilotnet import PilotNet, PilotNetConfig
+from stlstm.models.stlstm import STLSTM, STLSTMConfig
+
+PRESETS: dict[str, dict[str, object]] = {
+    "stlstm": {
+        # The paper's, at the comma dataset's native 160x320.
+        "paper": STLSTMConfig("paper", 160, 320),
+        # The edge preset: see README, "Choosing the edge preset", for the measurements.
+        "edge": STLSTMConfig("edge", 48, 96, pool=2),
+        # For tests and the emulated HIL VM only.
+        "tiny": STLSTMConfig("tiny", 16, 32, filters=4, dense_units=32),
+    },
+    "hotz": {
+        "paper": HotzConfig("paper", 160, 320),
+        "tiny": HotzConfig("tiny", 32, 64),
+    },
+    "pilotnet": {
+        "paper": PilotNetConfig("paper", 66, 200),
+    },
+}
+
+DEFAULT_PRESET = {"stlstm": "edge", "hotz": "paper", "pilotnet": "paper"}
+
+
+class UnknownModelError(ValueError):
+    """An unknown model name or preset."""
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What a checkpoint and an exported model say about their model."""
+
+    model: str
+    preset: str
+    height_px: int
+    width_px: int
+    clip_len: int
+
+
+def model_config(model: str, preset: str | None = None):
+    """The preset's config dataclass; raises UnknownModelError naming the accepted values."""
+    if model not in PRESETS:
+        raise UnknownModelError(f"unknown model {model!r}; expected one of {sorted(PRESETS)}")
+    preset = preset or DEFAULT_PRESET[model]
+    if preset not in PRESETS[model]:
+        raise UnknownModelError(
+            f"unknown preset {preset!r} for model {model!r}; expected one of {sorted(PRESETS[model])}"
+        )
+    return PRESETS[model][preset]
+
+
+def model_spec(model: str, preset: str | None = None) -> ModelSpec:
+    cfg = model_config(model, preset)
+    return ModelSpec(model, cfg.preset, cfg.height_px, cfg.width_px, cfg.clip_len)
+
+
+def build_model(model: str, preset: str | None = None) -> nn.Module:
+    """A freshly initialised model for (model, preset); input (N, T, H, W, 3) uint8 RGB."""
+    cfg = model_config(model, preset)
+    builder = {"stlstm": STLSTM, "hotz": HotzCNN, "pilotnet": PilotNet}[model]
+    return builder(cfg)

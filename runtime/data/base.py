@@ -1,0 +1,49 @@
+"""Shared types of the data layer: a drive (one continuous recording) and a clip index.
+
+numpy only (plus h5py/OpenCV in the readers): the edge runtime replays recordings through these
+same readers, so nothing here may import torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+NATIVE_HEIGHT_PX = 160  # comma.ai / Udacity / synthetic native frame: 320x160 (W x H)
+NATIVE_WIDTH_PX = 320
+
+
+class DataError(ValueError):
+    """Bad input data: the message names the file (and row or field) and what was expected."""
+
+
+@dataclass
+class Drive:
+    """One continuous recording, frames in time order.
+
+    ``read_frame(i)`` returns frame ``i`` as an (H, W, 3) uint8 RGB array (read lazily: a
+    comma.ai file is never loaded whole). ``timestamps_ns`` are integer nanoseconds on the
+    recording's own clock; ``steering_deg`` is the label of each frame in degrees (float32).
+    """
+
+    name: str
+    timestamps_ns: np.ndarray  # (N,) int64
+    steering_deg: np.ndarray  # (N,) float32
+    frame_height_px: int
+    frame_width_px: int
+    rate_hz: float
+    read_frame: Callable[[int], np.ndarray]
+    source: str = ""  # file or spec it came from, for error messages
+
+    def __len__(self) -> int:
+        return int(self.timestamps_ns.shape[0])
+
+
+@dataclass(frozen=True)
+class ClipRef:
+    """A clip: frames ``end - clip_len + 1 .. end`` of drive ``drive``; target = label at ``end``."""
+
+    drive: int
+    end: int
