@@ -1,0 +1,31 @@
+# The two set-up commands of the README: `make demo` (the main job on the embedded default)
+# and `make test`. Both create the virtual environment first if needed.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup demo test test-hil lint
+
+setup: $(VENV)/.installed
+
+# torch is pinned (2.13.0, CPU) in pyproject.toml's `train` extra.
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[train,dev]'
+	touch $@
+
+# stlstm-run on the synthetic drive with the shipped model; python-can's virtual bus stands in
+# for SocketCAN (this machine has no CAN), and the MCAP log lands in logs/.
+demo: setup
+	$(BIN)/stlstm-run --can-interface virtual --can-channel demo --max-frames 400
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+# Hardware-in-the-loop: natively where vcan0 exists, else inside the qemu VM (tools/vcan_vm.py).
+test-hil: setup
+	$(BIN)/python tools/vcan_vm.py -- $(BIN)/python -m pytest tests/hil -q
+
+lint: setup
+	$(BIN)/ruff check models export runtime tests tools
