@@ -1,0 +1,114 @@
+"""Clips over Drives: index, train/validation split in time, and reading a clip's frames.
+
+A clip is ``clip_len`` consecutive frames of one drive, its target the label at the last frame.
+A clip never crosses a drive boundary or a time gap: consecutive timestamps further apart than
+``GAP_FACTOR`` x the drive's median period, or not increasing. The split is contiguous in time,
+never interleaved: the last ``val_fraction`` of each drive's frames is validation, the rest is
+training, and no clip straddles the cut (neighbouring frames are nearly identical, so an
+interleaved split would leak).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from stlstm.runtime.data.base import ClipRef, DataError, Drive
+
+GAP_FACTOR = 2.5
+
+
+def gap_after(drive: Drive, gap_factor: float = GAP_FACTOR) -> np.ndarray:
+    """(N-1,) bool: True where frames j and j+1 are not consecutive in time."""
+    dt = np.diff(np.asarray(drive.timestamps_ns, dtype=np.int64))
+    if dt.size == 0:
+        return np.zeros(0, bool)
+    positive = dt[dt > 0]
+    period = float(np.median(positive)) if positive.size else 0.0
+    return (dt <= 0) | (dt > gap_factor * period)
+
+
+def _valid_ends(drive: Drive, clip_len: int, lo: int, hi: int) -> np.ndarray:
+    """Frame indices e in [lo + clip_len - 1, hi) whose clip [e - clip_len + 1, e] has no gap."""
+    n = min(hi, len(drive))
+    if n - lo < clip_len:
+        return np.zeros(0, np.int64)
+    gaps = np.concatenate([[0], np.cumsum(gap_after(drive))])  # gaps[j] = gaps before frame j
+    ends = np.arange(lo + clip_len - 1, n)
+    ok = gaps[ends] == gaps[ends - clip_len + 1]
+    return ends[ok]
+
+
+def _check_clip_len(clip_len: int) -> None:
+    if not isinstance(clip_len, (int, np.integer)) or clip_len < 1:
+        raise DataError(f"clip_len: expected an integer >= 1, found {clip_len!r}")
+
+
+def clip_refs(drives: list[Drive], clip_len: int) -> list[ClipRef]:
+    """Every clip of ``clip_len`` consecutive frames of each drive, in drive and time order."""
+    _check_clip_len(clip_len)
+    refs = []
+    for k, d in enumerate(drives):
+        refs.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, 0, len(d)))
+    return refs
+
+
+def _sources(drives: list[Drive]) -> str:
+    names = sorted({d.source or d.name for d in drives})
+    shown = ", ".join(names[:3]) + (f" (+{len(names) - 3} more)" if len(names) > 3 else "")
+    return shown or "no drives"
+
+
+def split_train_val(
+    drives: list[Drive], clip_len: int, val_fraction: float = 0.2
+) -> tuple[list[ClipRef], list[ClipRef]]:
+    """(train, val) clips: per drive, the last ``val_fraction`` of frames is validation.
+
+    Raises DataError when val_fraction is not in (0, 1) or either split would be empty (the
+    message names the data source and what is needed).
+    """
+    _check_clip_len(clip_len)
+    if not 0.0 < val_fraction < 1.0:
+        raise DataError(f"val_fraction: expected a value in (0, 1), found {val_fraction}")
+    train: list[ClipRef] = []
+    val: list[ClipRef] = []
+    for k, d in enumerate(drives):
+        n = len(d)
+        cut = n - round(val_fraction * n)
+        train.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, 0, cut))
+        val.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, cut, n))
+    for name, refs in (("training", train), ("validation", val)):
+        if not refs:
+            total = sum(len(d) for d in drives)
+            raise DataError(
+                f"{_sources(drives)}: empty {name} split ({len(drives)} drives, {total} frames, "
+                f"clip_len {clip_len}, val_fraction {val_fraction}): need more frames per drive"
+            )
+    return train, val
+
+
+def read_clip(
+    drives: list[Drive], ref: ClipRef, clip_len: int, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Frames ``ref.end - clip_len + 1 .. ref.end`` of drive ``ref.drive``: (clip_len, H, W, 3) uint8.
+
+    ``out``, when given, is a preallocated array of that shape written in place. Raises DataError
+    for a clip outside its drive or a frame of the wrong shape.
+    """
+    d = drives[ref.drive]
+    start = ref.end - clip_len + 1
+    if start < 0 or ref.end >= len(d):
+        raise DataError(f"{d.name}: clip ending at {ref.end} (len {clip_len}) outside [0, {len(d)})")
+    shape = (clip_len, d.frame_height_px, d.frame_width_px, 3)
+    if out is None:
+        out = np.empty(shape, np.uint8)
+    for t in range(clip_len):
+        frame = d.read_frame(start + t)
+        if frame.shape != shape[1:]:
+            raise DataError(f"{d.source or d.name}: frame {start + t}: expected shape "
+                            f"{shape[1:]}, found {frame.shape}")
+        out[t] = frame
+    return out
+
+
+def clip_targets(drives: list[Drive], refs: list[ClipRef]) -> np.ndarray:
+    """(len(refs),) float32 steering_deg at each clip's last frame."""
+    return np.array([drives[r.drive].steering_deg[r.end] for r in refs], dtype=np.float32)
