@@ -106,7 +106,7 @@ def _draw_scenery(rng: np.random.Generator) -> _Scenery:
     else:
         sky_top = np.array([0.22, 0.42, 0.78]) + rng.uniform(-0.08, 0.08, 3)
         sky_horizon = np.array([0.72, 0.80, 0.90]) + rng.uniform(-0.08, 0.06, 3)
-    grass = _GRASS_BASES[rng.integers(len(_GRASS_BASES))] * rng.uniform(0.8, 1.15, 3)
+    grass = _GRASS_BASES[rng.integers(len(_GRASS_BASES))] * rng.uniform(0.92, 1.08, 3) * rng.uniform(0.85, 1.15)
     asphalt = np.full(3, rng.uniform(0.22, 0.48)) * rng.uniform(0.94, 1.06, 3)
     hills = (grass * rng.uniform(0.4, 0.8) + sky_horizon * 0.3) * rng.uniform(0.7, 1.0)
     f32 = lambda a: np.clip(np.asarray(a, np.float32), 0.0, 1.0)
@@ -372,14 +372,13 @@ class SyntheticDrive:
                                           self._asphalt_tone.shape[0] - 1)][:, None]
         asphalt = (tone + sc.asphalt_texture_amp * fade * self._tex_asphalt[i_s, i_r % 64])
         grass = 1.0 + sc.grass_texture_amp * fade * self._tex_grass[i_s, i_r % 128]
-        shade = 1.0 - sc.shadow_strength * self._shadow(s_row, r)
-        base = (road_a[..., None] * (asphalt[..., None] * sc.asphalt)
-                + (1.0 - road_a)[..., None] * (grass[..., None] * sc.grass))
-        out[:] = base
+        np.multiply(grass[..., None], sc.grass, out=out)
+        out += road_a[..., None] * (asphalt[..., None] * sc.asphalt - out)
         self._paint_lines(out, r, px, s_row, z, in_view)
-        out *= shade[..., None]
-        fog = (1.0 - np.exp(-z / sc.fog_dist_m))[:, None, None]
-        out[:] = out * (1.0 - fog) + sc.haze * fog
+        fog = (1.0 - np.exp(-z / sc.fog_dist_m))[:, None]
+        shade = 1.0 - sc.shadow_strength * self._shadow(s_row, r)
+        out *= (shade * (1.0 - fog))[..., None]
+        out += sc.haze * fog[..., None]
 
     def _shadow(self, s_row: np.ndarray, r: np.ndarray) -> np.ndarray:
         fs = s_row[:, None] * 1.0
@@ -403,21 +402,21 @@ class SyntheticDrive:
         style = self._sec_centre[sec]
         edges = self._sec_edges[sec] & in_view
         hw = LINE_HALF_WIDTH_M
-        view = in_view[:, None]
         edge_a = (_coverage(r, px, -LANE_WIDTH_M / 2 - hw, -LANE_WIDTH_M / 2 + hw)
                   + _coverage(r, px, 1.5 * LANE_WIDTH_M - hw, 1.5 * LANE_WIDTH_M + hw))
-        _blend(out, edge_a * edges[:, None], _WHITE)
         c = LANE_WIDTH_M / 2
         # Dashes: longitudinal coverage of each row's footprint over the dash pattern.
         dz = z * z / (FOCAL_PX * CAMERA_HEIGHT_M)
         dash = (_dash_integral(s_row + dz / 2) - _dash_integral(s_row - dz / 2)) / dz
         single = _coverage(r, px, c - hw, c + hw)
-        white = np.where(style == _CENTRE_DASHED_WHITE, dash, 0.0)[:, None] * single
-        _blend(out, white * view, _WHITE)
-        yellow = (np.where(style == _CENTRE_SOLID_YELLOW, 1.0, 0.0)[:, None] * single
-                  + np.where(style == _CENTRE_DOUBLE_YELLOW, 1.0, 0.0)[:, None]
-                  * (_coverage(r, px, c - 3 * hw, c - hw) + _coverage(r, px, c + hw, c + 3 * hw)))
-        _blend(out, yellow * view, _YELLOW)
+        dashed = np.where(style == _CENTRE_DASHED_WHITE, dash, 0.0).astype(np.float32)
+        white = edge_a * edges[:, None] + (dashed * in_view)[:, None] * single
+        _blend(out, white, _WHITE)
+        solid = ((style == _CENTRE_SOLID_YELLOW) & in_view)[:, None]
+        double = ((style == _CENTRE_DOUBLE_YELLOW) & in_view)[:, None]
+        yellow = solid * single + double * (
+            _coverage(r, px, c - 3 * hw, c - hw) + _coverage(r, px, c + hw, c + 3 * hw))
+        _blend(out, yellow, _YELLOW)
 
 
 def _coverage(r: np.ndarray, px: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -434,8 +433,10 @@ def _dash_integral(s: np.ndarray) -> np.ndarray:
 
 def _blend(out: np.ndarray, alpha: np.ndarray, colour: np.ndarray) -> None:
     """out = out * (1 - alpha) + colour * alpha, in place."""
-    a = np.minimum(alpha, 1.0)[..., None]
-    out += a * (colour - out)
+    where = np.nonzero(alpha > 0.0)  # lines are thin: touch only the pixels they cover
+    a = np.minimum(alpha[where], 1.0)[:, None]
+    px = out[where]
+    out[where] = px + a * (colour - px)
 
 
 _NOISE_BANK_FRAMES = 16
