@@ -13,7 +13,7 @@ a function of where the lane centre lies ``LOOKAHEAD_M`` ahead of the car, which
 road curvature ahead, lateral offset and heading relative to the lane.
 
 Everything is deterministic by seed. The whole trajectory is precomputed at construction (a short
-scalar loop, ~20k steps per 1500 frames); ``read_frame(i)`` renders frame ``i`` on demand from its
+scalar loop, 4 integration steps per frame); ``read_frame(i)`` renders frame ``i`` from its
 pose, vectorised in numpy (a few ms per 320x160 frame), so random access by index is cheap and
 gives the same pixels every time. Frames are 320x160 (W x H) RGB uint8 at 20 Hz.
 
