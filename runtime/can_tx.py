@@ -1,0 +1,265 @@
+"""CAN output: encode the steering command and status with the DBC, send them with python-can.
+
+``steering.dbc`` is the contract (cantools encodes and decodes it). Every message carries a
+4-bit rolling COUNTER (+1 mod 16 per frame actually put on the bus, per message ID) and a
+CHECKSUM byte: **CRC-8/SAE-J1850** (polynomial 0x1D, initial value 0xFF, final XOR 0xFF, not
+reflected; check value 0x4B for b"123456789") over all the message's data bytes with the
+CHECKSUM byte set to 0x00 — :func:`crc8_j1850`, documented in the DBC's comments too.
+
+:class:`CanSender` only ever sends IDs defined in the DBC (anything else raises), and bus
+trouble (``can.CanOperationError``, ``OSError``: interface down, buffer full) never escapes it:
+the failure is counted, the bus is closed and reopened with exponential backoff, and the send
+result says what happened so the loop can report the fault. :func:`open_bus` turns a missing
+interface or a kernel without CAN into one clear error (:class:`CanSetupError`).
+"""
+
+from __future__ import annotations
+
+import errno
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import cantools
+from stlstm.runtime.config import DEFAULT_CAN_CHANNEL, DEFAULT_CAN_INTERFACE, CanConfig
+from stlstm.runtime.envelope import Command, Fault, State
+
+COMMAND_MESSAGE = "STEERING_CMD"
+STATUS_MESSAGE = "STEERING_STATUS"
+COUNTER_SIGNAL = "COUNTER"
+CHECKSUM_SIGNAL = "CHECKSUM"
+COUNTER_MODULO = 16
+
+VCAN_SETUP = (
+    "sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0"
+)
+
+
+class CanSetupError(RuntimeError):
+    """The CAN bus cannot be opened at start (no interface, no kernel support, bad name)."""
+
+
+class ChecksumError(ValueError):
+    """A received frame whose CHECKSUM does not match its payload."""
+
+
+def crc8_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, MSB first. 0x4B for b"123456789"."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+class SteeringDbc:
+    """The steering DBC: encode / decode its two messages, with counter and checksum."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.db = cantools.database.load_file(str(self.path))
+        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+            raise CanSetupError(f"{self.path}: cannot load the DBC: {exc}") from None
+        self.command = self.db.get_message_by_name(COMMAND_MESSAGE)
+        self.status = self.db.get_message_by_name(STATUS_MESSAGE)
+        self.allowed_ids = frozenset(m.frame_id for m in self.db.messages)
+        self.checksum_byte = {m.frame_id: _checksum_byte(m) for m in self.db.messages}
+
+    def encode_command(self, command: Command, counter: int) -> bytes:
+        """Payload of STEERING_CMD for ``command`` (angle saturated to the signal's range)."""
+        sig = self.command.get_signal_by_name("STEER_ANGLE_CMD")
+        angle = min(max(command.angle_deg, sig.minimum), sig.maximum)
+        return self._encode(self.command, {
+            "STEER_ANGLE_CMD": angle,  # cantools rounds to the 0.01 deg scale
+            "STEER_ACTIVE": int(command.active),
+            COUNTER_SIGNAL: counter,
+        })
+
+    def encode_status(self, state: State, faults: Fault, latency_ms: float, dropped: int,
+                      counter: int) -> bytes:
+        """Payload of STEERING_STATUS (latency and drops saturate at the signals' maxima)."""
+        lat = self.status.get_signal_by_name("LATENCY_MS")
+        drops = self.status.get_signal_by_name("DROPPED_FRAMES")
+        return self._encode(self.status, {
+            "STATE": int(state),
+            "FAULTS": int(faults) & 0xFF,
+            "LATENCY_MS": min(max(latency_ms, 0.0), lat.maximum),
+            "DROPPED_FRAMES": min(int(dropped), int(drops.maximum)),
+            COUNTER_SIGNAL: counter,
+        })
+
+    def decode(self, frame_id: int, data: bytes) -> dict[str, float]:
+        """Signals of a received frame; raises ChecksumError or KeyError (unknown ID)."""
+        message = self.db.get_message_by_frame_id(frame_id)
+        expected = self.checksum(frame_id, data)
+        found = data[self.checksum_byte[frame_id]]
+        if found != expected:
+            raise ChecksumError(f"{message.name} 0x{frame_id:X}: checksum 0x{found:02X}, "
+                                f"expected 0x{expected:02X} for payload {bytes(data).hex()}")
+        return message.decode(bytes(data), decode_choices=False)
+
+    def checksum(self, frame_id: int, data: bytes) -> int:
+        """The CRC of ``data`` with the CHECKSUM byte zeroed."""
+        zeroed = bytearray(data)
+        zeroed[self.checksum_byte[frame_id]] = 0
+        return crc8_j1850(bytes(zeroed))
+
+    def _encode(self, message: cantools.database.Message, signals: dict) -> bytes:
+        data = bytearray(message.encode({**signals, CHECKSUM_SIGNAL: 0}))
+        data[self.checksum_byte[message.frame_id]] = crc8_j1850(bytes(data))
+        return bytes(data)
+
+
+def _checksum_byte(message: cantools.database.Message) -> int:
+    sig = message.get_signal_by_name(CHECKSUM_SIGNAL)
+    if sig.length != 8 or sig.start % 8 != 0 or sig.byte_order != "little_endian":
+        raise CanSetupError(f"{message.name}: CHECKSUM must be one whole byte")
+    return sig.start // 8
+
+
+def resolve_bus_config(interface: str | None, channel: str | None) -> dict:
+    """python-can bus arguments: the flags given, else python-can's configuration, else the
+    defaults (socketcan, vcan0). python-can's ``load_config`` reads ``CAN_INTERFACE`` /
+    ``CAN_CHANNEL`` and its config files; given flags win over them."""
+    given = {k: v for k, v in (("interface", interface), ("channel", channel)) if v is not None}
+    try:
+        config = dict(can.util.load_config(config=given))
+    except can.CanInterfaceNotImplementedError:  # no interface configured anywhere
+        config = dict(can.util.load_config(config={"interface": DEFAULT_CAN_INTERFACE, **given}))
+    config.setdefault("channel", DEFAULT_CAN_CHANNEL)
+    if config.get("channel") is None:
+        config["channel"] = DEFAULT_CAN_CHANNEL
+    return config
+
+
+def open_bus(bus_config: dict) -> can.BusABC:
+    """Open the bus; raises CanSetupError with what to do when it cannot be opened."""
+    interface, channel = bus_config.get("interface"), bus_config.get("channel")
+    where = f"CAN {interface}:{channel}"
+    try:
+        return can.Bus(**bus_config)
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT:
+            raise CanSetupError(
+                f"{where}: this kernel has no CAN support (AF_CAN: {exc.strerror}); use "
+                f"--can-interface virtual (in-process bus), or a real vcan in the repo's VM "
+                f"(tools/vcan_vm.py)"
+            ) from None
+        if exc.errno == errno.ENODEV:
+            raise CanSetupError(
+                f"{where}: no such CAN interface; create a virtual one with: {VCAN_SETUP}"
+            ) from None
+        raise CanSetupError(f"{where}: cannot open: {exc}") from None
+    except (can.CanError, ValueError, ImportError) as exc:
+        raise CanSetupError(f"{where}: cannot open: {exc}") from None
+
+
+@dataclass(frozen=True)
+class SentFrame:
+    """A frame put on the bus: ``t_ns`` is ``time.monotonic_ns()`` right after ``send``."""
+
+    t_ns: int
+    arbitration_id: int
+    data: bytes
+    name: str
+
+
+@dataclass(frozen=True)
+class TxResult:
+    """One send attempt: the frame when it went out, else the error (the loop's fault)."""
+
+    frame: SentFrame | None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.frame is not None
+
+
+class CanSender:
+    """Sends DBC-defined frames; survives bus trouble by closing and reopening with backoff.
+
+    ``opener`` returns a new open bus (``open_bus`` with a resolved config in the CLI, a
+    python-can ``virtual`` bus in tests). A context manager: closing shuts the bus down.
+    """
+
+    def __init__(self, dbc: SteeringDbc, opener: Callable[[], can.BusABC],
+                 config: CanConfig, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.dbc = dbc
+        self.config = config
+        self._opener = opener
+        self._clock_ns = clock_ns
+        self._bus: can.BusABC | None = opener()
+        self._counters = {frame_id: 0 for frame_id in dbc.allowed_ids}
+        self._backoff_s = config.reopen_backoff_initial_s
+        self._reopen_at_ns = 0
+        self.sent = 0
+        self.errors = 0
+        self.reopens = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def send_command(self, command: Command) -> TxResult:
+        frame_id = self.dbc.command.frame_id
+        data = self.dbc.encode_command(command, self._counters[frame_id])
+        return self.send(frame_id, data)
+
+    def send_status(self, state: State, faults: Fault, latency_ms: float,
+                    dropped: int) -> TxResult:
+        frame_id = self.dbc.status.frame_id
+        data = self.dbc.encode_status(state, faults, latency_ms, dropped, self._counters[frame_id])
+        return self.send(frame_id, data)
+
+    def send(self, frame_id: int, data: bytes) -> TxResult:
+        """Send one frame of a DBC-defined ID; never raises for bus trouble.
+
+        Raises ValueError for an ID the DBC does not define (a programming error).
+        """
+        if frame_id not in self.dbc.allowed_ids:
+            raise ValueError(f"CAN ID 0x{frame_id:X} is not defined in {self.dbc.path}")
+        if self._bus is None:
+            error = self._reopen()
+            if error is not None:
+                return TxResult(None, error)
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        try:
+            self._bus.send(msg, timeout=self.config.send_timeout_s)
+        except (can.CanError, OSError) as exc:
+            return self._failed(f"send 0x{frame_id:X} failed: {exc}")
+        self._counters[frame_id] = (self._counters[frame_id] + 1) % COUNTER_MODULO
+        self._backoff_s = self.config.reopen_backoff_initial_s
+        self.sent += 1
+        name = self.dbc.db.get_message_by_frame_id(frame_id).name
+        return TxResult(SentFrame(self._clock_ns(), frame_id, data, name))
+
+    def _failed(self, error: str) -> TxResult:
+        self.errors += 1
+        self.close()
+        self._reopen_at_ns = self._clock_ns() + int(self._backoff_s * 1e9)
+        self._backoff_s = min(self._backoff_s * 2, self.config.reopen_backoff_max_s)
+        return TxResult(None, error)
+
+    def _reopen(self) -> str | None:
+        """Reopen the bus when the backoff allows; returns why not, or None when open."""
+        wait_ns = self._reopen_at_ns - self._clock_ns()
+        if wait_ns > 0:
+            return f"bus closed after an error, reopening in {wait_ns / 1e6:.0f} ms"
+        try:
+            self._bus = self._opener()
+        except (CanSetupError, can.CanError, OSError) as exc:
+            return self._failed(f"reopen failed: {exc}").error
+        self.reopens += 1
+        return None

@@ -1,0 +1,186 @@
+"""``stlstm-run``: steer from a camera or a recording, commands on CAN, everything into MCAP.
+
+    stlstm-run                                   # synthetic drive, shipped model, socketcan vcan0
+    stlstm-run --can-interface virtual --max-frames 200
+    stlstm-run --video drive.avi --fast --mcap logs/drive.mcap --model m.onnx
+    stlstm-run --camera /dev/video0 --duration 60
+
+Set-up (``build_run``) and the run itself (``run``) are separate; ``main`` only parses,
+catches the typed errors (one line ``stlstm-run: error: ...``, exit 2) and prints the summary.
+SIGINT / SIGTERM end the run cleanly: the MCAP file is finished and the summary printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import TextIO
+
+import can
+from stlstm.runtime.can_tx import (
+    CanSender,
+    CanSetupError,
+    SteeringDbc,
+    open_bus,
+    resolve_bus_config,
+)
+from stlstm.runtime.config import (
+    DEFAULT_MODEL_PATH,
+    GRAPH_OPT_LEVELS,
+    CanConfig,
+    ConfigError,
+    EnvelopeConfig,
+    LogConfig,
+    LoopConfig,
+    RunConfig,
+    SessionConfig,
+    SourceConfig,
+)
+from stlstm.runtime.contract import ContractError
+from stlstm.runtime.data.base import DataError
+from stlstm.runtime.loop import RunSummary, run_loop
+from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_MODEL, McapLogger
+from stlstm.runtime.model_file import load_model
+from stlstm.runtime.session import ModelFileError
+from stlstm.runtime.sources import SourceError, open_source
+
+PROG = "stlstm-run"
+ERRORS = (ContractError, ModelFileError, SourceError, CanSetupError, DataError, ConfigError)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default=None,
+                   help=f"ONNX model with an stlstm contract (default: {DEFAULT_MODEL_PATH})")
+    p.add_argument("--no-stream", action="store_true",
+                   help="use the unrolled graph even when the model has a streaming split")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all",
+                   help="onnxruntime graph optimisation level")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--synthetic", action="store_true", help="the synthetic drive (default)")
+    src.add_argument("--camera", nargs="?", const="0", metavar="INDEX|/dev/videoN",
+                     help="a V4L2 camera (default index 0)")
+    src.add_argument("--video", metavar="FILE", help="a video file")
+    src.add_argument("--images", metavar="DIR", help="a folder of image files, in name order")
+    src.add_argument("--comma", metavar="FILE.h5|ROOT", help="comma.ai research dataset")
+    src.add_argument("--udacity", metavar="CSV", help="Udacity simulator driving_log.csv")
+    p.add_argument("--synthetic-seed", type=int, default=0)
+    p.add_argument("--synthetic-frames", type=int, default=SourceConfig.synthetic_frames)
+    rate = p.add_mutually_exclusive_group()
+    rate.add_argument("--rate", type=float, metavar="HZ",
+                      help="playback rate of a recording (0: as fast as possible)")
+    rate.add_argument("--fast", action="store_true", help="as fast as possible (= --rate 0)")
+    p.add_argument("--max-frames", type=int, help="stop after N processed frames")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--can-interface", help="python-can interface (default: python-can's "
+                   "configuration, else socketcan)")
+    p.add_argument("--can-channel", help="CAN channel (default: python-can's configuration, "
+                   "else vcan0)")
+    log = p.add_mutually_exclusive_group()
+    log.add_argument("--mcap", metavar="PATH", help="MCAP log (default: logs/run-<time>.mcap)")
+    log.add_argument("--no-mcap", action="store_true", help="do not record")
+    p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
+    env = EnvelopeConfig()
+    p.add_argument("--max-angle-deg", type=float, default=env.max_angle_deg)
+    p.add_argument("--max-rate-deg-s", type=float, default=env.max_rate_deg_per_s)
+    p.add_argument("--stale-periods", type=float, default=env.stale_after_periods,
+                   help="inactive after this many frame periods without a fresh frame")
+    p.add_argument("--recover-frames", type=int, default=env.recover_after_frames,
+                   help="good frames before going active again after a fault")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    kind, path = "synthetic", ""
+    for name in ("camera", "video", "images", "comma", "udacity"):
+        if getattr(args, name) is not None:
+            kind, path = name, getattr(args, name)
+    mcap = None if args.no_mcap else (
+        args.mcap or f"logs/run-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+    return RunConfig(
+        model_path=args.model or str(DEFAULT_MODEL_PATH),
+        source=SourceConfig(kind=kind, path=path, rate_hz=0.0 if args.fast else args.rate,
+                            synthetic_seed=args.synthetic_seed,
+                            synthetic_frames=args.synthetic_frames),
+        session=SessionConfig(intra_op_threads=args.threads, graph_optimization=args.opt_level),
+        loop=LoopConfig(
+            stream=not args.no_stream, max_frames=args.max_frames, duration_s=args.duration,
+            log_images=not args.no_images,
+            envelope=EnvelopeConfig(max_angle_deg=args.max_angle_deg,
+                                    max_rate_deg_per_s=args.max_rate_deg_s,
+                                    stale_after_periods=args.stale_periods,
+                                    recover_after_frames=args.recover_frames)),
+        can=CanConfig(interface=args.can_interface, channel=args.can_channel),
+        log=LogConfig(path=mcap),
+    )
+
+
+def run(config: RunConfig, stop: threading.Event | None = None) -> RunSummary:
+    """Load, open, run, close. Raises the typed errors in ``ERRORS``."""
+    model_path = Path(config.model_path)
+    if model_path == DEFAULT_MODEL_PATH and not model_path.exists():
+        raise ModelFileError(
+            f"{model_path}: the shipped default model is not there; make it with "
+            f"stlstm-export (preset edge, into runtime/assets/stlstm-edge.onnx) or pass --model")
+    model = load_model(model_path, config.session, stream=config.loop.stream)
+    dbc = SteeringDbc(config.can.dbc_path)
+    bus_config = resolve_bus_config(config.can.interface, config.can.channel)
+    with contextlib.ExitStack() as stack:
+        source = stack.enter_context(open_source(config.source, model.contract))
+        can_tx = stack.enter_context(CanSender(dbc, lambda: open_bus(bus_config), config.can))
+        logger = None
+        if config.log.path is not None:
+            logger = stack.enter_context(McapLogger(config.log.path, config.log))
+            logger.add_metadata(METADATA_CONFIG, {**config.to_flat(), "json": config.to_json(),
+                                                  "can.resolved": str(bus_config)})
+            logger.add_metadata(METADATA_MODEL, model.metadata_record())
+        return run_loop(config.loop, source, model, can_tx, logger, stop)
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT/SIGTERM (a second signal interrupts at once)."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        config = config_from_args(args)
+        with stop_on_signals() as stop:
+            summary = run(config, stop)
+    except ERRORS as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except can.CanError as exc:
+        print(f"{PROG}: error: CAN: {exc}", file=sys.stderr)
+        return 2
+    print(f"{PROG}: {summary.format()}", file=out)
+    if config.log.path is not None:
+        print(f"{PROG}: log: {config.log.path}", file=out)
+    if summary.error is not None:
+        print(f"{PROG}: error: {summary.error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Typed configuration of the edge runtime (``stlstm-run``), one dataclass per stage.
+
+Everything is passed explicitly: nothing here reads the environment or a file at import time.
+The CLI builds a :class:`RunConfig` from its flags; a library user (``stlstm-bench``, tests)
+builds the pieces it needs. ``RunConfig.to_flat()`` is what the MCAP log stores as metadata, and
+``stlstm-replay`` reads the envelope configuration back from there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+RUNTIME_DIR = Path(__file__).resolve().parent
+DEFAULT_MODEL_PATH = RUNTIME_DIR / "assets" / "stlstm-edge.onnx"
+DEFAULT_DBC_PATH = RUNTIME_DIR / "steering.dbc"
+DEFAULT_CAN_INTERFACE = "socketcan"
+DEFAULT_CAN_CHANNEL = "vcan0"
+
+GRAPH_OPT_LEVELS = ("disable", "basic", "extended", "all")
+SOURCE_KINDS = ("synthetic", "camera", "video", "images", "comma", "udacity")
+
+
+class ConfigError(ValueError):
+    """A configuration value out of its range (the message names the field)."""
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How the onnxruntime session is built (``stlstm.runtime.session``)."""
+
+    intra_op_threads: int = 2
+    inter_op_threads: int = 1
+    graph_optimization: str = "all"  # one of GRAPH_OPT_LEVELS
+    warmup_runs: int = 1
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+
+    def __post_init__(self) -> None:
+        if self.graph_optimization not in GRAPH_OPT_LEVELS:
+            raise ConfigError(
+                f"graph_optimization must be one of {', '.join(GRAPH_OPT_LEVELS)}, "
+                f"found {self.graph_optimization!r}"
+            )
+        if self.intra_op_threads < 0 or self.inter_op_threads < 0 or self.warmup_runs < 0:
+            raise ConfigError("thread counts and warm-up runs must be >= 0")
+
+
+@dataclass(frozen=True)
+class EnvelopeConfig:
+    """The safety envelope between the model and the bus (``stlstm.runtime.envelope``).
+
+    ``max_rate_deg_per_s`` limits the change of the commanded angle per second of *frame* time
+    (the source's timestamps), so a replay reproduces it exactly. The command falls back to
+    inactive when no fresh frame came for ``stale_after_periods`` frame periods, when the output
+    is not finite, when inference raises or a CAN send failed; it returns to active after
+    ``recover_after_frames`` consecutive good frames.
+    """
+
+    max_angle_deg: float = 90.0
+    max_rate_deg_per_s: float = 150.0
+    stale_after_periods: float = 3.0
+    recover_after_frames: int = 5
+    start_angle_deg: float = 0.0  # where the rate limiter starts (wheel assumed straight)
+
+    def __post_init__(self) -> None:
+        if not self.max_angle_deg > 0 or not self.max_rate_deg_per_s > 0:
+            raise ConfigError("max_angle_deg and max_rate_deg_per_s must be > 0")
+        if not self.stale_after_periods > 0 or self.recover_after_frames < 1:
+            raise ConfigError("stale_after_periods must be > 0 and recover_after_frames >= 1")
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The CAN side (``stlstm.runtime.can_tx``).
+
+    ``interface``/``channel`` None: python-can's own configuration decides (config file,
+    ``CAN_INTERFACE``/``CAN_CHANNEL``), falling back to socketcan / vcan0.
+    """
+
+    interface: str | None = None
+    channel: str | None = None
+    dbc_path: str = str(DEFAULT_DBC_PATH)
+    send_timeout_s: float = 0.01
+    reopen_backoff_initial_s: float = 0.05
+    reopen_backoff_max_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """The MCAP recorder (``stlstm.runtime.mcap_log``); ``path`` None: no recording."""
+
+    path: str | None = None
+    chunk_size_bytes: int = 256 * 1024
+    flush_period_s: float = 1.0  # a killed process loses at most about this much
+    jpeg_quality: int = 90
+    compression: str = "zstd"  # "zstd" | "lz4" | "none"
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """Where frames come from (``stlstm.runtime.sources``).
+
+    ``rate_hz`` None: a recording plays at its recorded rate (images: the model's frame rate);
+    0: as fast as possible, no frame dropped (offline runs); > 0: that rate.
+    """
+
+    kind: str = "synthetic"  # one of SOURCE_KINDS
+    path: str = ""  # file / folder / camera index or /dev/videoN
+    rate_hz: float | None = None
+    synthetic_seed: int = 0
+    synthetic_frames: int = 600
+
+    def __post_init__(self) -> None:
+        if self.kind not in SOURCE_KINDS:
+            raise ConfigError(f"source kind must be one of {', '.join(SOURCE_KINDS)}")
+        if self.rate_hz is not None and self.rate_hz < 0:
+            raise ConfigError(f"rate_hz must be >= 0, found {self.rate_hz}")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The streaming loop (``stlstm.runtime.loop``).
+
+    ``stream``: use the model's streaming split when it has one (False: the unrolled graph).
+    The run ends after ``max_frames`` processed frames or ``duration_s`` seconds, whichever
+    comes first (None: no limit), or at the end of a recording.
+    """
+
+    stream: bool = True
+    max_frames: int | None = None
+    duration_s: float | None = None
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    log_images: bool = True  # JPEG of every frame into the MCAP (the model input is always logged)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything ``stlstm-run`` needs."""
+
+    model_path: str = str(DEFAULT_MODEL_PATH)
+    source: SourceConfig = field(default_factory=SourceConfig)
+    session: SessionConfig = field(default_factory=SessionConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    can: CanConfig = field(default_factory=CanConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    def to_flat(self) -> dict[str, str]:
+        """Dotted ``section.field`` keys to JSON-encoded values (MCAP metadata is str -> str)."""
+        return _flatten(dataclasses.asdict(self))
+
+
+def envelope_from_flat(flat: dict[str, str]) -> EnvelopeConfig:
+    """The envelope configuration back from ``RunConfig.to_flat()`` output (for replay)."""
+    prefix = "loop.envelope."
+    names = {f.name for f in dataclasses.fields(EnvelopeConfig)}
+    kwargs = {
+        k[len(prefix):]: json.loads(v)
+        for k, v in flat.items()
+        if k.startswith(prefix) and k[len(prefix):] in names
+    }
+    return EnvelopeConfig(**kwargs)
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = json.dumps(value)
+    return out

@@ -1,0 +1,264 @@
+"""The run's MCAP recorder (and its reader, for ``stlstm-replay`` and the tests).
+
+One chunked MCAP file per run. Topics (one message per loop step unless said otherwise):
+
+- ``/camera/image``   ``foxglove.CompressedImage``: the source frame, JPEG (lossy, for people).
+- ``/model/input``    ``foxglove.RawImage``: the preprocessed model-input frame, lossless
+  (``rgb8``/``bgr8`` at model size): what replay feeds the model, so replay is exact.
+- ``/model/output``   JSON: the raw model output (deg) and whether it was valid.
+- ``/control/command`` JSON: the envelope's inputs and its command (angle after the envelope,
+  active, state, faults), plus which runner stage failed, if any: the replay record.
+- ``/can/tx``         JSON, schema ``stlstm.CanFrame`` (Foxglove has none): every frame sent.
+- ``/timing``         JSON: per-stage durations (ns, ``time.monotonic_ns()``) and latency.
+- ``/status``         JSON: state, faults, frames, drops, CAN errors.
+- ``/log``            ``foxglove.Log``: faults, drops, bus trouble, errors (text).
+- metadata ``stlstm.run_config`` (the ``RunConfig``), ``stlstm.model`` (contract, sha256).
+
+Clocks: every message's log/publish time, and the ``timestamp`` of Foxglove messages, is
+``time.time_ns()`` (UNIX epoch) when it was logged; times inside the JSON bodies name their
+clock (``frame_t_ns``: the source's, ``*_ns`` durations and ``t_mono_ns``: monotonic).
+Non-finite numbers are written as ``null`` (JSON has no NaN).
+
+A chunk is closed at ``chunk_size_bytes`` or when ``tick()`` finds ``flush_period_s`` passed
+(the loop ticks every step and every idle period), so a killed process loses about a second.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, BinaryIO
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+from stlstm.runtime.config import LogConfig
+from stlstm.runtime.contract import package_version
+
+if TYPE_CHECKING:
+    from stlstm.runtime.can_tx import SentFrame
+    from stlstm.runtime.loop import StepRecord
+
+TOPIC_IMAGE = "/camera/image"
+TOPIC_MODEL_INPUT = "/model/input"
+TOPIC_MODEL_OUTPUT = "/model/output"
+TOPIC_COMMAND = "/control/command"
+TOPIC_CAN_TX = "/can/tx"
+TOPIC_TIMING = "/timing"
+TOPIC_STATUS = "/status"
+TOPIC_LOG = "/log"
+METADATA_CONFIG = "stlstm.run_config"
+METADATA_MODEL = "stlstm.model"
+LOG_NAME = "stlstm-run"
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}
+
+# JSON schemas: plain numeric fields, so Foxglove plots them.
+_NUM, _INT, _BOOL, _STR = ({"type": ["number", "null"]}, {"type": "integer"},
+                           {"type": "boolean"}, {"type": "string"})
+_JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    TOPIC_MODEL_OUTPUT: ("stlstm.ModelOutput", {
+        "seq": _INT, "frame_index": _INT, "frame_t_ns": _INT, "steering_deg": _NUM,
+        "valid": _BOOL, "runner": _STR}),
+    TOPIC_COMMAND: ("stlstm.Command", {
+        "seq": _INT, "kind": _STR, "frame_index": _INT, "frame_t_ns": _INT, "input_deg": _NUM,
+        "input_faults": _INT, "inference_error": {"type": ["string", "null"]},
+        "angle_deg": _NUM, "active": _INT, "state": _INT, "state_name": _STR, "faults": _INT,
+        "can_sent": _BOOL}),
+    TOPIC_CAN_TX: ("stlstm.CanFrame", {
+        "t_mono_ns": _INT, "id": _INT, "name": _STR, "dlc": _INT,
+        "data": {"type": "array", "items": _INT}, "data_hex": _STR}),
+    TOPIC_TIMING: ("stlstm.StepTiming", {
+        "seq": _INT, "frame_index": _INT, "wait_ns": _INT, "preprocess_ns": _INT,
+        "infer_ns": _INT, "envelope_ns": _INT, "can_ns": _INT, "post_ns": _INT, "log_ns": _INT,
+        "latency_ns": _INT, "latency_ms": _NUM}),
+    TOPIC_STATUS: ("stlstm.Status", {
+        "seq": _INT, "state": _INT, "state_name": _STR, "faults": _INT, "frames": _INT,
+        "dropped_total": _INT, "dropped_since_last": _INT, "can_errors": _INT,
+        "can_reopens": _INT, "latency_ms": _NUM}),
+}
+_PROTO_TOPICS = {TOPIC_IMAGE: CompressedImage, TOPIC_MODEL_INPUT: RawImage, TOPIC_LOG: Log}
+
+
+class McapLogger:
+    """Writes one run's MCAP file (a context manager: leaving it finishes the file)."""
+
+    def __init__(self, path: str | Path, config: LogConfig,
+                 clock_ns: Callable[[], int] = time.time_ns,
+                 mono_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.path = Path(path)
+        self.config = config
+        self._clock_ns, self._mono_ns = clock_ns, mono_ns
+        self._stream: BinaryIO | None = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._last_flush_ns = 0
+        self.messages = 0
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = open(self.path, "wb")
+        self._writer = Writer(self._stream, chunk_size=self.config.chunk_size_bytes,
+                              compression=_COMPRESSION[self.config.compression])
+        self._writer.start(profile="", library=f"stlstm {package_version()}")
+        for topic, (name, props) in _JSON_SCHEMAS.items():
+            schema = {"title": name, "type": "object", "properties": props}
+            sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+        for topic, cls in _PROTO_TOPICS.items():
+            fds = build_file_descriptor_set(cls).SerializeToString()
+            sid = self._writer.register_schema(cls.DESCRIPTOR.full_name, "protobuf", fds)
+            self._channels[topic] = self._writer.register_channel(topic, "protobuf", sid)
+        self._last_flush_ns = self._mono_ns()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes, footer) and close it; safe to call twice."""
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            writer.finish()
+            self._stream.close()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def tick(self) -> None:
+        """Close the open chunk and flush to the OS when ``flush_period_s`` has passed."""
+        now = self._mono_ns()
+        if now - self._last_flush_ns >= self.config.flush_period_s * 1e9:
+            self._writer.flush()
+            self._last_flush_ns = now
+
+    def log_event(self, level: str, message: str) -> None:
+        """A ``foxglove.Log`` record (level: debug, info, warning, error)."""
+        t_ns = self._clock_ns()
+        msg = Log(level=_LEVELS[level], message=message, name=LOG_NAME)
+        msg.timestamp.FromNanoseconds(t_ns)
+        self._write(TOPIC_LOG, msg.SerializeToString(), t_ns)
+
+    def log_step(self, rec: StepRecord) -> None:
+        """Everything about one loop step (see the module doc for the topics)."""
+        t_ns = self._clock_ns()
+        if rec.frame is not None:
+            if rec.log_image:
+                self._log_jpeg(rec.frame.image_rgb, t_ns)
+            self._log_raw(rec.model_input, rec.color_order, t_ns)
+            self._json(TOPIC_MODEL_OUTPUT, t_ns, {
+                "seq": rec.seq, "frame_index": rec.frame.index, "frame_t_ns": rec.frame.t_ns,
+                "steering_deg": _num(rec.raw_deg), "valid": rec.valid, "runner": rec.runner})
+        cmd = rec.command
+        self._json(TOPIC_COMMAND, t_ns, {
+            "seq": rec.seq, "kind": rec.kind,
+            "frame_index": rec.frame.index if rec.frame is not None else -1,
+            "frame_t_ns": rec.frame.t_ns if rec.frame is not None else 0,
+            "input_deg": _num(rec.input_deg), "input_faults": int(rec.input_faults),
+            "inference_error": rec.inference_error, "angle_deg": _num(cmd.angle_deg),
+            "active": int(cmd.active), "state": int(cmd.state), "state_name": cmd.state.name,
+            "faults": int(cmd.faults), "can_sent": rec.command_tx.ok})
+        for tx in (rec.command_tx, rec.status_tx):
+            if tx is not None and tx.frame is not None:
+                self._log_can(tx.frame, t_ns)
+        self._json(TOPIC_TIMING, t_ns, {"seq": rec.seq, **rec.timings.as_dict()})
+        self._json(TOPIC_STATUS, t_ns, {
+            "seq": rec.seq, "state": int(cmd.state), "state_name": cmd.state.name,
+            "faults": int(cmd.faults), "frames": rec.frames, "dropped_total": rec.dropped_total,
+            "dropped_since_last": rec.dropped_since_last, "can_errors": rec.can_errors,
+            "can_reopens": rec.can_reopens, "latency_ms": _num(rec.timings.latency_ns / 1e6)})
+        for level, text in rec.events:
+            self.log_event(level, text)
+
+    def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int) -> None:
+        bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
+        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
+        msg = CompressedImage(frame_id="camera", format="jpeg", data=jpeg.tobytes() if ok else b"")
+        msg.timestamp.FromNanoseconds(t_ns)
+        self._write(TOPIC_IMAGE, msg.SerializeToString(), t_ns)
+
+    def _log_raw(self, frame: np.ndarray, color_order: str, t_ns: int) -> None:
+        h, w = frame.shape[:2]
+        msg = RawImage(frame_id="model_input", width=w, height=h, step=w * 3,
+                       encoding="rgb8" if color_order == "RGB" else "bgr8",
+                       data=np.ascontiguousarray(frame).tobytes())
+        msg.timestamp.FromNanoseconds(t_ns)
+        self._write(TOPIC_MODEL_INPUT, msg.SerializeToString(), t_ns)
+
+    def _log_can(self, frame: SentFrame, t_ns: int) -> None:
+        self._json(TOPIC_CAN_TX, t_ns, {
+            "t_mono_ns": frame.t_ns, "id": frame.arbitration_id, "name": frame.name,
+            "dlc": len(frame.data), "data": list(frame.data), "data_hex": frame.data.hex()})
+
+    def _json(self, topic: str, t_ns: int, body: dict[str, Any]) -> None:
+        self._write(topic, json.dumps(body, allow_nan=False).encode(), t_ns)
+
+    def _write(self, topic: str, data: bytes, t_ns: int) -> None:
+        self._writer.add_message(self._channels[topic], log_time=t_ns, data=data,
+                                 publish_time=t_ns, sequence=self.messages)
+        self.messages += 1
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+@dataclass
+class LogContents:
+    """A run's MCAP read back: metadata records and decoded messages per topic, in log order.
+
+    JSON topics decode to dicts, Foxglove topics to their protobuf messages.
+    """
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages: dict[str, list[Any]] = field(default_factory=dict)
+
+    def topic(self, name: str) -> list[Any]:
+        return self.messages.get(name, [])
+
+
+class LogReadError(ValueError):
+    """An MCAP file that cannot be read back."""
+
+
+def read_log(path: str | Path) -> LogContents:
+    """Read a whole run log; raises LogReadError naming the file."""
+    proto = {cls.DESCRIPTOR.full_name: cls for cls in _PROTO_TOPICS.values()}
+    out = LogContents()
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for record in reader.iter_metadata():
+                out.metadata[record.name] = dict(record.metadata)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                if channel.message_encoding == "json":
+                    value = json.loads(message.data)
+                elif schema is not None and schema.name in proto:
+                    value = proto[schema.name].FromString(message.data)
+                else:
+                    value = message.data
+                out.messages.setdefault(channel.topic, []).append(value)
+    except OSError as exc:
+        raise LogReadError(f"{path}: cannot read: {exc.strerror}") from None
+    except (McapError, DecodeError, ValueError, KeyError, struct.error) as exc:
+        raise LogReadError(f"{path}: not a readable MCAP file: {exc}") from None
+    return out
+
+
+def raw_image_array(msg: RawImage) -> np.ndarray:
+    """A logged ``foxglove.RawImage`` (rgb8/bgr8) as an (H, W, 3) uint8 array."""
+    return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3)

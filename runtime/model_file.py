@@ -1,0 +1,285 @@
+"""Load an exported model, verify its contract against its graph, build its sessions.
+
+A model file is refused (``ContractError``) when it has no ``stlstm.*`` contract in its
+``metadata_props``, or when the contract contradicts the graph as onnxruntime sees it
+(``session.get_inputs()`` / ``get_outputs()``: names, dtypes, shapes). A file that is not a
+readable ONNX model raises ``ModelFileError``. Nothing the model states is hard-coded here.
+
+The contract is read straight from the file's protobuf wire format (the ``onnx`` package is a
+training-side dependency), so the runtime builds ORT sessions only for the graphs it runs:
+the streaming head and tail, or the unrolled graph (``stream=False`` or no split exported).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import onnxruntime as ort
+from stlstm.runtime.config import SessionConfig
+from stlstm.runtime.contract import (
+    GRAPH_STREAM_HEAD,
+    GRAPH_STREAM_TAIL,
+    GRAPH_UNROLLED,
+    INPUT_LAYOUT_CLIP,
+    INPUT_LAYOUT_FRAME,
+    ContractError,
+    ModelContract,
+)
+from stlstm.runtime.session import ModelFileError, build_session, warm_up
+
+STATE_OUTPUT_PREFIX = "next_"  # tail output next_<name> becomes state <name>
+_MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
+_MODEL_METADATA_FIELD = 14  # onnx.ModelProto.metadata_props (StringStringEntryProto)
+# What must agree between the unrolled graph and its streaming halves.
+_SHARED_FIELDS = (
+    "model", "preset", "input_height_px", "input_width_px", "color_order", "clip_len",
+    "frame_rate_hz", "crop_top_frac", "crop_bottom_frac", "resize_interp",
+)
+
+
+@dataclass(frozen=True)
+class GraphFile:
+    """One ONNX file of a model: where it is, its hash, its contract, its session (if built)."""
+
+    path: Path
+    sha256: str
+    contract: ModelContract
+    session: ort.InferenceSession | None = None
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A verified model: the unrolled reference and, when used, the streaming split.
+
+    ``unrolled.session`` is None when the split is used (only head and tail are loaded).
+    """
+
+    unrolled: GraphFile
+    head: GraphFile | None = None
+    tail: GraphFile | None = None
+
+    @property
+    def contract(self) -> ModelContract:
+        return self.unrolled.contract
+
+    @property
+    def streaming(self) -> bool:
+        return self.head is not None
+
+    def metadata_record(self) -> dict[str, str]:
+        """The model's contract, file names and sha256 hashes, for the MCAP metadata record."""
+        out = dict(self.contract.to_metadata())
+        out["path"] = str(self.unrolled.path)
+        out["sha256"] = self.unrolled.sha256
+        out["runner"] = "streaming" if self.streaming else "unrolled"
+        for name, graph in (("stream_head", self.head), ("stream_tail", self.tail)):
+            if graph is not None:
+                out[f"{name}.path"] = str(graph.path)
+                out[f"{name}.sha256"] = graph.sha256
+        return out
+
+
+def load_model(path: str | Path, config: SessionConfig, stream: bool = True) -> LoadedModel:
+    """Load and verify the model at ``path`` (the unrolled ``MODEL.onnx``), warm it up.
+
+    With ``stream`` and a split named in the contract, builds the head and tail sessions;
+    otherwise the unrolled one. Raises ModelFileError (unreadable file) or ContractError.
+    """
+    unrolled = read_graph_file(path, GRAPH_UNROLLED)
+    contract = unrolled.contract
+    if stream and contract.stream_head_file and contract.stream_tail_file:
+        base = unrolled.path.parent
+        head = read_graph_file(base / contract.stream_head_file, GRAPH_STREAM_HEAD)
+        tail = read_graph_file(base / contract.stream_tail_file, GRAPH_STREAM_TAIL)
+        for part in (head, tail):
+            _check_same_model(contract, part)
+        if head.contract.output_name != contract.output_name:
+            raise ContractError(f"{head.path}: output {head.contract.output_name!r} contradicts "
+                                f"the unrolled model's {contract.output_name!r}")
+        head = _with_session(head, config)
+        tail = _with_session(tail, config)
+        check_stream_graphs(head, tail)
+        for part in (head, tail):
+            warm_up(part.session, config.warmup_runs)
+        return LoadedModel(unrolled=unrolled, head=head, tail=tail)
+    unrolled = _with_session(unrolled, config)
+    check_unrolled_graph(unrolled)
+    warm_up(unrolled.session, config.warmup_runs)
+    return LoadedModel(unrolled=unrolled)
+
+
+def read_graph_file(path: str | Path, graph_kind: str) -> GraphFile:
+    """Hash ``path`` and parse its contract (no session yet); checks the graph kind."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ModelFileError(f"{path}: cannot read model file: {exc.strerror}") from None
+    contract = ModelContract.from_metadata(read_onnx_metadata(data, str(path)), str(path))
+    if contract.graph_kind != graph_kind:
+        raise ContractError(
+            f"{path}: contract graph_kind is {contract.graph_kind!r}, expected {graph_kind!r}"
+        )
+    return GraphFile(path=path, sha256=hashlib.sha256(data).hexdigest(), contract=contract)
+
+
+def read_onnx_metadata(data: bytes, source: str) -> dict[str, str]:
+    """``metadata_props`` of a serialized ``onnx.ModelProto``, read from the wire format.
+
+    Walks the top-level fields only (skipping the graph by its length). Raises
+    ModelFileError when the bytes are not a complete protobuf message with a graph.
+    """
+    props: dict[str, str] = {}
+    pos, end, has_graph = 0, len(data), False
+    while pos < end:
+        key, pos = _varint(data, pos, source)
+        field_no, wire = key >> 3, key & 7
+        if wire == 0:
+            _, pos = _varint(data, pos, source)
+        elif wire == 1 or wire == 5:
+            pos += 8 if wire == 1 else 4
+        elif wire == 2:
+            length, pos = _varint(data, pos, source)
+            if pos + length > end:
+                break
+            if field_no == _MODEL_METADATA_FIELD:
+                k, v = _string_pair(data[pos:pos + length], source)
+                props[k] = v
+            has_graph = has_graph or field_no == _MODEL_GRAPH_FIELD
+            pos += length
+        else:
+            raise ModelFileError(f"{source}: not an ONNX model (bad protobuf at byte {pos})")
+    if pos != end:
+        raise ModelFileError(f"{source}: ONNX file truncated or corrupt ({end} bytes, "
+                             f"a field runs past the end)")
+    if not has_graph:
+        raise ModelFileError(f"{source}: not an ONNX model (no graph in the file)")
+    return props
+
+
+def check_unrolled_graph(graph: GraphFile) -> None:
+    """The unrolled graph's single input and its output must be what the contract says."""
+    c, src, session = graph.contract, str(graph.path), graph.session
+    if c.input_layout != INPUT_LAYOUT_CLIP:
+        raise ContractError(f"{src}: unrolled graph layout must be {INPUT_LAYOUT_CLIP}, "
+                            f"contract says {c.input_layout}")
+    inputs = session.get_inputs()
+    if len(inputs) != 1:
+        raise ContractError(f"{src}: expected 1 graph input, found {[i.name for i in inputs]}")
+    want = ("batch", c.clip_len, c.input_height_px, c.input_width_px, 3)
+    _check_arg(src, "input", inputs[0], c.input_name, "tensor(uint8)", want)
+    _check_output(src, session, c.output_name)
+
+
+def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
+    """Head and tail must follow the state protocol (see ``runner.StreamingRunner``)."""
+    states: dict[str, tuple[int, ...]] = {}
+    for graph in (head, tail):
+        c, src = graph.contract, str(graph.path)
+        if c.input_layout != INPUT_LAYOUT_FRAME:
+            raise ContractError(f"{src}: streaming graph layout must be {INPUT_LAYOUT_FRAME}, "
+                                f"contract says {c.input_layout}")
+        inputs = {arg.name: arg for arg in graph.session.get_inputs()}
+        if c.input_name not in inputs:
+            raise ContractError(f"{src}: contract input {c.input_name!r} is not a graph input "
+                                f"(found {sorted(inputs)})")
+        want = ("batch", c.input_height_px, c.input_width_px, 3)
+        _check_arg(src, "input", inputs.pop(c.input_name), c.input_name, "tensor(uint8)", want)
+        for name, arg in inputs.items():
+            states[name] = state_shape(src, arg)
+    _check_output(str(head.path), head.session, head.contract.output_name)
+    src = str(tail.path)
+    produced = set()
+    for arg in tail.session.get_outputs():
+        name = arg.name[len(STATE_OUTPUT_PREFIX):]
+        if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in states:
+            raise ContractError(f"{src}: tail output {arg.name!r} is not next_<state input>")
+        want = ("batch",) + states[name][1:]
+        _check_arg(src, "output", arg, arg.name, "tensor(float)", want)
+        produced.add(name)
+    missing = sorted(set(states) - produced)
+    if missing:
+        raise ContractError(f"{src}: tail produces no next_ output for state inputs {missing}")
+
+
+def state_shape(source: str, arg: ort.NodeArg) -> tuple[int, ...]:
+    """A state input's shape (a symbolic batch dimension taken as 1).
+
+    It must be float32 and otherwise static: the runtime allocates the state.
+    """
+    if arg.type != "tensor(float)":
+        raise ContractError(f"{source}: state input {arg.name!r} must be float32, found {arg.type}")
+    shape = [1 if i == 0 and not isinstance(d, int) else d for i, d in enumerate(arg.shape)]
+    if not all(isinstance(d, int) and d > 0 for d in shape):
+        raise ContractError(f"{source}: state input {arg.name!r} needs a static shape, "
+                            f"found {arg.shape}")
+    return tuple(shape)
+
+
+def _with_session(graph: GraphFile, config: SessionConfig) -> GraphFile:
+    return GraphFile(graph.path, graph.sha256, graph.contract, build_session(graph.path, config))
+
+
+def _check_same_model(ref: ModelContract, part: GraphFile) -> None:
+    for name in _SHARED_FIELDS:
+        mine, theirs = getattr(ref, name), getattr(part.contract, name)
+        if mine != theirs:
+            raise ContractError(f"{part.path}: contract {name}={theirs!r} contradicts the "
+                                f"unrolled model's {mine!r}")
+
+
+def _check_output(source: str, session: ort.InferenceSession, name: str) -> None:
+    outputs = {arg.name: arg for arg in session.get_outputs()}
+    if name not in outputs:
+        raise ContractError(f"{source}: contract output {name!r} is not a graph output "
+                            f"(found {sorted(outputs)})")
+    _check_arg(source, "output", outputs[name], name, "tensor(float)", ("batch", 1))
+
+
+def _check_arg(source: str, what: str, arg: ort.NodeArg, name: str, dtype: str,
+               shape: tuple) -> None:
+    """``arg`` must be called ``name``, of ``dtype``, of ``shape`` ("batch": symbolic or 1)."""
+    if arg.name != name:
+        raise ContractError(f"{source}: graph {what} is {arg.name!r}, contract says {name!r}")
+    if arg.type != dtype:
+        raise ContractError(f"{source}: graph {what} {name!r} is {arg.type}, expected {dtype}")
+    found = tuple(arg.shape)
+    ok = len(found) == len(shape) and all(
+        (w == "batch" and (not isinstance(f, int) or f in (1, -1)) or f == w)
+        for f, w in zip(found, shape)
+    )
+    if not ok:
+        want = tuple("N" if w == "batch" else w for w in shape)
+        raise ContractError(f"{source}: graph {what} {name!r} has shape {list(found)}, "
+                            f"the contract implies {list(want)}")
+
+
+def _varint(data: bytes, pos: int, source: str) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= len(data):
+            raise ModelFileError(f"{source}: ONNX file truncated or corrupt (at byte {pos})")
+        byte = data[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return result, pos
+        shift += 7
+        if shift > 63:
+            raise ModelFileError(f"{source}: not an ONNX model (bad varint at byte {pos})")
+
+
+def _string_pair(entry: bytes, source: str) -> tuple[str, str]:
+    """A StringStringEntryProto: field 1 key, field 2 value."""
+    out = {1: "", 2: ""}
+    pos = 0
+    while pos < len(entry):
+        key, pos = _varint(entry, pos, source)
+        if key & 7 != 2:
+            raise ModelFileError(f"{source}: malformed metadata_props entry")
+        length, pos = _varint(entry, pos, source)
+        out[key >> 3] = entry[pos:pos + length].decode("utf-8", errors="replace")
+        pos += length
+    return out[1], out[2]

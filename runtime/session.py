@@ -1,0 +1,90 @@
+"""Build the onnxruntime inference session in one place (threads, optimisation, warm-up).
+
+Every ORT session of the runtime (unrolled graph, streaming head and tail, replay, benchmark)
+comes from :func:`build_session`, like openpilot's ``runners/ort_helpers.py``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
+from stlstm.runtime.config import SessionConfig
+
+_OPT_LEVELS = {
+    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+}
+
+_ORT_DTYPES = {
+    "tensor(uint8)": np.uint8,
+    "tensor(float)": np.float32,
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+}
+
+
+# What onnxruntime raises (its pybind types share no public base but Exception).
+ORT_ERRORS: tuple[type[BaseException], ...] = tuple(
+    getattr(_ort_state, name)
+    for name in ("Fail", "InvalidArgument", "InvalidGraph", "InvalidProtobuf", "NoSuchFile",
+                 "NotImplemented", "RuntimeException", "EngineError")
+    if hasattr(_ort_state, name)
+) + (RuntimeError, ValueError)
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (ORT's run over many lines)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be read or loaded (missing, truncated, not ONNX)."""
+
+
+def session_options(config: SessionConfig) -> ort.SessionOptions:
+    """The ``SessionOptions`` for ``config`` (threads, optimisation level, sequential)."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = config.intra_op_threads
+    opts.inter_op_num_threads = config.inter_op_threads
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = _OPT_LEVELS[config.graph_optimization]
+    opts.log_severity_level = 3  # errors only: warnings are not for the edge console
+    return opts
+
+
+def build_session(path: str | Path, config: SessionConfig) -> ort.InferenceSession:
+    """Load ``path`` into an ORT session; raises ModelFileError naming the file.
+
+    No warm-up here: call :func:`warm_up` once the graph has been checked.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: model file not found")
+    try:
+        return ort.InferenceSession(
+            str(path), sess_options=session_options(config), providers=list(config.providers)
+        )
+    except ORT_ERRORS as exc:
+        raise ModelFileError(f"{path}: onnxruntime cannot load it: {first_line(exc)}") from None
+
+
+def zero_feeds(session: ort.InferenceSession) -> dict[str, np.ndarray]:
+    """Zero arrays for every input of ``session`` (symbolic dimensions taken as 1)."""
+    feeds = {}
+    for arg in session.get_inputs():
+        shape = [d if isinstance(d, int) and d > 0 else 1 for d in arg.shape]
+        feeds[arg.name] = np.zeros(shape, dtype=_ORT_DTYPES.get(arg.type, np.float32))
+    return feeds
+
+
+def warm_up(session: ort.InferenceSession, runs: int) -> None:
+    """Run ``session`` ``runs`` times on zeros, so the first real frame pays no set-up cost."""
+    feeds = zero_feeds(session)
+    for _ in range(runs):
+        session.run(None, feeds)

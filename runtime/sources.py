@@ -1,0 +1,412 @@
+"""Frame sources (camera, video, image folder, recordings, synthetic) and the latest-frame mailbox.
+
+Like python-can's ``BusABC``: the abstract :class:`FrameSource` owns ``read(timeout_s)`` — the
+timeout and the pacing — and calls the backend's ``_read_internal()``. Backends here:
+:class:`CameraSource` (OpenCV V4L2), :class:`VideoSource` (any file OpenCV decodes),
+:class:`ImageFolderSource` (sorted image files) and :class:`DriveSource` (any
+``stlstm.runtime.data`` drive: synthetic, comma.ai HDF5, Udacity CSV). Every source is a
+context manager and gives (H, W, 3) uint8 **RGB** frames of one constant size; a frame that
+cannot be decoded or changes size raises :class:`SourceError` naming the file / index.
+
+Pacing: a recording plays at its recorded rate (its timestamps) unless ``rate_hz`` says
+otherwise (> 0: that rate; 0: as fast as possible). A live camera paces itself.
+
+:class:`SourceReader` reads a source in its own thread into a single-slot
+:class:`FrameMailbox`: the latest frame wins and a frame the loop had no time for is dropped
+and counted, never queued. An unpaced (``rate_hz=0``) source is read losslessly instead: the
+reader waits for the slot, so an offline run processes every frame.
+
+Clocks: ``Frame.t_ns`` is the source's own clock (a recording's timestamps, or
+``time.monotonic_ns()`` at capture for a camera); ``Frame.capture_ns`` is always
+``time.monotonic_ns()`` when ``read()`` handed the frame over (the start of its latency).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from stlstm.runtime.config import SourceConfig
+from stlstm.runtime.contract import ModelContract
+from stlstm.runtime.data.base import DataError, Drive
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
+
+
+class SourceError(RuntimeError):
+    """A source that cannot be opened, or a frame that is corrupt or of the wrong size."""
+
+
+class EndOfSource(Exception):
+    """The recording has no more frames."""
+
+
+@dataclass
+class Frame:
+    """One source frame: (H, W, 3) uint8 RGB, its index, and its timestamps (see module doc)."""
+
+    index: int
+    t_ns: int
+    image_rgb: np.ndarray
+    capture_ns: int = 0
+    label_deg: float = math.nan
+
+
+class FrameSource(ABC):
+    """A source of RGB frames; ``read(timeout_s)`` returns a Frame, None on timeout, or raises
+    EndOfSource / SourceError. Backends implement ``_read_internal``."""
+
+    live = False  # a camera: frames come at their own pace, never paced here
+
+    def __init__(self, name: str, rate_hz: float | None = None) -> None:
+        self.name = name
+        self.rate_hz = rate_hz
+        self._pending: Frame | None = None
+        # Pacing origin: (monotonic ns, frame t_ns, frames delivered) when pacing (re)started.
+        self._origin: tuple[int, int, int] | None = None
+        self._delivered = 0
+        self._size: tuple[int, int] | None = None  # (H, W) of the first frame
+
+    @property
+    def realtime(self) -> bool:
+        """True when frames arrive in real time (and may be dropped); False when unpaced."""
+        return self.live or self.rate_hz != 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the device or files."""
+
+    def read(self, timeout_s: float) -> Frame | None:
+        """The next frame when it is due (paced), or None after ``timeout_s`` seconds."""
+        if self._pending is None:
+            self._pending = self._read_internal(timeout_s)
+            if self._pending is None:
+                return None
+        wait_ns = self._due_ns(self._pending) - time.monotonic_ns()
+        if wait_ns > timeout_s * 1e9:
+            time.sleep(timeout_s)
+            return None
+        if wait_ns > 0:
+            time.sleep(wait_ns * 1e-9)
+        frame, self._pending = self._pending, None
+        frame.capture_ns = time.monotonic_ns()
+        self._delivered += 1
+        return frame
+
+    @abstractmethod
+    def _read_internal(self, timeout_s: float) -> Frame | None:
+        """The next frame (``capture_ns`` unset), None on timeout; raises EndOfSource."""
+
+    def _restart_pacing(self) -> None:
+        """Pace the next frame as if it were the first (a recording made of several drives)."""
+        self._origin = None
+
+    def _due_ns(self, frame: Frame) -> int:
+        if self.live or self.rate_hz == 0:
+            return 0
+        if self._origin is None:
+            self._origin = (time.monotonic_ns(), frame.t_ns, self._delivered)
+        start_ns, start_t_ns, start_count = self._origin
+        if self.rate_hz is None:
+            return start_ns + (frame.t_ns - start_t_ns)
+        return start_ns + round((self._delivered - start_count) * 1e9 / self.rate_hz)
+
+    def _checked(self, image_rgb: np.ndarray, where: str) -> np.ndarray:
+        """``image_rgb`` if it is (H, W, 3) uint8 of the source's size; else SourceError."""
+        if image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+            raise SourceError(f"{where}: expected an (H, W, 3) uint8 RGB frame, found "
+                              f"{image_rgb.dtype} {image_rgb.shape}")
+        size = image_rgb.shape[:2]
+        if self._size is None:
+            self._size = size
+        elif size != self._size:
+            raise SourceError(f"{where}: frame is {size[1]}x{size[0]} (W x H), expected "
+                              f"{self._size[1]}x{self._size[0]} like the frames before it")
+        return image_rgb
+
+
+class DriveSource(FrameSource):
+    """Recorded drives (``stlstm.runtime.data``: synthetic, comma.ai, Udacity), played in order.
+
+    The drives' timestamps are made continuous (each drive starts one period after the previous
+    ends), and pacing restarts at each drive.
+    """
+
+    def __init__(self, drives: Sequence[Drive], rate_hz: float | None = None,
+                 name: str = "") -> None:
+        if not drives:
+            raise SourceError(f"{name or 'recording'}: no drives (no frames) to play")
+        super().__init__(name or drives[0].source or drives[0].name, rate_hz)
+        self.drives = list(drives)
+        self._drive = 0
+        self._i = 0
+        self._index = 0
+        self._offset_ns = 0
+
+    def close(self) -> None:
+        for drive in self.drives:
+            close = getattr(drive.read_frame, "close", None)
+            if callable(close):
+                close()
+
+    def _read_internal(self, timeout_s: float) -> Frame | None:
+        while self._drive < len(self.drives) and self._i >= len(self.drives[self._drive]):
+            self._next_drive()
+        if self._drive >= len(self.drives):
+            raise EndOfSource
+        drive, i = self.drives[self._drive], self._i
+        where = f"{drive.source or drive.name}: frame {i}"
+        try:
+            image = drive.read_frame(i)
+        except DataError as exc:
+            raise SourceError(f"{where}: {exc}") from None
+        self._checked(image, where)
+        if image.shape[:2] != (drive.frame_height_px, drive.frame_width_px):
+            raise SourceError(f"{where}: frame is {image.shape[1]}x{image.shape[0]}, the drive "
+                              f"says {drive.frame_width_px}x{drive.frame_height_px}")
+        self._i += 1
+        self._index += 1
+        t_ns = self._offset_ns + int(drive.timestamps_ns[i] - drive.timestamps_ns[0])
+        return Frame(self._index - 1, t_ns, image, label_deg=float(drive.steering_deg[i]))
+
+    def _next_drive(self) -> None:
+        drive = self.drives[self._drive]
+        if len(drive):
+            period_ns = int(1e9 / drive.rate_hz) if drive.rate_hz > 0 else 0
+            self._offset_ns += int(drive.timestamps_ns[-1] - drive.timestamps_ns[0]) + period_ns
+        self._drive += 1
+        self._i = 0
+        self._restart_pacing()
+
+
+class VideoSource(FrameSource):
+    """A video file OpenCV can decode (e.g. MJPG in .avi); recorded rate = the file's FPS."""
+
+    def __init__(self, path: str | Path, rate_hz: float | None = None) -> None:
+        path = Path(path)
+        super().__init__(str(path), rate_hz)
+        if not path.is_file():
+            raise SourceError(f"{path}: video file not found")
+        self._cap = cv2.VideoCapture(str(path))
+        if not self._cap.isOpened():
+            raise SourceError(f"{path}: OpenCV cannot open this video")
+        fps = self._cap.get(cv2.CAP_PROP_FPS)
+        if not fps or not math.isfinite(fps) or fps <= 0:
+            if rate_hz is None:
+                raise SourceError(f"{path}: the video states no frame rate; pass --rate HZ")
+            fps = rate_hz or 1.0
+        self.recorded_rate_hz = float(fps)
+        self._i = 0
+
+    def close(self) -> None:
+        self._cap.release()
+
+    def _read_internal(self, timeout_s: float) -> Frame | None:
+        ok, bgr = self._cap.read()
+        if not ok:
+            if self._i == 0:
+                raise SourceError(f"{self.name}: no decodable frame in the video")
+            raise EndOfSource
+        image = self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), f"{self.name}: frame "
+                              f"{self._i}")
+        frame = Frame(self._i, round(self._i * 1e9 / self.recorded_rate_hz), image)
+        self._i += 1
+        return frame
+
+
+class ImageFolderSource(FrameSource):
+    """Image files of a folder in name order; they have no rate: ``recorded_rate_hz`` is given
+    (the CLI passes the model's frame rate)."""
+
+    def __init__(self, folder: str | Path, recorded_rate_hz: float,
+                 rate_hz: float | None = None) -> None:
+        folder = Path(folder)
+        super().__init__(str(folder), rate_hz)
+        if not folder.is_dir():
+            raise SourceError(f"{folder}: not a folder of images")
+        self.files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.files:
+            raise SourceError(f"{folder}: no image files ({', '.join(IMAGE_SUFFIXES)})")
+        self.recorded_rate_hz = recorded_rate_hz
+        self._i = 0
+
+    def _read_internal(self, timeout_s: float) -> Frame | None:
+        if self._i >= len(self.files):
+            raise EndOfSource
+        path = self.files[self._i]
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SourceError(f"{path}: cannot decode the image (corrupt or not an image)")
+        image = self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), str(path))
+        frame = Frame(self._i, round(self._i * 1e9 / self.recorded_rate_hz), image)
+        self._i += 1
+        return frame
+
+
+class CameraSource(FrameSource):
+    """A V4L2 camera through OpenCV (``cv2.CAP_V4L2``), asked for a size and frame rate.
+
+    ``device``: an index ("0") or a device path ("/dev/video0"). The camera may not honour the
+    request: frames of any size are fine (preprocessing resizes), the size must stay constant.
+    """
+
+    live = True
+
+    def __init__(self, device: str, width_px: int, height_px: int, fps: float) -> None:
+        super().__init__(f"camera {device}")
+        path = f"/dev/video{device}" if device.isdigit() else device
+        if not os.path.exists(path):
+            raise SourceError(f"camera {device}: no such device {path} (no camera found; "
+                              f"list them with: ls /dev/video*)")
+        self._cap = cv2.VideoCapture(int(device) if device.isdigit() else path, cv2.CAP_V4L2)
+        if not self._cap.isOpened():
+            raise SourceError(f"camera {device}: OpenCV (V4L2) cannot open {path}")
+        self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width_px)
+        self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height_px)
+        self._cap.set(cv2.CAP_PROP_FPS, fps)
+        self._i = 0
+
+    def close(self) -> None:
+        self._cap.release()
+
+    def _read_internal(self, timeout_s: float) -> Frame | None:
+        ok, bgr = self._cap.read()  # blocks for about one camera period
+        if not ok:
+            time.sleep(min(timeout_s, 0.05))
+            return None  # a camera that stops delivering shows up as a stale input
+        image = self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), f"{self.name}: frame "
+                              f"{self._i}")
+        frame = Frame(self._i, time.monotonic_ns(), image)
+        self._i += 1
+        return frame
+
+
+def camera_request(height_px: int, width_px: int, crop_top_frac: float,
+                   crop_bottom_frac: float) -> tuple[int, int]:
+    """The (width, height) to ask a camera for, so that the crop leaves the model's size."""
+    keep = 1.0 - crop_top_frac - crop_bottom_frac
+    return width_px, round(height_px / keep)
+
+
+class FrameMailbox:
+    """A single slot between the reader thread and the loop.
+
+    Realtime (``lossless`` False): ``put`` replaces an unread frame and counts it in
+    ``dropped``. Lossless: ``put`` waits until the slot is free. ``close(error)`` ends it: the
+    last frame is still handed out, then ``get`` raises ``error`` or EndOfSource.
+    """
+
+    def __init__(self, lossless: bool = False) -> None:
+        self.lossless = lossless
+        self.dropped = 0
+        self.delivered = 0
+        self._slot: Frame | None = None
+        self._closed = False
+        self._error: BaseException | None = None
+        self._cond = threading.Condition()
+
+    def put(self, frame: Frame) -> None:
+        with self._cond:
+            while self.lossless and self._slot is not None and not self._closed:
+                self._cond.wait()
+            if self._closed:
+                return
+            if self._slot is not None:
+                self.dropped += 1
+            self._slot = frame
+            self._cond.notify_all()
+
+    def get(self, timeout_s: float) -> Frame | None:
+        """The latest frame, or None when none came within ``timeout_s``."""
+        with self._cond:
+            if self._slot is None and not self._closed:
+                self._cond.wait(timeout_s)
+            if self._slot is not None:
+                frame, self._slot = self._slot, None
+                self.delivered += 1
+                self._cond.notify_all()
+                return frame
+            if self._closed:
+                raise self._error if self._error is not None else EndOfSource()
+            return None
+
+    def close(self, error: BaseException | None = None) -> None:
+        with self._cond:
+            self._closed = True
+            self._error = error
+            self._cond.notify_all()
+
+
+class SourceReader:
+    """Reads ``source`` in a daemon thread into a :class:`FrameMailbox` (a context manager).
+
+    The mailbox is lossless when the source is not realtime (``rate_hz=0``).
+    """
+
+    def __init__(self, source: FrameSource, poll_s: float = 0.05) -> None:
+        self.source = source
+        self.mailbox = FrameMailbox(lossless=not source.realtime)
+        self._poll_s = poll_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stlstm-source", daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self.mailbox.close()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                frame = self.source.read(self._poll_s)
+                if frame is not None:
+                    self.mailbox.put(frame)
+        except EndOfSource:
+            self.mailbox.close()
+        except Exception as exc:  # noqa: BLE001 - handed to the loop's thread, raised there
+            self.mailbox.close(exc)
+
+
+def open_source(config: SourceConfig, contract: ModelContract) -> FrameSource:
+    """The source ``config`` names, sized and paced for the model ``contract``.
+
+    Raises SourceError (or ``DataError`` from the dataset readers) naming the file.
+    """
+    kind, rate = config.kind, config.rate_hz
+    if kind == "camera":
+        width_px, height_px = camera_request(contract.input_height_px, contract.input_width_px,
+                                             contract.crop_top_frac, contract.crop_bottom_frac)
+        return CameraSource(config.path or "0", width_px, height_px, contract.frame_rate_hz)
+    if kind == "video":
+        return VideoSource(config.path, rate)
+    if kind == "images":
+        return ImageFolderSource(config.path, contract.frame_rate_hz, rate)
+    if kind == "comma":
+        from stlstm.runtime.data.comma import load_comma
+
+        return DriveSource(load_comma(config.path), rate, name=config.path)
+    if kind == "udacity":
+        from stlstm.runtime.data.udacity import load_udacity
+
+        return DriveSource(load_udacity(config.path), rate, name=config.path)
+    from stlstm.runtime.data.synthetic import SyntheticDrive
+
+    drive = SyntheticDrive(n_frames=config.synthetic_frames, seed=config.synthetic_seed)
+    return DriveSource([drive.as_drive()], rate, name=drive.name)
