@@ -1,0 +1,142 @@
+"""Hardware-in-the-loop tests: they need a real SocketCAN ``vcan0``, else they are skipped.
+
+Every test in this folder is marked ``hil`` and skipped, with a reason that says how to run
+it, unless python-can can open ``vcan0`` with the ``socketcan`` interface and the interface
+is up; with ``STLSTM_HIL_REQUIRED=1`` (as in CI) that is an error instead. Run them natively
+(``sudo tools/vcan_setup.sh`` then ``pytest tests/hil``) or inside the qemu VM
+(``python3 tools/vcan_vm.py -- .venv/bin/python -m pytest tests/hil``).
+
+An autouse fixture fails any test that leaves a python-can bus open (python-can's own
+``test/conftest.py`` habit): buses must be shut down, best with ``with can.Bus(...)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import subprocess
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import can
+import pytest
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
+
+HIL_DIR = Path(__file__).resolve().parent
+REPO_ROOT = HIL_DIR.parent.parent
+CHANNEL = "vcan0"
+
+HOW_TO_RUN = (
+    "natively: sudo tools/vcan_setup.sh && .venv/bin/python -m pytest tests/hil; "
+    "or in the VM: python3 tools/vcan_vm.py -- .venv/bin/python -m pytest tests/hil"
+)
+
+# Inside tools/vcan_vm.py the CPU is emulated (TCG, roughly 200x slower than the host):
+# timeouts there are generous. No test asserts a speed.
+IN_VM = os.environ.get("STLSTM_VCAN_VM") == "1"
+TIMEOUT_S = 120.0 if IN_VM else 15.0
+
+
+@functools.lru_cache(maxsize=1)
+def vcan_unavailable_reason() -> str | None:
+    """Why a real SocketCAN vcan0 cannot be used here, or None when it can."""
+    try:
+        bus = can.Bus(interface="socketcan", channel=CHANNEL)
+    except (OSError, can.CanError, ImportError) as exc:
+        return f"no SocketCAN {CHANNEL} ({type(exc).__name__}: {exc})"
+    bus.shutdown()
+    flags = Path(f"/sys/class/net/{CHANNEL}/flags")
+    if flags.is_file() and not int(flags.read_text(), 16) & 0x1:  # IFF_UP
+        return f"{CHANNEL} exists but is down (sudo tools/vcan_setup.sh brings it up)"
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark this folder's tests ``hil``; skip them all when there is no usable vcan0."""
+    mine = [item for item in items if HIL_DIR in Path(str(item.path)).resolve().parents]
+    if not mine:
+        return
+    reason = vcan_unavailable_reason()
+    if reason is not None and os.environ.get("STLSTM_HIL_REQUIRED") == "1":
+        raise pytest.UsageError(f"STLSTM_HIL_REQUIRED=1 but {reason}")
+    for item in mine:
+        item.add_marker(pytest.mark.hil)
+        if reason is not None:
+            item.add_marker(pytest.mark.skip(reason=f"{reason}; run them {HOW_TO_RUN}"))
+
+
+class BusTracker:
+    """Records every python-can bus created while it is active and tells which are still open."""
+
+    def __init__(self) -> None:
+        self._buses: list[can.BusABC] = []  # strong refs: a dropped bus still counts
+        self._original_init = None
+
+    def __enter__(self) -> Self:
+        original = self._original_init = can.BusABC.__init__
+        buses = self._buses
+
+        @functools.wraps(original)
+        def tracking_init(bus: can.BusABC, *args, **kwargs) -> None:
+            buses.append(bus)
+            original(bus, *args, **kwargs)
+
+        can.BusABC.__init__ = tracking_init
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        can.BusABC.__init__ = self._original_init
+
+    def open_buses(self) -> list[can.BusABC]:
+        """Buses created while tracking that have not been shut down."""
+        return [bus for bus in self._buses if not getattr(bus, "_is_shutdown", True)]
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_bus() -> Iterator[None]:
+    """Fail the test if it leaves a CAN bus open (and shut the bus down)."""
+    with BusTracker() as tracker:
+        yield
+    leaked = tracker.open_buses()
+    for bus in leaked:
+        bus.shutdown()
+    if leaked:
+        names = ", ".join(f"{type(bus).__name__}({bus.channel_info})" for bus in leaked)
+        pytest.fail(f"test left {len(leaked)} CAN bus(es) open: {names}", pytrace=False)
+
+
+@pytest.fixture
+def bus_tracker_cls() -> type[BusTracker]:
+    """The tracker class the leak check uses, for tests of the check itself."""
+    return BusTracker
+
+
+@pytest.fixture
+def timeout_s() -> float:
+    """A generous I/O timeout, longer inside the emulated VM."""
+    return TIMEOUT_S
+
+
+def _is_root() -> bool:
+    return os.geteuid() == 0
+
+
+def set_link(channel: str, state: str) -> None:
+    """``ip link set dev CHANNEL up|down``; raises CalledProcessError with ip's message."""
+    subprocess.run(
+        ["ip", "link", "set", "dev", channel, state], check=True, capture_output=True, text=True
+    )
+
+
+@pytest.fixture
+def link_control() -> Iterator[Callable[[str, str], None]]:
+    """Bring vcan0 down and up during a test (needs root); vcan0 is up again afterwards."""
+    if not _is_root():
+        pytest.skip("bringing vcan0 down/up needs root (run the HIL tests as root or in the VM)")
+    try:
+        yield set_link
+    finally:
+        set_link(CHANNEL, "up")
