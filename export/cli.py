@@ -1,0 +1,404 @@
+"""``stlstm-export CKPT -o MODEL.onnx``: checkpoint -> checked ONNX model(s) with their contract.
+
+Stages (each refuses to write anything on failure):
+  1. load the checkpoint (and the data, with ``--data``);
+  2. build the unrolled graph; parity with torch on >= 50 clips (``--parity-tol-deg``);
+  3. ST-LSTM: build the streaming split, check it against the unrolled graph over >= 100
+     consecutive frames (``--stream-tol-deg``);
+  4. ``--int8``: quantize, compare validation RMSE and latency (``--int8-max-rmse-increase-deg``);
+  5. write MODEL.onnx (+ MODEL.stream_head.onnx, MODEL.stream_tail.onnx, MODEL.int8.onnx),
+     atomically, and verify what was written.
+
+Exit status: 0 done; 1 a check failed (parity, split), nothing written; 2 bad input (not a
+checkpoint, unknown model, other preset, unreadable data, unwritable output); 3 the INT8 model
+lost too much accuracy: the fp32 files are written, the INT8 one is not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+from stlstm.export.folding import fold_stlstm
+from stlstm.export.metadata import QUANT_INT8, contract_from_meta, with_changes, write_contract
+from stlstm.export.onnx_export import ExportError, build_graph
+from stlstm.export.onnx_graph import OPSET, op_types
+from stlstm.export.ortutil import make_session, measure_latency, zero_feeds
+from stlstm.export.parity import (
+    MIN_PARITY_CLIPS,
+    PARITY_SEED,
+    LabelledClips,
+    check_parity,
+    data_clips,
+    drive_frames,
+    geometry_of,
+    pattern_frames,
+    synthetic_clips,
+)
+from stlstm.export.quantize import compare_int8, quantize_int8
+from stlstm.export.streaming import build_split, check_split, stream_file_names
+from stlstm.export.verify import ModelFileError, verify_model
+from stlstm.models.checkpoint import CheckpointError, CheckpointMeta, file_sha256, load_checkpoint
+from stlstm.models.registry import UnknownModelError
+from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL, ContractError
+from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.data.spec import load_drives
+from stlstm.runtime.data.synthetic import synthetic_drives
+
+PROG = "stlstm-export"
+EXIT_CHECK_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_INT8_REFUSED = 3
+MIN_STREAM_FRAMES = 100
+
+
+class ExportFailed(Exception):
+    """A stage refused: message for the user, and the exit status."""
+
+    def __init__(self, message: str, status: int):
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass
+class ExportConfig:
+    """Everything one export needs (the CLI flags, typed)."""
+
+    checkpoint: Path
+    output: Path
+    data: str | None = None
+    stream: bool | None = None  # None: split the ST-LSTM, nothing else
+    int8: bool = False
+    int8_output: Path | None = None
+    int8_max_rmse_increase_deg: float = 0.25
+    int8_calib_clips: int = 200
+    int8_val_clips: int = 200
+    parity_clips: int = 64
+    parity_tol_deg: float = 1e-3
+    stream_frames: int = 120
+    stream_tol_deg: float = 1e-4
+    expect_model: str | None = None
+    expect_preset: str | None = None
+    threads: int = 2
+    latency_runs: int = 200
+    report: Path | None = None
+
+
+@dataclass
+class ExportReport:
+    """What the export did and measured (written as JSON with ``--report``)."""
+
+    model: str = ""
+    preset: str = ""
+    checkpoint: str = ""
+    checkpoint_sha256: str = ""
+    checkpoint_metrics: dict[str, float] = field(default_factory=dict)
+    opset: int = OPSET
+    files: dict[str, str] = field(default_factory=dict)
+    file_bytes: dict[str, int] = field(default_factory=dict)
+    parity: dict[str, object] = field(default_factory=dict)
+    streaming: dict[str, object] = field(default_factory=dict)
+    latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
+    int8: dict[str, object] = field(default_factory=dict)
+    op_types: list[str] = field(default_factory=list)
+
+
+Log = Callable[[str], None]
+
+
+# ---------------------------------------------------------------- stages
+
+
+def check_output_path(path: Path) -> None:
+    """Refuse early an output that could not be written (before minutes of checks)."""
+    if path.suffix != ".onnx":
+        raise ExportFailed(f"output {path}: expected a file name ending in .onnx", EXIT_BAD_INPUT)
+    if path.is_dir():
+        raise ExportFailed(f"output {path}: is a directory", EXIT_BAD_INPUT)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ExportFailed(f"output {path}: directory {parent} does not exist", EXIT_BAD_INPUT)
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ExportFailed(f"output {path}: not writable", EXIT_BAD_INPUT)
+
+
+def load_inputs(cfg: ExportConfig):
+    try:
+        net, meta, _ = load_checkpoint(cfg.checkpoint, cfg.expect_model, cfg.expect_preset)
+    except (CheckpointError, UnknownModelError) as e:
+        raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
+    drives = None
+    spec = cfg.data
+    if cfg.int8 and spec is None:
+        spec = meta.data_spec or None
+        if spec is None:
+            raise ExportFailed("--int8 needs --data SPEC (calibration and validation clips); the "
+                               "checkpoint names no training data", EXIT_BAD_INPUT)
+    if spec is not None:
+        try:
+            drives = load_drives(spec)
+        except DataError as e:
+            raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
+    return net, meta, spec, drives
+
+
+def run_parity(net, session, meta: CheckpointMeta, cfg: ExportConfig, spec, drives, log: Log):
+    n = max(cfg.parity_clips, MIN_PARITY_CLIPS)
+    parts = [synthetic_clips(n, meta.clip_len, geometry_of(meta))]
+    sources = [f"{n} synthetic"]
+    if drives is not None:
+        try:
+            real = data_clips(spec, meta, n, "val", drives=drives)
+        except DataError as e:
+            raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
+        parts.append(real.clips)
+        sources.append(f"{len(real.clips)} of {real.source}")
+    result = check_parity(net, session, np.concatenate(parts), cfg.parity_tol_deg)
+    verdict = "ok" if result.ok else "FAILED"
+    log(f"parity: {result.clips} clips ({' + '.join(sources)}), max |torch - onnxruntime| = "
+        f"{result.max_abs_diff_deg:.3g} deg (tol {cfg.parity_tol_deg:g}): {verdict}")
+    if not result.ok:
+        raise ExportFailed(f"parity failed: max |torch - onnxruntime| {result.max_abs_diff_deg:.3g}"
+                           f" deg > {cfg.parity_tol_deg:g} deg; nothing written", EXIT_CHECK_FAILED)
+    return {"clips": result.clips, "sources": sources, "max_abs_diff_deg": result.max_abs_diff_deg,
+            "tol_deg": cfg.parity_tol_deg}
+
+
+def stream_sequences(meta: CheckpointMeta, frames: int, drives: list[Drive] | None):
+    """Consecutive-frame sequences for the split check: patterns, the synthetic drive, data."""
+    geo = geometry_of(meta)
+    seqs = {"patterns": pattern_frames(frames, geo.height_px, geo.width_px, PARITY_SEED)}
+    drive = synthetic_drives(n_frames=frames, seed=PARITY_SEED, segment_frames=frames)[0]
+    seqs["synthetic drive"] = drive_frames(drive, geo, 0, frames)
+    if drives:
+        longest = max(drives, key=len)
+        seqs[longest.name] = drive_frames(longest, geo, 0, frames)
+    return seqs
+
+
+def run_split(unrolled_session, head, tail, meta, cfg: ExportConfig, drives, log: Log):
+    frames = max(cfg.stream_frames, MIN_STREAM_FRAMES)
+    hs, ts = make_session(head, cfg.threads), make_session(tail, cfg.threads)
+    worst, total, compared = 0.0, 0, 0
+    for seq in stream_sequences(meta, frames, drives).values():
+        res = check_split(unrolled_session, hs, ts, seq, meta.clip_len)
+        worst = max(worst, res.max_abs_diff_deg)
+        total, compared = total + res.frames, compared + res.compared
+    ok = worst <= cfg.stream_tol_deg
+    log(f"streaming split: {total} frames in sequence, {compared} windows, max |split - unrolled| "
+        f"= {worst:.3g} deg (tol {cfg.stream_tol_deg:g}): {'ok' if ok else 'FAILED'}")
+    if not ok:
+        raise ExportFailed(f"streaming split disagrees with the unrolled graph by {worst:.3g} deg "
+                           f"> {cfg.stream_tol_deg:g} deg; nothing written", EXIT_CHECK_FAILED)
+    return {"frames": total, "windows": compared, "max_abs_diff_deg": worst,
+            "tol_deg": cfg.stream_tol_deg}, hs, ts
+
+
+def run_latency(sessions: dict, cfg: ExportConfig, log: Log) -> dict[str, dict[str, float]]:
+    out = {}
+    for name, sess in sessions.items():
+        lat = measure_latency(sess, zero_feeds(sess), runs=cfg.latency_runs)
+        out[name] = {"median": lat.median_ms, "p99": lat.p99_ms, "min": lat.min_ms}
+        log(f"latency ({name}, onnxruntime, {cfg.threads} threads): {lat}")
+    return out
+
+
+def run_int8(fp32: onnx.ModelProto, meta, cfg: ExportConfig, spec, drives, log: Log):
+    """(int8 model or None when refused, report dict)."""
+    try:
+        calib = data_clips(spec, meta, cfg.int8_calib_clips, "train", drives=drives)
+        val = data_clips(spec, meta, cfg.int8_val_clips, "val", drives=drives)
+    except DataError as e:
+        raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
+    int8 = quantize_int8(fp32, calib.clips)
+    rep = compare_int8(fp32, int8, LabelledClips(val.clips, val.targets_deg, val.source),
+                       len(calib.clips), cfg.threads)
+    ok = rep.rmse_increase_deg <= cfg.int8_max_rmse_increase_deg
+    kernels = ", ".join(f"{k} x{v}" for k, v in rep.int8_ops.items()) or "none"
+    log(f"int8: val RMSE fp32 {rep.fp32_rmse_deg:.3f} deg -> int8 {rep.int8_rmse_deg:.3f} deg "
+        f"({rep.rmse_increase_deg:+.3f}, tol +{cfg.int8_max_rmse_increase_deg:g}) on "
+        f"{rep.val_clips} clips of {val.source}; max |fp32 - int8| {rep.max_abs_diff_deg:.3f} deg")
+    log(f"int8: latency median {rep.fp32_latency_ms:.2f} ms -> {rep.int8_latency_ms:.2f} ms "
+        f"(x{rep.speedup:.2f} on this machine); int8 kernels run by onnxruntime: {kernels}")
+    report = {**asdict(rep), "rmse_increase_deg": rep.rmse_increase_deg, "speedup": rep.speedup,
+              "tol_deg": cfg.int8_max_rmse_increase_deg, "written": ok}
+    return (int8 if ok else None), report
+
+
+def stage_and_verify(outputs: list[tuple[str, onnx.ModelProto, str]], final_dir: Path):
+    """Write every file into a staging folder beside the outputs, verify them there (so a file
+    that fails verification is never put in place); returns [(kind, staged path, name)]."""
+    try:
+        stage = Path(tempfile.mkdtemp(prefix=".stlstm-export-", dir=final_dir))
+    except OSError as e:
+        raise ExportFailed(f"output folder {final_dir}: not writable ({e.strerror})",
+                           EXIT_BAD_INPUT) from None
+    staged = []
+    try:
+        for kind, graph, name in outputs:
+            path = stage / name
+            path.write_bytes(graph.SerializeToString())
+            staged.append((kind, path, name))
+        for kind, path, _ in staged:
+            if kind in ("unrolled", "int8"):
+                verify_model(path)  # the unrolled one checks its two halves too
+    except OSError as e:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise ExportFailed(f"output {final_dir}: cannot write ({e.strerror})", EXIT_BAD_INPUT) from None
+    except (ContractError, ModelFileError) as e:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise ExportFailed(f"exported model fails verification: {e}; nothing written",
+                           EXIT_CHECK_FAILED) from None
+    return staged
+
+
+# ---------------------------------------------------------------- the pipeline
+
+
+def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
+    """Run every stage; raises ExportFailed (with its exit status)."""
+    check_output_path(cfg.output)
+    net, meta, spec, drives = load_inputs(cfg)
+    if cfg.stream and meta.model != "stlstm":
+        raise ExportFailed(f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}",
+                           EXIT_BAD_INPUT)
+    stream = meta.model == "stlstm" if cfg.stream is None else cfg.stream
+    sha = file_sha256(cfg.checkpoint)
+    rep = ExportReport(model=meta.model, preset=meta.preset, checkpoint=str(cfg.checkpoint),
+                       checkpoint_sha256=sha, checkpoint_metrics=dict(meta.metrics))
+    log(f"checkpoint {cfg.checkpoint}: {meta.model}/{meta.preset}, input {meta.height_px}x"
+        f"{meta.width_px}, clip {meta.clip_len}, epoch {meta.epoch}, sha256 {sha[:12]}")
+    try:
+        unrolled = build_graph(net)
+        head = tail = None
+        if stream:
+            head, tail = build_split(fold_stlstm(net))
+    except (ExportError, onnx.checker.ValidationError) as e:
+        raise ExportFailed(f"cannot export {meta.model}/{meta.preset}: {e}", EXIT_BAD_INPUT) from None
+    rep.op_types = sorted(op_types(unrolled))
+    session = make_session(unrolled, cfg.threads)
+    rep.parity = run_parity(net, session, meta, cfg, spec, drives, log)
+    sessions = {"unrolled": session}
+    if stream:
+        rep.streaming, hs, ts = run_split(session, head, tail, meta, cfg, drives, log)
+        sessions.update({"stream_head": hs, "stream_tail": ts})
+    rep.latency_ms = run_latency(sessions, cfg, log)
+    int8 = None
+    if cfg.int8:
+        int8, rep.int8 = run_int8(unrolled, meta, cfg, spec, drives, log)
+    write_outputs(cfg, meta, sha, rep, unrolled, head, tail, int8, log)
+    if cfg.int8 and int8 is None:
+        raise ExportFailed(
+            f"int8 model not written: validation RMSE +{rep.int8['rmse_increase_deg']:.3f} deg > "
+            f"--int8-max-rmse-increase-deg {cfg.int8_max_rmse_increase_deg:g} (fp32 files written)",
+            EXIT_INT8_REFUSED,
+        )
+    return rep
+
+
+def write_outputs(cfg, meta, sha, rep: ExportReport, unrolled, head, tail, int8, log: Log) -> None:
+    extra = {"parity_max_abs_diff_deg": f"{rep.parity['max_abs_diff_deg']:.3g}"}
+    if rep.streaming:
+        extra["stream_max_abs_diff_deg"] = f"{rep.streaming['max_abs_diff_deg']:.3g}"
+    head_name, tail_name = stream_file_names(cfg.output.name) if head is not None else ("", "")
+    contract = contract_from_meta(meta, sha, OPSET, stream_head_file=head_name,
+                                  stream_tail_file=tail_name, extra=extra)
+    outputs: list[tuple[str, onnx.ModelProto, str]] = []
+    if head is not None:
+        for kind, graph, name in ((GRAPH_STREAM_HEAD, head, head_name),
+                                  (GRAPH_STREAM_TAIL, tail, tail_name)):
+            write_contract(graph, contract_from_meta(meta, sha, OPSET, graph_kind=kind, extra=extra))
+            outputs.append((kind, graph, name))
+    write_contract(unrolled, contract)
+    outputs.append(("unrolled", unrolled, cfg.output.name))
+    if int8 is not None:
+        name = (cfg.int8_output or cfg.output.with_name(cfg.output.stem + ".int8.onnx")).name
+        extra8 = {"int8_val_rmse_deg": f"{rep.int8['int8_rmse_deg']:.4f}",
+                  "fp32_val_rmse_deg": f"{rep.int8['fp32_rmse_deg']:.4f}"}
+        write_contract(int8, with_changes(contract, quantization=QUANT_INT8, stream_head_file="",
+                                          stream_tail_file="", extra=extra8))
+        outputs.append(("int8", int8, name))
+    final_dir = cfg.output.parent
+    staged = stage_and_verify(outputs, final_dir)
+    for kind, tmp_path, name in staged:  # the unrolled model last: it names the split
+        dest = (cfg.int8_output if kind == "int8" and cfg.int8_output else final_dir / name)
+        try:
+            os.replace(tmp_path, dest)
+        except OSError as e:
+            raise ExportFailed(f"output {dest}: cannot write ({e.strerror})", EXIT_BAD_INPUT) from None
+        rep.files[kind], rep.file_bytes[kind] = str(dest), dest.stat().st_size
+        log(f"wrote {dest} ({rep.file_bytes[kind] / 1e6:.2f} MB, {kind})")
+    shutil.rmtree(staged[0][1].parent, ignore_errors=True)
+    if cfg.report is not None:
+        cfg.report.write_text(json.dumps(asdict(rep), indent=2, sort_keys=True) + "\n")
+        log(f"wrote {cfg.report} (export report)")
+
+
+# ---------------------------------------------------------------- command line
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("checkpoint", type=Path, help="a stlstm checkpoint (stlstm-train's best.ckpt)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="MODEL.onnx to write")
+    p.add_argument("--data", help="data spec for real parity clips and INT8 calibration/validation "
+                   "(synthetic[:N[:SEED]], udacity:PATH, comma:PATH)")
+    p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
+                   help="write the streaming split beside MODEL.onnx (default: ST-LSTM yes)")
+    p.add_argument("--int8", action="store_true", help="also write MODEL.int8.onnx (static QDQ)")
+    p.add_argument("--int8-output", type=Path, help="INT8 file (default MODEL.int8.onnx)")
+    p.add_argument("--int8-max-rmse-increase-deg", type=float, default=0.25,
+                   help="write the INT8 model only if its val RMSE grows by at most this (0.25)")
+    p.add_argument("--int8-calib-clips", type=_positive_int, default=200)
+    p.add_argument("--int8-val-clips", type=_positive_int, default=200)
+    p.add_argument("--parity-clips", type=_positive_int, default=64,
+                   help=f"synthetic parity clips (at least {MIN_PARITY_CLIPS}; as many real ones "
+                   "with --data)")
+    p.add_argument("--parity-tol-deg", type=float, default=1e-3)
+    p.add_argument("--stream-frames", type=_positive_int, default=120,
+                   help=f"frames per split-check sequence (at least {MIN_STREAM_FRAMES})")
+    p.add_argument("--stream-tol-deg", type=float, default=1e-4)
+    p.add_argument("--expect-model", help="refuse a checkpoint of another model")
+    p.add_argument("--expect-preset", help="refuse a checkpoint of another preset")
+    p.add_argument("--threads", type=_positive_int, default=2, help="onnxruntime threads (2)")
+    p.add_argument("--latency-runs", type=_positive_int, default=200)
+    p.add_argument("--report", type=Path, help="write what was measured as JSON")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> ExportConfig:
+    fields = {k: v for k, v in vars(args).items() if k in ExportConfig.__dataclass_fields__}
+    return ExportConfig(**fields)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = config_from_args(args)
+    try:
+        run_export(cfg, log=print)
+    except ExportFailed as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return e.status
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

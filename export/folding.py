@@ -1,0 +1,165 @@
+"""Folded weights: the constants of the exported ST-LSTM graphs, computed once from the torch model.
+
+BatchNorm (eval) after ConvLSTM layer ``l`` is a per-channel affine map ``y = s * h + b``. It feeds
+layer ``l+1``'s input convolution W_x, a zero-padded 'same' convolution, so:
+
+    W_x * (s h + b) = (W_x s) * h + (W_x * b)
+
+The scale folds into the weights exactly. The shift term ``W_x * b`` is a per-channel constant in
+the interior but not at the border (the zero padding is not shifted), so it is kept exactly as a
+per-position bias map (4F, H, W), added with the conv bias. The last layer's BatchNorm feeds the
+Conv3D, a 'valid' convolution: there both scale and shift fold into its weights and bias.
+
+The Conv3D (kernel 3, over the 3 steps) has exactly one output step, so it is a 2-D convolution
+over the channel stack [y_1, y_2, y_3] (channel index t*F + f): that is how the graphs compute it.
+
+Everything is computed in float64 and stored as float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from stlstm.models.stlstm import STLSTM, STLSTMConfig
+from torch import nn
+
+
+def bn_affine(bn: nn.BatchNorm2d) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, shift), float64 (C,): eval-mode BatchNorm as ``s * x + b``."""
+    var = bn.running_var.detach().double()
+    mean = bn.running_mean.detach().double()
+    gamma = bn.weight.detach().double() if bn.weight is not None else torch.ones_like(var)
+    beta = bn.bias.detach().double() if bn.bias is not None else torch.zeros_like(var)
+    scale = gamma / torch.sqrt(var + bn.eps)
+    return scale.numpy(), (beta - mean * scale).numpy()
+
+
+def shift_bias_map(weight: np.ndarray, shift: np.ndarray, height_px: int, width_px: int) -> np.ndarray:
+    """``W * b`` for a constant image of per-channel value ``shift``, zero-padded 'same': (O, H, W)."""
+    k = weight.shape[-1]
+    img = torch.from_numpy(shift).double().view(1, -1, 1, 1).expand(1, -1, height_px, width_px)
+    out = F.conv2d(img, torch.from_numpy(weight).double(), padding=k // 2)
+    return out[0].numpy()
+
+
+@dataclass
+class FoldedCell:
+    """One ConvLSTM layer with the BatchNorm of the layer below folded into its input weights.
+
+    Gates = conv(X, w_x) [+ conv(H, w_h)] + bias, gate order (i, f, c, o) along the 4F channels.
+    ``w_xh`` is [w_x, w_h] stacked on input channels: one conv over Concat(X, H).
+    ``bias`` is (4F,) when the input is not BatchNorm'd (layer 1), else ``bias_map`` (1, 4F, H, W).
+    """
+
+    filters: int
+    kernel: int
+    w_x: np.ndarray
+    w_xh: np.ndarray
+    bias: np.ndarray
+    bias_map: np.ndarray | None
+    w_cif: np.ndarray  # (2, F, H, W): peephole weights of the i and f gates
+    w_co: np.ndarray  # (1, F, H, W)
+
+
+@dataclass
+class FoldedSTLSTM:
+    """All constants of an ST-LSTM graph (unrolled or streaming)."""
+
+    config: STLSTMConfig
+    cells: list[FoldedCell]
+    y_scale: np.ndarray  # (1, F, 1, 1): the last BatchNorm, for the streaming states a_y, b_y*
+    y_shift: np.ndarray
+    conv3d_w64: np.ndarray  # (3, T*F, k, k) float64, channel t*F + f, BatchNorm NOT folded
+    conv3d_b64: np.ndarray  # (3,)
+    last_scale64: np.ndarray  # (F,)
+    last_shift64: np.ndarray
+    dense_w: np.ndarray  # (units, flat)
+    dense_b: np.ndarray
+    out_w: np.ndarray  # (1, units)
+    out_b: np.ndarray
+
+    def head_conv(self, folded_steps: tuple[bool, ...]) -> tuple[np.ndarray, np.ndarray, int]:
+        """The Conv3D as a 2-D conv over [y_1..y_T]: (weight, bias, stride).
+
+        Step t's BatchNorm is folded in when ``folded_steps[t]`` (its input is the raw H), else
+        its input is already BatchNorm'd. With pooling p > 1 the average pool is folded in too:
+        the mean of p x p neighbouring outputs of a k x k conv is one (k+p-1)^2 conv of stride p
+        (exact, floor mode: both give (H-k+1)//p rows).
+        """
+        w = self.conv3d_w64.copy()
+        b = self.conv3d_b64.copy()
+        nf = self.config.filters
+        for t, fold in enumerate(folded_steps):
+            if not fold:
+                continue
+            sl = slice(t * nf, (t + 1) * nf)
+            b += np.einsum("ocyx,c->o", w[:, sl], self.last_shift64)
+            w[:, sl] *= self.last_scale64[None, :, None, None]
+        p = self.config.pool
+        if p > 1:
+            o, ci, k, _ = w.shape
+            pooled = np.zeros((o, ci, k + p - 1, k + p - 1))
+            for dy in range(p):
+                for dx in range(p):
+                    pooled[:, :, dy : dy + k, dx : dx + k] += w / (p * p)
+            w = pooled
+        return w.astype(np.float32), b.astype(np.float32), p
+
+
+def _f32(t: torch.Tensor | np.ndarray) -> np.ndarray:
+    arr = t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else t
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def fold_stlstm(net: STLSTM) -> FoldedSTLSTM:
+    """Fold a (trained, any mode) ST-LSTM's BatchNorms into plain constants (eval semantics)."""
+    c = net.config
+    cells: list[FoldedCell] = []
+    prev_affine: tuple[np.ndarray, np.ndarray] | None = None  # the BN feeding this layer
+    for layer, bn in zip(net.convlstm, net.bn):
+        cell = layer.cell
+        w_x = cell.conv_x.weight.detach().double().numpy()
+        bias = cell.conv_x.bias.detach().double().numpy()
+        w_h = cell.conv_h.weight.detach().double().numpy()
+        bias_map = None
+        if prev_affine is not None:
+            scale, shift = prev_affine
+            bias_map = shift_bias_map(w_x, shift, c.height_px, c.width_px) + bias[:, None, None]
+            w_x = w_x * scale[None, :, None, None]
+        peep_if = torch.stack([cell.w_ci, cell.w_cf]).detach()
+        cells.append(
+            FoldedCell(
+                filters=c.filters,
+                kernel=c.kernel,
+                w_x=_f32(w_x),
+                w_xh=_f32(np.concatenate([w_x, w_h], axis=1)),
+                bias=_f32(bias),
+                bias_map=None if bias_map is None else _f32(bias_map[None]),
+                w_cif=_f32(peep_if),
+                w_co=_f32(cell.w_co.detach()[None]),
+            )
+        )
+        prev_affine = bn_affine(bn)
+    last_scale, last_shift = prev_affine
+    w3 = net.conv3d.weight.detach().double()  # (3, F, T, k, k)
+    o, f, t, kh, kw = w3.shape
+    if t != c.clip_len:
+        raise ValueError(f"Conv3D time kernel {t} != clip_len {c.clip_len}: not one output step")
+    w2 = w3.permute(0, 2, 1, 3, 4).reshape(o, t * f, kh, kw).numpy()  # channel t*F + f
+    return FoldedSTLSTM(
+        config=c,
+        cells=cells,
+        y_scale=_f32(last_scale.reshape(1, -1, 1, 1)),
+        y_shift=_f32(last_shift.reshape(1, -1, 1, 1)),
+        conv3d_w64=w2,
+        conv3d_b64=net.conv3d.bias.detach().double().numpy(),
+        last_scale64=last_scale,
+        last_shift64=last_shift,
+        dense_w=_f32(net.dense.weight),
+        dense_b=_f32(net.dense.bias),
+        out_w=_f32(net.out.weight),
+        out_b=_f32(net.out.bias),
+    )

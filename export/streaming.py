@@ -1,0 +1,209 @@
+"""The streaming split of the ST-LSTM (design.md, "Streaming without waiting for three steps").
+
+Window t is (x[t-2], x[t-1], x[t]), every window from the zero ConvLSTM state; its step-columns are
+f1(x[t-2]), f2(x[t-2], x[t-1]), f3(...). Two graphs beside ``MODEL.onnx``:
+
+``MODEL.stream_head.onnx`` (critical path): ``frame_u8`` (1, H, W, 3) uint8 + the column-2 state
+    ``b_h{l}``, ``b_c{l}`` (l = 1..4) and ``b_y1``, ``b_y2`` -> ``steering_deg`` (1, 1).
+    One ConvLSTM step per layer from the b state, then the Conv3D and the dense head.
+``MODEL.stream_tail.onnx`` (after the command is sent): ``frame_u8`` + the column-1 state
+    ``a_h{l}``, ``a_c{l}``, ``a_y`` -> ``next_a_*`` (one step from the zero state over the frame)
+    and ``next_b_*`` (a second step from the a state; ``next_b_y1`` = ``a_y``).
+
+States are float32 (1, F, H, W): ``*_h{l}``/``*_c{l}`` layer l's H and C, ``a_y`` / ``b_y1`` /
+``b_y2`` the last layer's BatchNorm'd output at step 1 / 1 / 2 of the column.
+
+The protocol (generic: the runtime needs no model knowledge): keep a dict S of float32 arrays, all
+zeros, shaped like the graphs' state inputs. For each new frame: run the head with the frame and
+S -> steering; send it; run the tail with the frame and S, set S[name] = output ``next_<name>``.
+The first clip_len - 1 = 2 outputs are not valid; from the 3rd frame on the head's output equals
+the unrolled graph's on the last 3 frames (checked by ``check_split`` to 1e-4 degrees).
+``StreamingDriver`` is the reference driver (numpy + onnxruntime) the runtime mirrors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from stlstm.export.folding import FoldedSTLSTM
+from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
+from stlstm.export.onnx_export import (
+    ExportError,
+    batchnorm_last,
+    convlstm_column,
+    normalized_frame,
+    stlstm_head,
+)
+from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
+
+STATE_OUTPUT_PREFIX = "next_"
+STREAM_CLIP_LEN = 3  # the split (two cached columns a, b) is defined for 3-step windows
+HEAD_SUFFIX = ".stream_head.onnx"
+TAIL_SUFFIX = ".stream_tail.onnx"
+
+
+class StreamCheckError(ValueError):
+    """The split does not reproduce the unrolled graph."""
+
+
+def stream_file_names(model_file_name: str) -> tuple[str, str]:
+    """``MODEL.onnx`` -> (``MODEL.stream_head.onnx``, ``MODEL.stream_tail.onnx``)."""
+    stem = model_file_name.removesuffix(".onnx")
+    return stem + HEAD_SUFFIX, stem + TAIL_SUFFIX
+
+
+def head_state_names(layers: int) -> list[str]:
+    names = [f"b_{kind}{li}" for li in range(1, layers + 1) for kind in ("h", "c")]
+    return names + ["b_y1", "b_y2"]
+
+
+def tail_state_names(layers: int) -> list[str]:
+    names = [f"a_{kind}{li}" for li in range(1, layers + 1) for kind in ("h", "c")]
+    return names + ["a_y"]
+
+
+def _check_config(folded: FoldedSTLSTM) -> None:
+    if folded.config.clip_len != STREAM_CLIP_LEN:
+        raise ExportError(
+            f"streaming split needs clip_len {STREAM_CLIP_LEN}, found {folded.config.clip_len}"
+        )
+
+
+def _state_shape(folded: FoldedSTLSTM) -> list[int]:
+    c = folded.config
+    return [1, c.filters, c.height_px, c.width_px]
+
+
+def build_stream_head(folded: FoldedSTLSTM) -> onnx.ModelProto:
+    """frame + b_* -> steering_deg: the last step of every layer, the Conv3D, the dense head."""
+    _check_config(folded)
+    c = folded.config
+    g = GraphBuilder(f"stlstm_{c.preset}_stream_head")
+    frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
+    shape = _state_shape(folded)
+    s = {name: g.input(name, FLOAT, shape) for name in head_state_names(c.layers)}
+    x = normalized_frame(g, frame)
+    states = [(s[f"b_h{li}"], s[f"b_c{li}"]) for li in range(1, c.layers + 1)]
+    col = convlstm_column(g, folded, x, states, "t3")
+    stlstm_head(g, folded, [(s["b_y1"], False), (s["b_y2"], False), (col[-1][0], True)])
+    g.output(STEERING_OUTPUT, FLOAT, [1, 1])
+    return g.build(f"ST-LSTM {c.preset}, streaming head (see stlstm.export.streaming)")
+
+
+def build_stream_tail(folded: FoldedSTLSTM) -> onnx.ModelProto:
+    """frame + a_* -> next_a_* (column 1 over the frame), next_b_* (column 2 from a)."""
+    _check_config(folded)
+    c = folded.config
+    g = GraphBuilder(f"stlstm_{c.preset}_stream_tail")
+    frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
+    shape = _state_shape(folded)
+    s = {name: g.input(name, FLOAT, shape) for name in tail_state_names(c.layers)}
+    x = normalized_frame(g, frame)
+    n = STATE_OUTPUT_PREFIX
+    layers = range(1, c.layers + 1)
+    col_a = convlstm_column(g, folded, x, [None] * c.layers, "a1",
+                            [(f"{n}a_h{li}", f"{n}a_c{li}") for li in layers])
+    batchnorm_last(g, folded, col_a[-1][0], f"{n}a_y")
+    states = [(s[f"a_h{li}"], s[f"a_c{li}"]) for li in layers]
+    col_b = convlstm_column(g, folded, x, states, "b2",
+                            [(f"{n}b_h{li}", f"{n}b_c{li}") for li in layers])
+    batchnorm_last(g, folded, col_b[-1][0], f"{n}b_y2")
+    g.op("Identity", [s["a_y"]], "b_y1", out=f"{n}b_y1")
+    out_names = [f"{n}a_{k}{li}" for li in layers for k in ("h", "c")] + [f"{n}a_y"]
+    out_names += [f"{n}b_{k}{li}" for li in layers for k in ("h", "c")] + [f"{n}b_y1", f"{n}b_y2"]
+    for name in out_names:
+        g.output(name, FLOAT, shape)
+    return g.build(f"ST-LSTM {c.preset}, streaming tail (see stlstm.export.streaming)")
+
+
+def build_split(folded: FoldedSTLSTM) -> tuple[onnx.ModelProto, onnx.ModelProto]:
+    """(head, tail), both checked by onnx.checker (no contract yet)."""
+    head, tail = build_stream_head(folded), build_stream_tail(folded)
+    for m in (head, tail):
+        onnx.checker.check_model(m)
+    return head, tail
+
+
+class StreamingDriver:
+    """Reference driver of the state protocol, numpy + onnxruntime only.
+
+    ``steer(frame)`` runs the head (the critical path) and returns (steering_deg, valid);
+    ``advance(frame)`` runs the tail and updates the state (after the command is sent);
+    ``step(frame)`` does both. ``frame`` is the model input frame, (1, H, W, 3) or (H, W, 3) uint8.
+    """
+
+    def __init__(self, head: ort.InferenceSession, tail: ort.InferenceSession, clip_len: int = 3):
+        self.head, self.tail, self.clip_len = head, tail, clip_len
+        self.head_states = [a.name for a in head.get_inputs() if a.name != FRAME_INPUT]
+        self.tail_states = [a.name for a in tail.get_inputs() if a.name != FRAME_INPUT]
+        self.tail_outputs = [a.name for a in tail.get_outputs()]
+        self.state: dict[str, np.ndarray] = {}
+        for arg in [*head.get_inputs(), *tail.get_inputs()]:
+            if arg.name != FRAME_INPUT:
+                self.state[arg.name] = np.zeros([int(d) for d in arg.shape], np.float32)
+        for name in self.tail_outputs:
+            if not name.startswith(STATE_OUTPUT_PREFIX) or name[len(STATE_OUTPUT_PREFIX):] not in self.state:
+                raise StreamCheckError(f"tail output {name!r} is not next_<state input>")
+        self.frames_seen = 0
+
+    def reset(self) -> None:
+        for v in self.state.values():
+            v.fill(0.0)
+        self.frames_seen = 0
+
+    @staticmethod
+    def _batch(frame: np.ndarray) -> np.ndarray:
+        return frame[None] if frame.ndim == 3 else frame
+
+    def steer(self, frame: np.ndarray) -> tuple[float, bool]:
+        feeds = {FRAME_INPUT: self._batch(frame)}
+        feeds.update({k: self.state[k] for k in self.head_states})
+        out = self.head.run([STEERING_OUTPUT], feeds)[0]
+        return float(out.reshape(-1)[0]), self.frames_seen >= self.clip_len - 1
+
+    def advance(self, frame: np.ndarray) -> None:
+        feeds = {FRAME_INPUT: self._batch(frame)}
+        feeds.update({k: self.state[k] for k in self.tail_states})
+        for name, value in zip(self.tail_outputs, self.tail.run(self.tail_outputs, feeds)):
+            self.state[name[len(STATE_OUTPUT_PREFIX):]] = value
+        self.frames_seen += 1
+
+    def step(self, frame: np.ndarray) -> tuple[float, bool]:
+        result = self.steer(frame)
+        self.advance(frame)
+        return result
+
+
+@dataclass(frozen=True)
+class SplitCheck:
+    """Result of ``check_split``: frames compared and the largest |head - unrolled| in degrees."""
+
+    frames: int
+    compared: int
+    max_abs_diff_deg: float
+
+
+def check_split(
+    unrolled: ort.InferenceSession,
+    head: ort.InferenceSession,
+    tail: ort.InferenceSession,
+    frames: np.ndarray,
+    clip_len: int = STREAM_CLIP_LEN,
+) -> SplitCheck:
+    """Drive the split over ``frames`` (N, H, W, 3) uint8 in order; compare every valid output
+    with the unrolled graph on the same window. Raises StreamCheckError on a bad graph pair."""
+    driver = StreamingDriver(head, tail, clip_len)
+    worst, compared = 0.0, 0
+    for t in range(frames.shape[0]):
+        got, valid = driver.step(frames[t])
+        if not valid:
+            continue
+        window = frames[t - clip_len + 1 : t + 1][None]
+        ref = float(unrolled.run([STEERING_OUTPUT], {CLIP_INPUT: window})[0].reshape(-1)[0])
+        diff = abs(got - ref)
+        worst = max(worst, diff) if np.isfinite(diff) else float("inf")
+        compared += 1
+    return SplitCheck(frames=int(frames.shape[0]), compared=compared, max_abs_diff_deg=worst)
