@@ -44,7 +44,7 @@ from stlstm.runtime.config import (
 from stlstm.runtime.contract import ContractError
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.loop import RunSummary, run_loop
-from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_MODEL, McapLogger
+from stlstm.runtime.mcap_log import METADATA_CONFIG, McapLogger
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.session import ModelFileError
 from stlstm.runtime.sources import SourceError, open_source
@@ -139,7 +139,6 @@ def run(config: RunConfig, stop: threading.Event | None = None) -> RunSummary:
             logger = stack.enter_context(McapLogger(config.log.path, config.log))
             logger.add_metadata(METADATA_CONFIG, {**config.to_flat(), "json": config.to_json(),
                                                   "can.resolved": str(bus_config)})
-            logger.add_metadata(METADATA_MODEL, model.metadata_record())
         return run_loop(config.loop, source, model, can_tx, logger, stop)
 
 

@@ -2,7 +2,7 @@
 
 Everything is passed explicitly: nothing here reads the environment or a file at import time.
 The CLI builds a :class:`RunConfig` from its flags; a library user (``stlstm-bench``, tests)
-builds the pieces it needs. ``RunConfig.to_flat()`` is what the MCAP log stores as metadata, and
+builds the pieces it needs. ``flatten(config)`` is what the MCAP log stores as metadata, and
 ``stlstm-replay`` reads the envelope configuration back from there.
 """
 
@@ -150,13 +150,17 @@ class RunConfig:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     def to_flat(self) -> dict[str, str]:
-        """Dotted ``section.field`` keys to JSON-encoded values (MCAP metadata is str -> str)."""
-        return _flatten(dataclasses.asdict(self))
+        return flatten(self)
 
 
-def envelope_from_flat(flat: dict[str, str]) -> EnvelopeConfig:
-    """The envelope configuration back from ``RunConfig.to_flat()`` output (for replay)."""
-    prefix = "loop.envelope."
+def flatten(config: object) -> dict[str, str]:
+    """A config dataclass as dotted ``section.field`` keys to JSON-encoded values (MCAP
+    metadata is str -> str)."""
+    return _flatten(dataclasses.asdict(config))
+
+
+def envelope_from_flat(flat: dict[str, str], prefix: str = "envelope.") -> EnvelopeConfig:
+    """The envelope configuration back from ``flatten(LoopConfig)`` output (for replay)."""
     names = {f.name for f in dataclasses.fields(EnvelopeConfig)}
     kwargs = {
         k[len(prefix):]: json.loads(v)

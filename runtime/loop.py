@@ -23,9 +23,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from stlstm.runtime.can_tx import CanSender, TxResult
-from stlstm.runtime.config import LoopConfig
-from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
-from stlstm.runtime.mcap_log import McapLogger
+from stlstm.runtime.config import LoopConfig, flatten
+from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope, State
+from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, McapLogger
 from stlstm.runtime.model_file import LoadedModel
 from stlstm.runtime.preprocess import FrameError, FrameGeometry
 from stlstm.runtime.runner import Inference, InferenceError, Runner, make_runner
@@ -127,8 +127,12 @@ class Pipeline:
         self.summary = RunSummary(runner=self.runner.kind)
         self.dropped_total = 0
         self._pending = Fault.NONE  # faults to report with the next command
+        self._state = State.INIT
         self._last_t_ns: int | None = None
         self._seq = 0
+        if logger is not None:
+            logger.add_metadata(METADATA_LOOP, flatten(config))
+            logger.add_metadata(METADATA_MODEL, model.metadata_record())
 
     def step(self, frame: Frame, dropped_since_last: int = 0, wait_ns: int = 0) -> StepTimings:
         """Process one frame; raises FrameError for a frame that cannot be preprocessed."""
@@ -162,6 +166,7 @@ class Pipeline:
                 self.runner.after_send(self.window)
             except InferenceError as exc:
                 failed = STAGE_AFTER_SEND
+                self.runner.reset()  # a half-updated state would give wrong "valid" outputs
                 self._pending |= Fault.INFERENCE_ERROR
                 events.append(("error", f"frame {frame.index}: after-send stage failed: {exc}"))
         self.dropped_total += dropped_since_last
@@ -226,9 +231,15 @@ class Pipeline:
 
     def _record(self, kind, frame, inference, input_deg, faults, failed, command, command_tx,
                 status_tx, timings, dropped, events) -> StepRecord:
-        for bit in Fault:
-            if bit and command.faults & bit:
-                self.summary.fault_steps[bit.name] = self.summary.fault_steps.get(bit.name, 0) + 1
+        names = [bit.name for bit in Fault if bit and command.faults & bit]
+        for name in names:
+            self.summary.fault_steps[name] = self.summary.fault_steps.get(name, 0) + 1
+        if command.state != self._state:
+            level = "warning" if command.state == State.FAULT else "info"
+            text = (f"state {self._state.name} -> {command.state.name} "
+                    f"(faults: {', '.join(names) or 'none'})")
+            events.append((level, text))
+            self._state = command.state
         self._seq += 1
         return StepRecord(
             seq=self._seq - 1, kind=kind, frame=frame,

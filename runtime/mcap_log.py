@@ -12,7 +12,9 @@ One chunked MCAP file per run. Topics (one message per loop step unless said oth
 - ``/timing``         JSON: per-stage durations (ns, ``time.monotonic_ns()``) and latency.
 - ``/status``         JSON: state, faults, frames, drops, CAN errors.
 - ``/log``            ``foxglove.Log``: faults, drops, bus trouble, errors (text).
-- metadata ``stlstm.run_config`` (the ``RunConfig``), ``stlstm.model`` (contract, sha256).
+- metadata ``stlstm.loop_config`` (the ``LoopConfig``: envelope, limits) and ``stlstm.model``
+  (contract, files, sha256), written by the loop; ``stlstm.run_config`` (the whole
+  ``RunConfig``: source, session, CAN, log), written by ``stlstm-run``.
 
 Clocks: every message's log/publish time, and the ``timestamp`` of Foxglove messages, is
 ``time.time_ns()`` (UNIX epoch) when it was logged; times inside the JSON bodies name their
@@ -40,8 +42,12 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel as McapChannel
+from mcap.records import Message as McapMessage
+from mcap.records import Metadata as McapMetadata
+from mcap.records import Schema as McapSchema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from stlstm.runtime.config import LogConfig
@@ -60,6 +66,7 @@ TOPIC_TIMING = "/timing"
 TOPIC_STATUS = "/status"
 TOPIC_LOG = "/log"
 METADATA_CONFIG = "stlstm.run_config"
+METADATA_LOOP = "stlstm.loop_config"
 METADATA_MODEL = "stlstm.model"
 LOG_NAME = "stlstm-run"
 
@@ -221,11 +228,13 @@ def _num(x: float | None) -> float | None:
 class LogContents:
     """A run's MCAP read back: metadata records and decoded messages per topic, in log order.
 
-    JSON topics decode to dicts, Foxglove topics to their protobuf messages.
+    JSON topics decode to dicts, Foxglove topics to their protobuf messages. ``truncated``: the
+    file ends early (a killed process); everything up to its last complete chunk is here.
     """
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     messages: dict[str, list[Any]] = field(default_factory=dict)
+    truncated: bool = False
 
     def topic(self, name: str) -> list[Any]:
         return self.messages.get(name, [])
@@ -236,27 +245,44 @@ class LogReadError(ValueError):
 
 
 def read_log(path: str | Path) -> LogContents:
-    """Read a whole run log; raises LogReadError naming the file."""
+    """Read a run log sequentially (a finished file, or one a killed process left behind).
+
+    Raises LogReadError naming the file when it is not MCAP or is damaged inside.
+    """
     proto = {cls.DESCRIPTOR.full_name: cls for cls in _PROTO_TOPICS.values()}
     out = LogContents()
+    schemas: dict[int, McapSchema] = {}
+    channels: dict[int, McapChannel] = {}
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f)
-            for record in reader.iter_metadata():
-                out.metadata[record.name] = dict(record.metadata)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.message_encoding == "json":
-                    value = json.loads(message.data)
-                elif schema is not None and schema.name in proto:
-                    value = proto[schema.name].FromString(message.data)
-                else:
-                    value = message.data
-                out.messages.setdefault(channel.topic, []).append(value)
+            for record in StreamReader(f).records:
+                if isinstance(record, McapSchema):
+                    schemas[record.id] = record
+                elif isinstance(record, McapChannel):
+                    channels[record.id] = record
+                elif isinstance(record, McapMetadata):
+                    out.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, McapMessage):
+                    channel = channels[record.channel_id]
+                    schema = schemas.get(channel.schema_id)
+                    out.messages.setdefault(channel.topic, []).append(
+                        _decode(channel, schema, record.data, proto))
+    except EndOfFile:
+        out.truncated = True
     except OSError as exc:
         raise LogReadError(f"{path}: cannot read: {exc.strerror}") from None
     except (McapError, DecodeError, ValueError, KeyError, struct.error) as exc:
-        raise LogReadError(f"{path}: not a readable MCAP file: {exc}") from None
+        raise LogReadError(f"{path}: not a readable MCAP file: {exc!r}") from None
     return out
+
+
+def _decode(channel: McapChannel, schema: McapSchema | None, data: bytes,
+            proto: dict[str, Any]) -> Any:
+    if channel.message_encoding == "json":
+        return json.loads(data)
+    if schema is not None and schema.name in proto:
+        return proto[schema.name].FromString(data)
+    return data
 
 
 def raw_image_array(msg: RawImage) -> np.ndarray:

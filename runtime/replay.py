@@ -29,7 +29,7 @@ from stlstm.runtime.contract import ContractError
 from stlstm.runtime.envelope import EnvelopeInput, Fault, SafetyEnvelope
 from stlstm.runtime.loop import STAGE_AFTER_SEND, STAGE_INFER
 from stlstm.runtime.mcap_log import (
-    METADATA_CONFIG,
+    METADATA_LOOP,
     METADATA_MODEL,
     TOPIC_CAN_TX,
     TOPIC_COMMAND,
@@ -86,10 +86,10 @@ def model_path_from_log(log: LogContents) -> str:
 
 def replay(log: LogContents, model: LoadedModel, dbc: SteeringDbc) -> ReplayResult:
     """Recompute outputs, commands and CAN frames from ``log`` with ``model``."""
-    if METADATA_CONFIG not in log.metadata:
-        raise ReplayError(f"log has no {METADATA_CONFIG} metadata (envelope configuration)")
+    if METADATA_LOOP not in log.metadata:
+        raise ReplayError(f"log has no {METADATA_LOOP} metadata (envelope configuration)")
     contract = model.contract
-    envelope = SafetyEnvelope(envelope_from_flat(log.metadata[METADATA_CONFIG]),
+    envelope = SafetyEnvelope(envelope_from_flat(log.metadata[METADATA_LOOP]),
                               1.0 / contract.frame_rate_hz)
     window = FrameWindow(contract.clip_len, FrameGeometry.from_contract(contract))
     runner = make_runner(model)

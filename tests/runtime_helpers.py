@@ -1,0 +1,81 @@
+"""Shared helpers of the runtime tests: in-memory drives, a virtual-bus receiver, offline inference.
+
+Real components only: drives are ``stlstm.runtime.data.base.Drive`` objects over numpy frames,
+the bus is python-can's ``virtual`` interface (a second bus on the same channel receives), and
+offline inference runs the model's unrolled graph with onnxruntime on the same frames.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import can
+import numpy as np
+import onnxruntime as ort
+from stlstm.runtime.can_tx import CanSender, SteeringDbc
+from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
+from stlstm.runtime.contract import ModelContract
+from stlstm.runtime.data.base import Drive
+from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
+
+_channels = itertools.count()
+
+
+def unique_channel(prefix: str = "test") -> str:
+    """A fresh virtual-bus channel name (buses on other channels never see its frames)."""
+    return f"{prefix}-{next(_channels)}"
+
+
+def level_frames(levels: Sequence[int], height_px: int = 48, width_px: int = 64,
+                 seed: int = 0) -> list[np.ndarray]:
+    """RGB frames whose mean grey level follows ``levels`` (plus a little texture)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for level in levels:
+        noise = rng.integers(-8, 9, (height_px, width_px, 3))
+        out.append(np.clip(level + noise, 0, 255).astype(np.uint8))
+    return out
+
+
+def ramp_levels(n: int) -> list[int]:
+    """Grey levels that sweep up and down, so consecutive outputs differ."""
+    return [int(40 + 80 * (1 + np.sin(i / 4.0))) for i in range(n)]
+
+
+def make_drive(frames: Sequence[np.ndarray], rate_hz: float = 20.0, name: str = "fake",
+               read: Callable[[int], np.ndarray] | None = None) -> Drive:
+    """A Drive over in-memory frames (``read`` overrides frame access, e.g. to corrupt one)."""
+    period_ns = int(1e9 / rate_hz)
+    h, w = frames[0].shape[:2]
+    return Drive(name=name, timestamps_ns=np.arange(len(frames), dtype=np.int64) * period_ns,
+                 steering_deg=np.zeros(len(frames), np.float32), frame_height_px=h,
+                 frame_width_px=w, rate_hz=rate_hz,
+                 read_frame=read or (lambda i: frames[i]), source=f"{name}.rec")
+
+
+def virtual_sender(channel: str, config: CanConfig | None = None,
+                   bus_factory: Callable[[], can.BusABC] | None = None) -> CanSender:
+    """A CanSender on python-can's virtual bus ``channel``."""
+    factory = bus_factory or (lambda: can.Bus(interface="virtual", channel=channel))
+    return CanSender(SteeringDbc(DEFAULT_DBC_PATH), factory, config or CanConfig())
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    """Every frame waiting on ``bus``."""
+    out = []
+    while (msg := bus.recv(timeout=0)) is not None:
+        out.append(msg)
+    return out
+
+
+def offline_outputs(model_path: Path, contract: ModelContract,
+                    frames: Sequence[np.ndarray]) -> list[float]:
+    """The unrolled graph's output for each window ending at frame ``clip_len - 1`` onward."""
+    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    geometry = FrameGeometry.from_contract(contract)
+    pre = np.stack([preprocess_frame(f, geometry) for f in frames])
+    t = contract.clip_len
+    return [float(session.run(None, {contract.input_name: pre[None, i - t + 1:i + 1]})[0][0, 0])
+            for i in range(t - 1, len(frames))]
