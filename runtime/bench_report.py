@@ -1,0 +1,214 @@
+"""The bench's report: the text table, the JSON file and the latency histogram (PNG).
+
+The report is a plain dict (``stlstm.runtime.bench.run_bench``); ``REQUIRED_KEYS`` and
+``WAY_KEYS`` list what every report and every benched way holds, so a test (and a reader) can
+check a report is complete. matplotlib (Agg) is imported only inside ``write_plot``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+REQUIRED_KEYS = ("report_version", "command", "machine", "config", "model", "graphs", "ways",
+                 "targets", "ort_profile", "sweep", "plot")
+MACHINE_KEYS = ("cpu_model", "cores_used", "onnxruntime", "peak")
+STATS_KEYS = ("count", "mean_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms", "min_ms")
+# Every way that ran through the loop; torch eager has "stages" (infer only) and "vs_torch".
+WAY_KEYS = ("available", "runner", "stages", "service", "end_to_end", "paced", "free_run",
+            "sustained_fps", "max_rate_hz", "peak_rss_mb", "vs_torch", "vs_unrolled",
+            "roofline")
+TORCH_KEYS = ("available", "stages", "threads", "torch", "vs_torch", "vs_unrolled",
+              "peak_rss_mb")
+
+
+def write_json(report: dict[str, Any], path: str | Path) -> None:
+    """The report as indented JSON (non-finite numbers as null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = {k: v for k, v in report.items() if k != "samples_for_plot"}
+    path.write_text(json.dumps(_finite(body), indent=2, sort_keys=False) + "\n")
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+def write_plot(report: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """Histogram of frame -> CAN latency per way (torch eager: inference); {"path"|"error"}."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return {"path": None, "error": "matplotlib is not installed: no plot (pip install "
+                "matplotlib)"}
+    samples = report.get("samples_for_plot", {})
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
+    values = [v for vs in samples.values() for v in vs if v > 0]
+    if values:
+        lo, hi = min(values), max(values)
+        edges = _log_edges(lo, hi, 60)
+        for name, vs in samples.items():
+            label = f"{name} (inference)" if name == "torch_eager" else name
+            ax.hist(vs, bins=edges, histtype="step", linewidth=1.4, label=label)
+        ax.set_xscale("log")
+    target = report.get("targets", {}).get("p99_ms")
+    if target:
+        ax.axvline(target, color="k", linestyle="--", linewidth=1,
+                   label=f"p99 target {target:g} ms")
+    m = report.get("model", {})
+    ax.set_title(f"stlstm-bench: {m.get('model')}/{m.get('preset')}, frame -> CAN latency, "
+                 f"paced at {report.get('config', {}).get('rate_hz', 0):g} Hz")
+    ax.set_xlabel("latency (ms, log scale)")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return {"path": str(path), "error": None}
+
+
+def _log_edges(lo: float, hi: float, n: int) -> list[float]:
+    lo, hi = lo * 0.95, hi * 1.05 if hi > lo else lo * 2
+    step = (math.log10(hi) - math.log10(lo)) / n
+    return [10 ** (math.log10(lo) + i * step) for i in range(n + 1)]
+
+
+def _f(x: float | None, fmt: str = "{:.2f}") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The human summary: set-up, one row per way, targets, profile and sweep highlights."""
+    lines = _header(report)
+    lines += ["", _table(report), ""]
+    lines += _targets(report)
+    lines += _profile(report)
+    lines += _sweep(report)
+    plot = report.get("plot")
+    if plot:
+        lines.append(f"plot: {plot['path']}" if plot.get("path") else f"plot: {plot['error']}")
+    return "\n".join(lines)
+
+
+def _header(report: dict[str, Any]) -> list[str]:
+    m, mach, cfg = report["model"], report["machine"], report["config"]
+    peak = mach["peak"]
+    one = _f(peak["gemm_gflops_1thread"], "{:.0f}")
+    one_read = _f(peak["read_gb_s_1thread"], "{:.1f}")
+    lines = [(f"model: {m['model']}/{m['preset']} {m['input_hw'][0]}x{m['input_hw'][1]}, "
+              f"clip {m['clip_len']}, {m['path']}")]
+    lines.append(f"machine: {mach['cpu_model']}, cores {','.join(map(str, mach['cores_used']))} "
+                 f"of {mach['cpus_online']}, onnxruntime {mach['onnxruntime']}, torch "
+                 f"{mach['torch'] or '-'}")
+    lines.append(f"roofline: fp32 GEMM {peak['gemm_gflops']:.0f} GFLOP/s (all threads "
+                 f"{peak['gemm_gflops_all']:.0f}, 1 thread {one}), read {peak['read_gb_s']:.1f} "
+                 f"GB/s (GEMV over {peak['read_bytes'] / 2**20:.0f} MiB; all threads "
+                 f"{peak['read_gb_s_all']:.1f}, 1 thread {one_read}), copy "
+                 f"{peak['copy_gb_s']:.1f} GB/s")
+    lines.append(f"frames: {cfg['frames']} per pass (+{cfg['warmup_frames']} warm-up), paced at "
+                 f"{cfg['rate_hz']:g} Hz, MCAP on{'' if cfg['log_images'] else ' (no images)'}")
+    for path, g in report["graphs"].items():
+        lines.append(f"graph: {Path(path).name}: {g['flops'] / 1e6:.1f} MFLOP "
+                     f"({g['mac_flops'] / max(g['flops'], 1):.0%} in Conv/Gemm), weights "
+                     f"{g['weight_bytes'] / 2**20:.2f} MiB")
+    for path, err in report.get("graph_errors", {}).items():
+        lines.append(f"graph: {Path(path).name}: not counted ({err})")
+    return lines
+
+
+_COLUMNS = ("way", "inf p50", "inf p99", "e2e p50", "p90", "p99", "max", "mean", "fps",
+            "max Hz", "CPU", "RSS MB", "x torch", "roofline")
+
+
+def _table(report: dict[str, Any]) -> str:
+    rows = [list(_COLUMNS)]
+    for name, w in report["ways"].items():
+        if not w.get("available"):
+            rows.append([name, f"(not run: {w.get('reason', '')})"])
+            continue
+        inf = w["stages"]["infer"]
+        e2e = w.get("end_to_end")
+        roof = (w.get("roofline") or {}).get("critical_path")
+        e2e_cols = ([_f(e2e[k]) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms")]
+                    if e2e else ["-"] * 5)
+        rows.append([
+            name, _f(inf["p50_ms"]), _f(inf["p99_ms"]), *e2e_cols,
+            _f(w.get("sustained_fps"), "{:.0f}"),
+            _f((w.get("max_rate_hz") or {}).get("p99"), "{:.0f}"),
+            _f((w.get("paced") or {}).get("cpu_use"), "{:.2f}"),
+            _f(w.get("peak_rss_mb"), "{:.0f}"),
+            _f((w.get("vs_torch") or {}).get("infer_p50_speedup"), "{:.1f}x"),
+            _f(roof["fraction_of_roofline"], "{:.0%}") + f" {roof['bound_by'][:3]}"
+            if roof else "-",
+        ])
+    widths = [max(len(r[i]) for r in rows if len(r) > 2 and i < len(r))
+              for i in range(len(_COLUMNS))]
+    out = []
+    for r in rows:
+        if len(r) == 2:
+            out.append(f"{r[0]:<{widths[0]}}  {r[1]}")
+        else:
+            out.append("  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i])
+                                 for i, c in enumerate(r)))
+    out.append("(ms; inf = inference stage, e2e = frame handed over by the source -> CAN "
+               "command sent, paced; fps = free-running with MCAP; max Hz = 1/p99 of the "
+               "loop's busy time per frame; CPU = cores busy, paced; x torch = torch eager "
+               "inference p50 / this p50; roofline = bound / inference p50, com|mem-bound)")
+    return "\n".join(out)
+
+
+def _targets(report: dict[str, Any]) -> list[str]:
+    t = report["targets"]
+    lines = []
+    for name, w in t["ways"].items():
+        parts = []
+        if t["p99_ms"] is not None:
+            parts.append(f"p99 {w['p99_ms']:.2f} ms {'<=' if w['p99_ok'] else '>'} "
+                         f"{t['p99_ms']:g} ms")
+        fps = report["ways"][name].get("sustained_fps") or 0.0
+        parts.append(f"{fps:.0f} fps {'>=' if w['sustained_fps_ok'] else '<'} "
+                     f"{t['sustained_fps']:g}")
+        dropped = report["ways"][name]["paced"]["dropped"]
+        parts.append(f"{dropped} dropped at {t['paced_rate_hz']:g} Hz")
+        lines.append(f"target {name}: " + ", ".join(parts))
+    return lines
+
+
+def _profile(report: dict[str, Any]) -> list[str]:
+    prof = report.get("ort_profile")
+    if not prof:
+        return []
+    lines = ["", "costliest operators (onnxruntime profile, mean per run):"]
+    for way, parts in prof.items():
+        for part, p in parts.items():
+            top = ", ".join(f"{s['name']} {s['mean_us_per_run'] / 1e3:.2f} ms "
+                            f"({s['share']:.0%}, {s['gflops']:.0f} GFLOP/s)"
+                            for s in p["by_op_type"][:5])
+            lines.append(f"  {way} {part}: {top}")
+            lines.append(f"    profile: {p['file']}")
+    return lines
+
+
+def _sweep(report: dict[str, Any]) -> list[str]:
+    sweep = report.get("sweep")
+    if not sweep:
+        return []
+    lines = ["", f"session options ({sweep['way']}; inference and frame -> CAN, paced):"]
+    for r in sweep["rows"]:
+        lines.append(f"  {r['variant']:<24} inf p50 {r['infer']['p50_ms']:.2f} p99 "
+                     f"{r['infer']['p99_ms']:.2f}  e2e p99 {r['end_to_end']['p99_ms']:.2f} ms"
+                     f"  CPU {_f(r['cpu_use_paced'])}  {_f(r['sustained_fps'], '{:.0f}')} fps")
+    return lines
