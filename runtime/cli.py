@@ -19,7 +19,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TextIO
 
 import can
 from stlstm.runtime.can_tx import (
@@ -160,7 +159,7 @@ def stop_on_signals() -> threading.Event:
             signal.signal(s, h)
 
 
-def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
+def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         config = config_from_args(args)
@@ -172,9 +171,9 @@ def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
     except can.CanError as exc:
         print(f"{PROG}: error: CAN: {exc}", file=sys.stderr)
         return 2
-    print(f"{PROG}: {summary.format()}", file=out)
+    print(f"{PROG}: {summary.format()}")
     if config.log.path is not None:
-        print(f"{PROG}: log: {config.log.path}", file=out)
+        print(f"{PROG}: log: {config.log.path}")
     if summary.error is not None:
         print(f"{PROG}: error: {summary.error}", file=sys.stderr)
         return 2

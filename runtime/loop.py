@@ -9,7 +9,8 @@ logger) -> RunSummary``, whose ``timings`` hold every step's per-stage durations
 5. ``runner.after_send`` (the streaming tail) and the status message, 6. log the step.
 
 Faults never stop the loop: a stale input (no fresh frame for ``stale_after_periods`` frame
-periods: an inactive command every period meanwhile), a non-finite output, an inference
+periods: an inactive command every period meanwhile; realtime sources only, an unpaced
+offline run has no deadline and stays deterministic), a non-finite output, an inference
 error or a failed CAN send each give an inactive command (a failed send: on the next one),
 then recovery. A corrupt or wrong-size frame ends the run with an inactive command and the
 error in the summary; the logger keeps everything logged so far.
@@ -286,7 +287,7 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
             try:
                 frame = mailbox.get(pipe.period_s)
                 if frame is None:
-                    if time.monotonic_ns() - last_fresh_ns >= stale_after_ns:
+                    if source.realtime and time.monotonic_ns() - last_fresh_ns >= stale_after_ns:
                         pipe.stale_step()
                     if logger is not None:
                         logger.tick()

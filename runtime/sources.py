@@ -9,7 +9,9 @@ context manager and gives (H, W, 3) uint8 **RGB** frames of one constant size; a
 cannot be decoded or changes size raises :class:`SourceError` naming the file / index.
 
 Pacing: a recording plays at its recorded rate (its timestamps) unless ``rate_hz`` says
-otherwise (> 0: that rate; 0: as fast as possible). A live camera paces itself.
+otherwise (> 0: that rate; 0: as fast as possible). A live camera paces itself. A paced
+source that fell more than ``MAX_LAG_NS`` behind (a stalled read) resumes at its rate from
+there, like a camera would, instead of bursting to catch up.
 
 :class:`SourceReader` reads a source in its own thread into a single-slot
 :class:`FrameMailbox`: the latest frame wins and a frame the loop had no time for is dropped
@@ -39,6 +41,7 @@ from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.data.base import DataError, Drive
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
+MAX_LAG_NS = 200_000_000  # a paced source this late restarts its pacing instead of bursting
 
 
 class SourceError(RuntimeError):
@@ -121,8 +124,13 @@ class FrameSource(ABC):
             self._origin = (time.monotonic_ns(), frame.t_ns, self._delivered)
         start_ns, start_t_ns, start_count = self._origin
         if self.rate_hz is None:
-            return start_ns + (frame.t_ns - start_t_ns)
-        return start_ns + round((self._delivered - start_count) * 1e9 / self.rate_hz)
+            due_ns = start_ns + (frame.t_ns - start_t_ns)
+        else:
+            due_ns = start_ns + round((self._delivered - start_count) * 1e9 / self.rate_hz)
+        if time.monotonic_ns() - due_ns > MAX_LAG_NS:  # stalled: resume at the rate, no burst
+            self._origin = None
+            return self._due_ns(frame)
+        return due_ns
 
     def _checked(self, image_rgb: np.ndarray, where: str) -> np.ndarray:
         """``image_rgb`` if it is (H, W, 3) uint8 of the source's size; else SourceError."""

@@ -151,8 +151,8 @@ def test_synthetic_drive_end_to_end(tmp_path, stream):
 class FreezingDrive(DriveSource):
     """Delivers nothing for ``freeze_s`` before frame ``at`` (a camera that hangs)."""
 
-    def __init__(self, drive, at: int, freeze_s: float) -> None:
-        super().__init__([drive], rate_hz=0)
+    def __init__(self, drive, at: int, freeze_s: float, rate_hz: float = 100.0) -> None:
+        super().__init__([drive], rate_hz=rate_hz)
         self.at, self.freeze_s, self._until = at, freeze_s, None
 
     def _read_internal(self, timeout_s):
@@ -175,7 +175,8 @@ def test_frozen_source_goes_inactive_then_recovers(tmp_path):
     stale = [c for c in cmds if c["kind"] == "stale"]
     assert r.summary.stale_commands == len(stale) >= 3
     assert all(c["active"] == 0 and c["faults"] & Fault.STALE_INPUT for c in stale)
-    assert r.summary.frames == 20 and len(r.steering) == 20 + len(stale)
+    assert r.summary.frames + r.summary.dropped == 20
+    assert len(r.steering) == r.summary.frames + len(stale)
     after = [c for c in cmds if c["kind"] == "frame" and c["frame_index"] >= 8]
     assert [c["state_name"] for c in after[:4]] == ["RECOVERING", "RECOVERING", "ACTIVE",
                                                     "ACTIVE"]
@@ -240,7 +241,8 @@ def test_bus_whose_send_raises_is_survived(tmp_path):
 
     drive = make_drive(level_frames(ramp_levels(40)), rate_hz=100.0)
     r = run(tmp_path, path, DriveSource([drive]), stream=False, bus_factory=factory)
-    assert r.summary.frames == 40 and r.summary.can_errors == 2 and r.summary.can_reopens >= 1
+    assert r.summary.frames + r.summary.dropped == 40  # realtime: drops possible under load
+    assert r.summary.can_errors == 2 and r.summary.can_reopens >= 1
     cmds = commands(r)
     assert not all(c["can_sent"] for c in cmds)
     first_bad = next(i for i, c in enumerate(cmds) if c["input_faults"] & Fault.CAN_TX_ERROR)
@@ -336,6 +338,14 @@ def test_bad_frame_ends_the_run_with_a_clear_error_and_keeps_the_log(tmp_path, d
     assert last["kind"] == "error" and last["active"] == 0 and last["faults"] & Fault.SOURCE_ERROR
     assert r.steering[-1]["STEER_ACTIVE"] == 0
     assert "frame 12" in log_text(r)
+
+
+def test_an_unpaced_offline_run_is_never_stale(tmp_path):
+    path = write_mean_model(tmp_path / "m")
+    envelope = EnvelopeConfig(stale_after_periods=0.01)  # 0.5 ms: any wait would be stale
+    source = FreezingDrive(make_drive(level_frames(ramp_levels(6))), 3, 0.2, rate_hz=0)
+    r = run(tmp_path, path, source, stream=False, envelope=envelope)
+    assert r.summary.stale_commands == 0 and r.summary.frames == 6
 
 
 def test_max_frames_and_duration_end_a_run(tmp_path):
