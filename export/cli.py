@@ -44,7 +44,7 @@ from stlstm.export.parity import (
     pattern_frames,
     synthetic_clips,
 )
-from stlstm.export.quantize import compare_int8, quantize_int8
+from stlstm.export.quantize import DEFAULT_OP_TYPES, compare_int8, quantize_int8
 from stlstm.export.streaming import build_split, check_split, stream_file_names
 from stlstm.export.verify import ModelFileError, verify_model
 from stlstm.models.checkpoint import CheckpointError, CheckpointMeta, file_sha256, load_checkpoint
@@ -82,6 +82,7 @@ class ExportConfig:
     int8_max_rmse_increase_deg: float = 0.25
     int8_calib_clips: int = 200
     int8_val_clips: int = 200
+    int8_ops: tuple[str, ...] = DEFAULT_OP_TYPES
     parity_clips: int = 64
     parity_tol_deg: float = 1e-3
     stream_frames: int = 120
@@ -219,7 +220,7 @@ def run_int8(fp32: onnx.ModelProto, meta, cfg: ExportConfig, spec, drives, log: 
         val = data_clips(spec, meta, cfg.int8_val_clips, "val", drives=drives)
     except DataError as e:
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
-    int8 = quantize_int8(fp32, calib.clips)
+    int8 = quantize_int8(fp32, calib.clips, op_types=cfg.int8_ops)
     rep = compare_int8(fp32, int8, LabelledClips(val.clips, val.targets_deg, val.source),
                        len(calib.clips), cfg.threads)
     ok = rep.rmse_increase_deg <= cfg.int8_max_rmse_increase_deg
@@ -353,6 +354,14 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _op_list(text: str) -> tuple[str, ...]:
+    ops = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [o for o in ops if o not in ("Conv", "Gemm", "MatMul")]
+    if not ops or bad:
+        raise argparse.ArgumentTypeError(f"expected a list of Conv, Gemm, MatMul, found {text!r}")
+    return ops
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -369,6 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the INT8 model only if its val RMSE grows by at most this (0.25)")
     p.add_argument("--int8-calib-clips", type=_positive_int, default=200)
     p.add_argument("--int8-val-clips", type=_positive_int, default=200)
+    p.add_argument("--int8-ops", type=_op_list, default=DEFAULT_OP_TYPES,
+                   help=f"op types to quantize, comma-separated ({','.join(DEFAULT_OP_TYPES)})")
     p.add_argument("--parity-clips", type=_positive_int, default=64,
                    help=f"synthetic parity clips (at least {MIN_PARITY_CLIPS}; as many real ones "
                    "with --data)")

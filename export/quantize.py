@@ -26,6 +26,7 @@ from onnxruntime.quantization import (
     QuantType,
     quantize_static,
 )
+from onnxruntime.quantization.shape_inference import quant_pre_process
 from stlstm.export.metadata import CLIP_INPUT
 from stlstm.export.ortutil import make_session, measure_latency
 from stlstm.export.parity import LabelledClips, ort_predict
@@ -69,10 +70,12 @@ def quantize_int8(
     if len(calibration_clips) == 0:
         raise QuantizeError("INT8 calibration needs at least one clip")
     with tempfile.TemporaryDirectory(prefix="stlstm-int8-") as tmp:
-        out = Path(tmp) / "int8.onnx"
+        src, pre, out = Path(tmp) / "fp32.onnx", Path(tmp) / "pre.onnx", Path(tmp) / "int8.onnx"
+        onnx.save(model, str(src))  # by path: quantize_static rewrites a ModelProto it is given
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         quantize_static(
-            model,
-            out,
+            str(pre),
+            str(out),
             ClipCalibrationReader(calibration_clips),
             quant_format=QuantFormat.QDQ,
             op_types_to_quantize=list(op_types),
