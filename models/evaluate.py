@@ -1,0 +1,240 @@
+"""``stlstm-eval``: compare checkpoints on the same clips (the paper's Fig. 8 and its claim).
+
+Every model is evaluated on the same targets: the clips of ``TARGET_CLIP_LEN`` (3) frames of the
+split (``split_train_val``, as training uses it, or every clip with ``--split all``); a 1-frame
+model (Hotz, PilotNet) sees each clip's last frame. Each checkpoint's frames are preprocessed
+to its own input size, from its own header (crop, interpolation). The table gives RMSE, MAE and
+the error's standard deviation (the paper's "variation") in degrees, next to the zero predictor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from stlstm.models.checkpoint import CheckpointError, CheckpointMeta, load_checkpoint
+from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
+from stlstm.models.metrics import (
+    MetricsError,
+    SteeringMetrics,
+    steering_metrics,
+    zero_predictor_metrics,
+)
+from stlstm.models.plots import plot_comparison, stretch_indices
+from stlstm.models.registry import UnknownModelError
+from stlstm.runtime.data.base import ClipRef, DataError, Drive
+from stlstm.runtime.data.clips import clip_refs, split_train_val
+from stlstm.runtime.data.spec import load_drives, parse_data_spec
+from stlstm.runtime.preprocess import FrameGeometry
+from torch import nn
+
+DEFAULT_VAL_FRACTION = 0.2
+EVAL_BATCH = 64
+
+
+class EvalError(ValueError):
+    """Arguments that contradict each other or the checkpoints (one line, for the CLI)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    data_spec: str
+    checkpoints: tuple[str, ...]
+    split: str = "val"  # "val" | "all"
+    val_fraction: float | None = None  # None: the checkpoints' own (as trained)
+    batch_size: int = EVAL_BATCH
+    threads: int | None = None
+
+
+@dataclass
+class ModelResult:
+    checkpoint: str
+    model: str
+    preset: str
+    params: int
+    metrics: SteeringMetrics
+    pred_deg: np.ndarray
+
+
+@dataclass
+class EvalResult:
+    data_spec: str
+    split: str
+    val_fraction: float
+    refs: list[ClipRef]
+    true_deg: np.ndarray
+    zero: SteeringMetrics
+    models: list[ModelResult]
+    rate_hz: float
+
+
+def predict(net: nn.Module, dataset: ClipDataset, batch_size: int = EVAL_BATCH) -> np.ndarray:
+    """(len(dataset),) float32 predictions in degrees, model in eval mode, in dataset order."""
+    net.eval()
+    out = np.empty(len(dataset), np.float32)
+    with torch.no_grad():
+        for start in range(0, len(dataset), batch_size):
+            idx = np.arange(start, min(start + batch_size, len(dataset)))
+            clips, _ = dataset.batch(idx)
+            out[idx] = net(clips).reshape(-1).numpy()
+    return out
+
+
+def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
+    """The frame geometry a checkpoint was trained with."""
+    return FrameGeometry(
+        meta.height_px, meta.width_px, meta.crop_top_frac, meta.crop_bottom_frac, meta.resize_interp
+    )
+
+
+def _val_fraction(config: EvalConfig, metas: Sequence[tuple[str, CheckpointMeta]]) -> float:
+    if config.val_fraction is not None:
+        return config.val_fraction
+    fractions = {p: m.metrics.get("val_fraction", DEFAULT_VAL_FRACTION) for p, m in metas}
+    if len(set(fractions.values())) > 1:
+        found = ", ".join(f"{p}: {f}" for p, f in fractions.items())
+        raise EvalError(f"checkpoints were trained with different val fractions ({found}); "
+                        "pass --val-fraction")
+    return next(iter(fractions.values()))
+
+
+def eval_refs(drives: list[Drive], split: str, val_fraction: float) -> list[ClipRef]:
+    """The clips every model is scored on. Raises DataError for an empty split."""
+    if split == "all":
+        refs = clip_refs(drives, TARGET_CLIP_LEN)
+        if not refs:
+            raise DataError(f"{drives[0].source if drives else 'data'}: no clips of "
+                            f"{TARGET_CLIP_LEN} frames")
+        return refs
+    if split != "val":
+        raise EvalError(f"--split: expected 'val' or 'all', found {split!r}")
+    return split_train_val(drives, TARGET_CLIP_LEN, val_fraction)[1]
+
+
+def evaluate(config: EvalConfig) -> EvalResult:
+    """Score every checkpoint on the same clips. Raises DataError, CheckpointError, EvalError."""
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if not config.checkpoints:
+        raise EvalError("no checkpoint given")
+    loaded = [(p, *load_checkpoint(p)[:2]) for p in config.checkpoints]
+    val_fraction = _val_fraction(config, [(p, m) for p, _, m in loaded])
+    spec = str(parse_data_spec(config.data_spec))
+    drives = load_drives(spec)
+    refs = eval_refs(drives, config.split, val_fraction)
+    datasets: dict[tuple[FrameGeometry, int], ClipDataset] = {}
+    results = []
+    for path, net, meta in loaded:
+        key = (geometry_of(meta), meta.clip_len)
+        if key not in datasets:  # checkpoints of the same input share the preprocessed frames
+            datasets[key] = ClipDataset(drives, refs, key[0], meta.clip_len)
+        pred = predict(net, datasets[key], config.batch_size)
+        metrics = steering_metrics(pred, datasets[key].targets_deg)
+        params = sum(p.numel() for p in net.parameters())
+        results.append(ModelResult(str(path), meta.model, meta.preset, params, metrics, pred))
+    true = next(iter(datasets.values())).targets_deg
+    rate = float(drives[refs[0].drive].rate_hz)
+    return EvalResult(spec, config.split, val_fraction, refs, true, zero_predictor_metrics(true),
+                      results, rate)
+
+
+def _labels(result: EvalResult) -> list[str]:
+    names = [f"{m.model}/{m.preset}" for m in result.models]
+    return [
+        f"{n} ({Path(m.checkpoint).parent.name}/{Path(m.checkpoint).name})"
+        if names.count(n) > 1 else n
+        for n, m in zip(names, result.models)
+    ]
+
+
+def markdown_table(result: EvalResult) -> str:
+    """The comparison table, one row per checkpoint plus the zero predictor."""
+    rows = [
+        "| model | preset | RMSE (deg) | MAE (deg) | error std (deg) | parameters |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for label, m in zip(_labels(result), result.models):
+        name = label.split("/", 1)[0]
+        preset = label.split("/", 1)[1]
+        x = m.metrics
+        rows.append(f"| {name} | {preset} | {x.rmse_deg:.3f} | {x.mae_deg:.3f} "
+                    f"| {x.error_std_deg:.3f} | {m.params:,} |")
+    z = result.zero
+    rows.append(f"| zero predictor | – | {z.rmse_deg:.3f} | {z.mae_deg:.3f} "
+                f"| {z.error_std_deg:.3f} | 0 |")
+    return "\n".join(rows)
+
+
+def result_json(result: EvalResult) -> dict:
+    return {
+        "data_spec": result.data_spec,
+        "split": result.split,
+        "val_fraction": result.val_fraction,
+        "clips": len(result.refs),
+        "clip_len": TARGET_CLIP_LEN,
+        "models": [
+            {"checkpoint": m.checkpoint, "model": m.model, "preset": m.preset, "params": m.params,
+             **m.metrics.to_dict()}
+            for m in result.models
+        ],
+        "zero_predictor": result.zero.to_dict(),
+    }
+
+
+def write_plot(result: EvalResult, path: str | os.PathLike) -> Path:
+    """Fig. 8: every model's prediction over one stretch of the split, on the truth."""
+    idx = stretch_indices(result.refs)
+    preds = {label: m.pred_deg[idx] for label, m in zip(_labels(result), result.models)}
+    title = f"{result.data_spec} ({result.split} split): predicted vs true steering"
+    return plot_comparison(path, result.true_deg[idx], preds, result.rate_hz, title)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="stlstm-eval",
+        description="Compare checkpoints on the same clips of a data spec: RMSE, MAE and error "
+        "standard deviation in degrees, with the zero predictor as baseline.",
+    )
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT")
+    p.add_argument("--data", required=True, metavar="SPEC",
+                   help="synthetic[:N[:SEED]], udacity:PATH or comma:PATH")
+    p.add_argument("--split", choices=("val", "all"), default="val")
+    p.add_argument("--val-fraction", type=float, default=None,
+                   help="default: the fraction the checkpoints were trained with")
+    p.add_argument("--batch-size", type=int, default=EVAL_BATCH)
+    p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    p.add_argument("--plot", metavar="FILE", help="PNG of every prediction against the truth")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    config = EvalConfig(args.data, tuple(args.checkpoints), args.split, args.val_fraction,
+                        args.batch_size, args.threads)
+    try:
+        result = evaluate(config)
+    except (DataError, CheckpointError, UnknownModelError, MetricsError, EvalError) as e:
+        print(f"stlstm-eval: error: {e}", file=sys.stderr)
+        return 2
+    print(markdown_table(result))
+    print(f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
+          f"(val_fraction {result.val_fraction}) of {result.data_spec}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(result_json(result), f, indent=2)
+    if args.plot:
+        write_plot(result, args.plot)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
