@@ -36,6 +36,10 @@ class SessionConfig:
     graph_optimization: str = "all"  # one of GRAPH_OPT_LEVELS
     warmup_runs: int = 1
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    # ORT's intra-op threads spin-wait after each run by default. Off here: the streaming split
+    # has two sessions (two pools) beside the source thread on a small CPU, and spinning pools
+    # steal the cores the next frame needs.
+    allow_spinning: bool = False
 
     def __post_init__(self) -> None:
         if self.graph_optimization not in GRAPH_OPT_LEVELS:

@@ -10,6 +10,10 @@ fresh safety envelope configured as in the run. It then compares, in order:
 - the steering frames on ``/can/tx``: checksum, counter continuity, and decoded angle / active
   against the recomputed commands (the DBC's 0.01 deg scale allowed for).
 
+Replay starts from the model input, so it checks the model, the runner and the envelope;
+preprocessing (one shared function, ``stlstm.runtime.preprocess``) is not re-run, since the
+source frame is only logged as JPEG (lossy, for people).
+
 It prints the largest differences and exits 1 when one exceeds ``--tol-deg`` (or anything
 else mismatches), 0 when all match, 2 on bad input. The model defaults to the one the log
 names (``stlstm.model`` metadata); a different file (sha256) is reported.

@@ -55,6 +55,8 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = _OPT_LEVELS[config.graph_optimization]
     opts.log_severity_level = 3  # errors only: warnings are not for the edge console
+    opts.add_session_config_entry("session.intra_op.allow_spinning",
+                                  "1" if config.allow_spinning else "0")
     return opts
 
 

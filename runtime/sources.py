@@ -20,7 +20,8 @@ reader waits for the slot, so an offline run processes every frame.
 
 Clocks: ``Frame.t_ns`` is the source's own clock (a recording's timestamps, or
 ``time.monotonic_ns()`` at capture for a camera); ``Frame.capture_ns`` is always
-``time.monotonic_ns()`` when ``read()`` handed the frame over (the start of its latency).
+``time.monotonic_ns()`` when ``read()`` handed the frame over (the start of its latency; for
+an unpaced source, when the lossless mailbox took it, so the wait for the slot is not counted).
 """
 
 from __future__ import annotations
@@ -328,8 +329,10 @@ class FrameMailbox:
 
     def put(self, frame: Frame) -> None:
         with self._cond:
-            while self.lossless and self._slot is not None and not self._closed:
-                self._cond.wait()
+            if self.lossless and self._slot is not None:
+                while self._slot is not None and not self._closed:
+                    self._cond.wait()
+                frame.capture_ns = time.monotonic_ns()  # waiting for the slot is not latency
             if self._closed:
                 return
             if self._slot is not None:

@@ -19,6 +19,7 @@ from runtime_helpers import drain, level_frames, offline_outputs, ramp_levels, u
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH
+from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.mcap_log import (
     METADATA_CONFIG,
     METADATA_LOOP,
@@ -202,3 +203,31 @@ def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
     frames = len(log.topic(TOPIC_MODEL_INPUT))
     assert frames > 0 and f"frames {frames}," in out
     assert np.all(np.diff([c["seq"] for c in log.topic(TOPIC_COMMAND)]) == 1)
+
+
+def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
+    """stlstm-export a randomized tiny ST-LSTM, then stlstm-run it (split and unrolled)."""
+    pytest.importorskip("torch")
+    from export_fixtures import make_checkpoint
+    from stlstm.export.cli import main as export_main
+
+    model = tmp_path / "stlstm-tiny.onnx"
+    ckpt = make_checkpoint(tmp_path / "c.ckpt")
+    assert export_main([str(ckpt), "-o", str(model), "--latency-runs", "2", "--parity-clips",
+                        "50", "--stream-frames", "100"]) == 0
+    capsys.readouterr()
+    n = 16
+    drive = SyntheticDrive(n_frames=n, seed=5)
+    contract = cli.load_model(model, cli.SessionConfig(), stream=False).contract
+    offline = offline_outputs(model, contract, [drive.read_frame(i) for i in range(n)])
+    for extra in ([], ["--no-stream"]):
+        mcap = tmp_path / f"run{len(extra)}.mcap"
+        rc, steering = run_cli(["--model", str(model), "--synthetic-frames", str(n),
+                                "--synthetic-seed", "5", "--fast", "--mcap", str(mcap),
+                                *PERMISSIVE, *extra], unique_channel("export"))
+        out = capsys.readouterr().out
+        assert rc == 0 and ("runner unrolled" if extra else "runner streaming") in out
+        assert len(steering) == n and [s["STEER_ACTIVE"] for s in steering[:3]] == [0, 0, 1]
+        assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline,
+                                                                            abs=0.0051)
+        assert replay_main([str(mcap)]) == 0
