@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from stlstm.runtime.can_tx import CanSender, TxResult
@@ -138,55 +138,66 @@ class Pipeline:
     def step(self, frame: Frame, dropped_since_last: int = 0, wait_ns: int = 0) -> StepTimings:
         """Process one frame; raises FrameError for a frame that cannot be preprocessed."""
         t0 = time.monotonic_ns()
-        faults = self._take_pending()
-        if dropped_since_last:
-            faults |= Fault.FRAMES_DROPPED
-        if self._last_t_ns is not None and frame.t_ns <= self._last_t_ns:
-            faults |= Fault.STALE_INPUT  # a frozen source repeating its timestamp
-        if self._last_t_ns is None or frame.t_ns > self._last_t_ns:
-            self._last_t_ns = frame.t_ns
+        events: list[tuple[str, str]] = []
+        faults = self._take_pending() | self._frame_faults(frame, dropped_since_last, events)
         self.window.push(frame.image_rgb)
         t1 = time.monotonic_ns()
-        events: list[tuple[str, str]] = []
-        failed: str | None = None
-        try:
-            inference = self.runner.infer(self.window)
-        except InferenceError as exc:
-            inference, failed = Inference(float("nan"), False), STAGE_INFER
+        inference, failed = self._infer(frame, events)
+        if failed is not None:
             faults |= Fault.INFERENCE_ERROR
-            self.runner.reset()
-            events.append(("error", f"frame {frame.index}: inference failed: {exc}"))
         t2 = time.monotonic_ns()
         input_deg = inference.angle_deg if inference.valid else None
         command = self.envelope.step(EnvelopeInput(frame.t_ns, input_deg, faults))
         t3 = time.monotonic_ns()
         command_tx = self._send(command, events)
         t4 = time.monotonic_ns()
+        latency_ns = t4 - (frame.capture_ns or t0)
         if failed is None:
-            try:
-                self.runner.after_send(self.window)
-            except InferenceError as exc:
-                failed = STAGE_AFTER_SEND
-                self.runner.reset()  # a half-updated state would give wrong "valid" outputs
-                self._pending |= Fault.INFERENCE_ERROR
-                events.append(("error", f"frame {frame.index}: after-send stage failed: {exc}"))
+            failed = self._after_send(frame, events)
         self.dropped_total += dropped_since_last
-        latency_ns = t4 - frame.capture_ns if frame.capture_ns else t4 - t0
         status_tx = self._send_status(command, latency_ns, events)
         t5 = time.monotonic_ns()
-        if dropped_since_last:
-            text = (f"{dropped_since_last} frame(s) dropped before frame {frame.index} "
-                    f"(inference slower than the source)")
-            events.append(("warning", text))
         timings = StepTimings(frame.index, wait_ns, t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
                               0, latency_ns)
         self.summary.frames += 1
         record = self._record("frame", frame, inference, input_deg, faults, failed, command,
                               command_tx, status_tx, timings, dropped_since_last, events)
-        log_ns = self._log(record)
-        timings = StepTimings(**{**asdict(timings), "log_ns": log_ns})
+        timings = replace(timings, log_ns=self._log(record))
         self.summary.timings.append(timings)
         return timings
+
+    def _frame_faults(self, frame: Frame, dropped: int, events: list[tuple[str, str]]) -> Fault:
+        """Faults a frame brings with it: drops before it, a timestamp that did not advance."""
+        faults = Fault.NONE
+        if dropped:
+            faults |= Fault.FRAMES_DROPPED
+            text = f"{dropped} frame(s) dropped before frame {frame.index} (inference too slow)"
+            events.append(("warning", text))
+        if self._last_t_ns is not None and frame.t_ns <= self._last_t_ns:
+            faults |= Fault.STALE_INPUT  # a frozen source repeating its timestamp
+        else:
+            self._last_t_ns = frame.t_ns
+        return faults
+
+    def _infer(self, frame: Frame, events: list[tuple[str, str]]) -> tuple[Inference, str | None]:
+        """The critical-path inference; a failure resets the runner and names the stage."""
+        try:
+            return self.runner.infer(self.window), None
+        except InferenceError as exc:
+            self.runner.reset()
+            events.append(("error", f"frame {frame.index}: inference failed: {exc}"))
+            return Inference(float("nan"), False), STAGE_INFER
+
+    def _after_send(self, frame: Frame, events: list[tuple[str, str]]) -> str | None:
+        """The runner's after-send stage; a failure is reported with the next command."""
+        try:
+            self.runner.after_send(self.window)
+            return None
+        except InferenceError as exc:
+            self.runner.reset()  # a half-updated state would give wrong "valid" outputs
+            self._pending |= Fault.INFERENCE_ERROR
+            events.append(("error", f"frame {frame.index}: after-send stage failed: {exc}"))
+            return STAGE_AFTER_SEND
 
     def stale_step(self) -> Command:
         """No fresh frame for too long: send (and log) an inactive command."""
