@@ -125,8 +125,9 @@ def run(config: RunConfig, stop: threading.Event | None = None) -> RunSummary:
     model_path = Path(config.model_path)
     if model_path == DEFAULT_MODEL_PATH and not model_path.exists():
         raise ModelFileError(
-            f"{model_path}: the shipped default model is not there; make it with "
-            f"stlstm-export (preset edge, into runtime/assets/stlstm-edge.onnx) or pass --model")
+            f"{model_path}: the shipped default model is not there; pass --model MODEL.onnx, "
+            f"or make it: stlstm-train --model stlstm --preset edge --data SPEC --epochs N "
+            f"--out runs/edge, then stlstm-export runs/edge/best.ckpt -o {model_path}")
     model = load_model(model_path, config.session, stream=config.loop.stream)
     dbc = SteeringDbc(config.can.dbc_path)
     bus_config = resolve_bus_config(config.can.interface, config.can.channel)
