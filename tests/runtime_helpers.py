@@ -8,12 +8,14 @@ offline inference runs the model's unrolled graph with onnxruntime on the same f
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
 import numpy as np
 import onnxruntime as ort
+from can.interfaces import virtual as virtual_interface
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
 from stlstm.runtime.contract import ModelContract
@@ -79,3 +81,18 @@ def offline_outputs(model_path: Path, contract: ModelContract,
     t = contract.clip_len
     return [float(session.run(None, {contract.input_name: pre[None, i - t + 1:i + 1]})[0][0, 0])
             for i in range(t - 1, len(frames))]
+
+
+def open_virtual_channels() -> set[str]:
+    """Virtual-bus channels with a bus still open (python-can drops a channel's entry when its
+    last bus shuts down): what a test that leaked a bus leaves behind."""
+    return {str(name) for name, queues in virtual_interface.channels.items() if queues}
+
+
+@contextmanager
+def no_leaked_buses() -> Iterator[None]:
+    """Fail when the body leaves a python-can bus open (python-can's own test habit)."""
+    before = open_virtual_channels()
+    yield
+    leaked = open_virtual_channels() - before
+    assert not leaked, f"CAN bus left open on {sorted(leaked)}"

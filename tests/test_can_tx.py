@@ -8,7 +8,7 @@ import socket
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from runtime_helpers import drain, unique_channel, virtual_sender
+from runtime_helpers import drain, no_leaked_buses, unique_channel, virtual_sender
 from stlstm.runtime import can_tx
 from stlstm.runtime.can_tx import (
     VCAN_SETUP,
@@ -22,6 +22,12 @@ from stlstm.runtime.can_tx import (
 )
 from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
 from stlstm.runtime.envelope import Command, Fault, State
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_buses():
+    with no_leaked_buses():
+        yield
 
 
 def cmd(angle: float, active: bool = True) -> Command:

@@ -15,7 +15,14 @@ import numpy as np
 import pytest
 from fixtures_data import write_comma_fixture, write_udacity_fixture
 from onnx_fixtures import write_mean_model
-from runtime_helpers import drain, level_frames, offline_outputs, ramp_levels, unique_channel
+from runtime_helpers import (
+    drain,
+    level_frames,
+    no_leaked_buses,
+    offline_outputs,
+    ramp_levels,
+    unique_channel,
+)
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH
@@ -32,6 +39,12 @@ from stlstm.runtime.replay import main as replay_main
 from stlstm.runtime.sources import VideoSource
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_buses():
+    with no_leaked_buses():
+        yield
 PERMISSIVE = ["--max-rate-deg-s", "1000000", "--max-angle-deg", "300", "--stale-periods", "100"]
 
 
