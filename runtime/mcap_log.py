@@ -244,10 +244,11 @@ class LogReadError(ValueError):
     """An MCAP file that cannot be read back."""
 
 
-def read_log(path: str | Path) -> LogContents:
+def read_log(path: str | Path, skip_topics: frozenset[str] = frozenset()) -> LogContents:
     """Read a run log sequentially (a finished file, or one a killed process left behind).
 
-    Raises LogReadError naming the file when it is not MCAP or is damaged inside.
+    Messages of ``skip_topics`` are not kept (replay skips the JPEGs). Raises LogReadError
+    naming the file when it is not MCAP or is damaged inside.
     """
     proto = {cls.DESCRIPTOR.full_name: cls for cls in _PROTO_TOPICS.values()}
     out = LogContents()
@@ -264,6 +265,8 @@ def read_log(path: str | Path) -> LogContents:
                     out.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, McapMessage):
                     channel = channels[record.channel_id]
+                    if channel.topic in skip_topics:
+                        continue
                     schema = schemas.get(channel.schema_id)
                     out.messages.setdefault(channel.topic, []).append(
                         _decode(channel, schema, record.data, proto))

@@ -13,6 +13,8 @@ the streaming head and tail, or the unrolled graph (``stream=False`` or no split
 from __future__ import annotations
 
 import hashlib
+import mmap
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,18 +116,24 @@ def read_graph_file(path: str | Path, graph_kind: str) -> GraphFile:
     """Hash ``path`` and parse its contract (no session yet); checks the graph kind."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            if os.fstat(f.fileno()).st_size == 0:
+                raise ModelFileError(f"{path}: empty model file")
+            # Mapped, not read: the paper preset's weights are ~300 MB.
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                props = read_onnx_metadata(data, str(path))
+                sha256 = hashlib.sha256(data).hexdigest()
     except OSError as exc:
         raise ModelFileError(f"{path}: cannot read model file: {exc.strerror}") from None
-    contract = ModelContract.from_metadata(read_onnx_metadata(data, str(path)), str(path))
+    contract = ModelContract.from_metadata(props, str(path))
     if contract.graph_kind != graph_kind:
         raise ContractError(
             f"{path}: contract graph_kind is {contract.graph_kind!r}, expected {graph_kind!r}"
         )
-    return GraphFile(path=path, sha256=hashlib.sha256(data).hexdigest(), contract=contract)
+    return GraphFile(path=path, sha256=sha256, contract=contract)
 
 
-def read_onnx_metadata(data: bytes, source: str) -> dict[str, str]:
+def read_onnx_metadata(data: bytes | mmap.mmap, source: str) -> dict[str, str]:
     """``metadata_props`` of a serialized ``onnx.ModelProto``, read from the wire format.
 
     Walks the top-level fields only (skipping the graph by its length). Raises

@@ -37,6 +37,7 @@ from stlstm.runtime.mcap_log import (
     METADATA_MODEL,
     TOPIC_CAN_TX,
     TOPIC_COMMAND,
+    TOPIC_IMAGE,
     TOPIC_MODEL_INPUT,
     TOPIC_MODEL_OUTPUT,
     LogContents,
@@ -199,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        log = read_log(args.log)
+        log = read_log(args.log, skip_topics=frozenset({TOPIC_IMAGE}))
         path = args.model or model_path_from_log(log)
         logged_meta = log.metadata.get(METADATA_MODEL, {})
         stream = logged_meta.get("runner", "unrolled") == "streaming"

@@ -199,18 +199,17 @@ def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 60
-        while not (mcap.exists() and mcap.stat().st_size > 0):  # header written: running
+        while not (mcap.exists() and mcap.stat().st_size > 4096):  # a first chunk: running
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline
-            time.sleep(0.1)
-        time.sleep(1.5)
+            time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert "ended: stopped" in out and "latency p50" in out
+    assert "ended: stopped" in out and "latency p50" in out, out + err
     log = read_log(mcap)
     assert not log.truncated  # finished: summary and footer written
     frames = len(log.topic(TOPIC_MODEL_INPUT))
