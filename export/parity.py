@@ -23,6 +23,7 @@ from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
 from torch import nn
 
 MIN_PARITY_CLIPS = 50
+DEFAULT_VAL_FRACTION = 0.2  # stlstm-train's default
 PARITY_SEED = 1234  # synthetic drive seed for the checks (not a training seed)
 
 
@@ -99,10 +100,11 @@ def data_clips(
     seed: int = 0,
     drives: list[Drive] | None = None,
 ) -> LabelledClips:
-    """Up to ``count`` clips of ``split`` ("train" | "val", the training side's time split),
-    spread evenly over it. Raises DataError (from the data layer) for bad data."""
+    """Up to ``count`` clips of ``split`` ("train" | "val", the training side's time split, with
+    the checkpoint's ``val_fraction``), spread evenly over it. Raises DataError for bad data."""
     drives = load_drives(spec) if drives is None else drives
-    train, val = split_train_val(drives, meta.clip_len)
+    val_fraction = float(meta.metrics.get("val_fraction", DEFAULT_VAL_FRACTION))
+    train, val = split_train_val(drives, meta.clip_len, val_fraction)
     refs = val if split == "val" else train
     if len(refs) > count:
         idx = np.linspace(0, len(refs) - 1, count).round().astype(int)
