@@ -135,6 +135,7 @@ class LoopConfig:
     stream: bool = True
     max_frames: int | None = None
     duration_s: float | None = None
+    first_frame_timeout_s: float = 2.0  # before the first frame (camera start-up): not stale yet
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     log_images: bool = True  # JPEG of every frame into the MCAP (the model input is always logged)
 

@@ -9,8 +9,9 @@ logger) -> RunSummary``, whose ``timings`` hold every step's per-stage durations
 5. ``runner.after_send`` (the streaming tail) and the status message, 6. log the step.
 
 Faults never stop the loop: a stale input (no fresh frame for ``stale_after_periods`` frame
-periods: an inactive command every period meanwhile; realtime sources only, an unpaced
-offline run has no deadline and stays deterministic), a non-finite output, an inference
+periods, or ``first_frame_timeout_s`` for the first frame: an inactive command every period
+meanwhile; realtime sources only, an unpaced offline run has no deadline and stays
+deterministic), a non-finite output, an inference
 error or a failed CAN send each give an inactive command (a failed send: on the next one),
 then recovery. A corrupt or wrong-size frame ends the run with an inactive command and the
 error in the summary; the logger keeps everything logged so far.
@@ -282,6 +283,7 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
     """
     pipe = Pipeline(config, model, can_tx, logger, runner)
     stale_after_ns = int(config.envelope.stale_after_periods * pipe.period_s * 1e9)
+    first_frame_ns = max(stale_after_ns, int(config.first_frame_timeout_s * 1e9))
     start_ns = last_fresh_ns = time.monotonic_ns()
     reason = "stopped"
     with SourceReader(source) as reader:
@@ -298,7 +300,8 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
             try:
                 frame = mailbox.get(pipe.period_s)
                 if frame is None:
-                    if source.realtime and time.monotonic_ns() - last_fresh_ns >= stale_after_ns:
+                    limit_ns = stale_after_ns if pipe.summary.frames else first_frame_ns
+                    if source.realtime and time.monotonic_ns() - last_fresh_ns >= limit_ns:
                         pipe.stale_step()
                     if logger is not None:
                         logger.tick()

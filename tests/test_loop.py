@@ -55,7 +55,7 @@ from stlstm.runtime.mcap_log import (
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.replay import replay
 from stlstm.runtime.runner import InferenceError, StreamingRunner, UnrolledRunner
-from stlstm.runtime.sources import DriveSource
+from stlstm.runtime.sources import DriveSource, FrameSource
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
 PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e6,
@@ -353,6 +353,26 @@ def test_an_unpaced_offline_run_is_never_stale(tmp_path):
     source = FreezingDrive(make_drive(level_frames(ramp_levels(6))), 3, 0.2, rate_hz=0)
     r = run(tmp_path, path, source, stream=False, envelope=envelope)
     assert r.summary.stale_commands == 0 and r.summary.frames == 6
+
+
+class SilentCamera(FrameSource):
+    """A live source that never delivers a frame (a camera that does not start)."""
+
+    live = True
+
+    def _read_internal(self, timeout_s):
+        time.sleep(timeout_s)  # no frame: None
+
+
+def test_a_source_that_never_starts_is_stale_after_the_first_frame_timeout(tmp_path):
+    path = write_mean_model(tmp_path / "m")
+    r = run(tmp_path, path, SilentCamera("silent"), stream=False, duration_s=0.6,
+            first_frame_timeout_s=0.2, envelope=EnvelopeConfig(stale_after_periods=1.0))
+    assert r.summary.frames == 0 and r.summary.stale_commands >= 3
+    assert r.steering and not any(s["STEER_ACTIVE"] for s in r.steering)
+    r = run(tmp_path, path, SilentCamera("silent"), stream=False, duration_s=0.3,
+            first_frame_timeout_s=5.0, envelope=EnvelopeConfig(stale_after_periods=1.0))
+    assert r.summary.stale_commands == 0 and not r.steering  # still starting up
 
 
 def test_max_frames_and_duration_end_a_run(tmp_path):
