@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import os
 import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -26,7 +27,10 @@ if TYPE_CHECKING:
     from typing_extensions import Self
 
 HIL_DIR = Path(__file__).resolve().parent
-REPO_ROOT = HIL_DIR.parent.parent
+TESTS_DIR = HIL_DIR.parent
+REPO_ROOT = TESTS_DIR.parent
+if str(TESTS_DIR) not in sys.path:  # tests/ helpers (onnx_fixtures, ...) as top-level modules
+    sys.path.insert(0, str(TESTS_DIR))
 CHANNEL = "vcan0"
 
 HOW_TO_RUN = (

@@ -1,0 +1,963 @@
+"""``stlstm-hil``: the hardware-in-the-loop bench: ``stlstm-run`` on a real SocketCAN bus.
+
+The bench starts ``stlstm-run`` as a separate process on ``vcan0`` with a known recording (a
+Udacity-format recording it writes from the synthetic drive, at the model's frame rate, with a
+gap in its timestamps: the source stalls there), listens on the same bus with python-can,
+decodes every frame with the repository's DBC and drives three faults while it runs:
+
+1. the bus goes down and comes back (``ip link set vcan0 down/up``, needs root),
+2. the source stalls (the recording's gap),
+3. the runtime is killed (SIGKILL).
+
+Then it checks, from what it saw on the bus and the run's MCAP log: only DBC IDs on the bus;
+checksums; counter continuity per ID; one status after each command, consistent with it;
+command rate; frame→CAN time (frame capture in the runtime to reception by the bench); the
+bus frames equal the logged ones; the model outputs equal offline inference (onnxruntime, the
+unrolled graph, on the logged frames) and the commands equal the safety envelope replayed
+over them (``stlstm-replay``'s machinery); the runtime survived the bus going down and
+resumed; the stall gave inactive commands within the promised time (``stale_periods`` frame
+periods, plus one period of the loop's polling) and the runtime recovered; the bench noticed
+the silence after the kill; the log lost no more than its flush period.
+
+It writes into ``--out``: ``bus.log`` (candump ``-L`` format: ``(t) vcan0 2E4#...``),
+``report.json`` (every check, the numbers, the configuration), ``run.mcap`` and
+``runtime.log`` (the runtime's own), ``recording/``; prints a table; exits 0 when every check
+passed, 1 when one failed, 2 on bad input (no vcan0, no model).
+
+    stlstm-hil --model model.onnx --out runs/hil
+    python3 tools/vcan_vm.py -- .venv/bin/stlstm-hil --model model.onnx   # kernel without CAN
+
+Clocks: every bench time is ``time.monotonic_ns()``; bus frames carry the kernel's receive
+timestamp (wall clock), converted to the monotonic clock with the offset read at start. The
+runtime's MCAP times (``t_mono_ns``, latencies) use the same monotonic clock: one machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import cv2
+import numpy as np
+import onnxruntime as ort
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
+from stlstm.runtime.config import (
+    DEFAULT_DBC_PATH,
+    DEFAULT_MODEL_PATH,
+    CanConfig,
+    LogConfig,
+    SessionConfig,
+)
+from stlstm.runtime.contract import GRAPH_UNROLLED, ContractError, ModelContract
+from stlstm.runtime.data.synthetic import SyntheticDrive
+from stlstm.runtime.data.udacity import UdacityConfig
+from stlstm.runtime.envelope import HARD_FAULTS, Fault, State
+from stlstm.runtime.mcap_log import (
+    METADATA_MODEL,
+    TOPIC_CAN_TX,
+    TOPIC_COMMAND,
+    TOPIC_LOG,
+    TOPIC_MODEL_INPUT,
+    TOPIC_MODEL_OUTPUT,
+    TOPIC_STATUS,
+    TOPIC_TIMING,
+    LogContents,
+    raw_image_array,
+)
+from stlstm.runtime.model_file import load_model, read_graph_file
+from stlstm.runtime.replay import ReplayError, replay
+from stlstm.runtime.session import ModelFileError
+
+PROG = "stlstm-hil"
+PASS, FAIL, SKIP = "PASS", "FAIL", "SKIP"
+
+
+class BenchError(RuntimeError):
+    """The bench cannot run: no bus, no model, a configuration that cannot work."""
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One bench run. Times ``*_at_s`` count from the first steering command on the bus,
+    except ``stall_at_s``: the recording's time of the stall. None turns a fault off."""
+
+    model_path: str = str(DEFAULT_MODEL_PATH)
+    out_dir: str = "runs/hil"
+    channel: str = "vcan0"
+    duration_s: float = 16.0  # recording length, not counting the stall
+    seed: int = 0
+    bus_down_at_s: float | None = 3.0
+    bus_down_s: float = 1.5
+    stall_at_s: float | None = 8.0
+    stall_s: float = 1.0  # at most UdacityConfig.max_gap_s (a longer gap splits the drive)
+    kill_at_s: float | None = 13.0
+    stale_periods: float = 2.0  # passed to stlstm-run --stale-periods
+    recover_frames: int = 3  # passed to stlstm-run --recover-frames
+    threads: int = 1
+    silence_periods: float = 5.0  # the bench reports no steering command for this long
+    rate_tolerance: float = 0.2  # command rate within this fraction of the model's
+    max_latency_ms: float | None = None  # frame -> CAN, p99; None: one frame period
+    slack_s: float = 0.25  # allowance on every promised time (scheduling, emulation)
+    tol_deg: float = 1e-3  # model outputs vs offline inference
+    startup_timeout_s: float = 180.0  # spawn -> first command
+    runtime_cmd: tuple[str, ...] = (sys.executable, "-m", "stlstm.runtime.cli")
+
+
+@dataclass
+class Check:
+    """One line of the report."""
+
+    name: str
+    status: str  # PASS | FAIL | SKIP
+    detail: str
+    values: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class BenchReport:
+    checks: list[Check]
+    metrics: dict[str, Any]
+    config: dict[str, Any]
+    files: dict[str, str]
+
+    @property
+    def passed(self) -> bool:
+        return all(c.status != FAIL for c in self.checks)
+
+    def to_json(self) -> str:
+        body = {"passed": self.passed, "checks": [dataclasses.asdict(c) for c in self.checks],
+                "metrics": self.metrics, "config": self.config, "files": self.files}
+        return json.dumps(body, indent=1, default=_json_default)
+
+    def table(self) -> str:
+        width = max(len(c.name) for c in self.checks)
+        lines = [f"{'check':<{width}}  result  detail"]
+        lines += [f"{c.name:<{width}}  {c.status:<6}  {c.detail}" for c in self.checks]
+        return "\n".join(lines)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, (np.integer, np.floating)):
+        return value.item()
+    return str(value)
+
+
+# ---------------------------------------------------------------- the recording
+
+
+@dataclass(frozen=True)
+class Recording:
+    """The Udacity-format recording the runtime plays; ``stall_after_index``: the last frame
+    before the gap (None: no gap)."""
+
+    folder: Path
+    frames: int
+    rate_hz: float
+    stall_after_index: int | None
+
+
+def write_recording(folder: Path, config: BenchConfig, rate_hz: float) -> Recording:
+    """Write ``driving_log.csv`` + ``IMG/center_*.jpg`` from the synthetic drive (reused when
+    the same one is already there). Raises BenchError for a stall the loader would split."""
+    n = max(round(config.duration_s * rate_hz), 10)
+    period_ms = 1000.0 / rate_hz
+    stall_idx = None
+    if config.stall_at_s is not None:
+        if config.stall_s > UdacityConfig().max_gap_s:
+            raise BenchError(f"stall_s {config.stall_s} s: at most {UdacityConfig().max_gap_s} s "
+                             f"(a longer gap starts a new drive in the Udacity loader)")
+        stall_idx = min(max(int(config.stall_at_s * rate_hz), 3), n - 2)
+    stamp = {"frames": n, "rate_hz": rate_hz, "seed": config.seed, "stall_after": stall_idx,
+             "stall_s": config.stall_s, "format": 1}
+    stamp_path = folder / "recording.json"
+    if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
+        return Recording(folder, n, rate_hz, stall_idx)
+    (folder / "IMG").mkdir(parents=True, exist_ok=True)
+    drive = SyntheticDrive(n_frames=n, seed=config.seed).as_drive()
+    base_ms = 1_700_000_000_000  # 2023-11-14 22:13:20 UTC, any fixed time will do
+    rows = []
+    for i in range(n):
+        t_ms = base_ms + round(i * period_ms)
+        if stall_idx is not None and i > stall_idx:
+            t_ms += round(config.stall_s * 1000 - period_ms)
+        name = "center_" + time.strftime("%Y_%m_%d_%H_%M_%S", time.gmtime(t_ms // 1000))
+        name += f"_{t_ms % 1000:03d}.jpg"
+        rgb = drive.read_frame(i)
+        cv2.imwrite(str(folder / "IMG" / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        steer = float(np.clip(drive.steering_deg[i] / 25.0, -1.0, 1.0))
+        rows.append(f"IMG/{name}, , , {steer:.6f}, 0, 0, 10\n")
+    (folder / "driving_log.csv").write_text("".join(rows))
+    stamp_path.write_text(json.dumps(stamp))
+    return Recording(folder, n, rate_hz, stall_idx)
+
+
+# ---------------------------------------------------------------- the bus monitor
+
+
+@dataclass(frozen=True)
+class RxFrame:
+    """A frame seen on the bus: ``t_ns`` monotonic (from the kernel's receive timestamp)."""
+
+    t_ns: int
+    arbitration_id: int
+    data: bytes
+    is_extended: bool
+
+
+@dataclass
+class Silence:
+    """No steering command since ``last_ns``; noticed at ``detected_ns``; over at ``end_ns``."""
+
+    last_ns: int
+    detected_ns: int
+    end_ns: int | None = None
+
+
+class BusMonitor(threading.Thread):
+    """Receives every frame on the bus, writes the candump log, watches for silence.
+
+    Bus errors (the interface going down: ENETDOWN) are recorded, never fatal.
+    """
+
+    def __init__(self, bus: can.BusABC, channel: str, log_path: Path, command_id: int,
+                 silence_ns: int) -> None:
+        super().__init__(name="hil-monitor", daemon=True)
+        self.bus = bus
+        self.writer = can.CanutilsLogWriter(str(log_path), channel=channel)
+        self.command_id = command_id
+        self.silence_ns = silence_ns
+        self.frames: list[RxFrame] = []
+        self.bus_errors: list[tuple[int, str]] = []
+        self.silences: list[Silence] = []
+        self.first_command = threading.Event()
+        self._stopping = threading.Event()
+        self._wall_to_mono_ns = time.time_ns() - time.monotonic_ns()
+        self._last_command_ns: int | None = None
+
+    def run(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.02)
+            except (can.CanError, OSError) as exc:
+                self.bus_errors.append((time.monotonic_ns(), str(exc)))
+                time.sleep(0.02)
+                continue
+            now = time.monotonic_ns()
+            if msg is not None:
+                self._received(msg, now)
+            last = self._last_command_ns
+            in_silence = bool(self.silences) and self.silences[-1].end_ns is None
+            if last is not None and now - last > self.silence_ns and not in_silence:
+                self.silences.append(Silence(last, now))
+
+    def _received(self, msg: can.Message, now_ns: int) -> None:
+        msg.is_rx = True  # the bench received it (socketcan marks local senders as Tx)
+        self.writer.on_message_received(msg)
+        t_ns = int(msg.timestamp * 1e9) - self._wall_to_mono_ns if msg.timestamp else now_ns
+        self.frames.append(RxFrame(t_ns, msg.arbitration_id, bytes(msg.data),
+                                   msg.is_extended_id))
+        if msg.arbitration_id == self.command_id and not msg.is_extended_id:
+            if self.silences and self.silences[-1].end_ns is None:
+                self.silences[-1].end_ns = t_ns
+            self._last_command_ns = t_ns
+            self.first_command.set()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self.join(timeout=5.0)
+        self.writer.stop()
+
+
+# ---------------------------------------------------------------- running the scenario
+
+
+@dataclass
+class Timeline:
+    """What the bench did, when (monotonic ns)."""
+
+    spawn_ns: int = 0
+    first_command_ns: int | None = None
+    bus_down_ns: int | None = None
+    bus_up_ns: int | None = None
+    bus_error: str | None = None
+    kill_ns: int | None = None
+    runtime_rc: int | None = None
+    runtime_alive_after_bus: bool | None = None
+    end_ns: int = 0
+
+
+def runtime_argv(config: BenchConfig, recording: Recording, mcap_path: Path) -> list[str]:
+    return [*config.runtime_cmd, "--model", config.model_path, "--udacity", str(recording.folder),
+            "--can-interface", "socketcan", "--can-channel", config.channel,
+            "--mcap", str(mcap_path), "--no-images", "--threads", str(config.threads),
+            "--stale-periods", str(config.stale_periods),
+            "--recover-frames", str(config.recover_frames)]
+
+
+def set_link(channel: str, state: str) -> str | None:
+    """``ip link set dev CHANNEL up|down``; returns ip's error, None when it worked."""
+    try:
+        done = subprocess.run(["ip", "link", "set", "dev", channel, state], check=False,
+                              capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return str(exc)
+    return None if done.returncode == 0 else (done.stderr.strip() or f"exit {done.returncode}")
+
+
+Note = Callable[[str], None]
+
+
+def _quiet(_message: str) -> None:
+    """The default progress callback: nothing."""
+
+
+@dataclass
+class Scenario:
+    """Drives the faults against one running ``stlstm-run`` process."""
+
+    config: BenchConfig
+    proc: subprocess.Popen
+    monitor: BusMonitor
+    recording: Recording
+    timeline: Timeline
+    note: Note = _quiet
+
+    def run(self) -> None:
+        """Wait for the first command, then bring the bus down/up and kill the runtime."""
+        if not self._wait_first_command():
+            return
+        cfg = self.config
+        if cfg.bus_down_at_s is not None and self._sleep_until(cfg.bus_down_at_s):
+            self._bus_fault()
+        if cfg.kill_at_s is not None and self._sleep_until(cfg.kill_at_s):
+            self._kill()
+        else:
+            play_s = self.recording.frames / self.recording.rate_hz + cfg.stall_s
+            try:
+                self.proc.wait(timeout=play_s + 120.0)
+            except subprocess.TimeoutExpired:
+                self.note("the runtime did not end after the recording")
+
+    def _wait_first_command(self) -> bool:
+        deadline = time.monotonic() + self.config.startup_timeout_s
+        while not self.monitor.first_command.wait(0.1):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.note(f"no steering command (runtime exit {self.proc.poll()})")
+                return False
+        t0 = next(f.t_ns for f in self.monitor.frames
+                  if f.arbitration_id == self.monitor.command_id)
+        self.timeline.first_command_ns = t0
+        self.note(f"first steering command {(t0 - self.timeline.spawn_ns) / 1e9:.1f} s after "
+                  f"starting stlstm-run")
+        return True
+
+    def _sleep_until(self, offset_s: float) -> bool:
+        """Sleep until ``offset_s`` after the first command; False if the runtime ended."""
+        due_ns = self.timeline.first_command_ns + offset_s * 1e9
+        while time.monotonic_ns() < due_ns:
+            if self.proc.poll() is not None:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def _bus_fault(self) -> None:
+        t, cfg = self.timeline, self.config
+        if os.geteuid() != 0:
+            t.bus_error = "bringing the bus down needs root"
+            self.note(f"bus fault skipped: {t.bus_error}")
+            return
+        t.bus_down_ns = time.monotonic_ns()
+        t.bus_error = set_link(cfg.channel, "down")
+        self.note(f"{cfg.channel} down for {cfg.bus_down_s:g} s")
+        time.sleep(cfg.bus_down_s)
+        error = set_link(cfg.channel, "up")
+        t.bus_up_ns = time.monotonic_ns()
+        t.bus_error = t.bus_error or error
+        t.runtime_alive_after_bus = self.proc.poll() is None
+        self.note(f"{cfg.channel} up; runtime alive: {t.runtime_alive_after_bus}")
+
+    def _kill(self) -> None:
+        t = self.timeline
+        self.proc.send_signal(signal.SIGKILL)
+        t.kill_ns = time.monotonic_ns()
+        self.proc.wait(timeout=30)
+        self.note("runtime killed (SIGKILL); watching the bus go silent")
+        limit = time.monotonic() + self.monitor.silence_ns / 1e9 + 10.0
+        while time.monotonic() < limit:
+            if any(s.end_ns is None and s.detected_ns >= t.kill_ns for s in self.monitor.silences):
+                silence = self.monitor.silences[-1]
+                self.note(f"silence noticed {(silence.detected_ns - silence.last_ns) / 1e9:.2f} "
+                          f"s after the last steering command")
+                break
+            time.sleep(0.02)
+        time.sleep(0.2)
+
+
+def open_bench_bus(channel: str) -> can.BusABC:
+    """The bench's own SocketCAN bus; raises BenchError saying how to get one."""
+    try:
+        return can.Bus(interface="socketcan", channel=channel)
+    except (OSError, can.CanError, ImportError) as exc:
+        raise BenchError(
+            f"cannot open SocketCAN {channel} ({exc}); create it with sudo "
+            f"tools/vcan_setup.sh, or run the bench in the VM: python3 tools/vcan_vm.py -- "
+            f".venv/bin/stlstm-hil ...") from None
+
+
+def run_runtime(config: BenchConfig, bus: can.BusABC, recording: Recording, out: Path,
+                dbc: SteeringDbc, rate_hz: float,
+                note: Note = _quiet) -> tuple[BusMonitor, Timeline]:
+    """Start stlstm-run, monitor the bus while the scenario runs, stop everything."""
+    timeline = Timeline()
+    silence_ns = int(config.silence_periods / rate_hz * 1e9)
+    monitor = BusMonitor(bus, config.channel, out / "bus.log", dbc.command.frame_id, silence_ns)
+    monitor.start()
+    try:
+        with open(out / "runtime.log", "wb") as runtime_log:
+            timeline.spawn_ns = time.monotonic_ns()
+            note(f"starting stlstm-run on {config.channel} ({recording.frames} frames at "
+                 f"{recording.rate_hz:g} Hz)")
+            proc = subprocess.Popen(runtime_argv(config, recording, out / "run.mcap"),
+                                    stdin=subprocess.DEVNULL, stdout=runtime_log,
+                                    stderr=subprocess.STDOUT)
+            try:
+                Scenario(config, proc, monitor, recording, timeline, note).run()
+            finally:
+                _stop_process(proc)
+                timeline.runtime_rc = proc.returncode
+    finally:
+        if timeline.bus_down_ns is not None:
+            set_link(config.channel, "up")
+        timeline.end_ns = time.monotonic_ns()
+        monitor.stop()
+    return monitor, timeline
+
+
+def _stop_process(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+# ---------------------------------------------------------------- the run's log
+
+
+def read_log_tolerant(path: Path) -> tuple[LogContents, bool, list[str]]:
+    """Read an MCAP log that may be cut short (a killed runtime): every complete step.
+
+    Returns (contents, complete, log texts). Messages after the last ``/status`` (the last
+    message of a step) are dropped, so every kept step is whole.
+    """
+    out = LogContents()
+    channels: dict[int, tuple[str, str]] = {}
+    schemas: dict[int, str] = {}
+    ordered: list[tuple[str, Any]] = []
+    complete = True
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, emit_chunks=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record.name
+                elif isinstance(record, Channel):
+                    channels[record.id] = (record.topic, record.message_encoding)
+                elif isinstance(record, Metadata):
+                    out.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    topic, encoding = channels[record.channel_id]
+                    ordered.append((topic, _decode(topic, encoding, record.data)))
+    except (McapError, struct.error, ValueError, EOFError, DecodeError):
+        complete = False  # cut short: keep what was read
+    except OSError as exc:
+        raise BenchError(f"{path}: cannot read the run's log: {exc}") from None
+    last_status = max((i for i, (t, _) in enumerate(ordered) if t == TOPIC_STATUS), default=-1)
+    texts = []
+    for topic, value in ordered[: last_status + 1]:
+        if topic == TOPIC_LOG:
+            texts.append(value.message)
+        out.messages.setdefault(topic, []).append(value)
+    return out, complete, texts
+
+
+def _decode(topic: str, encoding: str, data: bytes) -> Any:
+    if encoding == "json":
+        return json.loads(data)
+    if topic == TOPIC_MODEL_INPUT:
+        return RawImage.FromString(data)
+    if topic == TOPIC_LOG:
+        return Log.FromString(data)
+    return data
+
+
+# ---------------------------------------------------------------- analysis
+
+
+@dataclass
+class BusStep:
+    """A steering command seen on the bus, its decoded signals, and the status after it."""
+
+    t_ns: int
+    data: bytes
+    signals: dict[str, float]
+    status_t_ns: int | None = None
+    status: dict[str, float] | None = None
+
+    @property
+    def active(self) -> bool:
+        return bool(self.signals["STEER_ACTIVE"])
+
+    @property
+    def faults(self) -> Fault:
+        return Fault(int(self.status["FAULTS"])) if self.status else Fault.NONE
+
+
+@dataclass
+class Analysis:
+    """Everything the checks read, decoded once."""
+
+    config: BenchConfig
+    contract: ModelContract
+    dbc: SteeringDbc
+    monitor: BusMonitor
+    timeline: Timeline
+    recording: Recording
+    log: LogContents
+    log_complete: bool
+    log_texts: list[str]
+    steps: list[BusStep] = field(default_factory=list)
+    bad_checksums: list[str] = field(default_factory=list)
+    unknown_ids: list[int] = field(default_factory=list)
+    orphan_statuses: int = 0
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.contract.frame_rate_hz
+
+    def decode_bus(self) -> None:
+        cmd_id, status_id = self.dbc.command.frame_id, self.dbc.status.frame_id
+        for frame in self.monitor.frames:
+            if frame.is_extended or frame.arbitration_id not in self.dbc.allowed_ids:
+                self.unknown_ids.append(frame.arbitration_id)
+                continue
+            try:
+                signals = self.dbc.decode(frame.arbitration_id, frame.data)
+            except ChecksumError as exc:
+                self.bad_checksums.append(str(exc))
+                continue
+            if frame.arbitration_id == cmd_id:
+                self.steps.append(BusStep(frame.t_ns, frame.data, signals))
+            elif frame.arbitration_id == status_id:
+                if self.steps and self.steps[-1].status is None:
+                    self.steps[-1].status, self.steps[-1].status_t_ns = signals, frame.t_ns
+                else:
+                    self.orphan_statuses += 1
+
+    def between(self, start_ns: int | None, end_ns: int | None) -> list[BusStep]:
+        return [s for s in self.steps
+                if (start_ns is None or s.t_ns >= start_ns) and (end_ns is None or s.t_ns < end_ns)]
+
+
+def _nth(index: int | None) -> str:
+    return "(never)" if index is None else str(index + 1)
+
+
+def check_startup(a: Analysis) -> Check:
+    t = a.timeline
+    if t.first_command_ns is None:
+        return Check("startup", FAIL, f"no steering command within {a.config.startup_timeout_s:.0f}"
+                     f" s of starting stlstm-run (exit {t.runtime_rc}; see runtime.log)")
+    s = (t.first_command_ns - t.spawn_ns) / 1e9
+    return Check("startup", PASS, f"first command {s:.1f} s after starting stlstm-run",
+                 {"startup_s": s})
+
+
+def check_frames(a: Analysis) -> Check:
+    problems = []
+    if a.unknown_ids:
+        ids = ", ".join(sorted({f"0x{i:X}" for i in a.unknown_ids}))
+        problems.append(f"{len(a.unknown_ids)} frames with IDs not in the DBC ({ids})")
+    if a.bad_checksums:
+        problems.append(f"{len(a.bad_checksums)} bad checksums (first: {a.bad_checksums[0]})")
+    n = len(a.monitor.frames)
+    values = {"frames": n, "unknown_ids": len(a.unknown_ids), "bad_checksums": len(a.bad_checksums)}
+    if problems or not n:
+        return Check("ids_and_checksums", FAIL, "; ".join(problems) or "no frame", values)
+    return Check("ids_and_checksums", PASS, f"{n} frames, all DBC IDs, all CRC-8 valid", values)
+
+
+def check_counters(a: Analysis) -> Check:
+    breaks = []
+    for name, seq in (("STEERING_CMD", [s.signals for s in a.steps]),
+                      ("STEERING_STATUS", [s.status for s in a.steps if s.status])):
+        counters = [int(sig["COUNTER"]) for sig in seq]
+        for i in range(1, len(counters)):
+            if counters[i] != (counters[i - 1] + 1) % COUNTER_MODULO:
+                breaks.append(f"{name} #{i}: {counters[i]} after {counters[i - 1]}")
+    values = {"commands": len(a.steps), "breaks": len(breaks)}
+    if breaks or not a.steps:
+        return Check("counters", FAIL, "; ".join(breaks[:3]) or "no command", values)
+    return Check("counters", PASS, f"continuous mod {COUNTER_MODULO} over {len(a.steps)} commands "
+                 "and their statuses, bus fault included", values)
+
+
+def check_status(a: Analysis) -> Check:
+    """A status after every command (but where the bus went down between the two)."""
+    t = a.timeline
+    window = (t.bus_down_ns - int(a.period_s * 1e9), t.bus_up_ns) \
+        if t.bus_down_ns is not None and t.bus_up_ns is not None else None
+    missing = sum(1 for s in a.steps[:-1] if s.status is None
+                  and not (window and window[0] <= s.t_ns <= window[1]))
+    inconsistent = [i for i, s in enumerate(a.steps) if s.status is not None
+                    and s.active != (int(s.status["STATE"]) == State.ACTIVE)]
+    states = sorted({State(int(s.status["STATE"])).name for s in a.steps if s.status})
+    values = {"missing": missing, "orphans": a.orphan_statuses, "inconsistent": len(inconsistent),
+              "states_seen": states}
+    if missing or a.orphan_statuses or inconsistent:
+        return Check("status_messages", FAIL, f"{missing} commands without a status, "
+                     f"{a.orphan_statuses} statuses without a command, {len(inconsistent)} with "
+                     f"STATE contradicting STEER_ACTIVE", values)
+    return Check("status_messages", PASS, f"one status after every command, STATE agrees with "
+                 f"STEER_ACTIVE; states seen: {', '.join(states)}", values)
+
+
+def check_rate(a: Analysis) -> Check:
+    steady = [s for s in a.steps if s.active and not s.faults & HARD_FAULTS]
+    gaps = [(b.t_ns - p.t_ns) / 1e9 for p, b in zip(a.steps, a.steps[1:])
+            if p in steady and b in steady]
+    if len(gaps) < 5:
+        return Check("command_rate", FAIL, f"only {len(gaps)} intervals between steady commands")
+    rate = 1.0 / float(np.median(gaps))
+    want = a.contract.frame_rate_hz
+    ok = abs(rate / want - 1.0) <= a.config.rate_tolerance
+    values = {"rate_hz": rate, "expected_hz": want, "intervals": len(gaps),
+              "interval_p99_ms": float(np.percentile(gaps, 99)) * 1e3}
+    return Check("command_rate", PASS if ok else FAIL, f"{rate:.2f} Hz (median of {len(gaps)} "
+                 f"intervals), model {want:g} Hz, tolerance {a.config.rate_tolerance:.0%}", values)
+
+
+def sent_commands(log: LogContents) -> list[dict]:
+    return [c for c in log.topic(TOPIC_COMMAND) if c["can_sent"]]
+
+
+def check_latency(a: Analysis) -> Check:
+    """Frame capture (runtime) -> bench reception, per frame step, via the log's timings."""
+    timing = {t["seq"]: t for t in a.log.topic(TOPIC_TIMING)}
+    tx = [f for f in a.log.topic(TOPIC_CAN_TX) if f["id"] == a.dbc.command.frame_id]
+    latencies, reported = [], []
+    for step, cmd, frame in zip(a.steps, sent_commands(a.log), tx):
+        if cmd["kind"] != "frame" or cmd["seq"] not in timing:
+            continue
+        capture_ns = frame["t_mono_ns"] - timing[cmd["seq"]]["latency_ns"]
+        latencies.append((step.t_ns - capture_ns) / 1e6)
+        reported.append(timing[cmd["seq"]]["latency_ms"])
+    if not latencies:
+        return Check("frame_to_can", FAIL, "no frame step both logged and seen on the bus")
+    budget = a.config.max_latency_ms or a.period_s * 1e3
+    p50, p99, worst = (float(np.percentile(latencies, q)) for q in (50, 99, 100))
+    values = {"p50_ms": p50, "p99_ms": p99, "max_ms": worst, "budget_ms": budget,
+              "runtime_p50_ms": float(np.median(reported)), "frames": len(latencies)}
+    return Check("frame_to_can", PASS if p99 <= budget else FAIL,
+                 f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {worst:.1f} ms (budget {budget:.0f} "
+                 f"ms; runtime's own p50 {values['runtime_p50_ms']:.1f} ms)", values)
+
+
+def check_bus_equals_log(a: Analysis) -> Check:
+    logged = [(f["id"], bytes(f["data"])) for f in a.log.topic(TOPIC_CAN_TX)]
+    seen = [(f.arbitration_id, f.data) for f in a.monitor.frames]
+    n = len(logged)
+    values = {"logged": n, "on_bus": len(seen), "log_complete": a.log_complete}
+    if n == 0:
+        return Check("bus_equals_log", FAIL, "the log has no /can/tx frame", values)
+    if seen[:n] != logged:
+        first = next(i for i, (x, y) in enumerate(zip(seen, logged)) if x != y) \
+            if any(x != y for x, y in zip(seen, logged)) else min(n, len(seen))
+        return Check("bus_equals_log", FAIL, f"bus and /can/tx differ from frame {first} on",
+                     values)
+    lost_s = 0.0
+    if len(seen) > n:
+        last_logged_ns = a.monitor.frames[n - 1].t_ns
+        lost_s = (a.monitor.frames[-1].t_ns - last_logged_ns) / 1e9
+    allowed_s = LogConfig().flush_period_s + 2 * a.period_s + a.config.slack_s
+    values.update(lost_s=lost_s, allowed_lost_s=allowed_s)
+    if a.log_complete and len(seen) != n:
+        return Check("bus_equals_log", FAIL, f"log complete but {len(seen) - n} bus frames are "
+                     "not in it", values)
+    ok = lost_s <= allowed_s
+    tail = "log finished" if a.log_complete else (
+        f"log cut by the kill: last {len(seen) - n} frames ({lost_s:.2f} s) not logged, "
+        f"allowed {allowed_s:.2f} s")
+    return Check("bus_equals_log", PASS if ok else FAIL,
+                 f"{n} frames byte-identical on the bus and in /can/tx; {tail}", values)
+
+
+def check_offline(a: Analysis) -> Check:
+    """The logged outputs against onnxruntime on the logged frames, then the replay."""
+    frames = [raw_image_array(m) for m in a.log.topic(TOPIC_MODEL_INPUT)]
+    outputs = a.log.topic(TOPIC_MODEL_OUTPUT)
+    c = a.contract
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(a.config.model_path, options,
+                                   providers=["CPUExecutionProvider"])
+    worst, compared = 0.0, 0
+    for j in range(c.clip_len - 1, len(frames)):
+        if not outputs[j]["valid"] or outputs[j]["steering_deg"] is None:
+            continue
+        clip = np.stack(frames[j - c.clip_len + 1 : j + 1])[None]
+        ref = float(session.run([c.output_name], {c.input_name: clip})[0].reshape(-1)[0])
+        worst = max(worst, abs(ref - outputs[j]["steering_deg"]))
+        compared += 1
+    runner = a.log.metadata.get(METADATA_MODEL, {}).get("runner", "unrolled")
+    model = load_model(a.config.model_path, SessionConfig(intra_op_threads=1),
+                       stream=runner == "streaming")
+    try:
+        result = replay(a.log, model, a.dbc)
+    except ReplayError as exc:
+        return Check("offline_inference", FAIL, f"replay: {exc}")
+    values = {"compared": compared, "max_diff_deg": worst, "runner": runner,
+              "replay": dataclasses.asdict(result)}
+    ok = compared > 0 and worst <= a.config.tol_deg and result.ok(a.config.tol_deg)
+    detail = (f"{compared} outputs ({runner}) vs the unrolled graph on the logged frames: max "
+              f"{worst:.2g} deg; replayed envelope vs the commands: {result.format()}")
+    if result.mismatches:
+        detail += f"; first mismatch: {result.mismatches[0]}"
+    return Check("offline_inference", PASS if ok else FAIL, detail, values)
+
+
+def check_bus_fault(a: Analysis) -> Check:
+    t, cfg = a.timeline, a.config
+    if cfg.bus_down_at_s is None:
+        return Check("bus_down_up", SKIP, "turned off")
+    if t.bus_down_ns is None or t.bus_up_ns is None:
+        return Check("bus_down_up", SKIP if t.bus_error else FAIL,
+                     t.bus_error or "the run ended before the bus fault")
+    if t.bus_error:
+        return Check("bus_down_up", FAIL, f"ip link: {t.bus_error}")
+    before = a.between(None, t.bus_down_ns)
+    after = a.between(t.bus_up_ns, t.kill_ns)
+    values: dict[str, Any] = {"alive_after": t.runtime_alive_after_bus}
+    if not t.runtime_alive_after_bus or not after or not before:
+        return Check("bus_down_up", FAIL, f"runtime alive after: {t.runtime_alive_after_bus}; "
+                     f"commands after the bus came back: {len(after)}", values)
+    resume_s = (after[0].t_ns - t.bus_up_ns) / 1e9
+    limit_s = CanConfig().reopen_backoff_max_s + 2 * a.period_s + cfg.slack_s
+    reported = any(s.faults & Fault.CAN_TX_ERROR for s in after[:3])
+    active_again = next((i for i, s in enumerate(after) if s.active), None)
+    values.update(resume_s=resume_s, resume_limit_s=limit_s, fault_reported=reported,
+                  commands_to_active=active_again)
+    ok = (resume_s <= limit_s and reported and active_again is not None
+          and active_again <= cfg.recover_frames + 2)
+    return Check("bus_down_up", PASS if ok else FAIL,
+                 f"down {cfg.bus_down_s:g} s: runtime alive, commands resumed {resume_s:.2f} s "
+                 f"after up (limit {limit_s:.2f} s), CAN_TX_ERROR reported: {reported}, active "
+                 f"again on command {_nth(active_again)} after it", values)
+
+
+def check_stall(a: Analysis) -> Check:
+    cfg = a.config
+    if a.recording.stall_after_index is None:
+        return Check("source_stall", SKIP, "turned off")
+    first = next((i for i, s in enumerate(a.steps) if s.faults & Fault.STALE_INPUT), None)
+    if first is None or first == 0:
+        return Check("source_stall", FAIL, "no inactive STALE_INPUT command on the bus")
+    stale = [s for s in a.steps[first:] if s.faults & Fault.STALE_INPUT]
+    delay_s = (a.steps[first].t_ns - a.steps[first - 1].t_ns) / 1e9
+    promised_s = cfg.stale_periods * a.period_s
+    limit_s = promised_s + a.period_s + cfg.slack_s
+    all_inactive = all(not s.active for s in stale)
+    after = a.steps[first + len(stale):]
+    active_again = next((i for i, s in enumerate(after) if s.active), None)
+    values = {"delay_s": delay_s, "promised_s": promised_s, "limit_s": limit_s,
+              "stale_commands": len(stale), "commands_to_active": active_again}
+    ok = (delay_s <= limit_s and all_inactive and active_again is not None
+          and active_again <= cfg.recover_frames + 2)
+    return Check("source_stall", PASS if ok else FAIL,
+                 f"stall {cfg.stall_s:g} s: first inactive command {delay_s * 1e3:.0f} ms after "
+                 f"the last frame (promised {promised_s * 1e3:.0f} ms + one period; limit "
+                 f"{limit_s * 1e3:.0f} ms), {len(stale)} stale commands, active again on frame "
+                 f"{_nth(active_again)} after it", values)
+
+
+def check_kill(a: Analysis) -> Check:
+    t, cfg = a.timeline, a.config
+    if cfg.kill_at_s is None:
+        ok = t.runtime_rc == 0
+        return Check("runtime_killed", SKIP if ok else FAIL,
+                     f"no kill; the runtime exited {t.runtime_rc} at the end of the recording")
+    if t.kill_ns is None:
+        return Check("runtime_killed", FAIL, f"the runtime ended (exit {t.runtime_rc}) before "
+                     f"the kill at {cfg.kill_at_s:g} s")
+    noticed = [s for s in a.monitor.silences if s.end_ns is None and s.last_ns <= t.kill_ns]
+    late = a.between(t.kill_ns + int(0.05e9), None)
+    threshold_s = cfg.silence_periods * a.period_s
+    if not noticed:
+        return Check("runtime_killed", FAIL, "the bench did not notice the silence after the kill")
+    detect_s = (noticed[-1].detected_ns - noticed[-1].last_ns) / 1e9
+    values = {"rc": t.runtime_rc, "detected_after_s": detect_s, "threshold_s": threshold_s,
+              "commands_after_kill": len(late)}
+    ok = (t.runtime_rc == -signal.SIGKILL and not late
+          and detect_s <= threshold_s + cfg.slack_s)
+    return Check("runtime_killed", PASS if ok else FAIL,
+                 f"SIGKILL (exit {t.runtime_rc}); the bench reported no steering command "
+                 f"{detect_s:.2f} s after the last one (threshold {threshold_s:.2f} s)", values)
+
+
+def check_silences(a: Analysis) -> Check:
+    t = a.timeline
+    expected = []
+    if t.bus_down_ns is not None and t.bus_up_ns is not None:
+        limit = t.bus_up_ns + int((CanConfig().reopen_backoff_max_s + 1.0) * 1e9)
+        expected.append((t.bus_down_ns - int(a.period_s * 2e9), limit))
+    if t.kill_ns is not None:
+        expected.append((t.kill_ns - int(a.period_s * 2e9), t.end_ns))
+    unexpected = [s for s in a.monitor.silences
+                  if not any(lo <= s.last_ns <= hi for lo, hi in expected)]
+    values = {"silences": len(a.monitor.silences), "unexpected": len(unexpected)}
+    if unexpected:
+        s = unexpected[0]
+        gap = ((s.end_ns or t.end_ns) - s.last_ns) / 1e9
+        return Check("no_unexpected_silence", FAIL, f"{len(unexpected)} silences outside the "
+                     f"faults; first: {gap:.2f} s without a command", values)
+    return Check("no_unexpected_silence", PASS, f"{len(a.monitor.silences)} silences, all "
+                 "during the bus fault or after the kill", values)
+
+
+CHECKS = (check_startup, check_frames, check_counters, check_status, check_rate, check_latency,
+          check_bus_equals_log, check_offline, check_bus_fault, check_stall, check_kill,
+          check_silences)
+
+
+def analyse(analysis: Analysis) -> list[Check]:
+    analysis.decode_bus()
+    if analysis.timeline.first_command_ns is None:
+        return [check_startup(analysis)]
+    return [check(analysis) for check in CHECKS]
+
+
+# ---------------------------------------------------------------- the bench
+
+
+def run_bench(config: BenchConfig, note: Note = _quiet) -> BenchReport:
+    """Run the scenario and the checks; write report.json. Raises BenchError."""
+    model_path = Path(config.model_path)
+    try:
+        contract = read_graph_file(model_path, GRAPH_UNROLLED).contract
+    except (ContractError, ModelFileError) as exc:
+        raise BenchError(str(exc)) from None
+    except OSError as exc:
+        raise BenchError(f"{model_path}: cannot read the model: {exc.strerror}") from None
+    rate_hz = contract.frame_rate_hz
+    if config.stall_at_s is not None and \
+            config.stall_s <= (config.stale_periods + 1) * (1.0 / rate_hz):
+        raise BenchError(f"stall_s {config.stall_s} s is too short to go stale: more than "
+                         f"stale_periods + 1 frame periods needed")
+    out = Path(config.out_dir)
+    dbc = SteeringDbc(DEFAULT_DBC_PATH)
+    with open_bench_bus(config.channel) as bus:
+        out.mkdir(parents=True, exist_ok=True)
+        recording = write_recording(out / "recording", config, rate_hz)
+        (out / "run.mcap").unlink(missing_ok=True)
+        monitor, timeline = run_runtime(config, bus, recording, out, dbc, rate_hz, note)
+    log, complete, texts = LogContents(), False, []
+    if (out / "run.mcap").is_file():
+        log, complete, texts = read_log_tolerant(out / "run.mcap")
+    analysis = Analysis(config, contract, dbc, monitor, timeline, recording, log, complete, texts)
+    checks = analyse(analysis)
+    metrics = {c.name: c.values for c in checks}
+    metrics["runtime_log_events"] = texts[:50]
+    files = {name: str(out / name) for name in ("bus.log", "run.mcap", "runtime.log",
+                                                "report.json", "recording")}
+    report = BenchReport(checks, metrics, dataclasses.asdict(config), files)
+    (out / "report.json").write_text(report.to_json())
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = BenchConfig()
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default=d.model_path, help="the ONNX model stlstm-run runs")
+    p.add_argument("--out", default=d.out_dir, help="output folder (default %(default)s)")
+    p.add_argument("--channel", default=d.channel, help="SocketCAN channel (default vcan0)")
+    p.add_argument("--duration", type=float, default=d.duration_s, metavar="S",
+                   help="recording length in seconds (default %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="synthetic drive seed")
+    p.add_argument("--bus-down-at", type=float, default=d.bus_down_at_s, metavar="S")
+    p.add_argument("--bus-down-for", type=float, default=d.bus_down_s, metavar="S")
+    p.add_argument("--no-bus-fault", action="store_true", help="leave the bus up")
+    p.add_argument("--stall-at", type=float, default=d.stall_at_s, metavar="S",
+                   help="recording time of the source stall")
+    p.add_argument("--stall-for", type=float, default=d.stall_s, metavar="S")
+    p.add_argument("--no-stall", action="store_true", help="no gap in the recording")
+    p.add_argument("--kill-at", type=float, default=d.kill_at_s, metavar="S")
+    p.add_argument("--no-kill", action="store_true", help="let the recording end instead")
+    p.add_argument("--stale-periods", type=float, default=d.stale_periods)
+    p.add_argument("--recover-frames", type=int, default=d.recover_frames)
+    p.add_argument("--threads", type=int, default=d.threads, help="runtime's ORT threads")
+    p.add_argument("--silence-periods", type=float, default=d.silence_periods)
+    p.add_argument("--rate-tolerance", type=float, default=d.rate_tolerance)
+    p.add_argument("--max-latency-ms", type=float, default=d.max_latency_ms,
+                   help="frame -> CAN p99 budget (default: one frame period)")
+    p.add_argument("--slack", type=float, default=d.slack_s, metavar="S",
+                   help="allowance on promised times (default %(default)s)")
+    p.add_argument("--tol-deg", type=float, default=d.tol_deg)
+    p.add_argument("--startup-timeout", type=float, default=d.startup_timeout_s, metavar="S")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> BenchConfig:
+    return BenchConfig(
+        model_path=args.model, out_dir=args.out, channel=args.channel,
+        duration_s=args.duration, seed=args.seed,
+        bus_down_at_s=None if args.no_bus_fault else args.bus_down_at,
+        bus_down_s=args.bus_down_for, stall_at_s=None if args.no_stall else args.stall_at,
+        stall_s=args.stall_for, kill_at_s=None if args.no_kill else args.kill_at,
+        stale_periods=args.stale_periods, recover_frames=args.recover_frames,
+        threads=args.threads, silence_periods=args.silence_periods,
+        rate_tolerance=args.rate_tolerance, max_latency_ms=args.max_latency_ms,
+        slack_s=args.slack, tol_deg=args.tol_deg, startup_timeout_s=args.startup_timeout,
+    )
+
+
+def _print_note(message: str) -> None:
+    print(f"{PROG}: {message}", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        report = run_bench(config_from_args(args), note=_print_note)
+    except BenchError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    print(report.table())
+    verdict = "PASS" if report.passed else "FAIL"
+    failed = sum(c.status == FAIL for c in report.checks)
+    print(f"{PROG}: {verdict} ({len(report.checks) - failed}/{len(report.checks)} checks not "
+          f"failed); report {report.files['report.json']}, bus log {report.files['bus.log']}")
+    return 0 if report.passed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
