@@ -130,7 +130,6 @@ def resolve_bus_config(interface: str | None, channel: str | None) -> dict:
         config = dict(can.util.load_config(config=given))
     except can.CanInterfaceNotImplementedError:  # no interface configured anywhere
         config = dict(can.util.load_config(config={"interface": DEFAULT_CAN_INTERFACE, **given}))
-    config.setdefault("channel", DEFAULT_CAN_CHANNEL)
     if config.get("channel") is None:
         config["channel"] = DEFAULT_CAN_CHANNEL
     return config
