@@ -8,6 +8,7 @@ offline inference runs the model's unrolled graph with onnxruntime on the same f
 from __future__ import annotations
 
 import itertools
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -96,3 +97,12 @@ def no_leaked_buses() -> Iterator[None]:
     yield
     leaked = open_virtual_channels() - before
     assert not leaked, f"CAN bus left open on {sorted(leaked)}"
+
+
+def kernel_has_can() -> bool:
+    """Whether this kernel opens an AF_CAN socket (the dev and CI machines' kernels do not)."""
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except (OSError, AttributeError):
+        return False

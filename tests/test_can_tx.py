@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import errno
-import socket
 
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from runtime_helpers import drain, no_leaked_buses, unique_channel, virtual_sender
+from runtime_helpers import drain, kernel_has_can, no_leaked_buses, unique_channel, virtual_sender
 from stlstm.runtime import can_tx
 from stlstm.runtime.can_tx import (
     VCAN_SETUP,
@@ -160,15 +159,7 @@ def test_resolve_bus_config_flags_env_and_defaults(monkeypatch):
     assert (cfg["interface"], cfg["channel"]) == ("socketcan", "vcan7")
 
 
-def _kernel_has_can() -> bool:
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-@pytest.mark.skipif(_kernel_has_can(), reason="this kernel has CAN support")
+@pytest.mark.skipif(kernel_has_can(), reason="this kernel has CAN support")
 def test_kernel_without_can_points_to_virtual_and_the_vm():
     with pytest.raises(CanSetupError) as err:
         open_bus({"interface": "socketcan", "channel": "vcan0"})

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ from fixtures_data import write_comma_fixture, write_udacity_fixture
 from onnx_fixtures import write_mean_model
 from runtime_helpers import (
     drain,
+    kernel_has_can,
     level_frames,
     no_leaked_buses,
     offline_outputs,
@@ -166,15 +166,7 @@ def test_no_camera_is_a_clear_error(model, capsys):
     assert rc == 2 and "no such device /dev/video-none" in capsys.readouterr().err
 
 
-def _kernel_has_can() -> bool:
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-@pytest.mark.skipif(_kernel_has_can(), reason="this kernel has CAN support")
+@pytest.mark.skipif(kernel_has_can(), reason="this kernel has CAN support")
 def test_default_socketcan_on_a_kernel_without_can(model, monkeypatch, capsys):
     monkeypatch.delenv("CAN_INTERFACE", raising=False)
     monkeypatch.delenv("CAN_CHANNEL", raising=False)
