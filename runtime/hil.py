@@ -550,6 +550,7 @@ class Analysis:
     bad_checksums: list[str] = field(default_factory=list)
     unknown_ids: list[int] = field(default_factory=list)
     orphan_statuses: int = 0
+    runtime_log_tail: str = ""
 
     @property
     def period_s(self) -> float:
@@ -587,7 +588,8 @@ def check_startup(a: Analysis) -> Check:
     t = a.timeline
     if t.first_command_ns is None:
         return Check("startup", FAIL, f"no steering command within {a.config.startup_timeout_s:.0f}"
-                     f" s of starting stlstm-run (exit {t.runtime_rc}; see runtime.log)")
+                     f" s of starting stlstm-run (exit {t.runtime_rc}); runtime.log ends: "
+                     f"{a.runtime_log_tail or '(empty)'}")
     s = (t.first_command_ns - t.spawn_ns) / 1e9
     return Check("startup", PASS, f"first command {s:.1f} s after starting stlstm-run",
                  {"startup_s": s})
@@ -643,9 +645,11 @@ def check_status(a: Analysis) -> Check:
 
 
 def check_rate(a: Analysis) -> Check:
-    steady = [s for s in a.steps if s.active and not s.faults & HARD_FAULTS]
+    def steady(step: BusStep) -> bool:
+        return step.active and not step.faults & HARD_FAULTS
+
     gaps = [(b.t_ns - p.t_ns) / 1e9 for p, b in zip(a.steps, a.steps[1:])
-            if p in steady and b in steady]
+            if steady(p) and steady(b)]
     if len(gaps) < 5:
         return Check("command_rate", FAIL, f"only {len(gaps)} intervals between steady commands")
     rate = 1.0 / float(np.median(gaps))
@@ -691,8 +695,7 @@ def check_bus_equals_log(a: Analysis) -> Check:
     if n == 0:
         return Check("bus_equals_log", FAIL, "the log has no /can/tx frame", values)
     if seen[:n] != logged:
-        first = next(i for i, (x, y) in enumerate(zip(seen, logged)) if x != y) \
-            if any(x != y for x, y in zip(seen, logged)) else min(n, len(seen))
+        first = next((i for i, (x, y) in enumerate(zip(seen, logged)) if x != y), len(seen))
         return Check("bus_equals_log", FAIL, f"bus and /can/tx differ from frame {first} on",
                      values)
     lost_s = 0.0
@@ -714,8 +717,8 @@ def check_bus_equals_log(a: Analysis) -> Check:
 
 def check_offline(a: Analysis) -> Check:
     """The logged outputs against onnxruntime on the logged frames, then the replay."""
-    frames = [raw_image_array(m) for m in a.log.topic(TOPIC_MODEL_INPUT)]
     outputs = a.log.topic(TOPIC_MODEL_OUTPUT)
+    frames = [raw_image_array(m) for m in a.log.topic(TOPIC_MODEL_INPUT)][: len(outputs)]
     c = a.contract
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
@@ -730,12 +733,13 @@ def check_offline(a: Analysis) -> Check:
         worst = max(worst, abs(ref - outputs[j]["steering_deg"]))
         compared += 1
     runner = a.log.metadata.get(METADATA_MODEL, {}).get("runner", "unrolled")
-    model = load_model(a.config.model_path, SessionConfig(intra_op_threads=1),
-                       stream=runner == "streaming")
     try:
+        model = load_model(a.config.model_path, SessionConfig(intra_op_threads=1),
+                           stream=runner == "streaming")
         result = replay(a.log, model, a.dbc)
-    except ReplayError as exc:
-        return Check("offline_inference", FAIL, f"replay: {exc}")
+    except (ReplayError, ContractError, ModelFileError) as exc:
+        return Check("offline_inference", FAIL, f"replay: {exc}",
+                     {"compared": compared, "max_diff_deg": worst})
     values = {"compared": compared, "max_diff_deg": worst, "runner": runner,
               "replay": dataclasses.asdict(result)}
     ok = compared > 0 and worst <= a.config.tol_deg and result.ok(a.config.tol_deg)
@@ -782,12 +786,14 @@ def check_stall(a: Analysis) -> Check:
     first = next((i for i, s in enumerate(a.steps) if s.faults & Fault.STALE_INPUT), None)
     if first is None or first == 0:
         return Check("source_stall", FAIL, "no inactive STALE_INPUT command on the bus")
-    stale = [s for s in a.steps[first:] if s.faults & Fault.STALE_INPUT]
+    end = next((i for i in range(first, len(a.steps))
+                if not a.steps[i].faults & Fault.STALE_INPUT), len(a.steps))
+    stale = a.steps[first:end]
     delay_s = (a.steps[first].t_ns - a.steps[first - 1].t_ns) / 1e9
     promised_s = cfg.stale_periods * a.period_s
     limit_s = promised_s + a.period_s + cfg.slack_s
     all_inactive = all(not s.active for s in stale)
-    after = a.steps[first + len(stale):]
+    after = a.steps[end:]
     active_again = next((i for i, s in enumerate(after) if s.active), None)
     values = {"delay_s": delay_s, "promised_s": promised_s, "limit_s": limit_s,
               "stale_commands": len(stale), "commands_to_active": active_again}
@@ -883,15 +889,25 @@ def run_bench(config: BenchConfig, note: Note = _quiet) -> BenchReport:
     log, complete, texts = LogContents(), False, []
     if (out / "run.mcap").is_file():
         log, complete, texts = read_log_tolerant(out / "run.mcap")
-    analysis = Analysis(config, contract, dbc, monitor, timeline, recording, log, complete, texts)
+    analysis = Analysis(config, contract, dbc, monitor, timeline, recording, log, complete, texts,
+                        runtime_log_tail=_last_line(out / "runtime.log"))
     checks = analyse(analysis)
     metrics = {c.name: c.values for c in checks}
     metrics["runtime_log_events"] = texts[:50]
+    metrics["bench_bus_errors"] = [text for _, text in monitor.bus_errors]
     files = {name: str(out / name) for name in ("bus.log", "run.mcap", "runtime.log",
                                                 "report.json", "recording")}
     report = BenchReport(checks, metrics, dataclasses.asdict(config), files)
     (out / "report.json").write_text(report.to_json())
     return report
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -953,9 +969,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(report.table())
     verdict = "PASS" if report.passed else "FAIL"
-    failed = sum(c.status == FAIL for c in report.checks)
-    print(f"{PROG}: {verdict} ({len(report.checks) - failed}/{len(report.checks)} checks not "
-          f"failed); report {report.files['report.json']}, bus log {report.files['bus.log']}")
+    counts = {s: sum(c.status == s for c in report.checks) for s in (PASS, FAIL, SKIP)}
+    print(f"{PROG}: {verdict}: {counts[PASS]} passed, {counts[FAIL]} failed, {counts[SKIP]} "
+          f"skipped; report {report.files['report.json']}, bus log {report.files['bus.log']}")
     return 0 if report.passed else 1
 
 

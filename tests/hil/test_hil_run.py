@@ -83,3 +83,15 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     assert by_name["bus_equals_log"].status == FAIL  # no MCAP log at all
     assert by_name["runtime_killed"].status == PASS  # killed, and the silence was noticed
     assert by_name["source_stall"].status == SKIP and by_name["bus_down_up"].status == SKIP
+
+
+def test_bench_reports_a_runtime_that_never_starts(mean_model: Path, tmp_path: Path) -> None:
+    config = BenchConfig(
+        model_path=str(mean_model), out_dir=str(tmp_path / "hil"), duration_s=2.0,
+        bus_down_at_s=None, stall_at_s=None, kill_at_s=None, startup_timeout_s=30.0,
+        runtime_cmd=(sys.executable, "-c", "import sys; sys.exit('boom: cannot start')"),
+    )
+    report = run_bench(config)
+    assert [(c.name, c.status) for c in report.checks] == [("startup", FAIL)]
+    assert "boom: cannot start" in report.checks[0].detail
+    assert json.loads((tmp_path / "hil" / "report.json").read_text())["passed"] is False
