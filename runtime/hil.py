@@ -149,7 +149,7 @@ class BenchReport:
         return json.dumps(body, indent=1, default=_json_default)
 
     def table(self) -> str:
-        width = max(len(c.name) for c in self.checks)
+        width = max([len("check")] + [len(c.name) for c in self.checks])
         lines = [f"{'check':<{width}}  result  detail"]
         lines += [f"{c.name:<{width}}  {c.status:<6}  {c.detail}" for c in self.checks]
         return "\n".join(lines)
