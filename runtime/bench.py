@@ -189,6 +189,7 @@ def machine_info(cores: tuple[int, ...]) -> dict[str, Any]:
         "numpy": _version("numpy"),
         "torch": _version("torch"),
         "stlstm": _version("stlstm"),
+        "loadavg_1_5_15": list(os.getloadavg()),  # > cores: others were running, noisy numbers
     }
 
 
@@ -578,9 +579,11 @@ def way_roofline(way: Way, report: dict[str, Any], costs: dict[str, roofline.Gra
 # ----------------------------------------------------------------------------- profile, sweep
 
 
-def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int,
-                out_dir: Path) -> dict[str, Any]:
-    """One profiled free-running pass: the profile files and the costliest operators."""
+def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int, out_dir: Path,
+                costs: dict[str, roofline.GraphCost]) -> dict[str, Any]:
+    """One profiled free-running pass: the profile files, the costliest operators, the time
+    per category of node and the FLOP rate of the Conv/Gemm nodes (FLOPs counted statically:
+    the optimised graph's profile hides prepacked weights)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     tweaks = dataclasses.replace(config.tweaks, profile_prefix=str(out_dir) + os.sep)
     model = load_way(way, threads, config.opt_level, tweaks)
@@ -588,11 +591,18 @@ def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int,
     run_pass(model, _sub_drive(frames.measure, 0, n), 0.0, config.log_images, None,
              f"{PROG}-{os.getpid()}-profile-{way.name}")
     result: dict[str, Any] = {}
+    files = graph_files(way)
     for part, session in _sessions(model).items():
         prof = ort_profile.read_profile(session.end_profiling())
+        by_cat = ort_profile.time_by_category(prof.nodes, prof.runs)
+        cost = costs.get(files.get(part, ""))
         result[part] = {
             "file": prof.path,
             "runs": prof.runs,
+            "node_us_per_run": sum(by_cat.values()),
+            "time_by_category_us": by_cat,
+            "mac_gflops": (cost.mac_flops / (by_cat["mac"] * 1e-6) / 1e9
+                           if cost is not None and by_cat["mac"] > 0 else None),
             "by_op_type": [s.to_dict() for s in ort_profile.summarize(prof.nodes, prof.runs)[:12]],
             "by_node": [s.to_dict()
                         for s in ort_profile.summarize(prof.nodes, prof.runs, "name")[:12]],
@@ -604,7 +614,7 @@ def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int,
 
 SWEEP_VARIANTS: tuple[tuple[str, int | None, str | None, OrtTweaks], ...] = (
     # (label, threads (None: one per core), optimisation level (None: the bench's), tweaks)
-    ("default", None, None, OrtTweaks()),
+    ("ORT defaults (spinning)", None, None, OrtTweaks()),
     ("no spinning", None, None, OrtTweaks(allow_spinning=False)),
     ("1 thread", 1, None, OrtTweaks()),
     ("1 thread, no spinning", 1, None, OrtTweaks(allow_spinning=False)),
@@ -712,13 +722,14 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
         report["ort_profile"] = {}
         for way in ways:
             progress(f"{way.name}: onnxruntime profile")
-            report["ort_profile"][way.name] = profile_way(way, config, frames, threads,
-                                                          Path(config.ort_profile_dir))
+            report["ort_profile"][way.name] = profile_way(
+                way, config, frames, threads, Path(config.ort_profile_dir), costs)
     if config.sweep:
         way = next((w for w in ways if w.name == WAY_STREAMING), ways[0])
         progress(f"{way.name}: session-option sweep ({len(SWEEP_VARIANTS)} variants)")
         report["sweep"] = {"way": way.name, "rows": sweep_way(way, config, frames, threads,
                                                                 rate_hz)}
+    report["machine"]["loadavg_at_end"] = list(os.getloadavg())
     report["samples_for_plot"] = {k: v.tolist() for k, v in samples.items()}
     return report
 

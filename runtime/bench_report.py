@@ -112,7 +112,8 @@ def _header(report: dict[str, Any]) -> list[str]:
               f"clip {m['clip_len']}, {m['path']}")]
     lines.append(f"machine: {mach['cpu_model']}, cores {','.join(map(str, mach['cores_used']))} "
                  f"of {mach['cpus_online']}, onnxruntime {mach['onnxruntime']}, torch "
-                 f"{mach['torch'] or '-'}")
+                 f"{mach['torch'] or '-'}, load average {mach['loadavg_1_5_15'][0]:.1f} at the "
+                 f"start, {mach.get('loadavg_at_end', [math.nan])[0]:.1f} at the end")
     lines.append(f"roofline: fp32 GEMM {peak['gemm_gflops']:.0f} GFLOP/s (all threads "
                  f"{peak['gemm_gflops_all']:.0f}, 1 thread {one}), read {peak['read_gb_s']:.1f} "
                  f"GB/s (GEMV over {peak['read_bytes'] / 2**20:.0f} MiB; all threads "
@@ -194,10 +195,18 @@ def _profile(report: dict[str, Any]) -> list[str]:
     lines = ["", "costliest operators (onnxruntime profile, mean per run):"]
     for way, parts in prof.items():
         for part, p in parts.items():
-            top = ", ".join(f"{s['name']} {s['mean_us_per_run'] / 1e3:.2f} ms "
-                            f"({s['share']:.0%}, {s['gflops']:.0f} GFLOP/s)"
+            top = ", ".join(f"{s['name']} x{s['calls_per_run']:.0f} "
+                            f"{s['mean_us_per_run'] / 1e3:.2f} ms ({s['share']:.0%}"
+                            + (f", {s['gflops']:.0f} GFLOP/s)" if s["gflops"] is not None
+                               else ")")
                             for s in p["by_op_type"][:5])
-            lines.append(f"  {way} {part}: {top}")
+            cat = p["time_by_category_us"]
+            total = max(p["node_us_per_run"], 1e-9)
+            lines.append(f"  {way} {part}: {total / 1e3:.2f} ms in nodes: Conv/Gemm "
+                         f"{cat['mac'] / total:.0%} (at {_f(p['mac_gflops'], '{:.0f}')} GFLOP/s), "
+                         f"elementwise {cat['elementwise'] / total:.0%}, data movement "
+                         f"{cat['none'] / total:.0%}")
+            lines.append(f"    top: {top}")
             lines.append(f"    profile: {p['file']}")
     return lines
 

@@ -33,6 +33,12 @@ class NodeEvent:
     output_shapes: tuple[tuple[int, ...] | None, ...]
     parameter_bytes: int
     flops: int
+    category: str  # "mac" | "elementwise" | "none" (see roofline.node_flops)
+
+    @property
+    def flops_known(self) -> bool:
+        """False for a Conv/Gemm-like node whose weight shape the profile omits (prepacked)."""
+        return not (self.category == "mac" and self.flops == 0)
 
 
 @dataclass(frozen=True)
@@ -41,11 +47,12 @@ class OpSummary:
 
     name: str
     op_type: str
+    category: str
     calls_per_run: float
     mean_us_per_run: float
     share: float  # of the summed node time
-    flops_per_run: int
-    gflops: float  # achieved FLOP rate while this node ran
+    flops_per_run: int | None  # None: a prepacked weight hides the shape
+    gflops: float | None  # achieved FLOP rate while this node ran
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -96,7 +103,7 @@ def parse_events(events: list) -> list[NodeEvent]:
         op = str(args.get("op_name", "?"))
         ins = _shapes(args.get("input_type_shape"))
         outs = _shapes(args.get("output_type_shape"))
-        flops, _ = node_flops(op, ins, outs)
+        flops, category = node_flops(op, ins, outs)
         nodes.append(NodeEvent(
             name=name[: -len(_KERNEL_SUFFIX)],
             op_type=op,
@@ -105,6 +112,7 @@ def parse_events(events: list) -> list[NodeEvent]:
             output_shapes=outs,
             parameter_bytes=int(args.get("parameter_size", 0) or 0),
             flops=flops,
+            category=category,
         ))
     return nodes
 
@@ -126,17 +134,28 @@ def summarize(nodes: list[NodeEvent], runs: int, by: str = "op_type") -> list[Op
     out = []
     for key, evs in groups.items():
         dur = sum(e.dur_us for e in evs)
+        known = all(e.flops_known for e in evs)
         flops = sum(e.flops for e in evs)
         out.append(OpSummary(
             name=key,
             op_type=evs[0].op_type if by == "name" else key,
+            category=evs[0].category,
             calls_per_run=len(evs) / runs,
             mean_us_per_run=dur / runs,
             share=dur / total_us,
-            flops_per_run=flops // runs,
-            gflops=flops / (dur * 1e-6) / 1e9 if dur else 0.0,
+            flops_per_run=flops // runs if known else None,
+            gflops=(flops / (dur * 1e-6) / 1e9 if dur else 0.0) if known else None,
         ))
     return sorted(out, key=lambda s: -s.mean_us_per_run)
+
+
+def time_by_category(nodes: list[NodeEvent], runs: int) -> dict[str, float]:
+    """Mean microseconds per run spent in "mac", "elementwise" and "none" (data movement) nodes."""
+    runs = max(runs, 1)
+    out = {"mac": 0.0, "elementwise": 0.0, "none": 0.0}
+    for n in nodes:
+        out[n.category] = out.get(n.category, 0.0) + n.dur_us / runs
+    return out
 
 
 def one_run_cost(nodes: list[NodeEvent], runs: int = 1) -> tuple[int, int]:

@@ -56,7 +56,7 @@ def node_flops(op_type: str, input_shapes: Sequence[Shape | None],
     n_out = int(np.prod(out, dtype=np.int64)) if len(out) else 1
     if op_type in _CONV_WEIGHT_INPUT:
         w = _get(input_shapes, _CONV_WEIGHT_INPUT[op_type])
-        if w is None or len(w) < 2:
+        if w is None or len(w) < 3:  # a prepacked weight is left out of a profile's shapes
             return 0, "mac"
         return 2 * n_out * int(np.prod(w[1:], dtype=np.int64)), "mac"
     if op_type in _MATMUL_A_INPUT:
