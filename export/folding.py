@@ -6,9 +6,15 @@ layer ``l+1``'s input convolution W_x, a zero-padded 'same' convolution, so:
     W_x * (s h + b) = (W_x s) * h + (W_x * b)
 
 The scale folds into the weights exactly. The shift term ``W_x * b`` is a per-channel constant in
-the interior but not at the border (the zero padding is not shifted), so it is kept exactly as a
-per-position bias map (4F, H, W), added with the conv bias. The last layer's BatchNorm feeds the
-Conv3D, a 'valid' convolution: there both scale and shift fold into its weights and bias.
+the interior but not at the border (the zero padding is not shifted), so it cannot go into the
+conv bias. It is kept exactly as a per-channel Add on the conv's input instead:
+
+    W_x * (s h + b) = (W_x s) * (h + b / s)        (zero padding: y = 0 <=> h + b/s = 0)
+
+one Add over F channels, no bias map to store. Where a BatchNorm scale is (near) zero, b / s does
+not exist: that layer falls back to a per-position bias map (4F, H, W) added after the conv.
+The last layer's BatchNorm feeds the Conv3D, a 'valid' convolution: there both scale and shift
+fold into its weights and bias.
 
 The Conv3D (kernel 3, over the 3 steps) has exactly one output step, so it is a 2-D convolution
 over the channel stack [y_1, y_2, y_3] (channel index t*F + f): that is how the graphs compute it.
@@ -25,6 +31,9 @@ import torch
 import torch.nn.functional as F
 from stlstm.models.stlstm import STLSTM, STLSTMConfig
 from torch import nn
+
+MIN_SCALE = 1e-12  # below this a BatchNorm scale counts as zero: b / s is not used
+MAX_PRE_SHIFT = 1e6
 
 
 def bn_affine(bn: nn.BatchNorm2d) -> tuple[np.ndarray, np.ndarray]:
@@ -49,9 +58,10 @@ def shift_bias_map(weight: np.ndarray, shift: np.ndarray, height_px: int, width_
 class FoldedCell:
     """One ConvLSTM layer with the BatchNorm of the layer below folded into its input weights.
 
-    Gates = conv(X, w_x) [+ conv(H, w_h)] + bias, gate order (i, f, c, o) along the 4F channels.
-    ``w_xh`` is [w_x, w_h] stacked on input channels: one conv over Concat(X, H).
-    ``bias`` is (4F,) when the input is not BatchNorm'd (layer 1), else ``bias_map`` (1, 4F, H, W).
+    Gates = conv(X + in_shift, w_x) [+ conv(H, w_h)] + bias, gate order (i, f, c, o) along the
+    4F channels. ``w_xh`` is [w_x, w_h] stacked on input channels: one conv over Concat(X, H).
+    ``in_shift`` (1, C_in, 1, 1) is None for layer 1 (its input is not BatchNorm'd); with
+    ``bias_map`` (1, 4F, H, W) set (the zero-scale fallback) it is None and ``bias`` is unused.
     """
 
     filters: int
@@ -59,6 +69,7 @@ class FoldedCell:
     w_x: np.ndarray
     w_xh: np.ndarray
     bias: np.ndarray
+    in_shift: np.ndarray | None
     bias_map: np.ndarray | None
     w_cif: np.ndarray  # (2, F, H, W): peephole weights of the i and f gates
     w_co: np.ndarray  # (1, F, H, W)
@@ -124,10 +135,13 @@ def fold_stlstm(net: STLSTM) -> FoldedSTLSTM:
         w_x = cell.conv_x.weight.detach().double().numpy()
         bias = cell.conv_x.bias.detach().double().numpy()
         w_h = cell.conv_h.weight.detach().double().numpy()
-        bias_map = None
+        bias_map = in_shift = None
         if prev_affine is not None:
             scale, shift = prev_affine
-            bias_map = shift_bias_map(w_x, shift, c.height_px, c.width_px) + bias[:, None, None]
+            if np.all(np.abs(scale) > MIN_SCALE) and np.all(np.abs(shift / scale) < MAX_PRE_SHIFT):
+                in_shift = (shift / scale).reshape(1, -1, 1, 1)
+            else:
+                bias_map = shift_bias_map(w_x, shift, c.height_px, c.width_px) + bias[:, None, None]
             w_x = w_x * scale[None, :, None, None]
         peep_if = torch.stack([cell.w_ci, cell.w_cf]).detach()
         cells.append(
@@ -137,6 +151,7 @@ def fold_stlstm(net: STLSTM) -> FoldedSTLSTM:
                 w_x=_f32(w_x),
                 w_xh=_f32(np.concatenate([w_x, w_h], axis=1)),
                 bias=_f32(bias),
+                in_shift=None if in_shift is None else _f32(in_shift),
                 bias_map=None if bias_map is None else _f32(bias_map[None]),
                 w_cif=_f32(peep_if),
                 w_co=_f32(cell.w_co.detach()[None]),

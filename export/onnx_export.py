@@ -77,6 +77,8 @@ def convlstm_step(
     ``out`` names the (H, C) tensors exactly (graph outputs of the streaming tail).
     """
     pad = cell.kernel // 2
+    if cell.in_shift is not None:  # the BatchNorm below, as h + b / s (its scale is in w_x)
+        x = g.op("Add", [x, _const(g, cell.in_shift, f"{layer}.in_shift")], f"{tag}.x_bn")
     if state is None:
         conv_in = [x, _const(g, cell.w_x, f"{layer}.w_x")]
     else:

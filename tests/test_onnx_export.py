@@ -116,3 +116,20 @@ def test_folded_pool_conv_matches_avgpool():
 def test_unknown_module_is_refused():
     with pytest.raises(ExportError, match="no ONNX exporter for Linear"):
         build_graph(torch.nn.Linear(2, 1))
+
+
+def test_zero_batchnorm_scale_falls_back_to_an_exact_bias_map():
+    """A BN with a zero scale has no b / s: that layer uses a per-position bias map instead."""
+    net = randomized_model("stlstm", "tiny")
+    with torch.no_grad():
+        net.bn[1].weight[0] = 0.0  # feeds layer 3
+    folded = fold_stlstm(net)
+    assert folded.cells[2].bias_map is not None and folded.cells[2].in_shift is None
+    assert folded.cells[1].in_shift is not None and folded.cells[1].bias_map is None
+    assert folded.cells[0].in_shift is None and folded.cells[0].bias_map is None
+    graph = build_graph(net)
+    assert any(n.name.endswith("gates_b/Add") for n in graph.graph.node)
+    clips = _clips(net, 3, seed=4)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(clips)).numpy()
+    np.testing.assert_allclose(_ort(make_session(graph), clips), ref, atol=1e-4)

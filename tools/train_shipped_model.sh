@@ -10,7 +10,8 @@
 #   runtime/assets/stlstm-edge.int8.onnx          static QDQ INT8, only if it keeps its accuracy
 #   runtime/assets/stlstm-edge.json               training metrics + export report (parity,
 #                                                 split check, latency, INT8 before/after)
-# Knobs (environment): FRAMES, SEED, EPOCHS, MAX_MINUTES, THREADS, RUN_DIR, PYTHON.
+# Knobs (environment): FRAMES, SEED, EPOCHS, MAX_MINUTES, THREADS, RUN_DIR, PYTHON;
+# SKIP_TRAIN=1 re-exports the checkpoint already in RUN_DIR (e.g. after an exporter change).
 # The training seed is SEED; tests/test_shipped_model.py evaluates on another seed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,10 +28,12 @@ OUT=runtime/assets/stlstm-edge.onnx
 REPORT="${RUN_DIR}/export.json"
 
 mkdir -p "$RUN_DIR" runtime/assets
-echo "== training stlstm/edge on ${DATA} (${EPOCHS} epochs, at most ${MAX_MINUTES} min)"
-"$PY" -m stlstm.models.train --model stlstm --preset edge --data "$DATA" --epochs "$EPOCHS" \
-    --out "$RUN_DIR" --seed "$SEED" --max-minutes "$MAX_MINUTES" --threads "$THREADS" \
-    --no-progress
+if [ "${SKIP_TRAIN:-0}" != "1" ]; then
+    echo "== training stlstm/edge on ${DATA} (${EPOCHS} epochs, at most ${MAX_MINUTES} min)"
+    "$PY" -m stlstm.models.train --model stlstm --preset edge --data "$DATA" --epochs "$EPOCHS" \
+        --out "$RUN_DIR" --seed "$SEED" --max-minutes "$MAX_MINUTES" --threads "$THREADS" \
+        --no-progress
+fi
 
 echo "== exporting ${RUN_DIR}/best.ckpt -> ${OUT}"
 rm -f runtime/assets/stlstm-edge.int8.onnx
