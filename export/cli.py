@@ -268,6 +268,8 @@ def stage_and_verify(outputs: list[tuple[str, onnx.ModelProto, str]], final_dir:
 def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     """Run every stage; raises ExportFailed (with its exit status)."""
     check_output_path(cfg.output)
+    if cfg.int8_output is not None:
+        check_output_path(cfg.int8_output)
     net, meta, spec, drives = load_inputs(cfg)
     if cfg.stream and meta.model != "stlstm":
         raise ExportFailed(f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}",
@@ -333,7 +335,7 @@ def write_outputs(cfg, meta, sha, rep: ExportReport, unrolled, head, tail, int8,
     for kind, tmp_path, name in staged:  # the unrolled model last: it names the split
         dest = (cfg.int8_output if kind == "int8" and cfg.int8_output else final_dir / name)
         try:
-            os.replace(tmp_path, dest)
+            shutil.move(tmp_path, dest)  # a rename within the output folder
         except OSError as e:
             raise ExportFailed(f"output {dest}: cannot write ({e.strerror})", EXIT_BAD_INPUT) from None
         rep.files[kind], rep.file_bytes[kind] = str(dest), dest.stat().st_size

@@ -133,3 +133,15 @@ def test_zero_batchnorm_scale_falls_back_to_an_exact_bias_map():
     with torch.no_grad():
         ref = net(torch.from_numpy(clips)).numpy()
     np.testing.assert_allclose(_ort(make_session(graph), clips), ref, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_paper_preset_exports():
+    """The paper's 160x320 ST-LSTM (~75 M parameters, ~300 MB of fp32 weights)."""
+    net = randomized_model("stlstm", "paper")
+    graph = build_graph(net)
+    assert graph.ByteSize() > 250e6 and "BatchNormalization" not in op_types(graph)
+    clips = _clips(net, 2, seed=7)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(clips)).numpy()
+    np.testing.assert_allclose(_ort(make_session(graph), clips), ref, atol=1e-4)
