@@ -18,8 +18,8 @@ SMALL = "synthetic:200:5"  # one drive of 200 frames: 158 training clips, 38 val
 
 
 def cfg(tmp_path, **kw) -> TrainConfig:
-    base = dict(model="stlstm", preset="tiny", data_spec=SMALL, epochs=1, out_dir=tmp_path,
-                threads=1, progress=False)
+    base = {"model": "stlstm", "preset": "tiny", "data_spec": SMALL, "epochs": 1,
+            "out_dir": tmp_path, "threads": 1, "progress": False}
     base.update(kw)
     return TrainConfig(**base)
 
@@ -57,7 +57,7 @@ def test_outputs_written(learned):
 
 def test_checkpoints_carry_their_context(learned):
     out, s = learned
-    net, meta, _ = load_checkpoint(out / "best.ckpt", model="stlstm", preset="tiny")
+    _, meta, _ = load_checkpoint(out / "best.ckpt", model="stlstm", preset="tiny")
     assert (meta.height_px, meta.width_px, meta.clip_len) == (16, 32, 3)
     assert meta.data_spec == "synthetic:800:0" and meta.frame_rate_hz == 20.0
     assert -25.0 <= meta.steering_min_deg < 0.0 < meta.steering_max_deg <= 25.0
