@@ -17,9 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
-
 from stlstm.models.registry import UnknownModelError, build_model, model_spec
+from torch import nn
 
 FORMAT = "stlstm-checkpoint/1"
 

@@ -13,10 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 import torch.nn.functional as F
-
 from stlstm.models.stlstm import normalize_u8
+from torch import nn
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 
 # BT.601 full-range RGB -> YUV (Y in 0..255, U and V centred on 128).
 _RGB_TO_YUV = torch.tensor(

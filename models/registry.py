@@ -6,11 +6,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from torch import nn
-
 from stlstm.models.hotz import HotzCNN, HotzConfig
 from stlstm.models.pilotnet import PilotNet, PilotNetConfig
 from stlstm.models.stlstm import STLSTM, STLSTMConfig
+from torch import nn
 
 PRESETS: dict[str, dict[str, object]] = {
     "stlstm": {

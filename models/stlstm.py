@@ -12,10 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 import torch.nn.functional as F
-
 from stlstm.models.convlstm import ConvLSTMLayer
+from torch import nn
 
 
 @dataclass(frozen=True)

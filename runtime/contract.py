@@ -92,7 +92,7 @@ class ModelContract:
         return out
 
     @classmethod
-    def from_metadata(cls, props: dict[str, str], source: str = "model") -> "ModelContract":
+    def from_metadata(cls, props: dict[str, str], source: str = "model") -> ModelContract:
         """Parse ``metadata_props``; raises ContractError naming the missing or bad key."""
         if not any(k.startswith(KEY_PREFIX) for k in props):
             raise ContractError(

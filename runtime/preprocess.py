@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from stlstm.runtime.contract import ModelContract
 
 _INTERP = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
@@ -32,7 +31,7 @@ class FrameGeometry:
     color_order: str = "RGB"
 
     @classmethod
-    def from_contract(cls, contract: ModelContract) -> "FrameGeometry":
+    def from_contract(cls, contract: ModelContract) -> FrameGeometry:
         return cls(
             height_px=contract.input_height_px,
             width_px=contract.input_width_px,
@@ -57,8 +56,8 @@ def preprocess_frame(
     if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.shape[0] < 2 or frame_rgb.shape[1] < 2:
         raise FrameError(f"frame: expected shape (H, W, 3), found {frame_rgb.shape}")
     h = frame_rgb.shape[0]
-    top = int(round(h * geometry.crop_top_frac))
-    bottom = h - int(round(h * geometry.crop_bottom_frac))
+    top = round(h * geometry.crop_top_frac)
+    bottom = h - round(h * geometry.crop_bottom_frac)
     view = frame_rgb[top:bottom]
     size = (geometry.width_px, geometry.height_px)
     if view.shape[0] == geometry.height_px and view.shape[1] == geometry.width_px:
