@@ -1,0 +1,45 @@
+"""Re-time the edge-study graphs: 3 interleaved rounds, min over rounds of the median (noise-robust).
+
+Usage: .venv/bin/python tools/edge_latency.py EDGE_STUDY_OUT_DIR (the folder tools/edge_study.py wrote)
+"""
+
+import json
+import sys
+from pathlib import Path
+
+from stlstm.export.folding import fold_stlstm
+from stlstm.export.onnx_export import build_graph
+from stlstm.export.ortutil import make_session, measure_latency, zero_feeds
+from stlstm.export.streaming import build_split
+from stlstm.models.checkpoint import load_checkpoint
+from stlstm.models.registry import PRESETS
+from stlstm.models.stlstm import STLSTMConfig
+
+root = Path(sys.argv[1])
+sessions = {}
+for h, w in [(32, 64), (48, 96), (64, 128)]:
+    name = f"s{h}x{w}"
+    PRESETS["stlstm"][name] = STLSTMConfig(name, h, w, pool=2)
+    net, _, _ = load_checkpoint(root / name / "best.ckpt")
+    graph = build_graph(net)
+    head, _ = build_split(fold_stlstm(net.eval()))
+    for label, model, thr in (
+        ("unrolled-2t", graph, 2),
+        ("unrolled-1t", graph, 1),
+        ("head-2t", head, 2),
+        ("head-1t", head, 1),
+    ):
+        s = make_session(model, threads=thr)
+        sessions[(f"{h}x{w}", label)] = (s, zero_feeds(s))
+res = {k: [] for k in sessions}
+for _round in range(3):
+    for k, (s, f) in sessions.items():
+        res[k].append(measure_latency(s, f, runs=200, warmup=20))
+out = {}
+for (size, label), lats in res.items():
+    out.setdefault(size, {})[label] = {
+        "median_ms": min(l.median_ms for l in lats),
+        "p99_ms": sorted(l.p99_ms for l in lats)[1],
+    }
+print(json.dumps(out, indent=1))
+(root / "latency.json").write_text(json.dumps(out, indent=1))
