@@ -17,7 +17,7 @@ The kernel and initramfs are built once and cached in the build dir (default ``<
 
 Exit status: the command's; 2 when something needed is missing or an argument is bad;
 124 when the VM does not finish in time; 125 when the VM ended without running the command.
-Inside the VM, ``/tmp`` is a private tmpfs and ``STLSTM_VCAN_VM=1`` is set (tests use it to
+Inside the VM, ``/tmp`` is a private tmpfs (except when the checkout itself is under /tmp) and ``STLSTM_VCAN_VM=1`` is set (tests use it to
 allow for the emulated CPU, about 200x slower than the host).
 
 Standard library only: runs with any python3 >= 3.10.
@@ -375,7 +375,8 @@ mount -t devtmpfs dev $M/dev
 mkdir -p $M/dev/shm $M/dev/pts
 mount -t tmpfs shm $M/dev/shm
 mount -t devpts devpts $M/dev/pts
-mount -t tmpfs tmp $M/tmp
+# A private /tmp, unless the job (so the checkout) lives under the host's /tmp.
+case "$JOB" in /tmp|/tmp/*) ;; *) mount -t tmpfs tmp $M/tmp ;; esac
 ip link set lo up
 [ -f "$M$JOB/job.sh" ] || fail "no job script $JOB/job.sh on the shared filesystem"
 echo "@READY@"
