@@ -94,15 +94,16 @@ class BenchError(ValueError):
 
 @dataclass(frozen=True)
 class OrtTweaks:
-    """Session options the runtime's ``SessionConfig`` does not carry (None: ORT's default)."""
+    """Session options beyond the runtime's ``SessionConfig`` (None: the runtime's choice)."""
 
-    allow_spinning: bool | None = None  # session.intra_op.allow_spinning
-    mem_arena: bool | None = None  # enable_cpu_mem_arena
+    allow_spinning: bool | None = None  # SessionConfig.allow_spinning (the runtime: off)
+    mem_arena: bool | None = None  # enable_cpu_mem_arena (not in SessionConfig)
     profile_prefix: str | None = None  # enable_profiling into this prefix
 
     @property
-    def any(self) -> bool:
-        return any(v is not None for v in dataclasses.astuple(self))
+    def rebuild(self) -> bool:
+        """True when the sessions need options ``SessionConfig`` cannot express."""
+        return self.mem_arena is not None or self.profile_prefix is not None
 
 
 @dataclass(frozen=True)
@@ -118,6 +119,7 @@ class BenchConfig:
     int8_path: str | None = None  # None: a sibling MODEL.int8.onnx when there is one
     seed: int = 0
     opt_level: str = "all"
+    threads: int | None = None  # onnxruntime / torch intra-op threads; None: one per core
     tweaks: OrtTweaks = field(default_factory=OrtTweaks)
     log_images: bool = True
     mcap_dir: str | None = None  # keep the MCAP logs here (default: a temporary folder)
@@ -267,10 +269,11 @@ def _int8_sibling(model_path: str) -> str | None:
 def load_way(way: Way, threads: int, opt_level: str, tweaks: OrtTweaks,
              warmup_runs: int = 2) -> LoadedModel:
     """The runtime's ``LoadedModel`` for ``way`` (sessions rebuilt when ``tweaks`` are set)."""
+    spin = {} if tweaks.allow_spinning is None else {"allow_spinning": tweaks.allow_spinning}
     config = SessionConfig(intra_op_threads=threads, graph_optimization=opt_level,
-                           warmup_runs=warmup_runs)
+                           warmup_runs=warmup_runs, **spin)
     model = load_model(way.model_path, config, stream=way.stream)
-    if not tweaks.any:
+    if not tweaks.rebuild:
         return model
     return _with_tweaks(model, config, tweaks, way.name)
 
@@ -279,16 +282,13 @@ def _with_tweaks(model: LoadedModel, config: SessionConfig, tweaks: OrtTweaks,
                  tag: str) -> LoadedModel:
     """``model`` with its sessions rebuilt from the runtime's options plus ``tweaks``.
 
-    Works around ``SessionConfig`` having no field for them: the files were verified by
-    ``load_model`` already, only the sessions' options change.
+    Works around ``SessionConfig`` having no field for the memory arena and profiling: the files
+    were verified by ``load_model`` already, only the sessions' options change.
     """
     def rebuild(graph, part: str):
         if graph is None or graph.session is None:
             return graph
         opts = session_options(config)
-        if tweaks.allow_spinning is not None:
-            opts.add_session_config_entry("session.intra_op.allow_spinning",
-                                          "1" if tweaks.allow_spinning else "0")
         if tweaks.mem_arena is not None:
             opts.enable_cpu_mem_arena = tweaks.mem_arena
         if tweaks.profile_prefix is not None:
@@ -614,10 +614,10 @@ def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int, out
 
 SWEEP_VARIANTS: tuple[tuple[str, int | None, str | None, OrtTweaks], ...] = (
     # (label, threads (None: one per core), optimisation level (None: the bench's), tweaks)
-    ("ORT defaults (spinning)", None, None, OrtTweaks()),
-    ("no spinning", None, None, OrtTweaks(allow_spinning=False)),
+    ("runtime defaults", None, None, OrtTweaks()),
+    ("spinning", None, None, OrtTweaks(allow_spinning=True)),
     ("1 thread", 1, None, OrtTweaks()),
-    ("1 thread, no spinning", 1, None, OrtTweaks(allow_spinning=False)),
+    ("1 thread, spinning", 1, None, OrtTweaks(allow_spinning=True)),
     ("no memory arena", None, None, OrtTweaks(mem_arena=False)),
     ("optimisation basic", None, "basic", OrtTweaks()),
     ("optimisation extended", None, "extended", OrtTweaks()),
@@ -666,7 +666,9 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
     if config.checkpoint is not None and not bench_torch.torch_available():
         raise BenchError("--checkpoint given but torch is not installed")
     cores = pin_cores(config.cores)
-    threads = len(cores)
+    if config.threads is not None and config.threads < 1:
+        raise BenchError(f"--threads: at least 1 needed, found {config.threads}")
+    threads = config.threads or len(cores)
     contract = read_graph_file(config.model_path, GRAPH_UNROLLED).contract
     rate_hz = config.rate_hz if config.rate_hz is not None else contract.frame_rate_hz
     ways, missing = plan_ways(config.model_path, config.int8_path)
@@ -674,7 +676,7 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
     costs, cost_errors = count_costs(ways)
     read_bytes = max((c.weight_bytes for c in costs.values()), default=64 << 20)
     progress(f"measuring this machine on core(s) {','.join(map(str, cores))}")
-    peak = roofline.measure_machine(threads, read_bytes, min_time_s=config.measure_s)
+    peak = roofline.measure_machine(len(cores), read_bytes, min_time_s=config.measure_s)
     progress(f"rendering {config.warmup_frames + config.frames} synthetic frames")
     drive, images = render_frames(config.warmup_frames + config.frames, config.seed)
     n0 = config.warmup_frames
@@ -838,8 +840,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the INT8 model (default: MODEL.int8.onnx beside --model, if there)")
     p.add_argument("--seed", type=int, default=0, help="synthetic drive seed")
     p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all")
-    p.add_argument("--no-spinning", action="store_true",
-                   help="session.intra_op.allow_spinning = 0 (default: ORT's, spinning)")
+    p.add_argument("--spinning", action="store_true",
+                   help="let onnxruntime's threads spin-wait (the runtime's default: off)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="onnxruntime / torch intra-op threads (default: one per core)")
     p.add_argument("--no-arena", action="store_true", help="enable_cpu_mem_arena = False")
     p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
     p.add_argument("--mcap-dir", help="keep the passes' MCAP logs here")
@@ -861,7 +865,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         cores=None if args.cores is None else parse_cores(args.cores),
         rate_hz=args.rate, checkpoint=args.checkpoint, int8_path=args.int8_path,
         seed=args.seed, opt_level=args.opt_level,
-        tweaks=OrtTweaks(allow_spinning=False if args.no_spinning else None,
+        threads=args.threads,
+        tweaks=OrtTweaks(allow_spinning=True if args.spinning else None,
                          mem_arena=False if args.no_arena else None),
         log_images=not args.no_images, mcap_dir=args.mcap_dir,
         ort_profile_dir=args.ort_profile_dir, sweep=args.sweep, measure_s=args.measure_s,
