@@ -7,21 +7,26 @@ offline inference runs the model's unrolled graph with onnxruntime on the same f
 
 from __future__ import annotations
 
+import functools
 import itertools
 import socket
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
 import onnxruntime as ort
-from can.interfaces import virtual as virtual_interface
+import pytest
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
 from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 _channels = itertools.count()
 
@@ -84,19 +89,48 @@ def offline_outputs(model_path: Path, contract: ModelContract,
             for i in range(t - 1, len(frames))]
 
 
-def open_virtual_channels() -> set[str]:
-    """Virtual-bus channels with a bus still open (python-can drops a channel's entry when its
-    last bus shuts down): what a test that leaked a bus leaves behind."""
-    return {str(name) for name, queues in virtual_interface.channels.items() if queues}
+class BusTracker:
+    """Records every python-can bus created while it is active and tells which are still open.
+
+    Any interface (``virtual`` here, ``socketcan`` in tests/hil): it wraps ``BusABC.__init__``.
+    """
+
+    def __init__(self) -> None:
+        self._buses: list[can.BusABC] = []  # strong refs: a dropped bus still counts
+        self._original_init: Callable[..., None] | None = None
+
+    def __enter__(self) -> Self:
+        original = self._original_init = can.BusABC.__init__
+        buses = self._buses
+
+        @functools.wraps(original)
+        def tracking_init(bus: can.BusABC, *args, **kwargs) -> None:
+            buses.append(bus)
+            original(bus, *args, **kwargs)
+
+        can.BusABC.__init__ = tracking_init
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        can.BusABC.__init__ = self._original_init
+
+    def open_buses(self) -> list[can.BusABC]:
+        """Buses created while tracking that have not been shut down."""
+        return [bus for bus in self._buses if not getattr(bus, "_is_shutdown", True)]
 
 
 @contextmanager
 def no_leaked_buses() -> Iterator[None]:
-    """Fail when the body leaves a python-can bus open (python-can's own test habit)."""
-    before = open_virtual_channels()
-    yield
-    leaked = open_virtual_channels() - before
-    assert not leaked, f"CAN bus left open on {sorted(leaked)}"
+    """Fail when the body leaves a python-can bus open, and shut it down (python-can's own
+    ``test/conftest.py`` habit). The runtime tests and tests/hil use it as an autouse fixture."""
+    with BusTracker() as tracker:
+        yield
+    leaked = tracker.open_buses()
+    for bus in leaked:
+        bus.shutdown()
+    if leaked:
+        names = ", ".join(f"{type(bus).__name__}({bus.channel_info})" for bus in leaked)
+        pytest.fail(f"test left {len(leaked)} CAN bus(es) open: {names}", pytrace=False)
 
 
 def kernel_has_can() -> bool:

@@ -7,7 +7,14 @@ import errno
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from runtime_helpers import drain, kernel_has_can, no_leaked_buses, unique_channel, virtual_sender
+from runtime_helpers import (
+    BusTracker,
+    drain,
+    kernel_has_can,
+    no_leaked_buses,
+    unique_channel,
+    virtual_sender,
+)
 from stlstm.runtime import can_tx
 from stlstm.runtime.can_tx import (
     VCAN_SETUP,
@@ -27,6 +34,23 @@ from stlstm.runtime.envelope import Command, Fault, State
 def _no_leaked_buses():
     with no_leaked_buses():
         yield
+
+
+def test_leak_check_sees_an_open_bus_and_shuts_it():
+    with BusTracker() as tracker:
+        closed = can.Bus(interface="virtual", channel=unique_channel("leak"))
+        closed.shutdown()
+        leaked = can.Bus(interface="virtual", channel=unique_channel("leak"))
+        try:
+            assert tracker.open_buses() == [leaked]
+        finally:
+            leaked.shutdown()
+        assert tracker.open_buses() == []
+    with pytest.raises(pytest.fail.Exception, match="left 1 CAN bus"):
+        with no_leaked_buses():
+            leaked = can.Bus(interface="virtual", channel=unique_channel("leak"))
+    with pytest.raises(can.CanOperationError):
+        leaked.send(can.Message(arbitration_id=1))  # shut down by the check
 
 
 def cmd(angle: float, active: bool = True) -> Command:

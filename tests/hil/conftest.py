@@ -18,19 +18,17 @@ import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import can
 import pytest
-
-if TYPE_CHECKING:
-    from typing_extensions import Self
 
 HIL_DIR = Path(__file__).resolve().parent
 TESTS_DIR = HIL_DIR.parent
 REPO_ROOT = TESTS_DIR.parent
 if str(TESTS_DIR) not in sys.path:  # tests/ helpers (onnx_fixtures, ...) as top-level modules
     sys.path.insert(0, str(TESTS_DIR))
+from runtime_helpers import BusTracker, no_leaked_buses  # needs TESTS_DIR on the path
+
 CHANNEL = "vcan0"
 
 HOW_TO_RUN = (
@@ -72,44 +70,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.skip(reason=f"{reason}; run them {HOW_TO_RUN}"))
 
 
-class BusTracker:
-    """Records every python-can bus created while it is active and tells which are still open."""
-
-    def __init__(self) -> None:
-        self._buses: list[can.BusABC] = []  # strong refs: a dropped bus still counts
-        self._original_init = None
-
-    def __enter__(self) -> Self:
-        original = self._original_init = can.BusABC.__init__
-        buses = self._buses
-
-        @functools.wraps(original)
-        def tracking_init(bus: can.BusABC, *args, **kwargs) -> None:
-            buses.append(bus)
-            original(bus, *args, **kwargs)
-
-        can.BusABC.__init__ = tracking_init
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        can.BusABC.__init__ = self._original_init
-
-    def open_buses(self) -> list[can.BusABC]:
-        """Buses created while tracking that have not been shut down."""
-        return [bus for bus in self._buses if not getattr(bus, "_is_shutdown", True)]
-
-
 @pytest.fixture(autouse=True)
 def no_leaked_bus() -> Iterator[None]:
     """Fail the test if it leaves a CAN bus open (and shut the bus down)."""
-    with BusTracker() as tracker:
+    with no_leaked_buses():
         yield
-    leaked = tracker.open_buses()
-    for bus in leaked:
-        bus.shutdown()
-    if leaked:
-        names = ", ".join(f"{type(bus).__name__}({bus.channel_info})" for bus in leaked)
-        pytest.fail(f"test left {len(leaked)} CAN bus(es) open: {names}", pytrace=False)
 
 
 @pytest.fixture
