@@ -38,8 +38,8 @@ from stlstm.export.onnx_export import (
     stlstm_head,
 )
 from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
+from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
 
-STATE_OUTPUT_PREFIX = "next_"
 STREAM_CLIP_LEN = 3  # the split (two cached columns a, b) is defined for 3-step windows
 HEAD_SUFFIX = ".stream_head.onnx"
 TAIL_SUFFIX = ".stream_tail.onnx"

@@ -1,10 +1,11 @@
 """Verify an exported model file: readable ONNX, a contract present and matching its graph.
 
 ``verify_model(path)`` is the exporter's own acceptance check (the runtime has its loader,
-``stlstm.runtime.model_file``, which refuses the same files). It raises ``ModelFileError`` for a
-file that is not a complete ONNX model and ``ContractError`` (from ``stlstm.runtime.contract``)
-for a missing contract or one that contradicts the graph: input/output names, dtypes, shapes,
-layout, opset, graph kind, and for an unrolled model with a split, its two halves.
+``stlstm.runtime.model_file``, which refuses the same files). It raises ``ModelFileError`` (the
+runtime's, from ``stlstm.runtime.session``) for a file that is not a complete ONNX model and
+``ContractError`` (from ``stlstm.runtime.contract``) for a missing contract or one that
+contradicts the graph: input/output names, dtypes, shapes, layout, opset, graph kind, and for an
+unrolled model with a split, its two halves.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import TensorProto
 from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, QUANT_FP32, QUANT_INT8, read_contract
-from stlstm.export.streaming import STATE_OUTPUT_PREFIX
 from stlstm.runtime.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
@@ -25,6 +25,8 @@ from stlstm.runtime.contract import (
     ContractError,
     ModelContract,
 )
+from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
+from stlstm.runtime.session import ModelFileError
 
 # Fields the two halves of a split must share with their unrolled model.
 SHARED_FIELDS = (
@@ -32,10 +34,6 @@ SHARED_FIELDS = (
     "frame_rate_hz", "crop_top_frac", "crop_bottom_frac", "resize_interp", "output_name",
     "checkpoint_sha256", "opset",
 )
-
-
-class ModelFileError(ValueError):
-    """A file that is not a complete, valid ONNX model."""
 
 
 def _load(path: Path) -> onnx.ModelProto:
