@@ -40,14 +40,19 @@ from stlstm.export.parity import (
     check_parity,
     data_clips,
     drive_frames,
-    geometry_of,
     pattern_frames,
     synthetic_clips,
 )
 from stlstm.export.quantize import DEFAULT_OP_TYPES, compare_int8, quantize_int8
 from stlstm.export.streaming import build_split, check_split, stream_file_names
 from stlstm.export.verify import ModelFileError, verify_model
-from stlstm.models.checkpoint import CheckpointError, CheckpointMeta, file_sha256, load_checkpoint
+from stlstm.models.checkpoint import (
+    CheckpointError,
+    CheckpointMeta,
+    file_sha256,
+    geometry_of,
+    load_checkpoint,
+)
 from stlstm.models.registry import UnknownModelError
 from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL, ContractError
 from stlstm.runtime.data.base import DataError, Drive

@@ -14,7 +14,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 from stlstm.export.metadata import CLIP_INPUT, STEERING_OUTPUT
-from stlstm.models.checkpoint import CheckpointMeta
+from stlstm.models.checkpoint import CheckpointMeta, geometry_of
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.clips import clip_targets, read_clip, split_train_val
 from stlstm.runtime.data.spec import load_drives
@@ -29,17 +29,6 @@ PARITY_SEED = 1234  # synthetic drive seed for the checks (not a training seed)
 
 class ParityError(ValueError):
     """The exported graph disagrees with the torch model beyond the tolerance."""
-
-
-def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
-    """How a native frame becomes this checkpoint's model input."""
-    return FrameGeometry(
-        height_px=meta.height_px,
-        width_px=meta.width_px,
-        crop_top_frac=meta.crop_top_frac,
-        crop_bottom_frac=meta.crop_bottom_frac,
-        resize_interp=meta.resize_interp,
-    )
 
 
 def pattern_frames(n: int, h: int, w: int, seed: int) -> np.ndarray:

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 from stlstm.models.registry import UnknownModelError, build_model, model_spec
+from stlstm.runtime.preprocess import FrameGeometry
 from torch import nn
 
 FORMAT = "stlstm-checkpoint/1"
@@ -49,6 +50,18 @@ class CheckpointMeta:
     metrics: dict[str, float] = field(default_factory=dict)
     package_version: str = ""
     train_seconds: float = 0.0
+
+
+def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
+    """How a native frame becomes the model input of the checkpoint ``meta`` describes (the
+    geometry it was trained with)."""
+    return FrameGeometry(
+        height_px=meta.height_px,
+        width_px=meta.width_px,
+        crop_top_frac=meta.crop_top_frac,
+        crop_bottom_frac=meta.crop_bottom_frac,
+        resize_interp=meta.resize_interp,
+    )
 
 
 def save_checkpoint(

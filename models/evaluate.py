@@ -19,7 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from stlstm.models.checkpoint import CheckpointError, CheckpointMeta, load_checkpoint
+from stlstm.models.checkpoint import (
+    CheckpointError,
+    CheckpointMeta,
+    geometry_of,
+    load_checkpoint,
+)
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
 from stlstm.models.metrics import (
     MetricsError,
@@ -85,13 +90,6 @@ def predict(net: nn.Module, dataset: ClipDataset, batch_size: int = EVAL_BATCH) 
             clips, _ = dataset.batch(idx)
             out[idx] = net(clips).reshape(-1).numpy()
     return out
-
-
-def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
-    """The frame geometry a checkpoint was trained with."""
-    return FrameGeometry(
-        meta.height_px, meta.width_px, meta.crop_top_frac, meta.crop_bottom_frac, meta.resize_interp
-    )
 
 
 def _val_fraction(config: EvalConfig, metas: Sequence[tuple[str, CheckpointMeta]]) -> float:
