@@ -46,9 +46,8 @@ def test_leak_check_sees_an_open_bus_and_shuts_it():
         finally:
             leaked.shutdown()
         assert tracker.open_buses() == []
-    with pytest.raises(pytest.fail.Exception, match="left 1 CAN bus"):
-        with no_leaked_buses():
-            leaked = can.Bus(interface="virtual", channel=unique_channel("leak"))
+    with pytest.raises(pytest.fail.Exception, match="left 1 CAN bus"), no_leaked_buses():
+        leaked = can.Bus(interface="virtual", channel=unique_channel("leak"))
     with pytest.raises(can.CanOperationError):
         leaked.send(can.Message(arbitration_id=1))  # shut down by the check
 
