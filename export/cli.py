@@ -32,7 +32,7 @@ from stlstm.export.folding import fold_stlstm
 from stlstm.export.metadata import QUANT_INT8, contract_from_meta, with_changes, write_contract
 from stlstm.export.onnx_export import ExportError, build_graph
 from stlstm.export.onnx_graph import OPSET, op_types
-from stlstm.export.ortutil import make_session, measure_latency, zero_feeds
+from stlstm.export.ortutil import make_session, measure_latency
 from stlstm.export.parity import (
     MIN_PARITY_CLIPS,
     PARITY_SEED,
@@ -58,6 +58,7 @@ from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL, Contra
 from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.data.spec import load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
+from stlstm.runtime.session import zero_feeds
 
 PROG = "stlstm-export"
 EXIT_CHECK_FAILED = 1

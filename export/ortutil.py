@@ -1,7 +1,10 @@
 """onnxruntime helpers of the export side: one place that builds sessions, and a latency probe.
 
-The exporter's checks (parity, the streaming split, INT8) run the graphs exactly as the edge
-does: CPU provider, all graph optimisations, sequential execution, ``threads`` intra-op threads.
+The exporter's checks (parity, the streaming split, INT8) run the graphs on the CPU provider with
+the edge's session options (``stlstm.runtime.session.session_options``: all graph optimisations,
+sequential execution, ``threads`` intra-op threads), except that the thread pools spin after
+each run, onnxruntime's default (the edge turns spinning off). Zero feeds for a session:
+``stlstm.runtime.session.zero_feeds``.
 """
 
 from __future__ import annotations
@@ -12,16 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 import onnx
 import onnxruntime as ort
+from stlstm.runtime.config import SessionConfig
+from stlstm.runtime.session import session_options
 
 
 def make_session(model: onnx.ModelProto | bytes | str, threads: int = 2) -> ort.InferenceSession:
     """A CPU session for a ModelProto, its serialized bytes or a file path."""
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
+    opts = session_options(SessionConfig(intra_op_threads=threads, allow_spinning=True))
     src = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
     return ort.InferenceSession(src, sess_options=opts, providers=["CPUExecutionProvider"])
 
@@ -52,12 +52,3 @@ def measure_latency(
         times[k] = time.perf_counter() - t0
     ms = times * 1e3
     return Latency(runs, float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.min()))
-
-
-def zero_feeds(session: ort.InferenceSession) -> dict[str, np.ndarray]:
-    """Zeros for every input (uint8 for tensor(uint8), else float32); static shapes only."""
-    out = {}
-    for arg in session.get_inputs():
-        dtype = np.uint8 if arg.type == "tensor(uint8)" else np.float32
-        out[arg.name] = np.zeros([int(d) for d in arg.shape], dtype)
-    return out

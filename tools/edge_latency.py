@@ -9,11 +9,12 @@ from pathlib import Path
 
 from stlstm.export.folding import fold_stlstm
 from stlstm.export.onnx_export import build_graph
-from stlstm.export.ortutil import make_session, measure_latency, zero_feeds
+from stlstm.export.ortutil import make_session, measure_latency
 from stlstm.export.streaming import build_split
 from stlstm.models.checkpoint import load_checkpoint
 from stlstm.models.registry import PRESETS
 from stlstm.models.stlstm import STLSTMConfig
+from stlstm.runtime.session import zero_feeds
 
 root = Path(sys.argv[1])
 sessions = {}

@@ -12,13 +12,14 @@ from pathlib import Path
 
 from stlstm.export.folding import fold_stlstm
 from stlstm.export.onnx_export import build_graph
-from stlstm.export.ortutil import make_session, measure_latency, zero_feeds
+from stlstm.export.ortutil import make_session, measure_latency
 from stlstm.export.streaming import build_split
 from stlstm.models.checkpoint import load_checkpoint
 from stlstm.models.registry import PRESETS
 from stlstm.models.stlstm import STLSTMConfig
 from stlstm.models.summary import model_cost
 from stlstm.models.train import TrainConfig, train
+from stlstm.runtime.session import zero_feeds
 
 DATA = "synthetic:3000:0"
 SIZES = [(32, 64), (48, 96), (64, 128)]
