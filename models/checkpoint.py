@@ -65,9 +65,18 @@ def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
 
 
 def save_checkpoint(
-    path: str | os.PathLike, model: nn.Module, meta: CheckpointMeta, optimizer_state: dict | None = None
+    path: str | os.PathLike,
+    model: nn.Module,
+    meta: CheckpointMeta,
+    optimizer_state: dict | None = None,
+    train_state: dict | None = None,
 ) -> None:
-    """Write atomically (a temporary file renamed), so a killed run never leaves half a file."""
+    """Write atomically (a temporary file renamed), so a killed run never leaves half a file.
+
+    ``optimizer_state`` (payload key ``optimizer``): the optimizer's ``state_dict()``;
+    ``train_state`` (key ``train_state``): what else a run needs to resume (RNG states, best
+    epoch, history: plain values and tensors, readable with ``weights_only=True``).
+    """
     path = Path(path)
     payload: dict[str, Any] = {
         "format": FORMAT,
@@ -76,6 +85,8 @@ def save_checkpoint(
     }
     if optimizer_state is not None:
         payload["optimizer"] = optimizer_state
+    if train_state is not None:
+        payload["train_state"] = train_state
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -107,7 +118,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[CheckpointMeta, dict[str, 
 def load_checkpoint(
     path: str | os.PathLike, model: str | None = None, preset: str | None = None
 ) -> tuple[nn.Module, CheckpointMeta, dict[str, Any]]:
-    """The model with its weights, its meta and the raw payload (for resuming the optimizer).
+    """The model with its weights, its meta and the raw payload (``optimizer``, ``train_state``).
 
     ``model``/``preset``, when given, must match the checkpoint's; the input size stored in the
     checkpoint must match the code's preset. Raises CheckpointError otherwise.

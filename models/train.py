@@ -212,11 +212,11 @@ def _restore(state: TrainState, path: Path) -> None:
     net, meta, payload = load_checkpoint(path, model=c.model, preset=c.preset)
     if meta.data_spec != state.meta.data_spec:
         raise TrainError(f"{path}: trained on {meta.data_spec!r}, --data is {state.meta.data_spec!r}")
-    run = payload.get("optimizer")
-    if not isinstance(run, dict) or "adam" not in run:
+    run, adam = payload.get("train_state"), payload.get("optimizer")
+    if not isinstance(run, dict) or not isinstance(adam, dict):
         raise CheckpointError(f"{path}: no training state to resume (not a {LAST} of stlstm-train)")
     state.net.load_state_dict(net.state_dict())
-    state.optimizer.load_state_dict(run["adam"])
+    state.optimizer.load_state_dict(adam)
     torch.set_rng_state(run["torch_rng"])
     state.sampler.set_state(run["sampler_rng"])
     state.epoch = meta.epoch
@@ -309,14 +309,14 @@ def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None
                         f"{meta.model}/{meta.preset}, epoch {record.epoch}: validation stretch "
                         f"({drive.name}), RMSE {record.val_rmse_deg:.2f} deg")
     run = {
-        "adam": state.optimizer.state_dict(),
         "torch_rng": torch.get_rng_state(),
         "sampler_rng": state.sampler.get_state(),
         "best_rmse_deg": state.best_rmse_deg,
         "best_epoch": state.best_epoch,
         "history": json.dumps([asdict(h) for h in state.history]),
     }
-    save_checkpoint(out / LAST, state.net, meta, optimizer_state=run)
+    save_checkpoint(out / LAST, state.net, meta, optimizer_state=state.optimizer.state_dict(),
+                    train_state=run)
     write_metrics(state)
 
 

@@ -31,7 +31,8 @@ def saved(tmp_path):
     opt.step()
     meta = _meta(data_spec="synthetic:100", epoch=2, metrics={"val_rmse_deg": 1.5})
     path = tmp_path / "a.ckpt"
-    save_checkpoint(path, net, meta, optimizer_state=opt.state_dict())
+    save_checkpoint(path, net, meta, optimizer_state=opt.state_dict(),
+                    train_state={"best_epoch": 2, "torch_rng": torch.arange(4, dtype=torch.uint8)})
     return path, net, meta
 
 
@@ -42,6 +43,8 @@ def test_round_trip(saved):
     for (k, a), (_, b) in zip(net.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), k
     assert "optimizer" in payload and payload["optimizer"]["state"]
+    assert payload["train_state"]["best_epoch"] == 2
+    assert torch.equal(payload["train_state"]["torch_rng"], torch.arange(4, dtype=torch.uint8))
     assert not path.with_name(path.name + ".tmp").exists()  # atomic write leaves no temp file
 
 

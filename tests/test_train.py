@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -64,7 +65,9 @@ def test_checkpoints_carry_their_context(learned):
     assert meta.metrics["val_rmse_deg"] == pytest.approx(s["val_rmse_deg"])
     assert meta.epoch == s["best_epoch"] and meta.epochs == 5
     last_meta, payload = read_checkpoint(out / "last.ckpt")
-    assert last_meta.epoch == 5 and "adam" in payload["optimizer"]
+    assert last_meta.epoch == 5 and payload["optimizer"]["state"]
+    assert payload["train_state"]["best_epoch"] == s["best_epoch"]
+    assert len(json.loads(payload["train_state"]["history"])) == 5
 
 
 def test_resume_continues_exactly(tmp_path):
@@ -97,6 +100,9 @@ def test_existing_run_and_missing_resume(tmp_path):
         train(cfg(tmp_path))
     with pytest.raises(CheckpointError, match="no such checkpoint file to resume from"):
         train(cfg(tmp_path / "empty", resume=True))
+    shutil.copy(tmp_path / "best.ckpt", tmp_path / "last.ckpt")  # weights, no training state
+    with pytest.raises(CheckpointError, match="no training state to resume"):
+        train(cfg(tmp_path, epochs=2, resume=True))
 
 
 def test_budgets(tmp_path):
