@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from stlstm.runtime.can_tx import CanSender, TxResult
@@ -52,7 +52,8 @@ class StepTimings:
     latency_ns: int = 0
 
     def as_dict(self) -> dict[str, float]:
-        return {**asdict(self), "latency_ms": self.latency_ns / 1e6}
+        # vars(), not dataclasses.asdict(): asdict deep-copies every field, on every logged step.
+        return {**vars(self), "latency_ms": self.latency_ns / 1e6}
 
 
 @dataclass
