@@ -30,12 +30,6 @@ from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
 from stlstm.runtime.envelope import Command, Fault, State
 
 
-@pytest.fixture(autouse=True)
-def _no_leaked_buses():
-    with no_leaked_buses():
-        yield
-
-
 def test_leak_check_sees_an_open_bus_and_shuts_it():
     with BusTracker() as tracker:
         closed = can.Bus(interface="virtual", channel=unique_channel("leak"))

@@ -18,7 +18,6 @@ from runtime_helpers import (
     drain,
     kernel_has_can,
     level_frames,
-    no_leaked_buses,
     offline_outputs,
     ramp_levels,
     unique_channel,
@@ -39,12 +38,6 @@ from stlstm.runtime.replay import main as replay_main
 from stlstm.runtime.sources import VideoSource
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_buses():
-    with no_leaked_buses():
-        yield
 PERMISSIVE = ["--max-rate-deg-s", "1000000", "--max-angle-deg", "300", "--stale-periods", "100"]
 
 

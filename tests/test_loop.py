@@ -21,7 +21,6 @@ from runtime_helpers import (
     drain,
     level_frames,
     make_drive,
-    no_leaked_buses,
     offline_outputs,
     ramp_levels,
     unique_channel,
@@ -61,12 +60,6 @@ DBC = SteeringDbc(DEFAULT_DBC_PATH)
 PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e6,
                             stale_after_periods=100.0, recover_after_frames=3)
 HALF_LSB = 0.005
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_buses():
-    with no_leaked_buses():
-        yield
 
 
 @dataclass

@@ -6,7 +6,7 @@ import copy
 
 import pytest
 from onnx_fixtures import write_mean_model
-from runtime_helpers import no_leaked_buses, unique_channel
+from runtime_helpers import unique_channel
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
@@ -21,12 +21,6 @@ from stlstm.runtime.model_file import load_model
 from stlstm.runtime.replay import ReplayError, main, replay
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_buses():
-    with no_leaked_buses():
-        yield
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,9 @@ is up; with ``STLSTM_HIL_REQUIRED=1`` (as in CI) that is an error instead. Run t
 (``sudo tools/vcan_setup.sh`` then ``pytest tests/hil``) or inside the qemu VM
 (``python3 tools/vcan_vm.py -- .venv/bin/python -m pytest tests/hil``).
 
-An autouse fixture fails any test that leaves a python-can bus open (python-can's own
-``test/conftest.py`` habit): buses must be shut down, best with ``with can.Bus(...)``.
+The autouse fixture of tests/conftest.py fails any test that leaves a python-can bus open
+(python-can's own ``test/conftest.py`` habit): buses must be shut down, best with
+``with can.Bus(...)``.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ TESTS_DIR = HIL_DIR.parent
 REPO_ROOT = TESTS_DIR.parent
 if str(TESTS_DIR) not in sys.path:  # tests/ helpers (onnx_fixtures, ...) as top-level modules
     sys.path.insert(0, str(TESTS_DIR))
-from runtime_helpers import BusTracker, no_leaked_buses  # needs TESTS_DIR on the path
+from runtime_helpers import BusTracker  # needs TESTS_DIR on the path
 
 CHANNEL = "vcan0"
 
@@ -68,13 +69,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         item.add_marker(pytest.mark.hil)
         if reason is not None:
             item.add_marker(pytest.mark.skip(reason=f"{reason}; run them {HOW_TO_RUN}"))
-
-
-@pytest.fixture(autouse=True)
-def no_leaked_bus() -> Iterator[None]:
-    """Fail the test if it leaves a CAN bus open (and shut the bus down)."""
-    with no_leaked_buses():
-        yield
 
 
 @pytest.fixture
