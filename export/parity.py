@@ -14,7 +14,7 @@ import numpy as np
 import onnxruntime as ort
 import torch
 from stlstm.export.metadata import CLIP_INPUT, STEERING_OUTPUT
-from stlstm.models.checkpoint import CheckpointMeta, geometry_of
+from stlstm.models.checkpoint import CheckpointMeta, geometry_of, val_fraction_of
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.clips import clip_targets, read_clip, split_train_val
 from stlstm.runtime.data.spec import load_drives
@@ -23,7 +23,6 @@ from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
 from torch import nn
 
 MIN_PARITY_CLIPS = 50
-DEFAULT_VAL_FRACTION = 0.2  # stlstm-train's default
 PARITY_SEED = 1234  # synthetic drive seed for the checks (not a training seed)
 
 
@@ -92,8 +91,7 @@ def data_clips(
     """Up to ``count`` clips of ``split`` ("train" | "val", the training side's time split, with
     the checkpoint's ``val_fraction``), spread evenly over it. Raises DataError for bad data."""
     drives = load_drives(spec) if drives is None else drives
-    val_fraction = float(meta.metrics.get("val_fraction", DEFAULT_VAL_FRACTION))
-    train, val = split_train_val(drives, meta.clip_len, val_fraction)
+    train, val = split_train_val(drives, meta.clip_len, val_fraction_of(meta))
     refs = val if split == "val" else train
     if len(refs) > count:
         idx = np.linspace(0, len(refs) - 1, count).round().astype(int)

@@ -22,6 +22,7 @@ from stlstm.runtime.preprocess import FrameGeometry
 from torch import nn
 
 FORMAT = "stlstm-checkpoint/1"
+DEFAULT_VAL_FRACTION = 0.2  # stlstm-train's, also for a checkpoint that does not record its own
 
 
 class CheckpointError(ValueError):
@@ -62,6 +63,12 @@ def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
         crop_bottom_frac=meta.crop_bottom_frac,
         resize_interp=meta.resize_interp,
     )
+
+
+def val_fraction_of(meta: CheckpointMeta) -> float:
+    """The validation fraction the checkpoint was trained with (``metrics["val_fraction"]``,
+    written by stlstm-train; the default when it is not recorded)."""
+    return float(meta.metrics.get("val_fraction", DEFAULT_VAL_FRACTION))
 
 
 def save_checkpoint(

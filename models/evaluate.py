@@ -24,6 +24,7 @@ from stlstm.models.checkpoint import (
     CheckpointMeta,
     geometry_of,
     load_checkpoint,
+    val_fraction_of,
 )
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
 from stlstm.models.metrics import (
@@ -40,7 +41,6 @@ from stlstm.runtime.data.spec import load_drives, parse_data_spec
 from stlstm.runtime.preprocess import FrameGeometry
 from torch import nn
 
-DEFAULT_VAL_FRACTION = 0.2
 EVAL_BATCH = 64
 
 
@@ -95,7 +95,7 @@ def predict(net: nn.Module, dataset: ClipDataset, batch_size: int = EVAL_BATCH) 
 def _val_fraction(config: EvalConfig, metas: Sequence[tuple[str, CheckpointMeta]]) -> float:
     if config.val_fraction is not None:
         return config.val_fraction
-    fractions = {p: m.metrics.get("val_fraction", DEFAULT_VAL_FRACTION) for p, m in metas}
+    fractions = {p: val_fraction_of(m) for p, m in metas}
     if len(set(fractions.values())) > 1:
         found = ", ".join(f"{p}: {f}" for p, f in fractions.items())
         raise EvalError(f"checkpoints were trained with different val fractions ({found}); "

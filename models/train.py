@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from stlstm.models.checkpoint import (
+    DEFAULT_VAL_FRACTION,
     CheckpointError,
     CheckpointMeta,
     load_checkpoint,
@@ -66,7 +67,7 @@ class TrainConfig:
     seed: int = 0
     lr: float = 1e-3
     batch_size: int = 20  # the paper's
-    val_fraction: float = 0.2
+    val_fraction: float = DEFAULT_VAL_FRACTION
     max_train_clips: int | None = None  # a seeded random subset of the training clips
     max_minutes: float | None = None  # training wall-clock budget (preparation excluded)
     resume: bool = False
@@ -402,7 +403,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--batch-size", type=int, default=20)
-    p.add_argument("--val-fraction", type=float, default=0.2)
+    p.add_argument("--val-fraction", type=float, default=DEFAULT_VAL_FRACTION)
     p.add_argument("--max-train-clips", type=int, help="train on a seeded subset of this many")
     p.add_argument("--max-minutes", type=float, help="stop training after this wall-clock time")
     p.add_argument("--resume", action="store_true", help="continue DIR/last.ckpt")
