@@ -26,10 +26,6 @@ MIN_PARITY_CLIPS = 50
 PARITY_SEED = 1234  # synthetic drive seed for the checks (not a training seed)
 
 
-class ParityError(ValueError):
-    """The exported graph disagrees with the torch model beyond the tolerance."""
-
-
 def pattern_frames(n: int, h: int, w: int, seed: int) -> np.ndarray:
     """(n, h, w, 3) uint8 frames in time order: a drifting smooth pattern plus noise, with a
     few saturated (all 0 / all 255) and pure-noise frames mixed in."""
