@@ -84,9 +84,14 @@ class StepRecord:
     events: list[tuple[str, str]] = field(default_factory=list)
 
 
+MAX_KEPT_TIMINGS = 72_000  # per-frame timings kept in RunSummary (1 hour at 20 Hz)
+
+
 @dataclass
 class RunSummary:
-    """What a run did; ``timings`` has one entry per processed frame."""
+    """What a run did; ``timings`` has one entry per processed frame, for the most recent
+    frames only: a run on a car lasts hours, so the list is bounded (``MAX_KEPT_TIMINGS``, about
+    an hour at 20 Hz; the MCAP log keeps every frame's timings)."""
 
     runner: str = ""
     frames: int = 0
@@ -165,7 +170,10 @@ class Pipeline:
         record = self._record("frame", frame, inference, input_deg, faults, failed, command,
                               command_tx, status_tx, timings, dropped_since_last, events)
         timings = replace(timings, log_ns=self._log(record))
-        self.summary.timings.append(timings)
+        kept = self.summary.timings
+        kept.append(timings)
+        if len(kept) > MAX_KEPT_TIMINGS:
+            del kept[: len(kept) - MAX_KEPT_TIMINGS // 2]  # amortised: one cut per half-window
         return timings
 
     def _frame_faults(self, frame: Frame, dropped: int, events: list[tuple[str, str]]) -> Fault:

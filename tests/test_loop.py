@@ -377,3 +377,20 @@ def test_max_frames_and_duration_end_a_run(tmp_path):
     r = run(tmp_path, path, DriveSource([drive]), stream=False, duration_s=0.3)
     assert r.summary.end_reason == "duration" and 0 < r.summary.frames < 200
     assert time.monotonic() - start < 3.0
+
+
+def test_kept_timings_are_bounded(tmp_path, monkeypatch):
+    """A long run keeps only the most recent per-frame timings in memory (the MCAP has all)."""
+    import stlstm.runtime.loop as loop_module
+
+    monkeypatch.setattr(loop_module, "MAX_KEPT_TIMINGS", 8)
+    n = 30
+    drive = SyntheticDrive(n_frames=n, seed=5)
+    path = write_mean_model(tmp_path / "m", stream=True)
+    r = run(tmp_path, path, DriveSource([drive.as_drive()], rate_hz=0))
+
+    assert r.summary.frames == n
+    kept = [t.frame_index for t in r.summary.timings]
+    assert 4 <= len(kept) <= 8
+    assert kept == list(range(n - len(kept), n))  # the newest, in order
+    assert len(r.log.topic(TOPIC_TIMING)) == n
