@@ -192,14 +192,17 @@ def _profile(report: dict[str, Any]) -> list[str]:
     prof = report.get("ort_profile")
     if not prof:
         return []
-    lines = ["", "costliest operators (onnxruntime profile, mean per run):"]
+    head = ("costliest operators (onnxruntime profile, mean per run; Conv/Gemm: FLOP rate, "
+            "others: tensor bytes read + written per second):")
+    lines = ["", head]
     for way, parts in prof.items():
         for part, p in parts.items():
             top = ", ".join(f"{s['name']} x{s['calls_per_run']:.0f} "
-                            f"{s['mean_us_per_run'] / 1e3:.2f} ms ({s['share']:.0%}"
-                            + (f", {s['gflops']:.0f} GFLOP/s)" if s["gflops"] is not None
-                               else ")")
-                            for s in p["by_op_type"][:5])
+                            f"{s['mean_us_per_run'] / 1e3:.2f} ms ({s['share']:.0%}, "
+                            + (f"{s['gflops']:.0f} GFLOP/s" if s["category"] == "mac"
+                               and s["gflops"] is not None else f"{s['gb_s']:.0f} GB/s")
+                            + ")"
+                            for s in p["by_op_type"][:6])
             cat = p["time_by_category_us"]
             total = max(p["node_us_per_run"], 1e-9)
             lines.append(f"  {way} {part}: {total / 1e3:.2f} ms in nodes: Conv/Gemm "

@@ -34,6 +34,7 @@ class NodeEvent:
     parameter_bytes: int
     flops: int
     category: str  # "mac" | "elementwise" | "none" (see roofline.node_flops)
+    tensor_bytes: int  # bytes of every input and output tensor the profile lists (read + written)
 
     @property
     def flops_known(self) -> bool:
@@ -53,9 +54,27 @@ class OpSummary:
     share: float  # of the summed node time
     flops_per_run: int | None  # None: a prepacked weight hides the shape
     gflops: float | None  # achieved FLOP rate while this node ran
+    gb_s: float  # tensor bytes read + written per second while it ran (vs the copy bandwidth)
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
+
+
+_DTYPE_BYTES = {"float": 4, "uint8": 1, "int8": 1, "int32": 4, "int64": 8, "float16": 2,
+                "double": 8, "bool": 1, "int16": 2, "uint16": 2}
+
+
+def _tensor_bytes(entries: object) -> int:
+    total = 0
+    for entry in entries if isinstance(entries, list) else []:
+        if isinstance(entry, dict) and entry:
+            dtype, dims = next(iter(entry.items()))
+            if isinstance(dims, list):
+                count = 1
+                for d in dims:
+                    count *= int(d)
+                total += count * _DTYPE_BYTES.get(str(dtype), 4)
+    return total
 
 
 def _shapes(entries: object) -> tuple[tuple[int, ...] | None, ...]:
@@ -113,6 +132,8 @@ def parse_events(events: list) -> list[NodeEvent]:
             parameter_bytes=int(args.get("parameter_size", 0) or 0),
             flops=flops,
             category=category,
+            tensor_bytes=_tensor_bytes(args.get("input_type_shape"))
+            + _tensor_bytes(args.get("output_type_shape")),
         ))
     return nodes
 
@@ -145,6 +166,7 @@ def summarize(nodes: list[NodeEvent], runs: int, by: str = "op_type") -> list[Op
             share=dur / total_us,
             flops_per_run=flops // runs if known else None,
             gflops=(flops / (dur * 1e-6) / 1e9 if dur else 0.0) if known else None,
+            gb_s=sum(e.tensor_bytes for e in evs) / (dur * 1e-6) / 1e9 if dur else 0.0,
         ))
     return sorted(out, key=lambda s: -s.mean_us_per_run)
 

@@ -228,6 +228,8 @@ def test_profile_summary_orders_by_time():
     summary = ort_profile.summarize(nodes, ort_profile.model_runs(events))
     assert [s.name for s in summary] == ["Sigmoid", "Conv"]
     assert summary[0].mean_us_per_run == 25.0 and summary[1].flops_per_run == 2 * 128 * 27 // 2
+    # Sigmoid: 128 floats in, 128 out, 50 us over the two runs.
+    assert summary[0].gb_s == pytest.approx(2 * 128 * 4 / 50e-6 / 1e9)
     assert ort_profile.one_run_cost(nodes, 2) == ((2 * 128 * 27 + 128) // 2, 432)
 
 
