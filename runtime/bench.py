@@ -671,6 +671,9 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
     threads = config.threads or len(cores)
     contract = read_graph_file(config.model_path, GRAPH_UNROLLED).contract
     rate_hz = config.rate_hz if config.rate_hz is not None else contract.frame_rate_hz
+    if config.checkpoint is not None:
+        bench_torch.check_checkpoint(config.checkpoint, contract.model, contract.preset,
+                                     contract.checkpoint_sha256)
     ways, missing = plan_ways(config.model_path, config.int8_path)
     progress(f"counting FLOPs and weight bytes of {len(ways)} way(s)")
     costs, cost_errors = count_costs(ways)

@@ -41,6 +41,37 @@ def torch_available() -> bool:
     return importlib.util.find_spec("torch") is not None
 
 
+def check_checkpoint(checkpoint: str | Path, model: str, preset: str,
+                     expected_sha256: str = "") -> str:
+    """Check, before any timing, that ``checkpoint`` is the model's; returns its sha256.
+
+    With the contract's hash the file's hash decides; without it, the checkpoint's header must
+    name ``model``/``preset``. Raises TorchBenchError.
+    """
+    if not torch_available():
+        raise TorchBenchError("torch is not installed (pip install 'stlstm[train]')")
+    from stlstm.models.checkpoint import CheckpointError, file_sha256, read_checkpoint
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise TorchBenchError(f"--checkpoint {path}: no such file")
+    digest = file_sha256(path)
+    if expected_sha256:
+        if digest != expected_sha256:
+            raise TorchBenchError(
+                f"{path}: sha256 {digest[:12]}... but the ONNX model was exported from "
+                f"checkpoint {expected_sha256[:12]}...: not the same weights")
+        return digest
+    try:
+        meta, _ = read_checkpoint(path)
+    except CheckpointError as e:
+        raise TorchBenchError(str(e)) from None
+    if (meta.model, meta.preset) != (model, preset):
+        raise TorchBenchError(f"{path}: a {meta.model}/{meta.preset} checkpoint, but the model is "
+                              f"{model}/{preset}")
+    return digest
+
+
 def load_eager_model(checkpoint: str | Path, model: str, preset: str,
                      expected_sha256: str = ""):
     """The checkpoint's torch model in eval mode, and its sha256.

@@ -185,6 +185,9 @@ def test_bad_input_one_line_error(tiny_files, capsys):
     assert "--cores: 999 not usable" in capsys.readouterr().err
     assert bench.main(["--model", str(model), "--frames", "2"]) == 2
     assert "--frames: at least 5" in capsys.readouterr().err
+    other = make_checkpoint(model.with_name("other.ckpt"), seed=1)
+    assert bench.main(["--model", str(model), "--checkpoint", str(other)]) == 2
+    assert "not the same weights" in capsys.readouterr().err
 
 
 def test_stats_and_roofline_units():
