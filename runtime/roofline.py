@@ -45,7 +45,7 @@ class ModelCostError(RuntimeError):
 
 def node_flops(op_type: str, input_shapes: Sequence[Shape | None],
                output_shapes: Sequence[Shape | None]) -> tuple[int, str]:
-    """(FLOPs, category) of one node from its tensor shapes; category "mac" | "elementwise" | "none".
+    """(FLOPs, category) of one node from its shapes; category "mac", "elementwise" or "none".
 
     Conv-like: 2 * |out| * prod(W.shape[1:]) (W is (M, C/group, k...)). MatMul/Gemm-like:
     2 * |out| * K with K = |A| / prod(A.shape[:-1]) for MatMul and |A| / out.shape[0] for Gemm.

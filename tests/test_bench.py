@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from export_fixtures import make_checkpoint
-from stlstm.runtime import bench, bench_report, ort_profile, roofline, stats
+from stlstm.runtime import bench, bench_report, bench_ways, ort_profile, roofline, stats
 
 FRAMES = 12
 
@@ -63,11 +64,11 @@ def bench_run(tiny_files, tmp_path_factory) -> tuple[int, dict, Path, str]:
     import io
 
     text = io.StringIO()
-    affinity = bench.os.sched_getaffinity(0)
+    affinity = os.sched_getaffinity(0)
     try:
         rc = bench.main(argv, out=text)
     finally:
-        bench.os.sched_setaffinity(0, affinity)  # the bench pins the whole process
+        os.sched_setaffinity(0, affinity)  # the bench pins the whole process
     report = json.loads((out / "bench.json").read_text()) if rc == 0 else {}
     return rc, report, out, text.getvalue()
 
@@ -92,23 +93,23 @@ def test_report_complete(bench_run):
     assert peak["gemm_gflops"] > 0 and peak["read_gb_s"] > 0 and peak["copy_gb_s"] > 0
     assert report["model"]["preset"] == "tiny"
     assert report["command"].startswith("stlstm-bench --model")
-    assert set(report["ways"]) == {bench.WAY_UNROLLED, bench.WAY_STREAMING,
-                                   bench.WAY_INT8_UNROLLED, bench.WAY_INT8_STREAMING,
-                                   bench.WAY_TORCH}
-    assert report["ways"][bench.WAY_INT8_UNROLLED] == {
+    assert set(report["ways"]) == {bench_ways.WAY_UNROLLED, bench_ways.WAY_STREAMING,
+                                   bench_ways.WAY_INT8_UNROLLED, bench_ways.WAY_INT8_STREAMING,
+                                   bench_ways.WAY_TORCH}
+    assert report["ways"][bench_ways.WAY_INT8_UNROLLED] == {
         "available": False, "reason": "no INT8 model (export with --int8, or pass --int8 PATH)"}
     assert "way" in text and "ort_streaming" in text  # the table was printed
 
 
-@pytest.mark.parametrize("way", [bench.WAY_UNROLLED, bench.WAY_STREAMING])
+@pytest.mark.parametrize("way", [bench_ways.WAY_UNROLLED, bench_ways.WAY_STREAMING])
 def test_loop_ways(bench_run, way):
     _, report, _, _ = bench_run
     w = report["ways"][way]
     for key in bench_report.WAY_KEYS:
         assert key in w, key
     assert w["available"] is True
-    assert w["runner"] == ("streaming" if way == bench.WAY_STREAMING else "unrolled")
-    for stage in bench.STAGES:
+    assert w["runner"] == ("streaming" if way == bench_ways.WAY_STREAMING else "unrolled")
+    for stage in bench_ways.STAGES:
         _check_stats(w["stages"][stage], f"{way} {stage}")
     _check_stats(w["service"], f"{way} service")
     _check_stats(w["end_to_end"], f"{way} end_to_end")
@@ -137,7 +138,7 @@ def test_loop_ways(bench_run, way):
 
 def test_torch_eager_same_weights(bench_run):
     _, report, _, _ = bench_run
-    t = report["ways"][bench.WAY_TORCH]
+    t = report["ways"][bench_ways.WAY_TORCH]
     for key in bench_report.TORCH_KEYS:
         assert key in t, key
     _check_stats(t["stages"]["infer"], "torch infer")
@@ -164,16 +165,16 @@ def test_outputs_written(bench_run):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["plot"] == {"path": str(png), "error": None}
     prof = report["ort_profile"]
-    assert set(prof) == {bench.WAY_UNROLLED, bench.WAY_STREAMING}
-    assert set(prof[bench.WAY_STREAMING]) == {"head", "tail"}
-    top = prof[bench.WAY_UNROLLED]["unrolled"]
+    assert set(prof) == {bench_ways.WAY_UNROLLED, bench_ways.WAY_STREAMING}
+    assert set(prof[bench_ways.WAY_STREAMING]) == {"head", "tail"}
+    top = prof[bench_ways.WAY_UNROLLED]["unrolled"]
     assert Path(top["file"]).is_file() and top["runs"] > 0
     assert top["by_op_type"] and "costliest operators" in text
     times = [s["mean_us_per_run"] for s in top["by_op_type"]]
     assert times == sorted(times, reverse=True)
     targets = report["targets"]
-    assert targets["p99_ms"] is None and set(targets["ways"]) == {bench.WAY_UNROLLED,
-                                                                 bench.WAY_STREAMING}
+    assert targets["p99_ms"] is None and set(targets["ways"]) == {bench_ways.WAY_UNROLLED,
+                                                                 bench_ways.WAY_STREAMING}
 
 
 def test_bad_input_one_line_error(tiny_files, capsys):
@@ -239,7 +240,8 @@ def test_profile_summary_orders_by_time():
 def test_bench_modules_do_not_import_torch():
     import subprocess
 
-    code = ("import sys; import stlstm.runtime.bench, stlstm.runtime.bench_torch, "
+    code = ("import sys; import stlstm.runtime.bench, stlstm.runtime.bench_ways, "
+            "stlstm.runtime.bench_torch, "
             "stlstm.runtime.roofline, stlstm.runtime.stats, stlstm.runtime.ort_profile, "
             "stlstm.runtime.bench_report; print('torch' in sys.modules)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -255,7 +257,7 @@ def test_windows_match_the_loop_preprocessing():
         frame_rate_hz=20.0, output_name="steering_deg", steering_units="deg",
         steering_min_deg=-25.0, steering_max_deg=25.0)
     images = [np.full((160, 320, 3), v, np.uint8) for v in (10, 20, 30, 40)]
-    windows = bench.model_windows(images, contract)
+    windows = bench_ways.model_windows(images, contract)
     assert [i for i, _ in windows] == [2, 3]
     assert windows[1][1].shape == (1, 3, 16, 32, 3)
     assert [int(windows[1][1][0, t, 0, 0, 0]) for t in range(3)] == [20, 30, 40]
