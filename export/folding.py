@@ -81,8 +81,6 @@ class FoldedSTLSTM:
 
     config: STLSTMConfig
     cells: list[FoldedCell]
-    y_scale: np.ndarray  # (1, F, 1, 1): the last BatchNorm, for the streaming states a_y, b_y*
-    y_shift: np.ndarray
     conv3d_w64: np.ndarray  # (3, T*F, k, k) float64, channel t*F + f, BatchNorm NOT folded
     conv3d_b64: np.ndarray  # (3,)
     last_scale64: np.ndarray  # (F,)
@@ -167,8 +165,6 @@ def fold_stlstm(net: STLSTM) -> FoldedSTLSTM:
     return FoldedSTLSTM(
         config=c,
         cells=cells,
-        y_scale=_f32(last_scale.reshape(1, -1, 1, 1)),
-        y_shift=_f32(last_shift.reshape(1, -1, 1, 1)),
         conv3d_w64=w2,
         conv3d_b64=net.conv3d.bias.detach().double().numpy(),
         last_scale64=last_scale,

@@ -62,6 +62,66 @@ def _const(g: GraphBuilder, value, name: str, dtype=np.float32) -> str:
     return g.cached(name, lambda: g.const(value, name, dtype))
 
 
+def _gates_to_state(
+    g: GraphBuilder,
+    cell: FoldedCell,
+    gates: str,
+    c_prev: str | None,
+    tag: str,
+    layer: str,
+    out: tuple[str, str] | None,
+    peephole_done: bool = False,
+) -> tuple[str, str]:
+    """Pre-activations (1, 4F, H, W), gate order i, f, c, o -> (H, C). ``c_prev`` None is the
+    zero state (no forget gate, no i/f peepholes); ``peephole_done``: the i/f peephole terms on
+    C_{t-1} are already in ``gates`` (the streaming head's precomputed recurrent part)."""
+    shape4 = _const(g, [4, cell.filters, *cell.w_co.shape[2:]], f"{layer}.shape4", np.int64)
+    gates = g.op("Reshape", [gates, shape4], f"{tag}.gates4")  # (4, F, H, W): i, f, c, o
+    h_name, c_name = out if out is not None else (None, None)
+    if c_prev is None:
+        # C_{t-1} = 0: C = i o tanh(g_c); the forget gate and the i/f peepholes vanish.
+        sizes = _const(g, [1, 1, 1, 1], "split_1_1_1_1", np.int64)
+        g_i, _g_f, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=4, axis=0)
+        i = g.op("Sigmoid", [g_i], f"{tag}.i")
+        c = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.c", out=c_name)
+    else:
+        sizes = _const(g, [2, 1, 1], "split_2_1_1", np.int64)
+        g_if, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=3, axis=0)
+        if not peephole_done:
+            w_cif = _const(g, cell.w_cif, f"{layer}.w_cif")
+            peep = g.op("Mul", [w_cif, c_prev], f"{tag}.peep_if")  # (2,F,H,W) o (1,F,H,W)
+            g_if = g.op("Add", [g_if, peep], f"{tag}.pre_if")
+        a_if = g.op("Sigmoid", [g_if], f"{tag}.if")
+        i, f = g.op("Split", [a_if], f"{tag}.i_f", n_out=2, axis=0)
+        keep = g.op("Mul", [f, c_prev], f"{tag}.f_c")
+        write = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.i_g")
+        c = g.op("Add", [keep, write], f"{tag}.c", out=c_name)
+    w_co = _const(g, cell.w_co, f"{layer}.w_co")
+    o_pre = g.op("Add", [g_o, g.op("Mul", [w_co, c], f"{tag}.peep_o")], f"{tag}.pre_o")
+    o = g.op("Sigmoid", [o_pre], f"{tag}.o")
+    h = g.op("Mul", [o, g.op("Tanh", [c], f"{tag}.tanh_c")], f"{tag}.h", out=h_name)
+    return h, c
+
+
+def _input_gates(g: GraphBuilder, cell: FoldedCell, x: str, tag: str, layer: str,
+                 h_prev: str | None, with_bias: bool) -> str:
+    """W_x * X [+ W_h * H_{t-1}] [+ bias]: one Conv (over Concat(X, H) when ``h_prev`` is set)."""
+    pad = cell.kernel // 2
+    if cell.in_shift is not None:  # the BatchNorm below, as h + b / s (its scale is in w_x)
+        x = g.op("Add", [x, _const(g, cell.in_shift, f"{layer}.in_shift")], f"{tag}.x_bn")
+    if h_prev is None:
+        conv_in = [x, _const(g, cell.w_x, f"{layer}.w_x")]
+    else:
+        xh = g.op("Concat", [x, h_prev], f"{tag}.xh", axis=1)
+        conv_in = [xh, _const(g, cell.w_xh, f"{layer}.w_xh")]
+    if with_bias and cell.bias_map is None:
+        conv_in.append(_const(g, cell.bias, f"{layer}.bias"))
+    gates = g.op("Conv", conv_in, f"{tag}.gates", kernel_shape=[cell.kernel] * 2, pads=[pad] * 4)
+    if with_bias and cell.bias_map is not None:
+        gates = g.op("Add", [gates, _const(g, cell.bias_map, f"{layer}.bias_map")], f"{tag}.gates_b")
+    return gates
+
+
 def convlstm_step(
     g: GraphBuilder,
     cell: FoldedCell,
@@ -75,45 +135,47 @@ def convlstm_step(
 
     x: (1, C_in, H, W) raw input (the previous layer's H: its BatchNorm is folded in here).
     ``out`` names the (H, C) tensors exactly (graph outputs of the streaming tail).
+    At the zero state the W_h conv, the forget gate and the peephole terms on C_{t-1} are dropped.
     """
-    pad = cell.kernel // 2
-    if cell.in_shift is not None:  # the BatchNorm below, as h + b / s (its scale is in w_x)
-        x = g.op("Add", [x, _const(g, cell.in_shift, f"{layer}.in_shift")], f"{tag}.x_bn")
     if state is None:
-        conv_in = [x, _const(g, cell.w_x, f"{layer}.w_x")]
-    else:
-        h_prev, c_prev = state
-        xh = g.op("Concat", [x, h_prev], f"{tag}.xh", axis=1)
-        conv_in = [xh, _const(g, cell.w_xh, f"{layer}.w_xh")]
+        gates = _input_gates(g, cell, x, tag, layer, None, True)
+        return _gates_to_state(g, cell, gates, None, tag, layer, out)
+    h_prev, c_prev = state
+    gates = _input_gates(g, cell, x, tag, layer, h_prev, True)
+    return _gates_to_state(g, cell, gates, c_prev, tag, layer, out)
+
+
+def recurrent_gates(g: GraphBuilder, cell: FoldedCell, h_prev: str, c_prev: str, tag: str,
+                    layer: str, out: str | None = None) -> str:
+    """The part of a step's pre-activations that depends on the state only:
+    W_h * H_{t-1} + bias + [w_ci o C_{t-1}; w_cf o C_{t-1}; 0; 0], (1, 4F, H, W)."""
+    pad = cell.kernel // 2
+    w_h = np.ascontiguousarray(cell.w_xh[:, cell.w_x.shape[1]:])
+    conv_in = [h_prev, _const(g, w_h, f"{layer}.w_h")]
     if cell.bias_map is None:
         conv_in.append(_const(g, cell.bias, f"{layer}.bias"))
-    gates = g.op("Conv", conv_in, f"{tag}.gates", kernel_shape=[cell.kernel] * 2, pads=[pad] * 4)
+    gates = g.op("Conv", conv_in, f"{tag}.rec", kernel_shape=[cell.kernel] * 2, pads=[pad] * 4)
     if cell.bias_map is not None:
-        gates = g.op("Add", [gates, _const(g, cell.bias_map, f"{layer}.bias_map")], f"{tag}.gates_b")
+        gates = g.op("Add", [gates, _const(g, cell.bias_map, f"{layer}.bias_map")], f"{tag}.rec_b")
     shape4 = _const(g, [4, cell.filters, *cell.w_co.shape[2:]], f"{layer}.shape4", np.int64)
-    gates = g.op("Reshape", [gates, shape4], f"{tag}.gates4")  # (4, F, H, W): i, f, c, o
-    h_name, c_name = out if out is not None else (None, None)
-    if state is None:
-        # C_{t-1} = 0: C = i o tanh(g_c); the forget gate and the i/f peepholes vanish.
-        sizes = _const(g, [1, 1, 1, 1], "split_1_1_1_1", np.int64)
-        g_i, _g_f, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=4, axis=0)
-        i = g.op("Sigmoid", [g_i], f"{tag}.i")
-        c = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.c", out=c_name)
-    else:
-        sizes = _const(g, [2, 1, 1], "split_2_1_1", np.int64)
-        g_if, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=3, axis=0)
-        w_cif = _const(g, cell.w_cif, f"{layer}.w_cif")
-        peep = g.op("Mul", [w_cif, c_prev], f"{tag}.peep_if")  # (2,F,H,W) o (1,F,H,W)
-        a_if = g.op("Sigmoid", [g.op("Add", [g_if, peep], f"{tag}.pre_if")], f"{tag}.if")
-        i, f = g.op("Split", [a_if], f"{tag}.i_f", n_out=2, axis=0)
-        keep = g.op("Mul", [f, c_prev], f"{tag}.f_c")
-        write = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.i_g")
-        c = g.op("Add", [keep, write], f"{tag}.c", out=c_name)
-    w_co = _const(g, cell.w_co, f"{layer}.w_co")
-    o_pre = g.op("Add", [g_o, g.op("Mul", [w_co, c], f"{tag}.peep_o")], f"{tag}.pre_o")
-    o = g.op("Sigmoid", [o_pre], f"{tag}.o")
-    h = g.op("Mul", [o, g.op("Tanh", [c], f"{tag}.tanh_c")], f"{tag}.h", out=h_name)
-    return h, c
+    gates = g.op("Reshape", [gates, shape4], f"{tag}.rec4")  # (4, F, H, W)
+
+    def make_w_cif4() -> str:
+        w = np.zeros((4, *cell.w_cif.shape[1:]), np.float32)
+        w[:2] = cell.w_cif
+        return g.const(w, f"{layer}.w_cif4")
+
+    w_cif4 = g.cached(f"{layer}.w_cif4", make_w_cif4)
+    pre = g.op("Add", [gates, g.op("Mul", [w_cif4, c_prev], f"{tag}.rec_peep")], f"{tag}.rec_pre")
+    shape = _const(g, [1, 4 * cell.filters, *cell.w_co.shape[2:]], f"{layer}.shape1", np.int64)
+    return g.op("Reshape", [pre, shape], f"{tag}.rec_flat", out=out)
+
+
+def convlstm_step_pre(g: GraphBuilder, cell: FoldedCell, x: str, rec: str, c_prev: str,
+                      tag: str, layer: str) -> tuple[str, str]:
+    """One step from a precomputed ``recurrent_gates`` ``rec``: W_x * X + rec -> (H, C)."""
+    gates = g.op("Add", [_input_gates(g, cell, x, tag, layer, None, False), rec], f"{tag}.pre")
+    return _gates_to_state(g, cell, gates, c_prev, tag, layer, None, peephole_done=True)
 
 
 def convlstm_column(
@@ -135,21 +197,20 @@ def convlstm_column(
     return out
 
 
-def batchnorm_last(g: GraphBuilder, folded: FoldedSTLSTM, h: str, name: str | None = None) -> str:
-    """The last layer's BatchNorm as Mul/Add (only for streaming states; the graphs fold it)."""
-    y = g.op("Mul", [h, _const(g, folded.y_scale, "bn_last.scale")], "bn_last.mul")
-    return g.op("Add", [y, _const(g, folded.y_shift, "bn_last.shift")], "bn_last", out=name)
-
-
 def stlstm_head(g: GraphBuilder, folded: FoldedSTLSTM, ys: list[tuple[str, bool]]) -> str:
     """Conv3D (+ pool) + dense head over the last layer's outputs [(tensor, is_raw_H)] -> steering_deg."""
-    c = folded.config
     w, b, stride = folded.head_conv(tuple(raw for _, raw in ys))
     stack = g.op("Concat", [y for y, _ in ys], "y_stack", axis=1)  # (1, T*F, H, W)
     z = g.op(
         "Conv", [stack, g.const(w, "conv3d.w"), g.const(b, "conv3d.b")], "conv3d",
         kernel_shape=list(w.shape[2:]), strides=[stride, stride], pads=[0, 0, 0, 0],
     )  # (1, 3, (H-2)//pool, (W-2)//pool): the average pool is folded in
+    return dense_head(g, folded, z)
+
+
+def dense_head(g: GraphBuilder, folded: FoldedSTLSTM, z: str) -> str:
+    """The Conv3D's (pooled) output (1, 3, H', W') -> Flatten, Dense, LeakyReLU, Dense -> steering_deg."""
+    c = folded.config
     z = g.op("Flatten", [z], "flat", axis=1)
     z = g.op(
         "Gemm", [z, g.const(folded.dense_w, "dense.w"), g.const(folded.dense_b, "dense.b")],

@@ -3,15 +3,23 @@
 Window t is (x[t-2], x[t-1], x[t]), every window from the zero ConvLSTM state; its step-columns are
 f1(x[t-2]), f2(x[t-2], x[t-1]), f3(...). Two graphs beside ``MODEL.onnx``:
 
-``MODEL.stream_head.onnx`` (critical path): ``frame_u8`` (1, H, W, 3) uint8 + the column-2 state
-    ``b_h{l}``, ``b_c{l}`` (l = 1..4) and ``b_y1``, ``b_y2`` -> ``steering_deg`` (1, 1).
-    One ConvLSTM step per layer from the b state, then the Conv3D and the dense head.
+``MODEL.stream_head.onnx`` (critical path): ``frame_u8`` (1, H, W, 3) uint8 + ``b_g{l}``, ``b_c{l}``
+    (l = 1..4) and ``b_z`` -> ``steering_deg`` (1, 1). One ConvLSTM step per layer, of which only
+    W_x * X is computed here, then the newest step's share of the Conv3D and the dense head.
 ``MODEL.stream_tail.onnx`` (after the command is sent): ``frame_u8`` + the column-1 state
-    ``a_h{l}``, ``a_c{l}``, ``a_y`` -> ``next_a_*`` (one step from the zero state over the frame)
-    and ``next_b_*`` (a second step from the a state; ``next_b_y1`` = ``a_y``).
+    ``a_h{l}``, ``a_c{l}``, ``a_z`` -> ``next_a_*`` (one step from the zero state over the frame)
+    and ``next_b_*`` (a second step from the a state, and what of the head depends on it only).
 
-States are float32 (1, F, H, W): ``*_h{l}``/``*_c{l}`` layer l's H and C, ``a_y`` / ``b_y1`` /
-``b_y2`` the last layer's BatchNorm'd output at step 1 / 1 / 2 of the column.
+Everything of the head's work that depends on the cached state only is done by the tail:
+
+- ``b_g{l}`` (1, 4F, H, W): column 2's share of step 3's gate pre-activations,
+  W_h * H + bias + [w_ci o C; w_cf o C; 0; 0] (gate order i, f, c, o); ``b_c{l}`` (1, F, H, W)
+  column 2's C (the forget gate multiplies it).
+- The Conv3D over T = 3 ('valid', one output step) is a sum over the 3 steps of 2-D convs
+  (``folding.FoldedSTLSTM.head_conv``, every step's BatchNorm folded in): ``a_z`` = step 1's
+  share over column 1 (1, 3, H', W'), ``b_z`` = a_z (of the previous frame) + step 2's share
+  + the bias. The head adds step 3's.
+- ``a_h{l}``, ``a_c{l}`` (1, F, H, W): column 1's H and C, the state of column 2's step.
 
 The protocol (generic: the runtime needs no model knowledge): keep a dict S of float32 arrays, all
 zeros, shaped like the graphs' state inputs. For each new frame: run the head with the frame and
@@ -32,10 +40,11 @@ from stlstm.export.folding import FoldedSTLSTM
 from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
 from stlstm.export.onnx_export import (
     ExportError,
-    batchnorm_last,
     convlstm_column,
+    convlstm_step_pre,
+    dense_head,
     normalized_frame,
-    stlstm_head,
+    recurrent_gates,
 )
 from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
 from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
@@ -56,13 +65,13 @@ def stream_file_names(model_file_name: str) -> tuple[str, str]:
 
 
 def head_state_names(layers: int) -> list[str]:
-    names = [f"b_{kind}{li}" for li in range(1, layers + 1) for kind in ("h", "c")]
-    return names + ["b_y1", "b_y2"]
+    names = [f"b_{kind}{li}" for li in range(1, layers + 1) for kind in ("g", "c")]
+    return names + ["b_z"]
 
 
 def tail_state_names(layers: int) -> list[str]:
     names = [f"a_{kind}{li}" for li in range(1, layers + 1) for kind in ("h", "c")]
-    return names + ["a_y"]
+    return names + ["a_z"]
 
 
 def _check_config(folded: FoldedSTLSTM) -> None:
@@ -72,50 +81,78 @@ def _check_config(folded: FoldedSTLSTM) -> None:
         )
 
 
-def _state_shape(folded: FoldedSTLSTM) -> list[int]:
+def state_shapes(folded: FoldedSTLSTM) -> dict[str, list[int]]:
+    """Every state of the split, {name: shape}: H and C (1, F, H, W), the recurrent gate
+    pre-activations ``b_g{l}`` (1, 4F, H, W) and the Conv3D partial sums (1, 3, H', W')."""
     c = folded.config
-    return [1, c.filters, c.height_px, c.width_px]
+    hw = [c.height_px, c.width_px]
+    w, _, stride = folded.head_conv((True,) * STREAM_CLIP_LEN)
+    k = w.shape[-1]
+    z_shape = [1, w.shape[0], (hw[0] - k) // stride + 1, (hw[1] - k) // stride + 1]
+    shapes: dict[str, list[int]] = {}
+    for li in range(1, c.layers + 1):
+        shapes[f"a_h{li}"] = shapes[f"a_c{li}"] = shapes[f"b_c{li}"] = [1, c.filters, *hw]
+        shapes[f"b_g{li}"] = [1, 4 * c.filters, *hw]
+    shapes["a_z"] = shapes["b_z"] = z_shape
+    return shapes
+
+
+def _conv3d_part(g: GraphBuilder, folded: FoldedSTLSTM, h: str, step: int, tag: str,
+                 with_bias: bool, out: str | None = None) -> str:
+    """Step ``step``'s (0-based) share of the Conv3D (+ pool): its 2-D conv over the raw H of
+    the last layer (that step's BatchNorm folded in), (1, 3, H', W'); the bias once."""
+    w, b, stride = folded.head_conv((True,) * STREAM_CLIP_LEN)
+    nf = folded.config.filters
+    part = np.ascontiguousarray(w[:, step * nf : (step + 1) * nf])
+    inputs = [h, g.const(part, f"conv3d.w{step}")] + ([g.const(b, "conv3d.b")] if with_bias else [])
+    return g.op("Conv", inputs, tag, kernel_shape=list(w.shape[2:]), strides=[stride, stride],
+                pads=[0, 0, 0, 0], out=out)
 
 
 def build_stream_head(folded: FoldedSTLSTM) -> onnx.ModelProto:
-    """frame + b_* -> steering_deg: the last step of every layer, the Conv3D, the dense head."""
+    """frame + b_* -> steering_deg: the last step of every layer from the precomputed recurrent
+    gates, the newest step's share of the Conv3D plus the cached ``b_z``, the dense head."""
     _check_config(folded)
     c = folded.config
     g = GraphBuilder(f"stlstm_{c.preset}_stream_head")
     frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
-    shape = _state_shape(folded)
-    s = {name: g.input(name, FLOAT, shape) for name in head_state_names(c.layers)}
+    shapes = state_shapes(folded)
+    s = {name: g.input(name, FLOAT, shapes[name]) for name in head_state_names(c.layers)}
     x = normalized_frame(g, frame)
-    states = [(s[f"b_h{li}"], s[f"b_c{li}"]) for li in range(1, c.layers + 1)]
-    col = convlstm_column(g, folded, x, states, "t3")
-    stlstm_head(g, folded, [(s["b_y1"], False), (s["b_y2"], False), (col[-1][0], True)])
+    for li, cell in enumerate(folded.cells, start=1):
+        x, _ = convlstm_step_pre(g, cell, x, s[f"b_g{li}"], s[f"b_c{li}"], f"t3.l{li}", f"l{li}")
+    z = g.op("Add", [_conv3d_part(g, folded, x, 2, "conv3d_t3", False), s["b_z"]], "conv3d")
+    dense_head(g, folded, z)
     g.output(STEERING_OUTPUT, FLOAT, [1, 1])
     return g.build(f"ST-LSTM {c.preset}, streaming head (see stlstm.export.streaming)")
 
 
 def build_stream_tail(folded: FoldedSTLSTM) -> onnx.ModelProto:
-    """frame + a_* -> next_a_* (column 1 over the frame), next_b_* (column 2 from a)."""
+    """frame + a_* -> next_a_* (column 1 over the frame), next_b_* (column 2 from a, and what
+    of the head's step 3 depends on it only)."""
     _check_config(folded)
     c = folded.config
     g = GraphBuilder(f"stlstm_{c.preset}_stream_tail")
     frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
-    shape = _state_shape(folded)
-    s = {name: g.input(name, FLOAT, shape) for name in tail_state_names(c.layers)}
+    shapes = state_shapes(folded)
+    s = {name: g.input(name, FLOAT, shapes[name]) for name in tail_state_names(c.layers)}
     x = normalized_frame(g, frame)
     n = STATE_OUTPUT_PREFIX
     layers = range(1, c.layers + 1)
     col_a = convlstm_column(g, folded, x, [None] * c.layers, "a1",
                             [(f"{n}a_h{li}", f"{n}a_c{li}") for li in layers])
-    batchnorm_last(g, folded, col_a[-1][0], f"{n}a_y")
+    _conv3d_part(g, folded, col_a[-1][0], 0, "conv3d_a1", False, out=f"{n}a_z")
     states = [(s[f"a_h{li}"], s[f"a_c{li}"]) for li in layers]
     col_b = convlstm_column(g, folded, x, states, "b2",
-                            [(f"{n}b_h{li}", f"{n}b_c{li}") for li in layers])
-    batchnorm_last(g, folded, col_b[-1][0], f"{n}b_y2")
-    g.op("Identity", [s["a_y"]], "b_y1", out=f"{n}b_y1")
-    out_names = [f"{n}a_{k}{li}" for li in layers for k in ("h", "c")] + [f"{n}a_y"]
-    out_names += [f"{n}b_{k}{li}" for li in layers for k in ("h", "c")] + [f"{n}b_y1", f"{n}b_y2"]
+                            [(f"b2.h{li}", f"{n}b_c{li}") for li in layers])
+    for li, (cell, (h, c_b)) in enumerate(zip(folded.cells, col_b), start=1):
+        recurrent_gates(g, cell, h, c_b, f"b3.l{li}", f"l{li}", out=f"{n}b_g{li}")
+    z2 = _conv3d_part(g, folded, col_b[-1][0], 1, "conv3d_b2", True)
+    g.op("Add", [s["a_z"], z2], "b_z", out=f"{n}b_z")
+    out_names = [f"a_{k}{li}" for li in layers for k in ("h", "c")] + ["a_z"]
+    out_names += [f"b_{k}{li}" for li in layers for k in ("g", "c")] + ["b_z"]
     for name in out_names:
-        g.output(name, FLOAT, shape)
+        g.output(f"{n}{name}", FLOAT, shapes[name])
     return g.build(f"ST-LSTM {c.preset}, streaming tail (see stlstm.export.streaming)")
 
 

@@ -39,27 +39,36 @@ def test_state_protocol_names_and_shapes(split):
     net, _, head, tail = split
     c = net.config
     state = [1, c.filters, c.height_px, c.width_px]
+    gates = [1, 4 * c.filters, c.height_px, c.width_px]
+    z = [1, 3, (c.height_px - 2) // c.pool, (c.width_px - 2) // c.pool]  # Conv3D (+ pool) output
     frame = [1, c.height_px, c.width_px, 3]
     head_in, head_out = _io(head)
     tail_in, tail_out = _io(tail)
-    expect_b = [f"b_{k}{li}" for li in range(1, 5) for k in ("h", "c")] + ["b_y1", "b_y2"]
-    expect_a = [f"a_{k}{li}" for li in range(1, 5) for k in ("h", "c")] + ["a_y"]
+    expect_b = [f"b_{k}{li}" for li in range(1, 5) for k in ("g", "c")] + ["b_z"]
+    expect_a = [f"a_{k}{li}" for li in range(1, 5) for k in ("h", "c")] + ["a_z"]
     assert head_state_names(4) == expect_b and tail_state_names(4) == expect_a
-    assert head_in == {"frame_u8": frame, **{n: state for n in expect_b}}
+    shapes = {n: (gates if n.startswith("b_g") else z if n.endswith("_z") else state)
+              for n in expect_a + expect_b}
+    assert head_in == {"frame_u8": frame, **{n: shapes[n] for n in expect_b}}
     assert head_out == {"steering_deg": [1, 1]}
-    assert tail_in == {"frame_u8": frame, **{n: state for n in expect_a}}
-    assert tail_out == {f"next_{n}": state for n in expect_a + expect_b}
+    assert tail_in == {"frame_u8": frame, **{n: shapes[n] for n in expect_a}}
+    assert tail_out == {f"next_{n}": shapes[n] for n in expect_a + expect_b}
     assert head.graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.UINT8
 
 
 def test_only_the_last_step_is_on_the_critical_path(split):
     _, unrolled, head, tail = split
-    def convs(m):
-        return sum(n.op_type == "Conv" for n in m.graph.node)
+    def count(m, op):
+        return sum(n.op_type == op for n in m.graph.node)
 
-    assert convs(unrolled) == 13  # 3 steps x 4 layers + Conv3D
-    assert convs(head) == 5  # 1 step x 4 layers + Conv3D
-    assert convs(tail) == 8  # column 1 (zero state) + column 2, 4 layers each
+    assert count(unrolled, "Conv") == 13  # 3 steps x 4 layers + Conv3D
+    # 1 step x 4 layers (W_x only: W_h * H and the i/f peepholes come precomputed) + the newest
+    # step's share of the Conv3D
+    assert count(head, "Conv") == 5
+    # column 1 (zero state) + column 2, 4 layers each; W_h * H of column 2 for the head; the
+    # Conv3D shares of steps 1 and 2
+    assert count(tail, "Conv") == 14
+    assert count(head, "Concat") == 0 and count(head, "Transpose") == 1  # the frame's NHWC -> NCHW
     assert sum(n.op_type == "Concat" and n.name.startswith("a1.") for n in tail.graph.node) == 0
 
 
@@ -89,12 +98,14 @@ def test_driver_flags_the_first_two_outputs_and_resets(split):
 
 
 def test_a_wrong_tail_is_detected(split):
-    """A tail that forgets to pass a_y on as b_y1 must make the check fail."""
+    """A tail that forgets to pass a_z (step 1's Conv3D share) on into b_z must fail the check."""
     net, unrolled, head, tail = split
     bad = onnx.ModelProto()
     bad.CopyFrom(tail)
-    node = next(n for n in bad.graph.node if n.output[0] == "next_b_y1")
-    node.input[0] = "a_h4"  # wrong state
+    node = next(n for n in bad.graph.node if n.output[0] == "next_b_z")
+    assert node.op_type == "Add" and node.input[0] == "a_z"
+    node.op_type = "Identity"  # b_z = step 2's share only: step 1's is forgotten
+    del node.input[0]
     c = net.config
     frames = pattern_frames(40, c.height_px, c.width_px, seed=5)
     res = check_split(make_session(unrolled), make_session(head), make_session(bad), frames)
