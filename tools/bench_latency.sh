@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The README's latency tables: for each ST-LSTM preset, a checkpoint with seeded random weights
+# (latency does not depend on the weights' values), exported with stlstm-export (fp32, streaming
+# split, INT8 calibrated on synthetic clips), then stlstm-bench on 2 cores with torch eager
+# beside it. Run it on a quiet machine: other jobs on the two cores show up in every percentile.
+#
+#   tools/bench_latency.sh [OUT_DIR] [PRESETS...]      (defaults: runs/bench, edge paper)
+#
+# Writes OUT_DIR/<preset>.{ckpt,onnx,stream_head.onnx,stream_tail.onnx,int8.onnx,json,png},
+# OUT_DIR/<preset>-prof/ (onnxruntime per-operator profiles) and OUT_DIR/<preset>.txt (the table).
+# The paper preset's export needs ~4 GB of memory and a few minutes.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=.venv/bin
+OUT="${1:-runs/bench}"
+shift || true
+[ $# -gt 0 ] && PRESETS=("$@") || PRESETS=(edge paper)
+mkdir -p "$OUT"
+for preset in "${PRESETS[@]}"; do
+  frames=300; extra=(--sweep)
+  [ "$preset" = paper ] && { frames=200; extra=(); }
+  echo "== $preset: random-weights checkpoint"
+  $BIN/python - "$preset" "$OUT/$preset.ckpt" <<'PY'
+import sys
+
+import torch
+
+from stlstm.models.checkpoint import CheckpointMeta, save_checkpoint
+from stlstm.models.registry import build_model, model_spec
+from stlstm.runtime.contract import package_version
+
+preset, path = sys.argv[1], sys.argv[2]
+torch.manual_seed(0)
+spec = model_spec("stlstm", preset)
+net = build_model("stlstm", preset)
+meta = CheckpointMeta("stlstm", spec.preset, spec.height_px, spec.width_px, spec.clip_len,
+                      data_spec="random weights (latency only)", package_version=package_version())
+save_checkpoint(path, net, meta)
+PY
+  echo "== $preset: export (random weights: the INT8 accuracy gate is left open, latency only)"
+  $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data synthetic:600:0 \
+    --int8-max-rmse-increase-deg 1000 --report "$OUT/$preset.export.json"
+  echo "== $preset: bench"
+  $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" --frames "$frames" \
+    --json "$OUT/$preset.json" --plot "$OUT/$preset.png" --ort-profile "$OUT/$preset-prof" \
+    "${extra[@]}" | tee "$OUT/$preset.txt"
+done
