@@ -78,12 +78,18 @@ def _gates_to_state(
     shape4 = _const(g, [4, cell.filters, *cell.w_co.shape[2:]], f"{layer}.shape4", np.int64)
     gates = g.op("Reshape", [gates, shape4], f"{tag}.gates4")  # (4, F, H, W): i, f, c, o
     h_name, c_name = out if out is not None else (None, None)
-    if c_prev is None:
+    if c_prev is None or peephole_done:
         # C_{t-1} = 0: C = i o tanh(g_c); the forget gate and the i/f peepholes vanish.
         sizes = _const(g, [1, 1, 1, 1], "split_1_1_1_1", np.int64)
-        g_i, _g_f, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=4, axis=0)
+        g_i, g_f, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=4, axis=0)
         i = g.op("Sigmoid", [g_i], f"{tag}.i")
-        c = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.c", out=c_name)
+        write = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.i_g",
+                     out=c_name if c_prev is None else None)
+        if c_prev is None:
+            c = write
+        else:
+            keep = g.op("Mul", [g.op("Sigmoid", [g_f], f"{tag}.f"), c_prev], f"{tag}.f_c")
+            c = g.op("Add", [keep, write], f"{tag}.c", out=c_name)
     else:
         sizes = _const(g, [2, 1, 1], "split_2_1_1", np.int64)
         g_if, g_c, g_o = g.op("Split", [gates, sizes], f"{tag}.g", n_out=3, axis=0)
