@@ -166,10 +166,9 @@ def recurrent_gates(g: GraphBuilder, cell: FoldedCell, h_prev: str, c_prev: str,
     shape4 = _const(g, [4, cell.filters, *cell.w_co.shape[2:]], f"{layer}.shape4", np.int64)
     gates = g.op("Reshape", [gates, shape4], f"{tag}.rec4")  # (4, F, H, W)
 
-    def make_w_cif4() -> str:
-        w = np.zeros((4, *cell.w_cif.shape[1:]), np.float32)
-        w[:2] = cell.w_cif
-        return g.const(w, f"{layer}.w_cif4")
+    def make_w_cif4() -> str:  # [w_ci; w_cf; 0; 0] from constants: onnxruntime folds it at load
+        pads = g.const([0, 0, 0, 0, 2, 0, 0, 0], "pads_if_to_4", np.int64)
+        return g.op("Pad", [_const(g, cell.w_cif, f"{layer}.w_cif"), pads], f"{layer}.w_cif4")
 
     w_cif4 = g.cached(f"{layer}.w_cif4", make_w_cif4)
     pre = g.op("Add", [gates, g.op("Mul", [w_cif4, c_prev], f"{tag}.rec_peep")], f"{tag}.rec_pre")
