@@ -6,12 +6,15 @@ Stages (each refuses to write anything on failure):
   3. ST-LSTM: build the streaming split, check it against the unrolled graph over >= 100
      consecutive frames (``--stream-tol-deg``);
   4. ``--int8``: quantize, compare validation RMSE and latency (``--int8-max-rmse-increase-deg``);
+     ``--int8-dense``: the streaming head's dense layers dynamic INT8, judged the same way (the
+     split's validation RMSE against the fp32 unrolled one's): it replaces the fp32 head;
   5. write MODEL.onnx (+ MODEL.stream_head.onnx, MODEL.stream_tail.onnx, MODEL.int8.onnx),
      atomically, and verify what was written.
 
 Exit status: 0 done; 1 a check failed (parity, split), nothing written; 2 bad input (not a
 checkpoint, unknown model, other preset, unreadable data, unwritable output); 3 the INT8 model
-lost too much accuracy: the fp32 files are written, the INT8 one is not.
+lost too much accuracy: the fp32 files are written, the INT8 one is not (with ``--int8-dense``:
+the fp32 head is written instead of the INT8 one).
 """
 
 from __future__ import annotations
@@ -40,11 +43,19 @@ from stlstm.export.parity import (
     check_parity,
     data_clips,
     drive_frames,
+    ort_predict,
     pattern_frames,
     synthetic_clips,
 )
-from stlstm.export.quantize import DEFAULT_OP_TYPES, compare_int8, quantize_int8
-from stlstm.export.streaming import build_split, check_split, stream_file_names
+from stlstm.export.quantize import (
+    DEFAULT_OP_TYPES,
+    INT8_KERNELS,
+    compare_int8,
+    executed_ops,
+    quantize_dense_dynamic,
+    quantize_int8,
+)
+from stlstm.export.streaming import StreamingDriver, build_split, check_split, stream_file_names
 from stlstm.export.verify import ModelFileError, verify_model
 from stlstm.models.checkpoint import (
     CheckpointError,
@@ -84,6 +95,7 @@ class ExportConfig:
     data: str | None = None
     stream: bool | None = None  # None: split the ST-LSTM, nothing else
     int8: bool = False
+    int8_dense: bool = False  # the streaming head's dense layers as dynamic INT8
     int8_output: Path | None = None
     int8_max_rmse_increase_deg: float = 0.25
     int8_calib_clips: int = 200
@@ -116,6 +128,7 @@ class ExportReport:
     streaming: dict[str, object] = field(default_factory=dict)
     latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     int8: dict[str, object] = field(default_factory=dict)
+    int8_dense: dict[str, object] = field(default_factory=dict)
     op_types: list[str] = field(default_factory=list)
 
 
@@ -145,10 +158,11 @@ def load_inputs(cfg: ExportConfig):
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
     drives = None
     spec = cfg.data
-    if cfg.int8 and spec is None:
+    if (cfg.int8 or cfg.int8_dense) and spec is None:
         spec = meta.data_spec or None
         if spec is None:
-            raise ExportFailed("--int8 needs --data SPEC (calibration and validation clips); the "
+            flag = "--int8" if cfg.int8 else "--int8-dense"
+            raise ExportFailed(f"{flag} needs --data SPEC (calibration and validation clips); the "
                                "checkpoint names no training data", EXIT_BAD_INPUT)
     if spec is not None:
         try:
@@ -241,6 +255,52 @@ def run_int8(fp32: onnx.ModelProto, meta, cfg: ExportConfig, spec, drives, log: 
     return (int8 if ok else None), report
 
 
+def split_predict(head, tail, clips: np.ndarray) -> np.ndarray:
+    """(N,) float64 degrees: the streaming split over each clip (N, T, h, w, 3) from the zero
+    state, the output after its last frame (the first valid one)."""
+    driver = StreamingDriver(head, tail, clips.shape[1])
+    out = np.empty(len(clips))
+    for k, clip in enumerate(clips):
+        driver.reset()
+        for frame in clip:
+            out[k], _ = driver.step(frame)
+    return out
+
+
+def run_int8_dense(unrolled_session, head, head_session, tail_session, meta, cfg: ExportConfig,
+                   spec, drives, log: Log):
+    """(dense-INT8 head or None when refused, report dict): validation RMSE of the split with
+    that head against the fp32 unrolled graph's, and the two heads' latency."""
+    try:
+        val = data_clips(spec, meta, cfg.int8_val_clips, "val", drives=drives)
+    except DataError as e:
+        raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
+    head8 = quantize_dense_dynamic(head)
+    hs8 = make_session(head8, cfg.threads)
+    p32 = ort_predict(unrolled_session, val.clips)
+    p8 = split_predict(hs8, tail_session, val.clips)
+    target = val.targets_deg.astype(np.float64)
+    rmse32, rmse8 = (float(np.sqrt(np.mean((p - target) ** 2))) for p in (p32, p8))
+    if not np.isfinite(rmse8):
+        rmse8 = float("inf")
+    increase = rmse8 - rmse32
+    ok = increase <= cfg.int8_max_rmse_increase_deg
+    lat32 = measure_latency(head_session, zero_feeds(head_session), runs=cfg.latency_runs)
+    lat8 = measure_latency(hs8, zero_feeds(hs8), runs=cfg.latency_runs)
+    kernels = {k: v for k, v in executed_ops(head8, cfg.threads).items() if k in INT8_KERNELS}
+    log(f"int8-dense: val RMSE fp32 {rmse32:.3f} deg -> split with int8-dense head {rmse8:.3f} "
+        f"deg ({increase:+.3f}, tol +{cfg.int8_max_rmse_increase_deg:g}) on {len(val.clips)} "
+        f"clips of {val.source}; max |fp32 - int8| {float(np.max(np.abs(p32 - p8))):.3f} deg")
+    log(f"int8-dense: stream_head latency median {lat32.median_ms:.2f} ms -> {lat8.median_ms:.2f} "
+        f"ms; int8 kernels run by onnxruntime: "
+        f"{', '.join(f'{k} x{v}' for k, v in kernels.items()) or 'none'}")
+    report = {"val_clips": len(val.clips), "fp32_rmse_deg": rmse32, "int8_rmse_deg": rmse8,
+              "rmse_increase_deg": increase, "max_abs_diff_deg": float(np.max(np.abs(p32 - p8))),
+              "fp32_latency_ms": lat32.median_ms, "int8_latency_ms": lat8.median_ms,
+              "int8_ops": kernels, "tol_deg": cfg.int8_max_rmse_increase_deg, "written": ok}
+    return (head8 if ok else None), report
+
+
 def stage_and_verify(outputs: list[tuple[str, onnx.ModelProto, str]], final_dir: Path):
     """Write every file into a staging folder beside the outputs, verify them there (so a file
     that fails verification is never put in place); returns [(kind, staged path, name)]."""
@@ -277,6 +337,12 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     if cfg.int8_output is not None:
         check_output_path(cfg.int8_output)
     net, meta, spec, drives = load_inputs(cfg)
+    if cfg.int8_dense and meta.model != "stlstm":
+        raise ExportFailed(f"--int8-dense: quantizes the streaming head of the ST-LSTM, not "
+                           f"{meta.model!r}", EXIT_BAD_INPUT)
+    if cfg.int8_dense and cfg.stream is False:
+        raise ExportFailed("--int8-dense quantizes the streaming head: not with --no-stream",
+                           EXIT_BAD_INPUT)
     if cfg.stream and meta.model != "stlstm":
         raise ExportFailed(f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}",
                            EXIT_BAD_INPUT)
@@ -304,7 +370,17 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     int8 = None
     if cfg.int8:
         int8, rep.int8 = run_int8(unrolled, meta, cfg, spec, drives, log)
-    write_outputs(cfg, meta, sha, rep, unrolled, head, tail, int8, log)
+    head8 = None
+    if cfg.int8_dense:
+        head8, rep.int8_dense = run_int8_dense(session, head, sessions["stream_head"],
+                                               sessions["stream_tail"], meta, cfg, spec, drives,
+                                               log)
+    write_outputs(cfg, meta, sha, rep, unrolled, head8 or head, tail, int8, log)
+    if cfg.int8_dense and head8 is None:
+        raise ExportFailed(
+            f"int8-dense head not written: validation RMSE "
+            f"+{rep.int8_dense['rmse_increase_deg']:.3f} deg > --int8-max-rmse-increase-deg "
+            f"{cfg.int8_max_rmse_increase_deg:g} (the fp32 head written)", EXIT_INT8_REFUSED)
     if cfg.int8 and int8 is None:
         raise ExportFailed(
             f"int8 model not written: validation RMSE +{rep.int8['rmse_increase_deg']:.3f} deg > "
@@ -318,6 +394,9 @@ def write_outputs(cfg, meta, sha, rep: ExportReport, unrolled, head, tail, int8,
     extra = {"parity_max_abs_diff_deg": f"{rep.parity['max_abs_diff_deg']:.3g}"}
     if rep.streaming:
         extra["stream_max_abs_diff_deg"] = f"{rep.streaming['max_abs_diff_deg']:.3g}"
+    if rep.int8_dense.get("written"):  # the max diff above is the fp32 head's
+        extra["stream_head_dense"] = "int8-dynamic-per-channel"
+        extra["stream_head_dense_val_rmse_deg"] = f"{rep.int8_dense['int8_rmse_deg']:.4f}"
     head_name, tail_name = stream_file_names(cfg.output.name) if head is not None else ("", "")
     contract = contract_from_meta(meta, sha, OPSET, stream_head_file=head_name,
                                   stream_tail_file=tail_name, extra=extra)
@@ -381,6 +460,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
                    help="write the streaming split beside MODEL.onnx (default: ST-LSTM yes)")
     p.add_argument("--int8", action="store_true", help="also write MODEL.int8.onnx (static QDQ)")
+    p.add_argument("--int8-dense", action="store_true",
+                   help="write the streaming head with its dense layers dynamic per-channel INT8 "
+                   "(the rest fp32), if the split's val RMSE grows by at most "
+                   "--int8-max-rmse-increase-deg; default: the fp32 head")
     p.add_argument("--int8-output", type=Path, help="INT8 file (default MODEL.int8.onnx)")
     p.add_argument("--int8-max-rmse-increase-deg", type=float, default=0.25,
                    help="write the INT8 model only if its val RMSE grows by at most this (0.25)")

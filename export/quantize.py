@@ -7,11 +7,17 @@ dense layers; onnxruntime's CPU provider fuses DQ -> Conv -> Q into QLinearConv 
 QGemm / MatMulInteger, which use AVX-512 VNNI / AMX); the ConvLSTM's elementwise gate arithmetic
 stays float. ``executed_ops`` lists what onnxruntime actually runs after its graph optimisation.
 The INT8 model is kept only when its validation RMSE is within a user tolerance of the fp32 one.
+
+``quantize_dense_dynamic``: the other INT8 of the project, for the streaming head only: its dense
+layers (Gemm, as MatMul + Add) as dynamic per-channel INT8 (``quantize_dynamic``: int8 weights,
+the activation quantized at run time, ``DynamicQuantizeMatMul``), everything else fp32. The
+`paper` head's Dense reads 309 MB of fp32 weights per frame; in int8 a quarter of that.
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +30,7 @@ from onnxruntime.quantization import (
     CalibrationMethod,
     QuantFormat,
     QuantType,
+    quantize_dynamic,
     quantize_static,
 )
 from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -85,6 +92,23 @@ def quantize_int8(
             calibrate_method=CalibrationMethod.MinMax,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
+        q = onnx.load(str(out))
+    del q.metadata_props[:]
+    onnx.checker.check_model(q)
+    return q
+
+
+def quantize_dense_dynamic(model: onnx.ModelProto) -> onnx.ModelProto:
+    """``model`` with its Gemm / MatMul layers dynamic per-channel INT8 (metadata NOT carried)."""
+    with tempfile.TemporaryDirectory(prefix="stlstm-dense8-") as tmp:
+        src, out = Path(tmp) / "fp32.onnx", Path(tmp) / "dense8.onnx"
+        onnx.save(model, str(src))
+        logging.disable(logging.WARNING)  # its advice to pre-process: not needed for MatMuls
+        try:
+            quantize_dynamic(str(src), str(out), op_types_to_quantize=["MatMul", "Gemm"],
+                             per_channel=True, weight_type=QuantType.QInt8)
+        finally:
+            logging.disable(logging.NOTSET)
         q = onnx.load(str(out))
     del q.metadata_props[:]
     onnx.checker.check_model(q)
