@@ -132,19 +132,24 @@ def _json_default(value: Any) -> Any:
 @dataclass(frozen=True)
 class Recording:
     """The Udacity-format recording the runtime plays; ``stall_after_index``: the last frame
-    before the gap (None: no gap)."""
+    before the gap (None: no gap). ``recorded_rate_hz``: its timestamps' rate when that is not
+    ``rate_hz`` (a model slower than the Udacity loader's largest gap allows: the frames are
+    recorded closer together and the runtime plays them at ``rate_hz``)."""
 
     folder: Path
     frames: int
     rate_hz: float
     stall_after_index: int | None
+    recorded_rate_hz: float | None = None
 
 
 def write_recording(folder: Path, config: BenchConfig, rate_hz: float) -> Recording:
     """Write ``driving_log.csv`` + ``IMG/center_*.jpg`` from the synthetic drive (reused when
     the same one is already there). Raises BenchError for a stall the loader would split."""
     n = max(round(config.duration_s * rate_hz), 10)
-    period_ms = 1000.0 / rate_hz
+    max_gap_s = UdacityConfig().max_gap_s
+    recorded_hz = None if 1.0 / rate_hz <= max_gap_s else 1.0 / max_gap_s  # one drive, unsplit
+    period_ms = 1000.0 / (recorded_hz or rate_hz)
     stall_idx = None
     if config.stall_at_s is not None:
         if config.stall_s > UdacityConfig().max_gap_s:
@@ -152,10 +157,11 @@ def write_recording(folder: Path, config: BenchConfig, rate_hz: float) -> Record
                              f"(a longer gap starts a new drive in the Udacity loader)")
         stall_idx = min(max(int(config.stall_at_s * rate_hz), 3), n - 2)
     stamp = {"frames": n, "rate_hz": rate_hz, "seed": config.seed, "stall_after": stall_idx,
-             "stall_s": config.stall_s, "format": 1}
+             "stall_s": config.stall_s, "recorded_rate_hz": recorded_hz, "format": 1}
+    recording = Recording(folder, n, rate_hz, stall_idx, recorded_hz)
     stamp_path = folder / "recording.json"
     if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
-        return Recording(folder, n, rate_hz, stall_idx)
+        return recording
     (folder / "IMG").mkdir(parents=True, exist_ok=True)
     drive = SyntheticDrive(n_frames=n, seed=config.seed).as_drive()
     base_ms = 1_700_000_000_000  # 2023-11-14 22:13:20 UTC, any fixed time will do
@@ -172,7 +178,7 @@ def write_recording(folder: Path, config: BenchConfig, rate_hz: float) -> Record
         rows.append(f"IMG/{name}, , , {steer:.6f}, 0, 0, 10\n")
     (folder / "driving_log.csv").write_text("".join(rows))
     stamp_path.write_text(json.dumps(stamp))
-    return Recording(folder, n, rate_hz, stall_idx)
+    return recording
 
 
 # ---------------------------------------------------------------- the bus monitor
@@ -275,7 +281,8 @@ def runtime_argv(config: BenchConfig, recording: Recording, mcap_path: Path) -> 
             "--can-interface", "socketcan", "--can-channel", config.channel,
             "--mcap", str(mcap_path), "--no-images", "--threads", str(config.threads),
             "--stale-periods", str(config.stale_periods),
-            "--recover-frames", str(config.recover_frames)]
+            "--recover-frames", str(config.recover_frames),
+            *(("--rate", str(recording.rate_hz)) if recording.recorded_rate_hz else ())]
 
 
 def set_link(channel: str, state: str) -> str | None:
@@ -494,7 +501,7 @@ def run_bench(config: BenchConfig, note: Note = _quiet) -> BenchReport:
     if config.stall_at_s is not None and \
             config.stall_s <= (config.stale_periods + 1) * (1.0 / rate_hz):
         raise BenchError(f"stall_s {config.stall_s} s is too short to go stale: more than "
-                         f"stale_periods + 1 frame periods needed")
+                         f"stale_periods + 1 frame periods needed (or no stall: --no-stall)")
     out = Path(config.out_dir)
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
     with open_bench_bus(config.channel) as bus:

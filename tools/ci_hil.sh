@@ -4,15 +4,19 @@
 #   bash tools/ci_hil.sh        (as root, from .ci/run, after `make test` made .venv)
 #
 # Installs what is missing (Debian: qemu-system-x86 and busybox-static without recommends, the
-# kernel image package through `apt-get download` into .hil/), builds the VM image, and runs
-# `pytest tests/hil` in the VM. Fails when the tests fail, when pytest collected no test, or
-# when vcan0 is not usable in the VM (STLSTM_HIL_REQUIRED=1 turns that skip into an error).
+# kernel image package through `apt-get download` into .hil/), builds the VM image, builds the
+# bench's model on the host (tools/make_hil_model.py: the real ST-LSTM tiny preset with its
+# streaming split, .hil/models/stlstm-tiny.onnx; torch is far too slow under emulation), and runs
+# `pytest tests/hil` in the VM with STLSTM_HIL_MODEL naming that model. Fails when the tests
+# fail, when pytest collected no test, or when vcan0 or the model is not usable in the VM
+# (STLSTM_HIL_REQUIRED=1 turns those skips into errors).
 # Prints the time of each step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO="$(pwd)"
 BUILD="$REPO/.hil"
 PY="$REPO/.venv/bin/python"
+HIL_MODEL="$BUILD/models/stlstm-tiny.onnx"
 VM_TIMEOUT_S="${HIL_VM_TIMEOUT_S:-600}"
 APT=(apt-get -y -q -o DPkg::Lock::Timeout=300)
 export DEBIAN_FRONTEND=noninteractive
@@ -54,16 +58,22 @@ t0=$SECONDS
 "$PY" tools/vcan_vm.py --build-dir "$BUILD" --build-only
 t_image=$(elapsed "$t0")
 
-# 3. The HIL tests inside the VM.
+# 3. The bench's model, on the host (deterministic; skipped when its stamp is up to date).
+t0=$SECONDS
+"$PY" tools/make_hil_model.py --out "$HIL_MODEL" || { step "error: cannot build $HIL_MODEL"; exit 2; }
+t_model=$(elapsed "$t0")
+
+# 4. The HIL tests inside the VM.
 t0=$SECONDS
 set +e
 "$PY" tools/vcan_vm.py --build-dir "$BUILD" --timeout "$VM_TIMEOUT_S" \
-    --env STLSTM_HIL_REQUIRED=1 -- "$PY" -m pytest tests/hil -q -p no:cacheprovider
+    --env STLSTM_HIL_REQUIRED=1 --env STLSTM_HIL_MODEL="$HIL_MODEL" \
+    -- "$PY" -m pytest tests/hil -q -p no:cacheprovider
 rc=$?
 set -e
 t_tests=$(elapsed "$t0")
 
-step "times: packages ${t_apt} s, VM image ${t_image} s, HIL tests in the VM ${t_tests} s, total $(elapsed "$t_start") s"
+step "times: packages ${t_apt} s, VM image ${t_image} s, HIL model ${t_model} s, HIL tests in the VM ${t_tests} s, total $(elapsed "$t_start") s"
 case $rc in
     0) step "HIL tests passed" ;;
     5) step "error: pytest collected no HIL test (exit 5)"; exit 1 ;;

@@ -18,7 +18,8 @@ The kernel and initramfs are built once and cached in the build dir (default ``<
 Exit status: the command's; 2 when something needed is missing or an argument is bad;
 124 when the VM does not finish in time; 125 when the VM ended without running the command.
 Inside the VM, ``/tmp`` is a private tmpfs (except when the checkout itself is under /tmp) and ``STLSTM_VCAN_VM=1`` is set (tests use it to
-allow for the emulated CPU, about 200x slower than the host).
+allow for the emulated CPU, about 200x slower than the host). ``STLSTM_HIL_MODEL`` and
+``STLSTM_HIL_REQUIRED`` (tests/hil) are passed on from the host's environment when set.
 
 Standard library only: runs with any python3 >= 3.10.
 """
@@ -67,7 +68,8 @@ EXIT_VM_FAILED = 125
 READY_MARKER = "@@stlstm-vm-ready@@"
 POWER_DOWN = re.compile(r"^\[\s*\d+\.\d+\] reboot: Power down$")  # the last kernel line
 GUEST_MOUNT = "/mnt"
-PASSED_ENV = ("CI", "PYTEST_ADDOPTS", "PYTHONHASHSEED", "PYTHONDONTWRITEBYTECODE", "LANG")
+PASSED_ENV = ("CI", "PYTEST_ADDOPTS", "PYTHONHASHSEED", "PYTHONDONTWRITEBYTECODE", "LANG",
+              "STLSTM_HIL_MODEL", "STLSTM_HIL_REQUIRED")
 
 
 class VmError(Exception):

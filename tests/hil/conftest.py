@@ -9,6 +9,12 @@ is up; with ``STLSTM_HIL_REQUIRED=1`` (as in CI) that is an error instead. Run t
 The autouse fixture of tests/conftest.py fails any test that leaves a python-can bus open
 (python-can's own ``test/conftest.py`` habit): buses must be shut down, best with
 ``with can.Bus(...)``.
+
+The bench test runs the real exported ST-LSTM ``tiny`` model, built on the host (torch is far
+too slow under the VM's emulation) by ``tools/make_hil_model.py`` into
+``.hil/models/stlstm-tiny.onnx``; ``STLSTM_HIL_MODEL`` names another file (tools/ci_hil.sh
+sets it). Without the file that test is skipped, saying how to build it; with
+``STLSTM_HIL_REQUIRED=1`` it is an error.
 """
 
 from __future__ import annotations
@@ -41,6 +47,11 @@ HOW_TO_RUN = (
 # timeouts there are generous. No test asserts a speed.
 IN_VM = os.environ.get("STLSTM_VCAN_VM") == "1"
 TIMEOUT_S = 120.0 if IN_VM else 15.0
+REQUIRED = os.environ.get("STLSTM_HIL_REQUIRED") == "1"
+
+HIL_MODEL_ENV = "STLSTM_HIL_MODEL"
+DEFAULT_HIL_MODEL = REPO_ROOT / ".hil" / "models" / "stlstm-tiny.onnx"
+BUILD_HIL_MODEL = ".venv/bin/python tools/make_hil_model.py"
 
 
 @functools.lru_cache(maxsize=1)
@@ -63,12 +74,35 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if not mine:
         return
     reason = vcan_unavailable_reason()
-    if reason is not None and os.environ.get("STLSTM_HIL_REQUIRED") == "1":
+    if reason is not None and REQUIRED:
         raise pytest.UsageError(f"STLSTM_HIL_REQUIRED=1 but {reason}")
     for item in mine:
         item.add_marker(pytest.mark.hil)
         if reason is not None:
             item.add_marker(pytest.mark.skip(reason=f"{reason}; run them {HOW_TO_RUN}"))
+
+
+def hil_model_path() -> tuple[Path, str]:
+    """The HIL model file and where its name came from (the environment or the default)."""
+    named = os.environ.get(HIL_MODEL_ENV)
+    if named:
+        return Path(named).resolve(), f"${HIL_MODEL_ENV}"
+    return DEFAULT_HIL_MODEL, "the default path"
+
+
+@pytest.fixture(scope="session")
+def hil_model() -> Path:
+    """The exported ST-LSTM tiny model (+ its streaming split) the bench runs.
+
+    Missing: skipped, saying how to build it; an error with STLSTM_HIL_REQUIRED=1 (CI)."""
+    path, source = hil_model_path()
+    if not path.is_file():
+        why = (f"no HIL model {path} ({source}); build it on the host first: {BUILD_HIL_MODEL}"
+               f" (tools/ci_hil.sh does)")
+        if REQUIRED:
+            pytest.fail(f"STLSTM_HIL_REQUIRED=1 but {why}", pytrace=False)
+        pytest.skip(why)
+    return path
 
 
 @pytest.fixture

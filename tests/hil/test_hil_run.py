@@ -1,9 +1,16 @@
-"""The HIL bench (``stlstm-hil``) against the real ``stlstm-run`` on vcan0, and against a broken
-runtime that the bench must fail.
+"""The HIL bench (``stlstm-hil``) against the real ``stlstm-run`` on vcan0 running the real
+exported ST-LSTM, and against a broken runtime that the bench must fail.
 
-The model is the tiny "mean" fixture (tests/onnx_fixtures.py) with its streaming split, at
-5 Hz: cheap enough for the emulated CPU of tools/vcan_vm.py. The timing limits are loosened
-here (no test asserts a speed); what the bench checks stays the same.
+The model is the ST-LSTM ``tiny`` preset (16x32) with its streaming split, built on the host by
+``tools/make_hil_model.py`` (trained a few epochs on the synthetic drive, exported by
+stlstm-export; conftest.py finds it, or skips saying how to build it). Under the VM's emulated
+CPU the runtime keeps up with it at a low frame rate: the rate is the model contract's, so
+make_hil_model.py writes it there and the test insists on it. Every check and tolerance is the
+bench's own default (command rate within 20 %, frame -> CAN p99 within one frame period, 0.25 s
+slack on promised times); only the startup timeout is set here.
+
+The two tests of broken runtimes never load a model: they use the tiny "mean" fixture
+(tests/onnx_fixtures.py) for the contract the bench reads, so they need no host build.
 """
 
 from __future__ import annotations
@@ -13,37 +20,68 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from onnx_fixtures import write_mean_model
-from stlstm.runtime.hil import FAIL, PASS, SKIP, BenchConfig, run_bench
+from stlstm.runtime.contract import GRAPH_UNROLLED
+from stlstm.runtime.hil import FAIL, PASS, SKIP, BenchConfig, read_log_tolerant, run_bench
+from stlstm.runtime.mcap_log import TOPIC_MODEL_OUTPUT
+from stlstm.runtime.model_file import read_graph_file
 
-RATE_HZ = 5.0
-LOOSE_TIMING = {"rate_tolerance": 0.5, "max_latency_ms": 1000.0, "slack_s": 1.0}
+# The real model's frame rate (make_hil_model.py --rate-hz, its default). Measured in the VM
+# (2-core host): frame -> CAN p99 33-57 ms against the 250 ms budget, command rate 4.0 Hz. Not
+# lower: the source stall (1 s, the most a Udacity recording's gap may be) must exceed the
+# runtime's stale_periods (2) + 1 frame periods, so the bench needs more than 3 Hz.
+HIL_RATE_HZ = 4.0
+# Spawn -> first command: measured 11-25 s in the VM (imports under emulation); generous.
+STARTUP_TIMEOUT_S = 180.0
+BROKEN_RATE_HZ = 5.0  # the broken runtime's own send rate, also its fixture model's
 CANDUMP_LINE = re.compile(r"^\(\d+\.\d{6}\) vcan0 (2E4#[0-9A-F]{8}|2E5#[0-9A-F]{16}) R$")
 
 
 @pytest.fixture
 def mean_model(tmp_path: Path) -> Path:
-    return write_mean_model(tmp_path / "model", stream=True, frame_rate_hz=RATE_HZ)
+    return write_mean_model(tmp_path / "model", stream=True, frame_rate_hz=BROKEN_RATE_HZ)
 
 
-def test_bench_passes_the_runtime_through_every_fault(mean_model: Path, tmp_path: Path) -> None:
+def test_hil_model_is_the_real_tiny_stlstm(hil_model: Path) -> None:
+    contract = read_graph_file(hil_model, GRAPH_UNROLLED).contract
+    found = (contract.model, contract.preset, contract.input_height_px, contract.input_width_px,
+             contract.frame_rate_hz)
+    assert found == ("stlstm", "tiny", 16, 32, HIL_RATE_HZ), (
+        f"{hil_model}: {found}; rebuild it: .venv/bin/python tools/make_hil_model.py --force")
+    assert contract.train_data.startswith("synthetic")  # trained, not a fixture
+    for name in (contract.stream_head_file, contract.stream_tail_file):
+        assert name and (hil_model.parent / name).is_file(), name
+
+
+def test_bench_passes_the_runtime_through_every_fault(hil_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "hil"
     notes: list[str] = []
-    report = run_bench(BenchConfig(model_path=str(mean_model), out_dir=str(out), **LOOSE_TIMING),
-                       note=notes.append)
+    config = BenchConfig(model_path=str(hil_model), out_dir=str(out),
+                         startup_timeout_s=STARTUP_TIMEOUT_S)
+    assert (config.rate_tolerance, config.max_latency_ms, config.slack_s) == (0.2, None, 0.25)
+    report = run_bench(config, note=notes.append)
     by_name = {c.name: c for c in report.checks}
     failed = {c.name: c.detail for c in report.checks if c.status == FAIL}
     assert not failed, failed
     assert report.passed
-    for name in ("ids_and_checksums", "counters", "status_messages", "offline_inference",
-                 "source_stall", "runtime_killed", "bus_equals_log", "frame_to_can"):
+    for name in ("startup", "ids_and_checksums", "counters", "status_messages", "command_rate",
+                 "frame_to_can", "bus_equals_log", "offline_inference", "source_stall",
+                 "runtime_killed", "no_unexpected_silence"):
         assert by_name[name].status == PASS, by_name[name]
     assert by_name["bus_down_up"].status in (PASS, SKIP)  # SKIP: not root (natively)
+    assert by_name["frame_to_can"].values["budget_ms"] == pytest.approx(1000.0 / HIL_RATE_HZ)
     assert by_name["offline_inference"].values["compared"] > 20
+    assert by_name["offline_inference"].values["runner"] == "streaming"
     assert by_name["source_stall"].values["stale_commands"] >= 1
     assert by_name["runtime_killed"].values["rc"] == -9
     assert any("killed" in n for n in notes)
+
+    # The comparison with offline inference means something: the outputs follow the frames.
+    log, _, _ = read_log_tolerant(out / "run.mcap")
+    outputs = [m["steering_deg"] for m in log.topic(TOPIC_MODEL_OUTPUT) if m["valid"]]
+    assert np.ptp(outputs) > 1.0, outputs
 
     written = json.loads((out / "report.json").read_text())
     assert written["passed"] is True
@@ -55,7 +93,7 @@ def test_bench_passes_the_runtime_through_every_fault(mean_model: Path, tmp_path
 
 BROKEN_RUNTIME = """
 import sys, time, can
-# Steering commands at 5 Hz with a wrong checksum and a stuck counter, no status, no log.
+# Steering commands at 5 Hz (BROKEN_RATE_HZ) with a wrong checksum and a stuck counter, no status, no log.
 with can.Bus(interface="socketcan", channel="vcan0") as bus:
     for _ in range(40):
         bus.send(can.Message(arbitration_id=0x2E4, data=bytes([0, 0, 0x11, 0x00]),
@@ -71,7 +109,7 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     config = BenchConfig(
         model_path=str(mean_model), out_dir=str(tmp_path / "hil"), duration_s=3.0,
         bus_down_at_s=None, stall_at_s=None, kill_at_s=2.0,
-        runtime_cmd=(sys.executable, str(script)), **LOOSE_TIMING,
+        runtime_cmd=(sys.executable, str(script)),
     )
     report = run_bench(config)
     by_name = {c.name: c for c in report.checks}
