@@ -24,7 +24,9 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 # Hardware-in-the-loop: natively where vcan0 exists, else inside the qemu VM (tools/vcan_vm.py).
+# The bench test's model (a real ST-LSTM `tiny`) is exported here on the host first.
 test-hil: setup
+	$(BIN)/python tools/make_hil_model.py
 	$(BIN)/python tools/vcan_vm.py -- $(BIN)/python -m pytest tests/hil -q
 
 lint: setup
