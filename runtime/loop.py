@@ -159,10 +159,12 @@ class Pipeline:
         command_tx = self._send(command, events)
         t4 = time.monotonic_ns()
         latency_ns = t4 - (frame.capture_ns or t0)
+        self.dropped_total += dropped_since_last
+        # The status follows its command at once; the streaming tail (the next windows' columns)
+        # runs after both, off the critical path.
+        status_tx = self._send_status(command, latency_ns, events)
         if failed is None:
             failed = self._after_send(frame, events)
-        self.dropped_total += dropped_since_last
-        status_tx = self._send_status(command, latency_ns, events)
         t5 = time.monotonic_ns()
         timings = StepTimings(frame.index, wait_ns, t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
                               0, latency_ns)
