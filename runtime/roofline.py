@@ -15,7 +15,7 @@ initializers, read with ``onnx`` when installed (imported lazily: the export sid
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -199,22 +199,28 @@ class MachinePeak:
         return asdict(self)
 
 
+def _best_time_s(run: Callable[[], object], min_time_s: float) -> float:
+    """Fastest of repeated calls of ``run`` (seconds): one warm-up call (thread pool start, page
+    faults), then at least 3 timed calls and at least ``min_time_s`` of them."""
+    run()
+    best = float("inf")
+    start = time.perf_counter()
+    reps = 0
+    while reps < 3 or time.perf_counter() - start < min_time_s:
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+        reps += 1
+    return best
+
+
 def measure_gemm_gflops(n: int = 1024, min_time_s: float = 0.3) -> float:
     """Best fp32 GEMM rate (GFLOP/s) of numpy's BLAS on an n x n x n product."""
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n), dtype=np.float32)
     b = rng.standard_normal((n, n), dtype=np.float32)
     c = np.empty((n, n), np.float32)
-    np.matmul(a, b, out=c)  # warm-up (thread pool start, page faults)
-    best = float("inf")
-    start = time.perf_counter()
-    reps = 0
-    while reps < 3 or time.perf_counter() - start < min_time_s:
-        t0 = time.perf_counter()
-        np.matmul(a, b, out=c)
-        best = min(best, time.perf_counter() - t0)
-        reps += 1
-    return 2.0 * n**3 / best / 1e9
+    return 2.0 * n**3 / _best_time_s(lambda: np.matmul(a, b, out=c), min_time_s) / 1e9
 
 
 def measure_read_gb_s(n_bytes: int = 256 << 20, min_time_s: float = 0.3) -> float:
@@ -224,32 +230,14 @@ def measure_read_gb_s(n_bytes: int = 256 << 20, min_time_s: float = 0.3) -> floa
     m = np.ones((rows, cols), np.float32)
     v = np.ones(cols, np.float32)
     out = np.empty(rows, np.float32)
-    np.matmul(m, v, out=out)
-    best = float("inf")
-    start = time.perf_counter()
-    reps = 0
-    while reps < 3 or time.perf_counter() - start < min_time_s:
-        t0 = time.perf_counter()
-        np.matmul(m, v, out=out)
-        best = min(best, time.perf_counter() - t0)
-        reps += 1
-    return m.nbytes / best / 1e9
+    return m.nbytes / _best_time_s(lambda: np.matmul(m, v, out=out), min_time_s) / 1e9
 
 
 def measure_copy_gb_s(n_bytes: int = 256 << 20, min_time_s: float = 0.3) -> float:
     """Best copy bandwidth (GB/s, read + write bytes) of ``np.copyto`` on ``n_bytes``."""
     src = np.ones(max(n_bytes // 4, 1), np.float32)
     dst = np.empty_like(src)
-    np.copyto(dst, src)
-    best = float("inf")
-    start = time.perf_counter()
-    reps = 0
-    while reps < 3 or time.perf_counter() - start < min_time_s:
-        t0 = time.perf_counter()
-        np.copyto(dst, src)
-        best = min(best, time.perf_counter() - t0)
-        reps += 1
-    return 2 * src.nbytes / best / 1e9
+    return 2 * src.nbytes / _best_time_s(lambda: np.copyto(dst, src), min_time_s) / 1e9
 
 
 def measure_machine(threads: int, read_bytes: int = 256 << 20, gemm_n: int = 1024,
