@@ -73,7 +73,7 @@ from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL, Contra
 from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.data.spec import load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.session import zero_feeds
 
 PROG = "stlstm-export"
@@ -84,11 +84,11 @@ MIN_STREAM_FRAMES = 100
 
 
 class ExportFailed(StlstmError):
-    """A stage refused: message for the user, and the exit status."""
+    """A stage refused: message for the user, and the exit status (see the module doc)."""
 
-    def __init__(self, message: str, status: int):
+    def __init__(self, message: str, status: int) -> None:
         super().__init__(message)
-        self.status = status
+        self.exit_status = status
 
 
 @dataclass
@@ -539,9 +539,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(args)
     try:
         run_export(cfg, log=print)
-    except ExportFailed as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return e.status
+    except StlstmError as e:  # ExportFailed with its status; any other with the usual 2
+        return exit_with(PROG, e)
     return 0
 
 

@@ -22,7 +22,6 @@ import torch
 from torch import nn
 
 from stlstm.models.checkpoint import (
-    CheckpointError,
     CheckpointMeta,
     geometry_of,
     load_checkpoint,
@@ -30,17 +29,15 @@ from stlstm.models.checkpoint import (
 )
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
 from stlstm.models.metrics import (
-    MetricsError,
     SteeringMetrics,
     steering_metrics,
     zero_predictor_metrics,
 )
 from stlstm.models.plots import plot_comparison, stretch_indices
-from stlstm.models.registry import UnknownModelError
 from stlstm.runtime.data.base import ClipRef, DataError, Drive
 from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.preprocess import FrameGeometry
 
 EVAL_BATCH = 64
@@ -221,9 +218,8 @@ def main(argv: list[str] | None = None) -> int:
                         args.batch_size, args.threads)
     try:
         result = evaluate(config)
-    except (DataError, CheckpointError, UnknownModelError, MetricsError, EvalError) as e:
-        print(f"stlstm-eval: error: {e}", file=sys.stderr)
-        return 2
+    except StlstmError as e:
+        return exit_with("stlstm-eval", e)
     print(markdown_table(result))
     print(f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
           f"(val_fraction {result.val_fraction}) of {result.data_spec}")

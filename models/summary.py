@@ -24,12 +24,12 @@ from torch import nn
 
 from stlstm.models.registry import (
     PRESETS,
-    UnknownModelError,
     build_model,
     model_config,
     model_spec,
 )
 from stlstm.models.stlstm import STLSTM
+from stlstm.runtime.errors import StlstmError, exit_with
 
 BYTES_PER_FP32 = 4
 
@@ -173,9 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         costs = all_costs(args.model)
-    except UnknownModelError as e:
-        print(f"stlstm-models: error: {e}", file=sys.stderr)
-        return 2
+    except StlstmError as e:
+        return exit_with("stlstm-models", e)
     print(markdown_table(costs))
     print(
         "\nMACs: Conv2d/Conv3d/Linear multiply-accumulates at batch 1 (element-wise ops excluded). "

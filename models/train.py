@@ -37,14 +37,14 @@ from stlstm.models.checkpoint import (
 )
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
 from stlstm.models.evaluate import predict
-from stlstm.models.metrics import MetricsError, steering_metrics, zero_predictor_metrics
+from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
 from stlstm.models.plots import plot_prediction, stretch_indices
-from stlstm.models.registry import UnknownModelError, build_model, model_spec
+from stlstm.models.registry import build_model, model_spec
 from stlstm.runtime.contract import package_version
-from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.clips import split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.preprocess import FrameGeometry
 
 LAST = "last.ckpt"
@@ -431,9 +431,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         summary = train(config, log)
-    except (DataError, CheckpointError, UnknownModelError, TrainError, MetricsError) as e:
-        print(f"stlstm-train: error: {e}", file=sys.stderr)
-        return 2
+    except StlstmError as e:
+        return exit_with("stlstm-train", e)
     print(json.dumps({k: summary[k] for k in ("model", "preset", "epochs", "val_rmse_deg",
                                               "val_mae_deg", "zero_rmse_deg", "seconds")}))
     return 0

@@ -27,7 +27,6 @@ import can
 from stlstm.runtime.camera import format_camera_list, list_cameras
 from stlstm.runtime.can_tx import (
     CanSender,
-    CanSetupError,
     SteeringDbc,
     open_bus,
     resolve_bus_config,
@@ -36,7 +35,6 @@ from stlstm.runtime.config import (
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
     CanConfig,
-    ConfigError,
     EnvelopeConfig,
     LogConfig,
     LoopConfig,
@@ -44,16 +42,14 @@ from stlstm.runtime.config import (
     SessionConfig,
     SourceConfig,
 )
-from stlstm.runtime.contract import ContractError
-from stlstm.runtime.data.base import DataError
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_SOURCE, McapLogger
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.session import ModelFileError
-from stlstm.runtime.sources import SourceError, open_source
+from stlstm.runtime.sources import open_source
 
 PROG = "stlstm-run"
-ERRORS = (ContractError, ModelFileError, SourceError, CanSetupError, DataError, ConfigError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,8 +127,9 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def run(config: RunConfig, stop: threading.Event | None = None,
         note: Callable[[str], None] | None = None) -> RunSummary:
-    """Load, open, run, close. Raises the typed errors in ``ERRORS``. ``note`` gets the
-    source's start-up line (a camera: what it negotiated) and its events as they happen."""
+    """Load, open, run, close. Raises StlstmError (bad model, source, bus, configuration).
+    ``note`` gets the source's start-up line (a camera: what it negotiated) and its events as
+    they happen."""
     model_path = Path(config.model_path)
     if model_path == DEFAULT_MODEL_PATH and not model_path.exists():
         raise ModelFileError(
@@ -191,10 +188,9 @@ def main(argv: list[str] | None = None) -> int:
         config = config_from_args(args)
         with stop_on_signals() as stop:
             summary = run(config, stop, note=_note)
-    except ERRORS as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except can.CanError as exc:
+    except StlstmError as exc:
+        return exit_with(PROG, exc)
+    except can.CanError as exc:  # python-can's own, e.g. from a bus that fails to shut down
         print(f"{PROG}: error: CAN: {exc}", file=sys.stderr)
         return 2
     print(f"{PROG}: {summary.format()}")

@@ -28,11 +28,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from stlstm.runtime.can_tx import COUNTER_MODULO, CanSetupError, ChecksumError, SteeringDbc
+from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig, envelope_from_flat
-from stlstm.runtime.contract import ContractError
 from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.loop import STAGE_AFTER_SEND, STAGE_INFER
 from stlstm.runtime.mcap_log import (
     METADATA_LOOP,
@@ -43,14 +42,12 @@ from stlstm.runtime.mcap_log import (
     TOPIC_MODEL_INPUT,
     TOPIC_MODEL_OUTPUT,
     LogContents,
-    LogReadError,
     raw_image_array,
     read_log,
 )
 from stlstm.runtime.model_file import LoadedModel, load_model
 from stlstm.runtime.preprocess import FrameGeometry
 from stlstm.runtime.runner import InferenceError, Runner, make_runner
-from stlstm.runtime.session import ModelFileError
 from stlstm.runtime.window import FrameWindow
 
 PROG = "stlstm-replay"
@@ -210,9 +207,8 @@ def main(argv: list[str] | None = None) -> int:
         stream = logged_meta.get("runner", "unrolled") == "streaming"
         model = load_model(path, SessionConfig(intra_op_threads=args.threads), stream=stream)
         result = replay(log, model, SteeringDbc(DEFAULT_DBC_PATH))
-    except (LogReadError, ReplayError, ContractError, ModelFileError, CanSetupError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    except StlstmError as exc:
+        return exit_with(PROG, exc)
     if logged_meta.get("sha256") not in (None, model.unrolled.sha256):
         print(f"{PROG}: note: {Path(path).name} (sha256 {model.unrolled.sha256[:12]}) is not "
               f"the logged model (sha256 {logged_meta['sha256'][:12]})")

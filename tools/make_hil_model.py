@@ -36,6 +36,8 @@ import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from stlstm.runtime.errors import StlstmError, exit_with
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = REPO / ".hil" / "models" / "stlstm-tiny.onnx"
 DEFAULT_RATE_HZ = 4.0  # the bench's rate in the VM: tests/hil/test_hil_run.py says why
@@ -46,7 +48,7 @@ CODE_GLOBS = ("models/*.py", "export/*.py", "runtime/contract.py", "runtime/prep
 RATE_KEY = "stlstm.frame_rate_hz"
 
 
-class HilModelError(RuntimeError):
+class HilModelError(StlstmError, RuntimeError):
     """The model cannot be built (one line, for the CLI)."""
 
 
@@ -231,12 +233,11 @@ def main(argv: list[str] | None = None) -> int:
     def log(message: str) -> None:
         print(f"make_hil_model: {message}", file=sys.stderr, flush=True)
 
-    from stlstm.runtime.contract import ContractError
-    from stlstm.runtime.session import ModelFileError
-
     try:
         make(cfg, log)
-    except (HilModelError, ContractError, ModelFileError, ValueError, OSError) as exc:
+    except StlstmError as exc:  # HilModelError, the runtime's ContractError, ModelFileError
+        return exit_with("make_hil_model", exc)
+    except (ValueError, OSError) as exc:
         print(f"make_hil_model: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -78,18 +78,14 @@ PROFILE_FRAMES = 50  # frames of the profiled pass per way
 # The targets: p99 frame -> CAN (ms) per preset, the sustained rate with MCAP on.
 P99_TARGET_MS = {"paper": 10.0, "edge": 3.0}
 SUSTAINED_TARGET_FPS = 40.0
-from stlstm.runtime.bench.stats import StatsError, ratio
-from stlstm.runtime.can_tx import CanSetupError
+from stlstm.runtime.bench.stats import ratio
 from stlstm.runtime.config import (
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
-    ConfigError,
 )
-from stlstm.runtime.contract import GRAPH_UNROLLED, ContractError, ModelContract
-from stlstm.runtime.data.base import DataError
+from stlstm.runtime.contract import GRAPH_UNROLLED, ModelContract
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.model_file import read_graph_file
-from stlstm.runtime.session import ModelFileError
-from stlstm.runtime.sources import SourceError
 
 # ----------------------------------------------------------------------------- roofline
 
@@ -385,10 +381,6 @@ def _model_dict(path: str, contract: ModelContract) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- CLI
 
-ERRORS = (BenchError, ContractError, ModelFileError, SourceError, CanSetupError, DataError,
-          ConfigError, StatsError, bench_torch.TorchBenchError, ort_profile.ProfileError,
-          can.CanError)
-
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
@@ -452,8 +444,10 @@ def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
             raise BenchError(f"--model {config.model_path}: no such file (export one with "
                              f"stlstm-export, or pass --model)")
         report = run_bench(config, lambda m: print(f"{PROG}: {m}", file=sys.stderr))
-    except ERRORS as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    except StlstmError as exc:
+        return exit_with(PROG, exc)
+    except can.CanError as exc:  # python-can's own, e.g. from the virtual bus of a pass
+        print(f"{PROG}: error: CAN: {exc}", file=sys.stderr)
         return 2
     report["command"] = shlex.join([PROG, *argv])
     if config.plot_path is not None:

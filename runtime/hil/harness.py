@@ -58,7 +58,7 @@ from stlstm.runtime.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH
 from stlstm.runtime.contract import GRAPH_UNROLLED, ContractError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.data.udacity import UdacityConfig
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.hil.checks import FAIL, PASS, SKIP, Analysis, Check, analyse
 from stlstm.runtime.mcap_log import TOPIC_LOG, TOPIC_MODEL_INPUT, TOPIC_STATUS, LogContents
 from stlstm.runtime.model_file import read_graph_file
@@ -595,9 +595,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         report = run_hil(config_from_args(args), note=_print_note)
-    except HilError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    except StlstmError as exc:
+        return exit_with(PROG, exc)
     print(report.table())
     verdict = "PASS" if report.passed else "FAIL"
     counts = {s: sum(c.status == s for c in report.checks) for s in (PASS, FAIL, SKIP)}
