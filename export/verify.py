@@ -25,16 +25,10 @@ from stlstm.runtime.contract import (
     INPUT_LAYOUT_FRAME,
     ContractError,
     ModelContract,
+    check_same_model,
 )
 from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
 from stlstm.runtime.session import ModelFileError
-
-# Fields the two halves of a split must share with their unrolled model.
-SHARED_FIELDS = (
-    "model", "preset", "input_height_px", "input_width_px", "color_order", "clip_len",
-    "frame_rate_hz", "crop_top_frac", "crop_bottom_frac", "resize_interp", "output_name",
-    "checkpoint_sha256", "opset",
-)
 
 
 def _load(path: Path) -> onnx.ModelProto:
@@ -170,10 +164,7 @@ def verify_model(path: str | Path, follow_split: bool = True) -> ModelContract:
         path.parent / contract.stream_tail_file, GRAPH_STREAM_TAIL
     )
     for part, pc in ((contract.stream_head_file, head_c), (contract.stream_tail_file, tail_c)):
-        for name in SHARED_FIELDS:
-            if getattr(pc, name) != getattr(contract, name):
-                raise ContractError(f"{path.parent / part}: contract {name}={getattr(pc, name)!r}"
-                                    f" contradicts the unrolled model's {getattr(contract, name)!r}")
+        check_same_model(contract, pc, str(path.parent / part))
     states = {**head_states, **tail_states}
     produced = {o.name[len(STATE_OUTPUT_PREFIX):]: _shape(o) for o in tail.graph.output}
     if set(produced) != set(states):

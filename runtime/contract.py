@@ -11,7 +11,7 @@ Plain data only (numpy-free, torch-free): both sides import it.
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 
@@ -151,8 +151,30 @@ class ModelContract:
         if self.graph_kind not in (GRAPH_UNROLLED, GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL):
             raise ContractError(f"{source}: unknown graph_kind {self.graph_kind!r}")
 
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+# What one ONNX file of a model says about itself. Every other field describes the model (its
+# preprocessing, output, origin) and must be the same in the unrolled graph and its streaming
+# halves: the one list the runtime's loader and the exporter's verification both check.
+PER_GRAPH_FIELDS = frozenset({
+    "graph_kind", "input_name", "input_layout", "quantization", "stream_head_file",
+    "stream_tail_file", "extra",
+})
+SPLIT_SHARED_FIELDS = tuple(
+    f.name for f in dataclasses.fields(ModelContract) if f.name not in PER_GRAPH_FIELDS
+)
+
+
+def check_same_model(unrolled: ModelContract, part: ModelContract, source: str) -> None:
+    """A streaming half's contract (read from ``source``) must agree with its unrolled model's
+    on every field of ``SPLIT_SHARED_FIELDS``; raises ContractError naming the first that
+    does not."""
+    for name in SPLIT_SHARED_FIELDS:
+        mine, theirs = getattr(unrolled, name), getattr(part, name)
+        both_nan = isinstance(mine, float) and isinstance(theirs, float) and \
+            math.isnan(mine) and math.isnan(theirs)  # e.g. no validation metric in either
+        if mine != theirs and not both_nan:
+            raise ContractError(f"{source}: contract {name}={theirs!r} contradicts the "
+                                f"unrolled model's {mine!r}")
 
 
 def _parse_field(f: dataclasses.Field, raw: str, key: str, source: str) -> object:

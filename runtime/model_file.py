@@ -29,17 +29,13 @@ from stlstm.runtime.contract import (
     INPUT_LAYOUT_FRAME,
     ContractError,
     ModelContract,
+    check_same_model,
 )
 from stlstm.runtime.session import ModelFileError, build_session, warm_up
 
 STATE_OUTPUT_PREFIX = "next_"  # tail output next_<name> becomes state <name>
 _MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
 _MODEL_METADATA_FIELD = 14  # onnx.ModelProto.metadata_props (StringStringEntryProto)
-# What must agree between the unrolled graph and its streaming halves.
-_SHARED_FIELDS = (
-    "model", "preset", "input_height_px", "input_width_px", "color_order", "clip_len",
-    "frame_rate_hz", "crop_top_frac", "crop_bottom_frac", "resize_interp",
-)
 
 
 @dataclass(frozen=True)
@@ -103,10 +99,7 @@ def load_model(path: str | Path, config: SessionConfig, stream: bool = True) -> 
         head = read_graph_file(base / contract.stream_head_file, GRAPH_STREAM_HEAD)
         tail = read_graph_file(base / contract.stream_tail_file, GRAPH_STREAM_TAIL)
         for part in (head, tail):
-            _check_same_model(contract, part)
-        if head.contract.output_name != contract.output_name:
-            raise ContractError(f"{head.path}: output {head.contract.output_name!r} contradicts "
-                                f"the unrolled model's {contract.output_name!r}")
+            check_same_model(contract, part.contract, str(part.path))
         head = _with_session(head, config)
         tail = _with_session(tail, config)
         check_stream_graphs(head, tail)
@@ -235,14 +228,6 @@ def state_shape(source: str, arg: ort.NodeArg) -> tuple[int, ...]:
 
 def _with_session(graph: GraphFile, config: SessionConfig) -> GraphFile:
     return GraphFile(graph.path, graph.sha256, graph.contract, build_session(graph.path, config))
-
-
-def _check_same_model(ref: ModelContract, part: GraphFile) -> None:
-    for name in _SHARED_FIELDS:
-        mine, theirs = getattr(ref, name), getattr(part.contract, name)
-        if mine != theirs:
-            raise ContractError(f"{part.path}: contract {name}={theirs!r} contradicts the "
-                                f"unrolled model's {mine!r}")
 
 
 def _check_output(source: str, session: ort.InferenceSession, name: str) -> None:

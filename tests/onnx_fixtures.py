@@ -144,8 +144,7 @@ def stream_models(contract: ModelContract) -> tuple[onnx.ModelProto, onnx.ModelP
     outs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 1])
             for n in ("next_a_y", "next_b_y1", "next_b_y2")]
     tail = _model(tail_nodes, [frame, state[2]], outs,
-                  dataclasses.replace(contract, graph_kind=GRAPH_STREAM_TAIL, output_name="",
-                                      **meta), "tail")
+                  dataclasses.replace(contract, graph_kind=GRAPH_STREAM_TAIL, **meta), "tail")
     return head, tail
 
 

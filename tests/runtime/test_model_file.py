@@ -9,7 +9,7 @@ import pytest
 from onnx import helper
 
 from stlstm.runtime.config import SessionConfig
-from stlstm.runtime.contract import ContractError
+from stlstm.runtime.contract import SPLIT_SHARED_FIELDS, ContractError
 from stlstm.runtime.model_file import load_model, read_onnx_metadata
 from stlstm.runtime.session import ModelFileError
 from tests.onnx_fixtures import stream_models, tiny_contract, unrolled_model, write_mean_model
@@ -111,13 +111,21 @@ def test_tail_must_produce_every_state(tmp_path):
         load_model(path, CFG)
 
 
-def test_stream_half_contradicting_the_model_is_refused(tmp_path):
+@pytest.mark.parametrize("half", ["head", "tail"])
+@pytest.mark.parametrize("field,value", [
+    ("frame_rate_hz", "10.0"), ("checkpoint_sha256", "f" * 64), ("opset", "18"),
+    ("output_name", "angle"), ("crop_top_frac", "0.25"),
+])
+def test_stream_half_contradicting_the_model_is_refused(tmp_path, half, field, value):
+    """Every model field of SPLIT_SHARED_FIELDS (the exporter's verify checks the same list)."""
+    assert field in SPLIT_SHARED_FIELDS
     path = write_mean_model(tmp_path, stream=True)
-    head = onnx.load(tmp_path / "mean.stream_head.onnx")
-    props = {p.key: p.value for p in head.metadata_props}
-    props["stlstm.frame_rate_hz"] = "10.0"
-    del head.metadata_props[:]
-    helper.set_model_props(head, props)
-    onnx.save(head, tmp_path / "mean.stream_head.onnx")
-    with pytest.raises(ContractError, match="frame_rate_hz=10.0 contradicts"):
+    part_path = tmp_path / f"mean.stream_{half}.onnx"
+    part = onnx.load(part_path)
+    props = {p.key: p.value for p in part.metadata_props}
+    props[f"stlstm.{field}"] = value
+    del part.metadata_props[:]
+    helper.set_model_props(part, props)
+    onnx.save(part, part_path)
+    with pytest.raises(ContractError, match=f"{part_path.name}: contract {field}=.* contradicts"):
         load_model(path, CFG)
