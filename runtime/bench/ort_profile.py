@@ -179,9 +179,3 @@ def time_by_category(nodes: list[NodeEvent], runs: int) -> dict[str, float]:
     for n in nodes:
         out[n.category] = out.get(n.category, 0.0) + n.dur_us / runs
     return out
-
-
-def one_run_cost(nodes: list[NodeEvent], runs: int = 1) -> tuple[int, int]:
-    """(FLOPs, initializer bytes) of one run, from the events of ``runs`` runs."""
-    runs = max(runs, 1)
-    return (sum(n.flops for n in nodes) // runs, sum(n.parameter_bytes for n in nodes) // runs)

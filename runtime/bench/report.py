@@ -1,8 +1,8 @@
 """The bench's report: the text table, the JSON file and the latency histogram (PNG).
 
-The report is a plain dict (``stlstm.runtime.bench.run_bench``); ``REQUIRED_KEYS`` and
-``WAY_KEYS`` list what every report and every benched way holds, so a test (and a reader) can
-check a report is complete. matplotlib (Agg) is imported only inside ``write_plot``.
+The report is a plain dict (``stlstm.runtime.bench.cli.run_bench``; what every report and every
+benched way holds is checked by tests/runtime/bench/test_bench.py). matplotlib (Agg) is imported
+only inside ``write_plot``.
 """
 
 from __future__ import annotations
@@ -11,17 +11,6 @@ import json
 import math
 from pathlib import Path
 from typing import Any
-
-REQUIRED_KEYS = ("report_version", "command", "machine", "config", "model", "graphs", "ways",
-                 "targets", "ort_profile", "sweep", "plot")
-MACHINE_KEYS = ("cpu_model", "cores_used", "onnxruntime", "peak")
-STATS_KEYS = ("count", "mean_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms", "min_ms")
-# Every way that ran through the loop; torch eager has "stages" (infer only) and "vs_torch".
-WAY_KEYS = ("available", "runner", "stages", "service", "end_to_end", "paced", "free_run",
-            "sustained_fps", "max_rate_hz", "peak_rss_mb", "vs_torch", "vs_unrolled",
-            "roofline")
-TORCH_KEYS = ("available", "stages", "threads", "torch", "vs_torch", "vs_unrolled",
-              "peak_rss_mb")
 
 
 def write_json(report: dict[str, Any], path: str | Path) -> None:

@@ -16,7 +16,7 @@ import gc
 import os
 import platform
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -118,11 +118,17 @@ def pin_cores(cores: tuple[int, ...] | None) -> tuple[int, ...]:
     if not chosen or bad:
         raise BenchError(f"--cores: {','.join(map(str, bad)) or '(none)'} not usable; this "
                          f"process may use cores {','.join(map(str, allowed))}")
+    set_affinity(chosen)
+    return chosen
+
+
+def set_affinity(cores: Iterable[int]) -> None:
+    """Every thread of this process (onnxruntime's pools, BLAS's) allowed on ``cores`` only."""
+    cores = set(cores)
     for tid in _thread_ids():
         with contextlib.suppress(OSError):  # a thread that ended meanwhile
-            os.sched_setaffinity(tid, chosen)
-    os.sched_setaffinity(0, chosen)
-    return chosen
+            os.sched_setaffinity(tid, cores)
+    os.sched_setaffinity(0, cores)
 
 
 def _thread_ids() -> list[int]:

@@ -6,6 +6,7 @@ every figure is there and consistent (p50 <= p90 <= p99 <= max), the JSON and PN
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -17,11 +18,20 @@ import pytest
 
 from stlstm.runtime.bench import cli as bench
 from stlstm.runtime.bench import ort_profile, roofline, stats
-from stlstm.runtime.bench import report as bench_report
 from stlstm.runtime.bench import ways as bench_ways
 from tests.export_fixtures import make_checkpoint
 
 FRAMES = 12
+# What every report holds, and every benched way (the loop's; torch eager: TORCH_KEYS).
+REQUIRED_KEYS = ("report_version", "command", "machine", "config", "model", "graphs", "ways",
+                 "targets", "ort_profile", "sweep", "plot")
+MACHINE_KEYS = ("cpu_model", "cores_used", "onnxruntime", "peak")
+STATS_KEYS = tuple(f.name for f in dataclasses.fields(stats.LatencyStats))
+WAY_KEYS = ("available", "runner", "stages", "service", "end_to_end", "paced", "free_run",
+            "sustained_fps", "max_rate_hz", "peak_rss_mb", "vs_torch", "vs_unrolled",
+            "roofline")
+TORCH_KEYS = ("available", "stages", "threads", "torch", "vs_torch", "vs_unrolled",
+              "peak_rss_mb")
 
 
 def export_tiny(folder: Path) -> tuple[Path, Path]:
@@ -74,26 +84,26 @@ def bench_run(tiny_files, tmp_path_factory) -> tuple[int, dict, Path, str]:
     try:
         rc = bench.main(argv, out=text)
     finally:
-        os.sched_setaffinity(0, affinity)  # the bench pins the whole process
+        bench_ways.set_affinity(affinity)  # the bench pins every thread of the process
     report = json.loads((out / "bench.json").read_text()) if rc == 0 else {}
     return rc, report, out, text.getvalue()
 
 
 def _check_stats(d: dict, where: str) -> None:
-    for key in bench_report.STATS_KEYS:
+    for key in STATS_KEYS:
         assert key in d, f"{where}: missing {key}"
     assert d["count"] > 0, where
     assert d["min_ms"] <= d["p50_ms"] <= d["p90_ms"] <= d["p99_ms"] <= d["max_ms"], where
     assert d["min_ms"] <= d["mean_ms"] <= d["max_ms"], where
-    assert all(math.isfinite(d[k]) and d[k] >= 0 for k in bench_report.STATS_KEYS[1:]), where
+    assert all(math.isfinite(d[k]) and d[k] >= 0 for k in STATS_KEYS[1:]), where
 
 
 def test_report_complete(bench_run):
     rc, report, _out, text = bench_run
     assert rc == 0, text
-    for key in bench_report.REQUIRED_KEYS:
+    for key in REQUIRED_KEYS:
         assert key in report, key
-    for key in bench_report.MACHINE_KEYS:
+    for key in MACHINE_KEYS:
         assert key in report["machine"], key
     peak = report["machine"]["peak"]
     assert peak["gemm_gflops"] > 0 and peak["read_gb_s"] > 0 and peak["copy_gb_s"] > 0
@@ -111,7 +121,7 @@ def test_report_complete(bench_run):
 def test_loop_ways(bench_run, way):
     _, report, _, _ = bench_run
     w = report["ways"][way]
-    for key in bench_report.WAY_KEYS:
+    for key in WAY_KEYS:
         assert key in w, key
     assert w["available"] is True
     assert w["runner"] == ("streaming" if way == bench_ways.WAY_STREAMING else "unrolled")
@@ -145,7 +155,7 @@ def test_loop_ways(bench_run, way):
 def test_torch_eager_same_weights(bench_run):
     _, report, _, _ = bench_run
     t = report["ways"][bench_ways.WAY_TORCH]
-    for key in bench_report.TORCH_KEYS:
+    for key in TORCH_KEYS:
         assert key in t, key
     _check_stats(t["stages"]["infer"], "torch infer")
     assert t["vs_torch"]["infer_p50_speedup"] == pytest.approx(1.0)
@@ -240,7 +250,6 @@ def test_profile_summary_orders_by_time():
     assert summary[0].mean_us_per_run == 25.0 and summary[1].flops_per_run == 2 * 128 * 27 // 2
     # Sigmoid: 128 floats in, 128 out, 50 us over the two runs.
     assert summary[0].gb_s == pytest.approx(2 * 128 * 4 / 50e-6 / 1e9)
-    assert ort_profile.one_run_cost(nodes, 2) == ((2 * 128 * 27 + 128) // 2, 432)
 
 
 def test_bench_modules_do_not_import_torch():
