@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -15,6 +17,7 @@ from stlstm.models.registry import (
     model_spec,
 )
 from stlstm.models.stlstm import STLSTM
+from stlstm.runtime.model_file import read_graph_file
 
 ALL = [(m, p) for m in PRESETS for p in PRESETS[m]]
 
@@ -103,3 +106,15 @@ def test_unknown_model_and_preset():
         build_model("resnet")
     with pytest.raises(UnknownModelError, match="unknown preset 'huge'"):
         model_spec("stlstm", "huge")
+
+
+def test_shipped_model_is_the_code_edge_preset():
+    """The shipped model's contract (read the runtime's way) has the edge preset's geometry."""
+    path = Path(__file__).resolve().parents[2] / "runtime" / "assets" / "stlstm-edge.onnx"
+    if not path.exists():
+        pytest.skip("runtime/assets/stlstm-edge.onnx not built yet: tools/train_shipped_model.sh")
+    contract = read_graph_file(path, "unrolled").contract
+    cfg = STLSTM_PRESETS["edge"]
+    assert (contract.model, contract.preset) == ("stlstm", "edge")
+    assert (contract.input_height_px, contract.input_width_px) == (cfg.height_px, cfg.width_px)
+    assert contract.clip_len == cfg.clip_len

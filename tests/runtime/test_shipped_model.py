@@ -1,8 +1,11 @@
 """The shipped model (runtime/assets/stlstm-edge.onnx, made by tools/train_shipped_model.sh):
-its contract matches the code's preset, its split matches its unrolled graph, and it beats the
-zero predictor clearly on freshly generated synthetic clips of a seed not used in training.
+its contract is the edge preset's, its split (through the runner that ships) matches its
+unrolled graph, and it beats the zero predictor clearly on freshly generated synthetic clips of a
+seed not used in training.
 
-Runtime-side only (numpy + onnxruntime), as on the edge.
+Runtime-side only (numpy + onnxruntime, the runtime's loader and runners), as on the edge: no
+torch, no onnx. That the contract matches the code's preset is checked on the training side
+(tests/models/test_models.py).
 """
 
 from __future__ import annotations
@@ -13,15 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlstm.export.ortutil import make_session
-from stlstm.export.parity import drive_frames, ort_predict
-from stlstm.export.streaming import check_split
-from stlstm.export.verify import verify_model
-from stlstm.models.registry import model_config
+from stlstm.runtime.config import SessionConfig
 from stlstm.runtime.data.clips import clip_refs, clip_targets, read_clip
 from stlstm.runtime.data.spec import parse_data_spec
 from stlstm.runtime.data.synthetic import synthetic_drives
+from stlstm.runtime.model_file import LoadedModel, load_model
 from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
+from stlstm.runtime.runner import StreamingRunner, make_runner
+from stlstm.runtime.window import FrameWindow
 
 ASSETS = Path(__file__).resolve().parents[2] / "runtime" / "assets"
 MODEL = ASSETS / "stlstm-edge.onnx"
@@ -33,9 +35,22 @@ pytestmark = pytest.mark.skipif(
 )
 
 
+def predict(model: LoadedModel, clips: np.ndarray) -> np.ndarray:
+    """(N,) degrees: the unrolled graph on each clip (batch 1, as the runtime runs it)."""
+    c, session = model.contract, model.unrolled.live_session()
+    return np.array([session.run([c.output_name], {c.input_name: clip[None]})[0].reshape(-1)[0]
+                     for clip in clips], np.float64)
+
+
 @pytest.fixture(scope="module")
-def contract():
-    return verify_model(MODEL)
+def unrolled() -> LoadedModel:
+    """The model as the runtime loads it (contract checked against the graph), unrolled."""
+    return load_model(MODEL, SessionConfig(), stream=False)
+
+
+@pytest.fixture(scope="module")
+def contract(unrolled):
+    return unrolled.contract
 
 
 @pytest.fixture(scope="module")
@@ -53,11 +68,9 @@ def fresh(contract):
     return clips, clip_targets(drives, refs), drives[0], geo
 
 
-def test_contract_matches_the_code_preset(contract):
-    cfg = model_config("stlstm", "edge")
+def test_contract_is_the_edge_models(contract):
     assert (contract.model, contract.preset, contract.graph_kind) == ("stlstm", "edge", "unrolled")
-    assert (contract.input_height_px, contract.input_width_px) == (cfg.height_px, cfg.width_px)
-    assert contract.clip_len == cfg.clip_len and contract.quantization == "fp32"
+    assert contract.quantization == "fp32"
     assert contract.train_data.startswith("synthetic:")
     assert np.isfinite(contract.val_rmse_deg) and len(contract.checkpoint_sha256) == 64
     assert contract.stream_head_file and contract.stream_tail_file
@@ -72,9 +85,9 @@ def test_files_fit_the_budget_and_metrics_are_beside(contract):
     assert doc["export"]["streaming"]["max_abs_diff_deg"] <= 1e-4
 
 
-def test_beats_the_zero_predictor_on_fresh_clips(fresh):
+def test_beats_the_zero_predictor_on_fresh_clips(unrolled, fresh):
     clips, targets, _, _ = fresh
-    pred = ort_predict(make_session(str(MODEL)), clips)
+    pred = predict(unrolled, clips)
     rmse = float(np.sqrt(np.mean((pred - targets) ** 2)))
     zero = float(np.sqrt(np.mean(targets.astype(np.float64) ** 2)))
     assert rmse < 0.6 * zero, (rmse, zero)
@@ -84,16 +97,31 @@ def test_int8_if_shipped_also_beats_zero(fresh):
     path = ASSETS / "stlstm-edge.int8.onnx"
     if not path.exists():
         pytest.skip("no INT8 model shipped (it did not keep its accuracy)")
-    assert verify_model(path).quantization == "int8-qdq"
+    int8 = load_model(path, SessionConfig(), stream=False)
+    assert int8.contract.quantization == "int8-qdq"
     clips, targets, _, _ = fresh
-    pred = ort_predict(make_session(str(path)), clips)
+    pred = predict(int8, clips)
     rmse = float(np.sqrt(np.mean((pred - targets) ** 2)))
     assert rmse < 0.6 * float(np.sqrt(np.mean(targets.astype(np.float64) ** 2)))
 
 
-def test_split_matches_unrolled_on_fresh_frames(contract, fresh):
+def test_the_shipped_runner_matches_unrolled_on_fresh_frames(unrolled, fresh):
+    """The runner the edge loop builds (load_model + make_runner: the split) against the
+    unrolled graph on 100 consecutive fresh frames."""
     _, _, drive, geo = fresh
-    frames = drive_frames(drive, geo, 100, 100)
-    res = check_split(make_session(str(MODEL)), make_session(str(ASSETS / contract.stream_head_file)),
-                      make_session(str(ASSETS / contract.stream_tail_file)), frames)
-    assert res.compared == 98 and res.max_abs_diff_deg <= 1e-4
+    frames = [preprocess_frame(drive.read_frame(100 + k), geo) for k in range(100)]
+    stream = make_runner(load_model(MODEL, SessionConfig()))
+    reference = make_runner(unrolled)
+    assert isinstance(stream, StreamingRunner)
+    windows = [FrameWindow(3, geo) for _ in range(2)]
+    worst, compared = 0.0, 0
+    for frame in frames:
+        for w in windows:
+            w.push_preprocessed(frame)
+        got = stream.infer(windows[0])
+        stream.after_send(windows[0])
+        ref = reference.infer(windows[1])
+        assert got.valid == ref.valid
+        if got.valid:
+            worst, compared = max(worst, abs(got.angle_deg - ref.angle_deg)), compared + 1
+    assert compared == 98 and worst <= 1e-4
