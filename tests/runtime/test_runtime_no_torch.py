@@ -1,4 +1,6 @@
-"""The edge runtime never imports torch: every ``stlstm.runtime`` module, in a fresh process."""
+"""The edge runtime never imports torch: every ``stlstm.runtime`` module (the edge loop, the data
+readers, the bench, the HIL harness), in a fresh process. The static rules of the import graph
+are in tests/test_import_graph.py; CI's edge install runs these tests with torch absent."""
 
 from __future__ import annotations
 
@@ -7,21 +9,19 @@ import subprocess
 import sys
 
 import stlstm.runtime
-import stlstm.runtime.data
 
 
 def runtime_modules() -> list[str]:
-    names = []
-    for package in (stlstm.runtime, stlstm.runtime.data):
-        names.append(package.__name__)
-        names += [f"{package.__name__}.{m.name}" for m in pkgutil.iter_modules(package.__path__)
-                  if not m.ispkg]
-    return names
+    """stlstm.runtime and every module and subpackage under it."""
+    found = pkgutil.walk_packages(stlstm.runtime.__path__, prefix="stlstm.runtime.")
+    return ["stlstm.runtime"] + sorted(m.name for m in found)
 
 
 def test_importing_every_runtime_module_does_not_import_torch():
     modules = runtime_modules()
-    assert {"stlstm.runtime.cli", "stlstm.runtime.loop", "stlstm.runtime.replay"} <= set(modules)
+    assert {"stlstm.runtime.cli", "stlstm.runtime.loop", "stlstm.runtime.replay",
+            "stlstm.runtime.data.comma", "stlstm.runtime.bench.cli",
+            "stlstm.runtime.bench.torch_eager", "stlstm.runtime.hil.harness"} <= set(modules)
     code = (
         "import importlib, sys\n"
         f"for name in {modules!r}:\n"

@@ -10,7 +10,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -250,17 +249,6 @@ def test_profile_summary_orders_by_time():
     assert summary[0].mean_us_per_run == 25.0 and summary[1].flops_per_run == 2 * 128 * 27 // 2
     # Sigmoid: 128 floats in, 128 out, 50 us over the two runs.
     assert summary[0].gb_s == pytest.approx(2 * 128 * 4 / 50e-6 / 1e9)
-
-
-def test_bench_modules_do_not_import_torch():
-    import subprocess
-
-    code = ("import sys; import stlstm.runtime.bench.cli, stlstm.runtime.bench.ways, "
-            "stlstm.runtime.bench.torch_eager, "
-            "stlstm.runtime.bench.roofline, stlstm.runtime.bench.stats, stlstm.runtime.bench.ort_profile, "
-            "stlstm.runtime.bench.report; print('torch' in sys.modules)")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert res.stdout.strip() == "False"
 
 
 def test_windows_match_the_loop_preprocessing():
