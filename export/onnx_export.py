@@ -1,11 +1,21 @@
-"""torch → ONNX: one static-shape graph per model, written op by op (no tracing).
+"""torch → ONNX: one static-shape graph per model.
 
 Every graph (opset ``OPSET`` = 17, batch 1):
 
     clip_u8   (1, clip_len, H, W, 3) uint8, RGB, layout NTHWC  (ST-LSTM clip_len 3, others 1)
-      -> normalisation inside the graph (x / 127.5 - 1, PilotNet: YUV folded into its first conv)
+      -> normalisation inside the graph (x / 127.5 - 1, PilotNet: and its RGB -> YUV)
     steering_deg (1, 1) float32, degrees
 
+The plain CNNs (Hotz, PilotNet) go through ``torch.onnx.export`` (:func:`export_plain_cnn`):
+nothing in them needs more than the exporter's own graph, and the parity check holds (max
+|torch - onnxruntime| ~3e-8 deg, the same as the hand-built graphs they replaced).
+
+The ST-LSTM is written op by op with :class:`~stlstm.export.onnx_graph.GraphBuilder`, because
+the graph the runtime needs is not the module's forward: its BatchNorms are folded into the
+next layer's weights (``folding``), the peephole and forget terms of the zero state are dropped
+at step 1, the Conv3D + average pool become one strided conv, and the same step functions
+build the streaming split (``stlstm.export.streaming``), whose recurrent state is an explicit
+input and output with precomputed state-only terms; none of this is what tracing gives.
 The ST-LSTM's ConvLSTM is unrolled over exactly ``clip_len`` steps into plain ops (Conv, Concat,
 Split, Sigmoid, Tanh, Mul, Add; no Loop or Scan), every BatchNorm folded (see ``folding``). Per
 step with a non-zero state one Conv over Concat(X, H) computes all four gates' W_x*X + W_h*H; at
@@ -16,26 +26,32 @@ Dropout is the identity (eval). The same step functions build the streaming spli
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TypeVar
+import contextlib
+import io
+import logging
+import warnings
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import onnx
 import torch
 from numpy.typing import DTypeLike
+from onnx import version_converter
 from torch import nn
 
 from stlstm.export.folding import FoldedCell, FoldedSTLSTM, fold_stlstm
 from stlstm.export.metadata import CLIP_INPUT, STEERING_OUTPUT
-from stlstm.export.onnx_graph import FLOAT, OPSET, UINT8, GraphBuilder
+from stlstm.export.onnx_graph import FLOAT, IR_VERSION, OPSET, UINT8, GraphBuilder
 from stlstm.models.hotz import HotzCNN
 from stlstm.models.pilotnet import PilotNet
 from stlstm.models.stlstm import STLSTM
 from stlstm.runtime.errors import StlstmError
 
-_M = TypeVar("_M", bound=nn.Module)
+__all__ = ["OPSET", "ExportError", "build_graph", "build_stlstm_unrolled", "export_plain_cnn"]
 
-__all__ = ["OPSET", "ExportError", "build_graph", "build_stlstm_unrolled"]
+# The dynamo exporter's own opset (torch 2.13): asked for OPSET directly it converts with less
+# success (it left the Hotz CNN at 18); onnx's converter takes the result to OPSET instead.
+TORCH_EXPORT_OPSET = 18
 
 
 class ExportError(StlstmError, ValueError):
@@ -259,87 +275,53 @@ def build_stlstm_unrolled(folded: FoldedSTLSTM) -> onnx.ModelProto:
     return g.build(f"ST-LSTM {c.preset}, unrolled over {c.clip_len} steps, BatchNorm folded")
 
 
-def _np(t: torch.Tensor | None) -> np.ndarray:
-    if t is None:
-        raise ExportError("a layer without bias (every layer of these models has one)")
-    return t.detach().double().cpu().numpy()
+def export_plain_cnn(net: HotzCNN | PilotNet) -> onnx.ModelProto:
+    """A plain CNN (Hotz, PilotNet) through ``torch.onnx.export``: the exporter's own graph.
 
-
-def _layers(modules: nn.ModuleList, kind: type[_M]) -> list[_M]:
-    """The items of a ``ModuleList``, each checked to be a ``kind`` (ExportError if not)."""
-    out = []
-    for m in modules:
-        if not isinstance(m, kind):
-            raise ExportError(f"expected {kind.__name__} layers, found {type(m).__name__}")
-        out.append(m)
-    return out
-
-
-def build_hotz(net: HotzCNN) -> onnx.ModelProto:
+    The dynamo exporter (``torch.export`` + onnxscript) writes it at ``TORCH_EXPORT_OPSET``, its
+    native opset; onnx's version converter takes it to the project's ``OPSET``. Same contract
+    as the hand-built graphs: input ``clip_u8`` (1, clip_len, H, W, 3) uint8, output
+    ``steering_deg`` (1, 1) float32, the normalisation (PilotNet: and its RGB -> YUV) inside.
+    Raises ExportError when torch cannot export the module.
+    """
     cfg = net.config
-    g = GraphBuilder(f"hotz_{cfg.preset}")
-    clip = g.input(CLIP_INPUT, UINT8, [1, cfg.clip_len, cfg.height_px, cfg.width_px, 3])
-    x = normalized_frames(g, clip, cfg.clip_len, cfg.height_px, cfg.width_px)[-1]
-    for k, sc in enumerate((net.conv1, net.conv2, net.conv3), start=1):
-        left, right, top, bottom = sc.pad
-        kh = sc.conv.kernel_size[0]
-        x = g.op(
-            "Conv",
-            [x, g.const(_np(sc.conv.weight), f"conv{k}.w"), g.const(_np(sc.conv.bias), f"conv{k}.b")],
-            f"conv{k}", kernel_shape=[kh, kh], strides=list(sc.conv.stride),
-            pads=[top, left, bottom, right],
-        )
-        if k < 3:
-            x = g.op("Elu", [x], f"conv{k}_elu")
-    x = g.op("Elu", [g.op("Flatten", [x], "flat", axis=1)], "flat_elu")
-    x = g.op(
-        "Gemm", [x, g.const(_np(net.dense.weight), "dense.w"), g.const(_np(net.dense.bias), "dense.b")],
-        "dense", transB=1,
-    )
-    x = g.op("Elu", [x], "dense_elu")
-    g.op(
-        "Gemm", [x, g.const(_np(net.out.weight), "out.w"), g.const(_np(net.out.bias), "out.b")],
-        "out", transB=1, out=STEERING_OUTPUT,
-    )
-    g.output(STEERING_OUTPUT, FLOAT, [1, 1])
-    return g.build(f"Hotz CNN {cfg.preset}")
-
-
-def build_pilotnet(net: PilotNet) -> onnx.ModelProto:
-    """The RGB->YUV transform and the normalisation fold exactly into the first ('valid') conv."""
-    cfg = net.config
-    g = GraphBuilder(f"pilotnet_{cfg.preset}")
-    clip = g.input(CLIP_INPUT, UINT8, [1, cfg.clip_len, cfg.height_px, cfg.width_px, 3])
-    if cfg.clip_len != 1:
+    if isinstance(net, PilotNet) and cfg.clip_len != 1:
         raise ExportError(f"PilotNet export supports clip_len 1 only, found {cfg.clip_len}")
-    shape = g.const([1, cfg.height_px, cfg.width_px, 3], "shape_hw3", np.int64)
-    x = g.op("Reshape", [clip, shape], "last_frame")
-    x = g.op("Cast", [g.op("Transpose", [x], "frame_nchw", perm=[0, 3, 1, 2])], "frame_f", to=FLOAT)
-    a = _np(net.rgb_to_yuv) / 127.5  # x_c = sum_k a[c, k] rgb_k + d_c
-    d = _np(net.yuv_offset) / 127.5 - 1.0
-    for k, conv in enumerate(_layers(net.convs, nn.Conv2d), start=1):
-        w, b = _np(conv.weight), _np(conv.bias)
-        if k == 1:
-            b = b + np.einsum("ocyx,c->o", w, d)
-            w = np.einsum("ocyx,ck->okyx", w, a)
-        ks = conv.kernel_size[0]
-        x = g.op(
-            "Conv", [x, g.const(w, f"conv{k}.w"), g.const(b, f"conv{k}.b")], f"conv{k}",
-            kernel_shape=[ks, ks], strides=list(conv.stride), pads=[0, 0, 0, 0],
-        )
-        x = g.op("Elu", [x], f"conv{k}_elu")
-    x = g.op("Flatten", [x], "flat", axis=1)
-    fcs = _layers(net.fcs, nn.Linear)
-    for k, fc in enumerate(fcs, start=1):
-        last = k == len(fcs)
-        x = g.op(
-            "Gemm", [x, g.const(_np(fc.weight), f"fc{k}.w"), g.const(_np(fc.bias), f"fc{k}.b")],
-            f"fc{k}", transB=1, out=STEERING_OUTPUT if last else None,
-        )
-        if not last:
-            x = g.op("Elu", [x], f"fc{k}_elu")
-    g.output(STEERING_OUTPUT, FLOAT, [1, 1])
-    return g.build(f"PilotNet {cfg.preset}")
+    clip = torch.zeros((1, cfg.clip_len, cfg.height_px, cfg.width_px, 3), dtype=torch.uint8)
+    try:
+        with warnings.catch_warnings(), _quiet_torch_onnx():
+            warnings.simplefilter("ignore")  # torch.export's deprecation chatter, not ours
+            program = torch.onnx.export(
+                net, (clip,), input_names=[CLIP_INPUT], output_names=[STEERING_OUTPUT],
+                opset_version=TORCH_EXPORT_OPSET, dynamo=True, external_data=False,
+                optimize=True, verbose=False,
+            )
+    except Exception as e:  # noqa: BLE001 - torch.export raises many unrelated types
+        raise ExportError(f"torch.onnx.export of {type(net).__name__}: {e}") from None
+    if program is None:
+        raise ExportError(f"torch.onnx.export of {type(net).__name__} returned no program")
+    model = version_converter.convert_version(program.model_proto, OPSET)
+    model.ir_version = IR_VERSION
+    model.producer_name = "stlstm-export (torch.onnx.export)"
+    model.doc_string = f"{type(net).__name__} {cfg.preset}"
+    model.graph.name = f"{type(net).__name__.lower()}_{cfg.preset}"
+    del model.metadata_props[:]  # the contract is the only metadata (write_contract)
+    return model
+
+
+@contextlib.contextmanager
+def _quiet_torch_onnx() -> Iterator[None]:
+    """torch.onnx's progress lines and its loggers' warnings off for the duration."""
+    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch.export", "torch._export")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
 
 
 def build_graph(net: nn.Module) -> onnx.ModelProto:
@@ -348,10 +330,8 @@ def build_graph(net: nn.Module) -> onnx.ModelProto:
     with torch.no_grad():
         if isinstance(net, STLSTM):
             model = build_stlstm_unrolled(fold_stlstm(net))
-        elif isinstance(net, HotzCNN):
-            model = build_hotz(net)
-        elif isinstance(net, PilotNet):
-            model = build_pilotnet(net)
+        elif isinstance(net, (HotzCNN, PilotNet)):
+            model = export_plain_cnn(net)
         else:
             raise ExportError(f"no ONNX exporter for {type(net).__name__}")
     onnx.checker.check_model(model)

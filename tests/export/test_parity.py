@@ -45,9 +45,9 @@ def test_parity_holds_for_a_correct_graph():
 def test_parity_detects_a_wrong_graph():
     net = randomized_model("hotz", "tiny")
     graph = build_graph(net)
-    bias = next(i for i in graph.graph.initializer if i.name == "out.b")
+    bias = next(i for i in graph.graph.initializer if i.name == "out.bias")  # torch names it
     arr = onnx.numpy_helper.to_array(bias) + 0.01  # 0.01 degrees off
-    bias.CopyFrom(onnx.numpy_helper.from_array(arr, "out.b"))
+    bias.CopyFrom(onnx.numpy_helper.from_array(arr, "out.bias"))
     clips = synthetic_clips(MIN_PARITY_CLIPS, 1, geometry_of_config(net))
     res = check_parity(net, make_session(graph), clips)
     assert not res.ok and res.max_abs_diff_deg == pytest.approx(0.01, rel=1e-3)
