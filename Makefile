@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test test-hil lint
+.PHONY: setup demo test test-edge test-hil lint
 
 setup: $(VENV)/.installed
 
@@ -22,6 +22,19 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The edge install: a fresh venv with `pip install '.[test]'` (the runtime's dependencies, pytest
+# and onnx for the fixture models; no train extra, so no torch), then the runtime's tests that do
+# not need torch, against the installed package (not this checkout's sources).
+EDGE_VENV ?= .venv-edge
+test-edge:
+	rm -rf $(EDGE_VENV)
+	$(PYTHON) -m venv $(EDGE_VENV)
+	$(EDGE_VENV)/bin/pip install -q --upgrade pip
+	$(EDGE_VENV)/bin/pip install -q '.[test]'
+	$(EDGE_VENV)/bin/python -c "import importlib.util as u, sys; \
+	  sys.exit('torch is installed: not an edge install' if u.find_spec('torch') else 0)"
+	$(EDGE_VENV)/bin/python -m pytest -q -m "not torch" tests/runtime tests/test_import_graph.py
 
 # Hardware-in-the-loop: natively where vcan0 exists, else inside the qemu VM (tools/vcan_vm.py).
 # The bench test's model (a real ST-LSTM `tiny`) is exported here on the host first.

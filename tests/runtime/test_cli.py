@@ -197,6 +197,7 @@ def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
     assert np.all(np.diff([c["seq"] for c in log.topic(TOPIC_COMMAND)]) == 1)
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
     """stlstm-export a randomized tiny ST-LSTM, then stlstm-run it (split and unrolled)."""
     pytest.importorskip("torch")

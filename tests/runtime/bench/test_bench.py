@@ -7,6 +7,7 @@ every figure is there and consistent (p50 <= p90 <= p99 <= max), the JSON and PN
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import os
@@ -18,7 +19,6 @@ import pytest
 from stlstm.runtime.bench import cli as bench
 from stlstm.runtime.bench import ort_profile, roofline, stats
 from stlstm.runtime.bench import ways as bench_ways
-from tests.export_fixtures import make_checkpoint
 
 FRAMES = 12
 # What every report holds, and every benched way (the loop's; torch eager: TORCH_KEYS).
@@ -44,6 +44,7 @@ def export_tiny(folder: Path) -> tuple[Path, Path]:
     from stlstm.models.checkpoint import file_sha256, load_checkpoint
     from stlstm.models.stlstm import STLSTM
     from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL
+    from tests.export_fixtures import make_checkpoint
 
     ckpt = make_checkpoint(folder / "tiny.ckpt")
     net, meta, _ = load_checkpoint(ckpt)
@@ -76,8 +77,6 @@ def bench_run(tiny_files, tmp_path_factory) -> tuple[int, dict, Path, str]:
             "--warmup", "3", "--rate", "50", "--measure-s", "0.02",
             "--json", str(out / "bench.json"), "--plot", str(out / "bench.png"),
             "--ort-profile", str(out / "prof")]
-    import io
-
     text = io.StringIO()
     affinity = os.sched_getaffinity(0)
     try:
@@ -97,6 +96,7 @@ def _check_stats(d: dict, where: str) -> None:
     assert all(math.isfinite(d[k]) and d[k] >= 0 for k in STATS_KEYS[1:]), where
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_report_complete(bench_run):
     rc, report, _out, text = bench_run
     assert rc == 0, text
@@ -116,6 +116,7 @@ def test_report_complete(bench_run):
     assert "way" in text and "ort_streaming" in text  # the table was printed
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 @pytest.mark.parametrize("way", [bench_ways.WAY_UNROLLED, bench_ways.WAY_STREAMING])
 def test_loop_ways(bench_run, way):
     _, report, _, _ = bench_run
@@ -151,6 +152,7 @@ def test_loop_ways(bench_run, way):
         assert 0 < r["fraction_of_roofline"]
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_torch_eager_same_weights(bench_run):
     _, report, _, _ = bench_run
     t = report["ways"][bench_ways.WAY_TORCH]
@@ -162,6 +164,7 @@ def test_torch_eager_same_weights(bench_run):
     assert t["vs_unrolled"]["max_abs_diff_deg"] < 1e-3  # same checkpoint, same frames
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_graph_costs(bench_run, tiny_files):
     _, report, _, _ = bench_run
     model, _ = tiny_files
@@ -174,6 +177,7 @@ def test_graph_costs(bench_run, tiny_files):
     assert 100_000 < unrolled["weight_bytes"] < 400_000
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_outputs_written(bench_run):
     _, report, out, text = bench_run
     png = out / "bench.png"
@@ -192,6 +196,7 @@ def test_outputs_written(bench_run):
                                                                  bench_ways.WAY_STREAMING}
 
 
+@pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_bad_input_one_line_error(tiny_files, capsys):
     model, _ = tiny_files
     assert bench.main(["--model", str(model.with_name("missing.onnx"))]) == 2
@@ -201,6 +206,8 @@ def test_bad_input_one_line_error(tiny_files, capsys):
     assert "--cores: 999 not usable" in capsys.readouterr().err
     assert bench.main(["--model", str(model), "--frames", "2"]) == 2
     assert "--frames: at least 5" in capsys.readouterr().err
+    from tests.export_fixtures import make_checkpoint
+
     other = make_checkpoint(model.with_name("other.ckpt"), seed=1)
     assert bench.main(["--model", str(model), "--checkpoint", str(other)]) == 2
     assert "not the same weights" in capsys.readouterr().err
@@ -264,3 +271,25 @@ def test_windows_match_the_loop_preprocessing():
     assert [i for i, _ in windows] == [2, 3]
     assert windows[1][1].shape == (1, 3, 16, 32, 3)
     assert [int(windows[1][1][0, t, 0, 0, 0]) for t in range(3)] == [20, 30, 40]
+
+
+def test_the_bench_runs_without_torch_on_any_exported_model(tmp_path):
+    """The edge install's bench: no checkpoint, no torch; the loop's ways on a split model (the
+    hand-made mean model of tests/onnx_fixtures.py)."""
+    from tests.onnx_fixtures import write_mean_model
+
+    model = write_mean_model(tmp_path / "m", stream=True)
+    affinity = os.sched_getaffinity(0)
+    try:
+        rc = bench.main(["--model", str(model), "--frames", "8", "--warmup", "2", "--rate", "50",
+                         "--measure-s", "0.02", "--json", str(tmp_path / "b.json")],
+                        out=io.StringIO())
+    finally:
+        bench_ways.set_affinity(affinity)
+    assert rc == 0
+    report = json.loads((tmp_path / "b.json").read_text())
+    ways = report["ways"]
+    for way in (bench_ways.WAY_UNROLLED, bench_ways.WAY_STREAMING):
+        assert ways[way]["available"], way
+        _check_stats(ways[way]["end_to_end"], f"{way} end_to_end")
+    assert not ways.get(bench_ways.WAY_TORCH, {}).get("available", False)
