@@ -43,12 +43,13 @@ import cv2
 import numpy as np
 
 from stlstm.runtime import v4l2
+from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.sources import Frame, FrameSource, SourceError
 
 # ---------------------------------------------------------------- pixel conversion
 
 
-class ConversionError(ValueError):
+class ConversionError(StlstmError, ValueError):
     """A buffer that does not hold a whole frame of its format (short, corrupt JPEG)."""
 
 
