@@ -154,10 +154,11 @@ class ModelContract:
 
 # What one ONNX file of a model says about itself. Every other field describes the model (its
 # preprocessing, output, origin) and must be the same in the unrolled graph and its streaming
-# halves: the one list the runtime's loader and the exporter's verification both check.
+# halves: the one list the runtime's loader and the exporter's verification both check. A new
+# field that differs per file goes here ("graph_sha256": each file's own hash, issue 9's).
 PER_GRAPH_FIELDS = frozenset({
     "graph_kind", "input_name", "input_layout", "quantization", "stream_head_file",
-    "stream_tail_file", "extra",
+    "stream_tail_file", "extra", "graph_sha256",
 })
 SPLIT_SHARED_FIELDS = tuple(
     f.name for f in dataclasses.fields(ModelContract) if f.name not in PER_GRAPH_FIELDS
