@@ -463,7 +463,10 @@ def test_the_loop_logs_camera_events_and_capture_times(tmp_path):
     delay_ns = 40_000_000
     dev = FakeDevice("", WEBCAM, frames=[img] * 4 + [OSError(errno.ENODEV, "gone")],
                      capture_delay_ns=delay_ns)
-    back = FakeDevice("", WEBCAM, frames=[img] * 4, capture_delay_ns=delay_ns)
+    # More frames after the reopen than the run needs: the camera is a realtime source, so the
+    # loop's one-slot mailbox may drop a frame when the machine is loaded (the run must still
+    # reach max_frames, and ends after duration_s whatever happens).
+    back = FakeDevice("", WEBCAM, frames=[img] * 40, capture_delay_ns=delay_ns)
     cam = CameraSource(CameraConfig(device="/dev/video3", request=CameraRequest(32, 16, 20.0),
                                     reopen_backoff_initial_s=0.05),
                        open_device=opener(dev, back))
@@ -475,7 +478,7 @@ def test_the_loop_logs_camera_events_and_capture_times(tmp_path):
         logger = McapLogger(mcap, LogConfig(path=str(mcap)),
                             clock_ns=lambda: epoch + time.monotonic_ns())
         with virtual_sender(channel) as tx, logger as log, cam:
-            summary = run_loop(LoopConfig(max_frames=8, envelope=EnvelopeConfig(
+            summary = run_loop(LoopConfig(max_frames=8, duration_s=20.0, envelope=EnvelopeConfig(
                 stale_after_periods=100.0)), cam, model, tx, log)
     finally:
         rx.shutdown()
@@ -487,8 +490,13 @@ def test_the_loop_logs_camera_events_and_capture_times(tmp_path):
     # The image time is the driver's capture time (40 ms before the dequeue), on the log's
     # epoch clock, and the frame's latency runs from it.
     images = contents.topic(TOPIC_IMAGE)
-    stamps = [m.timestamp.ToNanoseconds() - epoch for m in images]
+    stamps = np.array([m.timestamp.ToNanoseconds() - epoch for m in images])
     assert len(stamps) == 8
-    assert np.abs(np.array(stamps) - np.array(dev.stamps + back.stamps)[:8]).max() < 1e6
+    # each logged image carries the capture time of one frame the device gave (those the
+    # mailbox dropped under load are skipped), in order
+    captured = np.array(dev.stamps + back.stamps)
+    nearest = np.abs(stamps[:, None] - captured[None, :]).argmin(axis=1)
+    assert np.abs(stamps - captured[nearest]).max() < 1e6
+    assert (np.diff(nearest) > 0).all()
     latencies = [t["latency_ns"] for t in contents.topic(TOPIC_TIMING) if t["frame_index"] >= 0]
     assert len(latencies) == 8 and min(latencies) >= delay_ns
