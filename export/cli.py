@@ -58,7 +58,7 @@ from stlstm.export.quantize import (
     quantize_dense_dynamic,
     quantize_int8,
 )
-from stlstm.export.streaming import StreamingDriver, build_split, check_split, stream_file_names
+from stlstm.export.streaming import build_split, check_split, split_predict, stream_file_names
 from stlstm.export.verify import ModelFileError, verify_model
 from stlstm.models.checkpoint import (
     CheckpointError,
@@ -279,20 +279,6 @@ def run_int8(
     report = {**asdict(rep), "rmse_increase_deg": rep.rmse_increase_deg, "speedup": rep.speedup,
               "tol_deg": cfg.int8_max_rmse_increase_deg, "written": ok}
     return (int8 if ok else None), report
-
-
-def split_predict(
-    head: InferenceSession, tail: InferenceSession, clips: np.ndarray
-) -> np.ndarray:
-    """(N,) float64 degrees: the streaming split over each clip (N, T, h, w, 3) from the zero
-    state, the output after its last frame (the first valid one)."""
-    driver = StreamingDriver(head, tail, clips.shape[1])
-    out = np.empty(len(clips))
-    for k, clip in enumerate(clips):
-        driver.reset()
-        for frame in clip:
-            out[k], _ = driver.step(frame)
-    return out
 
 
 def run_int8_dense(

@@ -1,30 +1,37 @@
-"""onnxruntime helpers of the export side: one place that builds sessions, and a latency probe.
+"""onnxruntime on the export side: the exporter's session configuration, and a latency probe.
 
-The exporter's checks (parity, the streaming split, INT8) run the graphs on the CPU provider with
-the edge's session options (``stlstm.runtime.session.session_options``: all graph optimisations,
-sequential execution, ``threads`` intra-op threads), except that the thread pools spin after
-each run, onnxruntime's default (the edge turns spinning off). Zero feeds for a session:
-``stlstm.runtime.session.zero_feeds``.
+Sessions come from the runtime's one factory (``stlstm.runtime.session.build_session``). The
+exporter's checks (parity, the streaming split, INT8) run the graphs on the CPU provider with
+the edge's session options (all graph optimisations, sequential execution, ``threads`` intra-op
+threads), except that the thread pools spin after each run, onnxruntime's default (the edge
+turns spinning off). Zero feeds for a session: ``stlstm.runtime.session.zero_feeds``.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 
 from stlstm.runtime.config import SessionConfig
-from stlstm.runtime.session import session_options
+from stlstm.runtime.session import build_session
 
 
-def make_session(model: onnx.ModelProto | bytes | str, threads: int = 2) -> ort.InferenceSession:
+def export_session_config(threads: int = 2, **changes: Any) -> SessionConfig:
+    """The exporter's ``SessionConfig``: the edge's, with spinning thread pools (``changes``:
+    further fields, e.g. ``optimized_model_path``)."""
+    return SessionConfig(intra_op_threads=threads, allow_spinning=True, **changes)
+
+
+def make_session(model: onnx.ModelProto | bytes | str, threads: int = 2,
+                 **changes: Any) -> ort.InferenceSession:
     """A CPU session for a ModelProto, its serialized bytes or a file path."""
-    opts = session_options(SessionConfig(intra_op_threads=threads, allow_spinning=True))
     src = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
-    return ort.InferenceSession(src, sess_options=opts, providers=["CPUExecutionProvider"])
+    return build_session(src, export_session_config(threads, **changes))
 
 
 @dataclass(frozen=True)

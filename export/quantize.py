@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 from onnxruntime.quantization import (
     CalibrationDataReader,
     CalibrationMethod,
@@ -119,15 +118,16 @@ def quantize_dense_dynamic(model: onnx.ModelProto) -> onnx.ModelProto:
 
 def executed_ops(model: onnx.ModelProto, threads: int = 2) -> dict[str, int]:
     """Op types (and counts) of the graph onnxruntime actually runs after optimisation."""
+    return dict(collections.Counter(n.op_type for n in optimized_graph(model, threads).graph.node)
+                .most_common())
+
+
+def optimized_graph(model: onnx.ModelProto, threads: int = 2) -> onnx.ModelProto:
+    """The graph onnxruntime runs for ``model`` (all optimisations; ``optimized_model_path``)."""
     with tempfile.TemporaryDirectory(prefix="stlstm-opt-") as tmp:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.log_severity_level = 3
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.optimized_model_filepath = str(Path(tmp) / "opt.onnx")
-        ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
-        opt = onnx.load(opts.optimized_model_filepath)
-    return dict(collections.Counter(n.op_type for n in opt.graph.node).most_common())
+        path = Path(tmp) / "opt.onnx"
+        make_session(model, threads, optimized_model_path=str(path))
+        return onnx.load(str(path))
 
 
 @dataclass(frozen=True)

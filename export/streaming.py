@@ -25,8 +25,9 @@ The protocol (generic: the runtime needs no model knowledge): keep a dict S of f
 zeros, shaped like the graphs' state inputs. For each new frame: run the head with the frame and
 S -> steering; send it; run the tail with the frame and S, set S[name] = output ``next_<name>``.
 The first clip_len - 1 = 2 outputs are not valid; from the 3rd frame on the head's output equals
-the unrolled graph's on the last 3 frames (checked by ``check_split`` to 1e-4 degrees).
-``StreamingDriver`` is the reference driver (numpy + onnxruntime) the runtime mirrors.
+the unrolled graph's on the last 3 frames (checked by ``check_split`` to 1e-4 degrees). The
+protocol is driven by the runtime's own ``StreamingRunner``, the one that ships (the export side
+may use the runtime; never the other way round).
 """
 
 from __future__ import annotations
@@ -48,8 +49,10 @@ from stlstm.export.onnx_export import (
     recurrent_gates,
 )
 from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
+from stlstm.runtime.contract import ContractError
 from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
+from stlstm.runtime.runner import StreamingRunner
 
 STREAM_CLIP_LEN = 3  # the split (two cached columns a, b) is defined for 3-step windows
 HEAD_SUFFIX = ".stream_head.onnx"
@@ -166,56 +169,6 @@ def build_split(folded: FoldedSTLSTM) -> tuple[onnx.ModelProto, onnx.ModelProto]
     return head, tail
 
 
-class StreamingDriver:
-    """Reference driver of the state protocol, numpy + onnxruntime only.
-
-    ``steer(frame)`` runs the head (the critical path) and returns (steering_deg, valid);
-    ``advance(frame)`` runs the tail and updates the state (after the command is sent);
-    ``step(frame)`` does both. ``frame`` is the model input frame, (1, H, W, 3) or (H, W, 3) uint8.
-    """
-
-    def __init__(self, head: ort.InferenceSession, tail: ort.InferenceSession, clip_len: int = 3):
-        self.head, self.tail, self.clip_len = head, tail, clip_len
-        self.head_states = [a.name for a in head.get_inputs() if a.name != FRAME_INPUT]
-        self.tail_states = [a.name for a in tail.get_inputs() if a.name != FRAME_INPUT]
-        self.tail_outputs = [a.name for a in tail.get_outputs()]
-        self.state: dict[str, np.ndarray] = {}
-        for arg in [*head.get_inputs(), *tail.get_inputs()]:
-            if arg.name != FRAME_INPUT:
-                self.state[arg.name] = np.zeros([int(d) for d in arg.shape], np.float32)
-        for name in self.tail_outputs:
-            if not name.startswith(STATE_OUTPUT_PREFIX) or name[len(STATE_OUTPUT_PREFIX):] not in self.state:
-                raise StreamCheckError(f"tail output {name!r} is not next_<state input>")
-        self.frames_seen = 0
-
-    def reset(self) -> None:
-        for v in self.state.values():
-            v.fill(0.0)
-        self.frames_seen = 0
-
-    @staticmethod
-    def _batch(frame: np.ndarray) -> np.ndarray:
-        return frame[None] if frame.ndim == 3 else frame
-
-    def steer(self, frame: np.ndarray) -> tuple[float, bool]:
-        feeds = {FRAME_INPUT: self._batch(frame)}
-        feeds.update({k: self.state[k] for k in self.head_states})
-        out = self.head.run([STEERING_OUTPUT], feeds)[0]
-        return float(out.reshape(-1)[0]), self.frames_seen >= self.clip_len - 1
-
-    def advance(self, frame: np.ndarray) -> None:
-        feeds = {FRAME_INPUT: self._batch(frame)}
-        feeds.update({k: self.state[k] for k in self.tail_states})
-        for name, value in zip(self.tail_outputs, self.tail.run(self.tail_outputs, feeds)):
-            self.state[name[len(STATE_OUTPUT_PREFIX):]] = value
-        self.frames_seen += 1
-
-    def step(self, frame: np.ndarray) -> tuple[float, bool]:
-        result = self.steer(frame)
-        self.advance(frame)
-        return result
-
-
 @dataclass(frozen=True)
 class SplitCheck:
     """Result of ``check_split``: frames compared and the largest |head - unrolled| in degrees."""
@@ -225,6 +178,16 @@ class SplitCheck:
     max_abs_diff_deg: float
 
 
+def split_runner(head: ort.InferenceSession, tail: ort.InferenceSession,
+                 clip_len: int = STREAM_CLIP_LEN) -> StreamingRunner:
+    """The runtime's streaming runner over the exporter's two sessions; raises
+    StreamCheckError when they do not follow the state protocol."""
+    try:
+        return StreamingRunner.from_sessions(head, tail, clip_len, FRAME_INPUT, STEERING_OUTPUT)
+    except ContractError as e:
+        raise StreamCheckError(str(e)) from None
+
+
 def check_split(
     unrolled: ort.InferenceSession,
     head: ort.InferenceSession,
@@ -232,17 +195,31 @@ def check_split(
     frames: np.ndarray,
     clip_len: int = STREAM_CLIP_LEN,
 ) -> SplitCheck:
-    """Drive the split over ``frames`` (N, H, W, 3) uint8 in order; compare every valid output
-    with the unrolled graph on the same window. Raises StreamCheckError on a bad graph pair."""
-    driver = StreamingDriver(head, tail, clip_len)
+    """Drive the split over ``frames`` (N, H, W, 3) uint8 in order with the runtime's
+    ``StreamingRunner``; compare every valid output with the unrolled graph on the same
+    window. Raises StreamCheckError on a bad graph pair, InferenceError when one fails."""
+    runner = split_runner(head, tail, clip_len)
     worst, compared = 0.0, 0
     for t in range(frames.shape[0]):
-        got, valid = driver.step(frames[t])
-        if not valid:
+        got = runner.step(frames[t])
+        if not got.valid:
             continue
         window = frames[t - clip_len + 1 : t + 1][None]
         ref = float(unrolled.run([STEERING_OUTPUT], {CLIP_INPUT: window})[0].reshape(-1)[0])
-        diff = abs(got - ref)
+        diff = abs(got.angle_deg - ref)
         worst = max(worst, diff) if np.isfinite(diff) else float("inf")
         compared += 1
     return SplitCheck(frames=int(frames.shape[0]), compared=compared, max_abs_diff_deg=worst)
+
+
+def split_predict(head: ort.InferenceSession, tail: ort.InferenceSession,
+                  clips: np.ndarray) -> np.ndarray:
+    """(N,) float64 degrees: the split over each clip (N, T, h, w, 3) from the zero state, the
+    output after its last frame (the first valid one)."""
+    runner = split_runner(head, tail, clips.shape[1])
+    out = np.empty(len(clips))
+    for k, clip in enumerate(clips):
+        runner.reset()
+        for frame in clip:
+            out[k] = runner.step(frame).angle_deg
+    return out

@@ -27,8 +27,12 @@ from stlstm.runtime.contract import (
     ModelContract,
     check_same_model,
 )
+from stlstm.runtime.model_file import STATE_DTYPES as RUNTIME_STATE_DTYPES
 from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
 from stlstm.runtime.session import ModelFileError
+
+# The runtime's state dtypes ("tensor(float)" ...) as onnx names them ("float" ...).
+STATE_DTYPES = tuple(t.removeprefix("tensor(").removesuffix(")") for t in RUNTIME_STATE_DTYPES)
 
 
 def _load(path: Path) -> onnx.ModelProto:
@@ -94,7 +98,8 @@ def _check_unrolled(src: str, model: onnx.ModelProto, c: ModelContract) -> None:
     _expect(src, "output", g.output[0], "float", [1, 1])
 
 
-def _check_stream(src: str, model: onnx.ModelProto, c: ModelContract) -> dict[str, list]:
+def _check_stream(src: str, model: onnx.ModelProto, c: ModelContract
+                  ) -> dict[str, tuple[list[int | str], str]]:
     """Checks one half of a split; returns its state inputs {name: shape}."""
     g = model.graph
     if c.input_layout != INPUT_LAYOUT_FRAME or c.input_name != FRAME_INPUT:
@@ -110,10 +115,10 @@ def _check_stream(src: str, model: onnx.ModelProto, c: ModelContract) -> dict[st
     states = {}
     for name, vi in inputs.items():
         shape = _shape(vi)
-        if _dtype(vi) != "float" or not all(isinstance(d, int) and d > 0 for d in shape):
-            raise ContractError(f"{src}: state input {name!r} must be static float32, found "
-                                f"{_dtype(vi)} {shape}")
-        states[name] = shape
+        if _dtype(vi) not in STATE_DTYPES or not all(isinstance(d, int) and d > 0 for d in shape):
+            raise ContractError(f"{src}: state input {name!r} must be static float32 or uint8, "
+                                f"found {_dtype(vi)} {shape}")
+        states[name] = (shape, _dtype(vi))
     outputs = {o.name: o for o in g.output}
     if c.graph_kind == GRAPH_STREAM_HEAD:
         if c.output_name not in outputs:
@@ -124,8 +129,9 @@ def _check_stream(src: str, model: onnx.ModelProto, c: ModelContract) -> dict[st
         for name, vi in outputs.items():
             if not name.startswith(STATE_OUTPUT_PREFIX):
                 raise ContractError(f"{src}: tail output {name!r} is not next_<state>")
-            if _dtype(vi) != "float":
-                raise ContractError(f"{src}: tail output {name!r} is {_dtype(vi)}, expected float")
+            if _dtype(vi) not in STATE_DTYPES:
+                raise ContractError(f"{src}: tail output {name!r} is {_dtype(vi)}, expected "
+                                    "float or uint8")
     return states
 
 
@@ -166,14 +172,15 @@ def verify_model(path: str | Path, follow_split: bool = True) -> ModelContract:
     for part, pc in ((contract.stream_head_file, head_c), (contract.stream_tail_file, tail_c)):
         check_same_model(contract, pc, str(path.parent / part))
     states = {**head_states, **tail_states}
-    produced = {o.name[len(STATE_OUTPUT_PREFIX):]: _shape(o) for o in tail.graph.output}
+    produced = {o.name[len(STATE_OUTPUT_PREFIX):]: (_shape(o), _dtype(o)) for o in tail.graph.output}
     if set(produced) != set(states):
         raise ContractError(
             f"{path.parent / contract.stream_tail_file}: tail produces next_ for "
             f"{sorted(produced)}, but the halves read {sorted(states)}"
         )
-    for name, shape in states.items():
-        if produced[name] != shape:
-            raise ContractError(f"{path.parent / contract.stream_tail_file}: next_{name} has shape"
-                                f" {produced[name]}, state input {name!r} has {shape}")
+    for name, spec in states.items():
+        if produced[name] != spec:
+            raise ContractError(f"{path.parent / contract.stream_tail_file}: next_{name} is "
+                                f"{produced[name][1]} {produced[name][0]}, state input {name!r} "
+                                f"is {spec[1]} {spec[0]}")
     return contract

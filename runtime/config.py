@@ -46,6 +46,11 @@ class SessionConfig:
     # has two sessions (two pools) beside the source thread on a small CPU, and spinning pools
     # steal the cores the next frame needs.
     allow_spinning: bool = False
+    mem_arena: bool = True  # onnxruntime's CPU memory arena (enable_cpu_mem_arena)
+    # For the profiler, the bench and the exporter (None: off): onnxruntime's per-operator
+    # profile written with this file prefix, and the optimised graph it runs written here.
+    profile_prefix: str | None = None
+    optimized_model_path: str | None = None
 
     def __post_init__(self) -> None:
         if self.graph_optimization not in GRAPH_OPT_LEVELS:

@@ -15,9 +15,10 @@ from __future__ import annotations
 import hashlib
 import mmap
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import onnxruntime as ort
 
 from stlstm.runtime.config import SessionConfig
@@ -183,7 +184,8 @@ def check_unrolled_graph(graph: GraphFile) -> None:
 
 def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
     """Head and tail must follow the state protocol (see ``runner.StreamingRunner``)."""
-    states: dict[str, tuple[int, ...]] = {}
+    states: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+    types: dict[str, str] = {}
     for graph in (head, tail):
         c, src = graph.contract, str(graph.path)
         if c.input_layout != INPUT_LAYOUT_FRAME:
@@ -196,7 +198,8 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
         want: tuple[str | int, ...] = ("batch", c.input_height_px, c.input_width_px, 3)
         _check_arg(src, "input", inputs.pop(c.input_name), c.input_name, "tensor(uint8)", want)
         for name, arg in inputs.items():
-            states[name] = state_shape(src, arg)
+            states[name] = state_spec(src, arg)
+            types[name] = arg.type
     _check_output(str(head.path), head.live_session(), head.contract.output_name)
     src = str(tail.path)
     produced = set()
@@ -204,29 +207,40 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
         name = arg.name[len(STATE_OUTPUT_PREFIX):]
         if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in states:
             raise ContractError(f"{src}: tail output {arg.name!r} is not next_<state input>")
-        want = ("batch",) + states[name][1:]
-        _check_arg(src, "output", arg, arg.name, "tensor(float)", want)
+        want = ("batch",) + states[name][0][1:]
+        _check_arg(src, "output", arg, arg.name, types[name], want)
         produced.add(name)
     missing = sorted(set(states) - produced)
     if missing:
         raise ContractError(f"{src}: tail produces no next_ output for state inputs {missing}")
 
 
-def state_shape(source: str, arg: ort.NodeArg) -> tuple[int, ...]:
-    """A state input's shape (a symbolic batch dimension taken as 1).
+# The dtypes a streaming state may have: float32, or uint8 for a quantized split.
+STATE_DTYPES: dict[str, np.dtype] = {"tensor(float)": np.dtype(np.float32),
+                                     "tensor(uint8)": np.dtype(np.uint8)}
 
-    It must be float32 and otherwise static: the runtime allocates the state.
+
+def state_spec(source: str, arg: ort.NodeArg) -> tuple[tuple[int, ...], np.dtype]:
+    """A state input's (shape, dtype) (a symbolic batch dimension taken as 1).
+
+    It must be float32 or uint8 and otherwise static: the runtime allocates the state.
     """
-    if arg.type != "tensor(float)":
-        raise ContractError(f"{source}: state input {arg.name!r} must be float32, found {arg.type}")
+    if arg.type not in STATE_DTYPES:
+        raise ContractError(f"{source}: state input {arg.name!r} must be float32 or uint8, "
+                            f"found {arg.type}")
     shape = [1 if i == 0 and not isinstance(d, int) else d for i, d in enumerate(arg.shape)]
     if not all(isinstance(d, int) and d > 0 for d in shape):
         raise ContractError(f"{source}: state input {arg.name!r} needs a static shape, "
                             f"found {arg.shape}")
-    return tuple(shape)
+    return tuple(shape), STATE_DTYPES[arg.type]
 
 
 def _with_session(graph: GraphFile, config: SessionConfig) -> GraphFile:
+    """``graph`` with its session; a profile file prefix gets the graph kind appended (one
+    model's graphs are loaded within a second, and onnxruntime names profiles by the second)."""
+    if config.profile_prefix is not None:
+        kind = graph.contract.graph_kind
+        config = replace(config, profile_prefix=f"{config.profile_prefix}{kind}")
     return GraphFile(graph.path, graph.sha256, graph.contract, build_session(graph.path, config))
 
 

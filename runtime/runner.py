@@ -6,11 +6,18 @@ output in degrees. ``infer()`` is the critical path (between the frame and the C
 unrolled graph).
 
 Streaming state protocol (design.md, last section; no model knowledge here): the runner keeps
-a dict S of float32 arrays, zeros at start, one per non-frame input of the head and the tail.
-Head: frame + its inputs from S -> ``steering_deg``. Tail: frame + its inputs from S ->
-outputs ``next_<name>``; then S[<name>] = output. The head's output is valid once the state
-holds ``clip_len - 1`` frames, and then equals the unrolled graph's on the last ``clip_len``
-frames.
+a dict S of arrays, zeros at start, one per non-frame input of the head and the tail, of the
+dtype and shape the graphs declare (float32, or uint8 for a quantized split). Head: frame + its
+inputs from S -> the steering output. Tail: frame + its inputs from S -> outputs
+``next_<name>``; then S[<name>] = output. The head's output is valid once the state holds
+``clip_len - 1`` frames, and then equals the unrolled graph's on the last ``clip_len`` frames
+(the state's starting value never reaches a valid output, so zeros do for any dtype).
+
+:class:`StreamingRunner` is the one implementation of that protocol: the edge loop, replay, the
+exporter's split check and the shipped-model test all drive it. Its state lives in two
+preallocated sets of buffers bound to the sessions once (``io_binding``): the tail writes the
+next state straight into the set the head and the tail read on the next frame, so no array is
+allocated or copied per frame.
 """
 
 from __future__ import annotations
@@ -20,9 +27,11 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
+import onnxruntime as ort
 
+from stlstm.runtime.contract import ContractError
 from stlstm.runtime.errors import StlstmError
-from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX, LoadedModel, state_shape
+from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX, LoadedModel, state_spec
 from stlstm.runtime.session import ORT_ERRORS, first_line
 from stlstm.runtime.window import FrameWindow
 
@@ -43,13 +52,9 @@ class Inference:
 
 
 class Runner(ABC):
-    """Runs a loaded model over the window; owns any recurrent state."""
+    """Runs a model over the window; owns any recurrent state."""
 
     kind: str
-
-    def __init__(self, model: LoadedModel) -> None:
-        self.model = model
-        self.contract = model.contract
 
     @abstractmethod
     def infer(self, window: FrameWindow) -> Inference:
@@ -68,7 +73,7 @@ class UnrolledRunner(Runner):
     kind = RUNNER_UNROLLED
 
     def __init__(self, model: LoadedModel) -> None:
-        super().__init__(model)
+        self.contract = model.contract
         self._session = model.unrolled.live_session()
         self._input = self.contract.input_name
         self._outputs = [self.contract.output_name]
@@ -84,62 +89,140 @@ class UnrolledRunner(Runner):
 
 
 class StreamingRunner(Runner):
-    """Head on the critical path, tail after the command; the state dict between them."""
+    """Head on the critical path, tail after the command; the state between them.
+
+    Built from a loaded model (``StreamingRunner(model)``, what the loop does) or from two
+    sessions (``from_sessions``: the exporter's check of graphs it has not written yet).
+    ``steer(frame)`` / ``advance(frame)`` take the model input frame, (1, H, W, 3) or (H, W, 3)
+    uint8; ``infer`` / ``after_send`` take it from the window.
+    """
 
     kind = RUNNER_STREAMING
 
     def __init__(self, model: LoadedModel) -> None:
-        super().__init__(model)
         if model.head is None or model.tail is None:
             raise ValueError("StreamingRunner needs a model loaded with its streaming split")
-        self._head, self._tail = model.head.live_session(), model.tail.live_session()
-        self._head_frame = model.head.contract.input_name
-        self._tail_frame = model.tail.contract.input_name
-        self._head_out = [model.head.contract.output_name]
-        self._head_states = [a.name for a in self._head.get_inputs() if a.name != self._head_frame]
-        self._tail_states = [a.name for a in self._tail.get_inputs() if a.name != self._tail_frame]
-        self._tail_out = [a.name for a in self._tail.get_outputs()]
-        self._state = {
-            arg.name: np.zeros(state_shape(str(g.path), arg), np.float32)
-            for g in (model.head, model.tail)
-            for arg in g.live_session().get_inputs()
-            if arg.name not in (self._head_frame, self._tail_frame)
-        }
+        self._setup(model.head.live_session(), model.tail.live_session(), model.contract.clip_len,
+                    model.head.contract.input_name, model.head.contract.output_name,
+                    str(model.head.path), str(model.tail.path))
+
+    @classmethod
+    def from_sessions(cls, head: ort.InferenceSession, tail: ort.InferenceSession,
+                      clip_len: int, frame_input: str, output: str) -> StreamingRunner:
+        """A runner over two sessions that follow the state protocol; raises ContractError
+        (naming "stream head"/"stream tail") when they do not."""
+        runner = cls.__new__(cls)
+        runner._setup(head, tail, clip_len, frame_input, output, "stream head", "stream tail")
+        return runner
+
+    def _setup(self, head: ort.InferenceSession, tail: ort.InferenceSession, clip_len: int,
+               frame_input: str, output: str, head_src: str, tail_src: str) -> None:
+        self.clip_len = clip_len
+        self._frame_input = frame_input
+        specs: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+        for session, src in ((head, head_src), (tail, tail_src)):
+            names = [arg.name for arg in session.get_inputs()]
+            if frame_input not in names:
+                raise ContractError(f"{src}: no input {frame_input!r} (found {names})")
+            for arg in session.get_inputs():
+                if arg.name != frame_input:
+                    specs[arg.name] = state_spec(src, arg)
+        if output not in [arg.name for arg in head.get_outputs()]:
+            raise ContractError(f"{head_src}: no output {output!r}")
+        produced = {}
+        for arg in tail.get_outputs():
+            name = arg.name[len(STATE_OUTPUT_PREFIX):]
+            if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in specs:
+                raise ContractError(f"{tail_src}: output {arg.name!r} is not next_<state input>")
+            produced[name] = arg
+        missing = sorted(set(specs) - set(produced))
+        if missing:
+            raise ContractError(f"{tail_src}: no next_ output for state inputs {missing}")
+        # Two sets of state buffers: the head and the tail read set `_front`, the tail writes
+        # the other one, then they swap. Each set is bound to both sessions once (onnxruntime
+        # reads and writes the numpy buffers in place, on the CPU provider).
+        self._buffers = [{n: np.zeros(shape, dtype) for n, (shape, dtype) in specs.items()}
+                         for _ in range(2)]
+        self._steering = np.zeros((1, 1), np.float32)
+        head_states = [a.name for a in head.get_inputs() if a.name != frame_input]
+        tail_states = [a.name for a in tail.get_inputs() if a.name != frame_input]
+        self._head_bindings, self._tail_bindings = [], []
+        for k in range(2):
+            hb = head.io_binding()
+            for name in head_states:
+                hb.bind_cpu_input(name, self._buffers[k][name])
+            hb.bind_ortvalue_output(output, ort.OrtValue.ortvalue_from_numpy(self._steering))
+            tb = tail.io_binding()
+            for name in tail_states:
+                tb.bind_cpu_input(name, self._buffers[k][name])
+            for name, arg in produced.items():
+                out = self._buffers[1 - k][name]
+                if out.shape != tuple(1 if not isinstance(d, int) else d for d in arg.shape):
+                    raise ContractError(f"{tail_src}: {arg.name} has shape {arg.shape}, state "
+                                        f"input {name!r} has {list(out.shape)}")
+                tb.bind_ortvalue_output(arg.name, ort.OrtValue.ortvalue_from_numpy(out))
+            self._head_bindings.append(hb)
+            self._tail_bindings.append(tb)
+        self._head, self._tail = head, tail
+        self._front = 0
         self._frames_in_state = 0
 
     @property
     def state(self) -> dict[str, np.ndarray]:
-        return self._state
+        """The current state arrays (what the next head and tail runs read), by name."""
+        return self._buffers[self._front]
 
-    def infer(self, window: FrameWindow) -> Inference:
-        feeds = {self._head_frame: window.newest}
-        feeds.update({name: self._state[name] for name in self._head_states})
+    @property
+    def frames_in_state(self) -> int:
+        return self._frames_in_state
+
+    @staticmethod
+    def _batch(frame: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(frame[None] if frame.ndim == 3 else frame)
+
+    def steer(self, frame: np.ndarray) -> Inference:
+        """The head on ``frame`` and the state; raises InferenceError."""
+        binding = self._head_bindings[self._front]
         try:
-            out = self._head.run(self._head_out, feeds)[0]
+            binding.bind_cpu_input(self._frame_input, self._batch(frame))
+            self._head.run_with_iobinding(binding)
         except ORT_ERRORS as exc:
             raise InferenceError(f"stream head: {first_line(exc)}") from exc
-        valid = self._frames_in_state >= self.contract.clip_len - 1
-        return Inference(float(out.reshape(-1)[0]), valid)
+        valid = self._frames_in_state >= self.clip_len - 1
+        return Inference(float(self._steering[0, 0]), valid)
 
-    def after_send(self, window: FrameWindow) -> None:
-        feeds = {self._tail_frame: window.newest}
-        feeds.update({name: self._state[name] for name in self._tail_states})
+    def advance(self, frame: np.ndarray) -> None:
+        """The tail on ``frame`` and the state: the next state; raises InferenceError (and
+        resets: a half-written state would give wrong, "valid" outputs)."""
+        binding = self._tail_bindings[self._front]
         try:
-            outs = self._tail.run(self._tail_out, feeds)
+            binding.bind_cpu_input(self._frame_input, self._batch(frame))
+            self._tail.run_with_iobinding(binding)
         except ORT_ERRORS as exc:
-            self.reset()  # a half-updated state would give wrong, "valid" outputs
+            self.reset()
             raise InferenceError(f"stream tail: {first_line(exc)}") from exc
-        for name, value in zip(self._tail_out, outs):
-            self._state[name[len(STATE_OUTPUT_PREFIX):]] = value
+        self._front = 1 - self._front
         self._frames_in_state += 1
 
+    def step(self, frame: np.ndarray) -> Inference:
+        """``steer`` then ``advance``: one frame through the whole protocol."""
+        result = self.steer(frame)
+        self.advance(frame)
+        return result
+
+    def infer(self, window: FrameWindow) -> Inference:
+        return self.steer(window.newest)
+
+    def after_send(self, window: FrameWindow) -> None:
+        self.advance(window.newest)
+
     def reset(self) -> None:
-        for value in self._state.values():
-            value.fill(0.0)
+        for buffers in self._buffers:
+            for value in buffers.values():
+                value.fill(0)
         self._frames_in_state = 0
 
 
 def make_runner(model: LoadedModel) -> Runner:
     """The streaming runner when ``model`` was loaded with its split, else the unrolled one."""
     return StreamingRunner(model) if model.streaming else UnrolledRunner(model)
-

@@ -1,7 +1,10 @@
 """Build the onnxruntime inference session in one place (threads, optimisation, warm-up).
 
-Every ORT session of the runtime (unrolled graph, streaming head and tail, replay, benchmark)
-comes from :func:`build_session`, like openpilot's ``runners/ort_helpers.py``.
+Every ORT session of the project comes from :func:`build_session`, like openpilot's
+``runners/ort_helpers.py``: the edge loop's graphs, replay, the HIL checks, the bench and its
+profiler and roofline (``SessionConfig.profile_prefix``, ``graph_optimization``), and the
+exporter's checks (``stlstm.export.ortutil``: in-memory models as bytes, and
+``optimized_model_path`` to see the graph onnxruntime really runs).
 """
 
 from __future__ import annotations
@@ -24,9 +27,13 @@ _OPT_LEVELS = {
 
 _ORT_DTYPES = {
     "tensor(uint8)": np.uint8,
+    "tensor(int8)": np.int8,
     "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(double)": np.float64,
     "tensor(int64)": np.int64,
     "tensor(int32)": np.int32,
+    "tensor(bool)": np.bool_,
 }
 
 
@@ -50,7 +57,8 @@ class ModelFileError(StlstmError, ValueError):
 
 
 def session_options(config: SessionConfig) -> ort.SessionOptions:
-    """The ``SessionOptions`` for ``config`` (threads, optimisation level, sequential)."""
+    """The ``SessionOptions`` for ``config`` (threads, optimisation level, sequential, spinning,
+    memory arena, and the profile / optimised-graph files when asked for)."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = config.intra_op_threads
     opts.inter_op_num_threads = config.inter_op_threads
@@ -59,28 +67,37 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
     opts.log_severity_level = 3  # errors only: warnings are not for the edge console
     opts.add_session_config_entry("session.intra_op.allow_spinning",
                                   "1" if config.allow_spinning else "0")
+    opts.enable_cpu_mem_arena = config.mem_arena
+    if config.profile_prefix is not None:
+        opts.enable_profiling = True
+        opts.profile_file_prefix = config.profile_prefix
+    if config.optimized_model_path is not None:
+        opts.optimized_model_filepath = config.optimized_model_path
     return opts
 
 
-def build_session(path: str | Path, config: SessionConfig) -> ort.InferenceSession:
-    """Load ``path`` into an ORT session; raises ModelFileError naming the file.
+def build_session(model: str | Path | bytes, config: SessionConfig,
+                  source: str = "in-memory model") -> ort.InferenceSession:
+    """An ORT session for the model file at ``model``, or for a serialized ``onnx.ModelProto``
+    (bytes; ``source`` names it in errors). Raises ModelFileError naming the file.
 
     No warm-up here: call :func:`warm_up` once the graph has been checked.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(f"{path}: model file not found")
+    if not isinstance(model, bytes):
+        path = Path(model)
+        if not path.is_file():
+            raise ModelFileError(f"{path}: model file not found")
+        model, source = str(path), str(path)
     try:
-        return ort.InferenceSession(
-            str(path), sess_options=session_options(config), providers=list(config.providers)
-        )
+        return ort.InferenceSession(model, sess_options=session_options(config),
+                                    providers=list(config.providers))
     except ORT_ERRORS as exc:
-        raise ModelFileError(f"{path}: onnxruntime cannot load it: {first_line(exc)}") from None
+        raise ModelFileError(f"{source}: onnxruntime cannot load it: {first_line(exc)}") from None
 
 
 def zero_feeds(session: ort.InferenceSession) -> dict[str, np.ndarray]:
     """Zero arrays for every input of ``session`` (symbolic dimensions taken as 1)."""
-    feeds = {}
+    feeds: dict[str, np.ndarray] = {}
     for arg in session.get_inputs():
         shape = [d if isinstance(d, int) and d > 0 else 1 for d in arg.shape]
         feeds[arg.name] = np.zeros(shape, dtype=_ORT_DTYPES.get(arg.type, np.float32))

@@ -19,14 +19,14 @@ from unittest import mock
 import can
 import cv2
 import numpy as np
-import onnxruntime as ort
 import pytest
 
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
+from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig, SessionConfig
 from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
+from stlstm.runtime.session import build_session
 from stlstm.runtime.sources import Frame, FrameMailbox, FrameSource
 
 if TYPE_CHECKING:
@@ -105,7 +105,7 @@ def drain(bus: can.BusABC) -> list[can.Message]:
 def offline_outputs(model_path: Path, contract: ModelContract,
                     frames: Sequence[np.ndarray]) -> list[float]:
     """The unrolled graph's output for each window ending at frame ``clip_len - 1`` onward."""
-    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    session = build_session(model_path, SessionConfig())
     geometry = FrameGeometry.from_contract(contract)
     pre = np.stack([preprocess_frame(f, geometry) for f in frames])
     t = contract.clip_len

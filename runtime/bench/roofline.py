@@ -19,14 +19,10 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from stlstm.runtime.errors import StlstmError
-
-if TYPE_CHECKING:
-    import onnxruntime as ort
 
 # Nodes priced as 2 * output elements * reduction length, and which input holds what.
 _CONV_WEIGHT_INPUT = {"Conv": 1, "ConvInteger": 1, "QLinearConv": 3, "FusedConv": 1, "NhwcConv": 1,
@@ -101,33 +97,30 @@ class GraphCost:
         return asdict(self)
 
 
-def graph_cost(path: str | Path, batch: int = 1) -> GraphCost:
-    """Count FLOPs and weight bytes of one call of the ONNX graph at ``path`` (batch ``batch``).
+def graph_cost(path: str | Path) -> GraphCost:
+    """Count FLOPs and weight bytes of one call of the ONNX graph at ``path`` (batch 1).
 
     The shapes come from one profiled onnxruntime run of the graph with graph optimisations off
     (so every node of the file runs, with its real shapes; inputs are zeros, symbolic dimensions
-    fixed to ``batch``). Weight bytes are the file's initializers and Constant tensors when
-    ``onnx`` is installed, else the profile's initializer bytes per node. Raises ModelCostError
-    when the graph cannot be loaded or run.
+    fixed to 1). Weight bytes are the file's initializers and Constant tensors when ``onnx`` is
+    installed, else the profile's initializer bytes per node. Raises ModelCostError when the
+    graph cannot be loaded or run.
     """
     import tempfile
 
-    import onnxruntime as ort
-
     from stlstm.runtime.bench import ort_profile
+    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.session import ORT_ERRORS, build_session, zero_feeds
 
     path = Path(path)
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    so.intra_op_num_threads = 1
-    so.enable_profiling = True
     with tempfile.TemporaryDirectory(prefix="stlstm-cost-") as tmp:
-        so.profile_file_prefix = str(Path(tmp) / "cost")
+        config = SessionConfig(intra_op_threads=1, graph_optimization="disable",
+                               profile_prefix=str(Path(tmp) / "cost"))
         try:
-            sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-            sess.run(None, _zero_feeds(sess, batch))
+            sess = build_session(path, config)
+            sess.run(None, zero_feeds(sess))
             nodes = ort_profile.read_profile(sess.end_profiling()).nodes
-        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own untyped errors
+        except (StlstmError, *ORT_ERRORS) as e:  # type: ignore[misc]  # a tuple, at run time
             raise ModelCostError(f"{path}: cannot run the graph to count its cost ({e})") from None
     flops = mac = elem = 0
     by_op: dict[str, int] = {}
@@ -145,17 +138,6 @@ def graph_cost(path: str | Path, batch: int = 1) -> GraphCost:
         weight_count = -1  # unknown without onnx
     return GraphCost(str(path), flops, mac, elem, weight_bytes, weight_count, len(nodes),
                      dict(sorted(by_op.items(), key=lambda kv: -kv[1])))
-
-
-def _zero_feeds(sess: ort.InferenceSession, batch: int) -> dict[str, np.ndarray]:
-    """Zeros for every input of an onnxruntime session (symbolic dimensions set to ``batch``)."""
-    dtypes = {"tensor(uint8)": np.uint8, "tensor(float)": np.float32, "tensor(int64)": np.int64,
-              "tensor(int8)": np.int8, "tensor(float16)": np.float16, "tensor(int32)": np.int32}
-    feeds = {}
-    for inp in sess.get_inputs():
-        shape = [d if isinstance(d, int) else batch for d in inp.shape]
-        feeds[inp.name] = np.zeros(shape, dtypes.get(inp.type, np.float32))
-    return feeds
 
 
 def initializer_size(path: str | Path) -> tuple[int, int]:

@@ -24,7 +24,6 @@ from typing import Any
 
 import can
 import numpy as np
-import onnxruntime as ort
 
 from stlstm.runtime.bench import torch_eager as bench_torch
 from stlstm.runtime.bench.stats import LatencyStats, summarize_ms, summarize_ns
@@ -42,9 +41,8 @@ from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.mcap_log import METADATA_MODEL, TOPIC_MODEL_OUTPUT, McapLogger, read_log
-from stlstm.runtime.model_file import GraphFile, LoadedModel, load_model, read_graph_file
+from stlstm.runtime.model_file import LoadedModel, load_model, read_graph_file
 from stlstm.runtime.preprocess import FrameGeometry
-from stlstm.runtime.session import session_options, warm_up
 from stlstm.runtime.sources import DriveSource
 from stlstm.runtime.window import FrameWindow
 
@@ -68,16 +66,17 @@ class BenchError(StlstmError, ValueError):
 
 @dataclass(frozen=True)
 class OrtTweaks:
-    """Session options beyond the runtime's ``SessionConfig`` (None: the runtime's choice)."""
+    """Session options the bench varies beyond threads and optimisation level (None: the
+    runtime's ``SessionConfig`` default)."""
 
     allow_spinning: bool | None = None  # SessionConfig.allow_spinning (the runtime: off)
-    mem_arena: bool | None = None  # enable_cpu_mem_arena (not in SessionConfig)
-    profile_prefix: str | None = None  # enable_profiling into this prefix
+    mem_arena: bool | None = None  # SessionConfig.mem_arena (the runtime: on)
+    profile_prefix: str | None = None  # SessionConfig.profile_prefix (the way's name appended)
 
-    @property
-    def rebuild(self) -> bool:
-        """True when the sessions need options ``SessionConfig`` cannot express."""
-        return self.mem_arena is not None or self.profile_prefix is not None
+    def applied(self, config: SessionConfig) -> SessionConfig:
+        """``config`` with every tweak that is set."""
+        changes = {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+        return dataclasses.replace(config, **changes)
 
 
 @dataclass(frozen=True)
@@ -253,42 +252,12 @@ def _int8_sibling(model_path: str) -> str | None:
 
 def load_way(way: Way, threads: int, opt_level: str, tweaks: OrtTweaks,
              warmup_runs: int = 2) -> LoadedModel:
-    """The runtime's ``LoadedModel`` for ``way`` (sessions rebuilt when ``tweaks`` are set)."""
-    config = SessionConfig(intra_op_threads=threads, graph_optimization=opt_level,
-                           warmup_runs=warmup_runs)
-    if tweaks.allow_spinning is not None:
-        config = dataclasses.replace(config, allow_spinning=tweaks.allow_spinning)
-    model = load_model(way.model_path, config, stream=way.stream)
-    if not tweaks.rebuild:
-        return model
-    return _with_tweaks(model, config, tweaks, way.name)
-
-
-def _with_tweaks(model: LoadedModel, config: SessionConfig, tweaks: OrtTweaks,
-                 tag: str) -> LoadedModel:
-    """``model`` with its sessions rebuilt from the runtime's options plus ``tweaks``.
-
-    Works around ``SessionConfig`` having no field for the memory arena and profiling: the files
-    were verified by ``load_model`` already, only the sessions' options change.
-    """
-    def rebuild(graph: GraphFile, part: str) -> GraphFile:
-        if graph.session is None:
-            return graph
-        opts = session_options(config)
-        if tweaks.mem_arena is not None:
-            opts.enable_cpu_mem_arena = tweaks.mem_arena
-        if tweaks.profile_prefix is not None:
-            opts.enable_profiling = True
-            opts.profile_file_prefix = f"{tweaks.profile_prefix}{tag}.{part}"
-        session = ort.InferenceSession(str(graph.path), sess_options=opts,
-                                       providers=list(config.providers))
-        warm_up(session, config.warmup_runs)
-        return dataclasses.replace(graph, session=session)
-
-    head = rebuild(model.head, "head") if model.head is not None else None
-    tail = rebuild(model.tail, "tail") if model.tail is not None else None
-    return dataclasses.replace(model, unrolled=rebuild(model.unrolled, "unrolled"), head=head,
-                               tail=tail)
+    """The runtime's ``LoadedModel`` for ``way``, its sessions built with ``tweaks``."""
+    if tweaks.profile_prefix is not None:
+        tweaks = dataclasses.replace(tweaks, profile_prefix=f"{tweaks.profile_prefix}{way.name}.")
+    config = tweaks.applied(SessionConfig(intra_op_threads=threads, graph_optimization=opt_level,
+                                          warmup_runs=warmup_runs))
+    return load_model(way.model_path, config, stream=way.stream)
 
 
 def sessions_of(model: LoadedModel) -> dict[str, Any]:

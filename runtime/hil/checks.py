@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import onnxruntime as ort
 
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from stlstm.runtime.config import CanConfig, LogConfig, SessionConfig
@@ -43,7 +42,7 @@ from stlstm.runtime.mcap_log import (
 )
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.replay import ReplayError, replay
-from stlstm.runtime.session import ModelFileError
+from stlstm.runtime.session import ModelFileError, build_session
 
 if TYPE_CHECKING:  # the bench's plain records (hil imports this module, not the reverse)
     from stlstm.runtime.hil.harness import HilConfig, Recording, RxFrame, Silence, Timeline
@@ -268,10 +267,7 @@ def check_offline(a: Analysis) -> Check:
     outputs = a.log.topic(TOPIC_MODEL_OUTPUT)
     frames = [raw_image_array(m) for m in a.log.topic(TOPIC_MODEL_INPUT)][: len(outputs)]
     c = a.contract
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(a.config.model_path, options,
-                                   providers=["CPUExecutionProvider"])
+    session = build_session(a.config.model_path, SessionConfig(intra_op_threads=1))
     worst, compared = 0.0, 0
     for j in range(c.clip_len - 1, len(frames)):
         if not outputs[j]["valid"] or outputs[j]["steering_deg"] is None:

@@ -10,10 +10,11 @@ from stlstm.export.onnx_export import ExportError, build_graph
 from stlstm.export.ortutil import make_session
 from stlstm.export.parity import pattern_frames
 from stlstm.export.streaming import (
-    StreamingDriver,
+    StreamCheckError,
     build_split,
     check_split,
     head_state_names,
+    split_runner,
     stream_file_names,
     tail_state_names,
 )
@@ -82,20 +83,34 @@ def test_split_equals_unrolled_over_a_long_sequence(split):
     assert res.max_abs_diff_deg <= 1e-4
 
 
-def test_driver_flags_the_first_two_outputs_and_resets(split):
+def test_runner_flags_the_first_two_outputs_and_resets(split):
     net, unrolled, head, tail = split
     c = net.config
     frames = pattern_frames(8, c.height_px, c.width_px, seed=2)
-    driver = StreamingDriver(make_session(head), make_session(tail))
-    first = [driver.step(f) for f in frames[:4]]
-    assert [v for _, v in first] == [False, False, True, True]
+    runner = split_runner(make_session(head), make_session(tail))
+    first = [runner.step(f) for f in frames[:4]]
+    assert [r.valid for r in first] == [False, False, True, True]
     un = make_session(unrolled)
     ref = float(un.run(None, {"clip_u8": frames[1:4][None]})[0][0, 0])
-    assert abs(first[3][0] - ref) <= 1e-4
-    driver.reset()
-    assert all(not v.any() for v in driver.state.values()) and driver.frames_seen == 0
-    again = [driver.step(f) for f in frames[:4]]
-    assert again[3][0] == pytest.approx(first[3][0], abs=1e-6)
+    assert abs(first[3].angle_deg - ref) <= 1e-4
+    runner.reset()
+    assert all(not v.any() for v in runner.state.values()) and runner.frames_in_state == 0
+    again = [runner.step(f) for f in frames[:4]]
+    assert again[3].angle_deg == pytest.approx(first[3].angle_deg, abs=1e-6)
+
+
+def test_a_tail_outside_the_protocol_is_refused(split):
+    _, _, head, tail = split
+    bad = onnx.ModelProto()
+    bad.CopyFrom(tail)
+    extra = onnx.ValueInfoProto()
+    extra.CopyFrom(bad.graph.output[0])
+    extra.name = "a_h1_out"  # an output that is not next_<state>
+    bad.graph.output.append(extra)
+    bad.graph.node.append(onnx.helper.make_node("Identity", [bad.graph.output[0].name],
+                                                ["a_h1_out"]))
+    with pytest.raises(StreamCheckError, match="a_h1_out"):
+        split_runner(make_session(head), make_session(bad))
 
 
 def test_a_wrong_tail_is_detected(split):
@@ -113,15 +128,16 @@ def test_a_wrong_tail_is_detected(split):
     assert res.max_abs_diff_deg > 1e-4
 
 
-def test_runtime_streaming_runner_matches(split, tmp_path):
-    """The runtime's own StreamingRunner (another module) agrees with the reference driver."""
-    runner_mod = pytest.importorskip("stlstm.runtime.runner")
-    window_mod = pytest.importorskip("stlstm.runtime.window")
+def test_loaded_model_runner_matches_the_exporters_check(split, tmp_path):
+    """The runner the edge loop builds from the written files (load_model) gives what the
+    exporter's check saw on the in-memory graphs, frame by frame."""
     from stlstm.export.metadata import contract_from_meta, write_contract
     from stlstm.models.checkpoint import CheckpointMeta
     from stlstm.runtime.config import SessionConfig
     from stlstm.runtime.model_file import load_model
     from stlstm.runtime.preprocess import FrameGeometry
+    from stlstm.runtime.runner import make_runner
+    from stlstm.runtime.window import FrameWindow
 
     net, unrolled, head, tail = split
     c = net.config
@@ -137,16 +153,16 @@ def test_runtime_streaming_runner_matches(split, tmp_path):
     write_contract(u, contract_from_meta(meta, "", 17, stream_head_file=names[0],
                                          stream_tail_file=names[1]))
     onnx.save(u, str(tmp_path / "m.onnx"))
-    runner = runner_mod.make_runner(load_model(tmp_path / "m.onnx", SessionConfig(warmup_runs=0)))
-    window = window_mod.FrameWindow(3, FrameGeometry(c.height_px, c.width_px))
-    driver = StreamingDriver(make_session(head), make_session(tail))
+    runner = make_runner(load_model(tmp_path / "m.onnx", SessionConfig(warmup_runs=0)))
+    window = FrameWindow(3, FrameGeometry(c.height_px, c.width_px))
+    reference = split_runner(make_session(head), make_session(tail))
     for f in pattern_frames(10, c.height_px, c.width_px, seed=9):
         window.push_preprocessed(f)
         got = runner.infer(window)
         runner.after_send(window)
-        ref, valid = driver.step(f)
-        assert got.valid == valid
-        assert got.angle_deg == pytest.approx(ref, abs=1e-5)
+        ref = reference.step(f)
+        assert got.valid == ref.valid
+        assert got.angle_deg == pytest.approx(ref.angle_deg, abs=1e-5)
 
 
 def test_split_needs_three_steps():

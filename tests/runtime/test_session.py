@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -41,3 +43,21 @@ def test_missing_and_unloadable_files(tmp_path):
     junk.write_bytes(b"\x08\x07this is no model")
     with pytest.raises(ModelFileError, match="junk.onnx: onnxruntime cannot load it"):
         build_session(junk, SessionConfig())
+
+
+def test_in_memory_models_and_what_the_profiler_and_exporter_ask_for(tmp_path):
+    """Bytes load like files; the profile and the optimised graph land where the config says;
+    the memory arena follows the config."""
+    data = write_mean_model(tmp_path).read_bytes()
+    prefix, optimized = tmp_path / "prof", tmp_path / "optimized.onnx"
+    config = SessionConfig(profile_prefix=str(prefix), optimized_model_path=str(optimized),
+                           mem_arena=False)
+    assert session_options(config).enable_cpu_mem_arena is False
+    assert session_options(SessionConfig()).enable_cpu_mem_arena is True
+    session = build_session(data, config)
+    session.run(None, zero_feeds(session))
+    profile = session.end_profiling()
+    assert profile.startswith(str(prefix)) and '"model_run"' in Path(profile).read_text()
+    assert optimized.stat().st_size > 0
+    with pytest.raises(ModelFileError, match="my graph: onnxruntime cannot load it"):
+        build_session(b"\x08\x07no model", SessionConfig(), source="my graph")
