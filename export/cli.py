@@ -5,16 +5,16 @@ Stages (each refuses to write anything on failure):
   2. build the unrolled graph; parity with torch on >= 50 clips (``--parity-tol-deg``);
   3. ST-LSTM: build the streaming split, check it against the unrolled graph over >= 100
      consecutive frames (``--stream-tol-deg``);
-  4. ``--int8``: quantize, compare validation RMSE and latency (``--int8-max-rmse-increase-deg``);
-     ``--int8-dense``: the streaming head's dense layers dynamic INT8, judged the same way (the
-     split's validation RMSE against the fp32 unrolled one's): it replaces the fp32 head;
-  5. write MODEL.onnx (+ MODEL.stream_head.onnx, MODEL.stream_tail.onnx, MODEL.int8.onnx),
-     atomically, and verify what was written.
+  4. ``--int8``: calibrate and quantize (the ST-LSTM: its integer graphs, unrolled and split,
+     ``stlstm.export.int8_split``; the CNNs: static QDQ), compare validation RMSE and latency
+     (``--int8-max-rmse-increase-deg`` and ``-pct``), check the INT8 split against the INT8
+     unrolled graph over >= 100 frames, list the integer kernels onnxruntime runs;
+  5. write MODEL.onnx (+ MODEL.stream_head.onnx, MODEL.stream_tail.onnx, MODEL.int8.onnx and
+     its split MODEL.int8.stream_{head,tail}.onnx), atomically, and verify what was written.
 
 Exit status: 0 done; 1 a check failed (parity, split), nothing written; 2 bad input (not a
 checkpoint, unknown model, other preset, unreadable data, unwritable output); 3 the INT8 model
-lost too much accuracy: the fp32 files are written, the INT8 one is not (with ``--int8-dense``:
-the fp32 head is written instead of the INT8 one).
+lost too much accuracy: the fp32 files are written, the INT8 ones are not.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnx
@@ -35,7 +36,14 @@ from onnxruntime import InferenceSession
 from torch import nn
 
 from stlstm.export.folding import fold_stlstm
-from stlstm.export.metadata import QUANT_INT8, contract_from_meta, with_changes, write_contract
+from stlstm.export.int8_split import build_int8, calibrate
+from stlstm.export.metadata import (
+    QUANT_INT8,
+    QUANT_INT8_QLINEAR,
+    contract_from_meta,
+    with_changes,
+    write_contract,
+)
 from stlstm.export.onnx_export import ExportError, build_graph
 from stlstm.export.onnx_graph import OPSET, op_types
 from stlstm.export.ortutil import make_session, measure_latency
@@ -46,7 +54,6 @@ from stlstm.export.parity import (
     check_parity,
     data_clips,
     drive_frames,
-    ort_predict,
     pattern_frames,
     synthetic_clips,
 )
@@ -55,10 +62,9 @@ from stlstm.export.quantize import (
     INT8_KERNELS,
     compare_int8,
     executed_ops,
-    quantize_dense_dynamic,
     quantize_int8,
 )
-from stlstm.export.streaming import build_split, check_split, split_predict, stream_file_names
+from stlstm.export.streaming import build_split, check_split, stream_file_names
 from stlstm.export.verify import ModelFileError, verify_model
 from stlstm.models.checkpoint import (
     CheckpointError,
@@ -69,7 +75,12 @@ from stlstm.models.checkpoint import (
 )
 from stlstm.models.registry import UnknownModelError
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL, ContractError
+from stlstm.runtime.contract import (
+    GRAPH_STREAM_HEAD,
+    GRAPH_STREAM_TAIL,
+    ContractError,
+    ModelContract,
+)
 from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.data.spec import load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
@@ -100,9 +111,9 @@ class ExportConfig:
     data: str | None = None
     stream: bool | None = None  # None: split the ST-LSTM, nothing else
     int8: bool = False
-    int8_dense: bool = False  # the streaming head's dense layers as dynamic INT8
     int8_output: Path | None = None
     int8_max_rmse_increase_deg: float = 0.25
+    int8_max_rmse_increase_pct: float = 3.0
     int8_calib_clips: int = 200
     int8_val_clips: int = 200
     int8_ops: tuple[str, ...] = DEFAULT_OP_TYPES
@@ -132,8 +143,7 @@ class ExportReport:
     parity: dict[str, object] = field(default_factory=dict)
     streaming: dict[str, object] = field(default_factory=dict)
     latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
-    int8: dict[str, object] = field(default_factory=dict)
-    int8_dense: dict[str, object] = field(default_factory=dict)
+    int8: dict[str, Any] = field(default_factory=dict)
     op_types: list[str] = field(default_factory=list)
 
 
@@ -172,11 +182,10 @@ def load_inputs(cfg: ExportConfig) -> tuple[nn.Module, CheckpointMeta, ExportDat
     except (CheckpointError, UnknownModelError) as e:
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
     spec = cfg.data
-    if (cfg.int8 or cfg.int8_dense) and spec is None:
+    if cfg.int8 and spec is None:
         spec = meta.data_spec or None
         if spec is None:
-            flag = "--int8" if cfg.int8 else "--int8-dense"
-            raise ExportFailed(f"{flag} needs --data SPEC (calibration and validation clips); the "
+            raise ExportFailed("--int8 needs --data SPEC (calibration and validation clips); the "
                                "checkpoint names no training data", EXIT_BAD_INPUT)
     if spec is None:
         return net, meta, None
@@ -228,6 +237,7 @@ def stream_sequences(
 def run_split(
     unrolled_session: InferenceSession, head: onnx.ModelProto, tail: onnx.ModelProto,
     meta: CheckpointMeta, cfg: ExportConfig, drives: list[Drive] | None, log: Log,
+    label: str = "streaming split",
 ) -> tuple[dict[str, object], InferenceSession, InferenceSession]:
     frames = max(cfg.stream_frames, MIN_STREAM_FRAMES)
     hs, ts = make_session(head, cfg.threads), make_session(tail, cfg.threads)
@@ -237,10 +247,10 @@ def run_split(
         worst = max(worst, res.max_abs_diff_deg)
         total, compared = total + res.frames, compared + res.compared
     ok = worst <= cfg.stream_tol_deg
-    log(f"streaming split: {total} frames in sequence, {compared} windows, max |split - unrolled| "
+    log(f"{label}: {total} frames in sequence, {compared} windows, max |split - unrolled| "
         f"= {worst:.3g} deg (tol {cfg.stream_tol_deg:g}): {'ok' if ok else 'FAILED'}")
     if not ok:
-        raise ExportFailed(f"streaming split disagrees with the unrolled graph by {worst:.3g} deg "
+        raise ExportFailed(f"{label} disagrees with its unrolled graph by {worst:.3g} deg "
                            f"> {cfg.stream_tol_deg:g} deg; nothing written", EXIT_CHECK_FAILED)
     return {"frames": total, "windows": compared, "max_abs_diff_deg": worst,
             "tol_deg": cfg.stream_tol_deg}, hs, ts
@@ -258,64 +268,59 @@ def run_latency(
 
 
 def run_int8(
-    fp32: onnx.ModelProto, meta: CheckpointMeta, cfg: ExportConfig, data: ExportData, log: Log,
-) -> tuple[onnx.ModelProto | None, dict[str, object]]:
-    """(int8 model or None when refused, report dict)."""
+    net: nn.Module, fp32: onnx.ModelProto, meta: CheckpointMeta, cfg: ExportConfig,
+    data: ExportData, log: Log,
+) -> tuple[dict[str, onnx.ModelProto] | None, dict[str, Any]]:
+    """({kind: INT8 graph} or None when refused, report dict). The ST-LSTM: its integer graphs
+    (unrolled + split, checked against each other); the CNNs: static QDQ."""
     try:
         calib = data_clips(data.spec, meta, cfg.int8_calib_clips, "train", drives=data.drives)
         val = data_clips(data.spec, meta, cfg.int8_val_clips, "val", drives=data.drives)
     except DataError as e:
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
-    int8 = quantize_int8(fp32, calib.clips, op_types=cfg.int8_ops)
-    rep = compare_int8(fp32, int8, LabelledClips(val.clips, val.targets_deg, val.source),
+    if isinstance(net, STLSTM):
+        folded = fold_stlstm(net)
+        try:
+            un8, head8, tail8 = build_int8(folded, calibrate(folded, calib.clips))
+        except (ExportError, onnx.checker.ValidationError) as e:
+            raise ExportFailed(f"cannot build the INT8 {meta.model}/{meta.preset}: {e}",
+                               EXIT_BAD_INPUT) from None
+        graphs = {"int8": un8, "int8_stream_head": head8, "int8_stream_tail": tail8}
+    else:
+        graphs = {"int8": quantize_int8(fp32, calib.clips, op_types=cfg.int8_ops)}
+    rep = compare_int8(fp32, graphs["int8"], LabelledClips(val.clips, val.targets_deg, val.source),
                        len(calib.clips), cfg.threads)
-    ok = rep.rmse_increase_deg <= cfg.int8_max_rmse_increase_deg
-    kernels = ", ".join(f"{k} x{v}" for k, v in rep.int8_ops.items()) or "none"
+    report = {**asdict(rep), "rmse_increase_deg": rep.rmse_increase_deg,
+              "rmse_increase_pct": rep.rmse_increase_pct, "speedup": rep.speedup,
+              "tol_deg": cfg.int8_max_rmse_increase_deg, "tol_pct": cfg.int8_max_rmse_increase_pct,
+              "executed_ops": {"unrolled": executed_ops(graphs["int8"], cfg.threads)}}
+    if "int8_stream_head" in graphs:
+        s8 = make_session(graphs["int8"], cfg.threads)
+        report["streaming"], hs8, ts8 = run_split(s8, head8, tail8, meta, cfg, data.drives, log,
+                                                  "int8 streaming split")
+        report["latency_ms"] = run_latency({"int8_unrolled": s8, "int8_stream_head": hs8,
+                                            "int8_stream_tail": ts8}, cfg, log)
+        for part in ("stream_head", "stream_tail"):
+            report["executed_ops"][part] = executed_ops(graphs[f"int8_{part}"], cfg.threads)
+    ok = (rep.rmse_increase_deg <= cfg.int8_max_rmse_increase_deg
+          and rep.rmse_increase_pct <= cfg.int8_max_rmse_increase_pct)
     log(f"int8: val RMSE fp32 {rep.fp32_rmse_deg:.3f} deg -> int8 {rep.int8_rmse_deg:.3f} deg "
-        f"({rep.rmse_increase_deg:+.3f}, tol +{cfg.int8_max_rmse_increase_deg:g}) on "
+        f"({rep.rmse_increase_deg:+.3f} deg, {rep.rmse_increase_pct:+.1f} %; tol "
+        f"+{cfg.int8_max_rmse_increase_deg:g} deg and +{cfg.int8_max_rmse_increase_pct:g} %) on "
         f"{rep.val_clips} clips of {val.source}; max |fp32 - int8| {rep.max_abs_diff_deg:.3f} deg")
     log(f"int8: latency median {rep.fp32_latency_ms:.2f} ms -> {rep.int8_latency_ms:.2f} ms "
-        f"(x{rep.speedup:.2f} on this machine); int8 kernels run by onnxruntime: {kernels}")
-    report = {**asdict(rep), "rmse_increase_deg": rep.rmse_increase_deg, "speedup": rep.speedup,
-              "tol_deg": cfg.int8_max_rmse_increase_deg, "written": ok}
-    return (int8 if ok else None), report
+        f"(x{rep.speedup:.2f} on this machine, unrolled)")
+    for part, ops in report["executed_ops"].items():
+        log(f"int8: onnxruntime runs ({part}): {format_ops(ops)}")
+    report["written"] = ok
+    return (graphs if ok else None), report
 
 
-def run_int8_dense(
-    unrolled_session: InferenceSession, head: onnx.ModelProto, head_session: InferenceSession,
-    tail_session: InferenceSession, meta: CheckpointMeta, cfg: ExportConfig, data: ExportData,
-    log: Log,
-) -> tuple[onnx.ModelProto | None, dict[str, object]]:
-    """(dense-INT8 head or None when refused, report dict): validation RMSE of the split with
-    that head against the fp32 unrolled graph's, and the two heads' latency."""
-    try:
-        val = data_clips(data.spec, meta, cfg.int8_val_clips, "val", drives=data.drives)
-    except DataError as e:
-        raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
-    head8 = quantize_dense_dynamic(head)
-    hs8 = make_session(head8, cfg.threads)
-    p32 = ort_predict(unrolled_session, val.clips)
-    p8 = split_predict(hs8, tail_session, val.clips)
-    target = val.targets_deg.astype(np.float64)
-    rmse32, rmse8 = (float(np.sqrt(np.mean((p - target) ** 2))) for p in (p32, p8))
-    if not np.isfinite(rmse8):
-        rmse8 = float("inf")
-    increase = rmse8 - rmse32
-    ok = increase <= cfg.int8_max_rmse_increase_deg
-    lat32 = measure_latency(head_session, zero_feeds(head_session), runs=cfg.latency_runs)
-    lat8 = measure_latency(hs8, zero_feeds(hs8), runs=cfg.latency_runs)
-    kernels = {k: v for k, v in executed_ops(head8, cfg.threads).items() if k in INT8_KERNELS}
-    log(f"int8-dense: val RMSE fp32 {rmse32:.3f} deg -> split with int8-dense head {rmse8:.3f} "
-        f"deg ({increase:+.3f}, tol +{cfg.int8_max_rmse_increase_deg:g}) on {len(val.clips)} "
-        f"clips of {val.source}; max |fp32 - int8| {float(np.max(np.abs(p32 - p8))):.3f} deg")
-    log(f"int8-dense: stream_head latency median {lat32.median_ms:.2f} ms -> {lat8.median_ms:.2f} "
-        f"ms; int8 kernels run by onnxruntime: "
-        f"{', '.join(f'{k} x{v}' for k, v in kernels.items()) or 'none'}")
-    report = {"val_clips": len(val.clips), "fp32_rmse_deg": rmse32, "int8_rmse_deg": rmse8,
-              "rmse_increase_deg": increase, "max_abs_diff_deg": float(np.max(np.abs(p32 - p8))),
-              "fp32_latency_ms": lat32.median_ms, "int8_latency_ms": lat8.median_ms,
-              "int8_ops": kernels, "tol_deg": cfg.int8_max_rmse_increase_deg, "written": ok}
-    return (head8 if ok else None), report
+def format_ops(ops: dict[str, int]) -> str:
+    """The integer kernels, then what moves data (Q/DQ, Transpose), of an executed-ops count."""
+    kernels = [f"{k} x{v}" for k, v in ops.items() if k in INT8_KERNELS]
+    moves = [f"{k} x{ops.get(k, 0)}" for k in ("QuantizeLinear", "DequantizeLinear", "Transpose")]
+    return ", ".join(kernels or ["no integer kernel"]) + "; " + ", ".join(moves)
 
 
 def stage_and_verify(
@@ -356,12 +361,6 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     if cfg.int8_output is not None:
         check_output_path(cfg.int8_output)
     net, meta, data = load_inputs(cfg)
-    if cfg.int8_dense and meta.model != "stlstm":
-        raise ExportFailed(f"--int8-dense: quantizes the streaming head of the ST-LSTM, not "
-                           f"{meta.model!r}", EXIT_BAD_INPUT)
-    if cfg.int8_dense and cfg.stream is False:
-        raise ExportFailed("--int8-dense quantizes the streaming head: not with --no-stream",
-                           EXIT_BAD_INPUT)
     if cfg.stream and meta.model != "stlstm":
         raise ExportFailed(f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}",
                            EXIT_BAD_INPUT)
@@ -392,40 +391,53 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     int8 = None
     if cfg.int8:
         assert data is not None, "load_inputs refuses --int8 without data"
-        int8, rep.int8 = run_int8(unrolled, meta, cfg, data, log)
-    head8 = None
-    if cfg.int8_dense:
-        assert data is not None and split is not None, "checked above: data, the split"
-        head8, rep.int8_dense = run_int8_dense(session, split[0], sessions["stream_head"],
-                                               sessions["stream_tail"], meta, cfg, data, log)
-    if split is not None and head8 is not None:
-        split = (head8, split[1])
+        int8, rep.int8 = run_int8(net, unrolled, meta, cfg, data, log)
     write_outputs(cfg, meta, sha, rep, unrolled, split, int8, log)
-    if cfg.int8_dense and head8 is None:
-        raise ExportFailed(
-            f"int8-dense head not written: validation RMSE "
-            f"+{rep.int8_dense['rmse_increase_deg']:.3f} deg > --int8-max-rmse-increase-deg "
-            f"{cfg.int8_max_rmse_increase_deg:g} (the fp32 head written)", EXIT_INT8_REFUSED)
     if cfg.int8 and int8 is None:
         raise ExportFailed(
-            f"int8 model not written: validation RMSE +{rep.int8['rmse_increase_deg']:.3f} deg > "
-            f"--int8-max-rmse-increase-deg {cfg.int8_max_rmse_increase_deg:g} (fp32 files written)",
-            EXIT_INT8_REFUSED,
-        )
+            f"int8 model not written: validation RMSE +{rep.int8['rmse_increase_deg']:.3f} deg "
+            f"({rep.int8['rmse_increase_pct']:+.1f} %) > --int8-max-rmse-increase-deg "
+            f"{cfg.int8_max_rmse_increase_deg:g} or -pct {cfg.int8_max_rmse_increase_pct:g} "
+            f"(fp32 files written)", EXIT_INT8_REFUSED)
     return rep
+
+
+def int8_outputs(
+    cfg: ExportConfig, meta: CheckpointMeta, sha: str, rep: ExportReport,
+    contract: ModelContract, int8: dict[str, onnx.ModelProto],
+) -> list[tuple[str, onnx.ModelProto, str]]:
+    """The INT8 files (kind, graph, name) with their contracts: the split first."""
+    name = (cfg.int8_output or cfg.output.with_name(cfg.output.stem + ".int8.onnx")).name
+    extra = {"int8_val_rmse_deg": f"{rep.int8['int8_rmse_deg']:.4f}",
+             "fp32_val_rmse_deg": f"{rep.int8['fp32_rmse_deg']:.4f}"}
+    out = []
+    head_name = tail_name = ""
+    quant = QUANT_INT8
+    if "int8_stream_head" in int8:
+        quant = QUANT_INT8_QLINEAR
+        extra["stream_max_abs_diff_deg"] = f"{rep.int8['streaming']['max_abs_diff_deg']:.3g}"
+        head_name, tail_name = stream_file_names(name)
+        for kind, graph_kind, part_name in (
+                ("int8_stream_head", GRAPH_STREAM_HEAD, head_name),
+                ("int8_stream_tail", GRAPH_STREAM_TAIL, tail_name)):
+            write_contract(int8[kind], contract_from_meta(meta, sha, OPSET, graph_kind=graph_kind,
+                                                          quantization=quant, extra=extra))
+            out.append((kind, int8[kind], part_name))
+    write_contract(int8["int8"], with_changes(contract, quantization=quant, extra=extra,
+                                              stream_head_file=head_name,
+                                              stream_tail_file=tail_name))
+    out.append(("int8", int8["int8"], name))
+    return out
 
 
 def write_outputs(
     cfg: ExportConfig, meta: CheckpointMeta, sha: str, rep: ExportReport,
     unrolled: onnx.ModelProto, split: tuple[onnx.ModelProto, onnx.ModelProto] | None,
-    int8: onnx.ModelProto | None, log: Log,
+    int8: dict[str, onnx.ModelProto] | None, log: Log,
 ) -> None:
     extra = {"parity_max_abs_diff_deg": f"{rep.parity['max_abs_diff_deg']:.3g}"}
     if rep.streaming:
         extra["stream_max_abs_diff_deg"] = f"{rep.streaming['max_abs_diff_deg']:.3g}"
-    if rep.int8_dense.get("written"):  # the max diff above is the fp32 head's
-        extra["stream_head_dense"] = "int8-dynamic-per-channel"
-        extra["stream_head_dense_val_rmse_deg"] = f"{rep.int8_dense['int8_rmse_deg']:.4f}"
     head_name, tail_name = stream_file_names(cfg.output.name) if split is not None else ("", "")
     contract = contract_from_meta(meta, sha, OPSET, stream_head_file=head_name,
                                   stream_tail_file=tail_name, extra=extra)
@@ -438,16 +450,12 @@ def write_outputs(
     write_contract(unrolled, contract)
     outputs.append(("unrolled", unrolled, cfg.output.name))
     if int8 is not None:
-        name = (cfg.int8_output or cfg.output.with_name(cfg.output.stem + ".int8.onnx")).name
-        extra8 = {"int8_val_rmse_deg": f"{rep.int8['int8_rmse_deg']:.4f}",
-                  "fp32_val_rmse_deg": f"{rep.int8['fp32_rmse_deg']:.4f}"}
-        write_contract(int8, with_changes(contract, quantization=QUANT_INT8, stream_head_file="",
-                                          stream_tail_file="", extra=extra8))
-        outputs.append(("int8", int8, name))
+        outputs += int8_outputs(cfg, meta, sha, rep, contract, int8)
     final_dir = cfg.output.parent
+    int8_dir = cfg.int8_output.parent if cfg.int8_output else final_dir
     staged = stage_and_verify(outputs, final_dir)
-    for kind, tmp_path, name in staged:  # the unrolled model last: it names the split
-        dest = (cfg.int8_output if kind == "int8" and cfg.int8_output else final_dir / name)
+    for kind, tmp_path, name in staged:  # the unrolled models last: they name their split
+        dest = (int8_dir if kind.startswith("int8") else final_dir) / name
         try:
             shutil.move(tmp_path, dest)  # a rename within the output folder
         except OSError as e:
@@ -488,18 +496,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "(synthetic[:N[:SEED]], udacity:PATH, comma:PATH)")
     p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
                    help="write the streaming split beside MODEL.onnx (default: ST-LSTM yes)")
-    p.add_argument("--int8", action="store_true", help="also write MODEL.int8.onnx (static QDQ)")
-    p.add_argument("--int8-dense", action="store_true",
-                   help="write the streaming head with its dense layers dynamic per-channel INT8 "
-                   "(the rest fp32), if the split's val RMSE grows by at most "
-                   "--int8-max-rmse-increase-deg; default: the fp32 head")
+    p.add_argument("--int8", action="store_true",
+                   help="also write MODEL.int8.onnx, statically calibrated on --data (the "
+                   "ST-LSTM: integer kernels, with its streaming split MODEL.int8.stream_*.onnx; "
+                   "the CNNs: QDQ)")
     p.add_argument("--int8-output", type=Path, help="INT8 file (default MODEL.int8.onnx)")
     p.add_argument("--int8-max-rmse-increase-deg", type=float, default=0.25,
                    help="write the INT8 model only if its val RMSE grows by at most this (0.25)")
+    p.add_argument("--int8-max-rmse-increase-pct", type=float, default=3.0,
+                   help="... and by at most this percentage of the fp32 val RMSE (3)")
     p.add_argument("--int8-calib-clips", type=_positive_int, default=200)
     p.add_argument("--int8-val-clips", type=_positive_int, default=200)
     p.add_argument("--int8-ops", type=_op_list, default=DEFAULT_OP_TYPES,
-                   help=f"op types to quantize, comma-separated ({','.join(DEFAULT_OP_TYPES)})")
+                   help=f"QDQ (the CNNs): op types to quantize, comma-separated "
+                   f"({','.join(DEFAULT_OP_TYPES)})")
     p.add_argument("--parity-clips", type=_positive_int, default=64,
                    help=f"synthetic parity clips (at least {MIN_PARITY_CLIPS}; as many real ones "
                    "with --data)")

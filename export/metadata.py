@@ -28,7 +28,9 @@ FRAME_INPUT = "frame_u8"  # streaming graphs: (1, H, W, 3) uint8 RGB, NHWC
 STEERING_OUTPUT = "steering_deg"  # (1, 1) float32, degrees
 
 QUANT_FP32 = "fp32"
-QUANT_INT8 = "int8-qdq"
+QUANT_INT8 = "int8-qdq"  # static QDQ (onnxruntime.quantization): Hotz, PilotNet
+QUANT_INT8_QLINEAR = "int8-qlinear"  # the ST-LSTM's integer graphs (stlstm.export.int8_split)
+QUANTIZATIONS = (QUANT_FP32, QUANT_INT8, QUANT_INT8_QLINEAR)
 
 # Names the training side may use for its validation metrics, first match wins.
 _RMSE_KEYS = ("val_rmse_deg", "val_rmse", "rmse_deg", "rmse")

@@ -62,7 +62,7 @@ class GraphBuilder:
         self, value: np.ndarray | Sequence[float] | float, hint: str, dtype: DTypeLike = np.float32
     ) -> str:
         """An initializer (float32 unless ``dtype`` says otherwise, e.g. int64 for shapes)."""
-        arr = np.ascontiguousarray(np.asarray(value, dtype=dtype))
+        arr = np.array(value, dtype=dtype, order="C")  # a scalar stays 0-d (QLinear* need it)
         name = self._unique(hint)
         self.initializers.append(numpy_helper.from_array(arr, name))
         return name

@@ -8,16 +8,13 @@ QGemm / MatMulInteger, which use AVX-512 VNNI / AMX); the ConvLSTM's elementwise
 stays float. ``executed_ops`` lists what onnxruntime actually runs after its graph optimisation.
 The INT8 model is kept only when its validation RMSE is within a user tolerance of the fp32 one.
 
-``quantize_dense_dynamic``: the other INT8 of the project, for the streaming head only: its dense
-layers (Gemm, as MatMul + Add) as dynamic per-channel INT8 (``quantize_dynamic``: int8 weights,
-the activation quantized at run time, ``DynamicQuantizeMatMul``), everything else fp32. The
-`paper` head's Dense reads 309 MB of fp32 weights per frame; in int8 a quarter of that.
+The ST-LSTM's INT8 is not QDQ: ``stlstm.export.int8_split`` writes its integer graphs (unrolled
+and streaming split) directly; ``compare_int8`` and ``executed_ops`` judge both kinds.
 """
 
 from __future__ import annotations
 
 import collections
-import logging
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +26,6 @@ from onnxruntime.quantization import (
     CalibrationMethod,
     QuantFormat,
     QuantType,
-    quantize_dynamic,
     quantize_static,
 )
 from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -42,7 +38,8 @@ from stlstm.runtime.errors import StlstmError
 DEFAULT_OP_TYPES = ("Conv", "Gemm", "MatMul")
 INT8_KERNELS = {
     "QLinearConv", "QGemm", "QLinearMatMul", "MatMulInteger", "MatMulIntegerToFloat",
-    "ConvInteger", "DynamicQuantizeMatMul",
+    "ConvInteger", "DynamicQuantizeMatMul", "QLinearAdd", "QLinearMul", "QLinearSigmoid",
+    "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool",
 }
 
 
@@ -99,23 +96,6 @@ def quantize_int8(
     return q
 
 
-def quantize_dense_dynamic(model: onnx.ModelProto) -> onnx.ModelProto:
-    """``model`` with its Gemm / MatMul layers dynamic per-channel INT8 (metadata NOT carried)."""
-    with tempfile.TemporaryDirectory(prefix="stlstm-dense8-") as tmp:
-        src, out = Path(tmp) / "fp32.onnx", Path(tmp) / "dense8.onnx"
-        onnx.save(model, str(src))
-        logging.disable(logging.WARNING)  # its advice to pre-process: not needed for MatMuls
-        try:
-            quantize_dynamic(str(src), str(out), op_types_to_quantize=["MatMul", "Gemm"],
-                             per_channel=True, weight_type=QuantType.QInt8)
-        finally:
-            logging.disable(logging.NOTSET)
-        q = onnx.load(str(out))
-    del q.metadata_props[:]
-    onnx.checker.check_model(q)
-    return q
-
-
 def executed_ops(model: onnx.ModelProto, threads: int = 2) -> dict[str, int]:
     """Op types (and counts) of the graph onnxruntime actually runs after optimisation."""
     return dict(collections.Counter(n.op_type for n in optimized_graph(model, threads).graph.node)
@@ -146,6 +126,13 @@ class Int8Report:
     @property
     def rmse_increase_deg(self) -> float:
         return self.int8_rmse_deg - self.fp32_rmse_deg
+
+    @property
+    def rmse_increase_pct(self) -> float:
+        """The RMSE increase in percent of the fp32 RMSE (inf when that is 0 and it grew)."""
+        if self.fp32_rmse_deg > 0:
+            return 100.0 * self.rmse_increase_deg / self.fp32_rmse_deg
+        return 0.0 if self.rmse_increase_deg <= 0 else float("inf")
 
     @property
     def speedup(self) -> float:

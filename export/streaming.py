@@ -210,16 +210,3 @@ def check_split(
         worst = max(worst, diff) if np.isfinite(diff) else float("inf")
         compared += 1
     return SplitCheck(frames=int(frames.shape[0]), compared=compared, max_abs_diff_deg=worst)
-
-
-def split_predict(head: ort.InferenceSession, tail: ort.InferenceSession,
-                  clips: np.ndarray) -> np.ndarray:
-    """(N,) float64 degrees: the split over each clip (N, T, h, w, 3) from the zero state, the
-    output after its last frame (the first valid one)."""
-    runner = split_runner(head, tail, clips.shape[1])
-    out = np.empty(len(clips))
-    for k, clip in enumerate(clips):
-        runner.reset()
-        for frame in clip:
-            out[k] = runner.step(frame).angle_deg
-    return out

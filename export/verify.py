@@ -16,7 +16,7 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import TensorProto
 
-from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, QUANT_FP32, QUANT_INT8, read_contract
+from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, QUANTIZATIONS, read_contract
 from stlstm.runtime.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
@@ -75,7 +75,7 @@ def _check_common(src: str, model: onnx.ModelProto, c: ModelContract) -> None:
     opsets = {o.domain: o.version for o in model.opset_import}
     if opsets.get("", opsets.get("ai.onnx")) != c.opset:
         raise ContractError(f"{src}: contract opset {c.opset} but the graph imports {opsets}")
-    if c.quantization not in (QUANT_FP32, QUANT_INT8):
+    if c.quantization not in QUANTIZATIONS:
         raise ContractError(f"{src}: unknown quantization {c.quantization!r}")
     bad = {"Loop", "Scan", "If", "BatchNormalization"} & {n.op_type for n in model.graph.node}
     if bad:

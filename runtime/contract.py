@@ -75,7 +75,7 @@ class ModelContract:
     checkpoint_sha256: str = ""
     package_version: str = ""
     opset: int = 0
-    quantization: str = "fp32"  # "fp32" | "int8-qdq"
+    quantization: str = "fp32"  # "fp32" | "int8-qdq" | "int8-qlinear"
     # Streaming split: file names (relative to the unrolled model) of its two halves, if exported.
     stream_head_file: str = ""
     stream_tail_file: str = ""

@@ -39,7 +39,7 @@ save_checkpoint(path, net, meta)
 PY
   echo "== $preset: export (random weights: the INT8 accuracy gate is left open, latency only)"
   $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data synthetic:600:0 \
-    --int8-max-rmse-increase-deg 1000 --report "$OUT/$preset.export.json"
+    --int8-max-rmse-increase-deg 1000 --int8-max-rmse-increase-pct 1e9 --report "$OUT/$preset.export.json"
   echo "== $preset: bench"
   $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" --frames "$frames" \
     --json "$OUT/$preset.json" --plot "$OUT/$preset.png" --ort-profile "$OUT/$preset-prof" \

@@ -125,14 +125,15 @@ def way_roofline(way: Way, report: dict[str, Any], costs: dict[str, roofline.Gra
     if way.stream:
         head, tail = costs[files["head"]], costs[files["tail"]]
         critical = roofline.roofline_point(head.flops, head.weight_bytes,
-                                           stages["infer"]["p50_ms"], peak)
+                                           stages["infer"]["p50_ms"], peak, head.integer_flops)
         frame_ms = stages["infer"]["p50_ms"] + stages["after_send"]["p50_ms"]
         whole = roofline.roofline_point(head.flops + tail.flops,
-                                        head.weight_bytes + tail.weight_bytes, frame_ms, peak)
+                                        head.weight_bytes + tail.weight_bytes, frame_ms, peak,
+                                        head.integer_flops + tail.integer_flops)
     else:
         g = costs[files["unrolled"]]
         critical = roofline.roofline_point(g.flops, g.weight_bytes, stages["infer"]["p50_ms"],
-                                           peak)
+                                           peak, g.integer_flops)
         whole = critical
     return {"critical_path": critical.to_dict(), "per_frame": whole.to_dict()}
 

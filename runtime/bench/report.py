@@ -104,7 +104,10 @@ def _header(report: dict[str, Any]) -> list[str]:
                  f"{mach['torch'] or '-'}, load average {mach['loadavg_1_5_15'][0]:.1f} at the "
                  f"start, {mach.get('loadavg_at_end', [math.nan])[0]:.1f} at the end")
     lines.append(f"roofline: fp32 GEMM {peak['gemm_gflops']:.0f} GFLOP/s (all threads "
-                 f"{peak['gemm_gflops_all']:.0f}, 1 thread {one}), read {peak['read_gb_s']:.1f} "
+                 f"{peak['gemm_gflops_all']:.0f}, 1 thread {one}), INT8 GEMM "
+                 f"{peak['int8_gops']:.0f} GOP/s (onnxruntime MatMulInteger; all threads "
+                 f"{peak['int8_gops_all']:.0f}, 1 thread {peak['int8_gops_1thread']:.0f}), "
+                 f"read {peak['read_gb_s']:.1f} "
                  f"GB/s (GEMV over {peak['read_bytes'] / 2**20:.0f} MiB; all threads "
                  f"{peak['read_gb_s_all']:.1f}, 1 thread {one_read}), copy "
                  f"{peak['copy_gb_s']:.1f} GB/s")
@@ -112,8 +115,9 @@ def _header(report: dict[str, Any]) -> list[str]:
                  f"{cfg['rate_hz']:g} Hz, MCAP on{'' if cfg['log_images'] else ' (no images)'}")
     for path, g in report["graphs"].items():
         lines.append(f"graph: {Path(path).name}: {g['flops'] / 1e6:.1f} MFLOP "
-                     f"({g['mac_flops'] / max(g['flops'], 1):.0%} in Conv/Gemm), weights "
-                     f"{g['weight_bytes'] / 2**20:.2f} MiB")
+                     f"({g['mac_flops'] / max(g['flops'], 1):.0%} in Conv/Gemm, "
+                     f"{g['integer_flops'] / max(g['flops'], 1):.0%} on the integer units), "
+                     f"weights {g['weight_bytes'] / 2**20:.2f} MiB")
     for path, err in report.get("graph_errors", {}).items():
         lines.append(f"graph: {Path(path).name}: not counted ({err})")
     return lines

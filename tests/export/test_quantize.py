@@ -1,4 +1,5 @@
-"""INT8: static QDQ quantization, its accuracy/speed report, and the exporter's decision."""
+"""INT8: static QDQ quantization (the CNNs), the accuracy/speed report, and the exporter's
+decision for both kinds (the ST-LSTM's integer graphs: tests/export/test_int8_split.py)."""
 
 from __future__ import annotations
 
@@ -14,12 +15,11 @@ from stlstm.export.quantize import (
     QuantizeError,
     compare_int8,
     executed_ops,
-    quantize_dense_dynamic,
     quantize_int8,
 )
 from stlstm.export.verify import verify_model
 from stlstm.runtime.preprocess import FrameGeometry
-from tests.export_fixtures import make_checkpoint, randomized_model, randomized_stlstm
+from tests.export_fixtures import make_checkpoint, randomized_model
 
 
 @pytest.fixture(scope="module")
@@ -69,24 +69,27 @@ def test_no_calibration_data(tiny):
 
 
 def test_cli_writes_int8_when_within_tolerance(tmp_path, capsys):
-    ckpt = make_checkpoint(tmp_path / "c.ckpt", "stlstm", "tiny")
+    ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny")
     out = tmp_path / "m.onnx"
     args = [str(ckpt), "-o", str(out), "--int8", "--data", "synthetic:300:2",
             "--int8-calib-clips", "20", "--int8-val-clips", "20", "--latency-runs", "5"]
-    assert main([*args, "--int8-max-rmse-increase-deg", "100"]) == 0
+    assert main([*args, "--int8-max-rmse-increase-deg", "100",
+                 "--int8-max-rmse-increase-pct", "1e9"]) == 0
     text = capsys.readouterr().out
     assert "int8: val RMSE fp32" in text and "latency median" in text
+    assert "int8: onnxruntime runs (unrolled): QLinearConv" in text
     c = verify_model(tmp_path / "m.int8.onnx")
     assert c.quantization == "int8-qdq" and c.stream_head_file == ""
     assert verify_model(out).quantization == "fp32"
 
 
-def test_cli_refuses_int8_beyond_tolerance(tmp_path, capsys):
+@pytest.mark.parametrize("gate", [["--int8-max-rmse-increase-deg", "-1"],
+                                  ["--int8-max-rmse-increase-pct", "-1"]])
+def test_cli_refuses_int8_beyond_either_tolerance(tmp_path, capsys, gate):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny")
     out = tmp_path / "m.onnx"
     args = [str(ckpt), "-o", str(out), "--int8", "--data", "synthetic:300:2",
-            "--int8-calib-clips", "10", "--int8-val-clips", "10", "--latency-runs", "5",
-            "--int8-max-rmse-increase-deg", "-1"]
+            "--int8-calib-clips", "10", "--int8-val-clips", "10", "--latency-runs", "5", *gate]
     assert main(args) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "int8 model not written" in err[0]
@@ -97,42 +100,3 @@ def test_cli_int8_without_any_data(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny", data_spec="")
     assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8"]) == 2
     assert "--int8 needs --data" in capsys.readouterr().err
-
-
-def test_dense_dynamic_quantizes_the_dense_layers_only():
-    from stlstm.export.folding import fold_stlstm
-    from stlstm.export.streaming import build_split
-
-    head, _ = build_split(fold_stlstm(randomized_stlstm("tiny")))
-    q = quantize_dense_dynamic(head)
-    ops = executed_ops(q)
-    assert ops.get("DynamicQuantizeMatMul", 0) + ops.get("MatMulInteger", 0) == 2
-    assert ops["Conv"] == 5 and "QLinearConv" not in ops and "Gemm" not in ops
-    assert [i.name for i in q.graph.input] == [i.name for i in head.graph.input]
-
-
-def _dense_args(tmp_path, tol: str) -> list[str]:
-    ckpt = make_checkpoint(tmp_path / "c.ckpt", "stlstm", "tiny")
-    return [str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8-dense", "--data",
-            "synthetic:300:2", "--int8-val-clips", "20", "--latency-runs", "5",
-            "--int8-max-rmse-increase-deg", tol]
-
-
-def _head_ops(tmp_path) -> set[str]:
-    return {n.op_type for n in onnx.load(tmp_path / "m.stream_head.onnx").graph.node}
-
-
-def test_cli_int8_dense_replaces_the_head_within_tolerance(tmp_path, capsys):
-    assert main(_dense_args(tmp_path, "100")) == 0
-    assert "int8-dense: val RMSE fp32" in capsys.readouterr().out
-    c = verify_model(tmp_path / "m.onnx")  # the split too
-    assert c.quantization == "fp32" and c.extra["stream_head_dense"] == "int8-dynamic-per-channel"
-    assert "MatMulInteger" in _head_ops(tmp_path) and not (tmp_path / "m.int8.onnx").exists()
-
-
-def test_cli_int8_dense_refused_writes_the_fp32_head(tmp_path, capsys):
-    assert main(_dense_args(tmp_path, "-1")) == 3
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "int8-dense head not written" in err[0]
-    assert "Gemm" in _head_ops(tmp_path) and "MatMulInteger" not in _head_ops(tmp_path)
-    assert "stream_head_dense" not in verify_model(tmp_path / "m.onnx").extra

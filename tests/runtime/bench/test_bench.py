@@ -230,10 +230,35 @@ def test_stats_and_roofline_units():
                                                                                 "mac")
     assert roofline.node_flops("Sigmoid", [(1, 8, 4, 4)], [(1, 8, 4, 4)]) == (128, "elementwise")
     assert roofline.node_flops("Reshape", [(1, 8)], [(8,)]) == (0, "none")
-    peak = roofline.MachinePeak(100.0, 10.0, 20.0, 100.0, 50.0, 10.0, 10.0, 1 << 20, 64, 2)
+    peak = roofline.MachinePeak(gemm_gflops=100.0, int8_gops=400.0, read_gb_s=10.0,
+                                copy_gb_s=20.0, gemm_gflops_all=100.0, gemm_gflops_1thread=50.0,
+                                read_gb_s_all=10.0, read_gb_s_1thread=10.0, int8_gops_all=400.0,
+                                int8_gops_1thread=200.0, read_bytes=1 << 20, gemm_n=64, threads=2)
     p = roofline.roofline_point(flops=10**9, weight_bytes=10**7, latency_ms=20.0, peak=peak)
     assert p.bound_by == "compute" and p.bound_ms == pytest.approx(10.0)
     assert p.fraction_of_roofline == pytest.approx(0.5)
+    # the same arithmetic on the integer units: bound by the 4x faster INT8 rate, then memory
+    q = roofline.roofline_point(10**9, 10**7, 20.0, peak, integer_flops=10**9)
+    assert q.bound_by == "compute" and q.bound_ms == pytest.approx(2.5)
+    r = roofline.roofline_point(10**9, 4 * 10**7, 20.0, peak, integer_flops=10**9)
+    assert r.bound_by == "memory" and r.bound_ms == pytest.approx(4.0)
+
+
+def test_int8_gemm_probe_is_a_valid_onnx_model_and_measures():
+    """The hand-written probe model (the runtime has no onnx package) passes onnx.checker and
+    computes the integer product; its rate is a positive number."""
+    onnx = pytest.importorskip("onnx")
+    rng = np.random.default_rng(1)
+    b = rng.integers(-127, 128, (16, 8), dtype=np.int8)
+    model = roofline.int8_gemm_model(b)
+    onnx.checker.check_model(onnx.load_from_string(model))
+    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.session import build_session
+
+    a = rng.integers(0, 256, (16, 16), dtype=np.uint8)
+    y = build_session(model, SessionConfig()).run(None, {"a": a})[0]
+    np.testing.assert_array_equal(y, a.astype(np.int32) @ b.astype(np.int32))
+    assert roofline.measure_int8_gemm_gops(1, n=64, min_time_s=0.01) > 0
 
 
 def test_profile_summary_orders_by_time():
