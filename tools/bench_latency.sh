@@ -8,7 +8,7 @@
 #
 # Writes OUT_DIR/<preset>.{ckpt,onnx,stream_head.onnx,stream_tail.onnx,int8.onnx,json,png},
 # OUT_DIR/<preset>-prof/ (onnxruntime per-operator profiles) and OUT_DIR/<preset>.txt (the table).
-# The paper preset's export needs ~4 GB of memory and a few minutes.
+# The paper preset's export needs ~4 GB of memory and a few minutes; its bench ~10 minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin
@@ -17,8 +17,8 @@ shift || true
 [ $# -gt 0 ] && PRESETS=("$@") || PRESETS=(edge paper)
 mkdir -p "$OUT"
 for preset in "${PRESETS[@]}"; do
-  frames=300; extra=(--sweep)
-  [ "$preset" = paper ] && { frames=200; extra=(); }
+  frames=1000; extra=(--sweep)  # >= 1,000 frames: the "0 dropped" target
+  [ "$preset" = paper ] && extra=()
   echo "== $preset: random-weights checkpoint"
   $BIN/python - "$preset" "$OUT/$preset.ckpt" <<'PY'
 import sys

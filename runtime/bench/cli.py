@@ -44,6 +44,7 @@ import numpy as np
 from stlstm.runtime.bench import ort_profile, roofline
 from stlstm.runtime.bench import report as bench_report
 from stlstm.runtime.bench import torch_eager as bench_torch
+from stlstm.runtime.bench.stats import ratio
 from stlstm.runtime.bench.ways import (
     DEFAULT_FRAMES,
     DEFAULT_WARMUP_FRAMES,
@@ -72,13 +73,6 @@ from stlstm.runtime.bench.ways import (
     stage_stats,
     sub_drive,
 )
-
-REPORT_VERSION = 1
-PROFILE_FRAMES = 50  # frames of the profiled pass per way
-# The issue's targets: p99 frame -> CAN (ms) per preset, the sustained rate with MCAP on.
-P99_TARGET_MS = {"paper": 10.0, "edge": 3.0}
-SUSTAINED_TARGET_FPS = 40.0
-from stlstm.runtime.bench.stats import ratio
 from stlstm.runtime.config import (
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
@@ -86,6 +80,14 @@ from stlstm.runtime.config import (
 from stlstm.runtime.contract import GRAPH_UNROLLED, ModelContract
 from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.model_file import read_graph_file
+
+REPORT_VERSION = 1
+PROFILE_FRAMES = 50  # frames of the profiled pass per way
+# The issues' targets (5 and 12): p99 frame -> CAN (ms) per preset, the sustained rate with MCAP
+# on, the inference speed-up over torch eager (p50).
+P99_TARGET_MS = {"paper": 10.0, "edge": 1.5}
+SUSTAINED_TARGET_FPS = 40.0
+TORCH_SPEEDUP_TARGET = 7.0
 
 # ----------------------------------------------------------------------------- roofline
 
@@ -356,14 +358,16 @@ def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> 
             continue
         p99 = res["end_to_end"]["p99_ms"]
         fps = res["sustained_fps"]
+        speedup = (res.get("vs_torch") or {}).get("infer_p50_speedup")
         per_way[name] = {
             "p99_ms": p99,
             "p99_ok": None if p99_target is None else p99 <= p99_target,
             "sustained_fps_ok": fps is not None and fps >= SUSTAINED_TARGET_FPS,
             "no_drops_paced": res["paced"]["dropped"] == 0,
+            "torch_speedup_ok": None if speedup is None else speedup >= TORCH_SPEEDUP_TARGET,
         }
     return {"preset": preset, "p99_ms": p99_target, "sustained_fps": SUSTAINED_TARGET_FPS,
-            "paced_rate_hz": rate_hz, "ways": per_way}
+            "torch_speedup": TORCH_SPEEDUP_TARGET, "paced_rate_hz": rate_hz, "ways": per_way}
 
 
 def _config_dict(config: BenchConfig, rate_hz: float, threads: int) -> dict[str, Any]:

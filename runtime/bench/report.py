@@ -177,6 +177,10 @@ def _targets(report: dict[str, Any]) -> list[str]:
                      f"{t['sustained_fps']:g}")
         dropped = report["ways"][name]["paced"]["dropped"]
         parts.append(f"{dropped} dropped at {t['paced_rate_hz']:g} Hz")
+        if w.get("torch_speedup_ok") is not None:
+            speedup = report["ways"][name]["vs_torch"]["infer_p50_speedup"]
+            parts.append(f"x{speedup:.1f} torch {'>=' if w['torch_speedup_ok'] else '<'} "
+                         f"x{t['torch_speedup']:g}")
         lines.append(f"target {name}: " + ", ".join(parts))
     return lines
 

@@ -194,6 +194,11 @@ def test_outputs_written(bench_run):
     targets = report["targets"]
     assert targets["p99_ms"] is None and set(targets["ways"]) == {bench_ways.WAY_UNROLLED,
                                                                  bench_ways.WAY_STREAMING}
+    # torch eager ran: each way's speed-up is judged against the 7x target
+    assert targets["torch_speedup"] == 7.0
+    for name, way in targets["ways"].items():
+        speedup = report["ways"][name]["vs_torch"]["infer_p50_speedup"]
+        assert way["torch_speedup_ok"] == (speedup >= 7.0)
 
 
 @pytest.mark.torch  # the tiny ST-LSTM is exported from torch
