@@ -69,6 +69,7 @@ from stlstm.export.verify import ModelFileError, verify_model
 from stlstm.models.checkpoint import (
     CheckpointError,
     CheckpointMeta,
+    convention_of,
     file_sha256,
     geometry_of,
     load_checkpoint,
@@ -81,7 +82,7 @@ from stlstm.runtime.contract import (
     ContractError,
     ModelContract,
 )
-from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.data.base import DataError, Drive, label_convention
 from stlstm.runtime.data.spec import load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
 from stlstm.runtime.errors import StlstmError, exit_with
@@ -179,6 +180,7 @@ def load_inputs(cfg: ExportConfig) -> tuple[nn.Module, CheckpointMeta, ExportDat
     the INT8 checks (which need it), where the checkpoint names it."""
     try:
         net, meta, _ = load_checkpoint(cfg.checkpoint, cfg.expect_model, cfg.expect_preset)
+        convention = convention_of(meta, str(cfg.checkpoint))
     except (CheckpointError, UnknownModelError) as e:
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
     spec = cfg.data
@@ -190,9 +192,15 @@ def load_inputs(cfg: ExportConfig) -> tuple[nn.Module, CheckpointMeta, ExportDat
     if spec is None:
         return net, meta, None
     try:
-        return net, meta, ExportData(spec, load_drives(spec))
+        data = ExportData(spec, load_drives(spec))
+        labels = label_convention(data.drives)
     except DataError as e:
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
+    if labels != convention:  # the INT8 check scores the model against these labels
+        raise ExportFailed(f"--data {spec} labels the {labels.describe()}, the checkpoint "
+                           f"{cfg.checkpoint} predicts the {convention.describe()}: use data "
+                           f"of the checkpoint's quantity", EXIT_BAD_INPUT)
+    return net, meta, data
 
 
 def run_parity(

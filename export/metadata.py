@@ -10,7 +10,7 @@ from typing import Any
 
 import onnx
 
-from stlstm.models.checkpoint import CheckpointMeta
+from stlstm.models.checkpoint import CheckpointMeta, convention_of
 from stlstm.runtime.contract import (
     COLOR_ORDER,
     GRAPH_STREAM_HEAD,
@@ -58,10 +58,13 @@ def contract_from_meta(
     """The contract of one exported graph of the checkpoint described by ``meta``.
 
     Unrolled graphs take ``clip_u8`` (NTHWC); the streaming halves take ``frame_u8`` (NHWC).
+    The steering quantity, unit and sign come from the checkpoint (CheckpointError when it states
+    none).
     ``output_name`` is the model's steering output in all three (the tail itself outputs only
     ``next_*`` states; the runtime checks the halves share the unrolled model's fields).
     """
     streaming = graph_kind in (GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL)
+    convention = convention_of(meta, "checkpoint")
     extras = {
         "checkpoint_epoch": str(meta.epoch),
         "checkpoint_seed": str(meta.seed),
@@ -81,7 +84,9 @@ def contract_from_meta(
         clip_len=meta.clip_len,
         frame_rate_hz=float(meta.frame_rate_hz),
         output_name=STEERING_OUTPUT,
-        steering_units="deg",
+        steering_units=convention.unit,
+        steering_quantity=convention.quantity,
+        steering_sign=convention.sign,
         steering_min_deg=float(meta.steering_min_deg),
         steering_max_deg=float(meta.steering_max_deg),
         graph_kind=graph_kind,

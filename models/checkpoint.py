@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from stlstm.models.registry import UnknownModelError, build_model, model_spec
+from stlstm.runtime.angle import AngleConvention, AngleError
 from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.preprocess import FrameGeometry
 
@@ -53,6 +54,15 @@ class CheckpointMeta:
     metrics: dict[str, float] = field(default_factory=dict)
     package_version: str = ""
     train_seconds: float = 0.0
+    # What the labels (and so the outputs) mean, stlstm.runtime.angle: "" = not stated (a
+    # checkpoint from before the angle convention), which export and stlstm-eval refuse.
+    steering_quantity: str = ""
+    steering_unit: str = "deg"
+    steering_sign: str = ""
+
+    @property
+    def steering_convention(self) -> AngleConvention:
+        return AngleConvention(self.steering_quantity, self.steering_unit, self.steering_sign)
 
 
 def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
@@ -65,6 +75,17 @@ def geometry_of(meta: CheckpointMeta) -> FrameGeometry:
         crop_bottom_frac=meta.crop_bottom_frac,
         resize_interp=meta.resize_interp,
     )
+
+
+def convention_of(meta: CheckpointMeta, source: str) -> AngleConvention:
+    """What the checkpoint's outputs mean; CheckpointError when it does not say (or says
+    something this project does not use)."""
+    try:
+        return meta.steering_convention.check(source)
+    except AngleError as exc:
+        hint = (" (trained before the angle convention: retrain it with stlstm-train)"
+                if not meta.steering_quantity else "")
+        raise CheckpointError(f"{exc}{hint}") from None
 
 
 def val_fraction_of(meta: CheckpointMeta) -> float:

@@ -5,6 +5,12 @@ split (``split_train_val``, as training uses it, or every clip with ``--split al
 model (Hotz, PilotNet) sees each clip's last frame. Each checkpoint's frames are preprocessed
 to its own input size, from its own header (crop, interpolation). The table gives RMSE, MAE and
 the error's standard deviation (the paper's "variation") in degrees, next to the zero predictor.
+
+Only angles that mean the same thing are compared (``stlstm.runtime.angle``): every checkpoint
+must predict the quantity the data labels (steering-wheel or road-wheel angle). Checkpoints of
+different quantities, or of another quantity than the data's, are refused with one line naming
+both, unless ``--steering-ratio R`` is given: then each prediction is converted to the data's
+quantity explicitly (steering-wheel angle = R x road-wheel angle), and the table says so.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +29,7 @@ from torch import nn
 
 from stlstm.models.checkpoint import (
     CheckpointMeta,
+    convention_of,
     geometry_of,
     load_checkpoint,
     val_fraction_of,
@@ -34,7 +41,8 @@ from stlstm.models.metrics import (
     zero_predictor_metrics,
 )
 from stlstm.models.plots import plot_comparison, stretch_indices
-from stlstm.runtime.data.base import ClipRef, DataError, Drive
+from stlstm.runtime.angle import AngleConvention, AngleError, conversion_factor
+from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
 from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
 from stlstm.runtime.errors import StlstmError, exit_with
@@ -55,6 +63,7 @@ class EvalConfig:
     val_fraction: float | None = None  # None: the checkpoints' own (as trained)
     batch_size: int = EVAL_BATCH
     threads: int | None = None
+    steering_ratio: float | None = None  # converts between road- and steering-wheel angles
 
 
 @dataclass
@@ -64,7 +73,9 @@ class ModelResult:
     preset: str
     params: int
     metrics: SteeringMetrics
-    pred_deg: np.ndarray
+    pred_deg: np.ndarray  # in the data's quantity (converted when ``factor`` != 1)
+    quantity: str = ""  # what the checkpoint predicts
+    factor: float = 1.0  # prediction x factor = the data's quantity
 
 
 @dataclass
@@ -77,6 +88,8 @@ class EvalResult:
     zero: SteeringMetrics
     models: list[ModelResult]
     rate_hz: float
+    labels: AngleConvention = field(default_factory=lambda: AngleConvention(""))
+    steering_ratio: float | None = None
 
 
 def predict(net: nn.Module, dataset: ClipDataset, batch_size: int = EVAL_BATCH) -> np.ndarray:
@@ -125,6 +138,8 @@ def evaluate(config: EvalConfig) -> EvalResult:
     val_fraction = _val_fraction(config, [(p, m) for p, _, m in loaded])
     spec = str(parse_data_spec(config.data_spec))
     drives = load_drives(spec)
+    labels = label_convention(drives)
+    factors = _conversion_factors(loaded, spec, labels, config.steering_ratio)
     refs = eval_refs(drives, config.split, val_fraction)
     datasets: dict[tuple[FrameGeometry, int], ClipDataset] = {}
     results = []
@@ -132,14 +147,36 @@ def evaluate(config: EvalConfig) -> EvalResult:
         key = (geometry_of(meta), meta.clip_len)
         if key not in datasets:  # checkpoints of the same input share the preprocessed frames
             datasets[key] = ClipDataset(drives, refs, key[0], meta.clip_len)
-        pred = predict(net, datasets[key], config.batch_size)
+        pred = predict(net, datasets[key], config.batch_size) * np.float32(factors[path])
         metrics = steering_metrics(pred, datasets[key].targets_deg)
         params = sum(p.numel() for p in net.parameters())
-        results.append(ModelResult(str(path), meta.model, meta.preset, params, metrics, pred))
+        results.append(ModelResult(str(path), meta.model, meta.preset, params, metrics, pred,
+                                   meta.steering_quantity, factors[path]))
     true = next(iter(datasets.values())).targets_deg
     rate = float(drives[refs[0].drive].rate_hz)
     return EvalResult(spec, config.split, val_fraction, refs, true, zero_predictor_metrics(true),
-                      results, rate)
+                      results, rate, labels, config.steering_ratio)
+
+
+def _conversion_factors(loaded: Sequence[tuple], spec: str, labels: AngleConvention,
+                        steering_ratio: float | None) -> dict[str, float]:
+    """Per checkpoint, the factor that turns its predictions into the data's quantity.
+
+    Raises EvalError naming both sides when two checkpoints, or a checkpoint and the data, mean
+    different angles and no ``--steering-ratio`` converts them.
+    """
+    conventions = [(str(p), convention_of(m, str(p))) for p, _, m in loaded]
+    try:
+        if steering_ratio is None:
+            first_path, first = conventions[0]
+            for path, conv in conventions[1:]:
+                conversion_factor(conv, first, None, f"checkpoint {path}",
+                                  f"checkpoint {first_path}")
+        return {path: conversion_factor(conv, labels, steering_ratio, f"checkpoint {path}",
+                                        f"data {spec}")
+                for path, conv in conventions}
+    except AngleError as exc:
+        raise EvalError(str(exc)) from None
 
 
 def _labels(result: EvalResult) -> list[str]:
@@ -160,6 +197,9 @@ def markdown_table(result: EvalResult) -> str:
     for label, m in zip(_labels(result), result.models):
         name = label.split("/", 1)[0]
         preset = label.split("/", 1)[1]
+        if m.factor != 1.0:
+            preset += f" (road-wheel x {m.factor:g})" if m.factor > 1 else \
+                f" (steering-wheel / {1 / m.factor:g})"
         x = m.metrics
         rows.append(f"| {name} | {preset} | {x.rmse_deg:.3f} | {x.mae_deg:.3f} "
                     f"| {x.error_std_deg:.3f} | {m.params:,} |")
@@ -176,8 +216,11 @@ def result_json(result: EvalResult) -> dict:
         "val_fraction": result.val_fraction,
         "clips": len(result.refs),
         "clip_len": TARGET_CLIP_LEN,
+        **{f"steering_{k}": v for k, v in result.labels.as_dict().items()},
+        "steering_ratio": result.steering_ratio,
         "models": [
             {"checkpoint": m.checkpoint, "model": m.model, "preset": m.preset, "params": m.params,
+             "steering_quantity": m.quantity, "conversion_factor": m.factor,
              **m.metrics.to_dict()}
             for m in result.models
         ],
@@ -201,7 +244,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("checkpoints", nargs="+", metavar="CKPT")
     p.add_argument("--data", required=True, metavar="SPEC",
-                   help="synthetic[:N[:SEED]], udacity:PATH or comma:PATH")
+                   help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
+    p.add_argument("--steering-ratio", type=float, metavar="R",
+                   help="convert predictions of the road-wheel angle to the steering-wheel angle "
+                   "(x R) or back, to the data's quantity (default: refuse to mix them)")
     p.add_argument("--split", choices=("val", "all"), default="val")
     p.add_argument("--val-fraction", type=float, default=None,
                    help="default: the fraction the checkpoints were trained with")
@@ -215,14 +261,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     config = EvalConfig(args.data, tuple(args.checkpoints), args.split, args.val_fraction,
-                        args.batch_size, args.threads)
+                        args.batch_size, args.threads, args.steering_ratio)
     try:
         result = evaluate(config)
     except StlstmError as e:
         return exit_with("stlstm-eval", e)
     print(markdown_table(result))
     print(f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
-          f"(val_fraction {result.val_fraction}) of {result.data_spec}")
+          f"(val_fraction {result.val_fraction}) of {result.data_spec}; angles: the "
+          f"{result.labels.describe()}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as f:

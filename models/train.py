@@ -41,7 +41,7 @@ from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
 from stlstm.models.plots import plot_prediction, stretch_indices
 from stlstm.models.registry import build_model, model_spec
 from stlstm.runtime.contract import package_version
-from stlstm.runtime.data.base import Drive
+from stlstm.runtime.data.base import Drive, label_convention
 from stlstm.runtime.data.clips import split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
 from stlstm.runtime.errors import StlstmError, exit_with
@@ -155,6 +155,7 @@ def initial_meta(config: TrainConfig, drives: list[Drive], train_ds: ClipDataset
     spec = model_spec(config.model, config.preset)
     used = sorted({r.drive for r in train_ds.refs})
     rate_hz = float(np.median([drives[k].rate_hz for k in used]))
+    labels = label_convention(drives)
     return CheckpointMeta(
         model=spec.model, preset=spec.preset, height_px=spec.height_px, width_px=spec.width_px,
         clip_len=spec.clip_len, data_spec=data_spec, epochs=config.epochs, seed=config.seed,
@@ -163,6 +164,7 @@ def initial_meta(config: TrainConfig, drives: list[Drive], train_ds: ClipDataset
         steering_max_deg=float(train_ds.targets_deg.max()),
         crop_top_frac=config.crop_top_frac, crop_bottom_frac=config.crop_bottom_frac,
         resize_interp="area", package_version=package_version(),
+        steering_quantity=labels.quantity, steering_unit=labels.unit, steering_sign=labels.sign,
     )
 
 
@@ -331,6 +333,9 @@ def metrics_summary(state: TrainState) -> dict:
         "model": meta.model, "preset": meta.preset,
         "input_height_px": meta.height_px, "input_width_px": meta.width_px,
         "clip_len": meta.clip_len, "data_spec": meta.data_spec,
+        # What every *_deg figure here is (stlstm.runtime.angle):
+        "steering_quantity": meta.steering_quantity, "steering_unit": meta.steering_unit,
+        "steering_sign": meta.steering_sign,
         "epochs": state.epoch, "epochs_requested": c.epochs, "seconds": state.train_seconds,
         "prepare_seconds": state.prepare_seconds, "stopped_by": state.stopped_by or None,
         # The best epoch's (= best.ckpt's) validation figures:
@@ -399,7 +404,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     p.add_argument("--model", required=True, help="stlstm, hotz or pilotnet")
     p.add_argument("--preset", help="model preset (default: stlstm edge, hotz/pilotnet paper)")
     p.add_argument("--data", required=True, metavar="SPEC",
-                   help="synthetic[:N[:SEED]], udacity:PATH or comma:PATH")
+                   help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
     p.add_argument("--epochs", type=int, required=True, help="total epochs (also with --resume)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR")
     p.add_argument("--seed", type=int, default=0)

@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 
 COMMAND_MESSAGE = "STEERING_CMD"
 STATUS_MESSAGE = "STEERING_STATUS"
+ANGLE_SIGNAL = "STEER_ANGLE_CMD"
 COUNTER_SIGNAL = "COUNTER"
 CHECKSUM_SIGNAL = "CHECKSUM"
 COUNTER_MODULO = 16
@@ -75,9 +76,11 @@ class SteeringDbc:
         self.db = db
         self.command = db.get_message_by_name(COMMAND_MESSAGE)
         self.status = db.get_message_by_name(STATUS_MESSAGE)
+        # The commanded angle: its quantity, unit and sign are the DBC's (stlstm.runtime.angle).
+        self.angle_signal = self.command.get_signal_by_name(ANGLE_SIGNAL)
         self.allowed_ids = frozenset(m.frame_id for m in db.messages)
         self.checksum_byte = {m.frame_id: _checksum_byte(m) for m in db.messages}
-        self._angle_range_deg = _signal_range(self.command, "STEER_ANGLE_CMD")
+        self._angle_range_deg = _signal_range(self.command, ANGLE_SIGNAL)
         self._latency_max_ms = _signal_range(self.status, "LATENCY_MS")[1]
         self._dropped_max = int(_signal_range(self.status, "DROPPED_FRAMES")[1])
 

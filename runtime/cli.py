@@ -5,6 +5,7 @@
     stlstm-run --video drive.avi --fast --mcap logs/drive.mcap --model m.onnx
     stlstm-run --camera /dev/video0 --duration 60
     stlstm-run --list-cameras
+    stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runtime/assets/stlstm-ch2.onnx
 
 Set-up (``build_run``) and the run itself (``run``) are separate; ``main`` only parses,
 catches the typed errors (one line ``stlstm-run: error: ...``, exit 2) and prints the summary.
@@ -43,7 +44,7 @@ from stlstm.runtime.config import (
     SourceConfig,
 )
 from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.loop import RunSummary, run_loop
+from stlstm.runtime.loop import RunSummary, model_bus_conversion, run_loop
 from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_SOURCE, McapLogger
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.session import ModelFileError
@@ -71,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--images", metavar="DIR", help="a folder of image files, in name order")
     src.add_argument("--comma", metavar="FILE.h5|ROOT", help="comma.ai research dataset")
     src.add_argument("--udacity", metavar="CSV", help="Udacity simulator driving_log.csv")
+    src.add_argument("--udacity-ch2", metavar="DIR|CSV",
+                     help="Udacity challenge-2 real-car recording (center/ + its label CSV)")
     p.add_argument("--camera-format", metavar="FOURCC",
                    help="use this V4L2 pixel format (YUYV, MJPG, ...) instead of choosing one")
     p.add_argument("--synthetic-seed", type=int, default=0)
@@ -96,14 +99,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inactive after this many frame periods without a fresh frame")
     p.add_argument("--recover-frames", type=int, default=env.recover_after_frames,
                    help="good frames before going active again after a fault")
+    p.add_argument("--steering-ratio", type=float, metavar="R",
+                   help="this car's steering-wheel / road-wheel angle ratio: converts a model of "
+                   "the road-wheel angle to the bus's steering-wheel angle (such a model is "
+                   "refused without it)")
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     kind, path = "synthetic", ""
-    for name in ("camera", "video", "images", "comma", "udacity"):
+    for name in ("camera", "video", "images", "comma", "udacity", "udacity_ch2"):
         if getattr(args, name) is not None:
-            kind, path = name, getattr(args, name)
+            kind, path = name.replace("_", "-"), getattr(args, name)
     mcap = None if args.no_mcap else (
         args.mcap or f"logs/run-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
     return RunConfig(
@@ -115,7 +122,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         session=SessionConfig(intra_op_threads=args.threads, graph_optimization=args.opt_level),
         loop=LoopConfig(
             stream=not args.no_stream, max_frames=args.max_frames, duration_s=args.duration,
-            log_images=not args.no_images,
+            log_images=not args.no_images, steering_ratio=args.steering_ratio,
             envelope=EnvelopeConfig(max_angle_deg=args.max_angle_deg,
                                     max_rate_deg_per_s=args.max_rate_deg_s,
                                     stale_after_periods=args.stale_periods,
@@ -138,6 +145,7 @@ def run(config: RunConfig, stop: threading.Event | None = None,
             f"--out runs/edge, then stlstm-export runs/edge/best.ckpt -o {model_path}")
     model = load_model(model_path, config.session, stream=config.loop.stream)
     dbc = SteeringDbc(config.can.dbc_path)
+    model_bus_conversion(model, dbc, config.loop)  # refuse a model the bus cannot carry, first
     bus_config = resolve_bus_config(config.can.interface, config.can.channel)
     with contextlib.ExitStack() as stack:
         on_event = (lambda _level, text: note(text)) if note is not None else None

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
+from stlstm.runtime.angle import AngleError, check_steering_ratio
 from stlstm.runtime.errors import StlstmError
 
 RUNTIME_DIR = Path(__file__).resolve().parent
@@ -26,7 +27,7 @@ DEFAULT_CAN_INTERFACE = "socketcan"
 DEFAULT_CAN_CHANNEL = "vcan0"
 
 GRAPH_OPT_LEVELS = ("disable", "basic", "extended", "all")
-SOURCE_KINDS = ("synthetic", "camera", "video", "images", "comma", "udacity")
+SOURCE_KINDS = ("synthetic", "camera", "video", "images", "comma", "udacity", "udacity-ch2")
 
 
 class ConfigError(StlstmError, ValueError):
@@ -71,10 +72,17 @@ class EnvelopeConfig:
     inactive when no fresh frame came for ``stale_after_periods`` frame periods, when the output
     is not finite, when inference raises or a CAN send failed; it returns to active after
     ``recover_after_frames`` consecutive good frames.
+
+    The limits are in the bus's quantity, the **steering-wheel** angle (degrees, positive =
+    left; ``stlstm.runtime.angle``), applied after a road-wheel model's output was converted.
+    Defaults: 180 deg (half a turn of the wheel) and 200 deg/s. They leave the drives this
+    project plays alone (the Udacity CH2 driver: at most 45 deg and 69 deg/s; the synthetic car,
+    whose hairpins need up to 168 deg, changes faster than 200 deg/s on 0.1 % of its frames) and
+    stop what no lane-keeping command needs: a full turn, or a jump of 10 deg in one 50 ms frame.
     """
 
-    max_angle_deg: float = 90.0
-    max_rate_deg_per_s: float = 150.0
+    max_angle_deg: float = 180.0
+    max_rate_deg_per_s: float = 200.0
     stale_after_periods: float = 3.0
     recover_after_frames: int = 5
     start_angle_deg: float = 0.0  # where the rate limiter starts (wheel assumed straight)
@@ -145,6 +153,10 @@ class LoopConfig:
     ``stream``: use the model's streaming split when it has one (False: the unrolled graph).
     The run ends after ``max_frames`` processed frames or ``duration_s`` seconds, whichever
     comes first (None: no limit), or at the end of a recording.
+
+    ``steering_ratio``: this car's steering-wheel angle / road-wheel angle. The bus carries the
+    DBC's quantity (the steering-wheel angle); a model of the road-wheel angle is converted with
+    it (``stlstm.runtime.angle``) and refused without it. None: no conversion possible.
     """
 
     stream: bool = True
@@ -153,6 +165,13 @@ class LoopConfig:
     first_frame_timeout_s: float = 2.0  # before the first frame (camera start-up): not stale yet
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     log_images: bool = True  # JPEG of every frame into the MCAP (the model input is always logged)
+    steering_ratio: float | None = None
+
+    def __post_init__(self) -> None:
+        try:
+            check_steering_ratio(self.steering_ratio, "steering_ratio")
+        except AngleError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)

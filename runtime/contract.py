@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 
+from stlstm.runtime.angle import AngleConvention, AngleError
 from stlstm.runtime.errors import StlstmError
 
 CONTRACT_VERSION = "1"
@@ -50,6 +51,11 @@ class ModelContract:
     Image geometry: a source frame (any size) is cropped by ``crop_top_frac`` /
     ``crop_bottom_frac`` of its height, then resized to ``input_width_px`` x ``input_height_px``
     with ``resize_interp`` (an OpenCV name: "area", "linear"), in ``color_order`` channel order.
+
+    The output's meaning (``stlstm.runtime.angle``): ``steering_quantity`` (the steering-wheel or
+    the road-wheel angle: what the training labels were), ``steering_units`` ("deg"),
+    ``steering_sign`` ("positive_left", ISO 8855). The runtime puts only the DBC's quantity on
+    the bus: a model of another quantity needs an explicit steering ratio, or is refused.
     """
 
     model: str  # "stlstm" | "hotz" | "pilotnet"
@@ -63,6 +69,8 @@ class ModelContract:
     frame_rate_hz: float
     output_name: str
     steering_units: str  # always "deg"
+    steering_quantity: str  # "steering_wheel_angle" | "road_wheel_angle"
+    steering_sign: str  # always "positive_left"
     steering_min_deg: float
     steering_max_deg: float
     graph_kind: str = GRAPH_UNROLLED
@@ -122,9 +130,12 @@ class ModelContract:
             and f.default_factory is dataclasses.MISSING
         ]
         if missing:
+            why = (" (the model does not say what angle it predicts: exported before the angle "
+                   "convention; re-export it from a checkpoint that states its quantity)"
+                   if "steering_quantity" in missing else "")
             raise ContractError(
                 f"{source}: contract incomplete, missing "
-                + ", ".join(KEY_PREFIX + m for m in missing)
+                + ", ".join(KEY_PREFIX + m for m in missing) + why
             )
         # The values are parsed per field type above (_parse_field); mypy sees them as object.
         contract = cls(**kwargs, extra=extra)  # type: ignore[arg-type]
@@ -142,14 +153,21 @@ class ModelContract:
             raise ContractError(f"{source}: color_order must be RGB or BGR, found {self.color_order!r}")
         if self.input_layout not in (INPUT_LAYOUT_CLIP, INPUT_LAYOUT_FRAME):
             raise ContractError(f"{source}: unknown input_layout {self.input_layout!r}")
-        if self.steering_units != "deg":
-            raise ContractError(f"{source}: steering_units must be 'deg', found {self.steering_units!r}")
+        try:
+            self.steering_convention.check(f"{source}: contract")
+        except AngleError as exc:
+            raise ContractError(str(exc)) from None
         if self.input_height_px <= 0 or self.input_width_px <= 0 or self.clip_len <= 0:
             raise ContractError(f"{source}: non-positive input size or clip length")
         if not 0.0 <= self.crop_top_frac + self.crop_bottom_frac < 1.0:
             raise ContractError(f"{source}: crop fractions must leave part of the frame")
         if self.graph_kind not in (GRAPH_UNROLLED, GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL):
             raise ContractError(f"{source}: unknown graph_kind {self.graph_kind!r}")
+
+    @property
+    def steering_convention(self) -> AngleConvention:
+        """What the model's output means: quantity, unit, sign."""
+        return AngleConvention(self.steering_quantity, self.steering_units, self.steering_sign)
 
 
 # What one ONNX file of a model says about itself. Every other field describes the model (its

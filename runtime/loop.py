@@ -5,7 +5,8 @@ logger) -> RunSummary``, whose ``timings`` hold every step's per-stage durations
 ``time.monotonic_ns()``). :class:`Pipeline` is the set-up; ``Pipeline.step`` is one frame:
 
 1. push the frame into the window (preprocessing per the model's contract),
-2. ``runner.infer`` (critical path), 3. the safety envelope, 4. send the command,
+2. ``runner.infer`` (critical path), 3. the safety envelope (on the output in the bus's
+   quantity: ``model_bus_conversion``, a road-wheel model x the steering ratio), 4. send the command,
 5. ``runner.after_send`` (the streaming tail) and the status message, 6. log the step.
 
 Faults never stop the loop: a stale input (no fresh frame for ``stale_after_periods`` frame
@@ -25,7 +26,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from stlstm.runtime.can_tx import CanSender, TxResult
+from stlstm.runtime.angle import BusConversion, bus_conversion_for_signal
+from stlstm.runtime.can_tx import CanSender, SteeringDbc, TxResult
 from stlstm.runtime.config import LoopConfig, flatten
 from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope, State
 from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, McapLogger
@@ -119,6 +121,16 @@ class RunSummary:
                 f"ended: {self.end_reason}")
 
 
+def model_bus_conversion(model: LoadedModel, dbc: SteeringDbc, config: LoopConfig
+                         ) -> BusConversion:
+    """How ``model``'s output becomes the DBC's angle; AngleError when it cannot (a road-wheel
+    model without ``config.steering_ratio``, a DBC that states no quantity, a max angle the
+    signal cannot carry)."""
+    return bus_conversion_for_signal(
+        model.contract.steering_convention, dbc.angle_signal, config.steering_ratio,
+        f"model {model.unrolled.path}", str(dbc.path), config.envelope.max_angle_deg)
+
+
 class Pipeline:
     """The loop's stages, set up once; ``step`` / ``stale_step`` / ``fatal`` send one command."""
 
@@ -130,6 +142,8 @@ class Pipeline:
         self.period_s = 1.0 / contract.frame_rate_hz
         self.window = FrameWindow(contract.clip_len, FrameGeometry.from_contract(contract))
         self.runner = runner or make_runner(model)
+        # The model's output in the bus's quantity (a road-wheel model x the steering ratio).
+        self.to_bus = model_bus_conversion(model, can_tx.dbc, config)
         self.envelope = SafetyEnvelope(config.envelope, self.period_s)
         self.can_tx = can_tx
         self.logger = logger
@@ -154,7 +168,7 @@ class Pipeline:
         if failed is not None:
             faults |= Fault.INFERENCE_ERROR
         t2 = time.monotonic_ns()
-        input_deg = inference.angle_deg if inference.valid else None
+        input_deg = self.to_bus.to_bus(inference.angle_deg) if inference.valid else None
         command = self.envelope.step(EnvelopeInput(frame.t_ns, input_deg, faults))
         t3 = time.monotonic_ns()
         command_tx = self._send(command, events)

@@ -22,12 +22,14 @@ names (``stlstm.model`` metadata); a different file (sha256) is reported.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stlstm.runtime.angle import AngleError, bus_conversion_for_signal
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig, envelope_from_flat
 from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
@@ -93,8 +95,16 @@ def replay(log: LogContents, model: LoadedModel, dbc: SteeringDbc) -> ReplayResu
     if METADATA_LOOP not in log.metadata:
         raise ReplayError(f"log has no {METADATA_LOOP} metadata (envelope configuration)")
     contract = model.contract
-    envelope = SafetyEnvelope(envelope_from_flat(log.metadata[METADATA_LOOP]),
-                              1.0 / contract.frame_rate_hz)
+    loop_flat = log.metadata[METADATA_LOOP]
+    envelope_config = envelope_from_flat(loop_flat)
+    ratio = json.loads(loop_flat.get("steering_ratio", "null"))  # absent in older logs
+    # The run's model -> bus conversion (a road-wheel model x the run's steering ratio).
+    try:
+        to_bus = bus_conversion_for_signal(contract.steering_convention, dbc.angle_signal, ratio,
+                                           f"model {model.unrolled.path}", str(dbc.path))
+    except AngleError as exc:
+        raise ReplayError(str(exc)) from None
+    envelope = SafetyEnvelope(envelope_config, 1.0 / contract.frame_rate_hz)
     window = FrameWindow(contract.clip_len, FrameGeometry.from_contract(contract))
     runner = make_runner(model)
     inputs, outputs = iter(log.topic(TOPIC_MODEL_INPUT)), iter(log.topic(TOPIC_MODEL_OUTPUT))
@@ -109,6 +119,7 @@ def replay(log: LogContents, model: LoadedModel, dbc: SteeringDbc) -> ReplayResu
                 raise ReplayError(f"log: command {rec['seq']} has no logged frame") from None
             window.push_preprocessed(raw_image_array(frame_msg))
             input_deg = _rerun(runner, window, rec, logged, result)
+            input_deg = None if input_deg is None else to_bus.to_bus(input_deg)
             result.frames += 1
         command = envelope.step(EnvelopeInput(rec["frame_t_ns"], input_deg,
                                               Fault(rec["input_faults"])))

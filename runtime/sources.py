@@ -4,7 +4,8 @@ Like python-can's ``BusABC``: the abstract :class:`FrameSource` owns ``read(time
 timeout and the pacing — and calls the backend's ``_read_internal()``. Backends here:
 :class:`VideoSource` (any file OpenCV decodes),
 :class:`ImageFolderSource` (sorted image files) and :class:`DriveSource` (any
-``stlstm.runtime.data`` drive: synthetic, comma.ai HDF5, Udacity CSV). Every source is a
+``stlstm.runtime.data`` drive: synthetic, comma.ai HDF5, Udacity simulator CSV, Udacity
+challenge-2 folder). Every source is a
 context manager and gives (H, W, 3) uint8 **RGB** frames of one constant size; a frame that
 cannot be decoded or changes size raises :class:`SourceError` naming the file / index.
 
@@ -50,6 +51,7 @@ import numpy as np
 from stlstm.runtime.config import SourceConfig
 from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.data.spec import DataSpec, load_drives
 from stlstm.runtime.errors import StlstmError
 
 if TYPE_CHECKING:
@@ -183,7 +185,8 @@ class FrameSource(ABC):
 
 
 class DriveSource(FrameSource):
-    """Recorded drives (``stlstm.runtime.data``: synthetic, comma.ai, Udacity), played in order.
+    """Recorded drives (``stlstm.runtime.data``: synthetic, comma.ai, Udacity, Udacity CH2),
+    played in order.
 
     The drives' timestamps are made continuous (each drive starts one period after the previous
     ends), and pacing restarts at each drive.
@@ -413,14 +416,8 @@ def open_source(config: SourceConfig, contract: ModelContract,
         return VideoSource(config.path, rate)
     if kind == "images":
         return ImageFolderSource(config.path, contract.frame_rate_hz, rate)
-    if kind == "comma":
-        from stlstm.runtime.data.comma import load_comma
-
-        return DriveSource(load_comma(config.path), rate, name=config.path)
-    if kind == "udacity":
-        from stlstm.runtime.data.udacity import load_udacity
-
-        return DriveSource(load_udacity(config.path), rate, name=config.path)
+    if kind in ("comma", "udacity", "udacity-ch2"):  # recordings: the dataset readers
+        return DriveSource(load_drives(DataSpec(kind, config.path)), rate, name=config.path)
     from stlstm.runtime.data.synthetic import SyntheticDrive
 
     drive = SyntheticDrive(n_frames=config.synthetic_frames, seed=config.synthetic_seed)

@@ -11,6 +11,7 @@ import torch
 from stlstm.models.checkpoint import CheckpointMeta, save_checkpoint
 from stlstm.models.registry import build_model, model_spec
 from stlstm.models.stlstm import STLSTM
+from stlstm.runtime.angle import SIGN_LEFT, STEERING_WHEEL
 
 
 def randomized_model(model: str, preset: str, seed: int = 0) -> torch.nn.Module:
@@ -51,6 +52,8 @@ def make_checkpoint(
         data_spec=meta_fields.pop("data_spec", "synthetic:300:0"),
         seed=seed,
         metrics=meta_fields.pop("metrics", {"val_rmse_deg": 3.5, "val_mae_deg": 2.5}),
+        steering_quantity=meta_fields.pop("steering_quantity", STEERING_WHEEL),
+        steering_sign=meta_fields.pop("steering_sign", SIGN_LEFT),
         **meta_fields,
     )
     save_checkpoint(path, randomized_model(model, preset, seed), meta)

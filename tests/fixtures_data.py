@@ -124,3 +124,60 @@ def write_comma_fixture(
         if with_times:
             f.create_dataset("times", data=np.array(times, np.float64))
     return root
+
+
+CH2_START_NS = 1_479_425_441_182_877_835  # the first frame of CH2_001
+CH2_PERIOD_NS = 50_000_000  # 20 Hz
+
+
+def ch2_angle_rad(i: int) -> float:
+    """Steering-wheel angle (rad, positive = left) of CH2 fixture frame i: rows 0-2 steer right,
+    the rest left, up to +0.5 rad at row 11."""
+    return -0.3 + 0.8 * i / 11.0
+
+
+def ch2_times_ns(n_frames: int, gap_at: int | None = None, gap_s: float = 2.0) -> list[int]:
+    """Camera timestamps (ns) of the fixture: 20 Hz with +-1.4 ms of jitter, as the real drive,
+    and a jump of ``gap_s`` before frame ``gap_at``."""
+    out, t = [], CH2_START_NS
+    for i in range(n_frames):
+        if gap_at is not None and i == gap_at:
+            t += int(gap_s * 1e9)
+        out.append(t + (1_400_000 if i % 2 else -1_400_000))
+        t += CH2_PERIOD_NS
+    return out
+
+
+def write_ch2_fixture(
+    dirpath: str | Path, n_frames: int = 12, fmt: str = "challenge",
+    size_wh: tuple[int, int] = (320, 240), gap_at: int | None = None, gap_s: float = 2.0,
+) -> Path:
+    """A Udacity challenge-2 folder: ``center/<ns>.jpg`` (frame i a flat grey of
+    ``udacity_frame_level(i)``, ``size_wh``) and its labels ``ch2_angle_rad(i)`` at
+    ``ch2_times_ns``, as the challenge's ``CH2_final_evaluation.csv`` (``fmt="challenge"``) or
+    the community ``interpolated.csv`` (``fmt="interpolated"``: left/right camera rows between
+    the centre ones, as that export has them). Returns the folder."""
+    root = Path(dirpath)
+    (root / "center").mkdir(parents=True, exist_ok=True)
+    w, h = size_wh
+    times = ch2_times_ns(n_frames, gap_at, gap_s)
+    for i, t in enumerate(times):
+        cv2.imwrite(str(root / "center" / f"{t}.jpg"),
+                    np.full((h, w, 3), udacity_frame_level(i), np.uint8))
+    if fmt == "challenge":
+        lines = ["frame_id,steering_angle,public"]
+        lines += [f"{t},{ch2_angle_rad(i):.10g},{i % 2}" for i, t in enumerate(times)]
+        (root / "CH2_final_evaluation.csv").write_text("\n".join(lines) + "\n")
+    elif fmt == "interpolated":
+        lines = ["index,timestamp,width,height,frame_id,filename,angle,torque,speed,lat,long,alt"]
+        k = 0
+        for i, t in enumerate(times):
+            for cam in ("left_camera", "center_camera", "right_camera"):
+                folder = cam.split("_")[0]
+                lines.append(f"{k},{t + (cam != 'center_camera')},640,480,{cam},{folder}/{t}.jpg,"
+                             f"{ch2_angle_rad(i):.10g},0.25,12.5,37.4,-122.3,-40.0")
+                k += 1
+        (root / "interpolated.csv").write_text("\n".join(lines) + "\n")
+    else:
+        raise ValueError(f"fmt: 'challenge' or 'interpolated', not {fmt!r}")
+    return root

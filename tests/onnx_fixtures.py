@@ -18,6 +18,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper
 
+from stlstm.runtime.angle import SIGN_LEFT, STEERING_WHEEL
 from stlstm.runtime.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
@@ -38,7 +39,8 @@ def tiny_contract(**changes) -> ModelContract:
         model="stlstm", preset="tiny", input_name="clip_u8", input_layout="NTHWC",
         input_height_px=HEIGHT_PX, input_width_px=WIDTH_PX, color_order="RGB",
         clip_len=CLIP_LEN, frame_rate_hz=RATE_HZ, output_name="steering_deg",
-        steering_units="deg", steering_min_deg=-90.0, steering_max_deg=90.0,
+        steering_units="deg", steering_quantity=STEERING_WHEEL, steering_sign=SIGN_LEFT,
+        steering_min_deg=-90.0, steering_max_deg=90.0,
         graph_kind=GRAPH_UNROLLED, package_version=package_version(), opset=OPSET,
         train_data="fixture",
     )

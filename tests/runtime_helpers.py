@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import pytest
 
+from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig, SessionConfig
 from stlstm.runtime.contract import ModelContract
@@ -84,7 +85,8 @@ def make_drive(frames: Sequence[np.ndarray], rate_hz: float = 20.0, name: str = 
     return Drive(name=name, timestamps_ns=np.arange(len(frames), dtype=np.int64) * period_ns,
                  steering_deg=np.zeros(len(frames), np.float32), frame_height_px=h,
                  frame_width_px=w, rate_hz=rate_hz,
-                 read_frame=read or (lambda i: frames[i]), source=f"{name}.rec")
+                 read_frame=read or (lambda i: frames[i]), steering_quantity=STEERING_WHEEL,
+                 source=f"{name}.rec")
 
 
 def virtual_sender(channel: str, config: CanConfig | None = None,

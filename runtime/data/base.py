@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stlstm.runtime.angle import QUANTITIES, AngleConvention
 from stlstm.runtime.errors import StlstmError
 
 NATIVE_HEIGHT_PX = 160  # comma.ai / Udacity / synthetic native frame: 320x160 (W x H)
@@ -27,7 +28,10 @@ class Drive:
 
     ``read_frame(i)`` returns frame ``i`` as an (H, W, 3) uint8 RGB array (read lazily: a
     comma.ai file is never loaded whole). ``timestamps_ns`` are integer nanoseconds on the
-    recording's own clock; ``steering_deg`` is the label of each frame in degrees (float32).
+    recording's own clock; ``steering_deg`` is the label of each frame (float32) in degrees,
+    positive = left (ISO 8855), of the quantity ``steering_quantity`` (``stlstm.runtime.angle``:
+    the steering-wheel or the road-wheel angle). The loader has converted unit and sign; the
+    quantity it states, never implies.
     """
 
     name: str
@@ -37,10 +41,31 @@ class Drive:
     frame_width_px: int
     rate_hz: float
     read_frame: Callable[[int], np.ndarray]
+    steering_quantity: str  # stlstm.runtime.angle.STEERING_WHEEL or ROAD_WHEEL
     source: str = ""  # file or spec it came from, for error messages
 
     def __len__(self) -> int:
         return int(self.timestamps_ns.shape[0])
+
+    @property
+    def label_convention(self) -> AngleConvention:
+        return AngleConvention(self.steering_quantity)
+
+
+def label_convention(drives: list[Drive]) -> AngleConvention:
+    """The one convention of ``drives``' labels; DataError when they state none or differ."""
+    if not drives:
+        raise DataError("no drives: no labels to state a steering quantity")
+    found = {d.steering_quantity for d in drives}
+    if len(found) > 1:
+        raise DataError("drives label different quantities (" + ", ".join(
+            f"{d.source or d.name}: {d.steering_quantity}" for d in drives[:4]) + ")")
+    quantity = found.pop()
+    if quantity not in QUANTITIES:
+        d = drives[0]
+        raise DataError(f"{d.source or d.name}: steering quantity must be one of "
+                        f"{', '.join(QUANTITIES)}, found {quantity!r}")
+    return AngleConvention(quantity)
 
 
 @dataclass(frozen=True)

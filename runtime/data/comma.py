@@ -3,6 +3,8 @@
 Camera file: dataset ``X``, uint8 ``N x 3 x 160 x 320`` (channels first), 20 Hz. Log file: signals
 at 100 Hz, among them ``steering_angle`` (deg, the steering-wheel angle, positive = left),
 ``speed`` (m/s), ``times`` (s) and ``cam1_ptr`` (the camera frame index of each log row).
+The label is already the project's convention (``stlstm.runtime.angle``): the steering-wheel
+angle in degrees, positive = left; it is kept as it is.
 
 Alignment: the label of frame k is the mean ``steering_angle`` of the log rows whose ``cam1_ptr``
 rounds to k (about 5 rows at 100 Hz); its timestamp is the earliest ``times`` of those rows (or
@@ -24,6 +26,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 CAMERA_RATE_HZ = 20.0
@@ -203,6 +206,7 @@ def _load_pair(cam: Path, log: Path, cfg: CommaConfig) -> list[Drive]:
                 frame_width_px=NATIVE_WIDTH_PX,
                 rate_hz=rate_hz,
                 read_frame=CommaFrameReader(cam, frames[a:b]),
+                steering_quantity=STEERING_WHEEL,
                 source=f"{cam} frames {frames[a]}-{frames[b - 1]}",
             )
         )

@@ -4,6 +4,8 @@ Accepted forms::
 
     synthetic[:N[:SEED]]   the procedural drive: N frames (default 6000), seed (default 0)
     udacity:PATH           a Udacity simulator driving_log.csv, or the folder holding it
+    udacity-ch2:PATH       a Udacity challenge-2 folder (center/ + CH2_final_evaluation.csv or
+                           interpolated.csv), or its label CSV
     comma:PATH             a comma.ai research dataset folder (camera/, log/) or one camera/*.h5
 
 ``parse_data_spec`` checks the form (DataError naming the spec and the accepted forms);
@@ -16,10 +18,11 @@ from dataclasses import dataclass
 
 from stlstm.runtime.data.base import DataError, Drive
 
-KINDS = ("synthetic", "udacity", "comma")
+KINDS = ("synthetic", "udacity", "udacity-ch2", "comma")
 DEFAULT_SYNTHETIC_FRAMES = 6000
 DEFAULT_SYNTHETIC_SEED = 0
-ACCEPTED_FORMS = "synthetic[:N[:SEED]], udacity:PATH (CSV or its folder), comma:PATH"
+ACCEPTED_FORMS = ("synthetic[:N[:SEED]], udacity:PATH (CSV or its folder), udacity-ch2:PATH "
+                  "(folder or its label CSV), comma:PATH")
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,8 @@ def _int_field(spec: str, name: str, text: str, minimum: int | None) -> int:
 
 
 def parse_data_spec(spec: str) -> DataSpec:
-    """Parse ``synthetic[:N[:SEED]]``, ``udacity:PATH`` or ``comma:PATH``. Raises DataError."""
+    """Parse ``synthetic[:N[:SEED]]``, ``udacity:PATH``, ``udacity-ch2:PATH`` or ``comma:PATH``.
+    Raises DataError."""
     if not isinstance(spec, str) or not spec.strip():
         raise _bad(str(spec), "empty")
     text = spec.strip()
@@ -84,6 +88,10 @@ def load_drives(spec: str | DataSpec) -> list[Drive]:
         from stlstm.runtime.data.udacity import load_udacity
 
         return load_udacity(ds.path)
+    if ds.kind == "udacity-ch2":
+        from stlstm.runtime.data.udacity_ch2 import load_udacity_ch2
+
+        return load_udacity_ch2(ds.path)
     if ds.kind == "comma":
         from stlstm.runtime.data.comma import load_comma
 

@@ -7,10 +7,14 @@ lighting, sensor noise) varies from drive to drive and along a drive. Nothing is
 
 The label comes from the geometry: a kinematic bicycle model follows the lane centre with a
 pure-pursuit controller (look-ahead ``LOOKAHEAD_M``) while a smooth yaw disturbance (cross-wind,
-camber) pushes it off the centre line. The label is the controller's **road-wheel angle in
-degrees, positive = left (counter-clockwise), within +-25 deg** (ISO 8855 / comma.ai sign). It is
-a function of where the lane centre lies ``LOOKAHEAD_M`` ahead of the car, which the image shows:
-road curvature ahead, lateral offset and heading relative to the lane.
+camber) pushes it off the centre line. The controller sets the road-wheel angle (within
++-``MAX_ROAD_WHEEL_DEG``); the synthetic car has a stated overall steering ratio,
+``STEERING_RATIO`` (15, a typical passenger car's), and the label is its **steering-wheel angle
+in degrees, positive = left** (counter-clockwise, ISO 8855), = ratio x road-wheel angle: the
+quantity the bus carries (``stlstm.runtime.angle``), as comma.ai's and Udacity CH2's labels.
+``road_wheel_deg`` keeps the road-wheel angle. The label is a function of where the lane centre
+lies ``LOOKAHEAD_M`` ahead of the car, which the image shows: road curvature ahead, lateral
+offset and heading relative to the lane.
 
 Everything is deterministic by seed. The whole trajectory is precomputed at construction (a short
 scalar loop, 4 integration steps per frame); ``read_frame(i)`` renders frame ``i`` from its
@@ -30,12 +34,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 RATE_HZ = 20.0
 WHEELBASE_M = 2.7
 LOOKAHEAD_M = 10.0
-MAX_STEER_DEG = 25.0
+MAX_ROAD_WHEEL_DEG = 25.0  # the controller's road-wheel angle limit
+STEERING_RATIO = 15.0  # steering-wheel angle / road-wheel angle of the synthetic car
 LANE_WIDTH_M = 3.5
 SHOULDER_M = 0.6
 LINE_HALF_WIDTH_M = 0.075
@@ -62,7 +68,8 @@ _GRASS_BASES = np.array(
 
 @dataclass(frozen=True)
 class SyntheticFrame:
-    """One frame of a synthetic stream: time (ns on the drive's clock), RGB image, label (deg)."""
+    """One frame of a synthetic stream: time (ns on the drive's clock), RGB image, label (the
+    steering-wheel angle, deg, positive = left)."""
 
     index: int
     t_ns: int
@@ -158,10 +165,11 @@ class SyntheticDrive:
     """One continuous synthetic drive of ``n_frames`` frames at 20 Hz, deterministic by seed.
 
     ``segment`` selects an independent drive (its own road and scenery) for the same ``seed``.
-    Attributes (per frame, float arrays of length n_frames): ``steering_deg`` (road-wheel angle,
-    deg, + = left), ``timestamps_ns`` (int64, from 0), ``curvature_per_m`` (road curvature at the
-    car, + = turning left), ``curvature_ahead_per_m`` (at LOOKAHEAD_M ahead), ``lateral_offset_m``
-    (car left of lane centre), ``heading_error_rad`` (car heading minus road heading, + = left),
+    Attributes (per frame, float arrays of length n_frames): ``steering_deg`` (the label: the
+    steering-wheel angle, deg, + = left), ``road_wheel_deg`` (= steering_deg / STEERING_RATIO),
+    ``timestamps_ns`` (int64, from 0), ``curvature_per_m`` (road curvature at the car, + =
+    turning left), ``curvature_ahead_per_m`` (at LOOKAHEAD_M ahead), ``lateral_offset_m`` (car
+    left of lane centre), ``heading_error_rad`` (car heading minus road heading, + = left),
     ``speed_mps``. Iterating yields ``SyntheticFrame`` in time order. Raises DataError for a bad
     frame count.
     """
@@ -227,7 +235,7 @@ class SyntheticDrive:
         lat = -math.sin(theta) * dx + math.cos(theta) * dy
         alpha = math.atan2(lat, fwd)
         delta = math.atan(2.0 * WHEELBASE_M * math.sin(alpha) / math.hypot(fwd, lat))
-        lim = math.radians(MAX_STEER_DEG)
+        lim = math.radians(MAX_ROAD_WHEEL_DEG)
         return min(max(delta, -lim), lim)
 
     def _simulate(self, speed: np.ndarray, yaw_dist: np.ndarray, e0: float) -> None:
@@ -249,7 +257,8 @@ class SyntheticDrive:
                 s += s_dot * h
         self._s_m, self.lateral_offset_m, self.heading_error_rad = out[:, 0], out[:, 1], out[:, 2]
         self._car_x, self._car_y, self._car_theta = out[:, 3], out[:, 4], out[:, 5]
-        self.steering_deg = np.degrees(out[:, 6]).astype(np.float32)
+        self.road_wheel_deg = np.degrees(out[:, 6]).astype(np.float32)
+        self.steering_deg = (self.road_wheel_deg * np.float32(STEERING_RATIO)).astype(np.float32)
         self.speed_mps = speed
         idx = np.clip(self._s_m / ROAD_STEP_M, 0, self._kappa.shape[0] - 1).astype(int)
         self.curvature_per_m = self._kappa[idx]
@@ -299,6 +308,7 @@ class SyntheticDrive:
             frame_width_px=NATIVE_WIDTH_PX,
             rate_hz=RATE_HZ,
             read_frame=self.read_frame,
+            steering_quantity=STEERING_WHEEL,
             source=f"synthetic:{self.n_frames}:{self.seed}#d{self.segment}",
         )
 

@@ -9,8 +9,11 @@ file names ``center_YYYY_MM_DD_HH_MM_SS_mmm.jpg`` (integer ns, the recording mac
 clock read as UTC). A CSV holding several recordings is split into separate Drives wherever the
 time goes backwards or jumps by more than ``max_gap_s``.
 
-Labels: the simulator's normalised steering in [-1, 1] times ``steering_full_scale_deg`` (the
-simulator maps +-1 to +-25 deg), in degrees, with the simulator's sign (positive = steer right).
+Labels: the simulator's normalised steering in [-1, 1] is its **road-wheel** angle, +-1 =
++-``steering_full_scale_deg`` (25 deg), positive = steer right. The loader converts it to the
+project's convention (``stlstm.runtime.angle``): degrees, **positive = left** (the value is
+negated), and states the quantity, ``road_wheel_angle``: a model trained on it predicts the
+road-wheel angle, which the runtime puts on the bus only with an explicit steering ratio.
 
 CSV fields, labels and file existence are checked at load; frames are read lazily with
 ``cv2.imread`` (BGR -> RGB), and a corrupt JPEG or a frame that is not 320x160 raises DataError
@@ -30,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stlstm.runtime.angle import ROAD_WHEEL
 from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 CSV_NAME = "driving_log.csv"
@@ -44,7 +48,7 @@ _NAME_RE = re.compile(r"center_(\d{4})_(\d{2})_(\d{2})_(\d{2})_(\d{2})_(\d{2})_(
 class UdacityConfig:
     """How a driving_log.csv is read."""
 
-    steering_full_scale_deg: float = 25.0  # label = steering * this
+    steering_full_scale_deg: float = 25.0  # road-wheel angle = -steering * this (positive left)
     max_gap_s: float = 1.0  # a larger jump between rows starts a new Drive
     max_abs_steering: float = 1.0  # the simulator's normalised range
 
@@ -108,7 +112,8 @@ def _parse_row(csv_path: Path, line: int, fields: list[str], cfg: UdacityConfig)
             f"{where}, field steering: expected a finite value in "
             f"[-{cfg.max_abs_steering:g}, {cfg.max_abs_steering:g}], found {raw!r}"
         )
-    return _Row(line, image, t_ns, steering * cfg.steering_full_scale_deg)
+    # The simulator's positive is a right turn; the project's is left (ISO 8855).
+    return _Row(line, image, t_ns, -steering * cfg.steering_full_scale_deg)
 
 
 def _read_rows(csv_path: Path, cfg: UdacityConfig) -> list[_Row]:
@@ -180,6 +185,7 @@ def load_udacity(csv_path: str | Path, config: UdacityConfig | None = None) -> l
                 frame_width_px=NATIVE_WIDTH_PX,
                 rate_hz=1e9 / period_ns if period_ns > 0 else 0.0,
                 read_frame=UdacityFrameReader([r.image for r in rows[a:b]]),
+                steering_quantity=ROAD_WHEEL,
                 source=f"{path} rows {rows[a].line}-{rows[b - 1].line}",
             )
         )

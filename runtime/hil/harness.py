@@ -165,7 +165,8 @@ def write_recording(folder: Path, config: HilConfig, rate_hz: float) -> Recordin
     if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
         return recording
     (folder / "IMG").mkdir(parents=True, exist_ok=True)
-    drive = SyntheticDrive(n_frames=n, seed=config.seed).as_drive()
+    synth = SyntheticDrive(n_frames=n, seed=config.seed)
+    drive = synth.as_drive()
     base_ms = 1_700_000_000_000  # 2023-11-14 22:13:20 UTC, any fixed time will do
     rows = []
     for i in range(n):
@@ -176,7 +177,8 @@ def write_recording(folder: Path, config: HilConfig, rate_hz: float) -> Recordin
         name += f"_{t_ms % 1000:03d}.jpg"
         rgb = drive.read_frame(i)
         cv2.imwrite(str(folder / "IMG" / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        steer = float(np.clip(drive.steering_deg[i] / 25.0, -1.0, 1.0))
+        # The simulator's own label: its road-wheel angle / 25 deg, positive = right.
+        steer = float(np.clip(-synth.road_wheel_deg[i] / 25.0, -1.0, 1.0))
         rows.append(f"IMG/{name}, , , {steer:.6f}, 0, 0, 10\n")
     (folder / "driving_log.csv").write_text("".join(rows))
     stamp_path.write_text(json.dumps(stamp))

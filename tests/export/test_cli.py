@@ -12,7 +12,10 @@ from stlstm.export.cli import main
 from stlstm.export.verify import verify_model
 from stlstm.models.checkpoint import CheckpointMeta, file_sha256, save_checkpoint
 from stlstm.models.registry import build_model
+from stlstm.runtime.contract import ModelContract
+from stlstm.runtime.model_file import read_onnx_metadata
 from tests.export_fixtures import make_checkpoint
+from tests.fixtures_data import write_udacity_fixture
 
 FAST = ["--latency-runs", "3"]
 
@@ -54,6 +57,34 @@ def test_no_stream_and_other_models(tmp_path):
     assert main([str(pilot), "-o", str(tmp_path / "p.onnx"), *FAST]) == 0
     c = verify_model(tmp_path / "p.onnx")
     assert (c.model, c.input_height_px, c.input_width_px, c.clip_len) == ("pilotnet", 66, 200, 1)
+
+
+def test_the_steering_quantity_travels_into_every_graph(tmp_path):
+    """Checkpoint -> export -> the contract of the unrolled graph and both streaming halves."""
+    ckpt = make_checkpoint(tmp_path / "c.ckpt", steering_quantity="road_wheel_angle")
+    out = tmp_path / "m.onnx"
+    assert main([str(ckpt), "-o", str(out), *FAST]) == 0
+    for path in (out, tmp_path / "m.stream_head.onnx", tmp_path / "m.stream_tail.onnx"):
+        c = ModelContract.from_metadata(read_onnx_metadata(path.read_bytes(), str(path)))
+        assert (c.steering_quantity, c.steering_units, c.steering_sign) == (
+            "road_wheel_angle", "deg", "positive_left")
+
+
+def test_a_checkpoint_that_states_no_quantity_is_refused(tmp_path, capsys):
+    ckpt = make_checkpoint(tmp_path / "c.ckpt", steering_quantity="", steering_sign="")
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), *FAST]) == 2
+    line = _error_line(capsys)
+    assert "steering quantity must be one of" in line and "retrain it" in line
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_data_of_another_quantity_is_refused(tmp_path, capsys):
+    ckpt = make_checkpoint(tmp_path / "c.ckpt")  # the steering-wheel angle
+    udacity = write_udacity_fixture(tmp_path / "sim", n_frames=12)  # the road-wheel angle
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--data", f"udacity:{udacity}",
+                 *FAST]) == 2
+    line = _error_line(capsys)
+    assert "labels the road-wheel angle" in line and "predicts the steering-wheel angle" in line
 
 
 def test_not_a_checkpoint(tmp_path, capsys):

@@ -24,6 +24,7 @@ META = CheckpointMeta(
     data_spec="synthetic:600:3", epoch=7, seed=5, frame_rate_hz=20.0,
     steering_min_deg=-30.0, steering_max_deg=30.0, crop_top_frac=0.1, crop_bottom_frac=0.05,
     resize_interp="linear", metrics={"val_rmse_deg": 1.25, "val_mae_deg": 0.75, "epoch_s": 3.0},
+    steering_quantity="road_wheel_angle", steering_sign="positive_left",
 )
 
 
@@ -33,6 +34,9 @@ def test_contract_carries_everything_the_issue_lists():
     assert (c.model, c.preset, c.input_name, c.input_layout) == ("stlstm", "tiny", "clip_u8", "NTHWC")
     assert (c.input_height_px, c.input_width_px, c.color_order, c.clip_len) == (16, 32, "RGB", 3)
     assert (c.frame_rate_hz, c.steering_units) == (20.0, "deg")
+    assert (c.steering_quantity, c.steering_sign) == ("road_wheel_angle", "positive_left")
+    back = ModelContract.from_metadata(c.to_metadata())  # what an ONNX file carries
+    assert back.steering_convention == c.steering_convention == META.steering_convention
     assert (c.steering_min_deg, c.steering_max_deg) == (-30.0, 30.0)
     assert (c.crop_top_frac, c.crop_bottom_frac, c.resize_interp) == (0.1, 0.05, "linear")
     assert c.train_data == "synthetic:600:3"
@@ -54,7 +58,8 @@ def test_stream_contracts_take_one_frame():
 
 
 def test_missing_metrics_are_nan():
-    meta = CheckpointMeta("hotz", "tiny", 32, 64, 1)
+    meta = CheckpointMeta("hotz", "tiny", 32, 64, 1, steering_quantity="steering_wheel_angle",
+                          steering_sign="positive_left")
     c = contract_from_meta(meta, "", 17)
     assert math.isnan(c.val_rmse_deg) and math.isnan(c.val_mae_deg)
 
@@ -87,3 +92,14 @@ def test_with_changes_merges_extra():
     q = with_changes(c, quantization=QUANT_INT8, extra={"b": "2"})
     assert q.quantization == "int8-qdq" and q.extra["a"] == "1" and q.extra["b"] == "2"
     assert c.quantization == "fp32"
+
+
+def test_a_contract_without_the_quantity_is_refused():
+    props = contract_from_meta(META, "", 17).to_metadata()
+    del props["stlstm.steering_quantity"]
+    with pytest.raises(ContractError, match="missing stlstm.steering_quantity .*does not say "
+                                            "what angle it predicts"):
+        ModelContract.from_metadata(props, "old.onnx")
+    props = contract_from_meta(META, "", 17).to_metadata() | {"stlstm.steering_sign": "right"}
+    with pytest.raises(ContractError, match="steering sign must be 'positive_left'"):
+        ModelContract.from_metadata(props, "odd.onnx")

@@ -141,7 +141,8 @@ def test_loaded_model_runner_matches_the_exporters_check(split, tmp_path):
 
     net, unrolled, head, tail = split
     c = net.config
-    meta = CheckpointMeta("stlstm", c.preset, c.height_px, c.width_px, 3)
+    meta = CheckpointMeta("stlstm", c.preset, c.height_px, c.width_px, 3,
+                          steering_quantity="steering_wheel_angle", steering_sign="positive_left")
     names = stream_file_names("m.onnx")
     for kind, graph, name in (("stream_head", head, names[0]), ("stream_tail", tail, names[1])):
         g = onnx.ModelProto()

@@ -3,10 +3,21 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
+import numpy as np
 import pytest
 
-from stlstm.models.evaluate import EvalConfig, EvalError, evaluate, main, markdown_table
+from stlstm.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from stlstm.models.evaluate import (
+    EvalConfig,
+    EvalError,
+    evaluate,
+    main,
+    markdown_table,
+    result_json,
+)
+from stlstm.models.metrics import steering_metrics
 from stlstm.models.train import TrainConfig, train
 
 DATA = "synthetic:200:5"  # 38 validation clips of 3 frames, 198 clips in all
@@ -99,3 +110,43 @@ def test_cli_bad_data(runs, capsys):
     code = main(["--data", "synthetic:0", str(runs["hotz"][0] / "best.ckpt")])
     err = capsys.readouterr().err
     assert code == 2 and "N must be >= 1" in err
+
+
+def _relabelled(src: str, dst, quantity: str) -> str:
+    """A copy of checkpoint ``src`` that says its outputs are ``quantity``."""
+    net, meta, _ = load_checkpoint(src)
+    save_checkpoint(dst, net, replace(meta, steering_quantity=quantity))
+    return str(dst)
+
+
+def test_refuses_to_compare_angles_that_mean_different_things(runs, tmp_path, capsys):
+    wheel = _ckpts(runs)[0]  # trained on synthetic: the steering-wheel angle
+    road = _relabelled(wheel, tmp_path / "road.ckpt", "road_wheel_angle")
+    with pytest.raises(EvalError, match=rf"checkpoint {road} gives the road-wheel angle .*"
+                                        rf"checkpoint {wheel} the steering-wheel angle"):
+        evaluate(EvalConfig(DATA, (wheel, road), threads=1))
+    with pytest.raises(EvalError, match=rf"checkpoint {road} .* data {DATA} the steering-wheel"):
+        evaluate(EvalConfig(DATA, (road,), threads=1))
+    assert main(["--data", DATA, wheel, road, "--threads", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("stlstm-eval: error: ") and err.count("\n") == 1
+    assert "--steering-ratio" in err
+
+
+def test_converts_explicitly_with_a_steering_ratio(runs, tmp_path, capsys):
+    wheel = _ckpts(runs)[0]
+    road = _relabelled(wheel, tmp_path / "road.ckpt", "road_wheel_angle")
+    result = evaluate(EvalConfig(DATA, (wheel, road), threads=1, steering_ratio=3.0))
+    same, converted = result.models
+    assert (same.factor, converted.factor) == (1.0, 3.0)
+    np.testing.assert_allclose(converted.pred_deg, 3.0 * same.pred_deg, rtol=1e-5)
+    assert converted.metrics.rmse_deg == pytest.approx(
+        steering_metrics(3.0 * same.pred_deg, result.true_deg).rmse_deg, rel=1e-5)
+    assert "(road-wheel x 3)" in markdown_table(result).splitlines()[3]
+    assert result_json(result)["models"][1]["conversion_factor"] == 3.0
+
+
+def test_refuses_a_checkpoint_that_states_no_quantity(runs, tmp_path):
+    old = _relabelled(_ckpts(runs)[0], tmp_path / "old.ckpt", "")
+    with pytest.raises(CheckpointError, match="steering quantity .* found none .*retrain"):
+        evaluate(EvalConfig(DATA, (old,), threads=1))

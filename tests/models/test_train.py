@@ -49,6 +49,8 @@ def test_outputs_written(learned):
         assert key in metrics, key
     assert (metrics["model"], metrics["preset"], metrics["epochs"]) == ("stlstm", "tiny", 5)
     assert metrics["data_spec"] == "synthetic:800:0"
+    assert (metrics["steering_quantity"], metrics["steering_unit"], metrics["steering_sign"]) == (
+        "steering_wheel_angle", "deg", "positive_left")
     assert len(metrics["history"]) == 5
     best = min(h["val_rmse_deg"] for h in metrics["history"])
     assert metrics["val_rmse_deg"] == pytest.approx(best)
@@ -62,7 +64,9 @@ def test_checkpoints_carry_their_context(learned):
     _, meta, _ = load_checkpoint(out / "best.ckpt", model="stlstm", preset="tiny")
     assert (meta.height_px, meta.width_px, meta.clip_len) == (16, 32, 3)
     assert meta.data_spec == "synthetic:800:0" and meta.frame_rate_hz == 20.0
-    assert -25.0 <= meta.steering_min_deg < 0.0 < meta.steering_max_deg <= 25.0
+    assert -375.0 <= meta.steering_min_deg < 0.0 < meta.steering_max_deg <= 375.0  # wheel deg
+    assert (meta.steering_quantity, meta.steering_unit, meta.steering_sign) == (
+        "steering_wheel_angle", "deg", "positive_left")
     assert meta.metrics["val_rmse_deg"] == pytest.approx(s["val_rmse_deg"])
     assert meta.epoch == s["best_epoch"] and meta.epochs == 5
     last_meta, payload = read_checkpoint(out / "last.ckpt")

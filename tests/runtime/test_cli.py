@@ -27,7 +27,12 @@ from stlstm.runtime.mcap_log import (
 )
 from stlstm.runtime.replay import main as replay_main
 from stlstm.runtime.sources import VideoSource
-from tests.fixtures_data import write_comma_fixture, write_udacity_fixture
+from tests.fixtures_data import (
+    ch2_times_ns,
+    write_ch2_fixture,
+    write_comma_fixture,
+    write_udacity_fixture,
+)
 from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import (
     drain,
@@ -100,7 +105,7 @@ def test_replay_fails_beyond_tolerance_with_another_model(tmp_path, model, capsy
     assert "model output inf deg" in captured.out
 
 
-@pytest.mark.parametrize("kind", ["images", "comma", "udacity"])
+@pytest.mark.parametrize("kind", ["images", "comma", "udacity", "udacity-ch2"])
 def test_other_recorded_sources(tmp_path, model, kind, capsys):
     if kind == "images":
         folder = tmp_path / "imgs"
@@ -110,12 +115,70 @@ def test_other_recorded_sources(tmp_path, model, kind, capsys):
         arg = str(folder)
     elif kind == "comma":
         arg = str(write_comma_fixture(tmp_path / "comma", n_frames=6))
+    elif kind == "udacity-ch2":
+        arg = str(write_ch2_fixture(tmp_path / "ch2", n_frames=6, size_wh=(640, 480)))
     else:
         arg = str(write_udacity_fixture(tmp_path / "udacity", n_frames=6))
     rc, steering = run_cli(["--model", str(model), f"--{kind}", arg, "--fast", "--no-mcap"],
                            unique_channel(kind))
     assert rc == 0, capsys.readouterr().err
     assert len(steering) == 6 and "frames 6" in capsys.readouterr().out
+
+
+def test_udacity_ch2_plays_at_its_recorded_times(tmp_path, model, capsys):
+    """--udacity-ch2: the frames' times are the recording's own (the pacing follows them:
+    test_sources); --fast here, so that a loaded machine drops no frame."""
+    root = write_ch2_fixture(tmp_path / "ch2", n_frames=8, gap_at=5, gap_s=0.3)
+    mcap = tmp_path / "run.mcap"
+    rc, steering = run_cli(["--model", str(model), "--udacity-ch2", str(root), "--mcap",
+                            str(mcap), "--no-images", "--fast", *PERMISSIVE],
+                           unique_channel("ch2"))
+    assert rc == 0, capsys.readouterr().err
+    assert len(steering) == 8
+    times = [c["frame_t_ns"] for c in read_log(mcap).topic(TOPIC_COMMAND) if c["kind"] == "frame"]
+    recorded = np.array(ch2_times_ns(8, gap_at=5, gap_s=0.3))
+    assert times == (recorded - recorded[0]).tolist()
+    assert read_log(mcap).metadata[METADATA_CONFIG]["source.kind"] == '"udacity-ch2"'
+
+
+def test_road_wheel_model_is_refused_without_a_steering_ratio(tmp_path, capsys):
+    model = write_mean_model(tmp_path / "rw", stream=True, steering_quantity="road_wheel_angle")
+    rc, steering = run_cli(["--model", str(model), "--synthetic-frames", "6", "--fast",
+                            "--no-mcap"], unique_channel("rw"))
+    err = capsys.readouterr().err
+    assert rc == 2 and steering == [] and err.count("\n") == 1
+    assert err.startswith("stlstm-run: error: model ") and "road-wheel angle" in err
+    assert "steering.dbc STEER_ANGLE_CMD) the steering-wheel angle" in err
+    assert "--steering-ratio R" in err
+
+
+def test_road_wheel_model_is_converted_with_the_steering_ratio(tmp_path, capsys):
+    """On the bus: ratio x the model's road-wheel angle; the log replays with the same ratio."""
+    model = write_mean_model(tmp_path / "rw", stream=True, steering_quantity="road_wheel_angle")
+    n, mcap = 10, tmp_path / "run.mcap"
+    drive = SyntheticDrive(n_frames=n, seed=5)
+    contract = cli.load_model(model, cli.SessionConfig(), stream=False).contract
+    offline = offline_outputs(model, contract, [drive.read_frame(i) for i in range(n)])
+    assert max(abs(x) for x in offline) > 1.0  # the check below can tell x1 from x4
+    rc, steering = run_cli(["--model", str(model), "--synthetic-frames", str(n),
+                            "--synthetic-seed", "5", "--fast", "--mcap", str(mcap),
+                            "--steering-ratio", "4", *PERMISSIVE], unique_channel("rw"))
+    assert rc == 0, capsys.readouterr().err
+    got = [s["STEER_ANGLE_CMD"] for s in steering[2:]]
+    assert got == pytest.approx([4.0 * x for x in offline], abs=0.0051)
+    outputs = [c["input_deg"] for c in read_log(mcap).topic(TOPIC_COMMAND)][2:]
+    assert outputs == pytest.approx([4.0 * x for x in offline], abs=1e-4)
+    assert replay_main([str(mcap)]) == 0
+
+
+def test_steering_ratio_and_max_angle_are_checked(model, capsys):
+    assert cli.main(["--model", str(model), "--steering-ratio", "-3", "--no-mcap",
+                     "--can-interface", "virtual"]) == 2
+    assert "expected a steering ratio > 0" in capsys.readouterr().err
+    assert cli.main(["--model", str(model), "--max-angle-deg", "400", "--no-mcap",
+                     "--can-interface", "virtual"]) == 2
+    err = capsys.readouterr().err
+    assert "max angle 400 deg: beyond what" in err and "+-327.67 deg" in err
 
 
 def test_corrupt_image_stops_with_a_clear_error_and_a_complete_log(tmp_path, model, capsys):
@@ -169,6 +232,17 @@ def test_bad_option_value_is_a_clear_error(model, capsys):
     assert "recover_after_frames" in capsys.readouterr().err
 
 
+def _logged_a_frame(mcap) -> bool:
+    """True once the (still open) log holds a model-input frame (the metadata before the first
+    frame can be several kB: its size says nothing)."""
+    if not mcap.exists() or mcap.stat().st_size < 1024:
+        return False
+    try:
+        return len(read_log(mcap).topic(TOPIC_MODEL_INPUT)) > 0
+    except Exception:  # noqa: BLE001 - a half-written chunk: not yet
+        return False
+
+
 def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
     mcap = tmp_path / "term.mcap"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -179,10 +253,10 @@ def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 60
-        while not (mcap.exists() and mcap.stat().st_size > 16384):  # a first chunk: running
+        while not _logged_a_frame(mcap):  # running: a first chunk with a frame is on disk
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline
-            time.sleep(0.05)
+            time.sleep(0.1)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:

@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlstm.runtime.config import SessionConfig
+from stlstm.runtime.angle import dbc_convention
+from stlstm.runtime.can_tx import SteeringDbc
+from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
 from stlstm.runtime.data.clips import clip_refs, clip_targets, read_clip
 from stlstm.runtime.data.spec import parse_data_spec
 from stlstm.runtime.data.synthetic import synthetic_drives
@@ -74,6 +76,13 @@ def test_contract_is_the_edge_models(contract):
     assert contract.train_data.startswith("synthetic:")
     assert np.isfinite(contract.val_rmse_deg) and len(contract.checkpoint_sha256) == 64
     assert contract.stream_head_file and contract.stream_tail_file
+
+
+def test_it_predicts_the_angle_the_bus_carries(contract):
+    """The demo runs with no --steering-ratio: the model's output is the DBC's quantity."""
+    bus = dbc_convention(SteeringDbc(DEFAULT_DBC_PATH).angle_signal, "steering.dbc")
+    assert contract.steering_convention == bus
+    assert contract.steering_quantity == "steering_wheel_angle"
 
 
 def test_files_fit_the_budget_and_metrics_are_beside(contract):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -23,6 +24,7 @@ from stlstm.runtime.sources import (
     camera_request,
     open_source,
 )
+from tests.fixtures_data import ch2_angle_rad, ch2_times_ns, write_ch2_fixture
 from tests.onnx_fixtures import tiny_contract
 from tests.runtime_helpers import level_frames, make_drive, read_frame, write_video
 
@@ -56,6 +58,18 @@ def test_recorded_rate_paces_and_fast_does_not():
     assert time.monotonic() - start >= 0.09  # 5 periods of 20 ms at least
     source = DriveSource([drive], rate_hz=0)
     assert not source.realtime and DriveSource([drive]).realtime
+
+
+def test_udacity_ch2_recording_plays_at_its_recorded_times(tmp_path):
+    root = write_ch2_fixture(tmp_path, n_frames=6, gap_at=3, gap_s=0.3)
+    source = open_source(SourceConfig(kind="udacity-ch2", path=str(root)), tiny_contract())
+    assert source.realtime
+    start = time.monotonic()
+    got = read_all(source)
+    recorded = np.array(ch2_times_ns(6, gap_at=3, gap_s=0.3))
+    assert [f.t_ns for f in got] == (recorded - recorded[0]).tolist()
+    assert time.monotonic() - start >= (recorded[-1] - recorded[0]) * 1e-9 - 0.01
+    assert got[0].label_deg == pytest.approx(math.degrees(ch2_angle_rad(0)), abs=1e-4)
 
 
 def test_read_times_out_while_the_next_frame_is_not_due():

@@ -295,6 +295,7 @@ def test_windows_match_the_loop_preprocessing():
         model="stlstm", preset="tiny", input_name="clip_u8", input_layout="NTHWC",
         input_height_px=16, input_width_px=32, color_order="RGB", clip_len=3,
         frame_rate_hz=20.0, output_name="steering_deg", steering_units="deg",
+        steering_quantity="steering_wheel_angle", steering_sign="positive_left",
         steering_min_deg=-25.0, steering_max_deg=25.0)
     images = [np.full((160, 320, 3), v, np.uint8) for v in (10, 20, 30, 40)]
     windows = bench_ways.model_windows(images, contract)

@@ -30,6 +30,7 @@ def _drive(t_ms: list[int], name: str = "d") -> Drive:
         frame_width_px=6,
         rate_hz=20.0,
         read_frame=lambda i: np.full((4, 6, 3), i, np.uint8),
+        steering_quantity="steering_wheel_angle",
         source=f"test:{name}",
     )
 

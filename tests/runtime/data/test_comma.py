@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
+from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.comma import CommaFrameReader, close_drives, load_comma
 from tests.fixtures_data import comma_frame_value, write_comma_fixture
@@ -22,6 +23,15 @@ def test_alignment_through_cam1_ptr(tmp_path: Path) -> None:
     # Time of frame k = its first log row: 1000 s + k * 50 ms.
     np.testing.assert_array_equal(drive.timestamps_ns, 1000 * 10**9 + np.arange(10) * 50_000_000)
     assert drive.rate_hz == pytest.approx(20.0)
+    close_drives([drive])
+
+
+def test_label_is_the_steering_wheel_angle_as_logged(tmp_path: Path) -> None:
+    """comma.ai logs the steering-wheel angle in degrees, positive = left: kept as it is (the
+    fixture's frame 9 steers left by 8.2 deg, frame 0 right by 9.8 deg)."""
+    (drive,) = load_comma(write_comma_fixture(tmp_path, n_frames=10))
+    assert drive.steering_quantity == STEERING_WHEEL
+    assert drive.steering_deg[9] == pytest.approx(8.2) and drive.steering_deg[0] < 0
     close_drives([drive])
 
 

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.data.synthetic import (
-    MAX_STEER_DEG,
+    MAX_ROAD_WHEEL_DEG,
     RATE_HZ,
+    STEERING_RATIO,
     SyntheticDrive,
     SyntheticFrame,
     synthetic_drives,
@@ -55,8 +57,38 @@ def test_labels_finite_nonconstant_bounded(drive: SyntheticDrive) -> None:
     assert st.dtype == np.float32 and st.shape == (400,)
     assert np.isfinite(st).all()
     assert st.std() > 0.5
-    assert np.abs(st).max() <= MAX_STEER_DEG + 1e-6
+    assert np.abs(st).max() <= STEERING_RATIO * MAX_ROAD_WHEEL_DEG + 1e-3
     np.testing.assert_array_equal(np.diff(drive.timestamps_ns), int(1e9 / RATE_HZ))
+
+
+def test_label_is_the_steering_wheel_angle(drive: SyntheticDrive) -> None:
+    """The stated ratio ties the label to the road-wheel angle the bicycle model steers with."""
+    np.testing.assert_allclose(drive.steering_deg, STEERING_RATIO * drive.road_wheel_deg,
+                               rtol=1e-6, atol=1e-4)
+    assert np.abs(drive.road_wheel_deg).max() <= MAX_ROAD_WHEEL_DEG + 1e-6
+    assert drive.as_drive().steering_quantity == STEERING_WHEEL
+
+
+def test_left_bend_is_positive() -> None:
+    """Sign (ISO 8855): where the road bends left (positive curvature: the heading turns
+    counter-clockwise), the label is positive, and the road in the image curves to the left."""
+    d = SyntheticDrive(1500, seed=1)
+    k = d.curvature_ahead_per_m
+    left = np.nonzero(k > 0.02)[0]
+    assert left.size > 20
+    i = int(left[np.argmax(d.steering_deg[left])])
+    assert d.steering_deg[i] > 30.0  # a bend's steering-wheel angle, tens of degrees
+    assert np.mean(d.steering_deg[left] > 0) > 0.9
+    # The image: far up the road (near the horizon) the asphalt lies left of where it is at the
+    # bottom of the frame. Road pixels: darker and greyer than grass and sky.
+    img = d.read_frame(i).astype(np.float32)
+    grey = img.std(axis=2) < 12
+
+    def road_centre(row: int) -> float:
+        cols = np.nonzero(grey[row] & (img[row].mean(axis=1) < 150))[0]
+        return float(np.median(cols))
+
+    assert road_centre(80) < road_centre(140) - 10
 
 
 def test_consecutive_frames_carry_motion(drive: SyntheticDrive) -> None:

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from stlstm.runtime.angle import ROAD_WHEEL
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.udacity import UdacityConfig, image_time_ns, load_udacity
 from tests.fixtures_data import (
@@ -43,12 +44,23 @@ def test_folder_path_accepted(tmp_path: Path) -> None:
     assert len(load_udacity(tmp_path)[0]) == 4
 
 
-def test_steering_scaled_to_25_deg(tmp_path: Path) -> None:
-    (drive,) = load_udacity(write_udacity_fixture(tmp_path, n_frames=5))
+def test_steering_is_the_road_wheel_angle_positive_left(tmp_path: Path) -> None:
+    """The simulator's +-1 is +-25 deg of road-wheel angle, positive = right: the loader gives
+    degrees, positive = left (negated), and says the quantity."""
+    (drive,) = load_udacity(write_udacity_fixture(tmp_path, n_frames=5))  # raw -1 .. +1
     assert drive.steering_deg.dtype == np.float32
-    np.testing.assert_allclose(drive.steering_deg, [-25.0, -12.5, 0.0, 12.5, 25.0], atol=1e-4)
+    np.testing.assert_allclose(drive.steering_deg, [25.0, 12.5, 0.0, -12.5, -25.0], atol=1e-4)
+    assert drive.steering_quantity == ROAD_WHEEL
     (half,) = load_udacity(tmp_path, UdacityConfig(steering_full_scale_deg=10.0))
-    assert half.steering_deg[0] == pytest.approx(-10.0)
+    assert half.steering_deg[0] == pytest.approx(10.0)
+
+
+def test_a_left_bend_is_positive(tmp_path: Path) -> None:
+    """A simulator row steering left (negative in its CSV) is a positive label."""
+    csv_path = write_udacity_fixture(tmp_path, n_frames=4)
+    _rewrite_field(csv_path, 2, 3, "-0.4")  # the simulator's left turn of 10 deg
+    (drive,) = load_udacity(csv_path)
+    assert drive.steering_deg[2] == pytest.approx(10.0)
 
 
 def test_timestamps_and_rate_from_file_names(tmp_path: Path) -> None:
