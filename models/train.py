@@ -28,6 +28,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from stlstm.models.augment import AugmentConfig, augment_batch, smoothed_targets
 from stlstm.models.checkpoint import (
     DEFAULT_VAL_FRACTION,
     CheckpointError,
@@ -77,6 +78,9 @@ class TrainConfig:
     crop_top_frac: float = 0.0
     crop_bottom_frac: float = 0.0
     progress: bool = True
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # training batches only
+    label_smooth_frames: int = 1  # training targets averaged over this many frames (1: raw)
+    patience: int | None = None  # stop after this many epochs without a better val RMSE
 
 
 @dataclass
@@ -102,6 +106,7 @@ class TrainState:
     optimizer: torch.optim.Optimizer
     sampler: torch.Generator
     meta: CheckpointMeta
+    augmenter: torch.Generator
     zero_rmse_deg: float
     zero_mae_deg: float
     epoch: int = 0
@@ -146,6 +151,8 @@ def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipD
     geometry = FrameGeometry(spec.height_px, spec.width_px, config.crop_top_frac,
                              config.crop_bottom_frac, "area")
     train_ds = ClipDataset(drives, train_refs, geometry, spec.clip_len)
+    if config.label_smooth_frames > 1:  # validation keeps the labels as they are
+        train_ds.targets_deg = smoothed_targets(drives, train_refs, config.label_smooth_frames)
     val_ds = ClipDataset(drives, val_refs, geometry, spec.clip_len)
     return drives, train_ds, val_ds, data_spec
 
@@ -187,10 +194,11 @@ def setup(config: TrainConfig, log: Log = _quiet) -> TrainState:
     net = build_model(spec.model, spec.preset)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     sampler = torch.Generator().manual_seed(config.seed + 1)
+    augmenter = torch.Generator().manual_seed(config.seed + 2)
     meta = initial_meta(config, drives, train_ds, data_spec)
     zero = zero_predictor_metrics(val_ds.targets_deg)
     state = TrainState(config, drives, train_ds, val_ds, net, optimizer, sampler, meta,
-                       zero.rmse_deg, zero.mae_deg)
+                       augmenter, zero.rmse_deg, zero.mae_deg)
     if config.resume:
         _restore(state, last)
         log(f"resuming {last} after epoch {state.epoch}")
@@ -224,6 +232,8 @@ def _restore(state: TrainState, path: Path) -> None:
     state.optimizer.load_state_dict(adam)
     torch.set_rng_state(run["torch_rng"])
     state.sampler.set_state(run["sampler_rng"])
+    if "augment_rng" in run:
+        state.augmenter.set_state(run["augment_rng"])
     state.epoch = meta.epoch
     state.best_rmse_deg = float(run["best_rmse_deg"])
     state.best_epoch = int(run["best_epoch"])
@@ -262,6 +272,7 @@ def train_epoch(state: TrainState) -> tuple[float, int, float]:
               mininterval=_interval(), file=sys.stderr) as bar:
         for b in range(n_batches):
             clips, target = state.train_ds.batch(order[b * c.batch_size : (b + 1) * c.batch_size])
+            clips, target = augment_batch(clips, target, c.augment, state.augmenter)
             loss = loss_fn(net(clips), target)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -316,6 +327,7 @@ def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None
     run = {
         "torch_rng": torch.get_rng_state(),
         "sampler_rng": state.sampler.get_state(),
+        "augment_rng": state.augmenter.get_state(),
         "best_rmse_deg": state.best_rmse_deg,
         "best_epoch": state.best_epoch,
         "history": json.dumps([asdict(h) for h in state.history]),
@@ -352,6 +364,9 @@ def metrics_summary(state: TrainState) -> dict:
         "frame_rate_hz": meta.frame_rate_hz,
         "steering_min_deg": meta.steering_min_deg, "steering_max_deg": meta.steering_max_deg,
         "seed": c.seed, "lr": c.lr, "batch_size": c.batch_size,
+        "crop_top_frac": c.crop_top_frac, "crop_bottom_frac": c.crop_bottom_frac,
+        "augment": asdict(c.augment), "label_smooth_frames": c.label_smooth_frames,
+        "patience": c.patience,
         "threads": torch.get_num_threads(),
         "params": sum(p.numel() for p in state.net.parameters()),
         "package_version": meta.package_version, "torch_version": torch.__version__,
@@ -379,10 +394,15 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
                              val["val_error_std_deg"], seconds, batches)
         state.history.append(record)
         save_epoch(state, record, pred)
+        patience = state.config.patience
+        if patience is not None and state.epoch - state.best_epoch >= patience:
+            state.stopped_by = "patience"
         log(f"epoch {record.epoch}/{state.config.epochs}: train loss {loss:.3f} deg^2, "
             f"val RMSE {record.val_rmse_deg:.3f} deg, MAE {record.val_mae_deg:.3f} deg "
             f"(zero {state.zero_rmse_deg:.3f}), {seconds:.1f} s"
-            + (" [time budget reached]" if state.stopped_by else ""))
+            + {"max_minutes": " [time budget reached]",
+               "patience": f" [no better val RMSE for {patience} epochs: stopped]"}.get(
+                   state.stopped_by, ""))
     write_metrics(state)
     return state
 
@@ -418,6 +438,21 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     p.add_argument("--crop-top-frac", type=float, default=0.0)
     p.add_argument("--crop-bottom-frac", type=float, default=0.0)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    aug = p.add_argument_group("training-time augmentation and targets (models/augment.py)")
+    aug.add_argument("--augment-brightness", type=float, default=0.0, metavar="A",
+                     help="per-clip gain in [1-A, 1+A]")
+    aug.add_argument("--augment-contrast", type=float, default=0.0, metavar="A")
+    aug.add_argument("--augment-saturation", type=float, default=0.0, metavar="A")
+    aug.add_argument("--augment-shift-px", type=int, default=0, metavar="N",
+                     help="random horizontal shift of up to N model-input pixels")
+    aug.add_argument("--augment-shift-deg-per-px", type=float, default=0.0, metavar="D",
+                     help="label change per pixel of shift (steering correction)")
+    aug.add_argument("--augment-flip", action="store_true",
+                     help="mirror half the clips left-right, label negated")
+    aug.add_argument("--label-smooth-frames", type=int, default=1, metavar="K",
+                     help="training targets averaged over K frames (centred; 1: as recorded)")
+    p.add_argument("--patience", type=int, metavar="N",
+                   help="early stopping: stop after N epochs without a better validation RMSE")
     a = p.parse_args(argv)
     return TrainConfig(
         model=a.model, preset=a.preset, data_spec=a.data, epochs=a.epochs, out_dir=a.out,
@@ -425,17 +460,18 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         max_train_clips=a.max_train_clips, max_minutes=a.max_minutes, resume=a.resume,
         threads=a.threads, crop_top_frac=a.crop_top_frac, crop_bottom_frac=a.crop_bottom_frac,
         progress=not a.no_progress,
+        augment=AugmentConfig(a.augment_brightness, a.augment_contrast, a.augment_saturation,
+                              a.augment_shift_px, a.augment_shift_deg_per_px, a.augment_flip),
+        label_smooth_frames=a.label_smooth_frames, patience=a.patience,
     )
 
 
 def main(argv: list[str] | None = None) -> int:
-    config = parse_args(argv)
-
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     try:
-        summary = train(config, log)
+        summary = train(parse_args(argv), log)  # a bad config value: one line too
     except StlstmError as e:
         return exit_with("stlstm-train", e)
     print(json.dumps({k: summary[k] for k in ("model", "preset", "epochs", "val_rmse_deg",

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
 import torch
 
+from stlstm.models.augment import AugmentConfig
 from stlstm.models.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from stlstm.models.registry import UnknownModelError
 from stlstm.models.train import TrainConfig, TrainError, main, train
@@ -184,3 +185,20 @@ def test_library_errors_are_typed(tmp_path):
         train(cfg(tmp_path, data_spec="synthetic:4"))
     with pytest.raises(TrainError, match="--epochs"):
         train(replace(cfg(tmp_path), epochs=0))
+
+
+def test_early_stopping_on_validation(tmp_path):
+    """lr 0: the validation RMSE never improves after epoch 1, so patience 2 stops at epoch 3."""
+    s = train(cfg(tmp_path, model="hotz", epochs=10, lr=0.0, patience=2))
+    assert s["stopped_by"] == "patience" and s["epochs"] == 3 and s["best_epoch"] == 1
+    assert s["patience"] == 2
+
+
+def test_recipe_settings_are_recorded(tmp_path):
+    aug = AugmentConfig(brightness=0.2, shift_px=2, shift_deg_per_px=0.5)
+    s = train(cfg(tmp_path, model="hotz", augment=aug, label_smooth_frames=5,
+                  crop_top_frac=0.25))
+    assert s["augment"] == asdict(aug) and s["label_smooth_frames"] == 5
+    assert s["crop_top_frac"] == 0.25
+    _, meta, _ = load_checkpoint(tmp_path / "best.ckpt")
+    assert meta.crop_top_frac == 0.25  # the runtime crops as training did
