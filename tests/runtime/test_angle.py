@@ -30,6 +30,7 @@ def test_the_dbc_states_the_steering_wheel_angle_positive_left():
     assert dbc_convention(dbc.angle_signal, "dbc") == AngleConvention(STEERING_WHEEL, "deg",
                                                                       SIGN_LEFT)
     comment = dbc.angle_signal.comment
+    assert comment is not None
     assert "steering-wheel angle in degrees, positive = left" in comment and "ISO 8855" in comment
 
 
@@ -39,6 +40,7 @@ def test_a_dbc_that_states_no_quantity_is_refused(tmp_path: Path):
     path = tmp_path / "old.dbc"
     path.write_text(stripped + "\n")
     db = cantools.database.load_file(str(path))
+    assert isinstance(db, cantools.database.can.Database)
     signal = db.get_message_by_name("STEERING_CMD").get_signal_by_name("STEER_ANGLE_CMD")
     with pytest.raises(AngleError, match="states no SteeringQuantity attribute"):
         dbc_convention(signal, str(path))

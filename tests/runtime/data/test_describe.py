@@ -48,7 +48,7 @@ def test_figures_are_in_the_loaders_convention(tmp_path: Path) -> None:
     spec = f"udacity:{csv_path}"
     f = describe(load_drives(spec), spec)
     assert f.quantity == "road_wheel_angle"
-    assert (f.label_min_deg, f.label_max_deg) == (pytest.approx(-25.0), pytest.approx(25.0))
+    assert f.label_min_deg == pytest.approx(-25.0) and f.label_max_deg == pytest.approx(25.0)
     assert f.per_drive[0].label_max_deg == pytest.approx(25.0)
     assert f.near_zero_share == pytest.approx(1 / 11)  # only the middle row is within 1 deg
     assert f.exactly_zero_share == pytest.approx(1 / 11)

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.data.synthetic import (
     MAX_ROAD_WHEEL_DEG,
     RATE_HZ,

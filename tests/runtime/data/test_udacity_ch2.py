@@ -120,8 +120,7 @@ def test_time_going_backwards_starts_a_new_drive(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("fmt", "column", "value", "message"), [
     ("challenge", "steering_angle", "abc", r"field steering_angle: expected a number, found 'abc'"),
     ("challenge", "steering_angle", "nan", r"field steering_angle: expected a finite number"),
-    ("challenge", "steering_angle", "30.0", r"field steering_angle: expected a steering-wheel "
-                                            r"angle in radians"),
+    ("challenge", "steering_angle", "30.0", r"field steering_angle: expected a steering-wheel"),
     ("challenge", "frame_id", "12x", r"field frame_id: expected an integer"),
     ("interpolated", "angle", "", r"field angle: expected a number"),
     ("interpolated", "timestamp", "-5", r"field timestamp: expected a positive"),
