@@ -18,6 +18,7 @@ from stlstm.export.parity import (
     synthetic_clips,
 )
 from stlstm.models.checkpoint import read_checkpoint
+from stlstm.runtime.data.synthetic import MAX_ROAD_WHEEL_DEG, STEERING_RATIO
 from tests.export_fixtures import make_checkpoint, randomized_model
 
 
@@ -64,7 +65,7 @@ def test_data_clips_from_a_spec(tmp_path):
     val = data_clips("synthetic:200:4", meta, 20, "val")
     train = data_clips("synthetic:200:4", meta, 20, "train")
     assert val.clips.shape == (20, 3, 16, 32, 3) and val.targets_deg.shape == (20,)
-    assert np.all(np.abs(val.targets_deg) <= 25.0)
+    assert np.all(np.abs(val.targets_deg) <= STEERING_RATIO * MAX_ROAD_WHEEL_DEG)  # wheel deg
     assert not np.array_equal(val.clips[0], train.clips[0])
 
 

@@ -10,7 +10,7 @@ import torch
 from stlstm.models.dataset import ClipDataset
 from stlstm.runtime.data.base import ClipRef, DataError
 from stlstm.runtime.data.clips import clip_refs, split_train_val
-from stlstm.runtime.data.synthetic import synthetic_drives
+from stlstm.runtime.data.synthetic import MAX_ROAD_WHEEL_DEG, STEERING_RATIO, synthetic_drives
 from stlstm.runtime.data.udacity import load_udacity
 from stlstm.runtime.preprocess import FrameGeometry
 from tests.fixtures_data import udacity_frame_level, write_udacity_fixture
@@ -76,7 +76,8 @@ def test_synthetic_split_dataset():
     clips, targets = ds.batch(np.arange(len(ds)))
     assert clips.shape == (len(val), 3, 16, 32, 3)
     assert clips.float().std() > 5  # real images, not blank
-    assert np.isfinite(targets.numpy()).all() and targets.abs().max() <= 25.0
+    assert np.isfinite(targets.numpy()).all()
+    assert targets.abs().max() <= STEERING_RATIO * MAX_ROAD_WHEEL_DEG  # steering-wheel deg
 
 
 def test_nan_label_is_named(udacity):
