@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TORCH_EAGER = "runtime/bench/torch_eager.py"  # the one documented exception
 HEAVY = ("torch", "onnx", "onnxscript", "matplotlib", "tqdm")  # training / export side only
 MODELS_MAY_USE = ("stlstm.runtime.contract", "stlstm.runtime.preprocess", "stlstm.runtime.data",
-                  "stlstm.runtime.errors")
+                  "stlstm.runtime.errors", "stlstm.runtime.angle")
 
 
 @dataclass(frozen=True)
