@@ -14,7 +14,8 @@ import numpy as np
 from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.errors import StlstmError
 
-_INTERP = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
+_INTERP = {  # one per contract.RESIZE_INTERPS (tests/runtime/test_contract.py)
+    "area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
 
 
 class FrameError(StlstmError, ValueError):
@@ -61,6 +62,9 @@ def preprocess_frame(
     top = round(h * geometry.crop_top_frac)
     bottom = h - round(h * geometry.crop_bottom_frac)
     view = frame_rgb[top:bottom]
+    if view.shape[0] < 1:  # a frame too short for the crop (the contract leaves part of any tall one)
+        raise FrameError(f"frame: {h} rows leave none after the crop (top {geometry.crop_top_frac}, "
+                         f"bottom {geometry.crop_bottom_frac})")
     size = (geometry.width_px, geometry.height_px)
     if view.shape[0] == geometry.height_px and view.shape[1] == geometry.width_px:
         resized = view
