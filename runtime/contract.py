@@ -24,6 +24,7 @@ KEY_PREFIX = "stlstm."
 INPUT_LAYOUT_CLIP = "NTHWC"  # (batch=1, time=clip_len, height, width, channels=3), uint8
 INPUT_LAYOUT_FRAME = "NHWC"  # streaming graphs: one frame (1, H, W, 3), uint8
 COLOR_ORDER = "RGB"
+RESIZE_INTERPS = ("area", "linear", "nearest")  # preprocess.py maps each to OpenCV's flag
 
 # Graph kinds: the single unrolled reference graph, and the two halves of the streaming split
 # (design.md, "Streaming without waiting for three steps").
@@ -161,6 +162,9 @@ class ModelContract:
             raise ContractError(f"{source}: non-positive input size or clip length")
         if not 0.0 <= self.crop_top_frac + self.crop_bottom_frac < 1.0:
             raise ContractError(f"{source}: crop fractions must leave part of the frame")
+        if self.resize_interp not in RESIZE_INTERPS:
+            raise ContractError(f"{source}: resize_interp must be one of {', '.join(RESIZE_INTERPS)}, "
+                                f"found {self.resize_interp!r}")
         if self.graph_kind not in (GRAPH_UNROLLED, GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL):
             raise ContractError(f"{source}: unknown graph_kind {self.graph_kind!r}")
 
