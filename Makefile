@@ -34,7 +34,8 @@ test-edge:
 	$(EDGE_VENV)/bin/pip install -q '.[test]'
 	$(EDGE_VENV)/bin/python -c "import importlib.util as u, sys; \
 	  sys.exit('torch is installed: not an edge install' if u.find_spec('torch') else 0)"
-	$(EDGE_VENV)/bin/python -m pytest -q -m "not torch" tests/runtime tests/test_import_graph.py
+	$(EDGE_VENV)/bin/python -m pytest -q -m "not torch" tests/runtime tests/test_import_graph.py \
+	  tests/test_launch.py
 
 # Hardware-in-the-loop: natively where vcan0 exists, else inside the qemu VM (tools/vcan_vm.py).
 # The bench test's model (a real ST-LSTM `tiny`) is exported here on the host first.

@@ -1,0 +1,55 @@
+"""The torch side's commands as installed: ``stlstm-train``, ``-eval``, ``-models`` (and, through
+``stlstm.export.launch``, ``stlstm-export``).
+
+An edge install (``pip install .``, no ``train`` extra) installs these commands too: one
+distribution cannot make a console script depend on an extra. Each entry point imports its
+command only when called, so that a missing training-side library (torch, onnx, ...) is one line
+naming it and the install that brings it, not a ``ModuleNotFoundError`` traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+from stlstm.runtime.errors import EXIT_ERROR
+
+Main = Callable[[list[str] | None], int]
+# The top-level modules the ``train`` extra brings (pyproject.toml) and the torch side imports.
+TRAIN_EXTRA_MODULES = frozenset({"torch", "onnx", "onnxscript", "matplotlib", "tqdm"})
+TRAIN_INSTALL = "pip install '.[train]' from the checkout (torch==2.13.0, onnx, matplotlib, tqdm)"
+
+
+def launch(prog: str, load: Callable[[], Main], argv: list[str] | None = None) -> int:
+    """Import the command (``load``) and run it; a training-side library missing is one line."""
+    try:
+        main = load()
+    except ModuleNotFoundError as exc:
+        top = (exc.name or "").split(".")[0]
+        if top not in TRAIN_EXTRA_MODULES:
+            raise
+        print(f"{prog}: error: needs {top}, which this install lacks (the edge runtime installs "
+              f"without the train extra); install it: {TRAIN_INSTALL}", file=sys.stderr)
+        return EXIT_ERROR
+    return main(argv)
+
+
+def train(argv: list[str] | None = None) -> int:
+    def load() -> Main:
+        from stlstm.models.train import main as train_main
+        return train_main
+    return launch("stlstm-train", load, argv)
+
+
+def evaluate(argv: list[str] | None = None) -> int:
+    def load() -> Main:
+        from stlstm.models.evaluate import main as evaluate_main
+        return evaluate_main
+    return launch("stlstm-eval", load, argv)
+
+
+def summary(argv: list[str] | None = None) -> int:
+    def load() -> Main:
+        from stlstm.models.summary import main as summary_main
+        return summary_main
+    return launch("stlstm-models", load, argv)
