@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
@@ -55,14 +56,26 @@ def test_figures_are_in_the_loaders_convention(tmp_path: Path) -> None:
     assert f.val_zero_rmse_deg is None  # 11 frames: too few for a validation clip
 
 
-def test_synthetic_and_plot(tmp_path: Path, capsys) -> None:
-    png, js = tmp_path / "s.png", tmp_path / "s.json"
-    assert main(["synthetic:200:3", "--json", str(js), "--plot", str(png)]) == 0
+def test_synthetic_json(tmp_path: Path) -> None:
+    js = tmp_path / "s.json"
+    assert main(["synthetic:200:3", "--json", str(js)]) == 0
     f = json.loads(js.read_text())
     assert f["frames"] == 200 and f["quantity"] == "steering_wheel_angle"
     assert (f["train_clips"], f["val_clips"]) == (158, 38)
     assert f["val_zero_rmse_deg"] > 1.0 and math.isfinite(f["label_rate_p99_deg_per_s"])
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def test_plot_or_the_one_line_saying_it_needs_matplotlib(tmp_path: Path, capsys) -> None:
+    """With the train extra a PNG; on an edge install (make test-edge, no matplotlib) one line."""
+    png = tmp_path / "s.png"
+    rc = main(["synthetic:200:3", "--plot", str(png)])
+    if find_spec("matplotlib") is None:
+        assert rc == 2 and not png.exists()
+        err = capsys.readouterr().err
+        assert err.startswith("stlstm-data: error: --plot needs matplotlib") and err.count("\n") == 1
+    else:
+        assert rc == 0
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
 
 def test_bad_spec_is_one_line(tmp_path: Path, capsys) -> None:
