@@ -17,7 +17,7 @@ from stlstm.runtime.errors import EXIT_ERROR
 Main = Callable[[list[str] | None], int]
 # The top-level modules the ``train`` extra brings (pyproject.toml) and the torch side imports.
 TRAIN_EXTRA_MODULES = frozenset({"torch", "onnx", "onnxscript", "matplotlib", "tqdm"})
-TRAIN_INSTALL = "pip install '.[train]' from the checkout (torch==2.13.0, onnx, matplotlib, tqdm)"
+TRAIN_INSTALL = "pip install 'stlstm[train]' (torch==2.13.0, onnx, matplotlib, tqdm)"
 
 
 def launch(prog: str, load: Callable[[], Main], argv: list[str] | None = None) -> int:

@@ -30,7 +30,7 @@ def test_a_missing_training_library_is_one_line_naming_it_and_the_install(capsys
     assert launch.launch("stlstm-x", _missing("torch.nn"), []) == 2
     err = capsys.readouterr().err
     assert err.startswith("stlstm-x: error: needs torch, which this install lacks")
-    assert "pip install '.[train]'" in err and err.count("\n") == 1
+    assert "pip install 'stlstm[train]'" in err and err.count("\n") == 1
 
 
 def test_any_other_missing_module_is_a_bug_and_not_hidden():
