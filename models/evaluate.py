@@ -19,7 +19,7 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,6 +35,7 @@ from stlstm.models.checkpoint import (
     val_fraction_of,
 )
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
+from stlstm.models.loader import Batch, clip_loader
 from stlstm.models.metrics import (
     SteeringMetrics,
     steering_metrics,
@@ -92,15 +93,27 @@ class EvalResult:
     steering_ratio: float | None = None
 
 
+def predict_batches(net: nn.Module, batches: Iterable[Batch],
+                    device: torch.device | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(indices int64, predictions float32 deg) over a clip loader's batches (``clips, targets,
+    indices``), model in eval mode, fp32, on ``device`` (default CPU)."""
+    net.eval()
+    device = device or torch.device("cpu")
+    idx: list[np.ndarray] = [np.zeros(0, np.int64)]
+    out: list[np.ndarray] = [np.zeros(0, np.float32)]
+    with torch.no_grad():
+        for clips, _, k in batches:
+            y = net(clips.to(device, non_blocking=True))
+            out.append(y.float().reshape(-1).cpu().numpy())
+            idx.append(k.numpy())
+    return np.concatenate(idx), np.concatenate(out)
+
+
 def predict(net: nn.Module, dataset: ClipDataset, batch_size: int = EVAL_BATCH) -> np.ndarray:
     """(len(dataset),) float32 predictions in degrees, model in eval mode, in dataset order."""
-    net.eval()
+    idx, pred = predict_batches(net, clip_loader(dataset, batch_size))
     out = np.empty(len(dataset), np.float32)
-    with torch.no_grad():
-        for start in range(0, len(dataset), batch_size):
-            idx = np.arange(start, min(start + batch_size, len(dataset)))
-            clips, _ = dataset.batch(idx)
-            out[idx] = net(clips).reshape(-1).numpy()
+    out[idx] = pred
     return out
 
 

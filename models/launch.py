@@ -1,5 +1,5 @@
-"""The torch side's commands as installed: ``stlstm-train``, ``-eval``, ``-models`` (and, through
-``stlstm.export.launch``, ``stlstm-export``).
+"""The torch side's commands as installed: ``stlstm-train``, ``-eval``, ``-models``,
+``-loader-bench`` (and, through ``stlstm.export.launch``, ``stlstm-export``).
 
 An edge install (``pip install .``, no ``train`` extra) installs these commands too: one
 distribution cannot make a console script depend on an extra. Each entry point imports its
@@ -53,3 +53,10 @@ def summary(argv: list[str] | None = None) -> int:
         from stlstm.models.summary import main as summary_main
         return summary_main
     return launch("stlstm-models", load, argv)
+
+
+def loader_bench(argv: list[str] | None = None) -> int:
+    def load() -> Main:
+        from stlstm.models.loader import main as loader_main
+        return loader_main
+    return launch("stlstm-loader-bench", load, argv)

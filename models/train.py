@@ -3,9 +3,18 @@
 MSE loss on the steering angle in degrees, Adam, batch 20. Clips come from ``split_train_val``
 with 3-frame clips for every model (a 1-frame model sees each clip's last frame), so all models
 of a data spec share the same validation targets. After each epoch: validation RMSE/MAE in
-degrees, ``DIR/last.ckpt`` (weights, optimizer, RNG, history: what ``--resume`` continues from),
+degrees, ``DIR/last.ckpt`` (weights, optimizer, history: what ``--resume`` continues from),
 ``DIR/best.ckpt`` (lowest validation RMSE), ``DIR/metrics.json``; ``DIR/val_plot.png`` shows the
 best model over a validation stretch (the paper's Fig. 7).
+
+The same command runs on one process or under ``torchrun`` (``stlstm.models.distributed``): one
+process per rank, DistributedDataParallel (gradients averaged over the ranks), ``--batch-size``
+the global batch split evenly over the ranks, a DistributedSampler giving each rank its share of
+every epoch's shuffled clips (the order a function of seed and epoch only, so the same for any
+number of ranks and after a resume), BatchNorm over the global batch (``--no-sync-bn``: per
+rank), validation predictions gathered so every rank computes the same figures, and rank 0 alone
+logging, drawing the progress bar and writing files. Frames are cached in memory (``--workers
+0``, small sets) or streamed from the files by DataLoader workers (``--workers N``).
 
 Setup (data, datasets, model, optimizer, resume) and one epoch's step are separate functions;
 ``train(config)`` wires them and is what the tests call.
@@ -26,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from stlstm.models.augment import AugmentConfig, augment_batch, smoothed_targets
@@ -36,11 +47,37 @@ from stlstm.models.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
-from stlstm.models.evaluate import predict
+from stlstm.models.dataset import (
+    TARGET_CLIP_LEN,
+    ClipDataset,
+    available_memory_bytes,
+    check_cache_fits,
+)
+from stlstm.models.distributed import (
+    DEVICES,
+    PRECISIONS,
+    DistContext,
+    all_sum,
+    any_rank,
+    broadcast_object,
+    cpu_has_fast_bf16,
+    epoch_seed,
+    gather_rows,
+    settled,
+    start,
+    stop,
+    sync_batchnorm,
+)
+from stlstm.models.evaluate import EVAL_BATCH, predict_batches
+from stlstm.models.loader import (
+    DEFAULT_PREFETCH_BATCHES,
+    check_loader_settings,
+    clip_loader,
+)
 from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
 from stlstm.models.plots import plot_prediction, stretch_indices
 from stlstm.models.registry import build_model, model_spec
+from stlstm.models.step import train_step
 from stlstm.runtime.contract import package_version
 from stlstm.runtime.data.base import Drive, label_convention
 from stlstm.runtime.data.clips import split_train_val
@@ -69,29 +106,35 @@ class TrainConfig:
     preset: str | None = None  # None: the model's default preset
     seed: int = 0
     lr: float = 1e-3
-    batch_size: int = 20  # the paper's
+    batch_size: int = 20  # the paper's; the global batch, split evenly over the ranks
     val_fraction: float = DEFAULT_VAL_FRACTION
     max_train_clips: int | None = None  # a seeded random subset of the training clips
     max_minutes: float | None = None  # training wall-clock budget (preparation excluded)
     resume: bool = False
-    threads: int | None = None  # None: every core
+    threads: int | None = None  # None: the cores shared out over this machine's ranks
     crop_top_frac: float = 0.0
     crop_bottom_frac: float = 0.0
     progress: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # training batches only
     label_smooth_frames: int = 1  # training targets averaged over this many frames (1: raw)
     patience: int | None = None  # stop after this many epochs without a better val RMSE
+    device: str = "auto"  # cpu, cuda, auto (CUDA when torch sees a GPU)
+    precision: str = "fp32"  # fp32, bf16 (autocast), fp16 (CUDA, gradient scaler)
+    workers: int = 0  # DataLoader workers per rank: 0 = frames cached in memory, N = streamed
+    prefetch_batches: int = DEFAULT_PREFETCH_BATCHES  # ready batches per worker
+    sync_bn: bool = True  # BatchNorm statistics over the global batch when several ranks
 
 
 @dataclass
 class EpochRecord:
     epoch: int
-    train_loss: float  # mean MSE over the epoch's batches, deg^2
+    train_loss: float  # mean MSE over the epoch's batches (and ranks), deg^2
     val_rmse_deg: float
     val_mae_deg: float
     val_error_std_deg: float
     seconds: float
-    batches: int
+    batches: int  # optimizer steps
+    data_wait_seconds: float = 0.0  # rank 0's time waiting for the loader's next batch
 
 
 @dataclass
@@ -99,12 +142,18 @@ class TrainState:
     """Everything a run carries between epochs (and through a checkpoint)."""
 
     config: TrainConfig
+    ctx: DistContext
     drives: list[Drive]
     train_ds: ClipDataset
     val_ds: ClipDataset
-    net: nn.Module
+    net: nn.Module  # the model itself (what checkpoints hold)
+    model: nn.Module  # what the step calls: ``net``, or DDP around it
     optimizer: torch.optim.Optimizer
-    sampler: torch.Generator
+    scaler: torch.amp.GradScaler | None
+    train_sampler: DistributedSampler
+    train_loader: DataLoader
+    val_loader: DataLoader
+    loader_rng: torch.Generator
     meta: CheckpointMeta
     augmenter: torch.Generator
     zero_rmse_deg: float
@@ -142,7 +191,8 @@ def _subset(refs: list, max_clips: int | None, seed: int) -> list:
 
 
 def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipDataset, str]:
-    """(drives, train, val, canonical spec). Raises DataError (bad spec, files, empty split)."""
+    """(drives, train, val, canonical spec); cached in memory without loader workers, streamed
+    with. Raises DataError (bad spec, files, empty split)."""
     spec = model_spec(config.model, config.preset)
     data_spec = str(parse_data_spec(config.data_spec))
     drives = load_drives(data_spec)
@@ -150,10 +200,11 @@ def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipD
     train_refs = _subset(train_refs, config.max_train_clips, config.seed)
     geometry = FrameGeometry(spec.height_px, spec.width_px, config.crop_top_frac,
                              config.crop_bottom_frac, "area")
-    train_ds = ClipDataset(drives, train_refs, geometry, spec.clip_len)
+    cache = config.workers == 0
+    train_ds = ClipDataset(drives, train_refs, geometry, spec.clip_len, cache=cache)
     if config.label_smooth_frames > 1:  # validation keeps the labels as they are
         train_ds.targets_deg = smoothed_targets(drives, train_refs, config.label_smooth_frames)
-    val_ds = ClipDataset(drives, val_refs, geometry, spec.clip_len)
+    val_ds = ClipDataset(drives, val_refs, geometry, spec.clip_len, cache=cache)
     return drives, train_ds, val_ds, data_spec
 
 
@@ -175,52 +226,134 @@ def initial_meta(config: TrainConfig, drives: list[Drive], train_ds: ClipDataset
     )
 
 
-def setup(config: TrainConfig, log: Log = _quiet) -> TrainState:
-    """Data, model, optimizer; from DIR/last.ckpt with ``resume``. Raises DataError,
-    CheckpointError, UnknownModelError, TrainError."""
+def check_config(config: TrainConfig, world_size: int) -> None:
+    """Raises TrainError / LoaderError for settings that cannot work together."""
     if config.epochs < 1:
         raise TrainError(f"--epochs: expected >= 1, found {config.epochs}")
-    spec = model_spec(config.model, config.preset)  # UnknownModelError first, before any data
-    config = replace(config, preset=spec.preset, out_dir=Path(config.out_dir))
+    if config.batch_size < 1:
+        raise TrainError(f"--batch-size: expected >= 1, found {config.batch_size}")
+    if config.batch_size % world_size:
+        raise TrainError(f"--batch-size {config.batch_size} (the global batch) does not split "
+                         f"evenly over {world_size} ranks: pass a multiple of {world_size}")
+    check_loader_settings(config.workers, config.prefetch_batches)
+
+
+def _check_out_dir(config: TrainConfig) -> None:
+    """On rank 0: the output folder is new (or resumed) and writable."""
     last = config.out_dir / LAST
     if last.exists() and not config.resume:
         raise TrainError(f"{last} exists: pass --resume to continue it, or choose another --out")
     if config.resume and not last.exists():
         raise CheckpointError(f"{last}: no such checkpoint file to resume from")
-    torch.set_num_threads(config.threads or os.cpu_count() or 1)
+    try:
+        config.out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"--out {config.out_dir}: cannot create the folder ({e.strerror})") from None
+    if not os.access(config.out_dir, os.W_OK):
+        raise TrainError(f"--out {config.out_dir}: folder not writable")
+
+
+def _default_threads(ctx: DistContext) -> int:
+    return max(1, (os.cpu_count() or 1) // ctx.ranks.local_world_size)
+
+
+def _build_net(config: TrainConfig, ctx: DistContext) -> nn.Module:
+    net = build_model(config.model, config.preset).to(ctx.device)
+    if ctx.distributed and config.sync_bn:
+        net = sync_batchnorm(net, ctx.device)
+    return net
+
+
+def _wrap(net: nn.Module, ctx: DistContext) -> nn.Module:
+    """DDP around the model when several ranks (its constructor broadcasts rank 0's weights)."""
+    if not ctx.distributed:
+        return net
+    ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+    return DistributedDataParallel(net, device_ids=ids)
+
+
+def _loaders(config: TrainConfig, ctx: DistContext, train_ds: ClipDataset, val_ds: ClipDataset,
+             ) -> tuple[DistributedSampler, DataLoader, DataLoader, torch.Generator]:
+    """The training loader (this rank's share of a shuffled epoch, the per-rank batch) and the
+    validation loader (this rank's contiguous-free share, in order)."""
+    w, r = ctx.world_size, ctx.rank
+    train_sampler = DistributedSampler(train_ds, num_replicas=w, rank=r, shuffle=True,
+                                       seed=config.seed, drop_last=False)
+    val_sampler = DistributedSampler(val_ds, num_replicas=w, rank=r, shuffle=False, drop_last=False)
+    rng = torch.Generator()
+    pin = ctx.device.type == "cuda"
+    train_loader = clip_loader(train_ds, config.batch_size // w, train_sampler, config.workers,
+                               config.prefetch_batches, pin, rng)
+    val_loader = clip_loader(val_ds, EVAL_BATCH, val_sampler, config.workers,
+                             config.prefetch_batches, pin, rng)
+    return train_sampler, train_loader, val_loader, rng
+
+
+def setup(config: TrainConfig, ctx: DistContext | None = None, log: Log = _quiet) -> TrainState:
+    """Data, model, optimizer, loaders; from DIR/last.ckpt with ``resume``. Raises DataError,
+    CheckpointError, UnknownModelError, TrainError, LoaderError, DistError."""
+    ctx = ctx or DistContext()
+    check_config(config, ctx.world_size)
+    spec = model_spec(config.model, config.preset)  # UnknownModelError first, before any data
+    config = replace(config, preset=spec.preset, out_dir=Path(config.out_dir))
+    with settled(ctx):
+        if ctx.is_main:
+            _check_out_dir(config)
+    torch.set_num_threads(config.threads or _default_threads(ctx))
     seed_everything(config.seed)
     t0 = time.perf_counter()
-    drives, train_ds, val_ds, data_spec = build_datasets(config)
-    net = build_model(spec.model, spec.preset)
+    with settled(ctx):
+        drives, train_ds, val_ds, data_spec = build_datasets(config)
+        if train_ds.cache:
+            check_cache_fits([train_ds, val_ds], ctx.ranks.local_world_size,
+                             available_memory_bytes())
+    net = _build_net(config, ctx)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
-    sampler = torch.Generator().manual_seed(config.seed + 1)
-    augmenter = torch.Generator().manual_seed(config.seed + 2)
+    augmenter = torch.Generator()  # reseeded each epoch, per rank (train_epoch)
     meta = initial_meta(config, drives, train_ds, data_spec)
     zero = zero_predictor_metrics(val_ds.targets_deg)
-    state = TrainState(config, drives, train_ds, val_ds, net, optimizer, sampler, meta,
+    sampler, train_loader, val_loader, rng = _loaders(config, ctx, train_ds, val_ds)
+    state = TrainState(config, ctx, drives, train_ds, val_ds, net, net, optimizer,
+                       ctx.grad_scaler(), sampler, train_loader, val_loader, rng, meta,
                        augmenter, zero.rmse_deg, zero.mae_deg)
     if config.resume:
-        _restore(state, last)
-        log(f"resuming {last} after epoch {state.epoch}")
-    _warm(state, log)
+        _restore(state, config.out_dir / LAST, log)
+    state.model = _wrap(net, ctx)
+    with settled(ctx):
+        _warm(state)
     state.prepare_seconds = time.perf_counter() - t0
+    how = ("frames cached in memory" if train_ds.cache
+           else f"streamed by {config.workers} loader worker(s) per rank")
     log(f"{spec.model}/{spec.preset}: {len(train_ds)} training clips, {len(val_ds)} validation "
-        f"clips of {data_spec}; zero-predictor val RMSE {zero.rmse_deg:.3f} deg; "
+        f"clips of {data_spec} ({how}); zero-predictor val RMSE {zero.rmse_deg:.3f} deg; "
         f"data ready in {state.prepare_seconds:.1f} s")
+    log(f"{ctx.world_size} rank(s) on {ctx.device.type}"
+        + (f" ({ctx.backend})" if ctx.backend else "")
+        + f", {config.precision}, batch {config.batch_size} ({config.batch_size // ctx.world_size}"
+        f" per rank), {torch.get_num_threads()} torch thread(s) per rank")
+    if ctx.device.type == "cpu" and config.precision == "bf16" and not cpu_has_fast_bf16():
+        log("warning: this CPU has no native bf16 (AVX-512-BF16 / AMX): bf16 is emulated, slower")
     return state
 
 
-def _warm(state: TrainState, log: Log) -> None:
-    """Read and preprocess every frame once, up front (so epoch times measure training)."""
-    total = len(state.train_ds) + len(state.val_ds)
-    with tqdm(total=total, desc="reading frames", unit="clip", disable=not state.config.progress,
-              mininterval=_interval(), file=sys.stderr) as bar:
+def _warm(state: TrainState) -> None:
+    """With the memory cache: read and preprocess every frame once, up front (so epoch times
+    measure training): all training clips (each epoch gives a rank other ones) and this rank's
+    share of the validation clips."""
+    if not state.train_ds.cache:
+        return
+    val_share = list(state.val_loader.sampler)  # type: ignore[arg-type]
+    total = len(state.train_ds) + len(val_share)
+    with tqdm(total=total, desc="reading frames", unit="clip", file=sys.stderr,
+              disable=not (state.config.progress and state.ctx.is_main),
+              mininterval=_interval()) as bar:
         state.train_ds.warm(bar.update)
-        state.val_ds.warm(bar.update)
+        state.val_ds.warm(bar.update, val_share)
 
 
-def _restore(state: TrainState, path: Path) -> None:
-    """Model, optimizer, epoch, RNG and history from a checkpoint of the same model/preset."""
+def _read_resume(state: TrainState, path: Path) -> dict:
+    """On rank 0: what a run continues from (weights, optimizer, history) out of a checkpoint
+    of the same model/preset and data."""
     c = state.config
     net, meta, payload = load_checkpoint(path, model=c.model, preset=c.preset)
     if meta.data_spec != state.meta.data_spec:
@@ -228,18 +361,30 @@ def _restore(state: TrainState, path: Path) -> None:
     run, adam = payload.get("train_state"), payload.get("optimizer")
     if not isinstance(run, dict) or not isinstance(adam, dict):
         raise CheckpointError(f"{path}: no training state to resume (not a {LAST} of stlstm-train)")
-    state.net.load_state_dict(net.state_dict())
-    state.optimizer.load_state_dict(adam)
-    torch.set_rng_state(run["torch_rng"])
-    state.sampler.set_state(run["sampler_rng"])
-    if "augment_rng" in run:
-        state.augmenter.set_state(run["augment_rng"])
-    state.epoch = meta.epoch
+    return {"model": net.state_dict(), "optimizer": adam, "run": run, "epoch": meta.epoch,
+            "train_seconds": meta.train_seconds}
+
+
+def _restore(state: TrainState, path: Path, log: Log) -> None:
+    """Rank 0 reads the checkpoint (only it needs to see the folder), every rank gets it."""
+    resume = None
+    with settled(state.ctx):
+        if state.ctx.is_main:
+            resume = _read_resume(state, path)
+    resume = broadcast_object(state.ctx, resume)
+    state.net.load_state_dict(resume["model"])
+    state.optimizer.load_state_dict(resume["optimizer"])
+    run = resume["run"]
+    state.epoch = int(resume["epoch"])
     state.best_rmse_deg = float(run["best_rmse_deg"])
     state.best_epoch = int(run["best_epoch"])
     state.history = [EpochRecord(**h) for h in json.loads(run["history"])]
-    state.train_seconds = meta.train_seconds
-    state.meta = replace(state.meta, epochs=c.epochs)
+    state.train_seconds = float(resume["train_seconds"])
+    state.meta = replace(state.meta, epochs=state.config.epochs)
+    before = int(run.get("world_size", 1))
+    log(f"resuming {path} after epoch {state.epoch}"
+        + (f" (trained on {before} rank(s) so far, now {state.ctx.world_size})"
+           if before != state.ctx.world_size else ""))
 
 
 # --- one epoch -------------------------------------------------------------------------------
@@ -254,44 +399,71 @@ def _budget_left_s(state: TrainState, epoch_start: float) -> float:
     return state.config.max_minutes * 60.0 - spent
 
 
-def train_epoch(state: TrainState) -> tuple[float, int, float]:
-    """One pass over the (shuffled) training clips: (mean loss deg^2, batches, seconds).
+def _shared_error(ctx: DistContext, error: StlstmError) -> StlstmError:
+    """An error every rank raises at the same point: printed by rank 0 only."""
+    if not ctx.is_main:
+        error.reported_elsewhere = True  # type: ignore[attr-defined]
+    return error
 
-    Stops early, setting ``state.stopped_by``, when the ``max_minutes`` budget runs out.
+
+def train_epoch(state: TrainState) -> tuple[float, int, float, float]:
+    """One pass over this rank's share of the shuffled training clips: (mean loss deg^2 over
+    every rank's batches, batches, seconds, seconds waiting for data).
+
+    Stops early on every rank, setting ``state.stopped_by``, when the ``max_minutes`` budget
+    runs out on any.
     """
-    c = state.config
-    net, opt = state.net, state.optimizer
-    net.train()
-    loss_fn = nn.MSELoss()
-    order = torch.randperm(len(state.train_ds), generator=state.sampler).numpy()
-    n_batches = -(-len(order) // c.batch_size)
+    c, ctx = state.config, state.ctx
+    state.model.train()
+    state.train_sampler.set_epoch(state.epoch)
+    seed = epoch_seed(c.seed, state.epoch, ctx.rank)
+    torch.manual_seed(seed)  # dropout
+    state.loader_rng.manual_seed(seed)  # the loader workers' seeds
+    state.augmenter.manual_seed(epoch_seed(c.seed + 2, state.epoch, ctx.rank))  # augment_batch
     t0 = time.perf_counter()
-    total, batches = 0.0, 0
+    total, batches, wait = 0.0, 0, 0.0
     desc = f"epoch {state.epoch + 1}/{c.epochs}"
-    with tqdm(total=n_batches, desc=desc, unit="batch", disable=not c.progress,
-              mininterval=_interval(), file=sys.stderr) as bar:
-        for b in range(n_batches):
-            clips, target = state.train_ds.batch(order[b * c.batch_size : (b + 1) * c.batch_size])
+    with tqdm(total=len(state.train_loader), desc=desc, unit="batch", file=sys.stderr,
+              disable=not (c.progress and ctx.is_main), mininterval=_interval()) as bar:
+        batches_iter = iter(state.train_loader)
+        while True:
+            t_wait = time.perf_counter()
+            item = next(batches_iter, None)
+            wait += time.perf_counter() - t_wait
+            if item is None:
+                break
+            clips, target, _ = item
             clips, target = augment_batch(clips, target, c.augment, state.augmenter)
-            loss = loss_fn(net(clips), target)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach())
+            clips = clips.to(ctx.device, non_blocking=True)
+            target = target.to(ctx.device, non_blocking=True)
+            loss = train_step(state.model, state.optimizer, clips, target, ctx, state.scaler)
+            total += float(loss)
             batches += 1
             bar.update(1)
             bar.set_postfix(loss=f"{total / batches:.3f}", refresh=False)
-            if _budget_left_s(state, t0) <= 0:
+            if any_rank(ctx, _budget_left_s(state, t0) <= 0):
                 state.stopped_by = "max_minutes"
                 break
-    if not np.isfinite(total):
-        raise TrainError(f"training diverged in epoch {state.epoch + 1} (loss {total}); "
-                         "try a smaller --lr")
-    return total / max(batches, 1), batches, time.perf_counter() - t0
+        del batches_iter  # stops the epoch's workers
+    loss_sum, count = all_sum(ctx, [total, float(batches)])
+    if not np.isfinite(loss_sum):
+        raise _shared_error(ctx, TrainError(f"training diverged in epoch {state.epoch + 1} "
+                                            f"(loss {loss_sum}); try a smaller --lr"))
+    return loss_sum / max(count, 1.0), batches, time.perf_counter() - t0, wait
+
+
+def predict_all(state: TrainState) -> np.ndarray:
+    """Validation predictions (deg) in dataset order, the same on every rank: each rank predicts
+    its share, then all are gathered."""
+    idx, pred = predict_batches(state.net, state.val_loader, state.ctx.device)
+    rows = gather_rows(state.ctx, np.stack([idx.astype(np.float64), pred.astype(np.float64)], 1))
+    out = np.full(len(state.val_ds), np.nan, np.float32)
+    out[rows[:, 0].astype(np.int64)] = rows[:, 1]
+    return out
 
 
 def validate(state: TrainState) -> tuple[np.ndarray, dict[str, float]]:
-    pred = predict(state.net, state.val_ds)
+    pred = predict_all(state)
     m = steering_metrics(pred, state.val_ds.targets_deg)
     return pred, {"val_rmse_deg": m.rmse_deg, "val_mae_deg": m.mae_deg,
                   "val_error_std_deg": m.error_std_deg}
@@ -311,13 +483,17 @@ def _checkpoint_meta(state: TrainState, record: EpochRecord) -> CheckpointMeta:
 
 
 def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None:
-    """last.ckpt (with the training state), best.ckpt and the plot if the RMSE improved."""
-    out = state.config.out_dir
-    out.mkdir(parents=True, exist_ok=True)
-    meta = _checkpoint_meta(state, record)
+    """Best epoch so far (every rank), and on rank 0: last.ckpt (with the training state),
+    best.ckpt and the plot if the RMSE improved, metrics.json."""
     improved = record.val_rmse_deg < state.best_rmse_deg
     if improved:
         state.best_rmse_deg, state.best_epoch = record.val_rmse_deg, record.epoch
+    if not state.ctx.is_main:
+        return
+    out = state.config.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    meta = _checkpoint_meta(state, record)
+    if improved:
         save_checkpoint(out / BEST, state.net, meta)
         idx = stretch_indices(state.val_ds.refs)
         drive = state.drives[state.val_ds.refs[0].drive]
@@ -325,9 +501,7 @@ def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None
                         f"{meta.model}/{meta.preset}, epoch {record.epoch}: validation stretch "
                         f"({drive.name}), RMSE {record.val_rmse_deg:.2f} deg")
     run = {
-        "torch_rng": torch.get_rng_state(),
-        "sampler_rng": state.sampler.get_state(),
-        "augment_rng": state.augmenter.get_state(),
+        "world_size": state.ctx.world_size,
         "best_rmse_deg": state.best_rmse_deg,
         "best_epoch": state.best_epoch,
         "history": json.dumps([asdict(h) for h in state.history]),
@@ -367,6 +541,11 @@ def metrics_summary(state: TrainState) -> dict:
         "crop_top_frac": c.crop_top_frac, "crop_bottom_frac": c.crop_bottom_frac,
         "augment": asdict(c.augment), "label_smooth_frames": c.label_smooth_frames,
         "patience": c.patience,
+        "per_rank_batch_size": c.batch_size // state.ctx.world_size,
+        "world_size": state.ctx.world_size, "device": state.ctx.device.type,
+        "backend": state.ctx.backend, "precision": c.precision,
+        "sync_bn": bool(c.sync_bn and state.ctx.distributed),
+        "workers": c.workers, "prefetch_batches": c.prefetch_batches,
         "threads": torch.get_num_threads(),
         "params": sum(p.numel() for p in state.net.parameters()),
         "package_version": meta.package_version, "torch_version": torch.__version__,
@@ -374,7 +553,10 @@ def metrics_summary(state: TrainState) -> dict:
     }
 
 
-def write_metrics(state: TrainState) -> Path:
+def write_metrics(state: TrainState) -> Path | None:
+    """metrics.json, on rank 0 (None elsewhere)."""
+    if not state.ctx.is_main:
+        return None
     path = state.config.out_dir / METRICS
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(metrics_summary(state), indent=2) + "\n")
@@ -386,12 +568,12 @@ def write_metrics(state: TrainState) -> Path:
 def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
     """Epochs until ``config.epochs`` (or the time budget); checkpoints after each."""
     while state.epoch < state.config.epochs and not state.stopped_by:
-        loss, batches, seconds = train_epoch(state)
+        loss, batches, seconds, wait = train_epoch(state)
         state.train_seconds += seconds
         state.epoch += 1
         pred, val = validate(state)
         record = EpochRecord(state.epoch, loss, val["val_rmse_deg"], val["val_mae_deg"],
-                             val["val_error_std_deg"], seconds, batches)
+                             val["val_error_std_deg"], seconds, batches, wait)
         state.history.append(record)
         save_epoch(state, record, pred)
         patience = state.config.patience
@@ -399,7 +581,7 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
             state.stopped_by = "patience"
         log(f"epoch {record.epoch}/{state.config.epochs}: train loss {loss:.3f} deg^2, "
             f"val RMSE {record.val_rmse_deg:.3f} deg, MAE {record.val_mae_deg:.3f} deg "
-            f"(zero {state.zero_rmse_deg:.3f}), {seconds:.1f} s"
+            f"(zero {state.zero_rmse_deg:.3f}), {seconds:.1f} s ({wait:.1f} s waiting for data)"
             + {"max_minutes": " [time budget reached]",
                "patience": f" [no better val RMSE for {patience} epochs: stopped]"}.get(
                    state.stopped_by, ""))
@@ -408,18 +590,23 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
 
 
 def train(config: TrainConfig, log: Log = _quiet) -> dict:
-    """Train per ``config``; returns the metrics.json content. Raises DataError, CheckpointError,
-    UnknownModelError, TrainError, MetricsError."""
-    state = setup(config, log)
-    run_epochs(state, log)
-    return metrics_summary(state)
+    """Train per ``config``, on this process or as one rank of a torchrun launch; returns the
+    metrics.json content (every rank). Raises DataError, CheckpointError, UnknownModelError,
+    TrainError, MetricsError, LoaderError, DistError."""
+    ctx = start(config.device, config.precision)
+    try:
+        state = setup(config, ctx, log if ctx.is_main else _quiet)
+        run_epochs(state, log if ctx.is_main else _quiet)
+        return metrics_summary(state)
+    finally:
+        stop(ctx)
 
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
     p = argparse.ArgumentParser(
         prog="stlstm-train",
         description="Train a steering model (MSE, Adam) on a data spec; checkpoints, metrics.json "
-        "and val_plot.png land in --out.",
+        "and val_plot.png land in --out. Runs as it is under torchrun (one process per rank).",
     )
     p.add_argument("--model", required=True, help="stlstm, hotz or pilotnet")
     p.add_argument("--preset", help="model preset (default: stlstm edge, hotz/pilotnet paper)")
@@ -429,14 +616,27 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     p.add_argument("--out", required=True, type=Path, metavar="DIR")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--batch-size", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=20,
+                   help="the global batch (default 20, the paper's), split evenly over the ranks")
     p.add_argument("--val-fraction", type=float, default=DEFAULT_VAL_FRACTION)
     p.add_argument("--max-train-clips", type=int, help="train on a seeded subset of this many")
     p.add_argument("--max-minutes", type=float, help="stop training after this wall-clock time")
     p.add_argument("--resume", action="store_true", help="continue DIR/last.ckpt")
-    p.add_argument("--threads", type=int, help="torch threads (default: every core)")
+    p.add_argument("--threads", type=int,
+                   help="torch threads per rank (default: the cores over this machine's ranks)")
     p.add_argument("--crop-top-frac", type=float, default=0.0)
     p.add_argument("--crop-bottom-frac", type=float, default=0.0)
+    p.add_argument("--device", choices=DEVICES, default="auto",
+                   help="cpu, cuda, or auto (default: CUDA when torch sees a GPU)")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="fp32 (default), bf16 (autocast; CPU AMX/AVX-512-BF16 or GPU), fp16 (CUDA)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="DataLoader workers per rank streaming clips from the files (default 0: "
+                   "every frame read once into memory)")
+    p.add_argument("--prefetch", type=int, default=DEFAULT_PREFETCH_BATCHES,
+                   help="batches each worker may have ready (default 2)")
+    p.add_argument("--no-sync-bn", action="store_true",
+                   help="with several ranks, BatchNorm statistics per rank, not over the global batch")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     aug = p.add_argument_group("training-time augmentation and targets (models/augment.py)")
     aug.add_argument("--augment-brightness", type=float, default=0.0, metavar="A",
@@ -459,11 +659,22 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         seed=a.seed, lr=a.lr, batch_size=a.batch_size, val_fraction=a.val_fraction,
         max_train_clips=a.max_train_clips, max_minutes=a.max_minutes, resume=a.resume,
         threads=a.threads, crop_top_frac=a.crop_top_frac, crop_bottom_frac=a.crop_bottom_frac,
-        progress=not a.no_progress,
+        progress=not a.no_progress, device=a.device, precision=a.precision, workers=a.workers,
+        prefetch_batches=a.prefetch, sync_bn=not a.no_sync_bn,
         augment=AugmentConfig(a.augment_brightness, a.augment_contrast, a.augment_saturation,
                               a.augment_shift_px, a.augment_shift_deg_per_px, a.augment_flip),
         label_smooth_frames=a.label_smooth_frames, patience=a.patience,
     )
+
+
+def _with_rank(error: StlstmError) -> StlstmError:
+    """Under torchrun, the error with its rank in front (``rank 1/2: ...``), same exit status."""
+    world, rank = os.environ.get("WORLD_SIZE", "1"), os.environ.get("RANK", "0")
+    if world in ("", "1"):
+        return error
+    labelled = StlstmError(f"rank {rank}/{world}: {error}")
+    labelled.exit_status = error.exit_status
+    return labelled
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -473,9 +684,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = train(parse_args(argv), log)  # a bad config value: one line too
     except StlstmError as e:
-        return exit_with("stlstm-train", e)
-    print(json.dumps({k: summary[k] for k in ("model", "preset", "epochs", "val_rmse_deg",
-                                              "val_mae_deg", "zero_rmse_deg", "seconds")}))
+        if getattr(e, "reported_elsewhere", False):  # the same error, printed by rank 0
+            return e.exit_status
+        return exit_with("stlstm-train", _with_rank(e))
+    if os.environ.get("RANK", "0") in ("", "0"):
+        print(json.dumps({k: summary[k] for k in ("model", "preset", "epochs", "val_rmse_deg",
+                                                  "val_mae_deg", "zero_rmse_deg", "seconds")}))
     return 0
 
 

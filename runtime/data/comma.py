@@ -13,15 +13,18 @@ into separate Drives wherever frames are missing or time does not increase.
 
 Streaming: only the log (small) is read at load time; ``X`` is never read whole. Each Drive's
 ``read_frame`` is a ``CommaFrameReader`` that opens the camera file lazily (again in a forked
-worker), reads one ``X[k]`` per call and transposes it CHW -> HWC.
+worker: every DataLoader worker holds its own handles), reads one ``X[k]`` per call and transposes
+it CHW -> HWC. A process keeps at most ``MAX_OPEN_CAMERA_FILES`` camera files open (the least
+recently read is closed first), so a data set of thousands of files (comma2k19) stays within the
+open-file limit, and the Drives of one file share its handle.
 """
 
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import h5py
 import numpy as np
@@ -34,6 +37,47 @@ CAMERA_DATASET = "X"
 LOG_STEERING = "steering_angle"
 LOG_FRAME_PTR = "cam1_ptr"
 LOG_TIMES = "times"
+MAX_OPEN_CAMERA_FILES = 64  # per process (each DataLoader worker is one)
+
+
+class _OpenFiles:
+    """This process's open camera files, least recently read first (reset after a fork: a
+    child never uses its parent's handles)."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.pid = -1
+        self.files: OrderedDict[Path, h5py.File] = OrderedDict()
+
+    def get(self, path: Path) -> h5py.File:
+        if self.pid != os.getpid():  # a fresh process: the inherited handles are not ours
+            self.files = OrderedDict()
+            self.pid = os.getpid()
+        f = self.files.get(path)
+        if f is not None:
+            self.files.move_to_end(path)
+            return f
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            raise DataError(f"{path}: cannot open camera file ({exc})") from None
+        self.files[path] = f
+        while len(self.files) > self.limit:
+            _, oldest = self.files.popitem(last=False)
+            oldest.close()
+        return f
+
+    def close(self, path: Path) -> None:
+        if self.pid == os.getpid():
+            f = self.files.pop(path, None)
+            if f is not None:
+                f.close()
+
+    def open_paths(self) -> list[Path]:
+        return list(self.files) if self.pid == os.getpid() else []
+
+
+OPEN_CAMERA_FILES = _OpenFiles(MAX_OPEN_CAMERA_FILES)
 
 
 @dataclass(frozen=True)
@@ -47,24 +91,16 @@ class CommaConfig:
 class CommaFrameReader:
     """``read_frame`` of one comma Drive: frame i = ``X[frame_index[i]]`` as (160, 320, 3) uint8.
 
-    Holds the path and the frame indices only; the h5 file is opened on first read (and again
-    after a fork) and kept open. Picklable. ``close()`` releases the file.
+    Holds the path and the frame indices only; the h5 file is opened on first read, in each
+    process that reads (``OPEN_CAMERA_FILES``). Picklable. ``close()`` releases the file.
     """
 
     def __init__(self, camera_path: Path, frame_index: np.ndarray):
         self.camera_path = Path(camera_path)
         self.frame_index = np.asarray(frame_index, dtype=np.int64)
-        self._file: h5py.File | None = None
-        self._pid = -1
 
     def _dataset(self) -> h5py.Dataset:
-        if self._file is None or self._pid != os.getpid():
-            try:
-                self._file = h5py.File(self.camera_path, "r")
-            except OSError as exc:
-                raise DataError(f"{self.camera_path}: cannot open camera file ({exc})") from None
-            self._pid = os.getpid()
-        return self._file[CAMERA_DATASET]
+        return OPEN_CAMERA_FILES.get(self.camera_path)[CAMERA_DATASET]
 
     def __call__(self, i: int) -> np.ndarray:
         if not 0 <= i < self.frame_index.shape[0]:
@@ -81,15 +117,7 @@ class CommaFrameReader:
         return np.ascontiguousarray(chw.transpose(1, 2, 0))
 
     def close(self) -> None:
-        if self._file is not None and self._pid == os.getpid():
-            self._file.close()
-        self._file = None
-
-    def __getstate__(self) -> dict[str, object]:
-        return {"camera_path": self.camera_path, "frame_index": self.frame_index}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        CommaFrameReader.__init__(self, state["camera_path"], state["frame_index"])
+        OPEN_CAMERA_FILES.close(self.camera_path)
 
 
 def camera_files(root: str | Path) -> list[tuple[Path, Path]]:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from stlstm.models.dataset import ClipDataset
+from stlstm.models.dataset import ClipDataset, check_cache_fits
 from stlstm.runtime.data.base import ClipRef, DataError
 from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.synthetic import MAX_ROAD_WHEEL_DEG, STEERING_RATIO, synthetic_drives
@@ -102,3 +102,24 @@ def test_wrong_image_size_and_corrupt_image(tmp_path):
         ds[3]  # frames 3, 4, 5
     with pytest.raises(DataError, match=images[7].name):
         ds[6]  # frames 6, 7, 8
+
+
+def test_streamed_dataset_reads_the_same_clips_and_keeps_nothing(udacity):
+    refs = clip_refs(udacity, 3)
+    cached = ClipDataset(udacity, refs, GEOM, clip_len=3)
+    streamed = ClipDataset(udacity, refs, GEOM, clip_len=3, cache=False)
+    clips, targets, idx = streamed.__getitems__([4, 0, 9])
+    ref_clips, ref_targets = cached.batch([4, 0, 9])
+    assert torch.equal(clips, ref_clips) and torch.equal(targets, ref_targets)
+    assert idx.tolist() == [4, 0, 9] and idx.dtype == torch.int64
+    streamed.warm()
+    assert streamed.cached_frames() == 0 and streamed.cache_bytes() == 0
+
+
+def test_cache_size_is_known_before_reading_and_checked(udacity):
+    ds = ClipDataset(udacity, clip_refs(udacity, 3)[:4], GEOM, clip_len=3)  # frames 0..5
+    assert ds.frames_needed() == 6 and ds.cache_bytes() == 6 * 16 * 32 * 3
+    assert ds.cached_frames() == 0  # nothing read yet
+    check_cache_fits([ds], processes=2, available_bytes=4 * ds.cache_bytes())
+    with pytest.raises(DataError, match=r"pass --workers N to stream them"):
+        check_cache_fits([ds], processes=3, available_bytes=4 * ds.cache_bytes())

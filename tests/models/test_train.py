@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from stlstm.models import train as train_module
 from stlstm.models.augment import AugmentConfig
 from stlstm.models.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from stlstm.models.registry import UnknownModelError
@@ -81,8 +82,9 @@ def test_resume_continues_exactly(tmp_path):
     train(cfg(tmp_path / "b", epochs=1))
     resumed = train(cfg(tmp_path / "b", epochs=2, resume=True))
     assert resumed["epochs"] == 2 and len(resumed["history"]) == 2
+    timings = ("seconds", "data_wait_seconds")
     assert resumed["history"][0] == straight["history"][0] | {
-        "seconds": resumed["history"][0]["seconds"]}
+        k: resumed["history"][0][k] for k in timings}
     a, _, _ = load_checkpoint(tmp_path / "a" / "last.ckpt")
     b, _, _ = load_checkpoint(tmp_path / "b" / "last.ckpt")
     for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
@@ -116,6 +118,21 @@ def test_budgets(tmp_path):
     assert s["stopped_by"] == "max_minutes" and s["epochs"] == 1
     assert s["history"][0]["batches"] == 1  # stopped after the first batch
     assert s["train_clips"] == 60 and s["val_clips"] == 38
+
+
+def test_streamed_by_loader_workers_trains_as_cached(tmp_path):
+    """Loader workers read from the files what the memory cache holds: the same run."""
+    cached = train(cfg(tmp_path / "cached", max_train_clips=40))
+    streamed = train(cfg(tmp_path / "streamed", max_train_clips=40, workers=1))
+    assert (cached["workers"], streamed["workers"]) == (0, 1)
+    for k in ("train_loss", "val_rmse_deg", "val_mae_deg"):
+        assert streamed["history"][0][k] == pytest.approx(cached["history"][0][k], abs=1e-6), k
+
+
+def test_a_cache_larger_than_memory_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr(train_module, "available_memory_bytes", lambda: 100_000)
+    with pytest.raises(DataError, match=r"would take .* GB .* pass --workers N"):
+        train(cfg(tmp_path))
 
 
 def test_one_frame_models_share_the_validation_targets(tmp_path):

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.data import comma
 from stlstm.runtime.data.base import DataError
-from stlstm.runtime.data.comma import CommaFrameReader, close_drives, load_comma
+from stlstm.runtime.data.comma import CommaFrameReader, _OpenFiles, close_drives, load_comma
 from tests.fixtures_data import comma_frame_value, write_comma_fixture
 
 
@@ -153,3 +154,20 @@ def test_log_pointing_nowhere(tmp_path: Path) -> None:
         f["cam1_ptr"][:] = 99.0
     with pytest.raises(DataError, match=r"no cam1_ptr row points at a frame"):
         load_comma(root)
+
+
+def test_open_camera_files_are_bounded_per_process(tmp_path: Path, monkeypatch) -> None:
+    """Many camera files: at most MAX_OPEN_CAMERA_FILES stay open, least recently read closed
+    first, a closed one reopens on its next read, and the Drives of one file share a handle."""
+    files = _OpenFiles(limit=2)
+    monkeypatch.setattr(comma, "OPEN_CAMERA_FILES", files)
+    for name in ("a", "b", "c"):
+        write_comma_fixture(tmp_path, n_frames=6, name=name, skip_frames=(3,))
+    drives = load_comma(tmp_path)
+    assert len(drives) == 6  # each file split in two at the frame without a log row
+    first = {d.name: d.read_frame(0) for d in drives}
+    assert [p.stem for p in files.open_paths()] == ["b", "c"]  # "a" was evicted
+    np.testing.assert_array_equal(drives[0].read_frame(0), first[drives[0].name])  # reopened
+    assert [p.stem for p in files.open_paths()] == ["c", "a"]
+    close_drives(drives)
+    assert files.open_paths() == []

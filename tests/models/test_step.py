@@ -1,0 +1,74 @@
+"""models/step.py: the training step in fp32 and bf16 autocast (its loss close to fp32's, the
+weights fp32 throughout), and its timing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from torch import nn
+
+from stlstm.models.checkpoint import read_checkpoint
+from stlstm.models.distributed import DistContext
+from stlstm.models.registry import build_model
+from stlstm.models.step import step_timing, train_step
+from stlstm.models.train import TrainConfig, train
+
+# bf16 keeps 8 bits of mantissa; the tiny ST-LSTM's loss on one batch moved by 1e-4 (relative).
+BF16_LOSS_RTOL = 0.01
+
+
+def _batch(n: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    clips = torch.randint(0, 256, (n, 3, 16, 32, 3), dtype=torch.uint8, generator=g)
+    return clips, torch.randn(n, 1, generator=g) * 5.0
+
+
+def _step(precision: str) -> tuple[float, list[torch.dtype], nn.Module]:
+    torch.manual_seed(0)
+    net = build_model("stlstm", "tiny").train()
+    dtypes: list[torch.dtype] = []
+    net.dense.register_forward_hook(lambda _m, _i, out: dtypes.append(out.dtype))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    clips, target = _batch()
+    torch.manual_seed(1)  # the same dropout mask in both precisions
+    loss = train_step(net, opt, clips, target, DistContext(precision=precision))
+    return float(loss), dtypes, net
+
+
+def test_bf16_step_runs_in_bf16_and_its_loss_is_close_to_fp32():
+    loss32, dtypes32, net32 = _step("fp32")
+    loss16, dtypes16, net16 = _step("bf16")
+    assert dtypes32 == [torch.float32] and dtypes16 == [torch.bfloat16]  # autocast did run
+    assert loss16 == pytest.approx(loss32, rel=BF16_LOSS_RTOL)
+    assert loss16 != loss32  # ...in another arithmetic
+    for (name, p32), (_, p16) in zip(net32.named_parameters(), net16.named_parameters()):
+        assert p16.dtype == torch.float32 and torch.isfinite(p16).all(), name  # weights stay fp32
+    torch.manual_seed(0)
+    before = build_model("stlstm", "tiny")
+    with torch.no_grad():
+        moved = max(float((a - b).abs().max()) for a, b in zip(net16.parameters(),
+                                                              before.parameters()))
+    assert moved > 1e-4  # the bf16 step trained
+
+
+def test_bf16_training_writes_fp32_checkpoints(tmp_path):
+    s = train(TrainConfig(model="stlstm", preset="tiny", data_spec="synthetic:200:5", epochs=1,
+                          out_dir=tmp_path, max_train_clips=40, threads=1, progress=False,
+                          precision="bf16", device="cpu"))
+    assert s["precision"] == "bf16" and s["device"] == "cpu" and s["world_size"] == 1
+    assert json.loads((tmp_path / "metrics.json").read_text())["precision"] == "bf16"
+    for name in ("best.ckpt", "last.ckpt"):
+        _, payload = read_checkpoint(tmp_path / name)
+        floats = [t for t in payload["model"].values() if t.is_floating_point()]
+        assert floats and all(t.dtype == torch.float32 for t in floats), name
+
+
+def test_step_timing():
+    t = step_timing("stlstm", "tiny", batch_size=2, device="cpu", precision="bf16", steps=3,
+                    threads=1)
+    assert (t.model, t.preset, t.device, t.precision, t.threads) == ("stlstm", "tiny", "cpu",
+                                                                     "bf16", 1)
+    assert len(t.step_seconds) == 3 and t.seconds_per_clip > 0
+    assert t.peak_memory_bytes > 10**7 and t.peak_memory_kind == "process peak RSS"
