@@ -24,6 +24,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -41,8 +42,9 @@ class LoaderError(StlstmError, ValueError):
     """Loader settings that cannot work (one line, for the CLI)."""
 
 
-def keep_batch(batch: Batch) -> Batch:
-    """The DataLoader's collate function: ``__getitems__`` already made the batch."""
+def keep_batch(batch: Any) -> Any:
+    """The DataLoader's collate function: ``__getitems__`` already made the batch (typed as a
+    DataLoader's collate, which is given a list of items)."""
     return batch
 
 

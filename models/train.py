@@ -150,7 +150,7 @@ class TrainState:
     model: nn.Module  # what the step calls: ``net``, or DDP around it
     optimizer: torch.optim.Optimizer
     scaler: torch.amp.GradScaler | None
-    train_sampler: DistributedSampler
+    train_sampler: DistributedSampler[int]
     train_loader: DataLoader
     val_loader: DataLoader
     loader_rng: torch.Generator
@@ -273,13 +273,13 @@ def _wrap(net: nn.Module, ctx: DistContext) -> nn.Module:
 
 
 def _loaders(config: TrainConfig, ctx: DistContext, train_ds: ClipDataset, val_ds: ClipDataset,
-             ) -> tuple[DistributedSampler, DataLoader, DataLoader, torch.Generator]:
+             ) -> tuple[DistributedSampler[int], DataLoader, DataLoader, torch.Generator]:
     """The training loader (this rank's share of a shuffled epoch, the per-rank batch) and the
     validation loader (this rank's contiguous-free share, in order)."""
     w, r = ctx.world_size, ctx.rank
-    train_sampler = DistributedSampler(train_ds, num_replicas=w, rank=r, shuffle=True,
+    train_sampler: DistributedSampler[int] = DistributedSampler(train_ds, num_replicas=w, rank=r, shuffle=True,
                                        seed=config.seed, drop_last=False)
-    val_sampler = DistributedSampler(val_ds, num_replicas=w, rank=r, shuffle=False, drop_last=False)
+    val_sampler: DistributedSampler[int] = DistributedSampler(val_ds, num_replicas=w, rank=r, shuffle=False, drop_last=False)
     rng = torch.Generator()
     pin = ctx.device.type == "cuda"
     train_loader = clip_loader(train_ds, config.batch_size // w, train_sampler, config.workers,
@@ -342,7 +342,7 @@ def _warm(state: TrainState) -> None:
     share of the validation clips."""
     if not state.train_ds.cache:
         return
-    val_share = list(state.val_loader.sampler)  # type: ignore[arg-type]
+    val_share = list(state.val_loader.sampler)
     total = len(state.train_ds) + len(val_share)
     with tqdm(total=total, desc="reading frames", unit="clip", file=sys.stderr,
               disable=not (state.config.progress and state.ctx.is_main),

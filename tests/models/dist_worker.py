@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from stlstm.models.registry import PRESETS
+from stlstm.models.registry import STLSTM_PRESETS
 from stlstm.models.stlstm import STLSTMConfig
 from stlstm.models.train import main
 
@@ -55,7 +55,7 @@ def audit_writes(out_dir: Path, log_path: Path) -> None:
 
 def run_rank(argv: list[str], audit_dir: Path) -> int:
     """stlstm-train's main() as the rank the environment names."""
-    PRESETS["stlstm"][NODROP.preset] = NODROP
+    STLSTM_PRESETS[NODROP.preset] = NODROP
     out = Path(argv[argv.index("--out") + 1])
     audit_writes(out, Path(audit_dir) / f"rank{os.environ.get('RANK', '0')}.txt")
     return main(argv)
@@ -77,7 +77,7 @@ def free_port() -> int:
 
 
 def fork_ranks(argv: list[str], audit_dir: Path, world: int = 2, timeout_s: float = 600,
-               grace_s: float = 20.0) -> list[int]:
+               grace_s: float = 20.0) -> list[int | None]:
     """Run ``world`` ranks forked from this process; their exit codes, in rank order. As torchrun
     does, a rank that fails takes the others down (after ``grace_s``, time for them to stop on
     their own), and so does a run that outlasts ``timeout_s``."""

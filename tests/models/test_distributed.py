@@ -127,7 +127,7 @@ def test_epoch_seed_is_a_function_of_seed_epoch_and_rank():
     assert 0 <= epoch_seed(3, 4, 1) < 2**63
 
 
-def _bn() -> nn.Module:
+def _bn() -> nn.BatchNorm2d:
     torch.manual_seed(1)
     bn = nn.BatchNorm2d(3, momentum=0.3)
     with torch.no_grad():
@@ -138,21 +138,28 @@ def _bn() -> nn.Module:
 
 def test_sync_batchnorm_keeps_keys_and_is_plain_batchnorm_on_one_process():
     plain, synced = _bn(), sync_batchnorm(nn.Sequential(_bn()), torch.device("cpu"))
-    assert isinstance(synced[0], CpuSyncBatchNorm)
+    bn = synced.get_submodule("0")
+    assert isinstance(bn, CpuSyncBatchNorm)
     assert list(synced.state_dict()) == [f"0.{k}" for k in plain.state_dict()]
     x = torch.randn(6, 3, 4, 5) * 3 + 1
     assert torch.allclose(synced(x), plain(x), atol=1e-6)
-    assert torch.allclose(synced[0].running_var, plain.running_var)
+    np.testing.assert_allclose(_np_of(bn.running_var), _np_of(plain.running_var), rtol=1e-6)
+
+
+def _np_of(t: torch.Tensor | None) -> np.ndarray:
+    assert t is not None
+    return t.detach().numpy()
 
 
 def _bn_rank(rank: int, port: int, x: np.ndarray, gy: np.ndarray, results) -> None:
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
     bn = sync_batchnorm(_bn(), torch.device("cpu"))
+    assert isinstance(bn, CpuSyncBatchNorm)
     xt = torch.from_numpy(x).requires_grad_()
     y = bn(xt)
     (y * torch.from_numpy(gy)).sum().backward()
-    results.put((rank, y.detach().numpy(), xt.grad.numpy(), bn.weight.grad.numpy(),
-                 bn.bias.grad.numpy(), bn.running_mean.numpy(), bn.running_var.numpy()))
+    results.put((rank, y.detach().numpy(), _np_of(xt.grad), _np_of(bn.weight.grad),
+                 _np_of(bn.bias.grad), _np_of(bn.running_mean), _np_of(bn.running_var)))
     dist.destroy_process_group()
     os._exit(0)
 
@@ -182,9 +189,9 @@ def test_cpu_sync_batchnorm_over_two_ranks_equals_batchnorm_over_the_whole_batch
     assert [p.exitcode for p in procs] == [0, 0]
     (_, y0, gx0, gw0, gb0, rm0, rv0), (_, y1, gx1, gw1, gb1, rm1, rv1) = got
     np.testing.assert_allclose(np.concatenate([y0, y1]), y.detach().numpy(), atol=1e-5)
-    np.testing.assert_allclose(np.concatenate([gx0, gx1]), xt.grad.numpy(), atol=1e-5)
-    np.testing.assert_allclose(gw0 + gw1, ref.weight.grad.numpy(), atol=1e-4)
-    np.testing.assert_allclose(gb0 + gb1, ref.bias.grad.numpy(), atol=1e-4)
+    np.testing.assert_allclose(np.concatenate([gx0, gx1]), _np_of(xt.grad), atol=1e-5)
+    np.testing.assert_allclose(gw0 + gw1, _np_of(ref.weight.grad), atol=1e-4)
+    np.testing.assert_allclose(gb0 + gb1, _np_of(ref.bias.grad), atol=1e-4)
     for rm, rv in ((rm0, rv0), (rm1, rv1)):
-        np.testing.assert_allclose(rm, ref.running_mean.numpy(), atol=1e-6)
-        np.testing.assert_allclose(rv, ref.running_var.numpy(), atol=1e-5)
+        np.testing.assert_allclose(rm, _np_of(ref.running_mean), atol=1e-6)
+        np.testing.assert_allclose(rv, _np_of(ref.running_var), atol=1e-5)

@@ -50,7 +50,7 @@ def test_ranks_and_workers_cover_every_clip_exactly_once(comma_drives):
     batches = []
     parent = os.getpid()
     for rank in (0, 1):
-        sampler = DistributedSampler(streamed, num_replicas=2, rank=rank, shuffle=True, seed=7)
+        sampler: DistributedSampler[int] = DistributedSampler(streamed, num_replicas=2, rank=rank, shuffle=True, seed=7)
         sampler.set_epoch(3)
         by_worker: dict[int, list[int]] = {}
         for clips, targets, idx, (worker, pid, opened) in clip_loader(streamed, 4, sampler,
@@ -74,7 +74,7 @@ def test_epochs_shuffle_differently_and_reproducibly(comma_drives):
     ds = ClipDataset(comma_drives, clip_refs(comma_drives, 3), GEOM, 3, cache=False)
 
     def order(epoch: int) -> list[int]:
-        sampler = DistributedSampler(ds, num_replicas=1, rank=0, shuffle=True, seed=7)
+        sampler: DistributedSampler[int] = DistributedSampler(ds, num_replicas=1, rank=0, shuffle=True, seed=7)
         sampler.set_epoch(epoch)
         return [i for _, _, idx in clip_loader(ds, 5, sampler, workers=1) for i in idx.tolist()]
 

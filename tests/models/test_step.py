@@ -29,7 +29,7 @@ def _step(precision: str) -> tuple[float, list[torch.dtype], nn.Module]:
     torch.manual_seed(0)
     net = build_model("stlstm", "tiny").train()
     dtypes: list[torch.dtype] = []
-    net.dense.register_forward_hook(lambda _m, _i, out: dtypes.append(out.dtype))
+    net.get_submodule("dense").register_forward_hook(lambda _m, _i, out: dtypes.append(out.dtype))
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     clips, target = _batch()
     torch.manual_seed(1)  # the same dropout mask in both precisions

@@ -20,7 +20,7 @@ import torch
 
 from stlstm.export.cli import main as export_main
 from stlstm.models.checkpoint import load_checkpoint, read_checkpoint
-from stlstm.models.registry import PRESETS
+from stlstm.models.registry import STLSTM_PRESETS
 from stlstm.models.train import TrainConfig, train
 from tests.models.dist_worker import AUDIT_ENV, NODROP, fork_ranks
 
@@ -39,7 +39,7 @@ OUTPUTS = {"best.ckpt", "last.ckpt", "metrics.json", "val_plot.png"}
 
 @pytest.fixture()
 def nodrop(monkeypatch):
-    monkeypatch.setitem(PRESETS["stlstm"], NODROP.preset, NODROP)
+    monkeypatch.setitem(STLSTM_PRESETS, NODROP.preset, NODROP)
 
 
 def _one_process(out: Path, epochs: int, **kw) -> dict:
@@ -60,7 +60,7 @@ def _torchrun(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess, 
     return proc, _audit(audit)
 
 
-def _forked(tmp_path: Path, name: str, *args: str) -> tuple[list[int], dict]:
+def _forked(tmp_path: Path, name: str, *args: str) -> tuple[list[int | None], dict]:
     """The same ranks forked from this process (no second import of torch: quick)."""
     audit = tmp_path / f"audit-{name}"
     audit.mkdir()
