@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import types
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -130,6 +131,26 @@ def cpu_has_fast_bf16() -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+def _conv3d_in_fp32(self: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
+    with torch.autocast("cpu", enabled=False):
+        return nn.Conv3d.forward(self, x.float())
+
+
+def prepare_for_precision(net: nn.Module, device: torch.device, precision: str) -> nn.Module:
+    """``net`` adjusted for autocast where a backend needs it (in place; weights unchanged).
+
+    CPU bf16: every Conv3d runs in fp32. oneDNN's bf16 Conv3d backward (torch 2.13, CPU)
+    corrupts the heap for large inputs (the paper preset's (N, 8, 3, 160, 320) aborts the
+    process with "double free or corruption"; 128x256 and up fail, 100x200 works); the ST-LSTM's
+    Conv3D is about 1.5 % of its multiply-accumulates, so fp32 there costs little.
+    """
+    if device.type == "cpu" and precision == "bf16":
+        for m in net.modules():
+            if isinstance(m, nn.Conv3d):
+                m.forward = types.MethodType(_conv3d_in_fp32, m)  # type: ignore[method-assign]
+    return net
+
+
 @dataclass(frozen=True)
 class DistContext:
     """This process's place in a run: ranks, device, precision, and the backend (None: one
@@ -180,6 +201,9 @@ def start(device: str = "auto", precision: str = "fp32",
     kind = resolve_device(device, cuda_devices)
     dev = device_for(kind, ranks, cuda_devices)
     autocast_dtype(kind, precision)  # refuse fp16 on CPU before anything starts
+    if kind == "cuda" and precision == "bf16" and not torch.cuda.is_bf16_supported():
+        raise DistError(f"--precision bf16: {torch.cuda.get_device_name(dev)} has no bf16 "
+                        "(compute capability below 8.0); use --precision fp16")
     if ranks.world_size == 1:
         return DistContext(ranks, dev, precision, None)
     backend = backend_for(kind)

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stlstm.models.distributed import DistContext, start
+from stlstm.models.distributed import DistContext, prepare_for_precision, start
 from stlstm.models.registry import build_model, model_spec
 
 
@@ -82,6 +82,7 @@ def step_timing(model: str, preset: str | None, batch_size: int, device: str = "
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
     net = build_model(spec.model, spec.preset).to(ctx.device).train()
+    prepare_for_precision(net, ctx.device, precision)
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
     scaler = ctx.grad_scaler()
     shape = (batch_size, spec.clip_len, spec.height_px, spec.width_px, 3)

@@ -63,6 +63,7 @@ from stlstm.models.distributed import (
     cpu_has_fast_bf16,
     epoch_seed,
     gather_rows,
+    prepare_for_precision,
     settled,
     start,
     stop,
@@ -259,6 +260,7 @@ def _default_threads(ctx: DistContext) -> int:
 
 def _build_net(config: TrainConfig, ctx: DistContext) -> nn.Module:
     net = build_model(config.model, config.preset).to(ctx.device)
+    prepare_for_precision(net, ctx.device, config.precision)
     if ctx.distributed and config.sync_bn:
         net = sync_batchnorm(net, ctx.device)
     return net

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from stlstm.models.checkpoint import read_checkpoint
-from stlstm.models.distributed import DistContext
+from stlstm.models.distributed import DistContext, prepare_for_precision
 from stlstm.models.registry import build_model
 from stlstm.models.step import step_timing, train_step
 from stlstm.models.train import TrainConfig, train
@@ -72,3 +72,25 @@ def test_step_timing():
                                                                      "bf16", 1)
     assert len(t.step_seconds) == 3 and t.seconds_per_clip > 0
     assert t.peak_memory_bytes > 10**7 and t.peak_memory_kind == "process peak RSS"
+
+
+def test_cpu_bf16_runs_the_conv3d_in_fp32_at_the_paper_size():
+    """oneDNN's bf16 Conv3d backward aborts the process at (1, 8, 3, 160, 320) (torch 2.13):
+    under CPU bf16 the Conv3d runs in fp32, the rest of the model in bf16."""
+    conv = prepare_for_precision(nn.Sequential(nn.Conv3d(8, 3, 3)), torch.device("cpu"), "bf16")
+    x = torch.randn(1, 8, 3, 160, 320, requires_grad=True)
+    with DistContext(precision="bf16").autocast():
+        y = conv(x)
+    assert y.dtype == torch.float32
+    y.sum().backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all()
+    torch.manual_seed(0)
+    net = prepare_for_precision(build_model("stlstm", "tiny"), torch.device("cpu"), "bf16")
+    seen: dict[str, torch.dtype] = {}
+    for name in ("conv3d", "dense"):
+        net.get_submodule(name).register_forward_hook(
+            lambda _m, _i, out, name=name: seen.__setitem__(name, out.dtype))
+    with DistContext(precision="bf16").autocast():
+        net(_batch()[0])
+    assert seen == {"conv3d": torch.float32, "dense": torch.bfloat16}
+    assert list(net.state_dict()) == list(build_model("stlstm", "tiny").state_dict())
