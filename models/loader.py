@@ -32,7 +32,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 
 DEFAULT_PREFETCH_BATCHES = 2
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -182,10 +182,8 @@ def _dataset(args: argparse.Namespace) -> ClipDataset:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from stlstm.models.distributed import DistError
-    from stlstm.models.registry import UnknownModelError, model_spec
+    from stlstm.models.registry import model_spec
     from stlstm.models.step import step_timing
-    from stlstm.runtime.data.base import DataError
 
     args = parse_args(argv)
     try:
@@ -197,9 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             spec = model_spec(args.model, args.preset)
             step = step_timing(spec.model, spec.preset, args.batch_size, args.device,
                                args.precision, threads=args.threads)
-    except (LoaderError, DataError, UnknownModelError, DistError) as e:
-        print(f"stlstm-loader-bench: error: {e}", file=sys.stderr)
-        return 2
+    except StlstmError as e:
+        return exit_with("stlstm-loader-bench", e)
     g = ds.geometry
     print(f"{args.data}: {len(ds)} clips of {ds.clip_len} frames at {g.height_px}x{g.width_px}, "
           f"batch {args.batch_size}, {args.batches} batches, prefetch {args.prefetch}")
