@@ -55,18 +55,20 @@ class ModelCostError(StlstmError, RuntimeError):
 
 
 def node_flops(op_type: str, input_shapes: Sequence[Shape | None],
-               output_shapes: Sequence[Shape | None]) -> tuple[int, str]:
+               output_shapes: Sequence[Shape | None],
+               weight_shape: Shape | None = None) -> tuple[int, str]:
     """(FLOPs, category) of one node from its shapes; category "mac", "elementwise" or "none".
 
-    Conv-like: 2 * |out| * prod(W.shape[1:]) (W is (M, C/group, k...)). MatMul/Gemm-like:
-    2 * |out| * K with K = |A| / prod(A.shape[:-1]) for MatMul and |A| / out.shape[0] for Gemm.
+    Conv-like: 2 * |out| * prod(W.shape[1:]) (W is (M, C/group, k...); ``weight_shape`` when
+    given, else the profile's input at W's position). MatMul/Gemm-like: 2 * |out| * K with
+    K = |A| / prod(A.shape[:-1]) for MatMul and |A| / out.shape[0] for Gemm.
     """
     out = output_shapes[0] if output_shapes else None
     if out is None:
         return 0, "none"
     n_out = int(np.prod(out, dtype=np.int64)) if len(out) else 1
     if op_type in _CONV_WEIGHT_INPUT:
-        w = _get(input_shapes, _CONV_WEIGHT_INPUT[op_type])
+        w = weight_shape or _get(input_shapes, _CONV_WEIGHT_INPUT[op_type])
         if w is None or len(w) < 3:  # a prepacked weight is left out of a profile's shapes
             return 0, "mac"
         return 2 * n_out * int(np.prod(w[1:], dtype=np.int64)), "mac"
@@ -131,10 +133,11 @@ def graph_cost(path: str | Path) -> GraphCost:
             nodes = ort_profile.read_profile(sess.end_profiling()).nodes
         except (StlstmError, *ORT_ERRORS) as e:  # type: ignore[misc]  # a tuple, at run time
             raise ModelCostError(f"{path}: cannot run the graph to count its cost ({e})") from None
+    conv_weights = conv_weight_shapes(path)
     flops = mac = elem = integer = 0
     by_op: dict[str, int] = {}
     for n in nodes:
-        f, cat = node_flops(n.op_type, n.input_shapes, n.output_shapes)
+        f, cat = node_flops(n.op_type, n.input_shapes, n.output_shapes, conv_weights.get(n.name))
         flops += f
         mac += f if cat == "mac" else 0
         elem += f if cat == "elementwise" else 0
@@ -148,6 +151,28 @@ def graph_cost(path: str | Path) -> GraphCost:
         weight_count = -1  # unknown without onnx
     return GraphCost(str(path), flops, mac, elem, integer, weight_bytes, weight_count, len(nodes),
                      dict(sorted(by_op.items(), key=lambda kv: -kv[1])))
+
+
+def conv_weight_shapes(path: str | Path) -> dict[str, Shape]:
+    """Node name -> the dims of its convolution weight, for the conv-like nodes whose weight is
+    an initializer: onnxruntime's profile leaves a prepacked weight out of a node's input shapes
+    (QLinearConv always prepacks it). Needs ``onnx``; {} without it (such convolutions then
+    count 0 FLOPs)."""
+    try:
+        import onnx  # lazy: the export side's dependency, not the runtime's
+    except ImportError:
+        return {}
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception:  # noqa: BLE001 - onnx raises several unrelated types
+        return {}
+    dims = {t.name: tuple(int(d) for d in t.dims) for t in model.graph.initializer}
+    out: dict[str, Shape] = {}
+    for node in model.graph.node:
+        i = _CONV_WEIGHT_INPUT.get(node.op_type)
+        if i is not None and i < len(node.input) and node.input[i] in dims:
+            out[node.name] = dims[node.input[i]]
+    return out
 
 
 def initializer_size(path: str | Path) -> tuple[int, int]:

@@ -249,6 +249,32 @@ def test_stats_and_roofline_units():
     assert r.bound_by == "memory" and r.bound_ms == pytest.approx(4.0)
 
 
+def test_integer_convolution_flops_are_counted(tmp_path):
+    """onnxruntime's profile leaves QLinearConv's prepacked weight out of its shapes: the cost
+    count takes the weight's dims from the file, so an integer convolution costs what the same
+    float one does, on the integer units."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    def scalar(name, value, dtype):
+        return numpy_helper.from_array(np.array(value, dtype), name)
+
+    w = numpy_helper.from_array(np.ones((8, 4, 3, 3), np.int8), "w")
+    inits = [w, scalar("xs", 0.1, np.float32), scalar("xz", 0, np.uint8),
+             numpy_helper.from_array(np.full(8, 0.01, np.float32), "ws"),
+             numpy_helper.from_array(np.zeros(8, np.int8), "wz"), scalar("ys", 0.2, np.float32),
+             scalar("yz", 0, np.uint8)]
+    node = helper.make_node("QLinearConv", ["x", "xs", "xz", "w", "ws", "wz", "ys", "yz"], ["y"],
+                            name="conv", kernel_shape=[3, 3], pads=[1, 1, 1, 1])
+    graph = helper.make_graph(
+        [node], "qconv", [helper.make_tensor_value_info("x", TensorProto.UINT8, [1, 4, 6, 10])],
+        [helper.make_tensor_value_info("y", TensorProto.UINT8, [1, 8, 6, 10])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(model, tmp_path / "qconv.onnx")
+    cost = roofline.graph_cost(tmp_path / "qconv.onnx")
+    assert cost.flops == cost.mac_flops == cost.integer_flops == 2 * (8 * 6 * 10) * (4 * 3 * 3)
+
+
 def test_int8_gemm_probe_is_a_valid_onnx_model_and_measures():
     """The hand-written probe model (the runtime has no onnx package) passes onnx.checker and
     computes the integer product; its rate is a positive number."""
