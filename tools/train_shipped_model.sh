@@ -7,7 +7,9 @@
 #   runtime/assets/stlstm-edge.onnx               unrolled fp32 reference (names the split)
 #   runtime/assets/stlstm-edge.stream_head.onnx   streaming split, critical path
 #   runtime/assets/stlstm-edge.stream_tail.onnx   streaming split, after the command
-#   runtime/assets/stlstm-edge.int8.onnx          static QDQ INT8, only if it keeps its accuracy
+#   runtime/assets/stlstm-edge.int8.onnx          INT8 on the integer kernels (+ its streaming split
+#                                                 stlstm-edge.int8.stream_{head,tail}.onnx), only if
+#                                                 it keeps its accuracy (the exporter's 0.25 deg / 3 %)
 #   runtime/assets/stlstm-edge.json               training metrics + export report (parity,
 #                                                 split check, latency, INT8 before/after)
 # Knobs (environment): FRAMES, SEED, EPOCHS, MAX_MINUTES, THREADS, RUN_DIR, PYTHON;
@@ -36,7 +38,8 @@ if [ "${SKIP_TRAIN:-0}" != "1" ]; then
 fi
 
 echo "== exporting ${RUN_DIR}/best.ckpt -> ${OUT}"
-rm -f runtime/assets/stlstm-edge.int8.onnx
+rm -f runtime/assets/stlstm-edge.int8.onnx runtime/assets/stlstm-edge.int8.stream_head.onnx \
+    runtime/assets/stlstm-edge.int8.stream_tail.onnx
 status=0
 "$PY" -m stlstm.export.cli "${RUN_DIR}/best.ckpt" -o "$OUT" --expect-model stlstm \
     --expect-preset edge --data "$DATA" --int8 --threads "$THREADS" --report "$REPORT" \
