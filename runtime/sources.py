@@ -52,6 +52,7 @@ from stlstm.runtime.config import SourceConfig
 from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.data.spec import DataSpec, load_drives
+from stlstm.runtime.data.imagefile import read_image_rgb
 from stlstm.runtime.errors import StlstmError
 
 if TYPE_CHECKING:
@@ -294,10 +295,11 @@ class ImageFolderSource(FrameSource):
         if self._i >= len(self.files):
             raise EndOfSource
         path = self.files[self._i]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise SourceError(f"{path}: cannot decode the image (corrupt or not an image)")
-        image = self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), str(path))
+        try:
+            rgb = read_image_rgb(path)  # a file cut short is refused, not decoded half grey
+        except DataError as exc:
+            raise SourceError(str(exc)) from None
+        image = self._checked(rgb, str(path))
         frame = Frame(self._i, round(self._i * 1e9 / self.recorded_rate_hz), image)
         self._i += 1
         return frame

@@ -16,7 +16,7 @@ negated), and states the quantity, ``road_wheel_angle``: a model trained on it p
 road-wheel angle, which the runtime puts on the bus only with an explicit steering ratio.
 
 CSV fields, labels and file existence are checked at load; frames are read lazily with
-``cv2.imread`` (BGR -> RGB), and a corrupt JPEG or a frame that is not 320x160 raises DataError
+``imagefile.read_image_rgb`` (a JPEG cut short is refused, not half grey), and a corrupt JPEG or a frame that is not 320x160 raises DataError
 naming the file when it is read.
 """
 
@@ -30,11 +30,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from stlstm.runtime.angle import ROAD_WHEEL
 from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
+from stlstm.runtime.data.imagefile import read_image_rgb
 
 CSV_NAME = "driving_log.csv"
 IMG_DIR = "IMG"
@@ -131,7 +131,7 @@ def _read_rows(csv_path: Path, cfg: UdacityConfig) -> list[_Row]:
 
 
 class UdacityFrameReader:
-    """``read_frame`` of one Udacity Drive: frame i = ``cv2.imread(paths[i])`` as RGB."""
+    """``read_frame`` of one Udacity Drive: frame i = ``read_image_rgb(paths[i])``."""
 
     def __init__(self, paths: list[Path]):
         self.paths = paths
@@ -140,15 +140,13 @@ class UdacityFrameReader:
         if not 0 <= i < len(self.paths):
             raise DataError(f"Udacity drive: frame index {i} out of range [0, {len(self.paths)})")
         path = self.paths[i]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise DataError(f"{path}: cannot read image (missing, corrupt or not a JPEG)")
-        if bgr.shape[:2] != (NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX):
+        rgb = read_image_rgb(path)  # raises DataError for a missing, corrupt or cut file
+        if rgb.shape[:2] != (NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX):
             raise DataError(
                 f"{path}: expected a {NATIVE_WIDTH_PX}x{NATIVE_HEIGHT_PX} image, "
-                f"found {bgr.shape[1]}x{bgr.shape[0]}"
+                f"found {rgb.shape[1]}x{rgb.shape[0]}"
             )
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return rgb
 
 
 def _split_points(t_ns: np.ndarray, max_gap_s: float) -> list[int]:

@@ -105,7 +105,7 @@ def test_frames_read_lazily(tmp_path: Path) -> None:
     (drive,) = load_udacity(csv_path)
     (tmp_path / "IMG" / udacity_file_name(2 * 75)).write_bytes(b"not a jpeg")
     drive.read_frame(1)  # other frames still fine: nothing was decoded at load time
-    with pytest.raises(DataError, match=r"center_.*\.jpg: cannot read image"):
+    with pytest.raises(DataError, match=r"center_.*\.jpg: cannot decode the image"):
         drive.read_frame(2)
 
 
