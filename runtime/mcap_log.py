@@ -1,6 +1,6 @@
-"""The run's MCAP recorder (and its reader, for ``stlstm-replay`` and the tests).
+"""The run's MCAP recorder: a writer thread behind a bounded queue, so logging never blocks control.
 
-One chunked MCAP file per run. Topics (one message per loop step unless said otherwise):
+Chunked MCAP files, one per run (or several: rotation, below). Topics (one message per loop step unless said otherwise):
 
 - ``/camera/image``   ``foxglove.CompressedImage``: the source frame, JPEG (lossy, for people).
 - ``/model/input``    ``foxglove.RawImage``: the preprocessed model-input frame, lossless
@@ -26,16 +26,42 @@ capture times keep their exact spacing). Times inside the JSON bodies name their
 (``frame_t_ns``: the source's, ``*_ns`` durations and ``t_mono_ns``: monotonic).
 Non-finite numbers are written as ``null`` (JSON has no NaN).
 
-A chunk is closed at ``chunk_size_bytes`` or when ``tick()`` finds ``flush_period_s`` passed
-(the loop ticks every step and every idle period), so a killed process loses about a second.
+**Off the control path.** ``log_step`` / ``log_event`` / ``add_metadata`` only put an item on
+a bounded queue (``LogConfig.queue_records`` items) and return at once; a writer thread encodes
+(JPEG, JSON, protobuf) and writes. A full queue (a slow or stalled disk) drops the record and
+counts it (``LogStats.dropped``): never a command. An offline (unpaced) run may wait for room
+with ``wait_for_room`` before it takes its next frame, so it logs every step.
+
+**Files.** The first file is created exclusively (``O_EXCL``): an existing file is refused, and
+a generated default name (``LogConfig.auto_name``: ``logs/run-<time>-000.mcap``) moves to
+``run-<time>_2-000.mcap`` etc. when another run took it in the same second. With
+``max_file_mb`` a file that reaches that size is finished and the next one started:
+``<stem>-001.mcap``, ``-002``... (a stem ending in ``-000`` counts on from it); each file has the
+schemas, channels and every metadata record again, so each stands alone, and the writer's
+in-memory chunk index (which grows with every chunk) is bounded by the file size.
+
+**Failures.** Before the first file, a folder with less than ``min_free_mb`` free (or a path
+that cannot be created) raises :class:`LogSetupError` (one line). During the run the free space
+is checked at every flush: below ``min_free_mb`` the file is finished cleanly and logging
+stops; a write error (``ENOSPC``, ``EIO``...) stops logging at once, the file keeping what was
+written (every complete chunk reads back; the reader says it is truncated). Either way the
+run goes on steering; ``on_error(message)`` is called once (the CLI prints it and may stop
+the run) and the message is in ``stats.error``.
+
+A chunk is closed at ``chunk_size_bytes`` or every ``flush_period_s`` (the writer thread's
+clock), so a killed process loses about a second.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-import struct
+import os
+import shutil
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,14 +72,6 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from google.protobuf.message import DecodeError
-from google.protobuf.message import Message as ProtoMessage
-from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel as McapChannel
-from mcap.records import Message as McapMessage
-from mcap.records import Metadata as McapMetadata
-from mcap.records import Schema as McapSchema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -113,77 +131,354 @@ _PROTO_TOPICS: dict[str, type[ProtoMessage]] = {
     TOPIC_IMAGE: CompressedImage, TOPIC_MODEL_INPUT: RawImage, TOPIC_LOG: Log}
 
 
+PROTO_TOPICS = _PROTO_TOPICS  # topic -> protobuf class (the reader decodes with it)
+MAX_NAME_TRIES = 100
+_STOP = object()
+
+
+class LogSetupError(StlstmError, OSError):
+    """The log cannot be started: a path that exists or cannot be created, too little space."""
+
+
+@dataclass
+class LogStats:
+    """What the recorder did (read from any thread; the writer thread updates it)."""
+
+    records: int = 0  # steps written
+    messages: int = 0  # MCAP messages written, all files
+    dropped: int = 0  # steps not logged: the queue was full (the writer could not keep up)
+    lost: int = 0  # steps not logged because logging had stopped (error, disk full)
+    bytes_written: int = 0  # all files, as finished or as far as written
+    files: list[str] = field(default_factory=list)
+    error: str | None = None  # why logging stopped, if it did
+
+    def format(self) -> str:
+        files = self.files[0] if len(self.files) == 1 else (
+            f"{len(self.files)} files {self.files[0]} .. {Path(self.files[-1]).name}"
+            if self.files else "no file")
+        text = (f"{files}, {self.records} steps, {self.bytes_written / 1e6:.1f} MB, "
+                f"dropped {self.dropped}")
+        if self.error:
+            text += f"; logging stopped ({self.lost} steps not logged): {self.error}"
+        return text
+
+
+def open_new_file(path: Path) -> BinaryIO:
+    """Create ``path`` exclusively for writing (raises FileExistsError if it exists)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    return os.fdopen(fd, "wb")
+
+
+def free_bytes(folder: Path) -> int:
+    """Free space (bytes) for an unprivileged writer on the file system of ``folder``."""
+    return shutil.disk_usage(folder).free
+
+
+def rotated_path(first: Path, index: int) -> Path:
+    """File ``index`` (1, 2, ...) after ``first``: ``<stem>-NNN<suffix>`` (a stem ending in
+    ``-000`` counts on from it)."""
+    stem = first.stem.removesuffix("-000")
+    return first.with_name(f"{stem}-{index:03d}{first.suffix}")
+
+
+def default_log_path(folder: str | Path = "logs", now: float | None = None) -> Path:
+    """``FOLDER/run-<local time>-000.mcap`` (use with ``LogConfig.auto_name``)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    return Path(folder) / f"run-{stamp}-000.mcap"
+
+
+class _Queue:
+    """A bounded FIFO between the loop and the writer thread: ``put`` never blocks."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: deque[Any] = deque()
+        self._cond = threading.Condition()
+
+    def put(self, item: Any, force: bool = False) -> bool:
+        """Append ``item``; False (and nothing queued) when full, unless ``force``."""
+        with self._cond:
+            if len(self._items) >= self.size and not force:
+                return False
+            self._items.append(item)
+            self._cond.notify_all()
+            return True
+
+    def get(self, timeout_s: float) -> Any:
+        """The oldest item, or None after ``timeout_s``."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(max(timeout_s, 0.0))
+            if not self._items:
+                return None
+            item = self._items.popleft()
+            self._cond.notify_all()
+            return item
+
+    def wait_for_room(self, timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self._items) < self.size, timeout_s)
+
+
 class McapLogger:
-    """Writes one run's MCAP file (a context manager: leaving it finishes the file)."""
+    """Writes one run's MCAP file(s) from a thread (a context manager: leaving it drains the
+    queue and finishes the file). See the module doc for files, rotation and failures.
+
+    ``opener(path)`` creates a file for writing (default: exclusively); ``free_bytes(folder)``
+    measures free space; ``on_error(message)`` is told once, from the writer thread, that
+    logging stopped. Raises LogSetupError from ``__enter__``.
+    """
 
     def __init__(self, path: str | Path, config: LogConfig,
                  clock_ns: Callable[[], int] = time.time_ns,
-                 mono_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 mono_ns: Callable[[], int] = time.monotonic_ns,
+                 opener: Callable[[Path], BinaryIO] = open_new_file,
+                 free_bytes: Callable[[Path], int] = free_bytes,
+                 on_error: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
         self.config = config
         self._clock_ns, self._mono_ns = clock_ns, mono_ns
+        self._opener, self._free_bytes, self._on_error = opener, free_bytes, on_error
+        self._queue = _Queue(config.queue_records)
+        self._thread: threading.Thread | None = None
         self._stream: BinaryIO | None = None
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
-        self._last_flush_ns = 0
-        self._epoch_minus_mono_ns = 0
-        self.messages = 0
+        self._metadata: dict[str, dict[str, str]] = {}  # written into every file
+        self._file_start_bytes = 0
+        self.stats = LogStats()
 
-    def __enter__(self) -> Self:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream = open(self.path, "wb")
-        self._writer = writer = Writer(self._stream, chunk_size=self.config.chunk_size_bytes,
-                                       compression=_COMPRESSION[self.config.compression])
-        writer.start(profile="", library=f"stlstm {package_version()}")
+    # -------------------------------------------------------------- the loop's side
+
+    @property
+    def messages(self) -> int:
+        return self.stats.messages
+
+    @property
+    def error(self) -> str | None:
+        return self.stats.error
+
+    def __enter__(self):
+        folder = self.path.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LogSetupError(f"{self.path}: cannot create its folder {folder}: "
+                                f"{exc.strerror or exc}") from None
+        self._check_space_at_start(folder)
+        self._open_first()
+        self._thread = threading.Thread(target=self._run, name="stlstm-log", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write what is queued, finish the file and stop the thread; safe to call twice.
+
+        A writer stuck in the kernel for longer than ``timeout_s`` is left behind (daemon):
+        the file then keeps what reached it.
+        """
+        if self._thread is None:
+            return
+        thread, self._thread = self._thread, None
+        self._queue.put(_STOP, force=True)
+        thread.join(timeout_s)
+        if thread.is_alive() and self.stats.error is None:
+            self.stats.error = f"the log writer did not finish within {timeout_s:g} s"
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record, written into the current file and every later one (the same
+        name again with the same content is written once)."""
+        record = {k: str(v) for k, v in data.items()}
+        if self._metadata.get(name) == record:
+            return
+        self._metadata[name] = record
+        self._queue.put(("metadata", name, record), force=True)
+
+    def log_step(self, rec: StepRecord) -> bool:
+        """Queue one loop step (see the module doc); False when it was dropped. Never blocks.
+
+        The record must not change afterwards (``model_input`` a copy, not a view)."""
+        if self.stats.error is not None:
+            self.stats.lost += 1
+            return False
+        if not self._queue.put(("step", self._clock_ns(), rec)):
+            self.stats.dropped += 1
+            return False
+        return True
+
+    def log_event(self, level: str, message: str) -> bool:
+        """Queue a ``foxglove.Log`` record (level: debug, info, warning, error)."""
+        return self._queue.put(("event", self._clock_ns(), level, message))
+
+    def wait_for_room(self, timeout_s: float) -> bool:
+        """Wait until a step can be queued (offline runs only, never the control path)."""
+        return self.stats.error is not None or self._queue.wait_for_room(timeout_s)
+
+    # -------------------------------------------------------------- the writer thread
+
+    def _run(self) -> None:
+        period_ns = int(self.config.flush_period_s * 1e9)
+        next_flush = self._mono_ns() + period_ns
+        while True:
+            item = self._queue.get((next_flush - self._mono_ns()) / 1e9)
+            if item is _STOP:
+                break
+            if self.stats.error is not None:
+                self.stats.lost += item is not None and item[0] == "step"
+                continue
+            try:
+                if item is not None:
+                    self._write_item(item)
+                if self._mono_ns() >= next_flush:
+                    self._writer.flush()
+                    next_flush = self._mono_ns() + period_ns
+                    self._check_space()
+                self._maybe_rotate()
+            except OSError as exc:
+                self._fail(f"{self._current}: write failed: {exc.strerror or exc}", finish=False)
+            except Exception as exc:  # noqa: BLE001 - a bug must stop logging, not steering
+                self._fail(f"{self._current}: log writer error: {exc!r}", finish=False)
+        if self.stats.error is None:
+            try:
+                self._finish_file()
+            except OSError as exc:
+                self._fail(f"{self._current}: finishing the file failed: "
+                           f"{exc.strerror or exc}", finish=False)
+
+    def _write_item(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "step":
+            self._write_step(item[2], item[1])
+            self.stats.records += 1
+        elif kind == "event":
+            self._write_event(item[1], item[2], item[3])
+        else:
+            self._writer.add_metadata(item[1], item[2])
+
+    @property
+    def _current(self) -> str:
+        return self.stats.files[-1] if self.stats.files else str(self.path)
+
+    def _fail(self, message: str, finish: bool) -> None:
+        """Stop logging: say why once; ``finish``: the file can still be finished cleanly."""
+        if self.stats.error is not None:
+            return
+        self.stats.error = message
+        with contextlib.suppress(OSError, ValueError):
+            if finish:
+                self._finish_file()
+            else:
+                self._abandon_file()
+        if self._on_error is not None:
+            self._on_error(message)
+
+    def _check_space_at_start(self, folder: Path) -> None:
+        try:
+            free = self._free_bytes(folder)
+        except OSError as exc:
+            raise LogSetupError(f"{folder}: cannot check free space: {exc.strerror}") from None
+        if free < self.config.min_free_mb * 1e6:
+            raise LogSetupError(f"{folder}: {free / 1e6:.0f} MB free, below the "
+                                f"{self.config.min_free_mb:g} MB the log needs (--min-free-mb); "
+                                f"free space or pass --no-mcap")
+
+    def _check_space(self) -> None:
+        free = self._free_bytes(Path(self._current).parent)
+        if free < self.config.min_free_mb * 1e6:
+            self._fail(f"{Path(self._current).parent}: {free / 1e6:.0f} MB free, below "
+                       f"--min-free-mb {self.config.min_free_mb:g}; the log is finished at "
+                       f"{self._current}", finish=True)
+
+    def _maybe_rotate(self) -> None:
+        limit = self.config.max_file_mb
+        if self._writer is None or limit is None:
+            return
+        if self._stream.tell() - self._file_start_bytes >= limit * 1e6:
+            self._finish_file()
+            self._open(self._next_path())
+
+    # -------------------------------------------------------------- files
+
+    def _open_first(self) -> None:
+        path = self.path
+        for attempt in range(1, MAX_NAME_TRIES + 1):
+            try:
+                self._open(path)
+                return
+            except FileExistsError:
+                if not self.config.auto_name:
+                    raise LogSetupError(f"{path}: exists; choose a new --mcap file (a run log "
+                                        f"is never overwritten)") from None
+                stem = self.path.stem
+                base = stem.removesuffix("-000")
+                tail = "-000" if stem.endswith("-000") else ""
+                path = self.path.with_name(f"{base}_{attempt + 1}{tail}{self.path.suffix}")
+            except OSError as exc:
+                raise LogSetupError(f"{path}: cannot create the log: "
+                                    f"{exc.strerror or exc}") from None
+        raise LogSetupError(f"{self.path}: {MAX_NAME_TRIES} runs already logged under this name")
+
+    def _next_path(self) -> Path:
+        first = Path(self.stats.files[0])
+        n = len(self.stats.files)
+        while True:
+            candidate = rotated_path(first, n)
+            if not candidate.exists():
+                return candidate
+            n += 1
+
+    def _open(self, path: Path) -> None:
+        """Start a file: header, schemas, channels, every metadata record so far."""
+        stream = self._opener(path)
+        self._stream = stream
+        self._file_start_bytes = 0
+        self.stats.files.append(str(path))
+        self._writer = Writer(stream, chunk_size=self.config.chunk_size_bytes,
+                              compression=_COMPRESSION[self.config.compression])
+        self._writer.start(profile="", library=f"stlstm {package_version()}")
+        self._channels = {}
         for topic, (name, props) in _JSON_SCHEMAS.items():
             schema = {"title": name, "type": "object", "properties": props}
             sid = writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
             self._channels[topic] = writer.register_channel(topic, "json", sid)
         for topic, cls in _PROTO_TOPICS.items():
             fds = build_file_descriptor_set(cls).SerializeToString()
-            sid = writer.register_schema(cls.DESCRIPTOR.full_name, "protobuf", fds)
-            self._channels[topic] = writer.register_channel(topic, "protobuf", sid)
-        self._last_flush_ns = self._mono_ns()
-        self._epoch_minus_mono_ns = self._clock_ns() - self._last_flush_ns
-        return self
+            sid = self._writer.register_schema(cls.DESCRIPTOR.full_name, "protobuf", fds)
+            self._channels[topic] = self._writer.register_channel(topic, "protobuf", sid)
+        for name, record in self._metadata.items():
+            self._writer.add_metadata(name, record)
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        """Finish the file (summary, indexes, footer) and close it; safe to call twice."""
-        if self._writer is not None:
-            writer, self._writer = self._writer, None
-            writer.finish()
-        if self._stream is not None:
-            stream, self._stream = self._stream, None
-            stream.close()
-
-    def _open_writer(self) -> Writer:
+    def _finish_file(self) -> None:
         if self._writer is None:
-            raise RuntimeError(f"{self.path}: McapLogger used outside its with-block")
-        return self._writer
+            return
+        writer, self._writer = self._writer, None
+        try:
+            writer.finish()
+            self._stream.flush()
+        finally:
+            self.stats.bytes_written += self._stream.tell()
+            self._stream.close()
 
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._open_writer().add_metadata(name, {k: str(v) for k, v in data.items()})
+    def _abandon_file(self) -> None:
+        """Close after a write error without finishing (the summary would fail too)."""
+        self._writer = None
+        try:
+            self.stats.bytes_written += self._stream.tell()
+        finally:
+            self._stream.close()
 
-    def tick(self) -> None:
-        """Close the open chunk and flush to the OS when ``flush_period_s`` has passed."""
-        now = self._mono_ns()
-        if now - self._last_flush_ns >= self.config.flush_period_s * 1e9:
-            self._open_writer().flush()
-            self._last_flush_ns = now
+    # -------------------------------------------------------------- encoding
 
-    def log_event(self, level: str, message: str) -> None:
-        """A ``foxglove.Log`` record (level: debug, info, warning, error)."""
-        t_ns = self._clock_ns()
+    def _write_event(self, t_ns: int, level: str, message: str) -> None:
         msg = Log(level=_LEVELS[level], message=message, name=LOG_NAME)
         msg.timestamp.FromNanoseconds(t_ns)
         self._write(TOPIC_LOG, msg.SerializeToString(), t_ns)
 
-    def log_step(self, rec: StepRecord) -> None:
+    def _write_step(self, rec: StepRecord, t_ns: int) -> None:
         """Everything about one loop step (see the module doc for the topics)."""
-        t_ns = self._clock_ns()
         if rec.frame is not None:
             capture = rec.frame.capture_ns
             stamp_ns = capture + self._epoch_minus_mono_ns if capture else t_ns
@@ -213,7 +508,7 @@ class McapLogger:
             "dropped_since_last": rec.dropped_since_last, "can_errors": rec.can_errors,
             "can_reopens": rec.can_reopens, "latency_ms": _num(rec.timings.latency_ns / 1e6)})
         for level, text in rec.events:
-            self.log_event(level, text)
+            self._write_event(t_ns, level, text)
 
     def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int, stamp_ns: int) -> None:
         bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
@@ -238,81 +533,13 @@ class McapLogger:
     def _json(self, topic: str, t_ns: int, body: dict[str, Any]) -> None:
         self._write(topic, json.dumps(body, allow_nan=False).encode(), t_ns)
 
-    def _write(self, topic: str, data: bytes, t_ns: int, publish_ns: int | None = None) -> None:
-        self._open_writer().add_message(self._channels[topic], log_time=t_ns, data=data,
-                                        publish_time=t_ns if publish_ns is None else publish_ns,
-                                        sequence=self.messages)
-        self.messages += 1
+    def _write(self, topic: str, data: bytes, t_ns: int) -> None:
+        self._writer.add_message(self._channels[topic], log_time=t_ns, data=data,
+                                 publish_time=t_ns, sequence=self.stats.messages)
+        self.stats.messages += 1
 
 
 def _num(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
-@dataclass
-class LogContents:
-    """A run's MCAP read back: metadata records and decoded messages per topic, in log order.
-
-    JSON topics decode to dicts, Foxglove topics to their protobuf messages. ``truncated``: the
-    file ends early (a killed process); everything up to its last complete chunk is here.
-    """
-
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    messages: dict[str, list[Any]] = field(default_factory=dict)
-    truncated: bool = False
-
-    def topic(self, name: str) -> list[Any]:
-        return self.messages.get(name, [])
-
-
-class LogReadError(StlstmError, ValueError):
-    """An MCAP file that cannot be read back."""
-
-
-def read_log(path: str | Path, skip_topics: frozenset[str] = frozenset()) -> LogContents:
-    """Read a run log sequentially (a finished file, or one a killed process left behind).
-
-    Messages of ``skip_topics`` are not kept (replay skips the JPEGs). Raises LogReadError
-    naming the file when it is not MCAP or is damaged inside.
-    """
-    proto = {cls.DESCRIPTOR.full_name: cls for cls in _PROTO_TOPICS.values()}
-    out = LogContents()
-    schemas: dict[int, McapSchema] = {}
-    channels: dict[int, McapChannel] = {}
-    try:
-        with open(path, "rb") as f:
-            for record in StreamReader(f).records:
-                if isinstance(record, McapSchema):
-                    schemas[record.id] = record
-                elif isinstance(record, McapChannel):
-                    channels[record.id] = record
-                elif isinstance(record, McapMetadata):
-                    out.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, McapMessage):
-                    channel = channels[record.channel_id]
-                    if channel.topic in skip_topics:
-                        continue
-                    schema = schemas.get(channel.schema_id)
-                    out.messages.setdefault(channel.topic, []).append(
-                        _decode(channel, schema, record.data, proto))
-    except EndOfFile:
-        out.truncated = True
-    except OSError as exc:
-        raise LogReadError(f"{path}: cannot read: {exc.strerror}") from None
-    except (McapError, DecodeError, ValueError, KeyError, struct.error) as exc:
-        raise LogReadError(f"{path}: not a readable MCAP file: {exc!r}") from None
-    return out
-
-
-def _decode(channel: McapChannel, schema: McapSchema | None, data: bytes,
-            proto: dict[str, Any]) -> Any:
-    if channel.message_encoding == "json":
-        return json.loads(data)
-    if schema is not None and schema.name in proto:
-        return proto[schema.name].FromString(data)
-    return data
-
-
-def raw_image_array(msg: RawImage) -> np.ndarray:
-    """A logged ``foxglove.RawImage`` (rgb8/bgr8) as an (H, W, 3) uint8 array."""
-    return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3)

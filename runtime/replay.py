@@ -34,6 +34,7 @@ from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig, envelope_from_flat
 from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
 from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.log_reader import LogContents, LogReadError, raw_image_array, read_log
 from stlstm.runtime.loop import STAGE_AFTER_SEND, STAGE_INFER
 from stlstm.runtime.mcap_log import (
     METADATA_LOOP,
@@ -43,9 +44,6 @@ from stlstm.runtime.mcap_log import (
     TOPIC_IMAGE,
     TOPIC_MODEL_INPUT,
     TOPIC_MODEL_OUTPUT,
-    LogContents,
-    raw_image_array,
-    read_log,
 )
 from stlstm.runtime.model_file import LoadedModel, load_model
 from stlstm.runtime.preprocess import FrameGeometry

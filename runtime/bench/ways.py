@@ -39,8 +39,9 @@ from stlstm.runtime.contract import GRAPH_UNROLLED, ModelContract
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.log_reader import read_log
 from stlstm.runtime.loop import RunSummary, run_loop
-from stlstm.runtime.mcap_log import METADATA_MODEL, TOPIC_MODEL_OUTPUT, McapLogger, read_log
+from stlstm.runtime.mcap_log import TOPIC_MODEL_OUTPUT, McapLogger
 from stlstm.runtime.model_file import LoadedModel, load_model, read_graph_file
 from stlstm.runtime.preprocess import FrameGeometry
 from stlstm.runtime.sources import DriveSource
@@ -311,15 +312,15 @@ def run_pass(model: LoadedModel, drive: Drive, rate_hz: float, log_images: bool,
         sender, listener, dbc = stack.enter_context(_virtual_can(channel))
         logger = None
         if mcap_path is not None:
+            mcap_path.unlink(missing_ok=True)  # the bench's own file from an earlier run
             logger = stack.enter_context(McapLogger(mcap_path, LogConfig(path=str(mcap_path))))
-            logger.add_metadata(METADATA_MODEL, model.metadata_record())
         source = stack.enter_context(DriveSource([drive], rate_hz=rate_hz, name=drive.name))
         _drain(listener, dbc.command.frame_id)
         cpu0, t0 = _cpu_s(), time.perf_counter()
         summary = run_loop(loop_config, source, model, sender, logger)
         wall_s, cpu_s = time.perf_counter() - t0, _cpu_s() - cpu0
         received = _drain(listener, dbc.command.frame_id)
-        messages = logger.messages if logger is not None else 0
+    messages = logger.messages if logger is not None else 0  # the writer thread has finished
     if summary.error is not None:
         raise BenchError(f"{model.unrolled.path}: the loop stopped: {summary.error}")
     outputs: dict[int, float] = {}

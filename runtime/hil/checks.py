@@ -30,6 +30,7 @@ from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from stlstm.runtime.config import CanConfig, LogConfig, SessionConfig
 from stlstm.runtime.contract import ContractError, ModelContract
 from stlstm.runtime.envelope import HARD_FAULTS, Fault, State
+from stlstm.runtime.log_reader import LogContents, raw_image_array
 from stlstm.runtime.mcap_log import (
     METADATA_MODEL,
     TOPIC_CAN_TX,
@@ -37,8 +38,6 @@ from stlstm.runtime.mcap_log import (
     TOPIC_MODEL_INPUT,
     TOPIC_MODEL_OUTPUT,
     TOPIC_TIMING,
-    LogContents,
-    raw_image_array,
 )
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.replay import ReplayError, replay

@@ -33,7 +33,6 @@ import dataclasses
 import json
 import os
 import signal
-import struct
 import subprocess
 import sys
 import threading
@@ -46,12 +45,6 @@ from typing import Any
 import can
 import cv2
 import numpy as np
-from foxglove_schemas_protobuf.Log_pb2 import Log
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from google.protobuf.message import DecodeError
-from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH
@@ -60,7 +53,8 @@ from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.data.udacity import UdacityConfig
 from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.hil.checks import FAIL, PASS, SKIP, Analysis, Check, analyse
-from stlstm.runtime.mcap_log import TOPIC_LOG, TOPIC_MODEL_INPUT, TOPIC_STATUS, LogContents
+from stlstm.runtime.log_reader import LogContents, LogMessage, LogReader, LogReadError
+from stlstm.runtime.mcap_log import TOPIC_LOG, TOPIC_STATUS
 from stlstm.runtime.model_file import read_graph_file
 from stlstm.runtime.session import ModelFileError
 
@@ -448,49 +442,33 @@ def _stop_process(proc: subprocess.Popen) -> None:
 def read_log_tolerant(path: Path) -> tuple[LogContents, bool, list[str]]:
     """Read an MCAP log that may be cut short (a killed runtime): every complete step.
 
-    Returns (contents, complete, log texts). Messages after the last ``/status`` (the last
-    message of a step) are dropped, so every kept step is whole.
+    Streams it with the runtime's one reader (``log_reader.LogReader``). Returns (contents,
+    complete, log texts). Messages after the last ``/status`` (the last message of a step) are
+    dropped, so every kept step is whole; a damaged file keeps what came before the damage.
     """
     out = LogContents()
-    channels: dict[int, tuple[str, str]] = {}
-    schemas: dict[int, str] = {}
-    ordered: list[tuple[str, Any]] = []
+    pending: list[LogMessage] = []  # the step being read, kept once its /status arrives
+    texts: list[str] = []
     complete = True
+    reader = LogReader(path)
     try:
-        with open(path, "rb") as f:
-            for record in StreamReader(f, emit_chunks=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Channel):
-                    channels[record.id] = (record.topic, record.message_encoding)
-                elif isinstance(record, Metadata):
-                    out.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Message) and record.channel_id in channels:
-                    topic, encoding = channels[record.channel_id]
-                    ordered.append((topic, _decode(topic, encoding, record.data)))
-    except (McapError, struct.error, ValueError, EOFError, DecodeError):
-        complete = False  # cut short: keep what was read
-    except OSError as exc:
-        raise HilError(f"{path}: cannot read the run's log: {exc}") from None
-    last_status = max((i for i, (t, _) in enumerate(ordered) if t == TOPIC_STATUS), default=-1)
-    texts = []
-    for topic, value in ordered[: last_status + 1]:
-        if topic == TOPIC_LOG:
-            texts.append(value.message)
-        out.messages.setdefault(topic, []).append(value)
+        with reader:
+            for message in reader:
+                pending.append(message)
+                if message.topic == TOPIC_STATUS:
+                    for kept in pending:
+                        out.add(kept)
+                        if kept.topic == TOPIC_LOG:
+                            texts.append(kept.value.message)
+                    pending = []
+        complete = not reader.truncated
+    except LogReadError as exc:
+        if not Path(path).is_file():
+            raise HilError(f"{path}: cannot read the run's log: {exc}") from None
+        complete = False  # damaged: keep what was read
+    out.metadata = reader.metadata
+    out.truncated = not complete
     return out, complete, texts
-
-
-def _decode(topic: str, encoding: str, data: bytes) -> Any:
-    if encoding == "json":
-        return json.loads(data)
-    if topic == TOPIC_MODEL_INPUT:
-        return RawImage.FromString(data)
-    if topic == TOPIC_LOG:
-        return Log.FromString(data)
-    return data
-
-
 
 
 # ---------------------------------------------------------------- the bench

@@ -28,6 +28,7 @@ from stlstm.runtime.config import (
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
+from stlstm.runtime.log_reader import LogContents, read_log
 from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.mcap_log import (
     TOPIC_CAN_TX,
@@ -38,9 +39,7 @@ from stlstm.runtime.mcap_log import (
     TOPIC_MODEL_OUTPUT,
     TOPIC_STATUS,
     TOPIC_TIMING,
-    LogContents,
     McapLogger,
-    read_log,
 )
 from stlstm.runtime.model_file import LoadedModel, load_model
 from stlstm.runtime.replay import replay
@@ -58,7 +57,7 @@ from tests.runtime_helpers import (
 )
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
-PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e6,
+PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e5,
                             stale_after_periods=100.0, recover_after_frames=3)
 HALF_LSB = 0.005
 
@@ -170,7 +169,7 @@ class FreezingDrive(DriveSource):
 def test_frozen_source_goes_inactive_then_recovers(tmp_path):
     path = write_mean_model(tmp_path / "m", stream=True)
     drive = make_drive(level_frames(ramp_levels(20)))
-    envelope = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e6,
+    envelope = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e5,
                               stale_after_periods=3.0, recover_after_frames=3)
     r = run(tmp_path, path, FreezingDrive(drive, at=8, freeze_s=0.6), envelope=envelope)
     cmds = commands(r)

@@ -1,8 +1,14 @@
-"""The MCAP recorder: topics and schemas, metadata, chunk flushing, reading back."""
+"""The MCAP recorder: topics and schemas, metadata, its writer thread (flush period, a stalled
+or full disk, low free space), rotation, unique names, bad paths, reading back."""
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +16,7 @@ import pytest
 from stlstm.runtime.can_tx import SentFrame, TxResult
 from stlstm.runtime.config import LogConfig
 from stlstm.runtime.envelope import Command, Fault, State
+from stlstm.runtime.log_reader import LogReadError, raw_image_array, read_log
 from stlstm.runtime.loop import StepRecord, StepTimings
 from stlstm.runtime.mcap_log import (
     TOPIC_CAN_TX,
@@ -20,10 +27,9 @@ from stlstm.runtime.mcap_log import (
     TOPIC_MODEL_OUTPUT,
     TOPIC_STATUS,
     TOPIC_TIMING,
-    LogReadError,
+    LogSetupError,
     McapLogger,
-    raw_image_array,
-    read_log,
+    open_new_file,
 )
 from stlstm.runtime.sources import Frame
 
@@ -69,29 +75,144 @@ def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
     assert contents.topic(TOPIC_LOG)[0].message == "something happened"
 
 
-def test_tick_closes_a_chunk_so_a_killed_process_keeps_it(tmp_path):
+def wait_until(predicate, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+def test_a_flush_period_closes_a_chunk_so_a_killed_process_keeps_it(tmp_path):
     path = tmp_path / "killed.mcap"
-    now = [0]
-    log = McapLogger(path, LogConfig(path=str(path), flush_period_s=1.0),
-                     mono_ns=lambda: now[0]).__enter__()
+    log = McapLogger(path, LogConfig(path=str(path), flush_period_s=0.05)).__enter__()
     for i in range(4):
-        log.log_step(record(i))
-    log.tick()  # less than a second: nothing forced out
-    before = path.read_bytes()
-    now[0] = int(1.1e9)
-    log.tick()
-    after = path.read_bytes()  # as if the process were killed here (no finish())
-    assert len(after) > len(before)
+        assert log.log_step(record(i))
+    wait_until(lambda: log.stats.records == 4 and path.stat().st_size > 2000)
+    time.sleep(0.2)  # the writer thread's flush period passes
     killed = tmp_path / "copy.mcap"
-    killed.write_bytes(after)
+    killed.write_bytes(path.read_bytes())  # as if the process were killed here (no finish())
     partial = read_log(killed)
     assert partial.truncated and len(partial.topic(TOPIC_COMMAND)) == 4
-    log.log_step(record(4))  # not flushed: lost if killed now
-    killed.write_bytes(path.read_bytes())
-    assert len(read_log(killed).topic(TOPIC_COMMAND)) == 4
     log.close()
     complete = read_log(path)
-    assert not complete.truncated and len(complete.topic(TOPIC_COMMAND)) == 5
+    assert not complete.truncated and len(complete.topic(TOPIC_COMMAND)) == 4
+
+
+class SlowFile:
+    """A real file whose writes wait for ``go`` (a stalled disk), or fail with ENOSPC once
+    ``space`` bytes are written (a full disk)."""
+
+    def __init__(self, path, go: threading.Event | None = None, space: int | None = None):
+        self._f = open_new_file(path)
+        self.go, self.space, self.written = go, space, 0
+
+    def write(self, data) -> int:
+        if self.go is not None:
+            self.go.wait()
+        if self.space is not None and self.written + len(data) > self.space:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.written += len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
+    path, go = tmp_path / "stall.mcap", threading.Event()
+    go.set()
+    log = McapLogger(path, LogConfig(path=str(path), queue_records=5),
+                     opener=lambda p: SlowFile(p, go=go))
+    with log:
+        go.clear()  # the disk stalls once the file is started
+        start = time.monotonic()
+        results = [log.log_step(record(i)) for i in range(30)]
+        assert time.monotonic() - start < 5.0  # generous: 30 puts on a loaded machine
+        assert not all(results) and log.stats.dropped == results.count(False) >= 20
+        go.set()
+    contents = read_log(path)
+    assert not contents.truncated
+    assert len(contents.topic(TOPIC_COMMAND)) == log.stats.records == 30 - log.stats.dropped
+    assert "dropped" in log.stats.format()
+
+
+def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
+    path, told = tmp_path / "full.mcap", []
+    cfg = LogConfig(path=str(path), flush_period_s=0.02, chunk_size_bytes=4096)
+    log = McapLogger(path, cfg, opener=lambda p: SlowFile(p, space=60_000),
+                     on_error=told.append)
+    with log:
+        for i in range(40):
+            log.log_step(record(i))
+            time.sleep(0.01)
+        wait_until(lambda: log.stats.error is not None)
+        assert not log.log_step(record(99))  # refused at once after the error
+    assert len(told) == 1 and "No space left" in told[0] and str(path) in told[0]
+    assert log.stats.error == told[0] and log.stats.lost >= 1
+    partial = read_log(path)
+    assert partial.truncated and 0 < len(partial.topic(TOPIC_COMMAND)) < 40
+
+
+def test_low_free_space_finishes_the_file_cleanly_and_refuses_to_start(tmp_path):
+    path, told, free = tmp_path / "low.mcap", [], [10**12]
+    cfg = LogConfig(path=str(path), flush_period_s=0.02, min_free_mb=100)
+    with McapLogger(path, cfg, free_bytes=lambda _: free[0], on_error=told.append) as log:
+        log.log_step(record(0))
+        wait_until(lambda: log.stats.records == 1)
+        free[0] = 50 * 10**6
+        wait_until(lambda: log.stats.error is not None)
+    assert len(told) == 1 and "50 MB free, below --min-free-mb 100" in told[0]
+    contents = read_log(path)
+    assert not contents.truncated and len(contents.topic(TOPIC_COMMAND)) == 1  # finished
+    with pytest.raises(LogSetupError, match="50 MB free, below the 100 MB"):
+        McapLogger(tmp_path / "other.mcap", cfg, free_bytes=lambda _: free[0]).__enter__()
+
+
+def test_rotation_writes_numbered_files_that_each_stand_alone(tmp_path):
+    first = tmp_path / "run-20260101-000000-000.mcap"
+    cfg = LogConfig(path=str(first), max_file_mb=1.0, auto_name=True, compression="none")
+    with McapLogger(first, cfg) as log:
+        log.add_metadata("stlstm.model", {"sha256": "cd" * 32})
+        for i in range(80):
+            rec = record(i)
+            rec.frame.image_rgb = np.random.default_rng(i).integers(0, 256, (160, 320, 3),
+                                                                     dtype=np.uint8)
+            log.log_step(rec)
+    names = [Path(f).name for f in log.stats.files]
+    assert len(names) >= 3
+    assert names == [f"run-20260101-000000-{k:03d}.mcap" for k in range(len(names))]
+    seqs = []
+    for f in log.stats.files:
+        contents = read_log(f)
+        assert not contents.truncated and contents.metadata["stlstm.model"]["sha256"] == "cd" * 32
+        assert Path(f).stat().st_size < 1.6e6  # one record past the limit at most
+        seqs += [c["seq"] for c in contents.topic(TOPIC_COMMAND)]
+    assert seqs == list(range(80))
+
+
+def test_file_names_are_unique_and_an_existing_log_is_never_overwritten(tmp_path):
+    first = tmp_path / "logs" / "run-20260101-000000-000.mcap"
+    cfg = LogConfig(path=str(first), auto_name=True)
+    with McapLogger(first, cfg) as a, McapLogger(first, cfg) as b:  # the same second
+        a.log_step(record(0))
+        b.log_step(record(1))
+    assert a.stats.files != b.stats.files
+    assert Path(b.stats.files[0]).name == "run-20260101-000000_2-000.mcap"
+    assert [c["seq"] for c in read_log(a.stats.files[0]).topic(TOPIC_COMMAND)] == [0]
+    assert [c["seq"] for c in read_log(b.stats.files[0]).topic(TOPIC_COMMAND)] == [1]
+    with pytest.raises(LogSetupError, match="exists; choose a new --mcap"):
+        McapLogger(first, LogConfig(path=str(first))).__enter__()
+
+
+@pytest.mark.parametrize("where", ["a folder", "under a file", "a device"])
+def test_a_path_that_cannot_be_a_log_is_one_clear_error(tmp_path, where):
+    (tmp_path / "file").write_text("x")
+    path = {"a folder": tmp_path, "under a file": tmp_path / "file" / "run.mcap",
+            "a device": Path("/dev/null")}[where]
+    with pytest.raises(LogSetupError) as info:
+        McapLogger(path, LogConfig(path=str(path))).__enter__()
+    text = str(info.value)
+    assert text.startswith(str(path)) and "\n" not in text
 
 
 def test_reading_a_damaged_file_is_a_clear_error(tmp_path):

@@ -9,13 +9,8 @@ import pytest
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
-from stlstm.runtime.mcap_log import (
-    METADATA_LOOP,
-    TOPIC_CAN_TX,
-    TOPIC_COMMAND,
-    TOPIC_MODEL_OUTPUT,
-    read_log,
-)
+from stlstm.runtime.log_reader import read_log
+from stlstm.runtime.mcap_log import METADATA_LOOP, TOPIC_CAN_TX, TOPIC_COMMAND, TOPIC_MODEL_OUTPUT
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.replay import ReplayError, main, replay
 from tests.onnx_fixtures import write_mean_model

@@ -24,7 +24,7 @@ from stlstm.runtime.hil.checks import (
     check_status,
 )
 from stlstm.runtime.hil.harness import HilConfig, Recording, RxFrame, Silence, Timeline
-from stlstm.runtime.mcap_log import LogContents
+from stlstm.runtime.log_reader import LogContents
 from tests.onnx_fixtures import tiny_contract
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)

@@ -1,0 +1,217 @@
+"""The one MCAP reader of stlstm: a run log streamed message by message, in bounded memory.
+
+``stlstm-replay``, the HIL bench and the tests read run logs (``stlstm.runtime.mcap_log``)
+through :class:`LogReader`: it yields :class:`LogMessage` records in log order, decoded (JSON
+topics to dicts, Foxglove topics to their protobuf messages), one chunk in memory at a time
+(mcap's ``StreamReader``), so an hours-long log never has to fit in memory. Metadata records
+come before the first message in our files (the recorder writes them first in every file):
+``LogReader.metadata`` holds those read so far, :func:`read_metadata` reads just them.
+
+A file that ends early (a killed process, a full disk) is not an error: the reader stops at
+the last complete record and sets ``truncated``. A file that is damaged inside (a chunk whose
+CRC or compression is wrong, a record that does not parse) raises :class:`LogReadError` with
+one line naming the file and how far it got. :func:`read_log` loads a whole log into lists
+(:class:`LogContents`, for tests and short logs: the HIL bench's, the bench's).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Collection, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.mcap_log import PROTO_TOPICS
+
+RECORD_SIZE_LIMIT = 256 * 2**20  # a damaged length field must not make us read gigabytes
+_PROTO_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in PROTO_TOPICS.values()}
+
+
+class LogReadError(StlstmError, ValueError):
+    """An MCAP file that cannot be read back (the message names the file)."""
+
+
+@dataclass(frozen=True)
+class LogMessage:
+    """One decoded message: its topic, its log time (ns, UNIX epoch) and its value."""
+
+    topic: str
+    log_time_ns: int
+    value: Any
+
+
+class LogReader:
+    """Streams one MCAP file (a context manager; iterate it once).
+
+    ``topics``: keep only these (None: all); ``skip_topics``: never decode these (replay skips
+    the JPEGs). After iteration ``truncated`` says whether the file ended early and
+    ``messages_read`` how many messages it yielded.
+    """
+
+    def __init__(self, path: str | Path, topics: Collection[str] | None = None,
+                 skip_topics: Collection[str] = ()) -> None:
+        self.path = Path(path)
+        self.topics = frozenset(topics) if topics is not None else None
+        self.skip_topics = frozenset(skip_topics)
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.truncated = False
+        self.messages_read = 0
+        self._file: BinaryIO | None = None
+
+    def __enter__(self):
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as exc:
+            raise LogReadError(f"{self.path}: cannot read: {exc.strerror}") from None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __iter__(self) -> Iterator[LogMessage]:
+        if self._file is None:
+            raise RuntimeError("LogReader: iterate inside its `with` block")
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        records = StreamReader(self._file, validate_crcs=True,
+                               record_size_limit=RECORD_SIZE_LIMIT).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except EndOfFile:
+                self.truncated = True
+                return
+            except InvalidMagic:
+                raise LogReadError(f"{self.path}: not a readable MCAP file (no MCAP magic)"
+                                   ) from None
+            except (McapError, DecodeError, ValueError, KeyError, struct.error, EOFError,
+                    MemoryError, RuntimeError) as exc:
+                raise LogReadError(self._damaged(exc)) from None
+            except Exception as exc:  # noqa: BLE001 - a decompressor's own error type
+                raise LogReadError(self._damaged(exc)) from None
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Metadata):
+                self.metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Message):
+                message = self._message(record, channels, schemas)
+                if message is not None:
+                    self.messages_read += 1
+                    yield message
+
+    def _message(self, record: Message, channels: dict[int, Channel],
+                 schemas: dict[int, Schema]) -> LogMessage | None:
+        channel = channels.get(record.channel_id)
+        if channel is None:
+            raise LogReadError(f"{self.path}: message {self.messages_read} on channel "
+                               f"{record.channel_id}, which the file never defines")
+        topic = channel.topic
+        if topic in self.skip_topics or (self.topics is not None and topic not in self.topics):
+            return None
+        try:
+            value = _decode(channel, schemas.get(channel.schema_id), record.data)
+        except (ValueError, DecodeError) as exc:
+            raise LogReadError(f"{self.path}: message {self.messages_read} on {topic} does not "
+                               f"decode: {exc}") from None
+        return LogMessage(topic, record.log_time, value)
+
+    def _damaged(self, exc: BaseException) -> str:
+        where = self._file.tell() if self._file is not None and not self._file.closed else "?"
+        return (f"{self.path}: damaged MCAP data near byte {where} after "
+                f"{self.messages_read} messages ({type(exc).__name__}: {exc})")
+
+
+def _decode(channel: Channel, schema: Schema | None, data: bytes) -> Any:
+    if channel.message_encoding == "json":
+        return json.loads(data)
+    if schema is not None and schema.name in _PROTO_BY_SCHEMA:
+        return _PROTO_BY_SCHEMA[schema.name].FromString(data)
+    return data
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """The metadata records at the start of a log (up to its first chunk or message)."""
+    metadata: dict[str, dict[str, str]] = {}
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, emit_chunks=True).records:
+                if isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, (Chunk, Message)):
+                    break
+    except EndOfFile:
+        pass
+    except OSError as exc:
+        raise LogReadError(f"{path}: cannot read: {exc.strerror}") from None
+    except InvalidMagic:
+        raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)") from None
+    except (McapError, ValueError, struct.error) as exc:
+        raise LogReadError(f"{path}: not a readable MCAP file ({exc})") from None
+    return metadata
+
+
+@dataclass
+class LogContents:
+    """A whole log in memory: metadata, every message in log order, and per-topic lists.
+
+    For tests and short logs; anything long streams with :class:`LogReader`. Iterating it
+    gives the messages in log order, like a LogReader (so replay takes either).
+    """
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages: dict[str, list[Any]] = field(default_factory=dict)
+    records: list[LogMessage] = field(default_factory=list)
+    truncated: bool = False
+
+    def topic(self, name: str) -> list[Any]:
+        return self.messages.get(name, [])
+
+    def add(self, message: LogMessage) -> None:
+        self.records.append(message)
+        self.messages.setdefault(message.topic, []).append(message.value)
+
+    def __iter__(self) -> Iterator[LogMessage]:
+        return iter(self.records)
+
+
+def read_log(path: str | Path, skip_topics: Collection[str] = ()) -> LogContents:
+    """Read a whole run log (a finished file, or one a killed process left behind).
+
+    Raises LogReadError naming the file when it is not MCAP or is damaged inside.
+    """
+    out = LogContents()
+    with LogReader(path, skip_topics=skip_topics) as reader:
+        for message in reader:
+            out.add(message)
+        out.metadata = reader.metadata
+        out.truncated = reader.truncated
+    if not out.records and not out.metadata and not out.truncated:
+        _require_mcap(path)
+    return out
+
+
+def _require_mcap(path: str | Path) -> None:
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)")
+
+
+def raw_image_array(msg: RawImage) -> np.ndarray:
+    """A logged ``foxglove.RawImage`` (rgb8/bgr8) as an (H, W, 3) uint8 array."""
+    return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3)
