@@ -43,6 +43,8 @@ from stlstm.models.metrics import (
 )
 from stlstm.models.plots import plot_comparison, stretch_indices
 from stlstm.runtime.angle import AngleConvention, AngleError, conversion_factor
+from stlstm.runtime.cliargs import OneLineParser, OutputPathError, check_writable_file, ranged
+from stlstm.runtime.config import Range
 from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
 from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
@@ -250,7 +252,7 @@ def write_plot(result: EvalResult, path: str | os.PathLike) -> Path:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="stlstm-eval",
         description="Compare checkpoints on the same clips of a data spec: RMSE, MAE and error "
         "standard deviation in degrees, with the zero predictor as baseline.",
@@ -262,33 +264,43 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="convert predictions of the road-wheel angle to the steering-wheel angle "
                    "(x R) or back, to the data's quantity (default: refuse to mix them)")
     p.add_argument("--split", choices=("val", "all"), default="val")
-    p.add_argument("--val-fraction", type=float, default=None,
+    p.add_argument("--val-fraction", type=ranged(Range(0, 1, hi_open=True)), default=None,
                    help="default: the fraction the checkpoints were trained with")
-    p.add_argument("--batch-size", type=int, default=EVAL_BATCH)
-    p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--batch-size", type=ranged(Range(1, 100_000, integer=True)),
+                   default=EVAL_BATCH)
+    p.add_argument("--threads", type=ranged(Range(1, 1024, integer=True)),
+                   default=os.cpu_count())
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     p.add_argument("--plot", metavar="FILE", help="PNG of every prediction against the truth")
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+    try:
+        args = parse_args(argv)
+    except SystemExit as exc:  # a bad flag (one line said) or --help
+        return int(exc.code or 0)
     config = EvalConfig(args.data, tuple(args.checkpoints), args.split, args.val_fraction,
                         args.batch_size, args.threads, args.steering_ratio)
     try:
+        for path, what in ((args.json, "--json file"), (args.plot, "--plot file")):
+            if path:
+                check_writable_file(path, what)  # before the work, not after
         result = evaluate(config)
+        print(markdown_table(result))
+        print(f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
+              f"(val_fraction {result.val_fraction}) of {result.data_spec}; angles: the "
+              f"{result.labels.describe()}")
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(result_json(result), f, indent=2)
+        if args.plot:
+            write_plot(result, args.plot)
     except StlstmError as e:
         return exit_with("stlstm-eval", e)
-    print(markdown_table(result))
-    print(f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
-          f"(val_fraction {result.val_fraction}) of {result.data_spec}; angles: the "
-          f"{result.labels.describe()}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(result_json(result), f, indent=2)
-    if args.plot:
-        write_plot(result, args.plot)
+    except OSError as e:  # the disk filled up while writing --json / --plot
+        return exit_with("stlstm-eval", OutputPathError(
+            f"{e.filename or args.json or args.plot}: {e.strerror or e}"))
     return 0
 
 

@@ -14,7 +14,6 @@ layer plus the Conv3D and dense head; the *tail* (after the command) is one zero
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import asdict, dataclass
@@ -29,6 +28,7 @@ from stlstm.models.registry import (
     model_spec,
 )
 from stlstm.models.stlstm import STLSTM
+from stlstm.runtime.cliargs import OneLineParser, check_writable_file
 from stlstm.runtime.errors import StlstmError, exit_with
 
 BYTES_PER_FP32 = 4
@@ -163,15 +163,20 @@ def markdown_table(costs: list[ModelCost]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="stlstm-models",
         description="Parameters, MACs per clip (and per frame of the streaming split) and fp32 "
         "weight size of every model preset.",
     )
     parser.add_argument("--model", action="append", help="only this model (repeatable)")
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a bad flag (one line said) or --help
+        return int(exc.code or 0)
+    try:
+        if args.json:
+            check_writable_file(args.json, "--json file")
         costs = all_costs(args.model)
     except StlstmError as e:
         return exit_with("stlstm-models", e)
@@ -181,8 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         "Streaming split: head = critical path per frame, tail = work after the command."
     )
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump([asdict(c) for c in costs], f, indent=2)
+        try:
+            with open(args.json, "w") as f:
+                json.dump([asdict(c) for c in costs], f, indent=2)
+        except OSError as e:
+            print(f"stlstm-models: error: {args.json}: {e.strerror or e}", file=sys.stderr)
+            return 2
     return 0
 
 

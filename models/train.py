@@ -22,7 +22,6 @@ Setup (data, datasets, model, optimizer, resume) and one epoch's step are separa
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import random
@@ -79,6 +78,8 @@ from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
 from stlstm.models.plots import plot_prediction, stretch_indices
 from stlstm.models.registry import build_model, model_spec
 from stlstm.models.step import train_step
+from stlstm.runtime.cliargs import OneLineParser, OutputPathError, check_writable_dir, ranged
+from stlstm.runtime.config import SEED, Range
 from stlstm.runtime.contract import package_version
 from stlstm.runtime.data.base import Drive, label_convention
 from stlstm.runtime.data.clips import split_train_val
@@ -604,8 +605,21 @@ def train(config: TrainConfig, log: Log = _quiet) -> dict:
         stop(ctx)
 
 
+EPOCHS = Range(1, 1_000_000, integer=True)
+LR = Range(0, 10, lo_open=True)
+BATCH_SIZE = Range(1, 100_000, integer=True)
+VAL_FRACTION = Range(0, 1, hi_open=True)
+CLIPS = Range(1, 10**12, integer=True)
+MINUTES = Range(0, 10**7, lo_open=True, unit="min")
+TORCH_THREADS = Range(1, 1024, integer=True)
+CROP_FRAC = Range(0, 1, hi_open=True)
+WORKERS = Range(0, 256, integer=True)
+PREFETCH = Range(1, 1024, integer=True)
+
+
 def parse_args(argv: list[str] | None) -> TrainConfig:
-    p = argparse.ArgumentParser(
+    """The flags, each number checked against its range (one line, exit 2, before any work)."""
+    p = OneLineParser(
         prog="stlstm-train",
         description="Train a steering model (MSE, Adam) on a data spec; checkpoints, metrics.json "
         "and val_plot.png land in --out. Runs as it is under torchrun (one process per rank).",
@@ -614,28 +628,31 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     p.add_argument("--preset", help="model preset (default: stlstm edge, hotz/pilotnet paper)")
     p.add_argument("--data", required=True, metavar="SPEC",
                    help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
-    p.add_argument("--epochs", type=int, required=True, help="total epochs (also with --resume)")
+    p.add_argument("--epochs", type=ranged(EPOCHS), required=True,
+                   help="total epochs (also with --resume)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--batch-size", type=int, default=20,
+    p.add_argument("--seed", type=ranged(SEED), default=0)
+    p.add_argument("--lr", type=ranged(LR), default=1e-3)
+    p.add_argument("--batch-size", type=ranged(BATCH_SIZE), default=20,
                    help="the global batch (default 20, the paper's), split evenly over the ranks")
-    p.add_argument("--val-fraction", type=float, default=DEFAULT_VAL_FRACTION)
-    p.add_argument("--max-train-clips", type=int, help="train on a seeded subset of this many")
-    p.add_argument("--max-minutes", type=float, help="stop training after this wall-clock time")
+    p.add_argument("--val-fraction", type=ranged(VAL_FRACTION), default=DEFAULT_VAL_FRACTION)
+    p.add_argument("--max-train-clips", type=ranged(CLIPS),
+                   help="train on a seeded subset of this many")
+    p.add_argument("--max-minutes", type=ranged(MINUTES),
+                   help="stop training after this wall-clock time")
     p.add_argument("--resume", action="store_true", help="continue DIR/last.ckpt")
-    p.add_argument("--threads", type=int,
+    p.add_argument("--threads", type=ranged(TORCH_THREADS),
                    help="torch threads per rank (default: the cores over this machine's ranks)")
-    p.add_argument("--crop-top-frac", type=float, default=0.0)
-    p.add_argument("--crop-bottom-frac", type=float, default=0.0)
+    p.add_argument("--crop-top-frac", type=ranged(CROP_FRAC), default=0.0)
+    p.add_argument("--crop-bottom-frac", type=ranged(CROP_FRAC), default=0.0)
     p.add_argument("--device", choices=DEVICES, default="auto",
                    help="cpu, cuda, or auto (default: CUDA when torch sees a GPU)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="fp32 (default), bf16 (autocast; CPU AMX/AVX-512-BF16 or GPU), fp16 (CUDA)")
-    p.add_argument("--workers", type=int, default=0,
+    p.add_argument("--workers", type=ranged(WORKERS), default=0,
                    help="DataLoader workers per rank streaming clips from the files (default 0: "
                    "every frame read once into memory)")
-    p.add_argument("--prefetch", type=int, default=DEFAULT_PREFETCH_BATCHES,
+    p.add_argument("--prefetch", type=ranged(PREFETCH), default=DEFAULT_PREFETCH_BATCHES,
                    help="batches each worker may have ready (default 2)")
     p.add_argument("--no-sync-bn", action="store_true",
                    help="with several ranks, BatchNorm statistics per rank, not over the global batch")
@@ -656,6 +673,10 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     p.add_argument("--patience", type=int, metavar="N",
                    help="early stopping: stop after N epochs without a better validation RMSE")
     a = p.parse_args(argv)
+    if a.crop_top_frac + a.crop_bottom_frac >= 1.0:
+        p.error(f"--crop-top-frac {a.crop_top_frac:g} + --crop-bottom-frac "
+                f"{a.crop_bottom_frac:g} = {a.crop_top_frac + a.crop_bottom_frac:g}: the two "
+                f"must sum to less than 1 (part of the frame must remain)")
     return TrainConfig(
         model=a.model, preset=a.preset, data_spec=a.data, epochs=a.epochs, out_dir=a.out,
         seed=a.seed, lr=a.lr, batch_size=a.batch_size, val_fraction=a.val_fraction,
@@ -680,15 +701,26 @@ def _with_rank(error: StlstmError) -> StlstmError:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        config = parse_args(argv)
+    except SystemExit as exc:  # a bad flag (one line said) or --help
+        return int(exc.code or 0)
+    except StlstmError as e:  # a bad config value: one line too
+        return exit_with("stlstm-train", e)
+
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     try:
-        summary = train(parse_args(argv), log)  # a bad config value: one line too
+        check_writable_dir(config.out_dir, "--out folder")  # before any work
+        summary = train(config, log)
     except StlstmError as e:
         if getattr(e, "reported_elsewhere", False):  # the same error, printed by rank 0
             return e.exit_status
         return exit_with("stlstm-train", _with_rank(e))
+    except OSError as e:  # the disk filled up or went away while writing --out
+        return exit_with("stlstm-train", _with_rank(OutputPathError(
+            f"{e.filename or config.out_dir}: {e.strerror or e}")))
     if os.environ.get("RANK", "0") in ("", "0"):
         print(json.dumps({k: summary[k] for k in ("model", "preset", "epochs", "val_rmse_deg",
                                                   "val_mae_deg", "zero_rmse_deg", "seconds")}))

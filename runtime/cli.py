@@ -7,9 +7,11 @@
     stlstm-run --list-cameras
     stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runtime/assets/stlstm-ch2.onnx
 
-Set-up (``build_run``) and the run itself (``run``) are separate; ``main`` only parses,
-catches the typed errors (one line ``stlstm-run: error: ...``, exit 2) and prints the summary.
-SIGINT / SIGTERM end the run cleanly: the MCAP file is finished and the summary printed.
+Set-up (``run``: load, open, check) and the run itself (``loop.run_loop``) are separate;
+``main`` only parses, catches the typed errors (every ``StlstmError``: one line
+``stlstm-run: error: ...``, exit 2) and prints the summary. Every numeric flag is checked
+against its range before anything starts (``config.Range``). SIGINT / SIGTERM end the run
+cleanly: inactive commands on the bus, the MCAP file finished, the summary printed.
 """
 
 from __future__ import annotations
@@ -19,19 +21,15 @@ import contextlib
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
 
+from stlstm.runtime import config as cfg
 from stlstm.runtime.camera import format_camera_list, list_cameras
-from stlstm.runtime.can_tx import (
-    CanSender,
-    SteeringDbc,
-    open_bus,
-    resolve_bus_config,
-)
+from stlstm.runtime.can_tx import CanSender, SteeringDbc, open_bus, resolve_bus_config
+from stlstm.runtime.cliargs import OneLineParser, fail, ranged
 from stlstm.runtime.config import (
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
@@ -45,7 +43,7 @@ from stlstm.runtime.config import (
 )
 from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.loop import RunSummary, model_bus_conversion, run_loop
-from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_SOURCE, McapLogger
+from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.session import ModelFileError
 from stlstm.runtime.sources import open_source
@@ -54,12 +52,13 @@ PROG = "stlstm-run"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default=None,
                    help=f"ONNX model with an stlstm contract (default: {DEFAULT_MODEL_PATH})")
     p.add_argument("--no-stream", action="store_true",
                    help="use the unrolled graph even when the model has a streaming split")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=ranged(cfg.THREADS), default=2,
+                   help="onnxruntime intra-op threads (0: onnxruntime's default)")
     p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all",
                    help="onnxruntime graph optimisation level")
     src = p.add_mutually_exclusive_group()
@@ -76,28 +75,46 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Udacity challenge-2 real-car recording (center/ + its label CSV)")
     p.add_argument("--camera-format", metavar="FOURCC",
                    help="use this V4L2 pixel format (YUYV, MJPG, ...) instead of choosing one")
-    p.add_argument("--synthetic-seed", type=int, default=0)
-    p.add_argument("--synthetic-frames", type=int, default=SourceConfig.synthetic_frames)
+    p.add_argument("--synthetic-seed", type=ranged(cfg.SEED), default=0)
+    p.add_argument("--synthetic-frames", type=ranged(cfg.SYNTHETIC_FRAMES),
+                   default=SourceConfig.synthetic_frames)
     rate = p.add_mutually_exclusive_group()
-    rate.add_argument("--rate", type=float, metavar="HZ",
+    rate.add_argument("--rate", type=ranged(cfg.RATE_HZ), metavar="HZ",
                       help="playback rate of a recording (0: as fast as possible)")
     rate.add_argument("--fast", action="store_true", help="as fast as possible (= --rate 0)")
-    p.add_argument("--max-frames", type=int, help="stop after N processed frames")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--max-frames", type=ranged(cfg.MAX_FRAMES), help="stop after N processed "
+                   "frames")
+    p.add_argument("--duration", type=ranged(cfg.DURATION_S), metavar="S",
+                   help="stop after S seconds")
     p.add_argument("--can-interface", help="python-can interface (default: python-can's "
                    "configuration, else socketcan)")
     p.add_argument("--can-channel", help="CAN channel (default: python-can's configuration, "
                    "else vcan0)")
     log = p.add_mutually_exclusive_group()
-    log.add_argument("--mcap", metavar="PATH", help="MCAP log (default: logs/run-<time>.mcap)")
+    log.add_argument("--mcap", metavar="PATH", help="MCAP log, a new file (default: "
+                     "logs/run-<time>-000.mcap)")
     log.add_argument("--no-mcap", action="store_true", help="do not record")
     p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
+    d_log = LogConfig()
+    p.add_argument("--max-log-mb", type=ranged(cfg.MAX_LOG_MB), default=d_log.max_file_mb,
+                   metavar="MB", help="start a new log file (<stem>-NNN.mcap) at this size "
+                   "(default %(default)s)")
+    p.add_argument("--min-free-mb", type=ranged(cfg.MIN_FREE_MB), default=d_log.min_free_mb,
+                   metavar="MB", help="stop logging (and refuse to start it) below this much "
+                   "free disk space (default %(default)s)")
+    p.add_argument("--stop-on-log-error", action="store_true",
+                   help="end the run (disengaged) when logging fails, instead of steering on")
     env = EnvelopeConfig()
-    p.add_argument("--max-angle-deg", type=float, default=env.max_angle_deg)
-    p.add_argument("--max-rate-deg-s", type=float, default=env.max_rate_deg_per_s)
-    p.add_argument("--stale-periods", type=float, default=env.stale_after_periods,
+    p.add_argument("--max-angle-deg", type=ranged(cfg.MAX_ANGLE_DEG), default=env.max_angle_deg,
+                   help="clamp (within what the DBC's angle signal encodes)")
+    p.add_argument("--max-rate-deg-s", type=ranged(cfg.MAX_RATE_DEG_S),
+                   default=env.max_rate_deg_per_s,
+                   help="largest change of the commanded angle per second of bus time")
+    p.add_argument("--stale-periods", type=ranged(cfg.STALE_PERIODS),
+                   default=env.stale_after_periods,
                    help="inactive after this many frame periods without a fresh frame")
-    p.add_argument("--recover-frames", type=int, default=env.recover_after_frames,
+    p.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
+                   default=env.recover_after_frames,
                    help="good frames before going active again after a fault")
     p.add_argument("--steering-ratio", type=float, metavar="R",
                    help="this car's steering-wheel / road-wheel angle ratio: converts a model of "
@@ -111,8 +128,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     for name in ("camera", "video", "images", "comma", "udacity", "udacity_ch2"):
         if getattr(args, name) is not None:
             kind, path = name.replace("_", "-"), getattr(args, name)
-    mcap = None if args.no_mcap else (
-        args.mcap or f"logs/run-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+    mcap = None if args.no_mcap else (args.mcap or str(default_log_path()))
     return RunConfig(
         model_path=args.model or str(DEFAULT_MODEL_PATH),
         source=SourceConfig(kind=kind, path=path, rate_hz=0.0 if args.fast else args.rate,
@@ -128,7 +144,9 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                                     stale_after_periods=args.stale_periods,
                                     recover_after_frames=args.recover_frames)),
         can=CanConfig(interface=args.can_interface, channel=args.can_channel),
-        log=LogConfig(path=mcap),
+        log=LogConfig(path=mcap, auto_name=not args.no_mcap and args.mcap is None,
+                      max_file_mb=args.max_log_mb, min_free_mb=args.min_free_mb,
+                      stop_on_error=args.stop_on_log_error),
     )
 
 
@@ -146,7 +164,9 @@ def run(config: RunConfig, stop: threading.Event | None = None,
     model = load_model(model_path, config.session, stream=config.loop.stream)
     dbc = SteeringDbc(config.can.dbc_path)
     model_bus_conversion(model, dbc, config.loop)  # refuse a model the bus cannot carry, first
+    dbc.check_angle_limit(config.loop.envelope.max_angle_deg, "--max-angle-deg")
     bus_config = resolve_bus_config(config.can.interface, config.can.channel)
+    stop = stop or threading.Event()
     with contextlib.ExitStack() as stack:
         on_event = (lambda _level, text: note(text)) if note is not None else None
         source = stack.enter_context(open_source(config.source, model.contract, on_event))
@@ -155,13 +175,28 @@ def run(config: RunConfig, stop: threading.Event | None = None,
         can_tx = stack.enter_context(CanSender(dbc, lambda: open_bus(bus_config), config.can))
         logger = None
         if config.log.path is not None:
-            logger = stack.enter_context(McapLogger(config.log.path, config.log))
+            logger = stack.enter_context(McapLogger(
+                config.log.path, config.log, on_error=_log_failed(config.log, stop)))
             logger.add_metadata(METADATA_CONFIG, {**config.to_flat(), "json": config.to_json(),
                                                   "can.resolved": str(bus_config)})
             if source.metadata():
                 logger.add_metadata(METADATA_SOURCE, {"kind": config.source.kind,
                                                       **source.metadata()})
         return run_loop(config.loop, source, model, can_tx, logger, stop)
+
+
+def _log_failed(log: LogConfig, stop: threading.Event):
+    """The logger's ``on_error``: say it once on stderr; stop the run if asked to."""
+
+    def on_error(message: str) -> None:
+        then = "stopping the run (--stop-on-log-error)" if log.stop_on_error else \
+            "steering goes on without a log"
+        print(f"{PROG}: warning: logging stopped: {message}; {then}", file=sys.stderr,
+              flush=True)
+        if log.stop_on_error:
+            stop.set()
+
+    return on_error
 
 
 @contextlib.contextmanager
@@ -187,7 +222,10 @@ def _note(text: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # a bad flag (one line said) or --help
+        return int(exc.code or 0)
     if args.list_cameras:
         cameras = list_cameras()
         print(format_camera_list(cameras) if cameras else f"{PROG}: {format_camera_list([])}")
@@ -199,14 +237,14 @@ def main(argv: list[str] | None = None) -> int:
     except StlstmError as exc:
         return exit_with(PROG, exc)
     except can.CanError as exc:  # python-can's own, e.g. from a bus that fails to shut down
-        print(f"{PROG}: error: CAN: {exc}", file=sys.stderr)
-        return 2
+        return fail(PROG, f"CAN: {exc}")
+    except KeyboardInterrupt:
+        return fail(PROG, "interrupted")
     print(f"{PROG}: {summary.format()}")
-    if config.log.path is not None:
-        print(f"{PROG}: log: {config.log.path}")
+    if summary.log is not None:
+        print(f"{PROG}: log: {summary.log.format()}")
     if summary.error is not None:
-        print(f"{PROG}: error: {summary.error}", file=sys.stderr)
-        return 2
+        return fail(PROG, summary.error)
     return 0
 
 

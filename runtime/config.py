@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,7 +32,70 @@ SOURCE_KINDS = ("synthetic", "camera", "video", "images", "comma", "udacity", "u
 
 
 class ConfigError(StlstmError, ValueError):
-    """A configuration value out of its range (the message names the field)."""
+    """A configuration value out of its range (the message names the field and the range)."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """An allowed numeric range, written once and used by the config checks and the CLI flags.
+
+    ``lo``/``hi`` inclusive unless ``lo_open``/``hi_open``; ``integer``: whole numbers only.
+    NaN and infinities are never in a range.
+    """
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+    hi_open: bool = False
+    integer: bool = False
+    unit: str = ""
+
+    def __str__(self) -> str:
+        lo = f"{'(' if self.lo_open else '['}{_fmt(self.lo)}"
+        hi = f"{_fmt(self.hi)}{')' if self.hi_open else ']'}"
+        kind = "an integer" if self.integer else "a number"
+        return f"{kind} in {lo}, {hi}{' ' + self.unit if self.unit else ''}"
+
+    def contains(self, value: object) -> bool:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        if not math.isfinite(value) or (self.integer and value != int(value)):
+            return False
+        above = value > self.lo if self.lo_open else value >= self.lo
+        below = value < self.hi if self.hi_open else value <= self.hi
+        return above and below
+
+    def check(self, name: str, value: object) -> None:
+        """Raise ConfigError ``NAME VALUE: allowed ...`` unless ``value`` is in the range."""
+        if not self.contains(value):
+            raise ConfigError(f"{name} {value!r}: allowed {self}")
+
+
+def _fmt(x: float) -> str:
+    return f"{int(x)}" if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+# The ranges (each written once; the CLI flags parse with the same ones, see runtime/cliargs.py).
+THREADS = Range(0, 64, integer=True)  # 0: onnxruntime's default
+WARMUP_RUNS = Range(0, 1000, integer=True)
+RATE_HZ = Range(0, 1000, unit="Hz")  # playback rate; 0: as fast as possible
+SEED = Range(0, 2**32 - 1, integer=True)
+SYNTHETIC_FRAMES = Range(1, 10_000_000, integer=True)
+MAX_FRAMES = Range(1, 10**12, integer=True)
+DURATION_S = Range(0, 10**7, lo_open=True, unit="s")
+MAX_ANGLE_DEG = Range(0, 3600, lo_open=True, unit="deg")  # and within the DBC (checked at set-up)
+MAX_RATE_DEG_S = Range(0, 100_000, lo_open=True, unit="deg/s")
+STALE_PERIODS = Range(0, 100, lo_open=True, unit="frame periods")
+RECOVER_FRAMES = Range(1, 1000, integer=True)
+TIMEOUT_S = Range(0, 3600, unit="s")
+BACKOFF_S = Range(0, 10, lo_open=True, unit="s")
+CHUNK_BYTES = Range(1024, 64 * 2**20, integer=True, unit="bytes")
+FLUSH_PERIOD_S = Range(0, 60, lo_open=True, unit="s")
+JPEG_QUALITY = Range(1, 100, integer=True)
+QUEUE_RECORDS = Range(1, 100_000, integer=True)
+MAX_LOG_MB = Range(1, 10**7, unit="MB")
+MIN_FREE_MB = Range(0, 10**7, unit="MB")
+COMPRESSIONS = ("zstd", "lz4", "none")
 
 
 @dataclass(frozen=True)
@@ -59,8 +123,9 @@ class SessionConfig:
                 f"graph_optimization must be one of {', '.join(GRAPH_OPT_LEVELS)}, "
                 f"found {self.graph_optimization!r}"
             )
-        if self.intra_op_threads < 0 or self.inter_op_threads < 0 or self.warmup_runs < 0:
-            raise ConfigError("thread counts and warm-up runs must be >= 0")
+        THREADS.check("intra_op_threads", self.intra_op_threads)
+        THREADS.check("inter_op_threads", self.inter_op_threads)
+        WARMUP_RUNS.check("warmup_runs", self.warmup_runs)
 
 
 @dataclass(frozen=True)
@@ -88,10 +153,12 @@ class EnvelopeConfig:
     start_angle_deg: float = 0.0  # where the rate limiter starts (wheel assumed straight)
 
     def __post_init__(self) -> None:
-        if not self.max_angle_deg > 0 or not self.max_rate_deg_per_s > 0:
-            raise ConfigError("max_angle_deg and max_rate_deg_per_s must be > 0")
-        if not self.stale_after_periods > 0 or self.recover_after_frames < 1:
-            raise ConfigError("stale_after_periods must be > 0 and recover_after_frames >= 1")
+        MAX_ANGLE_DEG.check("max_angle_deg", self.max_angle_deg)
+        MAX_RATE_DEG_S.check("max_rate_deg_per_s", self.max_rate_deg_per_s)
+        STALE_PERIODS.check("stale_after_periods", self.stale_after_periods)
+        RECOVER_FRAMES.check("recover_after_frames", self.recover_after_frames)
+        Range(-self.max_angle_deg, self.max_angle_deg, unit="deg").check(
+            "start_angle_deg", self.start_angle_deg)
 
 
 @dataclass(frozen=True)
@@ -99,26 +166,59 @@ class CanConfig:
     """The CAN side (``stlstm.runtime.can_tx``).
 
     ``interface``/``channel`` None: python-can's own configuration decides (config file,
-    ``CAN_INTERFACE``/``CAN_CHANNEL``), falling back to socketcan / vcan0.
+    ``CAN_INTERFACE``/``CAN_CHANNEL``), falling back to socketcan / vcan0. After a bus error
+    the bus is reopened after ``reopen_backoff_initial_s``, doubling up to
+    ``reopen_backoff_max_s``: commands are back at most that long after the bus is usable.
     """
 
     interface: str | None = None
     channel: str | None = None
     dbc_path: str = str(DEFAULT_DBC_PATH)
     send_timeout_s: float = 0.01
-    reopen_backoff_initial_s: float = 0.05
-    reopen_backoff_max_s: float = 2.0
+    reopen_backoff_initial_s: float = 0.02
+    reopen_backoff_max_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        Range(0, 1, unit="s").check("send_timeout_s", self.send_timeout_s)
+        BACKOFF_S.check("reopen_backoff_max_s", self.reopen_backoff_max_s)
+        Range(0, self.reopen_backoff_max_s, lo_open=True, unit="s").check(
+            "reopen_backoff_initial_s", self.reopen_backoff_initial_s)
 
 
 @dataclass(frozen=True)
 class LogConfig:
-    """The MCAP recorder (``stlstm.runtime.mcap_log``); ``path`` None: no recording."""
+    """The MCAP recorder (``stlstm.runtime.mcap_log``); ``path`` None: no recording.
+
+    ``path``: the first file. ``auto_name``: ``path`` is a generated default name that may be
+    changed when it already exists (two runs started in the same second). ``max_file_mb``:
+    rotate to ``<stem>-NNN.mcap`` when a file reaches this size (None: one file). Logging stops
+    (the run goes on steering, or stops when ``stop_on_error``) when the file system has less
+    than ``min_free_mb`` left or a write fails. ``queue_records``: steps waiting for the writer
+    thread; beyond that, records are dropped and counted.
+    """
 
     path: str | None = None
+    auto_name: bool = False
     chunk_size_bytes: int = 256 * 1024
     flush_period_s: float = 1.0  # a killed process loses at most about this much
     jpeg_quality: int = 90
-    compression: str = "zstd"  # "zstd" | "lz4" | "none"
+    compression: str = "zstd"  # one of COMPRESSIONS
+    queue_records: int = 64
+    max_file_mb: float | None = 512.0
+    min_free_mb: float = 200.0
+    stop_on_error: bool = False
+
+    def __post_init__(self) -> None:
+        if self.compression not in COMPRESSIONS:
+            raise ConfigError(f"compression {self.compression!r}: allowed one of "
+                              f"{', '.join(COMPRESSIONS)}")
+        CHUNK_BYTES.check("chunk_size_bytes", self.chunk_size_bytes)
+        FLUSH_PERIOD_S.check("flush_period_s", self.flush_period_s)
+        JPEG_QUALITY.check("jpeg_quality", self.jpeg_quality)
+        QUEUE_RECORDS.check("queue_records", self.queue_records)
+        if self.max_file_mb is not None:
+            MAX_LOG_MB.check("max_file_mb", self.max_file_mb)
+        MIN_FREE_MB.check("min_free_mb", self.min_free_mb)
 
 
 @dataclass(frozen=True)
@@ -139,11 +239,10 @@ class SourceConfig:
     def __post_init__(self) -> None:
         if self.kind not in SOURCE_KINDS:
             raise ConfigError(f"source kind must be one of {', '.join(SOURCE_KINDS)}")
-        if self.rate_hz is not None and self.rate_hz < 0:
-            raise ConfigError(f"rate_hz must be >= 0, found {self.rate_hz}")
-        if self.camera_format is not None and not 1 <= len(self.camera_format) <= 4:
-            raise ConfigError(f"camera_format must be a fourcc of 1-4 characters (YUYV, MJPG),"
-                              f" found {self.camera_format!r}")
+        if self.rate_hz is not None:
+            RATE_HZ.check("rate_hz", self.rate_hz)
+        SEED.check("synthetic_seed", self.synthetic_seed)
+        SYNTHETIC_FRAMES.check("synthetic_frames", self.synthetic_frames)
 
 
 @dataclass(frozen=True)
@@ -172,6 +271,13 @@ class LoopConfig:
             check_steering_ratio(self.steering_ratio, "steering_ratio")
         except AngleError as exc:
             raise ConfigError(str(exc)) from None
+
+    def __post_init__(self) -> None:
+        if self.max_frames is not None:
+            MAX_FRAMES.check("max_frames", self.max_frames)
+        if self.duration_s is not None:
+            DURATION_S.check("duration_s", self.duration_s)
+        TIMEOUT_S.check("first_frame_timeout_s", self.first_frame_timeout_s)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 
 from stlstm.runtime.angle import AngleConvention, AngleError
+from stlstm.runtime.config import Range
 from stlstm.runtime.errors import StlstmError
 
 CONTRACT_VERSION = "1"
@@ -25,6 +26,8 @@ INPUT_LAYOUT_CLIP = "NTHWC"  # (batch=1, time=clip_len, height, width, channels=
 INPUT_LAYOUT_FRAME = "NHWC"  # streaming graphs: one frame (1, H, W, 3), uint8
 COLOR_ORDER = "RGB"
 RESIZE_INTERPS = ("area", "linear", "nearest")  # preprocess.py maps each to OpenCV's flag
+# The model's frame rate is the command rate on the bus: a deadline every period.
+FRAME_RATE_HZ = Range(0.1, 200, unit="Hz")
 
 # Graph kinds: the single unrolled reference graph, and the two halves of the streaming split
 # (design.md, "Streaming without waiting for three steps").
@@ -160,6 +163,13 @@ class ModelContract:
             raise ContractError(str(exc)) from None
         if self.input_height_px <= 0 or self.input_width_px <= 0 or self.clip_len <= 0:
             raise ContractError(f"{source}: non-positive input size or clip length")
+        if not FRAME_RATE_HZ.contains(self.frame_rate_hz):
+            raise ContractError(f"{source}: {KEY_PREFIX}frame_rate_hz {self.frame_rate_hz!r}: "
+                                f"allowed {FRAME_RATE_HZ} (the command rate on the bus)")
+        for name in ("steering_min_deg", "steering_max_deg"):
+            if not math.isfinite(getattr(self, name)):
+                raise ContractError(f"{source}: {KEY_PREFIX}{name} must be finite, found "
+                                    f"{getattr(self, name)!r}")
         if not 0.0 <= self.crop_top_frac + self.crop_bottom_frac < 1.0:
             raise ContractError(f"{source}: crop fractions must leave part of the frame")
         if self.resize_interp not in RESIZE_INTERPS:

@@ -30,7 +30,7 @@ from stlstm.runtime.angle import BusConversion, bus_conversion_for_signal
 from stlstm.runtime.can_tx import CanSender, SteeringDbc, TxResult
 from stlstm.runtime.config import LoopConfig, flatten
 from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope, State
-from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, McapLogger
+from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
 from stlstm.runtime.model_file import LoadedModel
 from stlstm.runtime.preprocess import FrameError, FrameGeometry
 from stlstm.runtime.runner import Inference, InferenceError, Runner, make_runner
@@ -107,6 +107,7 @@ class RunSummary:
     timings: list[StepTimings] = field(default_factory=list)
     end_reason: str = ""
     error: str | None = None
+    log: LogStats | None = None  # the recorder's (final once the logger is closed)
 
     def latency_ms(self, percentile: float) -> float:
         values = [t.latency_ns for t in self.timings]
@@ -145,9 +146,11 @@ class Pipeline:
         # The model's output in the bus's quantity (a road-wheel model x the steering ratio).
         self.to_bus = model_bus_conversion(model, can_tx.dbc, config)
         self.envelope = SafetyEnvelope(config.envelope, self.period_s)
+        can_tx.dbc.check_angle_limit(config.envelope.max_angle_deg)
         self.can_tx = can_tx
         self.logger = logger
-        self.summary = RunSummary(runner=self.runner.kind)
+        self.summary = RunSummary(runner=self.runner.kind,
+                                  log=logger.stats if logger is not None else None)
         self.dropped_total = 0
         self._pending = Fault.NONE  # faults to report with the next command
         self._state = State.INIT
@@ -284,7 +287,7 @@ class Pipeline:
         self._seq += 1
         return StepRecord(
             seq=self._seq - 1, kind=kind, frame=frame,
-            model_input=self.window.clip[0, -1] if frame is not None else None,
+            model_input=self.window.clip[0, -1].copy() if frame is not None else None,
             color_order=self.contract.color_order, runner=self.runner.kind,
             raw_deg=inference.angle_deg if inference else float("nan"),
             valid=bool(inference and inference.valid), input_deg=input_deg, input_faults=faults,
@@ -297,7 +300,6 @@ class Pipeline:
         t0 = time.monotonic_ns()
         if self.logger is not None:
             self.logger.log_step(record)
-            self.logger.tick()
         return time.monotonic_ns() - t0
 
 
@@ -332,10 +334,10 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
                     limit_ns = stale_after_ns if pipe.summary.frames else first_frame_ns
                     if source.realtime and time.monotonic_ns() - last_fresh_ns >= limit_ns:
                         pipe.stale_step()
-                    if logger is not None:
-                        logger.tick()
                     continue
                 dropped = mailbox.dropped - pipe.dropped_total
+                if logger is not None and not source.realtime:
+                    logger.wait_for_room(1.0)  # an offline run logs every step
                 pipe.step(frame, dropped, time.monotonic_ns() - wait_start)
                 last_fresh_ns = time.monotonic_ns()
             except EndOfSource:

@@ -150,3 +150,23 @@ def test_refuses_a_checkpoint_that_states_no_quantity(runs, tmp_path):
     old = _relabelled(_ckpts(runs)[0], tmp_path / "old.ckpt", "")
     with pytest.raises(CheckpointError, match="steering quantity .* found none .*retrain"):
         evaluate(EvalConfig(DATA, (old,), threads=1))
+
+
+@pytest.mark.parametrize("flag", ["--json", "--plot"])
+def test_cli_unwritable_outputs_are_refused_before_the_work(tmp_path, capsys, flag):
+    (tmp_path / "file").write_text("x")
+    target = tmp_path / "file" / "out"
+    code = main(["--data", DATA, str(tmp_path / "missing.ckpt"), flag, str(target)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and str(target) in err
+    assert "missing.ckpt" not in err  # refused before the checkpoint was opened
+    code = main(["--data", DATA, str(tmp_path / "missing.ckpt"), flag, str(tmp_path)])
+    assert code == 2 and "is a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, value", [("--batch-size", "0"), ("--val-fraction", "nan"),
+                                         ("--threads", "-1")])
+def test_cli_bad_numbers_are_one_line(tmp_path, capsys, flag, value):
+    assert main(["--data", DATA, str(tmp_path / "x.ckpt"), flag, value]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and flag in err and "allowed" in err

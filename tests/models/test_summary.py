@@ -59,3 +59,12 @@ def test_cli(tmp_path, capsys):
     assert [r["preset"] for r in rows] == ["paper", "tiny"]
     assert main(["--model", "resnet"]) == 2
     assert "stlstm-models: error: unknown model 'resnet'" in capsys.readouterr().err
+
+
+def test_cli_unwritable_json_is_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    target = tmp_path / "file" / "costs.json"
+    assert main(["--model", "hotz", "--json", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("stlstm-models: error:") and err.count("\n") == 1
+    assert str(target) in err

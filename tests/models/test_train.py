@@ -183,6 +183,43 @@ def test_cli_bad_udacity_files(tmp_path, capsys):
                      "--val-fraction", "0.25", "--out", str(tmp_path / "o2"))
     assert code == 2 and image.name in err, err
 
+    csv = write_udacity_fixture(tmp_path / "cut", n_frames=12)
+    image = sorted((tmp_path / "cut" / "IMG").glob("*.jpg"))[5]
+    data = image.read_bytes()
+    image.write_bytes(data[: len(data) // 3])  # libjpeg would decode it, half grey
+    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", f"udacity:{csv}",
+                     "--val-fraction", "0.25", "--out", str(tmp_path / "o3"))
+    assert code == 2 and f"{image.name}: JPEG cut short" in err, err
+
+
+@pytest.mark.parametrize("flag, value", [
+    ("--batch-size", "0"), ("--lr", "nan"), ("--lr", "-1"), ("--epochs", "0"),
+    ("--val-fraction", "1"), ("--seed", "-1"), ("--threads", "0"), ("--max-minutes", "inf"),
+    ("--crop-top-frac", "1.5"),
+])
+def test_cli_bad_numbers_are_one_line_before_any_work(tmp_path, capsys, flag, value):
+    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", SMALL,
+                     "--out", str(tmp_path / "o"), flag, value)
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith("stlstm-train: error: argument") and flag in err and value in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_crop_fractions_must_leave_part_of_the_frame(tmp_path, capsys):
+    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", SMALL,
+                     "--out", str(tmp_path / "o"), "--crop-top-frac", "0.6",
+                     "--crop-bottom-frac", "0.5")
+    assert code == 2 and err.count("\n") == 1 and "sum to less than 1" in err
+
+
+def test_cli_unwritable_out_is_refused_before_loading_the_data(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    out = tmp_path / "file" / "run"
+    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data",
+                     "udacity:/nonexistent/log", "--out", str(out))
+    assert code == 2 and err.count("\n") == 1 and str(out) in err
+    assert "/nonexistent" not in err  # the data was never looked at
+
 
 def test_cli_trains_and_prints_summary(tmp_path, capsys):
     code = main(["--model", "pilotnet", "--data", SMALL, "--epochs", "1", "--out", str(tmp_path),

@@ -17,13 +17,13 @@ from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH
 from stlstm.runtime.data.synthetic import SyntheticDrive
+from stlstm.runtime.log_reader import read_log
 from stlstm.runtime.mcap_log import (
     METADATA_CONFIG,
     METADATA_LOOP,
     METADATA_MODEL,
     TOPIC_COMMAND,
     TOPIC_MODEL_INPUT,
-    read_log,
 )
 from stlstm.runtime.replay import main as replay_main
 from stlstm.runtime.sources import VideoSource
@@ -46,7 +46,7 @@ from tests.runtime_helpers import (
 )
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
-PERMISSIVE = ["--max-rate-deg-s", "1000000", "--max-angle-deg", "300", "--stale-periods", "100"]
+PERMISSIVE = ["--max-rate-deg-s", "100000", "--max-angle-deg", "300", "--stale-periods", "100"]
 
 
 @pytest.fixture
@@ -227,9 +227,49 @@ def test_default_socketcan_on_a_kernel_without_can(model, monkeypatch, capsys):
     assert "socketcan:vcan0" in err and "--can-interface virtual" in err
 
 
-def test_bad_option_value_is_a_clear_error(model, capsys):
-    assert cli.main(["--model", str(model), "--recover-frames", "0", "--no-mcap"]) == 2
-    assert "recover_after_frames" in capsys.readouterr().err
+@pytest.mark.parametrize("flag, value", [
+    ("--recover-frames", "0"), ("--stale-periods", "1e300"), ("--stale-periods", "inf"),
+    ("--rate", "nan"), ("--rate", "-20"), ("--synthetic-seed", "-1"), ("--threads", "-2"),
+    ("--max-rate-deg-s", "0"), ("--max-angle-deg", "nan"), ("--duration", "0"),
+    ("--max-frames", "1.5"), ("--synthetic-frames", "0"), ("--max-log-mb", "0"),
+    ("--min-free-mb", "-1"),
+])
+def test_a_bad_number_is_one_line_naming_the_flag_value_and_range(model, capsys, flag, value):
+    assert cli.main(["--model", str(model), "--no-mcap", flag, value]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("stlstm-run: error: argument")
+    assert flag in err and value in err and "allowed" in err
+
+
+def test_an_angle_limit_beyond_the_dbc_is_refused(model, capsys):
+    assert cli.main(["--model", str(model), "--no-mcap", "--max-angle-deg", "1000",
+                     "--can-interface", "virtual"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--max-angle-deg 1000" in err and "327.67" in err
+
+
+@pytest.mark.parametrize("where", ["folder", "under a file", "exists"])
+def test_an_unusable_log_path_is_one_line_before_the_run(tmp_path, model, capsys, where):
+    (tmp_path / "file").write_text("x")
+    path = {"folder": tmp_path, "under a file": tmp_path / "file" / "run.mcap",
+            "exists": tmp_path / "file"}[where]
+    rc, steering = run_cli(["--model", str(model), "--mcap", str(path), "--max-frames", "3"],
+                           unique_channel("cli"))
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and str(path) in err and not steering
+
+
+def test_two_runs_in_the_same_second_write_two_logs(tmp_path, model, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cli, "default_log_path", lambda: tmp_path / "logs" / "run-x-000.mcap")
+    for _ in range(2):
+        rc, _ = run_cli(["--model", str(model), "--synthetic-frames", "5", "--fast"],
+                        unique_channel("cli"))
+        assert rc == 0
+    logs = sorted(p.name for p in (tmp_path / "logs").iterdir())
+    assert logs == ["run-x-000.mcap", "run-x_2-000.mcap"]
+    assert all(len(read_log(tmp_path / "logs" / n).topic(TOPIC_COMMAND)) == 5 for n in logs)
+    assert "run-x_2-000.mcap" in capsys.readouterr().out
 
 
 def _logged_a_frame(mcap) -> bool:
@@ -298,3 +338,11 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
         assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline,
                                                                             abs=0.0051)
         assert replay_main([str(mcap)]) == 0
+
+
+@pytest.mark.parametrize("rate", [-20.0, 1e9, 0.0, float("nan")])
+def test_a_contract_frame_rate_out_of_range_is_refused(tmp_path, rate, capsys):
+    model = write_mean_model(tmp_path / "m", frame_rate_hz=rate)
+    assert cli.main(["--model", str(model), "--no-mcap", "--can-interface", "virtual"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "stlstm.frame_rate_hz" in err and "[0.1, 200] Hz" in err

@@ -22,7 +22,7 @@ def feed(env: SafetyEnvelope, angles, start: int = 0, faults=Fault.NONE):
 
 
 def test_clamps_to_the_maximum_angle():
-    env = envelope(max_angle_deg=10.0, max_rate_deg_per_s=1e6)
+    env = envelope(max_angle_deg=10.0, max_rate_deg_per_s=1e5)
     cmds = feed(env, [50.0, -50.0, 5.0])
     assert [c.angle_deg for c in cmds] == [10.0, -10.0, 5.0]
     assert cmds[0].faults & Fault.ANGLE_CLAMPED and not cmds[2].faults & Fault.ANGLE_CLAMPED
@@ -40,7 +40,7 @@ def test_limits_the_rate_of_change_per_second_of_frame_time():
 
 
 def test_init_until_the_first_valid_output_then_active():
-    env = envelope(max_rate_deg_per_s=1e6)
+    env = envelope(max_rate_deg_per_s=1e5)
     first = feed(env, [None, None])
     assert [c.state for c in first] == [State.INIT, State.INIT]
     assert not any(c.active for c in first)
@@ -50,7 +50,7 @@ def test_init_until_the_first_valid_output_then_active():
 @pytest.mark.parametrize("fault", [Fault.STALE_INPUT, Fault.INFERENCE_ERROR, Fault.CAN_TX_ERROR,
                                    Fault.SOURCE_ERROR])
 def test_hard_fault_is_inactive_then_recovers_after_n_good_frames(fault):
-    env = envelope(max_rate_deg_per_s=1e6, recover_after_frames=3)
+    env = envelope(max_rate_deg_per_s=1e5, recover_after_frames=3)
     feed(env, [1.0, 2.0])
     bad = env.step(EnvelopeInput(2 * PERIOD_NS, 2.5, fault))
     assert not bad.active and bad.state == State.FAULT and bad.faults & fault
@@ -63,7 +63,7 @@ def test_hard_fault_is_inactive_then_recovers_after_n_good_frames(fault):
 
 
 def test_non_finite_output_is_a_fault():
-    env = envelope(max_rate_deg_per_s=1e6, recover_after_frames=1)
+    env = envelope(max_rate_deg_per_s=1e5, recover_after_frames=1)
     feed(env, [4.0])
     for bad in (math.nan, math.inf):
         cmd = env.step(EnvelopeInput(PERIOD_NS, bad))
@@ -72,7 +72,7 @@ def test_non_finite_output_is_a_fault():
 
 
 def test_informational_bits_do_not_deactivate():
-    env = envelope(max_rate_deg_per_s=1e6)
+    env = envelope(max_rate_deg_per_s=1e5)
     cmd = feed(env, [1.0], faults=Fault.FRAMES_DROPPED)[0]
     assert cmd.active and cmd.faults & Fault.FRAMES_DROPPED
 
