@@ -8,8 +8,10 @@ CHECKSUM byte set to 0x00 — :func:`crc8_j1850`, documented in the DBC's commen
 
 :class:`CanSender` only ever sends IDs defined in the DBC (anything else raises), and bus
 trouble (``can.CanOperationError``, ``OSError``: interface down, buffer full) never escapes it:
-the failure is counted, the bus is closed and reopened with exponential backoff, and the send
-result says what happened so the loop can report the fault. :func:`open_bus` turns a missing
+the failure is counted, the bus is closed and reopened with exponential backoff capped at
+``CanConfig.reopen_backoff_max_s`` (100 ms: commands are back that soon after the bus is usable
+again; the control loop tries at ``retry_at_ns``), and the send result says what happened so
+the loop can report the fault. :func:`open_bus` turns a missing
 interface or a kernel without CAN into one clear error (:class:`CanSetupError`).
 """
 
@@ -121,8 +123,9 @@ class SteeringDbc:
         return self._encode(self.status, {
             "STATE": int(state),
             "FAULTS": int(faults) & 0xFF,
-            "LATENCY_MS": min(max(latency_ms, 0.0), self._latency_max_ms),
-            "DROPPED_FRAMES": min(int(dropped), self._dropped_max),
+            "FAULTS_EXT": (int(faults) >> 8) & 0xFF,
+            "LATENCY_MS": min(max(latency_ms, 0.0), lat.maximum),
+            "DROPPED_FRAMES": min(int(dropped), int(drops.maximum)),
             COUNTER_SIGNAL: counter,
         })
 
@@ -295,8 +298,12 @@ class CanSender:
         self._backoff_s = min(self._backoff_s * 2, self.config.reopen_backoff_max_s)
         return TxResult(None, error)
 
-    def _reopen(self) -> can.BusABC | str:
-        """Reopen the bus when the backoff allows; returns it, or why not."""
+    def retry_at_ns(self) -> int | None:
+        """When a send will try to reopen the bus (after an error); None while it is open."""
+        return self._reopen_at_ns if self._bus is None else None
+
+    def _reopen(self) -> str | None:
+        """Reopen the bus when the backoff allows; returns why not, or None when open."""
         wait_ns = self._reopen_at_ns - self._clock_ns()
         if wait_ns > 0:
             return f"bus closed after an error, reopening in {wait_ns / 1e6:.0f} ms"

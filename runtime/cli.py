@@ -110,9 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-rate-deg-s", type=ranged(cfg.MAX_RATE_DEG_S),
                    default=env.max_rate_deg_per_s,
                    help="largest change of the commanded angle per second of bus time")
-    p.add_argument("--stale-periods", type=ranged(cfg.STALE_PERIODS),
+    p.add_argument("--stale-periods", type=ranged(cfg.DEADLINE_PERIODS),
                    default=env.stale_after_periods,
-                   help="inactive after this many frame periods without a fresh frame")
+                   help="command deadline in frame periods: no fresh result within this long "
+                   "after the previous command gives an inactive command (default %(default)s)")
     p.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
                    default=env.recover_after_frames,
                    help="good frames before going active again after a fault")
@@ -120,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="this car's steering-wheel / road-wheel angle ratio: converts a model of "
                    "the road-wheel angle to the bus's steering-wheel angle (such a model is "
                    "refused without it)")
+    p.add_argument("--rt-priority", type=ranged(cfg.RT_PRIORITY), metavar="N",
+                   help="run the loop's threads under SCHED_FIFO (control N, the others below; "
+                   "needs root or CAP_SYS_NICE), as a car computer would")
     return p
 
 
@@ -139,6 +143,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         loop=LoopConfig(
             stream=not args.no_stream, max_frames=args.max_frames, duration_s=args.duration,
             log_images=not args.no_images, steering_ratio=args.steering_ratio,
+            rt_priority=args.rt_priority,
             envelope=EnvelopeConfig(max_angle_deg=args.max_angle_deg,
                                     max_rate_deg_per_s=args.max_rate_deg_s,
                                     stale_after_periods=args.stale_periods,
@@ -241,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return fail(PROG, "interrupted")
     print(f"{PROG}: {summary.format()}")
+    for warning in summary.warnings:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
     if summary.log is not None:
         print(f"{PROG}: log: {summary.log.format()}")
     if summary.error is not None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -85,7 +86,12 @@ MAX_FRAMES = Range(1, 10**12, integer=True)
 DURATION_S = Range(0, 10**7, lo_open=True, unit="s")
 MAX_ANGLE_DEG = Range(0, 3600, lo_open=True, unit="deg")  # and within the DBC (checked at set-up)
 MAX_RATE_DEG_S = Range(0, 100_000, lo_open=True, unit="deg/s")
-STALE_PERIODS = Range(0, 100, lo_open=True, unit="frame periods")
+# The command deadline in frame periods: above 1 (a command per frame must fit), at most 2 (a
+# missing result goes unnoticed for at most two periods: 100 ms at 20 Hz).
+DEADLINE_PERIODS = Range(1, 2, lo_open=True, unit="frame periods")
+MAX_LATENCY_PERIODS = Range(0, 2, lo_open=True, unit="frame periods")
+END_COMMANDS = Range(1, 100, integer=True)
+RT_PRIORITY = Range(3, 98, integer=True)  # SCHED_FIFO; the loop's other threads get 1-2 less
 RECOVER_FRAMES = Range(1, 1000, integer=True)
 TIMEOUT_S = Range(0, 3600, unit="s")
 BACKOFF_S = Range(0, 10, lo_open=True, unit="s")
@@ -132,11 +138,13 @@ class SessionConfig:
 class EnvelopeConfig:
     """The safety envelope between the model and the bus (``stlstm.runtime.envelope``).
 
-    ``max_rate_deg_per_s`` limits the change of the commanded angle per second of *frame* time
-    (the source's timestamps), so a replay reproduces it exactly. The command falls back to
-    inactive when no fresh frame came for ``stale_after_periods`` frame periods, when the output
-    is not finite, when inference raises or a CAN send failed; it returns to active after
-    ``recover_after_frames`` consecutive good frames.
+    ``max_rate_deg_per_s`` limits the change of the commanded angle per second of *bus* time
+    (the monotonic time between the commands actually sent), so a fast or slow source cannot
+    exceed it. ``stale_after_periods`` is the command deadline: a fresh result is due within
+    that many frame periods of the previous command, else the inactive command goes out. The
+    command falls back to inactive too when the output is not finite, when inference raises,
+    when a CAN send failed; it returns to active after ``recover_after_frames`` consecutive
+    good frames.
 
     The limits are in the bus's quantity, the **steering-wheel** angle (degrees, positive =
     left; ``stlstm.runtime.angle``), applied after a road-wheel model's output was converted.
@@ -148,14 +156,14 @@ class EnvelopeConfig:
 
     max_angle_deg: float = 180.0
     max_rate_deg_per_s: float = 200.0
-    stale_after_periods: float = 3.0
+    stale_after_periods: float = 1.5
     recover_after_frames: int = 5
     start_angle_deg: float = 0.0  # where the rate limiter starts (wheel assumed straight)
 
     def __post_init__(self) -> None:
         MAX_ANGLE_DEG.check("max_angle_deg", self.max_angle_deg)
         MAX_RATE_DEG_S.check("max_rate_deg_per_s", self.max_rate_deg_per_s)
-        STALE_PERIODS.check("stale_after_periods", self.stale_after_periods)
+        DEADLINE_PERIODS.check("stale_after_periods", self.stale_after_periods)
         RECOVER_FRAMES.check("recover_after_frames", self.recover_after_frames)
         Range(-self.max_angle_deg, self.max_angle_deg, unit="deg").check(
             "start_angle_deg", self.start_angle_deg)
@@ -251,7 +259,12 @@ class LoopConfig:
 
     ``stream``: use the model's streaming split when it has one (False: the unrolled graph).
     The run ends after ``max_frames`` processed frames or ``duration_s`` seconds, whichever
-    comes first (None: no limit), or at the end of a recording.
+    comes first (None: no limit), or at the end of a recording. ``max_latency_periods``: a
+    result whose frame was captured longer ago than this many frame periods when its command
+    is decided is late (sent inactive). ``end_commands``: inactive commands sent one period
+    apart when the run ends, whatever ends it. ``rt_priority``: run the loop's threads under
+    SCHED_FIFO (control at this priority, perception and source one below, the log writer two
+    below), so that other processes cannot delay a command (None: the normal scheduler).
 
     ``steering_ratio``: this car's steering-wheel angle / road-wheel angle. The bus carries the
     DBC's quantity (the steering-wheel angle); a model of the road-wheel angle is converted with
@@ -262,6 +275,9 @@ class LoopConfig:
     max_frames: int | None = None
     duration_s: float | None = None
     first_frame_timeout_s: float = 2.0  # before the first frame (camera start-up): not stale yet
+    max_latency_periods: float = 1.0
+    end_commands: int = 2
+    rt_priority: int | None = None
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     log_images: bool = True  # JPEG of every frame into the MCAP (the model input is always logged)
     steering_ratio: float | None = None
@@ -271,13 +287,15 @@ class LoopConfig:
             check_steering_ratio(self.steering_ratio, "steering_ratio")
         except AngleError as exc:
             raise ConfigError(str(exc)) from None
-
-    def __post_init__(self) -> None:
         if self.max_frames is not None:
             MAX_FRAMES.check("max_frames", self.max_frames)
         if self.duration_s is not None:
             DURATION_S.check("duration_s", self.duration_s)
         TIMEOUT_S.check("first_frame_timeout_s", self.first_frame_timeout_s)
+        MAX_LATENCY_PERIODS.check("max_latency_periods", self.max_latency_periods)
+        END_COMMANDS.check("end_commands", self.end_commands)
+        if self.rt_priority is not None:
+            RT_PRIORITY.check("rt_priority", self.rt_priority)
 
 
 @dataclass(frozen=True)
@@ -304,15 +322,24 @@ def flatten(config: DataclassInstance) -> dict[str, str]:
     return _flatten(dataclasses.asdict(config))
 
 
+def from_flat(cls: type, flat: dict[str, str], prefix: str = ""):
+    """A config dataclass back from ``flatten`` output (for replay): keys ``prefix`` + dotted
+    field names; missing keys keep their defaults, unknown keys are ignored."""
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, object] = {}
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[f.name] = from_flat(hint, flat, f"{prefix}{f.name}.")
+        elif prefix + f.name in flat:
+            value = json.loads(flat[prefix + f.name])
+            kwargs[f.name] = tuple(value) if isinstance(value, list) else value
+    return cls(**kwargs)
+
+
 def envelope_from_flat(flat: dict[str, str], prefix: str = "envelope.") -> EnvelopeConfig:
-    """The envelope configuration back from ``flatten(LoopConfig)`` output (for replay)."""
-    names = {f.name for f in dataclasses.fields(EnvelopeConfig)}
-    kwargs = {
-        k[len(prefix):]: json.loads(v)
-        for k, v in flat.items()
-        if k.startswith(prefix) and k[len(prefix):] in names
-    }
-    return EnvelopeConfig(**kwargs)
+    """The envelope configuration back from ``flatten(LoopConfig)`` output."""
+    return from_flat(EnvelopeConfig, flat, prefix)
 
 
 def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, str]:

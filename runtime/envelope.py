@@ -1,15 +1,23 @@
 """The safety envelope between the model and the bus (panda-style).
 
-Pure logic over plain data, no I/O and no clock of its own: the loop and ``stlstm-replay``
-feed it the same :class:`EnvelopeInput` records and get the same :class:`Command` back.
+Pure logic over plain data, no I/O and no clock of its own: the control loop and
+``stlstm-replay`` feed it the same :class:`EnvelopeInput` records and get the same
+:class:`Command` back.
 
 - Clamp the angle to ``max_angle_deg``; limit its change to ``max_rate_deg_per_s`` per second
-  of frame time (the frames' ``t_ns``). The limiter starts at ``start_angle_deg`` and follows
+  of **bus time**: ``EnvelopeInput.t_ns`` is the monotonic time of the command being decided
+  (before it is sent), and the step allowed is the rate times the time since the previous
+  command that moved the angle *was sent* (:meth:`SafetyEnvelope.sent` tells it when, after
+  the send returned), so between any two frames on the bus the angle changed by at most the
+  rate times the time between them, whatever the source's clock says (``--fast``, a slow
+  recording, jitter). A command that was not sent is taken back. The limiter starts at ``start_angle_deg`` and follows
   every good output, also while inactive, so going active never jumps.
-- Inactive command (``active`` False, the limiter's angle held) on a stale input, a non-finite
-  output, an inference error or a failed CAN send; state FAULT.
+- Inactive command (``active`` False, the limiter's angle held) on any hard fault (stale input,
+  a missed deadline, a late result, a gap in the frames, a non-finite output, an inference
+  error, a failed CAN send, a source error); state FAULT.
 - Back to ACTIVE by itself after ``recover_after_frames`` consecutive good frames (state
   RECOVERING meanwhile). INIT: the window is still filling; the first valid output is active.
+- :meth:`SafetyEnvelope.stop`: the run is ending: inactive, state STOPPED.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ class State(IntEnum):
     ACTIVE = 1
     FAULT = 2
     RECOVERING = 3
+    STOPPED = 4  # the run ended (any way but a kill): the last commands on the bus
 
 
 class Fault(IntFlag):
@@ -42,11 +51,16 @@ class Fault(IntFlag):
     ANGLE_CLAMPED = 32  # informational
     RATE_LIMITED = 64  # informational
     SOURCE_ERROR = 128  # a corrupt or wrong-size frame (the run then stops)
+    # STEERING_STATUS.FAULTS_EXT (bits 8..15 of this flag):
+    DEADLINE_MISSED = 256  # no result by the command deadline while inference was busy
+    LATE_RESULT = 512  # a result older than the latency budget when its command was due
+    FRAME_GAP = 1024  # the frame does not follow the previous one: window restarted
+    LOG_ERROR = 2048  # informational: logging stopped (disk full, write error)
 
 
 HARD_FAULTS = (
     Fault.STALE_INPUT | Fault.NON_FINITE_OUTPUT | Fault.INFERENCE_ERROR | Fault.CAN_TX_ERROR
-    | Fault.SOURCE_ERROR
+    | Fault.SOURCE_ERROR | Fault.DEADLINE_MISSED | Fault.LATE_RESULT | Fault.FRAME_GAP
 )
 
 
@@ -54,9 +68,9 @@ HARD_FAULTS = (
 class EnvelopeInput:
     """What the envelope decides on, for one command.
 
-    ``angle_deg`` None: no valid model output (window filling, or no frame: stale).
-    ``t_ns``: the frame's timestamp (source clock); ignored for a step without a frame.
-    ``faults``: faults seen outside the envelope (stale, inference, CAN, source, drops).
+    ``angle_deg`` None: no valid model output (window filling, or no result in time).
+    ``t_ns``: the command's time (monotonic ns, bus time): the rate limit's clock.
+    ``faults``: faults seen outside the envelope (stale, deadline, inference, CAN, source...).
     """
 
     t_ns: int
@@ -85,9 +99,12 @@ class SafetyEnvelope:
         self.angle_deg = config.start_angle_deg
         self._last_t_ns: int | None = None
         self._good_frames = 0
+        self._before: tuple[float, int | None] = (self.angle_deg, None)
+        self._moved = False
 
     def step(self, inp: EnvelopeInput) -> Command:
         faults = Fault(inp.faults)
+        self._before, self._moved = (self.angle_deg, self._last_t_ns), False
         if inp.angle_deg is not None and not math.isfinite(inp.angle_deg):
             faults |= Fault.NON_FINITE_OUTPUT
         if faults & HARD_FAULTS:
@@ -105,6 +122,34 @@ class SafetyEnvelope:
             self.state = State.ACTIVE
         return Command(self.angle_deg, self.state == State.ACTIVE, self.state, faults)
 
+    def sent(self, ok: bool, sent_ns: int) -> None:
+        """What became of the last command: sent (``sent_ns``: monotonic, after the send
+        returned), or not (the limiter goes back to where it was)."""
+        if not ok:
+            self.angle_deg, self._last_t_ns = self._before
+        elif self._moved:
+            self._last_t_ns = sent_ns
+        self._moved = False
+
+    def stop(self, faults: Fault = Fault.NONE) -> Command:
+        """The run is ending: an inactive command, state STOPPED (the angle held)."""
+        self.state = State.STOPPED
+        self._good_frames = 0
+        return Command(self.angle_deg, False, self.state, Fault(faults))
+
+    def snapshot(self) -> dict[str, float | int | None]:
+        """The state a replay needs to resume from this point (logged with each command)."""
+        return {"state": int(self.state), "angle_deg": self.angle_deg,
+                "good_frames": self._good_frames, "last_t_ns": self._last_t_ns}
+
+    def restore(self, snap: dict) -> None:
+        """Resume from a :meth:`snapshot` (replay, after a gap in the log)."""
+        self.state = State(int(snap["state"]))
+        self.angle_deg = float(snap["angle_deg"])
+        self._good_frames = int(snap["good_frames"])
+        last = snap.get("last_t_ns")
+        self._last_t_ns = None if last is None else int(last)
+
     def _limit(self, target_deg: float, t_ns: int) -> Fault:
         """Move the limiter towards ``target_deg``; returns the informational bits it set."""
         bits = Fault.NONE
@@ -121,5 +166,6 @@ class SafetyEnvelope:
         if step != clamped - self.angle_deg:
             bits |= Fault.RATE_LIMITED
         self.angle_deg += step
-        self._last_t_ns = t_ns
+        self._last_t_ns = t_ns  # until sent() says when it reached the bus
+        self._moved = True
         return bits

@@ -1,53 +1,90 @@
-"""The streaming loop: source -> window -> runner -> envelope -> CAN, everything -> MCAP.
+"""The run: the control path owns the bus and keeps its own clock; perception and logging beside it.
+
+::
+
+    source thread        perception thread                control (the calling thread)
+    ─────────────        ─────────────────                ────────────────────────────
+    read, pace ──Frame──▶ mailbox (latest wins; drops) ──▶ preprocess → window → infer ──Percept──┐
+                                                                                                   ▼
+                          after "sent": the streaming tail ◀──sent── handoff ── wait ≤ deadline ◀──┘
+                                                                         │  decide (envelope) → STEERING_CMD
+                                                                         │  + STEERING_STATUS → CAN
+                                                                         └──StepRecord──▶ log queue ──▶ writer thread → MCAP
 
 Usable as a library (``stlstm-bench`` reuses it): ``run_loop(config, source, model, can_tx,
-logger) -> RunSummary``, whose ``timings`` hold every step's per-stage durations (integer ns,
-``time.monotonic_ns()``). :class:`Pipeline` is the set-up; ``Pipeline.step`` is one frame:
+logger) -> RunSummary``.
 
-1. push the frame into the window (preprocessing per the model's contract),
-2. ``runner.infer`` (critical path), 3. the safety envelope (on the output in the bus's
-   quantity: ``model_bus_conversion``, a road-wheel model x the steering ratio), 4. send the command,
-5. ``runner.after_send`` (the streaming tail) and the status message, 6. log the step.
+**The control path never waits** on perception or logging. It waits for the next result only
+until its deadline: ``stale_after_periods`` frame periods after the previous command. A result
+that comes in time is decided and sent at once (its latency is what it was before the split:
+the handoff adds a thread switch); none by the deadline gives an inactive command
+(``STALE_INPUT``: the source gave no frame; ``DEADLINE_MISSED``: inference or the tail was
+still busy). A result older than ``max_latency_periods`` frame periods when it arrives is late
+and goes out inactive (``LATE_RESULT``). So the gap between two commands is at most the
+deadline (plus the control thread's wake-up latency, measured in ``RunSummary``), whatever
+stalls. Logging is a non-blocking put on a bounded queue (``mcap_log``). The policy of each
+decision is ``control.Controller``; the window's reset policy is ``perception.Perception``.
 
-Faults never stop the loop: a stale input (no fresh frame for ``stale_after_periods`` frame
-periods, or ``first_frame_timeout_s`` for the first frame: an inactive command every period
-meanwhile; realtime sources only, an unpaced offline run has no deadline and stays
-deterministic), a non-finite output, an inference
-error or a failed CAN send each give an inactive command (a failed send: on the next one),
-then recovery. A corrupt or wrong-size frame ends the run with an inactive command and the
-error in the summary; the logger keeps everything logged so far.
+**Every way out is disengaged**: the end of the source, ``max_frames``, ``duration_s``, the
+``stop`` event (SIGINT/SIGTERM in ``stlstm-run``), a source error, an exception anywhere, even
+a second Ctrl-C: the control thread sends ``end_commands`` inactive commands (state STOPPED),
+one period apart, before it returns. Only a kill (SIGKILL, a crash of the interpreter) cannot:
+the receiver then sees the rolling counter stop and its own timeout (README, "Failure
+behaviour").
+
+Clocks: every time here is ``time.monotonic_ns()``; a frame's ``t_ns`` is its source's clock.
 """
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
-from dataclasses import dataclass, field, replace
+import traceback
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from stlstm.runtime.angle import BusConversion, bus_conversion_for_signal
 from stlstm.runtime.can_tx import CanSender, SteeringDbc, TxResult
 from stlstm.runtime.config import LoopConfig, flatten
-from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope, State
+from stlstm.runtime.control import (
+    TICK_DEADLINE,
+    TICK_END,
+    TICK_ERROR,
+    TICK_FRAME,
+    Controller,
+    Decision,
+    Tick,
+)
+from stlstm.runtime.envelope import Fault, State
 from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
 from stlstm.runtime.model_file import LoadedModel
-from stlstm.runtime.preprocess import FrameError, FrameGeometry
-from stlstm.runtime.runner import Inference, InferenceError, Runner, make_runner
-from stlstm.runtime.sources import EndOfSource, Frame, FrameSource, SourceError, SourceReader
-from stlstm.runtime.window import FrameWindow
+from stlstm.runtime.perception import STAGE_AFTER_SEND, STAGE_INFER, Percept, Perception
+from stlstm.runtime.preprocess import FrameError
+from stlstm.runtime.realtime import CONTROL, WORKER, WRITER, set_thread_priority, thread_priority
+from stlstm.runtime.runner import Runner
+from stlstm.runtime.sources import EndOfSource, FrameSource, SourceError, SourceReader
 
-STAGE_INFER, STAGE_AFTER_SEND = "infer", "after_send"
+__all__ = ["STAGE_AFTER_SEND", "STAGE_INFER", "RunSummary", "StepRecord", "StepTimings",
+           "run_loop"]
+
+MAX_KEPT_TIMINGS = 72_000  # per-frame timings kept in RunSummary (1 hour at 20 Hz)
+POLL_S = 0.05  # how often a waiting perception thread looks at its stop flag
 
 
 @dataclass(frozen=True)
 class StepTimings:
-    """One step's stage durations in ns (monotonic clock); ``latency_ns``: capture -> sent."""
+    """One frame's stage durations in ns (monotonic clock); ``latency_ns``: capture -> command
+    sent. ``handoff_ns``: result ready -> the control thread deciding it."""
 
     frame_index: int = -1
     wait_ns: int = 0
     preprocess_ns: int = 0
     infer_ns: int = 0
+    handoff_ns: int = 0
     envelope_ns: int = 0
     can_ns: int = 0
     post_ns: int = 0
@@ -61,65 +98,74 @@ class StepTimings:
 
 @dataclass
 class StepRecord:
-    """Plain data about one step, for the logger (and for tests)."""
+    """Plain data about one command, for the logger (and the tests)."""
 
     seq: int
-    kind: str  # "frame" | "stale" | "error"
-    frame: Frame | None
-    model_input: np.ndarray | None
+    tick: Tick
+    decision: Decision
+    percept: Percept | None
+    command_tx: TxResult
+    status_tx: TxResult
+    before: dict[str, Any]  # the controller's state before the decision (replay resumes here)
     color_order: str
     runner: str
-    raw_deg: float  # the model's output (nan when not run)
-    valid: bool
-    input_deg: float | None  # what the envelope got (None: no valid output)
-    input_faults: Fault
-    inference_error: str | None  # the runner stage that raised, if any
-    command: Command
-    command_tx: TxResult
-    status_tx: TxResult | None
-    timings: StepTimings
     frames: int
     dropped_total: int
-    dropped_since_last: int
     can_errors: int
     can_reopens: int
+    log_dropped: int
+    latency_ns: int
     log_image: bool = True
     events: list[tuple[str, str]] = field(default_factory=list)
 
-
-MAX_KEPT_TIMINGS = 72_000  # per-frame timings kept in RunSummary (1 hour at 20 Hz)
+    @property
+    def command(self):
+        return self.decision.command
 
 
 @dataclass
 class RunSummary:
     """What a run did; ``timings`` has one entry per processed frame, for the most recent
     frames only: a run on a car lasts hours, so the list is bounded (``MAX_KEPT_TIMINGS``, about
-    an hour at 20 Hz; the MCAP log keeps every frame's timings)."""
+    an hour at 20 Hz; the MCAP log keeps every frame's timings).
+
+    ``max_command_gap_ms``: the longest time between two commands put on the bus;
+    ``deadline_late_ms``: how late the control thread woke up for a deadline (p99 and max):
+    scheduling and the GIL, measured."""
 
     runner: str = ""
     frames: int = 0
     commands: int = 0
-    stale_commands: int = 0
+    stale_commands: int = 0  # deadline commands (no result in time), the start-up ones included
+    late_results: int = 0
     dropped: int = 0
     can_errors: int = 0
     can_reopens: int = 0
-    fault_steps: dict[str, int] = field(default_factory=dict)  # fault name -> steps with it
+    fault_steps: dict[str, int] = field(default_factory=dict)  # fault name -> commands with it
     timings: list[StepTimings] = field(default_factory=list)
     end_reason: str = ""
     error: str | None = None
     log: LogStats | None = None  # the recorder's (final once the logger is closed)
+    max_command_gap_ms: float = 0.0
+    deadline_late_ms: list[float] = field(default_factory=list)  # bounded like timings
+    warnings: list[str] = field(default_factory=list)
 
     def latency_ms(self, percentile: float) -> float:
         values = [t.latency_ns for t in self.timings]
         return float(np.percentile(values, percentile)) / 1e6 if values else float("nan")
 
+    def late_wakeup_ms(self, percentile: float) -> float:
+        values = self.deadline_late_ms
+        return float(np.percentile(values, percentile)) if values else 0.0
+
     def format(self) -> str:
         faults = ", ".join(f"{k} {v}" for k, v in sorted(self.fault_steps.items())) or "none"
         return (f"frames {self.frames}, dropped {self.dropped}, commands {self.commands} "
-                f"({self.stale_commands} stale), latency p50 {self.latency_ms(50):.2f} ms "
-                f"p99 {self.latency_ms(99):.2f} ms, CAN errors {self.can_errors} "
-                f"(reopens {self.can_reopens}), fault steps: {faults}; runner {self.runner}; "
-                f"ended: {self.end_reason}")
+                f"({self.stale_commands} on the deadline, {self.late_results} late), latency "
+                f"p50 {self.latency_ms(50):.2f} ms p99 {self.latency_ms(99):.2f} ms, longest "
+                f"gap between commands {self.max_command_gap_ms:.1f} ms, CAN errors "
+                f"{self.can_errors} (reopens {self.can_reopens}), fault steps: {faults}; runner "
+                f"{self.runner}; ended: {self.end_reason}")
 
 
 def model_bus_conversion(model: LoadedModel, dbc: SteeringDbc, config: LoopConfig
@@ -132,230 +178,343 @@ def model_bus_conversion(model: LoadedModel, dbc: SteeringDbc, config: LoopConfi
         f"model {model.unrolled.path}", str(dbc.path), config.envelope.max_angle_deg)
 
 
-class Pipeline:
-    """The loop's stages, set up once; ``step`` / ``stale_step`` / ``fatal`` send one command."""
+def _keep_bounded(values: list, value: object) -> None:
+    values.append(value)
+    if len(values) > MAX_KEPT_TIMINGS:
+        del values[: len(values) - MAX_KEPT_TIMINGS // 2]  # amortised: one cut per half-window
 
-    def __init__(self, config: LoopConfig, model: LoadedModel, can_tx: CanSender,
-                 logger: McapLogger | None = None, runner: Runner | None = None) -> None:
-        contract = model.contract
+
+# ---------------------------------------------------------------------------- the handoff
+
+
+@dataclass(frozen=True)
+class _End:
+    reason: str
+    error: str | None = None
+
+
+class _Handoff:
+    """Perception -> control: results in order, and how perception ended (never blocks)."""
+
+    def __init__(self) -> None:
+        self._items: deque[Percept | _End] = deque()
+        self._cond = threading.Condition()
+
+    def put(self, item: Percept | _End) -> None:
+        with self._cond:
+            self._items.append(item)
+            self._cond.notify_all()
+
+    def get(self, timeout_s: float) -> Percept | _End | None:
+        with self._cond:
+            if not self._items and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+
+@dataclass
+class _Sent:
+    """The control thread's side of a frame's timings, and the signal that its command is out."""
+
+    event: threading.Event = field(default_factory=threading.Event)
+    handoff_ns: int = 0
+    envelope_ns: int = 0
+    can_ns: int = 0
+    log_ns: int = 0
+    latency_ns: int = 0
+    seq: int = -1
+
+
+# ---------------------------------------------------------------------------- perception
+
+
+class _PerceptionThread(threading.Thread):
+    """Frames from the mailbox through :class:`Perception`; each result to the handoff; the
+    tail once its command is out (or a period later, whatever control does)."""
+
+    def __init__(self, perception: Perception, reader: SourceReader, handoff: _Handoff,
+                 config: LoopConfig, summary: RunSummary, logger: McapLogger | None,
+                 realtime: bool, period_s: float) -> None:
+        super().__init__(name="stlstm-perception", daemon=True)
+        self.perception = perception
+        self.mailbox = reader.mailbox
+        self.handoff = handoff
         self.config = config
-        self.contract = contract
-        self.period_s = 1.0 / contract.frame_rate_hz
-        self.window = FrameWindow(contract.clip_len, FrameGeometry.from_contract(contract))
-        self.runner = runner or make_runner(model)
-        # The model's output in the bus's quantity (a road-wheel model x the steering ratio).
-        self.to_bus = model_bus_conversion(model, can_tx.dbc, config)
-        self.envelope = SafetyEnvelope(config.envelope, self.period_s)
-        can_tx.dbc.check_angle_limit(config.envelope.max_angle_deg)
+        self.summary = summary
+        self.logger = logger
+        self.realtime = realtime
+        self.period_s = period_s
+        self.busy_since_ns: int | None = None  # a frame is being worked on since then
+        self.frames = 0
+        self.dropped_seen = 0
+        self._stopping = threading.Event()
+        self.sent: dict[int, _Sent] = {}  # percept seq -> control's record of it
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stopping.set()
+        self.join(timeout_s)
+
+    def run(self) -> None:
+        refused = set_thread_priority(self.config.rt_priority, WORKER)
+        if refused is not None and self.logger is not None:
+            self.logger.log_event("warning", f"perception thread: {refused}")
+        try:
+            self._run()
+        except Exception as exc:  # noqa: BLE001 - a bug here must end the run disengaged
+            detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            self.handoff.put(_End("error", f"internal error in perception: {detail}\n"
+                                           f"{traceback.format_exc()}"))
+
+    def _run(self) -> None:
+        limit = self.config.max_frames
+        while not self._stopping.is_set():
+            if self.logger is not None and not self.realtime:
+                self.logger.wait_for_room(POLL_S)  # an offline run logs every step
+            wait_start = time.monotonic_ns()
+            try:
+                frame = self.mailbox.get(POLL_S)
+            except EndOfSource:
+                self.handoff.put(_End("end of source"))
+                return
+            except SourceError as exc:
+                self.handoff.put(_End("error", str(exc)))
+                return
+            if frame is None:
+                continue
+            self.busy_since_ns = time.monotonic_ns()
+            wait_ns = self.busy_since_ns - wait_start
+            dropped = self.mailbox.dropped - self.dropped_seen
+            self.dropped_seen = self.mailbox.dropped
+            try:
+                percept = self.perception.process(frame, dropped)
+            except FrameError as exc:
+                self.handoff.put(_End("error", str(exc)))
+                return
+            sent = _Sent()
+            self.sent[percept.seq] = sent
+            self.handoff.put(percept)
+            self.frames += 1
+            sent.event.wait(self.period_s)  # the command goes out before the tail competes
+            t0 = time.monotonic_ns()
+            self.perception.after_send(percept)
+            post_ns = time.monotonic_ns() - t0
+            self.busy_since_ns = None
+            self.sent.pop(percept.seq, None)
+            self._timings(percept, sent, wait_ns, post_ns)
+            if limit is not None and self.frames >= limit:
+                self.handoff.put(_End("max frames"))
+                return
+
+    def _timings(self, percept: Percept, sent: _Sent, wait_ns: int, post_ns: int) -> None:
+        timings = StepTimings(percept.frame.index, wait_ns, percept.preprocess_ns,
+                              percept.infer_ns, sent.handoff_ns, sent.envelope_ns, sent.can_ns,
+                              post_ns, sent.log_ns, sent.latency_ns)
+        _keep_bounded(self.summary.timings, timings)
+        if self.logger is not None and sent.seq >= 0:
+            self.logger.log_timing(sent.seq, timings)
+
+
+# ---------------------------------------------------------------------------- control
+
+
+class _ControlLoop:
+    """The control thread's loop: wait for a result until the deadline, decide, send, log."""
+
+    def __init__(self, config: LoopConfig, model: LoadedModel, perception: Perception,
+                 can_tx: CanSender, logger: McapLogger | None, summary: RunSummary) -> None:
+        self.config = config
+        self.contract = model.contract
+        self.period_s = 1.0 / model.contract.frame_rate_hz
+        # the model's output in the bus's quantity (a road-wheel model x the steering ratio)
+        self.controller = Controller(config, self.period_s, can_tx,
+                                     to_bus=model_bus_conversion(model, can_tx.dbc, config))
+        self.perception = perception
         self.can_tx = can_tx
         self.logger = logger
-        self.summary = RunSummary(runner=self.runner.kind,
-                                  log=logger.stats if logger is not None else None)
-        self.dropped_total = 0
-        self._pending = Fault.NONE  # faults to report with the next command
+        self.summary = summary
+        self.worker: _PerceptionThread | None = None
+        self.seq = 0
+        self.start_ns = time.monotonic_ns()
+        self.last_cmd_ns: int | None = None  # the last send attempt (the deadline's origin)
+        self.last_sent_ns: int | None = None  # the last command that reached the bus
         self._state = State.INIT
-        self._last_t_ns: int | None = None
-        self._seq = 0
-        if logger is not None:
-            logger.add_metadata(METADATA_LOOP, flatten(config))
-            logger.add_metadata(METADATA_MODEL, model.metadata_record())
+        self._log_error_said = False
 
-    def step(self, frame: Frame, dropped_since_last: int = 0, wait_ns: int = 0) -> StepTimings:
-        """Process one frame; raises FrameError for a frame that cannot be preprocessed."""
-        t0 = time.monotonic_ns()
-        events: list[tuple[str, str]] = []
-        faults = self._take_pending() | self._frame_faults(frame, dropped_since_last, events)
-        self.window.push(frame.image_rgb)
-        t1 = time.monotonic_ns()
-        inference, failed = self._infer(frame, events)
-        if failed is not None:
-            faults |= Fault.INFERENCE_ERROR
-        t2 = time.monotonic_ns()
-        input_deg = self.to_bus.to_bus(inference.angle_deg) if inference.valid else None
-        command = self.envelope.step(EnvelopeInput(frame.t_ns, input_deg, faults))
-        t3 = time.monotonic_ns()
-        command_tx = self._send(command, events)
-        t4 = time.monotonic_ns()
-        latency_ns = t4 - (frame.capture_ns or t0)
-        self.dropped_total += dropped_since_last
-        # The status follows its command at once; the streaming tail (the next windows' columns)
-        # runs after both, off the critical path.
-        status_tx = self._send_status(command, latency_ns, events)
-        if failed is None:
-            failed = self._after_send(frame, events)
-        t5 = time.monotonic_ns()
-        timings = StepTimings(frame.index, wait_ns, t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
-                              0, latency_ns)
-        self.summary.frames += 1
-        record = self._record("frame", frame, inference, input_deg, faults, failed, command,
-                              command_tx, status_tx, timings, dropped_since_last, events)
-        timings = replace(timings, log_ns=self._log(record))
-        kept = self.summary.timings
-        kept.append(timings)
-        if len(kept) > MAX_KEPT_TIMINGS:
-            del kept[: len(kept) - MAX_KEPT_TIMINGS // 2]  # amortised: one cut per half-window
-        return timings
+    def run(self, handoff: _Handoff, stop: threading.Event | None) -> str:
+        """Until the run ends; returns why."""
+        duration_ns = None if self.config.duration_s is None else int(self.config.duration_s * 1e9)
+        self.start_ns = time.monotonic_ns()
+        while not (stop is not None and stop.is_set()):
+            now = time.monotonic_ns()
+            if duration_ns is not None and now - self.start_ns >= duration_ns:
+                return "duration"
+            due = self._next_due_ns()
+            item = handoff.get((due - now) / 1e9)
+            if item is None:
+                if time.monotonic_ns() >= due:
+                    self._deadline(due)
+                continue
+            if isinstance(item, _End):
+                if item.error is not None:
+                    self._error(item.error)
+                    return "error"
+                return item.reason
+            self._frame(item)
+        return "stopped"
 
-    def _frame_faults(self, frame: Frame, dropped: int, events: list[tuple[str, str]]) -> Fault:
-        """Faults a frame brings with it: drops before it, a timestamp that did not advance."""
-        faults = Fault.NONE
-        if dropped:
-            faults |= Fault.FRAMES_DROPPED
-            text = f"{dropped} frame(s) dropped before frame {frame.index} (inference too slow)"
-            events.append(("warning", text))
-        if self._last_t_ns is not None and frame.t_ns <= self._last_t_ns:
-            faults |= Fault.STALE_INPUT  # a frozen source repeating its timestamp
-        else:
-            self._last_t_ns = frame.t_ns
-        return faults
+    def _next_due_ns(self) -> int:
+        if self.last_cmd_ns is None:
+            return self.start_ns  # a first (inactive) command at once: the bus hears us
+        due = self.last_cmd_ns + self.controller.deadline_ns
+        retry = self.controller.retry_at_ns()
+        return min(due, retry) if retry is not None else due
 
-    def _infer(self, frame: Frame, events: list[tuple[str, str]]) -> tuple[Inference, str | None]:
-        """The critical-path inference; a failure resets the runner and names the stage."""
-        try:
-            return self.runner.infer(self.window), None
-        except InferenceError as exc:
-            self.runner.reset()
-            events.append(("error", f"frame {frame.index}: inference failed: {exc}"))
-            return Inference(float("nan"), False), STAGE_INFER
-
-    def _after_send(self, frame: Frame, events: list[tuple[str, str]]) -> str | None:
-        """The runner's after-send stage; a failure is reported with the next command."""
-        try:
-            self.runner.after_send(self.window)
-            return None
-        except InferenceError as exc:
-            self.runner.reset()  # a half-updated state would give wrong "valid" outputs
-            self._pending |= Fault.INFERENCE_ERROR
-            events.append(("error", f"frame {frame.index}: after-send stage failed: {exc}"))
-            return STAGE_AFTER_SEND
-
-    def stale_step(self) -> Command:
-        """No fresh frame for too long: send (and log) an inactive command."""
+    def _deadline(self, due_ns: int) -> None:
+        now = time.monotonic_ns()
+        _keep_bounded(self.summary.deadline_late_ms, (now - due_ns) / 1e6)
+        busy = self.worker is not None and self.worker.busy_since_ns is not None
+        faults = self.controller.deadline_faults(busy, self.summary.frames, now - self.start_ns)
         self.summary.stale_commands += 1
-        return self._frameless("stale", Fault.STALE_INPUT, None)
+        self._command(Tick(TICK_DEADLINE, now, faults=faults), None)
 
-    def fatal(self, error: str) -> Command:
-        """The source failed (corrupt / wrong-size frame): inactive command, error logged."""
-        self.summary.error = error
-        return self._frameless("error", Fault.SOURCE_ERROR, ("error", error))
-
-    def _frameless(self, kind: str, fault: Fault, event: tuple[str, str] | None) -> Command:
-        faults = self._take_pending() | fault
-        command = self.envelope.step(EnvelopeInput(0, None, faults))
-        events = [event] if event else []
-        command_tx = self._send(command, events)
-        status_tx = self._send_status(command, 0, events)
-        record = self._record(kind, None, None, None, faults, None, command, command_tx,
-                              status_tx, StepTimings(), 0, events)
-        self._log(record)
-        return command
-
-    def _take_pending(self) -> Fault:
-        faults, self._pending = self._pending, Fault.NONE
-        return faults
-
-    def _send(self, command: Command, events: list[tuple[str, str]]) -> TxResult:
-        tx = self.can_tx.send_command(command)
-        self.summary.commands += 1
-        if not tx.ok:
-            self._pending |= Fault.CAN_TX_ERROR
-            events.append(("error", f"CAN: {tx.error}"))
-        return tx
-
-    def _send_status(self, command: Command, latency_ns: int,
-                     events: list[tuple[str, str]]) -> TxResult:
-        tx = self.can_tx.send_status(command.state, command.faults, latency_ns / 1e6,
-                                     self.dropped_total)
-        if not tx.ok:
-            self._pending |= Fault.CAN_TX_ERROR
-            events.append(("error", f"CAN: {tx.error}"))
-        return tx
-
-    def _record(self, kind: str, frame: Frame | None, inference: Inference | None,
-                input_deg: float | None, faults: Fault, failed: str | None, command: Command,
-                command_tx: TxResult, status_tx: TxResult | None, timings: StepTimings,
-                dropped: int, events: list[tuple[str, str]]) -> StepRecord:
-        names = [bit.name for bit in Fault if bit and bit.name and command.faults & bit]
-        for name in names:
-            self.summary.fault_steps[name] = self.summary.fault_steps.get(name, 0) + 1
-        if command.state != self._state:
-            level = "warning" if command.state == State.FAULT else "info"
-            text = (f"state {self._state.name} -> {command.state.name} "
-                    f"(faults: {', '.join(names) or 'none'})")
-            events.append((level, text))
-            self._state = command.state
-        self._seq += 1
-        return StepRecord(
-            seq=self._seq - 1, kind=kind, frame=frame,
-            model_input=self.window.clip[0, -1].copy() if frame is not None else None,
-            color_order=self.contract.color_order, runner=self.runner.kind,
-            raw_deg=inference.angle_deg if inference else float("nan"),
-            valid=bool(inference and inference.valid), input_deg=input_deg, input_faults=faults,
-            inference_error=failed, command=command, command_tx=command_tx, status_tx=status_tx,
-            timings=timings, frames=self.summary.frames, dropped_total=self.dropped_total,
-            dropped_since_last=dropped, can_errors=self.can_tx.errors,
-            can_reopens=self.can_tx.reopens, log_image=self.config.log_images, events=events)
-
-    def _log(self, record: StepRecord) -> int:
+    def _frame(self, percept: Percept) -> None:
         t0 = time.monotonic_ns()
-        if self.logger is not None:
-            self.logger.log_step(record)
-        return time.monotonic_ns() - t0
+        self.summary.frames += 1
+        angle = percept.angle_deg if percept.valid else None
+        tick = Tick(TICK_FRAME, t0, angle, percept.frame.capture_ns, percept.faults)
+        sent = self.worker.sent.get(percept.seq) if self.worker is not None else None
+        self._command(tick, percept, sent, handoff_ns=t0 - percept.ready_ns)
+
+    def _error(self, error: str) -> None:
+        self.summary.error = error.split("\n", 1)[0]
+        tick = Tick(TICK_ERROR, time.monotonic_ns(), faults=Fault.SOURCE_ERROR)
+        self._command(tick, None, events=[("error", error)])
+
+    def finish(self) -> None:
+        """The last commands: inactive, state STOPPED, one period apart (never raises for the
+        bus: the CAN sender reports trouble in its result)."""
+        for i in range(self.config.end_commands):
+            if i:
+                time.sleep(self.period_s)
+            self._command(Tick(TICK_END, time.monotonic_ns()), None)
+
+    def _command(self, tick: Tick, percept: Percept | None, sent: _Sent | None = None,
+                 handoff_ns: int = 0, events: list[tuple[str, str]] | None = None) -> None:
+        before = self.controller.snapshot()
+        t0 = time.monotonic_ns()
+        decision = self.controller.decide(tick)
+        command = decision.command
+        t1 = time.monotonic_ns()
+        latency_ns = t1 - tick.capture_ns if tick.capture_ns else 0
+        dropped = self.worker.dropped_seen if self.worker is not None else 0
+        command_tx, status_tx = self.controller.send(command, latency_ns / 1e6, dropped)
+        t2 = time.monotonic_ns()
+        self.last_cmd_ns = t2  # also after a failed send: the next attempt a deadline later
+        if command_tx.ok:
+            sent_ns = command_tx.frame.t_ns
+            if self.last_sent_ns is not None:
+                gap_ms = (sent_ns - self.last_sent_ns) / 1e6
+                self.summary.max_command_gap_ms = max(self.summary.max_command_gap_ms, gap_ms)
+            self.last_sent_ns = sent_ns
+            latency_ns = sent_ns - tick.capture_ns if tick.capture_ns else 0
+        if sent is not None:
+            sent.handoff_ns, sent.envelope_ns, sent.can_ns = handoff_ns, t1 - t0, t2 - t1
+            sent.latency_ns, sent.seq = latency_ns, self.seq
+            sent.event.set()  # perception may run the tail now
+        self._count(decision)
+        events = list(events or []) + (percept.events if percept is not None else [])
+        events += self._tx_events(command_tx, status_tx)
+        self._record(tick, decision, percept, command_tx, status_tx, before, latency_ns,
+                     events, sent)
+
+    def _count(self, decision: Decision) -> None:
+        self.summary.commands += 1
+        if decision.input_faults & Fault.LATE_RESULT:
+            self.summary.late_results += 1
+        for bit in Fault:
+            if bit and decision.command.faults & bit:
+                self.summary.fault_steps[bit.name] = self.summary.fault_steps.get(bit.name, 0) + 1
+
+    def _tx_events(self, command_tx: TxResult, status_tx: TxResult) -> list[tuple[str, str]]:
+        return [("error", f"CAN: {tx.error}") for tx in (command_tx, status_tx) if not tx.ok]
+
+    def _record(self, tick: Tick, decision: Decision, percept: Percept | None,
+                command_tx: TxResult, status_tx: TxResult, before: dict[str, Any],
+                latency_ns: int, events: list[tuple[str, str]], sent: _Sent | None) -> None:
+        command = decision.command
+        if command.state != self._state:
+            names = [bit.name for bit in Fault if bit and command.faults & bit]
+            level = "warning" if command.state == State.FAULT else "info"
+            events.append((level, (f"state {self._state.name} -> {command.state.name} "
+                                  f"(faults: {', '.join(names) or 'none'})")))
+            self._state = command.state
+        self.seq += 1
+        if self.logger is None:
+            return
+        t0 = time.monotonic_ns()
+        stats = self.logger.stats
+        if stats.error is not None and not self._log_error_said:
+            self._log_error_said = True
+            events.append(("error", f"logging stopped: {stats.error}"))
+        record = StepRecord(
+            seq=self.seq - 1, tick=tick, decision=decision, percept=percept,
+            command_tx=command_tx, status_tx=status_tx, before=before,
+            color_order=self.contract.color_order, runner=self.perception.runner.kind,
+            frames=self.summary.frames,
+            dropped_total=self.worker.dropped_seen if self.worker is not None else 0,
+            can_errors=self.can_tx.errors, can_reopens=self.can_tx.reopens,
+            log_dropped=stats.dropped, latency_ns=latency_ns,
+            log_image=self.config.log_images, events=events)
+        self.logger.log_step(record)
+        if sent is not None:
+            sent.log_ns = time.monotonic_ns() - t0
+
+
+# ---------------------------------------------------------------------------- the run
 
 
 def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx: CanSender,
              logger: McapLogger | None = None, stop: threading.Event | None = None,
              runner: Runner | None = None) -> RunSummary:
-    """Run until the source ends, a limit is hit, ``stop`` is set, or a frame is bad.
+    """Run until the source ends, a limit is hit, ``stop`` is set, or the source fails; the
+    last commands on the bus are inactive whatever ends it (see the module doc).
 
     The caller owns (and closes) source, CAN sender and logger. Returns the summary; a bad
-    frame's error is in ``summary.error`` (``end_reason`` "error").
+    frame's error is in ``summary.error`` (``end_reason`` "error"). Raises ConfigError for an
+    angle limit beyond what the DBC encodes (before anything is sent).
     """
-    pipe = Pipeline(config, model, can_tx, logger, runner)
-    stale_after_ns = int(config.envelope.stale_after_periods * pipe.period_s * 1e9)
-    first_frame_ns = max(stale_after_ns, int(config.first_frame_timeout_s * 1e9))
-    start_ns = last_fresh_ns = time.monotonic_ns()
-    reason = "stopped"
-    with SourceReader(source) as reader:
-        mailbox = reader.mailbox
-        while not (stop is not None and stop.is_set()):
-            if config.max_frames is not None and pipe.summary.frames >= config.max_frames:
-                reason = "max frames"
-                break
-            if config.duration_s is not None and \
-                    time.monotonic_ns() - start_ns >= config.duration_s * 1e9:
-                reason = "duration"
-                break
-            wait_start = time.monotonic_ns()
-            _log_source_events(source, logger)
+    can_tx.dbc.check_angle_limit(config.envelope.max_angle_deg)
+    perception = Perception(model, runner)
+    summary = RunSummary(runner=perception.runner.kind,
+                         log=logger.stats if logger is not None else None)
+    if logger is not None:
+        logger.add_metadata(METADATA_LOOP, flatten(config))
+        logger.add_metadata(METADATA_MODEL, model.metadata_record())
+    control = _ControlLoop(config, model, perception, can_tx, logger, summary)
+    handoff = _Handoff()
+    reason = "error"
+    gc.collect()
+    gc.freeze()  # what set-up made is never collected again: a collection scans only new objects
+    rt = config.rt_priority
+    if logger is not None and rt is not None:
+        logger.request_priority(rt - WRITER)
+    try:
+        with thread_priority(rt, CONTROL) as refused, \
+                SourceReader(source, on_start=lambda: set_thread_priority(rt, WORKER)) as reader:
+            if refused is not None:
+                summary.warnings.append(f"control thread: {refused}")
+            worker = _PerceptionThread(perception, reader, handoff, config, summary, logger,
+                                       source.realtime, control.period_s)
+            control.worker = worker
+            worker.start()
             try:
-                frame = mailbox.get(pipe.period_s)
-                if frame is None:
-                    limit_ns = stale_after_ns if pipe.summary.frames else first_frame_ns
-                    if source.realtime and time.monotonic_ns() - last_fresh_ns >= limit_ns:
-                        pipe.stale_step()
-                    continue
-                dropped = mailbox.dropped - pipe.dropped_total
-                if logger is not None and not source.realtime:
-                    logger.wait_for_room(1.0)  # an offline run logs every step
-                pipe.step(frame, dropped, time.monotonic_ns() - wait_start)
-                last_fresh_ns = time.monotonic_ns()
-            except EndOfSource:
-                reason = "end of source"
-                break
-            except (SourceError, FrameError) as exc:
-                pipe.fatal(str(exc))
-                reason = "error"
-                break
-        pipe.summary.dropped = mailbox.dropped
-    _log_source_events(source, logger)
-    pipe.summary.can_errors, pipe.summary.can_reopens = can_tx.errors, can_tx.reopens
-    pipe.summary.end_reason = reason
-    return pipe.summary
-
-
-def _log_source_events(source: FrameSource, logger: McapLogger | None) -> None:
-    """What the source reported by itself (a camera lost and reopened) into the log."""
-    for level, text in source.take_events():
-        if logger is not None:
-            logger.log_event(level, text)
+                reason = control.run(handoff, stop)
+            finally:
+                control.finish()  # disengaged, whatever ended the run (an exception too)
+                worker.stop()
+            summary.dropped = reader.mailbox.dropped
+    finally:
+        gc.unfreeze()
+        summary.end_reason = reason
+        summary.can_errors, summary.can_reopens = can_tx.errors, can_tx.reopens
+    return summary

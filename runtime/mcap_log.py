@@ -6,11 +6,15 @@ Chunked MCAP files, one per run (or several: rotation, below). Topics (one messa
 - ``/model/input``    ``foxglove.RawImage``: the preprocessed model-input frame, lossless
   (``rgb8``/``bgr8`` at model size): what replay feeds the model, so replay is exact.
 - ``/model/output``   JSON: the raw model output (deg) and whether it was valid.
-- ``/control/command`` JSON: the envelope's inputs and its command (angle after the envelope,
-  active, state, faults), plus which runner stage failed, if any: the replay record.
+- ``/control/command`` JSON, one per command: why it was due (``kind``: frame, deadline, error,
+  end; ``t_mono_ns``: the bus time of the decision), the frame's identity and capture time,
+  the faults perception or the deadline gave (``tick_faults``), which runner stage failed,
+  what the envelope got and the command it gave (angle, active, state, faults), whether its
+  frames went out, and the controller's state before it (``before``): the replay record.
 - ``/can/tx``         JSON, schema ``stlstm.CanFrame`` (Foxglove has none): every frame sent.
-- ``/timing``         JSON: per-stage durations (ns, ``time.monotonic_ns()``) and latency.
-- ``/status``         JSON: state, faults, frames, drops, CAN errors.
+- ``/timing``         JSON: a frame's per-stage durations (ns, ``time.monotonic_ns()``) and
+  latency, written once its streaming tail has run (so after its command's records).
+- ``/status``         JSON: state, faults, frames, drops, CAN errors, log records dropped.
 - ``/log``            ``foxglove.Log``: faults, drops, bus trouble, errors (text).
 - metadata ``stlstm.loop_config`` (the ``LoopConfig``: envelope, limits) and ``stlstm.model``
   (contract, files, sha256), written by the loop; ``stlstm.run_config`` (the whole
@@ -78,12 +82,13 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from stlstm.runtime.config import LogConfig
 from stlstm.runtime.contract import package_version
 from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.realtime import set_thread_priority
 
 if TYPE_CHECKING:
     from typing_extensions import Self
 
     from stlstm.runtime.can_tx import SentFrame
-    from stlstm.runtime.loop import StepRecord
+    from stlstm.runtime.loop import StepRecord, StepTimings
 
 TOPIC_IMAGE = "/camera/image"
 TOPIC_MODEL_INPUT = "/model/input"
@@ -111,21 +116,24 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "seq": _INT, "frame_index": _INT, "frame_t_ns": _INT, "steering_deg": _NUM,
         "valid": _BOOL, "runner": _STR}),
     TOPIC_COMMAND: ("stlstm.Command", {
-        "seq": _INT, "kind": _STR, "frame_index": _INT, "frame_t_ns": _INT, "input_deg": _NUM,
-        "input_faults": _INT, "inference_error": {"type": ["string", "null"]},
+        "seq": _INT, "kind": _STR, "t_mono_ns": _INT, "capture_ns": _INT, "tick_faults": _INT,
+        "frame_index": _INT, "frame_t_ns": _INT, "starts_sequence": _BOOL,
+        "dropped_since_last": _INT, "inference_error": {"type": ["string", "null"]},
+        "tail_failed_before": _BOOL, "input_deg": _NUM, "input_faults": _INT,
         "angle_deg": _NUM, "active": _INT, "state": _INT, "state_name": _STR, "faults": _INT,
-        "can_sent": _BOOL}),
+        "can_sent": _BOOL, "status_sent": _BOOL, "sent_mono_ns": _INT,
+        "before": {"type": "object"}}),
     TOPIC_CAN_TX: ("stlstm.CanFrame", {
         "t_mono_ns": _INT, "id": _INT, "name": _STR, "dlc": _INT,
         "data": {"type": "array", "items": _INT}, "data_hex": _STR}),
     TOPIC_TIMING: ("stlstm.StepTiming", {
         "seq": _INT, "frame_index": _INT, "wait_ns": _INT, "preprocess_ns": _INT,
-        "infer_ns": _INT, "envelope_ns": _INT, "can_ns": _INT, "post_ns": _INT, "log_ns": _INT,
-        "latency_ns": _INT, "latency_ms": _NUM}),
+        "infer_ns": _INT, "handoff_ns": _INT, "envelope_ns": _INT, "can_ns": _INT,
+        "post_ns": _INT, "log_ns": _INT, "latency_ns": _INT, "latency_ms": _NUM}),
     TOPIC_STATUS: ("stlstm.Status", {
         "seq": _INT, "state": _INT, "state_name": _STR, "faults": _INT, "frames": _INT,
         "dropped_total": _INT, "dropped_since_last": _INT, "can_errors": _INT,
-        "can_reopens": _INT, "latency_ms": _NUM}),
+        "can_reopens": _INT, "log_dropped": _INT, "latency_ms": _NUM}),
 }
 _PROTO_TOPICS: dict[str, type[ProtoMessage]] = {
     TOPIC_IMAGE: CompressedImage, TOPIC_MODEL_INPUT: RawImage, TOPIC_LOG: Log}
@@ -214,6 +222,11 @@ class _Queue:
             item = self._items.popleft()
             self._cond.notify_all()
             return item
+
+    def request_priority(self, rt_priority: int) -> None:
+        """Run the writer thread under SCHED_FIFO ``rt_priority`` (``realtime``: a thread of
+        ours holding the GIL must not wait behind other processes)."""
+        self._queue.put(("priority", rt_priority), force=True)
 
     def wait_for_room(self, timeout_s: float) -> bool:
         with self._cond:
@@ -309,9 +322,18 @@ class McapLogger:
             return False
         return True
 
+    def log_timing(self, seq: int, timings: StepTimings) -> bool:
+        """Queue one frame's timings (``/timing``; known once its streaming tail ran)."""
+        return self._queue.put(("timing", self._clock_ns(), seq, timings))
+
     def log_event(self, level: str, message: str) -> bool:
         """Queue a ``foxglove.Log`` record (level: debug, info, warning, error)."""
         return self._queue.put(("event", self._clock_ns(), level, message))
+
+    def request_priority(self, rt_priority: int) -> None:
+        """Run the writer thread under SCHED_FIFO ``rt_priority`` (``realtime``: a thread of
+        ours holding the GIL must not wait behind other processes)."""
+        self._queue.put(("priority", rt_priority), force=True)
 
     def wait_for_room(self, timeout_s: float) -> bool:
         """Wait until a step can be queued (offline runs only, never the control path)."""
@@ -355,6 +377,12 @@ class McapLogger:
             self.stats.records += 1
         elif kind == "event":
             self._write_event(item[1], item[2], item[3])
+        elif kind == "timing":
+            self._write_timing(item[1], item[2], item[3])
+        elif kind == "priority":
+            refused = set_thread_priority(item[1], 0)
+            if refused is not None:
+                self._write_event(self._clock_ns(), "warning", f"log writer: {refused}")
         else:
             self._writer.add_metadata(item[1], item[2])
 
@@ -478,39 +506,49 @@ class McapLogger:
         self._write(TOPIC_LOG, msg.SerializeToString(), t_ns)
 
     def _write_step(self, rec: StepRecord, t_ns: int) -> None:
-        """Everything about one loop step (see the module doc for the topics)."""
-        if rec.frame is not None:
-            capture = rec.frame.capture_ns
-            stamp_ns = capture + self._epoch_minus_mono_ns if capture else t_ns
+        """Everything about one command (see the module doc for the topics)."""
+        tick, decision, percept = rec.tick, rec.decision, rec.percept
+        cmd = decision.command
+        frame = percept.frame if percept is not None else None
+        if percept is not None:
             if rec.log_image:
-                self._log_jpeg(rec.frame.image_rgb, t_ns, stamp_ns)
-            if rec.model_input is not None:  # set with every frame
-                self._log_raw(rec.model_input, rec.color_order, t_ns, stamp_ns)
+                self._log_jpeg(frame.image_rgb, t_ns)
+            self._log_raw(percept.model_input, rec.color_order, t_ns)
             self._json(TOPIC_MODEL_OUTPUT, t_ns, {
-                "seq": rec.seq, "frame_index": rec.frame.index, "frame_t_ns": rec.frame.t_ns,
-                "steering_deg": _num(rec.raw_deg), "valid": rec.valid, "runner": rec.runner})
-        cmd = rec.command
+                "seq": rec.seq, "frame_index": frame.index, "frame_t_ns": frame.t_ns,
+                "steering_deg": _num(percept.angle_deg), "valid": percept.valid,
+                "runner": rec.runner})
         self._json(TOPIC_COMMAND, t_ns, {
-            "seq": rec.seq, "kind": rec.kind,
-            "frame_index": rec.frame.index if rec.frame is not None else -1,
-            "frame_t_ns": rec.frame.t_ns if rec.frame is not None else 0,
-            "input_deg": _num(rec.input_deg), "input_faults": int(rec.input_faults),
-            "inference_error": rec.inference_error, "angle_deg": _num(cmd.angle_deg),
-            "active": int(cmd.active), "state": int(cmd.state), "state_name": cmd.state.name,
-            "faults": int(cmd.faults), "can_sent": rec.command_tx.ok})
+            "seq": rec.seq, "kind": tick.kind, "t_mono_ns": tick.t_ns,
+            "capture_ns": tick.capture_ns, "tick_faults": int(tick.faults),
+            "frame_index": frame.index if frame is not None else -1,
+            "frame_t_ns": frame.t_ns if frame is not None else 0,
+            "starts_sequence": bool(frame is not None and frame.starts_sequence),
+            "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
+            "inference_error": percept.inference_error if percept is not None else None,
+            "tail_failed_before": bool(percept is not None and percept.tail_failed_before),
+            "input_deg": _num(decision.input_deg), "input_faults": int(decision.input_faults),
+            "angle_deg": _num(cmd.angle_deg), "active": int(cmd.active), "state": int(cmd.state),
+            "state_name": cmd.state.name, "faults": int(cmd.faults),
+            "can_sent": rec.command_tx.ok, "status_sent": rec.status_tx.ok,
+            "sent_mono_ns": rec.command_tx.frame.t_ns if rec.command_tx.ok else 0,
+            "before": rec.before})
         for tx in (rec.command_tx, rec.status_tx):
             if tx is not None and tx.frame is not None:
                 self._log_can(tx.frame, t_ns)
-        self._json(TOPIC_TIMING, t_ns, {"seq": rec.seq, **rec.timings.as_dict()})
         self._json(TOPIC_STATUS, t_ns, {
             "seq": rec.seq, "state": int(cmd.state), "state_name": cmd.state.name,
             "faults": int(cmd.faults), "frames": rec.frames, "dropped_total": rec.dropped_total,
-            "dropped_since_last": rec.dropped_since_last, "can_errors": rec.can_errors,
-            "can_reopens": rec.can_reopens, "latency_ms": _num(rec.timings.latency_ns / 1e6)})
+            "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
+            "can_errors": rec.can_errors, "can_reopens": rec.can_reopens,
+            "log_dropped": rec.log_dropped, "latency_ms": _num(rec.latency_ns / 1e6)})
         for level, text in rec.events:
             self._write_event(t_ns, level, text)
 
-    def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int, stamp_ns: int) -> None:
+    def _write_timing(self, t_ns: int, seq: int, timings: StepTimings) -> None:
+        self._json(TOPIC_TIMING, t_ns, {"seq": seq, **timings.as_dict()})
+
+    def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int) -> None:
         bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
         ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
         msg = CompressedImage(frame_id="camera", format="jpeg", data=jpeg.tobytes() if ok else b"")

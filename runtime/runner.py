@@ -61,7 +61,8 @@ class Runner(ABC):
         """The critical path; raises InferenceError."""
 
     def after_send(self, window: FrameWindow) -> None:
-        """Work that can wait until the command is sent; raises InferenceError."""
+        """Work that can wait until the command is sent; raises InferenceError, after which the
+        state is not to be trusted: the caller resets (``perception.Perception`` does)."""
 
     def reset(self) -> None:
         """Forget all state (the next outputs are invalid until the window refills)."""
@@ -192,14 +193,14 @@ class StreamingRunner(Runner):
         return Inference(float(self._steering[0, 0]), valid)
 
     def advance(self, frame: np.ndarray) -> None:
-        """The tail on ``frame`` and the state: the next state; raises InferenceError (and
-        resets: a half-written state would give wrong, "valid" outputs)."""
+        """The tail on ``frame`` and the state: the next state; raises InferenceError. The
+        state is then one frame behind: the caller resets the runner (``perception.Perception``
+        does, in one place, and replay mirrors it there)."""
         binding = self._tail_bindings[self._front]
         try:
             binding.bind_cpu_input(self._frame_input, self._batch(frame))
             self._tail.run_with_iobinding(binding)
-        except ORT_ERRORS as exc:
-            self.reset()
+        except ORT_ERRORS as exc:  # the caller resets (perception.Perception: one place)
             raise InferenceError(f"stream tail: {first_line(exc)}") from exc
         self._front = 1 - self._front
         self._frames_in_state += 1

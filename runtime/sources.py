@@ -19,18 +19,11 @@ there, like a camera would, instead of bursting to catch up.
 and counted, never queued. An unpaced (``rate_hz=0``) source is read losslessly instead: the
 reader waits for the slot, so an offline run processes every frame.
 
-Clocks: ``Frame.t_ns`` is the source's own clock (a recording's timestamps; for a camera the
-driver's capture timestamp, ``CLOCK_MONOTONIC``); ``Frame.capture_ns`` is the start of the
-frame's latency on ``time.monotonic_ns()``: the capture time when the source knows it (a camera:
-the driver's timestamp), else when ``read()`` handed the frame over (for an unpaced source,
-when the lossless mailbox took it, so the wait for the slot is not counted).
-
-Events: a source that rides out trouble by itself (a camera reopening) says so with
-``post_event(level, text)``; the loop drains ``take_events()`` into the log. ``describe()`` and
-``metadata()`` say what the source is (a camera: what it negotiated) for the start-up line and
-the log's metadata.
-
-The live camera is :class:`stlstm.runtime.camera.CameraSource` (V4L2, its own module).
+Clocks: ``Frame.t_ns`` is the source's own clock (a recording's timestamps, or
+``time.monotonic_ns()`` at capture for a camera); ``Frame.capture_ns`` is always
+``time.monotonic_ns()`` when ``read()`` handed the frame over (the start of its latency; for
+an unpaced source, when the loop took it from the lossless mailbox: an offline run's frames
+wait for the loop, and that wait is not latency).
 """
 
 from __future__ import annotations
@@ -39,7 +32,6 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +71,7 @@ class Frame:
     image_rgb: np.ndarray
     capture_ns: int = 0
     label_deg: float = math.nan
+    starts_sequence: bool = False  # the first frame of a new recording (not consecutive)
 
 
 class FrameSource(ABC):
@@ -190,7 +183,8 @@ class DriveSource(FrameSource):
     played in order.
 
     The drives' timestamps are made continuous (each drive starts one period after the previous
-    ends), and pacing restarts at each drive.
+    ends), pacing restarts at each drive, and a drive's first frame says it starts a new
+    sequence (``Frame.starts_sequence``: the loop never runs a window across two drives).
     """
 
     def __init__(self, drives: Sequence[Drive], rate_hz: float | None = None,
@@ -228,7 +222,8 @@ class DriveSource(FrameSource):
         self._i += 1
         self._index += 1
         t_ns = self._offset_ns + int(drive.timestamps_ns[i] - drive.timestamps_ns[0])
-        return Frame(self._index - 1, t_ns, image, label_deg=float(drive.steering_deg[i]))
+        return Frame(self._index - 1, t_ns, image, label_deg=float(drive.steering_deg[i]),
+                     starts_sequence=i == 0 and self._drive > 0)
 
     def _next_drive(self) -> None:
         drive = self.drives[self._drive]
@@ -334,7 +329,6 @@ class FrameMailbox:
             if self.lossless and self._slot is not None:
                 while self._slot is not None and not self._closed:
                     self._cond.wait()
-                frame.capture_ns = time.monotonic_ns()  # waiting for the slot is not latency
             if self._closed:
                 return
             if self._slot is not None:
@@ -349,6 +343,8 @@ class FrameMailbox:
                 self._cond.wait(timeout_s)
             if self._slot is not None:
                 frame, self._slot = self._slot, None
+                if self.lossless:  # offline: the loop's own wait for the frame is not latency
+                    frame.capture_ns = time.monotonic_ns()
                 self.delivered += 1
                 self._cond.notify_all()
                 return frame
@@ -366,11 +362,14 @@ class FrameMailbox:
 class SourceReader:
     """Reads ``source`` in a daemon thread into a :class:`FrameMailbox` (a context manager).
 
-    The mailbox is lossless when the source is not realtime (``rate_hz=0``).
+    The mailbox is lossless when the source is not realtime (``rate_hz=0``). ``on_start`` runs
+    first in the reader thread.
     """
 
-    def __init__(self, source: FrameSource, poll_s: float = 0.05) -> None:
+    def __init__(self, source: FrameSource, poll_s: float = 0.05,
+                 on_start: Callable[[], object] | None = None) -> None:
         self.source = source
+        self._on_start = on_start
         self.mailbox = FrameMailbox(lossless=not source.realtime)
         self._poll_s = poll_s
         self._stop = threading.Event()
@@ -386,6 +385,8 @@ class SourceReader:
         self._thread.join(timeout=5.0)
 
     def _run(self) -> None:
+        if self._on_start is not None:
+            self._on_start()  # e.g. the thread's scheduling (``realtime``)
         try:
             while not self._stop.is_set():
                 frame = self.source.read(self._poll_s)

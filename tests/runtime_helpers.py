@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import os
 import socket
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -166,3 +167,22 @@ def kernel_has_can() -> bool:
         return True
     except (OSError, AttributeError):
         return False
+
+
+def can_use_realtime() -> bool:
+    """Whether this process may put a thread under SCHED_FIFO (root or CAP_SYS_NICE)."""
+    import threading
+
+    result: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            result.append(True)
+        except (OSError, AttributeError):
+            result.append(False)
+
+    thread = threading.Thread(target=probe)  # a throwaway thread: nothing else changes
+    thread.start()
+    thread.join()
+    return result[0]

@@ -306,8 +306,10 @@ def _drain(listener: can.BusABC, frame_id: int) -> int:
 def run_pass(model: LoadedModel, drive: Drive, rate_hz: float, log_images: bool,
              mcap_path: Path | None, channel: str) -> PassResult:
     """The runtime's loop over every frame of ``drive`` at ``rate_hz`` (0: free-running)."""
+    # One end command (not two a period apart): the free-running pass's wall time is the
+    # frames' own.
     loop_config = LoopConfig(stream=model.streaming, max_frames=len(drive),
-                             log_images=log_images)
+                             log_images=log_images, end_commands=1)
     with contextlib.ExitStack() as stack:
         sender, listener, dbc = stack.enter_context(_virtual_can(channel))
         logger = None
@@ -431,6 +433,9 @@ def _pass_dict(p: PassResult, rate_hz: float) -> dict[str, Any]:
         "frames": s.frames,
         "dropped": s.dropped,
         "commands": s.commands,
+        "deadline_commands": s.stale_commands,
+        "late_results": s.late_results,
+        "max_command_gap_ms": s.max_command_gap_ms,
         "can_commands_received": p.can_commands_received,
         "can_errors": s.can_errors,
         "wall_s": p.wall_s,

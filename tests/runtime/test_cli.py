@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -22,6 +23,7 @@ from stlstm.runtime.mcap_log import (
     METADATA_CONFIG,
     METADATA_LOOP,
     METADATA_MODEL,
+    TOPIC_CAN_TX,
     TOPIC_COMMAND,
     TOPIC_MODEL_INPUT,
 )
@@ -46,15 +48,17 @@ from tests.runtime_helpers import (
 )
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
-PERMISSIVE = ["--max-rate-deg-s", "100000", "--max-angle-deg", "300", "--stale-periods", "100"]
+PERMISSIVE = ["--max-rate-deg-s", "100000", "--max-angle-deg", "300"]
+RATE_HZ = 2.0  # the test model's: a 750 ms command deadline, which a loaded machine keeps
 
 
 @pytest.fixture
 def model(tmp_path):
-    return write_mean_model(tmp_path / "model", stream=True)
+    return write_mean_model(tmp_path / "model", stream=True, frame_rate_hz=RATE_HZ)
 
 
 def run_cli(args, channel):
+    """(exit status, the decoded STEERING_CMD frames a listener received)."""
     rx = can.Bus(interface="virtual", channel=channel)
     try:
         rc = cli.main([*args, "--can-interface", "virtual", "--can-channel", channel])
@@ -65,6 +69,21 @@ def run_cli(args, channel):
                 if m.arbitration_id == DBC.command.frame_id]
 
 
+def frame_commands(steering, log):
+    """The bus frames of the commands that came from a frame (not a deadline or the end)."""
+    kinds = [c["kind"] for c in log.topic(TOPIC_COMMAND)]
+    assert len(kinds) == len(steering)
+    return [s for s, k in zip(steering, kinds) if k == "frame"]
+
+
+def write_video(path, frames, fps=20.0):
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
 def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
     video, mcap = tmp_path / "drive.avi", tmp_path / "run.mcap"
     write_video(video, level_frames(ramp_levels(24), 96, 128))
@@ -73,21 +92,23 @@ def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "frames 24, dropped 0" in out and "runner streaming" in out and str(mcap) in out
-    assert len(steering) == 24
     counters = [int(s["COUNTER"]) for s in steering]
-    assert counters == [i % 16 for i in range(24)]
+    assert counters == [i % 16 for i in range(len(steering))]
+    assert not any(s["STEER_ACTIVE"] for s in steering[-2:])  # the end: disengaged
+    log = read_log(mcap)
+    steering = frame_commands(steering, log)
+    assert len(steering) == 24
     with VideoSource(video, rate_hz=0) as source:
         decoded = [read_frame(source).image_rgb for _ in range(24)]
     contract = cli.load_model(model, cli.SessionConfig()).contract
     offline = offline_outputs(model, contract, decoded)
     assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline, abs=0.0051)
 
-    log = read_log(mcap)
     assert {METADATA_CONFIG, METADATA_LOOP, METADATA_MODEL} <= set(log.metadata)
     assert log.metadata[METADATA_CONFIG]["source.kind"] == '"video"'
     assert log.metadata[METADATA_MODEL]["sha256"] == cli.load_model(
         model, cli.SessionConfig()).unrolled.sha256
-    assert len(log.topic(TOPIC_COMMAND)) == 24
+    assert len([c for c in log.topic(TOPIC_COMMAND) if c["kind"] == "frame"]) == 24
 
     assert replay_main([str(mcap)]) == 0
     assert "OK within" in capsys.readouterr().out
@@ -122,7 +143,8 @@ def test_other_recorded_sources(tmp_path, model, kind, capsys):
     rc, steering = run_cli(["--model", str(model), f"--{kind}", arg, "--fast", "--no-mcap"],
                            unique_channel(kind))
     assert rc == 0, capsys.readouterr().err
-    assert len(steering) == 6 and "frames 6" in capsys.readouterr().out
+    assert "frames 6," in capsys.readouterr().out
+    assert sum(s["STEER_ACTIVE"] for s in steering) >= 1 and not steering[-1]["STEER_ACTIVE"]
 
 
 def test_udacity_ch2_plays_at_its_recorded_times(tmp_path, model, capsys):
@@ -190,7 +212,7 @@ def test_corrupt_image_stops_with_a_clear_error_and_a_complete_log(tmp_path, mod
     rc, steering = run_cli(["--model", str(model), "--images", str(folder), "--fast",
                             "--mcap", str(mcap)], unique_channel("cli"))
     err = capsys.readouterr().err
-    assert rc == 2 and "stlstm-run: error:" in err and "0005.png: cannot decode" in err
+    assert rc == 2 and "stlstm-run: error:" in err and "0005.png: PNG cut short" in err
     log = read_log(mcap)
     assert not log.truncated and len(log.topic(TOPIC_MODEL_INPUT)) == 5
     assert steering[-1]["STEER_ACTIVE"] == 0
@@ -268,7 +290,9 @@ def test_two_runs_in_the_same_second_write_two_logs(tmp_path, model, monkeypatch
         assert rc == 0
     logs = sorted(p.name for p in (tmp_path / "logs").iterdir())
     assert logs == ["run-x-000.mcap", "run-x_2-000.mcap"]
-    assert all(len(read_log(tmp_path / "logs" / n).topic(TOPIC_COMMAND)) == 5 for n in logs)
+    for name in logs:
+        commands = read_log(tmp_path / "logs" / name).topic(TOPIC_COMMAND)
+        assert [c["frame_index"] for c in commands if c["kind"] == "frame"] == list(range(5))
     assert "run-x_2-000.mcap" in capsys.readouterr().out
 
 
@@ -281,6 +305,36 @@ def _logged_a_frame(mcap) -> bool:
         return len(read_log(mcap).topic(TOPIC_MODEL_INPUT)) > 0
     except Exception:  # noqa: BLE001 - a half-written chunk: not yet
         return False
+def _when_logging(mcap, action) -> threading.Thread:
+    """Run ``action`` once ``mcap`` has its first chunk (the run is under way)."""
+
+    def wait() -> None:
+        deadline = time.monotonic() + 120
+        while not (mcap.exists() and mcap.stat().st_size > 100_000):  # frames logged
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
+        time.sleep(1.0)  # a few commands in
+        action()
+
+    thread = threading.Thread(target=wait, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_ends_the_run_disengaged(tmp_path, model, capsys, sig):
+    """The signal reaches this process (cli.main runs here), a listener sees the bus."""
+    mcap = tmp_path / "sig.mcap"
+    _when_logging(mcap, lambda: os.kill(os.getpid(), sig))
+    rc, steering = run_cli(["--model", str(model), "--synthetic-frames", "200", "--mcap",
+                            str(mcap), *PERMISSIVE], unique_channel("sig"))
+    out = capsys.readouterr().out
+    assert rc == 0 and "ended: stopped" in out, out
+    assert any(s["STEER_ACTIVE"] for s in steering)  # it was steering
+    assert not any(s["STEER_ACTIVE"] for s in steering[-2:])  # and ends disengaged
+    log = read_log(mcap)
+    assert [c["state_name"] for c in log.topic(TOPIC_COMMAND)[-2:]] == ["STOPPED", "STOPPED"]
 
 
 def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
@@ -309,6 +363,8 @@ def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
     frames = len(log.topic(TOPIC_MODEL_INPUT))
     assert frames > 0 and f"frames {frames}," in out
     assert np.all(np.diff([c["seq"] for c in log.topic(TOPIC_COMMAND)]) == 1)
+    last = [f for f in log.topic(TOPIC_CAN_TX) if f["id"] == DBC.command.frame_id][-2:]
+    assert not any(DBC.decode(f["id"], bytes(f["data"]))["STEER_ACTIVE"] for f in last)
 
 
 @pytest.mark.torch  # the tiny ST-LSTM is exported from torch
@@ -319,7 +375,7 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
     from tests.export_fixtures import make_checkpoint
 
     model = tmp_path / "stlstm-tiny.onnx"
-    ckpt = make_checkpoint(tmp_path / "c.ckpt")
+    ckpt = make_checkpoint(tmp_path / "c.ckpt", frame_rate_hz=RATE_HZ)  # a deadline to keep
     assert export_main([str(ckpt), "-o", str(model), "--latency-runs", "2", "--parity-clips",
                         "50", "--stream-frames", "100"]) == 0
     capsys.readouterr()
@@ -334,6 +390,7 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
                                 *PERMISSIVE, *extra], unique_channel("export"))
         out = capsys.readouterr().out
         assert rc == 0 and ("runner unrolled" if extra else "runner streaming") in out
+        steering = frame_commands(steering, read_log(mcap))
         assert len(steering) == n and [s["STEER_ACTIVE"] for s in steering[:3]] == [0, 0, 1]
         assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline,
                                                                             abs=0.0051)

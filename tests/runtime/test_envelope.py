@@ -82,3 +82,29 @@ def test_bad_configuration_is_refused():
         EnvelopeConfig(max_angle_deg=0.0)
     with pytest.raises(ValueError, match="recover_after_frames"):
         EnvelopeConfig(recover_after_frames=0)
+
+
+def test_the_rate_limit_counts_from_when_the_previous_command_reached_the_bus():
+    env = envelope(max_rate_deg_per_s=100.0)  # 0.1 deg per ms
+    first = env.step(EnvelopeInput(0, 50.0))  # the first step may move one period: 5 deg
+    assert first.angle_deg == pytest.approx(5.0)
+    env.sent(True, sent_ns=20_000_000)  # it went out 20 ms after it was decided
+    second = env.step(EnvelopeInput(30_000_000, 50.0))  # decided 10 ms after that: 1 deg
+    assert second.angle_deg == pytest.approx(6.0)
+    env.sent(False, sent_ns=0)  # not sent: the limiter goes back
+    assert env.angle_deg == pytest.approx(5.0)
+    third = env.step(EnvelopeInput(40_000_000, 50.0))  # 20 ms after the last one sent: 2 deg
+    assert third.angle_deg == pytest.approx(7.0)
+
+
+def test_hard_faults_of_the_control_path_and_the_stop():
+    env = envelope(max_rate_deg_per_s=1e5, recover_after_frames=1)
+    feed(env, [3.0, 3.0])
+    for fault in (Fault.DEADLINE_MISSED, Fault.LATE_RESULT, Fault.FRAME_GAP):
+        cmd = env.step(EnvelopeInput(0, 3.0, fault))
+        assert not cmd.active and cmd.state == State.FAULT
+        assert env.step(EnvelopeInput(0, 3.0)).active  # recovers after one good frame
+    cmd = env.step(EnvelopeInput(0, 3.0, Fault.LOG_ERROR))  # informational: still active
+    assert cmd.active
+    stop = env.stop()
+    assert not stop.active and stop.state == State.STOPPED and stop.angle_deg == cmd.angle_deg

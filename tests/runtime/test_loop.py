@@ -1,14 +1,28 @@
-"""The streaming loop end to end on python-can's virtual bus, with fault injection.
+"""The run end to end on python-can's virtual bus, with faults injected: what reaches the bus.
 
-A second virtual bus on the same channel receives what the loop sends. Checks: one command
-per processed frame, continuous counters, valid checksums, values equal to offline inference
-on the same frames, the MCAP topics and counts, replay matching, and each fault (frozen source,
-NaN model, failing bus, inference error, slow inference, corrupt / wrong-size frame) giving
-the inactive command and a logged fault, then recovery.
+Every fault test judges the frames an **independent listener** received (a second virtual bus
+on the same channel: their send times, taken by python-can when the frame went on the bus, and
+their active bit), not the loop's own records; the log is checked beside it. Faults are
+injected by wrapping the real components: the source (a stall), the runner (an inference or
+tail stall, an error), the log file (a stalled or full disk), the bus (sends failing).
+
+Timing: the test model runs at ``RATE_HZ`` = 2 Hz (a 500 ms period, so a 750 ms deadline at
+the default 1.5 periods), and every bound checked is the feature's own bound in periods plus
+``SLACK_S`` = 0.6 periods for a loaded machine's scheduling: the shared development VM loses
+most of its CPU time to its host at times (steal), which delays any thread, even under
+SCHED_FIFO, by up to a few hundred ms. The loop runs its threads under SCHED_FIFO when it may
+(``LoopConfig.rt_priority``, as on the car; root here and in CI). Bound + slack stays below
+what the faults gave before the control path kept its own clock (a 2.4-period stall was a
+2.4-period silence), so each test still tells the two apart. The bounds scale with the
+period; ``tools/fault_table.py`` measures the same faults at the shipped model's 20 Hz.
 """
 
 from __future__ import annotations
 
+import errno
+import itertools
+import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -33,13 +47,13 @@ from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.mcap_log import (
     TOPIC_CAN_TX,
     TOPIC_COMMAND,
-    TOPIC_IMAGE,
     TOPIC_LOG,
     TOPIC_MODEL_INPUT,
     TOPIC_MODEL_OUTPUT,
     TOPIC_STATUS,
     TOPIC_TIMING,
     McapLogger,
+    open_new_file,
 )
 from stlstm.runtime.model_file import LoadedModel, load_model
 from stlstm.runtime.replay import replay
@@ -47,7 +61,7 @@ from stlstm.runtime.runner import InferenceError, StreamingRunner, UnrolledRunne
 from stlstm.runtime.sources import DriveSource, FrameSource
 from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import (
-    drain,
+    can_use_realtime,
     level_frames,
     make_drive,
     offline_outputs,
@@ -57,47 +71,99 @@ from tests.runtime_helpers import (
 )
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
+RATE_HZ = 2.0
+PERIOD_S = 1.0 / RATE_HZ
+DEADLINE_S = 1.5 * PERIOD_S  # the default stale_after_periods
+RT = 10 if can_use_realtime() else None
+SLACK_S = 0.6 * PERIOD_S
 PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e5,
-                            stale_after_periods=100.0, recover_after_frames=3)
+                            recover_after_frames=3)
 HALF_LSB = 0.005
+
+
+@dataclass(frozen=True)
+class BusFrame:
+    """A frame the listener received: python-can's send time (s, wall clock) and signals."""
+
+    t_s: float
+    signals: dict
+
+    @property
+    def active(self) -> bool:
+        return bool(self.signals["STEER_ACTIVE"])
 
 
 @dataclass
 class Run:
     summary: RunSummary
-    steering: list[dict]  # decoded STEERING_CMD frames received, in order
-    status: list[dict]
+    steering: list[BusFrame]  # STEERING_CMD frames received, in order
+    status: list[BusFrame]
     log: LogContents
-    model: LoadedModel
+    model: object
+    started_s: float
+
+
+def model_at(tmp_path, stream: bool = True, **kw):
+    return write_mean_model(tmp_path / "m", stream=stream, frame_rate_hz=RATE_HZ, **kw)
 
 
 def run(tmp_path, model_path, source, *, stream: bool = True, envelope=PERMISSIVE,
-        runner_cls=None, bus_factory=None, **loop_kw) -> Run:
+        runner_cls=None, bus_factory=None, opener=None, log_config=None, stop=None,
+        **loop_kw) -> Run:
     channel = unique_channel("loop")
     model = load_model(model_path, SessionConfig(), stream=stream)
     runner = runner_cls(model) if runner_cls else None
     rx = can.Bus(interface="virtual", channel=channel)
     mcap = tmp_path / f"{channel}.mcap"
     factory = bus_factory(channel) if bus_factory else None
+    cfg = log_config or LogConfig(path=str(mcap))
     try:
+        started = time.time()
         with virtual_sender(channel, bus_factory=factory) as tx, \
-                McapLogger(mcap, LogConfig(path=str(mcap))) as logger, source:
-            summary = run_loop(LoopConfig(envelope=envelope, **loop_kw), source, model, tx,
-                               logger, runner=runner)
-        frames = drain(rx)
+                McapLogger(mcap, cfg, opener=opener or open_new_file,
+                           on_error=(lambda m: stop.set()) if stop is not None else None
+                           ) as logger, source:
+            config = LoopConfig(envelope=envelope, rt_priority=RT, **loop_kw)
+            summary = run_loop(config, source, model, tx, logger, stop=stop, runner=runner)
+        frames = []
+        while (msg := rx.recv(timeout=0)) is not None:
+            frames.append(msg)
     finally:
         rx.shutdown()
-    steering = [DBC.decode(m.arbitration_id, m.data) for m in frames
-                if m.arbitration_id == DBC.command.frame_id]  # raises on a bad checksum
-    status = [DBC.decode(m.arbitration_id, m.data) for m in frames
-              if m.arbitration_id == DBC.status.frame_id]
     assert {m.arbitration_id for m in frames} <= DBC.allowed_ids
-    return Run(summary, steering, status, read_log(mcap), model)
+    decoded = [(m.arbitration_id, BusFrame(m.timestamp, DBC.decode(m.arbitration_id, m.data)))
+               for m in frames]  # decode raises on a bad checksum
+    steering = [f for i, f in decoded if i == DBC.command.frame_id]
+    status = [f for i, f in decoded if i == DBC.status.frame_id]
+    return Run(summary, steering, status, read_log(mcap), model, started)
 
 
-def assert_counters_continuous(decoded: list[dict]) -> None:
-    counters = [int(d["COUNTER"]) for d in decoded]
+def commands(r: Run, kind: str | None = None) -> list[dict]:
+    return [c for c in r.log.topic(TOPIC_COMMAND) if kind is None or c["kind"] == kind]
+
+
+def log_text(r: Run) -> str:
+    return "\n".join(m.message for m in r.log.topic(TOPIC_LOG))
+
+
+def gaps_s(frames: list[BusFrame]) -> list[float]:
+    return [b.t_s - a.t_s for a, b in itertools.pairwise(frames)]
+
+
+def assert_counters_continuous(frames: list[BusFrame]) -> None:
+    counters = [int(f.signals["COUNTER"]) for f in frames]
     assert counters == [(counters[0] + i) % 16 for i in range(len(counters))]
+
+
+def assert_never_silent(r: Run, bound_s: float = DEADLINE_S + SLACK_S) -> None:
+    worst = max(gaps_s(r.steering))
+    assert worst <= bound_s, f"{worst * 1e3:.0f} ms without a command (bound {bound_s * 1e3:.0f})"
+
+
+def assert_ends_disengaged(r: Run) -> None:
+    last = r.steering[-2:]
+    assert len(last) == 2 and not any(f.active for f in last)
+    assert all(f.signals["STATE"] == State.STOPPED for f in r.status[-2:])
 
 
 def assert_replay_matches(r: Run) -> None:
@@ -106,12 +172,11 @@ def assert_replay_matches(r: Run) -> None:
     assert result.frames == r.summary.frames
 
 
-def commands(r: Run) -> list[dict]:
-    return r.log.topic(TOPIC_COMMAND)
+def first_inactive_after(r: Run, t_s: float) -> BusFrame:
+    return next(f for f in r.steering if f.t_s >= t_s and not f.active)
 
 
-def log_text(r: Run) -> str:
-    return "\n".join(m.message for m in r.log.topic(TOPIC_LOG))
+# ---------------------------------------------------------------------------- happy path
 
 
 @pytest.mark.parametrize("stream", [True, False], ids=["streaming", "unrolled"])
@@ -119,140 +184,393 @@ def test_synthetic_drive_end_to_end(tmp_path, stream):
     n = 30
     drive = SyntheticDrive(n_frames=n, seed=3)
     frames = [drive.read_frame(i) for i in range(n)]
-    path = write_mean_model(tmp_path / "m", stream=True)
+    path = model_at(tmp_path)
     r = run(tmp_path, path, DriveSource([drive.as_drive()], rate_hz=0), stream=stream)
 
     assert r.summary.runner == ("streaming" if stream else "unrolled")
-    assert (r.summary.frames, r.summary.commands, r.summary.dropped) == (n, n, 0)
+    assert (r.summary.frames, r.summary.dropped) == (n, 0)
     assert r.summary.end_reason == "end of source"
-    assert len(r.steering) == n and len(r.status) == n  # one command per frame
+    framed = commands(r, "frame")
+    assert len(framed) == n and len(r.steering) == r.summary.commands == len(commands(r))
     assert_counters_continuous(r.steering)
     assert_counters_continuous(r.status)
-    assert [int(s["STEER_ACTIVE"]) for s in r.steering] == [0, 0] + [1] * (n - 2)
+    assert len(r.status) == len(r.steering)  # a status after every command
+    assert [c["active"] for c in framed] == [0, 0] + [1] * (n - 2)
     offline = offline_outputs(path, r.model.contract, frames)
-    got = [s["STEER_ANGLE_CMD"] for s in r.steering[2:]]
-    assert got == pytest.approx(offline, abs=HALF_LSB + 1e-4)
+    sent = {c["seq"]: c for c in commands(r)}
+    angles = [s.signals["STEER_ANGLE_CMD"] for s, c in zip(r.steering, commands(r))
+              if c["kind"] == "frame"][2:]
+    assert angles == pytest.approx(offline, abs=HALF_LSB + 1e-4)
     logged = [o["steering_deg"] for o in r.log.topic(TOPIC_MODEL_OUTPUT)[2:]]
     assert logged == pytest.approx(offline, abs=1e-4)
     assert max(offline) - min(offline) > 0.5  # the values really vary with the frames
-
-    counts = {t: len(r.log.topic(t)) for t in (TOPIC_IMAGE, TOPIC_MODEL_INPUT,
-              TOPIC_MODEL_OUTPUT, TOPIC_COMMAND, TOPIC_TIMING, TOPIC_STATUS, TOPIC_CAN_TX)}
-    assert counts == {TOPIC_IMAGE: n, TOPIC_MODEL_INPUT: n, TOPIC_MODEL_OUTPUT: n,
-                      TOPIC_COMMAND: n, TOPIC_TIMING: n, TOPIC_STATUS: n, TOPIC_CAN_TX: 2 * n}
-    assert [c["state_name"] for c in commands(r)][1:3] == ["INIT", "ACTIVE"]
+    assert len(r.log.topic(TOPIC_MODEL_INPUT)) == n and len(r.log.topic(TOPIC_TIMING)) == n
+    assert len(r.log.topic(TOPIC_CAN_TX)) == len(r.steering) + len(r.status)
+    assert all(c["can_sent"] for c in sent.values())
+    assert_ends_disengaged(r)
     assert_replay_matches(r)
-
     timings = r.summary.timings
     assert len(timings) == n and all(t.latency_ns > 0 and t.infer_ns > 0 for t in timings)
     assert r.summary.latency_ms(99) >= r.summary.latency_ms(50) > 0
 
 
-class FreezingDrive(DriveSource):
-    """Delivers nothing for ``freeze_s`` before frame ``at`` (a camera that hangs)."""
+def test_a_source_that_never_starts_gets_inactive_commands_from_the_start(tmp_path):
+    class SilentCamera(FrameSource):
+        live = True
 
-    def __init__(self, drive, at: int, freeze_s: float, rate_hz: float = 100.0) -> None:
-        super().__init__([drive], rate_hz=rate_hz)
-        self.at, self.freeze_s = at, freeze_s
-        self._until: float | None = None
+        def _read_internal(self, timeout_s):
+            time.sleep(timeout_s)  # no frame
 
-    def _read_internal(self, timeout_s):
-        if self._i == self.at and self.freeze_s > 0:
-            self._until = self._until or time.monotonic() + self.freeze_s
-            if time.monotonic() < self._until:
-                time.sleep(min(timeout_s, self._until - time.monotonic()))
-                return None
-            self.freeze_s = 0
-        return super()._read_internal(timeout_s)
+    path = model_at(tmp_path, stream=False)
+    r = run(tmp_path, path, SilentCamera("silent"), stream=False, duration_s=6 * PERIOD_S,
+            first_frame_timeout_s=3 * PERIOD_S)
+    assert r.summary.frames == 0 and not any(f.active for f in r.steering)
+    assert commands(r)[0]["kind"] == "deadline"  # the bus hears the runtime before any frame
+    assert_never_silent(r)
+    states = [f.signals["STATE"] for f in r.status]
+    assert State.INIT in states and State.FAULT in states  # start-up, then stale
+    cmds = commands(r, "deadline")
+    t0 = cmds[0]["t_mono_ns"]
+    for c in cmds:  # no fault while the camera may still be starting, stale after
+        since_s = (c["t_mono_ns"] - t0) / 1e9
+        if since_s < 3 * PERIOD_S - SLACK_S:
+            assert not c["tick_faults"] & Fault.STALE_INPUT
+        elif since_s > 3 * PERIOD_S + DEADLINE_S + SLACK_S:
+            assert c["tick_faults"] & Fault.STALE_INPUT
+    assert cmds[0]["tick_faults"] == 0 and cmds[-1]["tick_faults"] & Fault.STALE_INPUT
+    assert_ends_disengaged(r)
 
 
-def test_frozen_source_goes_inactive_then_recovers(tmp_path):
-    path = write_mean_model(tmp_path / "m", stream=True)
-    drive = make_drive(level_frames(ramp_levels(20)))
-    envelope = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e5,
-                              stale_after_periods=3.0, recover_after_frames=3)
-    r = run(tmp_path, path, FreezingDrive(drive, at=8, freeze_s=0.6), envelope=envelope)
-    cmds = commands(r)
-    stale = [c for c in cmds if c["kind"] == "stale"]
-    assert r.summary.stale_commands == len(stale) >= 3
-    assert all(c["active"] == 0 and c["faults"] & Fault.STALE_INPUT for c in stale)
-    assert r.summary.frames + r.summary.dropped == 20
-    assert len(r.steering) == r.summary.frames + len(stale)
-    after = [c for c in cmds if c["kind"] == "frame" and c["frame_index"] >= 8]
-    assert [c["state_name"] for c in after[:4]] == ["RECOVERING", "RECOVERING", "ACTIVE",
-                                                    "ACTIVE"]
-    assert r.steering[-1]["STEER_ACTIVE"] == 1
-    assert any(s["FAULTS"] & Fault.STALE_INPUT and s["STATE"] == State.FAULT for s in r.status)
-    assert "ACTIVE -> FAULT (faults: STALE_INPUT)" in log_text(r)
-    assert "FAULT -> RECOVERING" in log_text(r) and "RECOVERING -> ACTIVE" in log_text(r)
+# ---------------------------------------------------------------------------- stalls
+
+
+class StallingRunner(StreamingRunner):
+    """The real streaming runner, stalled once: in ``stage`` ("infer" or "tail") of frame
+    ``at``, for ``stall_s``. ``started`` records when (wall clock)."""
+
+    stage, at, stall_s = "infer", 8, 1.0
+
+    def __init__(self, model) -> None:
+        super().__init__(model)
+        self.calls = {"infer": 0, "tail": 0}
+        self.started: float | None = None
+
+    def _maybe_stall(self, stage: str) -> None:
+        self.calls[stage] += 1
+        if stage == self.stage and self.calls[stage] == self.at + 1:
+            self.started = time.time()
+            time.sleep(self.stall_s)
+
+    def infer(self, window):
+        self._maybe_stall("infer")
+        return super().infer(window)
+
+    def after_send(self, window):
+        self._maybe_stall("tail")
+        super().after_send(window)
+
+
+def stalling(stage: str, stall_s: float, at: int = 7):
+    return type("Stalled", (StallingRunner,), {"stage": stage, "stall_s": stall_s, "at": at})
+
+
+def realtime_drive(n: int = 18) -> DriveSource:
+    return DriveSource([make_drive(level_frames(ramp_levels(n)), rate_hz=RATE_HZ)])
+
+
+@pytest.mark.parametrize("periods", [4.0, 2.4])
+def test_an_inference_stall_gives_inactive_commands_on_time_and_never_the_late_result(
+        tmp_path, periods):
+    runners = []
+
+    def make(model):
+        runners.append(stalling("infer", periods * PERIOD_S)(model))
+        return runners[0]
+
+    r = run(tmp_path, model_at(tmp_path), realtime_drive(), runner_cls=make)
+    stall_at = runners[0].started
+    assert stall_at is not None
+    assert_never_silent(r)  # commands kept coming while inference stalled
+    before = [f for f in r.steering if f.t_s < stall_at]
+    assert before[-1].active  # steering when the stall began
+    first = first_inactive_after(r, stall_at)
+    assert first.t_s - before[-1].t_s <= DEADLINE_S + SLACK_S
+    late = [c for c in commands(r) if c["input_faults"] & Fault.LATE_RESULT]
+    assert late and all(c["active"] == 0 for c in late)  # the stalled frame's result
+    stalled_until = stall_at + periods * PERIOD_S
+    # the frames that came during the stall were dropped: the next window is not consecutive
+    gap = [c for c in commands(r, "frame") if c["tick_faults"] & Fault.FRAME_GAP]
+    assert gap and all(c["active"] == 0 for c in gap)
+    resumed = [f for f in r.steering if f.t_s > stalled_until]
+    # active again only after a full window (2 frames) and the recovery (3 good frames)
+    assert not any(f.active for f in resumed[:4])
+    assert any(f.active for f in resumed)
+    assert_ends_disengaged(r)
     assert_replay_matches(r)
 
 
-def test_repeated_timestamps_count_as_stale(tmp_path):
-    path = write_mean_model(tmp_path / "m")
-    drive = make_drive(level_frames(ramp_levels(10)))
-    drive.timestamps_ns[6] = drive.timestamps_ns[5]  # the same frame time again
-    r = run(tmp_path, path, DriveSource([drive], rate_hz=0), stream=False)
-    cmds = commands(r)
-    assert cmds[6]["faults"] & Fault.STALE_INPUT and cmds[6]["active"] == 0
-    assert cmds[5]["active"] == 1
+def test_a_streaming_tail_stall_gives_inactive_commands_on_time(tmp_path):
+    runners = []
 
+    def make(model):
+        runners.append(stalling("tail", 4 * PERIOD_S)(model))
+        return runners[0]
 
-def test_nan_model_output_is_inactive_then_recovers(tmp_path):
-    path = write_mean_model(tmp_path / "m", "nan.onnx", nan_above=0.6)
-    levels = [70] * 10 + [220] * 3 + [70] * 10  # frames 10-12: mean > 0.6 -> NaN
-    r = run(tmp_path, path, DriveSource([make_drive(level_frames(levels))], rate_hz=0),
-            stream=False)
-    cmds = commands(r)
-    for c in cmds[10:13]:
-        assert c["active"] == 0 and c["faults"] & Fault.NON_FINITE_OUTPUT
-        assert c["angle_deg"] is not None  # the held angle, a number on the bus
-    assert [o["steering_deg"] for o in r.log.topic(TOPIC_MODEL_OUTPUT)[10:13]] == [None] * 3
-    assert [c["state_name"] for c in cmds[13:17]] == ["RECOVERING", "RECOVERING", "ACTIVE",
-                                                      "ACTIVE"]
-    assert [s["STEER_ACTIVE"] for s in r.steering[9:17]] == [1, 0, 0, 0, 0, 0, 1, 1]
-    assert "NON_FINITE_OUTPUT" in log_text(r)
-    assert r.summary.fault_steps["NON_FINITE_OUTPUT"] == 3
+    r = run(tmp_path, model_at(tmp_path), realtime_drive(), runner_cls=make)
+    stall_at = runners[0].started
+    assert_never_silent(r)
+    missed = [c for c in commands(r, "deadline") if c["tick_faults"] & Fault.DEADLINE_MISSED]
+    assert missed and all(c["active"] == 0 for c in missed)
+    before = [f for f in r.steering if f.t_s < stall_at]
+    assert first_inactive_after(r, stall_at).t_s - before[-1].t_s <= DEADLINE_S + SLACK_S
+    assert any(f.active for f in r.steering if f.t_s > stall_at + 4 * PERIOD_S)
     assert_replay_matches(r)
+
+
+class SlowFile:
+    """A real file whose writes wait while ``go`` is clear (a stalled disk), or fail with
+    ENOSPC past ``space`` bytes (a full disk)."""
+
+    def __init__(self, path, go: threading.Event | None = None, space: int | None = None):
+        self._f = open_new_file(path)
+        self.go, self.space, self.written = go, space, 0
+
+    def write(self, data) -> int:
+        if self.go is not None:
+            self.go.wait()
+        if self.space is not None and self.written + len(data) > self.space:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.written += len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
+    go = threading.Event()
+    go.set()
+    stalls = []
+
+    class StallDisk(DriveSource):
+        def _read_internal(self, timeout_s):
+            if self._i == 8 and go.is_set():  # the disk stalls from frame 8, for 2.5 periods
+                go.clear()
+                stalls.append(time.time())
+                threading.Timer(2.5 * PERIOD_S, go.set).start()
+            return super()._read_internal(timeout_s)
+
+    source = StallDisk([make_drive(level_frames(ramp_levels(16)), rate_hz=RATE_HZ)])
+    r = run(tmp_path, model_at(tmp_path), source, opener=lambda p: SlowFile(p, go=go))
+    assert stalls
+    assert_never_silent(r)
+    during = [f for f in r.steering if stalls[0] <= f.t_s <= stalls[0] + 2.5 * PERIOD_S]
+    assert during and all(f.active for f in during)  # steering went on, unaffected
+    assert r.summary.log.error is None and r.summary.log.records == len(commands(r))
+    assert_replay_matches(r)
+
+
+@pytest.mark.parametrize("stop_on_error", [False, True])
+def test_a_full_disk_stops_logging_not_steering(tmp_path, stop_on_error):
+    mcap = tmp_path / "full.mcap"
+    stop = threading.Event() if stop_on_error else None
+    cfg = LogConfig(path=str(mcap), flush_period_s=0.1, chunk_size_bytes=4096,
+                    stop_on_error=stop_on_error)
+    source = realtime_drive(16) if not stop_on_error else DriveSource(
+        [make_drive(level_frames(ramp_levels(40)))], rate_hz=0)
+    r = run(tmp_path, model_at(tmp_path), source,
+            opener=lambda p: SlowFile(p, space=30_000), log_config=cfg, stop=stop)
+    assert r.summary.log.error is not None and "No space left" in r.summary.log.error
+    assert_never_silent(r)
+    assert_ends_disengaged(r)
+    assert r.log.truncated and r.log.topic(TOPIC_COMMAND)  # what was written reads back
+    if stop_on_error:
+        assert r.summary.end_reason == "stopped" and r.summary.frames < 40
+    else:
+        assert r.summary.end_reason == "end of source"
+        assert r.summary.frames + r.summary.dropped == 16
+        assert any(f.active for f in r.steering[-10:-2])  # still steering after the error
+
+
+@pytest.mark.parametrize("periods", [4.0, 1.6])
+def test_a_source_stall_gives_an_inactive_command_within_the_deadline(tmp_path, periods):
+    stalls = []
+
+    class FreezingDrive(DriveSource):
+        def _read_internal(self, timeout_s):
+            if self._i == 8 and not stalls:
+                stalls.append(time.time())
+                time.sleep(periods * PERIOD_S)
+            return super()._read_internal(timeout_s)
+
+    source = FreezingDrive([make_drive(level_frames(ramp_levels(18)), rate_hz=RATE_HZ)])
+    r = run(tmp_path, model_at(tmp_path), source)
+    assert_never_silent(r)
+    # the source reads ahead: the stall began as frame 7 was handed over, so frame 7's command
+    # is the last one of a fresh result
+    first = first_inactive_after(r, stalls[0])
+    last = r.steering[r.steering.index(first) - 1]
+    assert last.active and first.t_s - last.t_s <= DEADLINE_S + SLACK_S
+    stale = [c for c in commands(r, "deadline") if c["tick_faults"] & Fault.STALE_INPUT]
+    assert stale and all(c["active"] == 0 for c in stale)
+    assert any(f.active for f in r.steering if f.t_s > stalls[0] + periods * PERIOD_S)
+    assert_replay_matches(r)
+
+
+# ---------------------------------------------------------------------------- exits
+
+
+class ExplodingRunner(UnrolledRunner):
+    """A bug (not an InferenceError) at frame 6."""
+
+    calls = 0
+
+    def infer(self, window):
+        self.calls += 1
+        if self.calls == 6:
+            raise RuntimeError("a bug in the runner")
+        return super().infer(window)
+
+
+@pytest.mark.parametrize("how", ["end of source", "max frames", "duration", "stop", "bug"])
+def test_every_way_out_leaves_the_bus_disengaged(tmp_path, how):
+    path = model_at(tmp_path, stream=False)
+    n = 40 if how in ("duration", "stop") else 12
+    paced = how in ("duration", "stop")
+    source = DriveSource([make_drive(level_frames(ramp_levels(n)), rate_hz=RATE_HZ)],
+                         rate_hz=None if paced else 0)
+    stop = threading.Event()
+    kw = {"max_frames": 8} if how == "max frames" else {"duration_s": 8 * PERIOD_S} \
+        if how == "duration" else {}
+    if how == "stop":
+        threading.Timer(8 * PERIOD_S, stop.set).start()
+    r = run(tmp_path, path, source, stream=False, stop=stop,
+            runner_cls=ExplodingRunner if how == "bug" else None, **kw)
+    expected = {"bug": "error", "stop": "stopped"}.get(how, how)
+    assert r.summary.end_reason == expected
+    if how == "bug":
+        assert "a bug in the runner" in r.summary.error and "a bug in the runner" in log_text(r)
+    else:
+        assert any(f.active for f in r.steering)  # it was steering
+    assert_ends_disengaged(r)
+    ends = commands(r, "end")
+    assert len(ends) == 2 and all(c["state_name"] == "STOPPED" for c in ends)
+
+
+@pytest.mark.parametrize("defect", ["corrupt", "wrong size"])
+def test_a_bad_frame_ends_the_run_disengaged_with_the_error_and_the_log(tmp_path, defect):
+    frames = level_frames(ramp_levels(20))
+
+    def read(i):
+        if i == 12 and defect == "corrupt":
+            raise DataError("rec.h5: frame 12: decompression failed")
+        if i == 12:
+            return np.zeros((10, 10, 3), np.uint8)
+        return frames[i]
+
+    source = DriveSource([make_drive(frames, read=read)], rate_hz=0)
+    r = run(tmp_path, model_at(tmp_path, stream=False), source, stream=False)
+    assert r.summary.end_reason == "error" and "frame 12" in r.summary.error
+    assert ("decompression failed" if defect == "corrupt" else "expected") in r.summary.error
+    assert r.summary.frames == 12 and len(r.log.topic(TOPIC_MODEL_INPUT)) == 12
+    assert not r.log.truncated
+    err = commands(r, "error")
+    assert len(err) == 1 and err[0]["active"] == 0 and err[0]["faults"] & Fault.SOURCE_ERROR
+    assert_ends_disengaged(r)
+    assert "frame 12" in log_text(r)
+
+
+# ---------------------------------------------------------------------------- the bus
 
 
 class FailingBus(VirtualBus):
-    """A real virtual bus whose sends number ``fail_from`` .. ``fail_from + count`` raise."""
-
-    sends = 0
+    """A real virtual bus whose sends fail while ``plan["down"]`` is set (a bus outage)."""
 
     def __init__(self, channel: str, plan: dict) -> None:
         super().__init__(channel=channel)
         self.plan = plan
 
     def send(self, msg, timeout=None):
-        self.plan["sends"] += 1
-        if self.plan["fail_from"] <= self.plan["sends"] < self.plan["fail_from"] + \
-                self.plan["count"]:
-            raise can.CanOperationError("Transmit buffer full")
+        if self.plan["down"].is_set():
+            raise can.CanOperationError("Network is down")
         super().send(msg, timeout)
 
 
-def test_bus_whose_send_raises_is_survived(tmp_path):
-    path = write_mean_model(tmp_path / "m")
-    plan = {"sends": 0, "fail_from": 11, "count": 2}
+def test_a_can_outage_is_survived_and_commands_are_back_soon_after(tmp_path):
+    plan = {"down": threading.Event(), "up_at": None}
+
+    class OutageDrive(DriveSource):
+        def _read_internal(self, timeout_s):
+            if self._i == 8 and plan["up_at"] is None:
+                plan["down"].set()
+                plan["up_at"] = -1.0
+
+                def up():
+                    plan["up_at"] = time.time()
+                    plan["down"].clear()
+
+                threading.Timer(2.5 * PERIOD_S, up).start()
+            return super()._read_internal(timeout_s)
 
     def factory(channel):
         return lambda: FailingBus(channel, plan)
 
-    drive = make_drive(level_frames(ramp_levels(40)), rate_hz=100.0)
-    r = run(tmp_path, path, DriveSource([drive]), stream=False, bus_factory=factory)
-    assert r.summary.frames + r.summary.dropped == 40  # realtime: drops possible under load
-    assert r.summary.can_errors == 2 and r.summary.can_reopens >= 1
-    cmds = commands(r)
-    assert not all(c["can_sent"] for c in cmds)
-    first_bad = next(i for i, c in enumerate(cmds) if c["input_faults"] & Fault.CAN_TX_ERROR)
-    assert cmds[first_bad]["active"] == 0 and cmds[first_bad]["state_name"] == "FAULT"
-    assert cmds[-1]["active"] == 1  # recovered
+    source = OutageDrive([make_drive(level_frames(ramp_levels(18)), rate_hz=RATE_HZ)])
+    r = run(tmp_path, model_at(tmp_path), source, bus_factory=factory)
+    assert r.summary.can_errors >= 1 and r.summary.can_reopens >= 1
+    back = next(f for f in r.steering if f.t_s >= plan["up_at"])
+    # the reopen backoff is capped at 100 ms and a retry is a command of its own: back within
+    # 200 ms of the bus being usable (whatever the frame rate), plus the scheduler's slack
+    assert back.t_s - plan["up_at"] <= 0.2 + SLACK_S
+    assert not back.active and back.signals  # the first one back reports the fault, inactive
+    assert any(s.signals["FAULTS"] & Fault.CAN_TX_ERROR for s in r.status)
+    assert any(f.active for f in r.steering if f.t_s > plan["up_at"])  # recovered
     assert_counters_continuous(r.steering)  # a failed send does not advance the counter
-    assert len(r.steering) == sum(c["can_sent"] for c in cmds)
-    assert "Transmit buffer full" in log_text(r)
-    assert any(s["FAULTS"] & Fault.CAN_TX_ERROR for s in r.status)
+    assert "Network is down" in log_text(r)
+    assert_replay_matches(r)
+
+
+def test_the_rate_limit_holds_in_bus_time_however_fast_the_source(tmp_path):
+    levels = [60, 200] * 20  # the output jumps by ~37 deg every frame
+    env = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=150.0, recover_after_frames=1)
+    r = run(tmp_path, model_at(tmp_path),
+            DriveSource([make_drive(level_frames(levels), rate_hz=RATE_HZ)], rate_hz=0),
+            envelope=env)
+    active = [f for f in r.steering if f.active]
+    assert len(active) > 10
+    for a, b in itertools.pairwise(active):
+        moved = abs(b.signals["STEER_ANGLE_CMD"] - a.signals["STEER_ANGLE_CMD"])
+        # 150 deg/s against the bus times of the two frames; one LSB, and 2 ms of the gap
+        # between deciding and sending, allowed
+        assert moved <= 150.0 * (b.t_s - a.t_s + 0.002) + 2 * HALF_LSB, (moved, b.t_s - a.t_s)
+    assert_replay_matches(r)
+
+
+def test_a_recording_slower_than_the_model_is_never_run_as_consecutive(tmp_path):
+    drive = make_drive(level_frames(ramp_levels(10)), rate_hz=1.0)  # 1 fps, played at 5 Hz
+    r = run(tmp_path, model_at(tmp_path), DriveSource([drive], rate_hz=RATE_HZ))
+    assert not any(f.active for f in r.steering)
+    assert all(c["tick_faults"] & Fault.FRAME_GAP for c in commands(r, "frame")[1:])
+    assert "not consecutive" in log_text(r)
+
+
+# ---------------------------------------------------------------------------- model faults
+
+
+def test_nan_model_output_is_inactive_then_recovers(tmp_path):
+    path = model_at(tmp_path, stream=False, name="nan.onnx", nan_above=0.6)
+    levels = [70] * 10 + [220] * 3 + [70] * 10  # frames 10-12: mean > 0.6 -> NaN
+    r = run(tmp_path, path, DriveSource([make_drive(level_frames(levels))], rate_hz=0),
+            stream=False)
+    cmds = commands(r, "frame")
+    for c in cmds[10:13]:
+        assert c["active"] == 0 and c["faults"] & Fault.NON_FINITE_OUTPUT
+        assert c["angle_deg"] is not None  # the held angle, a number on the bus
+    assert [o["steering_deg"] for o in r.log.topic(TOPIC_MODEL_OUTPUT)[10:13]] == [None] * 3
+    assert [c["state_name"] for c in cmds[13:17]] == ["RECOVERING", "RECOVERING", "ACTIVE",
+                                                      "ACTIVE"]
+    assert "NON_FINITE_OUTPUT" in log_text(r)
+    assert r.summary.fault_steps["NON_FINITE_OUTPUT"] == 3
     assert_replay_matches(r)
 
 
@@ -277,15 +595,14 @@ class FlakyRunner(StreamingRunner):
 
 
 def test_inference_errors_are_faults_and_replay_mirrors_the_reset(tmp_path):
-    path = write_mean_model(tmp_path / "m", stream=True)
-    r = run(tmp_path, path, DriveSource([make_drive(level_frames(ramp_levels(30)))],
-                                        rate_hz=0), runner_cls=FlakyRunner)
-    cmds = commands(r)
+    r = run(tmp_path, model_at(tmp_path),
+            DriveSource([make_drive(level_frames(ramp_levels(30)))], rate_hz=0),
+            runner_cls=FlakyRunner)
+    cmds = commands(r, "frame")
     assert cmds[8]["inference_error"] == "infer" and cmds[8]["active"] == 0
     assert cmds[8]["faults"] & Fault.INFERENCE_ERROR
-    tail_failed = next(c for c in cmds if c["inference_error"] == "after_send")
-    nxt = cmds[tail_failed["seq"] + 1]
-    assert nxt["input_faults"] & Fault.INFERENCE_ERROR and nxt["active"] == 0
+    after = next(c for c in cmds if c["tail_failed_before"])
+    assert after["input_faults"] & Fault.INFERENCE_ERROR and after["active"] == 0
     assert cmds[-1]["active"] == 1
     text = log_text(r)
     assert "injected head failure" in text and "injected tail failure" in text
@@ -293,91 +610,39 @@ def test_inference_errors_are_faults_and_replay_mirrors_the_reset(tmp_path):
 
 
 class SlowRunner(UnrolledRunner):
-    """The real unrolled runner, slowed down below the source's rate."""
+    """The real unrolled runner, slower than the source's rate."""
 
     def infer(self, window):
-        time.sleep(0.03)
+        time.sleep(1.4 * PERIOD_S)
         return super().infer(window)
 
 
-def test_drops_are_counted_when_inference_is_slower_than_the_source(tmp_path):
-    path = write_mean_model(tmp_path / "m")
-    n = 30
-    drive = make_drive(level_frames(ramp_levels(n)), rate_hz=100.0)  # 10 ms per frame
-    r = run(tmp_path, path, DriveSource([drive]), stream=False, runner_cls=SlowRunner)
+def test_dropped_frames_are_counted_and_never_run_as_a_window(tmp_path):
+    n = 10
+    r = run(tmp_path, model_at(tmp_path, stream=False), realtime_drive(n), stream=False,
+            runner_cls=SlowRunner)
     s = r.summary
     assert s.dropped > 0 and s.frames + s.dropped == n
     statuses = r.log.topic(TOPIC_STATUS)
-    assert sum(st["dropped_since_last"] for st in statuses) == s.dropped
-    assert statuses[-1]["dropped_total"] == s.dropped == r.status[-1]["DROPPED_FRAMES"]
+    assert statuses[-1]["dropped_total"] == s.dropped
     assert any(st["faults"] & Fault.FRAMES_DROPPED for st in statuses)
-    assert "dropped" in log_text(r)
-    processed = [c["frame_index"] for c in commands(r)]
-    assert processed == sorted(processed) and processed[-1] == n - 1  # latest frame wins
+    for c in commands(r, "frame"):  # a frame after a drop restarts the window: never active
+        if c["dropped_since_last"]:
+            assert c["tick_faults"] & Fault.FRAME_GAP and c["active"] == 0
+    assert not any(f.active for f in r.steering)  # too slow for a consecutive window
+    assert_never_silent(r)
     assert_replay_matches(r)
 
 
-@pytest.mark.parametrize("defect", ["corrupt", "wrong size"])
-def test_bad_frame_ends_the_run_with_a_clear_error_and_keeps_the_log(tmp_path, defect):
-    path = write_mean_model(tmp_path / "m")
-    frames = level_frames(ramp_levels(20))
-
-    def read(i):
-        if i == 12 and defect == "corrupt":
-            raise DataError("rec.h5: frame 12: decompression failed")
-        if i == 12:
-            return np.zeros((10, 10, 3), np.uint8)
-        return frames[i]
-
-    r = run(tmp_path, path, DriveSource([make_drive(frames, read=read)], rate_hz=0),
+def test_repeated_timestamps_count_as_stale(tmp_path):
+    drive = make_drive(level_frames(ramp_levels(10)))
+    drive.timestamps_ns[6] = drive.timestamps_ns[5]  # the same frame time again
+    r = run(tmp_path, model_at(tmp_path, stream=False), DriveSource([drive], rate_hz=0),
             stream=False)
-    assert r.summary.end_reason == "error" and "frame 12" in str(r.summary.error)
-    assert ("decompression failed" if defect == "corrupt" else "expected") in str(r.summary.error)
-    assert r.summary.frames == 12
-    assert len(r.log.topic(TOPIC_MODEL_INPUT)) == 12 and not r.log.truncated
-    last = commands(r)[-1]
-    assert last["kind"] == "error" and last["active"] == 0 and last["faults"] & Fault.SOURCE_ERROR
-    assert r.steering[-1]["STEER_ACTIVE"] == 0
-    assert "frame 12" in log_text(r)
-
-
-def test_an_unpaced_offline_run_is_never_stale(tmp_path):
-    path = write_mean_model(tmp_path / "m")
-    envelope = EnvelopeConfig(stale_after_periods=0.01)  # 0.5 ms: any wait would be stale
-    source = FreezingDrive(make_drive(level_frames(ramp_levels(6))), 3, 0.2, rate_hz=0)
-    r = run(tmp_path, path, source, stream=False, envelope=envelope)
-    assert r.summary.stale_commands == 0 and r.summary.frames == 6
-
-
-class SilentCamera(FrameSource):
-    """A live source that never delivers a frame (a camera that does not start)."""
-
-    live = True
-
-    def _read_internal(self, timeout_s):
-        time.sleep(timeout_s)  # no frame: None
-
-
-def test_a_source_that_never_starts_is_stale_after_the_first_frame_timeout(tmp_path):
-    path = write_mean_model(tmp_path / "m")
-    r = run(tmp_path, path, SilentCamera("silent"), stream=False, duration_s=0.6,
-            first_frame_timeout_s=0.2, envelope=EnvelopeConfig(stale_after_periods=1.0))
-    assert r.summary.frames == 0 and r.summary.stale_commands >= 3
-    assert r.steering and not any(s["STEER_ACTIVE"] for s in r.steering)
-    r = run(tmp_path, path, SilentCamera("silent"), stream=False, duration_s=0.3,
-            first_frame_timeout_s=5.0, envelope=EnvelopeConfig(stale_after_periods=1.0))
-    assert r.summary.stale_commands == 0 and not r.steering  # still starting up
-
-
-def test_max_frames_and_duration_end_a_run(tmp_path):
-    path = write_mean_model(tmp_path / "m")
-    drive = make_drive(level_frames(ramp_levels(200), 8, 8), rate_hz=50.0)
-    r = run(tmp_path, path, DriveSource([drive], rate_hz=0), stream=False, max_frames=7)
-    assert (r.summary.frames, r.summary.end_reason) == (7, "max frames")
-    start = time.monotonic()
-    r = run(tmp_path, path, DriveSource([drive]), stream=False, duration_s=0.3)
-    assert r.summary.end_reason == "duration" and 0 < r.summary.frames < 200
-    assert time.monotonic() - start < 3.0
+    cmds = commands(r, "frame")
+    assert cmds[6]["faults"] & Fault.STALE_INPUT and cmds[6]["active"] == 0
+    assert cmds[5]["active"] == 1
+    assert_replay_matches(r)
 
 
 def test_kept_timings_are_bounded(tmp_path, monkeypatch):
@@ -387,9 +652,7 @@ def test_kept_timings_are_bounded(tmp_path, monkeypatch):
     monkeypatch.setattr(loop_module, "MAX_KEPT_TIMINGS", 8)
     n = 30
     drive = SyntheticDrive(n_frames=n, seed=5)
-    path = write_mean_model(tmp_path / "m", stream=True)
-    r = run(tmp_path, path, DriveSource([drive.as_drive()], rate_hz=0))
-
+    r = run(tmp_path, model_at(tmp_path), DriveSource([drive.as_drive()], rate_hz=0))
     assert r.summary.frames == n
     kept = [t.frame_index for t in r.summary.timings]
     assert 4 <= len(kept) <= 8

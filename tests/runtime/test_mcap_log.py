@@ -15,6 +15,7 @@ import pytest
 
 from stlstm.runtime.can_tx import SentFrame, TxResult
 from stlstm.runtime.config import LogConfig
+from stlstm.runtime.control import TICK_FRAME, Decision, Tick
 from stlstm.runtime.envelope import Command, Fault, State
 from stlstm.runtime.log_reader import LogReadError, raw_image_array, read_log
 from stlstm.runtime.loop import StepRecord, StepTimings
@@ -31,6 +32,7 @@ from stlstm.runtime.mcap_log import (
     McapLogger,
     open_new_file,
 )
+from stlstm.runtime.perception import Percept
 from stlstm.runtime.sources import Frame
 
 
@@ -38,15 +40,16 @@ def record(seq: int, raw: float = 1.5) -> StepRecord:
     rng = np.random.default_rng(seq)
     frame = Frame(seq, seq * 50_000_000, rng.integers(0, 256, (40, 80, 3), dtype=np.uint8), 1)
     model_input = rng.integers(0, 256, (16, 32, 3), dtype=np.uint8)
+    percept = Percept(seq, frame, model_input, raw, math.isfinite(raw), Fault.NONE,
+                      events=[("warning", "something happened")])
     cmd = Command(1.25, True, State.ACTIVE, Fault.NONE)
     sent = TxResult(SentFrame(123, 0x2E4, b"\x01\x02\x03\x04", "STEERING_CMD"))
     return StepRecord(
-        seq=seq, kind="frame", frame=frame, model_input=model_input, color_order="RGB",
-        runner="unrolled", raw_deg=raw, valid=math.isfinite(raw), input_deg=None,
-        input_faults=Fault.NONE, inference_error=None, command=cmd, command_tx=sent,
-        status_tx=TxResult(None, "bus down"), timings=StepTimings(seq, latency_ns=2_000_000),
-        frames=seq + 1, dropped_total=0, dropped_since_last=0, can_errors=0, can_reopens=0,
-        events=[("warning", "something happened")])
+        seq=seq, tick=Tick(TICK_FRAME, 1000 + seq, raw, 1, Fault.NONE), percept=percept,
+        decision=Decision(cmd, raw, Fault.NONE), command_tx=sent,
+        status_tx=TxResult(None, "bus down"), before={"state": 1}, color_order="RGB",
+        runner="unrolled", frames=seq + 1, dropped_total=0, can_errors=0, can_reopens=0,
+        log_dropped=0, latency_ns=2_000_000, events=list(percept.events))
 
 
 def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
@@ -55,6 +58,7 @@ def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
         log.add_metadata("stlstm.model", {"sha256": "ab" * 32})
         for i in range(3):
             log.log_step(record(i, raw=float("nan") if i == 0 else 1.5))
+            log.log_timing(i, StepTimings(i, latency_ns=2_000_000))
     contents = read_log(path)
     assert contents.metadata["stlstm.model"]["sha256"] == "ab" * 32
     counts = {t: len(contents.topic(t)) for t in (TOPIC_IMAGE, TOPIC_MODEL_INPUT,
@@ -67,11 +71,15 @@ def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
     assert img.format == "jpeg" and img.data[:2] == b"\xff\xd8"
     raw = contents.topic(TOPIC_MODEL_INPUT)[2]
     assert raw.encoding == "rgb8"
-    assert np.array_equal(raw_image_array(raw), np.asarray(record(2).model_input))  # lossless
+    assert np.array_equal(raw_image_array(raw), record(2).percept.model_input)  # lossless
     outputs = contents.topic(TOPIC_MODEL_OUTPUT)
     assert outputs[0]["steering_deg"] is None and outputs[1]["steering_deg"] == 1.5
     assert contents.topic(TOPIC_CAN_TX)[0]["data"] == [1, 2, 3, 4]
     assert contents.topic(TOPIC_TIMING)[0]["latency_ms"] == 2.0
+    command = contents.topic(TOPIC_COMMAND)[1]
+    assert command["kind"] == "frame" and command["can_sent"] and not command["status_sent"]
+    assert command["t_mono_ns"] == 1001 and command["before"] == {"state": 1}
+    assert contents.topic(TOPIC_STATUS)[2]["latency_ms"] == 2.0
     assert contents.topic(TOPIC_LOG)[0].message == "something happened"
 
 
@@ -175,7 +183,7 @@ def test_rotation_writes_numbered_files_that_each_stand_alone(tmp_path):
         log.add_metadata("stlstm.model", {"sha256": "cd" * 32})
         for i in range(80):
             rec = record(i)
-            rec.frame.image_rgb = np.random.default_rng(i).integers(0, 256, (160, 320, 3),
+            rec.percept.frame.image_rgb = np.random.default_rng(i).integers(0, 256, (160, 320, 3),
                                                                      dtype=np.uint8)
             log.log_step(rec)
     names = [Path(f).name for f in log.stats.files]

@@ -135,7 +135,8 @@ def test_loop_ways(bench_run, way):
     # Through the real loop: every frame's command reached the virtual bus, MCAP written.
     for name in ("paced", "free_run"):
         p = w[name]
-        assert p["commands"] == p["frames"] == p["can_commands_received"], (name, p)
+        # one command per frame, and the inactive ones of the deadline (start-up) and the end
+        assert p["can_commands_received"] == p["commands"] >= p["frames"] + 1, (name, p)
         assert p["can_errors"] == 0
         assert p["mcap_messages"] >= 8 * p["frames"]
         assert p["cpu_use"] is not None and p["cpu_use"] > 0
