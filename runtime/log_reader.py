@@ -162,7 +162,8 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     except InvalidMagic:
         raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)") from None
     except (McapError, ValueError, struct.error) as exc:
-        raise LogReadError(f"{path}: not a readable MCAP file ({exc})") from None
+        raise LogReadError(f"{path}: damaged MCAP data before its first chunk "
+                           f"({type(exc).__name__}: {exc})") from None
     return metadata
 
 

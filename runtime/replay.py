@@ -1,18 +1,31 @@
-"""``stlstm-replay LOG.mcap [--model M]``: run the model again over a run's logged frames.
+"""``stlstm-replay LOG.mcap [--model M]``: run the model and the control step again over a run's log.
 
-Replay feeds the logged **lossless** model-input frames (``/model/input``) through a fresh
-window and runner (streaming or unrolled, as in the run), and the logged envelope inputs
-(``/control/command``: faults seen outside the envelope, which runner stage failed) through a
-fresh safety envelope configured as in the run. It then compares, in order:
+Replay streams the log (``log_reader.LogReader``: one chunk in memory at a time, so an
+hours-long log replays in bounded memory) and drives **the loop's own steps** with it: the
+logged **lossless** model-input frames (``/model/input``) through a fresh
+:class:`~stlstm.runtime.perception.Perception` (the same window, runner and reset policy as the
+run: frame gaps, and the inference failures the run logged, applied where it met them), and
+every logged command's tick (why it was due, its bus time, its frame's capture time, the
+faults perception or the deadline gave) through a fresh
+:class:`~stlstm.runtime.control.Controller` configured as in the run. It then compares, in
+order:
 
-- the raw model outputs with ``/model/output`` (and their validity),
-- the commands (angle, active, state) with ``/control/command``,
+- the raw model outputs with ``/model/output`` (and their validity), and the faults perception
+  gives with the logged ones,
+- the commands (angle, active, state) and what the envelope was given with
+  ``/control/command``,
 - the steering frames on ``/can/tx``: checksum, counter continuity, and decoded angle / active
-  against the recomputed commands (the DBC's 0.01 deg scale allowed for).
+  against the recomputed commands (the DBC's 0.01 deg scale allowed for), decoded with the DBC
+  the run used (its logged ``can.dbc_path``; ``--dbc`` to give another).
 
-Replay starts from the model input, so it checks the model, the runner and the envelope;
+Replay starts from the model input, so it checks the model, the runner and the control step;
 preprocessing (one shared function, ``stlstm.runtime.preprocess``) is not re-run, since the
 source frame is only logged as JPEG (lossy, for people).
+
+A log that ends early (a killed run, a full disk) is replayed as far as it goes and said to be
+truncated; one that misses steps (the writer dropped them, or a rotated file that starts
+mid-run) resumes from the controller state logged with each command, the first window's
+outputs after the gap not compared. A damaged chunk is one line (exit 2).
 
 It prints the largest differences and exits 1 when one exceeds ``--tol-deg`` (or anything
 else mismatches), 0 when all match, 2 on bad input. The model defaults to the one the log
@@ -25,18 +38,28 @@ import argparse
 import json
 import math
 import sys
+from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from stlstm.runtime.angle import AngleError, bus_conversion_for_signal
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig, envelope_from_flat
-from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
+from stlstm.runtime.cliargs import OneLineParser, ranged
+from stlstm.runtime.config import (
+    DEFAULT_DBC_PATH,
+    THREADS,
+    LoopConfig,
+    Range,
+    SessionConfig,
+    from_flat,
+)
+from stlstm.runtime.control import TICK_FRAME, Controller, Tick
+from stlstm.runtime.envelope import Fault
 from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.log_reader import LogContents, LogReadError, raw_image_array, read_log
-from stlstm.runtime.loop import STAGE_AFTER_SEND, STAGE_INFER
+from stlstm.runtime.log_reader import LogMessage, LogReader, raw_image_array, read_metadata
 from stlstm.runtime.mcap_log import (
+    METADATA_CONFIG,
     METADATA_LOOP,
     METADATA_MODEL,
     TOPIC_CAN_TX,
@@ -46,12 +69,14 @@ from stlstm.runtime.mcap_log import (
     TOPIC_MODEL_OUTPUT,
 )
 from stlstm.runtime.model_file import LoadedModel, load_model
-from stlstm.runtime.preprocess import FrameGeometry
-from stlstm.runtime.runner import InferenceError, Runner, make_runner
-from stlstm.runtime.window import FrameWindow
+from stlstm.runtime.perception import Percept, Perception
+from stlstm.runtime.runner import InferenceError
 
 PROG = "stlstm-replay"
 DEFAULT_TOL_DEG = 1e-3
+MAX_MISMATCHES_KEPT = 100
+_PERCEPTION_FAULTS = Fault.FRAME_GAP | Fault.FRAMES_DROPPED | Fault.STALE_INPUT | \
+    Fault.INFERENCE_ERROR
 
 
 class ReplayError(StlstmError, ValueError):
@@ -69,123 +94,196 @@ class ReplayResult:
     max_command_diff_deg: float = 0.0
     max_can_diff_deg: float = 0.0  # beyond the DBC's quantisation (half a scale step)
     mismatches: list[str] = field(default_factory=list)
+    mismatch_count: int = 0
+    truncated: bool = False
+    resumed: list[str] = field(default_factory=list)  # where replay resumed after missing steps
 
     def ok(self, tol_deg: float) -> bool:
         worst = max(self.max_output_diff_deg, self.max_command_diff_deg, self.max_can_diff_deg)
-        return not self.mismatches and worst <= tol_deg
+        return not self.mismatch_count and worst <= tol_deg
+
+    def mismatch(self, text: str) -> None:
+        self.mismatch_count += 1
+        if len(self.mismatches) < MAX_MISMATCHES_KEPT:  # bounded: a long log may differ a lot
+            self.mismatches.append(text)
 
     def format(self) -> str:
-        return (f"frames {self.frames}, commands {self.commands}, CAN frames {self.can_frames}; "
+        text = (f"frames {self.frames}, commands {self.commands}, CAN frames {self.can_frames}; "
                 f"largest difference: model output {self.max_output_diff_deg:.3g} deg, "
                 f"command {self.max_command_diff_deg:.3g} deg, CAN {self.max_can_diff_deg:.3g} "
-                f"deg (beyond quantisation); mismatches {len(self.mismatches)}")
+                f"deg (beyond quantisation); mismatches {self.mismatch_count}")
+        if self.resumed:
+            text += f"; resumed after missing steps {len(self.resumed)}x ({self.resumed[0]})"
+        if self.truncated:
+            text += "; the log is truncated (the run was killed or its disk filled): replayed " \
+                    "up to its last complete chunk"
+        return text
 
 
-def model_path_from_log(log: LogContents) -> str:
-    meta = log.metadata.get(METADATA_MODEL)
+def model_path_from_log(metadata: dict[str, dict[str, str]]) -> str:
+    meta = metadata.get(METADATA_MODEL)
     if not meta or "path" not in meta:
         raise ReplayError(f"log has no {METADATA_MODEL} metadata naming the model; pass --model")
     return meta["path"]
 
 
-def replay(log: LogContents, model: LoadedModel, dbc: SteeringDbc) -> ReplayResult:
-    """Recompute outputs, commands and CAN frames from ``log`` with ``model``."""
-    if METADATA_LOOP not in log.metadata:
-        raise ReplayError(f"log has no {METADATA_LOOP} metadata (envelope configuration)")
-    contract = model.contract
-    loop_flat = log.metadata[METADATA_LOOP]
-    envelope_config = envelope_from_flat(loop_flat)
-    ratio = json.loads(loop_flat.get("steering_ratio", "null"))  # absent in older logs
-    # The run's model -> bus conversion (a road-wheel model x the run's steering ratio).
-    try:
-        to_bus = bus_conversion_for_signal(contract.steering_convention, dbc.angle_signal, ratio,
-                                           f"model {model.unrolled.path}", str(dbc.path))
-    except AngleError as exc:
-        raise ReplayError(str(exc)) from None
-    envelope = SafetyEnvelope(envelope_config, 1.0 / contract.frame_rate_hz)
-    window = FrameWindow(contract.clip_len, FrameGeometry.from_contract(contract))
-    runner = make_runner(model)
-    inputs, outputs = iter(log.topic(TOPIC_MODEL_INPUT)), iter(log.topic(TOPIC_MODEL_OUTPUT))
-    result = ReplayResult()
-    sent: list[Command] = []  # recomputed commands that the run put on the bus
-    for rec in log.topic(TOPIC_COMMAND):
-        input_deg = None
-        if rec["kind"] == "frame":
-            try:
-                frame_msg, logged = next(inputs), next(outputs)
-            except StopIteration:
-                raise ReplayError(f"log: command {rec['seq']} has no logged frame") from None
-            window.push_preprocessed(raw_image_array(frame_msg))
-            input_deg = _rerun(runner, window, rec, logged, result)
-            input_deg = None if input_deg is None else to_bus.to_bus(input_deg)
-            result.frames += 1
-        command = envelope.step(EnvelopeInput(rec["frame_t_ns"], input_deg,
-                                              Fault(rec["input_faults"])))
-        result.commands += 1
-        _compare_command(command, rec, result)
-        if rec["can_sent"]:
-            sent.append(command)
-    _compare_can(log, dbc, sent, result)
-    return result
+def dbc_path_from_log(metadata: dict[str, dict[str, str]]) -> str | None:
+    """The DBC the run used (``stlstm.run_config`` ``can.dbc_path``), if logged."""
+    raw = metadata.get(METADATA_CONFIG, {}).get("can.dbc_path")
+    return json.loads(raw) if raw else None
 
 
-def _rerun(runner: Runner, window: FrameWindow, rec: dict[str, Any], logged: dict[str, Any],
-           result: ReplayResult) -> float | None:
-    """Run the model on the window as the run did; compare with the logged output."""
-    if rec["inference_error"] == STAGE_INFER:
-        runner.reset()  # as the loop did
-        return None
-    try:
-        inference = runner.infer(window)
-        if rec["inference_error"] == STAGE_AFTER_SEND:
-            runner.reset()
-        else:
-            runner.after_send(window)
-    except InferenceError as exc:
-        result.mismatches.append(f"frame {rec['frame_index']}: inference raised on replay: {exc}")
-        runner.reset()
-        return None
-    if inference.valid != logged["valid"]:
-        result.mismatches.append(f"frame {rec['frame_index']}: valid {inference.valid}, "
-                                 f"logged {logged['valid']}")
-    diff = _diff(inference.angle_deg, logged["steering_deg"])
-    result.max_output_diff_deg = max(result.max_output_diff_deg, diff)
-    return inference.angle_deg if inference.valid else None
+class _Replayer:
+    """Feeds one log's messages through a fresh Perception and Controller."""
 
-
-def _compare_command(command: Command, rec: dict[str, Any], result: ReplayResult) -> None:
-    diff = _diff(command.angle_deg, rec["angle_deg"])
-    result.max_command_diff_deg = max(result.max_command_diff_deg, diff)
-    if int(command.active) != rec["active"] or int(command.state) != rec["state"]:
-        result.mismatches.append(
-            f"command {rec['seq']}: active {int(command.active)} state {command.state.name}, "
-            f"logged active {rec['active']} state {rec['state_name']}")
-
-
-def _compare_can(log: LogContents, dbc: SteeringDbc, sent: list[Command],
-                 result: ReplayResult) -> None:
-    frames = [f for f in log.topic(TOPIC_CAN_TX) if f["id"] == dbc.command.frame_id]
-    result.can_frames = len(frames)
-    if len(frames) != len(sent):
-        result.mismatches.append(f"{len(frames)} steering frames on /can/tx, "
-                                 f"{len(sent)} commands logged as sent")
-    half_lsb = dbc.command.get_signal_by_name("STEER_ANGLE_CMD").scale / 2
-    previous = None
-    for i, (frame, command) in enumerate(zip(frames, sent)):
+    def __init__(self, metadata: dict[str, dict[str, str]], model: LoadedModel,
+                 dbc: SteeringDbc) -> None:
+        if METADATA_LOOP not in metadata:
+            raise ReplayError(f"log has no {METADATA_LOOP} metadata (the loop's configuration)")
+        self.config = from_flat(LoopConfig, metadata[METADATA_LOOP])
+        self.model, self.dbc = model, dbc
+        self.perception = Perception(model)
+        # the run's model -> bus conversion (a road-wheel model x the run's steering ratio)
         try:
-            signals = dbc.decode(frame["id"], bytes(frame["data"]))
+            to_bus = bus_conversion_for_signal(
+                model.contract.steering_convention, dbc.angle_signal, self.config.steering_ratio,
+                f"model {model.unrolled.path}", str(dbc.path))
+        except AngleError as exc:
+            raise ReplayError(str(exc)) from None
+        self.controller = Controller(self.config, 1.0 / model.contract.frame_rate_hz,
+                                     to_bus=to_bus)
+        self.result = ReplayResult()
+        self.inputs: deque = deque()  # /model/input and /model/output of the coming command
+        self.outputs: deque = deque()
+        self.sent: deque = deque()  # recomputed commands put on the bus, awaiting /can/tx
+        self.last_seq: int | None = None
+        self.warmup = 0  # frames after a resume whose outputs are not compared
+        self.previous_counter: int | None = None
+        self.half_lsb = dbc.command.get_signal_by_name("STEER_ANGLE_CMD").scale / 2
+
+    def feed(self, message: LogMessage) -> None:
+        if message.topic == TOPIC_MODEL_INPUT:
+            self.inputs.append(message.value)
+        elif message.topic == TOPIC_MODEL_OUTPUT:
+            self.outputs.append(message.value)
+        elif message.topic == TOPIC_COMMAND:
+            self._command(message.value)
+        elif message.topic == TOPIC_CAN_TX and message.value["id"] == self.dbc.command.frame_id:
+            self._can(message.value)
+
+    def _command(self, rec: dict) -> None:
+        if self.last_seq is None or rec["seq"] != self.last_seq + 1:
+            self._resume(rec)
+        self.last_seq = rec["seq"]
+        percept, tick_faults = None, Fault(rec["tick_faults"])
+        angle = None
+        if rec["kind"] == TICK_FRAME:
+            percept, angle, tick_faults = self._frame(rec)
+        tick = Tick(rec["kind"], rec["t_mono_ns"], angle, rec["capture_ns"], tick_faults)
+        decision = self.controller.decide(tick)
+        self.controller.sent(rec["can_sent"], rec["status_sent"], rec["sent_mono_ns"])
+        if percept is not None:
+            try:
+                self.perception.replay_after_send(percept)
+            except InferenceError as exc:
+                self.result.mismatch(f"frame {rec['frame_index']}: after-send raised on "
+                                     f"replay: {exc}")
+        self.result.commands += 1
+        self._compare_command(decision, rec)
+        if rec["can_sent"]:
+            self.sent.append(decision.command)
+
+    def _resume(self, rec: dict) -> None:
+        """The first command, or one after missing steps: start from its logged state."""
+        if self.last_seq is not None or rec["seq"] != 0:
+            where = f"seq {rec['seq']}" + (f" after {self.last_seq}" if self.last_seq is not None
+                                            else " (the log starts mid-run)")
+            self.result.resumed.append(where)
+            self.perception = Perception(self.model)
+            self.warmup = self.model.contract.clip_len - 1
+            self.previous_counter = None  # the missing steps' frames advanced the counter
+        self.controller.restore(rec["before"])
+
+    def _frame(self, rec: dict) -> tuple[Percept | None, float | None, Fault]:
+        try:
+            frame_msg, logged = self.inputs.popleft(), self.outputs.popleft()
+        except IndexError:
+            raise ReplayError(f"log: command {rec['seq']} has no logged frame") from None
+        self.result.frames += 1
+        try:
+            percept = self.perception.replay(
+                raw_image_array(frame_msg), rec["frame_index"], rec["frame_t_ns"],
+                rec.get("starts_sequence", False), rec["dropped_since_last"],
+                rec["inference_error"], rec["tail_failed_before"])
+        except InferenceError as exc:
+            self.result.mismatch(f"frame {rec['frame_index']}: inference raised on replay: {exc}")
+            return None, None, Fault(rec["tick_faults"])
+        if self.warmup:  # the window is not what the run's was: trust the log for now
+            self.warmup -= 1
+            valid = logged["valid"] and logged["steering_deg"] is not None
+            return percept, logged["steering_deg"] if valid else None, Fault(rec["tick_faults"])
+        if percept.valid != logged["valid"]:
+            self.result.mismatch(f"frame {rec['frame_index']}: valid {percept.valid}, logged "
+                                 f"{logged['valid']}")
+        diff = _diff(percept.angle_deg, logged["steering_deg"])
+        self.result.max_output_diff_deg = max(self.result.max_output_diff_deg, diff)
+        logged_faults = Fault(rec["tick_faults"]) & _PERCEPTION_FAULTS
+        if percept.faults & _PERCEPTION_FAULTS != logged_faults:
+            self.result.mismatch(f"frame {rec['frame_index']}: perception faults "
+                                 f"{percept.faults!r}, logged {logged_faults!r}")
+        return percept, percept.angle_deg if percept.valid else None, percept.faults
+
+    def _compare_command(self, decision, rec: dict) -> None:
+        command = decision.command
+        diff = _diff(command.angle_deg, rec["angle_deg"])
+        self.result.max_command_diff_deg = max(self.result.max_command_diff_deg, diff)
+        if int(command.active) != rec["active"] or int(command.state) != rec["state"]:
+            self.result.mismatch(
+                f"command {rec['seq']}: active {int(command.active)} state "
+                f"{command.state.name}, logged active {rec['active']} state {rec['state_name']}")
+        if int(decision.input_faults) != rec["input_faults"]:
+            self.result.mismatch(f"command {rec['seq']}: envelope input faults "
+                                 f"{int(decision.input_faults)}, logged {rec['input_faults']}")
+
+    def _can(self, frame: dict) -> None:
+        i = self.result.can_frames
+        self.result.can_frames += 1
+        if not self.sent:
+            self.result.mismatch(f"/can/tx frame {i}: no command logged as sent before it")
+            return
+        command = self.sent.popleft()
+        try:
+            signals = self.dbc.decode(frame["id"], bytes(frame["data"]))
         except ChecksumError as exc:
-            result.mismatches.append(f"/can/tx frame {i}: {exc}")
-            continue
+            self.result.mismatch(f"/can/tx frame {i}: {exc}")
+            return
         counter = int(signals["COUNTER"])
+        previous, self.previous_counter = self.previous_counter, counter
         if previous is not None and counter != (previous + 1) % COUNTER_MODULO:
-            result.mismatches.append(f"/can/tx frame {i}: counter {counter} after {previous}")
-        previous = counter
-        diff = max(abs(signals["STEER_ANGLE_CMD"] - command.angle_deg) - half_lsb, 0.0)
-        result.max_can_diff_deg = max(result.max_can_diff_deg, diff)
+            self.result.mismatch(f"/can/tx frame {i}: counter {counter} after {previous}")
+        diff = max(abs(signals["STEER_ANGLE_CMD"] - command.angle_deg) - self.half_lsb, 0.0)
+        self.result.max_can_diff_deg = max(self.result.max_can_diff_deg, diff)
         if int(signals["STEER_ACTIVE"]) != int(command.active):
-            result.mismatches.append(f"/can/tx frame {i}: active {int(signals['STEER_ACTIVE'])}, "
-                                     f"recomputed {int(command.active)}")
+            self.result.mismatch(f"/can/tx frame {i}: active {int(signals['STEER_ACTIVE'])}, "
+                                 f"recomputed {int(command.active)}")
+
+    def finish(self, truncated: bool) -> ReplayResult:
+        self.result.truncated = truncated
+        if self.sent and not truncated:
+            self.result.mismatch(f"{len(self.sent)} commands logged as sent have no /can/tx "
+                                 f"frame")
+        return self.result
+
+
+def replay(log: Iterable[LogMessage], model: LoadedModel, dbc: SteeringDbc,
+           metadata: dict[str, dict[str, str]] | None = None) -> ReplayResult:
+    """Recompute outputs, commands and CAN frames from ``log`` (a ``LogReader`` being read, or
+    a ``LogContents``) with ``model``. ``metadata``: the log's (default: ``log.metadata``)."""
+    meta = metadata if metadata is not None else getattr(log, "metadata", {})
+    replayer = _Replayer(meta, model, dbc)
+    for message in log:
+        replayer.feed(message)
+    return replayer.finish(bool(getattr(log, "truncated", False)))
 
 
 def _diff(a: float | None, b: float | None) -> float:
@@ -198,26 +296,46 @@ def _diff(a: float | None, b: float | None) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("log", help="an MCAP file written by stlstm-run")
     p.add_argument("--model", help="model to replay with (default: the one the log names)")
-    p.add_argument("--tol-deg", type=float, default=DEFAULT_TOL_DEG,
+    p.add_argument("--dbc", help="DBC to decode /can/tx with (default: the one the run used)")
+    p.add_argument("--tol-deg", type=ranged(Range(0, 360)), default=DEFAULT_TOL_DEG,
                    help=f"largest allowed difference in degrees (default {DEFAULT_TOL_DEG})")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=ranged(THREADS), default=2,
+                   help="onnxruntime intra-op threads")
     return p
 
 
+def _dbc_for(args: argparse.Namespace, metadata: dict) -> tuple[SteeringDbc, str | None]:
+    """The DBC to use, and a note when the run's one is not there."""
+    if args.dbc:
+        return SteeringDbc(args.dbc), None
+    logged = dbc_path_from_log(metadata)
+    if logged is None or Path(logged).is_file():
+        return SteeringDbc(logged or DEFAULT_DBC_PATH), None
+    return SteeringDbc(DEFAULT_DBC_PATH), (f"the run's DBC {logged} is not here; using " \
+                                          f"{DEFAULT_DBC_PATH}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        log = read_log(args.log, skip_topics=frozenset({TOPIC_IMAGE}))
-        path = args.model or model_path_from_log(log)
-        logged_meta = log.metadata.get(METADATA_MODEL, {})
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    try:
+        metadata = read_metadata(args.log)
+        path = args.model or model_path_from_log(metadata)
+        logged_meta = metadata.get(METADATA_MODEL, {})
         stream = logged_meta.get("runner", "unrolled") == "streaming"
         model = load_model(path, SessionConfig(intra_op_threads=args.threads), stream=stream)
-        result = replay(log, model, SteeringDbc(DEFAULT_DBC_PATH))
+        dbc, note = _dbc_for(args, metadata)
+        with LogReader(args.log, skip_topics={TOPIC_IMAGE}) as reader:
+            result = replay(reader, model, dbc, metadata)
     except StlstmError as exc:
         return exit_with(PROG, exc)
+    if note:
+        print(f"{PROG}: note: {note}")
     if logged_meta.get("sha256") not in (None, model.unrolled.sha256):
         print(f"{PROG}: note: {Path(path).name} (sha256 {model.unrolled.sha256[:12]}) is not "
               f"the logged model (sha256 {logged_meta['sha256'][:12]})")

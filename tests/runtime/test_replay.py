@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import copy
+import tracemalloc
 
 import pytest
 
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
-from stlstm.runtime.log_reader import read_log
-from stlstm.runtime.mcap_log import METADATA_LOOP, TOPIC_CAN_TX, TOPIC_COMMAND, TOPIC_MODEL_OUTPUT
+from stlstm.runtime.log_reader import LogContents, LogReader, read_log, read_metadata
+from stlstm.runtime.mcap_log import (
+    METADATA_LOOP,
+    TOPIC_CAN_TX,
+    TOPIC_COMMAND,
+    TOPIC_IMAGE,
+    TOPIC_MODEL_OUTPUT,
+)
 from stlstm.runtime.model_file import load_model
-from stlstm.runtime.replay import ReplayError, main, replay
+from stlstm.runtime.replay import ReplayError, dbc_path_from_log, main, replay
 from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import unique_channel
 
@@ -36,7 +43,9 @@ def test_golden_replay_reproduces_outputs_commands_and_can_frames(logged_run, ca
     mcap, model = logged_run
     log = read_log(mcap)
     result = replay(log, model, DBC)
-    assert result.ok(1e-6) and result.frames == 20 and result.can_frames == 20
+    commands = log.topic(TOPIC_COMMAND)
+    assert result.ok(1e-6) and result.frames == 20 and result.commands == len(commands)
+    assert result.can_frames == len(commands) > 20  # the deadline's and the end's too
     assert any(c["faults"] & 64 for c in log.topic(TOPIC_COMMAND))  # the rate limit acted
     assert main([str(mcap)]) == 0
     assert "largest difference: model output 0 deg" in capsys.readouterr().out
@@ -82,3 +91,75 @@ def test_missing_metadata_or_frames_is_a_clear_error(logged_run, tmp_path, capsy
     junk.write_bytes(b"nope")
     assert main([str(junk)]) == 2
     assert "stlstm-replay: error: " in capsys.readouterr().err
+
+
+def test_a_truncated_log_is_replayed_as_far_as_it_goes_and_says_so(logged_run, tmp_path,
+                                                                    capsys):
+    mcap, _ = logged_run
+    data = mcap.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])  # a killed run: no summary, a chunk cut
+    assert main([str(cut)]) == 0
+    out = capsys.readouterr().out
+    assert "the log is truncated" in out and "OK within" in out
+
+
+def test_a_damaged_chunk_is_one_line(logged_run, tmp_path, capsys):
+    mcap, _ = logged_run
+    data = bytearray(mcap.read_bytes())
+    at = data.find(b"zstd", len(data) // 2)  # a chunk in the middle: its compressed data
+    for i in range(at + 40, at + 140):
+        data[i] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    assert main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("stlstm-replay: error: ") and err.count("\n") == 1
+    assert "bad.mcap: damaged MCAP data near byte" in err
+
+
+def test_missing_steps_are_resumed_from_the_logged_controller_state(logged_run):
+    mcap, model = logged_run
+    log = read_log(mcap)
+    seqs = [c["seq"] for c in log.topic(TOPIC_COMMAND)]
+    # a step's messages share its log time: drop steps 8-10, as if the writer had
+    gone = {m.log_time_ns for m in log if m.topic == TOPIC_COMMAND and 8 <= m.value["seq"] <= 10}
+    kept = LogContents(metadata=log.metadata)
+    for message in log:
+        if message.log_time_ns not in gone:
+            kept.add(message)
+    result = replay(kept, model, DBC)
+    assert result.resumed and result.resumed[0] == "seq 11 after 7"
+    assert result.ok(1e-6), result.mismatches[:3]
+    assert result.commands == len(seqs) - 3
+
+
+def test_replay_uses_the_dbc_the_run_logged(logged_run, tmp_path, capsys):
+    mcap, _ = logged_run
+    metadata = read_metadata(mcap)
+    assert dbc_path_from_log(metadata) == str(DEFAULT_DBC_PATH)
+    other = tmp_path / "other.dbc"
+    other.write_text(DEFAULT_DBC_PATH.read_text().replace("(0.01,0)", "(0.02,0)", 1))
+    assert main([str(mcap), "--dbc", str(other)]) == 1  # decoded with another scale: differs
+    assert "FAIL" in capsys.readouterr().err
+
+
+def test_replay_streams_a_log_in_bounded_memory(tmp_path_factory):
+    """The memory replay needs does not grow with the log's length (one chunk at a time)."""
+    tmp = tmp_path_factory.mktemp("long")
+    model = write_mean_model(tmp / "model", stream=True, frame_rate_hz=2.0)
+    peaks = []
+    for frames in (60, 600):
+        mcap = tmp / f"run{frames}.mcap"
+        assert cli.main(["--model", str(model), "--synthetic-frames", str(frames), "--fast",
+                         "--mcap", str(mcap), "--can-interface", "virtual", "--can-channel",
+                         unique_channel("long")]) == 0
+        loaded = load_model(model, SessionConfig())
+        tracemalloc.start()
+        with LogReader(mcap, skip_topics={TOPIC_IMAGE}) as reader:
+            result = replay(reader, loaded, DBC, read_metadata(mcap))
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert result.ok(1e-6) and result.frames == frames
+    # 540 more frames would hold > 3 MB of decoded messages if replay kept them
+    assert peaks[1] - peaks[0] < 1_000_000, peaks
