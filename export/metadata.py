@@ -5,6 +5,7 @@ ONNX file's ``metadata_props`` (keys ``stlstm.*``, see ``stlstm.runtime.contract
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from typing import Any
 
@@ -109,13 +110,21 @@ def contract_from_meta(
 
 
 def write_contract(model: onnx.ModelProto, contract: ModelContract) -> None:
-    """Replace the model's ``stlstm.*`` metadata_props with ``contract`` (other keys are kept)."""
+    """Replace the model's ``stlstm.*`` metadata_props with ``contract`` (other keys are kept),
+    its ``graph_sha256`` set to the sha256 of the model's graph as it is now (call it once the
+    graph is final: the runtime refuses a graph that does not hash to it)."""
+    contract = dataclasses.replace(contract, graph_sha256=graph_sha256(model))
     keep = [(p.key, p.value) for p in model.metadata_props if not p.key.startswith(KEY_PREFIX)]
     del model.metadata_props[:]
     for k, v in keep:
         model.metadata_props.add(key=k, value=v)
     for k, v in contract.to_metadata().items():
         model.metadata_props.add(key=k, value=v)
+
+
+def graph_sha256(model: onnx.ModelProto) -> str:
+    """sha256 of the serialized graph: the bytes of ``ModelProto`` field 7 in the saved file."""
+    return hashlib.sha256(model.graph.SerializeToString()).hexdigest()
 
 
 def read_contract(model: onnx.ModelProto, source: str = "model") -> ModelContract:

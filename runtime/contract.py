@@ -85,6 +85,10 @@ class ModelContract:
     val_rmse_deg: float = float("nan")
     val_mae_deg: float = float("nan")
     checkpoint_sha256: str = ""
+    # sha256 of the file's serialized graph (ModelProto field 7: the weights and the ops),
+    # which is what a file's own metadata can carry about itself; the runtime refuses a model
+    # without it, or whose graph does not hash to it (runtime/model_file.py).
+    graph_sha256: str = ""
     package_version: str = ""
     opset: int = 0
     quantization: str = "fp32"  # "fp32" | "int8-qdq" | "int8-qlinear"
@@ -98,8 +102,8 @@ class ModelContract:
         """The ``metadata_props`` key/value strings, keys prefixed with ``stlstm.``."""
         out: dict[str, str] = {}
         for f in dataclasses.fields(self):
-            if f.name == "extra":
-                continue
+            if f.name == "extra" or (f.name == "graph_sha256" and not self.graph_sha256):
+                continue  # no hash yet: written by export/metadata.write_contract
             out[KEY_PREFIX + f.name] = str(getattr(self, f.name))
         for k, v in self.extra.items():
             out[KEY_PREFIX + "extra." + k] = str(v)

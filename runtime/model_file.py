@@ -1,9 +1,17 @@
 """Load an exported model, verify its contract against its graph, build its sessions.
 
 A model file is refused (``ContractError``) when it has no ``stlstm.*`` contract in its
-``metadata_props``, or when the contract contradicts the graph as onnxruntime sees it
+``metadata_props``, when its graph (weights and ops) does not hash to the contract's
+``stlstm.graph_sha256`` (a damaged or modified file: checked before any session is built, so
+before the first frame), or when the contract contradicts the graph as onnxruntime sees it
 (``session.get_inputs()`` / ``get_outputs()``: names, dtypes, shapes). A file that is not a
 readable ONNX model raises ``ModelFileError``. Nothing the model states is hard-coded here.
+
+Why the graph and not the file: a file cannot carry its own hash, and its metadata changes
+without touching the weights (``tools/make_hil_model.py --retime``); ``graph_sha256`` is the
+sha256 of the serialized ``GraphProto`` (``ModelProto`` field 7, byte for byte as in the file),
+written by ``stlstm-export`` (``export/metadata.write_contract``) or stamped onto an existing
+file by ``tools/stamp_graph_hash.py``. The whole file's sha256 is logged as well.
 
 The contract is read straight from the file's protobuf wire format (the ``onnx`` package is a
 training-side dependency), so the runtime builds ORT sessions only for the graphs it runs:
@@ -122,11 +130,14 @@ def read_graph_file(path: str | Path, graph_kind: str) -> GraphFile:
                 raise ModelFileError(f"{path}: empty model file")
             # Mapped, not read: the paper preset's weights are ~300 MB.
             with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-                props = read_onnx_metadata(data, str(path))
+                props, graph_span = read_onnx_fields(data, str(path))
                 sha256 = hashlib.sha256(data).hexdigest()
+                with memoryview(data) as view:
+                    graph_sha256 = hashlib.sha256(view[graph_span[0]:graph_span[1]]).hexdigest()
     except OSError as exc:
         raise ModelFileError(f"{path}: cannot read model file: {exc.strerror}") from None
     contract = ModelContract.from_metadata(props, str(path))
+    check_graph_hash(contract, graph_sha256, str(path))
     if contract.graph_kind != graph_kind:
         raise ContractError(
             f"{path}: contract graph_kind is {contract.graph_kind!r}, expected {graph_kind!r}"
@@ -134,14 +145,36 @@ def read_graph_file(path: str | Path, graph_kind: str) -> GraphFile:
     return GraphFile(path=path, sha256=sha256, contract=contract)
 
 
+def check_graph_hash(contract: ModelContract, found: str, source: str) -> None:
+    """Raise ContractError unless the graph hashes to the contract's ``graph_sha256``."""
+    if not contract.graph_sha256:
+        raise ContractError(
+            f"{source}: the contract has no stlstm.graph_sha256, so its weights cannot be "
+            f"checked; re-export it with stlstm-export, or stamp it: python "
+            f"tools/stamp_graph_hash.py {source}")
+    if contract.graph_sha256 != found:
+        raise ContractError(
+            f"{source}: the weights do not match the contract (graph sha256 {found[:16]}..., "
+            f"stlstm.graph_sha256 {contract.graph_sha256[:16]}...): the file is damaged or was "
+            f"modified; refusing it")
+
+
 def read_onnx_metadata(data: bytes | mmap.mmap, source: str) -> dict[str, str]:
-    """``metadata_props`` of a serialized ``onnx.ModelProto``, read from the wire format.
+    """``metadata_props`` of a serialized ``onnx.ModelProto``, read from the wire format."""
+    return read_onnx_fields(data, source)[0]
+
+
+def read_onnx_fields(data: bytes | mmap.mmap, source: str
+                     ) -> tuple[dict[str, str], tuple[int, int]]:
+    """(``metadata_props``, (start, end) byte span of the graph's serialized bytes) of a
+    serialized ``onnx.ModelProto``, read from the wire format.
 
     Walks the top-level fields only (skipping the graph by its length). Raises
-    ModelFileError when the bytes are not a complete protobuf message with a graph.
+    ModelFileError when the bytes are not a complete protobuf message with one graph.
     """
     props: dict[str, str] = {}
     pos, end, has_graph = 0, len(data), False
+    graph_span = (0, 0)
     while pos < end:
         key, pos = _varint(data, pos, source)
         field_no, wire = key >> 3, key & 7
@@ -156,7 +189,10 @@ def read_onnx_metadata(data: bytes | mmap.mmap, source: str) -> dict[str, str]:
             if field_no == _MODEL_METADATA_FIELD:
                 k, v = _string_pair(data[pos:pos + length], source)
                 props[k] = v
-            has_graph = has_graph or field_no == _MODEL_GRAPH_FIELD
+            if field_no == _MODEL_GRAPH_FIELD:
+                if has_graph:
+                    raise ModelFileError(f"{source}: not an ONNX model we read (two graphs)")
+                has_graph, graph_span = True, (pos, pos + length)
             pos += length
         else:
             raise ModelFileError(f"{source}: not an ONNX model (bad protobuf at byte {pos})")
@@ -165,7 +201,7 @@ def read_onnx_metadata(data: bytes | mmap.mmap, source: str) -> dict[str, str]:
                              f"a field runs past the end)")
     if not has_graph:
         raise ModelFileError(f"{source}: not an ONNX model (no graph in the file)")
-    return props
+    return props, graph_span
 
 
 def check_unrolled_graph(graph: GraphFile) -> None:

@@ -11,6 +11,7 @@ next_b_y1 = a_y, next_b_y2 = m(frame).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -89,8 +90,18 @@ def _model(nodes, inputs, outputs, contract: ModelContract | None, name: str) ->
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
     model.ir_version = 8
     if contract is not None:
-        helper.set_model_props(model, contract.to_metadata())
+        set_contract(model, contract)
     onnx.checker.check_model(model)
+    return model
+
+
+def set_contract(model: onnx.ModelProto, contract: ModelContract) -> onnx.ModelProto:
+    """Write ``contract`` into ``model``'s metadata with the graph hash the runtime checks
+    (``export/metadata.write_contract``'s way: call it after the last change to the graph)."""
+    digest = hashlib.sha256(model.graph.SerializeToString()).hexdigest()
+    del model.metadata_props[:]
+    helper.set_model_props(model, dataclasses.replace(contract, graph_sha256=digest)
+                           .to_metadata())
     return model
 
 

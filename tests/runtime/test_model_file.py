@@ -10,9 +10,16 @@ from onnx import helper
 
 from stlstm.runtime.config import SessionConfig
 from stlstm.runtime.contract import SPLIT_SHARED_FIELDS, ContractError
-from stlstm.runtime.model_file import load_model, read_onnx_metadata
+from stlstm.runtime.model_file import load_model, read_graph_file, read_onnx_metadata
 from stlstm.runtime.session import ModelFileError
-from tests.onnx_fixtures import stream_models, tiny_contract, unrolled_model, write_mean_model
+from tests.onnx_fixtures import (
+    set_contract,
+    stream_models,
+    tiny_contract,
+    unrolled_model,
+    write_mean_model,
+)
+from tools.stamp_graph_hash import stamp
 
 CFG = SessionConfig(warmup_runs=1)
 
@@ -62,7 +69,7 @@ def test_contract_contradicting_the_graph_is_refused(tmp_path, changes, graph_kw
     path = tmp_path / "bad.onnx"
     graph_contract = tiny_contract()
     model = unrolled_model(graph_contract, **graph_kw)
-    helper.set_model_props(model, tiny_contract(**changes).to_metadata())
+    set_contract(model, tiny_contract(**changes))
     onnx.save(model, path)
     with pytest.raises(ContractError, match=message):
         load_model(path, CFG)
@@ -73,6 +80,7 @@ def test_wrong_input_dtype_is_refused(tmp_path):
     model = unrolled_model(tiny_contract())
     model.graph.input[0].type.tensor_type.elem_type = onnx.TensorProto.FLOAT
     model.graph.node[0].attribute[0].i = onnx.TensorProto.FLOAT
+    set_contract(model, tiny_contract())
     onnx.save(model, path)
     with pytest.raises(ContractError, match=r"tensor\(float\), expected tensor\(uint8\)"):
         load_model(path, CFG)
@@ -106,6 +114,8 @@ def test_tail_must_produce_every_state(tmp_path):
                              stream_tail_file="mean.stream_tail.onnx")
     _, tail = stream_models(contract)
     del tail.graph.output[2]  # next_b_y2 gone
+    set_contract(tail, read_graph_file(tmp_path / "mean.stream_tail.onnx",
+                                       "stream_tail").contract)
     onnx.save(tail, tmp_path / "mean.stream_tail.onnx")
     with pytest.raises(ContractError, match=r"no next_ output for state inputs \['b_y2'\]"):
         load_model(path, CFG)
@@ -123,9 +133,43 @@ def test_stream_half_contradicting_the_model_is_refused(tmp_path, half, field, v
     part_path = tmp_path / f"mean.stream_{half}.onnx"
     part = onnx.load(part_path)
     props = {p.key: p.value for p in part.metadata_props}
-    props[f"stlstm.{field}"] = value
+    props[f"stlstm.{field}"] = value  # metadata only: the graph hash still holds
     del part.metadata_props[:]
     helper.set_model_props(part, props)
     onnx.save(part, part_path)
     with pytest.raises(ContractError, match=f"{part_path.name}: contract {field}=.* contradicts"):
         load_model(path, CFG)
+
+
+def test_flipped_weight_bytes_are_refused_before_any_session(tmp_path):
+    path = write_mean_model(tmp_path)
+    data = bytearray(path.read_bytes())
+    model = onnx.load(path)
+    raw = model.graph.node[0].SerializeToString()  # the first node: its bytes are in the graph
+    at = bytes(data).find(raw)
+    assert at > 0
+    for i in range(at, at + min(64, len(raw))):
+        data[i] ^= 0x5A
+    bad = tmp_path / "flipped.onnx"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ContractError, match="flipped.onnx: the weights do not match the "
+                                            "contract .*damaged or was modified"):
+        load_model(bad, CFG)
+
+
+def test_a_model_without_the_graph_hash_is_refused_and_can_be_stamped(tmp_path):
+    path = tmp_path / "old.onnx"
+    model = unrolled_model(None)
+    helper.set_model_props(model, tiny_contract().to_metadata())  # as exported before the hash
+    onnx.save(model, path)
+    with pytest.raises(ContractError, match="no stlstm.graph_sha256.*stamp_graph_hash.py"):
+        load_model(path, CFG)
+    before = onnx.load(path).graph.SerializeToString()
+    assert "stamped" in stamp(path) and "already stamped" in stamp(path)
+    assert onnx.load(path).graph.SerializeToString() == before  # the weights untouched
+    assert load_model(path, CFG).contract.graph_sha256 == hashlib.sha256(before).hexdigest()
+    data = bytearray(path.read_bytes())
+    data[data.find(b"Mul") + 1] ^= 1  # an op changed after stamping
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="damaged or modified since"):
+        stamp(path)
