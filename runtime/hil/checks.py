@@ -20,6 +20,7 @@ The bench itself (recording, bus monitor, fault scenario, report, CLI) is
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import signal
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -76,7 +77,13 @@ class BusStep:
 
     @property
     def faults(self) -> Fault:
-        return Fault(int(self.status["FAULTS"])) if self.status else Fault.NONE
+        if not self.status:
+            return Fault.NONE
+        return Fault(int(self.status["FAULTS"]) | int(self.status.get("FAULTS_EXT", 0)) << 8)
+
+    @property
+    def state(self) -> int | None:
+        return int(self.status["STATE"]) if self.status else None
 
 
 @dataclass
@@ -212,25 +219,38 @@ def sent_commands(log: LogContents) -> list[dict]:
 
 
 def check_latency(a: Analysis) -> Check:
-    """Frame capture (runtime) -> bench reception, per frame step, via the log's timings."""
+    """Frame capture (runtime) -> bench reception, per frame command, via the log's timings.
+
+    A result the runtime judged late (``LATE_RESULT``: older than its latency budget when its
+    command was due, e.g. the injected inference stall's) was sent inactive by design: counted
+    apart, not in the percentiles; an *active* command later than the budget fails."""
     timing = {t["seq"]: t for t in a.log.topic(TOPIC_TIMING)}
     tx = [f for f in a.log.topic(TOPIC_CAN_TX) if f["id"] == a.dbc.command.frame_id]
-    latencies, reported = [], []
-    for step, cmd, frame in zip(a.steps, sent_commands(a.log), tx):
+    latencies, reported, late, active_late = [], [], 0, []
+    budget = a.config.max_latency_ms or a.period_s * 1e3
+    for step, cmd, frame in zip(a.steps, sent_commands(a.log), tx, strict=False):
         if cmd["kind"] != "frame" or cmd["seq"] not in timing:
             continue
         capture_ns = frame["t_mono_ns"] - timing[cmd["seq"]]["latency_ns"]
-        latencies.append((step.t_ns - capture_ns) / 1e6)
+        latency_ms = (step.t_ns - capture_ns) / 1e6
+        if cmd["input_faults"] & Fault.LATE_RESULT:
+            late += 1
+            continue
+        if step.active and latency_ms > budget:
+            active_late.append(latency_ms)
+        latencies.append(latency_ms)
         reported.append(timing[cmd["seq"]]["latency_ms"])
     if not latencies:
         return Check("frame_to_can", FAIL, "no frame step both logged and seen on the bus")
-    budget = a.config.max_latency_ms or a.period_s * 1e3
     p50, p99, worst = (float(np.percentile(latencies, q)) for q in (50, 99, 100))
     values = {"p50_ms": p50, "p99_ms": p99, "max_ms": worst, "budget_ms": budget,
-              "runtime_p50_ms": float(np.median(reported)), "frames": len(latencies)}
-    return Check("frame_to_can", PASS if p99 <= budget else FAIL,
+              "runtime_p50_ms": float(np.median(reported)), "frames": len(latencies),
+              "late_results": late, "active_beyond_budget": len(active_late)}
+    ok = p99 <= budget and not active_late
+    return Check("frame_to_can", PASS if ok else FAIL,
                  f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {worst:.1f} ms (budget {budget:.0f} "
-                 f"ms; runtime's own p50 {values['runtime_p50_ms']:.1f} ms)", values)
+                 f"ms; runtime's own p50 {values['runtime_p50_ms']:.1f} ms); {late} late "
+                 f"results sent inactive, {len(active_late)} active beyond the budget", values)
 
 
 def check_bus_equals_log(a: Analysis) -> Check:
@@ -309,7 +329,7 @@ def check_bus_fault(a: Analysis) -> Check:
         return Check("bus_down_up", FAIL, f"runtime alive after: {t.runtime_alive_after_bus}; "
                      f"commands after the bus came back: {len(after)}", values)
     resume_s = (after[0].t_ns - t.bus_up_ns) / 1e9
-    limit_s = CanConfig().reopen_backoff_max_s + 2 * a.period_s + cfg.slack_s
+    limit_s = 2 * CanConfig().reopen_backoff_max_s + cfg.slack_s  # 200 ms, and the slack
     reported = any(s.faults & Fault.CAN_TX_ERROR for s in after[:3])
     active_again = next((i for i, s in enumerate(after) if s.active), None)
     values.update(resume_s=resume_s, resume_limit_s=limit_s, fault_reported=reported,
@@ -326,15 +346,17 @@ def check_stall(a: Analysis) -> Check:
     cfg = a.config
     if a.recording.stall_after_index is None:
         return Check("source_stall", SKIP, "turned off")
-    first = next((i for i, s in enumerate(a.steps) if s.faults & Fault.STALE_INPUT), None)
-    if first is None or first == 0:
-        return Check("source_stall", FAIL, "no inactive STALE_INPUT command on the bus")
+    first = next((i for i in range(1, len(a.steps)) if a.steps[i].faults & Fault.STALE_INPUT
+                  and a.steps[i - 1].active), None)  # while steering (not the start-up)
+    if first is None:
+        return Check("source_stall", FAIL, "no inactive STALE_INPUT command on the bus after "
+                     "an active one")
     end = next((i for i in range(first, len(a.steps))
                 if not a.steps[i].faults & Fault.STALE_INPUT), len(a.steps))
     stale = a.steps[first:end]
     delay_s = (a.steps[first].t_ns - a.steps[first - 1].t_ns) / 1e9
-    promised_s = cfg.stale_periods * a.period_s
-    limit_s = promised_s + a.period_s + cfg.slack_s
+    promised_s = cfg.stale_periods * a.period_s  # the command deadline
+    limit_s = promised_s + cfg.slack_s
     all_inactive = all(not s.active for s in stale)
     after = a.steps[end:]
     active_again = next((i for i, s in enumerate(after) if s.active), None)
@@ -344,13 +366,15 @@ def check_stall(a: Analysis) -> Check:
           and active_again <= cfg.recover_frames + 2)
     return Check("source_stall", PASS if ok else FAIL,
                  f"stall {cfg.stall_s:g} s: first inactive command {delay_s * 1e3:.0f} ms after "
-                 f"the last frame (promised {promised_s * 1e3:.0f} ms + one period; limit "
+                 f"the last frame's (the deadline {promised_s * 1e3:.0f} ms; limit "
                  f"{limit_s * 1e3:.0f} ms), {len(stale)} stale commands, active again on frame "
                  f"{_nth(active_again)} after it", values)
 
 
 def check_kill(a: Analysis) -> Check:
     t, cfg = a.timeline, a.config
+    if cfg.kill_at_s is not None and cfg.end_signal == "term":
+        return Check("runtime_killed", SKIP, "SIGTERM, not SIGKILL (see runtime_end)")
     if cfg.kill_at_s is None:
         ok = t.runtime_rc == 0
         return Check("runtime_killed", SKIP if ok else FAIL,
@@ -381,6 +405,8 @@ def check_silences(a: Analysis) -> Check:
         expected.append((t.bus_down_ns - int(a.period_s * 2e9), limit))
     if t.kill_ns is not None:
         expected.append((t.kill_ns - int(a.period_s * 2e9), t.end_ns))
+    if a.steps and a.steps[-1].state == State.STOPPED:  # it said it ended: silence follows
+        expected.append((a.steps[-1].t_ns - int(a.period_s * 2e9), t.end_ns))
     unexpected = [s for s in a.silences
                   if not any(lo <= s.last_ns <= hi for lo, hi in expected)]
     values = {"silences": len(a.silences), "unexpected": len(unexpected)}
@@ -393,9 +419,145 @@ def check_silences(a: Analysis) -> Check:
                  "during the bus fault or after the kill", values)
 
 
+def _gaps_s(steps: list[BusStep]) -> list[float]:
+    return [(b.t_ns - p.t_ns) / 1e9 for p, b in itertools.pairwise(steps)]
+
+
+def _first_inactive_after(a: Analysis, t_ns: int) -> int | None:
+    return next((i for i, s in enumerate(a.steps) if s.t_ns >= t_ns and not s.active), None)
+
+
+def check_inference_stall(a: Analysis) -> Check:
+    """An injected inference stall: inactive within the deadline, never silent, late result
+    never active (the log says LATE_RESULT), steering again after."""
+    cfg, t = a.config, a.timeline
+    if cfg.infer_stall_at_s is None:
+        return Check("inference_stall", SKIP, "turned off")
+    if "infer_stall" not in t.injected:
+        return Check("inference_stall", FAIL if t.injection_used else SKIP,
+                     "the stall was not injected (another runtime, or the run ended first)")
+    start_ns, stall_s = t.injected["infer_stall"]
+    limit_s = cfg.stale_periods * a.period_s + cfg.slack_s
+    first = _first_inactive_after(a, start_ns)
+    if first is None or first == 0:
+        return Check("inference_stall", FAIL, "no inactive command after the stall began")
+    delay_s = (a.steps[first].t_ns - a.steps[first - 1].t_ns) / 1e9
+    around = a.between(start_ns - int(a.period_s * 1e9), start_ns + int(stall_s * 1e9)
+                       + int(a.period_s * 1e9))
+    worst_s = max(_gaps_s(around), default=0.0)
+    late = [c for c in a.log.topic(TOPIC_COMMAND) if c["input_faults"] & Fault.LATE_RESULT]
+    late_active = [c for c in late if c["active"]]
+    active_again = any(s.active for s in a.between(start_ns + int(stall_s * 1e9), None))
+    values = {"fault_to_inactive_s": (a.steps[first].t_ns - start_ns) / 1e9,
+              "delay_s": delay_s, "max_gap_s": worst_s, "limit_s": limit_s,
+              "late_results": len(late), "late_active": len(late_active),
+              "active_again": active_again}
+    ok = (delay_s <= limit_s and worst_s <= limit_s and not late_active and active_again
+          and a.steps[first - 1].active)
+    return Check("inference_stall", PASS if ok else FAIL,
+                 f"{stall_s:g} s stall: first inactive command {delay_s * 1e3:.0f} ms after the "
+                 f"last one (limit {limit_s * 1e3:.0f} ms), longest gap {worst_s * 1e3:.0f} ms, "
+                 f"{len(late)} late results logged, none active; steering again after: "
+                 f"{active_again}", values)
+
+
+def check_log_stall(a: Analysis) -> Check:
+    """An injected disk stall under the log: the commands do not notice it."""
+    cfg, t = a.config, a.timeline
+    if cfg.log_stall_at_s is None:
+        return Check("log_stall", SKIP, "turned off")
+    if "log_stall" not in t.injected:
+        return Check("log_stall", FAIL if t.injection_used else SKIP,
+                     "the stall was not injected (another runtime, or the run ended first)")
+    start_ns, stall_s = t.injected["log_stall"]
+    during = a.between(start_ns, start_ns + int(stall_s * 1e9))
+    limit_s = cfg.stale_periods * a.period_s + cfg.slack_s
+    worst_s = max(_gaps_s(a.between(start_ns - int(a.period_s * 1e9),
+                                    start_ns + int(stall_s * 1e9))), default=0.0)
+    inactive = [s for s in during if not s.active]
+    values = {"commands_during": len(during), "inactive_during": len(inactive),
+              "max_gap_s": worst_s, "limit_s": limit_s}
+    ok = len(during) >= max(1, int(stall_s / a.period_s) - 1) and not inactive \
+        and worst_s <= limit_s
+    return Check("log_stall", PASS if ok else FAIL,
+                 f"{stall_s:g} s of blocked log writes: {len(during)} commands meanwhile, "
+                 f"{len(inactive)} inactive, longest gap {worst_s * 1e3:.0f} ms (limit "
+                 f"{limit_s * 1e3:.0f} ms)", values)
+
+
+def check_end(a: Analysis) -> Check:
+    """SIGTERM or the end of the recording: the last commands inactive, STATE STOPPED."""
+    cfg, t = a.config, a.timeline
+    if cfg.kill_at_s is not None and cfg.end_signal == "kill":
+        return Check("runtime_end", SKIP, "SIGKILL (see runtime_killed)")
+    how = "SIGTERM" if cfg.kill_at_s is not None else "end of the recording"
+    if cfg.kill_at_s is not None and t.kill_ns is None:
+        return Check("runtime_end", FAIL, f"the runtime ended (exit {t.runtime_rc}) before "
+                     f"the SIGTERM at {cfg.kill_at_s:g} s")
+    last = a.steps[-2:]
+    stopped = [s for s in last if not s.active and s.state == State.STOPPED]
+    values: dict[str, Any] = {"rc": t.runtime_rc, "last_states": [s.state for s in last]}
+    limit_s = cfg.stale_periods * a.period_s + cfg.slack_s
+    if t.kill_ns is not None:
+        first = next((s for s in a.steps if s.t_ns >= t.kill_ns and s.state == State.STOPPED),
+                     None)
+        values["signal_to_stopped_s"] = None if first is None else (first.t_ns - t.kill_ns) / 1e9
+        in_time = first is not None and values["signal_to_stopped_s"] <= limit_s
+    else:
+        in_time = True
+    ok = t.runtime_rc == 0 and len(stopped) == 2 and in_time
+    when = (f", {values['signal_to_stopped_s'] * 1e3:.0f} ms after the signal (limit "
+            f"{limit_s * 1e3:.0f} ms)" if values.get("signal_to_stopped_s") is not None else "")
+    return Check("runtime_end", PASS if ok else FAIL,
+                 f"{how}: exit {t.runtime_rc}, the last {len(stopped)} of 2 commands inactive "
+                 f"with STATE STOPPED{when}", values)
+
+
+def fault_table(a: Analysis) -> list[dict[str, Any]]:
+    """Each fault that happened -> the first inactive command the bench saw (ms), or what
+    stands for it (the bus coming back; the silence after a kill)."""
+    t, rows = a.timeline, []
+    for name in ("infer_stall", "log_stall"):
+        if name in t.injected:
+            start_ns, length_s = t.injected[name]
+            first = _first_inactive_after(a, start_ns)
+            inactive = None if first is None else (a.steps[first].t_ns - start_ns) / 1e6
+            if name == "log_stall" and first is not None and \
+                    a.steps[first].t_ns > start_ns + int(length_s * 1e9):
+                inactive = None  # none during the stall: the commands did not notice it
+            rows.append({"fault": f"{name} {length_s:g} s", "first_inactive_ms": inactive})
+    stall = next((i for i in range(1, len(a.steps)) if a.steps[i].faults & Fault.STALE_INPUT
+                  and a.steps[i - 1].active), None)
+    if stall is not None and a.recording.stall_after_index is not None:
+        rows.append({"fault": "source stall (from the last frame's command)",
+                     "first_inactive_ms": (a.steps[stall].t_ns - a.steps[stall - 1].t_ns) / 1e6})
+    if t.bus_up_ns is not None:
+        back = a.between(t.bus_up_ns, None)
+        rows.append({"fault": "bus down, then up (bus up -> first command)",
+                     "first_inactive_ms": (back[0].t_ns - t.bus_up_ns) / 1e6 if back else None})
+    if t.kill_ns is not None:
+        if a.config.end_signal == "term":
+            first = next((s for s in a.steps if s.t_ns >= t.kill_ns and not s.active), None)
+            rows.append({"fault": "SIGTERM", "first_inactive_ms":
+                         None if first is None else (first.t_ns - t.kill_ns) / 1e6})
+        else:
+            noticed = [s for s in a.silences if s.end_ns is None and s.last_ns <= t.kill_ns]
+            rows.append({"fault": "SIGKILL (no command: the receiver's timeout)",
+                         "first_inactive_ms": None,
+                         "silence_noticed_ms": (noticed[-1].detected_ns - noticed[-1].last_ns)
+                         / 1e6 if noticed else None})
+    elif a.steps and a.steps[-1].state == State.STOPPED:
+        last_active = max((i for i, s in enumerate(a.steps) if s.active), default=None)
+        if last_active is not None and last_active + 1 < len(a.steps):
+            rows.append({"fault": "end of the recording (last active -> inactive)",
+                         "first_inactive_ms": (a.steps[last_active + 1].t_ns
+                                               - a.steps[last_active].t_ns) / 1e6})
+    return rows
+
+
 CHECKS = (check_startup, check_frames, check_counters, check_status, check_rate, check_latency,
-          check_bus_equals_log, check_offline, check_bus_fault, check_stall, check_kill,
-          check_silences)
+          check_bus_equals_log, check_offline, check_bus_fault, check_inference_stall,
+          check_stall, check_log_stall, check_kill, check_end, check_silences)
 
 
 def analyse(analysis: Analysis) -> list[Check]:

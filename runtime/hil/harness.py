@@ -3,11 +3,15 @@
 The bench starts ``stlstm-run`` as a separate process on ``vcan0`` with a known recording (a
 Udacity-format recording it writes from the synthetic drive, at the model's frame rate, with a
 gap in its timestamps: the source stalls there), listens on the same bus with python-can,
-decodes every frame with the repository's DBC and drives three faults while it runs:
+decodes every frame with the repository's DBC and drives these faults while it runs:
 
 1. the bus goes down and comes back (``ip link set vcan0 down/up``, needs root),
-2. the source stalls (the recording's gap),
-3. the runtime is killed (SIGKILL).
+2. inference stalls (1 s, one frame's: injected inside the runtime process by
+   ``stlstm.runtime.hil.faults``, which runs the real ``stlstm-run`` with a stalling runner),
+3. the source stalls (the recording's gap),
+4. the log's disk stalls (1 s of blocked writes, injected the same way),
+5. the run ends: SIGKILL (default), SIGTERM (``--end-signal term``), or the end of the
+   recording (``--no-kill``).
 
 Then it checks what it saw on the bus and in the run's MCAP log (``stlstm.runtime.hil.checks``:
 DBC IDs, checksums, counters, statuses, rate, frame→CAN time, bus = log, offline inference and
@@ -38,7 +42,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,13 +50,13 @@ import can
 import cv2
 import numpy as np
 
-from stlstm.runtime.can_tx import SteeringDbc
+from stlstm.runtime.can_tx import ChecksumError, SteeringDbc
 from stlstm.runtime.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH
 from stlstm.runtime.contract import GRAPH_UNROLLED, ContractError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.data.udacity import UdacityConfig
 from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.hil.checks import FAIL, PASS, SKIP, Analysis, Check, analyse
+from stlstm.runtime.hil.checks import FAIL, PASS, SKIP, Analysis, Check, analyse, fault_table
 from stlstm.runtime.log_reader import LogContents, LogMessage, LogReader, LogReadError
 from stlstm.runtime.mcap_log import TOPIC_LOG, TOPIC_STATUS
 from stlstm.runtime.model_file import read_graph_file
@@ -67,19 +71,26 @@ class HilError(StlstmError, RuntimeError):
 
 @dataclass(frozen=True)
 class HilConfig:
-    """One bench run. Times ``*_at_s`` count from the first steering command on the bus,
-    except ``stall_at_s``: the recording's time of the stall. None turns a fault off."""
+    """One bench run. ``bus_down_at_s`` and ``kill_at_s`` count from the first *active*
+    steering command on the bus (the runtime is steering); ``stall_at_s``, ``infer_stall_at_s``
+    and ``log_stall_at_s`` are recording times (the frame at that time). None turns a fault
+    off."""
 
     model_path: str = str(DEFAULT_MODEL_PATH)
     out_dir: str = "runs/hil"
     channel: str = "vcan0"
     duration_s: float = 16.0  # recording length, not counting the stall
     seed: int = 0
-    bus_down_at_s: float | None = 3.0
+    bus_down_at_s: float | None = 2.0
     bus_down_s: float = 1.5
     stall_at_s: float | None = 8.0
     stall_s: float = 1.0  # at most UdacityConfig.max_gap_s (a longer gap splits the drive)
-    kill_at_s: float | None = 13.0
+    infer_stall_at_s: float | None = 5.0  # recording time of the frame whose inference stalls
+    infer_stall_s: float = 1.0
+    log_stall_at_s: float | None = 11.0  # recording time of the frame from which writes block
+    log_stall_s: float = 1.0
+    kill_at_s: float | None = 13.5  # None: the recording ends the run
+    end_signal: str = "kill"  # "kill" (SIGKILL) or "term" (SIGTERM) at kill_at_s
     stale_periods: float = 2.0  # passed to stlstm-run --stale-periods
     recover_frames: int = 3  # passed to stlstm-run --recover-frames
     threads: int = 1
@@ -113,6 +124,16 @@ class BenchReport:
         width = max([len("check")] + [len(c.name) for c in self.checks])
         lines = [f"{'check':<{width}}  result  detail"]
         lines += [f"{c.name:<{width}}  {c.status:<6}  {c.detail}" for c in self.checks]
+        rows = self.metrics.get("fault_to_inactive", [])
+        if rows:
+            lines += ["", "fault -> first inactive command on the bus:"]
+            for row in rows:
+                ms = row.get("first_inactive_ms")
+                text = f"{ms:.0f} ms" if ms is not None else "none"
+                if row.get("silence_noticed_ms") is not None:
+                    text += f" (no command at all; silence noticed {row['silence_noticed_ms']:.0f} ms" \
+                            " after the last one)"
+                lines.append(f"  {row['fault']}: {text}")
         return "\n".join(lines)
 
 
@@ -208,11 +229,14 @@ class BusMonitor(threading.Thread):
     """
 
     def __init__(self, bus: can.BusABC, channel: str, log_path: Path, command_id: int,
-                 silence_ns: int) -> None:
+                 silence_ns: int, is_active: Callable[[bytes], bool] = lambda data: False
+                 ) -> None:
         super().__init__(name="hil-monitor", daemon=True)
         self.bus = bus
         self.writer = can.CanutilsLogWriter(str(log_path), channel=channel)
         self.command_id = command_id
+        self.is_active = is_active
+        self.first_active = threading.Event()
         self.silence_ns = silence_ns
         self.frames: list[RxFrame] = []
         self.bus_errors: list[tuple[int, str]] = []
@@ -249,6 +273,8 @@ class BusMonitor(threading.Thread):
                 self.silences[-1].end_ns = t_ns
             self._last_command_ns = t_ns
             self.first_command.set()
+            if not self.first_active.is_set() and self.is_active(bytes(msg.data)):
+                self.first_active.set()
 
     def stop(self) -> None:
         self._stopping.set()
@@ -268,14 +294,41 @@ class Timeline:
     bus_down_ns: int | None = None
     bus_up_ns: int | None = None
     bus_error: str | None = None
-    kill_ns: int | None = None
+    kill_ns: int | None = None  # the end signal (SIGKILL or SIGTERM) was sent
     runtime_rc: int | None = None
+    injected: dict[str, tuple[int, float]] = field(default_factory=dict)  # hil.faults' record
+    injection_used: bool = False  # the runtime ran under hil.faults
+    first_active_ns: int | None = None  # the first active command: the faults' time zero
     runtime_alive_after_bus: bool | None = None
     end_ns: int = 0
 
 
+DEFAULT_RUNTIME_CMD = HilConfig.runtime_cmd
+FAULTS_FILE = "faults.json"
+
+
+def uses_injection(config: HilConfig) -> bool:
+    """Whether the run goes through ``hil.faults`` (faults asked for, the real stlstm-run)."""
+    asked = config.infer_stall_at_s is not None or config.log_stall_at_s is not None
+    return asked and tuple(config.runtime_cmd) == DEFAULT_RUNTIME_CMD
+
+
 def runtime_argv(config: HilConfig, recording: Recording, mcap_path: Path) -> list[str]:
-    return [*config.runtime_cmd, "--model", config.model_path, "--udacity", str(recording.folder),
+    """The runtime's command line; the in-process faults go through ``hil.faults`` (only for
+    the real stlstm-run: another runtime command gets none)."""
+    cmd = list(config.runtime_cmd)
+    injected = []
+    rate = recording.rate_hz
+    if config.infer_stall_at_s is not None:
+        injected += ["--infer-stall-at-frame", str(round(config.infer_stall_at_s * rate)),
+                     "--infer-stall-s", str(config.infer_stall_s)]
+    if config.log_stall_at_s is not None:
+        injected += ["--log-stall-at-frame", str(round(config.log_stall_at_s * rate)),
+                     "--log-stall-s", str(config.log_stall_s)]
+    if uses_injection(config):
+        cmd = [sys.executable, "-m", "stlstm.runtime.hil.faults", *injected,
+               "--record", str(mcap_path.parent / FAULTS_FILE), "--"]
+    return [*cmd, "--model", config.model_path, "--udacity", str(recording.folder),
             "--can-interface", "socketcan", "--can-channel", config.channel,
             "--mcap", str(mcap_path), "--no-images", "--threads", str(config.threads),
             "--stale-periods", str(config.stale_periods),
@@ -319,7 +372,10 @@ class Scenario:
         if cfg.bus_down_at_s is not None and self._sleep_until(cfg.bus_down_at_s):
             self._bus_fault()
         if cfg.kill_at_s is not None and self._sleep_until(cfg.kill_at_s):
-            self._kill()
+            if cfg.end_signal == "term":
+                self._terminate()
+            else:
+                self._kill()
         else:
             play_s = self.recording.frames / self.recording.rate_hz + cfg.stall_s
             try:
@@ -338,15 +394,20 @@ class Scenario:
         self.timeline.first_command_ns = t0
         self.note(f"first steering command {(t0 - self.timeline.spawn_ns) / 1e9:.1f} s after "
                   f"starting stlstm-run")
+        while not self.monitor.first_active.wait(0.1):  # the faults' time zero: steering
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.note("no active steering command; faults timed from the first command")
+                self.timeline.first_active_ns = t0
+                return True
+        self.timeline.first_active_ns = next(
+            f.t_ns for f in self.monitor.frames if f.arbitration_id == self.monitor.command_id
+            and self.monitor.is_active(f.data))
         return True
 
     def _sleep_until(self, offset_s: float) -> bool:
-        """Sleep until ``offset_s`` after the first command; False if the runtime ended.
-
-        Call it once the first command was seen (``_wait_first_command``)."""
-        if self.timeline.first_command_ns is None:
-            raise HilError("the fault scenario started before the first steering command")
-        due_ns = self.timeline.first_command_ns + offset_s * 1e9
+        """Sleep until ``offset_s`` after the first active command; False if the runtime
+        ended."""
+        due_ns = self.timeline.first_active_ns + offset_s * 1e9
         while time.monotonic_ns() < due_ns:
             if self.proc.poll() is not None:
                 return False
@@ -368,6 +429,17 @@ class Scenario:
         t.bus_error = t.bus_error or error
         t.runtime_alive_after_bus = self.proc.poll() is None
         self.note(f"{cfg.channel} up; runtime alive: {t.runtime_alive_after_bus}")
+
+    def _terminate(self) -> None:
+        t = self.timeline
+        self.proc.send_signal(signal.SIGTERM)
+        t.kill_ns = time.monotonic_ns()
+        self.note("runtime sent SIGTERM; it must end disengaged")
+        try:
+            self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.note("the runtime did not end within 60 s of SIGTERM")
+        time.sleep(0.2)
 
     def _kill(self) -> None:
         t = self.timeline
@@ -403,7 +475,8 @@ def run_runtime(config: HilConfig, bus: can.BusABC, recording: Recording, out: P
     """Start stlstm-run, monitor the bus while the scenario runs, stop everything."""
     timeline = Timeline()
     silence_ns = int(config.silence_periods / rate_hz * 1e9)
-    monitor = BusMonitor(bus, config.channel, out / "bus.log", dbc.command.frame_id, silence_ns)
+    monitor = BusMonitor(bus, config.channel, out / "bus.log", dbc.command.frame_id, silence_ns,
+                         is_active=lambda data: _active(dbc, data))
     monitor.start()
     try:
         with open(out / "runtime.log", "wb") as runtime_log:
@@ -424,6 +497,13 @@ def run_runtime(config: HilConfig, bus: can.BusABC, recording: Recording, out: P
         timeline.end_ns = time.monotonic_ns()
         monitor.stop()
     return monitor, timeline
+
+
+def _active(dbc: SteeringDbc, data: bytes) -> bool:
+    try:
+        return bool(dbc.decode(dbc.command.frame_id, data)["STEER_ACTIVE"])
+    except (ChecksumError, ValueError, KeyError):
+        return False
 
 
 def _stop_process(proc: subprocess.Popen) -> None:
@@ -488,22 +568,28 @@ def run_hil(config: HilConfig, note: Note = _quiet) -> BenchReport:
             config.stall_s <= (config.stale_periods + 1) * (1.0 / rate_hz):
         raise HilError(f"stall_s {config.stall_s} s is too short to go stale: more than "
                          f"stale_periods + 1 frame periods needed (or no stall: --no-stall)")
+    if config.end_signal not in ("kill", "term"):
+        raise HilError(f"end_signal {config.end_signal!r}: allowed kill or term")
     out = Path(config.out_dir)
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
     with open_bench_bus(config.channel) as bus:
         out.mkdir(parents=True, exist_ok=True)
         recording = write_recording(out / "recording", config, rate_hz)
-        (out / "run.mcap").unlink(missing_ok=True)
+        for name in ("run.mcap", FAULTS_FILE):
+            (out / name).unlink(missing_ok=True)
         monitor, timeline = run_runtime(config, bus, recording, out, dbc, rate_hz, note)
-    texts: list[str] = []
-    log, complete = LogContents(), False
+        timeline.injected = _injected_faults(out / FAULTS_FILE)
+        timeline.injection_used = uses_injection(config)
+    log, complete, texts = LogContents(), False, []
     if (out / "run.mcap").is_file():
         log, complete, texts = read_log_tolerant(out / "run.mcap")
     analysis = Analysis(config, contract, dbc, timeline, recording, monitor.frames,
                         monitor.silences, log, complete,
                         runtime_log_tail=_last_line(out / "runtime.log"))
     checks = analyse(analysis)
-    metrics: dict[str, Any] = {c.name: c.values for c in checks}
+    metrics = {c.name: c.values for c in checks}
+    if analysis.steps:
+        metrics["fault_to_inactive"] = fault_table(analysis)
     metrics["runtime_log_events"] = texts[:50]
     metrics["bench_bus_errors"] = [text for _, text in monitor.bus_errors]
     files = {name: str(out / name) for name in ("bus.log", "run.mcap", "runtime.log",
@@ -511,6 +597,14 @@ def run_hil(config: HilConfig, note: Note = _quiet) -> BenchReport:
     report = BenchReport(checks, metrics, dataclasses.asdict(config), files)
     (out / "report.json").write_text(report.to_json())
     return report
+
+
+def _injected_faults(path: Path) -> dict[str, tuple[int, float]]:
+    """What ``hil.faults`` recorded: fault name -> (start, monotonic ns; length, s)."""
+    try:
+        return {k: (int(v[0]), float(v[1])) for k, v in json.loads(path.read_text()).items()}
+    except (OSError, ValueError, TypeError, IndexError):
+        return {}
 
 
 def _last_line(path: Path) -> str:
@@ -537,7 +631,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recording time of the source stall")
     p.add_argument("--stall-for", type=float, default=d.stall_s, metavar="S")
     p.add_argument("--no-stall", action="store_true", help="no gap in the recording")
-    p.add_argument("--kill-at", type=float, default=d.kill_at_s, metavar="S")
+    p.add_argument("--infer-stall-at", type=float, default=d.infer_stall_at_s, metavar="S",
+                   help="recording time of the frame whose inference stalls")
+    p.add_argument("--infer-stall-for", type=float, default=d.infer_stall_s, metavar="S")
+    p.add_argument("--no-infer-stall", action="store_true")
+    p.add_argument("--log-stall-at", type=float, default=d.log_stall_at_s, metavar="S",
+                   help="recording time from which the log's writes block")
+    p.add_argument("--log-stall-for", type=float, default=d.log_stall_s, metavar="S")
+    p.add_argument("--no-log-stall", action="store_true")
+    p.add_argument("--kill-at", type=float, default=d.kill_at_s, metavar="S",
+                   help="when the end signal is sent")
+    p.add_argument("--end-signal", choices=("kill", "term"), default=d.end_signal,
+                   help="SIGKILL (the process cannot speak) or SIGTERM (it must disengage)")
     p.add_argument("--no-kill", action="store_true", help="let the recording end instead")
     p.add_argument("--stale-periods", type=float, default=d.stale_periods)
     p.add_argument("--recover-frames", type=int, default=d.recover_frames)
@@ -560,6 +665,10 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
         bus_down_at_s=None if args.no_bus_fault else args.bus_down_at,
         bus_down_s=args.bus_down_for, stall_at_s=None if args.no_stall else args.stall_at,
         stall_s=args.stall_for, kill_at_s=None if args.no_kill else args.kill_at,
+        infer_stall_at_s=None if args.no_infer_stall else args.infer_stall_at,
+        infer_stall_s=args.infer_stall_for,
+        log_stall_at_s=None if args.no_log_stall else args.log_stall_at,
+        log_stall_s=args.log_stall_for, end_signal=args.end_signal,
         stale_periods=args.stale_periods, recover_frames=args.recover_frames,
         threads=args.threads, silence_periods=args.silence_periods,
         rate_tolerance=args.rate_tolerance, max_latency_ms=args.max_latency_ms,

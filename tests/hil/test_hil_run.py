@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from stlstm.runtime.contract import GRAPH_UNROLLED
+from stlstm.runtime.envelope import State
 from stlstm.runtime.hil.harness import FAIL, PASS, SKIP, HilConfig, read_log_tolerant, run_hil
 from stlstm.runtime.mcap_log import TOPIC_MODEL_OUTPUT
 from stlstm.runtime.model_file import read_graph_file
@@ -68,9 +69,10 @@ def test_bench_passes_the_runtime_through_every_fault(hil_model: Path, tmp_path:
     assert not failed, failed
     assert report.passed
     for name in ("startup", "ids_and_checksums", "counters", "status_messages", "command_rate",
-                 "frame_to_can", "bus_equals_log", "offline_inference", "source_stall",
-                 "runtime_killed", "no_unexpected_silence"):
+                 "frame_to_can", "bus_equals_log", "offline_inference", "inference_stall",
+                 "source_stall", "log_stall", "runtime_killed", "no_unexpected_silence"):
         assert by_name[name].status == PASS, by_name[name]
+    assert by_name["runtime_end"].status == SKIP  # SIGKILL: the process cannot speak
     assert by_name["bus_down_up"].status in (PASS, SKIP)  # SKIP: not root (natively)
     assert by_name["frame_to_can"].values["budget_ms"] == pytest.approx(1000.0 / HIL_RATE_HZ)
     assert by_name["offline_inference"].values["compared"] > 20
@@ -78,6 +80,10 @@ def test_bench_passes_the_runtime_through_every_fault(hil_model: Path, tmp_path:
     assert by_name["source_stall"].values["stale_commands"] >= 1
     assert by_name["runtime_killed"].values["rc"] == -9
     assert any("killed" in n for n in notes)
+    assert by_name["inference_stall"].values["late_active"] == 0
+    assert by_name["log_stall"].values["inactive_during"] == 0
+    faults = {row["fault"] for row in report.metrics["fault_to_inactive"]}
+    assert {"infer_stall 1 s", "log_stall 1 s"} <= faults
 
     # The comparison with offline inference means something: the outputs follow the frames.
     log, _, _ = read_log_tolerant(out / "run.mcap")
@@ -90,6 +96,24 @@ def test_bench_passes_the_runtime_through_every_fault(hil_model: Path, tmp_path:
     lines = (out / "bus.log").read_text().splitlines()
     assert len(lines) == by_name["ids_and_checksums"].values["frames"]
     assert all(CANDUMP_LINE.match(line) for line in lines), lines[:3]
+
+
+@pytest.mark.parametrize("end", ["term", "end"], ids=["SIGTERM", "end of source"])
+def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, end: str) -> None:
+    """SIGTERM, or the recording's end: the last commands on the real bus are inactive, STATE
+    STOPPED, and the process exits 0. A short run with no other fault."""
+    config = HilConfig(model_path=str(hil_model), out_dir=str(tmp_path / "hil"), duration_s=7.0,
+                       bus_down_at_s=None, stall_at_s=None, infer_stall_at_s=None,
+                       log_stall_at_s=None, kill_at_s=4.0 if end == "term" else None,
+                       end_signal="term", startup_timeout_s=STARTUP_TIMEOUT_S)
+    report = run_hil(config)
+    by_name = {c.name: c for c in report.checks}
+    failed = {c.name: c.detail for c in report.checks if c.status == FAIL}
+    assert not failed, failed
+    assert by_name["runtime_end"].status == PASS, by_name["runtime_end"]
+    assert by_name["runtime_end"].values["last_states"] == [State.STOPPED, State.STOPPED]
+    if end == "term":
+        assert by_name["runtime_end"].values["signal_to_stopped_s"] <= 1.5 / HIL_RATE_HZ + 0.25
 
 
 BROKEN_RUNTIME = """
@@ -111,7 +135,7 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
         model_path=str(mean_model), out_dir=str(tmp_path / "hil"), duration_s=3.0,
         bus_down_at_s=None, stall_at_s=None, kill_at_s=2.0,
         runtime_cmd=(sys.executable, str(script)),
-    )
+    )  # the in-process faults need the real stlstm-run: skipped here
     report = run_hil(config)
     by_name = {c.name: c for c in report.checks}
     assert not report.passed
@@ -122,6 +146,7 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     assert by_name["bus_equals_log"].status == FAIL  # no MCAP log at all
     assert by_name["runtime_killed"].status == PASS  # killed, and the silence was noticed
     assert by_name["source_stall"].status == SKIP and by_name["bus_down_up"].status == SKIP
+    assert by_name["inference_stall"].status == SKIP and by_name["log_stall"].status == SKIP
 
 
 def test_bench_reports_a_runtime_that_never_starts(mean_model: Path, tmp_path: Path) -> None:

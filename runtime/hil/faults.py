@@ -1,0 +1,133 @@
+"""``python -m stlstm.runtime.hil.faults [FAULTS] -- STLSTM-RUN ARGS``: the real stlstm-run, with
+faults injected from inside, for the HIL bench.
+
+Some faults cannot be made from outside a process: an inference that stalls, a disk that
+stops taking writes. This runs ``stlstm.runtime.cli.main`` unchanged in this process (so the
+bench still tests the real runtime, on the real bus, in a process of its own), after wrapping
+two of its components, as the fault-injection tests do in-process:
+
+- ``--infer-stall-at-frame N --infer-stall-s S``: the runner's critical-path inference of the
+  N-th frame (0-based) sleeps S seconds first;
+- ``--log-stall-at-frame N --log-stall-s S``: from the N-th frame on, the MCAP file's writes
+  block for S seconds (a stalled disk).
+
+Each fault's start (``time.monotonic_ns()``, the same clock as the bench's on one machine) and
+length are written to ``--record FILE`` (JSON) the moment it begins, so a later SIGKILL does not
+lose them. Exit status: stlstm-run's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from stlstm.runtime import cli, perception
+from stlstm.runtime.mcap_log import open_new_file
+from stlstm.runtime.runner import Inference, Runner
+from stlstm.runtime.window import FrameWindow
+
+
+class FaultRecord:
+    """The faults as they happen, rewritten to ``path`` at each (JSON: name -> [start_ns, s])."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.faults: dict[str, list[float]] = {}
+        self._lock = threading.Lock()
+
+    def began(self, name: str, seconds: float) -> None:
+        with self._lock:
+            self.faults[name] = [time.monotonic_ns(), seconds]
+            if self.path is not None:
+                self.path.write_text(json.dumps(self.faults))
+
+
+class StallingRunner:
+    """Delegates to the real runner; stalls before one frame's inference, and starts the log
+    stall at its frame (the frames are counted here, in the perception thread)."""
+
+    def __init__(self, runner: Runner, config: argparse.Namespace, record: FaultRecord,
+                 disk: StallingDisk) -> None:
+        self._runner, self._config, self._record, self._disk = runner, config, record, disk
+        self.kind = runner.kind
+        self.model, self.contract = runner.model, runner.contract
+        self._frames = 0
+
+    def infer(self, window: FrameWindow) -> Inference:
+        n, self._frames = self._frames, self._frames + 1
+        cfg = self._config
+        if cfg.log_stall_at_frame is not None and n == cfg.log_stall_at_frame:
+            self._record.began("log_stall", cfg.log_stall_s)
+            self._disk.stall(cfg.log_stall_s)
+        if cfg.infer_stall_at_frame is not None and n == cfg.infer_stall_at_frame:
+            self._record.began("infer_stall", cfg.infer_stall_s)
+            time.sleep(cfg.infer_stall_s)
+        return self._runner.infer(window)
+
+    def after_send(self, window: FrameWindow) -> None:
+        self._runner.after_send(window)
+
+    def reset(self) -> None:
+        self._runner.reset()
+
+
+class StallingDisk:
+    """Opens the log files; while stalled, their writes wait (the writer thread blocks)."""
+
+    def __init__(self) -> None:
+        self._until_ns = 0
+
+    def stall(self, seconds: float) -> None:
+        self._until_ns = time.monotonic_ns() + int(seconds * 1e9)
+
+    def open(self, path: Path) -> BinaryIO:
+        return _StallingFile(open_new_file(path), self)
+
+    def wait(self) -> None:
+        while (left := self._until_ns - time.monotonic_ns()) > 0:
+            time.sleep(left / 1e9)
+
+
+class _StallingFile:
+    def __init__(self, f: BinaryIO, disk: StallingDisk) -> None:
+        self._f, self._disk = f, disk
+
+    def write(self, data: Any) -> int:
+        self._disk.wait()
+        return self._f.write(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._f, name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m stlstm.runtime.hil.faults",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--infer-stall-at-frame", type=int)
+    p.add_argument("--infer-stall-s", type=float, default=1.0)
+    p.add_argument("--log-stall-at-frame", type=int)
+    p.add_argument("--log-stall-s", type=float, default=1.0)
+    p.add_argument("--record", type=Path, help="JSON file of the faults' start times")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    split = argv.index("--") if "--" in argv else len(argv)
+    config = build_parser().parse_args(argv[:split])
+    record, disk = FaultRecord(config.record), StallingDisk()
+    real_make_runner = perception.make_runner
+    perception.make_runner = lambda model: StallingRunner(real_make_runner(model), config,
+                                                          record, disk)
+    cli.McapLogger = functools.partial(cli.McapLogger, opener=disk.open)
+    return cli.main(argv[split + 1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
