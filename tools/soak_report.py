@@ -1,0 +1,62 @@
+#!/usr/bin/env python3
+"""What a soak's logs say over time: per minute, commands, inactive ones, frames dropped (the
+source's mailbox), log steps dropped (the writer's queue); and the memory samples' trend.
+
+    python tools/soak_report.py LOG_DIR [SAMPLES.txt]
+
+Reads the run's rotated MCAP files in name order with the runtime's streaming reader (bounded
+memory, whatever their size). The samples file is tools/soak.sh's (t_s rss_mib log_mb files).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from stlstm.runtime.log_reader import LogReader
+from stlstm.runtime.mcap_log import TOPIC_STATUS
+
+
+def per_minute(files: list[Path]) -> list[tuple[int, int, int, int, int]]:
+    """(minute, commands, inactive, frames dropped, log steps dropped) per minute of log time."""
+    rows: dict[int, list[int]] = {}
+    t0, last_dropped, last_log = None, 0, 0
+    for path in files:
+        with LogReader(path, topics={TOPIC_STATUS}) as reader:
+            for message in reader:
+                t0 = message.log_time_ns if t0 is None else t0
+                minute = int((message.log_time_ns - t0) / 60e9)
+                row = rows.setdefault(minute, [0, 0, 0, 0])
+                status = message.value
+                row[0] += 1
+                row[1] += status["state_name"] != "ACTIVE"
+                row[2] += status["dropped_total"] - last_dropped
+                row[3] += status.get("log_dropped", 0) - last_log
+                last_dropped, last_log = status["dropped_total"], status.get("log_dropped", 0)
+    return [(m, *v) for m, v in sorted(rows.items())]
+
+
+def main(argv: list[str]) -> int:
+    folder = Path(argv[0])
+    files = sorted(folder.glob("*.mcap"))
+    print(f"\n{len(files)} log files, {sum(f.stat().st_size for f in files) / 1e6:.0f} MB")
+    print(f"{'minute':>6} {'commands':>9} {'inactive':>9} {'frames dropped':>15} "
+          f"{'log dropped':>12}")
+    for row in per_minute(files):
+        print(f"{row[0]:>6} {row[1]:>9} {row[2]:>9} {row[3]:>15} {row[4]:>12}")
+    if len(argv) > 1:
+        data = np.loadtxt(argv[1], skiprows=1, ndmin=2)
+        if len(data) >= 4:
+            t, rss = data[:, 0], data[:, 1]
+            half = len(t) // 2
+            slope = np.polyfit(t[half:], rss[half:], 1)[0] * 3600
+            print(f"\nRSS: {rss[0]:.0f} MiB at {t[0]:.0f} s, {rss.max():.0f} MiB peak, "
+                  f"{rss[-1]:.0f} MiB at {t[-1]:.0f} s; trend over the second half "
+                  f"{slope:+.1f} MiB/h; log {data[-1, 2]:.0f} MB in {int(data[-1, 3])} files")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
