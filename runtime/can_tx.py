@@ -94,8 +94,7 @@ class SteeringDbc:
     @property
     def angle_range_deg(self) -> tuple[float, float]:
         """(min, max) of STEER_ANGLE_CMD: what the command can encode."""
-        sig = self.command.get_signal_by_name("STEER_ANGLE_CMD")
-        return float(sig.minimum), float(sig.maximum)
+        return self._angle_range_deg
 
     def check_angle_limit(self, max_angle_deg: float, name: str = "max_angle_deg") -> None:
         """Raise ConfigError unless +-``max_angle_deg`` fits the angle signal (else the bus
@@ -124,8 +123,8 @@ class SteeringDbc:
             "STATE": int(state),
             "FAULTS": int(faults) & 0xFF,
             "FAULTS_EXT": (int(faults) >> 8) & 0xFF,
-            "LATENCY_MS": min(max(latency_ms, 0.0), lat.maximum),
-            "DROPPED_FRAMES": min(int(dropped), int(drops.maximum)),
+            "LATENCY_MS": min(max(latency_ms, 0.0), self._latency_max_ms),
+            "DROPPED_FRAMES": min(int(dropped), self._dropped_max),
             COUNTER_SIGNAL: counter,
         })
 
@@ -302,8 +301,8 @@ class CanSender:
         """When a send will try to reopen the bus (after an error); None while it is open."""
         return self._reopen_at_ns if self._bus is None else None
 
-    def _reopen(self) -> str | None:
-        """Reopen the bus when the backoff allows; returns why not, or None when open."""
+    def _reopen(self) -> can.BusABC | str:
+        """Reopen the bus when the backoff allows; returns it, or why not."""
         wait_ns = self._reopen_at_ns - self._clock_ns()
         if wait_ns > 0:
             return f"bus closed after an error, reopening in {wait_ns / 1e6:.0f} ms"

@@ -190,7 +190,7 @@ def run(config: RunConfig, stop: threading.Event | None = None,
         return run_loop(config.loop, source, model, can_tx, logger, stop)
 
 
-def _log_failed(log: LogConfig, stop: threading.Event):
+def _log_failed(log: LogConfig, stop: threading.Event) -> Callable[[str], None]:
     """The logger's ``on_error``: say it once on stderr; stop the run if asked to."""
 
     def on_error(message: str) -> None:

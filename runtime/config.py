@@ -22,6 +22,8 @@ if TYPE_CHECKING:
 from stlstm.runtime.angle import AngleError, check_steering_ratio
 from stlstm.runtime.errors import StlstmError
 
+_Config = typing.TypeVar("_Config", bound="DataclassInstance")
+
 RUNTIME_DIR = Path(__file__).resolve().parent
 DEFAULT_MODEL_PATH = RUNTIME_DIR / "assets" / "stlstm-edge.onnx"
 DEFAULT_DBC_PATH = RUNTIME_DIR / "steering.dbc"
@@ -251,6 +253,9 @@ class SourceConfig:
             RATE_HZ.check("rate_hz", self.rate_hz)
         SEED.check("synthetic_seed", self.synthetic_seed)
         SYNTHETIC_FRAMES.check("synthetic_frames", self.synthetic_frames)
+        if self.camera_format is not None and not 1 <= len(self.camera_format) <= 4:
+            raise ConfigError(f"camera_format {self.camera_format!r}: allowed a fourcc of 1-4 "
+                              f"characters (YUYV, MJPG)")
 
 
 @dataclass(frozen=True)
@@ -322,14 +327,14 @@ def flatten(config: DataclassInstance) -> dict[str, str]:
     return _flatten(dataclasses.asdict(config))
 
 
-def from_flat(cls: type, flat: dict[str, str], prefix: str = ""):
+def from_flat(cls: type[_Config], flat: dict[str, str], prefix: str = "") -> _Config:
     """A config dataclass back from ``flatten`` output (for replay): keys ``prefix`` + dotted
     field names; missing keys keep their defaults, unknown keys are ignored."""
     hints = typing.get_type_hints(cls)
     kwargs: dict[str, object] = {}
     for f in dataclasses.fields(cls):
         hint = hints[f.name]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             kwargs[f.name] = from_flat(hint, flat, f"{prefix}{f.name}.")
         elif prefix + f.name in flat:
             value = json.loads(flat[prefix + f.name])

@@ -117,8 +117,10 @@ class Controller:
     def send(self, command: Command, latency_ms: float,
              dropped_total: int) -> tuple[TxResult, TxResult]:
         """The command, then its status at once; records the outcome (see :meth:`sent`)."""
+        if self.can_tx is None:
+            raise RuntimeError("Controller.send without a CAN sender (a replay only decides)")
         command_tx = self.can_tx.send_command(command)
-        sent_ns = command_tx.frame.t_ns if command_tx.ok else 0
+        sent_ns = command_tx.frame.t_ns if command_tx.frame is not None else 0
         status_tx = self.can_tx.send_status(command.state, command.faults, latency_ms,
                                             dropped_total)
         self.sent(command_tx.ok, status_tx.ok, sent_ns)

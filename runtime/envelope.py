@@ -58,6 +58,11 @@ class Fault(IntFlag):
     LOG_ERROR = 2048  # informational: logging stopped (disk full, write error)
 
 
+def fault_names(faults: Fault) -> list[str]:
+    """The names of the bits set in ``faults``, lowest first."""
+    return [bit.name for bit in Fault if bit and bit.name and faults & bit]
+
+
 HARD_FAULTS = (
     Fault.STALE_INPUT | Fault.NON_FINITE_OUTPUT | Fault.INFERENCE_ERROR | Fault.CAN_TX_ERROR
     | Fault.SOURCE_ERROR | Fault.DEADLINE_MISSED | Fault.LATE_RESULT | Fault.FRAME_GAP

@@ -21,7 +21,7 @@ import struct
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
@@ -32,6 +32,9 @@ from mcap.stream_reader import StreamReader
 
 from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.mcap_log import PROTO_TOPICS
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 RECORD_SIZE_LIMIT = 256 * 2**20  # a damaged length field must not make us read gigabytes
 _PROTO_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in PROTO_TOPICS.values()}
@@ -68,7 +71,7 @@ class LogReader:
         self.messages_read = 0
         self._file: BinaryIO | None = None
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         try:
             self._file = open(self.path, "rb")
         except OSError as exc:

@@ -59,7 +59,7 @@ from stlstm.runtime.control import (
     Decision,
     Tick,
 )
-from stlstm.runtime.envelope import Fault, State
+from stlstm.runtime.envelope import Command, Fault, State, fault_names
 from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
 from stlstm.runtime.model_file import LoadedModel
 from stlstm.runtime.perception import STAGE_AFTER_SEND, STAGE_INFER, Percept, Perception
@@ -119,7 +119,7 @@ class StepRecord:
     events: list[tuple[str, str]] = field(default_factory=list)
 
     @property
-    def command(self):
+    def command(self) -> Command:
         return self.decision.command
 
 
@@ -321,7 +321,8 @@ class _ControlLoop:
     """The control thread's loop: wait for a result until the deadline, decide, send, log."""
 
     def __init__(self, config: LoopConfig, model: LoadedModel, perception: Perception,
-                 can_tx: CanSender, logger: McapLogger | None, summary: RunSummary) -> None:
+                 can_tx: CanSender, logger: McapLogger | None, summary: RunSummary,
+                 source: FrameSource | None = None) -> None:
         self.config = config
         self.contract = model.contract
         self.period_s = 1.0 / model.contract.frame_rate_hz
@@ -333,6 +334,7 @@ class _ControlLoop:
         self.logger = logger
         self.summary = summary
         self.worker: _PerceptionThread | None = None
+        self.source = source  # its own events (a camera lost, reopened) go into the log
         self.seq = 0
         self.start_ns = time.monotonic_ns()
         self.last_cmd_ns: int | None = None  # the last send attempt (the deadline's origin)
@@ -345,6 +347,7 @@ class _ControlLoop:
         duration_ns = None if self.config.duration_s is None else int(self.config.duration_s * 1e9)
         self.start_ns = time.monotonic_ns()
         while not (stop is not None and stop.is_set()):
+            self.log_source_events()
             now = time.monotonic_ns()
             if duration_ns is not None and now - self.start_ns >= duration_ns:
                 return "duration"
@@ -361,6 +364,14 @@ class _ControlLoop:
                 return item.reason
             self._frame(item)
         return "stopped"
+
+    def log_source_events(self) -> None:
+        """What the source reported by itself (a camera lost and reopened) into the log."""
+        if self.source is None:
+            return
+        for level, text in self.source.take_events():
+            if self.logger is not None:
+                self.logger.log_event(level, text)
 
     def _next_due_ns(self) -> int:
         if self.last_cmd_ns is None:
@@ -410,7 +421,7 @@ class _ControlLoop:
         command_tx, status_tx = self.controller.send(command, latency_ns / 1e6, dropped)
         t2 = time.monotonic_ns()
         self.last_cmd_ns = t2  # also after a failed send: the next attempt a deadline later
-        if command_tx.ok:
+        if command_tx.frame is not None:
             sent_ns = command_tx.frame.t_ns
             if self.last_sent_ns is not None:
                 gap_ms = (sent_ns - self.last_sent_ns) / 1e6
@@ -431,9 +442,8 @@ class _ControlLoop:
         self.summary.commands += 1
         if decision.input_faults & Fault.LATE_RESULT:
             self.summary.late_results += 1
-        for bit in Fault:
-            if bit and decision.command.faults & bit:
-                self.summary.fault_steps[bit.name] = self.summary.fault_steps.get(bit.name, 0) + 1
+        for name in fault_names(decision.command.faults):
+            self.summary.fault_steps[name] = self.summary.fault_steps.get(name, 0) + 1
 
     def _tx_events(self, command_tx: TxResult, status_tx: TxResult) -> list[tuple[str, str]]:
         return [("error", f"CAN: {tx.error}") for tx in (command_tx, status_tx) if not tx.ok]
@@ -443,7 +453,7 @@ class _ControlLoop:
                 latency_ns: int, events: list[tuple[str, str]], sent: _Sent | None) -> None:
         command = decision.command
         if command.state != self._state:
-            names = [bit.name for bit in Fault if bit and command.faults & bit]
+            names = fault_names(command.faults)
             level = "warning" if command.state == State.FAULT else "info"
             events.append((level, (f"state {self._state.name} -> {command.state.name} "
                                   f"(faults: {', '.join(names) or 'none'})")))
@@ -490,7 +500,7 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
     if logger is not None:
         logger.add_metadata(METADATA_LOOP, flatten(config))
         logger.add_metadata(METADATA_MODEL, model.metadata_record())
-    control = _ControlLoop(config, model, perception, can_tx, logger, summary)
+    control = _ControlLoop(config, model, perception, can_tx, logger, summary, source)
     handoff = _Handoff()
     reason = "error"
     gc.collect()
@@ -512,6 +522,7 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
             finally:
                 control.finish()  # disengaged, whatever ended the run (an exception too)
                 worker.stop()
+                control.log_source_events()
             summary.dropped = reader.mailbox.dropped
     finally:
         gc.unfreeze()

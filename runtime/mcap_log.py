@@ -1,6 +1,7 @@
 """The run's MCAP recorder: a writer thread behind a bounded queue, so logging never blocks control.
 
-Chunked MCAP files, one per run (or several: rotation, below). Topics (one message per loop step unless said otherwise):
+Chunked MCAP files, one per run (or several: rotation, below). Topics (one message per loop
+step unless said otherwise):
 
 - ``/camera/image``   ``foxglove.CompressedImage``: the source frame, JPEG (lossy, for people).
 - ``/model/input``    ``foxglove.RawImage``: the preprocessed model-input frame, lossless
@@ -76,6 +77,7 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import Message as ProtoMessage
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -223,11 +225,6 @@ class _Queue:
             self._cond.notify_all()
             return item
 
-    def request_priority(self, rt_priority: int) -> None:
-        """Run the writer thread under SCHED_FIFO ``rt_priority`` (``realtime``: a thread of
-        ours holding the GIL must not wait behind other processes)."""
-        self._queue.put(("priority", rt_priority), force=True)
-
     def wait_for_room(self, timeout_s: float) -> bool:
         with self._cond:
             return self._cond.wait_for(lambda: len(self._items) < self.size, timeout_s)
@@ -259,6 +256,7 @@ class McapLogger:
         self._channels: dict[str, int] = {}
         self._metadata: dict[str, dict[str, str]] = {}  # written into every file
         self._file_start_bytes = 0
+        self._epoch_minus_mono_ns = 0
         self.stats = LogStats()
 
     # -------------------------------------------------------------- the loop's side
@@ -271,7 +269,7 @@ class McapLogger:
     def error(self) -> str | None:
         return self.stats.error
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         folder = self.path.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -355,7 +353,7 @@ class McapLogger:
                 if item is not None:
                     self._write_item(item)
                 if self._mono_ns() >= next_flush:
-                    self._writer.flush()
+                    self._file_writer().flush()
                     next_flush = self._mono_ns() + period_ns
                     self._check_space()
                 self._maybe_rotate()
@@ -384,7 +382,7 @@ class McapLogger:
             if refused is not None:
                 self._write_event(self._clock_ns(), "warning", f"log writer: {refused}")
         else:
-            self._writer.add_metadata(item[1], item[2])
+            self._file_writer().add_metadata(item[1], item[2])
 
     @property
     def _current(self) -> str:
@@ -424,7 +422,7 @@ class McapLogger:
         limit = self.config.max_file_mb
         if self._writer is None or limit is None:
             return
-        if self._stream.tell() - self._file_start_bytes >= limit * 1e6:
+        if self._file_stream().tell() - self._file_start_bytes >= limit * 1e6:
             self._finish_file()
             self._open(self._next_path())
 
@@ -462,11 +460,12 @@ class McapLogger:
         """Start a file: header, schemas, channels, every metadata record so far."""
         stream = self._opener(path)
         self._stream = stream
+        self._epoch_minus_mono_ns = self._clock_ns() - self._mono_ns()  # one offset per file
         self._file_start_bytes = 0
         self.stats.files.append(str(path))
-        self._writer = Writer(stream, chunk_size=self.config.chunk_size_bytes,
-                              compression=_COMPRESSION[self.config.compression])
-        self._writer.start(profile="", library=f"stlstm {package_version()}")
+        self._writer = writer = Writer(stream, chunk_size=self.config.chunk_size_bytes,
+                                       compression=_COMPRESSION[self.config.compression])
+        writer.start(profile="", library=f"stlstm {package_version()}")
         self._channels = {}
         for topic, (name, props) in _JSON_SCHEMAS.items():
             schema = {"title": name, "type": "object", "properties": props}
@@ -474,29 +473,41 @@ class McapLogger:
             self._channels[topic] = writer.register_channel(topic, "json", sid)
         for topic, cls in _PROTO_TOPICS.items():
             fds = build_file_descriptor_set(cls).SerializeToString()
-            sid = self._writer.register_schema(cls.DESCRIPTOR.full_name, "protobuf", fds)
-            self._channels[topic] = self._writer.register_channel(topic, "protobuf", sid)
+            sid = writer.register_schema(cls.DESCRIPTOR.full_name, "protobuf", fds)
+            self._channels[topic] = writer.register_channel(topic, "protobuf", sid)
         for name, record in self._metadata.items():
-            self._writer.add_metadata(name, record)
+            writer.add_metadata(name, record)
+
+    def _file_writer(self) -> Writer:
+        if self._writer is None:
+            raise RuntimeError(f"{self._current}: no log file open")
+        return self._writer
+
+    def _file_stream(self) -> BinaryIO:
+        if self._stream is None:
+            raise RuntimeError(f"{self._current}: no log file open")
+        return self._stream
 
     def _finish_file(self) -> None:
         if self._writer is None:
             return
         writer, self._writer = self._writer, None
+        stream = self._file_stream()
         try:
             writer.finish()
-            self._stream.flush()
+            stream.flush()
         finally:
-            self.stats.bytes_written += self._stream.tell()
-            self._stream.close()
+            self.stats.bytes_written += stream.tell()
+            stream.close()
 
     def _abandon_file(self) -> None:
         """Close after a write error without finishing (the summary would fail too)."""
         self._writer = None
+        stream = self._file_stream()
         try:
-            self.stats.bytes_written += self._stream.tell()
+            self.stats.bytes_written += stream.tell()
         finally:
-            self._stream.close()
+            stream.close()
 
     # -------------------------------------------------------------- encoding
 
@@ -511,9 +522,12 @@ class McapLogger:
         cmd = decision.command
         frame = percept.frame if percept is not None else None
         if percept is not None:
+            frame = percept.frame
+            capture = frame.capture_ns  # the images carry the frame's capture time (epoch)
+            stamp_ns = capture + self._epoch_minus_mono_ns if capture else t_ns
             if rec.log_image:
-                self._log_jpeg(frame.image_rgb, t_ns)
-            self._log_raw(percept.model_input, rec.color_order, t_ns)
+                self._log_jpeg(frame.image_rgb, t_ns, stamp_ns)
+            self._log_raw(percept.model_input, rec.color_order, t_ns, stamp_ns)
             self._json(TOPIC_MODEL_OUTPUT, t_ns, {
                 "seq": rec.seq, "frame_index": frame.index, "frame_t_ns": frame.t_ns,
                 "steering_deg": _num(percept.angle_deg), "valid": percept.valid,
@@ -531,7 +545,7 @@ class McapLogger:
             "angle_deg": _num(cmd.angle_deg), "active": int(cmd.active), "state": int(cmd.state),
             "state_name": cmd.state.name, "faults": int(cmd.faults),
             "can_sent": rec.command_tx.ok, "status_sent": rec.status_tx.ok,
-            "sent_mono_ns": rec.command_tx.frame.t_ns if rec.command_tx.ok else 0,
+            "sent_mono_ns": rec.command_tx.frame.t_ns if rec.command_tx.frame is not None else 0,
             "before": rec.before})
         for tx in (rec.command_tx, rec.status_tx):
             if tx is not None and tx.frame is not None:
@@ -548,7 +562,7 @@ class McapLogger:
     def _write_timing(self, t_ns: int, seq: int, timings: StepTimings) -> None:
         self._json(TOPIC_TIMING, t_ns, {"seq": seq, **timings.as_dict()})
 
-    def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int) -> None:
+    def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int, stamp_ns: int) -> None:
         bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
         ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
         msg = CompressedImage(frame_id="camera", format="jpeg", data=jpeg.tobytes() if ok else b"")
@@ -571,9 +585,10 @@ class McapLogger:
     def _json(self, topic: str, t_ns: int, body: dict[str, Any]) -> None:
         self._write(topic, json.dumps(body, allow_nan=False).encode(), t_ns)
 
-    def _write(self, topic: str, data: bytes, t_ns: int) -> None:
-        self._writer.add_message(self._channels[topic], log_time=t_ns, data=data,
-                                 publish_time=t_ns, sequence=self.stats.messages)
+    def _write(self, topic: str, data: bytes, t_ns: int, publish_ns: int | None = None) -> None:
+        self._file_writer().add_message(self._channels[topic], log_time=t_ns, data=data,
+                                        publish_time=t_ns if publish_ns is None else publish_ns,
+                                        sequence=self.stats.messages)
         self.stats.messages += 1
 
 

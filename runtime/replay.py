@@ -54,7 +54,7 @@ from stlstm.runtime.config import (
     SessionConfig,
     from_flat,
 )
-from stlstm.runtime.control import TICK_FRAME, Controller, Tick
+from stlstm.runtime.control import TICK_FRAME, Controller, Decision, Tick
 from stlstm.runtime.envelope import Fault
 from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.log_reader import LogMessage, LogReader, raw_image_array, read_metadata
@@ -233,7 +233,7 @@ class _Replayer:
                                  f"{percept.faults!r}, logged {logged_faults!r}")
         return percept, percept.angle_deg if percept.valid else None, percept.faults
 
-    def _compare_command(self, decision, rec: dict) -> None:
+    def _compare_command(self, decision: Decision, rec: dict) -> None:
         command = decision.command
         diff = _diff(command.angle_deg, rec["angle_deg"])
         self.result.max_command_diff_deg = max(self.result.max_command_diff_deg, diff)

@@ -19,11 +19,19 @@ there, like a camera would, instead of bursting to catch up.
 and counted, never queued. An unpaced (``rate_hz=0``) source is read losslessly instead: the
 reader waits for the slot, so an offline run processes every frame.
 
-Clocks: ``Frame.t_ns`` is the source's own clock (a recording's timestamps, or
-``time.monotonic_ns()`` at capture for a camera); ``Frame.capture_ns`` is always
-``time.monotonic_ns()`` when ``read()`` handed the frame over (the start of its latency; for
-an unpaced source, when the loop took it from the lossless mailbox: an offline run's frames
-wait for the loop, and that wait is not latency).
+Clocks: ``Frame.t_ns`` is the source's own clock (a recording's timestamps; for a camera the
+driver's capture timestamp, ``CLOCK_MONOTONIC``); ``Frame.capture_ns`` is the start of the
+frame's latency on ``time.monotonic_ns()``: the capture time when the source knows it (a camera:
+the driver's timestamp), else when ``read()`` handed the frame over (for an unpaced source,
+when the loop took it from the lossless mailbox: an offline run's frames wait for the loop, and
+that wait is not latency).
+
+Events: a source that rides out trouble by itself (a camera reopening) says so with
+``post_event(level, text)``; the loop drains ``take_events()`` into the log. ``describe()`` and
+``metadata()`` say what the source is (a camera: what it negotiated) for the start-up line and
+the log's metadata.
+
+The live camera is :class:`stlstm.runtime.camera.CameraSource` (V4L2, its own module).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path

@@ -31,6 +31,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import cv2
@@ -122,9 +123,10 @@ class Bench:
         opener_bus = bus_factory(channel) if bus_factory else (
             lambda: can.Bus(interface="virtual", channel=channel))
         config = log_config or LogConfig(path=str(mcap))
+        log_path = Path(config.path or mcap)
         try:
             with CanSender(DBC, opener_bus, CanConfig()) as tx, McapLogger(
-                    config.path, config, opener=opener or open_new_file,
+                    log_path, config, opener=opener or open_new_file,
                     on_error=(lambda m: stop.set()) if stop is not None else None
                     ) as logger, source:
                 summary = run_loop(LoopConfig(rt_priority=self.rt, **loop_kw), source,
@@ -132,7 +134,7 @@ class Bench:
             seen = drain(listener)
         finally:
             listener.shutdown()
-        return summary, seen, Path(config.path)
+        return summary, seen, log_path
 
 
 # ---------------------------------------------------------------------------- fault wrappers
@@ -191,7 +193,8 @@ class OnFrame(DriveSource):
 
     def __init__(self, drive: Drive, at: int, action, rate_hz=None) -> None:
         super().__init__([drive], rate_hz=rate_hz)
-        self.at, self.action, self.when = at, action, None
+        self.at, self.action = at, action
+        self.when: float | None = None
 
     def _read_internal(self, timeout_s):
         if self._i == self.at and self.when is None:
@@ -249,7 +252,9 @@ def row_log_stall(b: Bench, stall_s: float) -> dict:
 
     source = OnFrame(b.drive(60), 25, stall)
     summary, seen, _ = b.run(source, opener=lambda p: GatedFile(p, gate=gate))
-    during = [a for t, a in zip(seen.t_s, seen.active) if source.when <= t <= source.when + stall_s]
+    start = source.when
+    assert start is not None, "the stall never started"
+    during = [a for t, a in zip(seen.t_s, seen.active) if start <= t <= start + stall_s]
     return {"fault": f"MCAP write stall {stall_s:g} s", "max_gap_ms": seen.max_gap_ms(),
             "saw": f"longest gap {ms(seen.max_gap_ms())}; {len(during)} commands during the "
                    f"stall, {during.count(False)} inactive; log steps dropped "
@@ -287,7 +292,9 @@ def row_source_stall(b: Bench, stall_s: float) -> dict:
 def row_ends(b: Bench) -> list[dict]:
     rows = []
     for how in ("end of source", "--max-frames", "--duration"):
-        kw = {"--max-frames": {"max_frames": 30}, "--duration": {"duration_s": 2.0}}.get(how, {})
+        ends: dict[str, dict[str, Any]] = {"--max-frames": {"max_frames": 30},
+                                           "--duration": {"duration_s": 2.0}}
+        kw = ends.get(how, {})
         n = 400 if how == "--duration" else 50
         summary, seen, _ = b.run(DriveSource([b.drive(n)]), **kw)
         rows.append(_end_row(how, seen, summary.end_reason))

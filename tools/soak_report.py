@@ -35,7 +35,7 @@ def per_minute(files: list[Path]) -> list[tuple[int, int, int, int, int]]:
                 row[2] += status["dropped_total"] - last_dropped
                 row[3] += status.get("log_dropped", 0) - last_log
                 last_dropped, last_log = status["dropped_total"], status.get("log_dropped", 0)
-    return [(m, *v) for m, v in sorted(rows.items())]
+    return [(m, v[0], v[1], v[2], v[3]) for m, v in sorted(rows.items())]
 
 
 def main(argv: list[str]) -> int:

@@ -537,9 +537,9 @@ def fault_table(a: Analysis) -> list[dict[str, Any]]:
                      "first_inactive_ms": (back[0].t_ns - t.bus_up_ns) / 1e6 if back else None})
     if t.kill_ns is not None:
         if a.config.end_signal == "term":
-            first = next((s for s in a.steps if s.t_ns >= t.kill_ns and not s.active), None)
+            step = next((s for s in a.steps if s.t_ns >= t.kill_ns and not s.active), None)
             rows.append({"fault": "SIGTERM", "first_inactive_ms":
-                         None if first is None else (first.t_ns - t.kill_ns) / 1e6})
+                         None if step is None else (step.t_ns - t.kill_ns) / 1e6})
         else:
             noticed = [s for s in a.silences if s.end_ns is None and s.last_ns <= t.kill_ns]
             rows.append({"fault": "SIGKILL (no command: the receiver's timeout)",

@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 from stlstm.runtime import cli, perception
 from stlstm.runtime.mcap_log import open_new_file
@@ -87,7 +87,8 @@ class StallingDisk:
         self._until_ns = time.monotonic_ns() + int(seconds * 1e9)
 
     def open(self, path: Path) -> BinaryIO:
-        return _StallingFile(open_new_file(path), self)
+        # a file object that delegates all but write(): a BinaryIO as far as the logger knows
+        return cast(BinaryIO, _StallingFile(open_new_file(path), self))
 
     def wait(self) -> None:
         while (left := self._until_ns - time.monotonic_ns()) > 0:
@@ -123,9 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     config = build_parser().parse_args(argv[:split])
     record, disk = FaultRecord(config.record), StallingDisk()
     real_make_runner = perception.make_runner
-    perception.make_runner = lambda model: StallingRunner(real_make_runner(model), config,
-                                                          record, disk)
-    cli.McapLogger = functools.partial(cli.McapLogger, opener=disk.open)
+    # the real stlstm-run with two of its factories wrapped (patched by name, as a test would)
+    setattr(perception, "make_runner",  # noqa: B010
+            lambda model: StallingRunner(real_make_runner(model), config, record, disk))
+    setattr(cli, "McapLogger", functools.partial(cli.McapLogger, opener=disk.open))  # noqa: B010
     return cli.main(argv[split + 1:])
 
 

@@ -406,7 +406,9 @@ class Scenario:
 
     def _sleep_until(self, offset_s: float) -> bool:
         """Sleep until ``offset_s`` after the first active command; False if the runtime
-        ended."""
+        ended. Call it once the first active command was seen."""
+        if self.timeline.first_active_ns is None:
+            raise HilError("the fault scenario started before the first active steering command")
         due_ns = self.timeline.first_active_ns + offset_s * 1e9
         while time.monotonic_ns() < due_ns:
             if self.proc.poll() is not None:
@@ -580,14 +582,15 @@ def run_hil(config: HilConfig, note: Note = _quiet) -> BenchReport:
         monitor, timeline = run_runtime(config, bus, recording, out, dbc, rate_hz, note)
         timeline.injected = _injected_faults(out / FAULTS_FILE)
         timeline.injection_used = uses_injection(config)
-    log, complete, texts = LogContents(), False, []
+    texts: list[str] = []
+    log, complete = LogContents(), False
     if (out / "run.mcap").is_file():
         log, complete, texts = read_log_tolerant(out / "run.mcap")
     analysis = Analysis(config, contract, dbc, timeline, recording, monitor.frames,
                         monitor.silences, log, complete,
                         runtime_log_tail=_last_line(out / "runtime.log"))
     checks = analyse(analysis)
-    metrics = {c.name: c.values for c in checks}
+    metrics: dict[str, Any] = {c.name: c.values for c in checks}
     if analysis.steps:
         metrics["fault_to_inactive"] = fault_table(analysis)
     metrics["runtime_log_events"] = texts[:50]

@@ -29,9 +29,10 @@ from stlstm.runtime.camera import (
     list_cameras,
     negotiate,
 )
-from stlstm.runtime.config import EnvelopeConfig, LogConfig, LoopConfig, SessionConfig
+from stlstm.runtime.config import LogConfig, LoopConfig, SessionConfig
+from stlstm.runtime.log_reader import read_log
 from stlstm.runtime.loop import run_loop
-from stlstm.runtime.mcap_log import TOPIC_IMAGE, TOPIC_LOG, TOPIC_TIMING, McapLogger, read_log
+from stlstm.runtime.mcap_log import TOPIC_IMAGE, TOPIC_LOG, TOPIC_TIMING, McapLogger
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.sources import SourceError
 from tests.onnx_fixtures import write_mean_model
@@ -478,8 +479,8 @@ def test_the_loop_logs_camera_events_and_capture_times(tmp_path):
         logger = McapLogger(mcap, LogConfig(path=str(mcap)),
                             clock_ns=lambda: epoch + time.monotonic_ns())
         with virtual_sender(channel) as tx, logger as log, cam:
-            summary = run_loop(LoopConfig(max_frames=8, duration_s=20.0, envelope=EnvelopeConfig(
-                stale_after_periods=100.0)), cam, model, tx, log)
+            # the reopen's gap gives inactive deadline commands (the loop's own clock)
+            summary = run_loop(LoopConfig(max_frames=8, duration_s=20.0), cam, model, tx, log)
     finally:
         rx.shutdown()
     assert summary.frames == 8

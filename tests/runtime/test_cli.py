@@ -76,14 +76,6 @@ def frame_commands(steering, log):
     return [s for s, k in zip(steering, kinds) if k == "frame"]
 
 
-def write_video(path, frames, fps=20.0):
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
-    for f in frames:
-        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    writer.release()
-
-
 def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
     video, mcap = tmp_path / "drive.avi", tmp_path / "run.mcap"
     write_video(video, level_frames(ramp_levels(24), 96, 128))

@@ -24,7 +24,7 @@ import itertools
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 import numpy as np
@@ -99,7 +99,7 @@ class Run:
     steering: list[BusFrame]  # STEERING_CMD frames received, in order
     status: list[BusFrame]
     log: LogContents
-    model: object
+    model: LoadedModel
     started_s: float
 
 
@@ -366,6 +366,7 @@ def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
     assert_never_silent(r)
     during = [f for f in r.steering if stalls[0] <= f.t_s <= stalls[0] + 2.5 * PERIOD_S]
     assert during and all(f.active for f in during)  # steering went on, unaffected
+    assert r.summary.log is not None
     assert r.summary.log.error is None and r.summary.log.records == len(commands(r))
     assert_replay_matches(r)
 
@@ -380,7 +381,8 @@ def test_a_full_disk_stops_logging_not_steering(tmp_path, stop_on_error):
         [make_drive(level_frames(ramp_levels(40)))], rate_hz=0)
     r = run(tmp_path, model_at(tmp_path), source,
             opener=lambda p: SlowFile(p, space=30_000), log_config=cfg, stop=stop)
-    assert r.summary.log.error is not None and "No space left" in r.summary.log.error
+    assert r.summary.log is not None and r.summary.log.error is not None
+    assert "No space left" in r.summary.log.error
     assert_never_silent(r)
     assert_ends_disengaged(r)
     assert r.log.truncated and r.log.topic(TOPIC_COMMAND)  # what was written reads back
@@ -394,7 +396,7 @@ def test_a_full_disk_stops_logging_not_steering(tmp_path, stop_on_error):
 
 @pytest.mark.parametrize("periods", [4.0, 1.6])
 def test_a_source_stall_gives_an_inactive_command_within_the_deadline(tmp_path, periods):
-    stalls = []
+    stalls: list[float] = []
 
     class FreezingDrive(DriveSource):
         def _read_internal(self, timeout_s):
@@ -449,7 +451,7 @@ def test_every_way_out_leaves_the_bus_disengaged(tmp_path, how):
     expected = {"bug": "error", "stop": "stopped"}.get(how, how)
     assert r.summary.end_reason == expected
     if how == "bug":
-        assert "a bug in the runner" in r.summary.error and "a bug in the runner" in log_text(r)
+        assert "a bug in the runner" in str(r.summary.error) and "a bug in the runner" in log_text(r)
     else:
         assert any(f.active for f in r.steering)  # it was steering
     assert_ends_disengaged(r)
@@ -470,8 +472,8 @@ def test_a_bad_frame_ends_the_run_disengaged_with_the_error_and_the_log(tmp_path
 
     source = DriveSource([make_drive(frames, read=read)], rate_hz=0)
     r = run(tmp_path, model_at(tmp_path, stream=False), source, stream=False)
-    assert r.summary.end_reason == "error" and "frame 12" in r.summary.error
-    assert ("decompression failed" if defect == "corrupt" else "expected") in r.summary.error
+    assert r.summary.end_reason == "error" and "frame 12" in str(r.summary.error)
+    assert ("decompression failed" if defect == "corrupt" else "expected") in str(r.summary.error)
     assert r.summary.frames == 12 and len(r.log.topic(TOPIC_MODEL_INPUT)) == 12
     assert not r.log.truncated
     err = commands(r, "error")
@@ -483,31 +485,39 @@ def test_a_bad_frame_ends_the_run_disengaged_with_the_error_and_the_log(tmp_path
 # ---------------------------------------------------------------------------- the bus
 
 
-class FailingBus(VirtualBus):
-    """A real virtual bus whose sends fail while ``plan["down"]`` is set (a bus outage)."""
+@dataclass
+class Outage:
+    """When the bus is down (``down`` set) and when it came back (wall clock)."""
 
-    def __init__(self, channel: str, plan: dict) -> None:
+    down: threading.Event = field(default_factory=threading.Event)
+    up_at: float | None = None
+
+
+class FailingBus(VirtualBus):
+    """A real virtual bus whose sends fail while ``plan.down`` is set (a bus outage)."""
+
+    def __init__(self, channel: str, plan: Outage) -> None:
         super().__init__(channel=channel)
         self.plan = plan
 
     def send(self, msg, timeout=None):
-        if self.plan["down"].is_set():
+        if self.plan.down.is_set():
             raise can.CanOperationError("Network is down")
         super().send(msg, timeout)
 
 
 def test_a_can_outage_is_survived_and_commands_are_back_soon_after(tmp_path):
-    plan = {"down": threading.Event(), "up_at": None}
+    plan = Outage()
 
     class OutageDrive(DriveSource):
         def _read_internal(self, timeout_s):
-            if self._i == 8 and plan["up_at"] is None:
-                plan["down"].set()
-                plan["up_at"] = -1.0
+            if self._i == 8 and plan.up_at is None:
+                plan.down.set()
+                plan.up_at = -1.0
 
                 def up():
-                    plan["up_at"] = time.time()
-                    plan["down"].clear()
+                    plan.up_at = time.time()
+                    plan.down.clear()
 
                 threading.Timer(2.5 * PERIOD_S, up).start()
             return super()._read_internal(timeout_s)
@@ -518,13 +528,15 @@ def test_a_can_outage_is_survived_and_commands_are_back_soon_after(tmp_path):
     source = OutageDrive([make_drive(level_frames(ramp_levels(18)), rate_hz=RATE_HZ)])
     r = run(tmp_path, model_at(tmp_path), source, bus_factory=factory)
     assert r.summary.can_errors >= 1 and r.summary.can_reopens >= 1
-    back = next(f for f in r.steering if f.t_s >= plan["up_at"])
+    up_at = plan.up_at
+    assert up_at is not None and up_at > 0
+    back = next(f for f in r.steering if f.t_s >= up_at)
     # the reopen backoff is capped at 100 ms and a retry is a command of its own: back within
     # 200 ms of the bus being usable (whatever the frame rate), plus the scheduler's slack
-    assert back.t_s - plan["up_at"] <= 0.2 + SLACK_S
+    assert back.t_s - up_at <= 0.2 + SLACK_S
     assert not back.active and back.signals  # the first one back reports the fault, inactive
     assert any(s.signals["FAULTS"] & Fault.CAN_TX_ERROR for s in r.status)
-    assert any(f.active for f in r.steering if f.t_s > plan["up_at"])  # recovered
+    assert any(f.active for f in r.steering if f.t_s > up_at)  # recovered
     assert_counters_continuous(r.steering)  # a failed send does not advance the counter
     assert "Network is down" in log_text(r)
     assert_replay_matches(r)

@@ -9,6 +9,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Any, BinaryIO, cast
 
 import numpy as np
 import pytest
@@ -71,7 +72,9 @@ def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
     assert img.format == "jpeg" and img.data[:2] == b"\xff\xd8"
     raw = contents.topic(TOPIC_MODEL_INPUT)[2]
     assert raw.encoding == "rgb8"
-    assert np.array_equal(raw_image_array(raw), record(2).percept.model_input)  # lossless
+    percept = record(2).percept
+    assert percept is not None
+    assert np.array_equal(raw_image_array(raw), percept.model_input)  # lossless
     outputs = contents.topic(TOPIC_MODEL_OUTPUT)
     assert outputs[0]["steering_deg"] is None and outputs[1]["steering_deg"] == 1.5
     assert contents.topic(TOPIC_CAN_TX)[0]["data"] == [1, 2, 3, 4]
@@ -126,11 +129,16 @@ class SlowFile:
         return getattr(self._f, name)
 
 
+def slow_file(path: Path, **kw: Any) -> BinaryIO:
+    """A :class:`SlowFile` (it delegates all but ``write``: a BinaryIO to the logger)."""
+    return cast(BinaryIO, SlowFile(path, **kw))
+
+
 def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
     path, go = tmp_path / "stall.mcap", threading.Event()
     go.set()
     log = McapLogger(path, LogConfig(path=str(path), queue_records=5),
-                     opener=lambda p: SlowFile(p, go=go))
+                     opener=lambda p: slow_file(p, go=go))
     with log:
         go.clear()  # the disk stalls once the file is started
         start = time.monotonic()
@@ -145,9 +153,9 @@ def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
 
 
 def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
-    path, told = tmp_path / "full.mcap", []
+    path, told = tmp_path / "full.mcap", list[str]()
     cfg = LogConfig(path=str(path), flush_period_s=0.02, chunk_size_bytes=4096)
-    log = McapLogger(path, cfg, opener=lambda p: SlowFile(p, space=60_000),
+    log = McapLogger(path, cfg, opener=lambda p: slow_file(p, space=60_000),
                      on_error=told.append)
     with log:
         for i in range(40):
@@ -162,7 +170,7 @@ def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
 
 
 def test_low_free_space_finishes_the_file_cleanly_and_refuses_to_start(tmp_path):
-    path, told, free = tmp_path / "low.mcap", [], [10**12]
+    path, told, free = tmp_path / "low.mcap", list[str](), [10**12]
     cfg = LogConfig(path=str(path), flush_period_s=0.02, min_free_mb=100)
     with McapLogger(path, cfg, free_bytes=lambda _: free[0], on_error=told.append) as log:
         log.log_step(record(0))
@@ -183,6 +191,7 @@ def test_rotation_writes_numbered_files_that_each_stand_alone(tmp_path):
         log.add_metadata("stlstm.model", {"sha256": "cd" * 32})
         for i in range(80):
             rec = record(i)
+            assert rec.percept is not None
             rec.percept.frame.image_rgb = np.random.default_rng(i).integers(0, 256, (160, 320, 3),
                                                                      dtype=np.uint8)
             log.log_step(rec)
