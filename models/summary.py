@@ -28,7 +28,7 @@ from stlstm.models.registry import (
     model_spec,
 )
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.cliargs import OneLineParser, check_writable_file
+from stlstm.runtime.cliargs import OneLineParser, OutputPathError, check_writable_file
 from stlstm.runtime.errors import StlstmError, exit_with
 
 BYTES_PER_FP32 = 4
@@ -189,9 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with open(args.json, "w") as f:
                 json.dump([asdict(c) for c in costs], f, indent=2)
-        except OSError as e:
-            print(f"stlstm-models: error: {args.json}: {e.strerror or e}", file=sys.stderr)
-            return 2
+        except OSError as e:  # the disk filled up while writing it
+            return exit_with("stlstm-models", OutputPathError(f"{args.json}: {e.strerror or e}"))
     return 0
 
 

@@ -15,14 +15,13 @@ from __future__ import annotations
 import argparse
 import errno
 import os
-import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
 from stlstm.runtime.config import Range
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.errors import StlstmError, exit_with
 
 
 class OutputPathError(StlstmError, OSError):
@@ -104,6 +103,6 @@ def _why(exc: OSError) -> str:
 
 
 def fail(prog: str, message: str) -> int:
-    """Print ``PROG: error: MESSAGE`` (one line) on stderr; returns the exit status 2."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return 2
+    """``exit_with`` for a message that is not an exception of ours (a summary's error, a
+    python-can error's text): one line on stderr, the exit status 2."""
+    return exit_with(prog, StlstmError(message))
