@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
 
 import onnx
@@ -10,6 +12,7 @@ import pytest
 from stlstm.export.metadata import (
     QUANT_INT8,
     contract_from_meta,
+    graph_sha256,
     read_contract,
     with_changes,
     write_contract,
@@ -73,12 +76,15 @@ def test_round_trip_through_an_onnx_file(tmp_path):
     path = tmp_path / "m.onnx"
     onnx.save(model, str(path))
     back = read_contract(onnx.load(str(path)), str(path))
-    assert back == c
+    # write_contract stamps the graph's hash (the runtime's integrity check): the rest as given
+    assert back == dataclasses.replace(c, graph_sha256=graph_sha256(model))
+    assert back.graph_sha256 == hashlib.sha256(onnx.load(str(path)).graph.SerializeToString()
+                                               ).hexdigest()
     keys = {p.key for p in onnx.load(str(path)).metadata_props}
     assert "other.key" in keys and "stlstm.stale" not in keys
     # the plain runtime parser agrees
     props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
-    assert ModelContract.from_metadata(props) == c
+    assert ModelContract.from_metadata(props) == back
 
 
 def test_model_without_contract_is_refused():
