@@ -399,13 +399,22 @@ def run_cmd(main, argv: list[str]) -> tuple[int, str]:
             rc = main(argv)
         except SystemExit as exc:  # a command that exits (argparse --help and the like)
             rc = int(exc.code or 0)
-    lines = err.getvalue().strip().splitlines()
-    return rc, (lines[0] if lines else "") + (f" (+{len(lines) - 1} lines)" if len(lines) > 1
-                                                else "")
+    lines = [line for line in err.getvalue().strip().splitlines() if line.strip()]
+    errors = [line for line in lines if ": error: " in line]  # not a progress bar's line
+    shown = errors[0] if errors else (lines[0] if lines else "")
+    return rc, shown + (f" (+{len(lines) - 1} lines)" if len(lines) > 1 else "")
+
+
+def _repo_on_path() -> None:
+    """The checkout's root on sys.path: the rows borrow the tests' fixture writers."""
+    root = str(Path(__file__).resolve().parents[1])
+    if root not in sys.path:
+        sys.path.insert(0, root)
 
 
 def rows_inputs(b: Bench) -> list[dict]:
     """Bad values and paths: each command's exit status and its one line."""
+    _repo_on_path()
     from tests.onnx_fixtures import write_mean_model  # the tiny contract models
 
     w = b.workdir

@@ -9,8 +9,10 @@ frame→CAN time (frame capture in the runtime to reception by the bench); the b
 the logged ones; the model outputs equal offline inference (onnxruntime, the unrolled graph, on
 the logged frames) and the commands equal the safety envelope replayed over them
 (``stlstm-replay``'s machinery); the runtime survived the bus going down and resumed; the stall
-gave inactive commands within the promised time (``stale_periods`` frame periods, plus one
-period of the loop's polling) and the runtime recovered; the bench noticed the silence after
+gave inactive commands within the promised time (``stale_periods`` frame periods: the command
+deadline) and the runtime recovered; inference and log stalls injected inside the runtime gave
+inactive commands within the deadline (inference) or none at all (log); a SIGTERM or the end of
+the recording ended with two inactive STOPPED commands; the bench noticed the silence after
 the kill; the log lost no more than its flush period.
 
 The bench itself (recording, bus monitor, fault scenario, report, CLI) is
