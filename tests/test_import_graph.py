@@ -18,8 +18,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 TORCH_EAGER = "runtime/bench/torch_eager.py"  # the one documented exception
 HEAVY = ("torch", "onnx", "onnxscript", "matplotlib", "tqdm")  # training / export side only
+# cliargs and config: every command's one-line flag errors and the one list of numeric ranges
 MODELS_MAY_USE = ("stlstm.runtime.contract", "stlstm.runtime.preprocess", "stlstm.runtime.data",
-                  "stlstm.runtime.errors", "stlstm.runtime.angle")
+                  "stlstm.runtime.errors", "stlstm.runtime.angle", "stlstm.runtime.cliargs",
+                  "stlstm.runtime.config")
 
 
 @dataclass(frozen=True)

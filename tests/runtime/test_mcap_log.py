@@ -137,7 +137,8 @@ def slow_file(path: Path, **kw: Any) -> BinaryIO:
 def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
     path, go = tmp_path / "stall.mcap", threading.Event()
     go.set()
-    log = McapLogger(path, LogConfig(path=str(path), queue_records=5),
+    # chunks of 1 KiB: every step is a write, so a stalled disk holds the writer at once
+    log = McapLogger(path, LogConfig(path=str(path), queue_records=5, chunk_size_bytes=1024),
                      opener=lambda p: slow_file(p, go=go))
     with log:
         go.clear()  # the disk stalls once the file is started
