@@ -42,7 +42,7 @@ from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.log_reader import read_log
 from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.mcap_log import TOPIC_MODEL_OUTPUT, McapLogger
-from stlstm.runtime.model_file import GraphFile, LoadedModel, load_model, read_graph_file
+from stlstm.runtime.model_file import LoadedModel, load_model, read_graph_file
 from stlstm.runtime.preprocess import FrameGeometry
 from stlstm.runtime.sources import DriveSource
 from stlstm.runtime.window import FrameWindow

@@ -56,7 +56,6 @@ class StallingRunner:
                  disk: StallingDisk) -> None:
         self._runner, self._config, self._record, self._disk = runner, config, record, disk
         self.kind = runner.kind
-        self.model, self.contract = runner.model, runner.contract
         self._frames = 0
 
     def infer(self, window: FrameWindow) -> Inference:
