@@ -53,7 +53,7 @@ from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
 from stlstm.runtime.log_reader import read_log
 from stlstm.runtime.loop import run_loop
-from stlstm.runtime.mcap_log import TOPIC_COMMAND, McapLogger, open_new_file
+from stlstm.runtime.mcap_log import TOPIC_COMMAND, McapLogger, default_log_path, open_new_file
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.runner import make_runner
 from stlstm.runtime.sources import DriveSource
@@ -277,6 +277,21 @@ def row_disk_full(b: Bench) -> dict:
                    f"{len(log.topic(TOPIC_COMMAND))} commands (truncated: {log.truncated})"}
 
 
+def row_same_second(b: Bench) -> dict:
+    """Two runs' loggers opening the same default name at once (``stlstm-run`` without
+    ``--mcap`` in the same second: ``default_log_path()`` is the same for both)."""
+    first = default_log_path(b.workdir / "same-second")
+    cfg = LogConfig(path=str(first), auto_name=True, min_free_mb=0)
+    with McapLogger(first, cfg) as one, McapLogger(first, cfg) as two:
+        for logger in (one, two):
+            logger.log_event("info", "hello")
+    files = [Path(f) for f in one.stats.files + two.stats.files]
+    whole = [not read_log(f).truncated for f in files]
+    return {"fault": "two runs started in the same second (default log name)",
+            "saw": f"{len(files)} logs ({', '.join(f.name for f in files)}), each complete: "
+                   f"{all(whole)}"}
+
+
 def row_source_stall(b: Bench, stall_s: float) -> dict:
     source = OnFrame(b.drive(60), 25, lambda _src: time.sleep(stall_s))
     _summary, seen, _ = b.run(source)
@@ -450,9 +465,10 @@ def rows_inputs(b: Bench) -> list[dict]:
     rows.append(("stlstm-run", "64 flipped bytes in the model's weights",
                  run_cmd(cli.main, ["--model", str(flipped), "--no-mcap",
                                     "--can-interface", "virtual"])))
+    rows_same = row_same_second(b)
     rows += _training_rows(w, victim)
     return [{"fault": f"`{cmd} {what}`", "saw": f"exit {rc}: {line}"}
-            for cmd, what, (rc, line) in rows]
+            for cmd, what, (rc, line) in rows] + [rows_same]
 
 
 def _training_rows(w: Path, cut_jpeg: Path) -> list[tuple[str, str, tuple[int, str]]]:
