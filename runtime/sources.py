@@ -52,8 +52,8 @@ import numpy as np
 from stlstm.runtime.config import SourceConfig
 from stlstm.runtime.contract import ModelContract
 from stlstm.runtime.data.base import DataError, Drive
-from stlstm.runtime.data.spec import DataSpec, load_drives
 from stlstm.runtime.data.imagefile import read_image_rgb
+from stlstm.runtime.data.spec import DataSpec, load_drives
 from stlstm.runtime.errors import StlstmError
 
 if TYPE_CHECKING:
