@@ -31,7 +31,6 @@ from stlstm.runtime.config import (
     DEFAULT_CAN_CHANNEL,
     DEFAULT_CAN_INTERFACE,
     CanConfig,
-    ConfigError,
 )
 from stlstm.runtime.envelope import Command, Fault, State
 from stlstm.runtime.errors import StlstmError
@@ -90,21 +89,6 @@ class SteeringDbc:
         self._angle_range_deg = _signal_range(self.command, ANGLE_SIGNAL)
         self._latency_max_ms = _signal_range(self.status, "LATENCY_MS")[1]
         self._dropped_max = int(_signal_range(self.status, "DROPPED_FRAMES")[1])
-
-    @property
-    def angle_range_deg(self) -> tuple[float, float]:
-        """(min, max) of STEER_ANGLE_CMD: what the command can encode."""
-        return self._angle_range_deg
-
-    def check_angle_limit(self, max_angle_deg: float, name: str = "max_angle_deg") -> None:
-        """Raise ConfigError unless +-``max_angle_deg`` fits the angle signal (else the bus
-        would saturate where the envelope thinks it commands more)."""
-        lo, hi = self.angle_range_deg
-        limit = min(-lo, hi)
-        if not 0 < max_angle_deg <= limit:
-            raise ConfigError(f"{name} {max_angle_deg:g}: beyond what {COMMAND_MESSAGE}."
-                              f"STEER_ANGLE_CMD encodes ({lo:g}..{hi:g} deg in {self.path}); "
-                              f"allowed (0, {limit:g}]")
 
     def encode_command(self, command: Command, counter: int) -> bytes:
         """Payload of STEERING_CMD for ``command`` (angle saturated to the signal's range)."""

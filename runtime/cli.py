@@ -169,7 +169,6 @@ def run(config: RunConfig, stop: threading.Event | None = None,
     model = load_model(model_path, config.session, stream=config.loop.stream)
     dbc = SteeringDbc(config.can.dbc_path)
     model_bus_conversion(model, dbc, config.loop)  # refuse a model the bus cannot carry, first
-    dbc.check_angle_limit(config.loop.envelope.max_angle_deg, "--max-angle-deg")
     bus_config = resolve_bus_config(config.can.interface, config.can.channel)
     stop = stop or threading.Event()
     with contextlib.ExitStack() as stack:

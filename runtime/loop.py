@@ -493,7 +493,6 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
     frame's error is in ``summary.error`` (``end_reason`` "error"). Raises ConfigError for an
     angle limit beyond what the DBC encodes (before anything is sent).
     """
-    can_tx.dbc.check_angle_limit(config.envelope.max_angle_deg)
     perception = Perception(model, runner)
     summary = RunSummary(runner=perception.runner.kind,
                          log=logger.stats if logger is not None else None)

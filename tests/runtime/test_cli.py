@@ -148,7 +148,7 @@ def test_udacity_ch2_plays_at_its_recorded_times(tmp_path, model, capsys):
                             str(mcap), "--no-images", "--fast", *PERMISSIVE],
                            unique_channel("ch2"))
     assert rc == 0, capsys.readouterr().err
-    assert len(steering) == 8
+    assert len(frame_commands(steering, read_log(mcap))) == 8
     times = [c["frame_t_ns"] for c in read_log(mcap).topic(TOPIC_COMMAND) if c["kind"] == "frame"]
     recorded = np.array(ch2_times_ns(8, gap_at=5, gap_s=0.3))
     assert times == (recorded - recorded[0]).tolist()
@@ -178,9 +178,10 @@ def test_road_wheel_model_is_converted_with_the_steering_ratio(tmp_path, capsys)
                             "--synthetic-seed", "5", "--fast", "--mcap", str(mcap),
                             "--steering-ratio", "4", *PERMISSIVE], unique_channel("rw"))
     assert rc == 0, capsys.readouterr().err
-    got = [s["STEER_ANGLE_CMD"] for s in steering[2:]]
+    got = [s["STEER_ANGLE_CMD"] for s in frame_commands(steering, read_log(mcap))[2:]]
     assert got == pytest.approx([4.0 * x for x in offline], abs=0.0051)
-    outputs = [c["input_deg"] for c in read_log(mcap).topic(TOPIC_COMMAND)][2:]
+    outputs = [c["input_deg"] for c in read_log(mcap).topic(TOPIC_COMMAND)
+               if c["kind"] == "frame"][2:]
     assert outputs == pytest.approx([4.0 * x for x in offline], abs=1e-4)
     assert replay_main([str(mcap)]) == 0
 
@@ -259,7 +260,7 @@ def test_an_angle_limit_beyond_the_dbc_is_refused(model, capsys):
     assert cli.main(["--model", str(model), "--no-mcap", "--max-angle-deg", "1000",
                      "--can-interface", "virtual"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--max-angle-deg 1000" in err and "327.67" in err
+    assert err.count("\n") == 1 and "max angle 1000 deg" in err and "327.67" in err
 
 
 @pytest.mark.parametrize("where", ["folder", "under a file", "exists"])
