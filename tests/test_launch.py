@@ -52,9 +52,11 @@ def test_every_torch_side_command_is_installed_through_a_launcher():
 @pytest.mark.parametrize("prog", sorted(ENTRIES))
 def test_each_command_runs_with_torch_or_says_it_needs_it(prog, capsys):
     if HAS_TORCH:
-        with pytest.raises(SystemExit) as exit_:
-            ENTRIES[prog](["--help"])
-        assert exit_.value.code == 0 and capsys.readouterr().out.startswith("usage: ")
+        try:  # --help: argparse exits, or a main that catches its parser's exit returns 0
+            rc = ENTRIES[prog](["--help"])
+        except SystemExit as exit_:
+            rc = exit_.code
+        assert rc == 0 and capsys.readouterr().out.startswith("usage: ")
     else:
         assert ENTRIES[prog](["--help"]) == 2
         assert capsys.readouterr().err.startswith(f"{prog}: error: needs torch")
