@@ -52,6 +52,7 @@ def test_every_torch_side_command_is_installed_through_a_launcher():
 @pytest.mark.parametrize("prog", sorted(ENTRIES))
 def test_each_command_runs_with_torch_or_says_it_needs_it(prog, capsys):
     if HAS_TORCH:
+        rc: object
         try:  # --help: argparse exits, or a main that catches its parser's exit returns 0
             rc = ENTRIES[prog](["--help"])
         except SystemExit as exit_:
