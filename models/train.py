@@ -712,7 +712,8 @@ def main(argv: list[str] | None = None) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     try:
-        check_writable_dir(config.out_dir, "--out folder")  # before any work
+        if os.environ.get("WORLD_SIZE", "1") in ("", "1"):  # under torchrun only rank 0 writes
+            check_writable_dir(config.out_dir, "--out folder")  # before any work
         summary = train(config, log)
     except StlstmError as e:
         if getattr(e, "reported_elsewhere", False):  # the same error, printed by rank 0
