@@ -38,7 +38,7 @@ def test_a_bad_value_is_refused_on_reading_naming_the_field(changes, message):
 
 def test_the_shared_fields_are_every_field_but_the_per_graph_ones():
     names = {f.name for f in dataclasses.fields(ModelContract)}
-    assert PER_GRAPH_FIELDS - names <= {"graph_sha256"}  # no stale name (issue 9's field: coming)
+    assert PER_GRAPH_FIELDS <= names  # no stale name in the per-graph list
     assert set(SPLIT_SHARED_FIELDS) == names - PER_GRAPH_FIELDS
     assert {"checkpoint_sha256", "crop_top_frac", "frame_rate_hz", "opset"} <= set(SPLIT_SHARED_FIELDS)
 
