@@ -6,6 +6,7 @@
     stlstm-run --camera /dev/video0 --duration 60
     stlstm-run --list-cameras
     stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runtime/assets/stlstm-ch2.onnx
+    stlstm-run --write-layout stlstm-layout.json   # the Foxglove / Lichtblick layout for its logs
 
 Set-up (``run``: load, open, check) and the run itself (``loop.run_loop``) are separate;
 ``main`` only parses, catches the typed errors (every ``StlstmError``: one line
@@ -42,6 +43,7 @@ from stlstm.runtime.config import (
     SourceConfig,
 )
 from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.foxglove_layout import write_layout
 from stlstm.runtime.loop import RunSummary, model_bus_conversion, run_loop
 from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
 from stlstm.runtime.model_file import load_model
@@ -67,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a V4L2 camera (default index 0); see README 'Cameras'")
     src.add_argument("--list-cameras", action="store_true",
                      help="list the V4L2 devices, their formats, sizes and rates, and exit")
+    src.add_argument("--write-layout", metavar="FILE.json",
+                     help="write the Foxglove / Lichtblick layout for stlstm-run's logs "
+                     "(README 'Viewing a run') and exit")
     src.add_argument("--video", metavar="FILE", help="a video file")
     src.add_argument("--images", metavar="DIR", help="a folder of image files, in name order")
     src.add_argument("--comma", metavar="FILE.h5|ROOT", help="comma.ai research dataset")
@@ -180,7 +185,8 @@ def run(config: RunConfig, stop: threading.Event | None = None,
         logger = None
         if config.log.path is not None:
             logger = stack.enter_context(McapLogger(
-                config.log.path, config.log, on_error=_log_failed(config.log, stop)))
+                config.log.path, config.log, on_error=_log_failed(config.log, stop),
+                can_db=dbc.db, can_channel=str(bus_config.get("channel", ""))))
             logger.add_metadata(METADATA_CONFIG, {**config.to_flat(), "json": config.to_json(),
                                                   "can.resolved": str(bus_config)})
             if source.metadata():
@@ -234,6 +240,12 @@ def main(argv: list[str] | None = None) -> int:
         cameras = list_cameras()
         print(format_camera_list(cameras) if cameras else f"{PROG}: {format_camera_list([])}")
         return 0 if cameras else 1
+    if args.write_layout is not None:
+        try:
+            print(f"{PROG}: wrote {write_layout(args.write_layout)}")
+        except OSError as exc:
+            return fail(PROG, f"{args.write_layout}: {exc.strerror or exc}")
+        return 0
     try:
         config = config_from_args(args)
         with stop_on_signals() as stop:

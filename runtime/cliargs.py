@@ -21,18 +21,60 @@ from pathlib import Path
 from typing import NoReturn
 
 from stlstm.runtime.config import Range
-from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.contract import package_version
+from stlstm.runtime.errors import EXIT_ERROR, StlstmError, exit_with
+
+EXIT_FAILURE = 1  # the work could not start or failed (the message says why)
+EXIT_USAGE = 2  # a bad flag or value (argparse's own status)
 
 
 class OutputPathError(StlstmError, OSError):
     """An output path that cannot be written (the message names it and why)."""
 
 
+class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """``--help`` with every flag's default (``(default: 2)``) unless its help says it already
+    or there is none to say (no default, a plain switch); descriptions keep their line breaks."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or "default:" in text or "(default " in text:
+            return text
+        if default is None or default is False or default is argparse.SUPPRESS or \
+                action.nargs == 0 or isinstance(default, (list, tuple)) and not default:
+            return text
+        return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
+
+
+def help_formatter() -> type[argparse.HelpFormatter]:
+    """The help formatter of every stlstm command (a ``formatter_class``)."""
+    return DefaultsHelpFormatter
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """``--version``: ``PROG stlstm X.Y.Z`` (the installed package's version)."""
+    parser.add_argument("--version", action="version",
+                        version=f"%(prog)s (stlstm {package_version()})",
+                        help="print the version and exit")
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse, with an error as one line on stderr (``--help`` shows the usage)."""
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def key_value(text: str) -> tuple[str, str]:
+    """An argparse ``type``: ``KEY=VALUE`` as ``(KEY, VALUE)``; KEY a python identifier (a
+    backend option name, as python-can's ``--bus-kwargs`` takes them)."""
+    key, sep, value = text.partition("=")
+    key = key.strip().replace("-", "_")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE (KEY a name such as "
+                                         f"receive_own_messages)")
+    return key, value
 
 
 def ranged(allowed: Range) -> Callable[[str], float | int]:
@@ -102,7 +144,8 @@ def _why(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 
-def fail(prog: str, message: str) -> int:
+def fail(prog: str, message: str, status: int = EXIT_ERROR) -> int:
     """``exit_with`` for a message that is not an exception of ours (a summary's error, a
-    python-can error's text): one line on stderr, the exit status 2."""
-    return exit_with(prog, StlstmError(message))
+    python-can error's text): one line on stderr; returns ``status`` (default 2)."""
+    exit_with(prog, StlstmError(message))
+    return status

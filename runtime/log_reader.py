@@ -7,6 +7,10 @@ topics to dicts, Foxglove topics to their protobuf messages), one chunk in memor
 come before the first message in our files (the recorder writes them first in every file):
 ``LogReader.metadata`` holds those read so far, :func:`read_metadata` reads just them.
 
+JSON messages leave out a field that has no value (``log_schema``: the viewers' subset has no
+``null``); the reader gives every field the topic's schema declares, None where it was left
+out, so code reading a log sees the same keys in every message.
+
 A file that ends early (a killed process, a full disk) is not an error: the reader stops at
 the last complete record and sets ``truncated``. A file that is damaged inside (a chunk whose
 CRC or compression is wrong, a record that does not parse) raises :class:`LogReadError` with
@@ -16,7 +20,9 @@ one line naming the file and how far it got. :func:`read_log` loads a whole log 
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 import struct
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
@@ -27,7 +33,7 @@ import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from stlstm.runtime.errors import StlstmError
@@ -58,7 +64,8 @@ class LogReader:
 
     ``topics``: keep only these (None: all); ``skip_topics``: never decode these (replay skips
     the JPEGs). After iteration ``truncated`` says whether the file ended early and
-    ``messages_read`` how many messages it yielded.
+    ``messages_read`` how many messages it yielded. :meth:`records` gives the raw records
+    instead (``stlstm-log recover`` copies them).
     """
 
     def __init__(self, path: str | Path, topics: Collection[str] | None = None,
@@ -69,6 +76,7 @@ class LogReader:
         self.metadata: dict[str, dict[str, str]] = {}
         self.truncated = False
         self.messages_read = 0
+        self.good_bytes = 0
         self._file: BinaryIO | None = None
 
     def __enter__(self) -> Self:
@@ -84,10 +92,26 @@ class LogReader:
             self._file = None
 
     def __iter__(self) -> Iterator[LogMessage]:
-        if self._file is None:
-            raise RuntimeError("LogReader: iterate inside its `with` block")
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
+        for record in self.records():
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                message = self._message(record, channels, schemas)
+                if message is not None:
+                    self.messages_read += 1
+                    yield message
+
+    def records(self) -> Iterator[McapRecord]:
+        """Every record of the file as mcap parses it (header, schemas, channels, messages,
+        metadata, attachments...; a chunk's records one by one), stopping at the end or at the
+        last complete record (``truncated``); ``good_bytes``: how far the file is whole.
+        Metadata records also land in ``metadata``. Raises LogReadError for damage inside."""
+        if self._file is None:
+            raise RuntimeError("LogReader: iterate inside its `with` block")
         records = StreamReader(self._file, validate_crcs=True,
                                record_size_limit=RECORD_SIZE_LIMIT).records
         while True:
@@ -101,22 +125,20 @@ class LogReader:
             except InvalidMagic:
                 raise LogReadError(f"{self.path}: not a readable MCAP file (no MCAP magic)"
                                    ) from None
-            except (McapError, DecodeError, ValueError, KeyError, struct.error, EOFError,
-                    MemoryError, RuntimeError) as exc:
+            except (struct.error, EOFError) as exc:
+                if self._at_end():  # a record cut by the end of the file: mcap reads short
+                    self.truncated = True
+                    return
+                raise LogReadError(self._damaged(exc)) from None
+            except (McapError, DecodeError, ValueError, KeyError, MemoryError,
+                    RuntimeError) as exc:
                 raise LogReadError(self._damaged(exc)) from None
             except Exception as exc:  # noqa: BLE001 - a decompressor's own error type
                 raise LogReadError(self._damaged(exc)) from None
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Metadata):
+            self.good_bytes = self._file.tell()
+            if isinstance(record, Metadata):
                 self.metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Message):
-                message = self._message(record, channels, schemas)
-                if message is not None:
-                    self.messages_read += 1
-                    yield message
+            yield record
 
     def _message(self, record: Message, channels: dict[int, Channel],
                  schemas: dict[int, Schema]) -> LogMessage | None:
@@ -134,6 +156,10 @@ class LogReader:
                                f"decode: {exc}") from None
         return LogMessage(topic, record.log_time, value)
 
+    def _at_end(self) -> bool:
+        f = self._file
+        return f is not None and not f.closed and f.tell() >= os.fstat(f.fileno()).st_size
+
     def _damaged(self, exc: BaseException) -> str:
         where = self._file.tell() if self._file is not None and not self._file.closed else "?"
         return (f"{self.path}: damaged MCAP data near byte {where} after "
@@ -142,10 +168,30 @@ class LogReader:
 
 def _decode(channel: Channel, schema: Schema | None, data: bytes) -> Any:
     if channel.message_encoding == "json":
-        return json.loads(data)
+        value = json.loads(data)
+        if isinstance(value, dict):
+            for name in _json_fields(schema):  # a field left out (no value) reads as None
+                value.setdefault(name, None)
+        return value
     if schema is not None and schema.name in _PROTO_BY_SCHEMA:
         return _PROTO_BY_SCHEMA[schema.name].FromString(data)
     return data
+
+
+@functools.lru_cache(maxsize=256)
+def _schema_fields(encoding: str, data: bytes) -> tuple[str, ...]:
+    if encoding != "jsonschema":
+        return ()
+    try:
+        props = json.loads(data).get("properties", {})
+    except (ValueError, AttributeError):
+        return ()
+    return tuple(props) if isinstance(props, dict) else ()
+
+
+def _json_fields(schema: Schema | None) -> tuple[str, ...]:
+    """The top-level properties a JSON topic's schema declares."""
+    return () if schema is None else _schema_fields(schema.encoding, schema.data)
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:

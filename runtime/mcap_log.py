@@ -10,9 +10,13 @@ step unless said otherwise):
 - ``/control/command`` JSON, one per command: why it was due (``kind``: frame, deadline, error,
   end; ``t_mono_ns``: the bus time of the decision), the frame's identity and capture time,
   the faults perception or the deadline gave (``tick_faults``), which runner stage failed,
-  what the envelope got and the command it gave (angle, active, state, faults), whether its
-  frames went out, and the controller's state before it (``before``): the replay record.
-- ``/can/tx``         JSON, schema ``stlstm.CanFrame`` (Foxglove has none): every frame sent.
+  what the envelope got and the command it gave (angle, active, state, faults), the clamp it
+  applied (``clamp_min_deg``/``clamp_max_deg``), whether its frames went out, and the
+  controller's state before it (``before``): the replay record.
+- ``/can/tx``         JSON, schema ``stlstm.CanFrame`` (Foxglove has none): every frame sent,
+  raw, with its channel and send time; ``/can/<MESSAGE>`` (``/can/STEERING_CMD``,
+  ``/can/STEERING_STATUS``): the same frame decoded with the DBC, signals by name
+  (``stlstm.runtime.can_topics``).
 - ``/timing``         JSON: a frame's per-stage durations (ns, ``time.monotonic_ns()``) and
   latency, written once its streaming tail has run (so after its command's records).
 - ``/status``         JSON: state, faults, frames, drops, CAN errors, log records dropped.
@@ -24,12 +28,17 @@ step unless said otherwise):
   ``stlstm-run``.
 
 Clocks: every message's log time is ``time.time_ns()`` (UNIX epoch) when it was logged, and so
-are the publish time and the ``timestamp`` of Foxglove messages, except for the two image topics:
-there both are the frame's capture time (``Frame.capture_ns``, a camera's driver timestamp) on
-the UNIX epoch, through one monotonic-to-epoch offset taken when the file is opened (so the
-capture times keep their exact spacing). Times inside the JSON bodies name their clock
+are the publish time and the ``timestamp`` of Foxglove messages, except for the image and CAN
+topics. The two image topics carry the frame's capture time (``Frame.capture_ns``, a camera's
+driver timestamp) as ``timestamp`` and publish time; the CAN topics carry each frame's own send
+time (``SentFrame.t_ns``, taken right after ``send``) as log and publish time. Both are
+monotonic, put on the UNIX epoch through one monotonic-to-epoch offset taken when the file is
+opened (so they keep their exact spacing). Times inside the JSON bodies name their clock
 (``frame_t_ns``: the source's, ``*_ns`` durations and ``t_mono_ns``: monotonic).
-Non-finite numbers are written as ``null`` (JSON has no NaN).
+
+Schemas: every JSON topic's schema is in the subset Foxglove and Lichtblick parse
+(``stlstm.runtime.log_schema``: one type per field, no ``null``, no union); a value that does
+not exist (a NaN output, no failed stage) is left out of the message.
 
 **Off the control path.** ``log_step`` / ``log_event`` / ``add_metadata`` only put an item on
 a bounded queue (``LogConfig.queue_records`` items) and return at once; a writer thread encodes
@@ -72,6 +81,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
 
+import cantools
 import cv2
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -81,9 +91,21 @@ from google.protobuf.message import Message as ProtoMessage
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from stlstm.runtime.config import LogConfig
+from stlstm.runtime.can_topics import TOPIC_CAN_TX, CanTopics
+from stlstm.runtime.config import DEFAULT_DBC_PATH, LogConfig
 from stlstm.runtime.contract import package_version
 from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.log_schema import (
+    boolean,
+    compact,
+    encode_schema,
+    finite_or_none,
+    integer,
+    message_schema,
+    number,
+    obj,
+    string,
+)
 from stlstm.runtime.realtime import set_thread_priority
 
 if TYPE_CHECKING:
@@ -96,7 +118,6 @@ TOPIC_IMAGE = "/camera/image"
 TOPIC_MODEL_INPUT = "/model/input"
 TOPIC_MODEL_OUTPUT = "/model/output"
 TOPIC_COMMAND = "/control/command"
-TOPIC_CAN_TX = "/can/tx"
 TOPIC_TIMING = "/timing"
 TOPIC_STATUS = "/status"
 TOPIC_LOG = "/log"
@@ -110,9 +131,18 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
 _LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}
 
-# JSON schemas: plain numeric fields, so Foxglove plots them.
-_NUM, _INT, _BOOL, _STR = ({"type": ["number", "null"]}, {"type": "integer"},
-                           {"type": "boolean"}, {"type": "string"})
+# JSON schemas: one plain type per field (``log_schema``), so Foxglove and Lichtblick parse and
+# plot them; a value that does not exist is an absent field (the _OPTIONAL ones), never null.
+_NUM, _INT, _BOOL, _STR = number(), integer(), boolean(), string()
+# ``before``: the controller's state before the decision (``Controller.snapshot``); replay
+# restores it. ``last_t_ns`` is absent before the first command.
+_BEFORE = obj({"state": integer("envelope state (STEERING_STATUS.STATE)"),
+               "angle_deg": number("the rate limiter's angle [deg]"),
+               "good_frames": integer("good frames towards going active again"),
+               "last_t_ns": integer("the previous command's bus time (monotonic ns)"),
+               "pending": integer("fault bits carried into the next decision")},
+              "the controller's state before this decision",
+              required=["state", "angle_deg", "good_frames", "pending"])
 _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     TOPIC_MODEL_OUTPUT: ("stlstm.ModelOutput", {
         "seq": _INT, "frame_index": _INT, "frame_t_ns": _INT, "steering_deg": _NUM,
@@ -120,14 +150,12 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     TOPIC_COMMAND: ("stlstm.Command", {
         "seq": _INT, "kind": _STR, "t_mono_ns": _INT, "capture_ns": _INT, "tick_faults": _INT,
         "frame_index": _INT, "frame_t_ns": _INT, "starts_sequence": _BOOL,
-        "dropped_since_last": _INT, "inference_error": {"type": ["string", "null"]},
+        "dropped_since_last": _INT, "inference_error": _STR,
         "tail_failed_before": _BOOL, "input_deg": _NUM, "input_faults": _INT,
-        "angle_deg": _NUM, "active": _INT, "state": _INT, "state_name": _STR, "faults": _INT,
+        "angle_deg": _NUM, "clamp_min_deg": _NUM, "clamp_max_deg": _NUM, "active": _INT,
+        "state": _INT, "state_name": _STR, "faults": _INT,
         "can_sent": _BOOL, "status_sent": _BOOL, "sent_mono_ns": _INT,
-        "before": {"type": "object"}}),
-    TOPIC_CAN_TX: ("stlstm.CanFrame", {
-        "t_mono_ns": _INT, "id": _INT, "name": _STR, "dlc": _INT,
-        "data": {"type": "array", "items": _INT}, "data_hex": _STR}),
+        "before": _BEFORE}),
     TOPIC_TIMING: ("stlstm.StepTiming", {
         "seq": _INT, "frame_index": _INT, "wait_ns": _INT, "preprocess_ns": _INT,
         "infer_ns": _INT, "handoff_ns": _INT, "envelope_ns": _INT, "can_ns": _INT,
@@ -137,8 +165,28 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "dropped_total": _INT, "dropped_since_last": _INT, "can_errors": _INT,
         "can_reopens": _INT, "log_dropped": _INT, "latency_ms": _NUM}),
 }
+_OPTIONAL: dict[str, set[str]] = {  # fields absent when there is no value
+    TOPIC_MODEL_OUTPUT: {"steering_deg"},
+    TOPIC_COMMAND: {"input_deg", "inference_error", "angle_deg", "clamp_min_deg",
+                    "clamp_max_deg"},
+    TOPIC_TIMING: {"latency_ms"},
+    TOPIC_STATUS: {"latency_ms"},
+}
+_DESCRIPTIONS = {
+    TOPIC_MODEL_OUTPUT: "The model's raw output for one frame (deg, the DBC's angle).",
+    TOPIC_COMMAND: "One steering command: why it was due, the envelope's inputs and output.",
+    TOPIC_TIMING: "One frame's stage durations (ns, monotonic clock) and latency.",
+    TOPIC_STATUS: "The runtime's status after one command.",
+}
 _PROTO_TOPICS: dict[str, type[ProtoMessage]] = {
     TOPIC_IMAGE: CompressedImage, TOPIC_MODEL_INPUT: RawImage, TOPIC_LOG: Log}
+
+
+def json_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
+    """topic -> (schema name, JSON schema) of the step topics (the CAN ones: ``can_topics``)."""
+    return {topic: (name, message_schema(name, _DESCRIPTIONS.get(topic, name), props,
+                                         _OPTIONAL.get(topic, ())))
+            for topic, (name, props) in _JSON_SCHEMAS.items()}
 
 
 PROTO_TOPICS = _PROTO_TOPICS  # topic -> protobuf class (the reader decodes with it)
@@ -177,6 +225,17 @@ def open_new_file(path: Path) -> BinaryIO:
     """Create ``path`` exclusively for writing (raises FileExistsError if it exists)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     return os.fdopen(fd, "wb")
+
+
+def open_new_output(path: Path, error: Callable[[str], Exception]) -> BinaryIO:
+    """:func:`open_new_file` for a command's output (a recovered log, a candump file): an
+    existing file or one that cannot be created raises ``error(one line)``."""
+    try:
+        return open_new_file(path)
+    except FileExistsError:
+        raise error(f"{path}: exists; choose a new file") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot create: {exc.strerror or exc}") from None
 
 
 def free_bytes(folder: Path) -> int:
@@ -236,7 +295,9 @@ class McapLogger:
 
     ``opener(path)`` creates a file for writing (default: exclusively); ``free_bytes(folder)``
     measures free space; ``on_error(message)`` is told once, from the writer thread, that
-    logging stopped. Raises LogSetupError from ``__enter__``.
+    logging stopped. ``can_db``: the DBC whose messages get a decoded topic each (default: the
+    shipped one); ``can_channel``: the bus channel the frames go out on (recorded with each).
+    Raises LogSetupError from ``__enter__``.
     """
 
     def __init__(self, path: str | Path, config: LogConfig,
@@ -244,10 +305,15 @@ class McapLogger:
                  mono_ns: Callable[[], int] = time.monotonic_ns,
                  opener: Callable[[Path], BinaryIO] = open_new_file,
                  free_bytes: Callable[[Path], int] = free_bytes,
-                 on_error: Callable[[str], None] | None = None) -> None:
+                 on_error: Callable[[str], None] | None = None,
+                 can_db: cantools.database.can.Database | None = None,
+                 can_channel: str = "") -> None:
         self.path = Path(path)
         self.config = config
         self._clock_ns, self._mono_ns = clock_ns, mono_ns
+        self._can = CanTopics(can_db if can_db is not None else _shipped_dbc())
+        self.can_channel = can_channel
+        self._clamp_deg = math.nan  # the envelope's clamp (add_metadata: the loop's config)
         self._opener, self._free_bytes, self._on_error = opener, free_bytes, on_error
         self._queue = _Queue(config.queue_records)
         self._thread: threading.Thread | None = None
@@ -305,6 +371,8 @@ class McapLogger:
         record = {k: str(v) for k, v in data.items()}
         if self._metadata.get(name) == record:
             return
+        if name == METADATA_LOOP:  # the envelope's clamp, logged with every command
+            self._clamp_deg = _clamp_from(record)
         self._metadata[name] = record
         self._queue.put(("metadata", name, record), force=True)
 
@@ -467,9 +535,8 @@ class McapLogger:
                                        compression=_COMPRESSION[self.config.compression])
         writer.start(profile="", library=f"stlstm {package_version()}")
         self._channels = {}
-        for topic, (name, props) in _JSON_SCHEMAS.items():
-            schema = {"title": name, "type": "object", "properties": props}
-            sid = writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+        for topic, (name, schema) in {**json_schemas(), **self._can.schemas()}.items():
+            sid = writer.register_schema(name, "jsonschema", encode_schema(schema))
             self._channels[topic] = writer.register_channel(topic, "json", sid)
         for topic, cls in _PROTO_TOPICS.items():
             fds = build_file_descriptor_set(cls).SerializeToString()
@@ -517,10 +584,15 @@ class McapLogger:
         self._write(TOPIC_LOG, msg.SerializeToString(), t_ns)
 
     def _write_step(self, rec: StepRecord, t_ns: int) -> None:
-        """Everything about one command (see the module doc for the topics)."""
+        """Everything about one command (see the module doc for the topics).
+
+        Publish times: the images, their frame's capture time; the model output and the
+        command, the decision's bus time; the status, its frame's send time (else the
+        decision's); the CAN topics, each frame's send time (``_log_can``)."""
         tick, decision, percept = rec.tick, rec.decision, rec.percept
         cmd = decision.command
         frame = percept.frame if percept is not None else None
+        decided_ns = self._epoch_ns(tick.t_ns)
         if percept is not None:
             frame = percept.frame
             capture = frame.capture_ns  # the images carry the frame's capture time (epoch)
@@ -530,8 +602,8 @@ class McapLogger:
             self._log_raw(percept.model_input, rec.color_order, t_ns, stamp_ns)
             self._json(TOPIC_MODEL_OUTPUT, t_ns, {
                 "seq": rec.seq, "frame_index": frame.index, "frame_t_ns": frame.t_ns,
-                "steering_deg": _num(percept.angle_deg), "valid": percept.valid,
-                "runner": rec.runner})
+                "steering_deg": finite_or_none(percept.angle_deg), "valid": percept.valid,
+                "runner": rec.runner}, decided_ns)
         self._json(TOPIC_COMMAND, t_ns, {
             "seq": rec.seq, "kind": tick.kind, "t_mono_ns": tick.t_ns,
             "capture_ns": tick.capture_ns, "tick_faults": int(tick.faults),
@@ -541,23 +613,33 @@ class McapLogger:
             "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
             "inference_error": percept.inference_error if percept is not None else None,
             "tail_failed_before": bool(percept is not None and percept.tail_failed_before),
-            "input_deg": _num(decision.input_deg), "input_faults": int(decision.input_faults),
-            "angle_deg": _num(cmd.angle_deg), "active": int(cmd.active), "state": int(cmd.state),
+            "input_deg": finite_or_none(decision.input_deg),
+            "input_faults": int(decision.input_faults),
+            "angle_deg": finite_or_none(cmd.angle_deg),
+            "clamp_min_deg": finite_or_none(-self._clamp_deg),
+            "clamp_max_deg": finite_or_none(self._clamp_deg),
+            "active": int(cmd.active), "state": int(cmd.state),
             "state_name": cmd.state.name, "faults": int(cmd.faults),
             "can_sent": rec.command_tx.ok, "status_sent": rec.status_tx.ok,
             "sent_mono_ns": rec.command_tx.frame.t_ns if rec.command_tx.frame is not None else 0,
-            "before": rec.before})
+            "before": compact(rec.before)}, decided_ns)
         for tx in (rec.command_tx, rec.status_tx):
             if tx is not None and tx.frame is not None:
-                self._log_can(tx.frame, t_ns)
+                self._log_can(tx.frame)
+        status_frame = rec.status_tx.frame if rec.status_tx is not None else None
         self._json(TOPIC_STATUS, t_ns, {
             "seq": rec.seq, "state": int(cmd.state), "state_name": cmd.state.name,
             "faults": int(cmd.faults), "frames": rec.frames, "dropped_total": rec.dropped_total,
             "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
             "can_errors": rec.can_errors, "can_reopens": rec.can_reopens,
-            "log_dropped": rec.log_dropped, "latency_ms": _num(rec.latency_ns / 1e6)})
+            "log_dropped": rec.log_dropped, "latency_ms": finite_or_none(rec.latency_ns / 1e6)},
+            self._epoch_ns(status_frame.t_ns) if status_frame is not None else decided_ns)
         for level, text in rec.events:
             self._write_event(t_ns, level, text)
+
+    def _epoch_ns(self, mono_ns: int) -> int:
+        """A ``time.monotonic_ns()`` reading on the UNIX epoch (this file's one offset)."""
+        return mono_ns + self._epoch_minus_mono_ns
 
     def _write_timing(self, t_ns: int, seq: int, timings: StepTimings) -> None:
         self._json(TOPIC_TIMING, t_ns, {"seq": seq, **timings.as_dict()})
@@ -577,13 +659,18 @@ class McapLogger:
         msg.timestamp.FromNanoseconds(stamp_ns)
         self._write(TOPIC_MODEL_INPUT, msg.SerializeToString(), t_ns, stamp_ns)
 
-    def _log_can(self, frame: SentFrame, t_ns: int) -> None:
-        self._json(TOPIC_CAN_TX, t_ns, {
-            "t_mono_ns": frame.t_ns, "id": frame.arbitration_id, "name": frame.name,
-            "dlc": len(frame.data), "data": list(frame.data), "data_hex": frame.data.hex()})
+    def _log_can(self, frame: SentFrame) -> None:
+        """The frame raw (``/can/tx``) and decoded (``/can/<MESSAGE>``), at its send time."""
+        sent_ns = self._epoch_ns(frame.t_ns)
+        self._json(TOPIC_CAN_TX, sent_ns, self._can.raw(frame, sent_ns, self.can_channel))
+        decoded = self._can.decoded(frame, sent_ns, self.can_channel)
+        if decoded is not None:
+            self._json(decoded[0], sent_ns, decoded[1])
 
-    def _json(self, topic: str, t_ns: int, body: dict[str, Any]) -> None:
-        self._write(topic, json.dumps(body, allow_nan=False).encode(), t_ns)
+    def _json(self, topic: str, t_ns: int, body: dict[str, Any],
+              publish_ns: int | None = None) -> None:
+        """A JSON message; None values are left out (an absent field: ``log_schema``)."""
+        self._write(topic, json.dumps(compact(body), allow_nan=False).encode(), t_ns, publish_ns)
 
     def _write(self, topic: str, data: bytes, t_ns: int, publish_ns: int | None = None) -> None:
         self._file_writer().add_message(self._channels[topic], log_time=t_ns, data=data,
@@ -592,7 +679,15 @@ class McapLogger:
         self.stats.messages += 1
 
 
-def _num(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
+def _shipped_dbc() -> cantools.database.can.Database:
+    db = cantools.database.load_file(str(DEFAULT_DBC_PATH))
+    assert isinstance(db, cantools.database.can.Database)  # the repository's own file
+    return db
 
 
+def _clamp_from(loop_config: dict[str, str]) -> float:
+    """``envelope.max_angle_deg`` of a flattened ``LoopConfig`` (NaN when it has none)."""
+    try:
+        return float(json.loads(loop_config.get("envelope.max_angle_deg", "NaN")))
+    except (TypeError, ValueError):
+        return math.nan

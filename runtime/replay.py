@@ -45,7 +45,8 @@ from pathlib import Path
 
 from stlstm.runtime.angle import AngleError, bus_conversion_for_signal
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
-from stlstm.runtime.cliargs import OneLineParser, ranged
+from stlstm.runtime.candump import export_candump
+from stlstm.runtime.cliargs import EXIT_FAILURE, OneLineParser, add_version, ranged
 from stlstm.runtime.config import (
     DEFAULT_DBC_PATH,
     THREADS,
@@ -297,6 +298,7 @@ def _diff(a: float | None, b: float | None) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    add_version(p)
     p.add_argument("log", help="an MCAP file written by stlstm-run")
     p.add_argument("--model", help="model to replay with (default: the one the log names)")
     p.add_argument("--dbc", help="DBC to decode /can/tx with (default: the one the run used)")
@@ -304,6 +306,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"largest allowed difference in degrees (default {DEFAULT_TOL_DEG})")
     p.add_argument("--threads", type=ranged(THREADS), default=2,
                    help="onnxruntime intra-op threads")
+    p.add_argument("--candump", metavar="OUT.log",
+                   help="instead of replaying, write the run's CAN frames as a candump -L log "
+                   "(for canplayer / python -m can.player; = stlstm-log candump LOG OUT.log)")
     return p
 
 
@@ -323,6 +328,13 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
+    if args.candump is not None:
+        try:
+            print(f"{PROG}: {export_candump(args.log, args.candump).format()}")
+        except StlstmError as exc:
+            exit_with(PROG, exc)
+            return EXIT_FAILURE
+        return 0
     try:
         metadata = read_metadata(args.log)
         path = args.model or model_path_from_log(metadata)

@@ -122,11 +122,16 @@ def test_missing_steps_are_resumed_from_the_logged_controller_state(logged_run):
     mcap, model = logged_run
     log = read_log(mcap)
     seqs = [c["seq"] for c in log.topic(TOPIC_COMMAND)]
-    # a step's messages share its log time: drop steps 8-10, as if the writer had
-    gone = {m.log_time_ns for m in log if m.topic == TOPIC_COMMAND and 8 <= m.value["seq"] <= 10}
+    # a step's messages share its log time, but for its CAN frames, logged at their own send
+    # time: after the previous step was logged, before it was. Drop steps 8-10, as if the
+    # writer had.
+    logged = {m.value["seq"]: m.log_time_ns for m in log if m.topic == TOPIC_COMMAND}
+    gone = {logged[seq] for seq in (8, 9, 10)}
+    sent_gone = range(logged[7] + 1, logged[10] + 1)
     kept = LogContents(metadata=log.metadata)
     for message in log:
-        if message.log_time_ns not in gone:
+        on_can = message.topic.startswith("/can/")
+        if not (message.log_time_ns in sent_gone if on_can else message.log_time_ns in gone):
             kept.add(message)
     result = replay(kept, model, DBC)
     assert result.resumed and result.resumed[0] == "seq 11 after 7"
