@@ -76,6 +76,7 @@ from stlstm.models.checkpoint import (
 )
 from stlstm.models.registry import UnknownModelError
 from stlstm.models.stlstm import STLSTM
+from stlstm.runtime.cliargs import add_version
 from stlstm.runtime.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
@@ -498,6 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
+    add_version(p)
     p.add_argument("checkpoint", type=Path, help="a stlstm checkpoint (stlstm-train's best.ckpt)")
     p.add_argument("-o", "--output", type=Path, required=True, help="MODEL.onnx to write")
     p.add_argument("--data", help="data spec for real parity clips and INT8 calibration/validation "

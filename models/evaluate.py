@@ -43,7 +43,13 @@ from stlstm.models.metrics import (
 )
 from stlstm.models.plots import plot_comparison, stretch_indices
 from stlstm.runtime.angle import AngleConvention, AngleError, conversion_factor
-from stlstm.runtime.cliargs import OneLineParser, OutputPathError, check_writable_file, ranged
+from stlstm.runtime.cliargs import (
+    OneLineParser,
+    OutputPathError,
+    add_version,
+    check_writable_file,
+    ranged,
+)
 from stlstm.runtime.config import Range
 from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
 from stlstm.runtime.data.clips import clip_refs, split_train_val
@@ -257,6 +263,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description="Compare checkpoints on the same clips of a data spec: RMSE, MAE and error "
         "standard deviation in degrees, with the zero predictor as baseline.",
     )
+    add_version(p)
     p.add_argument("checkpoints", nargs="+", metavar="CKPT")
     p.add_argument("--data", required=True, metavar="SPEC",
                    help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")

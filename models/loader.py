@@ -32,6 +32,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
+from stlstm.runtime.cliargs import add_version
 from stlstm.runtime.errors import StlstmError, exit_with
 
 DEFAULT_PREFETCH_BATCHES = 2
@@ -147,6 +148,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "the files, nothing cached) for a few worker counts; with --step, the model's training "
         "step next to it.",
     )
+    add_version(p)
     p.add_argument("--data", required=True, metavar="SPEC",
                    help="synthetic[:N[:SEED]], udacity:PATH or comma:PATH")
     p.add_argument("--model", default="stlstm")

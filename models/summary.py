@@ -28,7 +28,7 @@ from stlstm.models.registry import (
     model_spec,
 )
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.cliargs import OneLineParser, OutputPathError, check_writable_file
+from stlstm.runtime.cliargs import OneLineParser, OutputPathError, add_version, check_writable_file
 from stlstm.runtime.errors import StlstmError, exit_with
 
 BYTES_PER_FP32 = 4
@@ -168,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         description="Parameters, MACs per clip (and per frame of the streaming split) and fp32 "
         "weight size of every model preset.",
     )
+    add_version(parser)
     parser.add_argument("--model", action="append", help="only this model (repeatable)")
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     try:

@@ -78,7 +78,13 @@ from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
 from stlstm.models.plots import plot_prediction, stretch_indices
 from stlstm.models.registry import build_model, model_spec
 from stlstm.models.step import train_step
-from stlstm.runtime.cliargs import OneLineParser, OutputPathError, check_writable_dir, ranged
+from stlstm.runtime.cliargs import (
+    OneLineParser,
+    OutputPathError,
+    add_version,
+    check_writable_dir,
+    ranged,
+)
 from stlstm.runtime.config import SEED, Range
 from stlstm.runtime.contract import package_version
 from stlstm.runtime.data.base import Drive, label_convention
@@ -624,6 +630,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         description="Train a steering model (MSE, Adam) on a data spec; checkpoints, metrics.json "
         "and val_plot.png land in --out. Runs as it is under torchrun (one process per rank).",
     )
+    add_version(p)
     p.add_argument("--model", required=True, help="stlstm, hotz or pilotnet")
     p.add_argument("--preset", help="model preset (default: stlstm edge, hotz/pilotnet paper)")
     p.add_argument("--data", required=True, metavar="SPEC",

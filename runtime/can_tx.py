@@ -4,7 +4,10 @@
 4-bit rolling COUNTER (+1 mod 16 per frame actually put on the bus, per message ID) and a
 CHECKSUM byte: **CRC-8/SAE-J1850** (polynomial 0x1D, initial value 0xFF, final XOR 0xFF, not
 reflected; check value 0x4B for b"123456789") over all the message's data bytes with the
-CHECKSUM byte set to 0x00 — :func:`crc8_j1850`, documented in the DBC's comments too.
+CHECKSUM byte set to 0x00 — :func:`crc8_j1850` (``crccheck``'s ``Crc8SaeJ1850``), documented
+in the DBC's comments too. A DBC given with ``--dbc`` must have both messages with every signal
+the runtime sets or reads (:class:`SteeringDbc` checks names and layout, one line naming what is
+wrong).
 
 :class:`CanSender` only ever sends IDs defined in the DBC (anything else raises), and bus
 trouble (``can.CanOperationError``, ``OSError``: interface down, buffer full) never escapes it:
@@ -26,6 +29,7 @@ from typing import TYPE_CHECKING
 
 import can
 import cantools
+from crccheck.crc import Crc8SaeJ1850
 
 from stlstm.runtime.config import (
     DEFAULT_CAN_CHANNEL,
@@ -59,13 +63,10 @@ class ChecksumError(StlstmError, ValueError):
 
 
 def crc8_j1850(data: bytes) -> int:
-    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, MSB first. 0x4B for b"123456789"."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, MSB first. 0x4B for b"123456789"
+    (crccheck's implementation: about the cost of the bit loop it replaced, ~12 us a frame,
+    ``tools/log_cost.py``)."""
+    return int(Crc8SaeJ1850.calc(data))
 
 
 class SteeringDbc:
@@ -76,12 +77,16 @@ class SteeringDbc:
         try:
             db = cantools.database.load_file(str(self.path))
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
-            raise CanSetupError(f"{self.path}: cannot load the DBC: {exc}") from None
+            why = " ".join(str(exc).split())  # cantools' messages span lines
+            raise CanSetupError(f"{self.path}: cannot load the DBC: {why}") from None
         if not isinstance(db, cantools.database.can.Database):
             raise CanSetupError(f"{self.path}: not a CAN database (found {type(db).__name__})")
         self.db = db
-        self.command = db.get_message_by_name(COMMAND_MESSAGE)
-        self.status = db.get_message_by_name(STATUS_MESSAGE)
+        self.command = _needed_message(self.path, db, COMMAND_MESSAGE)
+        self.status = _needed_message(self.path, db, STATUS_MESSAGE)
+        if self.command.frame_id == self.status.frame_id:
+            raise CanSetupError(f"{self.path}: {COMMAND_MESSAGE} and {STATUS_MESSAGE} share "
+                                f"the ID 0x{self.command.frame_id:X}")
         # The commanded angle: its quantity, unit and sign are the DBC's (stlstm.runtime.angle).
         self.angle_signal = self.command.get_signal_by_name(ANGLE_SIGNAL)
         self.allowed_ids = frozenset(m.frame_id for m in db.messages)
@@ -145,6 +150,40 @@ def _signal_range(message: cantools.database.Message, name: str) -> tuple[float,
     return float(sig.minimum), float(sig.maximum)
 
 
+# What the runtime sets or reads in each message: signal -> its bit length (None: any).
+NEEDED_SIGNALS: dict[str, dict[str, int | None]] = {
+    COMMAND_MESSAGE: {"STEER_ANGLE_CMD": None, "STEER_ACTIVE": None, COUNTER_SIGNAL: 4,
+                      CHECKSUM_SIGNAL: 8},
+    STATUS_MESSAGE: {"STATE": None, "FAULTS": 8, "FAULTS_EXT": 8, "LATENCY_MS": None,
+                     "DROPPED_FRAMES": None, COUNTER_SIGNAL: 4, CHECKSUM_SIGNAL: 8},
+}
+
+
+def _needed_message(path: Path, db: cantools.database.Database,
+                    name: str) -> cantools.database.Message:
+    """Message ``name`` of the DBC, with the signals and layout the runtime needs."""
+    try:
+        message = db.get_message_by_name(name)
+    except KeyError:
+        found = ", ".join(m.name for m in db.messages) or "none"
+        raise CanSetupError(f"{path}: no message {name} (the runtime sends it; found: "
+                            f"{found})") from None
+    where = f"{path}: {name} (0x{message.frame_id:X})"
+    if message.is_extended_frame or message.frame_id > 0x7FF:
+        raise CanSetupError(f"{where}: must be a standard 11-bit ID (the runtime sends "
+                            f"standard frames)")
+    signals = {s.name: s for s in message.signals}
+    missing = [n for n in NEEDED_SIGNALS[name] if n not in signals]
+    if missing:
+        raise CanSetupError(f"{where}: missing signals {', '.join(missing)} (needed: "
+                            f"{', '.join(NEEDED_SIGNALS[name])})")
+    for signal_name, bits in NEEDED_SIGNALS[name].items():
+        if bits is not None and signals[signal_name].length != bits:
+            raise CanSetupError(f"{where}: {signal_name} is {signals[signal_name].length} bits, "
+                                f"the runtime needs {bits}")
+    return message
+
+
 def _checksum_byte(message: cantools.database.Message) -> int:
     sig = message.get_signal_by_name(CHECKSUM_SIGNAL)
     if sig.length != 8 or sig.start % 8 != 0 or sig.byte_order != "little_endian":
@@ -152,18 +191,39 @@ def _checksum_byte(message: cantools.database.Message) -> int:
     return sig.start // 8
 
 
-def resolve_bus_config(interface: str | None, channel: str | None) -> dict:
+def resolve_bus_config(interface: str | None, channel: str | None, *,
+                       context: str | None = None, bitrate: int | None = None,
+                       fd: bool = False, data_bitrate: int | None = None,
+                       bus_args: tuple[tuple[str, str], ...] = ()) -> dict:
     """python-can bus arguments: the flags given, else python-can's configuration, else the
     defaults (socketcan, vcan0). python-can's ``load_config`` reads ``CAN_INTERFACE`` /
-    ``CAN_CHANNEL`` and its config files; given flags win over them."""
-    given = {k: v for k, v in (("interface", interface), ("channel", channel)) if v is not None}
+    ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG`` and its config files (the section
+    ``context``, and ``CAN_CONFIG_<context>``, when given); given flags win over them.
+    ``bus_args``: backend options, each value cast as python-can's own CLI casts
+    ``--bus-kwargs`` (``can.util.cast_from_string``: ``1`` an int, ``true`` a bool...)."""
+    given: dict[str, object] = {k: v for k, v in (("interface", interface), ("channel", channel),
+                                                  ("bitrate", bitrate),
+                                                  ("data_bitrate", data_bitrate))
+                                if v is not None}
+    if fd:
+        given["fd"] = True
+    given.update({key: can.util.cast_from_string(value) for key, value in bus_args})
     try:
-        config = dict(can.util.load_config(config=given))
+        config = dict(can.util.load_config(config=given, context=context))
     except can.CanInterfaceNotImplementedError:  # no interface configured anywhere
-        config = dict(can.util.load_config(config={"interface": DEFAULT_CAN_INTERFACE, **given}))
+        config = dict(can.util.load_config(config={"interface": DEFAULT_CAN_INTERFACE, **given},
+                                           context=context))
     if config.get("channel") is None:
         config["channel"] = DEFAULT_CAN_CHANNEL
     return config
+
+
+def bus_config_for(can_config: CanConfig) -> dict:
+    """:func:`resolve_bus_config` for a :class:`CanConfig`."""
+    return resolve_bus_config(can_config.interface, can_config.channel,
+                              context=can_config.context, bitrate=can_config.bitrate,
+                              fd=can_config.fd, data_bitrate=can_config.data_bitrate,
+                              bus_args=can_config.bus_args)
 
 
 def open_bus(bus_config: dict) -> can.BusABC:

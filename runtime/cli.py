@@ -6,13 +6,20 @@
     stlstm-run --camera /dev/video0 --duration 60
     stlstm-run --list-cameras
     stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runtime/assets/stlstm-ch2.onnx
-    stlstm-run --write-layout stlstm-layout.json   # the Foxglove / Lichtblick layout for its logs
 
 Set-up (``run``: load, open, check) and the run itself (``loop.run_loop``) are separate;
 ``main`` only parses, catches the typed errors (every ``StlstmError``: one line
-``stlstm-run: error: ...``, exit 2) and prints the summary. Every numeric flag is checked
-against its range before anything starts (``config.Range``). SIGINT / SIGTERM end the run
-cleanly: inactive commands on the bus, the MCAP file finished, the summary printed.
+``stlstm-run: error: ...``) and prints the summary. Every numeric flag is checked against its
+range before anything starts (``config.Range``). SIGINT / SIGTERM end the run cleanly:
+inactive commands on the bus, the MCAP file finished, the summary printed.
+
+The CAN flags follow python-can's (``python -m can.logger``, ``can.player``): the bus is what
+python-can's configuration says (``~/.canrc``, ``CAN_INTERFACE``...; ``--can-context`` picks a
+section), the flags given win over it, ``--can-arg KEY=VALUE`` passes a backend option.
+
+Exit status (:data:`EXIT_USAGE`, :data:`EXIT_FAILURE`): 0 the run ended as asked (max frames,
+duration, end of the recording, a signal); 1 it could not start (model refused, source or
+bus not there) or failed while running; 2 a usage error (a bad flag or value).
 """
 
 from __future__ import annotations
@@ -28,13 +35,25 @@ from pathlib import Path
 import can
 
 from stlstm.runtime import config as cfg
+from stlstm.runtime.angle import AngleError
 from stlstm.runtime.camera import format_camera_list, list_cameras
-from stlstm.runtime.can_tx import CanSender, SteeringDbc, open_bus, resolve_bus_config
-from stlstm.runtime.cliargs import OneLineParser, fail, ranged
+from stlstm.runtime.can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
+from stlstm.runtime.cliargs import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    OneLineParser,
+    add_version,
+    fail,
+    help_formatter,
+    key_value,
+    ranged,
+)
 from stlstm.runtime.config import (
+    DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
     CanConfig,
+    ConfigError,
     EnvelopeConfig,
     LogConfig,
     LoopConfig,
@@ -51,10 +70,27 @@ from stlstm.runtime.session import ModelFileError
 from stlstm.runtime.sources import open_source
 
 PROG = "stlstm-run"
+# Errors that say the flags do not go together (with each other, the model or the DBC): exit 2.
+USAGE_ERRORS = (ConfigError, AngleError)
+
+
+DESCRIPTION = ("Steer from a camera or a recording: the model's angle through the safety\n"
+               "envelope, commands on CAN, everything into an MCAP log.")
+EPILOG = """examples:
+  stlstm-run                                  synthetic drive, shipped model, socketcan vcan0
+  stlstm-run --can-interface virtual --max-frames 200
+  stlstm-run --video drive.avi --fast --mcap logs/drive.mcap --model m.onnx
+  stlstm-run --camera /dev/video0 --duration 60 --can-context car --bitrate 500000
+  stlstm-run --write-layout stlstm-layout.json   the Foxglove / Lichtblick layout for its logs
+
+exit status: 0 the run ended as asked; 1 it could not start or failed while running;
+2 a usage error (a bad flag or value)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG,
+                      formatter_class=help_formatter())
+    add_version(p)
     p.add_argument("--model", default=None,
                    help=f"ONNX model with an stlstm contract (default: {DEFAULT_MODEL_PATH})")
     p.add_argument("--no-stream", action="store_true",
@@ -63,72 +99,101 @@ def build_parser() -> argparse.ArgumentParser:
                    help="onnxruntime intra-op threads (0: onnxruntime's default)")
     p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all",
                    help="onnxruntime graph optimisation level")
-    src = p.add_mutually_exclusive_group()
+    src = p.add_argument_group("source (one of)").add_mutually_exclusive_group()
     src.add_argument("--synthetic", action="store_true", help="the synthetic drive (default)")
     src.add_argument("--camera", nargs="?", const="0", metavar="INDEX|/dev/videoN",
-                     help="a V4L2 camera (default index 0); see README 'Cameras'")
+                     help="a V4L2 camera (index 0 when no value); see README 'Cameras'")
     src.add_argument("--list-cameras", action="store_true",
                      help="list the V4L2 devices, their formats, sizes and rates, and exit")
-    src.add_argument("--write-layout", metavar="FILE.json",
-                     help="write the Foxglove / Lichtblick layout for stlstm-run's logs "
-                     "(README 'Viewing a run') and exit")
     src.add_argument("--video", metavar="FILE", help="a video file")
     src.add_argument("--images", metavar="DIR", help="a folder of image files, in name order")
     src.add_argument("--comma", metavar="FILE.h5|ROOT", help="comma.ai research dataset")
     src.add_argument("--udacity", metavar="CSV", help="Udacity simulator driving_log.csv")
     src.add_argument("--udacity-ch2", metavar="DIR|CSV",
                      help="Udacity challenge-2 real-car recording (center/ + its label CSV)")
-    p.add_argument("--camera-format", metavar="FOURCC",
-                   help="use this V4L2 pixel format (YUYV, MJPG, ...) instead of choosing one")
-    p.add_argument("--synthetic-seed", type=ranged(cfg.SEED), default=0)
-    p.add_argument("--synthetic-frames", type=ranged(cfg.SYNTHETIC_FRAMES),
-                   default=SourceConfig.synthetic_frames)
-    rate = p.add_mutually_exclusive_group()
+    src.add_argument("--write-layout", metavar="FILE.json",
+                     help="write the Foxglove / Lichtblick layout for stlstm-run's logs "
+                     "(README 'Viewing a run') and exit")
+    srco = p.add_argument_group("source options")
+    srco.add_argument("--camera-format", metavar="FOURCC",
+                      help="use this V4L2 pixel format (YUYV, MJPG, ...) instead of choosing "
+                      "one (default: the camera's best)")
+    srco.add_argument("--synthetic-seed", type=ranged(cfg.SEED), default=0, metavar="N",
+                      help="seed of the synthetic drive")
+    srco.add_argument("--synthetic-frames", type=ranged(cfg.SYNTHETIC_FRAMES), metavar="N",
+                      default=SourceConfig.synthetic_frames,
+                      help="length of the synthetic drive in frames")
+    rate = srco.add_mutually_exclusive_group()
     rate.add_argument("--rate", type=ranged(cfg.RATE_HZ), metavar="HZ",
-                      help="playback rate of a recording (0: as fast as possible)")
+                      help="playback rate of a recording (0: as fast as possible; default: "
+                      "the model's frame rate)")
     rate.add_argument("--fast", action="store_true", help="as fast as possible (= --rate 0)")
-    p.add_argument("--max-frames", type=ranged(cfg.MAX_FRAMES), help="stop after N processed "
-                   "frames")
-    p.add_argument("--duration", type=ranged(cfg.DURATION_S), metavar="S",
-                   help="stop after S seconds")
-    p.add_argument("--can-interface", help="python-can interface (default: python-can's "
-                   "configuration, else socketcan)")
-    p.add_argument("--can-channel", help="CAN channel (default: python-can's configuration, "
-                   "else vcan0)")
-    log = p.add_mutually_exclusive_group()
+    srco.add_argument("--max-frames", type=ranged(cfg.MAX_FRAMES), metavar="N",
+                      help="stop after N processed frames (default: no limit)")
+    srco.add_argument("--duration", type=ranged(cfg.DURATION_S), metavar="S",
+                      help="stop after S seconds (default: no limit)")
+    bus = p.add_argument_group(
+        "CAN bus (python-can; flags given win over python-can's configuration)")
+    bus.add_argument("--can-interface", metavar="NAME",
+                     help="python-can interface: socketcan, virtual, pcan, kvaser, ... "
+                     "(default: python-can's configuration, else socketcan)")
+    bus.add_argument("--can-channel", metavar="CHANNEL",
+                     help="CAN channel (default: python-can's configuration, else vcan0)")
+    bus.add_argument("--can-context", metavar="SECTION",
+                     help="the section of python-can's config file (~/.canrc, /etc/can.conf) "
+                     "and CAN_CONFIG_<SECTION> to read (default: [default])")
+    bus.add_argument("--bitrate", type=ranged(cfg.BITRATE), metavar="BIT/S",
+                     help="bus bitrate, for interfaces that set it (default: the interface's "
+                     "or python-can's configuration)")
+    bus.add_argument("--fd", action="store_true", help="open the bus as CAN FD")
+    bus.add_argument("--data-bitrate", type=ranged(cfg.BITRATE), metavar="BIT/S",
+                     help="CAN FD data-phase bitrate (with --fd)")
+    bus.add_argument("--can-arg", type=key_value, action="append", default=[],
+                     metavar="KEY=VALUE",
+                     help="a backend option for can.Bus (repeatable; as python-can's "
+                     "--bus-kwargs: --can-arg receive_own_messages=true)")
+    bus.add_argument("--dbc", metavar="PATH", default=str(DEFAULT_DBC_PATH),
+                     help="the steering DBC: STEERING_CMD and STEERING_STATUS with the signals "
+                     "the runtime sets, checked by name and layout")
+    log = p.add_argument_group("log").add_mutually_exclusive_group()
     log.add_argument("--mcap", metavar="PATH", help="MCAP log, a new file (default: "
                      "logs/run-<time>-000.mcap)")
     log.add_argument("--no-mcap", action="store_true", help="do not record")
-    p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
+    logo = p.add_argument_group("log options")
+    logo.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
     d_log = LogConfig()
-    p.add_argument("--max-log-mb", type=ranged(cfg.MAX_LOG_MB), default=d_log.max_file_mb,
-                   metavar="MB", help="start a new log file (<stem>-NNN.mcap) at this size "
-                   "(default %(default)s)")
-    p.add_argument("--min-free-mb", type=ranged(cfg.MIN_FREE_MB), default=d_log.min_free_mb,
-                   metavar="MB", help="stop logging (and refuse to start it) below this much "
-                   "free disk space (default %(default)s)")
-    p.add_argument("--stop-on-log-error", action="store_true",
-                   help="end the run (disengaged) when logging fails, instead of steering on")
+    logo.add_argument("--max-log-mb", type=ranged(cfg.MAX_LOG_MB), default=d_log.max_file_mb,
+                      metavar="MB", help="start a new log file (<stem>-NNN.mcap) at this size")
+    logo.add_argument("--min-free-mb", type=ranged(cfg.MIN_FREE_MB), default=d_log.min_free_mb,
+                      metavar="MB", help="stop logging (and refuse to start it) below this "
+                      "much free disk space")
+    logo.add_argument("--stop-on-log-error", action="store_true",
+                      help="end the run (disengaged) when logging fails, instead of steering "
+                      "on")
     env = EnvelopeConfig()
-    p.add_argument("--max-angle-deg", type=ranged(cfg.MAX_ANGLE_DEG), default=env.max_angle_deg,
-                   help="clamp (within what the DBC's angle signal encodes)")
-    p.add_argument("--max-rate-deg-s", type=ranged(cfg.MAX_RATE_DEG_S),
-                   default=env.max_rate_deg_per_s,
-                   help="largest change of the commanded angle per second of bus time")
-    p.add_argument("--stale-periods", type=ranged(cfg.DEADLINE_PERIODS),
-                   default=env.stale_after_periods,
-                   help="command deadline in frame periods: no fresh result within this long "
-                   "after the previous command gives an inactive command (default %(default)s)")
-    p.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
-                   default=env.recover_after_frames,
-                   help="good frames before going active again after a fault")
-    p.add_argument("--steering-ratio", type=float, metavar="R",
-                   help="this car's steering-wheel / road-wheel angle ratio: converts a model of "
-                   "the road-wheel angle to the bus's steering-wheel angle (such a model is "
-                   "refused without it)")
-    p.add_argument("--rt-priority", type=ranged(cfg.RT_PRIORITY), metavar="N",
-                   help="run the loop's threads under SCHED_FIFO (control N, the others below; "
-                   "needs root or CAP_SYS_NICE), as a car computer would")
+    safe = p.add_argument_group("safety envelope")
+    safe.add_argument("--max-angle-deg", type=ranged(cfg.MAX_ANGLE_DEG),
+                      default=env.max_angle_deg, metavar="DEG",
+                      help="clamp of the commanded angle (within what the DBC's angle signal "
+                      "encodes)")
+    safe.add_argument("--max-rate-deg-s", type=ranged(cfg.MAX_RATE_DEG_S),
+                      default=env.max_rate_deg_per_s, metavar="DEG/S",
+                      help="largest change of the commanded angle per second of bus time")
+    safe.add_argument("--stale-periods", type=ranged(cfg.DEADLINE_PERIODS),
+                      default=env.stale_after_periods, metavar="P",
+                      help="command deadline in frame periods: no fresh result within this "
+                      "long after the previous command gives an inactive command")
+    safe.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
+                      default=env.recover_after_frames, metavar="N",
+                      help="good frames before going active again after a fault")
+    safe.add_argument("--steering-ratio", type=float, metavar="R",
+                      help="this car's steering-wheel / road-wheel angle ratio: converts a "
+                      "model of the road-wheel angle to the bus's steering-wheel angle (such "
+                      "a model is refused without it)")
+    safe.add_argument("--rt-priority", type=ranged(cfg.RT_PRIORITY), metavar="N",
+                      help="run the loop's threads under SCHED_FIFO (control N, the others "
+                      "below; needs root or CAP_SYS_NICE), as a car computer would "
+                      "(default: the normal scheduler)")
     return p
 
 
@@ -153,7 +218,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                                     max_rate_deg_per_s=args.max_rate_deg_s,
                                     stale_after_periods=args.stale_periods,
                                     recover_after_frames=args.recover_frames)),
-        can=CanConfig(interface=args.can_interface, channel=args.can_channel),
+        can=CanConfig(interface=args.can_interface, channel=args.can_channel,
+                      context=args.can_context, bitrate=args.bitrate, fd=args.fd,
+                      data_bitrate=args.data_bitrate, bus_args=tuple(args.can_arg),
+                      dbc_path=args.dbc),
         log=LogConfig(path=mcap, auto_name=not args.no_mcap and args.mcap is None,
                       max_file_mb=args.max_log_mb, min_free_mb=args.min_free_mb,
                       stop_on_error=args.stop_on_log_error),
@@ -174,7 +242,7 @@ def run(config: RunConfig, stop: threading.Event | None = None,
     model = load_model(model_path, config.session, stream=config.loop.stream)
     dbc = SteeringDbc(config.can.dbc_path)
     model_bus_conversion(model, dbc, config.loop)  # refuse a model the bus cannot carry, first
-    bus_config = resolve_bus_config(config.can.interface, config.can.channel)
+    bus_config = bus_config_for(config.can)
     stop = stop or threading.Event()
     with contextlib.ExitStack() as stack:
         on_event = (lambda _level, text: note(text)) if note is not None else None
@@ -234,35 +302,43 @@ def _note(text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # a bad flag (one line said) or --help
+    except SystemExit as exc:  # a bad flag (one line said, exit 2) or --help / --version
         return int(exc.code or 0)
     if args.list_cameras:
         cameras = list_cameras()
         print(format_camera_list(cameras) if cameras else f"{PROG}: {format_camera_list([])}")
-        return 0 if cameras else 1
+        return 0 if cameras else EXIT_FAILURE
     if args.write_layout is not None:
         try:
             print(f"{PROG}: wrote {write_layout(args.write_layout)}")
         except OSError as exc:
-            return fail(PROG, f"{args.write_layout}: {exc.strerror or exc}")
+            return fail(PROG, f"{args.write_layout}: {exc.strerror or exc}", EXIT_FAILURE)
         return 0
     try:
         config = config_from_args(args)
+    except ConfigError as exc:  # values that do not go together: a usage error
+        exit_with(PROG, exc)
+        return EXIT_USAGE
+    try:
         with stop_on_signals() as stop:
             summary = run(config, stop, note=_note)
+    except USAGE_ERRORS as exc:  # checked at set-up: --max-angle-deg, --steering-ratio vs the DBC
+        exit_with(PROG, exc)
+        return EXIT_USAGE
     except StlstmError as exc:
-        return exit_with(PROG, exc)
+        exit_with(PROG, exc)
+        return EXIT_FAILURE
     except can.CanError as exc:  # python-can's own, e.g. from a bus that fails to shut down
-        return fail(PROG, f"CAN: {exc}")
+        return fail(PROG, f"CAN: {exc}", EXIT_FAILURE)
     except KeyboardInterrupt:
-        return fail(PROG, "interrupted")
+        return fail(PROG, "interrupted", EXIT_FAILURE)
     print(f"{PROG}: {summary.format()}")
     for warning in summary.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     if summary.log is not None:
         print(f"{PROG}: log: {summary.log.format()}")
     if summary.error is not None:
-        return fail(PROG, summary.error)
+        return fail(PROG, summary.error, EXIT_FAILURE)
     return 0
 
 

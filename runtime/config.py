@@ -103,6 +103,7 @@ JPEG_QUALITY = Range(1, 100, integer=True)
 QUEUE_RECORDS = Range(1, 100_000, integer=True)
 MAX_LOG_MB = Range(1, 10**7, unit="MB")
 MIN_FREE_MB = Range(0, 10**7, unit="MB")
+BITRATE = Range(1, 20_000_000, integer=True, unit="bit/s")  # CAN (FD data phase: up to 20 M)
 COMPRESSIONS = ("zstd", "lz4", "none")
 
 
@@ -176,19 +177,37 @@ class CanConfig:
     """The CAN side (``stlstm.runtime.can_tx``).
 
     ``interface``/``channel`` None: python-can's own configuration decides (config file,
-    ``CAN_INTERFACE``/``CAN_CHANNEL``), falling back to socketcan / vcan0. After a bus error
+    ``CAN_INTERFACE``/``CAN_CHANNEL``), falling back to socketcan / vcan0; ``context``: the
+    section of python-can's config file (and ``CAN_CONFIG_<context>``) to read. ``bitrate``,
+    ``fd``, ``data_bitrate`` and ``bus_args`` (backend options, ``(key, value)`` strings cast
+    as python-can's own CLI casts them) go to ``can.Bus`` when given. After a bus error
     the bus is reopened after ``reopen_backoff_initial_s``, doubling up to
     ``reopen_backoff_max_s``: commands are back at most that long after the bus is usable.
     """
 
     interface: str | None = None
     channel: str | None = None
+    context: str | None = None
+    bitrate: int | None = None
+    fd: bool = False
+    data_bitrate: int | None = None
+    bus_args: tuple[tuple[str, str], ...] = ()
     dbc_path: str = str(DEFAULT_DBC_PATH)
     send_timeout_s: float = 0.01
     reopen_backoff_initial_s: float = 0.02
     reopen_backoff_max_s: float = 0.1
 
     def __post_init__(self) -> None:
+        if self.bitrate is not None:
+            BITRATE.check("bitrate", self.bitrate)
+        if self.data_bitrate is not None:
+            BITRATE.check("data_bitrate", self.data_bitrate)
+            if not self.fd:
+                raise ConfigError("data_bitrate: a data-phase bitrate needs CAN FD (--fd)")
+        for key, _ in self.bus_args:
+            if not key.isidentifier():
+                raise ConfigError(f"bus_args: {key!r} is not a backend option name "
+                                  f"(KEY=VALUE, KEY a python identifier)")
         Range(0, 1, unit="s").check("send_timeout_s", self.send_timeout_s)
         BACKOFF_S.check("reopen_backoff_max_s", self.reopen_backoff_max_s)
         Range(0, self.reopen_backoff_max_s, lo_open=True, unit="s").check(

@@ -73,6 +73,7 @@ from stlstm.runtime.bench.ways import (
     stage_stats,
     sub_drive,
 )
+from stlstm.runtime.cliargs import add_version
 from stlstm.runtime.config import (
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
@@ -389,6 +390,7 @@ def _model_dict(path: str, contract: ModelContract) -> dict[str, Any]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    add_version(p)
     p.add_argument("--model", default=str(DEFAULT_MODEL_PATH),
                    help=f"the unrolled ONNX model (default: {DEFAULT_MODEL_PATH})")
     p.add_argument("--frames", type=int, default=DEFAULT_FRAMES,

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from stlstm.runtime.angle import AngleError
+from stlstm.runtime.cliargs import add_version
 from stlstm.runtime.data.base import DataError, Drive, label_convention
 from stlstm.runtime.data.clips import clip_refs, gap_after, split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
@@ -230,6 +231,7 @@ def write_plot(path: str | Path, drives: list[Drive], figures: DataFigures,
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    add_version(p)
     p.add_argument("spec", metavar="SPEC", help="a data spec: synthetic[:N[:SEED]], udacity:PATH, "
                    "udacity-ch2:PATH or comma:PATH")
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON")

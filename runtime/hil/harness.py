@@ -19,8 +19,9 @@ the replayed envelope, and each fault's promised behaviour).
 
 It writes into ``--out``: ``bus.log`` (candump ``-L`` format: ``(t) vcan0 2E4#...``),
 ``report.json`` (every check, the numbers, the configuration), ``run.mcap`` and
-``runtime.log`` (the runtime's own), ``recording/``; prints a table; exits 0 when every check
-passed, 1 when one failed, 2 on bad input (no vcan0, no model).
+``runtime.log`` (the runtime's own), ``recording/``; prints a table. Exit status
+(:data:`EXIT_BENCH`...): 0 every check passed, 1 a check failed, 2 a usage error (a bad flag or
+value), 3 the bench could not run (no vcan0, a model it refuses, no room for its output).
 
     stlstm-hil --model model.onnx --out runs/hil
     python3 tools/vcan_vm.py -- .venv/bin/stlstm-hil --model model.onnx   # kernel without CAN
@@ -50,8 +51,16 @@ import can
 import cv2
 import numpy as np
 
+from stlstm.runtime import config as cfg
 from stlstm.runtime.can_tx import ChecksumError, SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH
+from stlstm.runtime.cliargs import (
+    EXIT_FAILURE,
+    OneLineParser,
+    add_version,
+    help_formatter,
+    ranged,
+)
+from stlstm.runtime.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
 from stlstm.runtime.contract import GRAPH_UNROLLED, ContractError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.data.udacity import UdacityConfig
@@ -63,6 +72,8 @@ from stlstm.runtime.model_file import read_graph_file
 from stlstm.runtime.session import ModelFileError
 
 PROG = "stlstm-hil"
+EXIT_CHECK_FAILED = EXIT_FAILURE  # 1: the bench ran and a check failed
+EXIT_BENCH = 3  # the bench could not run (2 is argparse's usage error)
 
 
 class HilError(StlstmError, RuntimeError):
@@ -618,46 +629,81 @@ def _last_line(path: Path) -> str:
     return lines[-1] if lines else ""
 
 
+SECONDS = Range(0, 3600, unit="s")
+POSITIVE_S = Range(0, 3600, lo_open=True, unit="s")
+EPILOG = """examples:
+  stlstm-hil --model model.onnx --out runs/hil
+  python3 tools/vcan_vm.py -- .venv/bin/stlstm-hil --model model.onnx   (kernel without CAN)
+
+exit status: 0 every check passed; 1 a check failed (the table and report.json say which);
+2 a usage error; 3 the bench could not run (no vcan0, the model refused, ...)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = HilConfig()
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, formatter_class=help_formatter(), epilog=EPILOG,
+                      description="The hardware-in-the-loop bench: stlstm-run on a real "
+                      "SocketCAN bus,\nwith bus, inference, source and log-disk faults "
+                      "injected, checked from the bus\nand the run's log.")
+    add_version(p)
     p.add_argument("--model", default=d.model_path, help="the ONNX model stlstm-run runs")
-    p.add_argument("--out", default=d.out_dir, help="output folder (default %(default)s)")
-    p.add_argument("--channel", default=d.channel, help="SocketCAN channel (default vcan0)")
-    p.add_argument("--duration", type=float, default=d.duration_s, metavar="S",
-                   help="recording length in seconds (default %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed, help="synthetic drive seed")
-    p.add_argument("--bus-down-at", type=float, default=d.bus_down_at_s, metavar="S")
-    p.add_argument("--bus-down-for", type=float, default=d.bus_down_s, metavar="S")
-    p.add_argument("--no-bus-fault", action="store_true", help="leave the bus up")
-    p.add_argument("--stall-at", type=float, default=d.stall_at_s, metavar="S",
-                   help="recording time of the source stall")
-    p.add_argument("--stall-for", type=float, default=d.stall_s, metavar="S")
-    p.add_argument("--no-stall", action="store_true", help="no gap in the recording")
-    p.add_argument("--infer-stall-at", type=float, default=d.infer_stall_at_s, metavar="S",
-                   help="recording time of the frame whose inference stalls")
-    p.add_argument("--infer-stall-for", type=float, default=d.infer_stall_s, metavar="S")
-    p.add_argument("--no-infer-stall", action="store_true")
-    p.add_argument("--log-stall-at", type=float, default=d.log_stall_at_s, metavar="S",
-                   help="recording time from which the log's writes block")
-    p.add_argument("--log-stall-for", type=float, default=d.log_stall_s, metavar="S")
-    p.add_argument("--no-log-stall", action="store_true")
-    p.add_argument("--kill-at", type=float, default=d.kill_at_s, metavar="S",
+    p.add_argument("--out", default=d.out_dir, metavar="DIR",
+                   help="output folder (bus.log, report.json, run.mcap, runtime.log)")
+    p.add_argument("--channel", default=d.channel,
+                   help="the SocketCAN channel both stlstm-run and the bench use")
+    p.add_argument("--duration", type=ranged(POSITIVE_S), default=d.duration_s, metavar="S",
+                   help="recording length in seconds")
+    p.add_argument("--seed", type=ranged(cfg.SEED), default=d.seed, metavar="N",
+                   help="synthetic drive seed")
+    f = p.add_argument_group("faults (times are recording seconds)")
+    f.add_argument("--bus-down-at", type=ranged(SECONDS), default=d.bus_down_at_s,
+                   metavar="S", help="when the bus goes down (ip link set down)")
+    f.add_argument("--bus-down-for", type=ranged(POSITIVE_S), default=d.bus_down_s,
+                   metavar="S", help="how long it stays down")
+    f.add_argument("--no-bus-fault", action="store_true", help="leave the bus up")
+    f.add_argument("--stall-at", type=ranged(SECONDS), default=d.stall_at_s, metavar="S",
+                   help="recording time of the source stall (a gap in its timestamps)")
+    f.add_argument("--stall-for", type=ranged(POSITIVE_S), default=d.stall_s, metavar="S",
+                   help="length of the source stall")
+    f.add_argument("--no-stall", action="store_true", help="no gap in the recording")
+    f.add_argument("--infer-stall-at", type=ranged(SECONDS), default=d.infer_stall_at_s,
+                   metavar="S", help="recording time of the frame whose inference stalls")
+    f.add_argument("--infer-stall-for", type=ranged(POSITIVE_S), default=d.infer_stall_s,
+                   metavar="S", help="length of the inference stall")
+    f.add_argument("--no-infer-stall", action="store_true", help="no inference stall")
+    f.add_argument("--log-stall-at", type=ranged(SECONDS), default=d.log_stall_at_s,
+                   metavar="S", help="recording time from which the log's writes block")
+    f.add_argument("--log-stall-for", type=ranged(POSITIVE_S), default=d.log_stall_s,
+                   metavar="S", help="how long the log's writes block")
+    f.add_argument("--no-log-stall", action="store_true", help="no log-disk stall")
+    f.add_argument("--kill-at", type=ranged(SECONDS), default=d.kill_at_s, metavar="S",
                    help="when the end signal is sent")
-    p.add_argument("--end-signal", choices=("kill", "term"), default=d.end_signal,
+    f.add_argument("--end-signal", choices=("kill", "term"), default=d.end_signal,
                    help="SIGKILL (the process cannot speak) or SIGTERM (it must disengage)")
-    p.add_argument("--no-kill", action="store_true", help="let the recording end instead")
-    p.add_argument("--stale-periods", type=float, default=d.stale_periods)
-    p.add_argument("--recover-frames", type=int, default=d.recover_frames)
-    p.add_argument("--threads", type=int, default=d.threads, help="runtime's ORT threads")
-    p.add_argument("--silence-periods", type=float, default=d.silence_periods)
-    p.add_argument("--rate-tolerance", type=float, default=d.rate_tolerance)
-    p.add_argument("--max-latency-ms", type=float, default=d.max_latency_ms,
+    f.add_argument("--no-kill", action="store_true", help="let the recording end instead")
+    r = p.add_argument_group("the runtime under test")
+    r.add_argument("--stale-periods", type=ranged(cfg.DEADLINE_PERIODS), default=d.stale_periods,
+                   metavar="P", help="stlstm-run --stale-periods")
+    r.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
+                   default=d.recover_frames, metavar="N", help="stlstm-run --recover-frames")
+    r.add_argument("--threads", type=ranged(cfg.THREADS), default=d.threads, metavar="N",
+                   help="stlstm-run --threads (onnxruntime threads)")
+    c = p.add_argument_group("checks")
+    c.add_argument("--silence-periods", type=ranged(Range(0, 1000, lo_open=True)),
+                   default=d.silence_periods, metavar="P",
+                   help="frame periods without a steering command the bench calls silence")
+    c.add_argument("--rate-tolerance", type=ranged(Range(0, 1, lo_open=True)),
+                   default=d.rate_tolerance, metavar="FRACTION",
+                   help="the command rate must be the model's within this fraction")
+    c.add_argument("--max-latency-ms", type=ranged(Range(0, 10_000, lo_open=True, unit="ms")),
+                   default=d.max_latency_ms, metavar="MS",
                    help="frame -> CAN p99 budget (default: one frame period)")
-    p.add_argument("--slack", type=float, default=d.slack_s, metavar="S",
-                   help="allowance on promised times (default %(default)s)")
-    p.add_argument("--tol-deg", type=float, default=d.tol_deg)
-    p.add_argument("--startup-timeout", type=float, default=d.startup_timeout_s, metavar="S")
+    c.add_argument("--slack", type=ranged(SECONDS), default=d.slack_s, metavar="S",
+                   help="allowance on every promised time (scheduling, emulation)")
+    c.add_argument("--tol-deg", type=ranged(Range(0, 360, unit="deg")), default=d.tol_deg,
+                   metavar="DEG", help="model outputs vs offline inference")
+    c.add_argument("--startup-timeout", type=ranged(POSITIVE_S), default=d.startup_timeout_s,
+                   metavar="S", help="stlstm-run start -> its first command")
     return p
 
 
@@ -684,17 +730,21 @@ def _print_note(message: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # a bad flag (one line said, exit 2) or --help / --version
+        return int(exc.code or 0)
     try:
         report = run_hil(config_from_args(args), note=_print_note)
-    except StlstmError as exc:
-        return exit_with(PROG, exc)
+    except StlstmError as exc:  # HilError and the set-up errors under it
+        exit_with(PROG, exc)
+        return EXIT_BENCH
     print(report.table())
     verdict = "PASS" if report.passed else "FAIL"
     counts = {s: sum(c.status == s for c in report.checks) for s in (PASS, FAIL, SKIP)}
     print(f"{PROG}: {verdict}: {counts[PASS]} passed, {counts[FAIL]} failed, {counts[SKIP]} "
           f"skipped; report {report.files['report.json']}, bus log {report.files['bus.log']}")
-    return 0 if report.passed else 1
+    return 0 if report.passed else EXIT_CHECK_FAILED
 
 
 if __name__ == "__main__":

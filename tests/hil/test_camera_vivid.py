@@ -181,7 +181,7 @@ def test_a_busy_camera_is_one_clear_line(vivid_camera: str, tmp_path: Path, caps
         rc = cli.main(["--model", str(model), "--camera", vivid_camera, "--no-mcap",
                        "--can-interface", "virtual", "--can-channel", "busy"])
         err = capsys.readouterr().err
-        assert rc == 2
+        assert rc == 1  # a run failure (README "Exit status")
         assert err.splitlines() == [(f"stlstm-run: error: camera {vivid_camera}: busy: another "
                                     f"process is capturing from it (fuser -v {vivid_camera} "
                                     f"names it)")]
@@ -201,7 +201,7 @@ def test_a_camera_that_is_not_there_is_one_clear_line(vivid_camera: str, tmp_pat
         rc = cli.main(["--model", str(model), "--camera", vivid_camera, "--no-mcap",
                        "--can-interface", "virtual", "--can-channel", "gone"])
         err = capsys.readouterr().err.splitlines()
-        assert rc == 2 and len(err) == 1, err
+        assert rc == 1 and len(err) == 1, err
         assert err[0].startswith(f"stlstm-run: error: camera {vivid_camera}: no such device "
                                  f"{vivid_camera} (")
         if not v4l2.video_nodes():

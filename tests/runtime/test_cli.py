@@ -205,7 +205,7 @@ def test_corrupt_image_stops_with_a_clear_error_and_a_complete_log(tmp_path, mod
     rc, steering = run_cli(["--model", str(model), "--images", str(folder), "--fast",
                             "--mcap", str(mcap)], unique_channel("cli"))
     err = capsys.readouterr().err
-    assert rc == 2 and "stlstm-run: error:" in err and "0005.png: PNG cut short" in err
+    assert rc == 1 and "stlstm-run: error:" in err and "0005.png: PNG cut short" in err
     log = read_log(mcap)
     assert not log.truncated and len(log.topic(TOPIC_MODEL_INPUT)) == 5
     assert steering[-1]["STEER_ACTIVE"] == 0
@@ -213,7 +213,7 @@ def test_corrupt_image_stops_with_a_clear_error_and_a_complete_log(tmp_path, mod
 
 def test_missing_default_model_says_how_to_make_it(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(cli, "DEFAULT_MODEL_PATH", tmp_path / "assets" / "stlstm-edge.onnx")
-    assert cli.main(["--no-mcap", "--can-interface", "virtual"]) == 2
+    assert cli.main(["--no-mcap", "--can-interface", "virtual"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("stlstm-run: error:") and "stlstm-export" in err and "--model" in err
     assert err.count("\n") == 1
@@ -222,14 +222,14 @@ def test_missing_default_model_says_how_to_make_it(tmp_path, monkeypatch, capsys
 def test_corrupt_model_file_is_a_clear_error(tmp_path, model, capsys):
     broken = tmp_path / "broken.onnx"
     broken.write_bytes(model.read_bytes()[:200])
-    assert cli.main(["--model", str(broken), "--no-mcap", "--can-interface", "virtual"]) == 2
+    assert cli.main(["--model", str(broken), "--no-mcap", "--can-interface", "virtual"]) == 1
     assert "broken.onnx: ONNX file truncated or corrupt" in capsys.readouterr().err
 
 
 def test_no_camera_is_a_clear_error(model, capsys):
     rc = cli.main(["--model", str(model), "--camera", "/dev/video-none", "--no-mcap",
                    "--can-interface", "virtual"])
-    assert rc == 2 and "no such device /dev/video-none" in capsys.readouterr().err
+    assert rc == 1 and "no such device /dev/video-none" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(kernel_has_can(), reason="this kernel has CAN support")
@@ -237,7 +237,7 @@ def test_default_socketcan_on_a_kernel_without_can(model, monkeypatch, capsys):
     monkeypatch.delenv("CAN_INTERFACE", raising=False)
     monkeypatch.delenv("CAN_CHANNEL", raising=False)
     monkeypatch.setattr(can.util, "CONFIG_FILES", [])
-    assert cli.main(["--model", str(model), "--no-mcap", "--max-frames", "1"]) == 2
+    assert cli.main(["--model", str(model), "--no-mcap", "--max-frames", "1"]) == 1
     err = capsys.readouterr().err
     assert "socketcan:vcan0" in err and "--can-interface virtual" in err
 
@@ -258,7 +258,7 @@ def test_a_bad_number_is_one_line_naming_the_flag_value_and_range(model, capsys,
 
 def test_an_angle_limit_beyond_the_dbc_is_refused(model, capsys):
     assert cli.main(["--model", str(model), "--no-mcap", "--max-angle-deg", "1000",
-                     "--can-interface", "virtual"]) == 2
+                     "--can-interface", "virtual"]) == 2  # a usage error: beyond the DBC
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "max angle 1000 deg" in err and "327.67" in err
 
@@ -271,7 +271,7 @@ def test_an_unusable_log_path_is_one_line_before_the_run(tmp_path, model, capsys
     rc, steering = run_cli(["--model", str(model), "--mcap", str(path), "--max-frames", "3"],
                            unique_channel("cli"))
     err = capsys.readouterr().err
-    assert rc == 2 and err.count("\n") == 1 and str(path) in err and not steering
+    assert rc == 1 and err.count("\n") == 1 and str(path) in err and not steering
 
 
 def test_two_runs_in_the_same_second_write_two_logs(tmp_path, model, monkeypatch, capsys):
@@ -393,6 +393,6 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
 @pytest.mark.parametrize("rate", [-20.0, 1e9, 0.0, float("nan")])
 def test_a_contract_frame_rate_out_of_range_is_refused(tmp_path, rate, capsys):
     model = write_mean_model(tmp_path / "m", frame_rate_hz=rate)
-    assert cli.main(["--model", str(model), "--no-mcap", "--can-interface", "virtual"]) == 2
+    assert cli.main(["--model", str(model), "--no-mcap", "--can-interface", "virtual"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "stlstm.frame_rate_hz" in err and "[0.1, 200] Hz" in err

@@ -63,6 +63,6 @@ def test_stlstm_hil_reports_a_missing_model_in_one_line(tmp_path, capsys):
     missing = tmp_path / "missing.onnx"
     rc = harness.main(["--model", str(missing), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
-    assert rc == 2
+    assert rc == harness.EXIT_BENCH == 3  # the bench could not run (2: a usage error)
     assert err.startswith("stlstm-hil: error: ") and str(missing) in err
     assert err.count("\n") == 1 and "Traceback" not in err
