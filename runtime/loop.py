@@ -18,8 +18,8 @@ logger) -> RunSummary``.
 until its deadline: ``stale_after_periods`` frame periods after the previous command. A result
 that comes in time is decided and sent at once (its latency is what it was before the split:
 the handoff adds a thread switch); none by the deadline gives an inactive command
-(``STALE_INPUT``: the source gave no frame; ``DEADLINE_MISSED``: inference or the tail was
-still busy). A result older than ``max_latency_periods`` frame periods when it arrives is late
+(``STALE_INPUT``: the source gave no frame; ``DEADLINE_MISSED``: a frame was in inference, or
+waited while the tail of the previous one ran). A result older than ``max_latency_periods`` frame periods when it arrives is late
 and goes out inactive (``LATE_RESULT``). So the gap between two commands is at most the
 deadline (plus the control thread's wake-up latency, measured in ``RunSummary``), whatever
 stalls. Logging is a non-blocking put on a bounded queue (``mcap_log``). The policy of each
@@ -244,7 +244,10 @@ class _PerceptionThread(threading.Thread):
         self.logger = logger
         self.realtime = realtime
         self.period_s = period_s
-        self.busy_since_ns: int | None = None  # a frame is being worked on since then
+        # a frame is being worked on (preprocess, inference) since then, until its result is
+        # handed to control; the post-send work (the streaming tail) does not count: a deadline
+        # during it, with no new frame waiting, is a source that delivered nothing (STALE_INPUT)
+        self.busy_since_ns: int | None = None
         self.frames = 0
         self.dropped_seen = 0
         self._stopping = threading.Event()
@@ -293,12 +296,12 @@ class _PerceptionThread(threading.Thread):
             sent = _Sent()
             self.sent[percept.seq] = sent
             self.handoff.put(percept)
+            self.busy_since_ns = None
             self.frames += 1
             sent.event.wait(self.period_s)  # the command goes out before the tail competes
             t0 = time.monotonic_ns()
             self.perception.after_send(percept)
             post_ns = time.monotonic_ns() - t0
-            self.busy_since_ns = None
             self.sent.pop(percept.seq, None)
             self._timings(percept, sent, wait_ns, post_ns)
             if limit is not None and self.frames >= limit:
@@ -383,7 +386,10 @@ class _ControlLoop:
     def _deadline(self, due_ns: int) -> None:
         now = time.monotonic_ns()
         _keep_bounded(self.summary.deadline_late_ms, (now - due_ns) / 1e6)
-        busy = self.worker is not None and self.worker.busy_since_ns is not None
+        # DEADLINE_MISSED: a frame is in perception or waits for it (the tail still busy);
+        # STALE_INPUT: the source delivered nothing since
+        busy = self.worker is not None and (self.worker.busy_since_ns is not None
+                                            or self.worker.mailbox.waiting())
         faults = self.controller.deadline_faults(busy, self.summary.frames, now - self.start_ns)
         self.summary.stale_commands += 1
         self._command(Tick(TICK_DEADLINE, now, faults=faults), None)

@@ -361,6 +361,11 @@ class FrameMailbox:
                 raise self._error if self._error is not None else EndOfSource()
             return None
 
+    def waiting(self) -> bool:
+        """Whether a frame waits in the slot (delivered by the source, not yet taken)."""
+        with self._cond:
+            return self._slot is not None
+
     def close(self, error: BaseException | None = None) -> None:
         with self._cond:
             self._closed = True

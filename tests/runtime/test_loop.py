@@ -419,6 +419,32 @@ def test_a_source_stall_gives_an_inactive_command_within_the_deadline(tmp_path, 
     assert_replay_matches(r)
 
 
+def test_a_source_stall_while_the_tail_runs_is_stale_input_not_a_missed_deadline(tmp_path):
+    """The camera unplugged just as the last frame's tail (its post-send work) stalls: no frame
+    is being worked on nor waiting, so the deadline's inactive commands say STALE_INPUT, not
+    DEADLINE_MISSED (the VM's camera-unplug test saw the tail counted as busy)."""
+    stalls: list[float] = []
+
+    def make(model):
+        return stalling("tail", 4 * PERIOD_S)(model)  # frame 7's tail
+
+    class FreezingDrive(DriveSource):
+        def _read_internal(self, timeout_s):
+            if self._i == 8 and not stalls:  # read right after frame 7 was handed over
+                stalls.append(time.time())
+                time.sleep(6 * PERIOD_S)
+            return super()._read_internal(timeout_s)
+
+    source = FreezingDrive([make_drive(level_frames(ramp_levels(18)), rate_hz=RATE_HZ)])
+    r = run(tmp_path, model_at(tmp_path), source, runner_cls=make)
+    assert_never_silent(r)
+    deadline = commands(r, "deadline")
+    stale = [c for c in deadline if c["tick_faults"] & Fault.STALE_INPUT]
+    assert stale and all(c["active"] == 0 for c in stale)
+    assert not [c for c in deadline if c["tick_faults"] & Fault.DEADLINE_MISSED]
+    assert_ends_disengaged(r)
+
+
 # ---------------------------------------------------------------------------- exits
 
 
