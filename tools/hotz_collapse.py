@@ -1,4 +1,4 @@
-"""Why Hotz's CNN collapses to the zero predictor on real footage: watch it happen.
+"""Does Hotz's CNN collapse to the zero predictor on real footage? Watch its training from inside.
 
     .venv/bin/python tools/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 OUT.json \\
         [--lr 1e-3] [--batches 300] [--seed 0] [--threads 1]
@@ -12,6 +12,8 @@ the ELUs see: the share of the Dense-512 layer's units whose input is below -5 o
 that batch (saturated: ELU'(x) = e^x < 0.007, effectively dead), and the same for conv1/conv2.
 It also records how far one Adam step moves a Dense-512 unit's pre-activation at the start
 (the first step's mean |delta|). Writes the series as JSON and prints a summary line per record.
+A collapse shows as train_loss staying at the label variance, pred_std_deg near 0 and dead_dense
+near 1; README "Benchmark on real footage" gives what it measured on CH2 (no collapse).
 """
 
 from __future__ import annotations
