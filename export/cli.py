@@ -84,7 +84,7 @@ from stlstm.runtime.contract import (
     ModelContract,
 )
 from stlstm.runtime.data.base import DataError, Drive, label_convention
-from stlstm.runtime.data.spec import load_drives
+from stlstm.runtime.data.spec import ACCEPTED_FORMS, load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
 from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.session import zero_feeds
@@ -503,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", type=Path, help="a stlstm checkpoint (stlstm-train's best.ckpt)")
     p.add_argument("-o", "--output", type=Path, required=True, help="MODEL.onnx to write")
     p.add_argument("--data", help="data spec for real parity clips and INT8 calibration/validation "
-                   "(synthetic[:N[:SEED]], udacity:PATH, comma:PATH)")
+                   f"({ACCEPTED_FORMS})")
     p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
                    help="write the streaming split beside MODEL.onnx (default: ST-LSTM yes)")
     p.add_argument("--int8", action="store_true",

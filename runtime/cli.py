@@ -5,7 +5,7 @@
     stlstm-run --video drive.avi --fast --mcap logs/drive.mcap --model m.onnx
     stlstm-run --camera /dev/video0 --duration 60
     stlstm-run --list-cameras
-    stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runtime/assets/stlstm-ch2.onnx
+    stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runs/ch2/stlstm-ch2.onnx
 
 Set-up (``run``: load, open, check) and the run itself (``loop.run_loop``) are separate;
 ``main`` only parses, catches the typed errors (every ``StlstmError``: one line
