@@ -229,7 +229,7 @@ def test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0(camera_run, vivid_camera: s
 
     # The MCAP's camera frames: one JPEG per frame step, the negotiated size, the pattern
     # moving, stamped with vivid's capture times (whole frame periods apart within a stream).
-    images = [CompressedImage.FromString(m) for m in a.log.topic(TOPIC_IMAGE)]
+    images: list[CompressedImage] = list(a.log.topic(TOPIC_IMAGE))  # the reader decodes them
     outputs = a.log.topic(TOPIC_MODEL_OUTPUT)
     assert len(images) == len(outputs) > 40
     decoded = [cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR) for m in images]
