@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import errno
 import io
 import json
 import os
@@ -51,6 +50,7 @@ from stlstm.runtime.config import (
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
+from stlstm.runtime.hil.faults import GatedFile
 from stlstm.runtime.log_reader import read_log
 from stlstm.runtime.loop import run_loop
 from stlstm.runtime.mcap_log import TOPIC_COMMAND, McapLogger, default_log_path, open_new_file
@@ -168,24 +168,6 @@ class StallOnce:
         self._runner.reset()
 
 
-class GatedFile:
-    """A real file: writes wait while ``gate`` is clear; ENOSPC past ``space`` bytes."""
-
-    def __init__(self, path: Path, gate: threading.Event | None = None,
-                 space: int | None = None) -> None:
-        self._f = open_new_file(path)
-        self.gate, self.space, self.written = gate, space, 0
-
-    def write(self, data) -> int:
-        if self.gate is not None:
-            self.gate.wait()
-        if self.space is not None and self.written + len(data) > self.space:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self.written += len(data)
-        return self._f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
 
 
 class OnFrame(DriveSource):

@@ -19,8 +19,10 @@ lose them. Exit status: stlstm-run's.
 from __future__ import annotations
 
 import argparse
+import errno
 import functools
 import json
+import os
 import sys
 import threading
 import time
@@ -104,6 +106,32 @@ class _StallingFile:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._f, name)
+
+
+class GatedFile:
+    """A real file (``open_new_file``) for fault tests: writes wait while ``gate`` is clear (a
+    stalled disk) and fail with ENOSPC past ``space`` bytes (a full disk)."""
+
+    def __init__(self, path: Path, gate: threading.Event | None = None,
+                 space: int | None = None) -> None:
+        self._f = open_new_file(path)
+        self.gate, self.space, self.written = gate, space, 0
+
+    def write(self, data: Any) -> int:
+        if self.gate is not None:
+            self.gate.wait()
+        if self.space is not None and self.written + len(data) > self.space:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.written += len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._f, name)
+
+    @classmethod
+    def open(cls, path: Path, **kw: Any) -> BinaryIO:
+        """One, typed as the BinaryIO the logger's opener returns (it delegates all but write)."""
+        return cast(BinaryIO, cls(path, **kw))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,9 +19,7 @@ period; ``tools/fault_table.py`` measures the same faults at the shipped model's
 
 from __future__ import annotations
 
-import errno
 import itertools
-import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -42,6 +40,7 @@ from stlstm.runtime.config import (
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
+from stlstm.runtime.hil.faults import GatedFile
 from stlstm.runtime.log_reader import LogContents, read_log
 from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.mcap_log import (
@@ -327,24 +326,6 @@ def test_a_streaming_tail_stall_gives_inactive_commands_on_time(tmp_path):
     assert_replay_matches(r)
 
 
-class SlowFile:
-    """A real file whose writes wait while ``go`` is clear (a stalled disk), or fail with
-    ENOSPC past ``space`` bytes (a full disk)."""
-
-    def __init__(self, path, go: threading.Event | None = None, space: int | None = None):
-        self._f = open_new_file(path)
-        self.go, self.space, self.written = go, space, 0
-
-    def write(self, data) -> int:
-        if self.go is not None:
-            self.go.wait()
-        if self.space is not None and self.written + len(data) > self.space:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self.written += len(data)
-        return self._f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
 
 
 def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
@@ -361,7 +342,7 @@ def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
             return super()._read_internal(timeout_s)
 
     source = StallDisk([make_drive(level_frames(ramp_levels(16)), rate_hz=RATE_HZ)])
-    r = run(tmp_path, model_at(tmp_path), source, opener=lambda p: SlowFile(p, go=go))
+    r = run(tmp_path, model_at(tmp_path), source, opener=lambda p: GatedFile.open(p, gate=go))
     assert stalls
     assert_never_silent(r)
     during = [f for f in r.steering if stalls[0] <= f.t_s <= stalls[0] + 2.5 * PERIOD_S]
@@ -380,7 +361,7 @@ def test_a_full_disk_stops_logging_not_steering(tmp_path, stop_on_error):
     source = realtime_drive(16) if not stop_on_error else DriveSource(
         [make_drive(level_frames(ramp_levels(40)))], rate_hz=0)
     r = run(tmp_path, model_at(tmp_path), source,
-            opener=lambda p: SlowFile(p, space=30_000), log_config=cfg, stop=stop)
+            opener=lambda p: GatedFile.open(p, space=30_000), log_config=cfg, stop=stop)
     assert r.summary.log is not None and r.summary.log.error is not None
     assert "No space left" in r.summary.log.error
     assert_never_silent(r)

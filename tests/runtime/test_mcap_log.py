@@ -3,13 +3,10 @@ or full disk, low free space), rotation, unique names, bad paths, reading back."
 
 from __future__ import annotations
 
-import errno
 import math
-import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, BinaryIO, cast
 
 import numpy as np
 import pytest
@@ -18,6 +15,7 @@ from stlstm.runtime.can_tx import SentFrame, TxResult
 from stlstm.runtime.config import LogConfig
 from stlstm.runtime.control import TICK_FRAME, Decision, Tick
 from stlstm.runtime.envelope import Command, Fault, State
+from stlstm.runtime.hil.faults import GatedFile
 from stlstm.runtime.log_reader import LogReadError, raw_image_array, read_log
 from stlstm.runtime.loop import StepRecord, StepTimings
 from stlstm.runtime.mcap_log import (
@@ -31,7 +29,6 @@ from stlstm.runtime.mcap_log import (
     TOPIC_TIMING,
     LogSetupError,
     McapLogger,
-    open_new_file,
 )
 from stlstm.runtime.perception import Percept
 from stlstm.runtime.sources import Frame
@@ -109,29 +106,8 @@ def test_a_flush_period_closes_a_chunk_so_a_killed_process_keeps_it(tmp_path):
     assert not complete.truncated and len(complete.topic(TOPIC_COMMAND)) == 4
 
 
-class SlowFile:
-    """A real file whose writes wait for ``go`` (a stalled disk), or fail with ENOSPC once
-    ``space`` bytes are written (a full disk)."""
-
-    def __init__(self, path, go: threading.Event | None = None, space: int | None = None):
-        self._f = open_new_file(path)
-        self.go, self.space, self.written = go, space, 0
-
-    def write(self, data) -> int:
-        if self.go is not None:
-            self.go.wait()
-        if self.space is not None and self.written + len(data) > self.space:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self.written += len(data)
-        return self._f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
 
 
-def slow_file(path: Path, **kw: Any) -> BinaryIO:
-    """A :class:`SlowFile` (it delegates all but ``write``: a BinaryIO to the logger)."""
-    return cast(BinaryIO, SlowFile(path, **kw))
 
 
 def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
@@ -139,7 +115,7 @@ def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
     go.set()
     # chunks of 1 KiB: every step is a write, so a stalled disk holds the writer at once
     log = McapLogger(path, LogConfig(path=str(path), queue_records=5, chunk_size_bytes=1024),
-                     opener=lambda p: slow_file(p, go=go))
+                     opener=lambda p: GatedFile.open(p, gate=go))
     with log:
         go.clear()  # the disk stalls once the file is started
         start = time.monotonic()
@@ -156,7 +132,7 @@ def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
 def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
     path, told = tmp_path / "full.mcap", list[str]()
     cfg = LogConfig(path=str(path), flush_period_s=0.02, chunk_size_bytes=4096)
-    log = McapLogger(path, cfg, opener=lambda p: slow_file(p, space=60_000),
+    log = McapLogger(path, cfg, opener=lambda p: GatedFile.open(p, space=60_000),
                      on_error=told.append)
     with log:
         for i in range(40):
