@@ -385,6 +385,11 @@ class _ControlLoop:
 
     def _deadline(self, due_ns: int) -> None:
         now = time.monotonic_ns()
+        if self.last_cmd_ns is not None and due_ns < self.last_cmd_ns + self.controller.deadline_ns:
+            # the CAN sender's retry after a failed send, before the command deadline: the
+            # input is not stale; the command carries the pending CAN_TX_ERROR (inactive)
+            self._command(Tick(TICK_DEADLINE, now), None)
+            return
         _keep_bounded(self.summary.deadline_late_ms, (now - due_ns) / 1e6)
         # DEADLINE_MISSED: a frame is in perception or waits for it (the tail still busy);
         # STALE_INPUT: the source delivered nothing since

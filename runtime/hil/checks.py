@@ -348,11 +348,20 @@ def check_stall(a: Analysis) -> Check:
     cfg = a.config
     if a.recording.stall_after_index is None:
         return Check("source_stall", SKIP, "turned off")
-    first = next((i for i in range(1, len(a.steps)) if a.steps[i].faults & Fault.STALE_INPUT
-                  and a.steps[i - 1].active), None)  # while steering (not the start-up)
-    if first is None:
-        return Check("source_stall", FAIL, "no inactive STALE_INPUT command on the bus after "
-                     "an active one")
+    # from the command of the last frame before the gap (the log says when it was decided;
+    # the bench and the runtime share the monotonic clock): a STALE_INPUT of another fault
+    # (a CAN outage, the start-up) is not this one's
+    last_frame = next((c for c in a.log.topic(TOPIC_COMMAND)
+                       if c["kind"] == "frame" and c["frame_index"] == a.recording.stall_after_index),
+                      None)
+    since_ns = last_frame["t_mono_ns"] if last_frame is not None else 0
+    first = next((i for i in range(1, len(a.steps)) if a.steps[i].t_ns >= since_ns
+                  and a.steps[i].faults & Fault.STALE_INPUT), None)
+    if first is None or not a.steps[first - 1].active:  # while steering (not the start-up)
+        return Check("source_stall", FAIL, "no inactive STALE_INPUT command on the bus right "
+                     "after an active one"
+                     + ("" if last_frame is not None else " (the log has no command for the "
+                        f"frame before the gap, {a.recording.stall_after_index})"))
     end = next((i for i in range(first, len(a.steps))
                 if not a.steps[i].faults & Fault.STALE_INPUT), len(a.steps))
     stale = a.steps[first:end]

@@ -90,17 +90,20 @@ class HilConfig:
     model_path: str = str(DEFAULT_MODEL_PATH)
     out_dir: str = "runs/hil"
     channel: str = "vcan0"
-    duration_s: float = 16.0  # recording length, not counting the stall
+    # The faults are spaced so that each one starts while the runtime steers again after the
+    # one before (recovering from a 1 s stall at 4 Hz takes ~2.2 s in the VM: the window
+    # refills, then recover_frames good frames); overlapping faults test nothing clearly.
+    duration_s: float = 19.5  # recording length, not counting the stall
     seed: int = 0
-    bus_down_at_s: float | None = 2.0
+    bus_down_at_s: float | None = 1.5
     bus_down_s: float = 1.5
-    stall_at_s: float | None = 8.0
+    stall_at_s: float | None = 10.5
     stall_s: float = 1.0  # at most UdacityConfig.max_gap_s (a longer gap splits the drive)
-    infer_stall_at_s: float | None = 5.0  # recording time of the frame whose inference stalls
+    infer_stall_at_s: float | None = 6.5  # recording time of the frame whose inference stalls
     infer_stall_s: float = 1.0
-    log_stall_at_s: float | None = 11.0  # recording time of the frame from which writes block
+    log_stall_at_s: float | None = 14.0  # recording time of the frame from which writes block
     log_stall_s: float = 1.0
-    kill_at_s: float | None = 13.5  # None: the recording ends the run
+    kill_at_s: float | None = 17.0  # None: the recording ends the run
     end_signal: str = "kill"  # "kill" (SIGKILL) or "term" (SIGTERM) at kill_at_s
     stale_periods: float = 2.0  # passed to stlstm-run --stale-periods
     recover_frames: int = 3  # passed to stlstm-run --recover-frames
@@ -111,6 +114,8 @@ class HilConfig:
     slack_s: float = 0.25  # allowance on every promised time (scheduling, emulation)
     tol_deg: float = 1e-3  # model outputs vs offline inference
     startup_timeout_s: float = 180.0  # spawn -> first command
+    first_active_timeout_s: float = 20.0  # first command -> first active one (else the faults
+    # are timed from the first command: a runtime that never steers)
     runtime_cmd: tuple[str, ...] = (sys.executable, "-m", "stlstm.runtime.cli")
 
 
@@ -405,6 +410,7 @@ class Scenario:
         self.timeline.first_command_ns = t0
         self.note(f"first steering command {(t0 - self.timeline.spawn_ns) / 1e9:.1f} s after "
                   f"starting stlstm-run")
+        deadline = min(deadline, time.monotonic() + self.config.first_active_timeout_s)
         while not self.monitor.first_active.wait(0.1):  # the faults' time zero: steering
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 self.note("no active steering command; faults timed from the first command")
@@ -425,7 +431,7 @@ class Scenario:
             if self.proc.poll() is not None:
                 return False
             time.sleep(0.01)
-        return True
+        return self.proc.poll() is None  # a fault due while the runtime was gone: not done
 
     def _bus_fault(self) -> None:
         t, cfg = self.timeline, self.config
@@ -704,6 +710,10 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="DEG", help="model outputs vs offline inference")
     c.add_argument("--startup-timeout", type=ranged(POSITIVE_S), default=d.startup_timeout_s,
                    metavar="S", help="stlstm-run start -> its first command")
+    c.add_argument("--first-active-timeout", type=ranged(POSITIVE_S),
+                   default=d.first_active_timeout_s, metavar="S",
+                   help="first command -> first active one; after it the faults are timed "
+                   "from the first command")
     return p
 
 
@@ -722,6 +732,7 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
         threads=args.threads, silence_periods=args.silence_periods,
         rate_tolerance=args.rate_tolerance, max_latency_ms=args.max_latency_ms,
         slack_s=args.slack, tol_deg=args.tol_deg, startup_timeout_s=args.startup_timeout,
+        first_active_timeout_s=args.first_active_timeout,
     )
 
 

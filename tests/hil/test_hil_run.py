@@ -133,9 +133,10 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     script.write_text(BROKEN_RUNTIME)
     config = HilConfig(
         model_path=str(mean_model), out_dir=str(tmp_path / "hil"), duration_s=3.0,
-        bus_down_at_s=None, stall_at_s=None, kill_at_s=2.0,
+        bus_down_at_s=None, stall_at_s=None, kill_at_s=2.0, first_active_timeout_s=1.0,
         runtime_cmd=(sys.executable, str(script)),
-    )  # the in-process faults need the real stlstm-run: skipped here
+    )  # the in-process faults need the real stlstm-run: skipped here; it never steers, so
+    # the kill is timed from its first command (1 s later), while it still sends (8 s)
     report = run_hil(config)
     by_name = {c.name: c for c in report.checks}
     assert not report.passed
@@ -144,7 +145,8 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     assert frames.status == FAIL and frames.values["unknown_ids"] >= 1, frames
     assert frames.values["bad_checksums"] >= 1
     assert by_name["bus_equals_log"].status == FAIL  # no MCAP log at all
-    assert by_name["runtime_killed"].status == PASS  # killed, and the silence was noticed
+    assert by_name["runtime_killed"].status == PASS, by_name["runtime_killed"]  # killed, and
+    assert by_name["runtime_killed"].values["rc"] == -9  # the silence was noticed
     assert by_name["source_stall"].status == SKIP and by_name["bus_down_up"].status == SKIP
     assert by_name["inference_stall"].status == SKIP and by_name["log_stall"].status == SKIP
 

@@ -545,6 +545,14 @@ def test_a_can_outage_is_survived_and_commands_are_back_soon_after(tmp_path):
     assert any(s.signals["FAULTS"] & Fault.CAN_TX_ERROR for s in r.status)
     assert any(f.active for f in r.steering if f.t_s > up_at)  # recovered
     assert_counters_continuous(r.steering)  # a failed send does not advance the counter
+    # a retry before the command deadline is the bus's fault, not the input's: CAN_TX_ERROR
+    # (inactive), never STALE_INPUT
+    cmds = commands(r)
+    retries = [b for a, b in itertools.pairwise(cmds) if b["kind"] == "deadline"
+               and b["t_mono_ns"] - a["t_mono_ns"] < 0.9 * DEADLINE_S * 1e9]
+    assert retries, [(c["kind"], c["t_mono_ns"]) for c in cmds]
+    assert all(not c["tick_faults"] & Fault.STALE_INPUT for c in retries), retries
+    assert all(c["faults"] & Fault.CAN_TX_ERROR and not c["active"] for c in retries), retries
     assert "Network is down" in log_text(r)
     assert_replay_matches(r)
 

@@ -21,10 +21,12 @@ from stlstm.runtime.hil.checks import (
     check_frames,
     check_rate,
     check_silences,
+    check_stall,
     check_status,
 )
 from stlstm.runtime.hil.harness import HilConfig, Recording, RxFrame, Silence, Timeline
-from stlstm.runtime.log_reader import LogContents
+from stlstm.runtime.log_reader import LogContents, LogMessage
+from stlstm.runtime.mcap_log import TOPIC_COMMAND
 from tests.onnx_fixtures import tiny_contract
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
@@ -98,3 +100,39 @@ def test_a_silence_outside_the_faults_fails():
     silence = Silence(last_ns, last_ns + 5 * PERIOD_NS, last_ns + 8 * PERIOD_NS)
     result = check_silences(analysis(bus_frames(20), [silence]))
     assert result.status == FAIL and result.values["unexpected"] == 1
+
+
+def steps_frames(steps: list[tuple[int, bool, State, Fault]]) -> list[RxFrame]:
+    """One command and its status per ``(t_ns, active, state, faults)``, counters continuous."""
+    frames = []
+    for i, (t_ns, active, state, faults) in enumerate(steps):
+        counter = i % COUNTER_MODULO
+        frames.append(RxFrame(t_ns, DBC.command.frame_id,
+                              DBC.encode_command(Command(1.5, active, state, faults), counter),
+                              False))
+        frames.append(RxFrame(t_ns + 100_000, DBC.status.frame_id,
+                              DBC.encode_status(state, faults, 3.0, 0, counter), False))
+    return frames
+
+
+def test_the_source_stall_is_judged_from_the_frame_before_the_gap_not_an_earlier_fault():
+    """A CAN outage's stale commands come first (as in the VM, where the bus came back with
+    STALE_INPUT): the stall's own first inactive command is the one after the gap's frame."""
+    on, stale = (True, State.ACTIVE, Fault.NONE), (False, State.FAULT, Fault.STALE_INPUT)
+    plan = [on] * 5 + [stale] * 3 + [on] * 10  # steps 5-7: after an outage (gap before them)
+    times = [START_NS + i * PERIOD_NS for i in range(len(plan))]
+    times[5:] = [t + 40 * PERIOD_NS for t in times[5:]]  # 2 s without the bus
+    stall_at = 12  # the frame before the gap: its command is step 12, then one deadline
+    times[13:] = [t + PERIOD_NS for t in times[13:]]  # (deadline = 2 periods)
+    plan[13] = stale
+    a = analysis(steps_frames([(t, *p) for t, p in zip(times, plan, strict=True)]))
+    a.recording = Recording(Path("recording"), len(plan), RATE_HZ, stall_after_index=stall_at)
+    a.log.add(LogMessage(TOPIC_COMMAND, times[12] - 1_000_000, {
+        "kind": "frame", "frame_index": stall_at, "t_mono_ns": times[12] - 1_000_000}))
+    result = check_stall(a)
+    assert result.status == PASS, result.detail
+    assert result.values["delay_s"] == pytest.approx(2 * PERIOD_NS / 1e9)
+    assert result.values["stale_commands"] == 1
+
+    a.log = LogContents()  # without the log's time of that frame: the outage's stale commands
+    assert check_stall(a).status == FAIL
