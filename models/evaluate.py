@@ -50,7 +50,7 @@ from stlstm.runtime.cliargs import (
     check_writable_file,
     ranged,
 )
-from stlstm.runtime.config import Range
+from stlstm.runtime.config import STEERING_RATIO, Range
 from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
 from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
@@ -267,7 +267,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("checkpoints", nargs="+", metavar="CKPT")
     p.add_argument("--data", required=True, metavar="SPEC",
                    help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
-    p.add_argument("--steering-ratio", type=float, metavar="R",
+    p.add_argument("--steering-ratio", type=ranged(STEERING_RATIO), metavar="R",
                    help="convert predictions of the road-wheel angle to the steering-wheel angle "
                    "(x R) or back, to the data's quantity (default: refuse to mix them)")
     p.add_argument("--split", choices=("val", "all"), default="val")

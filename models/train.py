@@ -621,6 +621,11 @@ TORCH_THREADS = Range(1, 1024, integer=True)
 CROP_FRAC = Range(0, 1, hi_open=True)
 WORKERS = Range(0, 256, integer=True)
 PREFETCH = Range(1, 1024, integer=True)
+AUGMENT_GAIN = Range(0, 1, hi_open=True)  # photometric gain in [1 - A, 1 + A]
+SHIFT_PX = Range(0, 1024, integer=True, unit="px")
+SHIFT_DEG_PER_PX = Range(-90, 90, unit="deg/px")
+SMOOTH_FRAMES = Range(1, 1001, integer=True, unit="frames")
+PATIENCE = Range(1, 1_000_000, integer=True, unit="epochs")
 
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
@@ -665,19 +670,19 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                    help="with several ranks, BatchNorm statistics per rank, not over the global batch")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     aug = p.add_argument_group("training-time augmentation and targets (models/augment.py)")
-    aug.add_argument("--augment-brightness", type=float, default=0.0, metavar="A",
+    aug.add_argument("--augment-brightness", type=ranged(AUGMENT_GAIN), default=0.0, metavar="A",
                      help="per-clip gain in [1-A, 1+A]")
-    aug.add_argument("--augment-contrast", type=float, default=0.0, metavar="A")
-    aug.add_argument("--augment-saturation", type=float, default=0.0, metavar="A")
-    aug.add_argument("--augment-shift-px", type=int, default=0, metavar="N",
+    aug.add_argument("--augment-contrast", type=ranged(AUGMENT_GAIN), default=0.0, metavar="A")
+    aug.add_argument("--augment-saturation", type=ranged(AUGMENT_GAIN), default=0.0, metavar="A")
+    aug.add_argument("--augment-shift-px", type=ranged(SHIFT_PX), default=0, metavar="N",
                      help="random horizontal shift of up to N model-input pixels")
-    aug.add_argument("--augment-shift-deg-per-px", type=float, default=0.0, metavar="D",
+    aug.add_argument("--augment-shift-deg-per-px", type=ranged(SHIFT_DEG_PER_PX), default=0.0, metavar="D",
                      help="label change per pixel of shift (steering correction)")
     aug.add_argument("--augment-flip", action="store_true",
                      help="mirror half the clips left-right, label negated")
-    aug.add_argument("--label-smooth-frames", type=int, default=1, metavar="K",
+    aug.add_argument("--label-smooth-frames", type=ranged(SMOOTH_FRAMES), default=1, metavar="K",
                      help="training targets averaged over K frames (centred; 1: as recorded)")
-    p.add_argument("--patience", type=int, metavar="N",
+    p.add_argument("--patience", type=ranged(PATIENCE), metavar="N",
                    help="early stopping: stop after N epochs without a better validation RMSE")
     a = p.parse_args(argv)
     if a.crop_top_frac + a.crop_bottom_frac >= 1.0:

@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     safe.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
                       default=env.recover_after_frames, metavar="N",
                       help="good frames before going active again after a fault")
-    safe.add_argument("--steering-ratio", type=float, metavar="R",
+    safe.add_argument("--steering-ratio", type=ranged(cfg.STEERING_RATIO), metavar="R",
                       help="this car's steering-wheel / road-wheel angle ratio: converts a "
                       "model of the road-wheel angle to the bus's steering-wheel angle (such "
                       "a model is refused without it)")

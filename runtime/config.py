@@ -104,6 +104,7 @@ QUEUE_RECORDS = Range(1, 100_000, integer=True)
 MAX_LOG_MB = Range(1, 10**7, unit="MB")
 MIN_FREE_MB = Range(0, 10**7, unit="MB")
 BITRATE = Range(1, 20_000_000, integer=True, unit="bit/s")  # CAN (FD data phase: up to 20 M)
+STEERING_RATIO = Range(0, 100, lo_open=True)  # steering-wheel / road-wheel angle (cars: 10-20)
 COMPRESSIONS = ("zstd", "lz4", "none")
 
 

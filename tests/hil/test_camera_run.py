@@ -147,8 +147,9 @@ def camera_run(hil_model: Path, vivid_camera: str, tmp_path: Path):
                     wait_until(lambda: active_after(monitor, dbc, marks["stall_end_ns"]),
                                BACK_TIMEOUT_S, "active again after the stall", proc)
                     time.sleep(3.0)
-                    marks["unplug_ns"] = time.monotonic_ns()
-                    marks["unplug_tries"] = vivid.unplug(vivid_camera)
+                    # from the Disconnect that took (a try the runtime outran may have left
+                    # the camera delivering: frames, so active commands, are right until then)
+                    marks["unplug_tries"], marks["unplug_ns"] = vivid.unplug(vivid_camera)
                     marks["unloaded_ns"] = time.monotonic_ns()
                     time.sleep(GONE_S)
                     vivid.load()

@@ -108,12 +108,16 @@ def load() -> None:
         time.sleep(0.1)
 
 
-def unplug(path: str, tries: int = 20, window_s: float = 1.0) -> int:
+def unplug(path: str, tries: int = 20, window_s: float = 1.0) -> tuple[int, int]:
     """Unplug the camera under whoever holds it: press Disconnect (the holder gets ENODEV and
     closes it), then unload the module before the holder opens it again. Returns the tries it
-    took; raises RuntimeError when the module stayed in use."""
+    took and when (monotonic ns) the Disconnect that worked was pressed: the camera was gone
+    from then on (an earlier try may have left it delivering); raises RuntimeError when the
+    module stayed in use."""
+    pressed_ns = time.monotonic_ns()
     for attempt in range(1, tries + 1):
         if find_vivid() is not None:
+            pressed_ns = time.monotonic_ns()
             try:
                 press_disconnect(path)
             except OSError:
@@ -121,6 +125,6 @@ def unplug(path: str, tries: int = 20, window_s: float = 1.0) -> int:
         deadline = time.monotonic() + window_s
         while time.monotonic() < deadline:
             if unload():
-                return attempt
+                return attempt, pressed_ns
             time.sleep(0.005)
     raise RuntimeError(f"vivid stayed in use through {tries} disconnects")

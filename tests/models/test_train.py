@@ -195,7 +195,9 @@ def test_cli_bad_udacity_files(tmp_path, capsys):
 @pytest.mark.parametrize("flag, value", [
     ("--batch-size", "0"), ("--lr", "nan"), ("--lr", "-1"), ("--epochs", "0"),
     ("--val-fraction", "1"), ("--seed", "-1"), ("--threads", "0"), ("--max-minutes", "inf"),
-    ("--crop-top-frac", "1.5"),
+    ("--crop-top-frac", "1.5"), ("--augment-brightness", "1"), ("--augment-contrast", "nan"),
+    ("--augment-saturation", "-0.1"), ("--augment-shift-px", "-2"),
+    ("--augment-shift-deg-per-px", "inf"), ("--label-smooth-frames", "0"), ("--patience", "0"),
 ])
 def test_cli_bad_numbers_are_one_line_before_any_work(tmp_path, capsys, flag, value):
     code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", SMALL,

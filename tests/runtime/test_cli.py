@@ -187,9 +187,11 @@ def test_road_wheel_model_is_converted_with_the_steering_ratio(tmp_path, capsys)
 
 
 def test_steering_ratio_and_max_angle_are_checked(model, capsys):
-    assert cli.main(["--model", str(model), "--steering-ratio", "-3", "--no-mcap",
-                     "--can-interface", "virtual"]) == 2
-    assert "expected a steering ratio > 0" in capsys.readouterr().err
+    for bad in ("-3", "0", "nan", "1e300"):
+        assert cli.main(["--model", str(model), "--steering-ratio", bad, "--no-mcap",
+                         "--can-interface", "virtual"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"--steering-ratio: {bad}: allowed a number in (0, 100]" in err
     assert cli.main(["--model", str(model), "--max-angle-deg", "400", "--no-mcap",
                      "--can-interface", "virtual"]) == 2
     err = capsys.readouterr().err
