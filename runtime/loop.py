@@ -37,11 +37,13 @@ Clocks: every time here is ``time.monotonic_ns()``; a frame's ``t_ns`` is its so
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import threading
 import time
 import traceback
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,6 +98,46 @@ class StepTimings:
         return {**vars(self), "latency_ms": self.latency_ns / 1e6}
 
 
+TIMING_FIELDS = tuple(f.name for f in dataclasses.fields(StepTimings))
+
+
+class TimingRing:
+    """The most recent ``capacity`` frames' :class:`StepTimings`, in one int64 array allocated
+    (and touched) up front: a run on a car lasts hours, and a Python object per frame would make
+    the process grow until the bound. Reads give StepTimings back (oldest first)."""
+
+    def __init__(self, capacity: int) -> None:
+        self._rows = np.full((capacity, len(TIMING_FIELDS)), -1, np.int64)
+        self._count = 0  # appended in all
+
+    def append(self, timings: StepTimings) -> None:
+        self._rows[self._count % len(self._rows)] = [getattr(timings, f) for f in TIMING_FIELDS]
+        self._count += 1
+
+    def __len__(self) -> int:
+        return min(self._count, len(self._rows))
+
+    def _ordered(self) -> np.ndarray:
+        n, cap = len(self), len(self._rows)
+        if self._count <= cap:
+            return self._rows[:n]
+        start = self._count % cap
+        return np.concatenate([self._rows[start:], self._rows[:start]])
+
+    def column(self, name: str) -> np.ndarray:
+        """One field over the kept frames (oldest first), e.g. ``latency_ns``."""
+        return self._ordered()[:, TIMING_FIELDS.index(name)].copy()
+
+    def __getitem__(self, index: int | slice) -> Any:
+        rows = self._ordered()[index]
+        if isinstance(index, slice):
+            return [StepTimings(*row) for row in rows.tolist()]
+        return StepTimings(*rows.tolist())
+
+    def __iter__(self) -> Iterator[StepTimings]:
+        return iter(self[:])
+
+
 @dataclass
 class StepRecord:
     """Plain data about one command, for the logger (and the tests)."""
@@ -126,8 +168,9 @@ class StepRecord:
 @dataclass
 class RunSummary:
     """What a run did; ``timings`` has one entry per processed frame, for the most recent
-    frames only: a run on a car lasts hours, so the list is bounded (``MAX_KEPT_TIMINGS``, about
-    an hour at 20 Hz; the MCAP log keeps every frame's timings).
+    frames only: a run on a car lasts hours, so it is a fixed-size ring (``MAX_KEPT_TIMINGS``,
+    about an hour at 20 Hz, 5.8 MB allocated at the start; the MCAP log keeps every frame's
+    timings).
 
     ``max_command_gap_ms``: the longest time between two commands put on the bus;
     ``deadline_late_ms``: how late the control thread woke up for a deadline (p99 and max):
@@ -142,7 +185,7 @@ class RunSummary:
     can_errors: int = 0
     can_reopens: int = 0
     fault_steps: dict[str, int] = field(default_factory=dict)  # fault name -> commands with it
-    timings: list[StepTimings] = field(default_factory=list)
+    timings: TimingRing = field(default_factory=lambda: TimingRing(MAX_KEPT_TIMINGS))
     end_reason: str = ""
     error: str | None = None
     log: LogStats | None = None  # the recorder's (final once the logger is closed)
@@ -151,8 +194,8 @@ class RunSummary:
     warnings: list[str] = field(default_factory=list)
 
     def latency_ms(self, percentile: float) -> float:
-        values = [t.latency_ns for t in self.timings]
-        return float(np.percentile(values, percentile)) / 1e6 if values else float("nan")
+        values = self.timings.column("latency_ns")
+        return float(np.percentile(values, percentile)) / 1e6 if len(values) else float("nan")
 
     def late_wakeup_ms(self, percentile: float) -> float:
         values = self.deadline_late_ms
@@ -312,7 +355,7 @@ class _PerceptionThread(threading.Thread):
         timings = StepTimings(percept.frame.index, wait_ns, percept.preprocess_ns,
                               percept.infer_ns, sent.handoff_ns, sent.envelope_ns, sent.can_ns,
                               post_ns, sent.log_ns, sent.latency_ns)
-        _keep_bounded(self.summary.timings, timings)
+        self.summary.timings.append(timings)
         if self.logger is not None and sent.seq >= 0:
             self.logger.log_timing(sent.seq, timings)
 

@@ -43,6 +43,7 @@ from stlstm.runtime.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
     CanConfig,
+    EnvelopeConfig,
     LogConfig,
     LoopConfig,
     SessionConfig,
@@ -360,7 +361,8 @@ def row_rate_limit(b: Bench, label: str, drive: Drive, rate_hz: float | None) ->
             dt = seen.t_s[i] - seen.t_s[i - 1]
             worst = max(worst, max(abs(seen.angle[i] - seen.angle[i - 1]) - 0.01, 0) / dt)
     return {"fault": label, "saw": f"fastest change between two active commands, in bus time: "
-                                   f"{worst:.0f} deg/s (limit 150); active commands "
+                                   f"{worst:.0f} deg/s (limit {EnvelopeConfig().max_rate_deg_per_s:g}: "
+                                   f"the default envelope); active commands "
                                    f"{seen.active.count(True)} of {len(seen.active)}"}
 
 

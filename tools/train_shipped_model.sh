@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
-# Train the shipped ST-LSTM `edge` model on the synthetic drive and export it to runtime/assets/.
+# Train a shipped ST-LSTM `edge` model and export it to runtime/assets/: the default one on the
+# synthetic drive, or (NAME=stlstm-edge-ch2) the one trained on Udacity CH2's real footage.
 #
 #   tools/train_shipped_model.sh            # ~10 minutes on 2 cores
+#   NAME=stlstm-edge-ch2 DATA=udacity-ch2:../shared/data/udacity-ch2 CROP=0.4 EPOCHS=8 \
+#       MAX_MINUTES=25 TRAIN_FLAGS="--augment-flip --augment-brightness 0.3 \
+#       --augment-contrast 0.3 --augment-saturation 0.3" tools/train_shipped_model.sh
+#                                            # the real-footage model (README, CH2 benchmark)
 #
-# Writes (all package data of stlstm.runtime, <= 25 MB together):
+# Writes (package data of stlstm.runtime; NAME = stlstm-edge by default):
 #   runtime/assets/stlstm-edge.onnx               unrolled fp32 reference (names the split)
 #   runtime/assets/stlstm-edge.stream_head.onnx   streaming split, critical path
 #   runtime/assets/stlstm-edge.stream_tail.onnx   streaming split, after the command
@@ -12,7 +17,9 @@
 #                                                 it keeps its accuracy (the exporter's 0.25 deg / 3 %)
 #   runtime/assets/stlstm-edge.json               training metrics + export report (parity,
 #                                                 split check, latency, INT8 before/after)
-# Knobs (environment): FRAMES, SEED, EPOCHS, MAX_MINUTES, THREADS, RUN_DIR, PYTHON;
+# Knobs (environment): NAME, DATA (default synthetic:FRAMES:SEED), CROP (--crop-top-frac),
+# TRAIN_FLAGS (more stlstm-train flags, e.g. the augmentation), FRAMES,
+# SEED, EPOCHS, MAX_MINUTES, THREADS, RUN_DIR, PYTHON;
 # SKIP_TRAIN=1 re-exports the checkpoint already in RUN_DIR (e.g. after an exporter change).
 # The training seed is SEED; tests/runtime/test_shipped_model.py evaluates on another seed.
 set -euo pipefail
@@ -24,9 +31,12 @@ SEED=${SEED:-0}
 EPOCHS=${EPOCHS:-4}
 MAX_MINUTES=${MAX_MINUTES:-8}
 THREADS=${THREADS:-2}
-RUN_DIR=${RUN_DIR:-runs/shipped-edge}
-DATA="synthetic:${FRAMES}:${SEED}"
-OUT=runtime/assets/stlstm-edge.onnx
+NAME=${NAME:-stlstm-edge}
+RUN_DIR=${RUN_DIR:-runs/shipped-${NAME#stlstm-}}
+DATA=${DATA:-synthetic:${FRAMES}:${SEED}}
+CROP=${CROP:-0}
+TRAIN_FLAGS=${TRAIN_FLAGS:-}
+OUT=runtime/assets/${NAME}.onnx
 REPORT="${RUN_DIR}/export.json"
 
 mkdir -p "$RUN_DIR" runtime/assets
@@ -34,12 +44,12 @@ if [ "${SKIP_TRAIN:-0}" != "1" ]; then
     echo "== training stlstm/edge on ${DATA} (${EPOCHS} epochs, at most ${MAX_MINUTES} min)"
     "$PY" -m stlstm.models.train --model stlstm --preset edge --data "$DATA" --epochs "$EPOCHS" \
         --out "$RUN_DIR" --seed "$SEED" --max-minutes "$MAX_MINUTES" --threads "$THREADS" \
-        --no-progress
+        --crop-top-frac "$CROP" $TRAIN_FLAGS --no-progress
 fi
 
 echo "== exporting ${RUN_DIR}/best.ckpt -> ${OUT}"
-rm -f runtime/assets/stlstm-edge.int8.onnx runtime/assets/stlstm-edge.int8.stream_head.onnx \
-    runtime/assets/stlstm-edge.int8.stream_tail.onnx
+rm -f "runtime/assets/${NAME}.int8.onnx" "runtime/assets/${NAME}.int8.stream_head.onnx" \
+    "runtime/assets/${NAME}.int8.stream_tail.onnx"
 status=0
 "$PY" -m stlstm.export.cli "${RUN_DIR}/best.ckpt" -o "$OUT" --expect-model stlstm \
     --expect-preset edge --data "$DATA" --int8 --threads "$THREADS" --report "$REPORT" \
@@ -51,7 +61,7 @@ elif [ "$status" -ne 0 ]; then
     exit "$status"
 fi
 
-"$PY" - "$RUN_DIR/metrics.json" "$REPORT" runtime/assets/stlstm-edge.json <<'PYEOF'
+"$PY" - "$RUN_DIR/metrics.json" "$REPORT" "runtime/assets/${NAME}.json" <<'PYEOF'
 import json, sys
 from pathlib import Path
 train, export, out = (Path(p) for p in sys.argv[1:])
@@ -61,4 +71,4 @@ for kind, path in doc["export"]["files"].items():  # paths relative to the asset
 out.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
 print(f"wrote {out}")
 PYEOF
-du -ch runtime/assets/stlstm-edge* | tail -1
+du -ch runtime/assets/"${NAME}".* | tail -1

@@ -672,6 +672,36 @@ def test_repeated_timestamps_count_as_stale(tmp_path):
     assert_replay_matches(r)
 
 
+def test_the_timing_ring_keeps_the_newest_in_order_and_allocates_nothing_per_frame():
+    import tracemalloc
+
+    from stlstm.runtime.loop import StepTimings, TimingRing
+
+    ring = TimingRing(5)
+    for i in range(3):
+        ring.append(StepTimings(frame_index=i, latency_ns=10 * i))
+    assert [t.frame_index for t in ring] == [0, 1, 2] and len(ring) == 3
+    for i in range(3, 12):
+        ring.append(StepTimings(frame_index=i, latency_ns=10 * i))
+    assert len(ring) == 5 and [t.frame_index for t in ring] == [7, 8, 9, 10, 11]
+    assert ring.column("latency_ns").tolist() == [70, 80, 90, 100, 110]
+    assert ring[-1] == StepTimings(frame_index=11, latency_ns=110)
+    assert [t.frame_index for t in ring[2:]] == [9, 10, 11]
+
+    big = TimingRing(1000)
+    for i in range(1000):  # filled once: every later append reuses a row
+        big.append(StepTimings(frame_index=i))
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for i in range(20_000):
+            big.append(StepTimings(frame_index=i, latency_ns=i))
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert grown < 10_000, grown  # a list of StepTimings would hold ~3 MB more
+
+
 def test_kept_timings_are_bounded(tmp_path, monkeypatch):
     """A long run keeps only the most recent per-frame timings in memory (the MCAP has all)."""
     import stlstm.runtime.loop as loop_module

@@ -114,14 +114,14 @@ def test_int8_if_shipped_also_beats_zero(fresh):
     assert rmse < 0.6 * float(np.sqrt(np.mean(targets.astype(np.float64) ** 2)))
 
 
-def test_the_shipped_runner_matches_unrolled_on_fresh_frames(unrolled, fresh):
-    """The runner the edge loop builds (load_model + make_runner: the split) against the
-    unrolled graph on 100 consecutive fresh frames."""
-    _, _, drive, geo = fresh
-    frames = [preprocess_frame(drive.read_frame(100 + k), geo) for k in range(100)]
-    stream = make_runner(load_model(MODEL, SessionConfig()))
+def split_vs_unrolled(path: Path, unrolled: LoadedModel, frames: list[np.ndarray]
+                      ) -> tuple[float, int]:
+    """The runner the edge loop builds for ``path`` (load_model + make_runner: the split)
+    against its unrolled graph on consecutive preprocessed frames: (max |diff| deg, compared)."""
+    stream = make_runner(load_model(path, SessionConfig()))
     reference = make_runner(unrolled)
     assert isinstance(stream, StreamingRunner)
+    geo = FrameGeometry.from_contract(unrolled.contract)
     windows = [FrameWindow(3, geo) for _ in range(2)]
     worst, compared = 0.0, 0
     for frame in frames:
@@ -133,4 +133,11 @@ def test_the_shipped_runner_matches_unrolled_on_fresh_frames(unrolled, fresh):
         assert got.valid == ref.valid
         if got.valid:
             worst, compared = max(worst, abs(got.angle_deg - ref.angle_deg)), compared + 1
+    return worst, compared
+
+
+def test_the_shipped_runner_matches_unrolled_on_fresh_frames(unrolled, fresh):
+    _, _, drive, geo = fresh
+    frames = [preprocess_frame(drive.read_frame(100 + k), geo) for k in range(100)]
+    worst, compared = split_vs_unrolled(MODEL, unrolled, frames)
     assert compared == 98 and worst <= 1e-4
