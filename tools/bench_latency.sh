@@ -27,14 +27,20 @@ import torch
 
 from stlstm.models.checkpoint import CheckpointMeta, save_checkpoint
 from stlstm.models.registry import build_model, model_spec
+from stlstm.runtime.angle import dbc_convention
+from stlstm.runtime.can_tx import SteeringDbc
+from stlstm.runtime.config import DEFAULT_DBC_PATH
 from stlstm.runtime.contract import package_version
 
 preset, path = sys.argv[1], sys.argv[2]
 torch.manual_seed(0)
 spec = model_spec("stlstm", preset)
 net = build_model("stlstm", preset)
+bus = dbc_convention(SteeringDbc(DEFAULT_DBC_PATH).angle_signal, "steering.dbc")
 meta = CheckpointMeta("stlstm", spec.preset, spec.height_px, spec.width_px, spec.clip_len,
-                      data_spec="random weights (latency only)", package_version=package_version())
+                      data_spec="random weights (latency only)", package_version=package_version(),
+                      steering_quantity=bus.quantity, steering_unit=bus.unit,
+                      steering_sign=bus.sign)  # the bus's meaning: no --steering-ratio
 save_checkpoint(path, net, meta)
 PY
   echo "== $preset: export (random weights: the INT8 accuracy gate is left open, latency only)"

@@ -48,7 +48,7 @@ def test_contract_is_an_edge_model_of_the_real_footage(unrolled):
     c = unrolled.contract
     assert (c.model, c.preset, c.graph_kind, c.quantization) == ("stlstm", "edge", "unrolled", "fp32")
     assert c.train_data.startswith("udacity-ch2:")
-    assert c.frame_rate_hz == pytest.approx(20.0)  # the drive's rate: the command rate
+    assert c.frame_rate_hz == pytest.approx(20.0, abs=0.05)  # the drive's recorded rate
     assert 0.0 < c.crop_top_frac < 1.0  # trained on frames with the sky cropped: the runtime crops too
     assert c.stream_head_file and c.stream_tail_file
     bus = dbc_convention(SteeringDbc(DEFAULT_DBC_PATH).angle_signal, "steering.dbc")
@@ -77,3 +77,13 @@ def test_the_shipped_runner_matches_unrolled(unrolled):
     worst, compared = split_vs_unrolled(MODEL, unrolled, frames)
     assert compared == 98 and worst <= 1e-4
     assert np.isfinite(worst)
+
+
+def test_its_int8_split_kept_its_accuracy_and_loads_as_one(report):
+    int8 = report["export"]["int8"]
+    assert int8["written"] and int8["rmse_increase_pct"] <= 3.0 and int8["val_clips"] >= 100
+    assert int8["streaming"]["max_abs_diff_deg"] <= 1e-4
+    model = load_model(ASSETS / "stlstm-edge-ch2.int8.onnx", SessionConfig())  # with its split
+    assert model.contract.quantization == "int8-qlinear"
+    assert model.head is not None and model.tail is not None  # the runtime runs the INT8 split
+    assert model.contract.stream_head_file == "stlstm-edge-ch2.int8.stream_head.onnx"

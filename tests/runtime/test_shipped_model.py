@@ -86,7 +86,7 @@ def test_it_predicts_the_angle_the_bus_carries(contract):
 
 
 def test_files_fit_the_budget_and_metrics_are_beside(contract):
-    files = sorted(ASSETS.glob("stlstm-edge*"))
+    files = sorted(ASSETS.glob("stlstm-edge.*"))  # this model's files (not stlstm-edge-ch2.*)
     assert sum(f.stat().st_size for f in files) <= MAX_TOTAL_BYTES
     doc = json.loads((ASSETS / "stlstm-edge.json").read_text())
     assert doc["training"]["val_rmse_deg"] == pytest.approx(contract.val_rmse_deg)
