@@ -325,12 +325,15 @@ def check_bus_fault(a: Analysis) -> Check:
     if t.bus_error:
         return Check("bus_down_up", FAIL, f"ip link: {t.bus_error}")
     before = a.between(None, t.bus_down_ns)
-    after = a.between(t.bus_up_ns, t.kill_ns)
+    # the commands from when the link could be up again (``ip`` started), so that the first
+    # ones, which report the failed sends, are not missed when ``ip`` itself is slow; the
+    # resume time is measured from when it returned, as before
+    after = a.between(t.bus_up_start_ns or t.bus_up_ns, t.kill_ns)
     values: dict[str, Any] = {"alive_after": t.runtime_alive_after_bus}
     if not t.runtime_alive_after_bus or not after or not before:
         return Check("bus_down_up", FAIL, f"runtime alive after: {t.runtime_alive_after_bus}; "
                      f"commands after the bus came back: {len(after)}", values)
-    resume_s = (after[0].t_ns - t.bus_up_ns) / 1e9
+    resume_s = max((after[0].t_ns - t.bus_up_ns) / 1e9, 0.0)
     limit_s = 2 * CanConfig().reopen_backoff_max_s + cfg.slack_s  # 200 ms, and the slack
     reported = any(s.faults & Fault.CAN_TX_ERROR for s in after[:3])
     active_again = next((i for i, s in enumerate(after) if s.active), None)

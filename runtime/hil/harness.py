@@ -308,7 +308,9 @@ class Timeline:
     spawn_ns: int = 0
     first_command_ns: int | None = None
     bus_down_ns: int | None = None
-    bus_up_ns: int | None = None
+    bus_up_ns: int | None = None  # ``ip link set up`` returned (the latest the link came up)
+    bus_up_start_ns: int | None = None  # it was started (the earliest: under emulation the
+    # command itself can take longer than the runtime needs to resume)
     bus_error: str | None = None
     kill_ns: int | None = None  # the end signal (SIGKILL or SIGTERM) was sent
     runtime_rc: int | None = None
@@ -443,6 +445,7 @@ class Scenario:
         t.bus_error = set_link(cfg.channel, "down")
         self.note(f"{cfg.channel} down for {cfg.bus_down_s:g} s")
         time.sleep(cfg.bus_down_s)
+        t.bus_up_start_ns = time.monotonic_ns()
         error = set_link(cfg.channel, "up")
         t.bus_up_ns = time.monotonic_ns()
         t.bus_error = t.bus_error or error

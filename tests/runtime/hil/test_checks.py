@@ -17,6 +17,7 @@ from stlstm.runtime.hil.checks import (
     FAIL,
     PASS,
     Analysis,
+    check_bus_fault,
     check_counters,
     check_frames,
     check_rate,
@@ -136,3 +137,25 @@ def test_the_source_stall_is_judged_from_the_frame_before_the_gap_not_an_earlier
 
     a.log = LogContents()  # without the log's time of that frame: the outage's stale commands
     assert check_stall(a).status == FAIL
+
+
+def test_the_bus_fault_counts_the_commands_sent_while_ip_link_up_was_still_running():
+    """Under emulation ``ip link set up`` can return after the runtime already resumed: the
+    first commands back (inactive, CAN_TX_ERROR) come before it returned, and they count."""
+    on = (True, State.ACTIVE, Fault.NONE)
+    tx_error = (False, State.FAULT, Fault.CAN_TX_ERROR)
+    recovering = (False, State.RECOVERING, Fault.NONE)
+    plan = [on] * 5 + [tx_error, recovering, recovering] + [on] * 6
+    times = [START_NS + i * PERIOD_NS for i in range(len(plan))]
+    times[5:] = [t + 30 * PERIOD_NS for t in times[5:]]  # 1.5 s down
+    a = analysis(steps_frames([(t, *p) for t, p in zip(times, plan, strict=True)]))
+    a.timeline.bus_down_ns = times[4] + PERIOD_NS // 2
+    a.timeline.bus_up_start_ns = times[5] - PERIOD_NS // 2  # ip started: the link can be up
+    a.timeline.bus_up_ns = times[8] + PERIOD_NS // 2  # ip returned after three commands
+    a.timeline.runtime_alive_after_bus = True
+    result = check_bus_fault(a)
+    assert result.status == PASS, result.detail
+    assert result.values["fault_reported"] and result.values["resume_s"] == 0.0
+
+    a.timeline.bus_up_start_ns = None  # judged from ip's return only: the report is missed
+    assert check_bus_fault(a).status == FAIL
