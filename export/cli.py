@@ -36,7 +36,7 @@ from onnxruntime import InferenceSession
 from torch import nn
 
 from stlstm.export.folding import fold_stlstm
-from stlstm.export.int8_split import build_int8, calibrate
+from stlstm.export.int8_split import DENSE_BITS, build_int8, calibrate
 from stlstm.export.metadata import (
     QUANT_INT8,
     QUANT_INT8_QLINEAR,
@@ -119,6 +119,7 @@ class ExportConfig:
     int8_calib_clips: int = 200
     int8_val_clips: int = 200
     int8_ops: tuple[str, ...] = DEFAULT_OP_TYPES
+    int8_dense_bits: int = 8  # the ST-LSTM's Dense: int8 (QGemm) or 4-bit (MatMulNBits)
     parity_clips: int = 64
     parity_tol_deg: float = 1e-3
     stream_frames: int = 120
@@ -290,7 +291,8 @@ def run_int8(
     if isinstance(net, STLSTM):
         folded = fold_stlstm(net)
         try:
-            un8, head8, tail8 = build_int8(folded, calibrate(folded, calib.clips))
+            un8, head8, tail8 = build_int8(folded, calibrate(folded, calib.clips),
+                                           cfg.int8_dense_bits)
         except (ExportError, onnx.checker.ValidationError) as e:
             raise ExportFailed(f"cannot build the INT8 {meta.model}/{meta.preset}: {e}",
                                EXIT_BAD_INPUT) from None
@@ -302,6 +304,7 @@ def run_int8(
     report = {**asdict(rep), "rmse_increase_deg": rep.rmse_increase_deg,
               "rmse_increase_pct": rep.rmse_increase_pct, "speedup": rep.speedup,
               "tol_deg": cfg.int8_max_rmse_increase_deg, "tol_pct": cfg.int8_max_rmse_increase_pct,
+              "dense_bits": cfg.int8_dense_bits if isinstance(net, STLSTM) else 8,
               "executed_ops": {"unrolled": executed_ops(graphs["int8"], cfg.threads)}}
     if "int8_stream_head" in graphs:
         s8 = make_session(graphs["int8"], cfg.threads)
@@ -424,6 +427,7 @@ def int8_outputs(
     quant = QUANT_INT8
     if "int8_stream_head" in int8:
         quant = QUANT_INT8_QLINEAR
+        extra["int8_dense_bits"] = str(rep.int8.get("dense_bits", 8))
         extra["stream_max_abs_diff_deg"] = f"{rep.int8['streaming']['max_abs_diff_deg']:.3g}"
         head_name, tail_name = stream_file_names(name)
         for kind, graph_kind, part_name in (
@@ -520,6 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8-ops", type=_op_list, default=DEFAULT_OP_TYPES,
                    help=f"QDQ (the CNNs): op types to quantize, comma-separated "
                    f"({','.join(DEFAULT_OP_TYPES)})")
+    p.add_argument("--int8-dense-bits", type=int, choices=DENSE_BITS, default=8,
+                   help="the ST-LSTM's Dense weights: 8 (QGemm) or 4 (MatMulNBits, 4-bit blocks "
+                   "of 32, half the bytes read per frame; the accuracy gate still applies) (8)")
     p.add_argument("--parity-clips", type=_positive_int, default=64,
                    help=f"synthetic parity clips (at least {MIN_PARITY_CLIPS}; as many real ones "
                    "with --data)")

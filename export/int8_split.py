@@ -12,10 +12,14 @@ float tensors are the dense layer's 512 outputs and the steering value):
 - ``QLinearAdd``, ``QLinearMul``, ``QLinearSigmoid`` (com.microsoft) for the gate arithmetic,
   one pass each over uint8 tensors (a quarter of the bytes of a float pass).
 
-One ConvLSTM step, per layer (``_step``): ONE QLinearConv for the four gates (the bias in it),
-one Transpose to gate-major (4, H*W, F) and a Split (each gate one contiguous tensor), + R (the
-state-only part: W_h * H + [w_ci o C; w_cf o C; 0; 0] + the border map, precomputed by the tail
-for the head), sigmoid (i, f, o) and tanh (g and C) as QLinearSigmoid, and the cell equations.
+One ConvLSTM step, per layer (``Int8Builder.step``): ONE QLinearConv for the four gates (the
+bias in it), one Transpose to gate-major and a flat Split (each gate one contiguous tensor
+(1, H*W*F) in NHWC order), + R per gate (the state-only part: W_h * H + [w_ci o C; w_cf o C;
+0; 0] + the border map, precomputed by the tail for the head, the peepholes only on the gates
+that have them), sigmoid (i, f, o) and tanh (g and C) as QLinearSigmoid, and the cell
+equations. The frame is widened to 4 channels with a Concat (Pad is ~5x slower on uint8 NHWC)
+and the Conv3D shares run on 16 output channels and are sliced to 3 (QLinearConv with 3 output
+channels is ~3x slower than with 16 on this CPU; ``tools/int8_ops.py`` measures each choice).
 
 Exact algebra (no approximation beyond the 8-bit rounding itself):
 
@@ -310,30 +314,75 @@ class QGraph:
         return QT(self.g.op("Reshape", [t.name, shape_c], hint, out=out), t.q)
 
 
-def _gate_major(x: np.ndarray) -> np.ndarray:
-    """(4F, H, W) -> (4, H*W, F): gate k's channels as one NHWC block."""
+GATE_NAMES = ("i", "f", "c", "o")
+DENSE_BITS = (8, 4)
+DENSE4_BLOCK = 32  # inputs per 4-bit weight scale (MatMulNBits' block_size)
+
+
+def pack_4bit(w: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, K) float weights -> MatMulNBits' B (N, ceil(K / block), block / 2) uint8 (two codes
+    per byte, the lower K index in the low nibble; code - 8 is the value) and its scales
+    (N * ceil(K / block),): symmetric, one scale per block, K zero-padded."""
+    n, k = w.shape
+    blocks = -(-k // block)
+    wp = np.zeros((n, blocks * block), np.float64)
+    wp[:, :k] = w
+    wb = wp.reshape(n, blocks, block)
+    scale = np.maximum(np.abs(wb).max(axis=2), 1e-12) / 7.0
+    codes = (np.clip(np.round(wb / scale[:, :, None]), -8, 7) + 8).astype(np.uint8)
+    packed = codes[:, :, 0::2] | (codes[:, :, 1::2] << 4)
+    return np.ascontiguousarray(packed), scale.reshape(-1).astype(np.float32)
+
+
+def unpack_4bit(packed: np.ndarray, scales: np.ndarray, k: int) -> np.ndarray:
+    """The float (N, K) weights MatMulNBits reads from ``pack_4bit``'s output."""
+    n, blocks, half = packed.shape
+    codes = np.empty((n, blocks, 2 * half), np.float64)
+    codes[:, :, 0::2] = packed & 0x0F
+    codes[:, :, 1::2] = packed >> 4
+    w = (codes - 8) * scales.reshape(n, blocks, 1)
+    return w.reshape(n, -1)[:, :k]
+CONV3D_CHANNELS = 16  # the Conv3D shares computed on 16 output channels (3 used): QLinearConv
+#                       runs 3 output channels ~3x slower than 16 on this CPU
+
+
+def _gates(x: np.ndarray) -> list[np.ndarray]:
+    """(4F, H, W) -> four (1, H*W*F): gate k's channels as one NHWC block."""
     four_f, h, w = x.shape
-    return np.ascontiguousarray(x.reshape(4, four_f // 4, h, w).transpose(0, 2, 3, 1)
-                                .reshape(4, h * w, four_f // 4))
+    gm = x.reshape(4, four_f // 4, h, w).transpose(0, 2, 3, 1).reshape(4, 1, h * w * four_f // 4)
+    return [np.ascontiguousarray(g) for g in gm]
 
 
 def _nhwc_flat(x: np.ndarray) -> np.ndarray:
-    """(K, F, H, W) -> (K, H*W, F)."""
-    k, f, h, w = x.shape
-    return np.ascontiguousarray(x.transpose(0, 2, 3, 1).reshape(k, h * w, f))
+    """(F, H, W) -> (1, H*W*F), NHWC order."""
+    f, h, w = x.shape
+    return np.ascontiguousarray(x.transpose(1, 2, 0).reshape(1, h * w * f))
+
+
+def _returning(value: np.ndarray) -> Callable[[], np.ndarray]:
+    return lambda: value
+
+
+Gates = list[QT]  # the four gate tensors (1, H*W*F) (NHWC order), order i, f, c, o
 
 
 class Int8Builder:
     """Writes the steps, the recurrent precompute and the head of the integer graphs.
 
+    Every gate is its own tensor (1, H*W, F) from the convolution on (one Transpose and one
+    Split per convolution output), so the state-only pre-activations R are four states and the
+    peepholes touch only the gates that have them (i, f).
+
     Convolutions are shared where their input is: the frame's layer-1 convolution is the same
     for every step of a frame (one scale for all three), and the H of layer l at step t feeds
     both layer l+1's W_x at step t and layer l's W_h at step t+1, so ONE QLinearConv computes
-    both (``fused``: their 8F output channels share one scale); each part gate-major.
+    both (``fused``: their 8F output channels share one scale).
     """
 
-    def __init__(self, folded: FoldedSTLSTM, cal: Calibration, name: str):
-        self.folded, self.cal = folded, cal
+    def __init__(self, folded: FoldedSTLSTM, cal: Calibration, name: str, dense_bits: int = 8):
+        if dense_bits not in DENSE_BITS:
+            raise ExportError(f"dense_bits must be one of {DENSE_BITS}, found {dense_bits}")
+        self.folded, self.cal, self.dense_bits = folded, cal, dense_bits
         self.c = folded.config
         self.cells = int8_cells(folded)
         self.qg = QGraph(name)
@@ -348,42 +397,51 @@ class Int8Builder:
             self._consts[key] = self.qg.const(value, q, key)
         return self._consts[key]
 
-    def border(self, li: int) -> QT:
-        return self._const(f"l{li}.border", lambda: _gate_major(self.cells[li - 1].border))
+    def border(self, li: int) -> Gates:
+        key = f"l{li}.border_"
+        if key + GATE_NAMES[0] not in self._consts:
+            for g, value in zip(GATE_NAMES, _gates(self.cells[li - 1].border), strict=True):
+                self._const(key + g, _returning(value))
+        return [self._consts[key + g] for g in GATE_NAMES]
 
-    def w_cif4(self, li: int) -> QT:
-        def make() -> np.ndarray:
-            w = _nhwc_flat(self.cells[li - 1].w_cif)  # (2, HW, F)
-            return np.concatenate([w, np.zeros_like(w)], axis=0)  # (4, HW, F): i, f, 0, 0
-        return self._const(f"l{li}.w_cif4", make)
-
-    def w_co(self, li: int) -> QT:
-        return self._const(f"l{li}.w_co", lambda: _nhwc_flat(self.cells[li - 1].w_co))
+    def w_peep(self, li: int, gate: int) -> QT:
+        """w_ci (gate 0), w_cf (gate 1) or w_co (gate 3) of layer li, (1, H*W, F)."""
+        cell = self.cells[li - 1]
+        return self._const(f"l{li}.w_c{GATE_NAMES[gate]}",
+                           lambda: _nhwc_flat(cell.w_co[0] if gate == 3 else cell.w_cif[gate]))
 
     def q(self, *names: str) -> QParams:
         return self.cal.qparams(*names)
 
+    def _int64(self, hint: str, value: int) -> str:
+        """A one-element int64 initializer (Slice's starts, ends, axes), once per graph."""
+        g = self.qg.g
+        return g.cached(f"{hint}:{value}", lambda: g.const([value], hint, np.int64))
+
     # -- layouts
     def nhwc(self, h: QT, hint: str) -> QT:
-        """(1, H*W, F) -> (1, H, W, F) (a free reshape) for a convolution."""
+        """(1, H*W*F) -> (1, H, W, F) (a free reshape) for a convolution."""
         return self.qg.reshape(h, [1, self.c.height_px, self.c.width_px, self.c.filters], hint)
 
-    def gate_major(self, a: QT, parts: int, hint: str) -> list[QT]:
-        """NHWC (1, H, W, parts*4F) -> ``parts`` tensors (4, H*W, F), each gate one block."""
+    def gate_major(self, a: QT, parts: int, hint: str) -> list[Gates]:
+        """NHWC (1, H, W, parts*4F) -> ``parts`` lists of four gate tensors (1, H*W*F): one
+        Transpose to gate-major, then a flat Split (onnxruntime would push the Transpose
+        through a Split on (4, H*W, F) and split pixel-major instead, 5x slower)."""
         f, g = self.c.filters, self.qg.g
         x = self.qg.reshape(a, [self.hw, 4 * parts, f], hint + ".pix")
         gm = g.op("Transpose", [x.name], hint + ".gm", perm=[1, 0, 2])
-        if parts == 1:
-            return [QT(gm, a.q)]
-        return [QT(n, a.q) for n in g.ops("Split", [gm], hint + ".part", parts, axis=0)]
+        flat = self.qg.reshape(QT(gm, a.q), [4 * parts, self.hw * f], hint + ".flat")
+        names = g.ops("Split", [flat.name], hint + ".gate", 4 * parts, axis=0)
+        return [[QT(n, a.q) for n in names[4 * p : 4 * p + 4]] for p in range(parts)]
 
     # -- convolutions
-    def frame_conv(self, frame: str, hint: str) -> QT:
-        """Layer 1's W_x * frame + bias, gate-major: the frame padded to 4 channels (zero)."""
-        g = self.qg.g
-        pads = g.cached("frame_pads", lambda: g.const([0, 0, 0, 0, 0, 0, 0, FRAME_CHANNELS - 3],
-                                                      "frame_pads", np.int64))
-        x = QT(g.op("Pad", [frame, pads], hint + ".frame4"), FRAME_Q)
+    def frame_conv(self, frame: str, hint: str) -> Gates:
+        """Layer 1's W_x * frame + bias, per gate: the frame padded to 4 channels (zero)."""
+        g, c = self.qg.g, self.c
+        zeros = g.cached("frame_zeros", lambda: g.const(
+            np.zeros((1, c.height_px, c.width_px, FRAME_CHANNELS - 3), np.uint8), "frame_zeros",
+            np.uint8))
+        x = QT(g.op("Concat", [frame, zeros], hint + ".frame4", axis=3), FRAME_Q)  # Pad: 5x slower
         cell = self.cells[0]
         w = np.concatenate([cell.w_x, np.zeros((cell.w_x.shape[0], FRAME_CHANNELS - 3,
                                                 *cell.w_x.shape[2:]), np.float32)], axis=1)
@@ -391,9 +449,9 @@ class Int8Builder:
                          hint)
         return self.gate_major(a, 1, hint)[0]
 
-    def fused(self, t: int, li: int, h: QT) -> tuple[QT | None, QT | None]:
+    def fused(self, t: int, li: int, h: QT) -> tuple[Gates | None, Gates | None]:
         """The one convolution of step t's H of layer li: (layer li+1's W_x * H + bias for
-        step t, layer li's W_h * H for step t+1), each gate-major or None where there is none
+        step t, layer li's W_h * H for step t+1), each per gate or None where there is none
         (no layer above; no step after)."""
         above, later = li < self.c.layers, t < CLIP_LEN
         ws, bs, names = [], [], []
@@ -413,25 +471,32 @@ class Int8Builder:
         parts = self.gate_major(y, len(ws), k)
         return (parts[0] if above else None), (parts[-1] if later else None)
 
-    def recurrent(self, t: int, li: int, r1: QT, c: QT, out: str | None = None) -> QT:
-        """Step t's state-only pre-activations R (4, H*W, F) of layer li from W_h * H and C of
-        step t-1: W_h * H + [w_ci o C; w_cf o C; 0; 0] + border."""
+    def recurrent(self, t: int, li: int, r1: Gates, c: QT,
+                  out: Sequence[str] | None = None) -> Gates:
+        """Step t's state-only pre-activations R of layer li, per gate, from W_h * H and C of
+        step t-1: W_h * H + [w_ci o C; w_cf o C; 0; 0] + border (the peepholes on i, f only)."""
         k, qg = f"t{t}.l{li}.", self.qg
-        peep = qg.mul(self.w_cif4(li), c, self.q(k + "peep"), k + "peep")
-        q = qg.add(peep, self.border(li), self.q(k + "Q"), k + "Q")
-        r = qg.add(r1, q, self.q(k + "R"), k + "R")
-        return r if out is None else qg.reshape(r, [1, 4, self.hw, self.c.filters], k + "R_out",
-                                                out=out)
+        border = self.border(li)
+        rs = []
+        for gi, gate in enumerate(GATE_NAMES):
+            hint, dst = f"{k}R_{gate}", None if out is None else out[gi]
+            if gi < 2:
+                peep = qg.mul(self.w_peep(li, gi), c, self.q(k + "peep"), f"{k}peep_{gate}")
+                q = qg.add(peep, border[gi], self.q(k + "Q"), f"{k}Q_{gate}")
+                rs.append(qg.add(r1[gi], q, self.q(k + "R"), hint, out=dst))
+            else:
+                rs.append(qg.add(r1[gi], border[gi], self.q(k + "R"), hint, out=dst))
+        return rs
 
-    def step(self, t: int, li: int, a: QT, rec: QT | None, c_prev: QT | None,
+    def step(self, t: int, li: int, a: Gates, rec: Gates | None, c_prev: QT | None,
              out_c: str | None = None) -> tuple[QT, QT]:
-        """The cell of layer li at step t from its gate-major W_x * X + bias ``a``: (H, C),
-        each (1, H*W, F). ``rec`` is R (4, H*W, F) and ``c_prev`` C_{t-1}, None at the zero
-        state (where the border map is added instead)."""
+        """The cell of layer li at step t from its per-gate W_x * X + bias ``a``: (H, C), each
+        (1, H*W, F). ``rec`` is R per gate and ``c_prev`` C_{t-1}, None at the zero state (where
+        the border map is added instead)."""
         k, qg = f"t{t}.l{li}.", self.qg
-        p = qg.add(a, self.border(li) if rec is None else rec, self.q(k + "P"), k + "P")
-        names = qg.g.ops("Split", [p.name], k + "g", 4, axis=0)
-        g_i, g_f, g_c, g_o = (QT(n, p.q) for n in names)
+        extra = self.border(li) if rec is None else rec
+        g_i, g_f, g_c, g_o = (qg.add(a[gi], extra[gi], self.q(k + "P"), f"{k}P_{gate}")
+                              for gi, gate in enumerate(GATE_NAMES))
         ig = qg.mul(qg.sigmoid(g_i, k + "i"), qg.tanh(g_c, k + "tanh_g"), self.q(k + "ig"),
                     k + "ig", out=None if c_prev is not None else out_c)
         if c_prev is None:
@@ -439,40 +504,59 @@ class Int8Builder:
         else:
             fc = qg.mul(qg.sigmoid(g_f, k + "f"), c_prev, self.q(k + "fc"), k + "fc")
             c = qg.add(fc, ig, self.q(k + "c"), k + "c", out=out_c)
-        pc = qg.mul(self.w_co(li), c, self.q(k + "pc"), k + "pc")
+        pc = qg.mul(self.w_peep(li, 3), c, self.q(k + "pc"), k + "pc")
         o = qg.sigmoid(qg.add(g_o, pc, self.q(k + "po"), k + "po"), k + "o")
         h = qg.mul(o, qg.tanh(c, k + "tanh_c"), self.q(k + "h"), k + "h")
         return h, c
 
     def conv3d_part(self, step: int, h: QT, name: str, out: str | None = None) -> QT:
         """Step ``step``'s (1-based) share of the Conv3D (+ pool) over the last layer's H
-        (1, H', W', 3); the bias with step 2's."""
+        (1, H', W', 3); the bias with step 2's. Computed on CONV3D_CHANNELS output channels
+        (the rest zero weights), then sliced."""
         w, b, stride = self.folded.head_conv((True,) * CLIP_LEN)
-        nf = self.c.filters
+        nf, g = self.c.filters, self.qg.g
         part = np.ascontiguousarray(w[:, (step - 1) * nf : step * nf])
-        z = self.qg.conv(self.nhwc(h, f"{name}.in"), part, b if step == 2 else None,
-                         self.q(name), name, stride=stride, pad=0)
-        if out is not None:
-            z = QT(self.qg.g.op("Identity", [z.name], name + ".out", out=out), z.q)
-        return z
+        o = part.shape[0]
+        wide = max(o, CONV3D_CHANNELS)
+        part = np.concatenate([part, np.zeros((wide - o, *part.shape[1:]), part.dtype)])
+        bias = None if step != 2 else np.concatenate([b, np.zeros(wide - o, b.dtype)])
+        z = self.qg.conv(self.nhwc(h, f"{name}.in"), part, bias, self.q(name), name + ".wide",
+                         stride=stride, pad=0)
+        if wide == o:
+            name_out = g.op("Identity", [z.name], name, out=out) if out is not None else z.name
+            return QT(name_out, z.q)
+        consts = [self._int64(f"z_slice.{k}", v) for k, v in (("start", 0), ("end", o), ("axis", 3))]
+        return QT(g.op("Slice", [z.name, *consts], name, out=out), z.q)
 
     def dense(self, z: QT) -> str:
-        """The Conv3D output (1, H', W', 3) -> Dense (QGemm, float out) -> LeakyReLU -> Dense
-        -> steering_deg."""
+        """The Conv3D output (1, H', W', 3) -> Dense (float out) -> LeakyReLU -> Dense ->
+        steering_deg. The Dense is QGemm on int8 weights (one scale per output), or with
+        ``dense_bits`` 4 MatMulNBits on 4-bit weights (one scale per DENSE4_BLOCK inputs of
+        an output; int8 arithmetic, accuracy_level 4) over the dequantised Conv3D output: half
+        the weight bytes of the layer that reads the most memory per frame."""
         g, f = self.qg.g, self.folded
         flat = self.qg.reshape(z, [1, -1], "flat")
         w = f.dense_w  # (units, 3 * H' * W'), NCHW flatten order -> NHWC order
         units = w.shape[0]
         _, _, hp, wp = z_shape(self.folded)
         w = w.reshape(units, -1, hp, wp).transpose(0, 2, 3, 1).reshape(units, -1)
-        w_scale = np.maximum(np.abs(w).max(axis=1), 1e-12) / 127.0
-        w_q = np.clip(np.round(w / w_scale[:, None]), -127, 127).astype(np.int8)
-        bias = np.round(f.dense_b / (z.q.scale * w_scale)).astype(np.int32)
-        d = g.op("QGemm", [*self.qg._q(flat), g.const(w_q, "dense.w", np.int8),
-                           g.const(w_scale.astype(np.float32), "dense.w_scale"),
-                           g.const(np.zeros(units, np.int8), "dense.w_zp", np.int8),
-                           g.const(bias, "dense.b", np.int32)],
-                 "dense", domain=MS_DOMAIN, transB=1)
+        if self.dense_bits == 4:
+            x = g.op("DequantizeLinear", self.qg._q(flat), "flat_f")
+            packed, scales = pack_4bit(w, DENSE4_BLOCK)
+            d = g.op("MatMulNBits", [x, g.const(packed, "dense.w4", np.uint8),
+                                     g.const(scales, "dense.w4_scale"), "", "",
+                                     g.const(f.dense_b.astype(np.float32), "dense.b")],
+                     "dense", domain=MS_DOMAIN, K=w.shape[1], N=units, bits=4,
+                     block_size=DENSE4_BLOCK, accuracy_level=4)
+        else:
+            w_scale = np.maximum(np.abs(w).max(axis=1), 1e-12) / 127.0
+            w_q = np.clip(np.round(w / w_scale[:, None]), -127, 127).astype(np.int8)
+            bias = np.round(f.dense_b / (z.q.scale * w_scale)).astype(np.int32)
+            d = g.op("QGemm", [*self.qg._q(flat), g.const(w_q, "dense.w", np.int8),
+                               g.const(w_scale.astype(np.float32), "dense.w_scale"),
+                               g.const(np.zeros(units, np.int8), "dense.w_zp", np.int8),
+                               g.const(bias, "dense.b", np.int32)],
+                     "dense", domain=MS_DOMAIN, transB=1)
         d = g.op("LeakyRelu", [d], "dense_act", alpha=float(self.c.leaky_slope))
         return g.op("Gemm", [d, g.const(f.out_w, "out.w"), g.const(f.out_b, "out.b")], "out",
                     transB=1, out=STEERING_OUTPUT)
@@ -499,36 +583,42 @@ def _check(folded: FoldedSTLSTM) -> None:
                           f"{folded.config.clip_len}")
 
 
+def _r_names(prefix: str, li: int) -> list[str]:
+    return [f"{prefix}_r{li}{g}" for g in GATE_NAMES]
+
+
 def int8_state_shapes(folded: FoldedSTLSTM) -> dict[str, list[int]]:
-    """The INT8 split's uint8 states: C (1, H*W, F), R ``a_r{l}``/``b_r{l}`` (1, 4, H*W, F)
-    (the state-only pre-activations of the next column-2 step / of the head's step), the
-    Conv3D partial sums (1, H', W', 3)."""
+    """The INT8 split's uint8 states (NHWC order, flat): C (1, H*W*F), R per gate
+    ``a_r{l}{g}``/``b_r{l}{g}`` (1, H*W*F) (the state-only pre-activations of the next column-2 step / of the head's
+    step), the Conv3D partial sums (1, H', W', 3)."""
     c = folded.config
     hw, nf = c.height_px * c.width_px, c.filters
     shapes: dict[str, list[int]] = {}
     for li in range(1, c.layers + 1):
-        shapes[f"a_c{li}"] = shapes[f"b_c{li}"] = [1, hw, nf]
-        shapes[f"a_r{li}"] = shapes[f"b_r{li}"] = [1, 4, hw, nf]
+        shapes[f"a_c{li}"] = shapes[f"b_c{li}"] = [1, hw * nf]
+        for name in _r_names("a", li) + _r_names("b", li):
+            shapes[name] = [1, hw * nf]
     _, o, hp, wp = z_shape(folded)
     shapes["a_z"] = shapes["b_z"] = [1, hp, wp, o]
     return shapes
 
 
 def int8_head_state_names(layers: int) -> list[str]:
-    return [f"b_{k}{li}" for li in range(1, layers + 1) for k in ("r", "c")] + ["b_z"]
+    return [n for li in range(1, layers + 1) for n in (*_r_names("b", li), f"b_c{li}")] + ["b_z"]
 
 
 def int8_tail_state_names(layers: int) -> list[str]:
-    return [f"a_{k}{li}" for li in range(1, layers + 1) for k in ("r", "c")] + ["a_z"]
+    return [n for li in range(1, layers + 1) for n in (*_r_names("a", li), f"a_c{li}")] + ["a_z"]
 
 
-def _column(b: Int8Builder, t: int, frame_a: QT, recs: Sequence[QT | None],
+def _column(b: Int8Builder, t: int, frame_a: Gates, recs: Sequence[Gates | None],
             c_prevs: Sequence[QT | None], c_out: Sequence[str | None]
-            ) -> tuple[list[tuple[QT, QT | None]], QT]:
+            ) -> tuple[list[tuple[QT, Gates | None]], QT]:
     """Step t through every layer from layer 1's ``frame_a``: per layer (C, W_h * H for step
     t+1 or None), and the last layer's H."""
-    out: list[tuple[QT, QT | None]] = []
-    a = h = frame_a
+    out: list[tuple[QT, Gates | None]] = []
+    a = frame_a
+    h = frame_a[0]
     for li in range(1, b.c.layers + 1):
         h, c = b.step(t, li, a, recs[li - 1], c_prevs[li - 1], c_out[li - 1])
         a_above, r1 = b.fused(t, li, h) if (li < b.c.layers or t < CLIP_LEN) else (None, None)
@@ -537,23 +627,24 @@ def _column(b: Int8Builder, t: int, frame_a: QT, recs: Sequence[QT | None],
     return out, h
 
 
-def _r1(col: list[tuple[QT, QT | None]], li: int) -> tuple[QT, QT]:
-    """(W_h * H, C) of layer li from a column that has a next step."""
+def _r1(col: list[tuple[QT, Gates | None]], li: int) -> tuple[Gates, QT]:
+    """(W_h * H per gate, C) of layer li from a column that has a next step."""
     c, r1 = col[li - 1]
     if r1 is None:
         raise ExportError(f"layer {li}: no W_h * H computed for a next step")
     return r1, c
 
 
-def build_int8_unrolled(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
+def build_int8_unrolled(folded: FoldedSTLSTM, cal: Calibration,
+                        dense_bits: int = 8) -> onnx.ModelProto:
     """clip_u8 (1, 3, H, W, 3) -> steering_deg: three steps from the zero state, the head."""
     _check(folded)
     c = folded.config
-    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_unrolled")
+    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_unrolled", dense_bits)
     g = b.qg.g
     clip = g.input(CLIP_INPUT, UINT8, [1, CLIP_LEN, c.height_px, c.width_px, 3])
     frames = g.ops("Split", [clip], "frame", CLIP_LEN, axis=1)
-    recs: list[QT | None] = [None] * c.layers
+    recs: list[Gates | None] = [None] * c.layers
     c_prevs: list[QT | None] = [None] * c.layers
     last_h = []
     for t, frame in enumerate(frames, start=1):
@@ -572,22 +663,22 @@ def build_int8_unrolled(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelPro
     return b.build(f"ST-LSTM {c.preset}, INT8 (integer kernels), unrolled over 3 steps")
 
 
-def build_int8_head(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
-    """frame_u8 + b_r{l}, b_c{l}, b_z -> steering_deg: step 3 of every layer, its Conv3D share
-    plus b_z, the dense head."""
+def build_int8_head(folded: FoldedSTLSTM, cal: Calibration,
+                    dense_bits: int = 8) -> onnx.ModelProto:
+    """frame_u8 + b_r{l}{g}, b_c{l}, b_z -> steering_deg: step 3 of every layer, its Conv3D
+    share plus b_z, the dense head."""
     _check(folded)
     c = folded.config
-    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_head")
+    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_head", dense_bits)
     g = b.qg.g
     shapes = int8_state_shapes(folded)
     frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
-    recs: list[QT | None] = []
+    recs: list[Gates | None] = []
     c_prevs: list[QT | None] = []
     for li in range(1, c.layers + 1):
-        r_in = g.input(f"b_r{li}", UINT8, shapes[f"b_r{li}"])
+        q_r = b.q(f"t3.l{li}.R")
+        recs.append([QT(g.input(n, UINT8, shapes[n]), q_r) for n in _r_names("b", li)])
         c_in = g.input(f"b_c{li}", UINT8, shapes[f"b_c{li}"])
-        recs.append(b.qg.reshape(QT(r_in, b.q(f"t3.l{li}.R")), [4, b.hw, c.filters],
-                                 f"t3.l{li}.R_in"))
         c_prevs.append(QT(c_in, b.q(f"t2.l{li}.c")))
     bz = QT(g.input("b_z", UINT8, shapes["b_z"]), b.q("bz"))
     _, h = _column(b, 3, b.frame_conv(frame, "t3.l1.A"), recs, c_prevs, [None] * c.layers)
@@ -598,8 +689,8 @@ def build_int8_head(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
 
 
 def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
-    """frame_u8 + a_r{l}, a_c{l}, a_z -> next_a_* (column 1 over the frame, and R of the next
-    frame's column-2 step), next_b_* (column 2, R of the head's step 3, and b_z)."""
+    """frame_u8 + a_r{l}{g}, a_c{l}, a_z -> next_a_* (column 1 over the frame, and R of the
+    next frame's column-2 step), next_b_* (column 2, R of the head's step 3, and b_z)."""
     _check(folded)
     c = folded.config
     b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_tail")
@@ -608,8 +699,8 @@ def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
     shapes = int8_state_shapes(folded)
     layers = range(1, c.layers + 1)
     frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
-    a_r = [b.qg.reshape(QT(g.input(f"a_r{li}", UINT8, shapes[f"a_r{li}"]), b.q(f"t2.l{li}.R")),
-                        [4, b.hw, c.filters], f"t2.l{li}.R_in") for li in layers]
+    a_r: list[Gates | None] = [[QT(g.input(name, UINT8, shapes[name]), b.q(f"t2.l{li}.R"))
+                                for name in _r_names("a", li)] for li in layers]
     a_c = [QT(g.input(f"a_c{li}", UINT8, shapes[f"a_c{li}"]), b.q(f"t1.l{li}.c")) for li in layers]
     a_z = QT(g.input("a_z", UINT8, shapes["a_z"]), b.q("z1"))
     a1 = b.frame_conv(frame, "l1.A")  # the same for both columns
@@ -617,8 +708,8 @@ def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
                          [f"{n}a_c{li}" for li in layers])
     col_b, h_b = _column(b, 2, a1, a_r, a_c, [f"{n}b_c{li}" for li in layers])
     for li in layers:
-        b.recurrent(2, li, *_r1(col_a, li), out=f"{n}a_r{li}")
-        b.recurrent(3, li, *_r1(col_b, li), out=f"{n}b_r{li}")
+        b.recurrent(2, li, *_r1(col_a, li), out=[n + r for r in _r_names("a", li)])
+        b.recurrent(3, li, *_r1(col_b, li), out=[n + r for r in _r_names("b", li)])
     b.conv3d_part(1, h_a, "z1", out=f"{n}a_z")
     b.qg.add(a_z, b.conv3d_part(2, h_b, "z2"), b.q("bz"), "bz", out=f"{n}b_z")
     for name in int8_tail_state_names(c.layers) + int8_head_state_names(c.layers):
@@ -626,12 +717,12 @@ def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
     return b.build(f"ST-LSTM {c.preset}, INT8 streaming tail (see stlstm.export.int8_split)")
 
 
-def build_int8(folded: FoldedSTLSTM, cal: Calibration
+def build_int8(folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8
                ) -> tuple[onnx.ModelProto, onnx.ModelProto, onnx.ModelProto]:
-    """(unrolled, head, tail), each checked by onnx.checker (no contract yet)."""
-    graphs = (build_int8_unrolled(folded, cal), build_int8_head(folded, cal),
+    """(unrolled, head, tail), each checked by onnx.checker (no contract yet); ``dense_bits``
+    8 or 4 (see ``Int8Builder.dense``)."""
+    graphs = (build_int8_unrolled(folded, cal, dense_bits), build_int8_head(folded, cal, dense_bits),
               build_int8_tail(folded, cal))
     for m in graphs:
         onnx.checker.check_model(m)
     return graphs
-

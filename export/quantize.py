@@ -39,7 +39,7 @@ DEFAULT_OP_TYPES = ("Conv", "Gemm", "MatMul")
 INT8_KERNELS = {
     "QLinearConv", "QGemm", "QLinearMatMul", "MatMulInteger", "MatMulIntegerToFloat",
     "ConvInteger", "DynamicQuantizeMatMul", "QLinearAdd", "QLinearMul", "QLinearSigmoid",
-    "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool",
+    "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool", "MatMulNBits",
 }
 
 

@@ -22,8 +22,11 @@ from stlstm.export.int8_split import (
     int8_head_state_names,
     int8_state_shapes,
     int8_tail_state_names,
+    pack_4bit,
     reference_tensors,
+    unpack_4bit,
 )
+from stlstm.export.onnx_export import ExportError
 from stlstm.export.onnx_graph import UINT8
 from stlstm.export.ortutil import make_session
 from stlstm.export.parity import pattern_frames
@@ -85,9 +88,11 @@ def test_onnxruntime_runs_integer_kernels_only(int8):
     for name, m in (("unrolled", unrolled), ("head", head), ("tail", tail)):
         ops = executed_ops(m)
         assert not float_ops & set(ops), (name, ops)
+        assert "Pad" not in ops, (name, ops)  # the frame is widened by a Concat (5x faster)
         counts[name] = ops
     assert counts["head"]["QLinearConv"] == layers + 1 and counts["head"]["QGemm"] == 1
     assert counts["head"]["Transpose"] == layers  # one gate-major reorder per step
+    assert counts["head"]["Split"] == layers  # ... and one flat Split into the four gates
     # the tail: layer 1's conv of the frame once for both columns, one conv per column and
     # layer (W_x above and W_h of the next step share it), the two Conv3D shares
     assert counts["tail"]["QLinearConv"] == 1 + 2 * layers + 2
@@ -188,3 +193,54 @@ def test_cli_writes_and_the_runtime_runs_the_int8_split(tmp_path, capsys):
             outs.append(got.angle_deg)
             assert got.angle_deg == ref.angle_deg
     assert len(outs) == 10
+
+
+def test_4bit_packing_round_trips_within_half_a_step():
+    rng = np.random.default_rng(1)
+    w = rng.normal(0, 1, (5, 70))  # K not a multiple of the block: padded
+    packed, scales = pack_4bit(w, 32)
+    assert packed.shape == (5, 3, 16) and packed.dtype == np.uint8 and scales.shape == (15,)
+    back = unpack_4bit(packed, scales, 70)
+    step = np.repeat(scales.reshape(5, 3), 32, axis=1)[:, :70]
+    assert np.all(np.abs(back - w) <= step / 2 + 1e-9)
+    assert not np.allclose(back, w)  # 4 bits are not exact
+
+
+def test_onnxruntime_reads_the_4bit_weights_as_packed():
+    """MatMulNBits on pack_4bit's weights = x @ unpack_4bit(...).T (its int8 arithmetic on x
+    is the only difference)."""
+    rng = np.random.default_rng(2)
+    k, n = 200, 6
+    w = rng.normal(0, 1, (n, k))
+    packed, scales = pack_4bit(w, 32)
+    g = QGraph("nbits").g
+    x = g.input("x", onnx.TensorProto.FLOAT, [1, k])
+    g.op("MatMulNBits", [x, g.const(packed, "w", np.uint8), g.const(scales, "s")], "y",
+         domain="com.microsoft", K=k, N=n, bits=4, block_size=32, accuracy_level=4, out="y")
+    g.output("y", onnx.TensorProto.FLOAT, [1, n])
+    m = g.build()
+    m.opset_import.append(onnx.helper.make_opsetid("com.microsoft", 1))
+    xv = rng.random((1, k), dtype=np.float32)
+    got = make_session(m).run(["y"], {"x": xv})[0]
+    ref = xv.astype(np.float64) @ unpack_4bit(packed, scales, k).T
+    assert np.abs(got - ref).max() <= 0.02 * np.abs(ref).max()
+
+
+def test_the_4bit_dense_split_equals_its_unrolled_graph_and_tracks_the_8bit_one():
+    net = randomized_stlstm("tiny", seed=4)
+    c = net.config
+    frames = pattern_frames(140, c.height_px, c.width_px, seed=6)
+    folded = fold_stlstm(net)
+    cal = calibrate(folded, clips_of(frames, 16))
+    un4, head4, tail4 = build_int8(folded, cal, dense_bits=4)
+    assert executed_ops(head4)["MatMulNBits"] == 1 and "QGemm" not in executed_ops(head4)
+    res = check_split(make_session(un4), make_session(head4), make_session(tail4), frames[:120])
+    assert res.compared == 118 and res.max_abs_diff_deg == 0.0
+    un8 = build_int8(folded, cal)[0]
+    s4, s8 = make_session(un4), make_session(un8)
+    outs = np.array([[s.run(None, {"clip_u8": clip[None]})[0].item() for s in (s4, s8)]
+                     for clip in clips_of(frames[60:], 20)])
+    assert np.abs(outs[:, 0] - outs[:, 1]).max() <= 0.05 * np.abs(outs[:, 1]).max() + 1e-6
+    assert not np.array_equal(outs[:, 0], outs[:, 1])
+    with pytest.raises(ExportError, match="dense_bits"):
+        build_int8(folded, cal, dense_bits=2)
