@@ -495,11 +495,13 @@ class Int8Builder:
         the border map is added instead)."""
         k, qg = f"t{t}.l{li}.", self.qg
         extra = self.border(li) if rec is None else rec
-        g_i, g_f, g_c, g_o = (qg.add(a[gi], extra[gi], self.q(k + "P"), f"{k}P_{gate}")
+        g_i, g_f, g_c, g_o = (None if gate == "f" and c_prev is None  # no forget term at zero
+                              else qg.add(a[gi], extra[gi], self.q(k + "P"), f"{k}P_{gate}")
                               for gi, gate in enumerate(GATE_NAMES))
+        assert g_i is not None and g_c is not None and g_o is not None
         ig = qg.mul(qg.sigmoid(g_i, k + "i"), qg.tanh(g_c, k + "tanh_g"), self.q(k + "ig"),
                     k + "ig", out=None if c_prev is not None else out_c)
-        if c_prev is None:
+        if c_prev is None or g_f is None:
             c = ig
         else:
             fc = qg.mul(qg.sigmoid(g_f, k + "f"), c_prev, self.q(k + "fc"), k + "fc")

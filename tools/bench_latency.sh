@@ -5,6 +5,10 @@
 # beside it. Run it on a quiet machine: other jobs on the two cores show up in every percentile.
 #
 #   tools/bench_latency.sh [OUT_DIR] [PRESETS...]      (defaults: runs/bench, edge paper)
+#   CKPT=runs/paper-ch2/best.ckpt DATA=udacity-ch2:../shared/data/udacity-ch2 DENSE_BITS=4 \
+#       tools/bench_latency.sh runs/bench-paper paper
+#       a trained checkpoint instead (one preset): exported with the INT8 accuracy gate on DATA's
+#       validation clips, torch eager on its weights; DENSE_BITS: --int8-dense-bits (default 8)
 #
 # Writes OUT_DIR/<preset>.{ckpt,onnx,stream_head.onnx,stream_tail.onnx,int8.onnx,json,png},
 # OUT_DIR/<preset>-prof/ (onnxruntime per-operator profiles) and OUT_DIR/<preset>.txt (the table).
@@ -15,10 +19,27 @@ BIN=.venv/bin
 OUT="${1:-runs/bench}"
 shift || true
 [ $# -gt 0 ] && PRESETS=("$@") || PRESETS=(edge paper)
+CKPT="${CKPT:-}"
+DATA="${DATA:-synthetic:600:0}"
+DENSE_BITS="${DENSE_BITS:-8}"
+if [ -n "$CKPT" ] && [ ${#PRESETS[@]} -ne 1 ]; then
+  echo "bench_latency.sh: CKPT names one checkpoint: give exactly one preset" >&2; exit 2
+fi
 mkdir -p "$OUT"
 for preset in "${PRESETS[@]}"; do
   frames=1000; extra=(--sweep)  # >= 1,000 frames: the "0 dropped" target
   [ "$preset" = paper ] && extra=()
+  if [ -n "$CKPT" ]; then
+    echo "== $preset: trained checkpoint $CKPT, export with the INT8 accuracy gate on $DATA"
+    cp "$CKPT" "$OUT/$preset.ckpt"
+    $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data "$DATA" \
+      --expect-model stlstm --expect-preset "$preset" --int8-dense-bits "$DENSE_BITS" \
+      --report "$OUT/$preset.export.json" | tee "$OUT/$preset.export.txt"
+    $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" \
+      --frames "$frames" --json "$OUT/$preset.json" --plot "$OUT/$preset.png" \
+      --ort-profile "$OUT/$preset-prof" "${extra[@]}" | tee "$OUT/$preset.txt"
+    continue
+  fi
   echo "== $preset: random-weights checkpoint"
   $BIN/python - "$preset" "$OUT/$preset.ckpt" <<'PY'
 import sys
@@ -44,8 +65,8 @@ meta = CheckpointMeta("stlstm", spec.preset, spec.height_px, spec.width_px, spec
 save_checkpoint(path, net, meta)
 PY
   echo "== $preset: export (random weights: the INT8 accuracy gate is left open, latency only)"
-  $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data synthetic:600:0 \
-    --int8-max-rmse-increase-deg 1000 --int8-max-rmse-increase-pct 1e9 --report "$OUT/$preset.export.json"
+  $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data "$DATA" \
+    --int8-dense-bits "$DENSE_BITS" --int8-max-rmse-increase-deg 1000 --int8-max-rmse-increase-pct 1e9 --report "$OUT/$preset.export.json"
   echo "== $preset: bench"
   $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" --frames "$frames" \
     --json "$OUT/$preset.json" --plot "$OUT/$preset.png" --ort-profile "$OUT/$preset-prof" \
