@@ -8,7 +8,8 @@
 #   CKPT=runs/paper-ch2/best.ckpt DATA=udacity-ch2:../shared/data/udacity-ch2 DENSE_BITS=4 \
 #       tools/bench_latency.sh runs/bench-paper paper
 #       a trained checkpoint instead (one preset): exported with the INT8 accuracy gate on DATA's
-#       validation clips, torch eager on its weights; DENSE_BITS: --int8-dense-bits (default 8)
+#       validation clips, torch eager on its weights; DENSE_BITS: --int8-dense-bits (default 8);
+#       GATE_DEG: the gate's absolute part (default the exporter's 0.25 deg; 3 % always applies)
 #
 # Writes OUT_DIR/<preset>.{ckpt,onnx,stream_head.onnx,stream_tail.onnx,int8.onnx,json,png},
 # OUT_DIR/<preset>-prof/ (onnxruntime per-operator profiles) and OUT_DIR/<preset>.txt (the table).
@@ -34,6 +35,7 @@ for preset in "${PRESETS[@]}"; do
     cp "$CKPT" "$OUT/$preset.ckpt"
     $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data "$DATA" \
       --expect-model stlstm --expect-preset "$preset" --int8-dense-bits "$DENSE_BITS" \
+      --int8-max-rmse-increase-deg "${GATE_DEG:-0.25}" --int8-max-rmse-increase-pct 3 \
       --report "$OUT/$preset.export.json" | tee "$OUT/$preset.export.txt"
     $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" \
       --frames "$frames" --json "$OUT/$preset.json" --plot "$OUT/$preset.png" \

@@ -45,7 +45,8 @@ _ONNX_DTYPE_BYTES = {1: 4, 2: 1, 3: 1, 4: 2, 5: 2, 6: 4, 7: 8, 9: 1, 10: 2, 11: 
 # Nodes whose arithmetic runs on the integer units (priced at the INT8 GEMM rate).
 INTEGER_OPS = {"QLinearConv", "ConvInteger", "QGemm", "MatMulInteger", "MatMulIntegerToFloat",
                "QLinearMatMul", "DynamicQuantizeMatMul", "QLinearAdd", "QLinearMul",
-               "QLinearSigmoid", "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool"}
+               "QLinearSigmoid", "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool",
+               "MatMulNBits"}  # accuracy_level 4: int8 arithmetic on 4-bit weights
 
 Shape = Sequence[int]
 

@@ -244,3 +244,25 @@ def test_the_4bit_dense_split_equals_its_unrolled_graph_and_tracks_the_8bit_one(
     assert not np.array_equal(outs[:, 0], outs[:, 1])
     with pytest.raises(ExportError, match="dense_bits"):
         build_int8(folded, cal, dense_bits=2)
+
+
+def test_cli_writes_a_4bit_dense_and_says_so(tmp_path, capsys):
+    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.model_file import load_model
+    from stlstm.runtime.runner import StreamingRunner, make_runner
+
+    ckpt = make_checkpoint(tmp_path / "c.ckpt", "stlstm", "tiny")
+    args = [str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8", "--data", "synthetic:300:2",
+            "--int8-calib-clips", "20", "--int8-val-clips", "20", "--latency-runs", "5",
+            "--int8-dense-bits", "4", "--int8-max-rmse-increase-deg", "100",
+            "--int8-max-rmse-increase-pct", "1e9"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "int8: onnxruntime runs (stream_head):" in text and "MatMulNBits x1" in text
+    c = verify_model(tmp_path / "m.int8.onnx")
+    assert c.extra["int8_dense_bits"] == "4"
+    assert isinstance(make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig())),
+                      StreamingRunner)
+    with pytest.raises(SystemExit):
+        main([*args[:-6], "--int8-dense-bits", "2"])
+    assert "invalid choice" in capsys.readouterr().err
