@@ -181,6 +181,9 @@ def _targets(report: dict[str, Any]) -> list[str]:
             speedup = report["ways"][name]["vs_torch"]["infer_p50_speedup"]
             parts.append(f"x{speedup:.1f} torch {'>=' if w['torch_speedup_ok'] else '<'} "
                          f"x{t['torch_speedup']:g}")
+        steal = report["ways"][name]["paced"].get("host_steal")
+        if steal is not None:  # time the hypervisor gave to other machines, in every figure
+            parts.append(f"host steal {steal:.1%} during the paced pass")
         lines.append(f"target {name}: " + ", ".join(parts))
     return lines
 

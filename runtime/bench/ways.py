@@ -280,6 +280,29 @@ class PassResult:
     outputs: dict[int, float]  # frame index -> raw model output (deg), valid outputs only
     mcap_path: str | None
     mcap_messages: int
+    host_steal: float | None = None  # share of the machine's CPU time the hypervisor took
+
+
+def cpu_jiffies(stat_path: str = "/proc/stat") -> tuple[int, int] | None:
+    """(steal, total) CPU ticks of the whole machine since boot, from ``/proc/stat``'s ``cpu``
+    line; None where there is none (not Linux)."""
+    try:
+        with open(stat_path) as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 9:
+        return None
+    ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return ticks[7], sum(ticks)
+
+
+def steal_between(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The share of CPU time stolen by the hypervisor between two ``cpu_jiffies`` readings: a
+    virtual machine's neighbours, which every latency figure of that interval includes."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
 
 
 @contextlib.contextmanager
@@ -318,9 +341,10 @@ def run_pass(model: LoadedModel, drive: Drive, rate_hz: float, log_images: bool,
             logger = stack.enter_context(McapLogger(mcap_path, LogConfig(path=str(mcap_path))))
         source = stack.enter_context(DriveSource([drive], rate_hz=rate_hz, name=drive.name))
         _drain(listener, dbc.command.frame_id)
-        cpu0, t0 = _cpu_s(), time.perf_counter()
+        cpu0, t0, j0 = _cpu_s(), time.perf_counter(), cpu_jiffies()
         summary = run_loop(loop_config, source, model, sender, logger)
         wall_s, cpu_s = time.perf_counter() - t0, _cpu_s() - cpu0
+        steal = steal_between(j0, cpu_jiffies())
         received = _drain(listener, dbc.command.frame_id)
     messages = logger.messages if logger is not None else 0  # the writer thread has finished
     if summary.error is not None:
@@ -331,7 +355,7 @@ def run_pass(model: LoadedModel, drive: Drive, rate_hz: float, log_images: bool,
             if msg["valid"] and msg["steering_deg"] is not None:
                 outputs[int(msg["frame_index"])] = float(msg["steering_deg"])
     return PassResult(summary, wall_s, cpu_s, received, outputs,
-                      str(mcap_path) if mcap_path else None, messages)
+                      str(mcap_path) if mcap_path else None, messages, steal)
 
 
 def _cpu_s() -> float:
@@ -443,6 +467,7 @@ def _pass_dict(p: PassResult, rate_hz: float) -> dict[str, Any]:
         "cpu_use": p.cpu_s / p.wall_s if p.wall_s > 0 else None,  # cores busy on average
         "mcap_path": p.mcap_path,
         "mcap_messages": p.mcap_messages,
+        "host_steal": p.host_steal,
     }
 
 

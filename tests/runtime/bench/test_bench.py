@@ -140,6 +140,7 @@ def test_loop_ways(bench_run, way):
         assert p["can_errors"] == 0
         assert p["mcap_messages"] >= 8 * p["frames"]
         assert p["cpu_use"] is not None and p["cpu_use"] > 0
+        assert p["host_steal"] is None or 0.0 <= p["host_steal"] <= 1.0
     assert w["free_run"]["frames"] == FRAMES and w["free_run"]["dropped"] == 0
     assert w["sustained_fps"] > 0 and w["peak_rss_mb"] > 0
     assert w["max_rate_hz"]["p99"] <= w["max_rate_hz"]["mean"]
@@ -274,6 +275,20 @@ def test_integer_convolution_flops_are_counted(tmp_path):
     onnx.save(model, tmp_path / "qconv.onnx")
     cost = roofline.graph_cost(tmp_path / "qconv.onnx")
     assert cost.flops == cost.mac_flops == cost.integer_flops == 2 * (8 * 6 * 10) * (4 * 3 * 3)
+
+
+def test_host_steal_is_read_from_proc_stat(tmp_path):
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 800 10 0 0 40 0 0\ncpu0 1 2 3\n")
+    before = bench_ways.cpu_jiffies(str(stat))
+    assert before == (40, 1000)
+    stat.write_text("cpu  150 0 70 1000 10 0 0 70 0 0\n")
+    after = bench_ways.cpu_jiffies(str(stat))
+    assert bench_ways.steal_between(before, after) == pytest.approx(30 / 300)
+    assert bench_ways.steal_between(before, None) is None
+    assert bench_ways.cpu_jiffies(str(tmp_path / "missing")) is None
+    stat.write_text("intr 1 2 3\n")
+    assert bench_ways.cpu_jiffies(str(stat)) is None
 
 
 def test_int8_gemm_probe_is_a_valid_onnx_model_and_measures():
