@@ -17,9 +17,9 @@ bias in it), one Transpose to gate-major and a flat Split (each gate one contigu
 (1, H*W*F) in NHWC order), + R per gate (the state-only part: W_h * H + [w_ci o C; w_cf o C;
 0; 0] + the border map, precomputed by the tail for the head, the peepholes only on the gates
 that have them), sigmoid (i, f, o) and tanh (g and C) as QLinearSigmoid, and the cell
-equations. The frame is widened to 4 channels with a Concat (Pad is ~5x slower on uint8 NHWC)
+equations. The frame is widened to 4 channels with a Concat (Pad is ~4x slower on uint8 NHWC)
 and the Conv3D shares run on 16 output channels and are sliced to 3 (QLinearConv with 3 output
-channels is ~3x slower than with 16 on this CPU; ``tools/int8_ops.py`` measures each choice).
+channels is slower than with 16 plus the Slice, ~1.7x; ``tools/int8_ops.py`` measures each).
 
 Exact algebra (no approximation beyond the 8-bit rounding itself):
 
@@ -342,8 +342,10 @@ def unpack_4bit(packed: np.ndarray, scales: np.ndarray, k: int) -> np.ndarray:
     codes[:, :, 1::2] = packed >> 4
     w = (codes - 8) * scales.reshape(n, blocks, 1)
     return w.reshape(n, -1)[:, :k]
+
+
 CONV3D_CHANNELS = 16  # the Conv3D shares computed on 16 output channels (3 used): QLinearConv
-#                       runs 3 output channels ~3x slower than 16 on this CPU
+#                       runs 3 output channels slower than 16 + a Slice (tools/int8_ops.py)
 
 
 def _gates(x: np.ndarray) -> list[np.ndarray]:
@@ -369,7 +371,7 @@ Gates = list[QT]  # the four gate tensors (1, H*W*F) (NHWC order), order i, f, c
 class Int8Builder:
     """Writes the steps, the recurrent precompute and the head of the integer graphs.
 
-    Every gate is its own tensor (1, H*W, F) from the convolution on (one Transpose and one
+    Every gate is its own tensor (1, H*W*F) from the convolution on (one Transpose and one
     Split per convolution output), so the state-only pre-activations R are four states and the
     peepholes touch only the gates that have them (i, f).
 
@@ -405,7 +407,7 @@ class Int8Builder:
         return [self._consts[key + g] for g in GATE_NAMES]
 
     def w_peep(self, li: int, gate: int) -> QT:
-        """w_ci (gate 0), w_cf (gate 1) or w_co (gate 3) of layer li, (1, H*W, F)."""
+        """w_ci (gate 0), w_cf (gate 1) or w_co (gate 3) of layer li, (1, H*W*F)."""
         cell = self.cells[li - 1]
         return self._const(f"l{li}.w_c{GATE_NAMES[gate]}",
                            lambda: _nhwc_flat(cell.w_co[0] if gate == 3 else cell.w_cif[gate]))
@@ -426,7 +428,7 @@ class Int8Builder:
     def gate_major(self, a: QT, parts: int, hint: str) -> list[Gates]:
         """NHWC (1, H, W, parts*4F) -> ``parts`` lists of four gate tensors (1, H*W*F): one
         Transpose to gate-major, then a flat Split (onnxruntime would push the Transpose
-        through a Split on (4, H*W, F) and split pixel-major instead, 5x slower)."""
+        through a Split on (4, H*W, F) and split pixel-major instead, 2-3x slower)."""
         f, g = self.c.filters, self.qg.g
         x = self.qg.reshape(a, [self.hw, 4 * parts, f], hint + ".pix")
         gm = g.op("Transpose", [x.name], hint + ".gm", perm=[1, 0, 2])
@@ -441,7 +443,7 @@ class Int8Builder:
         zeros = g.cached("frame_zeros", lambda: g.const(
             np.zeros((1, c.height_px, c.width_px, FRAME_CHANNELS - 3), np.uint8), "frame_zeros",
             np.uint8))
-        x = QT(g.op("Concat", [frame, zeros], hint + ".frame4", axis=3), FRAME_Q)  # Pad: 5x slower
+        x = QT(g.op("Concat", [frame, zeros], hint + ".frame4", axis=3), FRAME_Q)  # Pad: ~4x slower
         cell = self.cells[0]
         w = np.concatenate([cell.w_x, np.zeros((cell.w_x.shape[0], FRAME_CHANNELS - 3,
                                                 *cell.w_x.shape[2:]), np.float32)], axis=1)
@@ -491,7 +493,7 @@ class Int8Builder:
     def step(self, t: int, li: int, a: Gates, rec: Gates | None, c_prev: QT | None,
              out_c: str | None = None) -> tuple[QT, QT]:
         """The cell of layer li at step t from its per-gate W_x * X + bias ``a``: (H, C), each
-        (1, H*W, F). ``rec`` is R per gate and ``c_prev`` C_{t-1}, None at the zero state (where
+        (1, H*W*F). ``rec`` is R per gate and ``c_prev`` C_{t-1}, None at the zero state (where
         the border map is added instead)."""
         k, qg = f"t{t}.l{li}.", self.qg
         extra = self.border(li) if rec is None else rec
