@@ -497,16 +497,17 @@ class Int8Builder:
         the border map is added instead)."""
         k, qg = f"t{t}.l{li}.", self.qg
         extra = self.border(li) if rec is None else rec
-        g_i, g_f, g_c, g_o = (None if gate == "f" and c_prev is None  # no forget term at zero
-                              else qg.add(a[gi], extra[gi], self.q(k + "P"), f"{k}P_{gate}")
-                              for gi, gate in enumerate(GATE_NAMES))
-        assert g_i is not None and g_c is not None and g_o is not None
+
+        def pre(gi: int) -> QT:  # the gate's pre-activation P = W_x * X + bias + R (or border)
+            return qg.add(a[gi], extra[gi], self.q(k + "P"), f"{k}P_{GATE_NAMES[gi]}")
+
+        g_i, g_c, g_o = pre(0), pre(2), pre(3)
         ig = qg.mul(qg.sigmoid(g_i, k + "i"), qg.tanh(g_c, k + "tanh_g"), self.q(k + "ig"),
                     k + "ig", out=None if c_prev is not None else out_c)
-        if c_prev is None or g_f is None:
+        if c_prev is None:  # the zero state: no forget term, its gate is not computed
             c = ig
         else:
-            fc = qg.mul(qg.sigmoid(g_f, k + "f"), c_prev, self.q(k + "fc"), k + "fc")
+            fc = qg.mul(qg.sigmoid(pre(1), k + "f"), c_prev, self.q(k + "fc"), k + "fc")
             c = qg.add(fc, ig, self.q(k + "c"), k + "c", out=out_c)
         pc = qg.mul(self.w_peep(li, 3), c, self.q(k + "pc"), k + "pc")
         o = qg.sigmoid(qg.add(g_o, pc, self.q(k + "po"), k + "po"), k + "o")
@@ -593,8 +594,8 @@ def _r_names(prefix: str, li: int) -> list[str]:
 
 def int8_state_shapes(folded: FoldedSTLSTM) -> dict[str, list[int]]:
     """The INT8 split's uint8 states (NHWC order, flat): C (1, H*W*F), R per gate
-    ``a_r{l}{g}``/``b_r{l}{g}`` (1, H*W*F) (the state-only pre-activations of the next column-2 step / of the head's
-    step), the Conv3D partial sums (1, H', W', 3)."""
+    ``a_r{l}{g}``/``b_r{l}{g}`` (1, H*W*F) (the state-only pre-activations of the next
+    column-2 step / of the head's step), the Conv3D partial sums (1, H', W', 3)."""
     c = folded.config
     hw, nf = c.height_px * c.width_px, c.filters
     shapes: dict[str, list[int]] = {}

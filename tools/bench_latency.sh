@@ -33,17 +33,11 @@ for preset in "${PRESETS[@]}"; do
   if [ -n "$CKPT" ]; then
     echo "== $preset: trained checkpoint $CKPT, export with the INT8 accuracy gate on $DATA"
     cp "$CKPT" "$OUT/$preset.ckpt"
-    $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data "$DATA" \
-      --expect-model stlstm --expect-preset "$preset" --int8-dense-bits "$DENSE_BITS" \
-      --int8-max-rmse-increase-deg "${GATE_DEG:-0.25}" --int8-max-rmse-increase-pct 3 \
-      --report "$OUT/$preset.export.json" | tee "$OUT/$preset.export.txt"
-    $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" \
-      --frames "$frames" --json "$OUT/$preset.json" --plot "$OUT/$preset.png" \
-      --ort-profile "$OUT/$preset-prof" "${extra[@]}" | tee "$OUT/$preset.txt"
-    continue
-  fi
-  echo "== $preset: random-weights checkpoint"
-  $BIN/python - "$preset" "$OUT/$preset.ckpt" <<'PY'
+    gate=(--expect-model stlstm --expect-preset "$preset"
+          --int8-max-rmse-increase-deg "${GATE_DEG:-0.25}" --int8-max-rmse-increase-pct 3)
+  else
+    echo "== $preset: random-weights checkpoint"
+    $BIN/python - "$preset" "$OUT/$preset.ckpt" <<'PY'
 import sys
 
 import torch
@@ -66,9 +60,11 @@ meta = CheckpointMeta("stlstm", spec.preset, spec.height_px, spec.width_px, spec
                       steering_sign=bus.sign)  # the bus's meaning: no --steering-ratio
 save_checkpoint(path, net, meta)
 PY
-  echo "== $preset: export (random weights: the INT8 accuracy gate is left open, latency only)"
+    echo "== $preset: export (random weights: the INT8 accuracy gate is left open, latency only)"
+    gate=(--int8-max-rmse-increase-deg 1000 --int8-max-rmse-increase-pct 1e9)
+  fi
   $BIN/stlstm-export "$OUT/$preset.ckpt" -o "$OUT/$preset.onnx" --int8 --data "$DATA" \
-    --int8-dense-bits "$DENSE_BITS" --int8-max-rmse-increase-deg 1000 --int8-max-rmse-increase-pct 1e9 --report "$OUT/$preset.export.json"
+    --int8-dense-bits "$DENSE_BITS" "${gate[@]}" --report "$OUT/$preset.export.json"
   echo "== $preset: bench"
   $BIN/stlstm-bench --model "$OUT/$preset.onnx" --checkpoint "$OUT/$preset.ckpt" --frames "$frames" \
     --json "$OUT/$preset.json" --plot "$OUT/$preset.png" --ort-profile "$OUT/$preset-prof" \
