@@ -24,8 +24,9 @@ import errno
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import can
 import cantools
@@ -94,6 +95,39 @@ class SteeringDbc:
         self._angle_range_deg = _signal_range(self.command, ANGLE_SIGNAL)
         self._latency_max_ms = _signal_range(self.status, "LATENCY_MS")[1]
         self._dropped_max = int(_signal_range(self.status, "DROPPED_FRAMES")[1])
+        self._check_extremes()
+
+    def _check_extremes(self) -> None:
+        """Every value the runtime may send must encode: each signal at both ends of what the
+        runtime puts in it (the declared range, saturated to; every state and fault bit), so
+        that a DBC whose bits cannot hold its own [min|max] is refused here, before anything
+        is sent, and never in the middle of a drive. Raises CanSetupError naming the signal."""
+        low, high = self._angle_range_deg
+        for angle in (low, high):
+            self._try_encode(self.command, ANGLE_SIGNAL, angle, partial(
+                self.encode_command, Command(angle, True, State.ACTIVE, Fault.NONE),
+                COUNTER_MODULO - 1))
+        every_fault = Fault(sum(f.value for f in Fault))
+        base: dict[str, Any] = {"state": State.INIT, "faults": every_fault, "latency_ms": 0.0, "dropped": 0,
+                "counter": COUNTER_MODULO - 1}
+        for name, key, values in (("STATE", "state", list(State)),
+                                  ("LATENCY_MS", "latency_ms", [0.0, self._latency_max_ms]),
+                                  ("DROPPED_FRAMES", "dropped", [0, self._dropped_max])):
+            for value in values:
+                self._try_encode(self.status, name, value,
+                                 partial(self.encode_status, **{**base, key: value}))
+
+    def _try_encode(self, message: cantools.database.Message, name: str, value: float,
+                    encode: Callable[[], bytes]) -> None:
+        try:
+            encode()
+        except Exception as exc:  # noqa: BLE001 - cantools / bitstruct raise several kinds
+            sig = message.get_signal_by_name(name)
+            raise CanSetupError(
+                f"{self.path}: {message.name}.{name} cannot encode {value:g} (its {sig.length} "
+                f"{'signed' if sig.is_signed else 'unsigned'} bits, scale {sig.scale:g}, offset "
+                f"{sig.offset:g}, declared [{sig.minimum}|{sig.maximum}]): "
+                f"{' '.join(str(exc).split())}") from None
 
     def encode_command(self, command: Command, counter: int) -> bytes:
         """Payload of STEERING_CMD for ``command`` (angle saturated to the signal's range)."""
@@ -267,7 +301,9 @@ class TxResult:
 
     @property
     def ok(self) -> bool:
-        return self.frame is not None
+        """Sent as asked (a frame can be on the bus with an error: a stand-in for a command
+        that could not be encoded)."""
+        return self.frame is not None and self.error is None
 
 
 class CanSender:
@@ -303,8 +339,18 @@ class CanSender:
             self._bus = None
 
     def send_command(self, command: Command) -> TxResult:
+        """Send ``command``; one that does not encode (the DBC is checked at start, so only a
+        bug) goes out as an inactive command instead, reported as an error (the loop's
+        CAN_TX_ERROR: the next commands are inactive too)."""
         frame_id = self.dbc.command.frame_id
-        data = self.dbc.encode_command(command, self._counters[frame_id])
+        try:
+            data = self.dbc.encode_command(command, self._counters[frame_id])
+        except Exception as exc:  # noqa: BLE001 - whatever it is, the bus hears "inactive"
+            state = State.STOPPED if command.state == State.STOPPED else State.FAULT
+            inactive = Command(0.0, False, state, command.faults | Fault.CAN_TX_ERROR)
+            sent = self.send(frame_id, self.dbc.encode_command(inactive, self._counters[frame_id]))
+            why = f"cannot encode {command}: {' '.join(str(exc).split())}; sent inactive"
+            return TxResult(sent.frame, why if sent.ok else f"{why}, and {sent.error}")
         return self.send(frame_id, data)
 
     def send_status(self, state: State, faults: Fault, latency_ms: float,

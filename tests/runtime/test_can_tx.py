@@ -201,3 +201,45 @@ def test_missing_interface_shows_the_three_vcan_commands(monkeypatch):
 def test_unknown_interface_is_a_setup_error():
     with pytest.raises(CanSetupError, match="nosuchbus"):
         open_bus({"interface": "nosuchbus", "channel": "x"})
+
+
+@pytest.mark.parametrize("layout, why", [("0|12@1-", "12 signed bits"),
+                                         ("0|16@1+", "16 unsigned bits")])
+def test_a_dbc_whose_bits_cannot_hold_its_declared_angle_range_is_refused(tmp_path, layout, why):
+    # the declared [-327.68|327.67] passes every range check, but 12 bits hold only +-20.47 deg
+    # and unsigned bits no negative angle: found at start, not when a command first needs it
+    text = DEFAULT_DBC_PATH.read_text()
+    assert "0|16@1- (0.01,0)" in text
+    path = tmp_path / "narrow.dbc"
+    path.write_text(text.replace("0|16@1- (0.01,0)", f"{layout} (0.01,0)"))
+    with pytest.raises(CanSetupError, match=f"STEER_ANGLE_CMD cannot encode .*{why}"):
+        SteeringDbc(path)
+
+
+def test_a_status_signal_too_narrow_for_the_states_is_refused(tmp_path):
+    text = DEFAULT_DBC_PATH.read_text()
+    line = next(t for t in text.splitlines() if "SG_ STATE " in t)
+    start_len = line.split(":")[1].split("@")[0].strip()
+    path = tmp_path / "state2.dbc"
+    path.write_text(text.replace(line, line.replace(start_len, start_len.split("|")[0] + "|2")))
+    with pytest.raises(CanSetupError, match="STEERING_STATUS.STATE cannot encode 4"):
+        SteeringDbc(path)  # STOPPED = 4 needs 3 bits
+
+
+def test_a_command_that_does_not_encode_goes_out_inactive():
+    channel = unique_channel()
+    rx = can.Bus(interface="virtual", channel=channel)
+    try:
+        with virtual_sender(channel) as tx:
+            tx.dbc._angle_range_deg = (-1e6, 1e6)  # a bug past the start-up check
+            result = tx.send_command(cmd(1e5))
+            assert tx.send_command(cmd(3.0)).ok
+        frames = drain(rx)
+    finally:
+        rx.shutdown()
+    assert not result.ok and result.frame is not None and result.error is not None
+    assert "cannot encode" in result.error and "sent inactive" in result.error
+    dbc = SteeringDbc(DEFAULT_DBC_PATH)
+    first, second = (dbc.decode(m.arbitration_id, m.data) for m in frames)
+    assert first["STEER_ACTIVE"] == 0 and first["STEER_ANGLE_CMD"] == 0.0
+    assert second["STEER_ACTIVE"] == 1 and second["COUNTER"] == first["COUNTER"] + 1
