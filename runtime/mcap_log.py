@@ -273,11 +273,11 @@ class _Queue:
             self._cond.notify_all()
             return True
 
-    def get(self, timeout_s: float) -> Any:
-        """The oldest item, or None after ``timeout_s``."""
+    def get(self, timeout_s: float | None) -> Any:
+        """The oldest item, or None after ``timeout_s`` (None: wait for one)."""
         with self._cond:
             if not self._items:
-                self._cond.wait(max(timeout_s, 0.0))
+                self._cond.wait(None if timeout_s is None else max(timeout_s, 0.0))
             if not self._items:
                 return None
             item = self._items.popleft()
@@ -411,7 +411,10 @@ class McapLogger:
         period_ns = int(self.config.flush_period_s * 1e9)
         next_flush = self._mono_ns() + period_ns
         while True:
-            item = self._queue.get((next_flush - self._mono_ns()) / 1e9)
+            # once logging has stopped there is nothing to flush: wait for the next item (or
+            # the stop) instead of polling a flush time that never moves again
+            stopped = self.stats.error is not None
+            item = self._queue.get(None if stopped else (next_flush - self._mono_ns()) / 1e9)
             if item is _STOP:
                 break
             if self.stats.error is not None:

@@ -146,6 +146,31 @@ def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
     assert partial.truncated and 0 < len(partial.topic(TOPIC_COMMAND)) < 40
 
 
+def test_after_a_write_error_the_writer_thread_waits_instead_of_spinning(tmp_path):
+    # it used to poll its queue with a flush time in the past: a core's worth of CPU taken from
+    # the source and perception threads for the rest of the run (commands went STALE_INPUT)
+    path = tmp_path / "full.mcap"
+    cfg = LogConfig(path=str(path), flush_period_s=0.02, chunk_size_bytes=4096)
+    log = McapLogger(path, cfg, opener=lambda p: GatedFile.open(p, space=20_000))
+    polls = [0]
+    get = log._queue.get
+
+    def counted(timeout_s: float | None) -> object:
+        polls[0] += 1
+        return get(timeout_s)
+
+    log._queue.get = counted  # type: ignore[method-assign]
+    with log:
+        for i in range(40):
+            log.log_step(record(i))
+            time.sleep(0.005)
+        wait_until(lambda: log.stats.error is not None)
+        before = polls[0]
+        time.sleep(0.3)
+        assert polls[0] - before <= 2  # woken by nothing: no item comes after the error
+    assert log.stats.error is not None and "No space left" in log.stats.error
+
+
 def test_low_free_space_finishes_the_file_cleanly_and_refuses_to_start(tmp_path):
     path, told, free = tmp_path / "low.mcap", list[str](), [10**12]
     cfg = LogConfig(path=str(path), flush_period_s=0.02, min_free_mb=100)
