@@ -457,11 +457,25 @@ class _ControlLoop:
 
     def finish(self) -> None:
         """The last commands: inactive, state STOPPED, one period apart (never raises for the
-        bus: the CAN sender reports trouble in its result)."""
-        for i in range(self.config.end_commands):
-            if i:
-                time.sleep(self.period_s)
-            self._command(Tick(TICK_END, time.monotonic_ns()), None)
+        bus: the CAN sender reports trouble in its result). A KeyboardInterrupt meanwhile (a
+        second Ctrl-C right after the first) does not cut them short: they all go out, then it
+        is raised again."""
+        interrupted: KeyboardInterrupt | None = None
+        sent, attempts = 0, 0
+        while sent < self.config.end_commands and attempts < 3 * self.config.end_commands:
+            attempts += 1
+            try:
+                if sent:
+                    self._between_end_commands()
+                self._command(Tick(TICK_END, time.monotonic_ns()), None)
+                sent += 1
+            except KeyboardInterrupt as exc:
+                interrupted = exc
+        if interrupted is not None:
+            raise interrupted
+
+    def _between_end_commands(self) -> None:
+        time.sleep(self.period_s)
 
     def _command(self, tick: Tick, percept: Percept | None, sent: _Sent | None = None,
                  handoff_ns: int = 0, events: list[tuple[str, str]] | None = None) -> None:

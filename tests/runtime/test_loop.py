@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
 
+from stlstm.runtime import loop
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.config import (
     DEFAULT_DBC_PATH,
@@ -61,6 +62,7 @@ from stlstm.runtime.sources import DriveSource, FrameSource
 from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import (
     can_use_realtime,
+    drain,
     level_frames,
     make_drive,
     offline_outputs,
@@ -464,6 +466,38 @@ def test_every_way_out_leaves_the_bus_disengaged(tmp_path, how):
     assert_ends_disengaged(r)
     ends = commands(r, "end")
     assert len(ends) == 2 and all(c["state_name"] == "STOPPED" for c in ends)
+
+
+def test_a_second_ctrl_c_during_the_last_commands_does_not_cut_them_short(tmp_path, monkeypatch):
+    # stlstm-run's second SIGINT raises KeyboardInterrupt in the control thread; arriving
+    # between the two STOPPED commands it used to leave the bus with only one
+    waits = []
+
+    def interrupted_once(self: loop._ControlLoop) -> None:
+        waits.append(1)
+        if len(waits) == 1:
+            raise KeyboardInterrupt
+        time.sleep(self.period_s)
+
+    monkeypatch.setattr(loop._ControlLoop, "_between_end_commands", interrupted_once)
+    model = load_model(model_at(tmp_path, stream=False), SessionConfig(), stream=False)
+    source = DriveSource([make_drive(level_frames(ramp_levels(12)), rate_hz=RATE_HZ)], rate_hz=0)
+    channel = unique_channel("loop")
+    rx = can.Bus(interface="virtual", channel=channel)
+    try:
+        with virtual_sender(channel) as tx, source, pytest.raises(KeyboardInterrupt):
+            run_loop(LoopConfig(envelope=PERMISSIVE, rt_priority=RT, max_frames=8), source,
+                     model, tx)
+        frames = [(m.arbitration_id, DBC.decode(m.arbitration_id, m.data)) for m in drain(rx)]
+    finally:
+        rx.shutdown()
+    steering = [f for i, f in frames if i == DBC.command.frame_id]
+    status = [f for i, f in frames if i == DBC.status.frame_id]
+    assert len(waits) == 2  # interrupted, then the period waited again
+    assert any(f["STEER_ACTIVE"] for f in steering)  # it was steering
+    assert [f["STEER_ACTIVE"] for f in steering[-2:]] == [0, 0]
+    assert [f["STATE"] for f in status[-2:]] == [State.STOPPED, State.STOPPED]
+    assert [f["STATE"] for f in status[-3:]].count(State.STOPPED) == 2
 
 
 @pytest.mark.parametrize("defect", ["corrupt", "wrong size"])
