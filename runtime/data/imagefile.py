@@ -42,10 +42,15 @@ def read_image_rgb(path: str | Path) -> np.ndarray:
         data = path.read_bytes()
     except OSError as exc:
         raise DataError(f"{path}: cannot read image: {exc.strerror}") from None
+    if not data:
+        raise DataError(f"{path}: empty image file (0 bytes)")
     reason = incomplete_reason(data)
     if reason is not None:
         raise DataError(f"{path}: {reason}")
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:  # OpenCV asserts on some inputs instead of returning None
+        bgr = None
     if bgr is None:
         raise DataError(f"{path}: cannot decode the image (corrupt or not an image)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

@@ -20,7 +20,7 @@ of its periods (20 Hz for CH2). A timestamp seen twice is a bad row. Frames may 
 challenge published 640x480; copies are often downscaled): each Drive's size is its first
 frame's, and every frame of the Drive must have it. CSV fields, values and the existence of
 every image are checked at load, a bad row named by file and line; frames are read lazily with
-``cv2.imread`` (BGR -> RGB).
+``imagefile.read_image_rgb`` (whole files only, BGR -> RGB).
 """
 
 from __future__ import annotations
@@ -31,11 +31,11 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.data.imagefile import read_image_rgb
 
 CHALLENGE_CSV = "CH2_final_evaluation.csv"
 INTERPOLATED_CSV = "interpolated.csv"
@@ -187,7 +187,7 @@ def _check_duplicates(csv_path: Path, rows: list[_Row]) -> None:
 
 
 class Ch2FrameReader:
-    """``read_frame`` of one challenge-2 Drive: ``cv2.imread(paths[i])`` as RGB, of one size."""
+    """``read_frame`` of one challenge-2 Drive: ``read_rgb(paths[i])``, of one size."""
 
     def __init__(self, paths: list[Path], height_px: int, width_px: int):
         self.paths = paths
@@ -206,11 +206,10 @@ class Ch2FrameReader:
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; DataError when it cannot be decoded."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DataError(f"{path}: cannot read image (missing, corrupt or not an image)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    """An image file as (H, W, 3) uint8 RGB; DataError naming it when it is missing, empty, cut
+    short or cannot be decoded (``imagefile.read_image_rgb``: cv2.imread would decode a
+    truncated JPEG with grey rows)."""
+    return read_image_rgb(path)
 
 
 def _split_points(t_ns: np.ndarray, max_gap_s: float) -> list[int]:

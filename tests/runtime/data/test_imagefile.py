@@ -49,6 +49,12 @@ def test_a_cut_png_and_garbage_are_refused(tmp_path):
     assert incomplete_reason(b"\xff\xd8\xff\xe0 no scan") is not None
 
 
+def test_an_empty_image_file_is_named_not_an_opencv_assertion(tmp_path):
+    (tmp_path / "zero.jpg").write_bytes(b"")
+    with pytest.raises(DataError, match=r"zero\.jpg: empty image file \(0 bytes\)"):
+        read_image_rgb(tmp_path / "zero.jpg")
+
+
 def test_a_udacity_drive_with_a_cut_frame_names_the_file(tmp_path):
     csv = write_udacity_fixture(tmp_path, n_frames=6)
     victim = sorted((tmp_path / "IMG").glob("center_*.jpg"))[3]

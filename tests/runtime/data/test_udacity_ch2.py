@@ -142,6 +142,20 @@ def test_missing_image_is_named(tmp_path: Path) -> None:
         load_udacity_ch2(root)
 
 
+@pytest.mark.parametrize("cut", ["empty", "truncated"])
+def test_an_empty_or_cut_frame_is_named_when_read(tmp_path: Path, cut: str) -> None:
+    # cv2.imread gave grey rows for a cut JPEG and an OpenCV assertion for an empty one
+    root = write_ch2_fixture(tmp_path, 6)
+    victim = root / "center" / f"{ch2_times_ns(6)[3]}.jpg"
+    data = victim.read_bytes()
+    victim.write_bytes(b"" if cut == "empty" else data[: len(data) // 2])
+    drive = load_udacity_ch2(root)[0]
+    drive.read_frame(2)  # the others are fine
+    why = "empty image file" if cut == "empty" else "JPEG cut short"
+    with pytest.raises(DataError, match=rf"{victim.name}: {why}"):
+        drive.read_frame(3)
+
+
 def test_wrong_column_count_and_header(tmp_path: Path) -> None:
     root = write_ch2_fixture(tmp_path, 6)
     csv_path = root / "CH2_final_evaluation.csv"
