@@ -39,6 +39,8 @@ from mcap.stream_reader import StreamReader
 from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.mcap_log import PROTO_TOPICS
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
 if TYPE_CHECKING:
     from typing_extensions import Self
 
@@ -81,9 +83,15 @@ class LogReader:
 
     def __enter__(self) -> Self:
         try:
-            self._file = open(self.path, "rb")
+            f = open(self.path, "rb")
         except OSError as exc:
             raise LogReadError(f"{self.path}: cannot read: {exc.strerror}") from None
+        try:
+            check_start(f, self.path)
+        except (LogReadError, OSError):
+            f.close()
+            raise
+        self._file = f
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -199,6 +207,7 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     metadata: dict[str, dict[str, str]] = {}
     try:
         with open(path, "rb") as f:
+            check_start(f, path)
             for record in StreamReader(f, emit_chunks=True).records:
                 if isinstance(record, Metadata):
                     metadata[record.name] = dict(record.metadata)
@@ -206,6 +215,8 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
                     break
     except EndOfFile:
         pass
+    except LogReadError:
+        raise
     except OSError as exc:
         raise LogReadError(f"{path}: cannot read: {exc.strerror}") from None
     except InvalidMagic:
@@ -256,9 +267,23 @@ def read_log(path: str | Path, skip_topics: Collection[str] = ()) -> LogContents
     return out
 
 
+def check_start(f: BinaryIO, path: str | Path) -> None:
+    """Refuse a file with no MCAP log in it: empty, or cut inside the 8-byte magic (mcap's
+    reader takes either for a log cut short with nothing in it). Leaves ``f`` at 0."""
+    head = f.read(len(MCAP_MAGIC))
+    f.seek(0)
+    if not head:
+        raise LogReadError(f"{path}: empty file (0 bytes): no MCAP log in it")
+    if not MCAP_MAGIC.startswith(head):
+        raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)")
+    if len(head) < len(MCAP_MAGIC):
+        raise LogReadError(f"{path}: {len(head)} bytes, cut inside the MCAP magic: nothing "
+                           f"logged in it")
+
+
 def _require_mcap(path: str | Path) -> None:
     with open(path, "rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)")
 
 

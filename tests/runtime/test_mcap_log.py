@@ -16,7 +16,7 @@ from stlstm.runtime.config import LogConfig
 from stlstm.runtime.control import TICK_FRAME, Decision, Tick
 from stlstm.runtime.envelope import Command, Fault, State
 from stlstm.runtime.hil.faults import GatedFile
-from stlstm.runtime.log_reader import LogReadError, raw_image_array, read_log
+from stlstm.runtime.log_reader import LogReadError, raw_image_array, read_log, read_metadata
 from stlstm.runtime.loop import StepRecord, StepTimings
 from stlstm.runtime.mcap_log import (
     TOPIC_CAN_TX,
@@ -244,3 +244,14 @@ def test_reading_a_damaged_file_is_a_clear_error(tmp_path):
     assert read_log(cut).truncated and not read_log(cut).messages
     with pytest.raises(LogReadError, match="cannot read"):
         read_log(tmp_path / "none.mcap")
+
+
+@pytest.mark.parametrize("size, why", [(0, r"empty file \(0 bytes\)"),
+                                       (5, "5 bytes, cut inside the MCAP magic")])
+def test_a_file_with_no_log_in_it_is_refused_not_read_as_an_empty_log(tmp_path, size, why):
+    # mcap's reader takes both for a log cut short: recover and candump said "0 messages"
+    path = tmp_path / "nothing.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n"[:size])
+    for read in (read_log, read_metadata):
+        with pytest.raises(LogReadError, match=f"nothing.mcap: {why}"):
+            read(path)
