@@ -88,9 +88,12 @@ class LogReader:
             raise LogReadError(f"{self.path}: cannot read: {exc.strerror}") from None
         try:
             check_start(f, self.path)
-        except (LogReadError, OSError):
+        except LogReadError:
             f.close()
             raise
+        except OSError as exc:
+            f.close()
+            raise LogReadError(f"{self.path}: cannot read: {exc.strerror}") from None
         self._file = f
         return self
 
