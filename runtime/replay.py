@@ -46,7 +46,14 @@ from pathlib import Path
 from stlstm.runtime.angle import AngleError, bus_conversion_for_signal
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from stlstm.runtime.candump import export_candump
-from stlstm.runtime.cliargs import EXIT_FAILURE, OneLineParser, add_version, ranged
+from stlstm.runtime.cliargs import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    OneLineParser,
+    add_version,
+    fail,
+    ranged,
+)
 from stlstm.runtime.config import (
     DEFAULT_DBC_PATH,
     THREADS,
@@ -299,7 +306,8 @@ def _diff(a: float | None, b: float | None) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
-    p.add_argument("log", help="an MCAP file written by stlstm-run")
+    p.add_argument("log", nargs="+", help="MCAP file(s) written by stlstm-run (several: each "
+                   "replayed on its own, in the order given; a rotated run's files too)")
     p.add_argument("--model", help="model to replay with (default: the one the log names)")
     p.add_argument("--dbc", help="DBC to decode /can/tx with (default: the one the run used)")
     p.add_argument("--tol-deg", type=ranged(Range(0, 360)), default=DEFAULT_TOL_DEG,
@@ -329,35 +337,47 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     if args.candump is not None:
+        if len(args.log) != 1:
+            return fail(PROG, f"--candump writes one log's frames; {len(args.log)} logs given",
+                        EXIT_USAGE)
         try:
-            print(f"{PROG}: {export_candump(args.log, args.candump).format()}")
+            print(f"{PROG}: {export_candump(args.log[0], args.candump).format()}")
         except StlstmError as exc:
             exit_with(PROG, exc)
             return EXIT_FAILURE
         return 0
+    status = 0
+    for log in args.log:
+        status = max(status, _replay_one(args, log, f"{PROG}: {log}" if len(args.log) > 1
+                                         else PROG))
+    return status
+
+
+def _replay_one(args: argparse.Namespace, log: str, prefix: str) -> int:
+    """Replay one log; its exit status (0 OK, 1 a mismatch, 2 it could not be replayed)."""
     try:
-        metadata = read_metadata(args.log)
+        metadata = read_metadata(log)
         path = args.model or model_path_from_log(metadata)
         logged_meta = metadata.get(METADATA_MODEL, {})
         stream = logged_meta.get("runner", "unrolled") == "streaming"
         model = load_model(path, SessionConfig(intra_op_threads=args.threads), stream=stream)
         dbc, note = _dbc_for(args, metadata)
-        with LogReader(args.log, skip_topics={TOPIC_IMAGE}) as reader:
+        with LogReader(log, skip_topics={TOPIC_IMAGE}) as reader:
             result = replay(reader, model, dbc, metadata)
     except StlstmError as exc:
-        return exit_with(PROG, exc)
+        return exit_with(prefix, exc)
     if note:
-        print(f"{PROG}: note: {note}")
+        print(f"{prefix}: note: {note}")
     if logged_meta.get("sha256") not in (None, model.unrolled.sha256):
-        print(f"{PROG}: note: {Path(path).name} (sha256 {model.unrolled.sha256[:12]}) is not "
+        print(f"{prefix}: note: {Path(path).name} (sha256 {model.unrolled.sha256[:12]}) is not "
               f"the logged model (sha256 {logged_meta['sha256'][:12]})")
-    print(f"{PROG}: {result.format()}")
+    print(f"{prefix}: {result.format()}")
     for line in result.mismatches[:10]:
-        print(f"{PROG}: mismatch: {line}")
+        print(f"{prefix}: mismatch: {line}")
     if not result.ok(args.tol_deg):
-        print(f"{PROG}: FAIL: beyond --tol-deg {args.tol_deg}", file=sys.stderr)
+        print(f"{prefix}: FAIL: beyond --tol-deg {args.tol_deg}", file=sys.stderr)
         return 1
-    print(f"{PROG}: OK within {args.tol_deg} deg")
+    print(f"{prefix}: OK within {args.tol_deg} deg")
     return 0
 
 

@@ -93,6 +93,25 @@ def test_missing_metadata_or_frames_is_a_clear_error(logged_run, tmp_path, capsy
     assert "stlstm-replay: error: " in capsys.readouterr().err
 
 
+def test_several_logs_are_each_replayed_and_the_worst_status_is_returned(logged_run, tmp_path,
+                                                                         capsys):
+    # the README's `stlstm-replay logs/run-*.mcap` once logs/ holds more than one run
+    mcap, _ = logged_run
+    copy = tmp_path / "again.mcap"
+    copy.write_bytes(mcap.read_bytes())
+    assert main([str(mcap), str(copy)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("OK within") == 2 and f"stlstm-replay: {copy}: OK within" in out
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"nope")
+    assert main([str(mcap), str(junk)]) == 2  # the good one is still replayed
+    captured = capsys.readouterr()
+    assert f"stlstm-replay: {mcap}: OK within" in captured.out
+    assert f"stlstm-replay: {junk}: error: " in captured.err
+    assert main([str(mcap), str(copy), "--candump", str(tmp_path / "x.log")]) == 2
+    assert "--candump writes one log's frames; 2 logs given" in capsys.readouterr().err
+
+
 def test_a_truncated_log_is_replayed_as_far_as_it_goes_and_says_so(logged_run, tmp_path,
                                                                     capsys):
     mcap, _ = logged_run
