@@ -101,15 +101,22 @@ def conversion_factor(src: AngleConvention, dst: AngleConvention, steering_ratio
     return steering_ratio if src.quantity == ROAD_WHEEL else 1.0 / steering_ratio
 
 
+class DbcAngleError(AngleError):
+    """The DBC itself does not state this runtime's angle (no quantity or sign attribute, a unit
+    or sign other than deg / positive_left): the DBC is not usable, whatever the flags say (a
+    command that cannot start: exit 1, where other AngleErrors are usage, exit 2)."""
+
+
 def dbc_convention(signal: object, source: str) -> AngleConvention:
     """The convention a cantools signal states: its unit and its ``SteeringQuantity`` /
-    ``SteeringSign`` attributes. AngleError when the DBC does not state them."""
+    ``SteeringSign`` attributes. DbcAngleError when the DBC does not state them, or states
+    another convention."""
     attributes = getattr(getattr(signal, "dbc", None), "attributes", None) or {}
     name = getattr(signal, "name", "signal")
 
     def attribute(key: str) -> str:
         if key not in attributes:
-            raise AngleError(f"{source}: signal {name} states no {key} attribute (expected "
+            raise DbcAngleError(f"{source}: signal {name} states no {key} attribute (expected "
                              f"BA_ \"{key}\" SG_ ... {name} \"...\";): the DBC must say what "
                              f"angle the bus carries")
         return str(attributes[key].value)
@@ -117,7 +124,12 @@ def dbc_convention(signal: object, source: str) -> AngleConvention:
     convention = AngleConvention(attribute(DBC_QUANTITY_ATTRIBUTE),
                                  str(getattr(signal, "unit", "") or ""),
                                  attribute(DBC_SIGN_ATTRIBUTE))
-    return convention.check(f"{source}: {name}")
+    try:
+        return convention.check(f"{source}: {name}")
+    except DbcAngleError:
+        raise
+    except AngleError as exc:
+        raise DbcAngleError(str(exc)) from None
 
 
 @dataclass(frozen=True)

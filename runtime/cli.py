@@ -35,7 +35,7 @@ from pathlib import Path
 import can
 
 from stlstm.runtime import config as cfg
-from stlstm.runtime.angle import AngleError
+from stlstm.runtime.angle import AngleError, DbcAngleError
 from stlstm.runtime.camera import format_camera_list, list_cameras
 from stlstm.runtime.can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
 from stlstm.runtime.cliargs import (
@@ -322,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with stop_on_signals() as stop:
             summary = run(config, stop, note=_note)
+    except DbcAngleError as exc:  # the DBC does not state deg / positive_left: not usable
+        exit_with(PROG, exc)
+        return EXIT_FAILURE
     except USAGE_ERRORS as exc:  # checked at set-up: --max-angle-deg, --steering-ratio vs the DBC
         exit_with(PROG, exc)
         return EXIT_USAGE

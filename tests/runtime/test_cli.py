@@ -265,6 +265,24 @@ def test_an_angle_limit_beyond_the_dbc_is_refused(model, capsys):
     assert err.count("\n") == 1 and "max angle 1000 deg" in err and "327.67" in err
 
 
+@pytest.mark.parametrize("edit, why", [("sign", "steering sign must be"),
+                                       ("no quantity", "states no SteeringQuantity")])
+def test_a_dbc_that_does_not_state_this_runtimes_angle_cannot_start(tmp_path, model, capsys,
+                                                                     edit, why):
+    # the DBC is not usable (exit 1, as the README says), not a usage error (exit 2)
+    text = DEFAULT_DBC_PATH.read_text()
+    sign = 'STEER_ANGLE_CMD "positive_left"'
+    assert sign in text
+    text = (text.replace(sign, 'STEER_ANGLE_CMD "positive_right"') if edit == "sign" else
+            "\n".join(t for t in text.splitlines() if '"SteeringQuantity"' not in t) + "\n")
+    path = tmp_path / "other.dbc"
+    path.write_text(text)
+    rc, steering = run_cli(["--model", str(model), "--no-mcap", "--dbc", str(path),
+                            "--max-frames", "3"], unique_channel("cli"))
+    err = capsys.readouterr().err
+    assert rc == 1 and err.count("\n") == 1 and why in err and str(path) in err and not steering
+
+
 @pytest.mark.parametrize("where", ["folder", "under a file", "exists"])
 def test_an_unusable_log_path_is_one_line_before_the_run(tmp_path, model, capsys, where):
     (tmp_path / "file").write_text("x")
