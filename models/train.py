@@ -22,6 +22,7 @@ Setup (data, datasets, model, optimizer, resume) and one epoch's step are separa
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import random
@@ -603,11 +604,20 @@ def train(config: TrainConfig, log: Log = _quiet) -> dict:
     metrics.json content (every rank). Raises DataError, CheckpointError, UnknownModelError,
     TrainError, MetricsError, LoaderError, DistError."""
     ctx = start(config.device, config.precision)
+    state = None
     try:
         state = setup(config, ctx, log if ctx.is_main else _quiet)
         run_epochs(state, log if ctx.is_main else _quiet)
-        return metrics_summary(state)
+        summary = metrics_summary(state)
+        all_sum(ctx, [0.0])  # every rank is done communicating before any of them tears down
+        return summary
     finally:
+        # The DDP wrapper's reducer holds the process group: freed after destroy_process_group
+        # (when this frame went), its gloo destructor could wait forever on a thread still
+        # blocked on a rank that had already exited (seen in test_train_distributed). So the
+        # model goes first, while the group is whole, then the group.
+        del state
+        gc.collect()
         stop(ctx)
 
 
