@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -88,9 +89,9 @@ from stlstm.runtime.cliargs import (
 )
 from stlstm.runtime.config import SEED, Range
 from stlstm.runtime.contract import package_version
-from stlstm.runtime.data.base import Drive, label_convention
+from stlstm.runtime.data.base import DataError, Drive, label_convention
 from stlstm.runtime.data.clips import split_train_val
-from stlstm.runtime.data.spec import load_drives, parse_data_spec
+from stlstm.runtime.data.spec import load_drives, resolved_spec
 from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.preprocess import FrameGeometry
 
@@ -203,7 +204,7 @@ def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipD
     """(drives, train, val, canonical spec); cached in memory without loader workers, streamed
     with. Raises DataError (bad spec, files, empty split)."""
     spec = model_spec(config.model, config.preset)
-    data_spec = str(parse_data_spec(config.data_spec))
+    data_spec = str(resolved_spec(config.data_spec))  # absolute: resume and export find it
     drives = load_drives(data_spec)
     train_refs, val_refs = split_train_val(drives, TARGET_CLIP_LEN, config.val_fraction)
     train_refs = _subset(train_refs, config.max_train_clips, config.seed)
@@ -366,13 +367,49 @@ def _read_resume(state: TrainState, path: Path) -> dict:
     of the same model/preset and data."""
     c = state.config
     net, meta, payload = load_checkpoint(path, model=c.model, preset=c.preset)
-    if meta.data_spec != state.meta.data_spec:
-        raise TrainError(f"{path}: trained on {meta.data_spec!r}, --data is {state.meta.data_spec!r}")
+    try:  # a relative PATH of an older checkpoint: taken from the current folder, as before
+        trained_on = str(resolved_spec(meta.data_spec))
+    except DataError:
+        trained_on = meta.data_spec
+    if trained_on != state.meta.data_spec:
+        raise TrainError(f"{path}: trained on {trained_on!r}, --data is {state.meta.data_spec!r}")
     run, adam = payload.get("train_state"), payload.get("optimizer")
     if not isinstance(run, dict) or not isinstance(adam, dict):
         raise CheckpointError(f"{path}: no training state to resume (not a {LAST} of stlstm-train)")
+    logged = run.get("settings", {"seed": meta.seed, "crop_top_frac": meta.crop_top_frac,
+                                  "crop_bottom_frac": meta.crop_bottom_frac})
+    for name, value in resume_settings(c).items():
+        if name in logged and logged[name] != value:
+            raise TrainError(f"{path}: trained with {RESUME_FLAGS[name]} {logged[name]!r}, "
+                             f"now {value!r}: --resume continues a run as it was; start a new "
+                             f"--out to train with other settings")
     return {"model": net.state_dict(), "optimizer": adam, "run": run, "epoch": meta.epoch,
             "train_seconds": meta.train_seconds}
+
+
+# What a resumed run must keep: each changes the data, the split, the targets or the
+# optimisation of the epochs already run (the rest, e.g. --epochs, --max-minutes, --threads,
+# --workers, --device, may change). Setting -> the flag that sets it.
+RESUME_FLAGS = {
+    "seed": "--seed", "lr": "--lr", "batch_size": "--batch-size",
+    "val_fraction": "--val-fraction", "max_train_clips": "--max-train-clips",
+    "crop_top_frac": "--crop-top-frac", "crop_bottom_frac": "--crop-bottom-frac",
+    "label_smooth_frames": "--label-smooth-frames", "sync_bn": "--no-sync-bn",
+    "augment.brightness": "--augment-brightness", "augment.contrast": "--augment-contrast",
+    "augment.saturation": "--augment-saturation", "augment.shift_px": "--augment-shift-px",
+    "augment.shift_deg_per_px": "--augment-shift-deg-per-px", "augment.flip": "--augment-flip",
+}
+
+
+def resume_settings(config: TrainConfig) -> dict[str, Any]:
+    """The settings of RESUME_FLAGS, as plain values (stored in last.ckpt's train_state)."""
+    out: dict[str, Any] = {}
+    for name in RESUME_FLAGS:
+        obj: Any = config
+        for part in name.split("."):
+            obj = getattr(obj, part)
+        out[name] = obj
+    return out
 
 
 def _restore(state: TrainState, path: Path, log: Log) -> None:
@@ -515,6 +552,7 @@ def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None
         "best_rmse_deg": state.best_rmse_deg,
         "best_epoch": state.best_epoch,
         "history": json.dumps([asdict(h) for h in state.history]),
+        "settings": resume_settings(state.config),
     }
     save_checkpoint(out / LAST, state.net, meta, optimizer_state=state.optimizer.state_dict(),
                     train_state=run)

@@ -15,6 +15,7 @@ Accepted forms::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from stlstm.runtime.data.base import DataError, Drive
 
@@ -75,6 +76,16 @@ def parse_data_spec(spec: str) -> DataSpec:
     if not rest.strip():
         raise _bad(spec, f"{kind} needs a PATH")
     return DataSpec(kind, rest.strip())
+
+
+def resolved_spec(spec: str | DataSpec) -> DataSpec:
+    """The spec with its PATH made absolute (against the current folder), so that two specs
+    name the same data exactly when they are equal (``udacity:good`` run from two folders is
+    two data sets). Raises DataError for a bad spec."""
+    ds = parse_data_spec(spec) if isinstance(spec, str) else spec
+    if ds.kind == "synthetic":
+        return ds
+    return DataSpec(ds.kind, str(Path(ds.path).expanduser().resolve()), ds.n_frames, ds.seed)
 
 
 def load_drives(spec: str | DataSpec) -> list[Drive]:

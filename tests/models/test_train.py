@@ -102,6 +102,36 @@ def test_resume_refuses_another_model_or_preset(tmp_path):
         train(cfg(tmp_path, model="hotz", data_spec="synthetic:210:5", epochs=2, resume=True))
 
 
+@pytest.mark.parametrize("change", [{"val_fraction": 0.5}, {"seed": 5}, {"batch_size": 10},
+                                    {"crop_top_frac": 0.25}, {"max_train_clips": 50},
+                                    {"augment": AugmentConfig(flip=True)},
+                                    {"label_smooth_frames": 3}])
+def test_resume_refuses_settings_that_change_the_run(tmp_path, change):
+    # a resumed run validated on another split (or trained on other targets) mixed its
+    # figures with the first epochs' in metrics.json; now it is refused, naming the flag
+    train(cfg(tmp_path))
+    name, value = next(iter(change.items()))
+    flag = train_module.RESUME_FLAGS.get(name, "--augment-flip")
+    with pytest.raises(TrainError, match=f"trained with {flag} .*--resume continues a run"):
+        train(cfg(tmp_path, epochs=2, resume=True, **change))
+    train(cfg(tmp_path, epochs=2, resume=True, max_minutes=10.0))  # a budget may change
+
+
+def test_resume_of_a_relative_path_from_another_folder_is_other_data(tmp_path, monkeypatch):
+    for sub in ("one", "two"):
+        write_udacity_fixture(tmp_path / sub / "drive", n_frames=60)
+    monkeypatch.chdir(tmp_path / "one")
+    out = tmp_path / "run"
+    train(cfg(out, data_spec="udacity:drive"))
+    _, meta, _ = load_checkpoint(out / "last.ckpt")
+    assert meta.data_spec == f"udacity:{tmp_path / 'one' / 'drive'}"  # stored absolute
+    monkeypatch.chdir(tmp_path / "two")  # 'drive' is another drive here
+    with pytest.raises(TrainError, match=f"trained on 'udacity:{tmp_path / 'one' / 'drive'}'"):
+        train(cfg(out, data_spec="udacity:drive", epochs=2, resume=True))
+    monkeypatch.chdir(tmp_path / "one")
+    assert train(cfg(out, data_spec="udacity:drive", epochs=2, resume=True))["epochs"] == 2
+
+
 def test_existing_run_and_missing_resume(tmp_path):
     train(cfg(tmp_path))
     with pytest.raises(TrainError, match="last.ckpt exists: pass --resume"):
