@@ -169,6 +169,20 @@ def check_output_path(path: Path) -> None:
         raise ExportFailed(f"output {path}: not writable", EXIT_BAD_INPUT)
 
 
+def _files_of(path: Path) -> set[Path]:
+    """A model file and the split files named after it, resolved."""
+    head, tail = stream_file_names(path.name)
+    return {(path.parent / n).resolve() for n in (path.name, head, tail)}
+
+
+def check_no_collision(output: Path, int8_output: Path) -> None:
+    """Refuse an --int8-output that is, or whose split would be, a file of the fp32 model."""
+    both = sorted(_files_of(output) & _files_of(int8_output))
+    if both:
+        raise ExportFailed(f"--int8-output {int8_output}: would overwrite {both[0]}, a file of "
+                           f"the fp32 model {output}; choose another name", EXIT_BAD_INPUT)
+
+
 @dataclass(frozen=True)
 class ExportData:
     """The real data the checks use: its spec (as given or named by the checkpoint), its drives."""
@@ -372,6 +386,7 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     check_output_path(cfg.output)
     if cfg.int8_output is not None:
         check_output_path(cfg.int8_output)
+        check_no_collision(cfg.output, cfg.int8_output)
     net, meta, data = load_inputs(cfg)
     if cfg.stream and meta.model != "stlstm":
         raise ExportFailed(f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}",

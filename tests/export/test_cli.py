@@ -128,6 +128,18 @@ def test_unwritable_output(tmp_path, capsys):
     _error_line(capsys)
 
 
+@pytest.mark.parametrize("name", ["m.onnx", "m.stream_head.onnx"])
+def test_an_int8_output_over_the_fp32_files_is_refused_before_anything_is_written(
+        tmp_path, capsys, name):
+    # it used to write the INT8 graphs under the fp32 names and leave a staging folder behind
+    ckpt = make_checkpoint(tmp_path / "c.ckpt")
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8", "--int8-output",
+                 str(tmp_path / name), "--data", "synthetic:200:7"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "would overwrite" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [ckpt.name]
+
+
 def test_stream_for_a_baseline_is_refused(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "h.ckpt", "hotz", "tiny")
     assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--stream"]) == 2
