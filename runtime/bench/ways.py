@@ -234,6 +234,15 @@ def plan_ways(model_path: str, int8_path: str | None) -> tuple[list[Way], dict[s
     if (c8.model, c8.preset) != (main.model, main.preset):
         raise BenchError(f"--int8 {int8}: a {c8.model}/{c8.preset} model, but --model is "
                          f"{main.model}/{main.preset}")
+    if c8.quantization == "fp32":  # the contract's unquantized value (export/metadata.py)
+        raise BenchError(f"--int8 {int8}: not quantized (its contract says quantization "
+                         f"{c8.quantization!r})")
+    if c8.checkpoint_sha256 != main.checkpoint_sha256:
+        # e.g. a MODEL.int8.onnx left beside a later fp32 export of another checkpoint
+        raise BenchError(f"--int8 {int8}: exported from checkpoint sha256 "
+                         f"{c8.checkpoint_sha256[:12]}..., --model from "
+                         f"{main.checkpoint_sha256[:12]}...: not the same model (export both "
+                         f"again, or pass --int8 PATH)")
     ways.append(Way(WAY_INT8_UNROLLED, int8, False))
     if c8.stream_head_file and c8.stream_tail_file:
         ways.append(Way(WAY_INT8_STREAMING, int8, True))

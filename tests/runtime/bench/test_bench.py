@@ -19,6 +19,7 @@ import pytest
 from stlstm.runtime.bench import cli as bench
 from stlstm.runtime.bench import ort_profile, roofline, stats
 from stlstm.runtime.bench import ways as bench_ways
+from tests.onnx_fixtures import write_mean_model
 
 FRAMES = 12
 # What every report holds, and every benched way (the loop's; torch eager: TORCH_KEYS).
@@ -366,3 +367,21 @@ def test_the_bench_runs_without_torch_on_any_exported_model(tmp_path):
         assert ways[way]["available"], way
         _check_stats(ways[way]["end_to_end"], f"{way} end_to_end")
     assert not ways.get(bench_ways.WAY_TORCH, {}).get("available", False)
+
+
+def test_an_int8_model_of_another_checkpoint_or_not_quantized_is_refused(tmp_path):
+    # a MODEL.int8.onnx left beside a later fp32 export of another checkpoint was benched as
+    # that model's INT8 (the bench compared model and preset only)
+    main = write_mean_model(tmp_path, "m.onnx", checkpoint_sha256="a" * 64)
+    write_mean_model(tmp_path, "m.int8.onnx", checkpoint_sha256="b" * 64,
+                     quantization="int8-qlinear")
+    with pytest.raises(bench_ways.BenchError, match="exported from checkpoint sha256 bbbbbbbbbbbb.*not the "
+                                         "same model"):
+        bench_ways.plan_ways(str(main), None)
+    fp32 = write_mean_model(tmp_path / "f", "x.onnx", checkpoint_sha256="a" * 64)
+    with pytest.raises(bench_ways.BenchError, match="not quantized"):
+        bench_ways.plan_ways(str(main), str(fp32))
+    write_mean_model(tmp_path, "m.int8.onnx", checkpoint_sha256="a" * 64,
+                     quantization="int8-qlinear")
+    ways, _ = bench_ways.plan_ways(str(main), None)
+    assert [w.name for w in ways] == ["ort_unrolled", "ort_int8_unrolled"]
