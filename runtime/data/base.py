@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stlstm.runtime.angle import QUANTITIES, AngleConvention
+from stlstm.runtime.contract import FRAME_RATE_HZ
 from stlstm.runtime.errors import StlstmError
 
 NATIVE_HEIGHT_PX = 160  # comma.ai / Udacity / synthetic native frame: 320x160 (W x H)
@@ -43,6 +44,14 @@ class Drive:
     read_frame: Callable[[int], np.ndarray]
     steering_quantity: str  # stlstm.runtime.angle.STEERING_WHEEL or ROAD_WHEEL
     source: str = ""  # file or spec it came from, for error messages
+
+    def __post_init__(self) -> None:
+        # A rate the runtime could not run at is a loader that misread the timestamps' unit
+        # (a comma log in ms: 0.02 Hz); said here, not after a training, at export.
+        if not FRAME_RATE_HZ.contains(self.rate_hz):
+            raise DataError(f"{self.source or self.name}: frame rate {self.rate_hz:.3g} Hz from "
+                            f"its timestamps, allowed {FRAME_RATE_HZ} (timestamps in another "
+                            f"unit than the loader reads?)")
 
     def __len__(self) -> int:
         return int(self.timestamps_ns.shape[0])

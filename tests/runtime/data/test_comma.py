@@ -171,3 +171,13 @@ def test_open_camera_files_are_bounded_per_process(tmp_path: Path, monkeypatch) 
     assert [p.stem for p in files.open_paths()] == ["c", "a"]
     close_drives(drives)
     assert files.open_paths() == []
+
+
+def test_timestamps_in_milliseconds_are_refused_at_load(tmp_path: Path) -> None:
+    # times in ms read as seconds: 0.02 Hz, accepted until an export refused the trained model
+    root = write_comma_fixture(tmp_path)
+    with h5py.File(root / "log" / "tiny.h5", "r+") as f:
+        f["times"][...] = f["times"][...] * 1000.0
+    with pytest.raises(DataError, match=r"tiny\.h5 .*frame rate 0\.02 Hz from its timestamps, "
+                                        r"allowed a number in \[0\.1, 200\] Hz"):
+        load_comma(root)
