@@ -6,7 +6,7 @@ same readers, so nothing here may import torch.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +59,17 @@ class Drive:
     @property
     def label_convention(self) -> AngleConvention:
         return AngleConvention(self.steering_quantity)
+
+
+def check_unique_timestamps(csv_path: object, rows: Iterable[tuple[int, int]]) -> None:
+    """DataError naming the CSV and both rows when a timestamp is listed twice (a frame twice);
+    ``rows``: (line, t_ns) pairs."""
+    seen: dict[int, int] = {}
+    for line, t_ns in rows:
+        if t_ns in seen:
+            raise DataError(f"{csv_path}: row {line}: timestamp {t_ns} already at row "
+                            f"{seen[t_ns]} (a frame listed twice)")
+        seen[t_ns] = line
 
 
 def label_convention(drives: list[Drive]) -> AngleConvention:

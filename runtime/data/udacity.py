@@ -33,7 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from stlstm.runtime.angle import ROAD_WHEEL
-from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
+from stlstm.runtime.data.base import (
+    NATIVE_HEIGHT_PX,
+    NATIVE_WIDTH_PX,
+    DataError,
+    Drive,
+    check_unique_timestamps,
+)
 from stlstm.runtime.data.imagefile import read_image_rgb
 
 CSV_NAME = "driving_log.csv"
@@ -160,11 +166,13 @@ def load_udacity(csv_path: str | Path, config: UdacityConfig | None = None) -> l
     """Drives of a Udacity ``driving_log.csv`` (or the folder holding it), in file order.
 
     Raises DataError (naming the file and row) for a missing CSV or image, a row without 7
-    columns, a bad file name (no timestamp), a NaN / non-numeric / out-of-range steering value.
+    columns, a bad file name (no timestamp), a NaN / non-numeric / out-of-range steering value,
+    a timestamp listed twice (the same frame twice: a drive would restart at it).
     """
     cfg = config or UdacityConfig()
     path = resolve_csv(csv_path)
     rows = _read_rows(path, cfg)
+    check_unique_timestamps(path, ((r.line, r.t_ns) for r in rows))
     t_ns = np.array([r.t_ns for r in rows], dtype=np.int64)
     steering = np.array([r.steering_deg for r in rows], dtype=np.float32)
     cuts = _split_points(t_ns, cfg.max_gap_s)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from stlstm.runtime.angle import STEERING_WHEEL
-from stlstm.runtime.data.base import DataError, Drive
+from stlstm.runtime.data.base import DataError, Drive, check_unique_timestamps
 from stlstm.runtime.data.imagefile import read_image_rgb
 
 CHALLENGE_CSV = "CH2_final_evaluation.csv"
@@ -173,17 +173,8 @@ def _read_rows(csv_path: Path, cfg: Ch2Config) -> list[_Row]:
     if len(rows) < 2:
         what = "center_camera rows" if fmt == FORMAT_INTERPOLATED else "data rows"
         raise DataError(f"{csv_path}: expected at least 2 {what}, found {len(rows)}")
-    _check_duplicates(csv_path, rows)
+    check_unique_timestamps(csv_path, ((r.line, r.t_ns) for r in rows))
     return rows
-
-
-def _check_duplicates(csv_path: Path, rows: list[_Row]) -> None:
-    seen: dict[int, int] = {}
-    for r in rows:
-        if r.t_ns in seen:
-            raise DataError(f"{csv_path}: row {r.line}: timestamp {r.t_ns} already at row "
-                            f"{seen[r.t_ns]} (a frame listed twice)")
-        seen[r.t_ns] = r.line
 
 
 class Ch2FrameReader:

@@ -88,6 +88,15 @@ def test_time_going_backwards_splits(tmp_path: Path) -> None:
     assert all((np.diff(d.timestamps_ns) > 0).all() for d in drives)
 
 
+def test_a_frame_listed_twice_is_named(tmp_path: Path) -> None:
+    # it used to start a new drive at the repeated row, exit 0 (the README says one line)
+    csv_path = write_udacity_fixture(tmp_path, n_frames=6)
+    lines = csv_path.read_text().splitlines()
+    csv_path.write_text("\n".join(lines[:4] + [lines[2]] + lines[4:]) + "\n")
+    with pytest.raises(DataError, match=r"driving_log\.csv: row 5: timestamp \d+ already at row 3"):
+        load_udacity(csv_path)
+
+
 def test_small_gap_does_not_split(tmp_path: Path) -> None:
     drives = load_udacity(write_udacity_fixture(tmp_path, n_frames=6, gap_at=3, gap_s=0.5))
     assert [len(d) for d in drives] == [6]
