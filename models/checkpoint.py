@@ -21,6 +21,7 @@ from torch import nn
 
 from stlstm.models.registry import UnknownModelError, build_model, model_spec
 from stlstm.runtime.angle import AngleConvention, AngleError
+from stlstm.runtime.contract import RESIZE_INTERPS
 from stlstm.runtime.errors import StlstmError
 from stlstm.runtime.preprocess import FrameGeometry
 
@@ -142,6 +143,9 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[CheckpointMeta, dict[str, 
         meta = CheckpointMeta(**raw)
     except (KeyError, TypeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: checkpoint header unreadable ({e})") from None
+    if meta.resize_interp not in RESIZE_INTERPS:  # preprocessing would fail on it, later
+        raise CheckpointError(f"{path}: header resize_interp {meta.resize_interp!r}, expected "
+                              f"one of {', '.join(RESIZE_INTERPS)}")
     return meta, payload
 
 

@@ -90,6 +90,16 @@ def test_input_size_mismatch_and_wrong_weights(tmp_path):
         load_checkpoint(other)
 
 
+def test_an_unknown_resize_interpolation_is_refused_on_reading(tmp_path):
+    # export and eval failed on it later with a KeyError traceback
+    path = tmp_path / "interp.ckpt"
+    save_checkpoint(path, build_model("stlstm", "tiny"),
+                    dataclasses.replace(_meta(), resize_interp="lanczos9"))
+    with pytest.raises(CheckpointError, match="header resize_interp 'lanczos9', expected one of "
+                                              "area, linear, nearest"):
+        read_checkpoint(path)
+
+
 def test_header_is_plain_json(saved):
     path, _, _ = saved
     _, payload = read_checkpoint(path)

@@ -110,7 +110,7 @@ def test_resume_refuses_settings_that_change_the_run(tmp_path, change):
     # a resumed run validated on another split (or trained on other targets) mixed its
     # figures with the first epochs' in metrics.json; now it is refused, naming the flag
     train(cfg(tmp_path))
-    name, value = next(iter(change.items()))
+    name = next(iter(change))
     flag = train_module.RESUME_FLAGS.get(name, "--augment-flip")
     with pytest.raises(TrainError, match=f"trained with {flag} .*--resume continues a run"):
         train(cfg(tmp_path, epochs=2, resume=True, **change))
