@@ -145,6 +145,9 @@ class EpochRecord:
     seconds: float
     batches: int  # optimizer steps
     data_wait_seconds: float = 0.0  # rank 0's time waiting for the loader's next batch
+    # --max-minutes ended it before its last batch: it counts as done (a --resume goes on with
+    # the next epoch), and metrics.json lists it in cut_short_epochs
+    cut_short: bool = False
 
 
 @dataclass
@@ -432,6 +435,11 @@ def _restore(state: TrainState, path: Path, log: Log) -> None:
     log(f"resuming {path} after epoch {state.epoch}"
         + (f" (trained on {before} rank(s) so far, now {state.ctx.world_size})"
            if before != state.ctx.world_size else ""))
+    cut = [h for h in state.history if h.cut_short]
+    if cut:
+        log(f"warning: epoch(s) {', '.join(str(h.epoch) for h in cut)} ended early by "
+            f"--max-minutes ({', '.join(f'{h.batches} batches' for h in cut)}) and count as "
+            f"done: this run continues with epoch {state.epoch + 1}")
 
 
 # --- one epoch -------------------------------------------------------------------------------
@@ -572,6 +580,7 @@ def metrics_summary(state: TrainState) -> dict:
         "steering_sign": meta.steering_sign,
         "epochs": state.epoch, "epochs_requested": c.epochs, "seconds": state.train_seconds,
         "prepare_seconds": state.prepare_seconds, "stopped_by": state.stopped_by or None,
+        "cut_short_epochs": [h.epoch for h in state.history if h.cut_short],
         # The best epoch's (= best.ckpt's) validation figures:
         "val_rmse_deg": best.val_rmse_deg if best else None,
         "val_mae_deg": best.val_mae_deg if best else None,
@@ -613,6 +622,11 @@ def write_metrics(state: TrainState) -> Path | None:
 
 
 # --- the run ---------------------------------------------------------------------------------
+def _out_of_time(state: TrainState) -> bool:
+    """Whether the time budget ended the epoch just trained (train_epoch sets stopped_by)."""
+    return state.stopped_by == "max_minutes"
+
+
 def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
     """Epochs until ``config.epochs`` (or the time budget); checkpoints after each."""
     while state.epoch < state.config.epochs and not state.stopped_by:
@@ -621,7 +635,8 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
         state.epoch += 1
         pred, val = validate(state)
         record = EpochRecord(state.epoch, loss, val["val_rmse_deg"], val["val_mae_deg"],
-                             val["val_error_std_deg"], seconds, batches, wait)
+                             val["val_error_std_deg"], seconds, batches, wait,
+                             cut_short=_out_of_time(state))
         state.history.append(record)
         save_epoch(state, record, pred)
         patience = state.config.patience

@@ -148,6 +148,13 @@ def test_budgets(tmp_path):
     assert s["stopped_by"] == "max_minutes" and s["epochs"] == 1
     assert s["history"][0]["batches"] == 1  # stopped after the first batch
     assert s["train_clips"] == 60 and s["val_clips"] == 38
+    assert s["cut_short_epochs"] == [1] and s["history"][0]["cut_short"]
+    # resumed, the cut epoch still counts as done: said, and kept in metrics.json
+    said: list[str] = []
+    r = train(cfg(tmp_path, epochs=2, resume=True, max_train_clips=60, batch_size=10),
+              said.append)
+    assert r["epochs"] == 2 and r["stopped_by"] is None and r["cut_short_epochs"] == [1]
+    assert any("epoch(s) 1 ended early by --max-minutes (1 batches)" in m for m in said)
 
 
 def test_streamed_by_loader_workers_trains_as_cached(tmp_path):
