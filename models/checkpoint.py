@@ -177,8 +177,19 @@ def load_checkpoint(
     try:
         net.load_state_dict(payload["model"])
     except (KeyError, RuntimeError) as e:
-        first = str(e).strip().splitlines()[0]
-        raise CheckpointError(f"{path}: weights do not fit {meta.model}/{meta.preset} ({first})") from None
+        # torch's first line is only "Error(s) in loading state_dict for X:"; the details
+        # (missing / unexpected keys, shape mismatches) follow: the first of them names a key
+        lines = [line.strip() for line in str(e).strip().splitlines() if line.strip()]
+        detail = "; ".join(lines[:2]) if len(lines) > 1 else (lines[0] if lines else repr(e))
+        if len(detail) > 300:
+            detail = detail[:300] + "..."
+        raise CheckpointError(f"{path}: weights do not fit {meta.model}/{meta.preset} "
+                              f"({detail})") from None
+    bad = [name for name, t in net.state_dict().items()
+           if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise CheckpointError(f"{path}: weights not finite (NaN or inf) in {len(bad)} "
+                              f"tensor(s), first {bad[0]!r}: a diverged training?")
     return net, meta, payload
 
 

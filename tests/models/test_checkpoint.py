@@ -86,8 +86,19 @@ def test_input_size_mismatch_and_wrong_weights(tmp_path):
         load_checkpoint(path)
     other = tmp_path / "weights.ckpt"
     save_checkpoint(other, build_model("hotz", "tiny"), _meta())  # hotz weights, stlstm header
-    with pytest.raises(CheckpointError, match="weights do not fit stlstm/tiny"):
+    with pytest.raises(CheckpointError, match="weights do not fit stlstm/tiny .*Missing key"):
         load_checkpoint(other)
+
+
+def test_weights_that_are_not_finite_are_refused_naming_a_tensor(tmp_path):
+    # export reported them as "parity failed ... inf deg"
+    net = build_model("stlstm", "tiny")
+    with torch.no_grad():
+        net.state_dict()["dense.weight"].view(-1)[3] = float("nan")
+    path = tmp_path / "nan.ckpt"
+    save_checkpoint(path, net, _meta())
+    with pytest.raises(CheckpointError, match="weights not finite .* first 'dense.weight'"):
+        load_checkpoint(path)
 
 
 def test_an_unknown_resize_interpolation_is_refused_on_reading(tmp_path):
