@@ -85,6 +85,7 @@ from stlstm.runtime.cliargs import (
     OutputPathError,
     add_version,
     check_writable_dir,
+    path_arg,
     ranged,
 )
 from stlstm.runtime.config import SEED, Range
@@ -705,7 +706,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                    help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
     p.add_argument("--epochs", type=ranged(EPOCHS), required=True,
                    help="total epochs (also with --resume)")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR")
+    p.add_argument("--out", required=True, type=path_arg, metavar="DIR")
     p.add_argument("--seed", type=ranged(SEED), default=0)
     p.add_argument("--lr", type=ranged(LR), default=1e-3)
     p.add_argument("--batch-size", type=ranged(BATCH_SIZE), default=20,

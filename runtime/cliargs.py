@@ -77,6 +77,14 @@ def key_value(text: str) -> tuple[str, str]:
     return key, value
 
 
+def path_arg(text: str) -> Path:
+    """An argparse ``type``: a path that is not empty (``Path("")`` is the current folder: an
+    empty ``--out`` would write there)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty path")
+    return Path(text)
+
+
 def ranged(allowed: Range) -> Callable[[str], float | int]:
     """An argparse ``type``: the text as a number within ``allowed`` (else a one-line error
     naming the value and the range)."""

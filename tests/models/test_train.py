@@ -202,6 +202,13 @@ def test_cli_bad_input(tmp_path, capsys, args, message):
     assert err.count("\n") == 1  # one line
 
 
+def test_cli_an_empty_out_is_refused_not_the_current_folder(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", SMALL, "--out", "")
+    assert code == 2 and err.count("\n") == 1 and "argument --out: empty path" in err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_cli_bad_udacity_files(tmp_path, capsys):
     csv = write_udacity_fixture(tmp_path / "nan", n_frames=12)
     lines = csv.read_text().splitlines()
