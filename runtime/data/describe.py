@@ -250,12 +250,12 @@ def main(argv: list[str] | None = None) -> int:
         drives = load_drives(spec)
         figures = describe(drives, spec, args.val_fraction, args.near_zero_deg)
         print(format_figures(figures))
+        if args.plot:  # first: it reads frames, and a failure leaves no --json behind
+            write_plot(args.plot, drives, figures)
         if args.json:
             out = Path(args.json)
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(figures.to_dict(), indent=2) + "\n")
-        if args.plot:
-            write_plot(args.plot, drives, figures)
     except (DataError, AngleError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
