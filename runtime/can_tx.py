@@ -99,35 +99,51 @@ class SteeringDbc:
 
     def _check_extremes(self) -> None:
         """Every value the runtime may send must encode: each signal at both ends of what the
-        runtime puts in it (the declared range, saturated to; every state and fault bit), so
-        that a DBC whose bits cannot hold its own [min|max] is refused here, before anything
-        is sent, and never in the middle of a drive. Raises CanSetupError naming the signal."""
+        runtime puts in it (the declared angle range, saturated to; active and inactive; every
+        counter, state and fault bit; latency and drops from 0 to their maxima), so that a DBC
+        whose bits cannot hold its own [min|max] is refused here, before anything is sent, and
+        never in the middle of a drive. Each signal is tried with the others at their least
+        values, which are tried first. Raises CanSetupError naming the signal."""
+        least = Command(0.0, False, State.INIT, Fault.NONE)
+        self._try_encode(self.command, None, 0, partial(self.encode_command, least, 0))
         low, high = self._angle_range_deg
         for angle in (low, high):
             self._try_encode(self.command, ANGLE_SIGNAL, angle, partial(
-                self.encode_command, Command(angle, True, State.ACTIVE, Fault.NONE),
-                COUNTER_MODULO - 1))
+                self.encode_command, Command(angle, False, State.INIT, Fault.NONE), 0))
+        self._try_encode(self.command, "STEER_ACTIVE", 1, partial(
+            self.encode_command, Command(0.0, True, State.ACTIVE, Fault.NONE), 0))
+        self._try_encode(self.command, COUNTER_SIGNAL, COUNTER_MODULO - 1,
+                         partial(self.encode_command, least, COUNTER_MODULO - 1))
+        base: dict[str, Any] = {"state": State.INIT, "faults": Fault.NONE, "latency_ms": 0.0,
+                                "dropped": 0, "counter": 0}
+        self._try_encode(self.status, None, 0, partial(self.encode_status, **base))
         every_fault = Fault(sum(f.value for f in Fault))
-        base: dict[str, Any] = {"state": State.INIT, "faults": every_fault, "latency_ms": 0.0, "dropped": 0,
-                "counter": COUNTER_MODULO - 1}
         for name, key, values in (("STATE", "state", list(State)),
-                                  ("LATENCY_MS", "latency_ms", [0.0, self._latency_max_ms]),
-                                  ("DROPPED_FRAMES", "dropped", [0, self._dropped_max])):
+                                  ("FAULTS", "faults", [every_fault]),
+                                  ("LATENCY_MS", "latency_ms", [self._latency_max_ms]),
+                                  ("DROPPED_FRAMES", "dropped", [self._dropped_max]),
+                                  (COUNTER_SIGNAL, "counter", [COUNTER_MODULO - 1])):
             for value in values:
                 self._try_encode(self.status, name, value,
                                  partial(self.encode_status, **{**base, key: value}))
 
-    def _try_encode(self, message: cantools.database.Message, name: str, value: float,
+    def _try_encode(self, message: cantools.database.Message, name: str | None, value: float,
                     encode: Callable[[], bytes]) -> None:
+        """``encode()``, or CanSetupError naming signal ``name`` (None: the message with every
+        signal at its least value)."""
         try:
             encode()
         except Exception as exc:  # noqa: BLE001 - cantools / bitstruct raise several kinds
+            why = " ".join(str(exc).split())
+            if name is None:
+                raise CanSetupError(f"{self.path}: {message.name} cannot encode its signals' "
+                                    f"least values (angle 0, inactive, state INIT, no fault, "
+                                    f"latency 0, counter 0): {why}") from None
             sig = message.get_signal_by_name(name)
             raise CanSetupError(
                 f"{self.path}: {message.name}.{name} cannot encode {value:g} (its {sig.length} "
                 f"{'signed' if sig.is_signed else 'unsigned'} bits, scale {sig.scale:g}, offset "
-                f"{sig.offset:g}, declared [{sig.minimum}|{sig.maximum}]): "
-                f"{' '.join(str(exc).split())}") from None
+                f"{sig.offset:g}, declared [{sig.minimum}|{sig.maximum}]): {why}") from None
 
     def encode_command(self, command: Command, counter: int) -> bytes:
         """Payload of STEERING_CMD for ``command`` (angle saturated to the signal's range)."""
@@ -346,11 +362,16 @@ class CanSender:
         try:
             data = self.dbc.encode_command(command, self._counters[frame_id])
         except Exception as exc:  # noqa: BLE001 - whatever it is, the bus hears "inactive"
+            why = f"cannot encode {command}: {' '.join(str(exc).split())}"
             state = State.STOPPED if command.state == State.STOPPED else State.FAULT
             inactive = Command(0.0, False, state, command.faults | Fault.CAN_TX_ERROR)
-            sent = self.send(frame_id, self.dbc.encode_command(inactive, self._counters[frame_id]))
-            why = f"cannot encode {command}: {' '.join(str(exc).split())}; sent inactive"
-            return TxResult(sent.frame, why if sent.ok else f"{why}, and {sent.error}")
+            try:
+                data = self.dbc.encode_command(inactive, self._counters[frame_id])
+            except Exception as again:  # noqa: BLE001 - then nothing can be sent: say so
+                return TxResult(None, f"{why}; nor inactive: {' '.join(str(again).split())}")
+            sent = self.send(frame_id, data)
+            return TxResult(sent.frame, f"{why}; sent inactive" + (
+                "" if sent.ok else f", and {sent.error}"))
         return self.send(frame_id, data)
 
     def send_status(self, state: State, faults: Fault, latency_ms: float,

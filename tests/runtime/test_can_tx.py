@@ -226,6 +226,33 @@ def test_a_status_signal_too_narrow_for_the_states_is_refused(tmp_path):
         SteeringDbc(path)  # STOPPED = 4 needs 3 bits
 
 
+def _dbc_with(tmp_path, old: str, new: str):
+    text = DEFAULT_DBC_PATH.read_text()
+    assert old in text
+    path = tmp_path / "edited.dbc"
+    path.write_text(text.replace(old, new))
+    return path
+
+
+def test_a_dbc_that_cannot_encode_the_inactive_command_is_refused(tmp_path):
+    # an active bit with offset 1 accepted 1 (active) only: the inactive command, the one every
+    # ending sends, would have raised instead
+    line = next(t for t in DEFAULT_DBC_PATH.read_text().splitlines() if "SG_ STEER_ACTIVE" in t)
+    layout = line.split(":")[1].split("[")[0]
+    path = _dbc_with(tmp_path, line, line.replace(layout, layout.replace("(1,0)", "(1,1)"))
+                     .replace("[0|1]", "[1|2]"))
+    with pytest.raises(CanSetupError, match="STEERING_CMD cannot encode its signals' least "
+                                            "values .*STEER_ACTIVE"):
+        SteeringDbc(path)
+
+
+def test_a_refused_status_signal_is_the_one_named(tmp_path):
+    line = next(t for t in DEFAULT_DBC_PATH.read_text().splitlines() if "SG_ FAULTS " in t)
+    path = _dbc_with(tmp_path, line, line.replace("@1+", "@1-"))  # signed: 0xFF does not fit
+    with pytest.raises(CanSetupError, match=r"STEERING_STATUS\.FAULTS cannot encode"):
+        SteeringDbc(path)
+
+
 def test_a_command_that_does_not_encode_goes_out_inactive():
     channel = unique_channel()
     rx = can.Bus(interface="virtual", channel=channel)
