@@ -48,7 +48,8 @@ class Drive:
     def __post_init__(self) -> None:
         # A rate the runtime could not run at is a loader that misread the timestamps' unit
         # (a comma log in ms: 0.02 Hz); said here, not after a training, at export.
-        if not FRAME_RATE_HZ.contains(self.rate_hz):
+        # (One frame alone has no rate: a loader may give it 0, and it makes no clip.)
+        if len(self) >= 2 and not FRAME_RATE_HZ.contains(self.rate_hz):
             raise DataError(f"{self.source or self.name}: frame rate {self.rate_hz:.3g} Hz from "
                             f"its timestamps, allowed {FRAME_RATE_HZ} (timestamps in another "
                             f"unit than the loader reads?)")
