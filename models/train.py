@@ -393,12 +393,13 @@ def _read_resume(state: TrainState, path: Path) -> dict:
 
 # What a resumed run must keep: each changes the data, the split, the targets or the
 # optimisation of the epochs already run (the rest, e.g. --epochs, --max-minutes, --threads,
-# --workers, --device, may change). Setting -> the flag that sets it.
+# --workers, --device, the number of ranks and so --no-sync-bn, may change). Setting -> the
+# flag that sets it.
 RESUME_FLAGS = {
     "seed": "--seed", "lr": "--lr", "batch_size": "--batch-size",
     "val_fraction": "--val-fraction", "max_train_clips": "--max-train-clips",
     "crop_top_frac": "--crop-top-frac", "crop_bottom_frac": "--crop-bottom-frac",
-    "label_smooth_frames": "--label-smooth-frames", "sync_bn": "--no-sync-bn",
+    "label_smooth_frames": "--label-smooth-frames",
     "augment.brightness": "--augment-brightness", "augment.contrast": "--augment-contrast",
     "augment.saturation": "--augment-saturation", "augment.shift_px": "--augment-shift-px",
     "augment.shift_deg_per_px": "--augment-shift-deg-per-px", "augment.flip": "--augment-flip",
@@ -637,7 +638,8 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
         pred, val = validate(state)
         record = EpochRecord(state.epoch, loss, val["val_rmse_deg"], val["val_mae_deg"],
                              val["val_error_std_deg"], seconds, batches, wait,
-                             cut_short=_out_of_time(state))
+                             cut_short=_out_of_time(state)
+                             and batches < len(state.train_loader))
         state.history.append(record)
         save_epoch(state, record, pred)
         patience = state.config.patience

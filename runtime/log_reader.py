@@ -91,9 +91,10 @@ class LogReader:
         except LogReadError:
             f.close()
             raise
-        except OSError as exc:
+        except OSError as exc:  # e.g. a pipe: the reader seeks
             f.close()
-            raise LogReadError(f"{self.path}: cannot read: {exc.strerror}") from None
+            raise LogReadError(f"{self.path}: cannot read: {exc.strerror or exc} (an MCAP log "
+                               f"must be a regular file)") from None
         self._file = f
         return self
 
@@ -221,7 +222,7 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     except LogReadError:
         raise
     except OSError as exc:
-        raise LogReadError(f"{path}: cannot read: {exc.strerror}") from None
+        raise LogReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except InvalidMagic:
         raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)") from None
     except (McapError, ValueError, struct.error) as exc:
