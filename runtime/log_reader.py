@@ -266,8 +266,6 @@ def read_log(path: str | Path, skip_topics: Collection[str] = ()) -> LogContents
             out.add(message)
         out.metadata = reader.metadata
         out.truncated = reader.truncated
-    if not out.records and not out.metadata and not out.truncated:
-        _require_mcap(path)
     return out
 
 
@@ -283,12 +281,6 @@ def check_start(f: BinaryIO, path: str | Path) -> None:
     if len(head) < len(MCAP_MAGIC):
         raise LogReadError(f"{path}: {len(head)} bytes, cut inside the MCAP magic: nothing "
                            f"logged in it")
-
-
-def _require_mcap(path: str | Path) -> None:
-    with open(path, "rb") as f:
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)")
 
 
 def raw_image_array(msg: RawImage) -> np.ndarray:
