@@ -178,7 +178,7 @@ def _read_rows(csv_path: Path, cfg: Ch2Config) -> list[_Row]:
 
 
 class Ch2FrameReader:
-    """``read_frame`` of one challenge-2 Drive: ``read_rgb(paths[i])``, of one size."""
+    """``read_frame`` of one challenge-2 Drive: ``read_image_rgb(paths[i])`` (whole files only), of one size."""
 
     def __init__(self, paths: list[Path], height_px: int, width_px: int):
         self.paths = paths
@@ -189,18 +189,11 @@ class Ch2FrameReader:
         if not 0 <= i < len(self.paths):
             raise DataError(f"Udacity CH2 drive: frame index {i} out of range "
                             f"[0, {len(self.paths)})")
-        rgb = read_rgb(self.paths[i])
+        rgb = read_image_rgb(self.paths[i])
         if rgb.shape[:2] != (self.height_px, self.width_px):
             raise DataError(f"{self.paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, expected "
                             f"{self.width_px}x{self.height_px} like the drive's first frame")
         return rgb
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; DataError naming it when it is missing, empty, cut
-    short or cannot be decoded (``imagefile.read_image_rgb``: cv2.imread would decode a
-    truncated JPEG with grey rows)."""
-    return read_image_rgb(path)
 
 
 def _split_points(t_ns: np.ndarray, max_gap_s: float) -> list[int]:
@@ -224,7 +217,7 @@ def load_udacity_ch2(path: str | Path, config: Ch2Config | None = None) -> list[
     angle = np.array([r.angle_deg for r in rows], dtype=np.float32)
     drives = []
     for k, (a, b) in enumerate(itertools.pairwise(_split_points(t_ns, cfg.max_gap_s))):
-        first = read_rgb(rows[a].image)
+        first = read_image_rgb(rows[a].image)
         h, w = first.shape[:2]
         dt = np.diff(t_ns[a:b])
         rate_hz = 1e9 / float(np.median(dt)) if dt.size else 0.0
