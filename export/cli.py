@@ -76,17 +76,17 @@ from stlstm.models.checkpoint import (
 )
 from stlstm.models.registry import UnknownModelError
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.cliargs import add_version
-from stlstm.runtime.contract import (
+from stlstm.runtime.core.cliargs import add_version
+from stlstm.runtime.core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     ContractError,
     ModelContract,
 )
+from stlstm.runtime.core.errors import StlstmError, exit_with
 from stlstm.runtime.data.base import DataError, Drive, label_convention
 from stlstm.runtime.data.spec import ACCEPTED_FORMS, load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
-from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.session import zero_feeds
 
 PROG = "stlstm-export"

@@ -1,5 +1,5 @@
 """The model contract of an exported graph: built from the checkpoint's header, carried in the
-ONNX file's ``metadata_props`` (keys ``stlstm.*``, see ``stlstm.runtime.contract``).
+ONNX file's ``metadata_props`` (keys ``stlstm.*``, see ``stlstm.runtime.core.contract``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any
 import onnx
 
 from stlstm.models.checkpoint import CheckpointMeta, convention_of
-from stlstm.runtime.contract import (
+from stlstm.runtime.core.contract import (
     COLOR_ORDER,
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,

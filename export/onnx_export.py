@@ -45,7 +45,7 @@ from stlstm.export.onnx_graph import FLOAT, IR_VERSION, OPSET, UINT8, GraphBuild
 from stlstm.models.hotz import HotzCNN
 from stlstm.models.pilotnet import PilotNet
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.errors import StlstmError
 
 __all__ = ["OPSET", "ExportError", "build_graph", "build_stlstm_unrolled", "export_plain_cnn"]
 

@@ -17,7 +17,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from stlstm.runtime.config import SessionConfig
+from stlstm.runtime.core.config import SessionConfig
 from stlstm.runtime.session import build_session
 
 

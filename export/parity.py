@@ -3,7 +3,7 @@
 Clips come from two places: ``synthetic_clips`` (generated here, no data needed: noise, smooth
 moving patterns, saturated frames, and frames of the project's synthetic drive) and, when the
 user names a data spec, real clips of that data (``data_clips``), preprocessed to the model's
-input exactly as training and the runtime do (``stlstm.runtime.preprocess``).
+input exactly as training and the runtime do (``stlstm.runtime.core.preprocess``).
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from torch import nn
 
 from stlstm.export.metadata import CLIP_INPUT, STEERING_OUTPUT
 from stlstm.models.checkpoint import CheckpointMeta, geometry_of, val_fraction_of
+from stlstm.models.clips import clip_targets, read_clip, split_train_val
+from stlstm.runtime.core.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.data.base import Drive
-from stlstm.runtime.data.clips import clip_targets, read_clip, split_train_val
 from stlstm.runtime.data.spec import load_drives
 from stlstm.runtime.data.synthetic import synthetic_drives
-from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
 
 MIN_PARITY_CLIPS = 50
 PARITY_SEED = 1234  # synthetic drive seed for the checks (not a training seed)

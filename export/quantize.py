@@ -33,7 +33,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from stlstm.export.metadata import CLIP_INPUT
 from stlstm.export.ortutil import make_session, measure_latency
 from stlstm.export.parity import LabelledClips, ort_predict
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.errors import StlstmError
 
 DEFAULT_OP_TYPES = ("Conv", "Gemm", "MatMul")
 INT8_KERNELS = {

@@ -49,8 +49,8 @@ from stlstm.export.onnx_export import (
     recurrent_gates,
 )
 from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
-from stlstm.runtime.contract import ContractError
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.contract import ContractError
+from stlstm.runtime.core.errors import StlstmError
 from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
 from stlstm.runtime.runner import StreamingRunner
 

@@ -3,7 +3,7 @@
 ``verify_model(path)`` is the exporter's own acceptance check (the runtime has its loader,
 ``stlstm.runtime.model_file``, which refuses the same files). It raises ``ModelFileError`` (the
 runtime's, from ``stlstm.runtime.session``) for a file that is not a complete ONNX model and
-``ContractError`` (from ``stlstm.runtime.contract``) for a missing contract or one that
+``ContractError`` (from ``stlstm.runtime.core.contract``) for a missing contract or one that
 contradicts the graph: input/output names, dtypes, shapes, layout, opset, graph kind, and for an
 unrolled model with a split, its two halves.
 """
@@ -17,7 +17,7 @@ from google.protobuf.message import DecodeError
 from onnx import TensorProto
 
 from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, QUANTIZATIONS, read_contract
-from stlstm.runtime.contract import (
+from stlstm.runtime.core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     GRAPH_UNROLLED,

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from stlstm.models.clips import gap_after
+from stlstm.runtime.core.errors import StlstmError
 from stlstm.runtime.data.base import ClipRef, Drive
-from stlstm.runtime.data.clips import gap_after
-from stlstm.runtime.errors import StlstmError
 
 
 class AugmentError(StlstmError, ValueError):

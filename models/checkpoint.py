@@ -20,10 +20,10 @@ import torch
 from torch import nn
 
 from stlstm.models.registry import UnknownModelError, build_model, model_spec
-from stlstm.runtime.angle import AngleConvention, AngleError
-from stlstm.runtime.contract import RESIZE_INTERPS
-from stlstm.runtime.errors import StlstmError
-from stlstm.runtime.preprocess import FrameGeometry
+from stlstm.runtime.core.angle import AngleConvention, AngleError
+from stlstm.runtime.core.contract import RESIZE_INTERPS
+from stlstm.runtime.core.errors import StlstmError
+from stlstm.runtime.core.preprocess import FrameGeometry
 
 FORMAT = "stlstm-checkpoint/1"
 DEFAULT_VAL_FRACTION = 0.2  # stlstm-train's, also for a checkpoint that does not record its own
@@ -55,7 +55,7 @@ class CheckpointMeta:
     metrics: dict[str, float] = field(default_factory=dict)
     package_version: str = ""
     train_seconds: float = 0.0
-    # What the labels (and so the outputs) mean, stlstm.runtime.angle: "" = not stated (a
+    # What the labels (and so the outputs) mean, stlstm.runtime.core.angle: "" = not stated (a
     # checkpoint from before the angle convention), which export and stlstm-eval refuse.
     steering_quantity: str = ""
     steering_unit: str = "deg"

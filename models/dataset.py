@@ -1,6 +1,6 @@
 """A torch Dataset of clips: ClipRefs read through ``read_clip``, preprocessed to a model's size.
 
-Every frame goes through ``stlstm.runtime.preprocess.preprocess_frame``, the function the edge
+Every frame goes through ``stlstm.runtime.core.preprocess.preprocess_frame``, the function the edge
 runtime uses, so training and inference see the same pixels. Two ways to hold frames:
 
 - ``cache=True`` (small sets, no loader workers): preprocessed frames are cached in memory per
@@ -31,9 +31,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from stlstm.models.clips import read_clip
+from stlstm.runtime.core.preprocess import FrameError, FrameGeometry, preprocess_frame
 from stlstm.runtime.data.base import ClipRef, DataError, Drive
-from stlstm.runtime.data.clips import read_clip
-from stlstm.runtime.preprocess import FrameError, FrameGeometry, preprocess_frame
 
 # Every model trains and is evaluated on the targets of clips of this many frames (the ST-LSTM's
 # window), so the models' validation sets, and stlstm-eval's rows, are the same clips.

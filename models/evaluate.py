@@ -6,7 +6,7 @@ model (Hotz, PilotNet) sees each clip's last frame. Each checkpoint's frames are
 to its own input size, from its own header (crop, interpolation). The table gives RMSE, MAE and
 the error's standard deviation (the paper's "variation") in degrees, next to the zero predictor.
 
-Only angles that mean the same thing are compared (``stlstm.runtime.angle``): every checkpoint
+Only angles that mean the same thing are compared (``stlstm.runtime.core.angle``): every checkpoint
 must predict the quantity the data labels (steering-wheel or road-wheel angle). Checkpoints of
 different quantities, or of another quantity than the data's, are refused with one line naming
 both, unless ``--steering-ratio R`` is given: then each prediction is converted to the data's
@@ -34,6 +34,7 @@ from stlstm.models.checkpoint import (
     load_checkpoint,
     val_fraction_of,
 )
+from stlstm.models.clips import clip_refs, split_train_val
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
 from stlstm.models.loader import Batch, clip_loader
 from stlstm.models.metrics import (
@@ -42,20 +43,19 @@ from stlstm.models.metrics import (
     zero_predictor_metrics,
 )
 from stlstm.models.plots import plot_comparison, stretch_indices
-from stlstm.runtime.angle import AngleConvention, AngleError, conversion_factor
-from stlstm.runtime.cliargs import (
+from stlstm.runtime.core.angle import AngleConvention, AngleError, conversion_factor
+from stlstm.runtime.core.cliargs import (
     OneLineParser,
     OutputPathError,
     add_version,
     check_writable_file,
     ranged,
 )
-from stlstm.runtime.config import STEERING_RATIO, Range
+from stlstm.runtime.core.config import STEERING_RATIO, Range
+from stlstm.runtime.core.errors import StlstmError, exit_with
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
-from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
-from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.preprocess import FrameGeometry
 
 EVAL_BATCH = 64
 

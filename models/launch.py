@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from stlstm.runtime.errors import EXIT_ERROR
+from stlstm.runtime.core.errors import EXIT_ERROR
 
 Main = Callable[[list[str] | None], int]
 # The top-level modules the ``train`` extra brings (pyproject.toml) and the torch side imports.
@@ -60,3 +60,10 @@ def loader_bench(argv: list[str] | None = None) -> int:
         from stlstm.models.loader import main as loader_main
         return loader_main
     return launch("stlstm-loader-bench", load, argv)
+
+
+def data(argv: list[str] | None = None) -> int:
+    def load() -> Main:
+        from stlstm.models.describe import main as describe_main
+        return describe_main
+    return launch("stlstm-data", load, argv)

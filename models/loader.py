@@ -32,8 +32,8 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
-from stlstm.runtime.cliargs import add_version
-from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.core.cliargs import add_version
+from stlstm.runtime.core.errors import StlstmError, exit_with
 
 DEFAULT_PREFETCH_BATCHES = 2
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -167,10 +167,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def _dataset(args: argparse.Namespace) -> ClipDataset:
+    from stlstm.models.clips import clip_refs
     from stlstm.models.registry import model_spec
-    from stlstm.runtime.data.clips import clip_refs
+    from stlstm.runtime.core.preprocess import FrameGeometry
     from stlstm.runtime.data.spec import load_drives
-    from stlstm.runtime.preprocess import FrameGeometry
 
     spec = model_spec(args.model, args.preset)
     drives = load_drives(args.data)

@@ -12,7 +12,7 @@ from torch import nn
 from stlstm.models.hotz import HotzCNN, HotzConfig
 from stlstm.models.pilotnet import PilotNet, PilotNetConfig
 from stlstm.models.stlstm import STLSTM, STLSTMConfig
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.errors import StlstmError
 
 ModelConfig = STLSTMConfig | HotzConfig | PilotNetConfig  # every model's preset config
 

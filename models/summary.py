@@ -28,8 +28,13 @@ from stlstm.models.registry import (
     model_spec,
 )
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.cliargs import OneLineParser, OutputPathError, add_version, check_writable_file
-from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.core.cliargs import (
+    OneLineParser,
+    OutputPathError,
+    add_version,
+    check_writable_file,
+)
+from stlstm.runtime.core.errors import StlstmError, exit_with
 
 BYTES_PER_FP32 = 4
 

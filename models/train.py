@@ -48,6 +48,7 @@ from stlstm.models.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from stlstm.models.clips import split_train_val
 from stlstm.models.dataset import (
     TARGET_CLIP_LEN,
     ClipDataset,
@@ -80,7 +81,7 @@ from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
 from stlstm.models.plots import plot_prediction, stretch_indices
 from stlstm.models.registry import build_model, model_spec
 from stlstm.models.step import train_step
-from stlstm.runtime.cliargs import (
+from stlstm.runtime.core.cliargs import (
     OneLineParser,
     OutputPathError,
     add_version,
@@ -88,13 +89,12 @@ from stlstm.runtime.cliargs import (
     path_arg,
     ranged,
 )
-from stlstm.runtime.config import SEED, Range
-from stlstm.runtime.contract import package_version
+from stlstm.runtime.core.config import SEED, Range
+from stlstm.runtime.core.contract import package_version
+from stlstm.runtime.core.errors import StlstmError, exit_with
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.data.base import DataError, Drive, label_convention
-from stlstm.runtime.data.clips import split_train_val
 from stlstm.runtime.data.spec import load_drives, resolved_spec
-from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.preprocess import FrameGeometry
 
 LAST = "last.ckpt"
 BEST = "best.ckpt"
@@ -577,7 +577,7 @@ def metrics_summary(state: TrainState) -> dict:
         "model": meta.model, "preset": meta.preset,
         "input_height_px": meta.height_px, "input_width_px": meta.width_px,
         "clip_len": meta.clip_len, "data_spec": meta.data_spec,
-        # What every *_deg figure here is (stlstm.runtime.angle):
+        # What every *_deg figure here is (stlstm.runtime.core.angle):
         "steering_quantity": meta.steering_quantity, "steering_unit": meta.steering_unit,
         "steering_sign": meta.steering_sign,
         "epochs": state.epoch, "epochs_requested": c.epochs, "seconds": state.train_seconds,

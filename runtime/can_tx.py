@@ -32,13 +32,13 @@ import can
 import cantools
 from crccheck.crc import Crc8SaeJ1850
 
-from stlstm.runtime.config import (
+from stlstm.runtime.core.config import (
     DEFAULT_CAN_CHANNEL,
     DEFAULT_CAN_INTERFACE,
     CanConfig,
 )
+from stlstm.runtime.core.errors import StlstmError
 from stlstm.runtime.envelope import Command, Fault, State
-from stlstm.runtime.errors import StlstmError
 
 if TYPE_CHECKING:
     from typing_extensions import Self
@@ -88,7 +88,7 @@ class SteeringDbc:
         if self.command.frame_id == self.status.frame_id:
             raise CanSetupError(f"{self.path}: {COMMAND_MESSAGE} and {STATUS_MESSAGE} share "
                                 f"the ID 0x{self.command.frame_id:X}")
-        # The commanded angle: its quantity, unit and sign are the DBC's (stlstm.runtime.angle).
+        # The commanded angle: its quantity, unit and sign are the DBC's (stlstm.runtime.core.angle).
         self.angle_signal = self.command.get_signal_by_name(ANGLE_SIGNAL)
         self.allowed_ids = frozenset(m.frame_id for m in db.messages)
         self.checksum_byte = {m.frame_id: _checksum_byte(m) for m in db.messages}

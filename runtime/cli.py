@@ -34,11 +34,10 @@ from pathlib import Path
 
 import can
 
-from stlstm.runtime import config as cfg
-from stlstm.runtime.angle import AngleError, DbcAngleError
-from stlstm.runtime.camera import format_camera_list, list_cameras
 from stlstm.runtime.can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
-from stlstm.runtime.cliargs import (
+from stlstm.runtime.core import config as cfg
+from stlstm.runtime.core.angle import AngleError, DbcAngleError
+from stlstm.runtime.core.cliargs import (
     EXIT_FAILURE,
     EXIT_USAGE,
     OneLineParser,
@@ -48,7 +47,7 @@ from stlstm.runtime.cliargs import (
     key_value,
     ranged,
 )
-from stlstm.runtime.config import (
+from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
@@ -61,13 +60,14 @@ from stlstm.runtime.config import (
     SessionConfig,
     SourceConfig,
 )
-from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.foxglove_layout import write_layout
+from stlstm.runtime.core.errors import StlstmError, exit_with
+from stlstm.runtime.log.layout import write_layout
+from stlstm.runtime.log.writer import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
 from stlstm.runtime.loop import RunSummary, model_bus_conversion, run_loop
-from stlstm.runtime.mcap_log import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.session import ModelFileError
-from stlstm.runtime.sources import open_source
+from stlstm.runtime.sources.camera import format_camera_list, list_cameras
+from stlstm.runtime.sources.files import open_source
 
 PROG = "stlstm-run"
 # Errors that say the flags do not go together (with each other, the model or the DBC): exit 2.

@@ -26,9 +26,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from stlstm.runtime.angle import BusConversion
 from stlstm.runtime.can_tx import CanSender, TxResult
-from stlstm.runtime.config import LoopConfig
+from stlstm.runtime.core.angle import BusConversion
+from stlstm.runtime.core.config import LoopConfig
 from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
 
 TICK_FRAME = "frame"  # a fresh result

@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
-from stlstm.runtime.config import EnvelopeConfig
+from stlstm.runtime.core.config import EnvelopeConfig
 
 
 class State(IntEnum):

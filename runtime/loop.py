@@ -37,21 +37,17 @@ Clocks: every time here is ``time.monotonic_ns()``; a frame's ``t_ns`` is its so
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from stlstm.runtime.angle import BusConversion, bus_conversion_for_signal
 from stlstm.runtime.can_tx import CanSender, SteeringDbc, TxResult
-from stlstm.runtime.config import LoopConfig, flatten
 from stlstm.runtime.control import (
     TICK_DEADLINE,
     TICK_END,
@@ -61,108 +57,23 @@ from stlstm.runtime.control import (
     Decision,
     Tick,
 )
-from stlstm.runtime.envelope import Command, Fault, State, fault_names
-from stlstm.runtime.mcap_log import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
+from stlstm.runtime.core.angle import BusConversion, bus_conversion_for_signal
+from stlstm.runtime.core.config import LoopConfig, flatten
+from stlstm.runtime.core.preprocess import FrameError
+from stlstm.runtime.envelope import Fault, State, fault_names
+from stlstm.runtime.log.writer import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
 from stlstm.runtime.model_file import LoadedModel
 from stlstm.runtime.perception import STAGE_AFTER_SEND, STAGE_INFER, Percept, Perception
-from stlstm.runtime.preprocess import FrameError
 from stlstm.runtime.realtime import CONTROL, WORKER, WRITER, set_thread_priority, thread_priority
 from stlstm.runtime.runner import Runner
-from stlstm.runtime.sources import EndOfSource, FrameSource, SourceError, SourceReader
+from stlstm.runtime.sources.files import EndOfSource, FrameSource, SourceError, SourceReader
+from stlstm.runtime.steps import StepRecord, StepTimings, TimingRing
 
 __all__ = ["STAGE_AFTER_SEND", "STAGE_INFER", "RunSummary", "StepRecord", "StepTimings",
            "run_loop"]
 
 MAX_KEPT_TIMINGS = 72_000  # per-frame timings kept in RunSummary (1 hour at 20 Hz)
 POLL_S = 0.05  # how often a waiting perception thread looks at its stop flag
-
-
-@dataclass(frozen=True)
-class StepTimings:
-    """One frame's stage durations in ns (monotonic clock); ``latency_ns``: capture -> command
-    sent. ``handoff_ns``: result ready -> the control thread deciding it."""
-
-    frame_index: int = -1
-    wait_ns: int = 0
-    preprocess_ns: int = 0
-    infer_ns: int = 0
-    handoff_ns: int = 0
-    envelope_ns: int = 0
-    can_ns: int = 0
-    post_ns: int = 0
-    log_ns: int = 0
-    latency_ns: int = 0
-
-    def as_dict(self) -> dict[str, float]:
-        # vars(), not dataclasses.asdict(): asdict deep-copies every field, on every logged step.
-        return {**vars(self), "latency_ms": self.latency_ns / 1e6}
-
-
-TIMING_FIELDS = tuple(f.name for f in dataclasses.fields(StepTimings))
-
-
-class TimingRing:
-    """The most recent ``capacity`` frames' :class:`StepTimings`, in one int64 array allocated
-    (and touched) up front: a run on a car lasts hours, and a Python object per frame would make
-    the process grow until the bound. Reads give StepTimings back (oldest first)."""
-
-    def __init__(self, capacity: int) -> None:
-        self._rows = np.full((capacity, len(TIMING_FIELDS)), -1, np.int64)
-        self._count = 0  # appended in all
-
-    def append(self, timings: StepTimings) -> None:
-        self._rows[self._count % len(self._rows)] = [getattr(timings, f) for f in TIMING_FIELDS]
-        self._count += 1
-
-    def __len__(self) -> int:
-        return min(self._count, len(self._rows))
-
-    def _ordered(self) -> np.ndarray:
-        n, cap = len(self), len(self._rows)
-        if self._count <= cap:
-            return self._rows[:n]
-        start = self._count % cap
-        return np.concatenate([self._rows[start:], self._rows[:start]])
-
-    def column(self, name: str) -> np.ndarray:
-        """One field over the kept frames (oldest first), e.g. ``latency_ns``."""
-        return self._ordered()[:, TIMING_FIELDS.index(name)].copy()
-
-    def __getitem__(self, index: int | slice) -> Any:
-        rows = self._ordered()[index]
-        if isinstance(index, slice):
-            return [StepTimings(*row) for row in rows.tolist()]
-        return StepTimings(*rows.tolist())
-
-    def __iter__(self) -> Iterator[StepTimings]:
-        return iter(self[:])
-
-
-@dataclass
-class StepRecord:
-    """Plain data about one command, for the logger (and the tests)."""
-
-    seq: int
-    tick: Tick
-    decision: Decision
-    percept: Percept | None
-    command_tx: TxResult
-    status_tx: TxResult
-    before: dict[str, Any]  # the controller's state before the decision (replay resumes here)
-    color_order: str
-    runner: str
-    frames: int
-    dropped_total: int
-    can_errors: int
-    can_reopens: int
-    log_dropped: int
-    latency_ns: int
-    log_image: bool = True
-    events: list[tuple[str, str]] = field(default_factory=list)
-
-    @property
-    def command(self) -> Command:
-        return self.decision.command
 
 
 @dataclass

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from stlstm.runtime.config import SessionConfig
-from stlstm.runtime.contract import (
+from stlstm.runtime.core.config import SessionConfig
+from stlstm.runtime.core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     GRAPH_UNROLLED,

@@ -28,11 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.envelope import Fault
 from stlstm.runtime.model_file import LoadedModel
-from stlstm.runtime.preprocess import FrameGeometry
 from stlstm.runtime.runner import Inference, InferenceError, Runner, make_runner
-from stlstm.runtime.sources import Frame
+from stlstm.runtime.sources.files import Frame
 from stlstm.runtime.window import FrameWindow
 
 STAGE_INFER, STAGE_AFTER_SEND = "infer", "after_send"

@@ -19,7 +19,7 @@ order:
   the run used (its logged ``can.dbc_path``; ``--dbc`` to give another).
 
 Replay starts from the model input, so it checks the model, the runner and the control step;
-preprocessing (one shared function, ``stlstm.runtime.preprocess``) is not re-run, since the
+preprocessing (one shared function, ``stlstm.runtime.core.preprocess``) is not re-run, since the
 source frame is only logged as JPEG (lossy, for people).
 
 A log that ends early (a killed run, a full disk) is replayed as far as it goes and said to be
@@ -43,10 +43,10 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stlstm.runtime.angle import AngleError, bus_conversion_for_signal
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
-from stlstm.runtime.candump import export_candump
-from stlstm.runtime.cliargs import (
+from stlstm.runtime.control import TICK_FRAME, Controller, Decision, Tick
+from stlstm.runtime.core.angle import AngleError, bus_conversion_for_signal
+from stlstm.runtime.core.cliargs import (
     EXIT_FAILURE,
     EXIT_USAGE,
     OneLineParser,
@@ -54,7 +54,7 @@ from stlstm.runtime.cliargs import (
     fail,
     ranged,
 )
-from stlstm.runtime.config import (
+from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
     THREADS,
     LoopConfig,
@@ -62,11 +62,11 @@ from stlstm.runtime.config import (
     SessionConfig,
     from_flat,
 )
-from stlstm.runtime.control import TICK_FRAME, Controller, Decision, Tick
+from stlstm.runtime.core.errors import StlstmError, exit_with
 from stlstm.runtime.envelope import Fault
-from stlstm.runtime.errors import StlstmError, exit_with
-from stlstm.runtime.log_reader import LogMessage, LogReader, raw_image_array, read_metadata
-from stlstm.runtime.mcap_log import (
+from stlstm.runtime.log.candump import export_candump
+from stlstm.runtime.log.reader import LogMessage, LogReader, raw_image_array, read_metadata
+from stlstm.runtime.log.writer import (
     METADATA_CONFIG,
     METADATA_LOOP,
     METADATA_MODEL,

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import onnxruntime as ort
 
-from stlstm.runtime.contract import ContractError
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.contract import ContractError
+from stlstm.runtime.core.errors import StlstmError
 from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX, LoadedModel, state_spec
 from stlstm.runtime.session import ORT_ERRORS, first_line
 from stlstm.runtime.window import FrameWindow

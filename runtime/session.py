@@ -15,8 +15,8 @@ import numpy as np
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from stlstm.runtime.config import SessionConfig
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.config import SessionConfig
+from stlstm.runtime.core.errors import StlstmError
 
 _OPT_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,

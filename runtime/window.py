@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stlstm.runtime.preprocess import FrameError, FrameGeometry, preprocess_frame
+from stlstm.runtime.core.preprocess import FrameError, FrameGeometry, preprocess_frame
 
 
 class FrameWindow:
@@ -43,7 +43,7 @@ class FrameWindow:
     def push(self, frame_rgb: np.ndarray) -> np.ndarray:
         """Preprocess a native (H, W, 3) uint8 RGB frame into the newest slot; returns the slot.
 
-        Raises ``stlstm.runtime.preprocess.FrameError`` for a frame of the wrong dtype or shape
+        Raises ``stlstm.runtime.core.preprocess.FrameError`` for a frame of the wrong dtype or shape
         (checked before anything is written, so the window keeps its frames).
         """
         preprocess_frame(frame_rgb, self.geometry, out=self._staging)  # raises before any move

@@ -11,7 +11,7 @@ import torch
 from stlstm.models.checkpoint import CheckpointMeta, save_checkpoint
 from stlstm.models.registry import build_model, model_spec
 from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.angle import SIGN_LEFT, STEERING_WHEEL
+from stlstm.runtime.core.angle import SIGN_LEFT, STEERING_WHEEL
 
 
 def randomized_model(model: str, preset: str, seed: int = 0) -> torch.nn.Module:

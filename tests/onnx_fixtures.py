@@ -19,8 +19,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper
 
-from stlstm.runtime.angle import SIGN_LEFT, STEERING_WHEEL
-from stlstm.runtime.contract import (
+from stlstm.runtime.core.angle import SIGN_LEFT, STEERING_WHEEL
+from stlstm.runtime.core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     GRAPH_UNROLLED,

@@ -22,14 +22,14 @@ import cv2
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import STEERING_WHEEL
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig, SessionConfig
-from stlstm.runtime.contract import ModelContract
+from stlstm.runtime.core.angle import STEERING_WHEEL
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, CanConfig, SessionConfig
+from stlstm.runtime.core.contract import ModelContract
+from stlstm.runtime.core.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.data.base import Drive
-from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.session import build_session
-from stlstm.runtime.sources import Frame, FrameMailbox, FrameSource
+from stlstm.runtime.sources.files import Frame, FrameMailbox, FrameSource
 
 if TYPE_CHECKING:
     from typing_extensions import Self

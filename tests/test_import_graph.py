@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 TORCH_EAGER = "runtime/bench/torch_eager.py"  # the one documented exception
 HEAVY = ("torch", "onnx", "onnxscript", "matplotlib", "tqdm")  # training / export side only
 # cliargs and config: every command's one-line flag errors and the one list of numeric ranges
-MODELS_MAY_USE = ("stlstm.runtime.contract", "stlstm.runtime.preprocess", "stlstm.runtime.data",
-                  "stlstm.runtime.errors", "stlstm.runtime.angle", "stlstm.runtime.cliargs",
-                  "stlstm.runtime.config")
+MODELS_MAY_USE = ("stlstm.runtime.core.contract", "stlstm.runtime.core.preprocess", "stlstm.runtime.data",
+                  "stlstm.runtime.core.errors", "stlstm.runtime.core.angle", "stlstm.runtime.core.cliargs",
+                  "stlstm.runtime.core.config")
 
 
 @dataclass(frozen=True)

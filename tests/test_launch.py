@@ -18,7 +18,7 @@ from stlstm.models import launch
 HAS_TORCH = find_spec("torch") is not None
 ENTRIES = {"stlstm-train": launch.train, "stlstm-eval": launch.evaluate,
            "stlstm-models": launch.summary, "stlstm-loader-bench": launch.loader_bench,
-           "stlstm-export": export_launch.main}
+           "stlstm-data": launch.data, "stlstm-export": export_launch.main}
 
 
 def _missing(name: str):

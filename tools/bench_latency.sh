@@ -44,10 +44,10 @@ import torch
 
 from stlstm.models.checkpoint import CheckpointMeta, save_checkpoint
 from stlstm.models.registry import build_model, model_spec
-from stlstm.runtime.angle import dbc_convention
+from stlstm.runtime.core.angle import dbc_convention
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH
-from stlstm.runtime.contract import package_version
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH
+from stlstm.runtime.core.contract import package_version
 
 preset, path = sys.argv[1], sys.argv[2]
 torch.manual_seed(0)

@@ -39,7 +39,7 @@ from can.interfaces.virtual import VirtualBus
 
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
-from stlstm.runtime.config import (
+from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
     CanConfig,
@@ -52,12 +52,12 @@ from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
 from stlstm.runtime.hil.faults import GatedFile
-from stlstm.runtime.log_reader import read_log
+from stlstm.runtime.log.reader import read_log
+from stlstm.runtime.log.writer import TOPIC_COMMAND, McapLogger, default_log_path, open_new_file
 from stlstm.runtime.loop import run_loop
-from stlstm.runtime.mcap_log import TOPIC_COMMAND, McapLogger, default_log_path, open_new_file
 from stlstm.runtime.model_file import load_model
 from stlstm.runtime.runner import make_runner
-from stlstm.runtime.sources import DriveSource
+from stlstm.runtime.sources.files import DriveSource
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
 

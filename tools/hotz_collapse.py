@@ -29,13 +29,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stlstm.models.clips import split_train_val
 from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
 from stlstm.models.hotz import HotzCNN
 from stlstm.models.registry import build_model, model_spec
 from stlstm.models.stlstm import normalize_u8
-from stlstm.runtime.data.clips import split_train_val
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.data.spec import load_drives
-from stlstm.runtime.preprocess import FrameGeometry
 
 DEAD_BELOW = -5.0
 

@@ -38,7 +38,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import build_file_descriptor_set
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
-from stlstm.runtime.config import LogConfig
+from stlstm.runtime.core.config import LogConfig
 
 FRAME = bytes([0x12, 0x34, 0x01, 0x05, 0x00, 0x00, 0x00, 0x00])
 

@@ -36,7 +36,7 @@ import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.core.errors import StlstmError, exit_with
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = REPO / ".hil" / "models" / "stlstm-tiny.onnx"
@@ -178,7 +178,7 @@ def retime(cfg: HilModelConfig, log) -> None:
 
 def check_written(cfg: HilModelConfig) -> str:
     """Read the result back the way the runtime does; returns a one-line summary."""
-    from stlstm.runtime.contract import GRAPH_UNROLLED
+    from stlstm.runtime.core.contract import GRAPH_UNROLLED
     from stlstm.runtime.model_file import read_graph_file
 
     contract = read_graph_file(cfg.out, GRAPH_UNROLLED).contract

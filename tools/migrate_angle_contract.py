@@ -3,7 +3,7 @@
     .venv/bin/python tools/migrate_angle_contract.py MODEL.onnx [MORE.onnx ...] \\
         --quantity steering_wheel_angle [--ratio R] [--negate] [--report MODEL.json]
 
-A model exported before ``stlstm.runtime.angle`` has no ``steering_quantity`` / ``steering_sign``
+A model exported before ``stlstm.runtime.core.angle`` has no ``steering_quantity`` / ``steering_sign``
 in its contract, and the runtime refuses it. Only its owner knows what its labels were; this tool
 writes what they say, in place: ``--quantity`` (``steering_wheel_angle`` | ``road_wheel_angle``),
 positive = left. Where the model's output must change to mean that, the change is exact and in
@@ -29,8 +29,8 @@ import onnx
 from onnx import helper, numpy_helper
 
 from stlstm.export.metadata import read_contract
-from stlstm.runtime.angle import QUANTITIES, SIGN_LEFT
-from stlstm.runtime.contract import KEY_PREFIX
+from stlstm.runtime.core.angle import QUANTITIES, SIGN_LEFT
+from stlstm.runtime.core.contract import KEY_PREFIX
 
 _SIGNED = ("steering_min_deg", "steering_max_deg")  # every other *_deg figure is a magnitude
 

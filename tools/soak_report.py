@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.log_reader import LogReader
-from stlstm.runtime.mcap_log import TOPIC_STATUS
+from stlstm.runtime.log.reader import LogReader
+from stlstm.runtime.log.writer import TOPIC_STATUS
 
 
 def per_minute(files: list[Path]) -> list[tuple[int, int, int, int, int]]:

@@ -73,13 +73,13 @@ from stlstm.runtime.bench.ways import (
     stage_stats,
     sub_drive,
 )
-from stlstm.runtime.cliargs import add_version
-from stlstm.runtime.config import (
+from stlstm.runtime.core.cliargs import add_version
+from stlstm.runtime.core.config import (
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
 )
-from stlstm.runtime.contract import GRAPH_UNROLLED, ModelContract
-from stlstm.runtime.errors import StlstmError, exit_with
+from stlstm.runtime.core.contract import GRAPH_UNROLLED, ModelContract
+from stlstm.runtime.core.errors import StlstmError, exit_with
 from stlstm.runtime.model_file import read_graph_file
 
 REPORT_VERSION = 1

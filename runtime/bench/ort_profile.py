@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from stlstm.runtime.bench.roofline import node_flops
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.errors import StlstmError
 
 _KERNEL_SUFFIX = "_kernel_time"
 

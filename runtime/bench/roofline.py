@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.errors import StlstmError
 
 # Nodes priced as 2 * output elements * reduction length, and which input holds what.
 _CONV_WEIGHT_INPUT = {"Conv": 1, "ConvInteger": 1, "QLinearConv": 3, "FusedConv": 1, "NhwcConv": 1,
@@ -121,7 +121,7 @@ def graph_cost(path: str | Path) -> GraphCost:
     import tempfile
 
     from stlstm.runtime.bench import ort_profile
-    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.core.config import SessionConfig
     from stlstm.runtime.session import ORT_ERRORS, build_session, zero_feeds
 
     path = Path(path)
@@ -273,7 +273,7 @@ def measure_int8_gemm_gops(threads: int, n: int = 1024, min_time_s: float = 0.3)
     """Best INT8 GEMM rate (GOP/s, 2 ops per multiply-add) of onnxruntime's ``MatMulInteger``
     on an n x n x n product, u8 activations x s8 constant weights (what QLinearConv and QGemm
     run on: AVX512-VNNI / AMX where the CPU has them), ``threads`` intra-op threads."""
-    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.core.config import SessionConfig
     from stlstm.runtime.session import build_session
 
     rng = np.random.default_rng(0)

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.errors import StlstmError
 
 if TYPE_CHECKING:  # torch is imported lazily, where a checkpoint is timed
     from torch import nn

@@ -28,23 +28,23 @@ import numpy as np
 from stlstm.runtime.bench import torch_eager as bench_torch
 from stlstm.runtime.bench.stats import LatencyStats, summarize_ms, summarize_ns
 from stlstm.runtime.can_tx import CanSender, SteeringDbc
-from stlstm.runtime.config import (
+from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
     CanConfig,
     LogConfig,
     LoopConfig,
     SessionConfig,
 )
-from stlstm.runtime.contract import GRAPH_UNROLLED, ModelContract
+from stlstm.runtime.core.contract import GRAPH_UNROLLED, ModelContract
+from stlstm.runtime.core.errors import StlstmError
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.synthetic import SyntheticDrive
-from stlstm.runtime.errors import StlstmError
-from stlstm.runtime.log_reader import read_log
+from stlstm.runtime.log.reader import read_log
+from stlstm.runtime.log.writer import TOPIC_MODEL_OUTPUT, McapLogger
 from stlstm.runtime.loop import RunSummary, run_loop
-from stlstm.runtime.mcap_log import TOPIC_MODEL_OUTPUT, McapLogger
 from stlstm.runtime.model_file import LoadedModel, load_model, read_graph_file
-from stlstm.runtime.preprocess import FrameGeometry
-from stlstm.runtime.sources import DriveSource
+from stlstm.runtime.sources.files import DriveSource
 from stlstm.runtime.window import FrameWindow
 
 PROG = "stlstm-bench"

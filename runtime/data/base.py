@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stlstm.runtime.angle import QUANTITIES, AngleConvention
-from stlstm.runtime.contract import FRAME_RATE_HZ
-from stlstm.runtime.errors import StlstmError
+from stlstm.runtime.core.angle import QUANTITIES, AngleConvention
+from stlstm.runtime.core.contract import FRAME_RATE_HZ
+from stlstm.runtime.core.errors import StlstmError
 
 NATIVE_HEIGHT_PX = 160  # comma.ai / Udacity / synthetic native frame: 320x160 (W x H)
 NATIVE_WIDTH_PX = 320
@@ -30,7 +30,7 @@ class Drive:
     ``read_frame(i)`` returns frame ``i`` as an (H, W, 3) uint8 RGB array (read lazily: a
     comma.ai file is never loaded whole). ``timestamps_ns`` are integer nanoseconds on the
     recording's own clock; ``steering_deg`` is the label of each frame (float32) in degrees,
-    positive = left (ISO 8855), of the quantity ``steering_quantity`` (``stlstm.runtime.angle``:
+    positive = left (ISO 8855), of the quantity ``steering_quantity`` (``stlstm.runtime.core.angle``:
     the steering-wheel or the road-wheel angle). The loader has converted unit and sign; the
     quantity it states, never implies.
     """
@@ -42,7 +42,7 @@ class Drive:
     frame_width_px: int
     rate_hz: float
     read_frame: Callable[[int], np.ndarray]
-    steering_quantity: str  # stlstm.runtime.angle.STEERING_WHEEL or ROAD_WHEEL
+    steering_quantity: str  # stlstm.runtime.core.angle.STEERING_WHEEL or ROAD_WHEEL
     source: str = ""  # file or spec it came from, for error messages
 
     def __post_init__(self) -> None:

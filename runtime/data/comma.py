@@ -3,7 +3,7 @@
 Camera file: dataset ``X``, uint8 ``N x 3 x 160 x 320`` (channels first), 20 Hz. Log file: signals
 at 100 Hz, among them ``steering_angle`` (deg, the steering-wheel angle, positive = left),
 ``speed`` (m/s), ``times`` (s) and ``cam1_ptr`` (the camera frame index of each log row).
-The label is already the project's convention (``stlstm.runtime.angle``): the steering-wheel
+The label is already the project's convention (``stlstm.runtime.core.angle``): the steering-wheel
 angle in degrees, positive = left; it is kept as it is.
 
 Alignment: the label of frame k is the mean ``steering_angle`` of the log rows whose ``cam1_ptr``
@@ -29,7 +29,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 CAMERA_RATE_HZ = 20.0

@@ -11,7 +11,7 @@ camber) pushes it off the centre line. The controller sets the road-wheel angle 
 +-``MAX_ROAD_WHEEL_DEG``); the synthetic car has a stated overall steering ratio,
 ``STEERING_RATIO`` (15, a typical passenger car's), and the label is its **steering-wheel angle
 in degrees, positive = left** (counter-clockwise, ISO 8855), = ratio x road-wheel angle: the
-quantity the bus carries (``stlstm.runtime.angle``), as comma.ai's and Udacity CH2's labels.
+quantity the bus carries (``stlstm.runtime.core.angle``), as comma.ai's and Udacity CH2's labels.
 ``road_wheel_deg`` keeps the road-wheel angle. The label is a function of where the lane centre
 lies ``LOOKAHEAD_M`` ahead of the car, which the image shows: road curvature ahead, lateral
 offset and heading relative to the lane.
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 RATE_HZ = 20.0

@@ -11,7 +11,7 @@ time goes backwards or jumps by more than ``max_gap_s``.
 
 Labels: the simulator's normalised steering in [-1, 1] is its **road-wheel** angle, +-1 =
 +-``steering_full_scale_deg`` (25 deg), positive = steer right. The loader converts it to the
-project's convention (``stlstm.runtime.angle``): degrees, **positive = left** (the value is
+project's convention (``stlstm.runtime.core.angle``): degrees, **positive = left** (the value is
 negated), and states the quantity, ``road_wheel_angle``: a model trained on it predicts the
 road-wheel angle, which the runtime puts on the bus only with an explicit steering ratio.
 
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.angle import ROAD_WHEEL
+from stlstm.runtime.core.angle import ROAD_WHEEL
 from stlstm.runtime.data.base import (
     NATIVE_HEIGHT_PX,
     NATIVE_WIDTH_PX,

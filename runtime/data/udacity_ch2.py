@@ -12,7 +12,7 @@ A folder with the centre-camera frames in ``center/`` and one of two label files
 
 ``steering_angle`` / ``angle`` is the **steering-wheel** angle in **radians**, positive = left
 (the car's drive-by-wire steering report). The loader gives degrees, positive = left, quantity
-``steering_wheel_angle``: the bus's own quantity (``stlstm.runtime.angle``), no conversion.
+``steering_wheel_angle``: the bus's own quantity (``stlstm.runtime.core.angle``), no conversion.
 
 Time comes from the timestamps (integer ns): rows are taken in file order, a jump of more than
 ``max_gap_s`` or time going backwards starts a new Drive, and each Drive's rate is the median
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import DataError, Drive, check_unique_timestamps
 from stlstm.runtime.data.imagefile import read_image_rgb
 

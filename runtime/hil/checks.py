@@ -30,11 +30,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
-from stlstm.runtime.config import CanConfig, LogConfig, SessionConfig
-from stlstm.runtime.contract import ContractError, ModelContract
+from stlstm.runtime.core.config import CanConfig, LogConfig, SessionConfig
+from stlstm.runtime.core.contract import ContractError, ModelContract
 from stlstm.runtime.envelope import HARD_FAULTS, Fault, State
-from stlstm.runtime.log_reader import LogContents, raw_image_array
-from stlstm.runtime.mcap_log import (
+from stlstm.runtime.log.reader import LogContents, raw_image_array
+from stlstm.runtime.log.writer import (
     METADATA_MODEL,
     TOPIC_CAN_TX,
     TOPIC_COMMAND,

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, BinaryIO, cast
 
 from stlstm.runtime import cli, perception
-from stlstm.runtime.mcap_log import open_new_file
+from stlstm.runtime.log.writer import open_new_file
 from stlstm.runtime.runner import Inference, Runner
 from stlstm.runtime.window import FrameWindow
 

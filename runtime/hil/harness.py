@@ -51,23 +51,23 @@ import can
 import cv2
 import numpy as np
 
-from stlstm.runtime import config as cfg
 from stlstm.runtime.can_tx import ChecksumError, SteeringDbc
-from stlstm.runtime.cliargs import (
+from stlstm.runtime.core import config as cfg
+from stlstm.runtime.core.cliargs import (
     EXIT_FAILURE,
     OneLineParser,
     add_version,
     help_formatter,
     ranged,
 )
-from stlstm.runtime.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
-from stlstm.runtime.contract import GRAPH_UNROLLED, ContractError
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
+from stlstm.runtime.core.contract import GRAPH_UNROLLED, ContractError
+from stlstm.runtime.core.errors import StlstmError, exit_with
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.data.udacity import UdacityConfig
-from stlstm.runtime.errors import StlstmError, exit_with
 from stlstm.runtime.hil.checks import FAIL, PASS, SKIP, Analysis, Check, analyse, fault_table
-from stlstm.runtime.log_reader import LogContents, LogMessage, LogReader, LogReadError
-from stlstm.runtime.mcap_log import TOPIC_LOG, TOPIC_STATUS
+from stlstm.runtime.log.reader import LogContents, LogMessage, LogReader, LogReadError
+from stlstm.runtime.log.writer import TOPIC_LOG, TOPIC_STATUS
 from stlstm.runtime.model_file import read_graph_file
 from stlstm.runtime.session import ModelFileError
 

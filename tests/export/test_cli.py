@@ -12,7 +12,7 @@ from stlstm.export.cli import main
 from stlstm.export.verify import verify_model
 from stlstm.models.checkpoint import CheckpointMeta, file_sha256, save_checkpoint
 from stlstm.models.registry import build_model
-from stlstm.runtime.contract import ModelContract
+from stlstm.runtime.core.contract import ModelContract
 from stlstm.runtime.model_file import read_onnx_metadata
 from tests.export_fixtures import make_checkpoint
 from tests.fixtures_data import write_udacity_fixture

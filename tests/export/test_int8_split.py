@@ -156,9 +156,9 @@ def test_the_int8_features_track_the_float_ones(int8):
 
 
 def test_cli_writes_and_the_runtime_runs_the_int8_split(tmp_path, capsys):
-    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.core.config import SessionConfig
+    from stlstm.runtime.core.preprocess import FrameGeometry
     from stlstm.runtime.model_file import load_model
-    from stlstm.runtime.preprocess import FrameGeometry
     from stlstm.runtime.runner import StreamingRunner, make_runner
     from stlstm.runtime.window import FrameWindow
 
@@ -247,7 +247,7 @@ def test_the_4bit_dense_split_equals_its_unrolled_graph_and_tracks_the_8bit_one(
 
 
 def test_cli_writes_a_4bit_dense_and_says_so(tmp_path, capsys):
-    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.core.config import SessionConfig
     from stlstm.runtime.model_file import load_model
     from stlstm.runtime.runner import StreamingRunner, make_runner
 

@@ -19,7 +19,7 @@ from stlstm.export.metadata import (
 )
 from stlstm.export.onnx_export import build_graph
 from stlstm.models.checkpoint import CheckpointMeta
-from stlstm.runtime.contract import ContractError, ModelContract, package_version
+from stlstm.runtime.core.contract import ContractError, ModelContract, package_version
 from tests.export_fixtures import randomized_model
 
 META = CheckpointMeta(

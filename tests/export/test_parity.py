@@ -87,6 +87,6 @@ def test_cli_prints_parity_with_real_clips(tmp_path, capsys):
 
 
 def geometry_of_config(net):
-    from stlstm.runtime.preprocess import FrameGeometry
+    from stlstm.runtime.core.preprocess import FrameGeometry
 
     return FrameGeometry(net.config.height_px, net.config.width_px)

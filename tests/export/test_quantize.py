@@ -18,7 +18,7 @@ from stlstm.export.quantize import (
     quantize_int8,
 )
 from stlstm.export.verify import verify_model
-from stlstm.runtime.preprocess import FrameGeometry
+from stlstm.runtime.core.preprocess import FrameGeometry
 from tests.export_fixtures import make_checkpoint, randomized_model
 
 

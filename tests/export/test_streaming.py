@@ -133,9 +133,9 @@ def test_loaded_model_runner_matches_the_exporters_check(split, tmp_path):
     exporter's check saw on the in-memory graphs, frame by frame."""
     from stlstm.export.metadata import contract_from_meta, write_contract
     from stlstm.models.checkpoint import CheckpointMeta
-    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.core.config import SessionConfig
+    from stlstm.runtime.core.preprocess import FrameGeometry
     from stlstm.runtime.model_file import load_model
-    from stlstm.runtime.preprocess import FrameGeometry
     from stlstm.runtime.runner import make_runner
     from stlstm.runtime.window import FrameWindow
 

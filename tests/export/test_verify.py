@@ -11,7 +11,7 @@ import pytest
 from stlstm.export.cli import main
 from stlstm.export.metadata import read_contract, with_changes, write_contract
 from stlstm.export.verify import ModelFileError, verify_model
-from stlstm.runtime.contract import ContractError
+from stlstm.runtime.core.contract import ContractError
 from tests.export_fixtures import make_checkpoint
 
 
@@ -32,7 +32,7 @@ def model_dir(exported, tmp_path):
 
 def _runtime_load(path):
     model_file = pytest.importorskip("stlstm.runtime.model_file")
-    config = pytest.importorskip("stlstm.runtime.config")
+    config = pytest.importorskip("stlstm.runtime.core.config")
     return model_file.load_model(path, config.SessionConfig(warmup_runs=0))
 
 

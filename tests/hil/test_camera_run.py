@@ -32,8 +32,8 @@ import pytest
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH
-from stlstm.runtime.contract import GRAPH_UNROLLED
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH
+from stlstm.runtime.core.contract import GRAPH_UNROLLED
 from stlstm.runtime.envelope import Fault
 from stlstm.runtime.hil.checks import (
     PASS,
@@ -54,7 +54,7 @@ from stlstm.runtime.hil.harness import (
     Timeline,
     read_log_tolerant,
 )
-from stlstm.runtime.mcap_log import (
+from stlstm.runtime.log.writer import (
     METADATA_SOURCE,
     TOPIC_CAN_TX,
     TOPIC_IMAGE,
@@ -62,7 +62,7 @@ from stlstm.runtime.mcap_log import (
     TOPIC_TIMING,
 )
 from stlstm.runtime.model_file import read_graph_file
-from stlstm.runtime.sources import camera_request
+from stlstm.runtime.sources.files import camera_request
 from tests.hil import vivid
 
 CHANNEL = "vcan0"

@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlstm.runtime import cli, v4l2
-from stlstm.runtime.camera import (
+from stlstm.runtime import cli
+from stlstm.runtime.sources import v4l2
+from stlstm.runtime.sources.camera import (
     CONVERTERS,
     CameraConfig,
     CameraRequest,
@@ -27,7 +28,7 @@ from stlstm.runtime.camera import (
     list_cameras,
     negotiate,
 )
-from stlstm.runtime.sources import Frame, SourceError
+from stlstm.runtime.sources.files import Frame, SourceError
 from tests.hil import vivid
 from tests.onnx_fixtures import write_mean_model
 
@@ -159,7 +160,7 @@ def test_an_unplugged_camera_is_reopened(vivid_camera: str) -> None:
 
 HOLDER = """
 import sys, time
-from stlstm.runtime.v4l2 import V4l2Device
+from stlstm.runtime.sources.v4l2 import V4l2Device
 dev = V4l2Device(sys.argv[1])
 dev.set_format("YUYV", 320, 180)
 dev.start(2)

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlstm.runtime.contract import GRAPH_UNROLLED
+from stlstm.runtime.core.contract import GRAPH_UNROLLED
 from stlstm.runtime.envelope import State
 from stlstm.runtime.hil.harness import FAIL, PASS, SKIP, HilConfig, read_log_tolerant, run_hil
-from stlstm.runtime.mcap_log import TOPIC_MODEL_OUTPUT
+from stlstm.runtime.log.writer import TOPIC_MODEL_OUTPUT
 from stlstm.runtime.model_file import read_graph_file
 from tests.onnx_fixtures import write_mean_model
 

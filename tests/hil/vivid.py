@@ -21,7 +21,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from stlstm.runtime import v4l2
+from stlstm.runtime.sources import v4l2
 
 DROPPED = "Percentage of Dropped Buffers"
 DISCONNECT = "Disconnect"

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
+from stlstm.models.clips import clip_refs, split_train_val
 from stlstm.models.dataset import ClipDataset, check_cache_fits
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.data.base import ClipRef, DataError
-from stlstm.runtime.data.clips import clip_refs, split_train_val
 from stlstm.runtime.data.synthetic import MAX_ROAD_WHEEL_DEG, STEERING_RATIO, synthetic_drives
 from stlstm.runtime.data.udacity import load_udacity
-from stlstm.runtime.preprocess import FrameGeometry
 from tests.fixtures_data import udacity_frame_level, write_udacity_fixture
 
 GEOM = FrameGeometry(16, 32)

@@ -12,12 +12,12 @@ import pytest
 import torch
 from torch.utils.data import DistributedSampler, get_worker_info
 
+from stlstm.models.clips import clip_refs
 from stlstm.models.dataset import ClipDataset
 from stlstm.models.loader import LoaderError, clip_loader, main, measure_loader
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.data import comma
-from stlstm.runtime.data.clips import clip_refs
 from stlstm.runtime.data.comma import load_comma
-from stlstm.runtime.preprocess import FrameGeometry
 from tests.fixtures_data import write_comma_fixture
 
 GEOM = FrameGeometry(16, 32)

@@ -19,7 +19,7 @@ from stlstm.runtime.can_tx import (
     open_bus,
     resolve_bus_config,
 )
-from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, CanConfig
 from stlstm.runtime.envelope import Command, Fault, State
 from tests.runtime_helpers import (
     BusTracker,

@@ -16,10 +16,10 @@ import pytest
 
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH
 from stlstm.runtime.data.synthetic import SyntheticDrive
-from stlstm.runtime.log_reader import read_log
-from stlstm.runtime.mcap_log import (
+from stlstm.runtime.log.reader import read_log
+from stlstm.runtime.log.writer import (
     METADATA_CONFIG,
     METADATA_LOOP,
     METADATA_MODEL,
@@ -28,7 +28,7 @@ from stlstm.runtime.mcap_log import (
     TOPIC_MODEL_INPUT,
 )
 from stlstm.runtime.replay import main as replay_main
-from stlstm.runtime.sources import VideoSource
+from stlstm.runtime.sources.files import VideoSource
 from tests.fixtures_data import (
     ch2_times_ns,
     write_ch2_fixture,

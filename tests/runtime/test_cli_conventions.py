@@ -14,11 +14,11 @@ import pytest
 
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import CanSetupError, SteeringDbc, resolve_bus_config
-from stlstm.runtime.config import DEFAULT_DBC_PATH, CanConfig, ConfigError, EnvelopeConfig
-from stlstm.runtime.contract import package_version
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, CanConfig, ConfigError, EnvelopeConfig
+from stlstm.runtime.core.contract import package_version
 from stlstm.runtime.hil import harness
-from stlstm.runtime.log_reader import read_log
-from stlstm.runtime.mcap_log import METADATA_CONFIG
+from stlstm.runtime.log.reader import read_log
+from stlstm.runtime.log.writer import METADATA_CONFIG
 from tests.log_fixtures import write_run_log
 from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import unique_channel

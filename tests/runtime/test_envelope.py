@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from stlstm.runtime.config import EnvelopeConfig
+from stlstm.runtime.core.config import EnvelopeConfig
 from stlstm.runtime.envelope import EnvelopeInput, Fault, SafetyEnvelope, State
 
 PERIOD_NS = 50_000_000  # 20 Hz

@@ -31,7 +31,7 @@ from can.interfaces.virtual import VirtualBus
 
 from stlstm.runtime import loop
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import (
+from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
     EnvelopeConfig,
     LogConfig,
@@ -42,9 +42,8 @@ from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
 from stlstm.runtime.hil.faults import GatedFile
-from stlstm.runtime.log_reader import LogContents, read_log
-from stlstm.runtime.loop import RunSummary, run_loop
-from stlstm.runtime.mcap_log import (
+from stlstm.runtime.log.reader import LogContents, read_log
+from stlstm.runtime.log.writer import (
     TOPIC_CAN_TX,
     TOPIC_COMMAND,
     TOPIC_LOG,
@@ -55,10 +54,11 @@ from stlstm.runtime.mcap_log import (
     McapLogger,
     open_new_file,
 )
+from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.model_file import LoadedModel, load_model
 from stlstm.runtime.replay import replay
 from stlstm.runtime.runner import InferenceError, StreamingRunner, UnrolledRunner
-from stlstm.runtime.sources import DriveSource, FrameSource
+from stlstm.runtime.sources.files import DriveSource, FrameSource
 from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import (
     can_use_realtime,
@@ -709,7 +709,7 @@ def test_repeated_timestamps_count_as_stale(tmp_path):
 def test_the_timing_ring_keeps_the_newest_in_order_and_allocates_nothing_per_frame():
     import tracemalloc
 
-    from stlstm.runtime.loop import StepTimings, TimingRing
+    from stlstm.runtime.steps import StepTimings, TimingRing
 
     ring = TimingRing(5)
     for i in range(3):

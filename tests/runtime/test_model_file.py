@@ -8,8 +8,8 @@ import onnx
 import pytest
 from onnx import helper
 
-from stlstm.runtime.config import SessionConfig
-from stlstm.runtime.contract import SPLIT_SHARED_FIELDS, ContractError
+from stlstm.runtime.core.config import SessionConfig
+from stlstm.runtime.core.contract import SPLIT_SHARED_FIELDS, ContractError
 from stlstm.runtime.model_file import load_model, read_graph_file, read_onnx_metadata
 from stlstm.runtime.session import ModelFileError
 from tests.onnx_fixtures import (

@@ -9,9 +9,9 @@ import pytest
 
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
-from stlstm.runtime.log_reader import LogContents, LogReader, read_log, read_metadata
-from stlstm.runtime.mcap_log import (
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, SessionConfig
+from stlstm.runtime.log.reader import LogContents, LogReader, read_log, read_metadata
+from stlstm.runtime.log.writer import (
     METADATA_LOOP,
     TOPIC_CAN_TX,
     TOPIC_COMMAND,

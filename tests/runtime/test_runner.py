@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stlstm.runtime.config import SessionConfig
+from stlstm.runtime.core.config import SessionConfig
+from stlstm.runtime.core.preprocess import FrameGeometry
 from stlstm.runtime.model_file import load_model
-from stlstm.runtime.preprocess import FrameGeometry
 from stlstm.runtime.runner import (
     InferenceError,
     StreamingRunner,

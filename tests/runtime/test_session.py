@@ -8,7 +8,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from stlstm.runtime.config import SessionConfig
+from stlstm.runtime.core.config import SessionConfig
 from stlstm.runtime.session import (
     ModelFileError,
     build_session,

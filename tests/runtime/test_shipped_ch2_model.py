@@ -17,12 +17,12 @@ import json
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import dbc_convention
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
+from stlstm.runtime.core.angle import dbc_convention
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, SessionConfig
+from stlstm.runtime.core.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.data.synthetic import synthetic_drives
 from stlstm.runtime.model_file import LoadedModel, load_model
-from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
 from tests.runtime.test_shipped_model import ASSETS, MAX_TOTAL_BYTES, split_vs_unrolled
 
 MODEL = ASSETS / "stlstm-edge-ch2.onnx"

@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import dbc_convention
+from stlstm.models.clips import clip_refs, clip_targets, read_clip
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH, SessionConfig
-from stlstm.runtime.data.clips import clip_refs, clip_targets, read_clip
+from stlstm.runtime.core.angle import dbc_convention
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, SessionConfig
+from stlstm.runtime.core.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.data.spec import parse_data_spec
 from stlstm.runtime.data.synthetic import synthetic_drives
 from stlstm.runtime.model_file import LoadedModel, load_model
-from stlstm.runtime.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.runner import StreamingRunner, make_runner
 from stlstm.runtime.window import FrameWindow
 

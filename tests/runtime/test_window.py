@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stlstm.runtime.preprocess import FrameError, FrameGeometry, preprocess_frame
+from stlstm.runtime.core.preprocess import FrameError, FrameGeometry, preprocess_frame
 from stlstm.runtime.window import FrameWindow
 
 GEOM = FrameGeometry(height_px=8, width_px=16, crop_top_frac=0.25)

@@ -44,7 +44,7 @@ def export_tiny(folder: Path) -> tuple[Path, Path]:
     from stlstm.export.streaming import build_split, stream_file_names
     from stlstm.models.checkpoint import file_sha256, load_checkpoint
     from stlstm.models.stlstm import STLSTM
-    from stlstm.runtime.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL
+    from stlstm.runtime.core.contract import GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL
     from tests.export_fixtures import make_checkpoint
 
     ckpt = make_checkpoint(folder / "tiny.ckpt")
@@ -300,7 +300,7 @@ def test_int8_gemm_probe_is_a_valid_onnx_model_and_measures():
     b = rng.integers(-127, 128, (16, 8), dtype=np.int8)
     model = roofline.int8_gemm_model(b)
     onnx.checker.check_model(onnx.load_from_string(model))
-    from stlstm.runtime.config import SessionConfig
+    from stlstm.runtime.core.config import SessionConfig
     from stlstm.runtime.session import build_session
 
     a = rng.integers(0, 256, (16, 16), dtype=np.uint8)
@@ -332,7 +332,7 @@ def test_profile_summary_orders_by_time():
 
 
 def test_windows_match_the_loop_preprocessing():
-    from stlstm.runtime.contract import ModelContract
+    from stlstm.runtime.core.contract import ModelContract
 
     contract = ModelContract(
         model="stlstm", preset="tiny", input_name="clip_u8", input_layout="NTHWC",

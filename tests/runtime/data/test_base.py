@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import DataError, Drive
 
 

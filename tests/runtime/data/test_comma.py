@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data import comma
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.comma import CommaFrameReader, _OpenFiles, close_drives, load_comma

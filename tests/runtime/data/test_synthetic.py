@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import DataError, Drive
 from stlstm.runtime.data.synthetic import (
     MAX_ROAD_WHEEL_DEG,

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import ROAD_WHEEL
+from stlstm.runtime.core.angle import ROAD_WHEEL
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.udacity import UdacityConfig, image_time_ns, load_udacity
 from tests.fixtures_data import (

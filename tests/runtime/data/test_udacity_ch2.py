@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from stlstm.runtime.angle import STEERING_WHEEL
+from stlstm.models.clips import clip_refs
+from stlstm.runtime.core.angle import STEERING_WHEEL
 from stlstm.runtime.data.base import DataError
-from stlstm.runtime.data.clips import clip_refs
 from stlstm.runtime.data.spec import load_drives, parse_data_spec
 from stlstm.runtime.data.udacity_ch2 import load_udacity_ch2
 from tests.fixtures_data import (

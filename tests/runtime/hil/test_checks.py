@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from stlstm.runtime.can_tx import COUNTER_MODULO, SteeringDbc
-from stlstm.runtime.config import DEFAULT_DBC_PATH
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH
 from stlstm.runtime.envelope import Command, Fault, State
 from stlstm.runtime.hil.checks import (
     FAIL,
@@ -26,8 +26,8 @@ from stlstm.runtime.hil.checks import (
     check_status,
 )
 from stlstm.runtime.hil.harness import HilConfig, Recording, RxFrame, Silence, Timeline
-from stlstm.runtime.log_reader import LogContents, LogMessage
-from stlstm.runtime.mcap_log import TOPIC_COMMAND
+from stlstm.runtime.log.reader import LogContents, LogMessage
+from stlstm.runtime.log.writer import TOPIC_COMMAND
 from tests.onnx_fixtures import tiny_contract
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
