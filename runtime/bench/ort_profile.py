@@ -3,7 +3,7 @@
 The profile is a Chrome-trace JSON list; each executed node is one ``"cat": "Node"`` event named
 ``<node>_kernel_time`` with its duration (microseconds), its op type, the shapes of its inputs
 and outputs and the bytes of its initializer inputs (``parameter_size``). From those shapes
-``roofline.node_flops`` prices every node, so the summary says, per operator, how long it took
+``flops.node_flops`` prices every node, so the summary says, per operator, how long it took
 and how close it came to the machine's GEMM rate.
 """
 
@@ -13,7 +13,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from stlstm.runtime.bench.roofline import node_flops
+from stlstm.runtime.bench.flops import node_flops
 from stlstm.runtime.core.errors import StlstmError
 
 _KERNEL_SUFFIX = "_kernel_time"
@@ -34,7 +34,7 @@ class NodeEvent:
     output_shapes: tuple[tuple[int, ...] | None, ...]
     parameter_bytes: int
     flops: int
-    category: str  # "mac" | "elementwise" | "none" (see roofline.node_flops)
+    category: str  # "mac" | "elementwise" | "none" (see flops.node_flops)
     tensor_bytes: int  # bytes of every input and output tensor the profile lists (read + written)
 
     @property

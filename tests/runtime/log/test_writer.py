@@ -29,9 +29,9 @@ from stlstm.runtime.log.writer import (
     LogSetupError,
     McapLogger,
 )
-from stlstm.runtime.steps import StepRecord, StepTimings
 from stlstm.runtime.perception import Percept
 from stlstm.runtime.sources.files import Frame
+from stlstm.runtime.steps import StepRecord, StepTimings
 
 
 def record(seq: int, raw: float = 1.5) -> StepRecord:
