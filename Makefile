@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test test-edge test-hil lint
+.PHONY: setup demo test test-edge test-hil lint typecheck
 
 setup: $(VENV)/.installed
 
@@ -43,8 +43,12 @@ test-hil: setup
 	$(BIN)/python tools/make_hil_model.py
 	$(BIN)/python tools/vcan_vm.py -- $(BIN)/python -m pytest tests/hil -q
 
-# ruff, then mypy over the whole tree (configured in pyproject.toml [tool.mypy]; tools/typecheck.py
-# maps runtime/, export/ and models/ to their stlstm.* names for it).
+# ruff's rules and its formatter (pyproject.toml [tool.ruff]), then mypy over the whole tree
+# ([tool.mypy]; tools/typecheck.py maps runtime/, export/ and models/ to their stlstm.* names for it).
 lint: setup
 	$(BIN)/ruff check models export runtime tests tools
+	$(BIN)/ruff format --check models export runtime tests tools
+	$(BIN)/python tools/typecheck.py
+
+typecheck: setup
 	$(BIN)/python tools/typecheck.py

@@ -35,19 +35,41 @@ import onnx
 from onnxruntime import InferenceSession
 from torch import nn
 
-from stlstm.export.folding import fold_stlstm
-from stlstm.export.int8_split import DENSE_BITS, build_int8, calibrate
-from stlstm.export.metadata import (
+from ..models.checkpoint import (
+    CheckpointError,
+    CheckpointMeta,
+    convention_of,
+    file_sha256,
+    geometry_of,
+    load_checkpoint,
+)
+from ..models.registry import UnknownModelError
+from ..models.stlstm import STLSTM
+from ..runtime.core.cliargs import add_version
+from ..runtime.core.contract import (
+    GRAPH_STREAM_HEAD,
+    GRAPH_STREAM_TAIL,
+    ContractError,
+    ModelContract,
+)
+from ..runtime.core.errors import StlstmError, exit_with
+from ..runtime.data.base import DataError, Drive, label_convention
+from ..runtime.data.spec import ACCEPTED_FORMS, load_drives
+from ..runtime.data.synthetic import synthetic_drives
+from ..runtime.session import zero_feeds
+from .folding import fold_stlstm
+from .int8_split import DENSE_BITS, build_int8, calibrate
+from .metadata import (
     QUANT_INT8,
     QUANT_INT8_QLINEAR,
     contract_from_meta,
     with_changes,
     write_contract,
 )
-from stlstm.export.onnx_export import ExportError, build_graph
-from stlstm.export.onnx_graph import OPSET, op_types
-from stlstm.export.ortutil import make_session, measure_latency
-from stlstm.export.parity import (
+from .onnx_export import ExportError, build_graph
+from .onnx_graph import OPSET, op_types
+from .ortutil import make_session, measure_latency
+from .parity import (
     MIN_PARITY_CLIPS,
     PARITY_SEED,
     LabelledClips,
@@ -57,37 +79,15 @@ from stlstm.export.parity import (
     pattern_frames,
     synthetic_clips,
 )
-from stlstm.export.quantize import (
+from .quantize import (
     DEFAULT_OP_TYPES,
     INT8_KERNELS,
     compare_int8,
     executed_ops,
     quantize_int8,
 )
-from stlstm.export.streaming import build_split, check_split, stream_file_names
-from stlstm.export.verify import ModelFileError, verify_model
-from stlstm.models.checkpoint import (
-    CheckpointError,
-    CheckpointMeta,
-    convention_of,
-    file_sha256,
-    geometry_of,
-    load_checkpoint,
-)
-from stlstm.models.registry import UnknownModelError
-from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.core.cliargs import add_version
-from stlstm.runtime.core.contract import (
-    GRAPH_STREAM_HEAD,
-    GRAPH_STREAM_TAIL,
-    ContractError,
-    ModelContract,
-)
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.data.base import DataError, Drive, label_convention
-from stlstm.runtime.data.spec import ACCEPTED_FORMS, load_drives
-from stlstm.runtime.data.synthetic import synthetic_drives
-from stlstm.runtime.session import zero_feeds
+from .streaming import build_split, check_split, stream_file_names
+from .verify import ModelFileError, verify_model
 
 PROG = "stlstm-export"
 EXIT_CHECK_FAILED = 1
@@ -179,8 +179,11 @@ def check_no_collision(output: Path, int8_output: Path) -> None:
     """Refuse an --int8-output that is, or whose split would be, a file of the fp32 model."""
     both = sorted(_files_of(output) & _files_of(int8_output))
     if both:
-        raise ExportFailed(f"--int8-output {int8_output}: would overwrite {both[0]}, a file of "
-                           f"the fp32 model {output}; choose another name", EXIT_BAD_INPUT)
+        raise ExportFailed(
+            f"--int8-output {int8_output}: would overwrite {both[0]}, a file of "
+            f"the fp32 model {output}; choose another name",
+            EXIT_BAD_INPUT,
+        )
 
 
 @dataclass(frozen=True)
@@ -203,8 +206,11 @@ def load_inputs(cfg: ExportConfig) -> tuple[nn.Module, CheckpointMeta, ExportDat
     if cfg.int8 and spec is None:
         spec = meta.data_spec or None
         if spec is None:
-            raise ExportFailed("--int8 needs --data SPEC (calibration and validation clips); the "
-                               "checkpoint names no training data", EXIT_BAD_INPUT)
+            raise ExportFailed(
+                "--int8 needs --data SPEC (calibration and validation clips); the "
+                "checkpoint names no training data",
+                EXIT_BAD_INPUT,
+            )
     if spec is None:
         return net, meta, None
     try:
@@ -213,15 +219,22 @@ def load_inputs(cfg: ExportConfig) -> tuple[nn.Module, CheckpointMeta, ExportDat
     except DataError as e:
         raise ExportFailed(str(e), EXIT_BAD_INPUT) from None
     if labels != convention:  # the INT8 check scores the model against these labels
-        raise ExportFailed(f"--data {spec} labels the {labels.describe()}, the checkpoint "
-                           f"{cfg.checkpoint} predicts the {convention.describe()}: use data "
-                           f"of the checkpoint's quantity", EXIT_BAD_INPUT)
+        raise ExportFailed(
+            f"--data {spec} labels the {labels.describe()}, the checkpoint "
+            f"{cfg.checkpoint} predicts the {convention.describe()}: use data "
+            f"of the checkpoint's quantity",
+            EXIT_BAD_INPUT,
+        )
     return net, meta, data
 
 
 def run_parity(
-    net: nn.Module, session: InferenceSession, meta: CheckpointMeta, cfg: ExportConfig,
-    data: ExportData | None, log: Log,
+    net: nn.Module,
+    session: InferenceSession,
+    meta: CheckpointMeta,
+    cfg: ExportConfig,
+    data: ExportData | None,
+    log: Log,
 ) -> dict[str, object]:
     n = max(cfg.parity_clips, MIN_PARITY_CLIPS)
     parts = [synthetic_clips(n, meta.clip_len, geometry_of(meta))]
@@ -235,13 +248,22 @@ def run_parity(
         sources.append(f"{len(real.clips)} of {real.source}")
     result = check_parity(net, session, np.concatenate(parts), cfg.parity_tol_deg)
     verdict = "ok" if result.ok else "FAILED"
-    log(f"parity: {result.clips} clips ({' + '.join(sources)}), max |torch - onnxruntime| = "
-        f"{result.max_abs_diff_deg:.3g} deg (tol {cfg.parity_tol_deg:g}): {verdict}")
+    log(
+        f"parity: {result.clips} clips ({' + '.join(sources)}), max |torch - onnxruntime| = "
+        f"{result.max_abs_diff_deg:.3g} deg (tol {cfg.parity_tol_deg:g}): {verdict}"
+    )
     if not result.ok:
-        raise ExportFailed(f"parity failed: max |torch - onnxruntime| {result.max_abs_diff_deg:.3g}"
-                           f" deg > {cfg.parity_tol_deg:g} deg; nothing written", EXIT_CHECK_FAILED)
-    return {"clips": result.clips, "sources": sources, "max_abs_diff_deg": result.max_abs_diff_deg,
-            "tol_deg": cfg.parity_tol_deg}
+        raise ExportFailed(
+            f"parity failed: max |torch - onnxruntime| {result.max_abs_diff_deg:.3g}"
+            f" deg > {cfg.parity_tol_deg:g} deg; nothing written",
+            EXIT_CHECK_FAILED,
+        )
+    return {
+        "clips": result.clips,
+        "sources": sources,
+        "max_abs_diff_deg": result.max_abs_diff_deg,
+        "tol_deg": cfg.parity_tol_deg,
+    }
 
 
 def stream_sequences(
@@ -259,8 +281,13 @@ def stream_sequences(
 
 
 def run_split(
-    unrolled_session: InferenceSession, head: onnx.ModelProto, tail: onnx.ModelProto,
-    meta: CheckpointMeta, cfg: ExportConfig, drives: list[Drive] | None, log: Log,
+    unrolled_session: InferenceSession,
+    head: onnx.ModelProto,
+    tail: onnx.ModelProto,
+    meta: CheckpointMeta,
+    cfg: ExportConfig,
+    drives: list[Drive] | None,
+    log: Log,
     label: str = "streaming split",
 ) -> tuple[dict[str, object], InferenceSession, InferenceSession]:
     frames = max(cfg.stream_frames, MIN_STREAM_FRAMES)
@@ -271,13 +298,26 @@ def run_split(
         worst = max(worst, res.max_abs_diff_deg)
         total, compared = total + res.frames, compared + res.compared
     ok = worst <= cfg.stream_tol_deg
-    log(f"{label}: {total} frames in sequence, {compared} windows, max |split - unrolled| "
-        f"= {worst:.3g} deg (tol {cfg.stream_tol_deg:g}): {'ok' if ok else 'FAILED'}")
+    log(
+        f"{label}: {total} frames in sequence, {compared} windows, max |split - unrolled| "
+        f"= {worst:.3g} deg (tol {cfg.stream_tol_deg:g}): {'ok' if ok else 'FAILED'}"
+    )
     if not ok:
-        raise ExportFailed(f"{label} disagrees with its unrolled graph by {worst:.3g} deg "
-                           f"> {cfg.stream_tol_deg:g} deg; nothing written", EXIT_CHECK_FAILED)
-    return {"frames": total, "windows": compared, "max_abs_diff_deg": worst,
-            "tol_deg": cfg.stream_tol_deg}, hs, ts
+        raise ExportFailed(
+            f"{label} disagrees with its unrolled graph by {worst:.3g} deg "
+            f"> {cfg.stream_tol_deg:g} deg; nothing written",
+            EXIT_CHECK_FAILED,
+        )
+    return (
+        {
+            "frames": total,
+            "windows": compared,
+            "max_abs_diff_deg": worst,
+            "tol_deg": cfg.stream_tol_deg,
+        },
+        hs,
+        ts,
+    )
 
 
 def run_latency(
@@ -292,8 +332,12 @@ def run_latency(
 
 
 def run_int8(
-    net: nn.Module, fp32: onnx.ModelProto, meta: CheckpointMeta, cfg: ExportConfig,
-    data: ExportData, log: Log,
+    net: nn.Module,
+    fp32: onnx.ModelProto,
+    meta: CheckpointMeta,
+    cfg: ExportConfig,
+    data: ExportData,
+    log: Log,
 ) -> tuple[dict[str, onnx.ModelProto] | None, dict[str, Any]]:
     """({kind: INT8 graph} or None when refused, report dict). The ST-LSTM: its integer graphs
     (unrolled + split, checked against each other); the CNNs: static QDQ."""
@@ -305,37 +349,57 @@ def run_int8(
     if isinstance(net, STLSTM):
         folded = fold_stlstm(net)
         try:
-            un8, head8, tail8 = build_int8(folded, calibrate(folded, calib.clips),
-                                           cfg.int8_dense_bits)
+            un8, head8, tail8 = build_int8(
+                folded, calibrate(folded, calib.clips), cfg.int8_dense_bits
+            )
         except (ExportError, onnx.checker.ValidationError) as e:
-            raise ExportFailed(f"cannot build the INT8 {meta.model}/{meta.preset}: {e}",
-                               EXIT_BAD_INPUT) from None
+            raise ExportFailed(
+                f"cannot build the INT8 {meta.model}/{meta.preset}: {e}", EXIT_BAD_INPUT
+            ) from None
         graphs = {"int8": un8, "int8_stream_head": head8, "int8_stream_tail": tail8}
     else:
         graphs = {"int8": quantize_int8(fp32, calib.clips, op_types=cfg.int8_ops)}
-    rep = compare_int8(fp32, graphs["int8"], LabelledClips(val.clips, val.targets_deg, val.source),
-                       len(calib.clips), cfg.threads)
-    report = {**asdict(rep), "rmse_increase_deg": rep.rmse_increase_deg,
-              "rmse_increase_pct": rep.rmse_increase_pct, "speedup": rep.speedup,
-              "tol_deg": cfg.int8_max_rmse_increase_deg, "tol_pct": cfg.int8_max_rmse_increase_pct,
-              "dense_bits": cfg.int8_dense_bits if isinstance(net, STLSTM) else 8,
-              "executed_ops": {"unrolled": executed_ops(graphs["int8"], cfg.threads)}}
+    rep = compare_int8(
+        fp32,
+        graphs["int8"],
+        LabelledClips(val.clips, val.targets_deg, val.source),
+        len(calib.clips),
+        cfg.threads,
+    )
+    report = {
+        **asdict(rep),
+        "rmse_increase_deg": rep.rmse_increase_deg,
+        "rmse_increase_pct": rep.rmse_increase_pct,
+        "speedup": rep.speedup,
+        "tol_deg": cfg.int8_max_rmse_increase_deg,
+        "tol_pct": cfg.int8_max_rmse_increase_pct,
+        "dense_bits": cfg.int8_dense_bits if isinstance(net, STLSTM) else 8,
+        "executed_ops": {"unrolled": executed_ops(graphs["int8"], cfg.threads)},
+    }
     if "int8_stream_head" in graphs:
         s8 = make_session(graphs["int8"], cfg.threads)
-        report["streaming"], hs8, ts8 = run_split(s8, head8, tail8, meta, cfg, data.drives, log,
-                                                  "int8 streaming split")
-        report["latency_ms"] = run_latency({"int8_unrolled": s8, "int8_stream_head": hs8,
-                                            "int8_stream_tail": ts8}, cfg, log)
+        report["streaming"], hs8, ts8 = run_split(
+            s8, head8, tail8, meta, cfg, data.drives, log, "int8 streaming split"
+        )
+        report["latency_ms"] = run_latency(
+            {"int8_unrolled": s8, "int8_stream_head": hs8, "int8_stream_tail": ts8}, cfg, log
+        )
         for part in ("stream_head", "stream_tail"):
             report["executed_ops"][part] = executed_ops(graphs[f"int8_{part}"], cfg.threads)
-    ok = (rep.rmse_increase_deg <= cfg.int8_max_rmse_increase_deg
-          and rep.rmse_increase_pct <= cfg.int8_max_rmse_increase_pct)
-    log(f"int8: val RMSE fp32 {rep.fp32_rmse_deg:.3f} deg -> int8 {rep.int8_rmse_deg:.3f} deg "
+    ok = (
+        rep.rmse_increase_deg <= cfg.int8_max_rmse_increase_deg
+        and rep.rmse_increase_pct <= cfg.int8_max_rmse_increase_pct
+    )
+    log(
+        f"int8: val RMSE fp32 {rep.fp32_rmse_deg:.3f} deg -> int8 {rep.int8_rmse_deg:.3f} deg "
         f"({rep.rmse_increase_deg:+.3f} deg, {rep.rmse_increase_pct:+.1f} %; tol "
         f"+{cfg.int8_max_rmse_increase_deg:g} deg and +{cfg.int8_max_rmse_increase_pct:g} %) on "
-        f"{rep.val_clips} clips of {val.source}; max |fp32 - int8| {rep.max_abs_diff_deg:.3f} deg")
-    log(f"int8: latency median {rep.fp32_latency_ms:.2f} ms -> {rep.int8_latency_ms:.2f} ms "
-        f"(x{rep.speedup:.2f} on this machine, unrolled)")
+        f"{rep.val_clips} clips of {val.source}; max |fp32 - int8| {rep.max_abs_diff_deg:.3f} deg"
+    )
+    log(
+        f"int8: latency median {rep.fp32_latency_ms:.2f} ms -> {rep.int8_latency_ms:.2f} ms "
+        f"(x{rep.speedup:.2f} on this machine, unrolled)"
+    )
     for part, ops in report["executed_ops"].items():
         log(f"int8: onnxruntime runs ({part}): {format_ops(ops)}")
     report["written"] = ok
@@ -357,8 +421,9 @@ def stage_and_verify(
     try:
         stage = Path(tempfile.mkdtemp(prefix=".stlstm-export-", dir=final_dir))
     except OSError as e:
-        raise ExportFailed(f"output folder {final_dir}: not writable ({e.strerror})",
-                           EXIT_BAD_INPUT) from None
+        raise ExportFailed(
+            f"output folder {final_dir}: not writable ({e.strerror})", EXIT_BAD_INPUT
+        ) from None
     staged = []
     try:
         for kind, graph, name in outputs:
@@ -370,11 +435,14 @@ def stage_and_verify(
                 verify_model(path)  # the unrolled one checks its two halves too
     except OSError as e:
         shutil.rmtree(stage, ignore_errors=True)
-        raise ExportFailed(f"output {final_dir}: cannot write ({e.strerror})", EXIT_BAD_INPUT) from None
+        raise ExportFailed(
+            f"output {final_dir}: cannot write ({e.strerror})", EXIT_BAD_INPUT
+        ) from None
     except (ContractError, ModelFileError) as e:
         shutil.rmtree(stage, ignore_errors=True)
-        raise ExportFailed(f"exported model fails verification: {e}; nothing written",
-                           EXIT_CHECK_FAILED) from None
+        raise ExportFailed(
+            f"exported model fails verification: {e}; nothing written", EXIT_CHECK_FAILED
+        ) from None
     return staged
 
 
@@ -389,14 +457,22 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
         check_no_collision(cfg.output, cfg.int8_output)
     net, meta, data = load_inputs(cfg)
     if cfg.stream and meta.model != "stlstm":
-        raise ExportFailed(f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}",
-                           EXIT_BAD_INPUT)
+        raise ExportFailed(
+            f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}", EXIT_BAD_INPUT
+        )
     stream = meta.model == "stlstm" if cfg.stream is None else cfg.stream
     sha = file_sha256(cfg.checkpoint)
-    rep = ExportReport(model=meta.model, preset=meta.preset, checkpoint=str(cfg.checkpoint),
-                       checkpoint_sha256=sha, checkpoint_metrics=dict(meta.metrics))
-    log(f"checkpoint {cfg.checkpoint}: {meta.model}/{meta.preset}, input {meta.height_px}x"
-        f"{meta.width_px}, clip {meta.clip_len}, epoch {meta.epoch}, sha256 {sha[:12]}")
+    rep = ExportReport(
+        model=meta.model,
+        preset=meta.preset,
+        checkpoint=str(cfg.checkpoint),
+        checkpoint_sha256=sha,
+        checkpoint_metrics=dict(meta.metrics),
+    )
+    log(
+        f"checkpoint {cfg.checkpoint}: {meta.model}/{meta.preset}, input {meta.height_px}x"
+        f"{meta.width_px}, clip {meta.clip_len}, epoch {meta.epoch}, sha256 {sha[:12]}"
+    )
     try:
         unrolled = build_graph(net)
         split = None  # (stream head, stream tail)
@@ -405,7 +481,9 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
                 raise ExportError(f"no streaming split for {type(net).__name__}")
             split = build_split(fold_stlstm(net))
     except (ExportError, onnx.checker.ValidationError) as e:
-        raise ExportFailed(f"cannot export {meta.model}/{meta.preset}: {e}", EXIT_BAD_INPUT) from None
+        raise ExportFailed(
+            f"cannot export {meta.model}/{meta.preset}: {e}", EXIT_BAD_INPUT
+        ) from None
     rep.op_types = sorted(op_types(unrolled))
     session = make_session(unrolled, cfg.threads)
     rep.parity = run_parity(net, session, meta, cfg, data, log)
@@ -425,18 +503,26 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
             f"int8 model not written: validation RMSE +{rep.int8['rmse_increase_deg']:.3f} deg "
             f"({rep.int8['rmse_increase_pct']:+.1f} %) > --int8-max-rmse-increase-deg "
             f"{cfg.int8_max_rmse_increase_deg:g} or -pct {cfg.int8_max_rmse_increase_pct:g} "
-            f"(fp32 files written)", EXIT_INT8_REFUSED)
+            f"(fp32 files written)",
+            EXIT_INT8_REFUSED,
+        )
     return rep
 
 
 def int8_outputs(
-    cfg: ExportConfig, meta: CheckpointMeta, sha: str, rep: ExportReport,
-    contract: ModelContract, int8: dict[str, onnx.ModelProto],
+    cfg: ExportConfig,
+    meta: CheckpointMeta,
+    sha: str,
+    rep: ExportReport,
+    contract: ModelContract,
+    int8: dict[str, onnx.ModelProto],
 ) -> list[tuple[str, onnx.ModelProto, str]]:
     """The INT8 files (kind, graph, name) with their contracts: the split first."""
     name = (cfg.int8_output or cfg.output.with_name(cfg.output.stem + ".int8.onnx")).name
-    extra = {"int8_val_rmse_deg": f"{rep.int8['int8_rmse_deg']:.4f}",
-             "fp32_val_rmse_deg": f"{rep.int8['fp32_rmse_deg']:.4f}"}
+    extra = {
+        "int8_val_rmse_deg": f"{rep.int8['int8_rmse_deg']:.4f}",
+        "fp32_val_rmse_deg": f"{rep.int8['fp32_rmse_deg']:.4f}",
+    }
     out = []
     head_name = tail_name = ""
     quant = QUANT_INT8
@@ -446,34 +532,56 @@ def int8_outputs(
         extra["stream_max_abs_diff_deg"] = f"{rep.int8['streaming']['max_abs_diff_deg']:.3g}"
         head_name, tail_name = stream_file_names(name)
         for kind, graph_kind, part_name in (
-                ("int8_stream_head", GRAPH_STREAM_HEAD, head_name),
-                ("int8_stream_tail", GRAPH_STREAM_TAIL, tail_name)):
-            write_contract(int8[kind], contract_from_meta(meta, sha, OPSET, graph_kind=graph_kind,
-                                                          quantization=quant, extra=extra))
+            ("int8_stream_head", GRAPH_STREAM_HEAD, head_name),
+            ("int8_stream_tail", GRAPH_STREAM_TAIL, tail_name),
+        ):
+            write_contract(
+                int8[kind],
+                contract_from_meta(
+                    meta, sha, OPSET, graph_kind=graph_kind, quantization=quant, extra=extra
+                ),
+            )
             out.append((kind, int8[kind], part_name))
-    write_contract(int8["int8"], with_changes(contract, quantization=quant, extra=extra,
-                                              stream_head_file=head_name,
-                                              stream_tail_file=tail_name))
+    write_contract(
+        int8["int8"],
+        with_changes(
+            contract,
+            quantization=quant,
+            extra=extra,
+            stream_head_file=head_name,
+            stream_tail_file=tail_name,
+        ),
+    )
     out.append(("int8", int8["int8"], name))
     return out
 
 
 def write_outputs(
-    cfg: ExportConfig, meta: CheckpointMeta, sha: str, rep: ExportReport,
-    unrolled: onnx.ModelProto, split: tuple[onnx.ModelProto, onnx.ModelProto] | None,
-    int8: dict[str, onnx.ModelProto] | None, log: Log,
+    cfg: ExportConfig,
+    meta: CheckpointMeta,
+    sha: str,
+    rep: ExportReport,
+    unrolled: onnx.ModelProto,
+    split: tuple[onnx.ModelProto, onnx.ModelProto] | None,
+    int8: dict[str, onnx.ModelProto] | None,
+    log: Log,
 ) -> None:
     extra = {"parity_max_abs_diff_deg": f"{rep.parity['max_abs_diff_deg']:.3g}"}
     if rep.streaming:
         extra["stream_max_abs_diff_deg"] = f"{rep.streaming['max_abs_diff_deg']:.3g}"
     head_name, tail_name = stream_file_names(cfg.output.name) if split is not None else ("", "")
-    contract = contract_from_meta(meta, sha, OPSET, stream_head_file=head_name,
-                                  stream_tail_file=tail_name, extra=extra)
+    contract = contract_from_meta(
+        meta, sha, OPSET, stream_head_file=head_name, stream_tail_file=tail_name, extra=extra
+    )
     outputs: list[tuple[str, onnx.ModelProto, str]] = []
     if split is not None:
-        for kind, graph, name in ((GRAPH_STREAM_HEAD, split[0], head_name),
-                                  (GRAPH_STREAM_TAIL, split[1], tail_name)):
-            write_contract(graph, contract_from_meta(meta, sha, OPSET, graph_kind=kind, extra=extra))
+        for kind, graph, name in (
+            (GRAPH_STREAM_HEAD, split[0], head_name),
+            (GRAPH_STREAM_TAIL, split[1], tail_name),
+        ):
+            write_contract(
+                graph, contract_from_meta(meta, sha, OPSET, graph_kind=kind, extra=extra)
+            )
             outputs.append((kind, graph, name))
     write_contract(unrolled, contract)
     outputs.append(("unrolled", unrolled, cfg.output.name))
@@ -487,7 +595,9 @@ def write_outputs(
         try:
             shutil.move(tmp_path, dest)  # a rename within the output folder
         except OSError as e:
-            raise ExportFailed(f"output {dest}: cannot write ({e.strerror})", EXIT_BAD_INPUT) from None
+            raise ExportFailed(
+                f"output {dest}: cannot write ({e.strerror})", EXIT_BAD_INPUT
+            ) from None
         rep.files[kind], rep.file_bytes[kind] = str(dest), dest.stat().st_size
         log(f"wrote {dest} ({rep.file_bytes[kind] / 1e6:.2f} MB, {kind})")
     shutil.rmtree(staged[0][1].parent, ignore_errors=True)
@@ -515,39 +625,75 @@ def _op_list(text: str) -> tuple[str, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1])
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     add_version(p)
     p.add_argument("checkpoint", type=Path, help="a stlstm checkpoint (stlstm-train's best.ckpt)")
     p.add_argument("-o", "--output", type=Path, required=True, help="MODEL.onnx to write")
-    p.add_argument("--data", help="data spec for real parity clips and INT8 calibration/validation "
-                   f"({ACCEPTED_FORMS})")
-    p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
-                   help="write the streaming split beside MODEL.onnx (default: ST-LSTM yes)")
-    p.add_argument("--int8", action="store_true",
-                   help="also write MODEL.int8.onnx, statically calibrated on --data (the "
-                   "ST-LSTM: integer kernels, with its streaming split MODEL.int8.stream_*.onnx; "
-                   "the CNNs: QDQ)")
+    p.add_argument(
+        "--data",
+        help=f"data spec for real parity clips and INT8 calibration/validation ({ACCEPTED_FORMS})",
+    )
+    p.add_argument(
+        "--stream",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="write the streaming split beside MODEL.onnx (default: ST-LSTM yes)",
+    )
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="also write MODEL.int8.onnx, statically calibrated on --data (the "
+        "ST-LSTM: integer kernels, with its streaming split MODEL.int8.stream_*.onnx; "
+        "the CNNs: QDQ)",
+    )
     p.add_argument("--int8-output", type=Path, help="INT8 file (default MODEL.int8.onnx)")
-    p.add_argument("--int8-max-rmse-increase-deg", type=float, default=0.25,
-                   help="write the INT8 model only if its val RMSE grows by at most this (0.25)")
-    p.add_argument("--int8-max-rmse-increase-pct", type=float, default=3.0,
-                   help="... and by at most this percentage of the fp32 val RMSE (3)")
+    p.add_argument(
+        "--int8-max-rmse-increase-deg",
+        type=float,
+        default=0.25,
+        help="write the INT8 model only if its val RMSE grows by at most this (0.25)",
+    )
+    p.add_argument(
+        "--int8-max-rmse-increase-pct",
+        type=float,
+        default=3.0,
+        help="... and by at most this percentage of the fp32 val RMSE (3)",
+    )
     p.add_argument("--int8-calib-clips", type=_positive_int, default=200)
     p.add_argument("--int8-val-clips", type=_positive_int, default=200)
-    p.add_argument("--int8-ops", type=_op_list, default=DEFAULT_OP_TYPES,
-                   help=f"QDQ (the CNNs): op types to quantize, comma-separated "
-                   f"({','.join(DEFAULT_OP_TYPES)})")
-    p.add_argument("--int8-dense-bits", type=int, choices=DENSE_BITS, default=8,
-                   help="the ST-LSTM's Dense weights: 8 (QGemm) or 4 (MatMulNBits, 4-bit blocks "
-                   "of 32, half the bytes read per frame; the accuracy gate still applies) (8)")
-    p.add_argument("--parity-clips", type=_positive_int, default=64,
-                   help=f"synthetic parity clips (at least {MIN_PARITY_CLIPS}; as many real ones "
-                   "with --data)")
+    p.add_argument(
+        "--int8-ops",
+        type=_op_list,
+        default=DEFAULT_OP_TYPES,
+        help=f"QDQ (the CNNs): op types to quantize, comma-separated "
+        f"({','.join(DEFAULT_OP_TYPES)})",
+    )
+    p.add_argument(
+        "--int8-dense-bits",
+        type=int,
+        choices=DENSE_BITS,
+        default=8,
+        help="the ST-LSTM's Dense weights: 8 (QGemm) or 4 (MatMulNBits, 4-bit blocks "
+        "of 32, half the bytes read per frame; the accuracy gate still applies) (8)",
+    )
+    p.add_argument(
+        "--parity-clips",
+        type=_positive_int,
+        default=64,
+        help=f"synthetic parity clips (at least {MIN_PARITY_CLIPS}; as many real ones with --data)",
+    )
     p.add_argument("--parity-tol-deg", type=float, default=1e-3)
-    p.add_argument("--stream-frames", type=_positive_int, default=120,
-                   help=f"frames per split-check sequence (at least {MIN_STREAM_FRAMES})")
+    p.add_argument(
+        "--stream-frames",
+        type=_positive_int,
+        default=120,
+        help=f"frames per split-check sequence (at least {MIN_STREAM_FRAMES})",
+    )
     p.add_argument("--stream-tol-deg", type=float, default=1e-4)
     p.add_argument("--expect-model", help="refuse a checkpoint of another model")
     p.add_argument("--expect-preset", help="refuse a checkpoint of another preset")

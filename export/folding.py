@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stlstm.models.stlstm import STLSTM, STLSTMConfig
+from ..models.stlstm import STLSTM, STLSTMConfig
 
 MIN_SCALE = 1e-12  # below this a BatchNorm scale counts as zero: b / s is not used
 MAX_PRE_SHIFT = 1e6
@@ -52,8 +52,13 @@ def bn_affine(bn: nn.BatchNorm2d) -> tuple[np.ndarray, np.ndarray]:
     return scale.numpy(), (beta - mean * scale).numpy()
 
 
-def shift_bias_map(weight: np.ndarray, shift: np.ndarray, height_px: int, width_px: int) -> np.ndarray:
-    """``W * b`` for a constant image of per-channel value ``shift``, zero-padded 'same': (O, H, W)."""
+def shift_bias_map(
+    weight: np.ndarray, shift: np.ndarray, height_px: int, width_px: int
+) -> np.ndarray:
+    """``W * b`` for a constant image of per-channel value ``shift``, zero-padded 'same'.
+
+    Returns (O, H, W).
+    """
     k = weight.shape[-1]
     img = torch.from_numpy(shift).double().view(1, -1, 1, 1).expand(1, -1, height_px, width_px)
     out = F.conv2d(img, torch.from_numpy(weight).double(), padding=k // 2)

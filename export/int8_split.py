@@ -47,11 +47,11 @@ import onnx
 import torch
 import torch.nn.functional as F
 
-from stlstm.export.folding import FoldedSTLSTM, shift_bias_map
-from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
-from stlstm.export.onnx_export import ExportError
-from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
-from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
+from ..runtime.model_file import STATE_OUTPUT_PREFIX
+from .folding import FoldedSTLSTM, shift_bias_map
+from .metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
+from .onnx_export import ExportError
+from .onnx_graph import FLOAT, UINT8, GraphBuilder
 
 MS_DOMAIN = "com.microsoft"
 CLIP_LEN = 3
@@ -114,32 +114,52 @@ def int8_cells(folded: FoldedSTLSTM) -> list[Int8Cell]:
         w_x = cell.w_x.astype(np.float64)
         cin = w_x.shape[1]
         if li == 0:  # raw frame q / 127.5: x / 127.5 - 1 = that - 1
-            full = cell.bias[:, None, None] - shift_bias_map(w_x, np.ones(cin), c.height_px,
-                                                             c.width_px)
+            full = cell.bias[:, None, None] - shift_bias_map(
+                w_x, np.ones(cin), c.height_px, c.width_px
+            )
         elif cell.bias_map is not None:
             full = cell.bias_map[0].astype(np.float64)
         else:
             shift = np.zeros(cin) if cell.in_shift is None else cell.in_shift.reshape(-1)
-            full = cell.bias[:, None, None] + shift_bias_map(w_x, shift.astype(np.float64),
-                                                             c.height_px, c.width_px)
+            full = cell.bias[:, None, None] + shift_bias_map(
+                w_x, shift.astype(np.float64), c.height_px, c.width_px
+            )
         bias = full[:, c.height_px // 2, c.width_px // 2]
-        out.append(Int8Cell(
-            filters=cell.filters, kernel=cell.kernel, w_x=cell.w_x,
-            w_h=np.ascontiguousarray(cell.w_xh[:, cin:]), bias=bias.astype(np.float32),
-            border=(full - bias[:, None, None]).astype(np.float32),
-            w_cif=cell.w_cif, w_co=cell.w_co))
+        out.append(
+            Int8Cell(
+                filters=cell.filters,
+                kernel=cell.kernel,
+                w_x=cell.w_x,
+                w_h=np.ascontiguousarray(cell.w_xh[:, cin:]),
+                bias=bias.astype(np.float32),
+                border=(full - bias[:, None, None]).astype(np.float32),
+                w_cif=cell.w_cif,
+                w_co=cell.w_co,
+            )
+        )
     return out
 
 
-def _conv(x: torch.Tensor, w: np.ndarray, b: np.ndarray | None = None, stride: int = 1,
-          pad: int | None = None) -> torch.Tensor:
+def _conv(
+    x: torch.Tensor,
+    w: np.ndarray,
+    b: np.ndarray | None = None,
+    stride: int = 1,
+    pad: int | None = None,
+) -> torch.Tensor:
     k = w.shape[-1]
-    return F.conv2d(x, torch.from_numpy(w), None if b is None else torch.from_numpy(b),
-                    stride=stride, padding=k // 2 if pad is None else pad)
+    return F.conv2d(
+        x,
+        torch.from_numpy(w),
+        None if b is None else torch.from_numpy(b),
+        stride=stride,
+        padding=k // 2 if pad is None else pad,
+    )
 
 
-def reference_tensors(folded: FoldedSTLSTM, cells: list[Int8Cell],
-                      clip: np.ndarray) -> dict[str, torch.Tensor]:
+def reference_tensors(
+    folded: FoldedSTLSTM, cells: list[Int8Cell], clip: np.ndarray
+) -> dict[str, torch.Tensor]:
     """Every tensor the integer graph quantises, in float (NCHW), for one clip (T, H, W, 3)
     uint8: names ``t{step}.l{layer}.{A,R1,peep,Q,R,P,ig,fc,c,pc,po,h}`` and ``z1, z2, bz, z3,
     z`` (the Conv3D shares and sums). Used to calibrate the ranges."""
@@ -161,8 +181,15 @@ def reference_tensors(folded: FoldedSTLSTM, cells: list[Int8Cell],
                 h_prev, c_prev = prev
                 r1 = out[k + "R1"] = _conv(h_prev, cell.w_h)
                 wcif = torch.from_numpy(cell.w_cif)
-                peep = torch.cat([wcif[0:1] * c_prev, wcif[1:2] * c_prev,
-                                  torch.zeros_like(c_prev), torch.zeros_like(c_prev)], dim=1)
+                peep = torch.cat(
+                    [
+                        wcif[0:1] * c_prev,
+                        wcif[1:2] * c_prev,
+                        torch.zeros_like(c_prev),
+                        torch.zeros_like(c_prev),
+                    ],
+                    dim=1,
+                )
                 out[k + "peep"] = peep
                 q = out[k + "Q"] = peep + border
                 r = out[k + "R"] = r1 + q
@@ -211,8 +238,9 @@ class Calibration:
         missing = [n for n in names if n not in self.ranges]
         if missing or not names:
             raise KeyError(f"no calibration range for tensor(s) {missing or names}")
-        return QParams.from_range(min(self.ranges[n][0] for n in names),
-                                  max(self.ranges[n][1] for n in names))
+        return QParams.from_range(
+            min(self.ranges[n][0] for n in names), max(self.ranges[n][1] for n in names)
+        )
 
 
 def calibrate(folded: FoldedSTLSTM, clips: Iterable[np.ndarray]) -> Calibration:
@@ -263,8 +291,16 @@ class QGraph:
     def const(self, value: np.ndarray, q: QParams, hint: str) -> QT:
         return QT(self.g.const(q.quantize(value), hint, np.uint8), q)
 
-    def conv(self, x: QT, w: np.ndarray, b: np.ndarray | None, y: QParams, hint: str,
-             stride: int = 1, pad: int | None = None) -> QT:
+    def conv(
+        self,
+        x: QT,
+        w: np.ndarray,
+        b: np.ndarray | None,
+        y: QParams,
+        hint: str,
+        stride: int = 1,
+        pad: int | None = None,
+    ) -> QT:
         """NHWC x (1, H, W, C) -> NHWC y: QLinearConv (per-output-channel int8 weights, int32
         bias) between the Transposes onnxruntime cancels."""
         k = w.shape[-1]
@@ -272,24 +308,39 @@ class QGraph:
         w_scale = np.maximum(np.abs(w).reshape(w.shape[0], -1).max(axis=1), 1e-12) / 127.0
         w_q = np.clip(np.round(w / w_scale[:, None, None, None]), -127, 127).astype(np.int8)
         g = self.g
-        inputs = [g.op("Transpose", [x.name], f"{hint}.nchw", perm=[0, 3, 1, 2]),
-                  self._scale(x.q.scale), self._zp(x.q.zero_point),
-                  g.const(w_q, f"{hint}.w", np.int8), g.const(w_scale.astype(np.float32),
-                                                             f"{hint}.w_scale"),
-                  g.const(np.zeros(w.shape[0], np.int8), f"{hint}.w_zp", np.int8),
-                  self._scale(y.scale), self._zp(y.zero_point)]
+        inputs = [
+            g.op("Transpose", [x.name], f"{hint}.nchw", perm=[0, 3, 1, 2]),
+            self._scale(x.q.scale),
+            self._zp(x.q.zero_point),
+            g.const(w_q, f"{hint}.w", np.int8),
+            g.const(w_scale.astype(np.float32), f"{hint}.w_scale"),
+            g.const(np.zeros(w.shape[0], np.int8), f"{hint}.w_zp", np.int8),
+            self._scale(y.scale),
+            self._zp(y.zero_point),
+        ]
         if b is not None:
-            inputs.append(g.const(np.round(b / (x.q.scale * w_scale)).astype(np.int32),
-                                  f"{hint}.b", np.int32))
-        out = g.op("QLinearConv", inputs, hint, kernel_shape=[k, k], pads=[pad] * 4,
-                   strides=[stride, stride])
+            inputs.append(
+                g.const(np.round(b / (x.q.scale * w_scale)).astype(np.int32), f"{hint}.b", np.int32)
+            )
+        out = g.op(
+            "QLinearConv",
+            inputs,
+            hint,
+            kernel_shape=[k, k],
+            pads=[pad] * 4,
+            strides=[stride, stride],
+        )
         return QT(g.op("Transpose", [out], f"{hint}.nhwc", perm=[0, 2, 3, 1]), y)
 
-    def binary(self, op: str, a: QT, b: QT, y: QParams, hint: str,
-               out: str | None = None) -> QT:
+    def binary(self, op: str, a: QT, b: QT, y: QParams, hint: str, out: str | None = None) -> QT:
         """QLinearAdd / QLinearMul (numpy broadcasting)."""
-        name = self.g.op(op, [*self._q(a), *self._q(b), self._scale(y.scale),
-                              self._zp(y.zero_point)], hint, domain=MS_DOMAIN, out=out)
+        name = self.g.op(
+            op,
+            [*self._q(a), *self._q(b), self._scale(y.scale), self._zp(y.zero_point)],
+            hint,
+            domain=MS_DOMAIN,
+            out=out,
+        )
         return QT(name, y)
 
     def add(self, a: QT, b: QT, y: QParams, hint: str, out: str | None = None) -> QT:
@@ -299,9 +350,12 @@ class QGraph:
         return self.binary("QLinearMul", a, b, y, hint, out)
 
     def sigmoid(self, a: QT, hint: str) -> QT:
-        name = self.g.op("QLinearSigmoid", [*self._q(a), self._scale(SIGMOID_Q.scale),
-                                            self._zp(SIGMOID_Q.zero_point)], hint,
-                         domain=MS_DOMAIN)
+        name = self.g.op(
+            "QLinearSigmoid",
+            [*self._q(a), self._scale(SIGMOID_Q.scale), self._zp(SIGMOID_Q.zero_point)],
+            hint,
+            domain=MS_DOMAIN,
+        )
         return QT(name, SIGMOID_Q)
 
     def tanh(self, a: QT, hint: str) -> QT:
@@ -409,8 +463,10 @@ class Int8Builder:
     def w_peep(self, li: int, gate: int) -> QT:
         """w_ci (gate 0), w_cf (gate 1) or w_co (gate 3) of layer li, (1, H*W*F)."""
         cell = self.cells[li - 1]
-        return self._const(f"l{li}.w_c{GATE_NAMES[gate]}",
-                           lambda: _nhwc_flat(cell.w_co[0] if gate == 3 else cell.w_cif[gate]))
+        return self._const(
+            f"l{li}.w_c{GATE_NAMES[gate]}",
+            lambda: _nhwc_flat(cell.w_co[0] if gate == 3 else cell.w_cif[gate]),
+        )
 
     def q(self, *names: str) -> QParams:
         return self.cal.qparams(*names)
@@ -440,15 +496,26 @@ class Int8Builder:
     def frame_conv(self, frame: str, hint: str) -> Gates:
         """Layer 1's W_x * frame + bias, per gate: the frame padded to 4 channels (zero)."""
         g, c = self.qg.g, self.c
-        zeros = g.cached("frame_zeros", lambda: g.const(
-            np.zeros((1, c.height_px, c.width_px, FRAME_CHANNELS - 3), np.uint8), "frame_zeros",
-            np.uint8))
+        zeros = g.cached(
+            "frame_zeros",
+            lambda: g.const(
+                np.zeros((1, c.height_px, c.width_px, FRAME_CHANNELS - 3), np.uint8),
+                "frame_zeros",
+                np.uint8,
+            ),
+        )
         x = QT(g.op("Concat", [frame, zeros], hint + ".frame4", axis=3), FRAME_Q)  # Pad: ~4x slower
         cell = self.cells[0]
-        w = np.concatenate([cell.w_x, np.zeros((cell.w_x.shape[0], FRAME_CHANNELS - 3,
-                                                *cell.w_x.shape[2:]), np.float32)], axis=1)
-        a = self.qg.conv(x, w, cell.bias, self.q(*(f"t{t}.l1.A" for t in range(1, CLIP_LEN + 1))),
-                         hint)
+        w = np.concatenate(
+            [
+                cell.w_x,
+                np.zeros((cell.w_x.shape[0], FRAME_CHANNELS - 3, *cell.w_x.shape[2:]), np.float32),
+            ],
+            axis=1,
+        )
+        a = self.qg.conv(
+            x, w, cell.bias, self.q(*(f"t{t}.l1.A" for t in range(1, CLIP_LEN + 1))), hint
+        )
         return self.gate_major(a, 1, hint)[0]
 
     def fused(self, t: int, li: int, h: QT) -> tuple[Gates | None, Gates | None]:
@@ -468,13 +535,15 @@ class Int8Builder:
             bs.append(np.zeros(cell.w_h.shape[0], np.float32))
             names.append(f"t{t + 1}.l{li}.R1")
         k = f"t{t}.l{li}.X"
-        y = self.qg.conv(self.nhwc(h, k + ".in"), np.concatenate(ws), np.concatenate(bs),
-                         self.q(*names), k)
+        y = self.qg.conv(
+            self.nhwc(h, k + ".in"), np.concatenate(ws), np.concatenate(bs), self.q(*names), k
+        )
         parts = self.gate_major(y, len(ws), k)
         return (parts[0] if above else None), (parts[-1] if later else None)
 
-    def recurrent(self, t: int, li: int, r1: Gates, c: QT,
-                  out: Sequence[str] | None = None) -> Gates:
+    def recurrent(
+        self, t: int, li: int, r1: Gates, c: QT, out: Sequence[str] | None = None
+    ) -> Gates:
         """Step t's state-only pre-activations R of layer li, per gate, from W_h * H and C of
         step t-1: W_h * H + [w_ci o C; w_cf o C; 0; 0] + border (the peepholes on i, f only)."""
         k, qg = f"t{t}.l{li}.", self.qg
@@ -490,8 +559,15 @@ class Int8Builder:
                 rs.append(qg.add(r1[gi], border[gi], self.q(k + "R"), hint, out=dst))
         return rs
 
-    def step(self, t: int, li: int, a: Gates, rec: Gates | None, c_prev: QT | None,
-             out_c: str | None = None) -> tuple[QT, QT]:
+    def step(
+        self,
+        t: int,
+        li: int,
+        a: Gates,
+        rec: Gates | None,
+        c_prev: QT | None,
+        out_c: str | None = None,
+    ) -> tuple[QT, QT]:
         """The cell of layer li at step t from its per-gate W_x * X + bias ``a``: (H, C), each
         (1, H*W*F). ``rec`` is R per gate and ``c_prev`` C_{t-1}, None at the zero state (where
         the border map is added instead)."""
@@ -502,8 +578,13 @@ class Int8Builder:
             return qg.add(a[gi], extra[gi], self.q(k + "P"), f"{k}P_{GATE_NAMES[gi]}")
 
         g_i, g_c, g_o = pre(0), pre(2), pre(3)
-        ig = qg.mul(qg.sigmoid(g_i, k + "i"), qg.tanh(g_c, k + "tanh_g"), self.q(k + "ig"),
-                    k + "ig", out=None if c_prev is not None else out_c)
+        ig = qg.mul(
+            qg.sigmoid(g_i, k + "i"),
+            qg.tanh(g_c, k + "tanh_g"),
+            self.q(k + "ig"),
+            k + "ig",
+            out=None if c_prev is not None else out_c,
+        )
         if c_prev is None:  # the zero state: no forget term, its gate is not computed
             c = ig
         else:
@@ -525,12 +606,21 @@ class Int8Builder:
         wide = max(o, CONV3D_CHANNELS)
         part = np.concatenate([part, np.zeros((wide - o, *part.shape[1:]), part.dtype)])
         bias = None if step != 2 else np.concatenate([b, np.zeros(wide - o, b.dtype)])
-        z = self.qg.conv(self.nhwc(h, f"{name}.in"), part, bias, self.q(name), name + ".wide",
-                         stride=stride, pad=0)
+        z = self.qg.conv(
+            self.nhwc(h, f"{name}.in"),
+            part,
+            bias,
+            self.q(name),
+            name + ".wide",
+            stride=stride,
+            pad=0,
+        )
         if wide == o:
             name_out = g.op("Identity", [z.name], name, out=out) if out is not None else z.name
             return QT(name_out, z.q)
-        consts = [self._int64(f"z_slice.{k}", v) for k, v in (("start", 0), ("end", o), ("axis", 3))]
+        consts = [
+            self._int64(f"z_slice.{k}", v) for k, v in (("start", 0), ("end", o), ("axis", 3))
+        ]
         return QT(g.op("Slice", [z.name, *consts], name, out=out), z.q)
 
     def dense(self, z: QT) -> str:
@@ -548,23 +638,49 @@ class Int8Builder:
         if self.dense_bits == 4:
             x = g.op("DequantizeLinear", self.qg._q(flat), "flat_f")
             packed, scales = pack_4bit(w, DENSE4_BLOCK)
-            d = g.op("MatMulNBits", [x, g.const(packed, "dense.w4", np.uint8),
-                                     g.const(scales, "dense.w4_scale"), "", "",
-                                     g.const(f.dense_b.astype(np.float32), "dense.b")],
-                     "dense", domain=MS_DOMAIN, K=w.shape[1], N=units, bits=4,
-                     block_size=DENSE4_BLOCK, accuracy_level=4)
+            d = g.op(
+                "MatMulNBits",
+                [
+                    x,
+                    g.const(packed, "dense.w4", np.uint8),
+                    g.const(scales, "dense.w4_scale"),
+                    "",
+                    "",
+                    g.const(f.dense_b.astype(np.float32), "dense.b"),
+                ],
+                "dense",
+                domain=MS_DOMAIN,
+                K=w.shape[1],
+                N=units,
+                bits=4,
+                block_size=DENSE4_BLOCK,
+                accuracy_level=4,
+            )
         else:
             w_scale = np.maximum(np.abs(w).max(axis=1), 1e-12) / 127.0
             w_q = np.clip(np.round(w / w_scale[:, None]), -127, 127).astype(np.int8)
             bias = np.round(f.dense_b / (z.q.scale * w_scale)).astype(np.int32)
-            d = g.op("QGemm", [*self.qg._q(flat), g.const(w_q, "dense.w", np.int8),
-                               g.const(w_scale.astype(np.float32), "dense.w_scale"),
-                               g.const(np.zeros(units, np.int8), "dense.w_zp", np.int8),
-                               g.const(bias, "dense.b", np.int32)],
-                     "dense", domain=MS_DOMAIN, transB=1)
+            d = g.op(
+                "QGemm",
+                [
+                    *self.qg._q(flat),
+                    g.const(w_q, "dense.w", np.int8),
+                    g.const(w_scale.astype(np.float32), "dense.w_scale"),
+                    g.const(np.zeros(units, np.int8), "dense.w_zp", np.int8),
+                    g.const(bias, "dense.b", np.int32),
+                ],
+                "dense",
+                domain=MS_DOMAIN,
+                transB=1,
+            )
         d = g.op("LeakyRelu", [d], "dense_act", alpha=float(self.c.leaky_slope))
-        return g.op("Gemm", [d, g.const(f.out_w, "out.w"), g.const(f.out_b, "out.b")], "out",
-                    transB=1, out=STEERING_OUTPUT)
+        return g.op(
+            "Gemm",
+            [d, g.const(f.out_w, "out.w"), g.const(f.out_b, "out.b")],
+            "out",
+            transB=1,
+            out=STEERING_OUTPUT,
+        )
 
     def build(self, doc: str) -> onnx.ModelProto:
         m = self.qg.g.build(doc)
@@ -584,8 +700,9 @@ def z_shape(folded: FoldedSTLSTM) -> list[int]:
 
 def _check(folded: FoldedSTLSTM) -> None:
     if folded.config.clip_len != CLIP_LEN:
-        raise ExportError(f"the INT8 ST-LSTM needs clip_len {CLIP_LEN}, found "
-                          f"{folded.config.clip_len}")
+        raise ExportError(
+            f"the INT8 ST-LSTM needs clip_len {CLIP_LEN}, found {folded.config.clip_len}"
+        )
 
 
 def _r_names(prefix: str, li: int) -> list[str]:
@@ -616,9 +733,14 @@ def int8_tail_state_names(layers: int) -> list[str]:
     return [n for li in range(1, layers + 1) for n in (*_r_names("a", li), f"a_c{li}")] + ["a_z"]
 
 
-def _column(b: Int8Builder, t: int, frame_a: Gates, recs: Sequence[Gates | None],
-            c_prevs: Sequence[QT | None], c_out: Sequence[str | None]
-            ) -> tuple[list[tuple[QT, Gates | None]], QT]:
+def _column(
+    b: Int8Builder,
+    t: int,
+    frame_a: Gates,
+    recs: Sequence[Gates | None],
+    c_prevs: Sequence[QT | None],
+    c_out: Sequence[str | None],
+) -> tuple[list[tuple[QT, Gates | None]], QT]:
     """Step t through every layer from layer 1's ``frame_a``: per layer (C, W_h * H for step
     t+1 or None), and the last layer's H."""
     out: list[tuple[QT, Gates | None]] = []
@@ -640,8 +762,9 @@ def _r1(col: list[tuple[QT, Gates | None]], li: int) -> tuple[Gates, QT]:
     return r1, c
 
 
-def build_int8_unrolled(folded: FoldedSTLSTM, cal: Calibration,
-                        dense_bits: int = 8) -> onnx.ModelProto:
+def build_int8_unrolled(
+    folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8
+) -> onnx.ModelProto:
     """clip_u8 (1, 3, H, W, 3) -> steering_deg: three steps from the zero state, the head."""
     _check(folded)
     c = folded.config
@@ -654,22 +777,21 @@ def build_int8_unrolled(folded: FoldedSTLSTM, cal: Calibration,
     last_h = []
     for t, frame in enumerate(frames, start=1):
         f = b.qg.reshape(QT(frame, FRAME_Q), [1, c.height_px, c.width_px, 3], f"t{t}.frame")
-        col, h = _column(b, t, b.frame_conv(f.name, f"t{t}.l1.A"), recs, c_prevs,
-                         [None] * c.layers)
+        col, h = _column(b, t, b.frame_conv(f.name, f"t{t}.l1.A"), recs, c_prevs, [None] * c.layers)
         if t < CLIP_LEN:
             recs = [b.recurrent(t + 1, li, *_r1(col, li)) for li in range(1, c.layers + 1)]
             c_prevs = [cc for cc, _ in col]
         last_h.append(h)
-    bz = b.qg.add(b.conv3d_part(1, last_h[0], "z1"), b.conv3d_part(2, last_h[1], "z2"),
-                  b.q("bz"), "bz")
+    bz = b.qg.add(
+        b.conv3d_part(1, last_h[0], "z1"), b.conv3d_part(2, last_h[1], "z2"), b.q("bz"), "bz"
+    )
     z = b.qg.add(bz, b.conv3d_part(3, last_h[2], "z3"), b.q("z"), "z")
     b.dense(z)
     g.output(STEERING_OUTPUT, FLOAT, [1, 1])
     return b.build(f"ST-LSTM {c.preset}, INT8 (integer kernels), unrolled over 3 steps")
 
 
-def build_int8_head(folded: FoldedSTLSTM, cal: Calibration,
-                    dense_bits: int = 8) -> onnx.ModelProto:
+def build_int8_head(folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8) -> onnx.ModelProto:
     """frame_u8 + b_r{l}{g}, b_c{l}, b_z -> steering_deg: step 3 of every layer, its Conv3D
     share plus b_z, the dense head."""
     _check(folded)
@@ -704,13 +826,16 @@ def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
     shapes = int8_state_shapes(folded)
     layers = range(1, c.layers + 1)
     frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
-    a_r: list[Gates | None] = [[QT(g.input(name, UINT8, shapes[name]), b.q(f"t2.l{li}.R"))
-                                for name in _r_names("a", li)] for li in layers]
+    a_r: list[Gates | None] = [
+        [QT(g.input(name, UINT8, shapes[name]), b.q(f"t2.l{li}.R")) for name in _r_names("a", li)]
+        for li in layers
+    ]
     a_c = [QT(g.input(f"a_c{li}", UINT8, shapes[f"a_c{li}"]), b.q(f"t1.l{li}.c")) for li in layers]
     a_z = QT(g.input("a_z", UINT8, shapes["a_z"]), b.q("z1"))
     a1 = b.frame_conv(frame, "l1.A")  # the same for both columns
-    col_a, h_a = _column(b, 1, a1, [None] * c.layers, [None] * c.layers,
-                         [f"{n}a_c{li}" for li in layers])
+    col_a, h_a = _column(
+        b, 1, a1, [None] * c.layers, [None] * c.layers, [f"{n}a_c{li}" for li in layers]
+    )
     col_b, h_b = _column(b, 2, a1, a_r, a_c, [f"{n}b_c{li}" for li in layers])
     for li in layers:
         b.recurrent(2, li, *_r1(col_a, li), out=[n + r for r in _r_names("a", li)])
@@ -722,12 +847,16 @@ def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
     return b.build(f"ST-LSTM {c.preset}, INT8 streaming tail (see stlstm.export.int8_split)")
 
 
-def build_int8(folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8
-               ) -> tuple[onnx.ModelProto, onnx.ModelProto, onnx.ModelProto]:
+def build_int8(
+    folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8
+) -> tuple[onnx.ModelProto, onnx.ModelProto, onnx.ModelProto]:
     """(unrolled, head, tail), each checked by onnx.checker (no contract yet); ``dense_bits``
     8 or 4 (see ``Int8Builder.dense``)."""
-    graphs = (build_int8_unrolled(folded, cal, dense_bits), build_int8_head(folded, cal, dense_bits),
-              build_int8_tail(folded, cal))
+    graphs = (
+        build_int8_unrolled(folded, cal, dense_bits),
+        build_int8_head(folded, cal, dense_bits),
+        build_int8_tail(folded, cal),
+    )
     for m in graphs:
         onnx.checker.check_model(m)
     return graphs

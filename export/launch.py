@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
-from stlstm.models.launch import Main, launch
+from ..models.launch import Main, launch
 
 
 def main(argv: list[str] | None = None) -> int:
     def load() -> Main:
-        from stlstm.export.cli import main as export_main
+        from .cli import main as export_main
+
         return export_main
+
     return launch("stlstm-export", load, argv)

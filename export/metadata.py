@@ -11,8 +11,8 @@ from typing import Any
 
 import onnx
 
-from stlstm.models.checkpoint import CheckpointMeta, convention_of
-from stlstm.runtime.core.contract import (
+from ..models.checkpoint import CheckpointMeta, convention_of
+from ..runtime.core.contract import (
     COLOR_ORDER,
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,

@@ -39,13 +39,13 @@ from numpy.typing import DTypeLike
 from onnx import version_converter
 from torch import nn
 
-from stlstm.export.folding import FoldedCell, FoldedSTLSTM, fold_stlstm
-from stlstm.export.metadata import CLIP_INPUT, STEERING_OUTPUT
-from stlstm.export.onnx_graph import FLOAT, IR_VERSION, OPSET, UINT8, GraphBuilder
-from stlstm.models.hotz import HotzCNN
-from stlstm.models.pilotnet import PilotNet
-from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.core.errors import StlstmError
+from ..models.hotz import HotzCNN
+from ..models.pilotnet import PilotNet
+from ..models.stlstm import STLSTM
+from ..runtime.core.errors import StlstmError
+from .folding import FoldedCell, FoldedSTLSTM, fold_stlstm
+from .metadata import CLIP_INPUT, STEERING_OUTPUT
+from .onnx_graph import FLOAT, IR_VERSION, OPSET, UINT8, GraphBuilder
 
 __all__ = ["OPSET", "ExportError", "build_graph", "build_stlstm_unrolled", "export_plain_cnn"]
 
@@ -82,7 +82,9 @@ def normalized_frame(g: GraphBuilder, frame: str) -> str:
 
 
 def _const(
-    g: GraphBuilder, value: np.ndarray | Sequence[float] | float, name: str,
+    g: GraphBuilder,
+    value: np.ndarray | Sequence[float] | float,
+    name: str,
     dtype: DTypeLike = np.float32,
 ) -> str:
     """A named initializer shared by every step of the graph."""
@@ -110,8 +112,12 @@ def _gates_to_state(
         sizes = _const(g, [1, 1, 1, 1], "split_1_1_1_1", np.int64)
         g_i, g_f, g_c, g_o = g.ops("Split", [gates, sizes], f"{tag}.g", 4, axis=0)
         i = g.op("Sigmoid", [g_i], f"{tag}.i")
-        write = g.op("Mul", [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")], f"{tag}.i_g",
-                     out=c_name if c_prev is None else None)
+        write = g.op(
+            "Mul",
+            [i, g.op("Tanh", [g_c], f"{tag}.tanh_gc")],
+            f"{tag}.i_g",
+            out=c_name if c_prev is None else None,
+        )
         if c_prev is None:
             c = write
         else:
@@ -136,8 +142,15 @@ def _gates_to_state(
     return h, c
 
 
-def _input_gates(g: GraphBuilder, cell: FoldedCell, x: str, tag: str, layer: str,
-                 h_prev: str | None, with_bias: bool) -> str:
+def _input_gates(
+    g: GraphBuilder,
+    cell: FoldedCell,
+    x: str,
+    tag: str,
+    layer: str,
+    h_prev: str | None,
+    with_bias: bool,
+) -> str:
     """W_x * X [+ W_h * H_{t-1}] [+ bias]: one Conv (over Concat(X, H) when ``h_prev`` is set)."""
     pad = cell.kernel // 2
     if cell.in_shift is not None:  # the BatchNorm below, as h + b / s (its scale is in w_x)
@@ -151,7 +164,9 @@ def _input_gates(g: GraphBuilder, cell: FoldedCell, x: str, tag: str, layer: str
         conv_in.append(_const(g, cell.bias, f"{layer}.bias"))
     gates = g.op("Conv", conv_in, f"{tag}.gates", kernel_shape=[cell.kernel] * 2, pads=[pad] * 4)
     if with_bias and cell.bias_map is not None:
-        gates = g.op("Add", [gates, _const(g, cell.bias_map, f"{layer}.bias_map")], f"{tag}.gates_b")
+        gates = g.op(
+            "Add", [gates, _const(g, cell.bias_map, f"{layer}.bias_map")], f"{tag}.gates_b"
+        )
     return gates
 
 
@@ -178,12 +193,19 @@ def convlstm_step(
     return _gates_to_state(g, cell, gates, c_prev, tag, layer, out)
 
 
-def recurrent_gates(g: GraphBuilder, cell: FoldedCell, h_prev: str, c_prev: str, tag: str,
-                    layer: str, out: str | None = None) -> str:
+def recurrent_gates(
+    g: GraphBuilder,
+    cell: FoldedCell,
+    h_prev: str,
+    c_prev: str,
+    tag: str,
+    layer: str,
+    out: str | None = None,
+) -> str:
     """The part of a step's pre-activations that depends on the state only:
     W_h * H_{t-1} + bias + [w_ci o C_{t-1}; w_cf o C_{t-1}; 0; 0], (1, 4F, H, W)."""
     pad = cell.kernel // 2
-    w_h = np.ascontiguousarray(cell.w_xh[:, cell.w_x.shape[1]:])
+    w_h = np.ascontiguousarray(cell.w_xh[:, cell.w_x.shape[1] :])
     conv_in = [h_prev, _const(g, w_h, f"{layer}.w_h")]
     if cell.bias_map is None:
         conv_in.append(_const(g, cell.bias, f"{layer}.bias"))
@@ -203,8 +225,9 @@ def recurrent_gates(g: GraphBuilder, cell: FoldedCell, h_prev: str, c_prev: str,
     return g.op("Reshape", [pre, shape], f"{tag}.rec_flat", out=out)
 
 
-def convlstm_step_pre(g: GraphBuilder, cell: FoldedCell, x: str, rec: str, c_prev: str,
-                      tag: str, layer: str) -> tuple[str, str]:
+def convlstm_step_pre(
+    g: GraphBuilder, cell: FoldedCell, x: str, rec: str, c_prev: str, tag: str, layer: str
+) -> tuple[str, str]:
     """One step from a precomputed ``recurrent_gates`` ``rec``: W_x * X + rec -> (H, C)."""
     gates = g.op("Add", [_input_gates(g, cell, x, tag, layer, None, False), rec], f"{tag}.pre")
     return _gates_to_state(g, cell, gates, c_prev, tag, layer, None, peephole_done=True)
@@ -221,7 +244,7 @@ def convlstm_column(
     """One time step through every layer: returns each layer's (H, C) (H raw, before its BN)."""
     out: list[tuple[str, str]] = []
     x = frame
-    for li, (cell, state) in enumerate(zip(folded.cells, states), start=1):
+    for li, (cell, state) in enumerate(zip(folded.cells, states, strict=False), start=1):
         names = out_names[li - 1] if out_names is not None else None
         h, c = convlstm_step(g, cell, x, state, f"{tag}.l{li}", f"l{li}", names)
         out.append((h, c))
@@ -230,28 +253,43 @@ def convlstm_column(
 
 
 def stlstm_head(g: GraphBuilder, folded: FoldedSTLSTM, ys: list[tuple[str, bool]]) -> str:
-    """Conv3D (+ pool) + dense head over the last layer's outputs [(tensor, is_raw_H)] -> steering_deg."""
+    """Conv3D (+ pool) + dense head over the last layer's outputs -> steering_deg.
+
+    ``ys``: [(tensor, is_raw_H)] per step.
+    """
     w, b, stride = folded.head_conv(tuple(raw for _, raw in ys))
     stack = g.op("Concat", [y for y, _ in ys], "y_stack", axis=1)  # (1, T*F, H, W)
     z = g.op(
-        "Conv", [stack, g.const(w, "conv3d.w"), g.const(b, "conv3d.b")], "conv3d",
-        kernel_shape=list(w.shape[2:]), strides=[stride, stride], pads=[0, 0, 0, 0],
+        "Conv",
+        [stack, g.const(w, "conv3d.w"), g.const(b, "conv3d.b")],
+        "conv3d",
+        kernel_shape=list(w.shape[2:]),
+        strides=[stride, stride],
+        pads=[0, 0, 0, 0],
     )  # (1, 3, (H-2)//pool, (W-2)//pool): the average pool is folded in
     return dense_head(g, folded, z)
 
 
 def dense_head(g: GraphBuilder, folded: FoldedSTLSTM, z: str) -> str:
-    """The Conv3D's (pooled) output (1, 3, H', W') -> Flatten, Dense, LeakyReLU, Dense -> steering_deg."""
+    """The Conv3D's (pooled) output (1, 3, H', W') -> Flatten, Dense, LeakyReLU, Dense.
+
+    Returns the name of the steering_deg output.
+    """
     c = folded.config
     z = g.op("Flatten", [z], "flat", axis=1)
     z = g.op(
-        "Gemm", [z, g.const(folded.dense_w, "dense.w"), g.const(folded.dense_b, "dense.b")],
-        "dense", transB=1,
+        "Gemm",
+        [z, g.const(folded.dense_w, "dense.w"), g.const(folded.dense_b, "dense.b")],
+        "dense",
+        transB=1,
     )
     z = g.op("LeakyRelu", [z], "dense_act", alpha=float(c.leaky_slope))
     return g.op(
-        "Gemm", [z, g.const(folded.out_w, "out.w"), g.const(folded.out_b, "out.b")],
-        "out", transB=1, out=STEERING_OUTPUT,
+        "Gemm",
+        [z, g.const(folded.out_w, "out.w"), g.const(folded.out_b, "out.b")],
+        "out",
+        transB=1,
+        out=STEERING_OUTPUT,
     )
 
 
@@ -292,11 +330,17 @@ def export_plain_cnn(net: HotzCNN | PilotNet) -> onnx.ModelProto:
         with warnings.catch_warnings(), _quiet_torch_onnx():
             warnings.simplefilter("ignore")  # torch.export's deprecation chatter, not ours
             program = torch.onnx.export(
-                net, (clip,), input_names=[CLIP_INPUT], output_names=[STEERING_OUTPUT],
-                opset_version=TORCH_EXPORT_OPSET, dynamo=True, external_data=False,
-                optimize=True, verbose=False,
+                net,
+                (clip,),
+                input_names=[CLIP_INPUT],
+                output_names=[STEERING_OUTPUT],
+                opset_version=TORCH_EXPORT_OPSET,
+                dynamo=True,
+                external_data=False,
+                optimize=True,
+                verbose=False,
             )
-    except Exception as e:  # noqa: BLE001 - torch.export raises many unrelated types
+    except Exception as e:
         raise ExportError(f"torch.onnx.export of {type(net).__name__}: {e}") from None
     if program is None:
         raise ExportError(f"torch.onnx.export of {type(net).__name__} returned no program")
@@ -320,7 +364,7 @@ def _quiet_torch_onnx() -> Iterator[None]:
         with contextlib.redirect_stdout(io.StringIO()):
             yield
     finally:
-        for lg, level in zip(loggers, levels):
+        for lg, level in zip(loggers, levels, strict=False):
             lg.setLevel(level)
 
 

@@ -84,7 +84,9 @@ class GraphBuilder:
     ) -> str:
         """Add one node with one output; returns its name (``out`` exactly, else from ``hint``)."""
         hint = hint or op_type.lower()
-        return self._node(op_type, inputs, hint, [out or self._unique(hint)], out is not None, attrs)[0]
+        return self._node(
+            op_type, inputs, hint, [out or self._unique(hint)], out is not None, attrs
+        )[0]
 
     def ops(
         self, op_type: str, inputs: Sequence[str], hint: str, n_out: int, **attrs: Any
@@ -94,7 +96,12 @@ class GraphBuilder:
         return self._node(op_type, inputs, hint, outs, False, attrs)
 
     def _node(
-        self, op_type: str, inputs: Sequence[str], hint: str, outs: list[str], exact: bool,
+        self,
+        op_type: str,
+        inputs: Sequence[str],
+        hint: str,
+        outs: list[str],
+        exact: bool,
         attrs: dict[str, Any],
     ) -> list[str]:
         if exact:

@@ -17,8 +17,8 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from stlstm.runtime.core.config import SessionConfig
-from stlstm.runtime.session import build_session
+from ..runtime.core.config import SessionConfig
+from ..runtime.session import build_session
 
 
 def export_session_config(threads: int = 2, **changes: Any) -> SessionConfig:
@@ -27,8 +27,9 @@ def export_session_config(threads: int = 2, **changes: Any) -> SessionConfig:
     return SessionConfig(intra_op_threads=threads, allow_spinning=True, **changes)
 
 
-def make_session(model: onnx.ModelProto | bytes | str, threads: int = 2,
-                 **changes: Any) -> ort.InferenceSession:
+def make_session(
+    model: onnx.ModelProto | bytes | str, threads: int = 2, **changes: Any
+) -> ort.InferenceSession:
     """A CPU session for a ModelProto, its serialized bytes or a file path."""
     src = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
     return build_session(src, export_session_config(threads, **changes))

@@ -15,13 +15,13 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from stlstm.export.metadata import CLIP_INPUT, STEERING_OUTPUT
-from stlstm.models.checkpoint import CheckpointMeta, geometry_of, val_fraction_of
-from stlstm.models.clips import clip_targets, read_clip, split_train_val
-from stlstm.runtime.core.preprocess import FrameGeometry, preprocess_frame
-from stlstm.runtime.data.base import Drive
-from stlstm.runtime.data.spec import load_drives
-from stlstm.runtime.data.synthetic import synthetic_drives
+from ..models.checkpoint import CheckpointMeta, geometry_of, val_fraction_of
+from ..models.clips import clip_targets, read_clip, split_train_val
+from ..runtime.core.preprocess import FrameGeometry, preprocess_frame
+from ..runtime.data.base import Drive
+from ..runtime.data.spec import load_drives
+from ..runtime.data.synthetic import synthetic_drives
+from .metadata import CLIP_INPUT, STEERING_OUTPUT
 
 MIN_PARITY_CLIPS = 50
 PARITY_SEED = 1234  # synthetic drive seed for the checks (not a training seed)
@@ -55,7 +55,9 @@ def drive_frames(drive: Drive, geometry: FrameGeometry, start: int, count: int) 
     return out
 
 
-def synthetic_clips(count: int, clip_len: int, geometry: FrameGeometry, seed: int = PARITY_SEED) -> np.ndarray:
+def synthetic_clips(
+    count: int, clip_len: int, geometry: FrameGeometry, seed: int = PARITY_SEED
+) -> np.ndarray:
     """``count`` clips (count, clip_len, h, w, 3) uint8: half patterns, half synthetic drive."""
     h, w = geometry.height_px, geometry.width_px
     n_pat = count // 2

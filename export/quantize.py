@@ -30,16 +30,27 @@ from onnxruntime.quantization import (
 )
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from stlstm.export.metadata import CLIP_INPUT
-from stlstm.export.ortutil import make_session, measure_latency
-from stlstm.export.parity import LabelledClips, ort_predict
-from stlstm.runtime.core.errors import StlstmError
+from ..runtime.core.errors import StlstmError
+from .metadata import CLIP_INPUT
+from .ortutil import make_session, measure_latency
+from .parity import LabelledClips, ort_predict
 
 DEFAULT_OP_TYPES = ("Conv", "Gemm", "MatMul")
 INT8_KERNELS = {
-    "QLinearConv", "QGemm", "QLinearMatMul", "MatMulInteger", "MatMulIntegerToFloat",
-    "ConvInteger", "DynamicQuantizeMatMul", "QLinearAdd", "QLinearMul", "QLinearSigmoid",
-    "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool", "MatMulNBits",
+    "QLinearConv",
+    "QGemm",
+    "QLinearMatMul",
+    "MatMulInteger",
+    "MatMulIntegerToFloat",
+    "ConvInteger",
+    "DynamicQuantizeMatMul",
+    "QLinearAdd",
+    "QLinearMul",
+    "QLinearSigmoid",
+    "QLinearLeakyRelu",
+    "QLinearConcat",
+    "QLinearAveragePool",
+    "MatMulNBits",
 }
 
 
@@ -98,8 +109,11 @@ def quantize_int8(
 
 def executed_ops(model: onnx.ModelProto, threads: int = 2) -> dict[str, int]:
     """Op types (and counts) of the graph onnxruntime actually runs after optimisation."""
-    return dict(collections.Counter(n.op_type for n in optimized_graph(model, threads).graph.node)
-                .most_common())
+    return dict(
+        collections.Counter(
+            n.op_type for n in optimized_graph(model, threads).graph.node
+        ).most_common()
+    )
 
 
 def optimized_graph(model: onnx.ModelProto, threads: int = 2) -> onnx.ModelProto:

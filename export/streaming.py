@@ -38,9 +38,13 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from stlstm.export.folding import FoldedSTLSTM
-from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
-from stlstm.export.onnx_export import (
+from ..runtime.core.contract import ContractError
+from ..runtime.core.errors import StlstmError
+from ..runtime.model_file import STATE_OUTPUT_PREFIX
+from ..runtime.runner import StreamingRunner
+from .folding import FoldedSTLSTM
+from .metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
+from .onnx_export import (
     ExportError,
     convlstm_column,
     convlstm_step_pre,
@@ -48,11 +52,7 @@ from stlstm.export.onnx_export import (
     normalized_frame,
     recurrent_gates,
 )
-from stlstm.export.onnx_graph import FLOAT, UINT8, GraphBuilder
-from stlstm.runtime.core.contract import ContractError
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
-from stlstm.runtime.runner import StreamingRunner
+from .onnx_graph import FLOAT, UINT8, GraphBuilder
 
 STREAM_CLIP_LEN = 3  # the split (two cached columns a, b) is defined for 3-step windows
 HEAD_SUFFIX = ".stream_head.onnx"
@@ -71,12 +71,12 @@ def stream_file_names(model_file_name: str) -> tuple[str, str]:
 
 def head_state_names(layers: int) -> list[str]:
     names = [f"b_{kind}{li}" for li in range(1, layers + 1) for kind in ("g", "c")]
-    return names + ["b_z"]
+    return [*names, "b_z"]
 
 
 def tail_state_names(layers: int) -> list[str]:
     names = [f"a_{kind}{li}" for li in range(1, layers + 1) for kind in ("h", "c")]
-    return names + ["a_z"]
+    return [*names, "a_z"]
 
 
 def _check_config(folded: FoldedSTLSTM) -> None:
@@ -102,16 +102,30 @@ def state_shapes(folded: FoldedSTLSTM) -> dict[str, list[int]]:
     return shapes
 
 
-def _conv3d_part(g: GraphBuilder, folded: FoldedSTLSTM, h: str, step: int, tag: str,
-                 with_bias: bool, out: str | None = None) -> str:
+def _conv3d_part(
+    g: GraphBuilder,
+    folded: FoldedSTLSTM,
+    h: str,
+    step: int,
+    tag: str,
+    with_bias: bool,
+    out: str | None = None,
+) -> str:
     """Step ``step``'s (0-based) share of the Conv3D (+ pool): its 2-D conv over the raw H of
     the last layer (that step's BatchNorm folded in), (1, 3, H', W'); the bias once."""
     w, b, stride = folded.head_conv((True,) * STREAM_CLIP_LEN)
     nf = folded.config.filters
     part = np.ascontiguousarray(w[:, step * nf : (step + 1) * nf])
     inputs = [h, g.const(part, f"conv3d.w{step}")] + ([g.const(b, "conv3d.b")] if with_bias else [])
-    return g.op("Conv", inputs, tag, kernel_shape=list(w.shape[2:]), strides=[stride, stride],
-                pads=[0, 0, 0, 0], out=out)
+    return g.op(
+        "Conv",
+        inputs,
+        tag,
+        kernel_shape=list(w.shape[2:]),
+        strides=[stride, stride],
+        pads=[0, 0, 0, 0],
+        out=out,
+    )
 
 
 def build_stream_head(folded: FoldedSTLSTM) -> onnx.ModelProto:
@@ -144,13 +158,15 @@ def build_stream_tail(folded: FoldedSTLSTM) -> onnx.ModelProto:
     x = normalized_frame(g, frame)
     n = STATE_OUTPUT_PREFIX
     layers = range(1, c.layers + 1)
-    col_a = convlstm_column(g, folded, x, [None] * c.layers, "a1",
-                            [(f"{n}a_h{li}", f"{n}a_c{li}") for li in layers])
+    col_a = convlstm_column(
+        g, folded, x, [None] * c.layers, "a1", [(f"{n}a_h{li}", f"{n}a_c{li}") for li in layers]
+    )
     _conv3d_part(g, folded, col_a[-1][0], 0, "conv3d_a1", False, out=f"{n}a_z")
     states = [(s[f"a_h{li}"], s[f"a_c{li}"]) for li in layers]
-    col_b = convlstm_column(g, folded, x, states, "b2",
-                            [(f"b2.h{li}", f"{n}b_c{li}") for li in layers])
-    for li, (cell, (h, c_b)) in enumerate(zip(folded.cells, col_b), start=1):
+    col_b = convlstm_column(
+        g, folded, x, states, "b2", [(f"b2.h{li}", f"{n}b_c{li}") for li in layers]
+    )
+    for li, (cell, (h, c_b)) in enumerate(zip(folded.cells, col_b, strict=False), start=1):
         recurrent_gates(g, cell, h, c_b, f"b3.l{li}", f"l{li}", out=f"{n}b_g{li}")
     z2 = _conv3d_part(g, folded, col_b[-1][0], 1, "conv3d_b2", True)
     g.op("Add", [s["a_z"], z2], "b_z", out=f"{n}b_z")
@@ -178,8 +194,9 @@ class SplitCheck:
     max_abs_diff_deg: float
 
 
-def split_runner(head: ort.InferenceSession, tail: ort.InferenceSession,
-                 clip_len: int = STREAM_CLIP_LEN) -> StreamingRunner:
+def split_runner(
+    head: ort.InferenceSession, tail: ort.InferenceSession, clip_len: int = STREAM_CLIP_LEN
+) -> StreamingRunner:
     """The runtime's streaming runner over the exporter's two sessions; raises
     StreamCheckError when they do not follow the state protocol."""
     try:

@@ -16,8 +16,7 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import TensorProto
 
-from stlstm.export.metadata import CLIP_INPUT, FRAME_INPUT, QUANTIZATIONS, read_contract
-from stlstm.runtime.core.contract import (
+from ..runtime.core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     GRAPH_UNROLLED,
@@ -27,9 +26,10 @@ from stlstm.runtime.core.contract import (
     ModelContract,
     check_same_model,
 )
-from stlstm.runtime.model_file import STATE_DTYPES as RUNTIME_STATE_DTYPES
-from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX
-from stlstm.runtime.session import ModelFileError
+from ..runtime.model_file import STATE_DTYPES as RUNTIME_STATE_DTYPES
+from ..runtime.model_file import STATE_OUTPUT_PREFIX
+from ..runtime.session import ModelFileError
+from .metadata import CLIP_INPUT, FRAME_INPUT, QUANTIZATIONS, read_contract
 
 # The runtime's state dtypes ("tensor(float)" ...) as onnx names them ("float" ...).
 STATE_DTYPES = tuple(t.removeprefix("tensor(").removesuffix(")") for t in RUNTIME_STATE_DTYPES)
@@ -41,8 +41,9 @@ def _load(path: Path) -> onnx.ModelProto:
     try:
         model = onnx.load(str(path))
     except (DecodeError, OSError, ValueError, RuntimeError) as e:
-        raise ModelFileError(f"{path}: not a readable ONNX model (truncated or corrupt: "
-                             f"{type(e).__name__})") from None
+        raise ModelFileError(
+            f"{path}: not a readable ONNX model (truncated or corrupt: {type(e).__name__})"
+        ) from None
     if not model.HasField("graph") or not model.graph.node:
         raise ModelFileError(f"{path}: not an ONNX model (no graph; truncated or corrupt?)")
     try:
@@ -85,53 +86,68 @@ def _check_common(src: str, model: onnx.ModelProto, c: ModelContract) -> None:
 def _check_unrolled(src: str, model: onnx.ModelProto, c: ModelContract) -> None:
     g = model.graph
     if c.input_layout != INPUT_LAYOUT_CLIP or c.input_name != CLIP_INPUT:
-        raise ContractError(f"{src}: unrolled graph needs input {CLIP_INPUT!r} ({INPUT_LAYOUT_CLIP}),"
-                            f" contract says {c.input_name!r} ({c.input_layout})")
+        raise ContractError(
+            f"{src}: unrolled graph needs input {CLIP_INPUT!r} ({INPUT_LAYOUT_CLIP}),"
+            f" contract says {c.input_name!r} ({c.input_layout})"
+        )
     if [i.name for i in g.input] != [c.input_name]:
-        raise ContractError(f"{src}: graph inputs {[i.name for i in g.input]}, contract says "
-                            f"[{c.input_name!r}]")
-    _expect(src, "input", g.input[0], "uint8",
-            [1, c.clip_len, c.input_height_px, c.input_width_px, 3])
+        raise ContractError(
+            f"{src}: graph inputs {[i.name for i in g.input]}, contract says [{c.input_name!r}]"
+        )
+    _expect(
+        src, "input", g.input[0], "uint8", [1, c.clip_len, c.input_height_px, c.input_width_px, 3]
+    )
     if [o.name for o in g.output] != [c.output_name]:
-        raise ContractError(f"{src}: graph outputs {[o.name for o in g.output]}, contract says "
-                            f"[{c.output_name!r}]")
+        raise ContractError(
+            f"{src}: graph outputs {[o.name for o in g.output]}, contract says [{c.output_name!r}]"
+        )
     _expect(src, "output", g.output[0], "float", [1, 1])
 
 
-def _check_stream(src: str, model: onnx.ModelProto, c: ModelContract
-                  ) -> dict[str, tuple[list[int | str], str]]:
+def _check_stream(
+    src: str, model: onnx.ModelProto, c: ModelContract
+) -> dict[str, tuple[list[int | str], str]]:
     """Checks one half of a split; returns its state inputs {name: shape}."""
     g = model.graph
     if c.input_layout != INPUT_LAYOUT_FRAME or c.input_name != FRAME_INPUT:
-        raise ContractError(f"{src}: streaming graph needs input {FRAME_INPUT!r} "
-                            f"({INPUT_LAYOUT_FRAME}), contract says {c.input_name!r} "
-                            f"({c.input_layout})")
+        raise ContractError(
+            f"{src}: streaming graph needs input {FRAME_INPUT!r} "
+            f"({INPUT_LAYOUT_FRAME}), contract says {c.input_name!r} "
+            f"({c.input_layout})"
+        )
     inputs = {i.name: i for i in g.input}
     if c.input_name not in inputs:
-        raise ContractError(f"{src}: contract input {c.input_name!r} is not a graph input "
-                            f"(found {sorted(inputs)})")
-    _expect(src, "input", inputs.pop(c.input_name), "uint8",
-            [1, c.input_height_px, c.input_width_px, 3])
+        raise ContractError(
+            f"{src}: contract input {c.input_name!r} is not a graph input (found {sorted(inputs)})"
+        )
+    _expect(
+        src, "input", inputs.pop(c.input_name), "uint8", [1, c.input_height_px, c.input_width_px, 3]
+    )
     states = {}
     for name, vi in inputs.items():
         shape = _shape(vi)
         if _dtype(vi) not in STATE_DTYPES or not all(isinstance(d, int) and d > 0 for d in shape):
-            raise ContractError(f"{src}: state input {name!r} must be static float32 or uint8, "
-                                f"found {_dtype(vi)} {shape}")
+            raise ContractError(
+                f"{src}: state input {name!r} must be static float32 or uint8, "
+                f"found {_dtype(vi)} {shape}"
+            )
         states[name] = (shape, _dtype(vi))
     outputs = {o.name: o for o in g.output}
     if c.graph_kind == GRAPH_STREAM_HEAD:
         if c.output_name not in outputs:
-            raise ContractError(f"{src}: contract output {c.output_name!r} is not a graph output "
-                                f"(found {sorted(outputs)})")
+            raise ContractError(
+                f"{src}: contract output {c.output_name!r} is not a graph output "
+                f"(found {sorted(outputs)})"
+            )
         _expect(src, "output", outputs[c.output_name], "float", [1, 1])
     else:
         for name, vi in outputs.items():
             if not name.startswith(STATE_OUTPUT_PREFIX):
                 raise ContractError(f"{src}: tail output {name!r} is not next_<state>")
             if _dtype(vi) not in STATE_DTYPES:
-                raise ContractError(f"{src}: tail output {name!r} is {_dtype(vi)}, expected "
-                                    "float or uint8")
+                raise ContractError(
+                    f"{src}: tail output {name!r} is {_dtype(vi)}, expected float or uint8"
+                )
     return states
 
 
@@ -140,8 +156,9 @@ def _verify_file(path: Path, kind: str | None) -> tuple[onnx.ModelProto, ModelCo
     contract = read_contract(model, str(path))
     src = str(path)
     if kind is not None and contract.graph_kind != kind:
-        raise ContractError(f"{src}: contract graph_kind is {contract.graph_kind!r}, "
-                            f"expected {kind!r}")
+        raise ContractError(
+            f"{src}: contract graph_kind is {contract.graph_kind!r}, expected {kind!r}"
+        )
     _check_common(src, model, contract)
     states: dict = {}
     if contract.graph_kind == GRAPH_UNROLLED:
@@ -165,14 +182,18 @@ def verify_model(path: str | Path, follow_split: bool = True) -> ModelContract:
         return contract
     if not (contract.stream_head_file and contract.stream_tail_file):
         raise ContractError(f"{path}: contract names only one half of the streaming split")
-    _, head_c, head_states = _verify_file(path.parent / contract.stream_head_file, GRAPH_STREAM_HEAD)
+    _, head_c, head_states = _verify_file(
+        path.parent / contract.stream_head_file, GRAPH_STREAM_HEAD
+    )
     tail, tail_c, tail_states = _verify_file(
         path.parent / contract.stream_tail_file, GRAPH_STREAM_TAIL
     )
     for part, pc in ((contract.stream_head_file, head_c), (contract.stream_tail_file, tail_c)):
         check_same_model(contract, pc, str(path.parent / part))
     states = {**head_states, **tail_states}
-    produced = {o.name[len(STATE_OUTPUT_PREFIX):]: (_shape(o), _dtype(o)) for o in tail.graph.output}
+    produced = {
+        o.name[len(STATE_OUTPUT_PREFIX) :]: (_shape(o), _dtype(o)) for o in tail.graph.output
+    }
     if set(produced) != set(states):
         raise ContractError(
             f"{path.parent / contract.stream_tail_file}: tail produces next_ for "
@@ -180,7 +201,9 @@ def verify_model(path: str | Path, follow_split: bool = True) -> ModelContract:
         )
     for name, spec in states.items():
         if produced[name] != spec:
-            raise ContractError(f"{path.parent / contract.stream_tail_file}: next_{name} is "
-                                f"{produced[name][1]} {produced[name][0]}, state input {name!r} "
-                                f"is {spec[1]} {spec[0]}")
+            raise ContractError(
+                f"{path.parent / contract.stream_tail_file}: next_{name} is "
+                f"{produced[name][1]} {produced[name][0]}, state input {name!r} "
+                f"is {spec[1]} {spec[0]}"
+            )
     return contract

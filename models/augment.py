@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from stlstm.models.clips import gap_after
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.data.base import ClipRef, Drive
+from ..runtime.core.errors import StlstmError
+from ..runtime.data.base import ClipRef, Drive
+from .clips import gap_after
 
 
 class AugmentError(StlstmError, ValueError):
@@ -56,8 +56,9 @@ class AugmentConfig:
 
     @property
     def active(self) -> bool:
-        return bool(self.brightness or self.contrast or self.saturation or self.shift_px
-                    or self.flip)
+        return bool(
+            self.brightness or self.contrast or self.saturation or self.shift_px or self.flip
+        )
 
 
 def _uniform(gen: torch.Generator, n: int, amount: float) -> torch.Tensor:
@@ -89,8 +90,9 @@ def _shift(clips: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
     return torch.gather(clips, 3, index)
 
 
-def augment_batch(clips: torch.Tensor, targets: torch.Tensor, cfg: AugmentConfig,
-                  gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def augment_batch(
+    clips: torch.Tensor, targets: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A randomly changed copy of a training batch: (B, T, H, W, 3) uint8, (B, 1) float32."""
     if not cfg.active:
         return clips, targets

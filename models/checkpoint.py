@@ -19,11 +19,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from stlstm.models.registry import UnknownModelError, build_model, model_spec
-from stlstm.runtime.core.angle import AngleConvention, AngleError
-from stlstm.runtime.core.contract import RESIZE_INTERPS
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.core.preprocess import FrameGeometry
+from ..runtime.core.angle import AngleConvention, AngleError
+from ..runtime.core.contract import RESIZE_INTERPS
+from ..runtime.core.errors import StlstmError
+from ..runtime.core.preprocess import FrameGeometry
+from .registry import UnknownModelError, build_model, model_spec
 
 FORMAT = "stlstm-checkpoint/1"
 DEFAULT_VAL_FRACTION = 0.2  # stlstm-train's, also for a checkpoint that does not record its own
@@ -84,8 +84,11 @@ def convention_of(meta: CheckpointMeta, source: str) -> AngleConvention:
     try:
         return meta.steering_convention.check(source)
     except AngleError as exc:
-        hint = (" (trained before the angle convention: retrain it with stlstm-train)"
-                if not meta.steering_quantity else "")
+        hint = (
+            " (trained before the angle convention: retrain it with stlstm-train)"
+            if not meta.steering_quantity
+            else ""
+        )
         raise CheckpointError(f"{exc}{hint}") from None
 
 
@@ -137,15 +140,19 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[CheckpointMeta, dict[str, 
         raise CheckpointError(f"{path}: not a stlstm checkpoint ({first})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise CheckpointError(f"{path}: not a stlstm checkpoint (format {found!r}, expected {FORMAT!r})")
+        raise CheckpointError(
+            f"{path}: not a stlstm checkpoint (format {found!r}, expected {FORMAT!r})"
+        )
     try:
         raw = json.loads(payload["meta"])
         meta = CheckpointMeta(**raw)
     except (KeyError, TypeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: checkpoint header unreadable ({e})") from None
     if meta.resize_interp not in RESIZE_INTERPS:  # preprocessing would fail on it, later
-        raise CheckpointError(f"{path}: header resize_interp {meta.resize_interp!r}, expected "
-                              f"one of {', '.join(RESIZE_INTERPS)}")
+        raise CheckpointError(
+            f"{path}: header resize_interp {meta.resize_interp!r}, expected "
+            f"one of {', '.join(RESIZE_INTERPS)}"
+        )
     return meta, payload
 
 
@@ -183,13 +190,19 @@ def load_checkpoint(
         detail = "; ".join(lines[:2]) if len(lines) > 1 else (lines[0] if lines else repr(e))
         if len(detail) > 300:
             detail = detail[:300] + "..."
-        raise CheckpointError(f"{path}: weights do not fit {meta.model}/{meta.preset} "
-                              f"({detail})") from None
-    bad = [name for name, t in net.state_dict().items()
-           if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        raise CheckpointError(
+            f"{path}: weights do not fit {meta.model}/{meta.preset} ({detail})"
+        ) from None
+    bad = [
+        name
+        for name, t in net.state_dict().items()
+        if t.is_floating_point() and not bool(torch.isfinite(t).all())
+    ]
     if bad:
-        raise CheckpointError(f"{path}: weights not finite (NaN or inf) in {len(bad)} "
-                              f"tensor(s), first {bad[0]!r}: a diverged training?")
+        raise CheckpointError(
+            f"{path}: weights not finite (NaN or inf) in {len(bad)} "
+            f"tensor(s), first {bad[0]!r}: a diverged training?"
+        )
     return net, meta, payload
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stlstm.runtime.data.base import ClipRef, DataError, Drive
+from ..runtime.data.base import ClipRef, DataError, Drive
 
 GAP_FACTOR = 2.5
 
@@ -90,7 +90,7 @@ def split_train_val(
 def read_clip(
     drives: list[Drive], ref: ClipRef, clip_len: int, out: np.ndarray | None = None
 ) -> np.ndarray:
-    """Frames ``ref.end - clip_len + 1 .. ref.end`` of drive ``ref.drive``: (clip_len, H, W, 3) uint8.
+    """Frames ``ref.end - clip_len + 1 .. ref.end`` of ``ref.drive``: (clip_len, H, W, 3) uint8.
 
     ``out``, when given, is a preallocated array of that shape written in place. Raises DataError
     for a clip outside its drive or a frame of the wrong shape.
@@ -98,15 +98,19 @@ def read_clip(
     d = drives[ref.drive]
     start = ref.end - clip_len + 1
     if start < 0 or ref.end >= len(d):
-        raise DataError(f"{d.name}: clip ending at {ref.end} (len {clip_len}) outside [0, {len(d)})")
+        raise DataError(
+            f"{d.name}: clip ending at {ref.end} (len {clip_len}) outside [0, {len(d)})"
+        )
     shape = (clip_len, d.frame_height_px, d.frame_width_px, 3)
     if out is None:
         out = np.empty(shape, np.uint8)
     for t in range(clip_len):
         frame = d.read_frame(start + t)
         if frame.shape != shape[1:]:
-            raise DataError(f"{d.source or d.name}: frame {start + t}: expected shape "
-                            f"{shape[1:]}, found {frame.shape}")
+            raise DataError(
+                f"{d.source or d.name}: frame {start + t}: expected shape "
+                f"{shape[1:]}, found {frame.shape}"
+            )
         out[t] = frame
     return out
 

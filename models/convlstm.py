@@ -43,7 +43,7 @@ class ConvLSTMCell(nn.Module):
 
     @property
     def bias_x(self) -> torch.Tensor:
-        """The input convolution's bias (4F,), gate order i, f, c, o (the recurrent one has none)."""
+        """The input convolution's bias (4F,), gates i, f, c, o (the recurrent one has none)."""
         bias = self.conv_x.bias
         if bias is None:
             raise TypeError("ConvLSTMCell.conv_x has no bias")

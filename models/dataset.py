@@ -31,9 +31,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from stlstm.models.clips import read_clip
-from stlstm.runtime.core.preprocess import FrameError, FrameGeometry, preprocess_frame
-from stlstm.runtime.data.base import ClipRef, DataError, Drive
+from ..runtime.core.preprocess import FrameError, FrameGeometry, preprocess_frame
+from ..runtime.data.base import ClipRef, DataError, Drive
+from .clips import read_clip
 
 # Every model trains and is evaluated on the targets of clips of this many frames (the ST-LSTM's
 # window), so the models' validation sets, and stlstm-eval's rows, are the same clips.
@@ -143,13 +143,16 @@ class ClipDataset(Dataset):
         targets = self.targets_deg[idx].reshape(-1, 1)
         return torch.from_numpy(clips), torch.from_numpy(np.ascontiguousarray(targets))
 
-    def __getitems__(self, indices: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def __getitems__(
+        self, indices: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A DataLoader batch: ``batch(indices)`` and the indices (int64)."""
         clips, targets = self.batch(indices)
         return clips, targets, torch.as_tensor(np.asarray(indices, dtype=np.int64))
 
-    def warm(self, progress: Callable[[int], object] | None = None,
-             indices: Sequence[int] | None = None) -> None:
+    def warm(
+        self, progress: Callable[[int], object] | None = None, indices: Sequence[int] | None = None
+    ) -> None:
         """Read and preprocess every frame the clips (``indices``, default all) need, each once,
         in time order. ``progress(n)`` is called after each clip (for a progress bar). A no-op
         without ``cache``."""
@@ -198,4 +201,5 @@ def check_cache_fits(datasets: Sequence[ClipDataset], processes: int, available_
             f"caching the preprocessed frames in memory would take {need / 1e9:.1f} GB on this "
             f"machine ({processes} process(es)), more than {CACHE_MEMORY_SHARE:.0%} of the "
             f"{available_bytes / 1e9:.1f} GB available: pass --workers N to stream them from "
-            "the files")
+            "the files"
+        )

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.models.clips import clip_refs, gap_after, split_train_val
-from stlstm.runtime.core.angle import AngleError
-from stlstm.runtime.core.cliargs import add_version
-from stlstm.runtime.data.base import DataError, Drive, label_convention
-from stlstm.runtime.data.spec import load_drives, parse_data_spec
+from ..runtime.core.angle import AngleError
+from ..runtime.core.cliargs import add_version
+from ..runtime.data.base import DataError, Drive, label_convention
+from ..runtime.data.spec import load_drives, parse_data_spec
+from .clips import clip_refs, gap_after, split_train_val
 
 PROG = "stlstm-data"
 CLIP_LEN = 3  # the clips every model trains on (models.dataset.TARGET_CLIP_LEN)
@@ -99,15 +99,26 @@ def _drive_figures(drive: Drive) -> DriveFigures:
     duration = float(t[-1] - t[0]) * 1e-9 + (1.0 / drive.rate_hz if drive.rate_hz > 0 else 0.0)
     y = drive.steering_deg.astype(np.float64)
     return DriveFigures(
-        name=drive.name, source=drive.source, frames=len(drive), duration_s=duration,
-        rate_hz=float(drive.rate_hz), image_width_px=drive.frame_width_px,
-        image_height_px=drive.frame_height_px, time_gaps=int(gap_after(drive).sum()),
-        label_min_deg=float(y.min()), label_mean_deg=float(y.mean()),
-        label_max_deg=float(y.max()))
+        name=drive.name,
+        source=drive.source,
+        frames=len(drive),
+        duration_s=duration,
+        rate_hz=float(drive.rate_hz),
+        image_width_px=drive.frame_width_px,
+        image_height_px=drive.frame_height_px,
+        time_gaps=int(gap_after(drive).sum()),
+        label_min_deg=float(y.min()),
+        label_mean_deg=float(y.mean()),
+        label_max_deg=float(y.max()),
+    )
 
 
-def describe(drives: list[Drive], spec: str, val_fraction: float = DEFAULT_VAL_FRACTION,
-             near_zero_deg: float = DEFAULT_NEAR_ZERO_DEG) -> DataFigures:
+def describe(
+    drives: list[Drive],
+    spec: str,
+    val_fraction: float = DEFAULT_VAL_FRACTION,
+    near_zero_deg: float = DEFAULT_NEAR_ZERO_DEG,
+) -> DataFigures:
     """The figures of ``drives`` (as ``load_drives(spec)`` made them). Raises DataError."""
     if not 0.0 < val_fraction < 1.0:
         raise DataError(f"--val-fraction: expected a value in (0, 1), found {val_fraction}")
@@ -128,13 +139,21 @@ def describe(drives: list[Drive], spec: str, val_fraction: float = DEFAULT_VAL_F
     train_y = np.array([drives[r.drive].steering_deg[r.end] for r in train], np.float64)
     duration = sum(f.duration_s for f in per_drive)
     return DataFigures(
-        spec=spec, frames=int(y.size), drives=len(drives),
-        clips=len(clip_refs(drives, CLIP_LEN)), clip_len=CLIP_LEN, train_clips=len(train),
-        val_clips=len(val), val_fraction=val_fraction, duration_s=duration,
+        spec=spec,
+        frames=int(y.size),
+        drives=len(drives),
+        clips=len(clip_refs(drives, CLIP_LEN)),
+        clip_len=CLIP_LEN,
+        train_clips=len(train),
+        val_clips=len(val),
+        val_fraction=val_fraction,
+        duration_s=duration,
         rate_hz=float(np.median([d.rate_hz for d in drives if len(d)])),
         **convention.as_dict(),
-        label_min_deg=float(y.min()), label_mean_deg=float(y.mean()),
-        label_max_deg=float(y.max()), label_std_deg=float(y.std()),
+        label_min_deg=float(y.min()),
+        label_mean_deg=float(y.mean()),
+        label_max_deg=float(y.max()),
+        label_std_deg=float(y.std()),
         label_abs_p95_deg=float(np.percentile(np.abs(y), 95)),
         near_zero_deg=near_zero_deg,
         near_zero_share=float(np.mean(np.abs(y) < near_zero_deg)),
@@ -151,32 +170,47 @@ def describe(drives: list[Drive], spec: str, val_fraction: float = DEFAULT_VAL_F
 def format_figures(f: DataFigures) -> str:
     """The human-readable report."""
     q = f"{f.quantity} ({f.unit}, {f.sign})"
-    val = (f"{f.train_clips} training / {f.val_clips} validation clips (last {f.val_fraction:g} "
-           f"of each drive)" if f.val_clips else "no train/validation split (too few frames)")
+    val = (
+        f"{f.train_clips} training / {f.val_clips} validation clips (last {f.val_fraction:g} "
+        f"of each drive)"
+        if f.val_clips
+        else "no train/validation split (too few frames)"
+    )
     zero = f"{f.val_zero_rmse_deg:.3f} deg" if f.val_zero_rmse_deg is not None else "-"
     lines = [f"{f.spec}"]
-    lines.append(f"  frames {f.frames} in {f.drives} drive(s), {f.duration_s:.1f} s at "
-                 f"{f.rate_hz:.2f} Hz (median); images {', '.join(f.image_sizes)} (W x H)")
+    lines.append(
+        f"  frames {f.frames} in {f.drives} drive(s), {f.duration_s:.1f} s at "
+        f"{f.rate_hz:.2f} Hz (median); images {', '.join(f.image_sizes)} (W x H)"
+    )
     lines.append(f"  clips of {f.clip_len} frames: {f.clips}; {val}")
     lines.append(f"  label: {q}")
-    lines.append(f"  label min / mean / max / std: {f.label_min_deg:.3f} / "
-                 f"{f.label_mean_deg:.3f} / {f.label_max_deg:.3f} / {f.label_std_deg:.3f} deg; "
-                 f"|label| p95 {f.label_abs_p95_deg:.3f}")
-    lines.append(f"  near zero (|label| < {f.near_zero_deg:g} deg): "
-                 f"{100 * f.near_zero_share:.1f} %; exactly 0: {100 * f.exactly_zero_share:.1f} %")
-    lines.append(f"  label rate of change p99 / max: {f.label_rate_p99_deg_per_s:.1f} / "
-                 f"{f.label_rate_max_deg_per_s:.1f} deg/s")
+    lines.append(
+        f"  label min / mean / max / std: {f.label_min_deg:.3f} / "
+        f"{f.label_mean_deg:.3f} / {f.label_max_deg:.3f} / {f.label_std_deg:.3f} deg; "
+        f"|label| p95 {f.label_abs_p95_deg:.3f}"
+    )
+    lines.append(
+        f"  near zero (|label| < {f.near_zero_deg:g} deg): "
+        f"{100 * f.near_zero_share:.1f} %; exactly 0: {100 * f.exactly_zero_share:.1f} %"
+    )
+    lines.append(
+        f"  label rate of change p99 / max: {f.label_rate_p99_deg_per_s:.1f} / "
+        f"{f.label_rate_max_deg_per_s:.1f} deg/s"
+    )
     lines.append(f"  zero predictor on the validation clips: RMSE {zero}")
     for d in f.per_drive:
         gaps = f", {d.time_gaps} time gap(s)" if d.time_gaps else ""
-        lines.append(f"  - {d.name}: {d.frames} frames, {d.duration_s:.1f} s, {d.rate_hz:.2f} Hz, "
-                     f"{d.image_width_px}x{d.image_height_px}, label {d.label_min_deg:.2f} .. "
-                     f"{d.label_max_deg:.2f} deg{gaps} ({d.source})")
+        lines.append(
+            f"  - {d.name}: {d.frames} frames, {d.duration_s:.1f} s, {d.rate_hz:.2f} Hz, "
+            f"{d.image_width_px}x{d.image_height_px}, label {d.label_min_deg:.2f} .. "
+            f"{d.label_max_deg:.2f} deg{gaps} ({d.source})"
+        )
     return "\n".join(lines)
 
 
-def write_plot(path: str | Path, drives: list[Drive], figures: DataFigures,
-               n_frames: int = PLOT_FRAMES) -> Path:
+def write_plot(
+    path: str | Path, drives: list[Drive], figures: DataFigures, n_frames: int = PLOT_FRAMES
+) -> Path:
     """PNG: the label over time (drives one after the other, validation shaded), a few frames."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -195,12 +229,18 @@ def write_plot(path: str | Path, drives: list[Drive], figures: DataFigures,
         if not len(d):
             continue
         t = (np.asarray(d.timestamps_ns, np.int64) - int(d.timestamps_ns[0])) * 1e-9 + offset_s
-        ax.plot(t, d.steering_deg, color="tab:blue", linewidth=1.0,
-                label="label" if k == 0 else None)
+        ax.plot(
+            t, d.steering_deg, color="tab:blue", linewidth=1.0, label="label" if k == 0 else None
+        )
         cut = len(d) - round(figures.val_fraction * len(d))
         if figures.val_clips and cut < len(d):
-            ax.axvspan(t[cut], t[-1], color="tab:orange", alpha=0.12,
-                       label="validation" if k == 0 else None)
+            ax.axvspan(
+                t[cut],
+                t[-1],
+                color="tab:orange",
+                alpha=0.12,
+                label="validation" if k == 0 else None,
+            )
         for i in range(len(d)):
             if seen + i in wanted:
                 picks.append((d, i, float(t[i])))
@@ -213,8 +253,10 @@ def write_plot(path: str | Path, drives: list[Drive], figures: DataFigures,
     ax.axhline(0.0, color="black", linewidth=0.5)
     ax.set_xlabel("time (s), drives one after another")
     ax.set_ylabel(f"{figures.quantity} ({figures.unit}, + = left)")
-    ax.set_title(f"{figures.spec}: {figures.frames} frames, {figures.drives} drive(s), "
-                 f"{figures.duration_s:.0f} s")
+    ax.set_title(
+        f"{figures.spec}: {figures.frames} frames, {figures.drives} drive(s), "
+        f"{figures.duration_s:.0f} s"
+    )
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper right")
     for j, (d, i, ts) in enumerate(picks[:n_frames]):
@@ -232,14 +274,25 @@ def write_plot(path: str | Path, drives: list[Drive], figures: DataFigures,
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
-    p.add_argument("spec", metavar="SPEC", help="a data spec: synthetic[:N[:SEED]], udacity:PATH, "
-                   "udacity-ch2:PATH or comma:PATH")
+    p.add_argument(
+        "spec",
+        metavar="SPEC",
+        help="a data spec: synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH",
+    )
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     p.add_argument("--plot", metavar="FILE", help="PNG of the label over time with a few frames")
-    p.add_argument("--val-fraction", type=float, default=DEFAULT_VAL_FRACTION,
-                   help="the split to report (stlstm-train's default: 0.2)")
-    p.add_argument("--near-zero-deg", type=float, default=DEFAULT_NEAR_ZERO_DEG,
-                   help="|label| below this counts as near zero (default 1 deg)")
+    p.add_argument(
+        "--val-fraction",
+        type=float,
+        default=DEFAULT_VAL_FRACTION,
+        help="the split to report (stlstm-train's default: 0.2)",
+    )
+    p.add_argument(
+        "--near-zero-deg",
+        type=float,
+        default=DEFAULT_NEAR_ZERO_DEG,
+        help="|label| below this counts as near zero (default 1 deg)",
+    )
     return p
 
 

@@ -35,7 +35,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from stlstm.runtime.core.errors import StlstmError
+from ..runtime.core.errors import StlstmError
 
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("fp32", "bf16", "fp16")
@@ -64,7 +64,9 @@ def _env_int(env: Mapping[str, str], name: str, default: int) -> int:
     try:
         return int(text)
     except ValueError:
-        raise DistError(f"environment {name}={text!r}: expected an integer (set by torchrun)") from None
+        raise DistError(
+            f"environment {name}={text!r}: expected an integer (set by torchrun)"
+        ) from None
 
 
 def ranks_from_env(env: Mapping[str, str]) -> Ranks:
@@ -74,10 +76,14 @@ def ranks_from_env(env: Mapping[str, str]) -> Ranks:
     local_rank = _env_int(env, "LOCAL_RANK", rank if world > 1 else 0)
     local_world = _env_int(env, "LOCAL_WORLD_SIZE", world)
     if world < 1 or not 0 <= rank < world:
-        raise DistError(f"environment RANK={rank}, WORLD_SIZE={world}: expected 0 <= RANK < WORLD_SIZE")
+        raise DistError(
+            f"environment RANK={rank}, WORLD_SIZE={world}: expected 0 <= RANK < WORLD_SIZE"
+        )
     if local_world < 1 or not 0 <= local_rank < local_world:
-        raise DistError(f"environment LOCAL_RANK={local_rank}, LOCAL_WORLD_SIZE={local_world}: "
-                        "expected 0 <= LOCAL_RANK < LOCAL_WORLD_SIZE")
+        raise DistError(
+            f"environment LOCAL_RANK={local_rank}, LOCAL_WORLD_SIZE={local_world}: "
+            "expected 0 <= LOCAL_RANK < LOCAL_WORLD_SIZE"
+        )
     return Ranks(rank, world, local_rank, local_world)
 
 
@@ -90,8 +96,10 @@ def resolve_device(request: str, cuda_devices: int) -> str:
         return "cuda" if cuda_devices > 0 else "cpu"
     if request == "cuda" and cuda_devices == 0:
         build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
-        raise DistError(f"--device cuda: torch sees no CUDA device (torch {torch.__version__}, "
-                        f"{build}); use --device cpu or auto")
+        raise DistError(
+            f"--device cuda: torch sees no CUDA device (torch {torch.__version__}, "
+            f"{build}); use --device cpu or auto"
+        )
     return request
 
 
@@ -100,9 +108,11 @@ def device_for(kind: str, ranks: Ranks, cuda_devices: int) -> torch.device:
     if kind == "cpu":
         return torch.device("cpu")
     if ranks.local_rank >= cuda_devices:
-        raise DistError(f"local rank {ranks.local_rank} needs CUDA device {ranks.local_rank}, but "
-                        f"only {cuda_devices} are visible: start at most {cuda_devices} processes "
-                        "per node (torchrun --nproc_per_node)")
+        raise DistError(
+            f"local rank {ranks.local_rank} needs CUDA device {ranks.local_rank}, but "
+            f"only {cuda_devices} are visible: start at most {cuda_devices} processes "
+            "per node (torchrun --nproc_per_node)"
+        )
     return torch.device("cuda", ranks.local_rank)
 
 
@@ -115,20 +125,26 @@ def autocast_dtype(kind: str, precision: str) -> torch.dtype | None:
     """The autocast dtype of ``--precision`` on a device kind (None: fp32, no autocast).
     Raises DistError for an unknown precision or fp16 on CPU."""
     if precision not in PRECISIONS:
-        raise DistError(f"--precision: expected one of {', '.join(PRECISIONS)}, found {precision!r}")
+        raise DistError(
+            f"--precision: expected one of {', '.join(PRECISIONS)}, found {precision!r}"
+        )
     if precision == "fp32":
         return None
     if precision == "fp16":
         if kind != "cuda":
-            raise DistError("--precision fp16 needs a CUDA device (its gradient scaler is for "
-                            "GPUs); on CPU use bf16")
+            raise DistError(
+                "--precision fp16 needs a CUDA device (its gradient scaler is for "
+                "GPUs); on CPU use bf16"
+            )
         return torch.float16
     return torch.bfloat16
 
 
 def cpu_has_fast_bf16() -> bool:
-    """Whether oneDNN reports native bf16 on this CPU (AVX-512-BF16 or AMX); slow emulation if not."""
-    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    """Whether oneDNN reports native bf16 on this CPU (AVX-512-BF16 or AMX); else emulated."""
+    return bool(
+        torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    )
 
 
 def _conv3d_in_fp32(self: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
@@ -192,8 +208,9 @@ class DistContext:
         return torch.amp.GradScaler(self.device.type)
 
 
-def start(device: str = "auto", precision: str = "fp32",
-          env: Mapping[str, str] | None = None) -> DistContext:
+def start(
+    device: str = "auto", precision: str = "fp32", env: Mapping[str, str] | None = None
+) -> DistContext:
     """Resolve the device and precision, join the process group when there are several ranks.
     Raises DistError. Pair with ``stop``."""
     ranks = ranks_from_env(os.environ if env is None else env)
@@ -202,16 +219,21 @@ def start(device: str = "auto", precision: str = "fp32",
     dev = device_for(kind, ranks, cuda_devices)
     autocast_dtype(kind, precision)  # refuse fp16 on CPU before anything starts
     if kind == "cuda" and precision == "bf16" and not torch.cuda.is_bf16_supported():
-        raise DistError(f"--precision bf16: {torch.cuda.get_device_name(dev)} has no bf16 "
-                        "(compute capability below 8.0); use --precision fp16")
+        raise DistError(
+            f"--precision bf16: {torch.cuda.get_device_name(dev)} has no bf16 "
+            "(compute capability below 8.0); use --precision fp16"
+        )
     if ranks.world_size == 1:
         return DistContext(ranks, dev, precision, None)
     backend = backend_for(kind)
     if kind == "cuda":
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
-        dist.init_process_group(backend, timeout=timedelta(seconds=PROCESS_GROUP_TIMEOUT_S),
-                                device_id=dev if kind == "cuda" else None)
+        dist.init_process_group(
+            backend,
+            timeout=timedelta(seconds=PROCESS_GROUP_TIMEOUT_S),
+            device_id=dev if kind == "cuda" else None,
+        )
     return DistContext(ranks, dev, precision, backend)
 
 
@@ -246,14 +268,18 @@ def gather_rows(ctx: DistContext, rows: np.ndarray) -> np.ndarray:
     rows = np.asarray(rows, np.float64)
     if not ctx.distributed:
         return rows
-    counts = [int(c) for c in all_sum(ctx, [float(rows.shape[0]) if r == ctx.rank else 0.0
-                                            for r in range(ctx.world_size)])]
+    counts = [
+        int(c)
+        for c in all_sum(
+            ctx, [float(rows.shape[0]) if r == ctx.rank else 0.0 for r in range(ctx.world_size)]
+        )
+    ]
     padded = np.zeros((max(counts), rows.shape[1]), np.float64)
     padded[: rows.shape[0]] = rows
     local = _comm(ctx, torch.from_numpy(padded))
     parts = [torch.empty_like(local) for _ in range(ctx.world_size)]
     dist.all_gather(parts, local)
-    return np.concatenate([p.cpu().numpy()[:c] for p, c in zip(parts, counts)])
+    return np.concatenate([p.cpu().numpy()[:c] for p, c in zip(parts, counts, strict=False)])
 
 
 def broadcast_object(ctx: DistContext, obj: Any, src: int = 0) -> Any:
@@ -276,8 +302,9 @@ def settle(ctx: DistContext, error: BaseException | None) -> None:
         if error is not None:
             raise error
         return
-    codes = all_sum(ctx, [1.0 if (error is not None and r == ctx.rank) else 0.0
-                          for r in range(ctx.world_size)])
+    codes = all_sum(
+        ctx, [1.0 if (error is not None and r == ctx.rank) else 0.0 for r in range(ctx.world_size)]
+    )
     failed = [r for r, c in enumerate(codes) if c > 0]
     if not failed:
         return
@@ -335,16 +362,24 @@ class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
             raise ValueError(f"expected at least 2D input (got {input.dim()}D input)")
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:
-        if not (self.training and dist.is_available() and dist.is_initialized()
-                and dist.get_world_size() > 1):
+        if not (
+            self.training
+            and dist.is_available()
+            and dist.is_initialized()
+            and dist.get_world_size() > 1
+        ):
             return super().forward(input)
         self._check_input_dim(input)
         dims = [0, *range(2, input.dim())]
         x = input.float()
         c = x.shape[1]
-        local = torch.cat([x.sum(dims, dtype=torch.float64),
-                           (x * x).sum(dims, dtype=torch.float64),
-                           torch.tensor([float(x.numel() // c)], dtype=torch.float64)])
+        local = torch.cat(
+            [
+                x.sum(dims, dtype=torch.float64),
+                (x * x).sum(dims, dtype=torch.float64),
+                torch.tensor([float(x.numel() // c)], dtype=torch.float64),
+            ]
+        )
         total = _AllReduceSum.apply(local)
         s, ss, n = total[:c], total[c : 2 * c], total[2 * c]
         mean = s / n
@@ -362,8 +397,7 @@ class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
         assert self.num_batches_tracked is not None
         with torch.no_grad():
             self.num_batches_tracked.add_(1)
-            m = (1.0 / float(self.num_batches_tracked) if self.momentum is None
-                 else self.momentum)
+            m = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
             unbiased = var * (n / max(n - 1.0, 1.0))
             self.running_mean.mul_(1 - m).add_(mean.to(self.running_mean.dtype), alpha=m)
             self.running_var.mul_(1 - m).add_(unbiased.to(self.running_var.dtype), alpha=m)
@@ -372,9 +406,15 @@ class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
 def _to_cpu_sync(module: nn.Module) -> nn.Module:
     out = module
     if isinstance(module, nn.modules.batchnorm._BatchNorm) and not isinstance(
-            module, (CpuSyncBatchNorm, nn.SyncBatchNorm)):
-        out = CpuSyncBatchNorm(module.num_features, module.eps, module.momentum, module.affine,
-                               module.track_running_stats)
+        module, (CpuSyncBatchNorm, nn.SyncBatchNorm)
+    ):
+        out = CpuSyncBatchNorm(
+            module.num_features,
+            module.eps,
+            module.momentum,
+            module.affine,
+            module.track_running_stats,
+        )
         if module.affine:
             out.weight = module.weight
             out.bias = module.bias

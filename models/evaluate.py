@@ -27,35 +27,35 @@ import numpy as np
 import torch
 from torch import nn
 
-from stlstm.models.checkpoint import (
-    CheckpointMeta,
-    convention_of,
-    geometry_of,
-    load_checkpoint,
-    val_fraction_of,
-)
-from stlstm.models.clips import clip_refs, split_train_val
-from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
-from stlstm.models.loader import Batch, clip_loader
-from stlstm.models.metrics import (
-    SteeringMetrics,
-    steering_metrics,
-    zero_predictor_metrics,
-)
-from stlstm.models.plots import plot_comparison, stretch_indices
-from stlstm.runtime.core.angle import AngleConvention, AngleError, conversion_factor
-from stlstm.runtime.core.cliargs import (
+from ..runtime.core.angle import AngleConvention, AngleError, conversion_factor
+from ..runtime.core.cliargs import (
     OneLineParser,
     OutputPathError,
     add_version,
     check_writable_file,
     ranged,
 )
-from stlstm.runtime.core.config import STEERING_RATIO, Range
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.core.preprocess import FrameGeometry
-from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
-from stlstm.runtime.data.spec import load_drives, parse_data_spec
+from ..runtime.core.config import STEERING_RATIO, Range
+from ..runtime.core.errors import StlstmError, exit_with
+from ..runtime.core.preprocess import FrameGeometry
+from ..runtime.data.base import ClipRef, DataError, Drive, label_convention
+from ..runtime.data.spec import load_drives, parse_data_spec
+from .checkpoint import (
+    CheckpointMeta,
+    convention_of,
+    geometry_of,
+    load_checkpoint,
+    val_fraction_of,
+)
+from .clips import clip_refs, split_train_val
+from .dataset import TARGET_CLIP_LEN, ClipDataset
+from .loader import Batch, clip_loader
+from .metrics import (
+    SteeringMetrics,
+    steering_metrics,
+    zero_predictor_metrics,
+)
+from .plots import plot_comparison, stretch_indices
 
 EVAL_BATCH = 64
 
@@ -101,8 +101,9 @@ class EvalResult:
     steering_ratio: float | None = None
 
 
-def predict_batches(net: nn.Module, batches: Iterable[Batch],
-                    device: torch.device | None = None) -> tuple[np.ndarray, np.ndarray]:
+def predict_batches(
+    net: nn.Module, batches: Iterable[Batch], device: torch.device | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(indices int64, predictions float32 deg) over a clip loader's batches (``clips, targets,
     indices``), model in eval mode, fp32, on ``device`` (default CPU)."""
     net.eval()
@@ -131,8 +132,9 @@ def _val_fraction(config: EvalConfig, metas: Sequence[tuple[str, CheckpointMeta]
     fractions = {p: val_fraction_of(m) for p, m in metas}
     if len(set(fractions.values())) > 1:
         found = ", ".join(f"{p}: {f}" for p, f in fractions.items())
-        raise EvalError(f"checkpoints were trained with different val fractions ({found}); "
-                        "pass --val-fraction")
+        raise EvalError(
+            f"checkpoints were trained with different val fractions ({found}); pass --val-fraction"
+        )
     return next(iter(fractions.values()))
 
 
@@ -141,8 +143,9 @@ def eval_refs(drives: list[Drive], split: str, val_fraction: float) -> list[Clip
     if split == "all":
         refs = clip_refs(drives, TARGET_CLIP_LEN)
         if not refs:
-            raise DataError(f"{drives[0].source if drives else 'data'}: no clips of "
-                            f"{TARGET_CLIP_LEN} frames")
+            raise DataError(
+                f"{drives[0].source if drives else 'data'}: no clips of {TARGET_CLIP_LEN} frames"
+            )
         return refs
     if split != "val":
         raise EvalError(f"--split: expected 'val' or 'all', found {split!r}")
@@ -171,16 +174,37 @@ def evaluate(config: EvalConfig) -> EvalResult:
         pred = predict(net, datasets[key], config.batch_size) * np.float32(factors[path])
         metrics = steering_metrics(pred, datasets[key].targets_deg)
         params = sum(p.numel() for p in net.parameters())
-        results.append(ModelResult(str(path), meta.model, meta.preset, params, metrics, pred,
-                                   meta.steering_quantity, factors[path]))
+        results.append(
+            ModelResult(
+                str(path),
+                meta.model,
+                meta.preset,
+                params,
+                metrics,
+                pred,
+                meta.steering_quantity,
+                factors[path],
+            )
+        )
     true = next(iter(datasets.values())).targets_deg
     rate = float(drives[refs[0].drive].rate_hz)
-    return EvalResult(spec, config.split, val_fraction, refs, true, zero_predictor_metrics(true),
-                      results, rate, labels, config.steering_ratio)
+    return EvalResult(
+        spec,
+        config.split,
+        val_fraction,
+        refs,
+        true,
+        zero_predictor_metrics(true),
+        results,
+        rate,
+        labels,
+        config.steering_ratio,
+    )
 
 
-def _conversion_factors(loaded: Sequence[tuple], spec: str, labels: AngleConvention,
-                        steering_ratio: float | None) -> dict[str, float]:
+def _conversion_factors(
+    loaded: Sequence[tuple], spec: str, labels: AngleConvention, steering_ratio: float | None
+) -> dict[str, float]:
     """Per checkpoint, the factor that turns its predictions into the data's quantity.
 
     Raises EvalError naming both sides when two checkpoints, or a checkpoint and the data, mean
@@ -191,11 +215,15 @@ def _conversion_factors(loaded: Sequence[tuple], spec: str, labels: AngleConvent
         if steering_ratio is None:
             first_path, first = conventions[0]
             for path, conv in conventions[1:]:
-                conversion_factor(conv, first, None, f"checkpoint {path}",
-                                  f"checkpoint {first_path}")
-        return {path: conversion_factor(conv, labels, steering_ratio, f"checkpoint {path}",
-                                        f"data {spec}")
-                for path, conv in conventions}
+                conversion_factor(
+                    conv, first, None, f"checkpoint {path}", f"checkpoint {first_path}"
+                )
+        return {
+            path: conversion_factor(
+                conv, labels, steering_ratio, f"checkpoint {path}", f"data {spec}"
+            )
+            for path, conv in conventions
+        }
     except AngleError as exc:
         raise EvalError(str(exc)) from None
 
@@ -204,8 +232,9 @@ def _labels(result: EvalResult) -> list[str]:
     names = [f"{m.model}/{m.preset}" for m in result.models]
     return [
         f"{n} ({Path(m.checkpoint).parent.name}/{Path(m.checkpoint).name})"
-        if names.count(n) > 1 else n
-        for n, m in zip(names, result.models)
+        if names.count(n) > 1
+        else n
+        for n, m in zip(names, result.models, strict=False)
     ]
 
 
@@ -215,18 +244,24 @@ def markdown_table(result: EvalResult) -> str:
         "| model | preset | RMSE (deg) | MAE (deg) | error std (deg) | parameters |",
         "|---|---|---:|---:|---:|---:|",
     ]
-    for label, m in zip(_labels(result), result.models):
+    for label, m in zip(_labels(result), result.models, strict=False):
         name = label.split("/", 1)[0]
         preset = label.split("/", 1)[1]
         if m.factor != 1.0:
-            preset += f" (road-wheel x {m.factor:g})" if m.factor > 1 else \
-                f" (steering-wheel / {1 / m.factor:g})"
+            preset += (
+                f" (road-wheel x {m.factor:g})"
+                if m.factor > 1
+                else f" (steering-wheel / {1 / m.factor:g})"
+            )
         x = m.metrics
-        rows.append(f"| {name} | {preset} | {x.rmse_deg:.3f} | {x.mae_deg:.3f} "
-                    f"| {x.error_std_deg:.3f} | {m.params:,} |")
+        rows.append(
+            f"| {name} | {preset} | {x.rmse_deg:.3f} | {x.mae_deg:.3f} "
+            f"| {x.error_std_deg:.3f} | {m.params:,} |"
+        )
     z = result.zero
-    rows.append(f"| zero predictor | – | {z.rmse_deg:.3f} | {z.mae_deg:.3f} "
-                f"| {z.error_std_deg:.3f} | 0 |")
+    rows.append(
+        f"| zero predictor | – | {z.rmse_deg:.3f} | {z.mae_deg:.3f} | {z.error_std_deg:.3f} | 0 |"
+    )
     return "\n".join(rows)
 
 
@@ -240,9 +275,15 @@ def result_json(result: EvalResult) -> dict:
         **{f"steering_{k}": v for k, v in result.labels.as_dict().items()},
         "steering_ratio": result.steering_ratio,
         "models": [
-            {"checkpoint": m.checkpoint, "model": m.model, "preset": m.preset, "params": m.params,
-             "steering_quantity": m.quantity, "conversion_factor": m.factor,
-             **m.metrics.to_dict()}
+            {
+                "checkpoint": m.checkpoint,
+                "model": m.model,
+                "preset": m.preset,
+                "params": m.params,
+                "steering_quantity": m.quantity,
+                "conversion_factor": m.factor,
+                **m.metrics.to_dict(),
+            }
             for m in result.models
         ],
         "zero_predictor": result.zero.to_dict(),
@@ -252,7 +293,9 @@ def result_json(result: EvalResult) -> dict:
 def write_plot(result: EvalResult, path: str | os.PathLike) -> Path:
     """Fig. 8: every model's prediction over one stretch of the split, on the truth."""
     idx = stretch_indices(result.refs)
-    preds = {label: m.pred_deg[idx] for label, m in zip(_labels(result), result.models)}
+    preds = {
+        label: m.pred_deg[idx] for label, m in zip(_labels(result), result.models, strict=False)
+    }
     title = f"{result.data_spec} ({result.split} split): predicted vs true steering"
     return plot_comparison(path, result.true_deg[idx], preds, result.rate_hz, title)
 
@@ -265,18 +308,28 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     add_version(p)
     p.add_argument("checkpoints", nargs="+", metavar="CKPT")
-    p.add_argument("--data", required=True, metavar="SPEC",
-                   help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
-    p.add_argument("--steering-ratio", type=ranged(STEERING_RATIO), metavar="R",
-                   help="convert predictions of the road-wheel angle to the steering-wheel angle "
-                   "(x R) or back, to the data's quantity (default: refuse to mix them)")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="SPEC",
+        help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH",
+    )
+    p.add_argument(
+        "--steering-ratio",
+        type=ranged(STEERING_RATIO),
+        metavar="R",
+        help="convert predictions of the road-wheel angle to the steering-wheel angle "
+        "(x R) or back, to the data's quantity (default: refuse to mix them)",
+    )
     p.add_argument("--split", choices=("val", "all"), default="val")
-    p.add_argument("--val-fraction", type=ranged(Range(0, 1, hi_open=True)), default=None,
-                   help="default: the fraction the checkpoints were trained with")
-    p.add_argument("--batch-size", type=ranged(Range(1, 100_000, integer=True)),
-                   default=EVAL_BATCH)
-    p.add_argument("--threads", type=ranged(Range(1, 1024, integer=True)),
-                   default=os.cpu_count())
+    p.add_argument(
+        "--val-fraction",
+        type=ranged(Range(0, 1, hi_open=True)),
+        default=None,
+        help="default: the fraction the checkpoints were trained with",
+    )
+    p.add_argument("--batch-size", type=ranged(Range(1, 100_000, integer=True)), default=EVAL_BATCH)
+    p.add_argument("--threads", type=ranged(Range(1, 1024, integer=True)), default=os.cpu_count())
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     p.add_argument("--plot", metavar="FILE", help="PNG of every prediction against the truth")
     return p.parse_args(argv)
@@ -287,17 +340,26 @@ def main(argv: list[str] | None = None) -> int:
         args = parse_args(argv)
     except SystemExit as exc:  # a bad flag (one line said) or --help
         return int(exc.code or 0)
-    config = EvalConfig(args.data, tuple(args.checkpoints), args.split, args.val_fraction,
-                        args.batch_size, args.threads, args.steering_ratio)
+    config = EvalConfig(
+        args.data,
+        tuple(args.checkpoints),
+        args.split,
+        args.val_fraction,
+        args.batch_size,
+        args.threads,
+        args.steering_ratio,
+    )
     try:
         for path, what in ((args.json, "--json file"), (args.plot, "--plot file")):
             if path:
                 check_writable_file(path, what)  # before the work, not after
         result = evaluate(config)
         print(markdown_table(result))
-        print(f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
-              f"(val_fraction {result.val_fraction}) of {result.data_spec}; angles: the "
-              f"{result.labels.describe()}")
+        print(
+            f"\n{len(result.refs)} clips of {TARGET_CLIP_LEN} frames, {result.split} split "
+            f"(val_fraction {result.val_fraction}) of {result.data_spec}; angles: the "
+            f"{result.labels.describe()}"
+        )
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(result_json(result), f, indent=2)
@@ -306,8 +368,10 @@ def main(argv: list[str] | None = None) -> int:
     except StlstmError as e:
         return exit_with("stlstm-eval", e)
     except OSError as e:  # the disk filled up while writing --json / --plot
-        return exit_with("stlstm-eval", OutputPathError(
-            f"{e.filename or args.json or args.plot}: {e.strerror or e}"))
+        return exit_with(
+            "stlstm-eval",
+            OutputPathError(f"{e.filename or args.json or args.plot}: {e.strerror or e}"),
+        )
     return 0
 
 

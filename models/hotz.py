@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stlstm.models.stlstm import normalize_u8
+from .stlstm import normalize_u8
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from stlstm.runtime.core.errors import EXIT_ERROR
+from ..runtime.core.errors import EXIT_ERROR
 
 Main = Callable[[list[str] | None], int]
 # The top-level modules the ``train`` extra brings (pyproject.toml) and the torch side imports.
@@ -28,42 +28,55 @@ def launch(prog: str, load: Callable[[], Main], argv: list[str] | None = None) -
         top = (exc.name or "").split(".")[0]
         if top not in TRAIN_EXTRA_MODULES:
             raise
-        print(f"{prog}: error: needs {top}, which this install lacks (the edge runtime installs "
-              f"without the train extra); install it: {TRAIN_INSTALL}", file=sys.stderr)
+        print(
+            f"{prog}: error: needs {top}, which this install lacks (the edge runtime installs "
+            f"without the train extra); install it: {TRAIN_INSTALL}",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     return main(argv)
 
 
 def train(argv: list[str] | None = None) -> int:
     def load() -> Main:
-        from stlstm.models.train import main as train_main
+        from .train import main as train_main
+
         return train_main
+
     return launch("stlstm-train", load, argv)
 
 
 def evaluate(argv: list[str] | None = None) -> int:
     def load() -> Main:
-        from stlstm.models.evaluate import main as evaluate_main
+        from .evaluate import main as evaluate_main
+
         return evaluate_main
+
     return launch("stlstm-eval", load, argv)
 
 
 def summary(argv: list[str] | None = None) -> int:
     def load() -> Main:
-        from stlstm.models.summary import main as summary_main
+        from .summary import main as summary_main
+
         return summary_main
+
     return launch("stlstm-models", load, argv)
 
 
 def loader_bench(argv: list[str] | None = None) -> int:
     def load() -> Main:
-        from stlstm.models.loader import main as loader_main
+        from .loader import main as loader_main
+
         return loader_main
+
     return launch("stlstm-loader-bench", load, argv)
 
 
 def data(argv: list[str] | None = None) -> int:
     def load() -> Main:
-        from stlstm.models.describe import main as describe_main
+        from .describe import main as describe_main
+
         return describe_main
+
     return launch("stlstm-data", load, argv)

@@ -31,9 +31,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from stlstm.models.dataset import TARGET_CLIP_LEN, ClipDataset
-from stlstm.runtime.core.cliargs import add_version
-from stlstm.runtime.core.errors import StlstmError, exit_with
+from ..runtime.core.cliargs import add_version
+from ..runtime.core.errors import StlstmError, exit_with
+from .dataset import TARGET_CLIP_LEN, ClipDataset
 
 DEFAULT_PREFETCH_BATCHES = 2
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -80,8 +80,10 @@ def clip_loader(
     the main process's ``generator``: a resumed run draws what an uninterrupted one did."""
     check_loader_settings(workers, prefetch_batches)
     if workers > 0 and dataset.cache:
-        raise LoaderError("loader workers need a dataset built with cache=False (a worker's "
-                          "cache would be filled, and lost, in every worker)")
+        raise LoaderError(
+            "loader workers need a dataset built with cache=False (a worker's "
+            "cache would be filled, and lost, in every worker)"
+        )
     return DataLoader(
         dataset,
         batch_size=batch_size,
@@ -110,8 +112,14 @@ class LoaderRate:
     clips_per_s_per_worker: float  # for workers=0: the main process alone
 
 
-def measure_loader(dataset: ClipDataset, batch_size: int, workers: int, batches: int,
-                   prefetch_batches: int = DEFAULT_PREFETCH_BATCHES, seed: int = 0) -> LoaderRate:
+def measure_loader(
+    dataset: ClipDataset,
+    batch_size: int,
+    workers: int,
+    batches: int,
+    prefetch_batches: int = DEFAULT_PREFETCH_BATCHES,
+    seed: int = 0,
+) -> LoaderRate:
     """Read ``batches`` shuffled batches (as an epoch would) with ``workers`` workers."""
     if batches < 2:
         raise LoaderError(f"--batches: expected >= 2 (the first one is start-up), found {batches}")
@@ -127,15 +135,18 @@ def measure_loader(dataset: ClipDataset, batch_size: int, workers: int, batches:
     seconds = time.perf_counter() - t1
     del first, it
     rate = clips / seconds if seconds > 0 else float("inf")
-    return LoaderRate(workers, -(-len(order) // batch_size), clips, seconds, t1 - t0, rate,
-                      rate / max(workers, 1))
+    return LoaderRate(
+        workers, -(-len(order) // batch_size), clips, seconds, t1 - t0, rate, rate / max(workers, 1)
+    )
 
 
 def _worker_counts(text: str) -> list[int]:
     try:
         counts = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise LoaderError(f"--workers: expected a comma-separated list of integers, found {text!r}") from None
+        raise LoaderError(
+            f"--workers: expected a comma-separated list of integers, found {text!r}"
+        ) from None
     if not counts or min(counts) < 0:
         raise LoaderError(f"--workers: expected integers >= 0, found {text!r}")
     return counts
@@ -149,15 +160,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "step next to it.",
     )
     add_version(p)
-    p.add_argument("--data", required=True, metavar="SPEC",
-                   help="synthetic[:N[:SEED]], udacity:PATH or comma:PATH")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="SPEC",
+        help="synthetic[:N[:SEED]], udacity:PATH or comma:PATH",
+    )
     p.add_argument("--model", default="stlstm")
     p.add_argument("--preset", help="the input size to preprocess to (default: the model's)")
     p.add_argument("--workers", default="0,1,2", help="worker counts to measure (default 0,1,2)")
     p.add_argument("--batch-size", type=int, default=20)
     p.add_argument("--batches", type=int, default=20, help="batches per measurement")
-    p.add_argument("--prefetch", type=int, default=DEFAULT_PREFETCH_BATCHES,
-                   help="batches each worker may have ready")
+    p.add_argument(
+        "--prefetch",
+        type=int,
+        default=DEFAULT_PREFETCH_BATCHES,
+        help="batches each worker may have ready",
+    )
     p.add_argument("--step", action="store_true", help="also time the model's training step")
     p.add_argument("--device", default="auto", help="for --step: cpu, cuda or auto")
     p.add_argument("--precision", default="fp32", help="for --step: fp32, bf16 or fp16")
@@ -167,25 +186,27 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def _dataset(args: argparse.Namespace) -> ClipDataset:
-    from stlstm.models.clips import clip_refs
-    from stlstm.models.registry import model_spec
-    from stlstm.runtime.core.preprocess import FrameGeometry
-    from stlstm.runtime.data.spec import load_drives
+    from ..runtime.core.preprocess import FrameGeometry
+    from ..runtime.data.spec import load_drives
+    from .clips import clip_refs
+    from .registry import model_spec
 
     spec = model_spec(args.model, args.preset)
     drives = load_drives(args.data)
     refs = clip_refs(drives, TARGET_CLIP_LEN)
     need = args.batches * args.batch_size
     if len(refs) < need:
-        raise LoaderError(f"{args.data}: {len(refs)} clips, fewer than --batches x --batch-size "
-                          f"= {need}")
-    return ClipDataset(drives, refs, FrameGeometry(spec.height_px, spec.width_px), spec.clip_len,
-                       cache=False)
+        raise LoaderError(
+            f"{args.data}: {len(refs)} clips, fewer than --batches x --batch-size = {need}"
+        )
+    return ClipDataset(
+        drives, refs, FrameGeometry(spec.height_px, spec.width_px), spec.clip_len, cache=False
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    from stlstm.models.registry import model_spec
-    from stlstm.models.step import step_timing
+    from .registry import model_spec
+    from .step import step_timing
 
     args = parse_args(argv)
     try:
@@ -195,30 +216,49 @@ def main(argv: list[str] | None = None) -> int:
         step = None
         if args.step:
             spec = model_spec(args.model, args.preset)
-            step = step_timing(spec.model, spec.preset, args.batch_size, args.device,
-                               args.precision, threads=args.threads)
+            step = step_timing(
+                spec.model,
+                spec.preset,
+                args.batch_size,
+                args.device,
+                args.precision,
+                threads=args.threads,
+            )
     except StlstmError as e:
         return exit_with("stlstm-loader-bench", e)
     g = ds.geometry
-    print(f"{args.data}: {len(ds)} clips of {ds.clip_len} frames at {g.height_px}x{g.width_px}, "
-          f"batch {args.batch_size}, {args.batches} batches, prefetch {args.prefetch}")
+    print(
+        f"{args.data}: {len(ds)} clips of {ds.clip_len} frames at {g.height_px}x{g.width_px}, "
+        f"batch {args.batch_size}, {args.batches} batches, prefetch {args.prefetch}"
+    )
     print("| workers | clips/s | clips/s per worker | first batch (s) |")
     print("|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r.workers} | {r.clips_per_s:.1f} | {r.clips_per_s_per_worker:.1f} "
-              f"| {r.first_batch_s:.2f} |")
+        print(
+            f"| {r.workers} | {r.clips_per_s:.1f} | {r.clips_per_s_per_worker:.1f} "
+            f"| {r.first_batch_s:.2f} |"
+        )
     if step is not None:
-        print(f"training step ({step.model}/{step.preset}, {step.device}, {step.precision}, "
-              f"batch {step.batch_size}): {1.0 / step.seconds_per_clip:.1f} clips/s "
-              f"({step.seconds_per_clip * 1e3:.1f} ms per clip)")
+        print(
+            f"training step ({step.model}/{step.preset}, {step.device}, {step.precision}, "
+            f"batch {step.batch_size}): {1.0 / step.seconds_per_clip:.1f} clips/s "
+            f"({step.seconds_per_clip * 1e3:.1f} ms per clip)"
+        )
         best = max(rows, key=lambda r: r.clips_per_s)
         slower = "the loader" if best.clips_per_s < 1.0 / step.seconds_per_clip else "the model"
         print(f"bottleneck with {best.workers} workers: {slower}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"data_spec": args.data, "batch_size": args.batch_size,
-                       "loader": [asdict(r) for r in rows],
-                       "step": asdict(step) if step else None}, f, indent=2)
+            json.dump(
+                {
+                    "data_spec": args.data,
+                    "batch_size": args.batch_size,
+                    "loader": [asdict(r) for r in rows],
+                    "step": asdict(step) if step else None,
+                },
+                f,
+                indent=2,
+            )
     return 0
 
 

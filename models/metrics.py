@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from stlstm.runtime.core.errors import StlstmError
+from ..runtime.core.errors import StlstmError
 
 
 class MetricsError(StlstmError, ValueError):

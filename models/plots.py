@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from stlstm.runtime.data.base import ClipRef
+from ..runtime.data.base import ClipRef
 
 MAX_STRETCH = 600  # samples shown: a readable stretch of a drive, not the whole split
 

@@ -9,10 +9,10 @@ from dataclasses import dataclass
 
 from torch import nn
 
-from stlstm.models.hotz import HotzCNN, HotzConfig
-from stlstm.models.pilotnet import PilotNet, PilotNetConfig
-from stlstm.models.stlstm import STLSTM, STLSTMConfig
-from stlstm.runtime.core.errors import StlstmError
+from ..runtime.core.errors import StlstmError
+from .hotz import HotzCNN, HotzConfig
+from .pilotnet import PilotNet, PilotNetConfig
+from .stlstm import STLSTM, STLSTMConfig
 
 ModelConfig = STLSTMConfig | HotzConfig | PilotNetConfig  # every model's preset config
 
@@ -33,7 +33,9 @@ PILOTNET_PRESETS: dict[str, PilotNetConfig] = {
 }
 # Every model's presets, by model name (a study adds a preset to the model's own dict).
 PRESETS: dict[str, Mapping[str, ModelConfig]] = {
-    "stlstm": STLSTM_PRESETS, "hotz": HOTZ_PRESETS, "pilotnet": PILOTNET_PRESETS,
+    "stlstm": STLSTM_PRESETS,
+    "hotz": HOTZ_PRESETS,
+    "pilotnet": PILOTNET_PRESETS,
 }
 
 DEFAULT_PRESET = {"stlstm": "edge", "hotz": "paper", "pilotnet": "paper"}
@@ -61,7 +63,8 @@ def model_config(model: str, preset: str | None = None) -> ModelConfig:
     preset = preset or DEFAULT_PRESET[model]
     if preset not in PRESETS[model]:
         raise UnknownModelError(
-            f"unknown preset {preset!r} for model {model!r}; expected one of {sorted(PRESETS[model])}"
+            f"unknown preset {preset!r} for model {model!r}; "
+            f"expected one of {sorted(PRESETS[model])}"
         )
     return PRESETS[model][preset]
 

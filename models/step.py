@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stlstm.models.distributed import DistContext, prepare_for_precision, start
-from stlstm.models.registry import build_model, model_spec
+from .distributed import DistContext, prepare_for_precision, start
+from .registry import build_model, model_spec
 
 
 def train_step(
@@ -71,9 +71,16 @@ def _peak_memory(device: torch.device) -> tuple[int, str]:
     return int(rss if sys.platform == "darwin" else rss * 1024), "process peak RSS"
 
 
-def step_timing(model: str, preset: str | None, batch_size: int, device: str = "auto",
-                precision: str = "fp32", steps: int = 4, threads: int | None = None,
-                seed: int = 0) -> StepTiming:
+def step_timing(
+    model: str,
+    preset: str | None,
+    batch_size: int,
+    device: str = "auto",
+    precision: str = "fp32",
+    steps: int = 4,
+    threads: int | None = None,
+    seed: int = 0,
+) -> StepTiming:
     """Time ``steps`` training steps of (model, preset) on random uint8 clips in this process.
     Raises DistError (device, precision), UnknownModelError."""
     spec = model_spec(model, preset)
@@ -96,6 +103,16 @@ def step_timing(model: str, preset: str | None, batch_size: int, device: str = "
         loss = float(train_step(net, optimizer, clips, target, ctx, scaler))  # float(): synchronise
         times.append(time.perf_counter() - t)
     peak, kind = _peak_memory(ctx.device)
-    return StepTiming(spec.model, spec.preset, batch_size, ctx.device.type, precision,
-                      torch.get_num_threads(), float(np.median(times[1:])) / batch_size, times,
-                      peak, kind, loss)
+    return StepTiming(
+        spec.model,
+        spec.preset,
+        batch_size,
+        ctx.device.type,
+        precision,
+        torch.get_num_threads(),
+        float(np.median(times[1:])) / batch_size,
+        times,
+        peak,
+        kind,
+        loss,
+    )

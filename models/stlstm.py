@@ -1,10 +1,10 @@
 """The spatiotemporal LSTM (ST-LSTM) of the paper, sections II-III, as design.md summarises it.
 
-    clip (N, 3, H, W, 3) uint8 RGB -> x / 127.5 - 1
-      -> 4 x [ConvLSTM (kernel 3, 8 filters, peephole cell) -> BatchNorm]     (N, 3, 8, H, W)
-      -> Conv3D (kernel 3, 3 filters, 'valid', over time x height x width)    (N, 3, 1, H-2, W-2)
-      -> [avg-pool p x p, edge presets only] -> flatten
-      -> Dense 512 -> LeakyReLU(0.2) -> Dropout(0.5) -> Dense 1               (N, 1) degrees
+clip (N, 3, H, W, 3) uint8 RGB -> x / 127.5 - 1
+  -> 4 x [ConvLSTM (kernel 3, 8 filters, peephole cell) -> BatchNorm]     (N, 3, 8, H, W)
+  -> Conv3D (kernel 3, 3 filters, 'valid', over time x height x width)    (N, 3, 1, H-2, W-2)
+  -> [avg-pool p x p, edge presets only] -> flatten
+  -> Dense 512 -> LeakyReLU(0.2) -> Dropout(0.5) -> Dense 1               (N, 1) degrees
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stlstm.models.convlstm import ConvLSTMCell, ConvLSTMLayer
+from .convlstm import ConvLSTMCell, ConvLSTMLayer
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class STLSTM(nn.Module):
     def stages(self) -> list[tuple[ConvLSTMCell, nn.BatchNorm2d]]:
         """Each layer's ConvLSTM cell and the BatchNorm after it (``ModuleList`` items typed)."""
         out = []
-        for layer, bn in zip(self.convlstm, self.bn):
+        for layer, bn in zip(self.convlstm, self.bn, strict=False):
             if not isinstance(layer, ConvLSTMLayer) or not isinstance(bn, nn.BatchNorm2d):
                 raise TypeError(f"ST-LSTM layer is {type(layer).__name__}/{type(bn).__name__}")
             out.append((layer.cell, bn))
@@ -78,7 +78,7 @@ class STLSTM(nn.Module):
     def features(self, clip: torch.Tensor) -> torch.Tensor:
         """The 4 ConvLSTM+BN layers: (N, T, H, W, 3) -> (N, T, F, H, W)."""
         x = normalize_u8(clip).permute(0, 1, 4, 2, 3)  # NTHWC -> NTCHW
-        for layer, bn in zip(self.convlstm, self.bn):
+        for layer, bn in zip(self.convlstm, self.bn, strict=False):
             y = layer(x)  # (N, T, F, H, W)
             n, t = y.shape[:2]
             x = bn(y.flatten(0, 1)).unflatten(0, (n, t))  # BatchNorm over batch, time, H, W

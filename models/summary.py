@@ -21,20 +21,20 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from stlstm.models.registry import (
-    PRESETS,
-    build_model,
-    model_config,
-    model_spec,
-)
-from stlstm.models.stlstm import STLSTM
-from stlstm.runtime.core.cliargs import (
+from ..runtime.core.cliargs import (
     OneLineParser,
     OutputPathError,
     add_version,
     check_writable_file,
 )
-from stlstm.runtime.core.errors import StlstmError, exit_with
+from ..runtime.core.errors import StlstmError, exit_with
+from .registry import (
+    PRESETS,
+    build_model,
+    model_config,
+    model_spec,
+)
+from .stlstm import STLSTM
 
 BYTES_PER_FP32 = 4
 

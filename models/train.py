@@ -40,22 +40,36 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from stlstm.models.augment import AugmentConfig, augment_batch, smoothed_targets
-from stlstm.models.checkpoint import (
+from ..runtime.core.cliargs import (
+    OneLineParser,
+    OutputPathError,
+    add_version,
+    check_writable_dir,
+    path_arg,
+    ranged,
+)
+from ..runtime.core.config import SEED, Range
+from ..runtime.core.contract import package_version
+from ..runtime.core.errors import StlstmError, exit_with
+from ..runtime.core.preprocess import FrameGeometry
+from ..runtime.data.base import DataError, Drive, label_convention
+from ..runtime.data.spec import load_drives, resolved_spec
+from .augment import AugmentConfig, augment_batch, smoothed_targets
+from .checkpoint import (
     DEFAULT_VAL_FRACTION,
     CheckpointError,
     CheckpointMeta,
     load_checkpoint,
     save_checkpoint,
 )
-from stlstm.models.clips import split_train_val
-from stlstm.models.dataset import (
+from .clips import split_train_val
+from .dataset import (
     TARGET_CLIP_LEN,
     ClipDataset,
     available_memory_bytes,
     check_cache_fits,
 )
-from stlstm.models.distributed import (
+from .distributed import (
     DEVICES,
     PRECISIONS,
     DistContext,
@@ -71,30 +85,16 @@ from stlstm.models.distributed import (
     stop,
     sync_batchnorm,
 )
-from stlstm.models.evaluate import EVAL_BATCH, predict_batches
-from stlstm.models.loader import (
+from .evaluate import EVAL_BATCH, predict_batches
+from .loader import (
     DEFAULT_PREFETCH_BATCHES,
     check_loader_settings,
     clip_loader,
 )
-from stlstm.models.metrics import steering_metrics, zero_predictor_metrics
-from stlstm.models.plots import plot_prediction, stretch_indices
-from stlstm.models.registry import build_model, model_spec
-from stlstm.models.step import train_step
-from stlstm.runtime.core.cliargs import (
-    OneLineParser,
-    OutputPathError,
-    add_version,
-    check_writable_dir,
-    path_arg,
-    ranged,
-)
-from stlstm.runtime.core.config import SEED, Range
-from stlstm.runtime.core.contract import package_version
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.core.preprocess import FrameGeometry
-from stlstm.runtime.data.base import DataError, Drive, label_convention
-from stlstm.runtime.data.spec import load_drives, resolved_spec
+from .metrics import steering_metrics, zero_predictor_metrics
+from .plots import plot_prediction, stretch_indices
+from .registry import build_model, model_spec
+from .step import train_step
 
 LAST = "last.ckpt"
 BEST = "best.ckpt"
@@ -212,8 +212,9 @@ def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipD
     drives = load_drives(data_spec)
     train_refs, val_refs = split_train_val(drives, TARGET_CLIP_LEN, config.val_fraction)
     train_refs = _subset(train_refs, config.max_train_clips, config.seed)
-    geometry = FrameGeometry(spec.height_px, spec.width_px, config.crop_top_frac,
-                             config.crop_bottom_frac, "area")
+    geometry = FrameGeometry(
+        spec.height_px, spec.width_px, config.crop_top_frac, config.crop_bottom_frac, "area"
+    )
     cache = config.workers == 0
     train_ds = ClipDataset(drives, train_refs, geometry, spec.clip_len, cache=cache)
     if config.label_smooth_frames > 1:  # validation keeps the labels as they are
@@ -222,21 +223,32 @@ def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipD
     return drives, train_ds, val_ds, data_spec
 
 
-def initial_meta(config: TrainConfig, drives: list[Drive], train_ds: ClipDataset,
-                 data_spec: str) -> CheckpointMeta:
+def initial_meta(
+    config: TrainConfig, drives: list[Drive], train_ds: ClipDataset, data_spec: str
+) -> CheckpointMeta:
     spec = model_spec(config.model, config.preset)
     used = sorted({r.drive for r in train_ds.refs})
     rate_hz = float(np.median([drives[k].rate_hz for k in used]))
     labels = label_convention(drives)
     return CheckpointMeta(
-        model=spec.model, preset=spec.preset, height_px=spec.height_px, width_px=spec.width_px,
-        clip_len=spec.clip_len, data_spec=data_spec, epochs=config.epochs, seed=config.seed,
+        model=spec.model,
+        preset=spec.preset,
+        height_px=spec.height_px,
+        width_px=spec.width_px,
+        clip_len=spec.clip_len,
+        data_spec=data_spec,
+        epochs=config.epochs,
+        seed=config.seed,
         frame_rate_hz=rate_hz,
         steering_min_deg=float(train_ds.targets_deg.min()),
         steering_max_deg=float(train_ds.targets_deg.max()),
-        crop_top_frac=config.crop_top_frac, crop_bottom_frac=config.crop_bottom_frac,
-        resize_interp="area", package_version=package_version(),
-        steering_quantity=labels.quantity, steering_unit=labels.unit, steering_sign=labels.sign,
+        crop_top_frac=config.crop_top_frac,
+        crop_bottom_frac=config.crop_bottom_frac,
+        resize_interp="area",
+        package_version=package_version(),
+        steering_quantity=labels.quantity,
+        steering_unit=labels.unit,
+        steering_sign=labels.sign,
     )
 
 
@@ -247,8 +259,10 @@ def check_config(config: TrainConfig, world_size: int) -> None:
     if config.batch_size < 1:
         raise TrainError(f"--batch-size: expected >= 1, found {config.batch_size}")
     if config.batch_size % world_size:
-        raise TrainError(f"--batch-size {config.batch_size} (the global batch) does not split "
-                         f"evenly over {world_size} ranks: pass a multiple of {world_size}")
+        raise TrainError(
+            f"--batch-size {config.batch_size} (the global batch) does not split "
+            f"evenly over {world_size} ranks: pass a multiple of {world_size}"
+        )
     check_loader_settings(config.workers, config.prefetch_batches)
 
 
@@ -262,7 +276,9 @@ def _check_out_dir(config: TrainConfig) -> None:
     try:
         config.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise TrainError(f"--out {config.out_dir}: cannot create the folder ({e.strerror})") from None
+        raise TrainError(
+            f"--out {config.out_dir}: cannot create the folder ({e.strerror})"
+        ) from None
     if not os.access(config.out_dir, os.W_OK):
         raise TrainError(f"--out {config.out_dir}: folder not writable")
 
@@ -287,20 +303,35 @@ def _wrap(net: nn.Module, ctx: DistContext) -> nn.Module:
     return DistributedDataParallel(net, device_ids=ids)
 
 
-def _loaders(config: TrainConfig, ctx: DistContext, train_ds: ClipDataset, val_ds: ClipDataset,
-             ) -> tuple[DistributedSampler[int], DataLoader, DataLoader, torch.Generator]:
+def _loaders(
+    config: TrainConfig,
+    ctx: DistContext,
+    train_ds: ClipDataset,
+    val_ds: ClipDataset,
+) -> tuple[DistributedSampler[int], DataLoader, DataLoader, torch.Generator]:
     """The training loader (this rank's share of a shuffled epoch, the per-rank batch) and the
     validation loader (this rank's contiguous-free share, in order)."""
     w, r = ctx.world_size, ctx.rank
-    train_sampler: DistributedSampler[int] = DistributedSampler(train_ds, num_replicas=w, rank=r, shuffle=True,
-                                       seed=config.seed, drop_last=False)
-    val_sampler: DistributedSampler[int] = DistributedSampler(val_ds, num_replicas=w, rank=r, shuffle=False, drop_last=False)
+    train_sampler: DistributedSampler[int] = DistributedSampler(
+        train_ds, num_replicas=w, rank=r, shuffle=True, seed=config.seed, drop_last=False
+    )
+    val_sampler: DistributedSampler[int] = DistributedSampler(
+        val_ds, num_replicas=w, rank=r, shuffle=False, drop_last=False
+    )
     rng = torch.Generator()
     pin = ctx.device.type == "cuda"
-    train_loader = clip_loader(train_ds, config.batch_size // w, train_sampler, config.workers,
-                               config.prefetch_batches, pin, rng)
-    val_loader = clip_loader(val_ds, EVAL_BATCH, val_sampler, config.workers,
-                             config.prefetch_batches, pin, rng)
+    train_loader = clip_loader(
+        train_ds,
+        config.batch_size // w,
+        train_sampler,
+        config.workers,
+        config.prefetch_batches,
+        pin,
+        rng,
+    )
+    val_loader = clip_loader(
+        val_ds, EVAL_BATCH, val_sampler, config.workers, config.prefetch_batches, pin, rng
+    )
     return train_sampler, train_loader, val_loader, rng
 
 
@@ -320,32 +351,56 @@ def setup(config: TrainConfig, ctx: DistContext | None = None, log: Log = _quiet
     with settled(ctx):
         drives, train_ds, val_ds, data_spec = build_datasets(config)
         if train_ds.cache:
-            check_cache_fits([train_ds, val_ds], ctx.ranks.local_world_size,
-                             available_memory_bytes())
+            check_cache_fits(
+                [train_ds, val_ds], ctx.ranks.local_world_size, available_memory_bytes()
+            )
     net = _build_net(config, ctx)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     augmenter = torch.Generator()  # reseeded each epoch, per rank (train_epoch)
     meta = initial_meta(config, drives, train_ds, data_spec)
     zero = zero_predictor_metrics(val_ds.targets_deg)
     sampler, train_loader, val_loader, rng = _loaders(config, ctx, train_ds, val_ds)
-    state = TrainState(config, ctx, drives, train_ds, val_ds, net, net, optimizer,
-                       ctx.grad_scaler(), sampler, train_loader, val_loader, rng, meta,
-                       augmenter, zero.rmse_deg, zero.mae_deg)
+    state = TrainState(
+        config,
+        ctx,
+        drives,
+        train_ds,
+        val_ds,
+        net,
+        net,
+        optimizer,
+        ctx.grad_scaler(),
+        sampler,
+        train_loader,
+        val_loader,
+        rng,
+        meta,
+        augmenter,
+        zero.rmse_deg,
+        zero.mae_deg,
+    )
     if config.resume:
         _restore(state, config.out_dir / LAST, log)
     state.model = _wrap(net, ctx)
     with settled(ctx):
         _warm(state)
     state.prepare_seconds = time.perf_counter() - t0
-    how = ("frames cached in memory" if train_ds.cache
-           else f"streamed by {config.workers} loader worker(s) per rank")
-    log(f"{spec.model}/{spec.preset}: {len(train_ds)} training clips, {len(val_ds)} validation "
+    how = (
+        "frames cached in memory"
+        if train_ds.cache
+        else f"streamed by {config.workers} loader worker(s) per rank"
+    )
+    log(
+        f"{spec.model}/{spec.preset}: {len(train_ds)} training clips, {len(val_ds)} validation "
         f"clips of {data_spec} ({how}); zero-predictor val RMSE {zero.rmse_deg:.3f} deg; "
-        f"data ready in {state.prepare_seconds:.1f} s")
-    log(f"{ctx.world_size} rank(s) on {ctx.device.type}"
+        f"data ready in {state.prepare_seconds:.1f} s"
+    )
+    log(
+        f"{ctx.world_size} rank(s) on {ctx.device.type}"
         + (f" ({ctx.backend})" if ctx.backend else "")
         + f", {config.precision}, batch {config.batch_size} ({config.batch_size // ctx.world_size}"
-        f" per rank), {torch.get_num_threads()} torch thread(s) per rank")
+        f" per rank), {torch.get_num_threads()} torch thread(s) per rank"
+    )
     if ctx.device.type == "cpu" and config.precision == "bf16" and not cpu_has_fast_bf16():
         log("warning: this CPU has no native bf16 (AVX-512-BF16 / AMX): bf16 is emulated, slower")
     return state
@@ -359,9 +414,14 @@ def _warm(state: TrainState) -> None:
         return
     val_share = list(state.val_loader.sampler)
     total = len(state.train_ds) + len(val_share)
-    with tqdm(total=total, desc="reading frames", unit="clip", file=sys.stderr,
-              disable=not (state.config.progress and state.ctx.is_main),
-              mininterval=_interval()) as bar:
+    with tqdm(
+        total=total,
+        desc="reading frames",
+        unit="clip",
+        file=sys.stderr,
+        disable=not (state.config.progress and state.ctx.is_main),
+        mininterval=_interval(),
+    ) as bar:
         state.train_ds.warm(bar.update)
         state.val_ds.warm(bar.update, val_share)
 
@@ -380,15 +440,28 @@ def _read_resume(state: TrainState, path: Path) -> dict:
     run, adam = payload.get("train_state"), payload.get("optimizer")
     if not isinstance(run, dict) or not isinstance(adam, dict):
         raise CheckpointError(f"{path}: no training state to resume (not a {LAST} of stlstm-train)")
-    logged = run.get("settings", {"seed": meta.seed, "crop_top_frac": meta.crop_top_frac,
-                                  "crop_bottom_frac": meta.crop_bottom_frac})
+    logged = run.get(
+        "settings",
+        {
+            "seed": meta.seed,
+            "crop_top_frac": meta.crop_top_frac,
+            "crop_bottom_frac": meta.crop_bottom_frac,
+        },
+    )
     for name, value in resume_settings(c).items():
         if name in logged and logged[name] != value:
-            raise TrainError(f"{path}: trained with {RESUME_FLAGS[name]} {logged[name]!r}, "
-                             f"now {value!r}: --resume continues a run as it was; start a new "
-                             f"--out to train with other settings")
-    return {"model": net.state_dict(), "optimizer": adam, "run": run, "epoch": meta.epoch,
-            "train_seconds": meta.train_seconds}
+            raise TrainError(
+                f"{path}: trained with {RESUME_FLAGS[name]} {logged[name]!r}, "
+                f"now {value!r}: --resume continues a run as it was; start a new "
+                f"--out to train with other settings"
+            )
+    return {
+        "model": net.state_dict(),
+        "optimizer": adam,
+        "run": run,
+        "epoch": meta.epoch,
+        "train_seconds": meta.train_seconds,
+    }
 
 
 # What a resumed run must keep: each changes the data, the split, the targets or the
@@ -396,13 +469,20 @@ def _read_resume(state: TrainState, path: Path) -> dict:
 # --workers, --device, the number of ranks and so --no-sync-bn, may change). Setting -> the
 # flag that sets it.
 RESUME_FLAGS = {
-    "seed": "--seed", "lr": "--lr", "batch_size": "--batch-size",
-    "val_fraction": "--val-fraction", "max_train_clips": "--max-train-clips",
-    "crop_top_frac": "--crop-top-frac", "crop_bottom_frac": "--crop-bottom-frac",
+    "seed": "--seed",
+    "lr": "--lr",
+    "batch_size": "--batch-size",
+    "val_fraction": "--val-fraction",
+    "max_train_clips": "--max-train-clips",
+    "crop_top_frac": "--crop-top-frac",
+    "crop_bottom_frac": "--crop-bottom-frac",
     "label_smooth_frames": "--label-smooth-frames",
-    "augment.brightness": "--augment-brightness", "augment.contrast": "--augment-contrast",
-    "augment.saturation": "--augment-saturation", "augment.shift_px": "--augment-shift-px",
-    "augment.shift_deg_per_px": "--augment-shift-deg-per-px", "augment.flip": "--augment-flip",
+    "augment.brightness": "--augment-brightness",
+    "augment.contrast": "--augment-contrast",
+    "augment.saturation": "--augment-saturation",
+    "augment.shift_px": "--augment-shift-px",
+    "augment.shift_deg_per_px": "--augment-shift-deg-per-px",
+    "augment.flip": "--augment-flip",
 }
 
 
@@ -434,14 +514,21 @@ def _restore(state: TrainState, path: Path, log: Log) -> None:
     state.train_seconds = float(resume["train_seconds"])
     state.meta = replace(state.meta, epochs=state.config.epochs)
     before = int(run.get("world_size", 1))
-    log(f"resuming {path} after epoch {state.epoch}"
-        + (f" (trained on {before} rank(s) so far, now {state.ctx.world_size})"
-           if before != state.ctx.world_size else ""))
+    log(
+        f"resuming {path} after epoch {state.epoch}"
+        + (
+            f" (trained on {before} rank(s) so far, now {state.ctx.world_size})"
+            if before != state.ctx.world_size
+            else ""
+        )
+    )
     cut = [h for h in state.history if h.cut_short]
     if cut:
-        log(f"warning: epoch(s) {', '.join(str(h.epoch) for h in cut)} ended early by "
+        log(
+            f"warning: epoch(s) {', '.join(str(h.epoch) for h in cut)} ended early by "
             f"--max-minutes ({', '.join(f'{h.batches} batches' for h in cut)}) and count as "
-            f"done: this run continues with epoch {state.epoch + 1}")
+            f"done: this run continues with epoch {state.epoch + 1}"
+        )
 
 
 # --- one epoch -------------------------------------------------------------------------------
@@ -480,8 +567,14 @@ def train_epoch(state: TrainState) -> tuple[float, int, float, float]:
     t0 = time.perf_counter()
     total, batches, wait = 0.0, 0, 0.0
     desc = f"epoch {state.epoch + 1}/{c.epochs}"
-    with tqdm(total=len(state.train_loader), desc=desc, unit="batch", file=sys.stderr,
-              disable=not (c.progress and ctx.is_main), mininterval=_interval()) as bar:
+    with tqdm(
+        total=len(state.train_loader),
+        desc=desc,
+        unit="batch",
+        file=sys.stderr,
+        disable=not (c.progress and ctx.is_main),
+        mininterval=_interval(),
+    ) as bar:
         batches_iter = iter(state.train_loader)
         while True:
             t_wait = time.perf_counter()
@@ -504,8 +597,13 @@ def train_epoch(state: TrainState) -> tuple[float, int, float, float]:
         del batches_iter  # stops the epoch's workers
     loss_sum, count = all_sum(ctx, [total, float(batches)])
     if not np.isfinite(loss_sum):
-        raise _shared_error(ctx, TrainError(f"training diverged in epoch {state.epoch + 1} "
-                                            f"(loss {loss_sum}); try a smaller --lr"))
+        raise _shared_error(
+            ctx,
+            TrainError(
+                f"training diverged in epoch {state.epoch + 1} "
+                f"(loss {loss_sum}); try a smaller --lr"
+            ),
+        )
     return loss_sum / max(count, 1.0), batches, time.perf_counter() - t0, wait
 
 
@@ -522,19 +620,28 @@ def predict_all(state: TrainState) -> np.ndarray:
 def validate(state: TrainState) -> tuple[np.ndarray, dict[str, float]]:
     pred = predict_all(state)
     m = steering_metrics(pred, state.val_ds.targets_deg)
-    return pred, {"val_rmse_deg": m.rmse_deg, "val_mae_deg": m.mae_deg,
-                  "val_error_std_deg": m.error_std_deg}
+    return pred, {
+        "val_rmse_deg": m.rmse_deg,
+        "val_mae_deg": m.mae_deg,
+        "val_error_std_deg": m.error_std_deg,
+    }
 
 
 # --- outputs ---------------------------------------------------------------------------------
 def _checkpoint_meta(state: TrainState, record: EpochRecord) -> CheckpointMeta:
     return replace(
-        state.meta, epoch=record.epoch, train_seconds=state.train_seconds,
+        state.meta,
+        epoch=record.epoch,
+        train_seconds=state.train_seconds,
         metrics={
-            "val_rmse_deg": record.val_rmse_deg, "val_mae_deg": record.val_mae_deg,
-            "val_error_std_deg": record.val_error_std_deg, "train_loss": record.train_loss,
-            "zero_rmse_deg": state.zero_rmse_deg, "val_fraction": state.config.val_fraction,
-            "train_clips": float(len(state.train_ds)), "val_clips": float(len(state.val_ds)),
+            "val_rmse_deg": record.val_rmse_deg,
+            "val_mae_deg": record.val_mae_deg,
+            "val_error_std_deg": record.val_error_std_deg,
+            "train_loss": record.train_loss,
+            "zero_rmse_deg": state.zero_rmse_deg,
+            "val_fraction": state.config.val_fraction,
+            "train_clips": float(len(state.train_ds)),
+            "val_clips": float(len(state.val_ds)),
         },
     )
 
@@ -554,9 +661,14 @@ def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None
         save_checkpoint(out / BEST, state.net, meta)
         idx = stretch_indices(state.val_ds.refs)
         drive = state.drives[state.val_ds.refs[0].drive]
-        plot_prediction(out / VAL_PLOT, state.val_ds.targets_deg[idx], pred[idx], drive.rate_hz,
-                        f"{meta.model}/{meta.preset}, epoch {record.epoch}: validation stretch "
-                        f"({drive.name}), RMSE {record.val_rmse_deg:.2f} deg")
+        plot_prediction(
+            out / VAL_PLOT,
+            state.val_ds.targets_deg[idx],
+            pred[idx],
+            drive.rate_hz,
+            f"{meta.model}/{meta.preset}, epoch {record.epoch}: validation stretch "
+            f"({drive.name}), RMSE {record.val_rmse_deg:.2f} deg",
+        )
     run = {
         "world_size": state.ctx.world_size,
         "best_rmse_deg": state.best_rmse_deg,
@@ -564,8 +676,9 @@ def save_epoch(state: TrainState, record: EpochRecord, pred: np.ndarray) -> None
         "history": json.dumps([asdict(h) for h in state.history]),
         "settings": resume_settings(state.config),
     }
-    save_checkpoint(out / LAST, state.net, meta, optimizer_state=state.optimizer.state_dict(),
-                    train_state=run)
+    save_checkpoint(
+        out / LAST, state.net, meta, optimizer_state=state.optimizer.state_dict(), train_state=run
+    )
     write_metrics(state)
 
 
@@ -574,14 +687,21 @@ def metrics_summary(state: TrainState) -> dict:
     best = next((h for h in state.history if h.epoch == state.best_epoch), None)
     last = state.history[-1] if state.history else None
     return {
-        "model": meta.model, "preset": meta.preset,
-        "input_height_px": meta.height_px, "input_width_px": meta.width_px,
-        "clip_len": meta.clip_len, "data_spec": meta.data_spec,
+        "model": meta.model,
+        "preset": meta.preset,
+        "input_height_px": meta.height_px,
+        "input_width_px": meta.width_px,
+        "clip_len": meta.clip_len,
+        "data_spec": meta.data_spec,
         # What every *_deg figure here is (stlstm.runtime.core.angle):
-        "steering_quantity": meta.steering_quantity, "steering_unit": meta.steering_unit,
+        "steering_quantity": meta.steering_quantity,
+        "steering_unit": meta.steering_unit,
         "steering_sign": meta.steering_sign,
-        "epochs": state.epoch, "epochs_requested": c.epochs, "seconds": state.train_seconds,
-        "prepare_seconds": state.prepare_seconds, "stopped_by": state.stopped_by or None,
+        "epochs": state.epoch,
+        "epochs_requested": c.epochs,
+        "seconds": state.train_seconds,
+        "prepare_seconds": state.prepare_seconds,
+        "stopped_by": state.stopped_by or None,
         "cut_short_epochs": [h.epoch for h in state.history if h.cut_short],
         # The best epoch's (= best.ckpt's) validation figures:
         "val_rmse_deg": best.val_rmse_deg if best else None,
@@ -590,24 +710,36 @@ def metrics_summary(state: TrainState) -> dict:
         "best_epoch": state.best_epoch,
         "last_val_rmse_deg": last.val_rmse_deg if last else None,
         "last_val_mae_deg": last.val_mae_deg if last else None,
-        "zero_rmse_deg": state.zero_rmse_deg, "zero_mae_deg": state.zero_mae_deg,
-        "train_clips": len(state.train_ds), "val_clips": len(state.val_ds),
-        "val_fraction": c.val_fraction, "max_train_clips": c.max_train_clips,
+        "zero_rmse_deg": state.zero_rmse_deg,
+        "zero_mae_deg": state.zero_mae_deg,
+        "train_clips": len(state.train_ds),
+        "val_clips": len(state.val_ds),
+        "val_fraction": c.val_fraction,
+        "max_train_clips": c.max_train_clips,
         "max_minutes": c.max_minutes,
         "frame_rate_hz": meta.frame_rate_hz,
-        "steering_min_deg": meta.steering_min_deg, "steering_max_deg": meta.steering_max_deg,
-        "seed": c.seed, "lr": c.lr, "batch_size": c.batch_size,
-        "crop_top_frac": c.crop_top_frac, "crop_bottom_frac": c.crop_bottom_frac,
-        "augment": asdict(c.augment), "label_smooth_frames": c.label_smooth_frames,
+        "steering_min_deg": meta.steering_min_deg,
+        "steering_max_deg": meta.steering_max_deg,
+        "seed": c.seed,
+        "lr": c.lr,
+        "batch_size": c.batch_size,
+        "crop_top_frac": c.crop_top_frac,
+        "crop_bottom_frac": c.crop_bottom_frac,
+        "augment": asdict(c.augment),
+        "label_smooth_frames": c.label_smooth_frames,
         "patience": c.patience,
         "per_rank_batch_size": c.batch_size // state.ctx.world_size,
-        "world_size": state.ctx.world_size, "device": state.ctx.device.type,
-        "backend": state.ctx.backend, "precision": c.precision,
+        "world_size": state.ctx.world_size,
+        "device": state.ctx.device.type,
+        "backend": state.ctx.backend,
+        "precision": c.precision,
         "sync_bn": bool(c.sync_bn and state.ctx.distributed),
-        "workers": c.workers, "prefetch_batches": c.prefetch_batches,
+        "workers": c.workers,
+        "prefetch_batches": c.prefetch_batches,
         "threads": torch.get_num_threads(),
         "params": sum(p.numel() for p in state.net.parameters()),
-        "package_version": meta.package_version, "torch_version": torch.__version__,
+        "package_version": meta.package_version,
+        "torch_version": torch.__version__,
         "history": [asdict(h) for h in state.history],
     }
 
@@ -636,21 +768,31 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
         state.train_seconds += seconds
         state.epoch += 1
         pred, val = validate(state)
-        record = EpochRecord(state.epoch, loss, val["val_rmse_deg"], val["val_mae_deg"],
-                             val["val_error_std_deg"], seconds, batches, wait,
-                             cut_short=_out_of_time(state)
-                             and batches < len(state.train_loader))
+        record = EpochRecord(
+            state.epoch,
+            loss,
+            val["val_rmse_deg"],
+            val["val_mae_deg"],
+            val["val_error_std_deg"],
+            seconds,
+            batches,
+            wait,
+            cut_short=_out_of_time(state) and batches < len(state.train_loader),
+        )
         state.history.append(record)
         save_epoch(state, record, pred)
         patience = state.config.patience
         if patience is not None and state.epoch - state.best_epoch >= patience:
             state.stopped_by = "patience"
-        log(f"epoch {record.epoch}/{state.config.epochs}: train loss {loss:.3f} deg^2, "
+        log(
+            f"epoch {record.epoch}/{state.config.epochs}: train loss {loss:.3f} deg^2, "
             f"val RMSE {record.val_rmse_deg:.3f} deg, MAE {record.val_mae_deg:.3f} deg "
             f"(zero {state.zero_rmse_deg:.3f}), {seconds:.1f} s ({wait:.1f} s waiting for data)"
-            + {"max_minutes": " [time budget reached]",
-               "patience": f" [no better val RMSE for {patience} epochs: stopped]"}.get(
-                   state.stopped_by, ""))
+            + {
+                "max_minutes": " [time budget reached]",
+                "patience": f" [no better val RMSE for {patience} epochs: stopped]",
+            }.get(state.stopped_by, "")
+        )
     write_metrics(state)
     return state
 
@@ -704,67 +846,151 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     add_version(p)
     p.add_argument("--model", required=True, help="stlstm, hotz or pilotnet")
     p.add_argument("--preset", help="model preset (default: stlstm edge, hotz/pilotnet paper)")
-    p.add_argument("--data", required=True, metavar="SPEC",
-                   help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH")
-    p.add_argument("--epochs", type=ranged(EPOCHS), required=True,
-                   help="total epochs (also with --resume)")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="SPEC",
+        help="synthetic[:N[:SEED]], udacity:PATH, udacity-ch2:PATH or comma:PATH",
+    )
+    p.add_argument(
+        "--epochs", type=ranged(EPOCHS), required=True, help="total epochs (also with --resume)"
+    )
     p.add_argument("--out", required=True, type=path_arg, metavar="DIR")
     p.add_argument("--seed", type=ranged(SEED), default=0)
     p.add_argument("--lr", type=ranged(LR), default=1e-3)
-    p.add_argument("--batch-size", type=ranged(BATCH_SIZE), default=20,
-                   help="the global batch (default 20, the paper's), split evenly over the ranks")
+    p.add_argument(
+        "--batch-size",
+        type=ranged(BATCH_SIZE),
+        default=20,
+        help="the global batch (default 20, the paper's), split evenly over the ranks",
+    )
     p.add_argument("--val-fraction", type=ranged(VAL_FRACTION), default=DEFAULT_VAL_FRACTION)
-    p.add_argument("--max-train-clips", type=ranged(CLIPS),
-                   help="train on a seeded subset of this many")
-    p.add_argument("--max-minutes", type=ranged(MINUTES),
-                   help="stop training after this wall-clock time")
+    p.add_argument(
+        "--max-train-clips", type=ranged(CLIPS), help="train on a seeded subset of this many"
+    )
+    p.add_argument(
+        "--max-minutes", type=ranged(MINUTES), help="stop training after this wall-clock time"
+    )
     p.add_argument("--resume", action="store_true", help="continue DIR/last.ckpt")
-    p.add_argument("--threads", type=ranged(TORCH_THREADS),
-                   help="torch threads per rank (default: the cores over this machine's ranks)")
+    p.add_argument(
+        "--threads",
+        type=ranged(TORCH_THREADS),
+        help="torch threads per rank (default: the cores over this machine's ranks)",
+    )
     p.add_argument("--crop-top-frac", type=ranged(CROP_FRAC), default=0.0)
     p.add_argument("--crop-bottom-frac", type=ranged(CROP_FRAC), default=0.0)
-    p.add_argument("--device", choices=DEVICES, default="auto",
-                   help="cpu, cuda, or auto (default: CUDA when torch sees a GPU)")
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                   help="fp32 (default), bf16 (autocast; CPU AMX/AVX-512-BF16 or GPU), fp16 (CUDA)")
-    p.add_argument("--workers", type=ranged(WORKERS), default=0,
-                   help="DataLoader workers per rank streaming clips from the files (default 0: "
-                   "every frame read once into memory)")
-    p.add_argument("--prefetch", type=ranged(PREFETCH), default=DEFAULT_PREFETCH_BATCHES,
-                   help="batches each worker may have ready (default 2)")
-    p.add_argument("--no-sync-bn", action="store_true",
-                   help="with several ranks, BatchNorm statistics per rank, not over the global batch")
+    p.add_argument(
+        "--device",
+        choices=DEVICES,
+        default="auto",
+        help="cpu, cuda, or auto (default: CUDA when torch sees a GPU)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="fp32",
+        help="fp32 (default), bf16 (autocast; CPU AMX/AVX-512-BF16 or GPU), fp16 (CUDA)",
+    )
+    p.add_argument(
+        "--workers",
+        type=ranged(WORKERS),
+        default=0,
+        help="DataLoader workers per rank streaming clips from the files (default 0: "
+        "every frame read once into memory)",
+    )
+    p.add_argument(
+        "--prefetch",
+        type=ranged(PREFETCH),
+        default=DEFAULT_PREFETCH_BATCHES,
+        help="batches each worker may have ready (default 2)",
+    )
+    p.add_argument(
+        "--no-sync-bn",
+        action="store_true",
+        help="with several ranks, BatchNorm statistics per rank, not over the global batch",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     aug = p.add_argument_group("training-time augmentation and targets (models/augment.py)")
-    aug.add_argument("--augment-brightness", type=ranged(AUGMENT_GAIN), default=0.0, metavar="A",
-                     help="per-clip gain in [1-A, 1+A]")
+    aug.add_argument(
+        "--augment-brightness",
+        type=ranged(AUGMENT_GAIN),
+        default=0.0,
+        metavar="A",
+        help="per-clip gain in [1-A, 1+A]",
+    )
     aug.add_argument("--augment-contrast", type=ranged(AUGMENT_GAIN), default=0.0, metavar="A")
     aug.add_argument("--augment-saturation", type=ranged(AUGMENT_GAIN), default=0.0, metavar="A")
-    aug.add_argument("--augment-shift-px", type=ranged(SHIFT_PX), default=0, metavar="N",
-                     help="random horizontal shift of up to N model-input pixels")
-    aug.add_argument("--augment-shift-deg-per-px", type=ranged(SHIFT_DEG_PER_PX), default=0.0, metavar="D",
-                     help="label change per pixel of shift (steering correction)")
-    aug.add_argument("--augment-flip", action="store_true",
-                     help="mirror half the clips left-right, label negated")
-    aug.add_argument("--label-smooth-frames", type=ranged(SMOOTH_FRAMES), default=1, metavar="K",
-                     help="training targets averaged over K frames (centred; 1: as recorded)")
-    p.add_argument("--patience", type=ranged(PATIENCE), metavar="N",
-                   help="early stopping: stop after N epochs without a better validation RMSE")
+    aug.add_argument(
+        "--augment-shift-px",
+        type=ranged(SHIFT_PX),
+        default=0,
+        metavar="N",
+        help="random horizontal shift of up to N model-input pixels",
+    )
+    aug.add_argument(
+        "--augment-shift-deg-per-px",
+        type=ranged(SHIFT_DEG_PER_PX),
+        default=0.0,
+        metavar="D",
+        help="label change per pixel of shift (steering correction)",
+    )
+    aug.add_argument(
+        "--augment-flip",
+        action="store_true",
+        help="mirror half the clips left-right, label negated",
+    )
+    aug.add_argument(
+        "--label-smooth-frames",
+        type=ranged(SMOOTH_FRAMES),
+        default=1,
+        metavar="K",
+        help="training targets averaged over K frames (centred; 1: as recorded)",
+    )
+    p.add_argument(
+        "--patience",
+        type=ranged(PATIENCE),
+        metavar="N",
+        help="early stopping: stop after N epochs without a better validation RMSE",
+    )
     a = p.parse_args(argv)
     if a.crop_top_frac + a.crop_bottom_frac >= 1.0:
-        p.error(f"--crop-top-frac {a.crop_top_frac:g} + --crop-bottom-frac "
-                f"{a.crop_bottom_frac:g} = {a.crop_top_frac + a.crop_bottom_frac:g}: the two "
-                f"must sum to less than 1 (part of the frame must remain)")
+        p.error(
+            f"--crop-top-frac {a.crop_top_frac:g} + --crop-bottom-frac "
+            f"{a.crop_bottom_frac:g} = {a.crop_top_frac + a.crop_bottom_frac:g}: the two "
+            f"must sum to less than 1 (part of the frame must remain)"
+        )
     return TrainConfig(
-        model=a.model, preset=a.preset, data_spec=a.data, epochs=a.epochs, out_dir=a.out,
-        seed=a.seed, lr=a.lr, batch_size=a.batch_size, val_fraction=a.val_fraction,
-        max_train_clips=a.max_train_clips, max_minutes=a.max_minutes, resume=a.resume,
-        threads=a.threads, crop_top_frac=a.crop_top_frac, crop_bottom_frac=a.crop_bottom_frac,
-        progress=not a.no_progress, device=a.device, precision=a.precision, workers=a.workers,
-        prefetch_batches=a.prefetch, sync_bn=not a.no_sync_bn,
-        augment=AugmentConfig(a.augment_brightness, a.augment_contrast, a.augment_saturation,
-                              a.augment_shift_px, a.augment_shift_deg_per_px, a.augment_flip),
-        label_smooth_frames=a.label_smooth_frames, patience=a.patience,
+        model=a.model,
+        preset=a.preset,
+        data_spec=a.data,
+        epochs=a.epochs,
+        out_dir=a.out,
+        seed=a.seed,
+        lr=a.lr,
+        batch_size=a.batch_size,
+        val_fraction=a.val_fraction,
+        max_train_clips=a.max_train_clips,
+        max_minutes=a.max_minutes,
+        resume=a.resume,
+        threads=a.threads,
+        crop_top_frac=a.crop_top_frac,
+        crop_bottom_frac=a.crop_bottom_frac,
+        progress=not a.no_progress,
+        device=a.device,
+        precision=a.precision,
+        workers=a.workers,
+        prefetch_batches=a.prefetch,
+        sync_bn=not a.no_sync_bn,
+        augment=AugmentConfig(
+            a.augment_brightness,
+            a.augment_contrast,
+            a.augment_saturation,
+            a.augment_shift_px,
+            a.augment_shift_deg_per_px,
+            a.augment_flip,
+        ),
+        label_smooth_frames=a.label_smooth_frames,
+        patience=a.patience,
     )
 
 
@@ -798,11 +1024,27 @@ def main(argv: list[str] | None = None) -> int:
             return e.exit_status
         return exit_with("stlstm-train", _with_rank(e))
     except OSError as e:  # the disk filled up or went away while writing --out
-        return exit_with("stlstm-train", _with_rank(OutputPathError(
-            f"{e.filename or config.out_dir}: {e.strerror or e}")))
+        return exit_with(
+            "stlstm-train",
+            _with_rank(OutputPathError(f"{e.filename or config.out_dir}: {e.strerror or e}")),
+        )
     if os.environ.get("RANK", "0") in ("", "0"):
-        print(json.dumps({k: summary[k] for k in ("model", "preset", "epochs", "val_rmse_deg",
-                                                  "val_mae_deg", "zero_rmse_deg", "seconds")}))
+        print(
+            json.dumps(
+                {
+                    k: summary[k]
+                    for k in (
+                        "model",
+                        "preset",
+                        "epochs",
+                        "val_rmse_deg",
+                        "val_mae_deg",
+                        "zero_rmse_deg",
+                        "seconds",
+                    )
+                }
+            )
+        )
     return 0
 
 

@@ -32,13 +32,13 @@ import can
 import cantools
 from crccheck.crc import Crc8SaeJ1850
 
-from stlstm.runtime.core.config import (
+from .core.config import (
     DEFAULT_CAN_CHANNEL,
     DEFAULT_CAN_INTERFACE,
     CanConfig,
 )
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.envelope import Command, Fault, State
+from .core.errors import StlstmError
+from .envelope import Command, Fault, State
 
 if TYPE_CHECKING:
     from typing_extensions import Self
@@ -86,9 +86,11 @@ class SteeringDbc:
         self.command = _needed_message(self.path, db, COMMAND_MESSAGE)
         self.status = _needed_message(self.path, db, STATUS_MESSAGE)
         if self.command.frame_id == self.status.frame_id:
-            raise CanSetupError(f"{self.path}: {COMMAND_MESSAGE} and {STATUS_MESSAGE} share "
-                                f"the ID 0x{self.command.frame_id:X}")
-        # The commanded angle: its quantity, unit and sign are the DBC's (stlstm.runtime.core.angle).
+            raise CanSetupError(
+                f"{self.path}: {COMMAND_MESSAGE} and {STATUS_MESSAGE} share "
+                f"the ID 0x{self.command.frame_id:X}"
+            )
+        # The commanded angle: its quantity, unit and sign are the DBC's (runtime/core/angle.py).
         self.angle_signal = self.command.get_signal_by_name(ANGLE_SIGNAL)
         self.allowed_ids = frozenset(m.frame_id for m in db.messages)
         self.checksum_byte = {m.frame_id: _checksum_byte(m) for m in db.messages}
@@ -108,64 +110,99 @@ class SteeringDbc:
         self._try_encode(self.command, None, 0, partial(self.encode_command, least, 0))
         low, high = self._angle_range_deg
         for angle in (low, high):
-            self._try_encode(self.command, ANGLE_SIGNAL, angle, partial(
-                self.encode_command, Command(angle, False, State.INIT, Fault.NONE), 0))
-        self._try_encode(self.command, "STEER_ACTIVE", 1, partial(
-            self.encode_command, Command(0.0, True, State.ACTIVE, Fault.NONE), 0))
-        self._try_encode(self.command, COUNTER_SIGNAL, COUNTER_MODULO - 1,
-                         partial(self.encode_command, least, COUNTER_MODULO - 1))
-        base: dict[str, Any] = {"state": State.INIT, "faults": Fault.NONE, "latency_ms": 0.0,
-                                "dropped": 0, "counter": 0}
+            self._try_encode(
+                self.command,
+                ANGLE_SIGNAL,
+                angle,
+                partial(self.encode_command, Command(angle, False, State.INIT, Fault.NONE), 0),
+            )
+        self._try_encode(
+            self.command,
+            "STEER_ACTIVE",
+            1,
+            partial(self.encode_command, Command(0.0, True, State.ACTIVE, Fault.NONE), 0),
+        )
+        self._try_encode(
+            self.command,
+            COUNTER_SIGNAL,
+            COUNTER_MODULO - 1,
+            partial(self.encode_command, least, COUNTER_MODULO - 1),
+        )
+        base: dict[str, Any] = {
+            "state": State.INIT,
+            "faults": Fault.NONE,
+            "latency_ms": 0.0,
+            "dropped": 0,
+            "counter": 0,
+        }
         self._try_encode(self.status, None, 0, partial(self.encode_status, **base))
         every_fault = Fault(sum(f.value for f in Fault))
-        for name, key, values in (("STATE", "state", list(State)),
-                                  ("FAULTS", "faults", [every_fault]),
-                                  ("LATENCY_MS", "latency_ms", [self._latency_max_ms]),
-                                  ("DROPPED_FRAMES", "dropped", [self._dropped_max]),
-                                  (COUNTER_SIGNAL, "counter", [COUNTER_MODULO - 1])):
+        for name, key, values in (
+            ("STATE", "state", list(State)),
+            ("FAULTS", "faults", [every_fault]),
+            ("LATENCY_MS", "latency_ms", [self._latency_max_ms]),
+            ("DROPPED_FRAMES", "dropped", [self._dropped_max]),
+            (COUNTER_SIGNAL, "counter", [COUNTER_MODULO - 1]),
+        ):
             for value in values:
-                self._try_encode(self.status, name, value,
-                                 partial(self.encode_status, **{**base, key: value}))
+                self._try_encode(
+                    self.status, name, value, partial(self.encode_status, **{**base, key: value})
+                )
 
-    def _try_encode(self, message: cantools.database.Message, name: str | None, value: float,
-                    encode: Callable[[], bytes]) -> None:
+    def _try_encode(
+        self,
+        message: cantools.database.Message,
+        name: str | None,
+        value: float,
+        encode: Callable[[], bytes],
+    ) -> None:
         """``encode()``, or CanSetupError naming signal ``name`` (None: the message with every
         signal at its least value)."""
         try:
             encode()
-        except Exception as exc:  # noqa: BLE001 - cantools / bitstruct raise several kinds
+        except Exception as exc:
             why = " ".join(str(exc).split())
             if name is None:
-                raise CanSetupError(f"{self.path}: {message.name} cannot encode its signals' "
-                                    f"least values (angle 0, inactive, state INIT, no fault, "
-                                    f"latency 0, counter 0): {why}") from None
+                raise CanSetupError(
+                    f"{self.path}: {message.name} cannot encode its signals' "
+                    f"least values (angle 0, inactive, state INIT, no fault, "
+                    f"latency 0, counter 0): {why}"
+                ) from None
             sig = message.get_signal_by_name(name)
             raise CanSetupError(
                 f"{self.path}: {message.name}.{name} cannot encode {value:g} (its {sig.length} "
                 f"{'signed' if sig.is_signed else 'unsigned'} bits, scale {sig.scale:g}, offset "
-                f"{sig.offset:g}, declared [{sig.minimum}|{sig.maximum}]): {why}") from None
+                f"{sig.offset:g}, declared [{sig.minimum}|{sig.maximum}]): {why}"
+            ) from None
 
     def encode_command(self, command: Command, counter: int) -> bytes:
         """Payload of STEERING_CMD for ``command`` (angle saturated to the signal's range)."""
         low, high = self._angle_range_deg
         angle = min(max(command.angle_deg, low), high)
-        return self._encode(self.command, {
-            "STEER_ANGLE_CMD": angle,  # cantools rounds to the 0.01 deg scale
-            "STEER_ACTIVE": int(command.active),
-            COUNTER_SIGNAL: counter,
-        })
+        return self._encode(
+            self.command,
+            {
+                "STEER_ANGLE_CMD": angle,  # cantools rounds to the 0.01 deg scale
+                "STEER_ACTIVE": int(command.active),
+                COUNTER_SIGNAL: counter,
+            },
+        )
 
-    def encode_status(self, state: State, faults: Fault, latency_ms: float, dropped: int,
-                      counter: int) -> bytes:
+    def encode_status(
+        self, state: State, faults: Fault, latency_ms: float, dropped: int, counter: int
+    ) -> bytes:
         """Payload of STEERING_STATUS (latency and drops saturate at the signals' maxima)."""
-        return self._encode(self.status, {
-            "STATE": int(state),
-            "FAULTS": int(faults) & 0xFF,
-            "FAULTS_EXT": (int(faults) >> 8) & 0xFF,
-            "LATENCY_MS": min(max(latency_ms, 0.0), self._latency_max_ms),
-            "DROPPED_FRAMES": min(int(dropped), self._dropped_max),
-            COUNTER_SIGNAL: counter,
-        })
+        return self._encode(
+            self.status,
+            {
+                "STATE": int(state),
+                "FAULTS": int(faults) & 0xFF,
+                "FAULTS_EXT": (int(faults) >> 8) & 0xFF,
+                "LATENCY_MS": min(max(latency_ms, 0.0), self._latency_max_ms),
+                "DROPPED_FRAMES": min(int(dropped), self._dropped_max),
+                COUNTER_SIGNAL: counter,
+            },
+        )
 
     def decode(self, frame_id: int, data: bytes | bytearray) -> dict[str, float]:
         """Signals of a received frame; raises ChecksumError or KeyError (unknown ID)."""
@@ -173,8 +210,10 @@ class SteeringDbc:
         expected = self.checksum(frame_id, data)
         found = data[self.checksum_byte[frame_id]]
         if found != expected:
-            raise ChecksumError(f"{message.name} 0x{frame_id:X}: checksum 0x{found:02X}, "
-                                f"expected 0x{expected:02X} for payload {bytes(data).hex()}")
+            raise ChecksumError(
+                f"{message.name} 0x{frame_id:X}: checksum 0x{found:02X}, "
+                f"expected 0x{expected:02X} for payload {bytes(data).hex()}"
+            )
         signals = message.decode(bytes(data), decode_choices=False)
         if not isinstance(signals, dict):  # a container message: none in this DBC
             raise KeyError(f"{message.name} 0x{frame_id:X}: a container message")
@@ -202,35 +241,53 @@ def _signal_range(message: cantools.database.Message, name: str) -> tuple[float,
 
 # What the runtime sets or reads in each message: signal -> its bit length (None: any).
 NEEDED_SIGNALS: dict[str, dict[str, int | None]] = {
-    COMMAND_MESSAGE: {"STEER_ANGLE_CMD": None, "STEER_ACTIVE": None, COUNTER_SIGNAL: 4,
-                      CHECKSUM_SIGNAL: 8},
-    STATUS_MESSAGE: {"STATE": None, "FAULTS": 8, "FAULTS_EXT": 8, "LATENCY_MS": None,
-                     "DROPPED_FRAMES": None, COUNTER_SIGNAL: 4, CHECKSUM_SIGNAL: 8},
+    COMMAND_MESSAGE: {
+        "STEER_ANGLE_CMD": None,
+        "STEER_ACTIVE": None,
+        COUNTER_SIGNAL: 4,
+        CHECKSUM_SIGNAL: 8,
+    },
+    STATUS_MESSAGE: {
+        "STATE": None,
+        "FAULTS": 8,
+        "FAULTS_EXT": 8,
+        "LATENCY_MS": None,
+        "DROPPED_FRAMES": None,
+        COUNTER_SIGNAL: 4,
+        CHECKSUM_SIGNAL: 8,
+    },
 }
 
 
-def _needed_message(path: Path, db: cantools.database.Database,
-                    name: str) -> cantools.database.Message:
+def _needed_message(
+    path: Path, db: cantools.database.Database, name: str
+) -> cantools.database.Message:
     """Message ``name`` of the DBC, with the signals and layout the runtime needs."""
     try:
         message = db.get_message_by_name(name)
     except KeyError:
         found = ", ".join(m.name for m in db.messages) or "none"
-        raise CanSetupError(f"{path}: no message {name} (the runtime sends it; found: "
-                            f"{found})") from None
+        raise CanSetupError(
+            f"{path}: no message {name} (the runtime sends it; found: {found})"
+        ) from None
     where = f"{path}: {name} (0x{message.frame_id:X})"
     if message.is_extended_frame or message.frame_id > 0x7FF:
-        raise CanSetupError(f"{where}: must be a standard 11-bit ID (the runtime sends "
-                            f"standard frames)")
+        raise CanSetupError(
+            f"{where}: must be a standard 11-bit ID (the runtime sends standard frames)"
+        )
     signals = {s.name: s for s in message.signals}
     missing = [n for n in NEEDED_SIGNALS[name] if n not in signals]
     if missing:
-        raise CanSetupError(f"{where}: missing signals {', '.join(missing)} (needed: "
-                            f"{', '.join(NEEDED_SIGNALS[name])})")
+        raise CanSetupError(
+            f"{where}: missing signals {', '.join(missing)} (needed: "
+            f"{', '.join(NEEDED_SIGNALS[name])})"
+        )
     for signal_name, bits in NEEDED_SIGNALS[name].items():
         if bits is not None and signals[signal_name].length != bits:
-            raise CanSetupError(f"{where}: {signal_name} is {signals[signal_name].length} bits, "
-                                f"the runtime needs {bits}")
+            raise CanSetupError(
+                f"{where}: {signal_name} is {signals[signal_name].length} bits, "
+                f"the runtime needs {bits}"
+            )
     return message
 
 
@@ -241,28 +298,43 @@ def _checksum_byte(message: cantools.database.Message) -> int:
     return sig.start // 8
 
 
-def resolve_bus_config(interface: str | None, channel: str | None, *,
-                       context: str | None = None, bitrate: int | None = None,
-                       fd: bool = False, data_bitrate: int | None = None,
-                       bus_args: tuple[tuple[str, str], ...] = ()) -> dict:
+def resolve_bus_config(
+    interface: str | None,
+    channel: str | None,
+    *,
+    context: str | None = None,
+    bitrate: int | None = None,
+    fd: bool = False,
+    data_bitrate: int | None = None,
+    bus_args: tuple[tuple[str, str], ...] = (),
+) -> dict:
     """python-can bus arguments: the flags given, else python-can's configuration, else the
     defaults (socketcan, vcan0). python-can's ``load_config`` reads ``CAN_INTERFACE`` /
     ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG`` and its config files (the section
     ``context``, and ``CAN_CONFIG_<context>``, when given); given flags win over them.
     ``bus_args``: backend options, each value cast as python-can's own CLI casts
     ``--bus-kwargs`` (``can.util.cast_from_string``: ``1`` an int, ``true`` a bool...)."""
-    given: dict[str, object] = {k: v for k, v in (("interface", interface), ("channel", channel),
-                                                  ("bitrate", bitrate),
-                                                  ("data_bitrate", data_bitrate))
-                                if v is not None}
+    given: dict[str, object] = {
+        k: v
+        for k, v in (
+            ("interface", interface),
+            ("channel", channel),
+            ("bitrate", bitrate),
+            ("data_bitrate", data_bitrate),
+        )
+        if v is not None
+    }
     if fd:
         given["fd"] = True
     given.update({key: can.util.cast_from_string(value) for key, value in bus_args})
     try:
         config = dict(can.util.load_config(config=given, context=context))
     except can.CanInterfaceNotImplementedError:  # no interface configured anywhere
-        config = dict(can.util.load_config(config={"interface": DEFAULT_CAN_INTERFACE, **given},
-                                           context=context))
+        config = dict(
+            can.util.load_config(
+                config={"interface": DEFAULT_CAN_INTERFACE, **given}, context=context
+            )
+        )
     if config.get("channel") is None:
         config["channel"] = DEFAULT_CAN_CHANNEL
     return config
@@ -270,10 +342,15 @@ def resolve_bus_config(interface: str | None, channel: str | None, *,
 
 def bus_config_for(can_config: CanConfig) -> dict:
     """:func:`resolve_bus_config` for a :class:`CanConfig`."""
-    return resolve_bus_config(can_config.interface, can_config.channel,
-                              context=can_config.context, bitrate=can_config.bitrate,
-                              fd=can_config.fd, data_bitrate=can_config.data_bitrate,
-                              bus_args=can_config.bus_args)
+    return resolve_bus_config(
+        can_config.interface,
+        can_config.channel,
+        context=can_config.context,
+        bitrate=can_config.bitrate,
+        fd=can_config.fd,
+        data_bitrate=can_config.data_bitrate,
+        bus_args=can_config.bus_args,
+    )
 
 
 def open_bus(bus_config: dict) -> can.BusABC:
@@ -329,8 +406,13 @@ class CanSender:
     python-can ``virtual`` bus in tests). A context manager: closing shuts the bus down.
     """
 
-    def __init__(self, dbc: SteeringDbc, opener: Callable[[], can.BusABC],
-                 config: CanConfig, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+    def __init__(
+        self,
+        dbc: SteeringDbc,
+        opener: Callable[[], can.BusABC],
+        config: CanConfig,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
         self.dbc = dbc
         self.config = config
         self._opener = opener
@@ -361,21 +443,21 @@ class CanSender:
         frame_id = self.dbc.command.frame_id
         try:
             data = self.dbc.encode_command(command, self._counters[frame_id])
-        except Exception as exc:  # noqa: BLE001 - whatever it is, the bus hears "inactive"
+        except Exception as exc:
             why = f"cannot encode {command}: {' '.join(str(exc).split())}"
             state = State.STOPPED if command.state == State.STOPPED else State.FAULT
             inactive = Command(0.0, False, state, command.faults | Fault.CAN_TX_ERROR)
             try:
                 data = self.dbc.encode_command(inactive, self._counters[frame_id])
-            except Exception as again:  # noqa: BLE001 - then nothing can be sent: say so
+            except Exception as again:
                 return TxResult(None, f"{why}; nor inactive: {' '.join(str(again).split())}")
             sent = self.send(frame_id, data)
-            return TxResult(sent.frame, f"{why}; sent inactive" + (
-                "" if sent.ok else f", and {sent.error}"))
+            return TxResult(
+                sent.frame, f"{why}; sent inactive" + ("" if sent.ok else f", and {sent.error}")
+            )
         return self.send(frame_id, data)
 
-    def send_status(self, state: State, faults: Fault, latency_ms: float,
-                    dropped: int) -> TxResult:
+    def send_status(self, state: State, faults: Fault, latency_ms: float, dropped: int) -> TxResult:
         frame_id = self.dbc.status.frame_id
         data = self.dbc.encode_status(state, faults, latency_ms, dropped, self._counters[frame_id])
         return self.send(frame_id, data)

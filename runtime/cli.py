@@ -34,10 +34,10 @@ from pathlib import Path
 
 import can
 
-from stlstm.runtime.can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
-from stlstm.runtime.core import config as cfg
-from stlstm.runtime.core.angle import AngleError, DbcAngleError
-from stlstm.runtime.core.cliargs import (
+from .can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
+from .core import config as cfg
+from .core.angle import AngleError, DbcAngleError
+from .core.cliargs import (
     EXIT_FAILURE,
     EXIT_USAGE,
     OneLineParser,
@@ -47,7 +47,7 @@ from stlstm.runtime.core.cliargs import (
     key_value,
     ranged,
 )
-from stlstm.runtime.core.config import (
+from .core.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
     GRAPH_OPT_LEVELS,
@@ -60,22 +60,24 @@ from stlstm.runtime.core.config import (
     SessionConfig,
     SourceConfig,
 )
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.log.layout import write_layout
-from stlstm.runtime.log.writer import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
-from stlstm.runtime.loop import RunSummary, model_bus_conversion, run_loop
-from stlstm.runtime.model_file import load_model
-from stlstm.runtime.session import ModelFileError
-from stlstm.runtime.sources.camera import format_camera_list, list_cameras
-from stlstm.runtime.sources.files import open_source
+from .core.errors import StlstmError, exit_with
+from .log.layout import write_layout
+from .log.writer import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
+from .loop import RunSummary, model_bus_conversion, run_loop
+from .model_file import load_model
+from .session import ModelFileError
+from .sources.camera import format_camera_list, list_cameras
+from .sources.files import open_source
 
 PROG = "stlstm-run"
 # Errors that say the flags do not go together (with each other, the model or the DBC): exit 2.
 USAGE_ERRORS = (ConfigError, AngleError)
 
 
-DESCRIPTION = ("Steer from a camera or a recording: the model's angle through the safety\n"
-               "envelope, commands on CAN, everything into an MCAP log.")
+DESCRIPTION = (
+    "Steer from a camera or a recording: the model's angle through the safety\n"
+    "envelope, commands on CAN, everything into an MCAP log."
+)
 EPILOG = """examples:
   stlstm-run                                  synthetic drive, shipped model, socketcan vcan0
   stlstm-run --can-interface virtual --max-frames 200
@@ -88,112 +90,227 @@ exit status: 0 the run ended as asked; 1 it could not start or failed while runn
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG,
-                      formatter_class=help_formatter())
+    p = OneLineParser(
+        prog=PROG, description=DESCRIPTION, epilog=EPILOG, formatter_class=help_formatter()
+    )
     add_version(p)
-    p.add_argument("--model", default=None,
-                   help=f"ONNX model with an stlstm contract (default: {DEFAULT_MODEL_PATH})")
-    p.add_argument("--no-stream", action="store_true",
-                   help="use the unrolled graph even when the model has a streaming split")
-    p.add_argument("--threads", type=ranged(cfg.THREADS), default=2,
-                   help="onnxruntime intra-op threads (0: onnxruntime's default)")
-    p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all",
-                   help="onnxruntime graph optimisation level")
+    p.add_argument(
+        "--model",
+        default=None,
+        help=f"ONNX model with an stlstm contract (default: {DEFAULT_MODEL_PATH})",
+    )
+    p.add_argument(
+        "--no-stream",
+        action="store_true",
+        help="use the unrolled graph even when the model has a streaming split",
+    )
+    p.add_argument(
+        "--threads",
+        type=ranged(cfg.THREADS),
+        default=2,
+        help="onnxruntime intra-op threads (0: onnxruntime's default)",
+    )
+    p.add_argument(
+        "--opt-level",
+        choices=GRAPH_OPT_LEVELS,
+        default="all",
+        help="onnxruntime graph optimisation level",
+    )
     src = p.add_argument_group("source (one of)").add_mutually_exclusive_group()
     src.add_argument("--synthetic", action="store_true", help="the synthetic drive (default)")
-    src.add_argument("--camera", nargs="?", const="0", metavar="INDEX|/dev/videoN",
-                     help="a V4L2 camera (index 0 when no value); see README 'Cameras'")
-    src.add_argument("--list-cameras", action="store_true",
-                     help="list the V4L2 devices, their formats, sizes and rates, and exit")
+    src.add_argument(
+        "--camera",
+        nargs="?",
+        const="0",
+        metavar="INDEX|/dev/videoN",
+        help="a V4L2 camera (index 0 when no value); see README 'Cameras'",
+    )
+    src.add_argument(
+        "--list-cameras",
+        action="store_true",
+        help="list the V4L2 devices, their formats, sizes and rates, and exit",
+    )
     src.add_argument("--video", metavar="FILE", help="a video file")
     src.add_argument("--images", metavar="DIR", help="a folder of image files, in name order")
     src.add_argument("--comma", metavar="FILE.h5|ROOT", help="comma.ai research dataset")
     src.add_argument("--udacity", metavar="CSV", help="Udacity simulator driving_log.csv")
-    src.add_argument("--udacity-ch2", metavar="DIR|CSV",
-                     help="Udacity challenge-2 real-car recording (center/ + its label CSV)")
-    src.add_argument("--write-layout", metavar="FILE.json",
-                     help="write the Foxglove / Lichtblick layout for stlstm-run's logs "
-                     "(README 'Viewing a run') and exit")
+    src.add_argument(
+        "--udacity-ch2",
+        metavar="DIR|CSV",
+        help="Udacity challenge-2 real-car recording (center/ + its label CSV)",
+    )
+    src.add_argument(
+        "--write-layout",
+        metavar="FILE.json",
+        help="write the Foxglove / Lichtblick layout for stlstm-run's logs "
+        "(README 'Viewing a run') and exit",
+    )
     srco = p.add_argument_group("source options")
-    srco.add_argument("--camera-format", metavar="FOURCC",
-                      help="use this V4L2 pixel format (YUYV, MJPG, ...) instead of choosing "
-                      "one (default: the camera's best)")
-    srco.add_argument("--synthetic-seed", type=ranged(cfg.SEED), default=0, metavar="N",
-                      help="seed of the synthetic drive")
-    srco.add_argument("--synthetic-frames", type=ranged(cfg.SYNTHETIC_FRAMES), metavar="N",
-                      default=SourceConfig.synthetic_frames,
-                      help="length of the synthetic drive in frames")
+    srco.add_argument(
+        "--camera-format",
+        metavar="FOURCC",
+        help="use this V4L2 pixel format (YUYV, MJPG, ...) instead of choosing "
+        "one (default: the camera's best)",
+    )
+    srco.add_argument(
+        "--synthetic-seed",
+        type=ranged(cfg.SEED),
+        default=0,
+        metavar="N",
+        help="seed of the synthetic drive",
+    )
+    srco.add_argument(
+        "--synthetic-frames",
+        type=ranged(cfg.SYNTHETIC_FRAMES),
+        metavar="N",
+        default=SourceConfig.synthetic_frames,
+        help="length of the synthetic drive in frames",
+    )
     rate = srco.add_mutually_exclusive_group()
-    rate.add_argument("--rate", type=ranged(cfg.RATE_HZ), metavar="HZ",
-                      help="playback rate of a recording (0: as fast as possible; default: "
-                      "the model's frame rate)")
+    rate.add_argument(
+        "--rate",
+        type=ranged(cfg.RATE_HZ),
+        metavar="HZ",
+        help="playback rate of a recording (0: as fast as possible; default: "
+        "the model's frame rate)",
+    )
     rate.add_argument("--fast", action="store_true", help="as fast as possible (= --rate 0)")
-    srco.add_argument("--max-frames", type=ranged(cfg.MAX_FRAMES), metavar="N",
-                      help="stop after N processed frames (default: no limit)")
-    srco.add_argument("--duration", type=ranged(cfg.DURATION_S), metavar="S",
-                      help="stop after S seconds (default: no limit)")
+    srco.add_argument(
+        "--max-frames",
+        type=ranged(cfg.MAX_FRAMES),
+        metavar="N",
+        help="stop after N processed frames (default: no limit)",
+    )
+    srco.add_argument(
+        "--duration",
+        type=ranged(cfg.DURATION_S),
+        metavar="S",
+        help="stop after S seconds (default: no limit)",
+    )
     bus = p.add_argument_group(
-        "CAN bus (python-can; flags given win over python-can's configuration)")
-    bus.add_argument("--can-interface", metavar="NAME",
-                     help="python-can interface: socketcan, virtual, pcan, kvaser, ... "
-                     "(default: python-can's configuration, else socketcan)")
-    bus.add_argument("--can-channel", metavar="CHANNEL",
-                     help="CAN channel (default: python-can's configuration, else vcan0)")
-    bus.add_argument("--can-context", metavar="SECTION",
-                     help="the section of python-can's config file (~/.canrc, /etc/can.conf) "
-                     "and CAN_CONFIG_<SECTION> to read (default: [default])")
-    bus.add_argument("--bitrate", type=ranged(cfg.BITRATE), metavar="BIT/S",
-                     help="bus bitrate, for interfaces that set it (default: the interface's "
-                     "or python-can's configuration)")
+        "CAN bus (python-can; flags given win over python-can's configuration)"
+    )
+    bus.add_argument(
+        "--can-interface",
+        metavar="NAME",
+        help="python-can interface: socketcan, virtual, pcan, kvaser, ... "
+        "(default: python-can's configuration, else socketcan)",
+    )
+    bus.add_argument(
+        "--can-channel",
+        metavar="CHANNEL",
+        help="CAN channel (default: python-can's configuration, else vcan0)",
+    )
+    bus.add_argument(
+        "--can-context",
+        metavar="SECTION",
+        help="the section of python-can's config file (~/.canrc, /etc/can.conf) "
+        "and CAN_CONFIG_<SECTION> to read (default: [default])",
+    )
+    bus.add_argument(
+        "--bitrate",
+        type=ranged(cfg.BITRATE),
+        metavar="BIT/S",
+        help="bus bitrate, for interfaces that set it (default: the interface's "
+        "or python-can's configuration)",
+    )
     bus.add_argument("--fd", action="store_true", help="open the bus as CAN FD")
-    bus.add_argument("--data-bitrate", type=ranged(cfg.BITRATE), metavar="BIT/S",
-                     help="CAN FD data-phase bitrate (with --fd)")
-    bus.add_argument("--can-arg", type=key_value, action="append", default=[],
-                     metavar="KEY=VALUE",
-                     help="a backend option for can.Bus (repeatable; as python-can's "
-                     "--bus-kwargs: --can-arg receive_own_messages=true)")
-    bus.add_argument("--dbc", metavar="PATH", default=str(DEFAULT_DBC_PATH),
-                     help="the steering DBC: STEERING_CMD and STEERING_STATUS with the signals "
-                     "the runtime sets, checked by name and layout")
+    bus.add_argument(
+        "--data-bitrate",
+        type=ranged(cfg.BITRATE),
+        metavar="BIT/S",
+        help="CAN FD data-phase bitrate (with --fd)",
+    )
+    bus.add_argument(
+        "--can-arg",
+        type=key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a backend option for can.Bus (repeatable; as python-can's "
+        "--bus-kwargs: --can-arg receive_own_messages=true)",
+    )
+    bus.add_argument(
+        "--dbc",
+        metavar="PATH",
+        default=str(DEFAULT_DBC_PATH),
+        help="the steering DBC: STEERING_CMD and STEERING_STATUS with the signals "
+        "the runtime sets, checked by name and layout",
+    )
     log = p.add_argument_group("log").add_mutually_exclusive_group()
-    log.add_argument("--mcap", metavar="PATH", help="MCAP log, a new file (default: "
-                     "logs/run-<time>-000.mcap)")
+    log.add_argument(
+        "--mcap", metavar="PATH", help="MCAP log, a new file (default: logs/run-<time>-000.mcap)"
+    )
     log.add_argument("--no-mcap", action="store_true", help="do not record")
     logo = p.add_argument_group("log options")
     logo.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
     d_log = LogConfig()
-    logo.add_argument("--max-log-mb", type=ranged(cfg.MAX_LOG_MB), default=d_log.max_file_mb,
-                      metavar="MB", help="start a new log file (<stem>-NNN.mcap) at this size")
-    logo.add_argument("--min-free-mb", type=ranged(cfg.MIN_FREE_MB), default=d_log.min_free_mb,
-                      metavar="MB", help="stop logging (and refuse to start it) below this "
-                      "much free disk space")
-    logo.add_argument("--stop-on-log-error", action="store_true",
-                      help="end the run (disengaged) when logging fails, instead of steering "
-                      "on")
+    logo.add_argument(
+        "--max-log-mb",
+        type=ranged(cfg.MAX_LOG_MB),
+        default=d_log.max_file_mb,
+        metavar="MB",
+        help="start a new log file (<stem>-NNN.mcap) at this size",
+    )
+    logo.add_argument(
+        "--min-free-mb",
+        type=ranged(cfg.MIN_FREE_MB),
+        default=d_log.min_free_mb,
+        metavar="MB",
+        help="stop logging (and refuse to start it) below this much free disk space",
+    )
+    logo.add_argument(
+        "--stop-on-log-error",
+        action="store_true",
+        help="end the run (disengaged) when logging fails, instead of steering on",
+    )
     env = EnvelopeConfig()
     safe = p.add_argument_group("safety envelope")
-    safe.add_argument("--max-angle-deg", type=ranged(cfg.MAX_ANGLE_DEG),
-                      default=env.max_angle_deg, metavar="DEG",
-                      help="clamp of the commanded angle (within what the DBC's angle signal "
-                      "encodes)")
-    safe.add_argument("--max-rate-deg-s", type=ranged(cfg.MAX_RATE_DEG_S),
-                      default=env.max_rate_deg_per_s, metavar="DEG/S",
-                      help="largest change of the commanded angle per second of bus time")
-    safe.add_argument("--stale-periods", type=ranged(cfg.DEADLINE_PERIODS),
-                      default=env.stale_after_periods, metavar="P",
-                      help="command deadline in frame periods: no fresh result within this "
-                      "long after the previous command gives an inactive command")
-    safe.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
-                      default=env.recover_after_frames, metavar="N",
-                      help="good frames before going active again after a fault")
-    safe.add_argument("--steering-ratio", type=ranged(cfg.STEERING_RATIO), metavar="R",
-                      help="this car's steering-wheel / road-wheel angle ratio: converts a "
-                      "model of the road-wheel angle to the bus's steering-wheel angle (such "
-                      "a model is refused without it)")
-    safe.add_argument("--rt-priority", type=ranged(cfg.RT_PRIORITY), metavar="N",
-                      help="run the loop's threads under SCHED_FIFO (control N, the others "
-                      "below; needs root or CAP_SYS_NICE), as a car computer would "
-                      "(default: the normal scheduler)")
+    safe.add_argument(
+        "--max-angle-deg",
+        type=ranged(cfg.MAX_ANGLE_DEG),
+        default=env.max_angle_deg,
+        metavar="DEG",
+        help="clamp of the commanded angle (within what the DBC's angle signal encodes)",
+    )
+    safe.add_argument(
+        "--max-rate-deg-s",
+        type=ranged(cfg.MAX_RATE_DEG_S),
+        default=env.max_rate_deg_per_s,
+        metavar="DEG/S",
+        help="largest change of the commanded angle per second of bus time",
+    )
+    safe.add_argument(
+        "--stale-periods",
+        type=ranged(cfg.DEADLINE_PERIODS),
+        default=env.stale_after_periods,
+        metavar="P",
+        help="command deadline in frame periods: no fresh result within this "
+        "long after the previous command gives an inactive command",
+    )
+    safe.add_argument(
+        "--recover-frames",
+        type=ranged(cfg.RECOVER_FRAMES),
+        default=env.recover_after_frames,
+        metavar="N",
+        help="good frames before going active again after a fault",
+    )
+    safe.add_argument(
+        "--steering-ratio",
+        type=ranged(cfg.STEERING_RATIO),
+        metavar="R",
+        help="this car's steering-wheel / road-wheel angle ratio: converts a "
+        "model of the road-wheel angle to the bus's steering-wheel angle (such "
+        "a model is refused without it)",
+    )
+    safe.add_argument(
+        "--rt-priority",
+        type=ranged(cfg.RT_PRIORITY),
+        metavar="N",
+        help="run the loop's threads under SCHED_FIFO (control N, the others "
+        "below; needs root or CAP_SYS_NICE), as a car computer would "
+        "(default: the normal scheduler)",
+    )
     return p
 
 
@@ -205,31 +322,54 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     mcap = None if args.no_mcap else (args.mcap or str(default_log_path()))
     return RunConfig(
         model_path=args.model or str(DEFAULT_MODEL_PATH),
-        source=SourceConfig(kind=kind, path=path, rate_hz=0.0 if args.fast else args.rate,
-                            camera_format=args.camera_format,
-                            synthetic_seed=args.synthetic_seed,
-                            synthetic_frames=args.synthetic_frames),
+        source=SourceConfig(
+            kind=kind,
+            path=path,
+            rate_hz=0.0 if args.fast else args.rate,
+            camera_format=args.camera_format,
+            synthetic_seed=args.synthetic_seed,
+            synthetic_frames=args.synthetic_frames,
+        ),
         session=SessionConfig(intra_op_threads=args.threads, graph_optimization=args.opt_level),
         loop=LoopConfig(
-            stream=not args.no_stream, max_frames=args.max_frames, duration_s=args.duration,
-            log_images=not args.no_images, steering_ratio=args.steering_ratio,
+            stream=not args.no_stream,
+            max_frames=args.max_frames,
+            duration_s=args.duration,
+            log_images=not args.no_images,
+            steering_ratio=args.steering_ratio,
             rt_priority=args.rt_priority,
-            envelope=EnvelopeConfig(max_angle_deg=args.max_angle_deg,
-                                    max_rate_deg_per_s=args.max_rate_deg_s,
-                                    stale_after_periods=args.stale_periods,
-                                    recover_after_frames=args.recover_frames)),
-        can=CanConfig(interface=args.can_interface, channel=args.can_channel,
-                      context=args.can_context, bitrate=args.bitrate, fd=args.fd,
-                      data_bitrate=args.data_bitrate, bus_args=tuple(args.can_arg),
-                      dbc_path=args.dbc),
-        log=LogConfig(path=mcap, auto_name=not args.no_mcap and args.mcap is None,
-                      max_file_mb=args.max_log_mb, min_free_mb=args.min_free_mb,
-                      stop_on_error=args.stop_on_log_error),
+            envelope=EnvelopeConfig(
+                max_angle_deg=args.max_angle_deg,
+                max_rate_deg_per_s=args.max_rate_deg_s,
+                stale_after_periods=args.stale_periods,
+                recover_after_frames=args.recover_frames,
+            ),
+        ),
+        can=CanConfig(
+            interface=args.can_interface,
+            channel=args.can_channel,
+            context=args.can_context,
+            bitrate=args.bitrate,
+            fd=args.fd,
+            data_bitrate=args.data_bitrate,
+            bus_args=tuple(args.can_arg),
+            dbc_path=args.dbc,
+        ),
+        log=LogConfig(
+            path=mcap,
+            auto_name=not args.no_mcap and args.mcap is None,
+            max_file_mb=args.max_log_mb,
+            min_free_mb=args.min_free_mb,
+            stop_on_error=args.stop_on_log_error,
+        ),
     )
 
 
-def run(config: RunConfig, stop: threading.Event | None = None,
-        note: Callable[[str], None] | None = None) -> RunSummary:
+def run(
+    config: RunConfig,
+    stop: threading.Event | None = None,
+    note: Callable[[str], None] | None = None,
+) -> RunSummary:
     """Load, open, run, close. Raises StlstmError (bad model, source, bus, configuration).
     ``note`` gets the source's start-up line (a camera: what it negotiated) and its events as
     they happen."""
@@ -238,7 +378,8 @@ def run(config: RunConfig, stop: threading.Event | None = None,
         raise ModelFileError(
             f"{model_path}: the shipped default model is not there; pass --model MODEL.onnx, "
             f"or make it: stlstm-train --model stlstm --preset edge --data SPEC --epochs N "
-            f"--out runs/edge, then stlstm-export runs/edge/best.ckpt -o {model_path}")
+            f"--out runs/edge, then stlstm-export runs/edge/best.ckpt -o {model_path}"
+        )
     model = load_model(model_path, config.session, stream=config.loop.stream)
     dbc = SteeringDbc(config.can.dbc_path)
     model_bus_conversion(model, dbc, config.loop)  # refuse a model the bus cannot carry, first
@@ -252,14 +393,23 @@ def run(config: RunConfig, stop: threading.Event | None = None,
         can_tx = stack.enter_context(CanSender(dbc, lambda: open_bus(bus_config), config.can))
         logger = None
         if config.log.path is not None:
-            logger = stack.enter_context(McapLogger(
-                config.log.path, config.log, on_error=_log_failed(config.log, stop),
-                can_db=dbc.db, can_channel=str(bus_config.get("channel", ""))))
-            logger.add_metadata(METADATA_CONFIG, {**config.to_flat(), "json": config.to_json(),
-                                                  "can.resolved": str(bus_config)})
+            logger = stack.enter_context(
+                McapLogger(
+                    config.log.path,
+                    config.log,
+                    on_error=_log_failed(config.log, stop),
+                    can_db=dbc.db,
+                    can_channel=str(bus_config.get("channel", "")),
+                )
+            )
+            logger.add_metadata(
+                METADATA_CONFIG,
+                {**config.to_flat(), "json": config.to_json(), "can.resolved": str(bus_config)},
+            )
             if source.metadata():
-                logger.add_metadata(METADATA_SOURCE, {"kind": config.source.kind,
-                                                      **source.metadata()})
+                logger.add_metadata(
+                    METADATA_SOURCE, {"kind": config.source.kind, **source.metadata()}
+                )
         return run_loop(config.loop, source, model, can_tx, logger, stop)
 
 
@@ -267,10 +417,12 @@ def _log_failed(log: LogConfig, stop: threading.Event) -> Callable[[str], None]:
     """The logger's ``on_error``: say it once on stderr; stop the run if asked to."""
 
     def on_error(message: str) -> None:
-        then = "stopping the run (--stop-on-log-error)" if log.stop_on_error else \
-            "steering goes on without a log"
-        print(f"{PROG}: warning: logging stopped: {message}; {then}", file=sys.stderr,
-              flush=True)
+        then = (
+            "stopping the run (--stop-on-log-error)"
+            if log.stop_on_error
+            else "steering goes on without a log"
+        )
+        print(f"{PROG}: warning: logging stopped: {message}; {then}", file=sys.stderr, flush=True)
         if log.stop_on_error:
             stop.set()
 

@@ -26,10 +26,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from stlstm.runtime.can_tx import CanSender, TxResult
-from stlstm.runtime.core.angle import BusConversion
-from stlstm.runtime.core.config import LoopConfig
-from stlstm.runtime.envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
+from .can_tx import CanSender, TxResult
+from .core.angle import BusConversion
+from .core.config import LoopConfig
+from .envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
 
 TICK_FRAME = "frame"  # a fresh result
 TICK_DEADLINE = "deadline"  # the deadline passed without one
@@ -65,8 +65,13 @@ class Decision:
 class Controller:
     """Decides commands from ticks (pure) and sends them (``send``: the only bus access)."""
 
-    def __init__(self, config: LoopConfig, period_s: float,
-                 can_tx: CanSender | None = None, to_bus: BusConversion | None = None) -> None:
+    def __init__(
+        self,
+        config: LoopConfig,
+        period_s: float,
+        can_tx: CanSender | None = None,
+        to_bus: BusConversion | None = None,
+    ) -> None:
         self.config = config
         self.to_bus = to_bus  # the model's output -> the bus's angle (None: the same quantity)
         self.period_s = period_s
@@ -114,15 +119,17 @@ class Controller:
         if not (command_ok and status_ok):
             self._pending |= Fault.CAN_TX_ERROR
 
-    def send(self, command: Command, latency_ms: float,
-             dropped_total: int) -> tuple[TxResult, TxResult]:
+    def send(
+        self, command: Command, latency_ms: float, dropped_total: int
+    ) -> tuple[TxResult, TxResult]:
         """The command, then its status at once; records the outcome (see :meth:`sent`)."""
         if self.can_tx is None:
             raise RuntimeError("Controller.send without a CAN sender (a replay only decides)")
         command_tx = self.can_tx.send_command(command)
         sent_ns = command_tx.frame.t_ns if command_tx.frame is not None else 0
-        status_tx = self.can_tx.send_status(command.state, command.faults, latency_ms,
-                                            dropped_total)
+        status_tx = self.can_tx.send_status(
+            command.state, command.faults, latency_ms, dropped_total
+        )
         self.sent(command_tx.ok, status_tx.ok, sent_ns)
         return command_tx, status_tx
 

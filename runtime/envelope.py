@@ -10,8 +10,9 @@ Pure logic over plain data, no I/O and no clock of its own: the control loop and
   command that moved the angle *was sent* (:meth:`SafetyEnvelope.sent` tells it when, after
   the send returned), so between any two frames on the bus the angle changed by at most the
   rate times the time between them, whatever the source's clock says (``--fast``, a slow
-  recording, jitter). A command that was not sent is taken back. The limiter starts at ``start_angle_deg`` and follows
-  every good output, also while inactive, so going active never jumps.
+  recording, jitter). A command that was not sent is taken back. The limiter starts at
+  ``start_angle_deg`` and follows every good output, also while inactive, so going active
+  never jumps.
 - Inactive command (``active`` False, the limiter's angle held) on any hard fault (stale input,
   a missed deadline, a late result, a gap in the frames, a non-finite output, an inference
   error, a failed CAN send, a source error); state FAULT.
@@ -26,7 +27,7 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
-from stlstm.runtime.core.config import EnvelopeConfig
+from .core.config import EnvelopeConfig
 
 
 class State(IntEnum):
@@ -64,8 +65,14 @@ def fault_names(faults: Fault) -> list[str]:
 
 
 HARD_FAULTS = (
-    Fault.STALE_INPUT | Fault.NON_FINITE_OUTPUT | Fault.INFERENCE_ERROR | Fault.CAN_TX_ERROR
-    | Fault.SOURCE_ERROR | Fault.DEADLINE_MISSED | Fault.LATE_RESULT | Fault.FRAME_GAP
+    Fault.STALE_INPUT
+    | Fault.NON_FINITE_OUTPUT
+    | Fault.INFERENCE_ERROR
+    | Fault.CAN_TX_ERROR
+    | Fault.SOURCE_ERROR
+    | Fault.DEADLINE_MISSED
+    | Fault.LATE_RESULT
+    | Fault.FRAME_GAP
 )
 
 
@@ -144,8 +151,12 @@ class SafetyEnvelope:
 
     def snapshot(self) -> dict[str, float | int | None]:
         """The state a replay needs to resume from this point (logged with each command)."""
-        return {"state": int(self.state), "angle_deg": self.angle_deg,
-                "good_frames": self._good_frames, "last_t_ns": self._last_t_ns}
+        return {
+            "state": int(self.state),
+            "angle_deg": self.angle_deg,
+            "good_frames": self._good_frames,
+            "last_t_ns": self._last_t_ns,
+        }
 
     def restore(self, snap: dict) -> None:
         """Resume from a :meth:`snapshot` (replay, after a gap in the log)."""
@@ -162,10 +173,7 @@ class SafetyEnvelope:
         clamped = min(max(target_deg, -limit), limit)
         if clamped != target_deg:
             bits |= Fault.ANGLE_CLAMPED
-        if self._last_t_ns is None:
-            dt_s = self.period_s
-        else:
-            dt_s = max(t_ns - self._last_t_ns, 0) * 1e-9
+        dt_s = self.period_s if self._last_t_ns is None else max(t_ns - self._last_t_ns, 0) * 1e-09
         max_step = self.config.max_rate_deg_per_s * dt_s
         step = min(max(clamped - self.angle_deg, -max_step), max_step)
         if step != clamped - self.angle_deg:

@@ -2,28 +2,28 @@
 
 ::
 
-    source thread        perception thread                control (the calling thread)
-    ─────────────        ─────────────────                ────────────────────────────
-    read, pace ──Frame──▶ mailbox (latest wins; drops) ──▶ preprocess → window → infer ──Percept──┐
-                                                                                                   ▼
-                          after "sent": the streaming tail ◀──sent── handoff ── wait ≤ deadline ◀──┘
-                                                                         │  decide (envelope) → STEERING_CMD
-                                                                         │  + STEERING_STATUS → CAN
-                                                                         └──StepRecord──▶ log queue ──▶ writer thread → MCAP
+    source thread      perception thread                  control (the calling thread)
+    ─────────────      ─────────────────                  ────────────────────────────
+    read, pace ─Frame─▶ mailbox (latest wins; drops) ─▶ preprocess → window → infer ─Percept─┐
+                                                                                             ▼
+                        after "sent": the streaming tail ◀─sent── handoff ── wait ≤ deadline ◀┘
+                                                     │  decide (envelope) → STEERING_CMD
+                                                     │  + STEERING_STATUS → CAN
+                                                     └─StepRecord─▶ log queue ─▶ writer → MCAP
 
 Usable as a library (``stlstm-bench`` reuses it): ``run_loop(config, source, model, can_tx,
 logger) -> RunSummary``.
 
-**The control path never waits** on perception or logging. It waits for the next result only
-until its deadline: ``stale_after_periods`` frame periods after the previous command. A result
-that comes in time is decided and sent at once (its latency is what it was before the split:
-the handoff adds a thread switch); none by the deadline gives an inactive command
-(``STALE_INPUT``: the source gave no frame; ``DEADLINE_MISSED``: a frame was in inference, or
-waited while the tail of the previous one ran). A result older than ``max_latency_periods`` frame periods when it arrives is late
-and goes out inactive (``LATE_RESULT``). So the gap between two commands is at most the
-deadline (plus the control thread's wake-up latency, measured in ``RunSummary``), whatever
-stalls. Logging is a non-blocking put on a bounded queue (``mcap_log``). The policy of each
-decision is ``control.Controller``; the window's reset policy is ``perception.Perception``.
+**The control path never waits** on perception or logging. It waits for the next result only until
+its deadline: ``stale_after_periods`` frame periods after the previous command. A result that comes
+in time is decided and sent at once (its latency is what it was before the split: the handoff adds a
+thread switch); none by the deadline gives an inactive command (``STALE_INPUT``: the source gave no
+frame; ``DEADLINE_MISSED``: a frame was in inference, or waited while the tail of the previous one
+ran). A result older than ``max_latency_periods`` frame periods when it arrives is late and goes out
+inactive (``LATE_RESULT``). So the gap between two commands is at most the deadline (plus the
+control thread's wake-up latency, measured in ``RunSummary``), whatever stalls. Logging is a
+non-blocking put on a bounded queue (``mcap_log``). The policy of each decision is
+``control.Controller``; the window's reset policy is ``perception.Perception``.
 
 **Every way out is disengaged**: the end of the source, ``max_frames``, ``duration_s``, the
 ``stop`` event (SIGINT/SIGTERM in ``stlstm-run``), a source error, an exception anywhere, even
@@ -47,8 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from stlstm.runtime.can_tx import CanSender, SteeringDbc, TxResult
-from stlstm.runtime.control import (
+from .can_tx import CanSender, SteeringDbc, TxResult
+from .control import (
     TICK_DEADLINE,
     TICK_END,
     TICK_ERROR,
@@ -57,20 +57,19 @@ from stlstm.runtime.control import (
     Decision,
     Tick,
 )
-from stlstm.runtime.core.angle import BusConversion, bus_conversion_for_signal
-from stlstm.runtime.core.config import LoopConfig, flatten
-from stlstm.runtime.core.preprocess import FrameError
-from stlstm.runtime.envelope import Fault, State, fault_names
-from stlstm.runtime.log.writer import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
-from stlstm.runtime.model_file import LoadedModel
-from stlstm.runtime.perception import STAGE_AFTER_SEND, STAGE_INFER, Percept, Perception
-from stlstm.runtime.realtime import CONTROL, WORKER, WRITER, set_thread_priority, thread_priority
-from stlstm.runtime.runner import Runner
-from stlstm.runtime.sources.files import EndOfSource, FrameSource, SourceError, SourceReader
-from stlstm.runtime.steps import StepRecord, StepTimings, TimingRing
+from .core.angle import BusConversion, bus_conversion_for_signal
+from .core.config import LoopConfig, flatten
+from .core.preprocess import FrameError
+from .envelope import Fault, State, fault_names
+from .log.writer import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
+from .model_file import LoadedModel
+from .perception import STAGE_AFTER_SEND, STAGE_INFER, Percept, Perception
+from .realtime import CONTROL, WORKER, WRITER, set_thread_priority, thread_priority
+from .runner import Runner
+from .sources.files import EndOfSource, FrameSource, SourceError, SourceReader
+from .steps import StepRecord, StepTimings, TimingRing
 
-__all__ = ["STAGE_AFTER_SEND", "STAGE_INFER", "RunSummary", "StepRecord", "StepTimings",
-           "run_loop"]
+__all__ = ["STAGE_AFTER_SEND", "STAGE_INFER", "RunSummary", "StepRecord", "StepTimings", "run_loop"]
 
 MAX_KEPT_TIMINGS = 72_000  # per-frame timings kept in RunSummary (1 hour at 20 Hz)
 POLL_S = 0.05  # how often a waiting perception thread looks at its stop flag
@@ -114,22 +113,28 @@ class RunSummary:
 
     def format(self) -> str:
         faults = ", ".join(f"{k} {v}" for k, v in sorted(self.fault_steps.items())) or "none"
-        return (f"frames {self.frames}, dropped {self.dropped}, commands {self.commands} "
-                f"({self.stale_commands} on the deadline, {self.late_results} late), latency "
-                f"p50 {self.latency_ms(50):.2f} ms p99 {self.latency_ms(99):.2f} ms, longest "
-                f"gap between commands {self.max_command_gap_ms:.1f} ms, CAN errors "
-                f"{self.can_errors} (reopens {self.can_reopens}), fault steps: {faults}; runner "
-                f"{self.runner}; ended: {self.end_reason}")
+        return (
+            f"frames {self.frames}, dropped {self.dropped}, commands {self.commands} "
+            f"({self.stale_commands} on the deadline, {self.late_results} late), latency "
+            f"p50 {self.latency_ms(50):.2f} ms p99 {self.latency_ms(99):.2f} ms, longest "
+            f"gap between commands {self.max_command_gap_ms:.1f} ms, CAN errors "
+            f"{self.can_errors} (reopens {self.can_reopens}), fault steps: {faults}; runner "
+            f"{self.runner}; ended: {self.end_reason}"
+        )
 
 
-def model_bus_conversion(model: LoadedModel, dbc: SteeringDbc, config: LoopConfig
-                         ) -> BusConversion:
+def model_bus_conversion(model: LoadedModel, dbc: SteeringDbc, config: LoopConfig) -> BusConversion:
     """How ``model``'s output becomes the DBC's angle; AngleError when it cannot (a road-wheel
     model without ``config.steering_ratio``, a DBC that states no quantity, a max angle the
     signal cannot carry)."""
     return bus_conversion_for_signal(
-        model.contract.steering_convention, dbc.angle_signal, config.steering_ratio,
-        f"model {model.unrolled.path}", str(dbc.path), config.envelope.max_angle_deg)
+        model.contract.steering_convention,
+        dbc.angle_signal,
+        config.steering_ratio,
+        f"model {model.unrolled.path}",
+        str(dbc.path),
+        config.envelope.max_angle_deg,
+    )
 
 
 def _keep_bounded(values: list, value: object) -> None:
@@ -186,9 +191,17 @@ class _PerceptionThread(threading.Thread):
     """Frames from the mailbox through :class:`Perception`; each result to the handoff; the
     tail once its command is out (or a period later, whatever control does)."""
 
-    def __init__(self, perception: Perception, reader: SourceReader, handoff: _Handoff,
-                 config: LoopConfig, summary: RunSummary, logger: McapLogger | None,
-                 realtime: bool, period_s: float) -> None:
+    def __init__(
+        self,
+        perception: Perception,
+        reader: SourceReader,
+        handoff: _Handoff,
+        config: LoopConfig,
+        summary: RunSummary,
+        logger: McapLogger | None,
+        realtime: bool,
+        period_s: float,
+    ) -> None:
         super().__init__(name="stlstm-perception", daemon=True)
         self.perception = perception
         self.mailbox = reader.mailbox
@@ -217,10 +230,11 @@ class _PerceptionThread(threading.Thread):
             self.logger.log_event("warning", f"perception thread: {refused}")
         try:
             self._run()
-        except Exception as exc:  # noqa: BLE001 - a bug here must end the run disengaged
+        except Exception as exc:
             detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
-            self.handoff.put(_End("error", f"internal error in perception: {detail}\n"
-                                           f"{traceback.format_exc()}"))
+            self.handoff.put(
+                _End("error", f"internal error in perception: {detail}\n{traceback.format_exc()}")
+            )
 
     def _run(self) -> None:
         limit = self.config.max_frames
@@ -263,9 +277,18 @@ class _PerceptionThread(threading.Thread):
                 return
 
     def _timings(self, percept: Percept, sent: _Sent, wait_ns: int, post_ns: int) -> None:
-        timings = StepTimings(percept.frame.index, wait_ns, percept.preprocess_ns,
-                              percept.infer_ns, sent.handoff_ns, sent.envelope_ns, sent.can_ns,
-                              post_ns, sent.log_ns, sent.latency_ns)
+        timings = StepTimings(
+            percept.frame.index,
+            wait_ns,
+            percept.preprocess_ns,
+            percept.infer_ns,
+            sent.handoff_ns,
+            sent.envelope_ns,
+            sent.can_ns,
+            post_ns,
+            sent.log_ns,
+            sent.latency_ns,
+        )
         self.summary.timings.append(timings)
         if self.logger is not None and sent.seq >= 0:
             self.logger.log_timing(sent.seq, timings)
@@ -277,15 +300,23 @@ class _PerceptionThread(threading.Thread):
 class _ControlLoop:
     """The control thread's loop: wait for a result until the deadline, decide, send, log."""
 
-    def __init__(self, config: LoopConfig, model: LoadedModel, perception: Perception,
-                 can_tx: CanSender, logger: McapLogger | None, summary: RunSummary,
-                 source: FrameSource | None = None) -> None:
+    def __init__(
+        self,
+        config: LoopConfig,
+        model: LoadedModel,
+        perception: Perception,
+        can_tx: CanSender,
+        logger: McapLogger | None,
+        summary: RunSummary,
+        source: FrameSource | None = None,
+    ) -> None:
         self.config = config
         self.contract = model.contract
         self.period_s = 1.0 / model.contract.frame_rate_hz
         # the model's output in the bus's quantity (a road-wheel model x the steering ratio)
-        self.controller = Controller(config, self.period_s, can_tx,
-                                     to_bus=model_bus_conversion(model, can_tx.dbc, config))
+        self.controller = Controller(
+            config, self.period_s, can_tx, to_bus=model_bus_conversion(model, can_tx.dbc, config)
+        )
         self.perception = perception
         self.can_tx = can_tx
         self.logger = logger
@@ -347,8 +378,9 @@ class _ControlLoop:
         _keep_bounded(self.summary.deadline_late_ms, (now - due_ns) / 1e6)
         # DEADLINE_MISSED: a frame is in perception or waits for it (the tail still busy);
         # STALE_INPUT: the source delivered nothing since
-        busy = self.worker is not None and (self.worker.busy_since_ns is not None
-                                            or self.worker.mailbox.waiting())
+        busy = self.worker is not None and (
+            self.worker.busy_since_ns is not None or self.worker.mailbox.waiting()
+        )
         faults = self.controller.deadline_faults(busy, self.summary.frames, now - self.start_ns)
         self.summary.stale_commands += 1
         self._command(Tick(TICK_DEADLINE, now, faults=faults), None)
@@ -388,8 +420,14 @@ class _ControlLoop:
     def _between_end_commands(self) -> None:
         time.sleep(self.period_s)
 
-    def _command(self, tick: Tick, percept: Percept | None, sent: _Sent | None = None,
-                 handoff_ns: int = 0, events: list[tuple[str, str]] | None = None) -> None:
+    def _command(
+        self,
+        tick: Tick,
+        percept: Percept | None,
+        sent: _Sent | None = None,
+        handoff_ns: int = 0,
+        events: list[tuple[str, str]] | None = None,
+    ) -> None:
         before = self.controller.snapshot()
         t0 = time.monotonic_ns()
         decision = self.controller.decide(tick)
@@ -414,8 +452,9 @@ class _ControlLoop:
         self._count(decision)
         events = list(events or []) + (percept.events if percept is not None else [])
         events += self._tx_events(command_tx, status_tx)
-        self._record(tick, decision, percept, command_tx, status_tx, before, latency_ns,
-                     events, sent)
+        self._record(
+            tick, decision, percept, command_tx, status_tx, before, latency_ns, events, sent
+        )
 
     def _count(self, decision: Decision) -> None:
         self.summary.commands += 1
@@ -427,15 +466,31 @@ class _ControlLoop:
     def _tx_events(self, command_tx: TxResult, status_tx: TxResult) -> list[tuple[str, str]]:
         return [("error", f"CAN: {tx.error}") for tx in (command_tx, status_tx) if not tx.ok]
 
-    def _record(self, tick: Tick, decision: Decision, percept: Percept | None,
-                command_tx: TxResult, status_tx: TxResult, before: dict[str, Any],
-                latency_ns: int, events: list[tuple[str, str]], sent: _Sent | None) -> None:
+    def _record(
+        self,
+        tick: Tick,
+        decision: Decision,
+        percept: Percept | None,
+        command_tx: TxResult,
+        status_tx: TxResult,
+        before: dict[str, Any],
+        latency_ns: int,
+        events: list[tuple[str, str]],
+        sent: _Sent | None,
+    ) -> None:
         command = decision.command
         if command.state != self._state:
             names = fault_names(command.faults)
             level = "warning" if command.state == State.FAULT else "info"
-            events.append((level, (f"state {self._state.name} -> {command.state.name} "
-                                  f"(faults: {', '.join(names) or 'none'})")))
+            events.append(
+                (
+                    level,
+                    (
+                        f"state {self._state.name} -> {command.state.name} "
+                        f"(faults: {', '.join(names) or 'none'})"
+                    ),
+                )
+            )
             self._state = command.state
         self.seq += 1
         if self.logger is None:
@@ -446,14 +501,24 @@ class _ControlLoop:
             self._log_error_said = True
             events.append(("error", f"logging stopped: {stats.error}"))
         record = StepRecord(
-            seq=self.seq - 1, tick=tick, decision=decision, percept=percept,
-            command_tx=command_tx, status_tx=status_tx, before=before,
-            color_order=self.contract.color_order, runner=self.perception.runner.kind,
+            seq=self.seq - 1,
+            tick=tick,
+            decision=decision,
+            percept=percept,
+            command_tx=command_tx,
+            status_tx=status_tx,
+            before=before,
+            color_order=self.contract.color_order,
+            runner=self.perception.runner.kind,
             frames=self.summary.frames,
             dropped_total=self.worker.dropped_seen if self.worker is not None else 0,
-            can_errors=self.can_tx.errors, can_reopens=self.can_tx.reopens,
-            log_dropped=stats.dropped, latency_ns=latency_ns,
-            log_image=self.config.log_images, events=events)
+            can_errors=self.can_tx.errors,
+            can_reopens=self.can_tx.reopens,
+            log_dropped=stats.dropped,
+            latency_ns=latency_ns,
+            log_image=self.config.log_images,
+            events=events,
+        )
         self.logger.log_step(record)
         if sent is not None:
             sent.log_ns = time.monotonic_ns() - t0
@@ -462,9 +527,15 @@ class _ControlLoop:
 # ---------------------------------------------------------------------------- the run
 
 
-def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx: CanSender,
-             logger: McapLogger | None = None, stop: threading.Event | None = None,
-             runner: Runner | None = None) -> RunSummary:
+def run_loop(
+    config: LoopConfig,
+    source: FrameSource,
+    model: LoadedModel,
+    can_tx: CanSender,
+    logger: McapLogger | None = None,
+    stop: threading.Event | None = None,
+    runner: Runner | None = None,
+) -> RunSummary:
     """Run until the source ends, a limit is hit, ``stop`` is set, or the source fails; the
     last commands on the bus are inactive whatever ends it (see the module doc).
 
@@ -473,8 +544,9 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
     angle limit beyond what the DBC encodes (before anything is sent).
     """
     perception = Perception(model, runner)
-    summary = RunSummary(runner=perception.runner.kind,
-                         log=logger.stats if logger is not None else None)
+    summary = RunSummary(
+        runner=perception.runner.kind, log=logger.stats if logger is not None else None
+    )
     if logger is not None:
         logger.add_metadata(METADATA_LOOP, flatten(config))
         logger.add_metadata(METADATA_MODEL, model.metadata_record())
@@ -487,12 +559,22 @@ def run_loop(config: LoopConfig, source: FrameSource, model: LoadedModel, can_tx
     if logger is not None and rt is not None:
         logger.request_priority(rt - WRITER)
     try:
-        with thread_priority(rt, CONTROL) as refused, \
-                SourceReader(source, on_start=lambda: set_thread_priority(rt, WORKER)) as reader:
+        with (
+            thread_priority(rt, CONTROL) as refused,
+            SourceReader(source, on_start=lambda: set_thread_priority(rt, WORKER)) as reader,
+        ):
             if refused is not None:
                 summary.warnings.append(f"control thread: {refused}")
-            worker = _PerceptionThread(perception, reader, handoff, config, summary, logger,
-                                       source.realtime, control.period_s)
+            worker = _PerceptionThread(
+                perception,
+                reader,
+                handoff,
+                config,
+                summary,
+                logger,
+                source.realtime,
+                control.period_s,
+            )
             control.worker = worker
             worker.start()
             try:

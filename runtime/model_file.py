@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from stlstm.runtime.core.config import SessionConfig
-from stlstm.runtime.core.contract import (
+from .core.config import SessionConfig
+from .core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     GRAPH_UNROLLED,
@@ -40,7 +40,7 @@ from stlstm.runtime.core.contract import (
     ModelContract,
     check_same_model,
 )
-from stlstm.runtime.session import ModelFileError, build_session, warm_up
+from .session import ModelFileError, build_session, warm_up
 
 STATE_OUTPUT_PREFIX = "next_"  # tail output next_<name> becomes state <name>
 _MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
@@ -133,7 +133,7 @@ def read_graph_file(path: str | Path, graph_kind: str) -> GraphFile:
                 props, graph_span = read_onnx_fields(data, str(path))
                 sha256 = hashlib.sha256(data).hexdigest()
                 with memoryview(data) as view:
-                    graph_sha256 = hashlib.sha256(view[graph_span[0]:graph_span[1]]).hexdigest()
+                    graph_sha256 = hashlib.sha256(view[graph_span[0] : graph_span[1]]).hexdigest()
     except OSError as exc:
         raise ModelFileError(f"{path}: cannot read model file: {exc.strerror}") from None
     contract = ModelContract.from_metadata(props, str(path))
@@ -151,12 +151,14 @@ def check_graph_hash(contract: ModelContract, found: str, source: str) -> None:
         raise ContractError(
             f"{source}: the contract has no stlstm.graph_sha256, so its weights cannot be "
             f"checked; re-export it with stlstm-export, or stamp it: python "
-            f"tools/stamp_graph_hash.py {source}")
+            f"tools/stamp_graph_hash.py {source}"
+        )
     if contract.graph_sha256 != found:
         raise ContractError(
             f"{source}: the weights do not match the contract (graph sha256 {found[:16]}..., "
             f"stlstm.graph_sha256 {contract.graph_sha256[:16]}...): the file is damaged or was "
-            f"modified; refusing it")
+            f"modified; refusing it"
+        )
 
 
 def read_onnx_metadata(data: bytes | mmap.mmap, source: str) -> dict[str, str]:
@@ -164,8 +166,9 @@ def read_onnx_metadata(data: bytes | mmap.mmap, source: str) -> dict[str, str]:
     return read_onnx_fields(data, source)[0]
 
 
-def read_onnx_fields(data: bytes | mmap.mmap, source: str
-                     ) -> tuple[dict[str, str], tuple[int, int]]:
+def read_onnx_fields(
+    data: bytes | mmap.mmap, source: str
+) -> tuple[dict[str, str], tuple[int, int]]:
     """(``metadata_props``, (start, end) byte span of the graph's serialized bytes) of a
     serialized ``onnx.ModelProto``, read from the wire format.
 
@@ -187,7 +190,7 @@ def read_onnx_fields(data: bytes | mmap.mmap, source: str
             if pos + length > end:
                 break
             if field_no == _MODEL_METADATA_FIELD:
-                k, v = _string_pair(data[pos:pos + length], source)
+                k, v = _string_pair(data[pos : pos + length], source)
                 props[k] = v
             if field_no == _MODEL_GRAPH_FIELD:
                 if has_graph:
@@ -197,8 +200,9 @@ def read_onnx_fields(data: bytes | mmap.mmap, source: str
         else:
             raise ModelFileError(f"{source}: not an ONNX model (bad protobuf at byte {pos})")
     if pos != end:
-        raise ModelFileError(f"{source}: ONNX file truncated or corrupt ({end} bytes, "
-                             f"a field runs past the end)")
+        raise ModelFileError(
+            f"{source}: ONNX file truncated or corrupt ({end} bytes, a field runs past the end)"
+        )
     if not has_graph:
         raise ModelFileError(f"{source}: not an ONNX model (no graph in the file)")
     return props, graph_span
@@ -208,8 +212,10 @@ def check_unrolled_graph(graph: GraphFile) -> None:
     """The unrolled graph's single input and its output must be what the contract says."""
     c, src, session = graph.contract, str(graph.path), graph.live_session()
     if c.input_layout != INPUT_LAYOUT_CLIP:
-        raise ContractError(f"{src}: unrolled graph layout must be {INPUT_LAYOUT_CLIP}, "
-                            f"contract says {c.input_layout}")
+        raise ContractError(
+            f"{src}: unrolled graph layout must be {INPUT_LAYOUT_CLIP}, "
+            f"contract says {c.input_layout}"
+        )
     inputs = session.get_inputs()
     if len(inputs) != 1:
         raise ContractError(f"{src}: expected 1 graph input, found {[i.name for i in inputs]}")
@@ -225,12 +231,16 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
     for graph in (head, tail):
         c, src = graph.contract, str(graph.path)
         if c.input_layout != INPUT_LAYOUT_FRAME:
-            raise ContractError(f"{src}: streaming graph layout must be {INPUT_LAYOUT_FRAME}, "
-                                f"contract says {c.input_layout}")
+            raise ContractError(
+                f"{src}: streaming graph layout must be {INPUT_LAYOUT_FRAME}, "
+                f"contract says {c.input_layout}"
+            )
         inputs = {arg.name: arg for arg in graph.live_session().get_inputs()}
         if c.input_name not in inputs:
-            raise ContractError(f"{src}: contract input {c.input_name!r} is not a graph input "
-                                f"(found {sorted(inputs)})")
+            raise ContractError(
+                f"{src}: contract input {c.input_name!r} is not a graph input "
+                f"(found {sorted(inputs)})"
+            )
         want: tuple[str | int, ...] = ("batch", c.input_height_px, c.input_width_px, 3)
         _check_arg(src, "input", inputs.pop(c.input_name), c.input_name, "tensor(uint8)", want)
         for name, arg in inputs.items():
@@ -240,10 +250,10 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
     src = str(tail.path)
     produced = set()
     for arg in tail.live_session().get_outputs():
-        name = arg.name[len(STATE_OUTPUT_PREFIX):]
+        name = arg.name[len(STATE_OUTPUT_PREFIX) :]
         if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in states:
             raise ContractError(f"{src}: tail output {arg.name!r} is not next_<state input>")
-        want = ("batch",) + states[name][0][1:]
+        want = ("batch", *states[name][0][1:])
         _check_arg(src, "output", arg, arg.name, types[name], want)
         produced.add(name)
     missing = sorted(set(states) - produced)
@@ -252,8 +262,10 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
 
 
 # The dtypes a streaming state may have: float32, or uint8 for a quantized split.
-STATE_DTYPES: dict[str, np.dtype] = {"tensor(float)": np.dtype(np.float32),
-                                     "tensor(uint8)": np.dtype(np.uint8)}
+STATE_DTYPES: dict[str, np.dtype] = {
+    "tensor(float)": np.dtype(np.float32),
+    "tensor(uint8)": np.dtype(np.uint8),
+}
 
 
 def state_spec(source: str, arg: ort.NodeArg) -> tuple[tuple[int, ...], np.dtype]:
@@ -262,12 +274,14 @@ def state_spec(source: str, arg: ort.NodeArg) -> tuple[tuple[int, ...], np.dtype
     It must be float32 or uint8 and otherwise static: the runtime allocates the state.
     """
     if arg.type not in STATE_DTYPES:
-        raise ContractError(f"{source}: state input {arg.name!r} must be float32 or uint8, "
-                            f"found {arg.type}")
+        raise ContractError(
+            f"{source}: state input {arg.name!r} must be float32 or uint8, found {arg.type}"
+        )
     shape = [1 if i == 0 and not isinstance(d, int) else d for i, d in enumerate(arg.shape)]
     if not all(isinstance(d, int) and d > 0 for d in shape):
-        raise ContractError(f"{source}: state input {arg.name!r} needs a static shape, "
-                            f"found {arg.shape}")
+        raise ContractError(
+            f"{source}: state input {arg.name!r} needs a static shape, found {arg.shape}"
+        )
     return tuple(shape), STATE_DTYPES[arg.type]
 
 
@@ -283,13 +297,15 @@ def _with_session(graph: GraphFile, config: SessionConfig) -> GraphFile:
 def _check_output(source: str, session: ort.InferenceSession, name: str) -> None:
     outputs = {arg.name: arg for arg in session.get_outputs()}
     if name not in outputs:
-        raise ContractError(f"{source}: contract output {name!r} is not a graph output "
-                            f"(found {sorted(outputs)})")
+        raise ContractError(
+            f"{source}: contract output {name!r} is not a graph output (found {sorted(outputs)})"
+        )
     _check_arg(source, "output", outputs[name], name, "tensor(float)", ("batch", 1))
 
 
-def _check_arg(source: str, what: str, arg: ort.NodeArg, name: str, dtype: str,
-               shape: tuple[str | int, ...]) -> None:
+def _check_arg(
+    source: str, what: str, arg: ort.NodeArg, name: str, dtype: str, shape: tuple[str | int, ...]
+) -> None:
     """``arg`` must be called ``name``, of ``dtype``, of ``shape`` ("batch": symbolic or 1)."""
     if arg.name != name:
         raise ContractError(f"{source}: graph {what} is {arg.name!r}, contract says {name!r}")
@@ -297,13 +313,15 @@ def _check_arg(source: str, what: str, arg: ort.NodeArg, name: str, dtype: str,
         raise ContractError(f"{source}: graph {what} {name!r} is {arg.type}, expected {dtype}")
     found = tuple(arg.shape)
     ok = len(found) == len(shape) and all(
-        (w == "batch" and (not isinstance(f, int) or f in (1, -1)) or f == w)
-        for f, w in zip(found, shape)
+        ((w == "batch" and (not isinstance(f, int) or f in (1, -1))) or f == w)
+        for f, w in zip(found, shape, strict=False)
     )
     if not ok:
         want = tuple("N" if w == "batch" else w for w in shape)
-        raise ContractError(f"{source}: graph {what} {name!r} has shape {list(found)}, "
-                            f"the contract implies {list(want)}")
+        raise ContractError(
+            f"{source}: graph {what} {name!r} has shape {list(found)}, "
+            f"the contract implies {list(want)}"
+        )
 
 
 def _varint(data: bytes | mmap.mmap, pos: int, source: str) -> tuple[int, int]:
@@ -330,6 +348,6 @@ def _string_pair(entry: bytes, source: str) -> tuple[str, str]:
         if key & 7 != 2:
             raise ModelFileError(f"{source}: malformed metadata_props entry")
         length, pos = _varint(entry, pos, source)
-        out[key >> 3] = entry[pos:pos + length].decode("utf-8", errors="replace")
+        out[key >> 3] = entry[pos : pos + length].decode("utf-8", errors="replace")
         pos += length
     return out[1], out[2]

@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stlstm.runtime.core.preprocess import FrameGeometry
-from stlstm.runtime.envelope import Fault
-from stlstm.runtime.model_file import LoadedModel
-from stlstm.runtime.runner import Inference, InferenceError, Runner, make_runner
-from stlstm.runtime.sources.files import Frame
-from stlstm.runtime.window import FrameWindow
+from .core.preprocess import FrameGeometry
+from .envelope import Fault
+from .model_file import LoadedModel
+from .runner import Inference, InferenceError, Runner, make_runner
+from .sources.files import Frame
+from .window import FrameWindow
 
 STAGE_INFER, STAGE_AFTER_SEND = "infer", "after_send"
 GAP_PERIODS = 1.5  # consecutive frames are at most this many frame periods apart
@@ -86,8 +86,9 @@ class Perception:
         left as it was)."""
         t0 = time.monotonic_ns()
         events: list[tuple[str, str]] = []
-        faults = self._continuity(frame.index, frame.t_ns, frame.starts_sequence,
-                                  dropped_since_last, events)
+        faults = self._continuity(
+            frame.index, frame.t_ns, frame.starts_sequence, dropped_since_last, events
+        )
         self.window.push(frame.image_rgb)
         t1 = time.monotonic_ns()
         return self._infer(frame, faults, dropped_since_last, events, t1 - t0)
@@ -106,9 +107,16 @@ class Perception:
 
     # ------------------------------------------------------------------ replay
 
-    def replay(self, model_frame: np.ndarray, index: int, t_ns: int, starts_sequence: bool,
-               dropped_since_last: int, inference_error: str | None,
-               tail_failed_before: bool) -> Percept:
+    def replay(
+        self,
+        model_frame: np.ndarray,
+        index: int,
+        t_ns: int,
+        starts_sequence: bool,
+        dropped_since_last: int,
+        inference_error: str | None,
+        tail_failed_before: bool,
+    ) -> Percept:
         """The same step from a log: the logged model-input frame, and the failures the run
         logged (which replay cannot cause) applied where the run met them."""
         if tail_failed_before:
@@ -129,14 +137,24 @@ class Perception:
 
     # ------------------------------------------------------------------ the policy
 
-    def _continuity(self, index: int, t_ns: int, starts_sequence: bool, dropped: int,
-                    events: list[tuple[str, str]]) -> Fault:
+    def _continuity(
+        self,
+        index: int,
+        t_ns: int,
+        starts_sequence: bool,
+        dropped: int,
+        events: list[tuple[str, str]],
+    ) -> Fault:
         """Faults from how this frame follows the previous one; restarts on a gap."""
         faults = Fault.NONE
         if dropped:
             faults |= Fault.FRAMES_DROPPED
-            events.append(("warning", (f"{dropped} frame(s) dropped before frame {index} "
-                                      f"(inference too slow)")))
+            events.append(
+                (
+                    "warning",
+                    (f"{dropped} frame(s) dropped before frame {index} (inference too slow)"),
+                )
+            )
         last, self._last = self._last, (index, t_ns)
         if last is None:
             return faults
@@ -146,18 +164,32 @@ class Perception:
             return faults | Fault.STALE_INPUT
         gap_ns = t_ns - last_t_ns
         if starts_sequence or index != last_index + 1 or gap_ns > GAP_PERIODS * self.period_ns:
-            why = ("a new recording starts" if starts_sequence else
-                   f"{index - last_index - 1} frame(s) missing" if index != last_index + 1 else
-                   f"{gap_ns / 1e6:.0f} ms after the previous frame")
-            events.append(("warning", (f"frame {index}: not consecutive ({why}): window and "
-                                      f"model state restarted")))
+            why = (
+                "a new recording starts"
+                if starts_sequence
+                else f"{index - last_index - 1} frame(s) missing"
+                if index != last_index + 1
+                else f"{gap_ns / 1e6:.0f} ms after the previous frame"
+            )
+            events.append(
+                (
+                    "warning",
+                    (f"frame {index}: not consecutive ({why}): window and model state restarted"),
+                )
+            )
             self.window.reset()
             self._restart_runner()
             faults |= Fault.FRAME_GAP
         return faults
 
-    def _infer(self, frame: Frame, faults: Fault, dropped: int,
-               events: list[tuple[str, str]], preprocess_ns: int) -> Percept:
+    def _infer(
+        self,
+        frame: Frame,
+        faults: Fault,
+        dropped: int,
+        events: list[tuple[str, str]],
+        preprocess_ns: int,
+    ) -> Percept:
         tail_failed = self._take_tail_failure(events)
         if tail_failed:
             faults |= Fault.INFERENCE_ERROR
@@ -165,22 +197,55 @@ class Perception:
         try:
             inference: Inference = self.runner.infer(self.window)
         except InferenceError as exc:
-            return self._failed(frame, faults, dropped, events, preprocess_ns, str(exc),
-                                tail_failed)
+            return self._failed(
+                frame, faults, dropped, events, preprocess_ns, str(exc), tail_failed
+            )
         t2 = time.monotonic_ns()
         self.seq += 1
-        return Percept(self.seq - 1, frame, self.window.newest[0].copy(), inference.angle_deg,
-                       inference.valid, faults, dropped, None, tail_failed, preprocess_ns,
-                       t2 - t1, t2, events)
+        return Percept(
+            self.seq - 1,
+            frame,
+            self.window.newest[0].copy(),
+            inference.angle_deg,
+            inference.valid,
+            faults,
+            dropped,
+            None,
+            tail_failed,
+            preprocess_ns,
+            t2 - t1,
+            t2,
+            events,
+        )
 
-    def _failed(self, frame: Frame, faults: Fault, dropped: int, events: list[tuple[str, str]],
-                preprocess_ns: int, error: str, tail_failed: bool = False) -> Percept:
+    def _failed(
+        self,
+        frame: Frame,
+        faults: Fault,
+        dropped: int,
+        events: list[tuple[str, str]],
+        preprocess_ns: int,
+        error: str,
+        tail_failed: bool = False,
+    ) -> Percept:
         self._restart_runner()
         events.append(("error", f"frame {frame.index}: inference failed: {error}"))
         self.seq += 1
-        return Percept(self.seq - 1, frame, self.window.newest[0].copy(), float("nan"), False,
-                       faults | Fault.INFERENCE_ERROR, dropped, STAGE_INFER, tail_failed,
-                       preprocess_ns, 0, time.monotonic_ns(), events)
+        return Percept(
+            self.seq - 1,
+            frame,
+            self.window.newest[0].copy(),
+            float("nan"),
+            False,
+            faults | Fault.INFERENCE_ERROR,
+            dropped,
+            STAGE_INFER,
+            tail_failed,
+            preprocess_ns,
+            0,
+            time.monotonic_ns(),
+            events,
+        )
 
     def _take_tail_failure(self, events: list[tuple[str, str]]) -> bool:
         if not self._tail_failed:

@@ -1,4 +1,4 @@
-"""``stlstm-replay LOG.mcap [--model M]``: run the model and the control step again over a run's log.
+"""``stlstm-replay LOG.mcap [--model M]``: the model and the control step again over a run's log.
 
 Replay streams the log (``log_reader.LogReader``: one chunk in memory at a time, so an
 hours-long log replays in bounded memory) and drives **the loop's own steps** with it: the
@@ -43,10 +43,10 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stlstm.runtime.can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
-from stlstm.runtime.control import TICK_FRAME, Controller, Decision, Tick
-from stlstm.runtime.core.angle import AngleError, bus_conversion_for_signal
-from stlstm.runtime.core.cliargs import (
+from .can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
+from .control import TICK_FRAME, Controller, Decision, Tick
+from .core.angle import AngleError, bus_conversion_for_signal
+from .core.cliargs import (
     EXIT_FAILURE,
     EXIT_USAGE,
     OneLineParser,
@@ -54,7 +54,7 @@ from stlstm.runtime.core.cliargs import (
     fail,
     ranged,
 )
-from stlstm.runtime.core.config import (
+from .core.config import (
     DEFAULT_DBC_PATH,
     THREADS,
     LoopConfig,
@@ -62,11 +62,11 @@ from stlstm.runtime.core.config import (
     SessionConfig,
     from_flat,
 )
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.envelope import Fault
-from stlstm.runtime.log.candump import export_candump
-from stlstm.runtime.log.reader import LogMessage, LogReader, raw_image_array, read_metadata
-from stlstm.runtime.log.writer import (
+from .core.errors import StlstmError, exit_with
+from .envelope import Fault
+from .log.candump import export_candump
+from .log.reader import LogMessage, LogReader, raw_image_array, read_metadata
+from .log.writer import (
     METADATA_CONFIG,
     METADATA_LOOP,
     METADATA_MODEL,
@@ -76,15 +76,16 @@ from stlstm.runtime.log.writer import (
     TOPIC_MODEL_INPUT,
     TOPIC_MODEL_OUTPUT,
 )
-from stlstm.runtime.model_file import LoadedModel, load_model
-from stlstm.runtime.perception import Percept, Perception
-from stlstm.runtime.runner import InferenceError
+from .model_file import LoadedModel, load_model
+from .perception import Percept, Perception
+from .runner import InferenceError
 
 PROG = "stlstm-replay"
 DEFAULT_TOL_DEG = 1e-3
 MAX_MISMATCHES_KEPT = 100
-_PERCEPTION_FAULTS = Fault.FRAME_GAP | Fault.FRAMES_DROPPED | Fault.STALE_INPUT | \
-    Fault.INFERENCE_ERROR
+_PERCEPTION_FAULTS = (
+    Fault.FRAME_GAP | Fault.FRAMES_DROPPED | Fault.STALE_INPUT | Fault.INFERENCE_ERROR
+)
 
 
 class ReplayError(StlstmError, ValueError):
@@ -116,15 +117,19 @@ class ReplayResult:
             self.mismatches.append(text)
 
     def format(self) -> str:
-        text = (f"frames {self.frames}, commands {self.commands}, CAN frames {self.can_frames}; "
-                f"largest difference: model output {self.max_output_diff_deg:.3g} deg, "
-                f"command {self.max_command_diff_deg:.3g} deg, CAN {self.max_can_diff_deg:.3g} "
-                f"deg (beyond quantisation); mismatches {self.mismatch_count}")
+        text = (
+            f"frames {self.frames}, commands {self.commands}, CAN frames {self.can_frames}; "
+            f"largest difference: model output {self.max_output_diff_deg:.3g} deg, "
+            f"command {self.max_command_diff_deg:.3g} deg, CAN {self.max_can_diff_deg:.3g} "
+            f"deg (beyond quantisation); mismatches {self.mismatch_count}"
+        )
         if self.resumed:
             text += f"; resumed after missing steps {len(self.resumed)}x ({self.resumed[0]})"
         if self.truncated:
-            text += "; the log is truncated (the run was killed or its disk filled): replayed " \
-                    "up to its last complete chunk"
+            text += (
+                "; the log is truncated (the run was killed or its disk filled): replayed "
+                "up to its last complete chunk"
+            )
         return text
 
 
@@ -144,8 +149,9 @@ def dbc_path_from_log(metadata: dict[str, dict[str, str]]) -> str | None:
 class _Replayer:
     """Feeds one log's messages through a fresh Perception and Controller."""
 
-    def __init__(self, metadata: dict[str, dict[str, str]], model: LoadedModel,
-                 dbc: SteeringDbc) -> None:
+    def __init__(
+        self, metadata: dict[str, dict[str, str]], model: LoadedModel, dbc: SteeringDbc
+    ) -> None:
         if METADATA_LOOP not in metadata:
             raise ReplayError(f"log has no {METADATA_LOOP} metadata (the loop's configuration)")
         self.config = from_flat(LoopConfig, metadata[METADATA_LOOP])
@@ -154,12 +160,15 @@ class _Replayer:
         # the run's model -> bus conversion (a road-wheel model x the run's steering ratio)
         try:
             to_bus = bus_conversion_for_signal(
-                model.contract.steering_convention, dbc.angle_signal, self.config.steering_ratio,
-                f"model {model.unrolled.path}", str(dbc.path))
+                model.contract.steering_convention,
+                dbc.angle_signal,
+                self.config.steering_ratio,
+                f"model {model.unrolled.path}",
+                str(dbc.path),
+            )
         except AngleError as exc:
             raise ReplayError(str(exc)) from None
-        self.controller = Controller(self.config, 1.0 / model.contract.frame_rate_hz,
-                                     to_bus=to_bus)
+        self.controller = Controller(self.config, 1.0 / model.contract.frame_rate_hz, to_bus=to_bus)
         self.result = ReplayResult()
         self.inputs: deque = deque()  # /model/input and /model/output of the coming command
         self.outputs: deque = deque()
@@ -194,8 +203,9 @@ class _Replayer:
             try:
                 self.perception.replay_after_send(percept)
             except InferenceError as exc:
-                self.result.mismatch(f"frame {rec['frame_index']}: after-send raised on "
-                                     f"replay: {exc}")
+                self.result.mismatch(
+                    f"frame {rec['frame_index']}: after-send raised on replay: {exc}"
+                )
         self.result.commands += 1
         self._compare_command(decision, rec)
         if rec["can_sent"]:
@@ -204,8 +214,11 @@ class _Replayer:
     def _resume(self, rec: dict) -> None:
         """The first command, or one after missing steps: start from its logged state."""
         if self.last_seq is not None or rec["seq"] != 0:
-            where = f"seq {rec['seq']}" + (f" after {self.last_seq}" if self.last_seq is not None
-                                            else " (the log starts mid-run)")
+            where = f"seq {rec['seq']}" + (
+                f" after {self.last_seq}"
+                if self.last_seq is not None
+                else " (the log starts mid-run)"
+            )
             self.result.resumed.append(where)
             self.perception = Perception(self.model)
             self.warmup = self.model.contract.clip_len - 1
@@ -220,9 +233,14 @@ class _Replayer:
         self.result.frames += 1
         try:
             percept = self.perception.replay(
-                raw_image_array(frame_msg), rec["frame_index"], rec["frame_t_ns"],
-                rec.get("starts_sequence", False), rec["dropped_since_last"],
-                rec["inference_error"], rec["tail_failed_before"])
+                raw_image_array(frame_msg),
+                rec["frame_index"],
+                rec["frame_t_ns"],
+                rec.get("starts_sequence", False),
+                rec["dropped_since_last"],
+                rec["inference_error"],
+                rec["tail_failed_before"],
+            )
         except InferenceError as exc:
             self.result.mismatch(f"frame {rec['frame_index']}: inference raised on replay: {exc}")
             return None, None, Fault(rec["tick_faults"])
@@ -231,14 +249,17 @@ class _Replayer:
             valid = logged["valid"] and logged["steering_deg"] is not None
             return percept, logged["steering_deg"] if valid else None, Fault(rec["tick_faults"])
         if percept.valid != logged["valid"]:
-            self.result.mismatch(f"frame {rec['frame_index']}: valid {percept.valid}, logged "
-                                 f"{logged['valid']}")
+            self.result.mismatch(
+                f"frame {rec['frame_index']}: valid {percept.valid}, logged {logged['valid']}"
+            )
         diff = _diff(percept.angle_deg, logged["steering_deg"])
         self.result.max_output_diff_deg = max(self.result.max_output_diff_deg, diff)
         logged_faults = Fault(rec["tick_faults"]) & _PERCEPTION_FAULTS
         if percept.faults & _PERCEPTION_FAULTS != logged_faults:
-            self.result.mismatch(f"frame {rec['frame_index']}: perception faults "
-                                 f"{percept.faults!r}, logged {logged_faults!r}")
+            self.result.mismatch(
+                f"frame {rec['frame_index']}: perception faults "
+                f"{percept.faults!r}, logged {logged_faults!r}"
+            )
         return percept, percept.angle_deg if percept.valid else None, percept.faults
 
     def _compare_command(self, decision: Decision, rec: dict) -> None:
@@ -248,10 +269,13 @@ class _Replayer:
         if int(command.active) != rec["active"] or int(command.state) != rec["state"]:
             self.result.mismatch(
                 f"command {rec['seq']}: active {int(command.active)} state "
-                f"{command.state.name}, logged active {rec['active']} state {rec['state_name']}")
+                f"{command.state.name}, logged active {rec['active']} state {rec['state_name']}"
+            )
         if int(decision.input_faults) != rec["input_faults"]:
-            self.result.mismatch(f"command {rec['seq']}: envelope input faults "
-                                 f"{int(decision.input_faults)}, logged {rec['input_faults']}")
+            self.result.mismatch(
+                f"command {rec['seq']}: envelope input faults "
+                f"{int(decision.input_faults)}, logged {rec['input_faults']}"
+            )
 
     def _can(self, frame: dict) -> None:
         i = self.result.can_frames
@@ -272,19 +296,24 @@ class _Replayer:
         diff = max(abs(signals["STEER_ANGLE_CMD"] - command.angle_deg) - self.half_lsb, 0.0)
         self.result.max_can_diff_deg = max(self.result.max_can_diff_deg, diff)
         if int(signals["STEER_ACTIVE"]) != int(command.active):
-            self.result.mismatch(f"/can/tx frame {i}: active {int(signals['STEER_ACTIVE'])}, "
-                                 f"recomputed {int(command.active)}")
+            self.result.mismatch(
+                f"/can/tx frame {i}: active {int(signals['STEER_ACTIVE'])}, "
+                f"recomputed {int(command.active)}"
+            )
 
     def finish(self, truncated: bool) -> ReplayResult:
         self.result.truncated = truncated
         if self.sent and not truncated:
-            self.result.mismatch(f"{len(self.sent)} commands logged as sent have no /can/tx "
-                                 f"frame")
+            self.result.mismatch(f"{len(self.sent)} commands logged as sent have no /can/tx frame")
         return self.result
 
 
-def replay(log: Iterable[LogMessage], model: LoadedModel, dbc: SteeringDbc,
-           metadata: dict[str, dict[str, str]] | None = None) -> ReplayResult:
+def replay(
+    log: Iterable[LogMessage],
+    model: LoadedModel,
+    dbc: SteeringDbc,
+    metadata: dict[str, dict[str, str]] | None = None,
+) -> ReplayResult:
     """Recompute outputs, commands and CAN frames from ``log`` (a ``LogReader`` being read, or
     a ``LogContents``) with ``model``. ``metadata``: the log's (default: ``log.metadata``)."""
     meta = metadata if metadata is not None else getattr(log, "metadata", {})
@@ -306,17 +335,29 @@ def _diff(a: float | None, b: float | None) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
-    p.add_argument("log", nargs="+", help="MCAP file(s) written by stlstm-run (several: each "
-                   "replayed on its own, in the order given; a rotated run's files too)")
+    p.add_argument(
+        "log",
+        nargs="+",
+        help="MCAP file(s) written by stlstm-run (several: each "
+        "replayed on its own, in the order given; a rotated run's files too)",
+    )
     p.add_argument("--model", help="model to replay with (default: the one the log names)")
     p.add_argument("--dbc", help="DBC to decode /can/tx with (default: the one the run used)")
-    p.add_argument("--tol-deg", type=ranged(Range(0, 360)), default=DEFAULT_TOL_DEG,
-                   help=f"largest allowed difference in degrees (default {DEFAULT_TOL_DEG})")
-    p.add_argument("--threads", type=ranged(THREADS), default=2,
-                   help="onnxruntime intra-op threads")
-    p.add_argument("--candump", metavar="OUT.log",
-                   help="instead of replaying, write the run's CAN frames as a candump -L log "
-                   "(for canplayer / python -m can.player; = stlstm-log candump LOG OUT.log)")
+    p.add_argument(
+        "--tol-deg",
+        type=ranged(Range(0, 360)),
+        default=DEFAULT_TOL_DEG,
+        help=f"largest allowed difference in degrees (default {DEFAULT_TOL_DEG})",
+    )
+    p.add_argument(
+        "--threads", type=ranged(THREADS), default=2, help="onnxruntime intra-op threads"
+    )
+    p.add_argument(
+        "--candump",
+        metavar="OUT.log",
+        help="instead of replaying, write the run's CAN frames as a candump -L log "
+        "(for canplayer / python -m can.player; = stlstm-log candump LOG OUT.log)",
+    )
     return p
 
 
@@ -327,8 +368,9 @@ def _dbc_for(args: argparse.Namespace, metadata: dict) -> tuple[SteeringDbc, str
     logged = dbc_path_from_log(metadata)
     if logged is None or Path(logged).is_file():
         return SteeringDbc(logged or DEFAULT_DBC_PATH), None
-    return SteeringDbc(DEFAULT_DBC_PATH), (f"the run's DBC {logged} is not here; using " \
-                                          f"{DEFAULT_DBC_PATH}")
+    return SteeringDbc(DEFAULT_DBC_PATH), (
+        f"the run's DBC {logged} is not here; using {DEFAULT_DBC_PATH}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -338,8 +380,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     if args.candump is not None:
         if len(args.log) != 1:
-            return fail(PROG, f"--candump writes one log's frames; {len(args.log)} logs given",
-                        EXIT_USAGE)
+            return fail(
+                PROG, f"--candump writes one log's frames; {len(args.log)} logs given", EXIT_USAGE
+            )
         try:
             print(f"{PROG}: {export_candump(args.log[0], args.candump).format()}")
         except StlstmError as exc:
@@ -348,8 +391,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     status = 0
     for log in args.log:
-        status = max(status, _replay_one(args, log, f"{PROG}: {log}" if len(args.log) > 1
-                                         else PROG))
+        status = max(
+            status, _replay_one(args, log, f"{PROG}: {log}" if len(args.log) > 1 else PROG)
+        )
     return status
 
 
@@ -369,8 +413,10 @@ def _replay_one(args: argparse.Namespace, log: str, prefix: str) -> int:
     if note:
         print(f"{prefix}: note: {note}")
     if logged_meta.get("sha256") not in (None, model.unrolled.sha256):
-        print(f"{prefix}: note: {Path(path).name} (sha256 {model.unrolled.sha256[:12]}) is not "
-              f"the logged model (sha256 {logged_meta['sha256'][:12]})")
+        print(
+            f"{prefix}: note: {Path(path).name} (sha256 {model.unrolled.sha256[:12]}) is not "
+            f"the logged model (sha256 {logged_meta['sha256'][:12]})"
+        )
     print(f"{prefix}: {result.format()}")
     for line in result.mismatches[:10]:
         print(f"{prefix}: mismatch: {line}")

@@ -29,11 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 import onnxruntime as ort
 
-from stlstm.runtime.core.contract import ContractError
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.model_file import STATE_OUTPUT_PREFIX, LoadedModel, state_spec
-from stlstm.runtime.session import ORT_ERRORS, first_line
-from stlstm.runtime.window import FrameWindow
+from .core.contract import ContractError
+from .core.errors import StlstmError
+from .model_file import STATE_OUTPUT_PREFIX, LoadedModel, state_spec
+from .session import ORT_ERRORS, first_line
+from .window import FrameWindow
 
 RUNNER_UNROLLED = "unrolled"
 RUNNER_STREAMING = "streaming"
@@ -103,21 +103,41 @@ class StreamingRunner(Runner):
     def __init__(self, model: LoadedModel) -> None:
         if model.head is None or model.tail is None:
             raise ValueError("StreamingRunner needs a model loaded with its streaming split")
-        self._setup(model.head.live_session(), model.tail.live_session(), model.contract.clip_len,
-                    model.head.contract.input_name, model.head.contract.output_name,
-                    str(model.head.path), str(model.tail.path))
+        self._setup(
+            model.head.live_session(),
+            model.tail.live_session(),
+            model.contract.clip_len,
+            model.head.contract.input_name,
+            model.head.contract.output_name,
+            str(model.head.path),
+            str(model.tail.path),
+        )
 
     @classmethod
-    def from_sessions(cls, head: ort.InferenceSession, tail: ort.InferenceSession,
-                      clip_len: int, frame_input: str, output: str) -> StreamingRunner:
+    def from_sessions(
+        cls,
+        head: ort.InferenceSession,
+        tail: ort.InferenceSession,
+        clip_len: int,
+        frame_input: str,
+        output: str,
+    ) -> StreamingRunner:
         """A runner over two sessions that follow the state protocol; raises ContractError
         (naming "stream head"/"stream tail") when they do not."""
         runner = cls.__new__(cls)
         runner._setup(head, tail, clip_len, frame_input, output, "stream head", "stream tail")
         return runner
 
-    def _setup(self, head: ort.InferenceSession, tail: ort.InferenceSession, clip_len: int,
-               frame_input: str, output: str, head_src: str, tail_src: str) -> None:
+    def _setup(
+        self,
+        head: ort.InferenceSession,
+        tail: ort.InferenceSession,
+        clip_len: int,
+        frame_input: str,
+        output: str,
+        head_src: str,
+        tail_src: str,
+    ) -> None:
         self.clip_len = clip_len
         self._frame_input = frame_input
         specs: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
@@ -132,7 +152,7 @@ class StreamingRunner(Runner):
             raise ContractError(f"{head_src}: no output {output!r}")
         produced = {}
         for arg in tail.get_outputs():
-            name = arg.name[len(STATE_OUTPUT_PREFIX):]
+            name = arg.name[len(STATE_OUTPUT_PREFIX) :]
             if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in specs:
                 raise ContractError(f"{tail_src}: output {arg.name!r} is not next_<state input>")
             produced[name] = arg
@@ -142,8 +162,9 @@ class StreamingRunner(Runner):
         # Two sets of state buffers: the head and the tail read set `_front`, the tail writes
         # the other one, then they swap. Each set is bound to both sessions once (onnxruntime
         # reads and writes the numpy buffers in place, on the CPU provider).
-        self._buffers = [{n: np.zeros(shape, dtype) for n, (shape, dtype) in specs.items()}
-                         for _ in range(2)]
+        self._buffers = [
+            {n: np.zeros(shape, dtype) for n, (shape, dtype) in specs.items()} for _ in range(2)
+        ]
         self._steering = np.zeros((1, 1), np.float32)
         head_states = [a.name for a in head.get_inputs() if a.name != frame_input]
         tail_states = [a.name for a in tail.get_inputs() if a.name != frame_input]
@@ -159,8 +180,10 @@ class StreamingRunner(Runner):
             for name, arg in produced.items():
                 out = self._buffers[1 - k][name]
                 if out.shape != tuple(1 if not isinstance(d, int) else d for d in arg.shape):
-                    raise ContractError(f"{tail_src}: {arg.name} has shape {arg.shape}, state "
-                                        f"input {name!r} has {list(out.shape)}")
+                    raise ContractError(
+                        f"{tail_src}: {arg.name} has shape {arg.shape}, state "
+                        f"input {name!r} has {list(out.shape)}"
+                    )
                 tb.bind_ortvalue_output(arg.name, ort.OrtValue.ortvalue_from_numpy(out))
             self._head_bindings.append(hb)
             self._tail_bindings.append(tb)

@@ -15,8 +15,8 @@ import numpy as np
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from stlstm.runtime.core.config import SessionConfig
-from stlstm.runtime.core.errors import StlstmError
+from .core.config import SessionConfig
+from .core.errors import StlstmError
 
 _OPT_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -38,12 +38,24 @@ _ORT_DTYPES = {
 
 
 # What onnxruntime raises (its pybind types share no public base but Exception).
-ORT_ERRORS: tuple[type[BaseException], ...] = tuple(
-    getattr(_ort_state, name)
-    for name in ("Fail", "InvalidArgument", "InvalidGraph", "InvalidProtobuf", "NoSuchFile",
-                 "NotImplemented", "RuntimeException", "EngineError")
-    if hasattr(_ort_state, name)
-) + (RuntimeError, ValueError)
+ORT_ERRORS: tuple[type[BaseException], ...] = (
+    *tuple(
+        getattr(_ort_state, name)
+        for name in (
+            "Fail",
+            "InvalidArgument",
+            "InvalidGraph",
+            "InvalidProtobuf",
+            "NoSuchFile",
+            "NotImplemented",
+            "RuntimeException",
+            "EngineError",
+        )
+        if hasattr(_ort_state, name)
+    ),
+    RuntimeError,
+    ValueError,
+)
 
 
 def first_line(exc: BaseException) -> str:
@@ -65,8 +77,9 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = _OPT_LEVELS[config.graph_optimization]
     opts.log_severity_level = 3  # errors only: warnings are not for the edge console
-    opts.add_session_config_entry("session.intra_op.allow_spinning",
-                                  "1" if config.allow_spinning else "0")
+    opts.add_session_config_entry(
+        "session.intra_op.allow_spinning", "1" if config.allow_spinning else "0"
+    )
     opts.enable_cpu_mem_arena = config.mem_arena
     if config.profile_prefix is not None:
         opts.enable_profiling = True
@@ -76,8 +89,9 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
     return opts
 
 
-def build_session(model: str | Path | bytes, config: SessionConfig,
-                  source: str = "in-memory model") -> ort.InferenceSession:
+def build_session(
+    model: str | Path | bytes, config: SessionConfig, source: str = "in-memory model"
+) -> ort.InferenceSession:
     """An ORT session for the model file at ``model``, or for a serialized ``onnx.ModelProto``
     (bytes; ``source`` names it in errors). Raises ModelFileError naming the file.
 
@@ -89,8 +103,9 @@ def build_session(model: str | Path | bytes, config: SessionConfig,
             raise ModelFileError(f"{path}: model file not found")
         model, source = str(path), str(path)
     try:
-        return ort.InferenceSession(model, sess_options=session_options(config),
-                                    providers=list(config.providers))
+        return ort.InferenceSession(
+            model, sess_options=session_options(config), providers=list(config.providers)
+        )
     except ORT_ERRORS as exc:
         raise ModelFileError(f"{source}: onnxruntime cannot load it: {first_line(exc)}") from None
 

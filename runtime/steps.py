@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from stlstm.runtime.can_tx import TxResult
-    from stlstm.runtime.control import Decision, Tick
-    from stlstm.runtime.envelope import Command
-    from stlstm.runtime.perception import Percept
+    from .can_tx import TxResult
+    from .control import Decision, Tick
+    from .envelope import Command
+    from .perception import Percept
 
 __all__ = ["TIMING_FIELDS", "StepRecord", "StepTimings", "TimingRing"]
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stlstm.runtime.core.preprocess import FrameError, FrameGeometry, preprocess_frame
+from .core.preprocess import FrameError, FrameGeometry, preprocess_frame
 
 
 class FrameWindow:
@@ -56,8 +56,10 @@ class FrameWindow:
         """Push an already preprocessed (H, W, 3) uint8 frame (replay of a logged model input)."""
         expected = self.clip.shape[2:]
         if model_frame.shape != expected or model_frame.dtype != np.uint8:
-            raise FrameError(f"model frame: expected uint8 {expected}, found "
-                             f"{model_frame.dtype} {model_frame.shape}")
+            raise FrameError(
+                f"model frame: expected uint8 {expected}, found "
+                f"{model_frame.dtype} {model_frame.shape}"
+            )
         self._shift()
         np.copyto(self.clip[0, -1], model_frame)
         self.frames_seen += 1
@@ -70,4 +72,3 @@ class FrameWindow:
     def reset(self) -> None:
         self.clip.fill(0)
         self.frames_seen = 0
-

@@ -149,8 +149,12 @@ def ch2_times_ns(n_frames: int, gap_at: int | None = None, gap_s: float = 2.0) -
 
 
 def write_ch2_fixture(
-    dirpath: str | Path, n_frames: int = 12, fmt: str = "challenge",
-    size_wh: tuple[int, int] = (320, 240), gap_at: int | None = None, gap_s: float = 2.0,
+    dirpath: str | Path,
+    n_frames: int = 12,
+    fmt: str = "challenge",
+    size_wh: tuple[int, int] = (320, 240),
+    gap_at: int | None = None,
+    gap_s: float = 2.0,
 ) -> Path:
     """A Udacity challenge-2 folder: ``center/<ns>.jpg`` (frame i a flat grey of
     ``udacity_frame_level(i)``, ``size_wh``) and its labels ``ch2_angle_rad(i)`` at
@@ -162,8 +166,9 @@ def write_ch2_fixture(
     w, h = size_wh
     times = ch2_times_ns(n_frames, gap_at, gap_s)
     for i, t in enumerate(times):
-        cv2.imwrite(str(root / "center" / f"{t}.jpg"),
-                    np.full((h, w, 3), udacity_frame_level(i), np.uint8))
+        cv2.imwrite(
+            str(root / "center" / f"{t}.jpg"), np.full((h, w, 3), udacity_frame_level(i), np.uint8)
+        )
     if fmt == "challenge":
         lines = ["frame_id,steering_angle,public"]
         lines += [f"{t},{ch2_angle_rad(i):.10g},{i % 2}" for i, t in enumerate(times)]
@@ -174,8 +179,10 @@ def write_ch2_fixture(
         for i, t in enumerate(times):
             for cam in ("left_camera", "center_camera", "right_camera"):
                 folder = cam.split("_")[0]
-                lines.append(f"{k},{t + (cam != 'center_camera')},640,480,{cam},{folder}/{t}.jpg,"
-                             f"{ch2_angle_rad(i):.10g},0.25,12.5,37.4,-122.3,-40.0")
+                lines.append(
+                    f"{k},{t + (cam != 'center_camera')},640,480,{cam},{folder}/{t}.jpg,"
+                    f"{ch2_angle_rad(i):.10g},0.25,12.5,37.4,-122.3,-40.0"
+                )
                 k += 1
         (root / "interpolated.csv").write_text("\n".join(lines) + "\n")
     else:

@@ -18,16 +18,30 @@ from tests.runtime_helpers import unique_channel
 PERMISSIVE = ["--max-rate-deg-s", "100000", "--max-angle-deg", "300"]
 
 
-def write_run_log(folder: Path, frames: int = 30, extra: tuple[str, ...] = (),
-                  bus: tuple[str, ...] | None = None) -> Path:
+def write_run_log(
+    folder: Path, frames: int = 30, extra: tuple[str, ...] = (), bus: tuple[str, ...] | None = None
+) -> Path:
     """``stlstm-run`` on the synthetic drive with the tiny mean model, python-can's virtual
     bus (or the ``bus`` flags), ``frames`` frames, every topic logged: the log's path."""
     model = write_mean_model(folder / "model", stream=True)
     path = folder / "run.mcap"
     if bus is None:
         bus = ("--can-interface", "virtual", "--can-channel", unique_channel("log"))
-    rc = cli.main(["--model", str(model), "--synthetic", "--fast", "--max-frames", str(frames),
-                   "--mcap", str(path), *bus, *PERMISSIVE, *extra])
+    rc = cli.main(
+        [
+            "--model",
+            str(model),
+            "--synthetic",
+            "--fast",
+            "--max-frames",
+            str(frames),
+            "--mcap",
+            str(path),
+            *bus,
+            *PERMISSIVE,
+            *extra,
+        ]
+    )
     assert rc == 0 and path.is_file()
     return path
 
@@ -38,17 +52,39 @@ def killed_run_log(folder: Path, min_bytes: int = 600_000, timeout_s: float = 12
     ``min_bytes`` (several chunks)."""
     model = write_mean_model(folder / "model", stream=True)
     path = folder / "killed.mcap"
-    argv = [sys.executable, "-m", "stlstm.runtime.cli", "--model", str(model), "--synthetic",
-            "--synthetic-frames", "100000", "--rate", "200", "--mcap", str(path),
-            "--can-interface", "virtual", "--can-channel", unique_channel("kill"), *PERMISSIVE]
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    argv = [
+        sys.executable,
+        "-m",
+        "stlstm.runtime.cli",
+        "--model",
+        str(model),
+        "--synthetic",
+        "--synthetic-frames",
+        "100000",
+        "--rate",
+        "200",
+        "--mcap",
+        str(path),
+        "--can-interface",
+        "virtual",
+        "--can-channel",
+        unique_channel("kill"),
+        *PERMISSIVE,
+    ]
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     try:
         deadline = time.monotonic() + timeout_s
         while not (path.is_file() and path.stat().st_size >= min_bytes):
             if proc.poll() is not None:
-                raise AssertionError(f"stlstm-run ended (exit {proc.returncode}) before the "
-                                     f"kill: {_text(proc.stderr)[-2000:]}")
+                raise AssertionError(
+                    f"stlstm-run ended (exit {proc.returncode}) before the "
+                    f"kill: {_text(proc.stderr)[-2000:]}"
+                )
             if time.monotonic() > deadline:
                 raise AssertionError(f"{path}: not {min_bytes} bytes within {timeout_s} s")
             time.sleep(0.05)
@@ -84,7 +120,7 @@ def lichtblick_schema_problems(schema: dict[str, Any], where: str = "") -> list[
     """What Lichtblick's parseJsonSchema would throw on (empty: it parses)."""
     if schema.get("type") != "object":
         got = json.dumps(schema.get("type"))
-        return [f"{where or 'root'}: Expected \"type\": \"object\", got {got}"]
+        return [f'{where or "root"}: Expected "type": "object", got {got}']
     props = schema.get("properties")
     if not isinstance(props, dict):
         return [f"{where or 'root'}: an object without properties"]

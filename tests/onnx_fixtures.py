@@ -37,12 +37,24 @@ WEIGHTS = np.array([1.0, 2.0, 3.0], np.float32) / 6.0
 
 def tiny_contract(**changes) -> ModelContract:
     base = ModelContract(
-        model="stlstm", preset="tiny", input_name="clip_u8", input_layout="NTHWC",
-        input_height_px=HEIGHT_PX, input_width_px=WIDTH_PX, color_order="RGB",
-        clip_len=CLIP_LEN, frame_rate_hz=RATE_HZ, output_name="steering_deg",
-        steering_units="deg", steering_quantity=STEERING_WHEEL, steering_sign=SIGN_LEFT,
-        steering_min_deg=-90.0, steering_max_deg=90.0,
-        graph_kind=GRAPH_UNROLLED, package_version=package_version(), opset=OPSET,
+        model="stlstm",
+        preset="tiny",
+        input_name="clip_u8",
+        input_layout="NTHWC",
+        input_height_px=HEIGHT_PX,
+        input_width_px=WIDTH_PX,
+        color_order="RGB",
+        clip_len=CLIP_LEN,
+        frame_rate_hz=RATE_HZ,
+        output_name="steering_deg",
+        steering_units="deg",
+        steering_quantity=STEERING_WHEEL,
+        steering_sign=SIGN_LEFT,
+        steering_min_deg=-90.0,
+        steering_max_deg=90.0,
+        graph_kind=GRAPH_UNROLLED,
+        package_version=package_version(),
+        opset=OPSET,
         train_data="fixture",
     )
     return dataclasses.replace(base, **changes)
@@ -56,8 +68,14 @@ def expected_deg(model_frames: np.ndarray) -> float:
 
 def _const(name: str, value) -> onnx.NodeProto:
     arr = np.asarray(value, np.float32)
-    return helper.make_node("Constant", [], [name], value=helper.make_tensor(
-        name + "_t", TensorProto.FLOAT, arr.shape, arr.reshape(-1).tolist()))
+    return helper.make_node(
+        "Constant",
+        [],
+        [name],
+        value=helper.make_tensor(
+            name + "_t", TensorProto.FLOAT, arr.shape, arr.reshape(-1).tolist()
+        ),
+    )
 
 
 def _mean_nodes(src: str, axes: list[int], out: str) -> list[onnx.NodeProto]:
@@ -71,14 +89,20 @@ def _mean_nodes(src: str, axes: list[int], out: str) -> list[onnx.NodeProto]:
 
 
 def _affine_nodes(weighted: str, out: str, newest_mean: str, nan_above: float | None):
-    nodes = [_const("scale", SCALE_DEG), _const("offset", OFFSET_DEG),
-             helper.make_node("Mul", [weighted, "scale"], ["scaled"])]
+    nodes = [
+        _const("scale", SCALE_DEG),
+        _const("offset", OFFSET_DEG),
+        helper.make_node("Mul", [weighted, "scale"], ["scaled"]),
+    ]
     if nan_above is None:
         nodes.append(helper.make_node("Add", ["scaled", "offset"], [out]))
         return nodes
-    return nodes + [
+    return [
+        *nodes,
         helper.make_node("Add", ["scaled", "offset"], ["finite"]),
-        _const("thr", nan_above), _const("nan", float("nan")), _const("zero", 0.0),
+        _const("thr", nan_above),
+        _const("nan", float("nan")),
+        _const("zero", 0.0),
         helper.make_node("Greater", [newest_mean, "thr"], ["bad"]),
         helper.make_node("Where", ["bad", "nan", "zero"], ["poison"]),
         helper.make_node("Add", ["finite", "poison"], [out]),
@@ -100,14 +124,17 @@ def set_contract(model: onnx.ModelProto, contract: ModelContract) -> onnx.ModelP
     (``export/metadata.write_contract``'s way: call it after the last change to the graph)."""
     digest = hashlib.sha256(model.graph.SerializeToString()).hexdigest()
     del model.metadata_props[:]
-    helper.set_model_props(model, dataclasses.replace(contract, graph_sha256=digest)
-                           .to_metadata())
+    helper.set_model_props(model, dataclasses.replace(contract, graph_sha256=digest).to_metadata())
     return model
 
 
-def unrolled_model(contract: ModelContract | None, nan_above: float | None = None,
-                   input_name: str = "clip_u8", output_name: str = "steering_deg",
-                   shape: tuple | None = None) -> onnx.ModelProto:
+def unrolled_model(
+    contract: ModelContract | None,
+    nan_above: float | None = None,
+    input_name: str = "clip_u8",
+    output_name: str = "steering_deg",
+    shape: tuple | None = None,
+) -> onnx.ModelProto:
     c = contract or tiny_contract()
     shape = shape or ("N", c.clip_len, c.input_height_px, c.input_width_px, 3)
     weights = np.asarray(WEIGHTS if c.clip_len == CLIP_LEN else np.ones(c.clip_len) / c.clip_len)
@@ -115,8 +142,12 @@ def unrolled_model(contract: ModelContract | None, nan_above: float | None = Non
     nodes += [
         _const("w", weights.reshape(-1, 1)),
         helper.make_node("MatMul", ["means", "w"], ["weighted"]),  # (N, 1)
-        helper.make_node("Constant", [], ["last_idx"], value=helper.make_tensor(
-            "last_idx_t", TensorProto.INT64, [1], [c.clip_len - 1])),
+        helper.make_node(
+            "Constant",
+            [],
+            ["last_idx"],
+            value=helper.make_tensor("last_idx_t", TensorProto.INT64, [1], [c.clip_len - 1]),
+        ),
         helper.make_node("Gather", ["means", "last_idx"], ["newest"], axis=1),  # (N, 1)
     ]
     nodes += _affine_nodes("weighted", output_name, "newest", nan_above)
@@ -124,51 +155,80 @@ def unrolled_model(contract: ModelContract | None, nan_above: float | None = Non
         nodes,
         [helper.make_tensor_value_info(input_name, TensorProto.UINT8, list(shape))],
         [helper.make_tensor_value_info(output_name, TensorProto.FLOAT, ["N", 1])],
-        contract, "mean_unrolled")
+        contract,
+        "mean_unrolled",
+    )
 
 
 def stream_models(contract: ModelContract) -> tuple[onnx.ModelProto, onnx.ModelProto]:
     h, w = contract.input_height_px, contract.input_width_px
     frame = helper.make_tensor_value_info("frame_u8", TensorProto.UINT8, [1, h, w, 3])
-    state = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 1])
-             for n in ("b_y1", "b_y2", "a_y")]
-    head_nodes = _mean_nodes("frame_u8", [1, 2, 3], "m_flat") + [
+    state = [
+        helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 1]) for n in ("b_y1", "b_y2", "a_y")
+    ]
+    head_nodes = [
+        *_mean_nodes("frame_u8", [1, 2, 3], "m_flat"),
         _const("shape11", np.array([1, 1])),
         helper.make_node("Cast", ["shape11"], ["shape11_i"], to=TensorProto.INT64),
         helper.make_node("Reshape", ["m_flat", "shape11_i"], ["m"]),
-        _const("w0", WEIGHTS[0]), _const("w1", WEIGHTS[1]), _const("w2", WEIGHTS[2]),
+        _const("w0", WEIGHTS[0]),
+        _const("w1", WEIGHTS[1]),
+        _const("w2", WEIGHTS[2]),
         helper.make_node("Mul", ["b_y1", "w0"], ["t0"]),
         helper.make_node("Mul", ["b_y2", "w1"], ["t1"]),
         helper.make_node("Mul", ["m", "w2"], ["t2"]),
         helper.make_node("Sum", ["t0", "t1", "t2"], ["weighted"]),
-    ] + _affine_nodes("weighted", "steering_deg", "m", None)
-    meta: dict[str, Any] = {"input_name": "frame_u8", "input_layout": "NHWC",
-                            "stream_head_file": "", "stream_tail_file": ""}
-    head = _model(head_nodes, [frame, state[0], state[1]],
-                  [helper.make_tensor_value_info("steering_deg", TensorProto.FLOAT, [1, 1])],
-                  dataclasses.replace(contract, graph_kind=GRAPH_STREAM_HEAD, **meta), "head")
-    tail_nodes = _mean_nodes("frame_u8", [1, 2, 3], "m_flat") + [
+        *_affine_nodes("weighted", "steering_deg", "m", None),
+    ]
+    meta: dict[str, Any] = {
+        "input_name": "frame_u8",
+        "input_layout": "NHWC",
+        "stream_head_file": "",
+        "stream_tail_file": "",
+    }
+    head = _model(
+        head_nodes,
+        [frame, state[0], state[1]],
+        [helper.make_tensor_value_info("steering_deg", TensorProto.FLOAT, [1, 1])],
+        dataclasses.replace(contract, graph_kind=GRAPH_STREAM_HEAD, **meta),
+        "head",
+    )
+    tail_nodes = [
+        *_mean_nodes("frame_u8", [1, 2, 3], "m_flat"),
         _const("shape11", np.array([1, 1])),
         helper.make_node("Cast", ["shape11"], ["shape11_i"], to=TensorProto.INT64),
         helper.make_node("Reshape", ["m_flat", "shape11_i"], ["next_a_y"]),
         helper.make_node("Identity", ["a_y"], ["next_b_y1"]),
         helper.make_node("Identity", ["next_a_y"], ["next_b_y2"]),
     ]
-    outs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 1])
-            for n in ("next_a_y", "next_b_y1", "next_b_y2")]
-    tail = _model(tail_nodes, [frame, state[2]], outs,
-                  dataclasses.replace(contract, graph_kind=GRAPH_STREAM_TAIL, **meta), "tail")
+    outs = [
+        helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 1])
+        for n in ("next_a_y", "next_b_y1", "next_b_y2")
+    ]
+    tail = _model(
+        tail_nodes,
+        [frame, state[2]],
+        outs,
+        dataclasses.replace(contract, graph_kind=GRAPH_STREAM_TAIL, **meta),
+        "tail",
+    )
     return head, tail
 
 
-def write_mean_model(folder: Path, name: str = "mean.onnx", stream: bool = False,
-                     nan_above: float | None = None, **contract_changes) -> Path:
+def write_mean_model(
+    folder: Path,
+    name: str = "mean.onnx",
+    stream: bool = False,
+    nan_above: float | None = None,
+    **contract_changes,
+) -> Path:
     """Write the mean model (and its streaming split with ``stream``) into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     stem = name[: -len(".onnx")]
     if stream:
-        contract_changes.update(stream_head_file=f"{stem}.stream_head.onnx",
-                                stream_tail_file=f"{stem}.stream_tail.onnx")
+        contract_changes.update(
+            stream_head_file=f"{stem}.stream_head.onnx", stream_tail_file=f"{stem}.stream_tail.onnx"
+        )
     contract = tiny_contract(**contract_changes)
     onnx.save(unrolled_model(contract, nan_above), folder / name)
     if stream:

@@ -42,8 +42,9 @@ def unique_channel(prefix: str = "test") -> str:
     return f"{prefix}-{next(_channels)}"
 
 
-def level_frames(levels: Sequence[int], height_px: int = 48, width_px: int = 64,
-                 seed: int = 0) -> list[np.ndarray]:
+def level_frames(
+    levels: Sequence[int], height_px: int = 48, width_px: int = 64, seed: int = 0
+) -> list[np.ndarray]:
     """RGB frames whose mean grey level follows ``levels`` (plus a little texture)."""
     rng = np.random.default_rng(seed)
     out = []
@@ -70,28 +71,38 @@ def write_video(path: Path, frames: Sequence[np.ndarray], fps: float = 20.0) -> 
 
 def read_frame(source: FrameSource | FrameMailbox, timeout_s: float = 1.0) -> Frame:
     """The next frame, which must come within ``timeout_s`` (a test failure if it does not)."""
-    if isinstance(source, FrameMailbox):
-        frame = source.get(timeout_s)
-    else:
-        frame = source.read(timeout_s)
+    frame = source.get(timeout_s) if isinstance(source, FrameMailbox) else source.read(timeout_s)
     assert frame is not None, f"no frame within {timeout_s} s"
     return frame
 
 
-def make_drive(frames: Sequence[np.ndarray], rate_hz: float = 20.0, name: str = "fake",
-               read: Callable[[int], np.ndarray] | None = None) -> Drive:
+def make_drive(
+    frames: Sequence[np.ndarray],
+    rate_hz: float = 20.0,
+    name: str = "fake",
+    read: Callable[[int], np.ndarray] | None = None,
+) -> Drive:
     """A Drive over in-memory frames (``read`` overrides frame access, e.g. to corrupt one)."""
     period_ns = int(1e9 / rate_hz)
     h, w = frames[0].shape[:2]
-    return Drive(name=name, timestamps_ns=np.arange(len(frames), dtype=np.int64) * period_ns,
-                 steering_deg=np.zeros(len(frames), np.float32), frame_height_px=h,
-                 frame_width_px=w, rate_hz=rate_hz,
-                 read_frame=read or (lambda i: frames[i]), steering_quantity=STEERING_WHEEL,
-                 source=f"{name}.rec")
+    return Drive(
+        name=name,
+        timestamps_ns=np.arange(len(frames), dtype=np.int64) * period_ns,
+        steering_deg=np.zeros(len(frames), np.float32),
+        frame_height_px=h,
+        frame_width_px=w,
+        rate_hz=rate_hz,
+        read_frame=read or (lambda i: frames[i]),
+        steering_quantity=STEERING_WHEEL,
+        source=f"{name}.rec",
+    )
 
 
-def virtual_sender(channel: str, config: CanConfig | None = None,
-                   bus_factory: Callable[[], can.BusABC] | None = None) -> CanSender:
+def virtual_sender(
+    channel: str,
+    config: CanConfig | None = None,
+    bus_factory: Callable[[], can.BusABC] | None = None,
+) -> CanSender:
     """A CanSender on python-can's virtual bus ``channel``."""
     factory = bus_factory or (lambda: can.Bus(interface="virtual", channel=channel))
     return CanSender(SteeringDbc(DEFAULT_DBC_PATH), factory, config or CanConfig())
@@ -105,15 +116,18 @@ def drain(bus: can.BusABC) -> list[can.Message]:
     return out
 
 
-def offline_outputs(model_path: Path, contract: ModelContract,
-                    frames: Sequence[np.ndarray]) -> list[float]:
+def offline_outputs(
+    model_path: Path, contract: ModelContract, frames: Sequence[np.ndarray]
+) -> list[float]:
     """The unrolled graph's output for each window ending at frame ``clip_len - 1`` onward."""
     session = build_session(model_path, SessionConfig())
     geometry = FrameGeometry.from_contract(contract)
     pre = np.stack([preprocess_frame(f, geometry) for f in frames])
     t = contract.clip_len
-    return [float(session.run(None, {contract.input_name: pre[None, i - t + 1:i + 1]})[0][0, 0])
-            for i in range(t - 1, len(frames))]
+    return [
+        float(session.run(None, {contract.input_name: pre[None, i - t + 1 : i + 1]})[0][0, 0])
+        for i in range(t - 1, len(frames))
+    ]
 
 
 class BusTracker:

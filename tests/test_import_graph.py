@@ -38,7 +38,8 @@ class Import:
 
 def _is_type_checking(test: ast.expr) -> bool:
     return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
 
 
 def _module_name(path: Path) -> str:
@@ -82,8 +83,11 @@ def _imports(path: Path) -> list[Import]:
             elif isinstance(child, ast.ImportFrom):
                 module = _absolute(child, path)
                 # ``from pkg import mod`` imports the module pkg.mod where there is one
-                names = [f"{module}.{a.name}" for a in child.names
-                         if _source_file(f"{module}.{a.name}") is not None]
+                names = [
+                    f"{module}.{a.name}"
+                    for a in child.names
+                    if _source_file(f"{module}.{a.name}") is not None
+                ]
                 out.extend(Import(rel, m, lazy, typing_only) for m in names or [module])
             elif isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
                 visit(child, True, typing_only)
@@ -115,23 +119,33 @@ def test_the_parser_sees_lazy_and_typing_only_imports():
 
 
 def test_the_runtime_never_imports_models_or_export_but_in_the_torch_eager_way():
-    bad = [i for i in _all_imports("runtime") if not i.typing_only
-           and _under(i.module, "stlstm.models", "stlstm.export")
-           and not (i.file == TORCH_EAGER and i.lazy)]
+    bad = [
+        i
+        for i in _all_imports("runtime")
+        if not i.typing_only
+        and _under(i.module, "stlstm.models", "stlstm.export")
+        and not (i.file == TORCH_EAGER and i.lazy)
+    ]
     assert not bad, bad
     used = [i for i in _all_imports("runtime") if _under(i.module, "stlstm.models")]
     assert {i.file for i in used} == {TORCH_EAGER}, "the exception moved: update ARCHITECTURE.md"
 
 
 def test_the_runtime_imports_no_training_side_library_at_module_level():
-    bad = [i for i in _all_imports("runtime")
-           if _under(i.module, *HEAVY) and not i.lazy and not i.typing_only]
+    bad = [
+        i
+        for i in _all_imports("runtime")
+        if _under(i.module, *HEAVY) and not i.lazy and not i.typing_only
+    ]
     assert not bad, bad
 
 
 def test_the_edge_loop_does_not_import_its_bench_or_hil_harness():
-    core = [i for i in _all_imports("runtime")
-            if not i.file.startswith(("runtime/bench/", "runtime/hil/"))]
+    core = [
+        i
+        for i in _all_imports("runtime")
+        if not i.file.startswith(("runtime/bench/", "runtime/hil/"))
+    ]
     bad = [i for i in core if _under(i.module, "stlstm.runtime.bench", "stlstm.runtime.hil")]
     assert not bad, bad
 
@@ -146,8 +160,11 @@ def test_models_use_only_the_runtime_contract_preprocessing_data_and_errors():
 
 
 def test_export_uses_the_edge_runtime_not_its_bench_or_hil():
-    bad = [i for i in _all_imports("export")
-           if _under(i.module, "stlstm.runtime.bench", "stlstm.runtime.hil")]
+    bad = [
+        i
+        for i in _all_imports("export")
+        if _under(i.module, "stlstm.runtime.bench", "stlstm.runtime.hil")
+    ]
     assert not bad, bad
 
 
@@ -158,20 +175,31 @@ def test_relative_imports_resolve_to_the_modules_they_name():
 
 
 def test_the_shared_base_imports_nothing_else_of_the_project():
-    bad = [i for i in _all_imports("runtime/core")
-           if _under(i.module, "stlstm") and not _under(i.module, "stlstm.runtime.core")]
+    bad = [
+        i
+        for i in _all_imports("runtime/core")
+        if _under(i.module, "stlstm") and not _under(i.module, "stlstm.runtime.core")
+    ]
     assert not bad, bad
 
 
 def test_the_data_readers_use_only_the_shared_base():
-    bad = [i for i in _all_imports("runtime/data") if _under(i.module, "stlstm")
-           and not _under(i.module, "stlstm.runtime.core", "stlstm.runtime.data")]
+    bad = [
+        i
+        for i in _all_imports("runtime/data")
+        if _under(i.module, "stlstm")
+        and not _under(i.module, "stlstm.runtime.core", "stlstm.runtime.data")
+    ]
     assert not bad, bad
 
 
 def test_every_project_import_names_a_file_that_exists():
-    missing = [i for p in PACKAGES for i in _all_imports(p)
-               if _under(i.module, "stlstm") and _source_file(i.module) is None]
+    missing = [
+        i
+        for p in PACKAGES
+        for i in _all_imports(p)
+        if _under(i.module, "stlstm") and _source_file(i.module) is None
+    ]
     assert not missing, missing
 
 
@@ -181,8 +209,12 @@ def _graph() -> dict[str, set[str]]:
     for package in PACKAGES:
         for path in sorted((ROOT / package).rglob("*.py")):
             graph[_module_name(path)] = {
-                i.module for i in _imports(path) if not i.typing_only and _under(i.module, "stlstm")
-                and i.module != _module_name(path)}
+                i.module
+                for i in _imports(path)
+                if not i.typing_only
+                and _under(i.module, "stlstm")
+                and i.module != _module_name(path)
+            }
     return graph
 
 
@@ -196,7 +228,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str]:
         path.append(node)
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                return [*path[path.index(nxt):], nxt]
+                return [*path[path.index(nxt) :], nxt]
             if nxt not in state and (found := visit(nxt)):
                 return found
         state[node] = 2

@@ -16,14 +16,20 @@ from stlstm.export import launch as export_launch
 from stlstm.models import launch
 
 HAS_TORCH = find_spec("torch") is not None
-ENTRIES = {"stlstm-train": launch.train, "stlstm-eval": launch.evaluate,
-           "stlstm-models": launch.summary, "stlstm-loader-bench": launch.loader_bench,
-           "stlstm-data": launch.data, "stlstm-export": export_launch.main}
+ENTRIES = {
+    "stlstm-train": launch.train,
+    "stlstm-eval": launch.evaluate,
+    "stlstm-models": launch.summary,
+    "stlstm-loader-bench": launch.loader_bench,
+    "stlstm-data": launch.data,
+    "stlstm-export": export_launch.main,
+}
 
 
 def _missing(name: str):
     def load():
         raise ModuleNotFoundError(f"No module named '{name}'", name=name)
+
     return load
 
 
@@ -40,10 +46,16 @@ def test_any_other_missing_module_is_a_bug_and_not_hidden():
 
 
 def test_every_torch_side_command_is_installed_through_a_launcher():
-    scripts = {ep.name: ep.value for ep in distribution("stlstm").entry_points
-               if ep.group == "console_scripts"}  # as installed (pyproject's [project.scripts])
-    torch_side = {name: target for name, target in scripts.items()
-                  if target.startswith(("stlstm.models.", "stlstm.export."))}
+    scripts = {
+        ep.name: ep.value
+        for ep in distribution("stlstm").entry_points
+        if ep.group == "console_scripts"
+    }  # as installed (pyproject's [project.scripts])
+    torch_side = {
+        name: target
+        for name, target in scripts.items()
+        if target.startswith(("stlstm.models.", "stlstm.export."))
+    }
     assert set(ENTRIES) <= set(torch_side)
     direct = {n: t for n, t in torch_side.items() if t.split(":")[0].split(".")[-1] != "launch"}
     assert not direct, f"import torch before main runs (a traceback on an edge install): {direct}"
@@ -66,7 +78,11 @@ def test_each_command_runs_with_torch_or_says_it_needs_it(prog, capsys):
 @pytest.mark.skipif(HAS_TORCH, reason="the edge install's check (make test-edge): torch is here")
 def test_the_installed_stlstm_train_script_says_it_needs_torch():
     script = Path(sys.executable).parent / "stlstm-train"
-    done = subprocess.run([str(script), "--help"], capture_output=True, text=True,
-                          timeout=120, check=False)
+    done = subprocess.run(
+        [str(script), "--help"], capture_output=True, text=True, timeout=120, check=False
+    )
     assert done.returncode == 2, done.stderr
-    assert done.stderr.startswith("stlstm-train: error: needs torch") and "Traceback" not in done.stderr
+    assert (
+        done.stderr.startswith("stlstm-train: error: needs torch")
+        and "Traceback" not in done.stderr
+    )

@@ -32,8 +32,10 @@ def _conv(threads: int) -> None:
                 y = conv(x)
             y.float().sum().backward()
             times.append(time.perf_counter() - t)
-        print(f"Conv2d 40->64 3x3 at 160x320, batch 4, forward+backward, {name}: "
-              f"{statistics.median(times[1:]):.3f} s")
+        print(
+            f"Conv2d 40->64 3x3 at 160x320, batch 4, forward+backward, {name}: "
+            f"{statistics.median(times[1:]):.3f} s"
+        )
 
 
 def _profile(preset: str, precision: str, batch: int, threads: int, rows: int) -> None:
@@ -50,8 +52,9 @@ def _profile(preset: str, precision: str, batch: int, threads: int, rows: int) -
     net = prepare_for_precision(build_model("stlstm", preset), ctx.device, precision)
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     spec = model_spec("stlstm", preset)
-    x = torch.randint(0, 255, (batch, spec.clip_len, spec.height_px, spec.width_px, 3),
-                      dtype=torch.uint8)
+    x = torch.randint(
+        0, 255, (batch, spec.clip_len, spec.height_px, spec.width_px, 3), dtype=torch.uint8
+    )
     y = torch.randn(batch, 1)
     train_step(net, opt, x, y, ctx)  # warm-up
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -79,8 +82,19 @@ def main() -> None:
             _profile(args.preset, precision, args.batch, args.threads, args.rows)
         return
     print(f"load average {os.getloadavg()[0]:.1f} before", flush=True)
-    base = [sys.executable, __file__, "--preset", args.preset, "--batch", str(args.batch),
-            "--threads", str(args.threads), "--rows", str(args.rows), "--one"]
+    base = [
+        sys.executable,
+        __file__,
+        "--preset",
+        args.preset,
+        "--batch",
+        str(args.batch),
+        "--threads",
+        str(args.threads),
+        "--rows",
+        str(args.rows),
+        "--one",
+    ]
     for one in (["conv", "-"], ["step", "fp32"], ["step", "bf16"]):
         subprocess.run(base + one, check=True)
     print(f"load average {os.getloadavg()[0]:.1f} after")

@@ -21,9 +21,12 @@ from pathlib import Path
 
 def bench_rows(dirs: list[Path]) -> list[str]:
     evals = [json.loads((d / "eval.json").read_text()) for d in dirs]
-    lines = ["| model | " + " | ".join(f"RMSE / err std, {d.name}" for d in dirs)
-             + " | mean RMSE | range | mean err std |",
-             "|---|" + "---:|" * (len(dirs) + 3)]
+    lines = [
+        "| model | "
+        + " | ".join(f"RMSE / err std, {d.name}" for d in dirs)
+        + " | mean RMSE | range | mean err std |",
+        "|---|" + "---:|" * (len(dirs) + 3),
+    ]
     names = [(m["model"], m["preset"]) for m in evals[0]["models"]]
     for i, (model, preset) in enumerate(names):
         got = [e["models"][i] for e in evals]
@@ -32,22 +35,31 @@ def bench_rows(dirs: list[Path]) -> list[str]:
         rmse = [m["rmse_deg"] for m in got]
         std = [m["error_std_deg"] for m in got]
         cells = " | ".join(f"{r:.2f} / {s:.2f}" for r, s in zip(rmse, std, strict=True))
-        lines.append(f"| {model}/{preset} | {cells} | {statistics.mean(rmse):.2f} | "
-                     f"{min(rmse):.2f}-{max(rmse):.2f} | {statistics.mean(std):.2f} |")
+        lines.append(
+            f"| {model}/{preset} | {cells} | {statistics.mean(rmse):.2f} | "
+            f"{min(rmse):.2f}-{max(rmse):.2f} | {statistics.mean(std):.2f} |"
+        )
     zero = [e["zero_predictor"]["rmse_deg"] for e in evals]
-    lines.append(f"| zero predictor | {' | '.join(f'{z:.2f}' for z in zero)} | "
-                 f"{statistics.mean(zero):.2f} | – | – |")
+    lines.append(
+        f"| zero predictor | {' | '.join(f'{z:.2f}' for z in zero)} | "
+        f"{statistics.mean(zero):.2f} | – | – |"
+    )
     return lines
 
 
 def recipe_rows(dirs: list[Path]) -> list[str]:
     options = sorted(p.parent.name for p in dirs[0].glob("*/metrics.json"))
     options.sort(key=lambda name: (name != "baseline", name))
-    best = {d: {o: json.loads((d / o / "metrics.json").read_text())["val_rmse_deg"]
-                for o in options} for d in dirs}
-    lines = ["| option | " + " | ".join(d.name for d in dirs)
-             + " | mean | vs baseline (mean) | seeds better than their baseline |",
-             "|---|" + "---:|" * (len(dirs) + 3)]
+    best = {
+        d: {o: json.loads((d / o / "metrics.json").read_text())["val_rmse_deg"] for o in options}
+        for d in dirs
+    }
+    lines = [
+        "| option | "
+        + " | ".join(d.name for d in dirs)
+        + " | mean | vs baseline (mean) | seeds better than their baseline |",
+        "|---|" + "---:|" * (len(dirs) + 3),
+    ]
     base = statistics.mean(best[d]["baseline"] for d in dirs)
     for o in options:
         values = [best[d][o] for d in dirs]
@@ -55,8 +67,9 @@ def recipe_rows(dirs: list[Path]) -> list[str]:
         better = sum(best[d][o] < best[d]["baseline"] for d in dirs)
         delta = "" if o == "baseline" else f"{mean - base:+.2f}"
         wins = "" if o == "baseline" else f"{better} of {len(dirs)}"
-        lines.append(f"| {o} | {' | '.join(f'{v:.2f}' for v in values)} | {mean:.2f} | "
-                     f"{delta} | {wins} |")
+        lines.append(
+            f"| {o} | {' | '.join(f'{v:.2f}' for v in values)} | {mean:.2f} | {delta} | {wins} |"
+        )
     return lines
 
 

@@ -1,6 +1,6 @@
-"""Re-time the edge-study graphs: 3 interleaved rounds, min over rounds of the median (noise-robust).
+"""Re-time the edge-study graphs: 3 interleaved rounds, the least of the rounds' medians.
 
-Usage: .venv/bin/python tools/edge_latency.py EDGE_STUDY_OUT_DIR (the folder tools/edge_study.py wrote)
+Usage: .venv/bin/python tools/edge_latency.py OUT_DIR (the folder tools/edge_study.py wrote)
 """
 
 import json
@@ -44,8 +44,8 @@ for _round in range(3):
 out: dict[str, dict[str, dict[str, float]]] = {}
 for (size, label), lats in res.items():
     out.setdefault(size, {})[label] = {
-        "median_ms": min(l.median_ms for l in lats),
-        "p99_ms": sorted(l.p99_ms for l in lats)[1],
+        "median_ms": min(lat.median_ms for lat in lats),
+        "p99_ms": sorted(lat.p99_ms for lat in lats)[1],
     }
 print(json.dumps(out, indent=1))
 (root / "latency.json").write_text(json.dumps(out, indent=1))

@@ -90,7 +90,8 @@ def main() -> None:
         print(
             f"| {r['input']} | {r['params']:,} | {r['macs_per_clip'] / 1e6:.0f} M "
             f"| {r['epochs']} | {r['val_rmse_deg']:.3f} | {r['val_mae_deg']:.3f} "
-            f"| {r['zero_rmse_deg']:.3f} | {r['unrolled_median_ms']:.2f} ({r['unrolled_p99_ms']:.2f}) ms "
+            f"| {r['zero_rmse_deg']:.3f} "
+            f"| {r['unrolled_median_ms']:.2f} ({r['unrolled_p99_ms']:.2f}) ms "
             f"| {r['unrolled_1thread_median_ms']:.2f} ms "
             f"| {r['head_median_ms']:.2f} ({r['head_p99_ms']:.2f}) ms |"
         )

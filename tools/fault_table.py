@@ -75,10 +75,12 @@ class Seen:
         return float(np.max(np.diff(self.t_s)) * 1e3) if len(self.t_s) > 1 else float("nan")
 
     def first_inactive_after(self, t_s: float) -> float | None:
-        return next((t for t, a in zip(self.t_s, self.active) if t >= t_s and not a), None)
+        return next(
+            (t for t, a in zip(self.t_s, self.active, strict=False) if t >= t_s and not a), None
+        )
 
     def last_active_before(self, t_s: float) -> float | None:
-        before = [t for t, a in zip(self.t_s, self.active) if t < t_s and a]
+        before = [t for t, a in zip(self.t_s, self.active, strict=False) if t < t_s and a]
         return before[-1] if before else None
 
 
@@ -112,26 +114,58 @@ class Bench:
         rate = rate_hz or self.rate_hz
         period_ns = int(1e9 / rate)
         frames = [self.frames[i % len(self.frames)] for i in range(n)]
-        return Drive("fault-table", np.arange(n, dtype=np.int64) * period_ns,
-                     np.zeros(n, np.float32), 160, 320, rate, lambda i: frames[i], "synthetic")
+        return Drive(
+            "fault-table",
+            np.arange(n, dtype=np.int64) * period_ns,
+            np.zeros(n, np.float32),
+            160,
+            320,
+            rate,
+            lambda i: frames[i],
+            "synthetic",
+        )
 
-    def run(self, source, runner=None, opener=None, bus_factory=None, log_config=None,
-            stop=None, **loop_kw):
+    def run(
+        self,
+        source,
+        runner=None,
+        opener=None,
+        bus_factory=None,
+        log_config=None,
+        stop=None,
+        **loop_kw,
+    ):
         self._n += 1
         channel = f"fault-table-{os.getpid()}-{self._n}"
         mcap = self.workdir / f"run{self._n}.mcap"
         listener = can.Bus(interface="virtual", channel=channel)
-        opener_bus = bus_factory(channel) if bus_factory else (
-            lambda: can.Bus(interface="virtual", channel=channel))
+        opener_bus = (
+            bus_factory(channel)
+            if bus_factory
+            else (lambda: can.Bus(interface="virtual", channel=channel))
+        )
         config = log_config or LogConfig(path=str(mcap))
         log_path = Path(config.path or mcap)
         try:
-            with CanSender(DBC, opener_bus, CanConfig()) as tx, McapLogger(
-                    log_path, config, opener=opener or open_new_file,
-                    on_error=(lambda m: stop.set()) if stop is not None else None
-                    ) as logger, source:
-                summary = run_loop(LoopConfig(rt_priority=self.rt, **loop_kw), source,
-                                   self.model, tx, logger, stop=stop, runner=runner)
+            with (
+                CanSender(DBC, opener_bus, CanConfig()) as tx,
+                McapLogger(
+                    log_path,
+                    config,
+                    opener=opener or open_new_file,
+                    on_error=(lambda m: stop.set()) if stop is not None else None,
+                ) as logger,
+                source,
+            ):
+                summary = run_loop(
+                    LoopConfig(rt_priority=self.rt, **loop_kw),
+                    source,
+                    self.model,
+                    tx,
+                    logger,
+                    stop=stop,
+                    runner=runner,
+                )
             seen = drain(listener)
         finally:
             listener.shutdown()
@@ -167,8 +201,6 @@ class StallOnce:
 
     def reset(self) -> None:
         self._runner.reset()
-
-
 
 
 class OnFrame(DriveSource):
@@ -214,15 +246,17 @@ def row_inference_stall(b: Bench, stall_s: float, stage: str = "infer") -> dict:
     late_active = sum(1 for c in cmds if c["input_faults"] & Fault.LATE_RESULT and c["active"])
     gap_active = sum(1 for c in cmds if c["tick_faults"] & Fault.FRAME_GAP and c["active"])
     what = "streaming-tail" if stage == "tail" else "inference"
-    return {"fault": f"{what} stall {stall_s:g} s",
-            "first_inactive_ms": None if first is None or last is None else (first - last) * 1e3,
-            "fault_to_inactive_ms": None if first is None else (first - start) * 1e3,
-            "max_gap_ms": seen.max_gap_ms(),
-            "saw": f"longest gap {ms(seen.max_gap_ms())}; first inactive "
-                   f"{ms((first - last) * 1e3 if first and last else None)} after the last "
-                   f"active command ({ms((first - start) * 1e3 if first else None)} after the "
-                   f"stall began); late results sent active: {late_active}; active commands on "
-                   f"a window across the gap: {gap_active}"}
+    return {
+        "fault": f"{what} stall {stall_s:g} s",
+        "first_inactive_ms": None if first is None or last is None else (first - last) * 1e3,
+        "fault_to_inactive_ms": None if first is None else (first - start) * 1e3,
+        "max_gap_ms": seen.max_gap_ms(),
+        "saw": f"longest gap {ms(seen.max_gap_ms())}; first inactive "
+        f"{ms((first - last) * 1e3 if first and last else None)} after the last "
+        f"active command ({ms((first - start) * 1e3 if first else None)} after the "
+        f"stall began); late results sent active: {late_active}; active commands on "
+        f"a window across the gap: {gap_active}",
+    }
 
 
 def row_log_stall(b: Bench, stall_s: float) -> dict:
@@ -237,11 +271,16 @@ def row_log_stall(b: Bench, stall_s: float) -> dict:
     summary, seen, _ = b.run(source, opener=lambda p: GatedFile(p, gate=gate))
     start = source.when
     assert start is not None, "the stall never started"
-    during = [a for t, a in zip(seen.t_s, seen.active) if start <= t <= start + stall_s]
-    return {"fault": f"MCAP write stall {stall_s:g} s", "max_gap_ms": seen.max_gap_ms(),
-            "saw": f"longest gap {ms(seen.max_gap_ms())}; {len(during)} commands during the "
-                   f"stall, {during.count(False)} inactive; log steps dropped "
-                   f"{summary.log.dropped}"}
+    during = [
+        a for t, a in zip(seen.t_s, seen.active, strict=False) if start <= t <= start + stall_s
+    ]
+    return {
+        "fault": f"MCAP write stall {stall_s:g} s",
+        "max_gap_ms": seen.max_gap_ms(),
+        "saw": f"longest gap {ms(seen.max_gap_ms())}; {len(during)} commands during the "
+        f"stall, {during.count(False)} inactive; log steps dropped "
+        f"{summary.log.dropped}",
+    }
 
 
 def row_disk_full(b: Bench) -> dict:
@@ -249,15 +288,21 @@ def row_disk_full(b: Bench) -> dict:
     cfg = LogConfig(path=str(path), flush_period_s=0.2, chunk_size_bytes=64 * 1024)
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        summary, seen, _ = b.run(DriveSource([b.drive(100)]),
-                                 opener=lambda p: GatedFile(p, space=2_000_000), log_config=cfg)
+        summary, seen, _ = b.run(
+            DriveSource([b.drive(100)]),
+            opener=lambda p: GatedFile(p, space=2_000_000),
+            log_config=cfg,
+        )
     log = read_log(path)
-    return {"fault": "disk full under the MCAP (2 MB left)", "max_gap_ms": seen.max_gap_ms(),
-            "saw": f"logging stopped once ({(summary.log.error or '')[:60]}...), the run went "
-                   f"on to the end of the source ({summary.frames} frames, ended: "
-                   f"{summary.end_reason}); last 2 commands active: "
-                   f"{seen.active[-2:].count(True)}; the file reads back "
-                   f"{len(log.topic(TOPIC_COMMAND))} commands (truncated: {log.truncated})"}
+    return {
+        "fault": "disk full under the MCAP (2 MB left)",
+        "max_gap_ms": seen.max_gap_ms(),
+        "saw": f"logging stopped once ({(summary.log.error or '')[:60]}...), the run went "
+        f"on to the end of the source ({summary.frames} frames, ended: "
+        f"{summary.end_reason}); last 2 commands active: "
+        f"{seen.active[-2:].count(True)}; the file reads back "
+        f"{len(log.topic(TOPIC_COMMAND))} commands (truncated: {log.truncated})",
+    }
 
 
 def row_same_second(b: Bench) -> dict:
@@ -270,9 +315,11 @@ def row_same_second(b: Bench) -> dict:
             logger.log_event("info", "hello")
     files = [Path(f) for f in one.stats.files + two.stats.files]
     whole = [not read_log(f).truncated for f in files]
-    return {"fault": "two runs started in the same second (default log name)",
-            "saw": f"{len(files)} logs ({', '.join(f.name for f in files)}), each complete: "
-                   f"{all(whole)}"}
+    return {
+        "fault": "two runs started in the same second (default log name)",
+        "saw": f"{len(files)} logs ({', '.join(f.name for f in files)}), each complete: "
+        f"{all(whole)}",
+    }
 
 
 def row_source_stall(b: Bench, stall_s: float) -> dict:
@@ -281,17 +328,22 @@ def row_source_stall(b: Bench, stall_s: float) -> dict:
     first = seen.first_inactive_after(source.when)
     idx = seen.t_s.index(first) if first is not None else None
     last = seen.t_s[idx - 1] if idx else None
-    return {"fault": f"source stall {stall_s:g} s", "max_gap_ms": seen.max_gap_ms(),
-            "first_inactive_ms": None if first is None else (first - last) * 1e3,
-            "saw": f"first inactive {ms((first - last) * 1e3 if first else None)} after the last "
-                   f"frame's command; longest gap {ms(seen.max_gap_ms())}"}
+    return {
+        "fault": f"source stall {stall_s:g} s",
+        "max_gap_ms": seen.max_gap_ms(),
+        "first_inactive_ms": None if first is None else (first - last) * 1e3,
+        "saw": f"first inactive {ms((first - last) * 1e3 if first else None)} after the last "
+        f"frame's command; longest gap {ms(seen.max_gap_ms())}",
+    }
 
 
 def row_ends(b: Bench) -> list[dict]:
     rows = []
     for how in ("end of source", "--max-frames", "--duration"):
-        ends: dict[str, dict[str, Any]] = {"--max-frames": {"max_frames": 30},
-                                           "--duration": {"duration_s": 2.0}}
+        ends: dict[str, dict[str, Any]] = {
+            "--max-frames": {"max_frames": 30},
+            "--duration": {"duration_s": 2.0},
+        }
         kw = ends.get(how, {})
         n = 400 if how == "--duration" else 50
         summary, seen, _ = b.run(DriveSource([b.drive(n)]), **kw)
@@ -301,9 +353,12 @@ def row_ends(b: Bench) -> list[dict]:
 
 def _end_row(how: str, seen: Seen, reason: str) -> dict:
     stopped = seen.states[-2:].count(State.STOPPED)
-    return {"fault": how, "saw": f"last 2 frames on the bus: active bits "
-                                 f"{[int(a) for a in seen.active[-2:]]}, STATE STOPPED x{stopped} "
-                                 f"(ended: {reason}); longest gap {ms(seen.max_gap_ms())}"}
+    return {
+        "fault": how,
+        "saw": f"last 2 frames on the bus: active bits "
+        f"{[int(a) for a in seen.active[-2:]]}, STATE STOPPED x{stopped} "
+        f"(ended: {reason}); longest gap {ms(seen.max_gap_ms())}",
+    }
 
 
 def row_signals(b: Bench) -> list[dict]:
@@ -322,9 +377,21 @@ def row_signals(b: Bench) -> list[dict]:
         threading.Thread(target=send, daemon=True).start()
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
-            rc = cli.main(["--model", str(b.model_path), "--synthetic-frames", "2000",
-                           "--mcap", str(mcap), "--can-interface", "virtual", "--can-channel",
-                           channel, *(["--rt-priority", str(b.rt)] if b.rt else [])])
+            rc = cli.main(
+                [
+                    "--model",
+                    str(b.model_path),
+                    "--synthetic-frames",
+                    "2000",
+                    "--mcap",
+                    str(mcap),
+                    "--can-interface",
+                    "virtual",
+                    "--can-channel",
+                    channel,
+                    *(["--rt-priority", str(b.rt)] if b.rt else []),
+                ]
+            )
         seen = drain(listener)
         listener.shutdown()
         rows.append(_end_row(f"{signal.Signals(sig).name} (exit {rc})", seen, "stopped"))
@@ -345,12 +412,17 @@ def row_can_outage(b: Bench, down_s: float) -> dict:
         threading.Timer(down_s, up).start()
 
     source = OnFrame(b.drive(80), 25, outage)
-    _summary, seen, _ = b.run(source, bus_factory=lambda ch: (lambda: DownBus(ch, down)))
+    _summary, seen, _ = b.run(source, bus_factory=lambda ch: lambda: DownBus(ch, down))
     back = next(t for t in seen.t_s if t >= up_at["t"])
-    active = next((t for t, a in zip(seen.t_s, seen.active) if t >= up_at["t"] and a), None)
-    return {"fault": f"CAN send failing for {down_s:g} s", "max_gap_ms": seen.max_gap_ms(),
-            "saw": f"first command {ms((back - up_at['t']) * 1e3)} after the bus was usable again, "
-                   f"active again {ms((active - up_at['t']) * 1e3 if active else None)} after"}
+    active = next(
+        (t for t, a in zip(seen.t_s, seen.active, strict=False) if t >= up_at["t"] and a), None
+    )
+    return {
+        "fault": f"CAN send failing for {down_s:g} s",
+        "max_gap_ms": seen.max_gap_ms(),
+        "saw": f"first command {ms((back - up_at['t']) * 1e3)} after the bus was usable again, "
+        f"active again {ms((active - up_at['t']) * 1e3 if active else None)} after",
+    }
 
 
 def row_rate_limit(b: Bench, label: str, drive: Drive, rate_hz: float | None) -> dict:
@@ -360,10 +432,13 @@ def row_rate_limit(b: Bench, label: str, drive: Drive, rate_hz: float | None) ->
         if seen.active[i] and seen.active[i - 1]:
             dt = seen.t_s[i] - seen.t_s[i - 1]
             worst = max(worst, max(abs(seen.angle[i] - seen.angle[i - 1]) - 0.01, 0) / dt)
-    return {"fault": label, "saw": f"fastest change between two active commands, in bus time: "
-                                   f"{worst:.0f} deg/s (limit {EnvelopeConfig().max_rate_deg_per_s:g}: "
-                                   f"the default envelope); active commands "
-                                   f"{seen.active.count(True)} of {len(seen.active)}"}
+    return {
+        "fault": label,
+        "saw": f"fastest change between two active commands, in bus time: "
+        f"{worst:.0f} deg/s (limit {EnvelopeConfig().max_rate_deg_per_s:g}: "
+        f"the default envelope); active commands "
+        f"{seen.active.count(True)} of {len(seen.active)}",
+    }
 
 
 def row_gil(b: Bench) -> dict:
@@ -383,12 +458,14 @@ def row_gil(b: Bench) -> dict:
     finally:
         stop.set()
     late = summary.deadline_late_ms
-    return {"fault": f"a busy pure-Python thread (GIL, switch interval "
-                     f"{sys.getswitchinterval() * 1e3:g} ms) + source stall 0.5 s",
-            "max_gap_ms": seen.max_gap_ms(),
-            "saw": f"longest gap {ms(seen.max_gap_ms())}; deadline wake-up late by "
-                   f"{max(late, default=0):.1f} ms at most; handoff p99 "
-                   f"{np.percentile([t.handoff_ns / 1e6 for t in summary.timings], 99):.2f} ms"}
+    return {
+        "fault": f"a busy pure-Python thread (GIL, switch interval "
+        f"{sys.getswitchinterval() * 1e3:g} ms) + source stall 0.5 s",
+        "max_gap_ms": seen.max_gap_ms(),
+        "saw": f"longest gap {ms(seen.max_gap_ms())}; deadline wake-up late by "
+        f"{max(late, default=0):.1f} ms at most; handoff p99 "
+        f"{np.percentile([t.handoff_ns / 1e6 for t in summary.timings], 99):.2f} ms",
+    }
 
 
 def run_cmd(main, argv: list[str]) -> tuple[int, str]:
@@ -422,37 +499,74 @@ def rows_inputs(b: Bench) -> list[dict]:
     base = ["--model", model, "--can-interface", "virtual", "--no-mcap", "--max-frames", "3"]
     for rate in (-20.0, 1e9, 0.0, float("nan")):
         path = write_mean_model(w / f"rate{rate}", frame_rate_hz=rate)
-        rows.append(("stlstm-run", f"contract frame_rate_hz = {rate:g}",
-                     run_cmd(cli.main, ["--model", str(path), "--no-mcap",
-                                        "--can-interface", "virtual"])))
-    for args in (["--max-angle-deg", "1000"], ["--stale-periods", "1e300"],
-                 ["--stale-periods", "inf"], ["--rate", "nan"], ["--synthetic-seed", "-1"]):
+        rows.append(
+            (
+                "stlstm-run",
+                f"contract frame_rate_hz = {rate:g}",
+                run_cmd(
+                    cli.main, ["--model", str(path), "--no-mcap", "--can-interface", "virtual"]
+                ),
+            )
+        )
+    for args in (
+        ["--max-angle-deg", "1000"],
+        ["--stale-periods", "1e300"],
+        ["--stale-periods", "inf"],
+        ["--rate", "nan"],
+        ["--synthetic-seed", "-1"],
+    ):
         rows.append(("stlstm-run", " ".join(args), run_cmd(cli.main, [*base, *args])))
     (w / "file").write_text("x")
     for where in (str(w), str(w / "file" / "run.mcap"), "/dev/full", "/proc/run.mcap"):
-        rows.append(("stlstm-run", f"--mcap {where}",
-                     run_cmd(cli.main, [*base[:-3], "--mcap", where, "--max-frames", "3"])))
+        rows.append(
+            (
+                "stlstm-run",
+                f"--mcap {where}",
+                run_cmd(cli.main, [*base[:-3], "--mcap", where, "--max-frames", "3"]),
+            )
+        )
     images = w / "imgs"
     images.mkdir(exist_ok=True)
     for i in range(8):
         cv2.imwrite(str(images / f"{i:03d}.jpg"), cv2.cvtColor(b.frames[i], cv2.COLOR_RGB2BGR))
     victim = images / "005.jpg"
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 3])
-    rows.append(("stlstm-run", "a JPEG cut to a third (--images)",
-                 run_cmd(cli.main, ["--model", model, "--can-interface", "virtual", "--images",
-                                    str(images), "--fast", "--no-mcap"])))
+    rows.append(
+        (
+            "stlstm-run",
+            "a JPEG cut to a third (--images)",
+            run_cmd(
+                cli.main,
+                [
+                    "--model",
+                    model,
+                    "--can-interface",
+                    "virtual",
+                    "--images",
+                    str(images),
+                    "--fast",
+                    "--no-mcap",
+                ],
+            ),
+        )
+    )
     flipped = w / "flipped.onnx"
     data = bytearray(Path(model).read_bytes())
     for i in range(len(data) // 2, len(data) // 2 + 64):
         data[i] ^= 0xFF
     flipped.write_bytes(bytes(data))
-    rows.append(("stlstm-run", "64 flipped bytes in the model's weights",
-                 run_cmd(cli.main, ["--model", str(flipped), "--no-mcap",
-                                    "--can-interface", "virtual"])))
+    rows.append(
+        (
+            "stlstm-run",
+            "64 flipped bytes in the model's weights",
+            run_cmd(cli.main, ["--model", str(flipped), "--no-mcap", "--can-interface", "virtual"]),
+        )
+    )
     rows_same = row_same_second(b)
     rows += _training_rows(w, victim)
-    return [{"fault": f"`{cmd} {what}`", "saw": f"exit {rc}: {line}"}
-            for cmd, what, (rc, line) in rows] + [rows_same]
+    return [
+        {"fault": f"`{cmd} {what}`", "saw": f"exit {rc}: {line}"} for cmd, what, (rc, line) in rows
+    ] + [rows_same]
 
 
 def _training_rows(w: Path, cut_jpeg: Path) -> list[tuple[str, str, tuple[int, str]]]:
@@ -467,21 +581,66 @@ def _training_rows(w: Path, cut_jpeg: Path) -> list[tuple[str, str, tuple[int, s
     csv = write_udacity_fixture(w / "udacity", n_frames=12)
     victim = sorted((w / "udacity" / "IMG").glob("*.jpg"))[5]
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 3])
-    train = ["--model", "stlstm", "--preset", "tiny", "--data", "synthetic:40", "--epochs", "1",
-             "--out", str(w / "train")]
-    rows = [("stlstm-train", "--out under a file", run_cmd(train_main, [
-                *train[:-1], str(w / "file" / "out")])),
-            ("stlstm-train", "--batch-size 0", run_cmd(train_main, [*train, "--batch-size", "0"])),
-            ("stlstm-train", "--lr nan", run_cmd(train_main, [*train, "--lr", "nan"])),
-            ("stlstm-train", "--crop-top-frac 0.6 --crop-bottom-frac 0.5", run_cmd(
-                train_main, [*train, "--crop-top-frac", "0.6", "--crop-bottom-frac", "0.5"])),
-            ("stlstm-train", "a Udacity folder with a JPEG cut to a third", run_cmd(train_main, [
-                "--model", "stlstm", "--preset", "tiny", "--data", f"udacity:{csv}", "--epochs",
-                "1", "--val-fraction", "0.25", "--out", str(w / "train-cut")])),
-            ("stlstm-eval", "--json under a file", run_cmd(eval_main, [
-                "--data", "synthetic:40", str(w / "x.ckpt"), "--json", str(w / "file" / "e")])),
-            ("stlstm-models", "--json under a file", run_cmd(models_main, [
-                "--json", str(w / "file" / "m.json")]))]
+    train = [
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        "synthetic:40",
+        "--epochs",
+        "1",
+        "--out",
+        str(w / "train"),
+    ]
+    rows = [
+        (
+            "stlstm-train",
+            "--out under a file",
+            run_cmd(train_main, [*train[:-1], str(w / "file" / "out")]),
+        ),
+        ("stlstm-train", "--batch-size 0", run_cmd(train_main, [*train, "--batch-size", "0"])),
+        ("stlstm-train", "--lr nan", run_cmd(train_main, [*train, "--lr", "nan"])),
+        (
+            "stlstm-train",
+            "--crop-top-frac 0.6 --crop-bottom-frac 0.5",
+            run_cmd(train_main, [*train, "--crop-top-frac", "0.6", "--crop-bottom-frac", "0.5"]),
+        ),
+        (
+            "stlstm-train",
+            "a Udacity folder with a JPEG cut to a third",
+            run_cmd(
+                train_main,
+                [
+                    "--model",
+                    "stlstm",
+                    "--preset",
+                    "tiny",
+                    "--data",
+                    f"udacity:{csv}",
+                    "--epochs",
+                    "1",
+                    "--val-fraction",
+                    "0.25",
+                    "--out",
+                    str(w / "train-cut"),
+                ],
+            ),
+        ),
+        (
+            "stlstm-eval",
+            "--json under a file",
+            run_cmd(
+                eval_main,
+                ["--data", "synthetic:40", str(w / "x.ckpt"), "--json", str(w / "file" / "e")],
+            ),
+        ),
+        (
+            "stlstm-models",
+            "--json under a file",
+            run_cmd(models_main, ["--json", str(w / "file" / "m.json")]),
+        ),
+    ]
     return rows
 
 
@@ -506,14 +665,19 @@ def main(argv: list[str] | None = None) -> int:
             rows += row_signals(b) + row_ends(b)
             rows.append(row_can_outage(b, 0.5))
             rows.append(row_rate_limit(b, "`--fast`", b.drive(120), 0.0))
-            rows.append(row_rate_limit(b, "a 1-fps recording played with `--rate 20`",
-                                       b.drive(40, rate_hz=1.0), 20.0))
+            rows.append(
+                row_rate_limit(
+                    b, "a 1-fps recording played with `--rate 20`", b.drive(40, rate_hz=1.0), 20.0
+                )
+            )
             rows.append(row_gil(b))
         if args.only != "timing":
             rows += rows_inputs(b)
     load = os.getloadavg()
-    print(f"model {args.model.name} at {b.rate_hz:g} Hz; load average {load[0]:.1f} "
-          f"{load[1]:.1f} {load[2]:.1f}; rt priority {args.rt_priority}\n")
+    print(
+        f"model {args.model.name} at {b.rate_hz:g} Hz; load average {load[0]:.1f} "
+        f"{load[1]:.1f} {load[2]:.1f}; rt priority {args.rt_priority}\n"
+    )
     print("| fault | what the bus (or the user) saw |\n|---|---|")
     for row in rows:
         print(f"| {row['fault']} | {row['saw']} |")

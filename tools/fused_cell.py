@@ -49,8 +49,10 @@ def ort_chain() -> tuple[list, dict[str, np.ndarray], list[str], list]:
     (4 adds), sigmoid i, f, o and tanh g, c (5 QLinearSigmoid), i*g, f*C, w_co*C, o*tanh(c)
     (4 muls), fC + ig and g_o + w_co*C (2 adds)."""
     x = np.zeros((1, HW * F), np.uint8)
-    feeds = {n: x.copy() for n in ("a_i", "a_f", "a_c", "a_o", "r_i", "r_f", "r_c", "r_o",
-                                   "c_prev", "w_co")}
+    feeds = {
+        n: x.copy()
+        for n in ("a_i", "a_f", "a_c", "a_o", "r_i", "r_f", "r_c", "r_o", "c_prev", "w_co")
+    }
     nodes = []
 
     def op(kind: str, ins: Sequence[str], out: str) -> str:
@@ -59,8 +61,11 @@ def ort_chain() -> tuple[list, dict[str, np.ndarray], list[str], list]:
         return out
 
     p = {g: op("QLinearAdd", [f"a_{g}", f"r_{g}"], f"p_{g}") for g in "ifco"}
-    ig = op("QLinearMul", [op("QLinearSigmoid", [p["i"]], "si"),
-                           op("QLinearSigmoid", [p["c"]], "tg")], "ig")
+    ig = op(
+        "QLinearMul",
+        [op("QLinearSigmoid", [p["i"]], "si"), op("QLinearSigmoid", [p["c"]], "tg")],
+        "ig",
+    )
     fc = op("QLinearMul", [op("QLinearSigmoid", [p["f"]], "sf"), "c_prev"], "fc")
     c = op("QLinearAdd", [fc, ig], "c")
     po = op("QLinearAdd", [p["o"], op("QLinearMul", ["w_co", c], "pc")], "po")
@@ -117,15 +122,19 @@ def numba_cells() -> dict[str, Callable[..., None]]:
                     gf = sa * (f32(a[p, nf + f]) - za) + sr * (f32(r_f[p, f]) - zr)
                     gc = sa * (f32(a[p, 2 * nf + f]) - za) + sr * (f32(r_c[p, f]) - zr)
                     go = sa * (f32(a[p, 3 * nf + f]) - za) + sr * (f32(r_o[p, f]) - zr)
-                    c = (sigmoid(gf, sig, tnh) * (sc * (f32(c_prev[p, f]) - zc))
-                         + sigmoid(gi, sig, tnh) * tanh(gc, sig, tnh))
+                    c = sigmoid(gf, sig, tnh) * (sc * (f32(c_prev[p, f]) - zc)) + sigmoid(
+                        gi, sig, tnh
+                    ) * tanh(gc, sig, tnh)
                     h = sigmoid(go + w_co[p, f] * c, sig, tnh) * tanh(c, sig, tnh)
                     h_out[p, f] = np.uint8(min(max(h * inv_sh + zh, f32(0.0)), f32(255.0)))
 
         return cell
 
-    return {"pade": make(sigmoid_pade, tanh_pade), "lut": make(sigmoid_lut, tanh_lut),
-            "memory": make(none, none)}
+    return {
+        "pade": make(sigmoid_pade, tanh_pade),
+        "lut": make(sigmoid_lut, tanh_lut),
+        "memory": make(none, none),
+    }
 
 
 def fused_ms(cell: Callable[..., None], threads: int, runs: int) -> float:
@@ -133,12 +142,20 @@ def fused_ms(cell: Callable[..., None], threads: int, runs: int) -> float:
 
     numba.set_num_threads(threads)
     rng = np.random.default_rng(0)
-    u8 = lambda *shape: rng.integers(0, 256, shape, dtype=np.uint8)
+
+    def u8(*shape: int) -> np.ndarray:
+        return rng.integers(0, 256, shape, dtype=np.uint8)
+
     grid = np.linspace(-8, 8, 1024).astype(np.float32)
-    args = (u8(HW, 4 * F), *(u8(HW, F) for _ in range(5)), rng.random((HW, F), np.float32),
-            np.array([0.05, 128, 0.05, 128, 0.02, 128, 128.0, 128.5], np.float32),
-            (1 / (1 + np.exp(-grid))).astype(np.float32), np.tanh(grid).astype(np.float32),
-            np.empty((HW, F), np.uint8))
+    args = (
+        u8(HW, 4 * F),
+        *(u8(HW, F) for _ in range(5)),
+        rng.random((HW, F), np.float32),
+        np.array([0.05, 128, 0.05, 128, 0.02, 128, 128.0, 128.5], np.float32),
+        (1 / (1 + np.exp(-grid))).astype(np.float32),
+        np.tanh(grid).astype(np.float32),
+        np.empty((HW, F), np.uint8),
+    )
     for _ in range(5):  # the first call compiles
         cell(*args)
     times = []
@@ -154,9 +171,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=50)
     a = p.parse_args(argv)
-    print(f"one ConvLSTM cell, {HW} pixels x {F} filters, {a.threads} thread(s), median of "
-          f"{a.runs} runs, ms")
-    print(f"  onnxruntime, 15 QLinear passes      {_OPS.median_ms(ort_chain(), a.threads, a.runs):8.3f}")
+    print(
+        f"one ConvLSTM cell, {HW} pixels x {F} filters, {a.threads} thread(s), median of "
+        f"{a.runs} runs, ms"
+    )
+    print(
+        "  onnxruntime, 15 QLinear passes      "
+        f"{_OPS.median_ms(ort_chain(), a.threads, a.runs):8.3f}"
+    )
     try:
         cells = numba_cells()
     except ImportError:

@@ -52,10 +52,8 @@ def internals(net: HotzCNN, clips: torch.Tensor) -> dict[str, torch.Tensor]:
 
 def dead_share(pre: torch.Tensor) -> float:
     """Share of units (channels for convs) below DEAD_BELOW on every sample and position."""
-    if pre.ndim == 4:
-        pre = pre.transpose(0, 1).flatten(1)  # (C, N*H*W)
-    else:
-        pre = pre.T  # (units, N)
+    # (C, N*H*W) for a convolution, (units, N) for a dense layer
+    pre = pre.transpose(0, 1).flatten(1) if pre.ndim == 4 else pre.T
     return float((pre.max(dim=1).values < DEAD_BELOW).float().mean())
 
 
@@ -77,7 +75,7 @@ def write_simulator_copy(data: str, out: Path) -> Path:
             rgb = d.read_frame(i)
             h, w = rgb.shape[:2]
             keep = w // 2  # rows for a 2:1 frame, taken from the bottom (road) part
-            crop = rgb[max(h - keep, 0):]
+            crop = rgb[max(h - keep, 0) :]
             small = cv2.resize(crop, (320, 160), interpolation=cv2.INTER_AREA)
             stamp = time.strftime("%Y_%m_%d_%H_%M_%S", time.gmtime(t_ms // 1000))
             name = f"center_{stamp}_{t_ms % 1000:03d}.jpg"
@@ -102,8 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--preset", default="paper")
-    p.add_argument("--simulator-copy", type=Path, metavar="DIR",
-                   help="only write DATA as the issue's probe saw it (simulator format) to DIR")
+    p.add_argument(
+        "--simulator-copy",
+        type=Path,
+        metavar="DIR",
+        help="only write DATA as the issue's probe saw it (simulator format) to DIR",
+    )
     a = p.parse_args(argv)
     if a.simulator_copy is not None:
         write_simulator_copy(a.data, a.simulator_copy)
@@ -128,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     first_step_shift = None
     for step in range(a.batches):
         k = (step * 20) % len(order)
-        clips, y = train_ds.batch(order[k:k + 20])
+        clips, y = train_ds.batch(order[k : k + 20])
         net.train()
         loss = nn.functional.mse_loss(net(clips), y)
         opt.zero_grad()
@@ -147,21 +149,35 @@ def main(argv: list[str] | None = None) -> int:
             with torch.no_grad():
                 pre = internals(net, probe_clips)
                 pred = net(probe_clips).reshape(-1)
-            rec = {"step": step + 1, "train_loss": float(np.mean(losses[-10:])),
-                   "pred_std_deg": float(pred.std()), "pred_mean_deg": float(pred.mean()),
-                   **{f"dead_{k}": dead_share(v) for k, v in pre.items()},
-                   "dense_pre_mean": float(pre["dense"].mean()),
-                   "seconds": time.perf_counter() - t0}
+            rec = {
+                "step": step + 1,
+                "train_loss": float(np.mean(losses[-10:])),
+                "pred_std_deg": float(pred.std()),
+                "pred_mean_deg": float(pred.mean()),
+                **{f"dead_{k}": dead_share(v) for k, v in pre.items()},
+                "dense_pre_mean": float(pre["dense"].mean()),
+                "seconds": time.perf_counter() - t0,
+            }
             records.append(rec)
             print(json.dumps(rec), flush=True)
     label_var = float(np.var(train_ds.targets_deg))
-    summary = {"data": a.data, "lr": a.lr, "batches": a.batches, "seed": a.seed,
-               "train_label_var_deg2": label_var, "probe_label_std_deg": float(probe_y.std()),
-               "first_step_mean_abs_dense_shift": first_step_shift, "records": records}
+    summary = {
+        "data": a.data,
+        "lr": a.lr,
+        "batches": a.batches,
+        "seed": a.seed,
+        "train_label_var_deg2": label_var,
+        "probe_label_std_deg": float(probe_y.std()),
+        "first_step_mean_abs_dense_shift": first_step_shift,
+        "records": records,
+    }
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"label variance {label_var:.1f} deg^2; first Adam step moved the Dense-512 "
-          f"pre-activations by {first_step_shift:.3f} on average", file=sys.stderr)
+    print(
+        f"label variance {label_var:.1f} deg^2; first Adam step moved the Dense-512 "
+        f"pre-activations by {first_step_shift:.3f} on average",
+        file=sys.stderr,
+    )
     return 0
 
 

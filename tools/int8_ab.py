@@ -37,8 +37,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def module_at(rev: str, tmp: Path) -> ModuleType:
     """``export/int8_split.py`` as of ``rev``, imported under its own name."""
-    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:export/int8_split.py"],
-                         check=True, capture_output=True, text=True).stdout
+    src = subprocess.run(
+        ["git", "-C", str(ROOT), "show", f"{rev}:export/int8_split.py"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
     path = tmp / f"int8_split_{rev}.py"
     path.write_text(src)
     spec = importlib.util.spec_from_file_location(path.stem, path)
@@ -62,11 +66,15 @@ def graphs(module: ModuleType, preset: str, dense_bits: int) -> tuple[onnx.Model
     folded = fold_stlstm(net)
     c = folded.config
     rng = np.random.default_rng(0)
-    clips = [rng.integers(0, 255, (3, c.height_px, c.width_px, 3), dtype=np.uint8)
-             for _ in range(2)]
+    clips = [
+        rng.integers(0, 255, (3, c.height_px, c.width_px, 3), dtype=np.uint8) for _ in range(2)
+    ]
     cal = module.calibrate(folded, clips)
-    built = (module.build_int8(folded, cal) if dense_bits == 8
-             else module.build_int8(folded, cal, dense_bits))
+    built = (
+        module.build_int8(folded, cal)
+        if dense_bits == 8
+        else module.build_int8(folded, cal, dense_bits)
+    )
     return built[1], built[2]
 
 
@@ -77,8 +85,12 @@ def session(model: onnx.ModelProto, threads: int) -> tuple[ort.InferenceSession,
     so.log_severity_level = 3
     s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(1)
-    feeds = {i.name: rng.integers(0, 255, [d.dim_value for d in i.type.tensor_type.shape.dim],
-                                  dtype=np.uint8) for i in model.graph.input}
+    feeds = {
+        i.name: rng.integers(
+            0, 255, [d.dim_value for d in i.type.tensor_type.shape.dim], dtype=np.uint8
+        )
+        for i in model.graph.input
+    }
     for _ in range(3):
         s.run(None, feeds)
     return s, feeds
@@ -100,8 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--runs", type=int, default=20, help="timed runs per graph per round")
-    p.add_argument("--dense-bits", type=int, default=8, choices=(8, 4),
-                   help="the working tree's Dense (the revision's: 8)")
+    p.add_argument(
+        "--dense-bits",
+        type=int,
+        default=8,
+        choices=(8, 4),
+        help="the working tree's Dense (the revision's: 8)",
+    )
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         old = module_at(a.rev, Path(tmp))
@@ -112,8 +129,10 @@ def main(argv: list[str] | None = None) -> int:
         for k, parts in sessions.items():
             for i, (s, feeds) in enumerate(parts):
                 times[k][i] += time_ms(s, feeds, a.runs)
-    print(f"{a.preset} INT8 split, {a.threads} thread(s), {a.rounds} x {a.runs} runs each, ms "
-          f"(median / min); 'now' Dense {a.dense_bits}-bit")
+    print(
+        f"{a.preset} INT8 split, {a.threads} thread(s), {a.rounds} x {a.runs} runs each, ms "
+        f"(median / min); 'now' Dense {a.dense_bits}-bit"
+    )
     for i, part in enumerate(("head", "tail")):
         row = [f"{k} {np.median(v[i]):.2f} / {min(v[i]):.2f}" for k, v in times.items()]
         ratio = np.median(times[a.rev][i]) / np.median(times["now"][i])

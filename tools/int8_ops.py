@@ -47,8 +47,9 @@ def median_ms(case: Case, threads: int, runs: int) -> float:
     ins = [_vi(k, elem[v.dtype], v.shape) for k, v in inputs.items()]
     outs = [_vi(o, OUT_TYPE.get(nodes[-1].op_type, TP.UINT8), None) for o in outputs]
     graph = helper.make_graph(nodes, "g", ins, outs, inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17),
-                                                    helper.make_opsetid("com.microsoft", 1)])
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)]
+    )
     model.ir_version = 8
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
@@ -71,18 +72,31 @@ def _qparams() -> list[onnx.TensorProto]:
 def qconv(cin: int, cout: int, pad: int, slice_to: int | None = None) -> Case:
     """A 3x3 QLinearConv NHWC (1, H, W, cin) -> cout (onnxruntime cancels the Transposes)."""
     rng = np.random.default_rng(0)
-    inits = _qparams() + [
+    inits = [
+        *_qparams(),
         _t("w", rng.integers(-100, 100, (cout, cin, 3, 3)).astype(np.int8)),
-        _t("ws", np.full(cout, 0.01, np.float32)), _t("wz", np.zeros(cout, np.int8)),
-        _t("b", np.zeros(cout, np.int32))]
-    nodes = [helper.make_node("Transpose", ["x"], ["xn"], perm=[0, 3, 1, 2]),
-             helper.make_node("QLinearConv", ["xn", "s", "z", "w", "ws", "wz", "s", "z", "b"],
-                              ["yn"], kernel_shape=[3, 3], pads=[pad] * 4),
-             helper.make_node("Transpose", ["yn"], ["y"], perm=[0, 2, 3, 1])]
+        _t("ws", np.full(cout, 0.01, np.float32)),
+        _t("wz", np.zeros(cout, np.int8)),
+        _t("b", np.zeros(cout, np.int32)),
+    ]
+    nodes = [
+        helper.make_node("Transpose", ["x"], ["xn"], perm=[0, 3, 1, 2]),
+        helper.make_node(
+            "QLinearConv",
+            ["xn", "s", "z", "w", "ws", "wz", "s", "z", "b"],
+            ["yn"],
+            kernel_shape=[3, 3],
+            pads=[pad] * 4,
+        ),
+        helper.make_node("Transpose", ["yn"], ["y"], perm=[0, 2, 3, 1]),
+    ]
     out = "y"
     if slice_to is not None:
-        inits += [_t("st", np.array([0], np.int64)), _t("en", np.array([slice_to], np.int64)),
-                  _t("ax", np.array([3], np.int64))]
+        inits += [
+            _t("st", np.array([0], np.int64)),
+            _t("en", np.array([slice_to], np.int64)),
+            _t("ax", np.array([3], np.int64)),
+        ]
         nodes.append(helper.make_node("Slice", ["y", "st", "en", "ax"], ["ys"]))
         out = "ys"
     x = rng.integers(0, 255, (1, H, W, cin), dtype=np.uint8)
@@ -117,10 +131,22 @@ def gate_split(flat: bool) -> Case:
 def gate_op(op: str) -> Case:
     x = np.zeros((1, HW * F), np.uint8)
     if op == "QLinearSigmoid":
-        return ([helper.make_node(op, ["a", "s", "z", "s", "z"], ["y"], domain="com.microsoft")],
-                {"a": x}, ["y"], _qparams())
-    return ([helper.make_node(op, ["a", "s", "z", "b", "s", "z", "s", "z"], ["y"],
-                              domain="com.microsoft")], {"a": x, "b": x.copy()}, ["y"], _qparams())
+        return (
+            [helper.make_node(op, ["a", "s", "z", "s", "z"], ["y"], domain="com.microsoft")],
+            {"a": x},
+            ["y"],
+            _qparams(),
+        )
+    return (
+        [
+            helper.make_node(
+                op, ["a", "s", "z", "b", "s", "z", "s", "z"], ["y"], domain="com.microsoft"
+            )
+        ],
+        {"a": x, "b": x.copy()},
+        ["y"],
+        _qparams(),
+    )
 
 
 def dense(kind: str, block: int = 32) -> Case:
@@ -129,43 +155,107 @@ def dense(kind: str, block: int = 32) -> Case:
     ws = _t("ws", np.full(DENSE_OUT, 0.01, np.float32))
     if kind == "QGemm":
         w = rng.integers(-127, 127, (DENSE_OUT, DENSE_IN), dtype=np.int8)
-        inits = _qparams() + [_t("w", w), ws, _t("wz", np.zeros(DENSE_OUT, np.int8)),
-                              _t("b", np.zeros(DENSE_OUT, np.int32))]
-        return ([helper.make_node("QGemm", ["x", "s", "z", "w", "ws", "wz", "b"], ["y"],
-                                  domain="com.microsoft", transB=1)], {"x": x8}, ["y"], inits)
+        inits = [
+            *_qparams(),
+            _t("w", w),
+            ws,
+            _t("wz", np.zeros(DENSE_OUT, np.int8)),
+            _t("b", np.zeros(DENSE_OUT, np.int32)),
+        ]
+        return (
+            [
+                helper.make_node(
+                    "QGemm",
+                    ["x", "s", "z", "w", "ws", "wz", "b"],
+                    ["y"],
+                    domain="com.microsoft",
+                    transB=1,
+                )
+            ],
+            {"x": x8},
+            ["y"],
+            inits,
+        )
     if kind == "MatMulInteger":
         w = rng.integers(-127, 127, (DENSE_IN, DENSE_OUT), dtype=np.int8)
-        inits = _qparams() + [_t("w", w), _t("wz", np.int8(0))]
-        return ([helper.make_node("MatMulInteger", ["x", "w", "z", "wz"], ["y"])], {"x": x8},
-                ["y"], inits)
+        inits = [*_qparams(), _t("w", w), _t("wz", np.int8(0))]
+        return (
+            [helper.make_node("MatMulInteger", ["x", "w", "z", "wz"], ["y"])],
+            {"x": x8},
+            ["y"],
+            inits,
+        )
     # MatMulNBits, 4-bit weights, int8 compute (accuracy_level 4)
     kb = (DENSE_IN + block - 1) // block
-    inits = [_t("w", rng.integers(0, 255, (DENSE_OUT, kb, block // 2), dtype=np.uint8)),
-             _t("sc", np.full(DENSE_OUT * kb, 0.01, np.float32))]
+    inits = [
+        _t("w", rng.integers(0, 255, (DENSE_OUT, kb, block // 2), dtype=np.uint8)),
+        _t("sc", np.full(DENSE_OUT * kb, 0.01, np.float32)),
+    ]
     xf = rng.random((1, DENSE_IN), dtype=np.float32)
-    return ([helper.make_node("MatMulNBits", ["x", "w", "sc"], ["y"], domain="com.microsoft",
-                              K=DENSE_IN, N=DENSE_OUT, bits=4, block_size=block,
-                              accuracy_level=4)], {"x": xf}, ["y"], inits)
+    return (
+        [
+            helper.make_node(
+                "MatMulNBits",
+                ["x", "w", "sc"],
+                ["y"],
+                domain="com.microsoft",
+                K=DENSE_IN,
+                N=DENSE_OUT,
+                bits=4,
+                block_size=block,
+                accuracy_level=4,
+            )
+        ],
+        {"x": xf},
+        ["y"],
+        inits,
+    )
 
 
 CHOICES: list[tuple[str, list[tuple[str, Callable[[], Case]]]]] = [
-    ("frame 3 -> 4 channels", [("Pad", lambda: frame_widen("Pad")),
-                               ("Concat (used)", lambda: frame_widen("Concat"))]),
-    ("Conv3D share 8 -> 3, valid", [("3 outputs", lambda: qconv(F, 3, 0)),
-                                    ("16 outputs + Slice (used)", lambda: qconv(F, 16, 0, 3))]),
-    ("gate split (4, H*W, F)", [("Transpose + Split", lambda: gate_split(False)),
-                                ("Transpose + flat Split (used)", lambda: gate_split(True))]),
-    ("gate convolution", [("frame 4 -> 32", lambda: qconv(4, 32, 1)),
-                          ("H 8 -> 32", lambda: qconv(F, 32, 1)),
-                          ("H 8 -> 64 (fused W_x, W_h)", lambda: qconv(F, 64, 1))]),
-    ("one pass over one gate (1, H*W*F)", [("QLinearAdd", lambda: gate_op("QLinearAdd")),
-                                           ("QLinearMul", lambda: gate_op("QLinearMul")),
-                                           ("QLinearSigmoid", lambda: gate_op("QLinearSigmoid"))]),
-    ("Dense 150,732 -> 512", [("QGemm (used)", lambda: dense("QGemm")),
-                              ("MatMulInteger", lambda: dense("MatMulInteger")),
-                              ("MatMulNBits 4-bit, blocks of 32", lambda: dense("MatMulNBits")),
-                              ("MatMulNBits 4-bit, blocks of 128",
-                               lambda: dense("MatMulNBits", 128))]),
+    (
+        "frame 3 -> 4 channels",
+        [("Pad", lambda: frame_widen("Pad")), ("Concat (used)", lambda: frame_widen("Concat"))],
+    ),
+    (
+        "Conv3D share 8 -> 3, valid",
+        [
+            ("3 outputs", lambda: qconv(F, 3, 0)),
+            ("16 outputs + Slice (used)", lambda: qconv(F, 16, 0, 3)),
+        ],
+    ),
+    (
+        "gate split (4, H*W, F)",
+        [
+            ("Transpose + Split", lambda: gate_split(False)),
+            ("Transpose + flat Split (used)", lambda: gate_split(True)),
+        ],
+    ),
+    (
+        "gate convolution",
+        [
+            ("frame 4 -> 32", lambda: qconv(4, 32, 1)),
+            ("H 8 -> 32", lambda: qconv(F, 32, 1)),
+            ("H 8 -> 64 (fused W_x, W_h)", lambda: qconv(F, 64, 1)),
+        ],
+    ),
+    (
+        "one pass over one gate (1, H*W*F)",
+        [
+            ("QLinearAdd", lambda: gate_op("QLinearAdd")),
+            ("QLinearMul", lambda: gate_op("QLinearMul")),
+            ("QLinearSigmoid", lambda: gate_op("QLinearSigmoid")),
+        ],
+    ),
+    (
+        "Dense 150,732 -> 512",
+        [
+            ("QGemm (used)", lambda: dense("QGemm")),
+            ("MatMulInteger", lambda: dense("MatMulInteger")),
+            ("MatMulNBits 4-bit, blocks of 32", lambda: dense("MatMulNBits")),
+            ("MatMulNBits 4-bit, blocks of 128", lambda: dense("MatMulNBits", 128)),
+        ],
+    ),
 ]
 
 

@@ -66,8 +66,10 @@ def per_call_us(fn: Callable[[], object], number: int, repeat: int = 7) -> float
 
 def crc_costs() -> dict[str, float]:
     assert Crc8SaeJ1850.calc(b"123456789") == crc8_bitloop(b"123456789") == 0x4B
-    return {"crccheck_us": per_call_us(lambda: Crc8SaeJ1850.calc(FRAME), 20_000),
-            "bitloop_us": per_call_us(lambda: crc8_bitloop(FRAME), 20_000)}
+    return {
+        "crccheck_us": per_call_us(lambda: Crc8SaeJ1850.calc(FRAME), 20_000),
+        "bitloop_us": per_call_us(lambda: crc8_bitloop(FRAME), 20_000),
+    }
 
 
 def writer_costs(n: int = 5000) -> dict[str, float]:
@@ -77,8 +79,9 @@ def writer_costs(n: int = 5000) -> dict[str, float]:
     def ours() -> None:
         w = Writer(io.BytesIO(), compression=CompressionType.ZSTD)
         w.start()
-        sid = w.register_schema(Log.DESCRIPTOR.full_name, "protobuf",
-                                build_file_descriptor_set(Log).SerializeToString())
+        sid = w.register_schema(
+            Log.DESCRIPTOR.full_name, "protobuf", build_file_descriptor_set(Log).SerializeToString()
+        )
         cid = w.register_channel("/log", "protobuf", sid)
         for i in range(n):
             w.add_message(cid, log_time=i, data=msg.SerializeToString(), publish_time=i)
@@ -108,18 +111,31 @@ def writer_costs(n: int = 5000) -> dict[str, float]:
         for _, _, m in records:
             decode(m.data)
 
-    return {"write_ours_us": per_call_us(ours, 1, 5) / n,
-            "write_mcap_protobuf_us": per_call_us(helper, 1, 5) / n,
-            "read_ours_us": per_call_us(read_ours, 1, 5) / n,
-            "read_decoder_factory_us": per_call_us(read_helper, 1, 5) / n}
+    return {
+        "write_ours_us": per_call_us(ours, 1, 5) / n,
+        "write_mcap_protobuf_us": per_call_us(helper, 1, 5) / n,
+        "read_ours_us": per_call_us(read_ours, 1, 5) / n,
+        "read_decoder_factory_us": per_call_us(read_helper, 1, 5) / n,
+    }
 
 
 def run_log(folder: Path) -> Path:
     from stlstm.runtime import cli
 
     path = folder / "run.mcap"
-    rc = cli.main(["--synthetic-frames", "200", "--fast", "--mcap", str(path),
-                   "--can-interface", "virtual", "--can-channel", "log-cost"])
+    rc = cli.main(
+        [
+            "--synthetic-frames",
+            "200",
+            "--fast",
+            "--mcap",
+            str(path),
+            "--can-interface",
+            "virtual",
+            "--can-channel",
+            "log-cost",
+        ]
+    )
     if rc != 0:
         raise SystemExit(f"log_cost: stlstm-run failed (exit {rc})")
     return path
@@ -159,11 +175,17 @@ def chunk_costs(log: Path, sizes: tuple[int, ...]) -> list[dict[str, float]]:
             assert written is not None
             chunks = len(written.chunk_indexes)
         per_chunk_s = span_s / max(chunks, 1)
-        out.append({"chunk_kib": size / 1024, "chunks": chunks, "mb": nbytes / 1e6,
-                    "rate_hz": rate_hz,
-                    "writer_us_per_message": statistics.median(times) / len(messages) * 1e6,
-                    "log_s_per_chunk": per_chunk_s,
-                    "kill_loses_s": min(per_chunk_s, flush_s)})
+        out.append(
+            {
+                "chunk_kib": size / 1024,
+                "chunks": chunks,
+                "mb": nbytes / 1e6,
+                "rate_hz": rate_hz,
+                "writer_us_per_message": statistics.median(times) / len(messages) * 1e6,
+                "log_s_per_chunk": per_chunk_s,
+                "kill_loses_s": min(per_chunk_s, flush_s),
+            }
+        )
     return out
 
 
@@ -175,25 +197,32 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()[0]
     report: dict[str, object] = {"load_1min": load}
     report["crc"] = crc = crc_costs()
-    print(f"load {load:.1f}; CRC-8/SAE-J1850 per 8-byte frame: crccheck {crc['crccheck_us']:.1f} "
-          f"us, the bit loop {crc['bitloop_us']:.1f} us "
-          f"(x{crc['crccheck_us'] / crc['bitloop_us']:.2f})")
+    print(
+        f"load {load:.1f}; CRC-8/SAE-J1850 per 8-byte frame: crccheck {crc['crccheck_us']:.1f} "
+        f"us, the bit loop {crc['bitloop_us']:.1f} us "
+        f"(x{crc['crccheck_us'] / crc['bitloop_us']:.2f})"
+    )
     report["writer"] = wr = writer_costs()
-    print(f"protobuf topic, per message: write ours {wr['write_ours_us']:.1f} us, "
-          f"mcap-protobuf-support {wr['write_mcap_protobuf_us']:.1f} us "
-          f"(x{wr['write_mcap_protobuf_us'] / wr['write_ours_us']:.2f}); read ours "
-          f"{wr['read_ours_us']:.1f} us, DecoderFactory {wr['read_decoder_factory_us']:.1f} us "
-          f"(x{wr['read_decoder_factory_us'] / wr['read_ours_us']:.2f})")
+    print(
+        f"protobuf topic, per message: write ours {wr['write_ours_us']:.1f} us, "
+        f"mcap-protobuf-support {wr['write_mcap_protobuf_us']:.1f} us "
+        f"(x{wr['write_mcap_protobuf_us'] / wr['write_ours_us']:.2f}); read ours "
+        f"{wr['read_ours_us']:.1f} us, DecoderFactory {wr['read_decoder_factory_us']:.1f} us "
+        f"(x{wr['read_decoder_factory_us'] / wr['read_ours_us']:.2f})"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         log = args.log or run_log(Path(tmp))
-        report["chunks"] = rows = chunk_costs(log, (32 << 10, 64 << 10, 128 << 10, 256 << 10,
-                                                    1 << 20))
+        report["chunks"] = rows = chunk_costs(
+            log, (32 << 10, 64 << 10, 128 << 10, 256 << 10, 1 << 20)
+        )
     print("| chunk | chunks | file MB | writer us/message | log s per chunk | a kill loses |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['chunk_kib']:.0f} KiB | {r['chunks']} | {r['mb']:.2f} | "
-              f"{r['writer_us_per_message']:.1f} | {r['log_s_per_chunk']:.2f} | "
-              f"<= {r['kill_loses_s']:.2f} s |")
+        print(
+            f"| {r['chunk_kib']:.0f} KiB | {r['chunks']} | {r['mb']:.2f} | "
+            f"{r['writer_us_per_message']:.1f} | {r['log_s_per_chunk']:.2f} | "
+            f"<= {r['kill_loses_s']:.2f} s |"
+        )
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))
     return 0

@@ -43,8 +43,14 @@ DEFAULT_OUT = REPO / ".hil" / "models" / "stlstm-tiny.onnx"
 DEFAULT_RATE_HZ = 4.0  # the bench's rate in the VM: tests/hil/test_hil_run.py says why
 STAMP_FORMAT = 1
 # The code a rebuilt model depends on (a change here rebuilds it).
-CODE_GLOBS = ("models/*.py", "export/*.py", "runtime/contract.py", "runtime/preprocess.py",
-              "runtime/data/*.py", "tools/make_hil_model.py")
+CODE_GLOBS = (
+    "models/*.py",
+    "export/*.py",
+    "runtime/contract.py",
+    "runtime/preprocess.py",
+    "runtime/data/*.py",
+    "tools/make_hil_model.py",
+)
 RATE_KEY = "stlstm.frame_rate_hz"
 
 
@@ -77,8 +83,9 @@ def code_hash() -> str:
 def stamp_of(cfg: HilModelConfig) -> dict:
     stamp = {"format": STAMP_FORMAT, "rate_hz": cfg.rate_hz, "code": code_hash()}
     if cfg.retime is None:
-        stamp.update(model="stlstm", preset="tiny", seed=cfg.seed, data=cfg.data_spec,
-                     epochs=cfg.epochs)
+        stamp.update(
+            model="stlstm", preset="tiny", seed=cfg.seed, data=cfg.data_spec, epochs=cfg.epochs
+        )
     else:
         stamp["retime"] = {p.name: _file_sha256(p) for p in _model_files(cfg.retime)}
     return stamp
@@ -117,20 +124,40 @@ def build_tiny(cfg: HilModelConfig, log) -> None:
     torch.set_num_threads(1)  # the same floating-point order on every run
     with tempfile.TemporaryDirectory(prefix="hil-model-") as tmp:
         train_dir = Path(tmp) / "train"
-        summary = train(TrainConfig(model="stlstm", preset="tiny", data_spec=cfg.data_spec,
-                                    epochs=cfg.epochs, out_dir=train_dir, seed=cfg.seed,
-                                    threads=1, progress=False))
-        log(f"trained stlstm/tiny {cfg.epochs} epochs on {cfg.data_spec}: val RMSE "
-            f"{summary['val_rmse_deg']:.2f} deg (zero predictor {summary['zero_rmse_deg']:.2f})")
+        summary = train(
+            TrainConfig(
+                model="stlstm",
+                preset="tiny",
+                data_spec=cfg.data_spec,
+                epochs=cfg.epochs,
+                out_dir=train_dir,
+                seed=cfg.seed,
+                threads=1,
+                progress=False,
+            )
+        )
+        log(
+            f"trained stlstm/tiny {cfg.epochs} epochs on {cfg.data_spec}: val RMSE "
+            f"{summary['val_rmse_deg']:.2f} deg (zero predictor {summary['zero_rmse_deg']:.2f})"
+        )
         net, meta, _ = load_checkpoint(train_dir / "best.ckpt", "stlstm", "tiny")
         meta = replace(meta, frame_rate_hz=cfg.rate_hz, train_seconds=0.0)
         ckpt = cfg.out.with_name(cfg.out.name.removesuffix(".onnx") + ".ckpt")
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         save_checkpoint(ckpt, net, meta)
     try:
-        run_export(ExportConfig(checkpoint=ckpt, output=cfg.out, stream=True,
-                                expect_model="stlstm", expect_preset="tiny", threads=1,
-                                latency_runs=20), log)
+        run_export(
+            ExportConfig(
+                checkpoint=ckpt,
+                output=cfg.out,
+                stream=True,
+                expect_model="stlstm",
+                expect_preset="tiny",
+                threads=1,
+                latency_runs=20,
+            ),
+            log,
+        )
     except ExportFailed as exc:
         raise HilModelError(f"stlstm-export {ckpt}: {exc}") from None
 
@@ -183,11 +210,15 @@ def check_written(cfg: HilModelConfig) -> str:
 
     contract = read_graph_file(cfg.out, GRAPH_UNROLLED).contract
     if contract.frame_rate_hz != cfg.rate_hz or not contract.stream_head_file:
-        raise HilModelError(f"{cfg.out}: contract says {contract.frame_rate_hz:g} Hz, split "
-                            f"{contract.stream_head_file!r}; expected {cfg.rate_hz:g} Hz, a split")
-    return (f"{contract.model}/{contract.preset} {contract.input_height_px}x"
-            f"{contract.input_width_px} at {contract.frame_rate_hz:g} Hz, split "
-            f"{contract.stream_head_file} + {contract.stream_tail_file}")
+        raise HilModelError(
+            f"{cfg.out}: contract says {contract.frame_rate_hz:g} Hz, split "
+            f"{contract.stream_head_file!r}; expected {cfg.rate_hz:g} Hz, a split"
+        )
+    return (
+        f"{contract.model}/{contract.preset} {contract.input_height_px}x"
+        f"{contract.input_width_px} at {contract.frame_rate_hz:g} Hz, split "
+        f"{contract.stream_head_file} + {contract.stream_tail_file}"
+    )
 
 
 def make(cfg: HilModelConfig, log) -> bool:
@@ -211,20 +242,38 @@ def make(cfg: HilModelConfig, log) -> bool:
 def parse_args(argv: list[str] | None) -> HilModelConfig:
     d = HilModelConfig()
     p = argparse.ArgumentParser(prog="make_hil_model.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=d.out, help="MODEL.onnx to write "
-                   "(default .hil/models/stlstm-tiny.onnx)")
-    p.add_argument("--rate-hz", type=float, default=d.rate_hz,
-                   help="the contract's frame rate (default %(default)s)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=d.out,
+        help="MODEL.onnx to write (default .hil/models/stlstm-tiny.onnx)",
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=d.rate_hz,
+        help="the contract's frame rate (default %(default)s)",
+    )
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--data", default=d.data_spec, help="training data (default %(default)s)")
     p.add_argument("--epochs", type=int, default=d.epochs)
-    p.add_argument("--retime", type=Path, metavar="SRC.onnx",
-                   help="copy this exported model with only its frame rate changed")
+    p.add_argument(
+        "--retime",
+        type=Path,
+        metavar="SRC.onnx",
+        help="copy this exported model with only its frame rate changed",
+    )
     p.add_argument("--force", action="store_true", help="rebuild even when up to date")
     a = p.parse_args(argv)
-    return HilModelConfig(out=a.out.resolve(), rate_hz=a.rate_hz, seed=a.seed,
-                          data_spec=a.data, epochs=a.epochs,
-                          retime=a.retime.resolve() if a.retime else None, force=a.force)
+    return HilModelConfig(
+        out=a.out.resolve(),
+        rate_hz=a.rate_hz,
+        seed=a.seed,
+        data_spec=a.data,
+        epochs=a.epochs,
+        retime=a.retime.resolve() if a.retime else None,
+        force=a.force,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

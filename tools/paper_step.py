@@ -58,29 +58,49 @@ def main() -> None:
     rows = []
     for preset in args.presets.split(","):
         for precision in args.precisions.split(","):
-            cmd = [sys.executable, __file__, "--one", preset, precision, "--batch", str(args.batch),
-                   "--steps", str(args.steps), "--threads", str(args.threads),
-                   "--device", args.device]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--one",
+                preset,
+                precision,
+                "--batch",
+                str(args.batch),
+                "--steps",
+                str(args.steps),
+                "--threads",
+                str(args.threads),
+                "--device",
+                args.device,
+            ]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
             rows.append(json.loads(out.strip().splitlines()[-1]))
-            print(f"{preset} {precision}: {rows[-1]['seconds_per_clip']:.3f} s/clip "
-                  f"(steps {[round(s, 2) for s in rows[-1]['step_seconds']]})", file=sys.stderr)
+            print(
+                f"{preset} {precision}: {rows[-1]['seconds_per_clip']:.3f} s/clip "
+                f"(steps {[round(s, 2) for s in rows[-1]['step_seconds']]})",
+                file=sys.stderr,
+            )
     load_after = os.getloadavg()
     base = {r["preset"]: r["seconds_per_clip"] for r in rows if r["precision"] == "fp32"}
-    print(f"{_cpu_name()}, {os.cpu_count()} cores; device {rows[0]['device']}, "
-          f"{args.threads} thread(s), batch {args.batch}, median of {args.steps - 1} steps; "
-          f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after")
+    print(
+        f"{_cpu_name()}, {os.cpu_count()} cores; device {rows[0]['device']}, "
+        f"{args.threads} thread(s), batch {args.batch}, median of {args.steps - 1} steps; "
+        f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after"
+    )
     print("| preset | precision | s / clip | clips / s | peak memory | speed-up over fp32 |")
     print("|---|---|---:|---:|---:|---:|")
     for r in rows:
         speedup = base.get(r["preset"], 0.0) / r["seconds_per_clip"]
-        print(f"| {r['preset']} | {r['precision']} | {r['seconds_per_clip']:.3f} "
-              f"| {1.0 / r['seconds_per_clip']:.1f} | {r['peak_memory_bytes'] / 1e9:.2f} GB "
-              f"| {speedup:.2f}x |")
+        print(
+            f"| {r['preset']} | {r['precision']} | {r['seconds_per_clip']:.3f} "
+            f"| {1.0 / r['seconds_per_clip']:.1f} | {r['peak_memory_bytes'] / 1e9:.2f} GB "
+            f"| {speedup:.2f}x |"
+        )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"load_before": load_before, "load_after": load_after, "rows": rows}, f,
-                      indent=2)
+            json.dump(
+                {"load_before": load_before, "load_after": load_after, "rows": rows}, f, indent=2
+            )
 
 
 if __name__ == "__main__":

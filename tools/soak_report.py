@@ -42,8 +42,9 @@ def main(argv: list[str]) -> int:
     folder = Path(argv[0])
     files = sorted(folder.glob("*.mcap"))
     print(f"\n{len(files)} log files, {sum(f.stat().st_size for f in files) / 1e6:.0f} MB")
-    print(f"{'minute':>6} {'commands':>9} {'inactive':>9} {'frames dropped':>15} "
-          f"{'log dropped':>12}")
+    print(
+        f"{'minute':>6} {'commands':>9} {'inactive':>9} {'frames dropped':>15} {'log dropped':>12}"
+    )
     for row in per_minute(files):
         print(f"{row[0]:>6} {row[1]:>9} {row[2]:>9} {row[3]:>15} {row[4]:>12}")
     if len(argv) > 1:
@@ -52,9 +53,11 @@ def main(argv: list[str]) -> int:
             t, rss = data[:, 0], data[:, 1]
             half = len(t) // 2
             slope = np.polyfit(t[half:], rss[half:], 1)[0] * 3600
-            print(f"\nRSS: {rss[0]:.0f} MiB at {t[0]:.0f} s, {rss.max():.0f} MiB peak, "
-                  f"{rss[-1]:.0f} MiB at {t[-1]:.0f} s; trend over the second half "
-                  f"{slope:+.1f} MiB/h; log {data[-1, 2]:.0f} MB in {int(data[-1, 3])} files")
+            print(
+                f"\nRSS: {rss[0]:.0f} MiB at {t[0]:.0f} s, {rss.max():.0f} MiB peak, "
+                f"{rss[-1]:.0f} MiB at {t[-1]:.0f} s; trend over the second half "
+                f"{slope:+.1f} MiB/h; log {data[-1, 2]:.0f} MB in {int(data[-1, 3])} files"
+            )
     return 0
 
 

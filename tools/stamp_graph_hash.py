@@ -54,8 +54,10 @@ def stamp(path: Path) -> str:
     digest = hashlib.sha256(data[start:end]).hexdigest()
     if KEY in props:
         if props[KEY] != digest:
-            raise ValueError(f"{path}: stamped {props[KEY][:16]}... but its graph hashes to "
-                             f"{digest[:16]}...: damaged or modified since; not touched")
+            raise ValueError(
+                f"{path}: stamped {props[KEY][:16]}... but its graph hashes to "
+                f"{digest[:16]}...: damaged or modified since; not touched"
+            )
         return f"{path}: already stamped ({digest[:16]}...)"
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     with os.fdopen(fd, "wb") as f:

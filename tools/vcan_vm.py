@@ -21,10 +21,12 @@ The kernel and initramfs are built once and cached in the build dir (default ``<
 
 Exit status: the command's; 2 when something needed is missing or an argument is bad;
 124 when the VM does not finish in time; 125 when the VM ended without running the command.
-Inside the VM, ``/tmp`` is a private tmpfs (except when the checkout itself is under /tmp) and ``STLSTM_VCAN_VM=1`` is set (tests use it to
-allow for the emulated CPU, about 200x slower than the host); ``STLSTM_VM_MODULES_DIR`` names
-the module files and ``STLSTM_VM_VIVID_PARAMS`` vivid's parameters, so a command can unload and
-reload vivid (``busybox rmmod vivid``; ``busybox insmod DIR/vivid.ko PARAMS``). ``STLSTM_HIL_MODEL`` and
+Inside the VM, ``/tmp`` is a private tmpfs (except when the checkout itself is under /tmp) and
+``STLSTM_VCAN_VM=1`` is set (tests use it to allow for the emulated CPU, about 200x slower than
+the host); ``STLSTM_VM_MODULES_DIR`` names the module files and ``STLSTM_VM_VIVID_PARAMS``
+vivid's parameters, so a command can unload and
+reload vivid (``busybox rmmod vivid``; ``busybox insmod DIR/vivid.ko PARAMS``).
+``STLSTM_HIL_MODEL`` and
 ``STLSTM_HIL_REQUIRED`` (tests/hil) are passed on from the host's environment when set.
 
 Standard library only: runs with any python3 >= 3.10.
@@ -80,8 +82,15 @@ EXIT_VM_FAILED = 125
 READY_MARKER = "@@stlstm-vm-ready@@"
 POWER_DOWN = re.compile(r"^\[\s*\d+\.\d+\] reboot: Power down$")  # the last kernel line
 GUEST_MOUNT = "/mnt"
-PASSED_ENV = ("CI", "PYTEST_ADDOPTS", "PYTHONHASHSEED", "PYTHONDONTWRITEBYTECODE", "LANG",
-              "STLSTM_HIL_MODEL", "STLSTM_HIL_REQUIRED")
+PASSED_ENV = (
+    "CI",
+    "PYTEST_ADDOPTS",
+    "PYTHONHASHSEED",
+    "PYTHONDONTWRITEBYTECODE",
+    "LANG",
+    "STLSTM_HIL_MODEL",
+    "STLSTM_HIL_REQUIRED",
+)
 
 
 class VmError(Exception):
@@ -333,7 +342,7 @@ def read_kernel_package(deb_path: Path, wanted: tuple[str, ...]) -> tuple[bytes,
         if mod not in depends:
             raise VmError(f"{deb_path}: module {mod} (needed by {' <- '.join(chain)}) not found")
         for dep in depends[mod]:
-            visit(dep, chain + (mod,))
+            visit(dep, (*chain, mod))
         order.append(mod)
 
     for root in wanted:
@@ -358,7 +367,7 @@ def cpio_newc(entries: list[tuple[str, int, bytes]]) -> bytes:
     def pad4() -> None:
         out.write(b"\0" * (-out.tell() % 4))
 
-    for ino, (path, mode, data) in enumerate(entries + [("TRAILER!!!", 0, b"")], start=1):
+    for ino, (path, mode, data) in enumerate([*entries, ("TRAILER!!!", 0, b"")], start=1):
         name = path.encode() + b"\0"
         nlink = 2 if stat.S_ISDIR(mode) else 1
         fields = (ino, mode, 0, 0, nlink, 0, len(data), 0, 0, 0, 0, len(name), 0)
@@ -414,8 +423,11 @@ poweroff -f
 
 def build_initramfs(busybox: bytes, modules: list[tuple[str, bytes]]) -> bytes:
     """The gzipped initramfs: busybox, the modules (with their load order) and /init."""
-    init = (INIT_SCRIPT.replace("@MOUNT@", GUEST_MOUNT).replace("@READY@", READY_MARKER)
-            .replace("@MODULES@", GUEST_MODULES_DIR))
+    init = (
+        INIT_SCRIPT.replace("@MOUNT@", GUEST_MOUNT)
+        .replace("@READY@", READY_MARKER)
+        .replace("@MODULES@", GUEST_MODULES_DIR)
+    )
     dir_mode, exe_mode, file_mode = stat.S_IFDIR | 0o755, stat.S_IFREG | 0o755, stat.S_IFREG | 0o644
     entries: list[tuple[str, int, bytes]] = [
         ("bin", dir_mode, b""),
@@ -423,9 +435,13 @@ def build_initramfs(busybox: bytes, modules: list[tuple[str, bytes]]) -> bytes:
         ("bin/sh", stat.S_IFLNK | 0o777, b"busybox"),
         ("dev", dir_mode, b""),
         ("modules", dir_mode, b""),
-        ("modules/order", file_mode, "".join(
-            f"{n} {MODULE_PARAMS.get(module_name(n), '')}".rstrip() + "\n" for n, _ in modules
-        ).encode()),
+        (
+            "modules/order",
+            file_mode,
+            "".join(
+                f"{n} {MODULE_PARAMS.get(module_name(n), '')}".rstrip() + "\n" for n, _ in modules
+            ).encode(),
+        ),
     ]
     entries += [(f"modules/{name}", file_mode, data) for name, data in modules]
     entries.append(("init", exe_mode, init.encode()))

@@ -41,11 +41,19 @@ from typing import Any, TextIO
 import can
 import numpy as np
 
-from stlstm.runtime.bench import ort_profile, roofline
-from stlstm.runtime.bench import report as bench_report
-from stlstm.runtime.bench import torch_eager as bench_torch
-from stlstm.runtime.bench.stats import ratio
-from stlstm.runtime.bench.ways import (
+from ..core.cliargs import add_version
+from ..core.config import (
+    DEFAULT_MODEL_PATH,
+    GRAPH_OPT_LEVELS,
+)
+from ..core.contract import GRAPH_UNROLLED, ModelContract
+from ..core.errors import StlstmError, exit_with
+from ..model_file import read_graph_file
+from . import ort_profile, roofline
+from . import report as bench_report
+from . import torch_eager as bench_torch
+from .stats import ratio
+from .ways import (
     DEFAULT_FRAMES,
     DEFAULT_WARMUP_FRAMES,
     PROG,
@@ -73,14 +81,6 @@ from stlstm.runtime.bench.ways import (
     stage_stats,
     sub_drive,
 )
-from stlstm.runtime.core.cliargs import add_version
-from stlstm.runtime.core.config import (
-    DEFAULT_MODEL_PATH,
-    GRAPH_OPT_LEVELS,
-)
-from stlstm.runtime.core.contract import GRAPH_UNROLLED, ModelContract
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.model_file import read_graph_file
 
 REPORT_VERSION = 1
 PROFILE_FRAMES = 50  # frames of the profiled pass per way
@@ -99,8 +99,10 @@ def graph_files(way: Way) -> dict[str, str]:
     if not way.stream:
         return {"unrolled": way.model_path}
     base = Path(way.model_path).parent
-    return {"head": str(base / contract.stream_head_file),
-            "tail": str(base / contract.stream_tail_file)}
+    return {
+        "head": str(base / contract.stream_head_file),
+        "tail": str(base / contract.stream_tail_file),
+    }
 
 
 def count_costs(ways: list[Way]) -> tuple[dict[str, roofline.GraphCost], dict[str, str]]:
@@ -118,8 +120,12 @@ def count_costs(ways: list[Way]) -> tuple[dict[str, roofline.GraphCost], dict[st
     return costs, errors
 
 
-def way_roofline(way: Way, report: dict[str, Any], costs: dict[str, roofline.GraphCost],
-                 peak: roofline.MachinePeak) -> dict[str, Any] | None:
+def way_roofline(
+    way: Way,
+    report: dict[str, Any],
+    costs: dict[str, roofline.GraphCost],
+    peak: roofline.MachinePeak,
+) -> dict[str, Any] | None:
     """The way on the roofline: its critical path (inference stage) and its whole frame."""
     files = graph_files(way)
     if any(p not in costs for p in files.values()):
@@ -127,16 +133,22 @@ def way_roofline(way: Way, report: dict[str, Any], costs: dict[str, roofline.Gra
     stages = report["stages"]
     if way.stream:
         head, tail = costs[files["head"]], costs[files["tail"]]
-        critical = roofline.roofline_point(head.flops, head.weight_bytes,
-                                           stages["infer"]["p50_ms"], peak, head.integer_flops)
+        critical = roofline.roofline_point(
+            head.flops, head.weight_bytes, stages["infer"]["p50_ms"], peak, head.integer_flops
+        )
         frame_ms = stages["infer"]["p50_ms"] + stages["after_send"]["p50_ms"]
-        whole = roofline.roofline_point(head.flops + tail.flops,
-                                        head.weight_bytes + tail.weight_bytes, frame_ms, peak,
-                                        head.integer_flops + tail.integer_flops)
+        whole = roofline.roofline_point(
+            head.flops + tail.flops,
+            head.weight_bytes + tail.weight_bytes,
+            frame_ms,
+            peak,
+            head.integer_flops + tail.integer_flops,
+        )
     else:
         g = costs[files["unrolled"]]
-        critical = roofline.roofline_point(g.flops, g.weight_bytes, stages["infer"]["p50_ms"],
-                                           peak, g.integer_flops)
+        critical = roofline.roofline_point(
+            g.flops, g.weight_bytes, stages["infer"]["p50_ms"], peak, g.integer_flops
+        )
         whole = critical
     return {"critical_path": critical.to_dict(), "per_frame": whole.to_dict()}
 
@@ -144,8 +156,14 @@ def way_roofline(way: Way, report: dict[str, Any], costs: dict[str, roofline.Gra
 # ----------------------------------------------------------------------------- profile, sweep
 
 
-def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int, out_dir: Path,
-                costs: dict[str, roofline.GraphCost]) -> dict[str, Any]:
+def profile_way(
+    way: Way,
+    config: BenchConfig,
+    frames: Frames,
+    threads: int,
+    out_dir: Path,
+    costs: dict[str, roofline.GraphCost],
+) -> dict[str, Any]:
     """One profiled free-running pass: the profile files, the costliest operators, the time
     per category of node and the FLOP rate of the Conv/Gemm nodes (FLOPs counted statically:
     the optimised graph's profile hides prepacked weights)."""
@@ -153,8 +171,14 @@ def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int, out
     tweaks = dataclasses.replace(config.tweaks, profile_prefix=str(out_dir) + os.sep)
     model = load_way(way, threads, config.opt_level, tweaks)
     n = min(PROFILE_FRAMES, len(frames.measure))
-    run_pass(model, sub_drive(frames.measure, 0, n), 0.0, config.log_images, None,
-             f"{PROG}-{os.getpid()}-profile-{way.name}")
+    run_pass(
+        model,
+        sub_drive(frames.measure, 0, n),
+        0.0,
+        config.log_images,
+        None,
+        f"{PROG}-{os.getpid()}-profile-{way.name}",
+    )
     result: dict[str, Any] = {}
     files = graph_files(way)
     for part, session in sessions_of(model).items():
@@ -166,11 +190,15 @@ def profile_way(way: Way, config: BenchConfig, frames: Frames, threads: int, out
             "runs": prof.runs,
             "node_us_per_run": sum(by_cat.values()),
             "time_by_category_us": by_cat,
-            "mac_gflops": (cost.mac_flops / (by_cat["mac"] * 1e-6) / 1e9
-                           if cost is not None and by_cat["mac"] > 0 else None),
+            "mac_gflops": (
+                cost.mac_flops / (by_cat["mac"] * 1e-6) / 1e9
+                if cost is not None and by_cat["mac"] > 0
+                else None
+            ),
             "by_op_type": [s.to_dict() for s in ort_profile.summarize(prof.nodes, prof.runs)[:12]],
-            "by_node": [s.to_dict()
-                        for s in ort_profile.summarize(prof.nodes, prof.runs, "name")[:12]],
+            "by_node": [
+                s.to_dict() for s in ort_profile.summarize(prof.nodes, prof.runs, "name")[:12]
+            ],
         }
     del model
     gc.collect()
@@ -189,8 +217,9 @@ SWEEP_VARIANTS: tuple[tuple[str, int | None, str | None, OrtTweaks], ...] = (
 )
 
 
-def sweep_way(way: Way, config: BenchConfig, frames: Frames, threads: int,
-              rate_hz: float) -> list[dict[str, Any]]:
+def sweep_way(
+    way: Way, config: BenchConfig, frames: Frames, threads: int, rate_hz: float
+) -> list[dict[str, Any]]:
     """The way under each of ``SWEEP_VARIANTS``: paced latency, CPU use, sustained rate."""
     rows = []
     for label, n_threads, level, tweaks in SWEEP_VARIANTS:
@@ -201,14 +230,19 @@ def sweep_way(way: Way, config: BenchConfig, frames: Frames, threads: int,
         paced = run_pass(model, frames.measure, rate_hz, config.log_images, None, channel)
         free = run_pass(model, frames.measure, 0.0, config.log_images, None, channel)
         stages, _, e2e = stage_stats(paced.summary, skip)
-        rows.append({
-            "variant": label, "threads": n_threads or threads,
-            "opt_level": level or config.opt_level, "tweaks": dataclasses.asdict(tweaks),
-            "infer": stages["infer"].to_dict(), "end_to_end": e2e.to_dict(),
-            "cpu_use_paced": paced.cpu_s / paced.wall_s if paced.wall_s else None,
-            "sustained_fps": free.summary.frames / free.wall_s if free.wall_s else None,
-            "dropped_paced": paced.summary.dropped,
-        })
+        rows.append(
+            {
+                "variant": label,
+                "threads": n_threads or threads,
+                "opt_level": level or config.opt_level,
+                "tweaks": dataclasses.asdict(tweaks),
+                "infer": stages["infer"].to_dict(),
+                "end_to_end": e2e.to_dict(),
+                "cpu_use_paced": paced.cpu_s / paced.wall_s if paced.wall_s else None,
+                "sustained_fps": free.summary.frames / free.wall_s if free.wall_s else None,
+                "dropped_paced": paced.summary.dropped,
+            }
+        )
         del model
         gc.collect()
     return rows
@@ -217,8 +251,9 @@ def sweep_way(way: Way, config: BenchConfig, frames: Frames, threads: int,
 # ----------------------------------------------------------------------------- the bench
 
 
-def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: None
-              ) -> dict[str, Any]:
+def run_bench(
+    config: BenchConfig, progress: Callable[[str], None] = lambda _m: None
+) -> dict[str, Any]:
     """Everything ``stlstm-bench`` measures, as the JSON-ready report.
 
     Raises BenchError, the runtime's typed errors (ContractError, ModelFileError, ...) and
@@ -237,8 +272,9 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
     contract = read_graph_file(config.model_path, GRAPH_UNROLLED).contract
     rate_hz = config.rate_hz if config.rate_hz is not None else contract.frame_rate_hz
     if config.checkpoint is not None:
-        bench_torch.check_checkpoint(config.checkpoint, contract.model, contract.preset,
-                                     contract.checkpoint_sha256)
+        bench_torch.check_checkpoint(
+            config.checkpoint, contract.model, contract.preset, contract.checkpoint_sha256
+        )
     ways, missing = plan_ways(config.model_path, config.int8_path)
     progress(f"counting FLOPs and weight bytes of {len(ways)} way(s)")
     costs, cost_errors = count_costs(ways)
@@ -248,17 +284,18 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
     progress(f"rendering {config.warmup_frames + config.frames} synthetic frames")
     drive, images = render_frames(config.warmup_frames + config.frames, config.seed)
     n0 = config.warmup_frames
-    frames = Frames(sub_drive(drive, 0, n0), sub_drive(drive, n0, n0 + config.frames),
-                    images[n0:])
+    frames = Frames(sub_drive(drive, 0, n0), sub_drive(drive, n0, n0 + config.frames), images[n0:])
     results: dict[str, dict[str, Any]] = {}
     outputs: dict[str, dict[int, float]] = {}
     samples: dict[str, np.ndarray] = {}
     with _workdir(config.mcap_dir) as workdir:
         for way in ways:
-            progress(f"{way.name}: {config.frames} frames paced at {rate_hz:g} Hz, "
-                     f"then free-running")
+            progress(
+                f"{way.name}: {config.frames} frames paced at {rate_hz:g} Hz, then free-running"
+            )
             results[way.name], outputs[way.name], samples[way.name] = bench_way(
-                way, config, frames, threads, rate_hz, workdir)
+                way, config, frames, threads, rate_hz, workdir
+            )
     results.update({name: {"available": False, "reason": why} for name, why in missing.items()})
     torch_samples = _torch(config, contract, frames, threads, results, outputs, progress)
     if torch_samples is not None:
@@ -270,10 +307,13 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
         ref = results[WAY_UNROLLED]["roofline"]
         if ref is not None:
             g = ref["critical_path"]
-            point = roofline.roofline_point(g["flops"], g["weight_bytes"],
-                                            results[WAY_TORCH]["stages"]["infer"]["p50_ms"], peak)
-            results[WAY_TORCH]["roofline"] = {"critical_path": point.to_dict(),
-                                              "per_frame": point.to_dict()}
+            point = roofline.roofline_point(
+                g["flops"], g["weight_bytes"], results[WAY_TORCH]["stages"]["infer"]["p50_ms"], peak
+            )
+            results[WAY_TORCH]["roofline"] = {
+                "critical_path": point.to_dict(),
+                "per_frame": point.to_dict(),
+            }
     report: dict[str, Any] = {
         "report_version": REPORT_VERSION,
         "command": "",
@@ -293,12 +333,15 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] = lambda _m: 
         for way in ways:
             progress(f"{way.name}: onnxruntime profile")
             report["ort_profile"][way.name] = profile_way(
-                way, config, frames, threads, Path(config.ort_profile_dir), costs)
+                way, config, frames, threads, Path(config.ort_profile_dir), costs
+            )
     if config.sweep:
         way = next((w for w in ways if w.name == WAY_STREAMING), ways[0])
         progress(f"{way.name}: session-option sweep ({len(SWEEP_VARIANTS)} variants)")
-        report["sweep"] = {"way": way.name, "rows": sweep_way(way, config, frames, threads,
-                                                                rate_hz)}
+        report["sweep"] = {
+            "way": way.name,
+            "rows": sweep_way(way, config, frames, threads, rate_hz),
+        }
     report["machine"]["loadavg_at_end"] = list(os.getloadavg())
     report["samples_for_plot"] = {k: v.tolist() for k, v in samples.items()}
     return report
@@ -314,13 +357,22 @@ def _workdir(keep: str | None) -> Iterator[Path]:
         yield Path(tmp)
 
 
-def _torch(config: BenchConfig, contract: ModelContract, frames: Frames, threads: int,
-           results: dict[str, dict[str, Any]], outputs: dict[str, dict[int, float]],
-           progress: Callable[[str], None]) -> np.ndarray | None:
+def _torch(
+    config: BenchConfig,
+    contract: ModelContract,
+    frames: Frames,
+    threads: int,
+    results: dict[str, dict[str, Any]],
+    outputs: dict[str, dict[int, float]],
+    progress: Callable[[str], None],
+) -> np.ndarray | None:
     """Fill ``results[WAY_TORCH]`` (run, or why not); returns its latency samples."""
     if config.checkpoint is None:
-        why = ("torch is not installed" if not bench_torch.torch_available()
-               else "no --checkpoint (the checkpoint the ONNX model was exported from)")
+        why = (
+            "torch is not installed"
+            if not bench_torch.torch_available()
+            else "no --checkpoint (the checkpoint the ONNX model was exported from)"
+        )
         results[WAY_TORCH] = {"available": False, "reason": why}
         return None
     progress(f"{WAY_TORCH}: {len(frames.images)} frames, inference only")
@@ -344,9 +396,11 @@ def _compare(results: dict[str, dict[str, Any]], outputs: dict[str, dict[int, fl
         infer = res["stages"]["infer"]
         res["vs_torch"] = {
             "infer_p50_speedup": ratio(torch_infer["p50_ms"], infer["p50_ms"])
-            if torch_infer else None,
+            if torch_infer
+            else None,
             "infer_p99_speedup": ratio(torch_infer["p99_ms"], infer["p99_ms"])
-            if torch_infer else None,
+            if torch_infer
+            else None,
         }
 
 
@@ -367,8 +421,14 @@ def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> 
             "no_drops_paced": res["paced"]["dropped"] == 0,
             "torch_speedup_ok": None if speedup is None else speedup >= TORCH_SPEEDUP_TARGET,
         }
-    return {"preset": preset, "p99_ms": p99_target, "sustained_fps": SUSTAINED_TARGET_FPS,
-            "torch_speedup": TORCH_SPEEDUP_TARGET, "paced_rate_hz": rate_hz, "ways": per_way}
+    return {
+        "preset": preset,
+        "p99_ms": p99_target,
+        "sustained_fps": SUSTAINED_TARGET_FPS,
+        "torch_speedup": TORCH_SPEEDUP_TARGET,
+        "paced_rate_hz": rate_hz,
+        "ways": per_way,
+    }
 
 
 def _config_dict(config: BenchConfig, rate_hz: float, threads: int) -> dict[str, Any]:
@@ -376,13 +436,18 @@ def _config_dict(config: BenchConfig, rate_hz: float, threads: int) -> dict[str,
 
 
 def _model_dict(path: str, contract: ModelContract) -> dict[str, Any]:
-    return {"path": path, "model": contract.model, "preset": contract.preset,
-            "input_hw": [contract.input_height_px, contract.input_width_px],
-            "clip_len": contract.clip_len, "frame_rate_hz": contract.frame_rate_hz,
-            "quantization": contract.quantization,
-            "checkpoint_sha256": contract.checkpoint_sha256,
-            "stream_head_file": contract.stream_head_file,
-            "stream_tail_file": contract.stream_tail_file}
+    return {
+        "path": path,
+        "model": contract.model,
+        "preset": contract.preset,
+        "input_hw": [contract.input_height_px, contract.input_width_px],
+        "clip_len": contract.clip_len,
+        "frame_rate_hz": contract.frame_rate_hz,
+        "quantization": contract.quantization,
+        "checkpoint_sha256": contract.checkpoint_sha256,
+        "stream_head_file": contract.stream_head_file,
+        "stream_tail_file": contract.stream_tail_file,
+    }
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -391,36 +456,77 @@ def _model_dict(path: str, contract: ModelContract) -> dict[str, Any]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
-    p.add_argument("--model", default=str(DEFAULT_MODEL_PATH),
-                   help=f"the unrolled ONNX model (default: {DEFAULT_MODEL_PATH})")
-    p.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
-                   help=f"measured frames per pass (default {DEFAULT_FRAMES})")
-    p.add_argument("--warmup", type=int, default=DEFAULT_WARMUP_FRAMES,
-                   help=f"warm-up frames per way (default {DEFAULT_WARMUP_FRAMES})")
-    p.add_argument("--cores", default=None,
-                   help="cores to pin to, e.g. 0,1 or 0-3 (default: the first two allowed)")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ",
-                   help="paced pass rate (default: the model's frame rate)")
-    p.add_argument("--checkpoint", help="the checkpoint the model was exported from: adds "
-                   "torch eager on the same weights")
-    p.add_argument("--int8", dest="int8_path",
-                   help="the INT8 model (default: MODEL.int8.onnx beside --model, if there)")
+    p.add_argument(
+        "--model",
+        default=str(DEFAULT_MODEL_PATH),
+        help=f"the unrolled ONNX model (default: {DEFAULT_MODEL_PATH})",
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=DEFAULT_FRAMES,
+        help=f"measured frames per pass (default {DEFAULT_FRAMES})",
+    )
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=DEFAULT_WARMUP_FRAMES,
+        help=f"warm-up frames per way (default {DEFAULT_WARMUP_FRAMES})",
+    )
+    p.add_argument(
+        "--cores",
+        default=None,
+        help="cores to pin to, e.g. 0,1 or 0-3 (default: the first two allowed)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="paced pass rate (default: the model's frame rate)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        help="the checkpoint the model was exported from: adds torch eager on the same weights",
+    )
+    p.add_argument(
+        "--int8",
+        dest="int8_path",
+        help="the INT8 model (default: MODEL.int8.onnx beside --model, if there)",
+    )
     p.add_argument("--seed", type=int, default=0, help="synthetic drive seed")
     p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all")
-    p.add_argument("--spinning", action="store_true",
-                   help="let onnxruntime's threads spin-wait (the runtime's default: off)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="onnxruntime / torch intra-op threads (default: one per core)")
+    p.add_argument(
+        "--spinning",
+        action="store_true",
+        help="let onnxruntime's threads spin-wait (the runtime's default: off)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="onnxruntime / torch intra-op threads (default: one per core)",
+    )
     p.add_argument("--no-arena", action="store_true", help="enable_cpu_mem_arena = False")
     p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
     p.add_argument("--mcap-dir", help="keep the passes' MCAP logs here")
-    p.add_argument("--ort-profile", dest="ort_profile_dir", metavar="DIR",
-                   help="write onnxruntime per-operator profiles here, print the costliest")
-    p.add_argument("--sweep", action="store_true",
-                   help="also try onnxruntime session options (threads, spinning, arena, "
-                   "optimisation level)")
-    p.add_argument("--measure-s", type=float, default=0.3,
-                   help="seconds per machine measurement (GEMM, GEMV, copy)")
+    p.add_argument(
+        "--ort-profile",
+        dest="ort_profile_dir",
+        metavar="DIR",
+        help="write onnxruntime per-operator profiles here, print the costliest",
+    )
+    p.add_argument(
+        "--sweep",
+        action="store_true",
+        help="also try onnxruntime session options (threads, spinning, arena, optimisation level)",
+    )
+    p.add_argument(
+        "--measure-s",
+        type=float,
+        default=0.3,
+        help="seconds per machine measurement (GEMM, GEMV, copy)",
+    )
     p.add_argument("--json", dest="json_path", metavar="OUT", help="write the report as JSON")
     p.add_argument("--plot", dest="plot_path", metavar="OUT", help="latency histogram PNG")
     return p
@@ -428,17 +534,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return BenchConfig(
-        model_path=args.model, frames=args.frames, warmup_frames=args.warmup,
+        model_path=args.model,
+        frames=args.frames,
+        warmup_frames=args.warmup,
         cores=None if args.cores is None else parse_cores(args.cores),
-        rate_hz=args.rate, checkpoint=args.checkpoint, int8_path=args.int8_path,
-        seed=args.seed, opt_level=args.opt_level,
+        rate_hz=args.rate,
+        checkpoint=args.checkpoint,
+        int8_path=args.int8_path,
+        seed=args.seed,
+        opt_level=args.opt_level,
         threads=args.threads,
-        tweaks=OrtTweaks(allow_spinning=True if args.spinning else None,
-                         mem_arena=False if args.no_arena else None),
-        log_images=not args.no_images, mcap_dir=args.mcap_dir,
-        ort_profile_dir=args.ort_profile_dir, sweep=args.sweep, measure_s=args.measure_s,
+        tweaks=OrtTweaks(
+            allow_spinning=True if args.spinning else None,
+            mem_arena=False if args.no_arena else None,
+        ),
+        log_images=not args.no_images,
+        mcap_dir=args.mcap_dir,
+        ort_profile_dir=args.ort_profile_dir,
+        sweep=args.sweep,
+        measure_s=args.measure_s,
         json_path=args.json_path,
-        plot_path=args.plot_path)
+        plot_path=args.plot_path,
+    )
 
 
 def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
@@ -448,8 +565,10 @@ def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
         args = parser.parse_args(argv)
         config = config_from_args(args)
         if not Path(config.model_path).is_file():
-            raise BenchError(f"--model {config.model_path}: no such file (export one with "
-                             f"stlstm-export, or pass --model)")
+            raise BenchError(
+                f"--model {config.model_path}: no such file (export one with "
+                f"stlstm-export, or pass --model)"
+            )
         report = run_bench(config, lambda m: print(f"{PROG}: {m}", file=sys.stderr))
     except StlstmError as exc:
         return exit_with(PROG, exc)

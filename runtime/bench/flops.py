@@ -13,29 +13,80 @@ from collections.abc import Sequence
 import numpy as np
 
 # Nodes priced as 2 * output elements * reduction length, and which input holds what.
-CONV_WEIGHT_INPUT = {"Conv": 1, "ConvInteger": 1, "QLinearConv": 3, "FusedConv": 1, "NhwcConv": 1,
-                      "NhwcFusedConv": 1}
-_MATMUL_A_INPUT = {"MatMul": 0, "MatMulInteger": 0, "QLinearMatMul": 0, "FusedMatMul": 0,
-                   "MatMulIntegerToFloat": 0, "DynamicQuantizeMatMul": 0, "MatMulNBits": 0,
-                   "Gemm": 0, "FusedGemm": 0, "QGemm": 0}
+CONV_WEIGHT_INPUT = {
+    "Conv": 1,
+    "ConvInteger": 1,
+    "QLinearConv": 3,
+    "FusedConv": 1,
+    "NhwcConv": 1,
+    "NhwcFusedConv": 1,
+}
+_MATMUL_A_INPUT = {
+    "MatMul": 0,
+    "MatMulInteger": 0,
+    "QLinearMatMul": 0,
+    "FusedMatMul": 0,
+    "MatMulIntegerToFloat": 0,
+    "DynamicQuantizeMatMul": 0,
+    "MatMulNBits": 0,
+    "Gemm": 0,
+    "FusedGemm": 0,
+    "QGemm": 0,
+}
 _ZERO_COST = {
-    "Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten", "Concat", "Split", "Slice",
-    "Gather", "Identity", "Cast", "Shape", "Constant", "ConstantOfShape", "Expand", "Tile",
-    "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear", "Dropout", "MemcpyToHost",
-    "MemcpyFromHost", "ReorderInput", "ReorderOutput", "Pad",
+    "Reshape",
+    "Transpose",
+    "Squeeze",
+    "Unsqueeze",
+    "Flatten",
+    "Concat",
+    "Split",
+    "Slice",
+    "Gather",
+    "Identity",
+    "Cast",
+    "Shape",
+    "Constant",
+    "ConstantOfShape",
+    "Expand",
+    "Tile",
+    "QuantizeLinear",
+    "DequantizeLinear",
+    "DynamicQuantizeLinear",
+    "Dropout",
+    "MemcpyToHost",
+    "MemcpyFromHost",
+    "ReorderInput",
+    "ReorderOutput",
+    "Pad",
 }
 # Nodes whose arithmetic runs on the integer units (priced at the INT8 GEMM rate).
-INTEGER_OPS = {"QLinearConv", "ConvInteger", "QGemm", "MatMulInteger", "MatMulIntegerToFloat",
-               "QLinearMatMul", "DynamicQuantizeMatMul", "QLinearAdd", "QLinearMul",
-               "QLinearSigmoid", "QLinearLeakyRelu", "QLinearConcat", "QLinearAveragePool",
-               "MatMulNBits"}  # accuracy_level 4: int8 arithmetic on 4-bit weights
+INTEGER_OPS = {
+    "QLinearConv",
+    "ConvInteger",
+    "QGemm",
+    "MatMulInteger",
+    "MatMulIntegerToFloat",
+    "QLinearMatMul",
+    "DynamicQuantizeMatMul",
+    "QLinearAdd",
+    "QLinearMul",
+    "QLinearSigmoid",
+    "QLinearLeakyRelu",
+    "QLinearConcat",
+    "QLinearAveragePool",
+    "MatMulNBits",
+}  # accuracy_level 4: int8 arithmetic on 4-bit weights
 
 Shape = Sequence[int]
 
 
-def node_flops(op_type: str, input_shapes: Sequence[Shape | None],
-               output_shapes: Sequence[Shape | None],
-               weight_shape: Shape | None = None) -> tuple[int, str]:
+def node_flops(
+    op_type: str,
+    input_shapes: Sequence[Shape | None],
+    output_shapes: Sequence[Shape | None],
+    weight_shape: Shape | None = None,
+) -> tuple[int, str]:
     """(FLOPs, category) of one node from its shapes; category "mac", "elementwise" or "none".
 
     Conv-like: 2 * |out| * prod(W.shape[1:]) (W is (M, C/group, k...); ``weight_shape`` when

@@ -13,8 +13,8 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from stlstm.runtime.bench.flops import node_flops
-from stlstm.runtime.core.errors import StlstmError
+from ..core.errors import StlstmError
+from .flops import node_flops
 
 _KERNEL_SUFFIX = "_kernel_time"
 
@@ -61,8 +61,18 @@ class OpSummary:
         return asdict(self)
 
 
-_DTYPE_BYTES = {"float": 4, "uint8": 1, "int8": 1, "int32": 4, "int64": 8, "float16": 2,
-                "double": 8, "bool": 1, "int16": 2, "uint16": 2}
+_DTYPE_BYTES = {
+    "float": 4,
+    "uint8": 1,
+    "int8": 1,
+    "int32": 4,
+    "int64": 8,
+    "float16": 2,
+    "double": 8,
+    "bool": 1,
+    "int16": 2,
+    "uint16": 2,
+}
 
 
 def _tensor_bytes(entries: object) -> int:
@@ -124,18 +134,20 @@ def parse_events(events: list) -> list[NodeEvent]:
         ins = _shapes(args.get("input_type_shape"))
         outs = _shapes(args.get("output_type_shape"))
         flops, category = node_flops(op, ins, outs)
-        nodes.append(NodeEvent(
-            name=name[: -len(_KERNEL_SUFFIX)],
-            op_type=op,
-            dur_us=int(ev.get("dur", 0)),
-            input_shapes=ins,
-            output_shapes=outs,
-            parameter_bytes=int(args.get("parameter_size", 0) or 0),
-            flops=flops,
-            category=category,
-            tensor_bytes=_tensor_bytes(args.get("input_type_shape"))
-            + _tensor_bytes(args.get("output_type_shape")),
-        ))
+        nodes.append(
+            NodeEvent(
+                name=name[: -len(_KERNEL_SUFFIX)],
+                op_type=op,
+                dur_us=int(ev.get("dur", 0)),
+                input_shapes=ins,
+                output_shapes=outs,
+                parameter_bytes=int(args.get("parameter_size", 0) or 0),
+                flops=flops,
+                category=category,
+                tensor_bytes=_tensor_bytes(args.get("input_type_shape"))
+                + _tensor_bytes(args.get("output_type_shape")),
+            )
+        )
     return nodes
 
 
@@ -158,17 +170,19 @@ def summarize(nodes: list[NodeEvent], runs: int, by: str = "op_type") -> list[Op
         dur = sum(e.dur_us for e in evs)
         known = all(e.flops_known for e in evs)
         flops = sum(e.flops for e in evs)
-        out.append(OpSummary(
-            name=key,
-            op_type=evs[0].op_type if by == "name" else key,
-            category=evs[0].category,
-            calls_per_run=len(evs) / runs,
-            mean_us_per_run=dur / runs,
-            share=dur / total_us,
-            flops_per_run=flops // runs if known else None,
-            gflops=(flops / (dur * 1e-6) / 1e9 if dur else 0.0) if known else None,
-            gb_s=sum(e.tensor_bytes for e in evs) / (dur * 1e-6) / 1e9 if dur else 0.0,
-        ))
+        out.append(
+            OpSummary(
+                name=key,
+                op_type=evs[0].op_type if by == "name" else key,
+                category=evs[0].category,
+                calls_per_run=len(evs) / runs,
+                mean_us_per_run=dur / runs,
+                share=dur / total_us,
+                flops_per_run=flops // runs if known else None,
+                gflops=(flops / (dur * 1e-6) / 1e9 if dur else 0.0) if known else None,
+                gb_s=sum(e.tensor_bytes for e in evs) / (dur * 1e-6) / 1e9 if dur else 0.0,
+            )
+        )
     return sorted(out, key=lambda s: -s.mean_us_per_run)
 
 

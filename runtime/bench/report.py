@@ -39,8 +39,10 @@ def write_plot(report: dict[str, Any], path: str | Path) -> dict[str, Any]:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        return {"path": None, "error": "matplotlib is not installed: no plot (pip install "
-                "matplotlib)"}
+        return {
+            "path": None,
+            "error": "matplotlib is not installed: no plot (pip install matplotlib)",
+        }
     samples = report.get("samples_for_plot", {})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -55,11 +57,14 @@ def write_plot(report: dict[str, Any], path: str | Path) -> dict[str, Any]:
         ax.set_xscale("log")
     target = report.get("targets", {}).get("p99_ms")
     if target:
-        ax.axvline(target, color="k", linestyle="--", linewidth=1,
-                   label=f"p99 target {target:g} ms")
+        ax.axvline(
+            target, color="k", linestyle="--", linewidth=1, label=f"p99 target {target:g} ms"
+        )
     m = report.get("model", {})
-    ax.set_title(f"stlstm-bench: {m.get('model')}/{m.get('preset')}, frame -> CAN latency, "
-                 f"paced at {report.get('config', {}).get('rate_hz', 0):g} Hz")
+    ax.set_title(
+        f"stlstm-bench: {m.get('model')}/{m.get('preset')}, frame -> CAN latency, "
+        f"paced at {report.get('config', {}).get('rate_hz', 0):g} Hz"
+    )
     ax.set_xlabel("latency (ms, log scale)")
     ax.set_ylabel("frames")
     ax.legend(fontsize=8)
@@ -97,34 +102,60 @@ def _header(report: dict[str, Any]) -> list[str]:
     peak = mach["peak"]
     one = _f(peak["gemm_gflops_1thread"], "{:.0f}")
     one_read = _f(peak["read_gb_s_1thread"], "{:.1f}")
-    lines = [(f"model: {m['model']}/{m['preset']} {m['input_hw'][0]}x{m['input_hw'][1]}, "
-              f"clip {m['clip_len']}, {m['path']}")]
-    lines.append(f"machine: {mach['cpu_model']}, cores {','.join(map(str, mach['cores_used']))} "
-                 f"of {mach['cpus_online']}, onnxruntime {mach['onnxruntime']}, torch "
-                 f"{mach['torch'] or '-'}, load average {mach['loadavg_1_5_15'][0]:.1f} at the "
-                 f"start, {mach.get('loadavg_at_end', [math.nan])[0]:.1f} at the end")
-    lines.append(f"roofline: fp32 GEMM {peak['gemm_gflops']:.0f} GFLOP/s (all threads "
-                 f"{peak['gemm_gflops_all']:.0f}, 1 thread {one}), INT8 GEMM "
-                 f"{peak['int8_gops']:.0f} GOP/s (onnxruntime MatMulInteger; all threads "
-                 f"{peak['int8_gops_all']:.0f}, 1 thread {peak['int8_gops_1thread']:.0f}), "
-                 f"read {peak['read_gb_s']:.1f} "
-                 f"GB/s (GEMV over {peak['read_bytes'] / 2**20:.0f} MiB; all threads "
-                 f"{peak['read_gb_s_all']:.1f}, 1 thread {one_read}), copy "
-                 f"{peak['copy_gb_s']:.1f} GB/s")
-    lines.append(f"frames: {cfg['frames']} per pass (+{cfg['warmup_frames']} warm-up), paced at "
-                 f"{cfg['rate_hz']:g} Hz, MCAP on{'' if cfg['log_images'] else ' (no images)'}")
+    lines = [
+        (
+            f"model: {m['model']}/{m['preset']} {m['input_hw'][0]}x{m['input_hw'][1]}, "
+            f"clip {m['clip_len']}, {m['path']}"
+        )
+    ]
+    lines.append(
+        f"machine: {mach['cpu_model']}, cores {','.join(map(str, mach['cores_used']))} "
+        f"of {mach['cpus_online']}, onnxruntime {mach['onnxruntime']}, torch "
+        f"{mach['torch'] or '-'}, load average {mach['loadavg_1_5_15'][0]:.1f} at the "
+        f"start, {mach.get('loadavg_at_end', [math.nan])[0]:.1f} at the end"
+    )
+    lines.append(
+        f"roofline: fp32 GEMM {peak['gemm_gflops']:.0f} GFLOP/s (all threads "
+        f"{peak['gemm_gflops_all']:.0f}, 1 thread {one}), INT8 GEMM "
+        f"{peak['int8_gops']:.0f} GOP/s (onnxruntime MatMulInteger; all threads "
+        f"{peak['int8_gops_all']:.0f}, 1 thread {peak['int8_gops_1thread']:.0f}), "
+        f"read {peak['read_gb_s']:.1f} "
+        f"GB/s (GEMV over {peak['read_bytes'] / 2**20:.0f} MiB; all threads "
+        f"{peak['read_gb_s_all']:.1f}, 1 thread {one_read}), copy "
+        f"{peak['copy_gb_s']:.1f} GB/s"
+    )
+    lines.append(
+        f"frames: {cfg['frames']} per pass (+{cfg['warmup_frames']} warm-up), paced at "
+        f"{cfg['rate_hz']:g} Hz, MCAP on{'' if cfg['log_images'] else ' (no images)'}"
+    )
     for path, g in report["graphs"].items():
-        lines.append(f"graph: {Path(path).name}: {g['flops'] / 1e6:.1f} MFLOP "
-                     f"({g['mac_flops'] / max(g['flops'], 1):.0%} in Conv/Gemm, "
-                     f"{g['integer_flops'] / max(g['flops'], 1):.0%} on the integer units), "
-                     f"weights {g['weight_bytes'] / 2**20:.2f} MiB")
+        lines.append(
+            f"graph: {Path(path).name}: {g['flops'] / 1e6:.1f} MFLOP "
+            f"({g['mac_flops'] / max(g['flops'], 1):.0%} in Conv/Gemm, "
+            f"{g['integer_flops'] / max(g['flops'], 1):.0%} on the integer units), "
+            f"weights {g['weight_bytes'] / 2**20:.2f} MiB"
+        )
     for path, err in report.get("graph_errors", {}).items():
         lines.append(f"graph: {Path(path).name}: not counted ({err})")
     return lines
 
 
-_COLUMNS = ("way", "inf p50", "inf p99", "e2e p50", "p90", "p99", "max", "mean", "fps",
-            "max Hz", "CPU", "RSS MB", "x torch", "roofline")
+_COLUMNS = (
+    "way",
+    "inf p50",
+    "inf p99",
+    "e2e p50",
+    "p90",
+    "p99",
+    "max",
+    "mean",
+    "fps",
+    "max Hz",
+    "CPU",
+    "RSS MB",
+    "x torch",
+    "roofline",
+)
 
 
 def _table(report: dict[str, Any]) -> str:
@@ -136,31 +167,46 @@ def _table(report: dict[str, Any]) -> str:
         inf = w["stages"]["infer"]
         e2e = w.get("end_to_end")
         roof = (w.get("roofline") or {}).get("critical_path")
-        e2e_cols = ([_f(e2e[k]) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms")]
-                    if e2e else ["-"] * 5)
-        rows.append([
-            name, _f(inf["p50_ms"]), _f(inf["p99_ms"]), *e2e_cols,
-            _f(w.get("sustained_fps"), "{:.0f}"),
-            _f((w.get("max_rate_hz") or {}).get("p99"), "{:.0f}"),
-            _f((w.get("paced") or {}).get("cpu_use"), "{:.2f}"),
-            _f(w.get("peak_rss_mb"), "{:.0f}"),
-            _f((w.get("vs_torch") or {}).get("infer_p50_speedup"), "{:.1f}x"),
-            _f(roof["fraction_of_roofline"], "{:.0%}") + f" {roof['bound_by'][:3]}"
-            if roof else "-",
-        ])
-    widths = [max(len(r[i]) for r in rows if len(r) > 2 and i < len(r))
-              for i in range(len(_COLUMNS))]
+        e2e_cols = (
+            [_f(e2e[k]) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms")]
+            if e2e
+            else ["-"] * 5
+        )
+        rows.append(
+            [
+                name,
+                _f(inf["p50_ms"]),
+                _f(inf["p99_ms"]),
+                *e2e_cols,
+                _f(w.get("sustained_fps"), "{:.0f}"),
+                _f((w.get("max_rate_hz") or {}).get("p99"), "{:.0f}"),
+                _f((w.get("paced") or {}).get("cpu_use"), "{:.2f}"),
+                _f(w.get("peak_rss_mb"), "{:.0f}"),
+                _f((w.get("vs_torch") or {}).get("infer_p50_speedup"), "{:.1f}x"),
+                _f(roof["fraction_of_roofline"], "{:.0%}") + f" {roof['bound_by'][:3]}"
+                if roof
+                else "-",
+            ]
+        )
+    widths = [
+        max(len(r[i]) for r in rows if len(r) > 2 and i < len(r)) for i in range(len(_COLUMNS))
+    ]
     out = []
     for r in rows:
         if len(r) == 2:
             out.append(f"{r[0]:<{widths[0]}}  {r[1]}")
         else:
-            out.append("  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i])
-                                 for i, c in enumerate(r)))
-    out.append("(ms; inf = inference stage, e2e = frame handed over by the source -> CAN "
-               "command sent, paced; fps = free-running with MCAP; max Hz = 1/p99 of the "
-               "loop's busy time per frame; CPU = cores busy, paced; x torch = torch eager "
-               "inference p50 / this p50; roofline = bound / inference p50, com|mem-bound)")
+            out.append(
+                "  ".join(
+                    c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(r)
+                )
+            )
+    out.append(
+        "(ms; inf = inference stage, e2e = frame handed over by the source -> CAN "
+        "command sent, paced; fps = free-running with MCAP; max Hz = 1/p99 of the "
+        "loop's busy time per frame; CPU = cores busy, paced; x torch = torch eager "
+        "inference p50 / this p50; roofline = bound / inference p50, com|mem-bound)"
+    )
     return "\n".join(out)
 
 
@@ -170,17 +216,21 @@ def _targets(report: dict[str, Any]) -> list[str]:
     for name, w in t["ways"].items():
         parts = []
         if t["p99_ms"] is not None:
-            parts.append(f"p99 {w['p99_ms']:.2f} ms {'<=' if w['p99_ok'] else '>'} "
-                         f"{t['p99_ms']:g} ms")
+            parts.append(
+                f"p99 {w['p99_ms']:.2f} ms {'<=' if w['p99_ok'] else '>'} {t['p99_ms']:g} ms"
+            )
         fps = report["ways"][name].get("sustained_fps") or 0.0
-        parts.append(f"{fps:.0f} fps {'>=' if w['sustained_fps_ok'] else '<'} "
-                     f"{t['sustained_fps']:g}")
+        parts.append(
+            f"{fps:.0f} fps {'>=' if w['sustained_fps_ok'] else '<'} {t['sustained_fps']:g}"
+        )
         dropped = report["ways"][name]["paced"]["dropped"]
         parts.append(f"{dropped} dropped at {t['paced_rate_hz']:g} Hz")
         if w.get("torch_speedup_ok") is not None:
             speedup = report["ways"][name]["vs_torch"]["infer_p50_speedup"]
-            parts.append(f"x{speedup:.1f} torch {'>=' if w['torch_speedup_ok'] else '<'} "
-                         f"x{t['torch_speedup']:g}")
+            parts.append(
+                f"x{speedup:.1f} torch {'>=' if w['torch_speedup_ok'] else '<'} "
+                f"x{t['torch_speedup']:g}"
+            )
         steal = report["ways"][name]["paced"].get("host_steal")
         if steal is not None:  # time the hypervisor gave to other machines, in every figure
             parts.append(f"host steal {steal:.1%} during the paced pass")
@@ -192,23 +242,32 @@ def _profile(report: dict[str, Any]) -> list[str]:
     prof = report.get("ort_profile")
     if not prof:
         return []
-    head = ("costliest operators (onnxruntime profile, mean per run; Conv/Gemm: FLOP rate, "
-            "others: tensor bytes read + written per second):")
+    head = (
+        "costliest operators (onnxruntime profile, mean per run; Conv/Gemm: FLOP rate, "
+        "others: tensor bytes read + written per second):"
+    )
     lines = ["", head]
     for way, parts in prof.items():
         for part, p in parts.items():
-            top = ", ".join(f"{s['name']} x{s['calls_per_run']:.0f} "
-                            f"{s['mean_us_per_run'] / 1e3:.2f} ms ({s['share']:.0%}, "
-                            + (f"{s['gflops']:.0f} GFLOP/s" if s["category"] == "mac"
-                               and s["gflops"] is not None else f"{s['gb_s']:.0f} GB/s")
-                            + ")"
-                            for s in p["by_op_type"][:6])
+            top = ", ".join(
+                f"{s['name']} x{s['calls_per_run']:.0f} "
+                f"{s['mean_us_per_run'] / 1e3:.2f} ms ({s['share']:.0%}, "
+                + (
+                    f"{s['gflops']:.0f} GFLOP/s"
+                    if s["category"] == "mac" and s["gflops"] is not None
+                    else f"{s['gb_s']:.0f} GB/s"
+                )
+                + ")"
+                for s in p["by_op_type"][:6]
+            )
             cat = p["time_by_category_us"]
             total = max(p["node_us_per_run"], 1e-9)
-            lines.append(f"  {way} {part}: {total / 1e3:.2f} ms in nodes: Conv/Gemm "
-                         f"{cat['mac'] / total:.0%} (at {_f(p['mac_gflops'], '{:.0f}')} GFLOP/s), "
-                         f"elementwise {cat['elementwise'] / total:.0%}, data movement "
-                         f"{cat['none'] / total:.0%}")
+            lines.append(
+                f"  {way} {part}: {total / 1e3:.2f} ms in nodes: Conv/Gemm "
+                f"{cat['mac'] / total:.0%} (at {_f(p['mac_gflops'], '{:.0f}')} GFLOP/s), "
+                f"elementwise {cat['elementwise'] / total:.0%}, data movement "
+                f"{cat['none'] / total:.0%}"
+            )
             lines.append(f"    top: {top}")
             lines.append(f"    profile: {p['file']}")
     return lines
@@ -220,7 +279,9 @@ def _sweep(report: dict[str, Any]) -> list[str]:
         return []
     lines = ["", f"session options ({sweep['way']}; inference and frame -> CAN, paced):"]
     for r in sweep["rows"]:
-        lines.append(f"  {r['variant']:<24} inf p50 {r['infer']['p50_ms']:.2f} p99 "
-                     f"{r['infer']['p99_ms']:.2f}  e2e p99 {r['end_to_end']['p99_ms']:.2f} ms"
-                     f"  CPU {_f(r['cpu_use_paced'])}  {_f(r['sustained_fps'], '{:.0f}')} fps")
+        lines.append(
+            f"  {r['variant']:<24} inf p50 {r['infer']['p50_ms']:.2f} p99 "
+            f"{r['infer']['p99_ms']:.2f}  e2e p99 {r['end_to_end']['p99_ms']:.2f} ms"
+            f"  CPU {_f(r['cpu_use_paced'])}  {_f(r['sustained_fps'], '{:.0f}')} fps"
+        )
     return lines

@@ -26,11 +26,25 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.bench.flops import CONV_WEIGHT_INPUT, INTEGER_OPS, Shape, node_flops
-from stlstm.runtime.core.errors import StlstmError
+from ..core.errors import StlstmError
+from .flops import CONV_WEIGHT_INPUT, INTEGER_OPS, Shape, node_flops
 
-_ONNX_DTYPE_BYTES = {1: 4, 2: 1, 3: 1, 4: 2, 5: 2, 6: 4, 7: 8, 9: 1, 10: 2, 11: 8, 12: 4, 13: 8,
-                     16: 2}
+_ONNX_DTYPE_BYTES = {
+    1: 4,
+    2: 1,
+    3: 1,
+    4: 2,
+    5: 2,
+    6: 4,
+    7: 8,
+    9: 1,
+    10: 2,
+    11: 8,
+    12: 4,
+    13: 8,
+    16: 2,
+}
+
 
 class ModelCostError(StlstmError, RuntimeError):
     """The graph's cost cannot be counted (``onnx`` missing, unreadable file, unknown shapes)."""
@@ -65,14 +79,15 @@ def graph_cost(path: str | Path) -> GraphCost:
     """
     import tempfile
 
-    from stlstm.runtime.bench import ort_profile
-    from stlstm.runtime.core.config import SessionConfig
-    from stlstm.runtime.session import ORT_ERRORS, build_session, zero_feeds
+    from ..core.config import SessionConfig
+    from ..session import ORT_ERRORS, build_session, zero_feeds
+    from . import ort_profile
 
     path = Path(path)
     with tempfile.TemporaryDirectory(prefix="stlstm-cost-") as tmp:
-        config = SessionConfig(intra_op_threads=1, graph_optimization="disable",
-                               profile_prefix=str(Path(tmp) / "cost"))
+        config = SessionConfig(
+            intra_op_threads=1, graph_optimization="disable", profile_prefix=str(Path(tmp) / "cost")
+        )
         try:
             sess = build_session(path, config)
             sess.run(None, zero_feeds(sess))
@@ -95,8 +110,17 @@ def graph_cost(path: str | Path) -> GraphCost:
     except ModelCostError:
         weight_bytes = sum(n.parameter_bytes for n in nodes)
         weight_count = -1  # unknown without onnx
-    return GraphCost(str(path), flops, mac, elem, integer, weight_bytes, weight_count, len(nodes),
-                     dict(sorted(by_op.items(), key=lambda kv: -kv[1])))
+    return GraphCost(
+        str(path),
+        flops,
+        mac,
+        elem,
+        integer,
+        weight_bytes,
+        weight_count,
+        len(nodes),
+        dict(sorted(by_op.items(), key=lambda kv: -kv[1])),
+    )
 
 
 def conv_weight_shapes(path: str | Path) -> dict[str, Shape]:
@@ -110,7 +134,7 @@ def conv_weight_shapes(path: str | Path) -> dict[str, Shape]:
         return {}
     try:
         model = onnx.load(str(path), load_external_data=False)
-    except Exception:  # noqa: BLE001 - onnx raises several unrelated types
+    except Exception:
         return {}
     dims = {t.name: tuple(int(d) for d in t.dims) for t in model.graph.initializer}
     out: dict[str, Shape] = {}
@@ -129,7 +153,7 @@ def initializer_size(path: str | Path) -> tuple[int, int]:
         raise ModelCostError("counting weight bytes exactly needs the 'onnx' package") from None
     try:
         model = onnx.load(str(path), load_external_data=False)
-    except Exception as e:  # noqa: BLE001 - onnx raises several unrelated types
+    except Exception as e:
         raise ModelCostError(f"{path}: cannot read ONNX ({e})") from None
     n_bytes = n_elems = 0
     tensors = list(model.graph.initializer)
@@ -218,13 +242,14 @@ def measure_int8_gemm_gops(threads: int, n: int = 1024, min_time_s: float = 0.3)
     """Best INT8 GEMM rate (GOP/s, 2 ops per multiply-add) of onnxruntime's ``MatMulInteger``
     on an n x n x n product, u8 activations x s8 constant weights (what QLinearConv and QGemm
     run on: AVX512-VNNI / AMX where the CPU has them), ``threads`` intra-op threads."""
-    from stlstm.runtime.core.config import SessionConfig
-    from stlstm.runtime.session import build_session
+    from ..core.config import SessionConfig
+    from ..session import build_session
 
     rng = np.random.default_rng(0)
     b = rng.integers(-127, 128, (n, n), dtype=np.int8)
-    session = build_session(int8_gemm_model(b), SessionConfig(intra_op_threads=threads),
-                            source="INT8 GEMM probe")
+    session = build_session(
+        int8_gemm_model(b), SessionConfig(intra_op_threads=threads), source="INT8 GEMM probe"
+    )
     feeds = {"a": rng.integers(0, 256, (n, n), dtype=np.uint8)}
     return 2.0 * n**3 / _best_time_s(lambda: session.run(None, feeds), min_time_s) / 1e9
 
@@ -242,12 +267,20 @@ def int8_gemm_model(b: np.ndarray) -> bytes:
         tensor_type = _pb_int(1, elem_type) + dims(*shape)
         return _pb(1, name.encode()) + _pb(2, _pb(1, tensor_type))
 
-    init = (b"".join(_pb_int(1, d) for d in b.shape) + _pb_int(2, 3)  # INT8
-            + _pb(8, b"B") + _pb(9, np.ascontiguousarray(b).tobytes()))
+    init = (
+        b"".join(_pb_int(1, d) for d in b.shape)
+        + _pb_int(2, 3)  # INT8
+        + _pb(8, b"B")
+        + _pb(9, np.ascontiguousarray(b).tobytes())
+    )
     node = _pb(1, b"a") + _pb(1, b"B") + _pb(2, b"y") + _pb(4, b"MatMulInteger")
-    graph = (_pb(1, node) + _pb(2, b"int8_gemm") + _pb(5, init)
-             + _pb(11, value_info("a", 2, (n, b.shape[0])))  # UINT8
-             + _pb(12, value_info("y", 6, (n, b.shape[1]))))  # INT32
+    graph = (
+        _pb(1, node)
+        + _pb(2, b"int8_gemm")
+        + _pb(5, init)
+        + _pb(11, value_info("a", 2, (n, b.shape[0])))  # UINT8
+        + _pb(12, value_info("y", 6, (n, b.shape[1])))
+    )  # INT32
     return _pb_int(1, 8) + _pb(8, _pb(1, b"") + _pb_int(2, 17)) + _pb(7, graph)
 
 
@@ -270,8 +303,9 @@ def _pb_int(field_no: int, v: int) -> bytes:
     return _varint(field_no << 3) + _varint(v)
 
 
-def measure_machine(threads: int, read_bytes: int = 256 << 20, gemm_n: int = 1024,
-                    min_time_s: float = 0.3) -> MachinePeak:
+def measure_machine(
+    threads: int, read_bytes: int = 256 << 20, gemm_n: int = 1024, min_time_s: float = 0.3
+) -> MachinePeak:
     """GEMM rate and bandwidths (see ``MachinePeak``). ``read_bytes``: the GEMV working set (the
     bench passes the model's weight size, clamped to [4 MiB, 1 GiB], so the bound reflects where
     its weights live). ``threads``: the cores the process is pinned to (numpy's BLAS uses them).
@@ -334,13 +368,15 @@ class RooflinePoint:
         return asdict(self)
 
 
-def roofline_point(flops: int, weight_bytes: int, latency_ms: float, peak: MachinePeak,
-                   integer_flops: int = 0) -> RooflinePoint:
+def roofline_point(
+    flops: int, weight_bytes: int, latency_ms: float, peak: MachinePeak, integer_flops: int = 0
+) -> RooflinePoint:
     """Place a measured latency (ms per call) for a graph of ``flops`` (``integer_flops`` of
     them on the integer units, the rest at the fp32 GEMM rate) and ``weight_bytes``."""
     integer_flops = min(integer_flops, flops)
-    compute_ms = ((flops - integer_flops) / (peak.gemm_gflops * 1e9)
-                  + integer_flops / (peak.int8_gops * 1e9)) * 1e3
+    compute_ms = (
+        (flops - integer_flops) / (peak.gemm_gflops * 1e9) + integer_flops / (peak.int8_gops * 1e9)
+    ) * 1e3
     memory_ms = weight_bytes / (peak.read_gb_s * 1e9) * 1e3
     bound_ms = max(compute_ms, memory_ms)
     latency_ms = max(latency_ms, 1e-9)

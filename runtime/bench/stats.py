@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from stlstm.runtime.core.errors import StlstmError
+from ..core.errors import StlstmError
 
 PERCENTILES = (50.0, 90.0, 99.0)
 
@@ -42,8 +42,9 @@ class LatencyStats:
 
 def summarize_ms(samples_ms: Iterable[float], name: str = "samples") -> LatencyStats:
     """Summarise latencies in ms; raises StatsError naming ``name`` if empty or not finite."""
-    a = np.asarray(list(samples_ms) if not isinstance(samples_ms, np.ndarray) else samples_ms,
-                   dtype=np.float64).ravel()
+    a = np.asarray(
+        list(samples_ms) if not isinstance(samples_ms, np.ndarray) else samples_ms, dtype=np.float64
+    ).ravel()
     if a.size == 0:
         raise StatsError(f"{name}: no samples to summarise")
     if not np.all(np.isfinite(a)):
@@ -63,8 +64,9 @@ def summarize_ms(samples_ms: Iterable[float], name: str = "samples") -> LatencyS
 
 def summarize_ns(samples_ns: Iterable[int], name: str = "samples") -> LatencyStats:
     """Same as ``summarize_ms`` for integer nanosecond durations."""
-    a = np.asarray(list(samples_ns) if not isinstance(samples_ns, np.ndarray) else samples_ns,
-                   dtype=np.float64)
+    a = np.asarray(
+        list(samples_ns) if not isinstance(samples_ns, np.ndarray) else samples_ns, dtype=np.float64
+    )
     return summarize_ms(a / 1e6, name)
 
 

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stlstm.runtime.core.errors import StlstmError
+from ..core.errors import StlstmError
 
 if TYPE_CHECKING:  # torch is imported lazily, where a checkpoint is timed
     from torch import nn
@@ -47,8 +47,9 @@ def torch_available() -> bool:
     return importlib.util.find_spec("torch") is not None
 
 
-def check_checkpoint(checkpoint: str | Path, model: str, preset: str,
-                     expected_sha256: str = "") -> str:
+def check_checkpoint(
+    checkpoint: str | Path, model: str, preset: str, expected_sha256: str = ""
+) -> str:
     """Check, before any timing, that ``checkpoint`` is the model's; returns its sha256.
 
     With the contract's hash the file's hash decides; without it, the checkpoint's header must
@@ -56,7 +57,7 @@ def check_checkpoint(checkpoint: str | Path, model: str, preset: str,
     """
     if not torch_available():
         raise TorchBenchError("torch is not installed (pip install 'stlstm[train]')")
-    from stlstm.models.checkpoint import CheckpointError, file_sha256, read_checkpoint
+    from ...models.checkpoint import CheckpointError, file_sha256, read_checkpoint
 
     path = Path(checkpoint)
     if not path.is_file():
@@ -66,20 +67,23 @@ def check_checkpoint(checkpoint: str | Path, model: str, preset: str,
         if digest != expected_sha256:
             raise TorchBenchError(
                 f"{path}: sha256 {digest[:12]}... but the ONNX model was exported from "
-                f"checkpoint {expected_sha256[:12]}...: not the same weights")
+                f"checkpoint {expected_sha256[:12]}...: not the same weights"
+            )
         return digest
     try:
         meta, _ = read_checkpoint(path)
     except CheckpointError as e:
         raise TorchBenchError(str(e)) from None
     if (meta.model, meta.preset) != (model, preset):
-        raise TorchBenchError(f"{path}: a {meta.model}/{meta.preset} checkpoint, but the model is "
-                              f"{model}/{preset}")
+        raise TorchBenchError(
+            f"{path}: a {meta.model}/{meta.preset} checkpoint, but the model is {model}/{preset}"
+        )
     return digest
 
 
-def load_eager_model(checkpoint: str | Path, model: str, preset: str,
-                     expected_sha256: str = "") -> tuple[nn.Module, str]:
+def load_eager_model(
+    checkpoint: str | Path, model: str, preset: str, expected_sha256: str = ""
+) -> tuple[nn.Module, str]:
     """The checkpoint's torch model in eval mode, and its sha256.
 
     ``model``/``preset`` are the ONNX contract's; ``expected_sha256`` (the contract's
@@ -87,7 +91,7 @@ def load_eager_model(checkpoint: str | Path, model: str, preset: str,
     """
     if not torch_available():
         raise TorchBenchError("torch is not installed (pip install 'stlstm[train]')")
-    from stlstm.models.checkpoint import CheckpointError, file_sha256, load_checkpoint
+    from ...models.checkpoint import CheckpointError, file_sha256, load_checkpoint
 
     try:
         net, _meta, _payload = load_checkpoint(checkpoint, model=model, preset=preset)
@@ -102,8 +106,15 @@ def load_eager_model(checkpoint: str | Path, model: str, preset: str,
     return net.eval(), digest
 
 
-def time_eager(checkpoint: str | Path, model: str, preset: str, clips: Iterable[np.ndarray],
-               threads: int, warmup: int = 2, expected_sha256: str = "") -> TorchTiming:
+def time_eager(
+    checkpoint: str | Path,
+    model: str,
+    preset: str,
+    clips: Iterable[np.ndarray],
+    threads: int,
+    warmup: int = 2,
+    expected_sha256: str = "",
+) -> TorchTiming:
     """Time the eager model on each (1, T, H, W, 3) uint8 clip, one call per clip.
 
     ``threads``: torch intra-op threads (the bench passes its core count). The first ``warmup``
@@ -127,5 +138,6 @@ def time_eager(checkpoint: str | Path, model: str, preset: str, clips: Iterable[
             y = net(x)
             latencies.append((time.perf_counter_ns() - t0) / 1e6)
             outputs.append(float(y.reshape(-1)[0]))
-    return TorchTiming(latencies, outputs, torch.get_num_threads(), torch.__version__,
-                       str(checkpoint), digest)
+    return TorchTiming(
+        latencies, outputs, torch.get_num_threads(), torch.__version__, str(checkpoint), digest
+    )

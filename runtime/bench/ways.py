@@ -25,34 +25,40 @@ from typing import Any
 import can
 import numpy as np
 
-from stlstm.runtime.bench import torch_eager as bench_torch
-from stlstm.runtime.bench.stats import LatencyStats, summarize_ms, summarize_ns
-from stlstm.runtime.can_tx import CanSender, SteeringDbc
-from stlstm.runtime.core.config import (
+from ..can_tx import CanSender, SteeringDbc
+from ..core.config import (
     DEFAULT_DBC_PATH,
     CanConfig,
     LogConfig,
     LoopConfig,
     SessionConfig,
 )
-from stlstm.runtime.core.contract import GRAPH_UNROLLED, ModelContract
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.core.preprocess import FrameGeometry
-from stlstm.runtime.data.base import Drive
-from stlstm.runtime.data.synthetic import SyntheticDrive
-from stlstm.runtime.log.reader import read_log
-from stlstm.runtime.log.writer import TOPIC_MODEL_OUTPUT, McapLogger
-from stlstm.runtime.loop import RunSummary, run_loop
-from stlstm.runtime.model_file import LoadedModel, load_model, read_graph_file
-from stlstm.runtime.sources.files import DriveSource
-from stlstm.runtime.window import FrameWindow
+from ..core.contract import GRAPH_UNROLLED, ModelContract
+from ..core.errors import StlstmError
+from ..core.preprocess import FrameGeometry
+from ..data.base import Drive
+from ..data.synthetic import SyntheticDrive
+from ..log.reader import read_log
+from ..log.writer import TOPIC_MODEL_OUTPUT, McapLogger
+from ..loop import RunSummary, run_loop
+from ..model_file import LoadedModel, load_model, read_graph_file
+from ..sources.files import DriveSource
+from ..window import FrameWindow
+from . import torch_eager as bench_torch
+from .stats import LatencyStats, summarize_ms, summarize_ns
 
 PROG = "stlstm-bench"
 DEFAULT_FRAMES = 200
 DEFAULT_WARMUP_FRAMES = 10
 STAGES = ("preprocess", "infer", "envelope", "can", "after_send", "log")
-_STAGE_FIELDS = {"preprocess": "preprocess_ns", "infer": "infer_ns", "envelope": "envelope_ns",
-                 "can": "can_ns", "after_send": "post_ns", "log": "log_ns"}
+_STAGE_FIELDS = {
+    "preprocess": "preprocess_ns",
+    "infer": "infer_ns",
+    "envelope": "envelope_ns",
+    "can": "can_ns",
+    "after_send": "post_ns",
+    "log": "log_ns",
+}
 
 WAY_UNROLLED = "ort_unrolled"
 WAY_STREAMING = "ort_streaming"
@@ -116,8 +122,10 @@ def pin_cores(cores: tuple[int, ...] | None) -> tuple[int, ...]:
     chosen = tuple(allowed[:2]) if cores is None else tuple(cores)
     bad = [c for c in chosen if c not in allowed]
     if not chosen or bad:
-        raise BenchError(f"--cores: {','.join(map(str, bad)) or '(none)'} not usable; this "
-                         f"process may use cores {','.join(map(str, allowed))}")
+        raise BenchError(
+            f"--cores: {','.join(map(str, bad)) or '(none)'} not usable; this "
+            f"process may use cores {','.join(map(str, allowed))}"
+        )
     set_affinity(chosen)
     return chosen
 
@@ -139,7 +147,7 @@ def _thread_ids() -> list[int]:
 
 
 def parse_cores(text: str) -> tuple[int, ...]:
-    """"0,1" or "0-3" or "2" -> core numbers; raises BenchError."""
+    """ "0,1" or "0-3" or "2" -> core numbers; raises BenchError."""
     cores: list[int] = []
     try:
         for part in text.split(","):
@@ -187,8 +195,9 @@ def render_frames(n_frames: int, seed: int) -> tuple[Drive, list[np.ndarray]]:
     synth = SyntheticDrive(n_frames=n_frames, seed=seed)
     frames = [synth.read_frame(i) for i in range(n_frames)]
     drive = synth.as_drive()
-    return dataclasses.replace(drive, read_frame=frames.__getitem__,
-                               source=f"{drive.source} (in memory)"), frames
+    return dataclasses.replace(
+        drive, read_frame=frames.__getitem__, source=f"{drive.source} (in memory)"
+    ), frames
 
 
 def sub_drive(drive: Drive, start: int, stop: int) -> Drive:
@@ -200,8 +209,11 @@ def sub_drive(drive: Drive, start: int, stop: int) -> Drive:
         return read(start + i)
 
     return dataclasses.replace(
-        drive, timestamps_ns=ts - ts[0], steering_deg=drive.steering_deg[start:stop],
-        read_frame=read_frame)
+        drive,
+        timestamps_ns=ts - ts[0],
+        steering_deg=drive.steering_deg[start:stop],
+        read_frame=read_frame,
+    )
 
 
 # ----------------------------------------------------------------------------- ways
@@ -228,21 +240,27 @@ def plan_ways(model_path: str, int8_path: str | None) -> tuple[list[Way], dict[s
     int8 = int8_path or _int8_sibling(model_path)
     if int8 is None:
         missing[WAY_INT8_UNROLLED] = missing[WAY_INT8_STREAMING] = (
-            "no INT8 model (export with --int8, or pass --int8 PATH)")
+            "no INT8 model (export with --int8, or pass --int8 PATH)"
+        )
         return ways, missing
     c8 = read_graph_file(int8, GRAPH_UNROLLED).contract
     if (c8.model, c8.preset) != (main.model, main.preset):
-        raise BenchError(f"--int8 {int8}: a {c8.model}/{c8.preset} model, but --model is "
-                         f"{main.model}/{main.preset}")
+        raise BenchError(
+            f"--int8 {int8}: a {c8.model}/{c8.preset} model, but --model is "
+            f"{main.model}/{main.preset}"
+        )
     if c8.quantization == "fp32":  # the contract's unquantized value (export/metadata.py)
-        raise BenchError(f"--int8 {int8}: not quantized (its contract says quantization "
-                         f"{c8.quantization!r})")
+        raise BenchError(
+            f"--int8 {int8}: not quantized (its contract says quantization {c8.quantization!r})"
+        )
     if c8.checkpoint_sha256 != main.checkpoint_sha256:
         # e.g. a MODEL.int8.onnx left beside a later fp32 export of another checkpoint
-        raise BenchError(f"--int8 {int8}: exported from checkpoint sha256 "
-                         f"{c8.checkpoint_sha256[:12]}..., --model from "
-                         f"{main.checkpoint_sha256[:12]}...: not the same model (export both "
-                         f"again, or pass --int8 PATH)")
+        raise BenchError(
+            f"--int8 {int8}: exported from checkpoint sha256 "
+            f"{c8.checkpoint_sha256[:12]}..., --model from "
+            f"{main.checkpoint_sha256[:12]}...: not the same model (export both "
+            f"again, or pass --int8 PATH)"
+        )
     ways.append(Way(WAY_INT8_UNROLLED, int8, False))
     if c8.stream_head_file and c8.stream_tail_file:
         ways.append(Way(WAY_INT8_STREAMING, int8, True))
@@ -260,13 +278,17 @@ def _int8_sibling(model_path: str) -> str | None:
     return None
 
 
-def load_way(way: Way, threads: int, opt_level: str, tweaks: OrtTweaks,
-             warmup_runs: int = 2) -> LoadedModel:
+def load_way(
+    way: Way, threads: int, opt_level: str, tweaks: OrtTweaks, warmup_runs: int = 2
+) -> LoadedModel:
     """The runtime's ``LoadedModel`` for ``way``, its sessions built with ``tweaks``."""
     if tweaks.profile_prefix is not None:
         tweaks = dataclasses.replace(tweaks, profile_prefix=f"{tweaks.profile_prefix}{way.name}.")
-    config = tweaks.applied(SessionConfig(intra_op_threads=threads, graph_optimization=opt_level,
-                                          warmup_runs=warmup_runs))
+    config = tweaks.applied(
+        SessionConfig(
+            intra_op_threads=threads, graph_optimization=opt_level, warmup_runs=warmup_runs
+        )
+    )
     return load_model(way.model_path, config, stream=way.stream)
 
 
@@ -321,8 +343,9 @@ def _virtual_can(channel: str) -> Iterator[tuple[Any, Any, Any]]:
     config = CanConfig(interface="virtual", channel=channel)
     listener = can.Bus(interface="virtual", channel=channel)
     try:
-        with CanSender(dbc, lambda: can.Bus(interface="virtual", channel=channel),
-                       config) as sender:
+        with CanSender(
+            dbc, lambda: can.Bus(interface="virtual", channel=channel), config
+        ) as sender:
             yield sender, listener, dbc
     finally:
         listener.shutdown()
@@ -335,13 +358,20 @@ def _drain(listener: can.BusABC, frame_id: int) -> int:
     return n
 
 
-def run_pass(model: LoadedModel, drive: Drive, rate_hz: float, log_images: bool,
-             mcap_path: Path | None, channel: str) -> PassResult:
+def run_pass(
+    model: LoadedModel,
+    drive: Drive,
+    rate_hz: float,
+    log_images: bool,
+    mcap_path: Path | None,
+    channel: str,
+) -> PassResult:
     """The runtime's loop over every frame of ``drive`` at ``rate_hz`` (0: free-running)."""
     # One end command (not two a period apart): the free-running pass's wall time is the
     # frames' own.
-    loop_config = LoopConfig(stream=model.streaming, max_frames=len(drive),
-                             log_images=log_images, end_commands=1)
+    loop_config = LoopConfig(
+        stream=model.streaming, max_frames=len(drive), log_images=log_images, end_commands=1
+    )
     with contextlib.ExitStack() as stack:
         sender, listener, dbc = stack.enter_context(_virtual_can(channel))
         logger = None
@@ -363,8 +393,16 @@ def run_pass(model: LoadedModel, drive: Drive, rate_hz: float, log_images: bool,
         for msg in read_log(mcap_path).topic(TOPIC_MODEL_OUTPUT):
             if msg["valid"] and msg["steering_deg"] is not None:
                 outputs[int(msg["frame_index"])] = float(msg["steering_deg"])
-    return PassResult(summary, wall_s, cpu_s, received, outputs,
-                      str(mcap_path) if mcap_path else None, messages, steal)
+    return PassResult(
+        summary,
+        wall_s,
+        cpu_s,
+        received,
+        outputs,
+        str(mcap_path) if mcap_path else None,
+        messages,
+        steal,
+    )
 
 
 def _cpu_s() -> float:
@@ -372,16 +410,17 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
-def stage_stats(summary: RunSummary, skip: int) -> tuple[dict[str, LatencyStats], LatencyStats,
-                                             LatencyStats]:
+def stage_stats(
+    summary: RunSummary, skip: int
+) -> tuple[dict[str, LatencyStats], LatencyStats, LatencyStats]:
     """(per-stage stats, service-time stats, end-to-end stats), the first ``skip`` frames out."""
     timings = summary.timings[skip:]
     if not timings:
         raise BenchError(f"no timed frames left after the first {skip}: raise --frames")
-    stages = {s: summarize_ns([getattr(t, _STAGE_FIELDS[s]) for t in timings], s)
-              for s in STAGES}
-    service = summarize_ns([sum(getattr(t, f) for f in _STAGE_FIELDS.values()) for t in timings],
-                           "service")
+    stages = {s: summarize_ns([getattr(t, _STAGE_FIELDS[s]) for t in timings], s) for s in STAGES}
+    service = summarize_ns(
+        [sum(getattr(t, f) for f in _STAGE_FIELDS.values()) for t in timings], "service"
+    )
     e2e = summarize_ns([t.latency_ns for t in timings], "end_to_end")
     return stages, service, e2e
 
@@ -422,18 +461,26 @@ class Frames:
     images: list[np.ndarray]  # the measured frames, native size
 
 
-def bench_way(way: Way, config: BenchConfig, frames: Frames, threads: int, rate_hz: float,
-              workdir: Path) -> tuple[dict[str, Any], dict[int, float], np.ndarray]:
+def bench_way(
+    way: Way, config: BenchConfig, frames: Frames, threads: int, rate_hz: float, workdir: Path
+) -> tuple[dict[str, Any], dict[int, float], np.ndarray]:
     """One onnxruntime way through the loop: (its report, its outputs, end-to-end ms samples)."""
     reset = reset_peak_rss()
     model = load_way(way, threads, config.opt_level, config.tweaks)
     skip = model.contract.clip_len - 1
     channel = f"{PROG}-{os.getpid()}-{way.name}"
     run_pass(model, frames.warmup, 0.0, config.log_images, None, channel)
-    paced = run_pass(model, frames.measure, rate_hz, config.log_images,
-                     workdir / f"{way.name}.paced.mcap", channel)
-    free = run_pass(model, frames.measure, 0.0, config.log_images,
-                    workdir / f"{way.name}.free.mcap", channel)
+    paced = run_pass(
+        model,
+        frames.measure,
+        rate_hz,
+        config.log_images,
+        workdir / f"{way.name}.paced.mcap",
+        channel,
+    )
+    free = run_pass(
+        model, frames.measure, 0.0, config.log_images, workdir / f"{way.name}.free.mcap", channel
+    )
     stages, service, e2e = stage_stats(paced.summary, skip)
     free_stages, free_service, _ = stage_stats(free.summary, skip)
     e2e_ms = np.array([t.latency_ns for t in paced.summary.timings[skip:]], np.float64) / 1e6
@@ -447,8 +494,11 @@ def bench_way(way: Way, config: BenchConfig, frames: Frames, threads: int, rate_
         "end_to_end": e2e.to_dict(),
         "end_to_end_samples_ms": [round(float(v), 4) for v in e2e_ms],
         "paced": _pass_dict(paced, rate_hz),
-        "free_run": {**_pass_dict(free, 0.0), "infer": free_stages["infer"].to_dict(),
-                     "service": free_service.to_dict()},
+        "free_run": {
+            **_pass_dict(free, 0.0),
+            "infer": free_stages["infer"].to_dict(),
+            "service": free_service.to_dict(),
+        },
         "sustained_fps": free.summary.frames / free.wall_s if free.wall_s > 0 else None,
         "max_rate_hz": {"mean": 1000.0 / service.mean_ms, "p99": service.max_rate_hz()},
         "peak_rss_mb": peak_rss_mb(reset),
@@ -480,8 +530,9 @@ def _pass_dict(p: PassResult, rate_hz: float) -> dict[str, Any]:
     }
 
 
-def model_windows(images: list[np.ndarray],
-                  contract: ModelContract) -> list[tuple[int, np.ndarray]]:
+def model_windows(
+    images: list[np.ndarray], contract: ModelContract
+) -> list[tuple[int, np.ndarray]]:
     """(frame index, clip copy) for every full window over ``images``, preprocessed like the
     loop does (``FrameWindow``), so torch sees exactly the onnxruntime ways' inputs."""
     window = FrameWindow(contract.clip_len, FrameGeometry.from_contract(contract))
@@ -493,16 +544,22 @@ def model_windows(images: list[np.ndarray],
     return out
 
 
-def bench_torch_way(config: BenchConfig, contract: ModelContract, images: list[np.ndarray],
-                    threads: int) -> tuple[dict[str, Any], dict[int, float], np.ndarray]:
+def bench_torch_way(
+    config: BenchConfig, contract: ModelContract, images: list[np.ndarray], threads: int
+) -> tuple[dict[str, Any], dict[int, float], np.ndarray]:
     """torch eager on the bench's windows, inference only; raises TorchBenchError."""
     if config.checkpoint is None:
         raise bench_torch.TorchBenchError("torch eager needs --checkpoint")
     windows = model_windows(images, contract)
     timing = bench_torch.time_eager(
-        config.checkpoint, contract.model, contract.preset, [c for _, c in windows], threads,
+        config.checkpoint,
+        contract.model,
+        contract.preset,
+        [c for _, c in windows],
+        threads,
         warmup=min(config.warmup_frames, len(windows)),
-        expected_sha256=contract.checkpoint_sha256)
+        expected_sha256=contract.checkpoint_sha256,
+    )
     infer = summarize_ms(timing.latencies_ms, "torch infer")
     report = {
         "available": True,
@@ -514,7 +571,7 @@ def bench_torch_way(config: BenchConfig, contract: ModelContract, images: list[n
         "infer_samples_ms": [round(v, 4) for v in timing.latencies_ms],
         "note": "inference only (torch is not part of the edge loop)",
     }
-    outputs = {i: y for (i, _), y in zip(windows, timing.outputs_deg)}
+    outputs = {i: y for (i, _), y in zip(windows, timing.outputs_deg, strict=False)}
     return report, outputs, np.asarray(timing.latencies_ms)
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from stlstm.runtime.core.errors import StlstmError
+from .errors import StlstmError
 
 STEERING_WHEEL = "steering_wheel_angle"
 ROAD_WHEEL = "road_wheel_angle"
@@ -51,20 +51,24 @@ class AngleConvention:
         """``self`` when quantity, unit and sign are ones this project uses; else AngleError."""
         if self.quantity not in QUANTITIES:
             found = repr(self.quantity) if self.quantity else "none"
-            raise AngleError(f"{source}: steering quantity must be one of "
-                             f"{', '.join(QUANTITIES)}, found {found}")
+            raise AngleError(
+                f"{source}: steering quantity must be one of {', '.join(QUANTITIES)}, found {found}"
+            )
         if self.unit != UNIT_DEG:
             raise AngleError(f"{source}: steering unit must be {UNIT_DEG!r}, found {self.unit!r}")
         if self.sign != SIGN_LEFT:
-            raise AngleError(f"{source}: steering sign must be {SIGN_LEFT!r} (ISO 8855), "
-                             f"found {self.sign!r}")
+            raise AngleError(
+                f"{source}: steering sign must be {SIGN_LEFT!r} (ISO 8855), found {self.sign!r}"
+            )
         return self
 
     def describe(self) -> str:
         """E.g. "steering-wheel angle (deg, positive = left)"."""
         sign = "positive = left" if self.sign == SIGN_LEFT else self.sign
-        return f"{_WORDS.get(self.quantity, self.quantity or 'unstated quantity')} " \
-               f"({self.unit}, {sign})"
+        return (
+            f"{_WORDS.get(self.quantity, self.quantity or 'unstated quantity')} "
+            f"({self.unit}, {sign})"
+        )
 
     def as_dict(self) -> dict[str, str]:
         """The three fields under the keys metrics.json and stlstm-data use."""
@@ -73,16 +77,24 @@ class AngleConvention:
 
 def check_steering_ratio(ratio: float | None, source: str = "steering ratio") -> float | None:
     """``ratio`` when None or a finite number > 0; else AngleError."""
-    if ratio is not None and not (isinstance(ratio, (int, float)) and math.isfinite(ratio)
-                                  and ratio > 0):
-        raise AngleError(f"{source}: expected a steering ratio > 0 (steering-wheel angle / "
-                         f"road-wheel angle, e.g. 15), found {ratio!r}")
+    if ratio is not None and not (
+        isinstance(ratio, (int, float)) and math.isfinite(ratio) and ratio > 0
+    ):
+        raise AngleError(
+            f"{source}: expected a steering ratio > 0 (steering-wheel angle / "
+            f"road-wheel angle, e.g. 15), found {ratio!r}"
+        )
     return ratio
 
 
-def conversion_factor(src: AngleConvention, dst: AngleConvention, steering_ratio: float | None,
-                      src_name: str, dst_name: str, ratio_hint: str = "--steering-ratio R",
-                      ) -> float:
+def conversion_factor(
+    src: AngleConvention,
+    dst: AngleConvention,
+    steering_ratio: float | None,
+    src_name: str,
+    dst_name: str,
+    ratio_hint: str = "--steering-ratio R",
+) -> float:
     """The factor that turns ``src`` values into ``dst`` values (``dst = factor * src``).
 
     Same quantity: 1. Road-wheel to steering-wheel: the ratio; the other way: 1 / ratio.
@@ -97,7 +109,8 @@ def conversion_factor(src: AngleConvention, dst: AngleConvention, steering_ratio
         raise AngleError(
             f"{src_name} gives the {src.describe()}, {dst_name} the {dst.describe()}: they mean "
             f"different things; pass {ratio_hint} (steering-wheel angle = R x road-wheel angle) "
-            f"to convert")
+            f"to convert"
+        )
     return steering_ratio if src.quantity == ROAD_WHEEL else 1.0 / steering_ratio
 
 
@@ -116,14 +129,18 @@ def dbc_convention(signal: object, source: str) -> AngleConvention:
 
     def attribute(key: str) -> str:
         if key not in attributes:
-            raise DbcAngleError(f"{source}: signal {name} states no {key} attribute (expected "
-                             f"BA_ \"{key}\" SG_ ... {name} \"...\";): the DBC must say what "
-                             f"angle the bus carries")
+            raise DbcAngleError(
+                f"{source}: signal {name} states no {key} attribute (expected "
+                f'BA_ "{key}" SG_ ... {name} "...";): the DBC must say what '
+                f"angle the bus carries"
+            )
         return str(attributes[key].value)
 
-    convention = AngleConvention(attribute(DBC_QUANTITY_ATTRIBUTE),
-                                 str(getattr(signal, "unit", "") or ""),
-                                 attribute(DBC_SIGN_ATTRIBUTE))
+    convention = AngleConvention(
+        attribute(DBC_QUANTITY_ATTRIBUTE),
+        str(getattr(signal, "unit", "") or ""),
+        attribute(DBC_SIGN_ATTRIBUTE),
+    )
     try:
         return convention.check(f"{source}: {name}")
     except DbcAngleError:
@@ -147,20 +164,32 @@ class BusConversion:
     def describe(self) -> str:
         if self.factor == 1.0:
             return f"model output = bus angle: {self.bus.describe()}"
-        return (f"model {self.model.describe()} x {self.factor:g} (steering ratio "
-                f"{self.steering_ratio:g}) = bus {self.bus.describe()}")
+        return (
+            f"model {self.model.describe()} x {self.factor:g} (steering ratio "
+            f"{self.steering_ratio:g}) = bus {self.bus.describe()}"
+        )
 
 
-def bus_conversion(model: AngleConvention, bus: AngleConvention, steering_ratio: float | None,
-                   model_name: str, bus_name: str) -> BusConversion:
+def bus_conversion(
+    model: AngleConvention,
+    bus: AngleConvention,
+    steering_ratio: float | None,
+    model_name: str,
+    bus_name: str,
+) -> BusConversion:
     """The model -> bus conversion, or AngleError (a road-wheel model without a ratio)."""
     factor = conversion_factor(model, bus, steering_ratio, model_name, bus_name)
     return BusConversion(model, bus, factor, steering_ratio if factor != 1.0 else None)
 
 
-def bus_conversion_for_signal(model: AngleConvention, signal: object, steering_ratio: float | None,
-                              model_name: str, dbc_name: str,
-                              max_angle_deg: float | None = None) -> BusConversion:
+def bus_conversion_for_signal(
+    model: AngleConvention,
+    signal: object,
+    steering_ratio: float | None,
+    model_name: str,
+    dbc_name: str,
+    max_angle_deg: float | None = None,
+) -> BusConversion:
     """The model -> bus conversion for the DBC's angle ``signal`` (a cantools signal).
 
     Raises AngleError when the DBC does not state its quantity, when a road-wheel model has no
@@ -169,12 +198,15 @@ def bus_conversion_for_signal(model: AngleConvention, signal: object, steering_r
     """
     name = getattr(signal, "name", "signal")
     bus = dbc_convention(signal, dbc_name)
-    conversion = bus_conversion(model, bus, steering_ratio, model_name,
-                                f"the bus ({dbc_name} {name})")
+    conversion = bus_conversion(
+        model, bus, steering_ratio, model_name, f"the bus ({dbc_name} {name})"
+    )
     lo, hi = getattr(signal, "minimum", None), getattr(signal, "maximum", None)
     if max_angle_deg is not None and lo is not None and hi is not None:
         carried = min(abs(float(lo)), abs(float(hi)))
         if max_angle_deg > carried:
-            raise AngleError(f"max angle {max_angle_deg:g} deg: beyond what {dbc_name} {name} "
-                             f"carries (+-{carried:g} {bus.unit}); choose at most {carried:g}")
+            raise AngleError(
+                f"max angle {max_angle_deg:g} deg: beyond what {dbc_name} {name} "
+                f"carries (+-{carried:g} {bus.unit}); choose at most {carried:g}"
+            )
     return conversion

@@ -20,9 +20,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
-from stlstm.runtime.core.config import Range
-from stlstm.runtime.core.contract import package_version
-from stlstm.runtime.core.errors import EXIT_ERROR, StlstmError, exit_with
+from .config import Range
+from .contract import package_version
+from .errors import EXIT_ERROR, StlstmError, exit_with
 
 EXIT_FAILURE = 1  # the work could not start or failed (the message says why)
 EXIT_USAGE = 2  # a bad flag or value (argparse's own status)
@@ -41,8 +41,13 @@ class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
         default = action.default
         if "%(default)" in text or "default:" in text or "(default " in text:
             return text
-        if default is None or default is False or default is argparse.SUPPRESS or \
-                action.nargs == 0 or isinstance(default, (list, tuple)) and not default:
+        if (
+            default is None
+            or default is False
+            or default is argparse.SUPPRESS
+            or action.nargs == 0
+            or (isinstance(default, (list, tuple)) and not default)
+        ):
             return text
         return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
 
@@ -54,9 +59,12 @@ def help_formatter() -> type[argparse.HelpFormatter]:
 
 def add_version(parser: argparse.ArgumentParser) -> None:
     """``--version``: ``PROG stlstm X.Y.Z`` (the installed package's version)."""
-    parser.add_argument("--version", action="version",
-                        version=f"%(prog)s (stlstm {package_version()})",
-                        help="print the version and exit")
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"%(prog)s (stlstm {package_version()})",
+        help="print the version and exit",
+    )
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -72,8 +80,9 @@ def key_value(text: str) -> tuple[str, str]:
     key, sep, value = text.partition("=")
     key = key.strip().replace("-", "_")
     if not sep or not key.isidentifier():
-        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE (KEY a name such as "
-                                         f"receive_own_messages)")
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected KEY=VALUE (KEY a name such as receive_own_messages)"
+        )
     return key, value
 
 

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
-from stlstm.runtime.core.angle import AngleError, check_steering_ratio
-from stlstm.runtime.core.errors import StlstmError
+from .angle import AngleError, check_steering_ratio
+from .errors import StlstmError
 
 _Config = typing.TypeVar("_Config", bound="DataclassInstance")
 
@@ -170,7 +170,8 @@ class EnvelopeConfig:
         DEADLINE_PERIODS.check("stale_after_periods", self.stale_after_periods)
         RECOVER_FRAMES.check("recover_after_frames", self.recover_after_frames)
         Range(-self.max_angle_deg, self.max_angle_deg, unit="deg").check(
-            "start_angle_deg", self.start_angle_deg)
+            "start_angle_deg", self.start_angle_deg
+        )
 
 
 @dataclass(frozen=True)
@@ -207,12 +208,15 @@ class CanConfig:
                 raise ConfigError("data_bitrate: a data-phase bitrate needs CAN FD (--fd)")
         for key, _ in self.bus_args:
             if not key.isidentifier():
-                raise ConfigError(f"bus_args: {key!r} is not a backend option name "
-                                  f"(KEY=VALUE, KEY a python identifier)")
+                raise ConfigError(
+                    f"bus_args: {key!r} is not a backend option name "
+                    f"(KEY=VALUE, KEY a python identifier)"
+                )
         Range(0, 1, unit="s").check("send_timeout_s", self.send_timeout_s)
         BACKOFF_S.check("reopen_backoff_max_s", self.reopen_backoff_max_s)
         Range(0, self.reopen_backoff_max_s, lo_open=True, unit="s").check(
-            "reopen_backoff_initial_s", self.reopen_backoff_initial_s)
+            "reopen_backoff_initial_s", self.reopen_backoff_initial_s
+        )
 
 
 @dataclass(frozen=True)
@@ -242,8 +246,9 @@ class LogConfig:
 
     def __post_init__(self) -> None:
         if self.compression not in COMPRESSIONS:
-            raise ConfigError(f"compression {self.compression!r}: allowed one of "
-                              f"{', '.join(COMPRESSIONS)}")
+            raise ConfigError(
+                f"compression {self.compression!r}: allowed one of {', '.join(COMPRESSIONS)}"
+            )
         CHUNK_BYTES.check("chunk_size_bytes", self.chunk_size_bytes)
         FLUSH_PERIOD_S.check("flush_period_s", self.flush_period_s)
         JPEG_QUALITY.check("jpeg_quality", self.jpeg_quality)
@@ -276,8 +281,10 @@ class SourceConfig:
         SEED.check("synthetic_seed", self.synthetic_seed)
         SYNTHETIC_FRAMES.check("synthetic_frames", self.synthetic_frames)
         if self.camera_format is not None and not 1 <= len(self.camera_format) <= 4:
-            raise ConfigError(f"camera_format {self.camera_format!r}: allowed a fourcc of 1-4 "
-                              f"characters (YUYV, MJPG)")
+            raise ConfigError(
+                f"camera_format {self.camera_format!r}: allowed a fourcc of 1-4 "
+                f"characters (YUYV, MJPG)"
+            )
 
 
 @dataclass(frozen=True)

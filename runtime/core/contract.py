@@ -15,9 +15,9 @@ import math
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 
-from stlstm.runtime.core.angle import AngleConvention, AngleError
-from stlstm.runtime.core.config import Range
-from stlstm.runtime.core.errors import StlstmError
+from .angle import AngleConvention, AngleError
+from .config import Range
+from .errors import StlstmError
 
 CONTRACT_VERSION = "1"
 KEY_PREFIX = "stlstm."
@@ -56,7 +56,7 @@ class ModelContract:
     ``crop_bottom_frac`` of its height, then resized to ``input_width_px`` x ``input_height_px``
     with ``resize_interp`` (an OpenCV name: "area", "linear"), in ``color_order`` channel order.
 
-    The output's meaning (``stlstm.runtime.core.angle``): ``steering_quantity`` (the steering-wheel or
+    The output's meaning (``core.angle``): ``steering_quantity`` (the steering-wheel or
     the road-wheel angle: what the training labels were), ``steering_units`` ("deg"),
     ``steering_sign`` ("positive_left", ISO 8855). The runtime puts only the DBC's quantity on
     the bus: a model of another quantity needs an explicit steering ratio, or is refused.
@@ -123,9 +123,9 @@ class ModelContract:
         for key, raw in props.items():
             if not key.startswith(KEY_PREFIX):
                 continue
-            name = key[len(KEY_PREFIX):]
+            name = key[len(KEY_PREFIX) :]
             if name.startswith("extra."):
-                extra[name[len("extra."):]] = raw
+                extra[name[len("extra.") :]] = raw
                 continue
             if name not in types:
                 continue  # a newer writer's key: ignore rather than refuse
@@ -138,12 +138,16 @@ class ModelContract:
             and f.default_factory is dataclasses.MISSING
         ]
         if missing:
-            why = (" (the model does not say what angle it predicts: exported before the angle "
-                   "convention; re-export it from a checkpoint that states its quantity)"
-                   if "steering_quantity" in missing else "")
+            why = (
+                " (the model does not say what angle it predicts: exported before the angle "
+                "convention; re-export it from a checkpoint that states its quantity)"
+                if "steering_quantity" in missing
+                else ""
+            )
             raise ContractError(
                 f"{source}: contract incomplete, missing "
-                + ", ".join(KEY_PREFIX + m for m in missing) + why
+                + ", ".join(KEY_PREFIX + m for m in missing)
+                + why
             )
         # The values are parsed per field type above (_parse_field); mypy sees them as object.
         contract = cls(**kwargs, extra=extra)  # type: ignore[arg-type]
@@ -158,7 +162,9 @@ class ModelContract:
                 f"this runtime reads {CONTRACT_VERSION!r}"
             )
         if self.color_order not in ("RGB", "BGR"):
-            raise ContractError(f"{source}: color_order must be RGB or BGR, found {self.color_order!r}")
+            raise ContractError(
+                f"{source}: color_order must be RGB or BGR, found {self.color_order!r}"
+            )
         if self.input_layout not in (INPUT_LAYOUT_CLIP, INPUT_LAYOUT_FRAME):
             raise ContractError(f"{source}: unknown input_layout {self.input_layout!r}")
         try:
@@ -168,17 +174,22 @@ class ModelContract:
         if self.input_height_px <= 0 or self.input_width_px <= 0 or self.clip_len <= 0:
             raise ContractError(f"{source}: non-positive input size or clip length")
         if not FRAME_RATE_HZ.contains(self.frame_rate_hz):
-            raise ContractError(f"{source}: {KEY_PREFIX}frame_rate_hz {self.frame_rate_hz!r}: "
-                                f"allowed {FRAME_RATE_HZ} (the command rate on the bus)")
+            raise ContractError(
+                f"{source}: {KEY_PREFIX}frame_rate_hz {self.frame_rate_hz!r}: "
+                f"allowed {FRAME_RATE_HZ} (the command rate on the bus)"
+            )
         for name in ("steering_min_deg", "steering_max_deg"):
             if not math.isfinite(getattr(self, name)):
-                raise ContractError(f"{source}: {KEY_PREFIX}{name} must be finite, found "
-                                    f"{getattr(self, name)!r}")
+                raise ContractError(
+                    f"{source}: {KEY_PREFIX}{name} must be finite, found {getattr(self, name)!r}"
+                )
         if not 0.0 <= self.crop_top_frac + self.crop_bottom_frac < 1.0:
             raise ContractError(f"{source}: crop fractions must leave part of the frame")
         if self.resize_interp not in RESIZE_INTERPS:
-            raise ContractError(f"{source}: resize_interp must be one of {', '.join(RESIZE_INTERPS)}, "
-                                f"found {self.resize_interp!r}")
+            raise ContractError(
+                f"{source}: resize_interp must be one of {', '.join(RESIZE_INTERPS)}, "
+                f"found {self.resize_interp!r}"
+            )
         if self.graph_kind not in (GRAPH_UNROLLED, GRAPH_STREAM_HEAD, GRAPH_STREAM_TAIL):
             raise ContractError(f"{source}: unknown graph_kind {self.graph_kind!r}")
 
@@ -192,10 +203,18 @@ class ModelContract:
 # preprocessing, output, origin) and must be the same in the unrolled graph and its streaming
 # halves: the one list the runtime's loader and the exporter's verification both check. A new
 # field that differs per file goes here ("graph_sha256": each file's own hash, issue 9's).
-PER_GRAPH_FIELDS = frozenset({
-    "graph_kind", "input_name", "input_layout", "quantization", "stream_head_file",
-    "stream_tail_file", "extra", "graph_sha256",
-})
+PER_GRAPH_FIELDS = frozenset(
+    {
+        "graph_kind",
+        "input_name",
+        "input_layout",
+        "quantization",
+        "stream_head_file",
+        "stream_tail_file",
+        "extra",
+        "graph_sha256",
+    }
+)
 SPLIT_SHARED_FIELDS = tuple(
     f.name for f in dataclasses.fields(ModelContract) if f.name not in PER_GRAPH_FIELDS
 )
@@ -207,11 +226,16 @@ def check_same_model(unrolled: ModelContract, part: ModelContract, source: str) 
     does not."""
     for name in SPLIT_SHARED_FIELDS:
         mine, theirs = getattr(unrolled, name), getattr(part, name)
-        both_nan = isinstance(mine, float) and isinstance(theirs, float) and \
-            math.isnan(mine) and math.isnan(theirs)  # e.g. no validation metric in either
+        both_nan = (
+            isinstance(mine, float)
+            and isinstance(theirs, float)
+            and math.isnan(mine)
+            and math.isnan(theirs)
+        )  # e.g. no validation metric in either
         if mine != theirs and not both_nan:
-            raise ContractError(f"{source}: contract {name}={theirs!r} contradicts the "
-                                f"unrolled model's {mine!r}")
+            raise ContractError(
+                f"{source}: contract {name}={theirs!r} contradicts the unrolled model's {mine!r}"
+            )
 
 
 def _parse_field(f: dataclasses.Field, raw: str, key: str, source: str) -> object:

@@ -11,11 +11,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from stlstm.runtime.core.contract import ModelContract
-from stlstm.runtime.core.errors import StlstmError
+from .contract import ModelContract
+from .errors import StlstmError
 
 _INTERP = {  # one per contract.RESIZE_INTERPS (tests/runtime/test_contract.py)
-    "area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
+    "area": cv2.INTER_AREA,
+    "linear": cv2.INTER_LINEAR,
+    "nearest": cv2.INTER_NEAREST,
+}
 
 
 class FrameError(StlstmError, ValueError):
@@ -56,15 +59,24 @@ def preprocess_frame(
     if not isinstance(frame_rgb, np.ndarray) or frame_rgb.dtype != np.uint8:
         found = getattr(frame_rgb, "dtype", type(frame_rgb).__name__)
         raise FrameError(f"frame: expected a uint8 array, found {found}")
-    if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.shape[0] < 2 or frame_rgb.shape[1] < 2:
+    if (
+        frame_rgb.ndim != 3
+        or frame_rgb.shape[2] != 3
+        or frame_rgb.shape[0] < 2
+        or frame_rgb.shape[1] < 2
+    ):
         raise FrameError(f"frame: expected shape (H, W, 3), found {frame_rgb.shape}")
     h = frame_rgb.shape[0]
     top = round(h * geometry.crop_top_frac)
     bottom = h - round(h * geometry.crop_bottom_frac)
     view = frame_rgb[top:bottom]
-    if view.shape[0] < 1:  # a frame too short for the crop (the contract leaves part of any tall one)
-        raise FrameError(f"frame: {h} rows leave none after the crop (top {geometry.crop_top_frac}, "
-                         f"bottom {geometry.crop_bottom_frac})")
+    if (
+        view.shape[0] < 1
+    ):  # a frame too short for the crop (the contract leaves part of any tall one)
+        raise FrameError(
+            f"frame: {h} rows leave none after the crop (top {geometry.crop_top_frac}, "
+            f"bottom {geometry.crop_bottom_frac})"
+        )
     size = (geometry.width_px, geometry.height_px)
     if view.shape[0] == geometry.height_px and view.shape[1] == geometry.width_px:
         resized = view

@@ -12,8 +12,8 @@ Only the light, shared names are re-exported here; the readers import OpenCV / h
 imported on use (``load_drives`` does it for you).
 """
 
-from stlstm.runtime.data.base import ClipRef, DataError, Drive, label_convention
-from stlstm.runtime.data.spec import DataSpec, load_drives, parse_data_spec
+from .base import ClipRef, DataError, Drive, label_convention
+from .spec import DataSpec, load_drives, parse_data_spec
 
 __all__ = [
     "ClipRef",

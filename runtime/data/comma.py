@@ -29,8 +29,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from stlstm.runtime.core.angle import STEERING_WHEEL
-from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
+from ..core.angle import STEERING_WHEEL
+from .base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 CAMERA_RATE_HZ = 20.0
 CAMERA_DATASET = "X"
@@ -170,8 +170,11 @@ def _read_log(log: Path, cfg: CommaConfig) -> tuple[np.ndarray, np.ndarray, np.n
                     raise DataError(f"{log}: no dataset '{key}' (found {sorted(f.keys())})")
             ptr = np.asarray(f[LOG_FRAME_PTR][()], dtype=np.float64).reshape(-1)
             steer = np.asarray(f[LOG_STEERING][()], dtype=np.float64).reshape(-1)
-            times = (np.asarray(f[LOG_TIMES][()], dtype=np.float64).reshape(-1)
-                     if LOG_TIMES in f else None)
+            times = (
+                np.asarray(f[LOG_TIMES][()], dtype=np.float64).reshape(-1)
+                if LOG_TIMES in f
+                else None
+            )
     except OSError as exc:
         raise DataError(f"{log}: cannot open log file ({exc})") from None
     for key, arr in ((LOG_STEERING, steer), (LOG_TIMES, times)):
@@ -185,17 +188,21 @@ def _read_log(log: Path, cfg: CommaConfig) -> tuple[np.ndarray, np.ndarray, np.n
             continue
         bad = np.nonzero(~np.isfinite(arr))[0]
         if bad.size:
-            raise DataError(f"{log}: {key}: row {bad[0]}: expected a finite number, found "
-                            f"{arr[bad[0]]}")
+            raise DataError(
+                f"{log}: {key}: row {bad[0]}: expected a finite number, found {arr[bad[0]]}"
+            )
     big = np.nonzero(np.abs(steer) > cfg.max_abs_steering_deg)[0]
     if big.size:
-        raise DataError(f"{log}: {LOG_STEERING}: row {big[0]}: expected |angle| <= "
-                        f"{cfg.max_abs_steering_deg:g} deg, found {steer[big[0]]}")
+        raise DataError(
+            f"{log}: {LOG_STEERING}: row {big[0]}: expected |angle| <= "
+            f"{cfg.max_abs_steering_deg:g} deg, found {steer[big[0]]}"
+        )
     return np.rint(ptr).astype(np.int64), steer, times
 
 
-def _align(ptr: np.ndarray, steer: np.ndarray, times: np.ndarray | None, n_frames: int,
-           rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _align(
+    ptr: np.ndarray, steer: np.ndarray, times: np.ndarray | None, n_frames: int, rate_hz: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frames that have log rows: (frame_index, steering_deg mean, t_ns earliest)."""
     ok = (ptr >= 0) & (ptr < n_frames)
     ptr, steer = ptr[ok], steer[ok]
@@ -216,8 +223,10 @@ def _load_pair(cam: Path, log: Path, cfg: CommaConfig) -> list[Drive]:
     ptr, steer, times = _read_log(log, cfg)
     frames, steering_deg, t_ns = _align(ptr, steer, times, n_frames, cfg.camera_rate_hz)
     if frames.size == 0:
-        raise DataError(f"{log}: no {LOG_FRAME_PTR} row points at a frame of {cam} "
-                        f"(expected values in [0, {n_frames}))")
+        raise DataError(
+            f"{log}: no {LOG_FRAME_PTR} row points at a frame of {cam} "
+            f"(expected values in [0, {n_frames}))"
+        )
     breaks = np.nonzero((np.diff(frames) != 1) | (np.diff(t_ns) <= 0))[0] + 1
     cuts = [0, *breaks.tolist(), frames.size]
     drives = []

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from stlstm.runtime.data.base import DataError
+from .base import DataError
 
 JPEG_SOI, JPEG_SOS, JPEG_EOI = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
 PNG_MAGIC, PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"

@@ -17,13 +17,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from stlstm.runtime.data.base import DataError, Drive
+from .base import DataError, Drive
 
 KINDS = ("synthetic", "udacity", "udacity-ch2", "comma")
 DEFAULT_SYNTHETIC_FRAMES = 6000
 DEFAULT_SYNTHETIC_SEED = 0
-ACCEPTED_FORMS = ("synthetic[:N[:SEED]], udacity:PATH (CSV or its folder), udacity-ch2:PATH "
-                  "(folder or its label CSV), comma:PATH")
+ACCEPTED_FORMS = (
+    "synthetic[:N[:SEED]], udacity:PATH (CSV or its folder), udacity-ch2:PATH "
+    "(folder or its label CSV), comma:PATH"
+)
 
 
 @dataclass(frozen=True)
@@ -92,19 +94,19 @@ def load_drives(spec: str | DataSpec) -> list[Drive]:
     """The Drives a spec names. Raises DataError for a bad spec, missing or bad files."""
     ds = parse_data_spec(spec) if isinstance(spec, str) else spec
     if ds.kind == "synthetic":
-        from stlstm.runtime.data.synthetic import synthetic_drives
+        from .synthetic import synthetic_drives
 
         return synthetic_drives(n_frames=ds.n_frames, seed=ds.seed)
     if ds.kind == "udacity":
-        from stlstm.runtime.data.udacity import load_udacity
+        from .udacity import load_udacity
 
         return load_udacity(ds.path)
     if ds.kind == "udacity-ch2":
-        from stlstm.runtime.data.udacity_ch2 import load_udacity_ch2
+        from .udacity_ch2 import load_udacity_ch2
 
         return load_udacity_ch2(ds.path)
     if ds.kind == "comma":
-        from stlstm.runtime.data.comma import load_comma
+        from .comma import load_comma
 
         return load_comma(ds.path)
     raise _bad(str(ds), f"unknown kind {ds.kind!r}")

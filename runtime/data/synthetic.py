@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stlstm.runtime.core.angle import STEERING_WHEEL
-from stlstm.runtime.data.base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
+from ..core.angle import STEERING_WHEEL
+from .base import NATIVE_HEIGHT_PX, NATIVE_WIDTH_PX, DataError, Drive
 
 RATE_HZ = 20.0
 WHEELBASE_M = 2.7
@@ -60,8 +60,14 @@ _CENTRE_DASHED_WHITE, _CENTRE_SOLID_YELLOW, _CENTRE_DOUBLE_YELLOW, _CENTRE_NONE 
 _WHITE = np.array([0.92, 0.92, 0.90], np.float32)
 _YELLOW = np.array([0.93, 0.76, 0.22], np.float32)
 _GRASS_BASES = np.array(
-    [[0.24, 0.42, 0.16], [0.40, 0.45, 0.20], [0.58, 0.52, 0.30], [0.16, 0.30, 0.12],
-     [0.62, 0.58, 0.48], [0.35, 0.33, 0.28]],
+    [
+        [0.24, 0.42, 0.16],
+        [0.40, 0.45, 0.20],
+        [0.58, 0.52, 0.30],
+        [0.16, 0.30, 0.12],
+        [0.62, 0.58, 0.48],
+        [0.35, 0.33, 0.28],
+    ],
     np.float32,
 )
 
@@ -114,13 +120,24 @@ def _draw_scenery(rng: np.random.Generator) -> _Scenery:
     else:
         sky_top = np.array([0.22, 0.42, 0.78]) + rng.uniform(-0.08, 0.08, 3)
         sky_horizon = np.array([0.72, 0.80, 0.90]) + rng.uniform(-0.08, 0.06, 3)
-    grass = _GRASS_BASES[rng.integers(len(_GRASS_BASES))] * rng.uniform(0.92, 1.08, 3) * rng.uniform(0.85, 1.15)
+    grass = (
+        _GRASS_BASES[rng.integers(len(_GRASS_BASES))]
+        * rng.uniform(0.92, 1.08, 3)
+        * rng.uniform(0.85, 1.15)
+    )
     asphalt = np.full(3, rng.uniform(0.22, 0.48)) * rng.uniform(0.94, 1.06, 3)
     hills = (grass * rng.uniform(0.4, 0.8) + sky_horizon * 0.3) * rng.uniform(0.7, 1.0)
-    f32 = lambda a: np.clip(np.asarray(a, np.float32), 0.0, 1.0)
+
+    def f32(a: object) -> np.ndarray:
+        return np.clip(np.asarray(a, np.float32), 0.0, 1.0)
+
     return _Scenery(
-        sky_top=f32(sky_top), sky_horizon=f32(sky_horizon), hills=f32(hills), grass=f32(grass),
-        asphalt=f32(asphalt), haze=f32(sky_horizon * 0.9 + 0.05),
+        sky_top=f32(sky_top),
+        sky_horizon=f32(sky_horizon),
+        hills=f32(hills),
+        grass=f32(grass),
+        asphalt=f32(asphalt),
+        haze=f32(sky_horizon * 0.9 + 0.05),
         hood=f32(np.full(3, rng.uniform(0.05, 0.25)) * rng.uniform(0.8, 1.2, 3)),
         fog_dist_m=float(rng.uniform(120.0, 400.0) if not overcast else rng.uniform(70.0, 200.0)),
         asphalt_texture_amp=float(rng.uniform(0.04, 0.12)),
@@ -137,10 +154,7 @@ def _road_curvature(rng: np.random.Generator, n_pts: int) -> np.ndarray:
     i = 0
     while i < n_pts:
         length = int(rng.uniform(25.0, 140.0) / ROAD_STEP_M)
-        if rng.random() < 0.3:
-            k = 0.0
-        else:
-            k = rng.choice([-1.0, 1.0]) * rng.uniform(0.006, 0.055)
+        k = 0.0 if rng.random() < 0.3 else rng.choice([-1.0, 1.0]) * rng.uniform(0.006, 0.055)
         kappa[i : i + length] = k
         i += length
     half = int(12.0 / ROAD_STEP_M)
@@ -184,15 +198,17 @@ class SyntheticDrive:
         self.rate_hz = RATE_HZ
         ss = np.random.SeedSequence([self.seed, self.segment, 0x57A7])
         road_ss, traj_ss, scene_ss = ss.spawn(3)
-        self._build_trajectory_and_road(np.random.default_rng(road_ss),
-                                        np.random.default_rng(traj_ss))
+        self._build_trajectory_and_road(
+            np.random.default_rng(road_ss), np.random.default_rng(traj_ss)
+        )
         self._build_scenery(np.random.default_rng(scene_ss))
-        self.timestamps_ns = (np.arange(self.n_frames, dtype=np.int64) * int(1e9 / RATE_HZ))
-        self._cols = (np.arange(NATIVE_WIDTH_PX, dtype=np.float32) + 0.5)
+        self.timestamps_ns = np.arange(self.n_frames, dtype=np.int64) * int(1e9 / RATE_HZ)
+        self._cols = np.arange(NATIVE_WIDTH_PX, dtype=np.float32) + 0.5
 
     # --- precomputation ------------------------------------------------------------------
-    def _build_trajectory_and_road(self, rng_road: np.random.Generator,
-                                   rng_traj: np.random.Generator) -> None:
+    def _build_trajectory_and_road(
+        self, rng_road: np.random.Generator, rng_traj: np.random.Generator
+    ) -> None:
         n = self.n_frames
         dt = 1.0 / RATE_HZ
         speed = np.clip(11.0 + 3.0 * _smooth_noise(rng_traj, n, 120.0), 6.0, 18.0)
@@ -262,8 +278,9 @@ class SyntheticDrive:
         self.speed_mps = speed
         idx = np.clip(self._s_m / ROAD_STEP_M, 0, self._kappa.shape[0] - 1).astype(int)
         self.curvature_per_m = self._kappa[idx]
-        idx_ahead = np.clip((self._s_m + LOOKAHEAD_M) / ROAD_STEP_M, 0,
-                            self._kappa.shape[0] - 1).astype(int)
+        idx_ahead = np.clip(
+            (self._s_m + LOOKAHEAD_M) / ROAD_STEP_M, 0, self._kappa.shape[0] - 1
+        ).astype(int)
         self.curvature_ahead_per_m = self._kappa[idx_ahead]
 
     def _build_scenery(self, rng: np.random.Generator) -> None:
@@ -280,7 +297,8 @@ class SyntheticDrive:
         hood_w = rng.uniform(0.5, 0.9)
         u = (np.arange(NATIVE_WIDTH_PX) + 0.5) / NATIVE_WIDTH_PX * 2.0 - 1.0
         hood_top_row = NATIVE_HEIGHT_PX - rng.uniform(3, 10) * np.sqrt(
-            np.clip(1.0 - (u / hood_w) ** 2, 0.0, 1.0))
+            np.clip(1.0 - (u / hood_w) ** 2, 0.0, 1.0)
+        )
         rows = np.arange(NATIVE_HEIGHT_PX) + 0.5
         self._hood_mask = (rows[:, None] >= hood_top_row[None, :])[..., None]
         self._noise_pick = rng.integers(0, _NOISE_BANK_FRAMES, n)
@@ -295,8 +313,9 @@ class SyntheticDrive:
     def frames(self, start: int = 0) -> Iterator[SyntheticFrame]:
         """Frames ``start`` .. end in time order, rendered one at a time."""
         for i in range(start, self.n_frames):
-            yield SyntheticFrame(i, int(self.timestamps_ns[i]), self.read_frame(i),
-                                 float(self.steering_deg[i]))
+            yield SyntheticFrame(
+                i, int(self.timestamps_ns[i]), self.read_frame(i), float(self.steering_deg[i])
+            )
 
     def as_drive(self) -> Drive:
         """This drive as a generic ``Drive`` (frames rendered lazily on read)."""
@@ -379,9 +398,10 @@ class SyntheticDrive:
         fade = (1.0 / (1.0 + 6.0 * m_per_px))[:, None]
         i_s = (np.floor(s_row * 4.0).astype(np.int64) % 256)[:, None]
         i_r = np.floor(r * 4.0).astype(np.int64)
-        tone = self._asphalt_tone[np.clip((s_row / ROAD_STEP_M).astype(int), 0,
-                                          self._asphalt_tone.shape[0] - 1)][:, None]
-        asphalt = (tone + sc.asphalt_texture_amp * fade * self._tex_asphalt[i_s, i_r % 64])
+        tone = self._asphalt_tone[
+            np.clip((s_row / ROAD_STEP_M).astype(int), 0, self._asphalt_tone.shape[0] - 1)
+        ][:, None]
+        asphalt = tone + sc.asphalt_texture_amp * fade * self._tex_asphalt[i_s, i_r % 64]
         grass = 1.0 + sc.grass_texture_amp * fade * self._tex_grass[i_s, i_r % 128]
         np.multiply(grass[..., None], sc.grass, out=out)
         out += road_a[..., None] * (asphalt[..., None] * sc.asphalt - out)
@@ -407,14 +427,22 @@ class SyntheticDrive:
         bot = t[s1i, r0i] * (1.0 - wr) + t[s1i, r1i] * wr
         return top * (1.0 - ws) + bot * ws
 
-    def _paint_lines(self, out: np.ndarray, r: np.ndarray, px: np.ndarray, s_row: np.ndarray,
-                     z: np.ndarray, in_view: np.ndarray) -> None:
+    def _paint_lines(
+        self,
+        out: np.ndarray,
+        r: np.ndarray,
+        px: np.ndarray,
+        s_row: np.ndarray,
+        z: np.ndarray,
+        in_view: np.ndarray,
+    ) -> None:
         sec = np.minimum(np.searchsorted(self._sec_end_m, s_row), self._sec_end_m.shape[0] - 1)
         style = self._sec_centre[sec]
         edges = self._sec_edges[sec] & in_view
         hw = LINE_HALF_WIDTH_M
-        edge_a = (_coverage(r, px, -LANE_WIDTH_M / 2 - hw, -LANE_WIDTH_M / 2 + hw)
-                  + _coverage(r, px, 1.5 * LANE_WIDTH_M - hw, 1.5 * LANE_WIDTH_M + hw))
+        edge_a = _coverage(r, px, -LANE_WIDTH_M / 2 - hw, -LANE_WIDTH_M / 2 + hw) + _coverage(
+            r, px, 1.5 * LANE_WIDTH_M - hw, 1.5 * LANE_WIDTH_M + hw
+        )
         c = LANE_WIDTH_M / 2
         # Dashes: longitudinal coverage of each row's footprint over the dash pattern.
         dz = z * z / (FOCAL_PX * CAMERA_HEIGHT_M)
@@ -426,7 +454,8 @@ class SyntheticDrive:
         solid = ((style == _CENTRE_SOLID_YELLOW) & in_view)[:, None]
         double = ((style == _CENTRE_DOUBLE_YELLOW) & in_view)[:, None]
         yellow = solid * single + double * (
-            _coverage(r, px, c - 3 * hw, c - hw) + _coverage(r, px, c + hw, c + 3 * hw))
+            _coverage(r, px, c - 3 * hw, c - hw) + _coverage(r, px, c + hw, c + 3 * hw)
+        )
         _blend(out, yellow, _YELLOW)
 
 
@@ -464,7 +493,9 @@ def _noise_bank() -> np.ndarray:
 
 
 # --- public API --------------------------------------------------------------------------
-def synthetic_drives(n_frames: int = 6000, seed: int = 0, segment_frames: int = 1500) -> list[Drive]:
+def synthetic_drives(
+    n_frames: int = 6000, seed: int = 0, segment_frames: int = 1500
+) -> list[Drive]:
     """``n_frames`` synthetic frames split into continuous drives of <= ``segment_frames`` each.
 
     Drive k has its own road and scenery (derived from ``seed`` and k); frames are rendered on

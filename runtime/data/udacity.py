@@ -16,8 +16,8 @@ negated), and states the quantity, ``road_wheel_angle``: a model trained on it p
 road-wheel angle, which the runtime puts on the bus only with an explicit steering ratio.
 
 CSV fields, labels and file existence are checked at load; frames are read lazily with
-``imagefile.read_image_rgb`` (a JPEG cut short is refused, not half grey), and a corrupt JPEG or a frame that is not 320x160 raises DataError
-naming the file when it is read.
+``imagefile.read_image_rgb`` (a JPEG cut short is refused, not half grey), and a corrupt JPEG
+or a frame that is not 320x160 raises DataError naming the file when it is read.
 """
 
 from __future__ import annotations
@@ -32,22 +32,23 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.core.angle import ROAD_WHEEL
-from stlstm.runtime.data.base import (
+from ..core.angle import ROAD_WHEEL
+from .base import (
     NATIVE_HEIGHT_PX,
     NATIVE_WIDTH_PX,
     DataError,
     Drive,
     check_unique_timestamps,
 )
-from stlstm.runtime.data.imagefile import read_image_rgb
+from .imagefile import read_image_rgb
 
 CSV_NAME = "driving_log.csv"
 IMG_DIR = "IMG"
 N_COLUMNS = 7
 COLUMNS = ("center", "left", "right", "steering", "throttle", "brake", "speed")
-_NAME_RE = re.compile(r"center_(\d{4})_(\d{2})_(\d{2})_(\d{2})_(\d{2})_(\d{2})_(\d{3})\.jpe?g$",
-                      re.IGNORECASE)
+_NAME_RE = re.compile(
+    r"center_(\d{4})_(\d{2})_(\d{2})_(\d{2})_(\d{2})_(\d{2})_(\d{3})\.jpe?g$", re.IGNORECASE
+)
 
 
 @dataclass(frozen=True)

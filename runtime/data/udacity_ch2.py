@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from stlstm.runtime.core.angle import STEERING_WHEEL
-from stlstm.runtime.data.base import DataError, Drive, check_unique_timestamps
-from stlstm.runtime.data.imagefile import read_image_rgb
+from ..core.angle import STEERING_WHEEL
+from .base import DataError, Drive, check_unique_timestamps
+from .imagefile import read_image_rgb
 
 CHALLENGE_CSV = "CH2_final_evaluation.csv"
 INTERPOLATED_CSV = "interpolated.csv"
@@ -73,20 +73,26 @@ def find_label_file(path: str | Path) -> Path:
     if p.is_file():
         return p
     if not p.is_dir():
-        raise DataError(f"{p}: no such folder (expected a Udacity challenge-2 folder with "
-                        f"{IMAGE_DIR}/ and {CHALLENGE_CSV} or {INTERPOLATED_CSV})")
+        raise DataError(
+            f"{p}: no such folder (expected a Udacity challenge-2 folder with "
+            f"{IMAGE_DIR}/ and {CHALLENGE_CSV} or {INTERPOLATED_CSV})"
+        )
     known = [p / n for n in (INTERPOLATED_CSV, CHALLENGE_CSV) if (p / n).is_file()]
     if len(known) == 2:
-        raise DataError(f"{p}: both {INTERPOLATED_CSV} and {CHALLENGE_CSV}: name the label file "
-                        f"(udacity-ch2:{p / INTERPOLATED_CSV})")
+        raise DataError(
+            f"{p}: both {INTERPOLATED_CSV} and {CHALLENGE_CSV}: name the label file "
+            f"(udacity-ch2:{p / INTERPOLATED_CSV})"
+        )
     if known:
         return known[0]
     candidates = [c for c in sorted(p.glob("*.csv")) if _sniff_format(c) is not None]
     if len(candidates) == 1:
         return candidates[0]
     found = ", ".join(c.name for c in candidates) or "none"
-    raise DataError(f"{p}: expected one label file ({CHALLENGE_CSV}: "
-                    f"{','.join(CHALLENGE_COLUMNS)}[,public], or {INTERPOLATED_CSV}), found {found}")
+    raise DataError(
+        f"{p}: expected one label file ({CHALLENGE_CSV}: "
+        f"{','.join(CHALLENGE_COLUMNS)}[,public], or {INTERPOLATED_CSV}), found {found}"
+    )
 
 
 def _header(path: Path) -> list[str]:
@@ -121,8 +127,10 @@ def _number(where: str, name: str, raw: str, kind: type) -> float | int:
 def _angle_deg(where: str, name: str, raw: str, cfg: Ch2Config) -> float:
     rad = float(_number(where, name, raw, float))
     if abs(rad) > cfg.max_abs_angle_rad:
-        raise DataError(f"{where}, field {name}: expected a steering-wheel angle in radians "
-                        f"within +-{cfg.max_abs_angle_rad:.3g}, found {raw.strip()!r}")
+        raise DataError(
+            f"{where}, field {name}: expected a steering-wheel angle in radians "
+            f"within +-{cfg.max_abs_angle_rad:.3g}, found {raw.strip()!r}"
+        )
     return math.degrees(rad)
 
 
@@ -135,16 +143,20 @@ def _image(where: str, name: str, path: Path) -> Path:
 def _timestamp(where: str, name: str, raw: str) -> int:
     t_ns = int(_number(where, name, raw, int))
     if t_ns <= 0:
-        raise DataError(f"{where}, field {name}: expected a positive timestamp in ns, found {raw!r}")
+        raise DataError(
+            f"{where}, field {name}: expected a positive timestamp in ns, found {raw!r}"
+        )
     return t_ns
 
 
 def _read_rows(csv_path: Path, cfg: Ch2Config) -> list[_Row]:
     fmt = _sniff_format(csv_path)
     if fmt is None:
-        raise DataError(f"{csv_path}: row 1: expected the header {','.join(CHALLENGE_COLUMNS)}"
-                        f"[,public] or one with {','.join(INTERPOLATED_COLUMNS)}, found "
-                        f"{','.join(_header(csv_path)) or 'an empty file'}")
+        raise DataError(
+            f"{csv_path}: row 1: expected the header {','.join(CHALLENGE_COLUMNS)}"
+            f"[,public] or one with {','.join(INTERPOLATED_COLUMNS)}, found "
+            f"{','.join(_header(csv_path)) or 'an empty file'}"
+        )
     root = csv_path.parent
     rows: list[_Row] = []
     with open(csv_path, newline="", encoding="utf-8", errors="replace") as fh:
@@ -156,8 +168,10 @@ def _read_rows(csv_path: Path, cfg: Ch2Config) -> list[_Row]:
                 continue  # blank line
             where = f"{csv_path}: row {line}"
             if len(fields) != len(header):
-                raise DataError(f"{where}: expected {len(header)} columns "
-                                f"({','.join(header)}), found {len(fields)}")
+                raise DataError(
+                    f"{where}: expected {len(header)} columns "
+                    f"({','.join(header)}), found {len(fields)}"
+                )
             if fmt == FORMAT_CHALLENGE:
                 frame_id = fields[0].strip()
                 t_ns = _timestamp(where, "frame_id", frame_id)
@@ -178,7 +192,10 @@ def _read_rows(csv_path: Path, cfg: Ch2Config) -> list[_Row]:
 
 
 class Ch2FrameReader:
-    """``read_frame`` of one challenge-2 Drive: ``read_image_rgb(paths[i])`` (whole files only), of one size."""
+    """``read_frame`` of one challenge-2 Drive: ``read_image_rgb(paths[i])``.
+
+    Whole files only, all of one size.
+    """
 
     def __init__(self, paths: list[Path], height_px: int, width_px: int):
         self.paths = paths
@@ -187,12 +204,15 @@ class Ch2FrameReader:
 
     def __call__(self, i: int) -> np.ndarray:
         if not 0 <= i < len(self.paths):
-            raise DataError(f"Udacity CH2 drive: frame index {i} out of range "
-                            f"[0, {len(self.paths)})")
+            raise DataError(
+                f"Udacity CH2 drive: frame index {i} out of range [0, {len(self.paths)})"
+            )
         rgb = read_image_rgb(self.paths[i])
         if rgb.shape[:2] != (self.height_px, self.width_px):
-            raise DataError(f"{self.paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, expected "
-                            f"{self.width_px}x{self.height_px} like the drive's first frame")
+            raise DataError(
+                f"{self.paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, expected "
+                f"{self.width_px}x{self.height_px} like the drive's first frame"
+            )
         return rgb
 
 
@@ -221,15 +241,17 @@ def load_udacity_ch2(path: str | Path, config: Ch2Config | None = None) -> list[
         h, w = first.shape[:2]
         dt = np.diff(t_ns[a:b])
         rate_hz = 1e9 / float(np.median(dt)) if dt.size else 0.0
-        drives.append(Drive(
-            name=f"udacity-ch2:{csv_path.parent.name}:{k}",
-            timestamps_ns=t_ns[a:b].copy(),
-            steering_deg=angle[a:b].copy(),
-            frame_height_px=h,
-            frame_width_px=w,
-            rate_hz=rate_hz,
-            read_frame=Ch2FrameReader([r.image for r in rows[a:b]], h, w),
-            steering_quantity=STEERING_WHEEL,
-            source=f"{csv_path} rows {rows[a].line}-{rows[b - 1].line}",
-        ))
+        drives.append(
+            Drive(
+                name=f"udacity-ch2:{csv_path.parent.name}:{k}",
+                timestamps_ns=t_ns[a:b].copy(),
+                steering_deg=angle[a:b].copy(),
+                frame_height_px=h,
+                frame_width_px=w,
+                rate_hz=rate_hz,
+                read_frame=Ch2FrameReader([r.image for r in rows[a:b]], h, w),
+                steering_quantity=STEERING_WHEEL,
+                source=f"{csv_path} rows {rows[a].line}-{rows[b - 1].line}",
+            )
+        )
     return drives

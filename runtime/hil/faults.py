@@ -29,10 +29,11 @@ import time
 from pathlib import Path
 from typing import Any, BinaryIO, cast
 
-from stlstm.runtime import cli, perception
-from stlstm.runtime.log.writer import open_new_file
-from stlstm.runtime.runner import Inference, Runner
-from stlstm.runtime.window import FrameWindow
+from .. import cli, perception
+from ..log.writer import open_new_file
+from ..model_file import LoadedModel
+from ..runner import Inference, Runner
+from ..window import FrameWindow
 
 
 class FaultRecord:
@@ -54,8 +55,9 @@ class StallingRunner:
     """Delegates to the real runner; stalls before one frame's inference, and starts the log
     stall at its frame (the frames are counted here, in the perception thread)."""
 
-    def __init__(self, runner: Runner, config: argparse.Namespace, record: FaultRecord,
-                 disk: StallingDisk) -> None:
+    def __init__(
+        self, runner: Runner, config: argparse.Namespace, record: FaultRecord, disk: StallingDisk
+    ) -> None:
         self._runner, self._config, self._record, self._disk = runner, config, record, disk
         self.kind = runner.kind
         self._frames = 0
@@ -112,8 +114,9 @@ class GatedFile:
     """A real file (``open_new_file``) for fault tests: writes wait while ``gate`` is clear (a
     stalled disk) and fail with ENOSPC past ``space`` bytes (a full disk)."""
 
-    def __init__(self, path: Path, gate: threading.Event | None = None,
-                 space: int | None = None) -> None:
+    def __init__(
+        self, path: Path, gate: threading.Event | None = None, space: int | None = None
+    ) -> None:
         self._f = open_new_file(path)
         self.gate, self.space, self.written = gate, space, 0
 
@@ -135,8 +138,9 @@ class GatedFile:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m stlstm.runtime.hil.faults",
-                                description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m stlstm.runtime.hil.faults", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--infer-stall-at-frame", type=int)
     p.add_argument("--infer-stall-s", type=float, default=1.0)
     p.add_argument("--log-stall-at-frame", type=int)
@@ -152,10 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     record, disk = FaultRecord(config.record), StallingDisk()
     real_make_runner = perception.make_runner
     # the real stlstm-run with two of its factories wrapped (patched by name, as a test would)
-    setattr(perception, "make_runner",  # noqa: B010
-            lambda model: StallingRunner(real_make_runner(model), config, record, disk))
+
+    def stalling_make_runner(model: LoadedModel) -> StallingRunner:
+        return StallingRunner(real_make_runner(model), config, record, disk)
+
+    setattr(perception, "make_runner", stalling_make_runner)  # noqa: B010
     setattr(cli, "McapLogger", functools.partial(cli.McapLogger, opener=disk.open))  # noqa: B010
-    return cli.main(argv[split + 1:])
+    return cli.main(argv[split + 1 :])
 
 
 if __name__ == "__main__":

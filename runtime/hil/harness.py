@@ -51,25 +51,25 @@ import can
 import cv2
 import numpy as np
 
-from stlstm.runtime.can_tx import ChecksumError, SteeringDbc
-from stlstm.runtime.core import config as cfg
-from stlstm.runtime.core.cliargs import (
+from ..can_tx import ChecksumError, SteeringDbc
+from ..core import config as cfg
+from ..core.cliargs import (
     EXIT_FAILURE,
     OneLineParser,
     add_version,
     help_formatter,
     ranged,
 )
-from stlstm.runtime.core.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
-from stlstm.runtime.core.contract import GRAPH_UNROLLED, ContractError
-from stlstm.runtime.core.errors import StlstmError, exit_with
-from stlstm.runtime.data.synthetic import SyntheticDrive
-from stlstm.runtime.data.udacity import UdacityConfig
-from stlstm.runtime.hil.checks import FAIL, PASS, SKIP, Analysis, Check, analyse, fault_table
-from stlstm.runtime.log.reader import LogContents, LogMessage, LogReader, LogReadError
-from stlstm.runtime.log.writer import TOPIC_LOG, TOPIC_STATUS
-from stlstm.runtime.model_file import read_graph_file
-from stlstm.runtime.session import ModelFileError
+from ..core.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
+from ..core.contract import GRAPH_UNROLLED, ContractError
+from ..core.errors import StlstmError, exit_with
+from ..data.synthetic import SyntheticDrive
+from ..data.udacity import UdacityConfig
+from ..log.reader import LogContents, LogMessage, LogReader, LogReadError
+from ..log.writer import TOPIC_LOG, TOPIC_STATUS
+from ..model_file import read_graph_file
+from ..session import ModelFileError
+from .checks import FAIL, PASS, SKIP, Analysis, Check, analyse, fault_table
 
 PROG = "stlstm-hil"
 EXIT_CHECK_FAILED = EXIT_FAILURE  # 1: the bench ran and a check failed
@@ -119,7 +119,6 @@ class HilConfig:
     runtime_cmd: tuple[str, ...] = (sys.executable, "-m", "stlstm.runtime.cli")
 
 
-
 @dataclass
 class BenchReport:
     checks: list[Check]
@@ -132,8 +131,13 @@ class BenchReport:
         return all(c.status != FAIL for c in self.checks)
 
     def to_json(self) -> str:
-        body = {"passed": self.passed, "checks": [dataclasses.asdict(c) for c in self.checks],
-                "metrics": self.metrics, "config": self.config, "files": self.files}
+        body = {
+            "passed": self.passed,
+            "checks": [dataclasses.asdict(c) for c in self.checks],
+            "metrics": self.metrics,
+            "config": self.config,
+            "files": self.files,
+        }
         return json.dumps(body, indent=1, default=_json_default)
 
     def table(self) -> str:
@@ -147,8 +151,10 @@ class BenchReport:
                 ms = row.get("first_inactive_ms")
                 text = f"{ms:.0f} ms" if ms is not None else "none"
                 if row.get("silence_noticed_ms") is not None:
-                    text += f" (no command at all; silence noticed {row['silence_noticed_ms']:.0f} ms" \
-                            " after the last one)"
+                    text += (
+                        f" (no command at all; silence noticed {row['silence_noticed_ms']:.0f} ms"
+                        " after the last one)"
+                    )
                 lines.append(f"  {row['fault']}: {text}")
         return "\n".join(lines)
 
@@ -186,11 +192,20 @@ def write_recording(folder: Path, config: HilConfig, rate_hz: float) -> Recordin
     stall_idx = None
     if config.stall_at_s is not None:
         if config.stall_s > UdacityConfig().max_gap_s:
-            raise HilError(f"stall_s {config.stall_s} s: at most {UdacityConfig().max_gap_s} s "
-                             f"(a longer gap starts a new drive in the Udacity loader)")
+            raise HilError(
+                f"stall_s {config.stall_s} s: at most {UdacityConfig().max_gap_s} s "
+                f"(a longer gap starts a new drive in the Udacity loader)"
+            )
         stall_idx = min(max(int(config.stall_at_s * rate_hz), 3), n - 2)
-    stamp = {"frames": n, "rate_hz": rate_hz, "seed": config.seed, "stall_after": stall_idx,
-             "stall_s": config.stall_s, "recorded_rate_hz": recorded_hz, "format": 1}
+    stamp = {
+        "frames": n,
+        "rate_hz": rate_hz,
+        "seed": config.seed,
+        "stall_after": stall_idx,
+        "stall_s": config.stall_s,
+        "recorded_rate_hz": recorded_hz,
+        "format": 1,
+    }
     recording = Recording(folder, n, rate_hz, stall_idx, recorded_hz)
     stamp_path = folder / "recording.json"
     if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
@@ -244,9 +259,15 @@ class BusMonitor(threading.Thread):
     Bus errors (the interface going down: ENETDOWN) are recorded, never fatal.
     """
 
-    def __init__(self, bus: can.BusABC, channel: str, log_path: Path, command_id: int,
-                 silence_ns: int, is_active: Callable[[bytes], bool] = lambda data: False
-                 ) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        channel: str,
+        log_path: Path,
+        command_id: int,
+        silence_ns: int,
+        is_active: Callable[[bytes], bool] = lambda data: False,
+    ) -> None:
         super().__init__(name="hil-monitor", daemon=True)
         self.bus = bus
         self.writer = can.CanutilsLogWriter(str(log_path), channel=channel)
@@ -282,8 +303,7 @@ class BusMonitor(threading.Thread):
         msg.is_rx = True  # the bench received it (socketcan marks local senders as Tx)
         self.writer.on_message_received(msg)
         t_ns = int(msg.timestamp * 1e9) - self._wall_to_mono_ns if msg.timestamp else now_ns
-        self.frames.append(RxFrame(t_ns, msg.arbitration_id, bytes(msg.data),
-                                   msg.is_extended_id))
+        self.frames.append(RxFrame(t_ns, msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
         if msg.arbitration_id == self.command_id and not msg.is_extended_id:
             if self.silences and self.silences[-1].end_ns is None:
                 self.silences[-1].end_ns = t_ns
@@ -338,27 +358,62 @@ def runtime_argv(config: HilConfig, recording: Recording, mcap_path: Path) -> li
     injected = []
     rate = recording.rate_hz
     if config.infer_stall_at_s is not None:
-        injected += ["--infer-stall-at-frame", str(round(config.infer_stall_at_s * rate)),
-                     "--infer-stall-s", str(config.infer_stall_s)]
+        injected += [
+            "--infer-stall-at-frame",
+            str(round(config.infer_stall_at_s * rate)),
+            "--infer-stall-s",
+            str(config.infer_stall_s),
+        ]
     if config.log_stall_at_s is not None:
-        injected += ["--log-stall-at-frame", str(round(config.log_stall_at_s * rate)),
-                     "--log-stall-s", str(config.log_stall_s)]
+        injected += [
+            "--log-stall-at-frame",
+            str(round(config.log_stall_at_s * rate)),
+            "--log-stall-s",
+            str(config.log_stall_s),
+        ]
     if uses_injection(config):
-        cmd = [sys.executable, "-m", "stlstm.runtime.hil.faults", *injected,
-               "--record", str(mcap_path.parent / FAULTS_FILE), "--"]
-    return [*cmd, "--model", config.model_path, "--udacity", str(recording.folder),
-            "--can-interface", "socketcan", "--can-channel", config.channel,
-            "--mcap", str(mcap_path), "--no-images", "--threads", str(config.threads),
-            "--stale-periods", str(config.stale_periods),
-            "--recover-frames", str(config.recover_frames),
-            *(("--rate", str(recording.rate_hz)) if recording.recorded_rate_hz else ())]
+        cmd = [
+            sys.executable,
+            "-m",
+            "stlstm.runtime.hil.faults",
+            *injected,
+            "--record",
+            str(mcap_path.parent / FAULTS_FILE),
+            "--",
+        ]
+    return [
+        *cmd,
+        "--model",
+        config.model_path,
+        "--udacity",
+        str(recording.folder),
+        "--can-interface",
+        "socketcan",
+        "--can-channel",
+        config.channel,
+        "--mcap",
+        str(mcap_path),
+        "--no-images",
+        "--threads",
+        str(config.threads),
+        "--stale-periods",
+        str(config.stale_periods),
+        "--recover-frames",
+        str(config.recover_frames),
+        *(("--rate", str(recording.rate_hz)) if recording.recorded_rate_hz else ()),
+    ]
 
 
 def set_link(channel: str, state: str) -> str | None:
     """``ip link set dev CHANNEL up|down``; returns ip's error, None when it worked."""
     try:
-        done = subprocess.run(["ip", "link", "set", "dev", channel, state], check=False,
-                              capture_output=True, text=True, timeout=30)
+        done = subprocess.run(
+            ["ip", "link", "set", "dev", channel, state],
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
     except (OSError, subprocess.TimeoutExpired) as exc:
         return str(exc)
     return None if done.returncode == 0 else (done.stderr.strip() or f"exit {done.returncode}")
@@ -407,11 +462,14 @@ class Scenario:
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 self.note(f"no steering command (runtime exit {self.proc.poll()})")
                 return False
-        t0 = next(f.t_ns for f in self.monitor.frames
-                  if f.arbitration_id == self.monitor.command_id)
+        t0 = next(
+            f.t_ns for f in self.monitor.frames if f.arbitration_id == self.monitor.command_id
+        )
         self.timeline.first_command_ns = t0
-        self.note(f"first steering command {(t0 - self.timeline.spawn_ns) / 1e9:.1f} s after "
-                  f"starting stlstm-run")
+        self.note(
+            f"first steering command {(t0 - self.timeline.spawn_ns) / 1e9:.1f} s after "
+            f"starting stlstm-run"
+        )
         deadline = min(deadline, time.monotonic() + self.config.first_active_timeout_s)
         while not self.monitor.first_active.wait(0.1):  # the faults' time zero: steering
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -419,8 +477,10 @@ class Scenario:
                 self.timeline.first_active_ns = t0
                 return True
         self.timeline.first_active_ns = next(
-            f.t_ns for f in self.monitor.frames if f.arbitration_id == self.monitor.command_id
-            and self.monitor.is_active(f.data))
+            f.t_ns
+            for f in self.monitor.frames
+            if f.arbitration_id == self.monitor.command_id and self.monitor.is_active(f.data)
+        )
         return True
 
     def _sleep_until(self, offset_s: float) -> bool:
@@ -473,8 +533,10 @@ class Scenario:
         while time.monotonic() < limit:
             if any(s.end_ns is None and s.detected_ns >= t.kill_ns for s in self.monitor.silences):
                 silence = self.monitor.silences[-1]
-                self.note(f"silence noticed {(silence.detected_ns - silence.last_ns) / 1e9:.2f} "
-                          f"s after the last steering command")
+                self.note(
+                    f"silence noticed {(silence.detected_ns - silence.last_ns) / 1e9:.2f} "
+                    f"s after the last steering command"
+                )
                 break
             time.sleep(0.02)
         time.sleep(0.2)
@@ -488,26 +550,44 @@ def open_bench_bus(channel: str) -> can.BusABC:
         raise HilError(
             f"cannot open SocketCAN {channel} ({exc}); create it with sudo "
             f"tools/vcan_setup.sh, or run the bench in the VM: python3 tools/vcan_vm.py -- "
-            f".venv/bin/stlstm-hil ...") from None
+            f".venv/bin/stlstm-hil ..."
+        ) from None
 
 
-def run_runtime(config: HilConfig, bus: can.BusABC, recording: Recording, out: Path,
-                dbc: SteeringDbc, rate_hz: float,
-                note: Note = _quiet) -> tuple[BusMonitor, Timeline]:
+def run_runtime(
+    config: HilConfig,
+    bus: can.BusABC,
+    recording: Recording,
+    out: Path,
+    dbc: SteeringDbc,
+    rate_hz: float,
+    note: Note = _quiet,
+) -> tuple[BusMonitor, Timeline]:
     """Start stlstm-run, monitor the bus while the scenario runs, stop everything."""
     timeline = Timeline()
     silence_ns = int(config.silence_periods / rate_hz * 1e9)
-    monitor = BusMonitor(bus, config.channel, out / "bus.log", dbc.command.frame_id, silence_ns,
-                         is_active=lambda data: _active(dbc, data))
+    monitor = BusMonitor(
+        bus,
+        config.channel,
+        out / "bus.log",
+        dbc.command.frame_id,
+        silence_ns,
+        is_active=lambda data: _active(dbc, data),
+    )
     monitor.start()
     try:
         with open(out / "runtime.log", "wb") as runtime_log:
             timeline.spawn_ns = time.monotonic_ns()
-            note(f"starting stlstm-run on {config.channel} ({recording.frames} frames at "
-                 f"{recording.rate_hz:g} Hz)")
-            proc = subprocess.Popen(runtime_argv(config, recording, out / "run.mcap"),
-                                    stdin=subprocess.DEVNULL, stdout=runtime_log,
-                                    stderr=subprocess.STDOUT)
+            note(
+                f"starting stlstm-run on {config.channel} ({recording.frames} frames at "
+                f"{recording.rate_hz:g} Hz)"
+            )
+            proc = subprocess.Popen(
+                runtime_argv(config, recording, out / "run.mcap"),
+                stdin=subprocess.DEVNULL,
+                stdout=runtime_log,
+                stderr=subprocess.STDOUT,
+            )
             try:
                 Scenario(config, proc, monitor, recording, timeline, note).run()
             finally:
@@ -586,10 +666,13 @@ def run_hil(config: HilConfig, note: Note = _quiet) -> BenchReport:
     except OSError as exc:
         raise HilError(f"{model_path}: cannot read the model: {exc.strerror}") from None
     rate_hz = contract.frame_rate_hz
-    if config.stall_at_s is not None and \
-            config.stall_s <= (config.stale_periods + 1) * (1.0 / rate_hz):
-        raise HilError(f"stall_s {config.stall_s} s is too short to go stale: more than "
-                         f"stale_periods + 1 frame periods needed (or no stall: --no-stall)")
+    if config.stall_at_s is not None and config.stall_s <= (config.stale_periods + 1) * (
+        1.0 / rate_hz
+    ):
+        raise HilError(
+            f"stall_s {config.stall_s} s is too short to go stale: more than "
+            f"stale_periods + 1 frame periods needed (or no stall: --no-stall)"
+        )
     if config.end_signal not in ("kill", "term"):
         raise HilError(f"end_signal {config.end_signal!r}: allowed kill or term")
     out = Path(config.out_dir)
@@ -606,17 +689,28 @@ def run_hil(config: HilConfig, note: Note = _quiet) -> BenchReport:
     log, complete = LogContents(), False
     if (out / "run.mcap").is_file():
         log, complete, texts = read_log_tolerant(out / "run.mcap")
-    analysis = Analysis(config, contract, dbc, timeline, recording, monitor.frames,
-                        monitor.silences, log, complete,
-                        runtime_log_tail=_last_line(out / "runtime.log"))
+    analysis = Analysis(
+        config,
+        contract,
+        dbc,
+        timeline,
+        recording,
+        monitor.frames,
+        monitor.silences,
+        log,
+        complete,
+        runtime_log_tail=_last_line(out / "runtime.log"),
+    )
     checks = analyse(analysis)
     metrics: dict[str, Any] = {c.name: c.values for c in checks}
     if analysis.steps:
         metrics["fault_to_inactive"] = fault_table(analysis)
     metrics["runtime_log_events"] = texts[:50]
     metrics["bench_bus_errors"] = [text for _, text in monitor.bus_errors]
-    files = {name: str(out / name) for name in ("bus.log", "run.mcap", "runtime.log",
-                                                "report.json", "recording")}
+    files = {
+        name: str(out / name)
+        for name in ("bus.log", "run.mcap", "runtime.log", "report.json", "recording")
+    }
     report = BenchReport(checks, metrics, dataclasses.asdict(config), files)
     (out / "report.json").write_text(report.to_json())
     return report
@@ -650,91 +744,214 @@ exit status: 0 every check passed; 1 a check failed (the table and report.json s
 
 def build_parser() -> argparse.ArgumentParser:
     d = HilConfig()
-    p = OneLineParser(prog=PROG, formatter_class=help_formatter(), epilog=EPILOG,
-                      description="The hardware-in-the-loop bench: stlstm-run on a real "
-                      "SocketCAN bus,\nwith bus, inference, source and log-disk faults "
-                      "injected, checked from the bus\nand the run's log.")
+    p = OneLineParser(
+        prog=PROG,
+        formatter_class=help_formatter(),
+        epilog=EPILOG,
+        description="The hardware-in-the-loop bench: stlstm-run on a real "
+        "SocketCAN bus,\nwith bus, inference, source and log-disk faults "
+        "injected, checked from the bus\nand the run's log.",
+    )
     add_version(p)
     p.add_argument("--model", default=d.model_path, help="the ONNX model stlstm-run runs")
-    p.add_argument("--out", default=d.out_dir, metavar="DIR",
-                   help="output folder (bus.log, report.json, run.mcap, runtime.log)")
-    p.add_argument("--channel", default=d.channel,
-                   help="the SocketCAN channel both stlstm-run and the bench use")
-    p.add_argument("--duration", type=ranged(POSITIVE_S), default=d.duration_s, metavar="S",
-                   help="recording length in seconds")
-    p.add_argument("--seed", type=ranged(cfg.SEED), default=d.seed, metavar="N",
-                   help="synthetic drive seed")
+    p.add_argument(
+        "--out",
+        default=d.out_dir,
+        metavar="DIR",
+        help="output folder (bus.log, report.json, run.mcap, runtime.log)",
+    )
+    p.add_argument(
+        "--channel",
+        default=d.channel,
+        help="the SocketCAN channel both stlstm-run and the bench use",
+    )
+    p.add_argument(
+        "--duration",
+        type=ranged(POSITIVE_S),
+        default=d.duration_s,
+        metavar="S",
+        help="recording length in seconds",
+    )
+    p.add_argument(
+        "--seed", type=ranged(cfg.SEED), default=d.seed, metavar="N", help="synthetic drive seed"
+    )
     f = p.add_argument_group("faults (times are recording seconds)")
-    f.add_argument("--bus-down-at", type=ranged(SECONDS), default=d.bus_down_at_s,
-                   metavar="S", help="when the bus goes down (ip link set down)")
-    f.add_argument("--bus-down-for", type=ranged(POSITIVE_S), default=d.bus_down_s,
-                   metavar="S", help="how long it stays down")
+    f.add_argument(
+        "--bus-down-at",
+        type=ranged(SECONDS),
+        default=d.bus_down_at_s,
+        metavar="S",
+        help="when the bus goes down (ip link set down)",
+    )
+    f.add_argument(
+        "--bus-down-for",
+        type=ranged(POSITIVE_S),
+        default=d.bus_down_s,
+        metavar="S",
+        help="how long it stays down",
+    )
     f.add_argument("--no-bus-fault", action="store_true", help="leave the bus up")
-    f.add_argument("--stall-at", type=ranged(SECONDS), default=d.stall_at_s, metavar="S",
-                   help="recording time of the source stall (a gap in its timestamps)")
-    f.add_argument("--stall-for", type=ranged(POSITIVE_S), default=d.stall_s, metavar="S",
-                   help="length of the source stall")
+    f.add_argument(
+        "--stall-at",
+        type=ranged(SECONDS),
+        default=d.stall_at_s,
+        metavar="S",
+        help="recording time of the source stall (a gap in its timestamps)",
+    )
+    f.add_argument(
+        "--stall-for",
+        type=ranged(POSITIVE_S),
+        default=d.stall_s,
+        metavar="S",
+        help="length of the source stall",
+    )
     f.add_argument("--no-stall", action="store_true", help="no gap in the recording")
-    f.add_argument("--infer-stall-at", type=ranged(SECONDS), default=d.infer_stall_at_s,
-                   metavar="S", help="recording time of the frame whose inference stalls")
-    f.add_argument("--infer-stall-for", type=ranged(POSITIVE_S), default=d.infer_stall_s,
-                   metavar="S", help="length of the inference stall")
+    f.add_argument(
+        "--infer-stall-at",
+        type=ranged(SECONDS),
+        default=d.infer_stall_at_s,
+        metavar="S",
+        help="recording time of the frame whose inference stalls",
+    )
+    f.add_argument(
+        "--infer-stall-for",
+        type=ranged(POSITIVE_S),
+        default=d.infer_stall_s,
+        metavar="S",
+        help="length of the inference stall",
+    )
     f.add_argument("--no-infer-stall", action="store_true", help="no inference stall")
-    f.add_argument("--log-stall-at", type=ranged(SECONDS), default=d.log_stall_at_s,
-                   metavar="S", help="recording time from which the log's writes block")
-    f.add_argument("--log-stall-for", type=ranged(POSITIVE_S), default=d.log_stall_s,
-                   metavar="S", help="how long the log's writes block")
+    f.add_argument(
+        "--log-stall-at",
+        type=ranged(SECONDS),
+        default=d.log_stall_at_s,
+        metavar="S",
+        help="recording time from which the log's writes block",
+    )
+    f.add_argument(
+        "--log-stall-for",
+        type=ranged(POSITIVE_S),
+        default=d.log_stall_s,
+        metavar="S",
+        help="how long the log's writes block",
+    )
     f.add_argument("--no-log-stall", action="store_true", help="no log-disk stall")
-    f.add_argument("--kill-at", type=ranged(SECONDS), default=d.kill_at_s, metavar="S",
-                   help="when the end signal is sent")
-    f.add_argument("--end-signal", choices=("kill", "term"), default=d.end_signal,
-                   help="SIGKILL (the process cannot speak) or SIGTERM (it must disengage)")
+    f.add_argument(
+        "--kill-at",
+        type=ranged(SECONDS),
+        default=d.kill_at_s,
+        metavar="S",
+        help="when the end signal is sent",
+    )
+    f.add_argument(
+        "--end-signal",
+        choices=("kill", "term"),
+        default=d.end_signal,
+        help="SIGKILL (the process cannot speak) or SIGTERM (it must disengage)",
+    )
     f.add_argument("--no-kill", action="store_true", help="let the recording end instead")
     r = p.add_argument_group("the runtime under test")
-    r.add_argument("--stale-periods", type=ranged(cfg.DEADLINE_PERIODS), default=d.stale_periods,
-                   metavar="P", help="stlstm-run --stale-periods")
-    r.add_argument("--recover-frames", type=ranged(cfg.RECOVER_FRAMES),
-                   default=d.recover_frames, metavar="N", help="stlstm-run --recover-frames")
-    r.add_argument("--threads", type=ranged(cfg.THREADS), default=d.threads, metavar="N",
-                   help="stlstm-run --threads (onnxruntime threads)")
+    r.add_argument(
+        "--stale-periods",
+        type=ranged(cfg.DEADLINE_PERIODS),
+        default=d.stale_periods,
+        metavar="P",
+        help="stlstm-run --stale-periods",
+    )
+    r.add_argument(
+        "--recover-frames",
+        type=ranged(cfg.RECOVER_FRAMES),
+        default=d.recover_frames,
+        metavar="N",
+        help="stlstm-run --recover-frames",
+    )
+    r.add_argument(
+        "--threads",
+        type=ranged(cfg.THREADS),
+        default=d.threads,
+        metavar="N",
+        help="stlstm-run --threads (onnxruntime threads)",
+    )
     c = p.add_argument_group("checks")
-    c.add_argument("--silence-periods", type=ranged(Range(0, 1000, lo_open=True)),
-                   default=d.silence_periods, metavar="P",
-                   help="frame periods without a steering command the bench calls silence")
-    c.add_argument("--rate-tolerance", type=ranged(Range(0, 1, lo_open=True)),
-                   default=d.rate_tolerance, metavar="FRACTION",
-                   help="the command rate must be the model's within this fraction")
-    c.add_argument("--max-latency-ms", type=ranged(Range(0, 10_000, lo_open=True, unit="ms")),
-                   default=d.max_latency_ms, metavar="MS",
-                   help="frame -> CAN p99 budget (default: one frame period)")
-    c.add_argument("--slack", type=ranged(SECONDS), default=d.slack_s, metavar="S",
-                   help="allowance on every promised time (scheduling, emulation)")
-    c.add_argument("--tol-deg", type=ranged(Range(0, 360, unit="deg")), default=d.tol_deg,
-                   metavar="DEG", help="model outputs vs offline inference")
-    c.add_argument("--startup-timeout", type=ranged(POSITIVE_S), default=d.startup_timeout_s,
-                   metavar="S", help="stlstm-run start -> its first command")
-    c.add_argument("--first-active-timeout", type=ranged(POSITIVE_S),
-                   default=d.first_active_timeout_s, metavar="S",
-                   help="first command -> first active one; after it the faults are timed "
-                   "from the first command")
+    c.add_argument(
+        "--silence-periods",
+        type=ranged(Range(0, 1000, lo_open=True)),
+        default=d.silence_periods,
+        metavar="P",
+        help="frame periods without a steering command the bench calls silence",
+    )
+    c.add_argument(
+        "--rate-tolerance",
+        type=ranged(Range(0, 1, lo_open=True)),
+        default=d.rate_tolerance,
+        metavar="FRACTION",
+        help="the command rate must be the model's within this fraction",
+    )
+    c.add_argument(
+        "--max-latency-ms",
+        type=ranged(Range(0, 10_000, lo_open=True, unit="ms")),
+        default=d.max_latency_ms,
+        metavar="MS",
+        help="frame -> CAN p99 budget (default: one frame period)",
+    )
+    c.add_argument(
+        "--slack",
+        type=ranged(SECONDS),
+        default=d.slack_s,
+        metavar="S",
+        help="allowance on every promised time (scheduling, emulation)",
+    )
+    c.add_argument(
+        "--tol-deg",
+        type=ranged(Range(0, 360, unit="deg")),
+        default=d.tol_deg,
+        metavar="DEG",
+        help="model outputs vs offline inference",
+    )
+    c.add_argument(
+        "--startup-timeout",
+        type=ranged(POSITIVE_S),
+        default=d.startup_timeout_s,
+        metavar="S",
+        help="stlstm-run start -> its first command",
+    )
+    c.add_argument(
+        "--first-active-timeout",
+        type=ranged(POSITIVE_S),
+        default=d.first_active_timeout_s,
+        metavar="S",
+        help="first command -> first active one; after it the faults are timed "
+        "from the first command",
+    )
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> HilConfig:
     return HilConfig(
-        model_path=args.model, out_dir=args.out, channel=args.channel,
-        duration_s=args.duration, seed=args.seed,
+        model_path=args.model,
+        out_dir=args.out,
+        channel=args.channel,
+        duration_s=args.duration,
+        seed=args.seed,
         bus_down_at_s=None if args.no_bus_fault else args.bus_down_at,
-        bus_down_s=args.bus_down_for, stall_at_s=None if args.no_stall else args.stall_at,
-        stall_s=args.stall_for, kill_at_s=None if args.no_kill else args.kill_at,
+        bus_down_s=args.bus_down_for,
+        stall_at_s=None if args.no_stall else args.stall_at,
+        stall_s=args.stall_for,
+        kill_at_s=None if args.no_kill else args.kill_at,
         infer_stall_at_s=None if args.no_infer_stall else args.infer_stall_at,
         infer_stall_s=args.infer_stall_for,
         log_stall_at_s=None if args.no_log_stall else args.log_stall_at,
-        log_stall_s=args.log_stall_for, end_signal=args.end_signal,
-        stale_periods=args.stale_periods, recover_frames=args.recover_frames,
-        threads=args.threads, silence_periods=args.silence_periods,
-        rate_tolerance=args.rate_tolerance, max_latency_ms=args.max_latency_ms,
-        slack_s=args.slack, tol_deg=args.tol_deg, startup_timeout_s=args.startup_timeout,
+        log_stall_s=args.log_stall_for,
+        end_signal=args.end_signal,
+        stale_periods=args.stale_periods,
+        recover_frames=args.recover_frames,
+        threads=args.threads,
+        silence_periods=args.silence_periods,
+        rate_tolerance=args.rate_tolerance,
+        max_latency_ms=args.max_latency_ms,
+        slack_s=args.slack,
+        tol_deg=args.tol_deg,
+        startup_timeout_s=args.startup_timeout,
         first_active_timeout_s=args.first_active_timeout,
     )
 
@@ -756,8 +973,10 @@ def main(argv: list[str] | None = None) -> int:
     print(report.table())
     verdict = "PASS" if report.passed else "FAIL"
     counts = {s: sum(c.status == s for c in report.checks) for s in (PASS, FAIL, SKIP)}
-    print(f"{PROG}: {verdict}: {counts[PASS]} passed, {counts[FAIL]} failed, {counts[SKIP]} "
-          f"skipped; report {report.files['report.json']}, bus log {report.files['bus.log']}")
+    print(
+        f"{PROG}: {verdict}: {counts[PASS]} passed, {counts[FAIL]} failed, {counts[SKIP]} "
+        f"skipped; report {report.files['report.json']}, bus log {report.files['bus.log']}"
+    )
     return 0 if report.passed else EXIT_CHECK_FAILED
 
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, cast
 import can
 import cantools
 
-from stlstm.runtime.log.schema import (
+from .schema import (
     TIME,
     Schema,
     array,
@@ -42,24 +42,28 @@ from stlstm.runtime.log.schema import (
 )
 
 if TYPE_CHECKING:
-    from stlstm.runtime.can_tx import SentFrame
+    from ..can_tx import SentFrame
 
 TOPIC_CAN_TX = "/can/tx"
 DECODED_TOPIC_PREFIX = "/can/"
 RAW_SCHEMA_NAME = "stlstm.CanFrame"
 DECODED_SCHEMA_PREFIX = "stlstm.can."
 
-RAW_SCHEMA = message_schema(RAW_SCHEMA_NAME, "A CAN frame stlstm-run put on the bus.", {
-    "timestamp": {**TIME, "description": "wall-clock send time (UNIX epoch)"},
-    "t_mono_ns": integer("send time, time.monotonic_ns() of the runtime"),
-    "channel": string("the bus channel it was sent on (python-can's channel, e.g. vcan0)"),
-    "id": integer("arbitration ID (11-bit)"),
-    "is_extended_id": boolean("29-bit ID (never, for the steering DBC)"),
-    "name": string("the DBC message name"),
-    "dlc": integer("data length (bytes)"),
-    "data": array(integer("byte, 0..255"), "the data bytes"),
-    "data_hex": string("the data bytes as hex"),
-})
+RAW_SCHEMA = message_schema(
+    RAW_SCHEMA_NAME,
+    "A CAN frame stlstm-run put on the bus.",
+    {
+        "timestamp": {**TIME, "description": "wall-clock send time (UNIX epoch)"},
+        "t_mono_ns": integer("send time, time.monotonic_ns() of the runtime"),
+        "channel": string("the bus channel it was sent on (python-can's channel, e.g. vcan0)"),
+        "id": integer("arbitration ID (11-bit)"),
+        "is_extended_id": boolean("29-bit ID (never, for the steering DBC)"),
+        "name": string("the DBC message name"),
+        "dlc": integer("data length (bytes)"),
+        "data": array(integer("byte, 0..255"), "the data bytes"),
+        "data_hex": string("the data bytes as hex"),
+    },
+)
 
 
 def decoded_topic(message_name: str) -> str:
@@ -74,8 +78,11 @@ def _signal_schema(signal: cantools.database.Signal) -> Schema:
 
 
 def _is_integral(signal: cantools.database.Signal) -> bool:
-    return (not signal.is_float and float(signal.scale).is_integer()
-            and float(signal.offset).is_integer())
+    return (
+        not signal.is_float
+        and float(signal.scale).is_integer()
+        and float(signal.offset).is_integer()
+    )
 
 
 def decoded_schema(message: cantools.database.Message) -> Schema:
@@ -104,10 +111,12 @@ class CanTopics:
     def __init__(self, db: cantools.database.Database) -> None:
         self.db = db
         self._by_id = {m.frame_id: m for m in db.messages}
-        self._integral = {m.frame_id: {s.name for s in m.signals if _is_integral(s)}
-                          for m in db.messages}
-        self._choices = {m.frame_id: {s.name: s.choices for s in m.signals if s.choices}
-                         for m in db.messages}
+        self._integral = {
+            m.frame_id: {s.name for s in m.signals if _is_integral(s)} for m in db.messages
+        }
+        self._choices = {
+            m.frame_id: {s.name: s.choices for s in m.signals if s.choices} for m in db.messages
+        }
 
     def schemas(self) -> dict[str, tuple[str, Schema]]:
         """topic -> (schema name, schema), the raw topic first."""
@@ -118,26 +127,39 @@ class CanTopics:
         return out
 
     def raw(self, frame: SentFrame, wall_ns: int, channel: str) -> dict[str, Any]:
-        return {"timestamp": time_value(wall_ns), "t_mono_ns": frame.t_ns, "channel": channel,
-                "id": frame.arbitration_id, "is_extended_id": False, "name": frame.name,
-                "dlc": len(frame.data), "data": list(frame.data), "data_hex": frame.data.hex()}
+        return {
+            "timestamp": time_value(wall_ns),
+            "t_mono_ns": frame.t_ns,
+            "channel": channel,
+            "id": frame.arbitration_id,
+            "is_extended_id": False,
+            "name": frame.name,
+            "dlc": len(frame.data),
+            "data": list(frame.data),
+            "data_hex": frame.data.hex(),
+        }
 
-    def decoded(self, frame: SentFrame, wall_ns: int,
-                channel: str) -> tuple[str, dict[str, Any]] | None:
+    def decoded(
+        self, frame: SentFrame, wall_ns: int, channel: str
+    ) -> tuple[str, dict[str, Any]] | None:
         """(topic, body) of the frame decoded, None for an ID the DBC does not define."""
         message = self._by_id.get(frame.arbitration_id)
         if message is None:
             return None
-        signals = cast("dict[str, Any]", message.decode(bytes(frame.data),
-                                                         decode_choices=False))
-        return decoded_topic(message.name), self._body(frame.arbitration_id, signals, wall_ns,
-                                                       channel)
+        signals = cast("dict[str, Any]", message.decode(bytes(frame.data), decode_choices=False))
+        return decoded_topic(message.name), self._body(
+            frame.arbitration_id, signals, wall_ns, channel
+        )
 
-    def _body(self, frame_id: int, signals: Mapping[str, Any], wall_ns: int,
-              channel: str) -> dict[str, Any]:
+    def _body(
+        self, frame_id: int, signals: Mapping[str, Any], wall_ns: int, channel: str
+    ) -> dict[str, Any]:
         integral, choices = self._integral[frame_id], self._choices[frame_id]
-        body: dict[str, Any] = {"timestamp": time_value(wall_ns), "channel": channel,
-                                "id": frame_id}
+        body: dict[str, Any] = {
+            "timestamp": time_value(wall_ns),
+            "channel": channel,
+            "id": frame_id,
+        }
         for name, value in signals.items():
             body[name] = int(value) if name in integral else float(value)
             if name in choices and int(value) in choices[name]:
@@ -145,14 +167,18 @@ class CanTopics:
         return body
 
 
-def logged_frame_message(body: Mapping[str, Any], log_time_ns: int,
-                         default_channel: str) -> can.Message:
+def logged_frame_message(
+    body: Mapping[str, Any], log_time_ns: int, default_channel: str
+) -> can.Message:
     """A logged ``/can/tx`` record as a python-can message (``timestamp``: wall-clock seconds,
     the frame's send time; logs from before it was recorded use the record's log time)."""
     stamp = body.get("timestamp")
-    t_ns = stamp["sec"] * 1_000_000_000 + stamp["nsec"] if isinstance(stamp, dict) else \
-        log_time_ns
-    return can.Message(timestamp=t_ns / 1e9, arbitration_id=int(body["id"]),
-                       is_extended_id=bool(body.get("is_extended_id", False)),
-                       data=bytes(body["data"]), channel=body.get("channel") or default_channel,
-                       is_rx=False)
+    t_ns = stamp["sec"] * 1_000_000_000 + stamp["nsec"] if isinstance(stamp, dict) else log_time_ns
+    return can.Message(
+        timestamp=t_ns / 1e9,
+        arbitration_id=int(body["id"]),
+        is_extended_id=bool(body.get("is_extended_id", False)),
+        data=bytes(body["data"]),
+        channel=body.get("channel") or default_channel,
+        is_rx=False,
+    )

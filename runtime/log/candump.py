@@ -15,11 +15,11 @@ from pathlib import Path
 
 import can
 
-from stlstm.runtime.core.config import DEFAULT_CAN_CHANNEL
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.log.can_topics import TOPIC_CAN_TX, logged_frame_message
-from stlstm.runtime.log.reader import LogReader
-from stlstm.runtime.log.writer import METADATA_CONFIG, open_new_output
+from ..core.config import DEFAULT_CAN_CHANNEL
+from ..core.errors import StlstmError
+from .can_topics import TOPIC_CAN_TX, logged_frame_message
+from .reader import LogReader
+from .writer import METADATA_CONFIG, open_new_output
 
 
 class CandumpError(StlstmError, OSError):
@@ -37,10 +37,13 @@ class CandumpResult:
 
     def format(self) -> str:
         span = 0.0 if self.first_s is None or self.last_s is None else self.last_s - self.first_s
-        text = (f"{self.output}: {self.frames} frames over {span:.1f} s on "
-                f"{', '.join(self.channels) or 'no channel'}")
-        return text + ("; the log was cut short (every complete frame is in)"
-                       if self.truncated else "")
+        text = (
+            f"{self.output}: {self.frames} frames over {span:.1f} s on "
+            f"{', '.join(self.channels) or 'no channel'}"
+        )
+        return text + (
+            "; the log was cut short (every complete frame is in)" if self.truncated else ""
+        )
 
 
 def logged_channel(metadata: dict[str, dict[str, str]]) -> str | None:
@@ -53,8 +56,9 @@ def logged_channel(metadata: dict[str, dict[str, str]]) -> str | None:
     return str(channel) if channel else None
 
 
-def export_candump(log_path: str | Path, output: str | Path,
-                   channel: str | None = None) -> CandumpResult:
+def export_candump(
+    log_path: str | Path, output: str | Path, channel: str | None = None
+) -> CandumpResult:
     """Write every ``/can/tx`` frame of ``log_path`` into a new candump file ``output``.
 
     ``channel``: write every frame on this channel instead of the one it was sent on.

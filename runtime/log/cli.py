@@ -13,48 +13,61 @@ from __future__ import annotations
 import argparse
 import sys
 
-from stlstm.runtime.core.cliargs import OneLineParser, add_version, fail, help_formatter
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.log.candump import export_candump
-from stlstm.runtime.log.layout import write_layout
-from stlstm.runtime.log.recover import recover
+from ..core.cliargs import OneLineParser, add_version, fail, help_formatter
+from ..core.errors import StlstmError
+from .candump import export_candump
+from .layout import write_layout
+from .recover import recover
 
 PROG = "stlstm-log"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog=PROG, description="What to do with a run log besides replaying "
-                      "it: recover a killed run's log,\nexport its CAN frames as a candump "
-                      "log, write the Foxglove / Lichtblick layout.",
-                      epilog="Exit status: 0 done, 1 the work failed, 2 usage error.",
-                      formatter_class=help_formatter())
+    p = OneLineParser(
+        prog=PROG,
+        description="What to do with a run log besides replaying "
+        "it: recover a killed run's log,\nexport its CAN frames as a candump "
+        "log, write the Foxglove / Lichtblick layout.",
+        epilog="Exit status: 0 done, 1 the work failed, 2 usage error.",
+        formatter_class=help_formatter(),
+    )
     add_version(p)
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                           parser_class=OneLineParser)
+    sub = p.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=OneLineParser
+    )
     rec = sub.add_parser(
-        "recover", help="rewrite a log cut short (killed run, full disk) into a valid indexed "
-        "MCAP file", formatter_class=help_formatter(),
+        "recover",
+        help="rewrite a log cut short (killed run, full disk) into a valid indexed MCAP file",
+        formatter_class=help_formatter(),
         description="Copy every complete record of LOG (schemas, channels, metadata, "
         "messages) into OUT, a new chunked and indexed MCAP file that mcap's make_reader, "
-        "Foxglove and Lichtblick open; print how many messages and seconds it kept.")
+        "Foxglove and Lichtblick open; print how many messages and seconds it kept.",
+    )
     rec.add_argument("log", metavar="LOG", help="the MCAP file to recover (left untouched)")
     rec.add_argument("out", metavar="OUT", help="the recovered file (must not exist)")
     dump = sub.add_parser(
-        "candump", help="write the run's CAN frames as a candump -L log (canplayer, "
-        "python -m can.player)", formatter_class=help_formatter(),
+        "candump",
+        help="write the run's CAN frames as a candump -L log (canplayer, python -m can.player)",
+        formatter_class=help_formatter(),
         description="Write every frame of LOG's /can/tx, at its send time, into OUT in the "
-        "candump -L format (python-can's CanutilsLogWriter).")
+        "candump -L format (python-can's CanutilsLogWriter).",
+    )
     dump.add_argument("log", metavar="LOG", help="an MCAP file written by stlstm-run")
     dump.add_argument("out", metavar="OUT", help="the candump log to write (must not exist)")
-    dump.add_argument("--channel", metavar="NAME", default=None,
-                      help="write every frame on this channel (default: the channel each "
-                      "frame was sent on)")
+    dump.add_argument(
+        "--channel",
+        metavar="NAME",
+        default=None,
+        help="write every frame on this channel (default: the channel each frame was sent on)",
+    )
     lay = sub.add_parser(
-        "layout", help="write the Foxglove / Lichtblick layout for run logs",
+        "layout",
+        help="write the Foxglove / Lichtblick layout for run logs",
         formatter_class=help_formatter(),
         description="Write the layout (camera, model input, steering plot with the clamp, "
         "envelope state, decoded CAN, latency, log) as JSON; import it in Foxglove or "
-        "Lichtblick with Layouts > Import from file.")
+        "Lichtblick with Layouts > Import from file.",
+    )
     lay.add_argument("out", metavar="FILE", help="the layout file to write (.json)")
     return p
 

@@ -23,7 +23,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from stlstm.runtime.log.can_topics import decoded_topic
+from .can_topics import decoded_topic
 
 # The DBC message names the runtime needs (``can_tx.COMMAND_MESSAGE`` / ``STATUS_MESSAGE``; not
 # imported from there so that writing a layout does not load python-can's bus side).
@@ -33,14 +33,28 @@ STATUS_TOPIC = decoded_topic("STEERING_STATUS")
 Panel = dict[str, Any]
 
 
-def _plot(title: str, series: list[tuple[str, str]], min_y: float | None = None,
-          max_y: float | None = None) -> Panel:
-    paths = [{"value": path, "label": label, "enabled": True, "timestampMethod": "receiveTime"}
-             for path, label in series]
-    config: Panel = {"foxglovePanelTitle": title, "paths": paths, "showLegend": True,
-                     "legendDisplay": "top", "showPlotValuesInLegend": True,
-                     "showXAxisLabels": True, "showYAxisLabels": True, "isSynced": True,
-                     "xAxisVal": "timestamp", "sidebarDimension": 240}
+def _plot(
+    title: str,
+    series: list[tuple[str, str]],
+    min_y: float | None = None,
+    max_y: float | None = None,
+) -> Panel:
+    paths = [
+        {"value": path, "label": label, "enabled": True, "timestampMethod": "receiveTime"}
+        for path, label in series
+    ]
+    config: Panel = {
+        "foxglovePanelTitle": title,
+        "paths": paths,
+        "showLegend": True,
+        "legendDisplay": "top",
+        "showPlotValuesInLegend": True,
+        "showXAxisLabels": True,
+        "showYAxisLabels": True,
+        "isSynced": True,
+        "xAxisVal": "timestamp",
+        "sidebarDimension": 240,
+    }
     if min_y is not None:
         config["minYValue"] = min_y
     if max_y is not None:
@@ -49,22 +63,28 @@ def _plot(title: str, series: list[tuple[str, str]], min_y: float | None = None,
 
 
 def _split(direction: str, first: Any, second: Any, percent: float) -> dict[str, Any]:
-    return {"direction": direction, "first": first, "second": second,
-            "splitPercentage": percent}
+    return {"direction": direction, "first": first, "second": second, "splitPercentage": percent}
 
 
 PANELS: dict[str, Panel] = {
-    "Image!camera": {"foxglovePanelTitle": "Camera (/camera/image, capture time)",
-                     "imageMode": {"imageTopic": "/camera/image"}},
-    "Image!model_input": {"foxglovePanelTitle": "Model input (/model/input, lossless)",
-                          "imageMode": {"imageTopic": "/model/input"}},
-    "Plot!steering": _plot("Steering angle (deg)", [
-        ("/model/output.steering_deg", "model output"),
-        ("/control/command.angle_deg", "commanded (after the envelope)"),
-        ("/control/command.clamp_max_deg", "clamp +"),
-        ("/control/command.clamp_min_deg", "clamp -"),
-        (f"{COMMAND_TOPIC}.STEER_ANGLE_CMD", "on the bus (STEER_ANGLE_CMD)"),
-    ]),
+    "Image!camera": {
+        "foxglovePanelTitle": "Camera (/camera/image, capture time)",
+        "imageMode": {"imageTopic": "/camera/image"},
+    },
+    "Image!model_input": {
+        "foxglovePanelTitle": "Model input (/model/input, lossless)",
+        "imageMode": {"imageTopic": "/model/input"},
+    },
+    "Plot!steering": _plot(
+        "Steering angle (deg)",
+        [
+            ("/model/output.steering_deg", "model output"),
+            ("/control/command.angle_deg", "commanded (after the envelope)"),
+            ("/control/command.clamp_max_deg", "clamp +"),
+            ("/control/command.clamp_min_deg", "clamp -"),
+            (f"{COMMAND_TOPIC}.STEER_ANGLE_CMD", "on the bus (STEER_ANGLE_CMD)"),
+        ],
+    ),
     "StateTransitions!envelope": {
         "foxglovePanelTitle": "Envelope state",
         "paths": [
@@ -74,21 +94,33 @@ PANELS: dict[str, Panel] = {
         ],
         "isSynced": True,
     },
-    "Plot!can": _plot("Decoded CAN signals", [
-        (f"{COMMAND_TOPIC}.STEER_ACTIVE", "STEER_ACTIVE"),
-        (f"{COMMAND_TOPIC}.COUNTER", "STEERING_CMD COUNTER"),
-        (f"{STATUS_TOPIC}.STATE", "STATE"),
-        (f"{STATUS_TOPIC}.FAULTS", "FAULTS (bits)"),
-        (f"{STATUS_TOPIC}.DROPPED_FRAMES", "DROPPED_FRAMES"),
-    ]),
-    "Plot!latency": _plot("Latency, frame capture to command sent (ms)", [
-        ("/timing.latency_ms", "latency (log)"),
-        (f"{STATUS_TOPIC}.LATENCY_MS", "LATENCY_MS (on the bus)"),
-        ("/timing.infer_ns", "inference (ns)"),
-    ], min_y=0),
-    "RawMessages!status": {"foxglovePanelTitle": "Status", "topicPath": "/status",
-                           "diffEnabled": False, "diffMethod": "custom", "diffTopicPath": "",
-                           "showFullMessageForDiff": False},
+    "Plot!can": _plot(
+        "Decoded CAN signals",
+        [
+            (f"{COMMAND_TOPIC}.STEER_ACTIVE", "STEER_ACTIVE"),
+            (f"{COMMAND_TOPIC}.COUNTER", "STEERING_CMD COUNTER"),
+            (f"{STATUS_TOPIC}.STATE", "STATE"),
+            (f"{STATUS_TOPIC}.FAULTS", "FAULTS (bits)"),
+            (f"{STATUS_TOPIC}.DROPPED_FRAMES", "DROPPED_FRAMES"),
+        ],
+    ),
+    "Plot!latency": _plot(
+        "Latency, frame capture to command sent (ms)",
+        [
+            ("/timing.latency_ms", "latency (log)"),
+            (f"{STATUS_TOPIC}.LATENCY_MS", "LATENCY_MS (on the bus)"),
+            ("/timing.infer_ns", "inference (ns)"),
+        ],
+        min_y=0,
+    ),
+    "RawMessages!status": {
+        "foxglovePanelTitle": "Status",
+        "topicPath": "/status",
+        "diffEnabled": False,
+        "diffMethod": "custom",
+        "diffTopicPath": "",
+        "showFullMessageForDiff": False,
+    },
     "RosOut!log": {"foxglovePanelTitle": "Log (/log)", "searchTerms": [], "minLogLevel": 1},
 }
 
@@ -96,20 +128,25 @@ PANELS: dict[str, Panel] = {
 MOSAIC = _split(
     "row",
     _split("column", _split("column", "Image!camera", "Image!model_input", 60), "RosOut!log", 70),
-    _split("column",
-           _split("column", "Plot!steering", "StateTransitions!envelope", 65),
-           _split("row", _split("column", "Plot!can", "Plot!latency", 50),
-                  "RawMessages!status", 70),
-           55),
+    _split(
+        "column",
+        _split("column", "Plot!steering", "StateTransitions!envelope", 65),
+        _split("row", _split("column", "Plot!can", "Plot!latency", 50), "RawMessages!status", 70),
+        55,
+    ),
     38,
 )
 
 
 def foxglove_layout() -> dict[str, Any]:
     """The layout, as Foxglove / Lichtblick export and import it."""
-    return {"configById": json.loads(json.dumps(PANELS)), "globalVariables": {},
-            "userNodes": {}, "playbackConfig": {"speed": 1.0},
-            "layout": json.loads(json.dumps(MOSAIC))}
+    return {
+        "configById": json.loads(json.dumps(PANELS)),
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1.0},
+        "layout": json.loads(json.dumps(MOSAIC)),
+    }
 
 
 def mosaic_panels(node: Any) -> list[str]:

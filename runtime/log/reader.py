@@ -36,8 +36,8 @@ from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Channel, Chunk, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.log.writer import PROTO_TOPICS
+from ..core.errors import StlstmError
+from .writer import PROTO_TOPICS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -70,8 +70,12 @@ class LogReader:
     instead (``stlstm-log recover`` copies them).
     """
 
-    def __init__(self, path: str | Path, topics: Collection[str] | None = None,
-                 skip_topics: Collection[str] = ()) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        topics: Collection[str] | None = None,
+        skip_topics: Collection[str] = (),
+    ) -> None:
         self.path = Path(path)
         self.topics = frozenset(topics) if topics is not None else None
         self.skip_topics = frozenset(skip_topics)
@@ -93,8 +97,10 @@ class LogReader:
             raise
         except OSError as exc:  # e.g. a pipe: the reader seeks
             f.close()
-            raise LogReadError(f"{self.path}: cannot read: {exc.strerror or exc} (an MCAP log "
-                               f"must be a regular file)") from None
+            raise LogReadError(
+                f"{self.path}: cannot read: {exc.strerror or exc} (an MCAP log "
+                f"must be a regular file)"
+            ) from None
         self._file = f
         return self
 
@@ -124,8 +130,9 @@ class LogReader:
         Metadata records also land in ``metadata``. Raises LogReadError for damage inside."""
         if self._file is None:
             raise RuntimeError("LogReader: iterate inside its `with` block")
-        records = StreamReader(self._file, validate_crcs=True,
-                               record_size_limit=RECORD_SIZE_LIMIT).records
+        records = StreamReader(
+            self._file, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT
+        ).records
         while True:
             try:
                 record = next(records)
@@ -135,37 +142,41 @@ class LogReader:
                 self.truncated = True
                 return
             except InvalidMagic:
-                raise LogReadError(f"{self.path}: not a readable MCAP file (no MCAP magic)"
-                                   ) from None
+                raise LogReadError(
+                    f"{self.path}: not a readable MCAP file (no MCAP magic)"
+                ) from None
             except (struct.error, EOFError) as exc:
                 if self._at_end():  # a record cut by the end of the file: mcap reads short
                     self.truncated = True
                     return
                 raise LogReadError(self._damaged(exc)) from None
-            except (McapError, DecodeError, ValueError, KeyError, MemoryError,
-                    RuntimeError) as exc:
+            except (McapError, DecodeError, ValueError, KeyError, MemoryError, RuntimeError) as exc:
                 raise LogReadError(self._damaged(exc)) from None
-            except Exception as exc:  # noqa: BLE001 - a decompressor's own error type
+            except Exception as exc:
                 raise LogReadError(self._damaged(exc)) from None
             self.good_bytes = self._file.tell()
             if isinstance(record, Metadata):
                 self.metadata[record.name] = dict(record.metadata)
             yield record
 
-    def _message(self, record: Message, channels: dict[int, Channel],
-                 schemas: dict[int, Schema]) -> LogMessage | None:
+    def _message(
+        self, record: Message, channels: dict[int, Channel], schemas: dict[int, Schema]
+    ) -> LogMessage | None:
         channel = channels.get(record.channel_id)
         if channel is None:
-            raise LogReadError(f"{self.path}: message {self.messages_read} on channel "
-                               f"{record.channel_id}, which the file never defines")
+            raise LogReadError(
+                f"{self.path}: message {self.messages_read} on channel "
+                f"{record.channel_id}, which the file never defines"
+            )
         topic = channel.topic
         if topic in self.skip_topics or (self.topics is not None and topic not in self.topics):
             return None
         try:
             value = _decode(channel, schemas.get(channel.schema_id), record.data)
         except (ValueError, DecodeError) as exc:
-            raise LogReadError(f"{self.path}: message {self.messages_read} on {topic} does not "
-                               f"decode: {exc}") from None
+            raise LogReadError(
+                f"{self.path}: message {self.messages_read} on {topic} does not decode: {exc}"
+            ) from None
         return LogMessage(topic, record.log_time, value)
 
     def _at_end(self) -> bool:
@@ -174,8 +185,10 @@ class LogReader:
 
     def _damaged(self, exc: BaseException) -> str:
         where = self._file.tell() if self._file is not None and not self._file.closed else "?"
-        return (f"{self.path}: damaged MCAP data near byte {where} after "
-                f"{self.messages_read} messages ({type(exc).__name__}: {exc})")
+        return (
+            f"{self.path}: damaged MCAP data near byte {where} after "
+            f"{self.messages_read} messages ({type(exc).__name__}: {exc})"
+        )
 
 
 def _decode(channel: Channel, schema: Schema | None, data: bytes) -> Any:
@@ -226,8 +239,9 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     except InvalidMagic:
         raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)") from None
     except (McapError, ValueError, struct.error) as exc:
-        raise LogReadError(f"{path}: damaged MCAP data before its first chunk "
-                           f"({type(exc).__name__}: {exc})") from None
+        raise LogReadError(
+            f"{path}: damaged MCAP data before its first chunk ({type(exc).__name__}: {exc})"
+        ) from None
     return metadata
 
 
@@ -279,8 +293,9 @@ def check_start(f: BinaryIO, path: str | Path) -> None:
     if not MCAP_MAGIC.startswith(head):
         raise LogReadError(f"{path}: not a readable MCAP file (no MCAP magic)")
     if len(head) < len(MCAP_MAGIC):
-        raise LogReadError(f"{path}: {len(head)} bytes, cut inside the MCAP magic: nothing "
-                           f"logged in it")
+        raise LogReadError(
+            f"{path}: {len(head)} bytes, cut inside the MCAP magic: nothing logged in it"
+        )
 
 
 def raw_image_array(msg: RawImage) -> np.ndarray:

@@ -25,10 +25,10 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from stlstm.runtime.core.contract import package_version
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.log.reader import LogReader, LogReadError
-from stlstm.runtime.log.writer import open_new_output
+from ..core.contract import package_version
+from ..core.errors import StlstmError
+from .reader import LogReader, LogReadError
+from .writer import open_new_output
 
 RECOVERED_BY = "stlstm-log recover"
 
@@ -67,18 +67,27 @@ class RecoverResult:
         elif not self.truncated:
             state = "the log was complete"
         elif lost:
-            state = (f"the log was cut short: {lost} bytes at its end (a record cut in two) "
-                     f"could not be kept")
+            state = (
+                f"the log was cut short: {lost} bytes at its end (a record cut in two) "
+                f"could not be kept"
+            )
         else:
-            state = ("the log had no end (summary, indexes, footer): what its recorder still "
-                     "held in memory, at most one chunk or flush period, was lost with it")
-        return (f"{self.output}: kept {self.messages} messages over {self.seconds:.1f} s "
-                f"({len(self.per_topic)} topics, {self.metadata} metadata records); {state}")
+            state = (
+                "the log had no end (summary, indexes, footer): what its recorder still "
+                "held in memory, at most one chunk or flush period, was lost with it"
+            )
+        return (
+            f"{self.output}: kept {self.messages} messages over {self.seconds:.1f} s "
+            f"({len(self.per_topic)} topics, {self.metadata} metadata records); {state}"
+        )
 
 
-def recover(source: str | Path, output: str | Path,
-            compression: CompressionType = CompressionType.ZSTD,
-            chunk_size_bytes: int = 1024 * 1024) -> RecoverResult:
+def recover(
+    source: str | Path,
+    output: str | Path,
+    compression: CompressionType = CompressionType.ZSTD,
+    chunk_size_bytes: int = 1024 * 1024,
+) -> RecoverResult:
     """Copy every complete record of ``source`` into a new indexed MCAP file ``output``.
 
     ``output`` must not exist (a log is never overwritten). Raises RecoverError when
@@ -95,8 +104,9 @@ def recover(source: str | Path, output: str | Path,
     stream = open_new_output(output, RecoverError)
     try:
         with stream, LogReader(source) as reader:
-            copier = _Copier(reader, Writer(stream, chunk_size=chunk_size_bytes,
-                                            compression=compression), result)
+            copier = _Copier(
+                reader, Writer(stream, chunk_size=chunk_size_bytes, compression=compression), result
+            )
             try:
                 copier.copy()
             except LogReadError as exc:
@@ -130,9 +140,10 @@ class _Copier:
 
     def start(self, profile: str = "", library: str = "") -> None:
         if not self.started:
-            self.writer.start(profile=profile,
-                              library=f"{library} (recovered by {RECOVERED_BY} "
-                                      f"{package_version()})".strip())
+            self.writer.start(
+                profile=profile,
+                library=f"{library} (recovered by {RECOVERED_BY} {package_version()})".strip(),
+            )
             self.started = True
 
     def finish(self) -> None:
@@ -149,12 +160,16 @@ class _Copier:
             if isinstance(record, Schema):
                 if record.id not in self.schema_ids:
                     self.schema_ids[record.id] = writer.register_schema(
-                        record.name, record.encoding, record.data)
+                        record.name, record.encoding, record.data
+                    )
             elif isinstance(record, Channel):
                 if record.id not in self.channel_ids:
                     self.channel_ids[record.id] = writer.register_channel(
-                        record.topic, record.message_encoding,
-                        self.schema_ids.get(record.schema_id, 0), dict(record.metadata))
+                        record.topic,
+                        record.message_encoding,
+                        self.schema_ids.get(record.schema_id, 0),
+                        dict(record.metadata),
+                    )
                     self.topics[record.id] = record.topic
             elif isinstance(record, Message):
                 self._message(record)
@@ -162,18 +177,25 @@ class _Copier:
                 writer.add_metadata(record.name, dict(record.metadata))
                 result.metadata += 1
             elif isinstance(record, Attachment):
-                writer.add_attachment(record.create_time, record.log_time, record.name,
-                                      record.media_type, record.data)
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
                 result.attachments += 1
             # the summary side (indexes, statistics, footer) is rebuilt by the writer
 
     def _message(self, record: Message) -> None:
         if record.channel_id not in self.channel_ids:
-            raise LogReadError(f"{self.reader.path}: a message on channel {record.channel_id}, "
-                               f"which the file never defines")
-        self.writer.add_message(self.channel_ids[record.channel_id], log_time=record.log_time,
-                                data=record.data, publish_time=record.publish_time,
-                                sequence=record.sequence)
+            raise LogReadError(
+                f"{self.reader.path}: a message on channel {record.channel_id}, "
+                f"which the file never defines"
+            )
+        self.writer.add_message(
+            self.channel_ids[record.channel_id],
+            log_time=record.log_time,
+            data=record.data,
+            publish_time=record.publish_time,
+            sequence=record.sequence,
+        )
         _count(self.result, self.topics[record.channel_id], record.log_time)
 
 

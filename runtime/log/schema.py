@@ -54,30 +54,41 @@ def array(items: Schema, description: str = "") -> Schema:
     return {**_typed("array", description), "items": items}
 
 
-def obj(properties: Mapping[str, Schema], description: str = "",
-        required: Iterable[str] | None = None) -> Schema:
+def obj(
+    properties: Mapping[str, Schema], description: str = "", required: Iterable[str] | None = None
+) -> Schema:
     """A nested object; ``required`` defaults to every property."""
-    return {**_typed("object", description), "properties": dict(properties),
-            "required": list(properties if required is None else required),
-            "additionalProperties": False}
+    return {
+        **_typed("object", description),
+        "properties": dict(properties),
+        "required": list(properties if required is None else required),
+        "additionalProperties": False,
+    }
 
 
-TIME = obj({"sec": integer("seconds since the UNIX epoch"),
-            "nsec": integer("nanoseconds, 0..999999999")},
-           "wall-clock time (UNIX epoch), Foxglove's time type")
+TIME = obj(
+    {"sec": integer("seconds since the UNIX epoch"), "nsec": integer("nanoseconds, 0..999999999")},
+    "wall-clock time (UNIX epoch), Foxglove's time type",
+)
 
 
-def message_schema(title: str, description: str, properties: Mapping[str, Schema],
-                   optional: Iterable[str] = ()) -> Schema:
+def message_schema(
+    title: str, description: str, properties: Mapping[str, Schema], optional: Iterable[str] = ()
+) -> Schema:
     """A topic's schema: every property required except ``optional`` (absent when unknown)."""
     optional = set(optional)
     unknown = optional - set(properties)
     if unknown:
         raise ValueError(f"{title}: optional fields {sorted(unknown)} are not properties")
-    return {"$schema": DRAFT, "title": title, "description": description, "type": "object",
-            "properties": dict(properties),
-            "required": [k for k in properties if k not in optional],
-            "additionalProperties": False}
+    return {
+        "$schema": DRAFT,
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": dict(properties),
+        "required": [k for k in properties if k not in optional],
+        "additionalProperties": False,
+    }
 
 
 def encode_schema(schema: Schema) -> bytes:

@@ -91,11 +91,12 @@ from google.protobuf.message import Message as ProtoMessage
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from stlstm.runtime.core.config import DEFAULT_DBC_PATH, LogConfig
-from stlstm.runtime.core.contract import package_version
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.log.can_topics import TOPIC_CAN_TX, CanTopics
-from stlstm.runtime.log.schema import (
+from ..core.config import DEFAULT_DBC_PATH, LogConfig
+from ..core.contract import package_version
+from ..core.errors import StlstmError
+from ..realtime import set_thread_priority
+from .can_topics import TOPIC_CAN_TX, CanTopics
+from .schema import (
     boolean,
     compact,
     encode_schema,
@@ -106,13 +107,12 @@ from stlstm.runtime.log.schema import (
     obj,
     string,
 )
-from stlstm.runtime.realtime import set_thread_priority
 
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-    from stlstm.runtime.can_tx import SentFrame
-    from stlstm.runtime.steps import StepRecord, StepTimings
+    from ..can_tx import SentFrame
+    from ..steps import StepRecord, StepTimings
 
 TOPIC_IMAGE = "/camera/image"
 TOPIC_MODEL_INPUT = "/model/input"
@@ -127,8 +127,11 @@ METADATA_MODEL = "stlstm.model"
 METADATA_SOURCE = "stlstm.source"
 LOG_NAME = "stlstm-run"
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 _LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}
 
 # JSON schemas: one plain type per field (``log_schema``), so Foxglove and Lichtblick parse and
@@ -136,39 +139,95 @@ _LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error"
 _NUM, _INT, _BOOL, _STR = number(), integer(), boolean(), string()
 # ``before``: the controller's state before the decision (``Controller.snapshot``); replay
 # restores it. ``last_t_ns`` is absent before the first command.
-_BEFORE = obj({"state": integer("envelope state (STEERING_STATUS.STATE)"),
-               "angle_deg": number("the rate limiter's angle [deg]"),
-               "good_frames": integer("good frames towards going active again"),
-               "last_t_ns": integer("the previous command's bus time (monotonic ns)"),
-               "pending": integer("fault bits carried into the next decision")},
-              "the controller's state before this decision",
-              required=["state", "angle_deg", "good_frames", "pending"])
+_BEFORE = obj(
+    {
+        "state": integer("envelope state (STEERING_STATUS.STATE)"),
+        "angle_deg": number("the rate limiter's angle [deg]"),
+        "good_frames": integer("good frames towards going active again"),
+        "last_t_ns": integer("the previous command's bus time (monotonic ns)"),
+        "pending": integer("fault bits carried into the next decision"),
+    },
+    "the controller's state before this decision",
+    required=["state", "angle_deg", "good_frames", "pending"],
+)
 _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
-    TOPIC_MODEL_OUTPUT: ("stlstm.ModelOutput", {
-        "seq": _INT, "frame_index": _INT, "frame_t_ns": _INT, "steering_deg": _NUM,
-        "valid": _BOOL, "runner": _STR}),
-    TOPIC_COMMAND: ("stlstm.Command", {
-        "seq": _INT, "kind": _STR, "t_mono_ns": _INT, "capture_ns": _INT, "tick_faults": _INT,
-        "frame_index": _INT, "frame_t_ns": _INT, "starts_sequence": _BOOL,
-        "dropped_since_last": _INT, "inference_error": _STR,
-        "tail_failed_before": _BOOL, "input_deg": _NUM, "input_faults": _INT,
-        "angle_deg": _NUM, "clamp_min_deg": _NUM, "clamp_max_deg": _NUM, "active": _INT,
-        "state": _INT, "state_name": _STR, "faults": _INT,
-        "can_sent": _BOOL, "status_sent": _BOOL, "sent_mono_ns": _INT,
-        "before": _BEFORE}),
-    TOPIC_TIMING: ("stlstm.StepTiming", {
-        "seq": _INT, "frame_index": _INT, "wait_ns": _INT, "preprocess_ns": _INT,
-        "infer_ns": _INT, "handoff_ns": _INT, "envelope_ns": _INT, "can_ns": _INT,
-        "post_ns": _INT, "log_ns": _INT, "latency_ns": _INT, "latency_ms": _NUM}),
-    TOPIC_STATUS: ("stlstm.Status", {
-        "seq": _INT, "state": _INT, "state_name": _STR, "faults": _INT, "frames": _INT,
-        "dropped_total": _INT, "dropped_since_last": _INT, "can_errors": _INT,
-        "can_reopens": _INT, "log_dropped": _INT, "latency_ms": _NUM}),
+    TOPIC_MODEL_OUTPUT: (
+        "stlstm.ModelOutput",
+        {
+            "seq": _INT,
+            "frame_index": _INT,
+            "frame_t_ns": _INT,
+            "steering_deg": _NUM,
+            "valid": _BOOL,
+            "runner": _STR,
+        },
+    ),
+    TOPIC_COMMAND: (
+        "stlstm.Command",
+        {
+            "seq": _INT,
+            "kind": _STR,
+            "t_mono_ns": _INT,
+            "capture_ns": _INT,
+            "tick_faults": _INT,
+            "frame_index": _INT,
+            "frame_t_ns": _INT,
+            "starts_sequence": _BOOL,
+            "dropped_since_last": _INT,
+            "inference_error": _STR,
+            "tail_failed_before": _BOOL,
+            "input_deg": _NUM,
+            "input_faults": _INT,
+            "angle_deg": _NUM,
+            "clamp_min_deg": _NUM,
+            "clamp_max_deg": _NUM,
+            "active": _INT,
+            "state": _INT,
+            "state_name": _STR,
+            "faults": _INT,
+            "can_sent": _BOOL,
+            "status_sent": _BOOL,
+            "sent_mono_ns": _INT,
+            "before": _BEFORE,
+        },
+    ),
+    TOPIC_TIMING: (
+        "stlstm.StepTiming",
+        {
+            "seq": _INT,
+            "frame_index": _INT,
+            "wait_ns": _INT,
+            "preprocess_ns": _INT,
+            "infer_ns": _INT,
+            "handoff_ns": _INT,
+            "envelope_ns": _INT,
+            "can_ns": _INT,
+            "post_ns": _INT,
+            "log_ns": _INT,
+            "latency_ns": _INT,
+            "latency_ms": _NUM,
+        },
+    ),
+    TOPIC_STATUS: (
+        "stlstm.Status",
+        {
+            "seq": _INT,
+            "state": _INT,
+            "state_name": _STR,
+            "faults": _INT,
+            "frames": _INT,
+            "dropped_total": _INT,
+            "dropped_since_last": _INT,
+            "can_errors": _INT,
+            "can_reopens": _INT,
+            "log_dropped": _INT,
+            "latency_ms": _NUM,
+        },
+    ),
 }
 _OPTIONAL: dict[str, set[str]] = {  # fields absent when there is no value
     TOPIC_MODEL_OUTPUT: {"steering_deg"},
-    TOPIC_COMMAND: {"input_deg", "inference_error", "angle_deg", "clamp_min_deg",
-                    "clamp_max_deg"},
+    TOPIC_COMMAND: {"input_deg", "inference_error", "angle_deg", "clamp_min_deg", "clamp_max_deg"},
     TOPIC_TIMING: {"latency_ms"},
     TOPIC_STATUS: {"latency_ms"},
 }
@@ -179,14 +238,21 @@ _DESCRIPTIONS = {
     TOPIC_STATUS: "The runtime's status after one command.",
 }
 _PROTO_TOPICS: dict[str, type[ProtoMessage]] = {
-    TOPIC_IMAGE: CompressedImage, TOPIC_MODEL_INPUT: RawImage, TOPIC_LOG: Log}
+    TOPIC_IMAGE: CompressedImage,
+    TOPIC_MODEL_INPUT: RawImage,
+    TOPIC_LOG: Log,
+}
 
 
 def json_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
     """topic -> (schema name, JSON schema) of the step topics (the CAN ones: ``can_topics``)."""
-    return {topic: (name, message_schema(name, _DESCRIPTIONS.get(topic, name), props,
-                                         _OPTIONAL.get(topic, ())))
-            for topic, (name, props) in _JSON_SCHEMAS.items()}
+    return {
+        topic: (
+            name,
+            message_schema(name, _DESCRIPTIONS.get(topic, name), props, _OPTIONAL.get(topic, ())),
+        )
+        for topic, (name, props) in _JSON_SCHEMAS.items()
+    }
 
 
 PROTO_TOPICS = _PROTO_TOPICS  # topic -> protobuf class (the reader decodes with it)
@@ -211,11 +277,19 @@ class LogStats:
     error: str | None = None  # why logging stopped, if it did
 
     def format(self) -> str:
-        files = self.files[0] if len(self.files) == 1 else (
-            f"{len(self.files)} files {self.files[0]} .. {Path(self.files[-1]).name}"
-            if self.files else "no file")
-        text = (f"{files}, {self.records} steps, {self.bytes_written / 1e6:.1f} MB, "
-                f"dropped {self.dropped}")
+        files = (
+            self.files[0]
+            if len(self.files) == 1
+            else (
+                f"{len(self.files)} files {self.files[0]} .. {Path(self.files[-1]).name}"
+                if self.files
+                else "no file"
+            )
+        )
+        text = (
+            f"{files}, {self.records} steps, {self.bytes_written / 1e6:.1f} MB, "
+            f"dropped {self.dropped}"
+        )
         if self.error:
             text += f"; logging stopped ({self.lost} steps not logged): {self.error}"
         return text
@@ -300,14 +374,18 @@ class McapLogger:
     Raises LogSetupError from ``__enter__``.
     """
 
-    def __init__(self, path: str | Path, config: LogConfig,
-                 clock_ns: Callable[[], int] = time.time_ns,
-                 mono_ns: Callable[[], int] = time.monotonic_ns,
-                 opener: Callable[[Path], BinaryIO] = open_new_file,
-                 free_bytes: Callable[[Path], int] = free_bytes,
-                 on_error: Callable[[str], None] | None = None,
-                 can_db: cantools.database.can.Database | None = None,
-                 can_channel: str = "") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        config: LogConfig,
+        clock_ns: Callable[[], int] = time.time_ns,
+        mono_ns: Callable[[], int] = time.monotonic_ns,
+        opener: Callable[[Path], BinaryIO] = open_new_file,
+        free_bytes: Callable[[Path], int] = free_bytes,
+        on_error: Callable[[str], None] | None = None,
+        can_db: cantools.database.can.Database | None = None,
+        can_channel: str = "",
+    ) -> None:
         self.path = Path(path)
         self.config = config
         self._clock_ns, self._mono_ns = clock_ns, mono_ns
@@ -340,8 +418,9 @@ class McapLogger:
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise LogSetupError(f"{self.path}: cannot create its folder {folder}: "
-                                f"{exc.strerror or exc}") from None
+            raise LogSetupError(
+                f"{self.path}: cannot create its folder {folder}: {exc.strerror or exc}"
+            ) from None
         self._check_space_at_start(folder)
         self._open_first()
         self._thread = threading.Thread(target=self._run, name="stlstm-log", daemon=True)
@@ -430,14 +509,16 @@ class McapLogger:
                 self._maybe_rotate()
             except OSError as exc:
                 self._fail(f"{self._current}: write failed: {exc.strerror or exc}", finish=False)
-            except Exception as exc:  # noqa: BLE001 - a bug must stop logging, not steering
+            except Exception as exc:
                 self._fail(f"{self._current}: log writer error: {exc!r}", finish=False)
         if self.stats.error is None:
             try:
                 self._finish_file()
             except OSError as exc:
-                self._fail(f"{self._current}: finishing the file failed: "
-                           f"{exc.strerror or exc}", finish=False)
+                self._fail(
+                    f"{self._current}: finishing the file failed: {exc.strerror or exc}",
+                    finish=False,
+                )
 
     def _write_item(self, item: tuple) -> None:
         kind = item[0]
@@ -478,16 +559,21 @@ class McapLogger:
         except OSError as exc:
             raise LogSetupError(f"{folder}: cannot check free space: {exc.strerror}") from None
         if free < self.config.min_free_mb * 1e6:
-            raise LogSetupError(f"{folder}: {free / 1e6:.0f} MB free, below the "
-                                f"{self.config.min_free_mb:g} MB the log needs (--min-free-mb); "
-                                f"free space or pass --no-mcap")
+            raise LogSetupError(
+                f"{folder}: {free / 1e6:.0f} MB free, below the "
+                f"{self.config.min_free_mb:g} MB the log needs (--min-free-mb); "
+                f"free space or pass --no-mcap"
+            )
 
     def _check_space(self) -> None:
         free = self._free_bytes(Path(self._current).parent)
         if free < self.config.min_free_mb * 1e6:
-            self._fail(f"{Path(self._current).parent}: {free / 1e6:.0f} MB free, below "
-                       f"--min-free-mb {self.config.min_free_mb:g}; the log is finished at "
-                       f"{self._current}", finish=True)
+            self._fail(
+                f"{Path(self._current).parent}: {free / 1e6:.0f} MB free, below "
+                f"--min-free-mb {self.config.min_free_mb:g}; the log is finished at "
+                f"{self._current}",
+                finish=True,
+            )
 
     def _maybe_rotate(self) -> None:
         limit = self.config.max_file_mb
@@ -507,15 +593,17 @@ class McapLogger:
                 return
             except FileExistsError:
                 if not self.config.auto_name:
-                    raise LogSetupError(f"{path}: exists; choose a new --mcap file (a run log "
-                                        f"is never overwritten)") from None
+                    raise LogSetupError(
+                        f"{path}: exists; choose a new --mcap file (a run log is never overwritten)"
+                    ) from None
                 stem = self.path.stem
                 base = stem.removesuffix("-000")
                 tail = "-000" if stem.endswith("-000") else ""
                 path = self.path.with_name(f"{base}_{attempt + 1}{tail}{self.path.suffix}")
             except OSError as exc:
-                raise LogSetupError(f"{path}: cannot create the log: "
-                                    f"{exc.strerror or exc}") from None
+                raise LogSetupError(
+                    f"{path}: cannot create the log: {exc.strerror or exc}"
+                ) from None
         raise LogSetupError(f"{self.path}: {MAX_NAME_TRIES} runs already logged under this name")
 
     def _next_path(self) -> Path:
@@ -534,8 +622,11 @@ class McapLogger:
         self._epoch_minus_mono_ns = self._clock_ns() - self._mono_ns()  # one offset per file
         self._file_start_bytes = 0
         self.stats.files.append(str(path))
-        self._writer = writer = Writer(stream, chunk_size=self.config.chunk_size_bytes,
-                                       compression=_COMPRESSION[self.config.compression])
+        self._writer = writer = Writer(
+            stream,
+            chunk_size=self.config.chunk_size_bytes,
+            compression=_COMPRESSION[self.config.compression],
+        )
         writer.start(profile="", library=f"stlstm {package_version()}")
         self._channels = {}
         for topic, (name, schema) in {**json_schemas(), **self._can.schemas()}.items():
@@ -603,40 +694,74 @@ class McapLogger:
             if rec.log_image:
                 self._log_jpeg(frame.image_rgb, t_ns, stamp_ns)
             self._log_raw(percept.model_input, rec.color_order, t_ns, stamp_ns)
-            self._json(TOPIC_MODEL_OUTPUT, t_ns, {
-                "seq": rec.seq, "frame_index": frame.index, "frame_t_ns": frame.t_ns,
-                "steering_deg": finite_or_none(percept.angle_deg), "valid": percept.valid,
-                "runner": rec.runner}, decided_ns)
-        self._json(TOPIC_COMMAND, t_ns, {
-            "seq": rec.seq, "kind": tick.kind, "t_mono_ns": tick.t_ns,
-            "capture_ns": tick.capture_ns, "tick_faults": int(tick.faults),
-            "frame_index": frame.index if frame is not None else -1,
-            "frame_t_ns": frame.t_ns if frame is not None else 0,
-            "starts_sequence": bool(frame is not None and frame.starts_sequence),
-            "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
-            "inference_error": percept.inference_error if percept is not None else None,
-            "tail_failed_before": bool(percept is not None and percept.tail_failed_before),
-            "input_deg": finite_or_none(decision.input_deg),
-            "input_faults": int(decision.input_faults),
-            "angle_deg": finite_or_none(cmd.angle_deg),
-            "clamp_min_deg": finite_or_none(-self._clamp_deg),
-            "clamp_max_deg": finite_or_none(self._clamp_deg),
-            "active": int(cmd.active), "state": int(cmd.state),
-            "state_name": cmd.state.name, "faults": int(cmd.faults),
-            "can_sent": rec.command_tx.ok, "status_sent": rec.status_tx.ok,
-            "sent_mono_ns": rec.command_tx.frame.t_ns if rec.command_tx.frame is not None else 0,
-            "before": compact(rec.before)}, decided_ns)
+            self._json(
+                TOPIC_MODEL_OUTPUT,
+                t_ns,
+                {
+                    "seq": rec.seq,
+                    "frame_index": frame.index,
+                    "frame_t_ns": frame.t_ns,
+                    "steering_deg": finite_or_none(percept.angle_deg),
+                    "valid": percept.valid,
+                    "runner": rec.runner,
+                },
+                decided_ns,
+            )
+        self._json(
+            TOPIC_COMMAND,
+            t_ns,
+            {
+                "seq": rec.seq,
+                "kind": tick.kind,
+                "t_mono_ns": tick.t_ns,
+                "capture_ns": tick.capture_ns,
+                "tick_faults": int(tick.faults),
+                "frame_index": frame.index if frame is not None else -1,
+                "frame_t_ns": frame.t_ns if frame is not None else 0,
+                "starts_sequence": bool(frame is not None and frame.starts_sequence),
+                "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
+                "inference_error": percept.inference_error if percept is not None else None,
+                "tail_failed_before": bool(percept is not None and percept.tail_failed_before),
+                "input_deg": finite_or_none(decision.input_deg),
+                "input_faults": int(decision.input_faults),
+                "angle_deg": finite_or_none(cmd.angle_deg),
+                "clamp_min_deg": finite_or_none(-self._clamp_deg),
+                "clamp_max_deg": finite_or_none(self._clamp_deg),
+                "active": int(cmd.active),
+                "state": int(cmd.state),
+                "state_name": cmd.state.name,
+                "faults": int(cmd.faults),
+                "can_sent": rec.command_tx.ok,
+                "status_sent": rec.status_tx.ok,
+                "sent_mono_ns": rec.command_tx.frame.t_ns
+                if rec.command_tx.frame is not None
+                else 0,
+                "before": compact(rec.before),
+            },
+            decided_ns,
+        )
         for tx in (rec.command_tx, rec.status_tx):
             if tx is not None and tx.frame is not None:
                 self._log_can(tx.frame)
         status_frame = rec.status_tx.frame if rec.status_tx is not None else None
-        self._json(TOPIC_STATUS, t_ns, {
-            "seq": rec.seq, "state": int(cmd.state), "state_name": cmd.state.name,
-            "faults": int(cmd.faults), "frames": rec.frames, "dropped_total": rec.dropped_total,
-            "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
-            "can_errors": rec.can_errors, "can_reopens": rec.can_reopens,
-            "log_dropped": rec.log_dropped, "latency_ms": finite_or_none(rec.latency_ns / 1e6)},
-            self._epoch_ns(status_frame.t_ns) if status_frame is not None else decided_ns)
+        self._json(
+            TOPIC_STATUS,
+            t_ns,
+            {
+                "seq": rec.seq,
+                "state": int(cmd.state),
+                "state_name": cmd.state.name,
+                "faults": int(cmd.faults),
+                "frames": rec.frames,
+                "dropped_total": rec.dropped_total,
+                "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
+                "can_errors": rec.can_errors,
+                "can_reopens": rec.can_reopens,
+                "log_dropped": rec.log_dropped,
+                "latency_ms": finite_or_none(rec.latency_ns / 1e6),
+            },
+            self._epoch_ns(status_frame.t_ns) if status_frame is not None else decided_ns,
+        )
         for level, text in rec.events:
             self._write_event(t_ns, level, text)
 
@@ -656,9 +781,14 @@ class McapLogger:
 
     def _log_raw(self, frame: np.ndarray, color_order: str, t_ns: int, stamp_ns: int) -> None:
         h, w = frame.shape[:2]
-        msg = RawImage(frame_id="model_input", width=w, height=h, step=w * 3,
-                       encoding="rgb8" if color_order == "RGB" else "bgr8",
-                       data=np.ascontiguousarray(frame).tobytes())
+        msg = RawImage(
+            frame_id="model_input",
+            width=w,
+            height=h,
+            step=w * 3,
+            encoding="rgb8" if color_order == "RGB" else "bgr8",
+            data=np.ascontiguousarray(frame).tobytes(),
+        )
         msg.timestamp.FromNanoseconds(stamp_ns)
         self._write(TOPIC_MODEL_INPUT, msg.SerializeToString(), t_ns, stamp_ns)
 
@@ -670,15 +800,20 @@ class McapLogger:
         if decoded is not None:
             self._json(decoded[0], sent_ns, decoded[1])
 
-    def _json(self, topic: str, t_ns: int, body: dict[str, Any],
-              publish_ns: int | None = None) -> None:
+    def _json(
+        self, topic: str, t_ns: int, body: dict[str, Any], publish_ns: int | None = None
+    ) -> None:
         """A JSON message; None values are left out (an absent field: ``log_schema``)."""
         self._write(topic, json.dumps(compact(body), allow_nan=False).encode(), t_ns, publish_ns)
 
     def _write(self, topic: str, data: bytes, t_ns: int, publish_ns: int | None = None) -> None:
-        self._file_writer().add_message(self._channels[topic], log_time=t_ns, data=data,
-                                        publish_time=t_ns if publish_ns is None else publish_ns,
-                                        sequence=self.stats.messages)
+        self._file_writer().add_message(
+            self._channels[topic],
+            log_time=t_ns,
+            data=data,
+            publish_time=t_ns if publish_ns is None else publish_ns,
+            sequence=self.stats.messages,
+        )
         self.stats.messages += 1
 
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stlstm.runtime.core.errors import StlstmError
+from ..core.errors import StlstmError
 
 if TYPE_CHECKING:
     from typing_extensions import Self
@@ -139,12 +139,16 @@ class FrameSource(ABC):
     def _checked(self, image_rgb: np.ndarray, where: str) -> np.ndarray:
         """``image_rgb`` if it is (H, W, 3) uint8 of the source's size; else SourceError."""
         if image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-            raise SourceError(f"{where}: expected an (H, W, 3) uint8 RGB frame, found "
-                              f"{image_rgb.dtype} {image_rgb.shape}")
+            raise SourceError(
+                f"{where}: expected an (H, W, 3) uint8 RGB frame, found "
+                f"{image_rgb.dtype} {image_rgb.shape}"
+            )
         size = image_rgb.shape[:2]
         if self._size is None:
             self._size = size
         elif size != self._size:
-            raise SourceError(f"{where}: frame is {size[1]}x{size[0]} (W x H), expected "
-                              f"{self._size[1]}x{self._size[0]} like the frames before it")
+            raise SourceError(
+                f"{where}: frame is {size[1]}x{size[0]} (W x H), expected "
+                f"{self._size[1]}x{self._size[0]} like the frames before it"
+            )
         return image_rgb

@@ -1,4 +1,4 @@
-"""The live camera source: a V4L2 device (``stlstm.runtime.sources.v4l2``) behind :class:`FrameSource`.
+"""The live camera source: a V4L2 device (``sources.v4l2``) behind :class:`FrameSource`.
 
 :class:`CameraSource` asks the camera for the model's size and rate and takes what it gives:
 
@@ -26,8 +26,8 @@
   convertible format, is a :class:`SourceError` with one line saying which and what to do.
 
 ``stlstm-run --list-cameras`` is :func:`list_cameras` / :func:`format_camera_list`. The device
-is reached through ``open_device`` (default :class:`~stlstm.runtime.sources.v4l2.V4l2Device`); tests pass
-a fake with the same methods (``tests/runtime/test_camera.py``).
+is reached through ``open_device`` (default :class:`~stlstm.runtime.sources.v4l2.V4l2Device`);
+tests pass a fake with the same methods (``tests/runtime/test_camera.py``).
 """
 
 from __future__ import annotations
@@ -42,9 +42,9 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from stlstm.runtime.core.errors import StlstmError
-from stlstm.runtime.sources import v4l2
-from stlstm.runtime.sources.base import Frame, FrameSource, SourceError
+from ..core.errors import StlstmError
+from . import v4l2
+from .base import Frame, FrameSource, SourceError
 
 # ---------------------------------------------------------------- pixel conversion
 
@@ -57,8 +57,7 @@ def _plane(data: bytes, fmt: v4l2.PixelFormat, bytes_per_px: int) -> np.ndarray:
     """A packed (H, W, bytes_per_px) view of a buffer, honouring ``bytes_per_line``."""
     h, w, bpl = fmt.height_px, fmt.width_px, fmt.bytes_per_line or fmt.width_px * bytes_per_px
     if len(data) < bpl * (h - 1) + w * bytes_per_px:
-        raise ConversionError(f"{len(data)} bytes, a {w}x{h} {fmt.fourcc} frame needs "
-                              f"{bpl * h}")
+        raise ConversionError(f"{len(data)} bytes, a {w}x{h} {fmt.fourcc} frame needs {bpl * h}")
     rows = np.frombuffer(data, np.uint8, count=min(len(data), bpl * h) // bpl * bpl)
     rows = rows.reshape(-1, bpl)[:h, : w * bytes_per_px]
     if rows.shape[0] < h:
@@ -93,18 +92,21 @@ def _cvt(code: int, bytes_per_px: int) -> Callable[[bytes, v4l2.PixelFormat], np
     def convert(data: bytes, fmt: v4l2.PixelFormat) -> np.ndarray:
         plane = _plane(data, fmt, bytes_per_px)
         return cv2.cvtColor(plane[:, :, 0] if bytes_per_px == 1 else plane, code)
+
     return convert
 
 
 def _channels(order: tuple[int, int, int], bytes_per_px: int) -> Callable:
     def convert(data: bytes, fmt: v4l2.PixelFormat) -> np.ndarray:
         return np.ascontiguousarray(_plane(data, fmt, bytes_per_px)[:, :, list(order)])
+
     return convert
 
 
 def _cvt420(code: int, semi_planar: bool) -> Callable:
     def convert(data: bytes, fmt: v4l2.PixelFormat) -> np.ndarray:
         return cv2.cvtColor(_yuv420(data, fmt, semi_planar), code)
+
     return convert
 
 
@@ -116,8 +118,7 @@ def _jpeg(data: bytes, fmt: v4l2.PixelFormat) -> np.ndarray:
 
 
 # Limited-range luma (16..235) to full range, for grey cameras that say "limited range".
-_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255.0 / 219.0), 0, 255) \
-    .astype(np.uint8)
+_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255.0 / 219.0), 0, 255).astype(np.uint8)
 
 
 def _grey(data: bytes, fmt: v4l2.PixelFormat) -> np.ndarray:
@@ -142,10 +143,14 @@ CONVERTERS: dict[str, Converter] = {
     "RGB3": Converter(_channels((0, 1, 2), 3), 0),
     "BGR3": Converter(_channels((2, 1, 0), 3), 0),
     # 32-bit formats, named by their bytes in memory (videodev2.h's "BGRA", ...)
-    "AR24": Converter(_channels((2, 1, 0), 4), 1), "XR24": Converter(_channels((2, 1, 0), 4), 1),
-    "AB24": Converter(_channels((0, 1, 2), 4), 1), "XB24": Converter(_channels((0, 1, 2), 4), 1),
-    "BA24": Converter(_channels((1, 2, 3), 4), 1), "BX24": Converter(_channels((1, 2, 3), 4), 1),
-    "RA24": Converter(_channels((3, 2, 1), 4), 1), "RX24": Converter(_channels((3, 2, 1), 4), 1),
+    "AR24": Converter(_channels((2, 1, 0), 4), 1),
+    "XR24": Converter(_channels((2, 1, 0), 4), 1),
+    "AB24": Converter(_channels((0, 1, 2), 4), 1),
+    "XB24": Converter(_channels((0, 1, 2), 4), 1),
+    "BA24": Converter(_channels((1, 2, 3), 4), 1),
+    "BX24": Converter(_channels((1, 2, 3), 4), 1),
+    "RA24": Converter(_channels((3, 2, 1), 4), 1),
+    "RX24": Converter(_channels((3, 2, 1), 4), 1),
     "YUYV": Converter(_cvt(cv2.COLOR_YUV2RGB_YUYV, 2), 2),
     "UYVY": Converter(_cvt(cv2.COLOR_YUV2RGB_UYVY, 2), 2),
     "YVYU": Converter(_cvt(cv2.COLOR_YUV2RGB_YVYU, 2), 2),
@@ -184,8 +189,9 @@ class CaptureDevice(Protocol):
     def capabilities(self) -> v4l2.DeviceCaps: ...
     def formats(self) -> list[v4l2.FormatDesc]: ...
     def frame_sizes(self, fmt: str) -> list[v4l2.SizeRange]: ...
-    def frame_intervals(self, fmt: str, width_px: int,
-                        height_px: int) -> list[v4l2.IntervalRange]: ...
+    def frame_intervals(
+        self, fmt: str, width_px: int, height_px: int
+    ) -> list[v4l2.IntervalRange]: ...
     def set_format(self, fmt: str, width_px: int, height_px: int) -> v4l2.PixelFormat: ...
     def get_rate(self) -> v4l2.FrameRate: ...
     def set_rate(self, numerator: int, denominator: int) -> v4l2.FrameRate: ...
@@ -233,8 +239,11 @@ def _pick_interval(ranges: list[v4l2.IntervalRange], rate_hz: float) -> tuple[in
     if not options:
         return None
     reaching = [o for o in options if o[1] / o[0] >= rate_hz * 0.999]
-    return min(reaching, key=lambda o: o[1] / o[0]) if reaching else \
-        max(options, key=lambda o: o[1] / o[0])
+    return (
+        min(reaching, key=lambda o: o[1] / o[0])
+        if reaching
+        else max(options, key=lambda o: o[1] / o[0])
+    )
 
 
 def _sized(device: CaptureDevice, formats: list[str], request: CameraRequest) -> list[Mode]:
@@ -253,6 +262,7 @@ def _sized(device: CaptureDevice, formats: list[str], request: CameraRequest) ->
         covers = m.width_px >= request.width_px and m.height_px >= request.height_px
         area = m.width_px * m.height_px
         return (not covers, area if covers else -area, CONVERTERS[m.fourcc].cost)
+
     return sorted(modes, key=key)
 
 
@@ -264,8 +274,11 @@ def choose_mode(device: CaptureDevice, formats: list[str], request: CameraReques
     (cheap under an emulated CPU, where every ioctl counts)."""
     best: Mode | None = None
     for mode in _sized(device, formats, request):
-        ivals = device.frame_intervals(mode.fourcc, mode.width_px, mode.height_px) \
-            if mode.width_px else []
+        ivals = (
+            device.frame_intervals(mode.fourcc, mode.width_px, mode.height_px)
+            if mode.width_px
+            else []
+        )
         found = replace(mode, interval=_pick_interval(ivals, request.rate_hz))
         rate = found.rate_hz
         if rate is None or rate >= request.rate_hz * 0.999:
@@ -304,10 +317,12 @@ class Negotiated:
         """One line for the start-up message."""
         rate = f"{self.rate_hz:g} Hz" if self.rate_hz else "rate unknown"
         forced = f", format {self.requested_format}" if self.requested_format else ""
-        return (f"{self.device}: {self.card} (driver {self.driver}, {self.bus_info}): "
-                f"{self.fourcc} {self.width_px}x{self.height_px} at {rate} (asked for "
-                f"{self.requested_width_px}x{self.requested_height_px} at "
-                f"{self.requested_rate_hz:g} Hz{forced}); timestamps: {self.timestamps}")
+        return (
+            f"{self.device}: {self.card} (driver {self.driver}, {self.bus_info}): "
+            f"{self.fourcc} {self.width_px}x{self.height_px} at {rate} (asked for "
+            f"{self.requested_width_px}x{self.requested_height_px} at "
+            f"{self.requested_rate_hz:g} Hz{forced}); timestamps: {self.timestamps}"
+        )
 
     def metadata(self) -> dict[str, str]:
         return {k: str(v) for k, v in asdict(self).items()}
@@ -320,32 +335,52 @@ def negotiate(device: CaptureDevice, request: CameraRequest) -> Negotiated:
     formats = {f.fourcc: f for f in device.formats()}
     where = f"camera {device.path} ({caps.card})"
     if request.pixel_format and request.pixel_format not in formats:
-        raise SourceError(f"{where}: does not offer pixel format {request.pixel_format} (it "
-                          f"offers: {', '.join(formats) or 'none'})")
+        raise SourceError(
+            f"{where}: does not offer pixel format {request.pixel_format} (it "
+            f"offers: {', '.join(formats) or 'none'})"
+        )
     wanted = [request.pixel_format] if request.pixel_format else list(formats)
     usable = [f for f in wanted if f in CONVERTERS]
     if not usable:
         if request.pixel_format:
-            raise SourceError(f"{where}: pixel format {request.pixel_format} is not converted "
-                              f"here (stlstm converts: {', '.join(CONVERTERS)})")
-        raise SourceError(f"{where}: none of its pixel formats ({', '.join(formats) or 'none'}) "
-                          f"can be converted (stlstm converts: {', '.join(CONVERTERS)})")
+            raise SourceError(
+                f"{where}: pixel format {request.pixel_format} is not converted "
+                f"here (stlstm converts: {', '.join(CONVERTERS)})"
+            )
+        raise SourceError(
+            f"{where}: none of its pixel formats ({', '.join(formats) or 'none'}) "
+            f"can be converted (stlstm converts: {', '.join(CONVERTERS)})"
+        )
     mode = choose_mode(device, usable, request)
     got = device.set_format(mode.fourcc, mode.width_px, mode.height_px)
     if got.fourcc not in CONVERTERS:
-        raise SourceError(f"{where}: asked for {mode.fourcc}, the driver set {got.fourcc}, "
-                          f"which is not converted here")
+        raise SourceError(
+            f"{where}: asked for {mode.fourcc}, the driver set {got.fourcc}, "
+            f"which is not converted here"
+        )
     rate = device.get_rate()
     if rate.settable and mode.interval is not None:
         rate = device.set_rate(*mode.interval)
     desc = formats.get(got.fourcc)
     return Negotiated(
-        device=device.path, driver=caps.driver, card=caps.card, bus_info=caps.bus_info,
-        fourcc=got.fourcc, format_description=desc.description if desc else "",
-        width_px=got.width_px, height_px=got.height_px, bytes_per_line=got.bytes_per_line,
-        colorspace=got.colorspace, quantization=got.quantization, rate_hz=rate.rate_hz, rate_settable=rate.settable,
-        requested_width_px=request.width_px, requested_height_px=request.height_px,
-        requested_rate_hz=request.rate_hz, requested_format=request.pixel_format or "")
+        device=device.path,
+        driver=caps.driver,
+        card=caps.card,
+        bus_info=caps.bus_info,
+        fourcc=got.fourcc,
+        format_description=desc.description if desc else "",
+        width_px=got.width_px,
+        height_px=got.height_px,
+        bytes_per_line=got.bytes_per_line,
+        colorspace=got.colorspace,
+        quantization=got.quantization,
+        rate_hz=rate.rate_hz,
+        rate_settable=rate.settable,
+        requested_width_px=request.width_px,
+        requested_height_px=request.height_px,
+        requested_rate_hz=request.rate_hz,
+        requested_format=request.pixel_format or "",
+    )
 
 
 # ---------------------------------------------------------------- errors in words
@@ -362,8 +397,10 @@ def describe_os_error(path: str, exc: OSError) -> str:
     if code == errno.ENOENT:
         return f"no such device {path} ({_found_hint()})"
     if code == errno.EACCES:
-        return (f"permission denied on {path} (join the 'video' group: sudo usermod -aG video "
-                f"$USER, then log in again)")
+        return (
+            f"permission denied on {path} (join the 'video' group: sudo usermod -aG video "
+            f"$USER, then log in again)"
+        )
     if code == errno.EBUSY:
         return f"busy: another process is capturing from it (fuser -v {path} names it)"
     if code in (errno.ENODEV, errno.ENXIO):
@@ -406,8 +443,12 @@ class CameraSource(FrameSource):
 
     live = True
 
-    def __init__(self, config: CameraConfig, open_device: Opener = v4l2.V4l2Device,
-                 on_event: EventSink | None = None) -> None:
+    def __init__(
+        self,
+        config: CameraConfig,
+        open_device: Opener = v4l2.V4l2Device,
+        on_event: EventSink | None = None,
+    ) -> None:
         self.path = device_path(config.device)
         super().__init__(f"camera {self.path}")
         self.config = config
@@ -428,8 +469,7 @@ class CameraSource(FrameSource):
         try:
             self.negotiated = self._open()
         except OSError as exc:
-            raise SourceError(f"camera {self.path}: {describe_os_error(self.path, exc)}") \
-                from None
+            raise SourceError(f"camera {self.path}: {describe_os_error(self.path, exc)}") from None
 
     # -------------------------------------------------- FrameSource
 
@@ -453,11 +493,17 @@ class CameraSource(FrameSource):
             return None
         now = time.monotonic()
         if raw is None:
-            limit = self.config.stall_timeout_s if self._got_frame else \
-                self.config.first_frame_timeout_s
+            limit = (
+                self.config.stall_timeout_s
+                if self._got_frame
+                else self.config.first_frame_timeout_s
+            )
             if now - self._last_frame_at >= limit:
-                self._lose("warning", f"camera {self.path}: stalled: no frame for "
-                           f"{now - self._last_frame_at:.1f} s; closing it to reopen")
+                self._lose(
+                    "warning",
+                    f"camera {self.path}: stalled: no frame for "
+                    f"{now - self._last_frame_at:.1f} s; closing it to reopen",
+                )
             return None
         return self._frame(raw, now)
 
@@ -469,10 +515,14 @@ class CameraSource(FrameSource):
         try:
             caps = device.capabilities()
             if not caps.single_planar_capture:
-                kind = "a multi-planar capture device (not supported)" if caps.is_capture \
+                kind = (
+                    "a multi-planar capture device (not supported)"
+                    if caps.is_capture
                     else "not a video capture device"
-                raise SourceError(f"camera {self.path}: {caps.card} ({caps.driver}) is {kind}; "
-                                  f"{_found_hint()}")
+                )
+                raise SourceError(
+                    f"camera {self.path}: {caps.card} ({caps.driver}) is {kind}; {_found_hint()}"
+                )
             negotiated = negotiate(device, self.config.request)
             device.start(self.config.buffers)
         except BaseException:
@@ -513,8 +563,11 @@ class CameraSource(FrameSource):
             self._lose("warning", f"camera {self.path}: reopen {self._reopens} failed: {text}")
             return
         gone_s = time.monotonic() - (self._lost_at or time.monotonic())
-        self._event("info", f"camera {self.path}: reopened (attempt {self._reopens}, "
-                    f"{gone_s:.1f} s after it was lost): {negotiated.line()}")
+        self._event(
+            "info",
+            f"camera {self.path}: reopened (attempt {self._reopens}, "
+            f"{gone_s:.1f} s after it was lost): {negotiated.line()}",
+        )
         if replace(negotiated, timestamps="") != replace(self.negotiated, timestamps=""):
             self._event("warning", f"camera {self.path}: negotiated differently than at start")
         self.negotiated = negotiated
@@ -527,41 +580,64 @@ class CameraSource(FrameSource):
         if seq_gap > 0:
             self._lost_in_driver += seq_gap
             self.stats["driver_lost_frames"] = self._lost_in_driver
-            self._event_limited("lost", "warning", f"camera {self.path}: {seq_gap} frame(s) "
-                                f"lost before sequence {raw.sequence} ({self._lost_in_driver} "
-                                f"so far; the driver had no free buffer, or the camera "
-                                f"skipped them)")
+            self._event_limited(
+                "lost",
+                "warning",
+                f"camera {self.path}: {seq_gap} frame(s) "
+                f"lost before sequence {raw.sequence} ({self._lost_in_driver} "
+                f"so far; the driver had no free buffer, or the camera "
+                f"skipped them)",
+            )
         if raw.error:
-            self._event_limited("flag", "warning", f"camera {self.path}: buffer {raw.sequence} "
-                                f"flagged as an error by the driver; dropped")
+            self._event_limited(
+                "flag",
+                "warning",
+                f"camera {self.path}: buffer {raw.sequence} "
+                f"flagged as an error by the driver; dropped",
+            )
             return None
         n = self.negotiated
-        fmt = v4l2.PixelFormat(n.fourcc, n.width_px, n.height_px, n.bytes_per_line, 0, 0,
-                               n.colorspace, 0, n.quantization)
+        fmt = v4l2.PixelFormat(
+            n.fourcc,
+            n.width_px,
+            n.height_px,
+            n.bytes_per_line,
+            0,
+            0,
+            n.colorspace,
+            0,
+            n.quantization,
+        )
         try:
             image = convert_frame(raw.data, fmt)
         except ConversionError as exc:
             self.stats["conversion_errors"] += 1
-            self._event_limited("convert", "warning", f"camera {self.path}: frame "
-                                f"{raw.sequence} dropped: {exc}")
+            self._event_limited(
+                "convert", "warning", f"camera {self.path}: frame {raw.sequence} dropped: {exc}"
+            )
             return None
         self._got_frame = True
         self._last_frame_at = now
         if self._lost_at is not None:
-            self._event("info", f"camera {self.path}: frames again, {now - self._lost_at:.1f} s "
-                        f"after the camera was lost")
+            self._event(
+                "info",
+                f"camera {self.path}: frames again, {now - self._lost_at:.1f} s "
+                f"after the camera was lost",
+            )
             self._lost_at = None
             self._backoff_s = self.config.reopen_backoff_initial_s
         t_ns = self._capture_ns(raw)
-        frame = Frame(self._i, t_ns, self._checked(image, f"{self.name}: frame {self._i}"),
-                      capture_ns=t_ns)
+        frame = Frame(
+            self._i, t_ns, self._checked(image, f"{self.name}: frame {self._i}"), capture_ns=t_ns
+        )
         self._i += 1
         return frame
 
     def _capture_ns(self, raw: v4l2.RawFrame) -> int:
         """The driver's timestamp when it is on the monotonic clock and not in the future."""
-        usable = raw.monotonic and 0 < raw.timestamp_ns <= raw.dequeued_ns + \
-            self.config.max_future_ns
+        usable = (
+            raw.monotonic and 0 < raw.timestamp_ns <= raw.dequeued_ns + self.config.max_future_ns
+        )
         if usable:
             return raw.timestamp_ns
         why = "not CLOCK_MONOTONIC" if not raw.monotonic else "in the future"
@@ -606,8 +682,9 @@ class CameraListing:
     error: str = ""
 
 
-def list_cameras(dev_dir: str | Path = "/dev",
-                 open_device: Opener = v4l2.V4l2Device) -> list[CameraListing]:
+def list_cameras(
+    dev_dir: str | Path = "/dev", open_device: Opener = v4l2.V4l2Device
+) -> list[CameraListing]:
     """Every ``videoN`` node under ``dev_dir`` with its identity and, for capture nodes, its
     formats, sizes and rates. A node that cannot be opened is listed with the reason."""
     out = []
@@ -646,8 +723,10 @@ def format_camera_list(cameras: list[CameraListing]) -> str:
     then each capture node's formats that stlstm converts (``*``) with their sizes and fastest
     rates, and the names of the others."""
     if not cameras:
-        return ("no V4L2 camera: there is no /dev/video* device (plugged in? a USB camera needs "
-                "the uvcvideo module: lsmod | grep uvcvideo)")
+        return (
+            "no V4L2 camera: there is no /dev/video* device (plugged in? a USB camera needs "
+            "the uvcvideo module: lsmod | grep uvcvideo)"
+        )
     groups: dict[str, list[CameraListing]] = {}
     for cam in cameras:
         key = f"{cam.caps.card} ({cam.caps.bus_info})" if cam.caps else "unreadable"
@@ -659,9 +738,15 @@ def format_camera_list(cameras: list[CameraListing]) -> str:
             if cam.caps is None:
                 lines.append(f"\t{cam.path}: {cam.error}")
                 continue
-            what = "video capture" if cam.caps.single_planar_capture else (
-                "multi-planar capture (not supported)" if cam.caps.is_capture
-                else "not a capture device")
+            what = (
+                "video capture"
+                if cam.caps.single_planar_capture
+                else (
+                    "multi-planar capture (not supported)"
+                    if cam.caps.is_capture
+                    else "not a capture device"
+                )
+            )
             lines.append(f"\t{cam.path}: {what}, driver {cam.caps.driver} {cam.caps.version}")
             for f in (f for f in cam.formats if f.converted):
                 sizes = " ".join(f"{label}@{rate:g}" if rate else label for label, rate in f.sizes)
@@ -671,6 +756,8 @@ def format_camera_list(cameras: list[CameraListing]) -> str:
                 lines.append(f"\t    also offered, not converted: {', '.join(others)}")
         lines.append("")
     capture = [c for c in cameras if c.caps is not None and c.caps.single_planar_capture]
-    lines.append(f"{len(capture)} capture device(s); * = a pixel format stlstm-run converts; "
-                 "sizes as WxH@fastest Hz")
+    lines.append(
+        f"{len(capture)} capture device(s); * = a pixel format stlstm-run converts; "
+        "sizes as WxH@fastest Hz"
+    )
     return "\n".join(lines)

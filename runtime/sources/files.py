@@ -1,4 +1,4 @@
-"""Frame sources (video, image folder, recordings, synthetic; the camera in ``camera.py``) and the latest-frame mailbox.
+"""Frame sources (video, images, recordings, synthetic; the camera: ``camera.py``), the mailbox.
 
 Like python-can's ``BusABC``: the abstract :class:`FrameSource` owns ``read(timeout_s)`` — the
 timeout and the pacing — and calls the backend's ``_read_internal()``. Backends here:
@@ -45,12 +45,12 @@ from typing import TYPE_CHECKING
 
 import cv2
 
-from stlstm.runtime.core.config import SourceConfig
-from stlstm.runtime.core.contract import ModelContract
-from stlstm.runtime.data.base import DataError, Drive
-from stlstm.runtime.data.imagefile import read_image_rgb
-from stlstm.runtime.data.spec import DataSpec, load_drives
-from stlstm.runtime.sources.base import (  # noqa: F401  (re-exported: the sources' names)
+from ..core.config import SourceConfig
+from ..core.contract import ModelContract
+from ..data.base import DataError, Drive
+from ..data.imagefile import read_image_rgb
+from ..data.spec import DataSpec, load_drives
+from .base import (  # noqa: F401  (re-exported: the sources' names)
     MAX_LAG_NS,
     EndOfSource,
     Frame,
@@ -73,8 +73,9 @@ class DriveSource(FrameSource):
     sequence (``Frame.starts_sequence``: the loop never runs a window across two drives).
     """
 
-    def __init__(self, drives: Sequence[Drive], rate_hz: float | None = None,
-                 name: str = "") -> None:
+    def __init__(
+        self, drives: Sequence[Drive], rate_hz: float | None = None, name: str = ""
+    ) -> None:
         if not drives:
             raise SourceError(f"{name or 'recording'}: no drives (no frames) to play")
         super().__init__(name or drives[0].source or drives[0].name, rate_hz)
@@ -103,13 +104,20 @@ class DriveSource(FrameSource):
             raise SourceError(f"{where}: {exc}") from None
         self._checked(image, where)
         if image.shape[:2] != (drive.frame_height_px, drive.frame_width_px):
-            raise SourceError(f"{where}: frame is {image.shape[1]}x{image.shape[0]}, the drive "
-                              f"says {drive.frame_width_px}x{drive.frame_height_px}")
+            raise SourceError(
+                f"{where}: frame is {image.shape[1]}x{image.shape[0]}, the drive "
+                f"says {drive.frame_width_px}x{drive.frame_height_px}"
+            )
         self._i += 1
         self._index += 1
         t_ns = self._offset_ns + int(drive.timestamps_ns[i] - drive.timestamps_ns[0])
-        return Frame(self._index - 1, t_ns, image, label_deg=float(drive.steering_deg[i]),
-                     starts_sequence=i == 0 and self._drive > 0)
+        return Frame(
+            self._index - 1,
+            t_ns,
+            image,
+            label_deg=float(drive.steering_deg[i]),
+            starts_sequence=i == 0 and self._drive > 0,
+        )
 
     def _next_drive(self) -> None:
         drive = self.drives[self._drive]
@@ -149,8 +157,7 @@ class VideoSource(FrameSource):
             if self._i == 0:
                 raise SourceError(f"{self.name}: no decodable frame in the video")
             raise EndOfSource
-        image = self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), f"{self.name}: frame "
-                              f"{self._i}")
+        image = self._checked(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), f"{self.name}: frame {self._i}")
         frame = Frame(self._i, round(self._i * 1e9 / self.recorded_rate_hz), image)
         self._i += 1
         return frame
@@ -160,8 +167,9 @@ class ImageFolderSource(FrameSource):
     """Image files of a folder in name order; they have no rate: ``recorded_rate_hz`` is given
     (the CLI passes the model's frame rate)."""
 
-    def __init__(self, folder: str | Path, recorded_rate_hz: float,
-                 rate_hz: float | None = None) -> None:
+    def __init__(
+        self, folder: str | Path, recorded_rate_hz: float, rate_hz: float | None = None
+    ) -> None:
         folder = Path(folder)
         super().__init__(str(folder), rate_hz)
         if not folder.is_dir():
@@ -186,8 +194,9 @@ class ImageFolderSource(FrameSource):
         return frame
 
 
-def camera_request(height_px: int, width_px: int, crop_top_frac: float,
-                   crop_bottom_frac: float) -> tuple[int, int]:
+def camera_request(
+    height_px: int, width_px: int, crop_top_frac: float, crop_bottom_frac: float
+) -> tuple[int, int]:
     """The (width, height) to ask a camera for, so that the crop leaves the model's size."""
     keep = 1.0 - crop_top_frac - crop_bottom_frac
     return width_px, round(height_px / keep)
@@ -257,8 +266,12 @@ class SourceReader:
     first in the reader thread.
     """
 
-    def __init__(self, source: FrameSource, poll_s: float = 0.05,
-                 on_start: Callable[[], object] | None = None) -> None:
+    def __init__(
+        self,
+        source: FrameSource,
+        poll_s: float = 0.05,
+        on_start: Callable[[], object] | None = None,
+    ) -> None:
         self.source = source
         self._on_start = on_start
         self.mailbox = FrameMailbox(lossless=not source.realtime)
@@ -285,12 +298,15 @@ class SourceReader:
                     self.mailbox.put(frame)
         except EndOfSource:
             self.mailbox.close()
-        except Exception as exc:  # noqa: BLE001 - handed to the loop's thread, raised there
+        except Exception as exc:
             self.mailbox.close(exc)
 
 
-def open_source(config: SourceConfig, contract: ModelContract,
-                on_event: Callable[[str, str], None] | None = None) -> FrameSource:
+def open_source(
+    config: SourceConfig,
+    contract: ModelContract,
+    on_event: Callable[[str, str], None] | None = None,
+) -> FrameSource:
     """The source ``config`` names, sized and paced for the model ``contract``; ``on_event``
     also gets a camera's events as they happen (the CLI prints them).
 
@@ -298,21 +314,25 @@ def open_source(config: SourceConfig, contract: ModelContract,
     """
     kind, rate = config.kind, config.rate_hz
     if kind == "camera":
-        from stlstm.runtime.sources.camera import CameraConfig, CameraRequest, CameraSource
+        from .camera import CameraConfig, CameraRequest, CameraSource
 
-        width_px, height_px = camera_request(contract.input_height_px, contract.input_width_px,
-                                             contract.crop_top_frac, contract.crop_bottom_frac)
-        request = CameraRequest(width_px, height_px, contract.frame_rate_hz,
-                                config.camera_format)
-        return CameraSource(CameraConfig(device=config.path or "0", request=request),
-                            on_event=on_event)
+        width_px, height_px = camera_request(
+            contract.input_height_px,
+            contract.input_width_px,
+            contract.crop_top_frac,
+            contract.crop_bottom_frac,
+        )
+        request = CameraRequest(width_px, height_px, contract.frame_rate_hz, config.camera_format)
+        return CameraSource(
+            CameraConfig(device=config.path or "0", request=request), on_event=on_event
+        )
     if kind == "video":
         return VideoSource(config.path, rate)
     if kind == "images":
         return ImageFolderSource(config.path, contract.frame_rate_hz, rate)
     if kind in ("comma", "udacity", "udacity-ch2"):  # recordings: the dataset readers
         return DriveSource(load_drives(DataSpec(kind, config.path)), rate, name=config.path)
-    from stlstm.runtime.data.synthetic import SyntheticDrive
+    from ..data.synthetic import SyntheticDrive
 
     drive = SyntheticDrive(n_frames=config.synthetic_frames, seed=config.synthetic_seed)
     return DriveSource([drive.as_drive()], rate, name=drive.name)

@@ -1,8 +1,8 @@
 """The Linux V4L2 capture API, spoken directly: ioctls on ``/dev/videoN`` (stdlib only).
 
-What :class:`stlstm.runtime.sources.camera.CameraSource` and ``stlstm-run --list-cameras`` need from the
-kernel, and nothing more: ``VIDIOC_QUERYCAP`` (driver, card, bus), the formats, frame sizes and
-frame intervals a device offers (``VIDIOC_ENUM_FMT`` / ``ENUM_FRAMESIZES`` /
+What :class:`stlstm.runtime.sources.camera.CameraSource` and ``stlstm-run --list-cameras``
+need from the kernel, and nothing more: ``VIDIOC_QUERYCAP`` (driver, card, bus), the formats,
+frame sizes and frame intervals a device offers (``VIDIOC_ENUM_FMT`` / ``ENUM_FRAMESIZES`` /
 ``ENUM_FRAMEINTERVALS``), setting and reading back the format and frame interval (``S_FMT`` /
 ``G_FMT``, ``S_PARM`` / ``G_PARM``), memory-mapped streaming (``REQBUFS``, ``QUERYBUF``,
 ``QBUF`` / ``DQBUF``, ``STREAMON`` / ``STREAMOFF``) with the driver's buffer timestamp,
@@ -25,6 +25,7 @@ V4L2 device); callers word them (``camera.py``).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import fcntl
@@ -69,20 +70,41 @@ BUF_FLAG_TSTAMP_SRC_SOE = 0x00010000
 
 CTRL_FLAG_DISABLED = 0x0001
 CTRL_FLAG_NEXT_CTRL = 0x80000000
-CTRL_TYPE_NAMES = {1: "int", 2: "bool", 3: "menu", 4: "button", 5: "int64", 6: "ctrl_class",
-                   7: "string", 8: "bitmask", 9: "intmenu"}
+CTRL_TYPE_NAMES = {
+    1: "int",
+    2: "bool",
+    3: "menu",
+    4: "button",
+    5: "int64",
+    6: "ctrl_class",
+    7: "string",
+    8: "bitmask",
+    9: "intmenu",
+}
 
 
 class Capability(ctypes.Structure):
-    _fields_ = [("driver", c_char * 16), ("card", c_char * 32), ("bus_info", c_char * 32),
-                ("version", c_uint32), ("capabilities", c_uint32), ("device_caps", c_uint32),
-                ("reserved", c_uint32 * 3)]
+    _fields_ = [
+        ("driver", c_char * 16),
+        ("card", c_char * 32),
+        ("bus_info", c_char * 32),
+        ("version", c_uint32),
+        ("capabilities", c_uint32),
+        ("device_caps", c_uint32),
+        ("reserved", c_uint32 * 3),
+    ]
 
 
 class FmtDesc(ctypes.Structure):
-    _fields_ = [("index", c_uint32), ("type", c_uint32), ("flags", c_uint32),
-                ("description", c_char * 32), ("pixelformat", c_uint32),
-                ("mbus_code", c_uint32), ("reserved", c_uint32 * 3)]
+    _fields_ = [
+        ("index", c_uint32),
+        ("type", c_uint32),
+        ("flags", c_uint32),
+        ("description", c_char * 32),
+        ("pixelformat", c_uint32),
+        ("mbus_code", c_uint32),
+        ("reserved", c_uint32 * 3),
+    ]
 
 
 class _FrmSizeDiscrete(ctypes.Structure):
@@ -90,8 +112,14 @@ class _FrmSizeDiscrete(ctypes.Structure):
 
 
 class _FrmSizeStepwise(ctypes.Structure):
-    _fields_ = [("min_width", c_uint32), ("max_width", c_uint32), ("step_width", c_uint32),
-                ("min_height", c_uint32), ("max_height", c_uint32), ("step_height", c_uint32)]
+    _fields_ = [
+        ("min_width", c_uint32),
+        ("max_width", c_uint32),
+        ("step_width", c_uint32),
+        ("min_height", c_uint32),
+        ("max_height", c_uint32),
+        ("step_height", c_uint32),
+    ]
 
 
 class _FrmSizeUnion(ctypes.Union):
@@ -99,8 +127,13 @@ class _FrmSizeUnion(ctypes.Union):
 
 
 class FrmSizeEnum(ctypes.Structure):
-    _fields_ = [("index", c_uint32), ("pixel_format", c_uint32), ("type", c_uint32),
-                ("u", _FrmSizeUnion), ("reserved", c_uint32 * 2)]
+    _fields_ = [
+        ("index", c_uint32),
+        ("pixel_format", c_uint32),
+        ("type", c_uint32),
+        ("u", _FrmSizeUnion),
+        ("reserved", c_uint32 * 2),
+    ]
 
 
 class Fract(ctypes.Structure):
@@ -116,16 +149,32 @@ class _FrmIvalUnion(ctypes.Union):
 
 
 class FrmIvalEnum(ctypes.Structure):
-    _fields_ = [("index", c_uint32), ("pixel_format", c_uint32), ("width", c_uint32),
-                ("height", c_uint32), ("type", c_uint32), ("u", _FrmIvalUnion),
-                ("reserved", c_uint32 * 2)]
+    _fields_ = [
+        ("index", c_uint32),
+        ("pixel_format", c_uint32),
+        ("width", c_uint32),
+        ("height", c_uint32),
+        ("type", c_uint32),
+        ("u", _FrmIvalUnion),
+        ("reserved", c_uint32 * 2),
+    ]
 
 
 class PixFormat(ctypes.Structure):
-    _fields_ = [("width", c_uint32), ("height", c_uint32), ("pixelformat", c_uint32),
-                ("field", c_uint32), ("bytesperline", c_uint32), ("sizeimage", c_uint32),
-                ("colorspace", c_uint32), ("priv", c_uint32), ("flags", c_uint32),
-                ("ycbcr_enc", c_uint32), ("quantization", c_uint32), ("xfer_func", c_uint32)]
+    _fields_ = [
+        ("width", c_uint32),
+        ("height", c_uint32),
+        ("pixelformat", c_uint32),
+        ("field", c_uint32),
+        ("bytesperline", c_uint32),
+        ("sizeimage", c_uint32),
+        ("colorspace", c_uint32),
+        ("priv", c_uint32),
+        ("flags", c_uint32),
+        ("ycbcr_enc", c_uint32),
+        ("quantization", c_uint32),
+        ("xfer_func", c_uint32),
+    ]
 
 
 class _FormatUnion(ctypes.Union):
@@ -138,9 +187,14 @@ class Format(ctypes.Structure):
 
 
 class CaptureParm(ctypes.Structure):
-    _fields_ = [("capability", c_uint32), ("capturemode", c_uint32), ("timeperframe", Fract),
-                ("extendedmode", c_uint32), ("readbuffers", c_uint32),
-                ("reserved", c_uint32 * 4)]
+    _fields_ = [
+        ("capability", c_uint32),
+        ("capturemode", c_uint32),
+        ("timeperframe", Fract),
+        ("extendedmode", c_uint32),
+        ("readbuffers", c_uint32),
+        ("reserved", c_uint32 * 4),
+    ]
 
 
 class _StreamParmUnion(ctypes.Union):
@@ -152,8 +206,14 @@ class StreamParm(ctypes.Structure):
 
 
 class RequestBuffers(ctypes.Structure):
-    _fields_ = [("count", c_uint32), ("type", c_uint32), ("memory", c_uint32),
-                ("capabilities", c_uint32), ("flags", c_uint8), ("reserved", c_uint8 * 3)]
+    _fields_ = [
+        ("count", c_uint32),
+        ("type", c_uint32),
+        ("memory", c_uint32),
+        ("capabilities", c_uint32),
+        ("flags", c_uint8),
+        ("reserved", c_uint8 * 3),
+    ]
 
 
 class Timeval(ctypes.Structure):
@@ -161,28 +221,56 @@ class Timeval(ctypes.Structure):
 
 
 class Timecode(ctypes.Structure):
-    _fields_ = [("type", c_uint32), ("flags", c_uint32), ("frames", c_uint8),
-                ("seconds", c_uint8), ("minutes", c_uint8), ("hours", c_uint8),
-                ("userbits", c_uint8 * 4)]
+    _fields_ = [
+        ("type", c_uint32),
+        ("flags", c_uint32),
+        ("frames", c_uint8),
+        ("seconds", c_uint8),
+        ("minutes", c_uint8),
+        ("hours", c_uint8),
+        ("userbits", c_uint8 * 4),
+    ]
 
 
 class _BufferM(ctypes.Union):
-    _fields_ = [("offset", c_uint32), ("userptr", ctypes.c_ulong), ("planes", ctypes.c_void_p),
-                ("fd", c_int32)]
+    _fields_ = [
+        ("offset", c_uint32),
+        ("userptr", ctypes.c_ulong),
+        ("planes", ctypes.c_void_p),
+        ("fd", c_int32),
+    ]
 
 
 class Buffer(ctypes.Structure):
-    _fields_ = [("index", c_uint32), ("type", c_uint32), ("bytesused", c_uint32),
-                ("flags", c_uint32), ("field", c_uint32), ("timestamp", Timeval),
-                ("timecode", Timecode), ("sequence", c_uint32), ("memory", c_uint32),
-                ("m", _BufferM), ("length", c_uint32), ("reserved2", c_uint32),
-                ("request_fd", c_int32)]
+    _fields_ = [
+        ("index", c_uint32),
+        ("type", c_uint32),
+        ("bytesused", c_uint32),
+        ("flags", c_uint32),
+        ("field", c_uint32),
+        ("timestamp", Timeval),
+        ("timecode", Timecode),
+        ("sequence", c_uint32),
+        ("memory", c_uint32),
+        ("m", _BufferM),
+        ("length", c_uint32),
+        ("reserved2", c_uint32),
+        ("request_fd", c_int32),
+    ]
 
 
 class QueryCtrl(ctypes.Structure):
-    _fields_ = [("id", c_uint32), ("type", c_uint32), ("name", c_char * 32),
-                ("minimum", c_int32), ("maximum", c_int32), ("step", c_int32),
-                ("default_value", c_int32), ("flags", c_uint32), ("reserved", c_uint32 * 2)]
+    _fields_ = [
+        ("id", c_uint32),
+        ("type", c_uint32),
+        ("name", c_char * 32),
+        ("minimum", c_int32),
+        ("maximum", c_int32),
+        ("step", c_int32),
+        ("default_value", c_int32),
+        ("flags", c_uint32),
+        ("reserved", c_uint32 * 2),
+    ]
 
 
 class Control(ctypes.Structure):
@@ -285,20 +373,25 @@ class SizeRange:
 
     def fit(self, width_px: int, height_px: int) -> tuple[int, int]:
         """The size of this range nearest to (width, height), at least that size if it can."""
+
         def one(want: int, lo: int, hi: int, step: int) -> int:
             value = min(max(want, lo), hi)
             if step > 1:
                 value = lo + -(-(value - lo) // step) * step  # round up onto the grid
                 value = min(value, hi - (hi - lo) % step)
             return value
-        return (one(width_px, self.min_width_px, self.max_width_px, self.step_width_px),
-                one(height_px, self.min_height_px, self.max_height_px, self.step_height_px))
+
+        return (
+            one(width_px, self.min_width_px, self.max_width_px, self.step_width_px),
+            one(height_px, self.min_height_px, self.max_height_px, self.step_height_px),
+        )
 
     def label(self) -> str:
         if self.discrete:
             return f"{self.min_width_px}x{self.min_height_px}"
-        return (f"{self.min_width_px}x{self.min_height_px} to {self.max_width_px}x"
-                f"{self.max_height_px}")
+        return (
+            f"{self.min_width_px}x{self.min_height_px} to {self.max_width_px}x{self.max_height_px}"
+        )
 
 
 @dataclass(frozen=True)
@@ -412,10 +505,8 @@ class V4l2Device:
         """Stop streaming, unmap and close; never raises (the device may be gone already)."""
         if self.fd < 0:
             return
-        try:
+        with contextlib.suppress(OSError):
             self.stop()
-        except OSError:
-            pass
         os.close(self.fd)
         self.fd = -1
 
@@ -429,8 +520,13 @@ class V4l2Device:
         self._ioctl(VIDIOC_QUERYCAP, cap)
         v = cap.version
         caps = cap.device_caps if cap.capabilities & CAP_DEVICE_CAPS else cap.capabilities
-        return DeviceCaps(_text(cap.driver), _text(cap.card), _text(cap.bus_info),
-                          f"{v >> 16}.{(v >> 8) & 0xFF}.{v & 0xFF}", caps)
+        return DeviceCaps(
+            _text(cap.driver),
+            _text(cap.card),
+            _text(cap.bus_info),
+            f"{v >> 16}.{(v >> 8) & 0xFF}.{v & 0xFF}",
+            caps,
+        )
 
     def formats(self) -> list[FormatDesc]:
         out = []
@@ -438,9 +534,14 @@ class V4l2Device:
             desc = FmtDesc(index=i, type=BUF_TYPE_VIDEO_CAPTURE)
             if not self._enum(VIDIOC_ENUM_FMT, desc):
                 break
-            out.append(FormatDesc(fourcc_name(desc.pixelformat), _text(desc.description),
-                                  bool(desc.flags & FMT_FLAG_COMPRESSED),
-                                  bool(desc.flags & FMT_FLAG_EMULATED)))
+            out.append(
+                FormatDesc(
+                    fourcc_name(desc.pixelformat),
+                    _text(desc.description),
+                    bool(desc.flags & FMT_FLAG_COMPRESSED),
+                    bool(desc.flags & FMT_FLAG_EMULATED),
+                )
+            )
         return out
 
     def frame_sizes(self, fmt: str) -> list[SizeRange]:
@@ -455,27 +556,39 @@ class V4l2Device:
             else:
                 s = size.u.stepwise
                 step = size.type == FRMSIZE_TYPE_STEPWISE
-                out.append(SizeRange(s.min_width, s.min_height, s.max_width, s.max_height,
-                                     s.step_width if step else 1, s.step_height if step else 1))
+                out.append(
+                    SizeRange(
+                        s.min_width,
+                        s.min_height,
+                        s.max_width,
+                        s.max_height,
+                        s.step_width if step else 1,
+                        s.step_height if step else 1,
+                    )
+                )
                 break  # a stepwise/continuous answer is the only one
         return out
 
     def frame_intervals(self, fmt: str, width_px: int, height_px: int) -> list[IntervalRange]:
         out = []
         for i in range(256):
-            ival = FrmIvalEnum(index=i, pixel_format=fourcc(fmt), width=width_px,
-                               height=height_px)
+            ival = FrmIvalEnum(index=i, pixel_format=fourcc(fmt), width=width_px, height=height_px)
             if not self._enum(VIDIOC_ENUM_FRAMEINTERVALS, ival):
                 break
             if ival.type == FRMIVAL_TYPE_DISCRETE:
                 d = ival.u.discrete
-                out.append(IntervalRange((d.numerator, d.denominator),
-                                         (d.numerator, d.denominator)))
+                out.append(
+                    IntervalRange((d.numerator, d.denominator), (d.numerator, d.denominator))
+                )
             else:
                 s = ival.u.stepwise
-                out.append(IntervalRange((s.min.numerator, s.min.denominator),
-                                         (s.max.numerator, s.max.denominator),
-                                         (s.step.numerator, s.step.denominator)))
+                out.append(
+                    IntervalRange(
+                        (s.min.numerator, s.min.denominator),
+                        (s.max.numerator, s.max.denominator),
+                        (s.step.numerator, s.step.denominator),
+                    )
+                )
                 break
         return out
 
@@ -508,8 +621,11 @@ class V4l2Device:
         parm = StreamParm(type=BUF_TYPE_VIDEO_CAPTURE)
         self._ioctl(VIDIOC_G_PARM, parm)
         c = parm.parm.capture
-        return FrameRate(c.timeperframe.numerator, c.timeperframe.denominator,
-                         bool(c.capability & CAP_TIMEPERFRAME))
+        return FrameRate(
+            c.timeperframe.numerator,
+            c.timeperframe.denominator,
+            bool(c.capability & CAP_TIMEPERFRAME),
+        )
 
     def set_rate(self, numerator: int, denominator: int) -> FrameRate:
         """Ask for a frame interval (numerator/denominator s); returns what the driver set."""
@@ -526,8 +642,16 @@ class V4l2Device:
         qc = QueryCtrl(id=CTRL_FLAG_NEXT_CTRL)
         while self._enum(VIDIOC_QUERYCTRL, qc):
             if not qc.flags & CTRL_FLAG_DISABLED:
-                out.append(ControlInfo(qc.id, _text(qc.name), CTRL_TYPE_NAMES.get(qc.type, "?"),
-                                       qc.minimum, qc.maximum, qc.default_value))
+                out.append(
+                    ControlInfo(
+                        qc.id,
+                        _text(qc.name),
+                        CTRL_TYPE_NAMES.get(qc.type, "?"),
+                        qc.minimum,
+                        qc.maximum,
+                        qc.default_value,
+                    )
+                )
             qc = QueryCtrl(id=qc.id | CTRL_FLAG_NEXT_CTRL)
         return out
 
@@ -537,8 +661,10 @@ class V4l2Device:
         for ctrl in found:
             if ctrl.name.lower() == name.lower():
                 return ctrl
-        raise KeyError(f"{self.path}: no control {name!r} (there are: "
-                       f"{', '.join(c.name for c in found) or 'none'})")
+        raise KeyError(
+            f"{self.path}: no control {name!r} (there are: "
+            f"{', '.join(c.name for c in found) or 'none'})"
+        )
 
     def get_control(self, control_id: int) -> int:
         ctrl = Control(id=control_id)
@@ -560,8 +686,11 @@ class V4l2Device:
             for i in range(req.count):
                 buf = Buffer(index=i, type=BUF_TYPE_VIDEO_CAPTURE, memory=MEMORY_MMAP)
                 self._ioctl(VIDIOC_QUERYBUF, buf)
-                self._maps.append(mmap.mmap(self.fd, buf.length, mmap.MAP_SHARED,
-                                            mmap.PROT_READ, offset=buf.m.offset))
+                self._maps.append(
+                    mmap.mmap(
+                        self.fd, buf.length, mmap.MAP_SHARED, mmap.PROT_READ, offset=buf.m.offset
+                    )
+                )
                 self._ioctl(VIDIOC_QBUF, buf)
             self._ioctl(VIDIOC_STREAMON, ctypes.c_int(BUF_TYPE_VIDEO_CAPTURE))
         except OSError:
@@ -588,8 +717,13 @@ class V4l2Device:
             return None
         dequeued_ns = time.monotonic_ns()
         ts = buf.timestamp  # read before QBUF, which writes the queued state back into buf
-        frame = RawFrame(self._maps[buf.index][: buf.bytesused], buf.sequence,
-                         ts.tv_sec * 1_000_000_000 + ts.tv_usec * 1000, buf.flags, dequeued_ns)
+        frame = RawFrame(
+            self._maps[buf.index][: buf.bytesused],
+            buf.sequence,
+            ts.tv_sec * 1_000_000_000 + ts.tv_usec * 1000,
+            buf.flags,
+            dequeued_ns,
+        )
         self._ioctl(VIDIOC_QBUF, buf)
         return frame
 
@@ -607,16 +741,25 @@ class V4l2Device:
             m.close()
         self._maps.clear()
         self._poll = None
-        try:
-            self._ioctl(VIDIOC_REQBUFS, RequestBuffers(count=0, type=BUF_TYPE_VIDEO_CAPTURE,
-                                                       memory=MEMORY_MMAP))
-        except OSError:
-            pass  # gone already: the kernel frees them at close
+        with contextlib.suppress(OSError):  # gone already: the kernel frees them at close
+            self._ioctl(
+                VIDIOC_REQBUFS,
+                RequestBuffers(count=0, type=BUF_TYPE_VIDEO_CAPTURE, memory=MEMORY_MMAP),
+            )
 
 
 def _pix(p: PixFormat) -> PixelFormat:
-    return PixelFormat(fourcc_name(p.pixelformat), p.width, p.height, p.bytesperline,
-                       p.sizeimage, p.field, p.colorspace, p.ycbcr_enc, p.quantization)
+    return PixelFormat(
+        fourcc_name(p.pixelformat),
+        p.width,
+        p.height,
+        p.bytesperline,
+        p.sizeimage,
+        p.field,
+        p.colorspace,
+        p.ycbcr_enc,
+        p.quantization,
+    )
 
 
 # ---------------------------------------------------------------- listing

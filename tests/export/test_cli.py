@@ -67,7 +67,10 @@ def test_the_steering_quantity_travels_into_every_graph(tmp_path):
     for path in (out, tmp_path / "m.stream_head.onnx", tmp_path / "m.stream_tail.onnx"):
         c = ModelContract.from_metadata(read_onnx_metadata(path.read_bytes(), str(path)))
         assert (c.steering_quantity, c.steering_units, c.steering_sign) == (
-            "road_wheel_angle", "deg", "positive_left")
+            "road_wheel_angle",
+            "deg",
+            "positive_left",
+        )
 
 
 def test_a_checkpoint_that_states_no_quantity_is_refused(tmp_path, capsys):
@@ -81,8 +84,10 @@ def test_a_checkpoint_that_states_no_quantity_is_refused(tmp_path, capsys):
 def test_data_of_another_quantity_is_refused(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt")  # the steering-wheel angle
     udacity = write_udacity_fixture(tmp_path / "sim", n_frames=12)  # the road-wheel angle
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--data", f"udacity:{udacity}",
-                 *FAST]) == 2
+    assert (
+        main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--data", f"udacity:{udacity}", *FAST])
+        == 2
+    )
     line = _error_line(capsys)
     assert "labels the road-wheel angle" in line and "predicts the steering-wheel angle" in line
 
@@ -130,11 +135,25 @@ def test_unwritable_output(tmp_path, capsys):
 
 @pytest.mark.parametrize("name", ["m.onnx", "m.stream_head.onnx"])
 def test_an_int8_output_over_the_fp32_files_is_refused_before_anything_is_written(
-        tmp_path, capsys, name):
+    tmp_path, capsys, name
+):
     # it used to write the INT8 graphs under the fp32 names and leave a staging folder behind
     ckpt = make_checkpoint(tmp_path / "c.ckpt")
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8", "--int8-output",
-                 str(tmp_path / name), "--data", "synthetic:200:7"]) == 2
+    assert (
+        main(
+            [
+                str(ckpt),
+                "-o",
+                str(tmp_path / "m.onnx"),
+                "--int8",
+                "--int8-output",
+                str(tmp_path / name),
+                "--data",
+                "synthetic:200:7",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "would overwrite" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == [ckpt.name]
@@ -165,7 +184,9 @@ def test_console_script_exit_status(tmp_path):
 def test_minimum_check_sizes_are_enforced(tmp_path, flag):
     ckpt = make_checkpoint(tmp_path / "c.ckpt")
     report = tmp_path / "r.json"
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), flag, "5", "--report", str(report),
-                 *FAST]) == 0
+    assert (
+        main([str(ckpt), "-o", str(tmp_path / "m.onnx"), flag, "5", "--report", str(report), *FAST])
+        == 0
+    )
     rep = json.loads(report.read_text())
     assert rep["parity"]["clips"] >= 50 and rep["streaming"]["frames"] >= 2 * 100  # 2 sequences

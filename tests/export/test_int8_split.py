@@ -72,8 +72,10 @@ def test_tanh_is_the_sigmoid_at_twice_the_scale():
     q = np.arange(256, dtype=np.uint8)
     th, sg = make_session(m).run(["tanh", "sigmoid"], {"x": q})
     xv = x_q.scale * (q.astype(np.float64) - x_q.zero_point)
-    assert np.abs(TANH_Q.scale * (th.astype(np.float64) - TANH_Q.zero_point)
-                  - np.tanh(xv)).max() <= 1 / 128
+    assert (
+        np.abs(TANH_Q.scale * (th.astype(np.float64) - TANH_Q.zero_point) - np.tanh(xv)).max()
+        <= 1 / 128
+    )
     assert np.abs(SIGMOID_Q.scale * sg.astype(np.float64) - 1 / (1 + np.exp(-xv))).max() <= 1 / 256
 
 
@@ -82,8 +84,18 @@ def test_onnxruntime_runs_integer_kernels_only(int8):
     but the one gate-major reorder per convolution output (the conv Transposes cancel)."""
     net, _, _, (unrolled, head, tail) = int8
     layers = net.config.layers
-    float_ops = {"Conv", "Mul", "Add", "Sigmoid", "Tanh", "QuantizeLinear", "DequantizeLinear",
-                 "DynamicQuantizeLinear", "ReorderInput", "ReorderOutput"}
+    float_ops = {
+        "Conv",
+        "Mul",
+        "Add",
+        "Sigmoid",
+        "Tanh",
+        "QuantizeLinear",
+        "DequantizeLinear",
+        "DynamicQuantizeLinear",
+        "ReorderInput",
+        "ReorderOutput",
+    }
     counts = {}
     for name, m in (("unrolled", unrolled), ("head", head), ("tail", tail)):
         ops = executed_ops(m)
@@ -114,8 +126,7 @@ def test_split_states_are_uint8_and_follow_the_protocol(int8):
 
 def test_int8_split_equals_the_int8_unrolled_graph_to_the_bit(int8):
     _, frames, _, (unrolled, head, tail) = int8
-    res = check_split(make_session(unrolled), make_session(head), make_session(tail),
-                      frames[:120])
+    res = check_split(make_session(unrolled), make_session(head), make_session(tail), frames[:120])
     assert res.compared == 118 and res.max_abs_diff_deg == 0.0
 
 
@@ -163,9 +174,24 @@ def test_cli_writes_and_the_runtime_runs_the_int8_split(tmp_path, capsys):
     from stlstm.runtime.window import FrameWindow
 
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "stlstm", "tiny")
-    args = [str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8", "--data", "synthetic:300:2",
-            "--int8-calib-clips", "20", "--int8-val-clips", "20", "--latency-runs", "5",
-            "--int8-max-rmse-increase-deg", "100", "--int8-max-rmse-increase-pct", "1e9"]
+    args = [
+        str(ckpt),
+        "-o",
+        str(tmp_path / "m.onnx"),
+        "--int8",
+        "--data",
+        "synthetic:300:2",
+        "--int8-calib-clips",
+        "20",
+        "--int8-val-clips",
+        "20",
+        "--latency-runs",
+        "5",
+        "--int8-max-rmse-increase-deg",
+        "100",
+        "--int8-max-rmse-increase-pct",
+        "1e9",
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "int8 streaming split: 360 frames in sequence" in text and "= 0 deg" in text
@@ -173,8 +199,10 @@ def test_cli_writes_and_the_runtime_runs_the_int8_split(tmp_path, capsys):
     assert "QuantizeLinear x0, DequantizeLinear x0" in text
     c = verify_model(tmp_path / "m.int8.onnx")  # and its split
     assert c.quantization == "int8-qlinear"
-    assert (c.stream_head_file, c.stream_tail_file) == ("m.int8.stream_head.onnx",
-                                                         "m.int8.stream_tail.onnx")
+    assert (c.stream_head_file, c.stream_tail_file) == (
+        "m.int8.stream_head.onnx",
+        "m.int8.stream_tail.onnx",
+    )
     assert verify_model(tmp_path / "m.onnx").quantization == "fp32"
     stream = make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig()))
     unrolled = make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig(), stream=False))
@@ -215,8 +243,18 @@ def test_onnxruntime_reads_the_4bit_weights_as_packed():
     packed, scales = pack_4bit(w, 32)
     g = QGraph("nbits").g
     x = g.input("x", onnx.TensorProto.FLOAT, [1, k])
-    g.op("MatMulNBits", [x, g.const(packed, "w", np.uint8), g.const(scales, "s")], "y",
-         domain="com.microsoft", K=k, N=n, bits=4, block_size=32, accuracy_level=4, out="y")
+    g.op(
+        "MatMulNBits",
+        [x, g.const(packed, "w", np.uint8), g.const(scales, "s")],
+        "y",
+        domain="com.microsoft",
+        K=k,
+        N=n,
+        bits=4,
+        block_size=32,
+        accuracy_level=4,
+        out="y",
+    )
     g.output("y", onnx.TensorProto.FLOAT, [1, n])
     m = g.build()
     m.opset_import.append(onnx.helper.make_opsetid("com.microsoft", 1))
@@ -238,8 +276,12 @@ def test_the_4bit_dense_split_equals_its_unrolled_graph_and_tracks_the_8bit_one(
     assert res.compared == 118 and res.max_abs_diff_deg == 0.0
     un8 = build_int8(folded, cal)[0]
     s4, s8 = make_session(un4), make_session(un8)
-    outs = np.array([[s.run(None, {"clip_u8": clip[None]})[0].item() for s in (s4, s8)]
-                     for clip in clips_of(frames[60:], 20)])
+    outs = np.array(
+        [
+            [s.run(None, {"clip_u8": clip[None]})[0].item() for s in (s4, s8)]
+            for clip in clips_of(frames[60:], 20)
+        ]
+    )
     assert np.abs(outs[:, 0] - outs[:, 1]).max() <= 0.05 * np.abs(outs[:, 1]).max() + 1e-6
     assert not np.array_equal(outs[:, 0], outs[:, 1])
     with pytest.raises(ExportError, match="dense_bits"):
@@ -252,17 +294,34 @@ def test_cli_writes_a_4bit_dense_and_says_so(tmp_path, capsys):
     from stlstm.runtime.runner import StreamingRunner, make_runner
 
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "stlstm", "tiny")
-    args = [str(ckpt), "-o", str(tmp_path / "m.onnx"), "--int8", "--data", "synthetic:300:2",
-            "--int8-calib-clips", "20", "--int8-val-clips", "20", "--latency-runs", "5",
-            "--int8-dense-bits", "4", "--int8-max-rmse-increase-deg", "100",
-            "--int8-max-rmse-increase-pct", "1e9"]
+    args = [
+        str(ckpt),
+        "-o",
+        str(tmp_path / "m.onnx"),
+        "--int8",
+        "--data",
+        "synthetic:300:2",
+        "--int8-calib-clips",
+        "20",
+        "--int8-val-clips",
+        "20",
+        "--latency-runs",
+        "5",
+        "--int8-dense-bits",
+        "4",
+        "--int8-max-rmse-increase-deg",
+        "100",
+        "--int8-max-rmse-increase-pct",
+        "1e9",
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "int8: onnxruntime runs (stream_head):" in text and "MatMulNBits x1" in text
     c = verify_model(tmp_path / "m.int8.onnx")
     assert c.extra["int8_dense_bits"] == "4"
-    assert isinstance(make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig())),
-                      StreamingRunner)
+    assert isinstance(
+        make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig())), StreamingRunner
+    )
     with pytest.raises(SystemExit):
         main([*args[:-6], "--int8-dense-bits", "2"])
     assert "invalid choice" in capsys.readouterr().err

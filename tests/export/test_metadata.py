@@ -23,18 +23,40 @@ from stlstm.runtime.core.contract import ContractError, ModelContract, package_v
 from tests.export_fixtures import randomized_model
 
 META = CheckpointMeta(
-    model="stlstm", preset="tiny", height_px=16, width_px=32, clip_len=3,
-    data_spec="synthetic:600:3", epoch=7, seed=5, frame_rate_hz=20.0,
-    steering_min_deg=-30.0, steering_max_deg=30.0, crop_top_frac=0.1, crop_bottom_frac=0.05,
-    resize_interp="linear", metrics={"val_rmse_deg": 1.25, "val_mae_deg": 0.75, "epoch_s": 3.0},
-    steering_quantity="road_wheel_angle", steering_sign="positive_left",
+    model="stlstm",
+    preset="tiny",
+    height_px=16,
+    width_px=32,
+    clip_len=3,
+    data_spec="synthetic:600:3",
+    epoch=7,
+    seed=5,
+    frame_rate_hz=20.0,
+    steering_min_deg=-30.0,
+    steering_max_deg=30.0,
+    crop_top_frac=0.1,
+    crop_bottom_frac=0.05,
+    resize_interp="linear",
+    metrics={"val_rmse_deg": 1.25, "val_mae_deg": 0.75, "epoch_s": 3.0},
+    steering_quantity="road_wheel_angle",
+    steering_sign="positive_left",
 )
 
 
 def test_contract_carries_everything_the_issue_lists():
-    c = contract_from_meta(META, "ab" * 32, 17, stream_head_file="m.stream_head.onnx",
-                           stream_tail_file="m.stream_tail.onnx")
-    assert (c.model, c.preset, c.input_name, c.input_layout) == ("stlstm", "tiny", "clip_u8", "NTHWC")
+    c = contract_from_meta(
+        META,
+        "ab" * 32,
+        17,
+        stream_head_file="m.stream_head.onnx",
+        stream_tail_file="m.stream_tail.onnx",
+    )
+    assert (c.model, c.preset, c.input_name, c.input_layout) == (
+        "stlstm",
+        "tiny",
+        "clip_u8",
+        "NTHWC",
+    )
     assert (c.input_height_px, c.input_width_px, c.color_order, c.clip_len) == (16, 32, "RGB", 3)
     assert (c.frame_rate_hz, c.steering_units) == (20.0, "deg")
     assert (c.steering_quantity, c.steering_sign) == ("road_wheel_angle", "positive_left")
@@ -61,8 +83,15 @@ def test_stream_contracts_take_one_frame():
 
 
 def test_missing_metrics_are_nan():
-    meta = CheckpointMeta("hotz", "tiny", 32, 64, 1, steering_quantity="steering_wheel_angle",
-                          steering_sign="positive_left")
+    meta = CheckpointMeta(
+        "hotz",
+        "tiny",
+        32,
+        64,
+        1,
+        steering_quantity="steering_wheel_angle",
+        steering_sign="positive_left",
+    )
     c = contract_from_meta(meta, "", 17)
     assert math.isnan(c.val_rmse_deg) and math.isnan(c.val_mae_deg)
 
@@ -78,8 +107,10 @@ def test_round_trip_through_an_onnx_file(tmp_path):
     back = read_contract(onnx.load(str(path)), str(path))
     # write_contract stamps the graph's hash (the runtime's integrity check): the rest as given
     assert back == dataclasses.replace(c, graph_sha256=graph_sha256(model))
-    assert back.graph_sha256 == hashlib.sha256(onnx.load(str(path)).graph.SerializeToString()
-                                               ).hexdigest()
+    assert (
+        back.graph_sha256
+        == hashlib.sha256(onnx.load(str(path)).graph.SerializeToString()).hexdigest()
+    )
     keys = {p.key for p in onnx.load(str(path)).metadata_props}
     assert "other.key" in keys and "stlstm.stale" not in keys
     # the plain runtime parser agrees
@@ -103,8 +134,10 @@ def test_with_changes_merges_extra():
 def test_a_contract_without_the_quantity_is_refused():
     props = contract_from_meta(META, "", 17).to_metadata()
     del props["stlstm.steering_quantity"]
-    with pytest.raises(ContractError, match="missing stlstm.steering_quantity .*does not say "
-                                            "what angle it predicts"):
+    with pytest.raises(
+        ContractError,
+        match=r"missing stlstm.steering_quantity .*does not say what angle it predicts",
+    ):
         ModelContract.from_metadata(props, "old.onnx")
     props = contract_from_meta(META, "", 17).to_metadata() | {"stlstm.steering_sign": "right"}
     with pytest.raises(ContractError, match="steering sign must be 'positive_left'"):

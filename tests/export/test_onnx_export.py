@@ -14,8 +14,13 @@ from stlstm.export.ortutil import make_session
 from stlstm.models.registry import model_spec
 from tests.export_fixtures import randomized_model, randomized_stlstm
 
-CASES = [("stlstm", "tiny"), ("stlstm", "edge"), ("hotz", "tiny"), ("hotz", "paper"),
-         ("pilotnet", "paper")]
+CASES = [
+    ("stlstm", "tiny"),
+    ("stlstm", "edge"),
+    ("hotz", "tiny"),
+    ("hotz", "paper"),
+    ("pilotnet", "paper"),
+]
 
 
 def _clips(net, n, seed=0):
@@ -111,7 +116,9 @@ def test_folded_pool_conv_matches_avgpool():
     sh = np.tile(folded.last_shift64, 3)
     got = torch.nn.functional.conv2d(
         (x - torch.from_numpy(sh).view(1, -1, 1, 1)) / torch.from_numpy(s).view(1, -1, 1, 1),
-        torch.from_numpy(w.astype(np.float64)), torch.from_numpy(b.astype(np.float64)), stride=2,
+        torch.from_numpy(w.astype(np.float64)),
+        torch.from_numpy(b.astype(np.float64)),
+        stride=2,
     )
     np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-4)
 

@@ -81,7 +81,9 @@ def test_cli_refuses_to_write_on_parity_failure(tmp_path, capsys):
 def test_cli_prints_parity_with_real_clips(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny")
     out = tmp_path / "m.onnx"
-    assert main([str(ckpt), "-o", str(out), "--data", "synthetic:300:9", "--latency-runs", "3"]) == 0
+    assert (
+        main([str(ckpt), "-o", str(out), "--data", "synthetic:300:9", "--latency-runs", "3"]) == 0
+    )
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("parity:"))
     assert "64 synthetic" in line and "synthetic:300:9 (val)" in line and line.endswith("ok")
 

@@ -49,8 +49,9 @@ def test_quantized_graph_is_qdq_and_runs_int8_kernels(tiny):
     assert not q.metadata_props  # the contract is re-added by the exporter
     run = executed_ops(q)
     assert run.get("QLinearConv", 0) + run.get("QGemm", 0) > 0, run
-    report = compare_int8(fp32, q, LabelledClips(clips[20:], np.zeros(40, np.float32), "t"),
-                          20, latency_runs=5)
+    report = compare_int8(
+        fp32, q, LabelledClips(clips[20:], np.zeros(40, np.float32), "t"), 20, latency_runs=5
+    )
     assert np.isfinite(report.int8_rmse_deg) and report.val_clips == 40
     assert report.fp32_latency_ms > 0 and report.int8_latency_ms > 0
     assert report.max_abs_diff_deg < 1.0  # int8 is close to fp32 on a random tiny model
@@ -71,10 +72,24 @@ def test_no_calibration_data(tiny):
 def test_cli_writes_int8_when_within_tolerance(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny")
     out = tmp_path / "m.onnx"
-    args = [str(ckpt), "-o", str(out), "--int8", "--data", "synthetic:300:2",
-            "--int8-calib-clips", "20", "--int8-val-clips", "20", "--latency-runs", "5"]
-    assert main([*args, "--int8-max-rmse-increase-deg", "100",
-                 "--int8-max-rmse-increase-pct", "1e9"]) == 0
+    args = [
+        str(ckpt),
+        "-o",
+        str(out),
+        "--int8",
+        "--data",
+        "synthetic:300:2",
+        "--int8-calib-clips",
+        "20",
+        "--int8-val-clips",
+        "20",
+        "--latency-runs",
+        "5",
+    ]
+    assert (
+        main([*args, "--int8-max-rmse-increase-deg", "100", "--int8-max-rmse-increase-pct", "1e9"])
+        == 0
+    )
     text = capsys.readouterr().out
     assert "int8: val RMSE fp32" in text and "latency median" in text
     assert "int8: onnxruntime runs (unrolled): QLinearConv" in text
@@ -83,13 +98,27 @@ def test_cli_writes_int8_when_within_tolerance(tmp_path, capsys):
     assert verify_model(out).quantization == "fp32"
 
 
-@pytest.mark.parametrize("gate", [["--int8-max-rmse-increase-deg", "-1"],
-                                  ["--int8-max-rmse-increase-pct", "-1"]])
+@pytest.mark.parametrize(
+    "gate", [["--int8-max-rmse-increase-deg", "-1"], ["--int8-max-rmse-increase-pct", "-1"]]
+)
 def test_cli_refuses_int8_beyond_either_tolerance(tmp_path, capsys, gate):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny")
     out = tmp_path / "m.onnx"
-    args = [str(ckpt), "-o", str(out), "--int8", "--data", "synthetic:300:2",
-            "--int8-calib-clips", "10", "--int8-val-clips", "10", "--latency-runs", "5", *gate]
+    args = [
+        str(ckpt),
+        "-o",
+        str(out),
+        "--int8",
+        "--data",
+        "synthetic:300:2",
+        "--int8-calib-clips",
+        "10",
+        "--int8-val-clips",
+        "10",
+        "--latency-runs",
+        "5",
+        *gate,
+    ]
     assert main(args) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "int8 model not written" in err[0]

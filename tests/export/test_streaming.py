@@ -33,8 +33,10 @@ def _io(model):
     def dims(v):
         return [d.dim_value for d in v.type.tensor_type.shape.dim]
 
-    return ({i.name: dims(i) for i in model.graph.input},
-            {o.name: dims(o) for o in model.graph.output})
+    return (
+        {i.name: dims(i) for i in model.graph.input},
+        {o.name: dims(o) for o in model.graph.output},
+    )
 
 
 def test_state_protocol_names_and_shapes(split):
@@ -49,8 +51,10 @@ def test_state_protocol_names_and_shapes(split):
     expect_b = [f"b_{k}{li}" for li in range(1, 5) for k in ("g", "c")] + ["b_z"]
     expect_a = [f"a_{k}{li}" for li in range(1, 5) for k in ("h", "c")] + ["a_z"]
     assert head_state_names(4) == expect_b and tail_state_names(4) == expect_a
-    shapes = {n: (gates if n.startswith("b_g") else z if n.endswith("_z") else state)
-              for n in expect_a + expect_b}
+    shapes = {
+        n: (gates if n.startswith("b_g") else z if n.endswith("_z") else state)
+        for n in expect_a + expect_b
+    }
     assert head_in == {"frame_u8": frame, **{n: shapes[n] for n in expect_b}}
     assert head_out == {"steering_deg": [1, 1]}
     assert tail_in == {"frame_u8": frame, **{n: shapes[n] for n in expect_a}}
@@ -60,6 +64,7 @@ def test_state_protocol_names_and_shapes(split):
 
 def test_only_the_last_step_is_on_the_critical_path(split):
     _, unrolled, head, tail = split
+
     def count(m, op):
         return sum(n.op_type == op for n in m.graph.node)
 
@@ -107,8 +112,9 @@ def test_a_tail_outside_the_protocol_is_refused(split):
     extra.CopyFrom(bad.graph.output[0])
     extra.name = "a_h1_out"  # an output that is not next_<state>
     bad.graph.output.append(extra)
-    bad.graph.node.append(onnx.helper.make_node("Identity", [bad.graph.output[0].name],
-                                                ["a_h1_out"]))
+    bad.graph.node.append(
+        onnx.helper.make_node("Identity", [bad.graph.output[0].name], ["a_h1_out"])
+    )
     with pytest.raises(StreamCheckError, match="a_h1_out"):
         split_runner(make_session(head), make_session(bad))
 
@@ -141,8 +147,15 @@ def test_loaded_model_runner_matches_the_exporters_check(split, tmp_path):
 
     net, unrolled, head, tail = split
     c = net.config
-    meta = CheckpointMeta("stlstm", c.preset, c.height_px, c.width_px, 3,
-                          steering_quantity="steering_wheel_angle", steering_sign="positive_left")
+    meta = CheckpointMeta(
+        "stlstm",
+        c.preset,
+        c.height_px,
+        c.width_px,
+        3,
+        steering_quantity="steering_wheel_angle",
+        steering_sign="positive_left",
+    )
     names = stream_file_names("m.onnx")
     for kind, graph, name in (("stream_head", head, names[0]), ("stream_tail", tail, names[1])):
         g = onnx.ModelProto()
@@ -151,8 +164,9 @@ def test_loaded_model_runner_matches_the_exporters_check(split, tmp_path):
         onnx.save(g, str(tmp_path / name))
     u = onnx.ModelProto()
     u.CopyFrom(unrolled)
-    write_contract(u, contract_from_meta(meta, "", 17, stream_head_file=names[0],
-                                         stream_tail_file=names[1]))
+    write_contract(
+        u, contract_from_meta(meta, "", 17, stream_head_file=names[0], stream_tail_file=names[1])
+    )
     onnx.save(u, str(tmp_path / "m.onnx"))
     runner = make_runner(load_model(tmp_path / "m.onnx", SessionConfig(warmup_runs=0)))
     window = FrameWindow(3, FrameGeometry(c.height_px, c.width_px))
@@ -176,4 +190,6 @@ def test_split_needs_three_steps():
 
 def test_file_names():
     assert stream_file_names("stlstm-edge.onnx") == (
-        "stlstm-edge.stream_head.onnx", "stlstm-edge.stream_tail.onnx")
+        "stlstm-edge.stream_head.onnx",
+        "stlstm-edge.stream_tail.onnx",
+    )

@@ -58,9 +58,9 @@ def test_truncated_file(model_dir):
     path = model_dir / "m.onnx"
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ModelFileError, match="m.onnx"):
+    with pytest.raises(ModelFileError, match=r"m.onnx"):
         verify_model(path)
-    with pytest.raises(_runtime_errors(), match="truncated|corrupt|cannot load"):
+    with pytest.raises(_runtime_errors(), match=r"truncated|corrupt|cannot load"):
         _runtime_load(path)
 
 

@@ -38,8 +38,8 @@ TESTS_DIR = HIL_DIR.parent
 REPO_ROOT = TESTS_DIR.parent
 if str(REPO_ROOT) not in sys.path:  # the tests package (tests.runtime_helpers, ...)
     sys.path.insert(0, str(REPO_ROOT))
-from tests.hil import vivid  # needs REPO_ROOT on the path
-from tests.runtime_helpers import BusTracker  # needs REPO_ROOT on the path
+from tests.hil import vivid  # noqa: E402  (needs REPO_ROOT on the path)
+from tests.runtime_helpers import BusTracker  # noqa: E402  (needs REPO_ROOT on the path)
 
 CHANNEL = "vcan0"
 
@@ -102,8 +102,10 @@ def hil_model() -> Path:
     Missing: skipped, saying how to build it; an error with STLSTM_HIL_REQUIRED=1 (CI)."""
     path, source = hil_model_path()
     if not path.is_file():
-        why = (f"no HIL model {path} ({source}); build it on the host first: {BUILD_HIL_MODEL}"
-               f" (tools/ci_hil.sh does)")
+        why = (
+            f"no HIL model {path} ({source}); build it on the host first: {BUILD_HIL_MODEL}"
+            f" (tools/ci_hil.sh does)"
+        )
         if REQUIRED:
             pytest.fail(f"STLSTM_HIL_REQUIRED=1 but {why}", pytrace=False)
         pytest.skip(why)
@@ -117,8 +119,10 @@ def vivid_camera() -> Iterator[str]:
     without one."""
     path = vivid.find_vivid()
     if path is None:
-        why = ("no vivid camera (the kernel's V4L2 test driver): tools/vcan_vm.py loads it; "
-               "natively: sudo modprobe vivid")
+        why = (
+            "no vivid camera (the kernel's V4L2 test driver): tools/vcan_vm.py loads it; "
+            "natively: sudo modprobe vivid"
+        )
         if REQUIRED:
             pytest.fail(f"STLSTM_HIL_REQUIRED=1 but {why}", pytrace=False)
         pytest.skip(why)

@@ -85,8 +85,12 @@ def wait_until(predicate, timeout_s: float, what: str, proc: subprocess.Popen) -
 
 def active_after(monitor: BusMonitor, dbc: SteeringDbc, t_ns: int) -> bool:
     """An active steering command on the bus after ``t_ns``."""
-    return any(f.arbitration_id == dbc.command.frame_id and f.t_ns > t_ns
-               and dbc.decode(f.arbitration_id, f.data)["STEER_ACTIVE"] for f in monitor.frames)
+    return any(
+        f.arbitration_id == dbc.command.frame_id
+        and f.t_ns > t_ns
+        and dbc.decode(f.arbitration_id, f.data)["STEER_ACTIVE"]
+        for f in monitor.frames
+    )
 
 
 def fault_window(a: Analysis, start_ns: int, restored_ns: int, period_s: float) -> dict:
@@ -98,10 +102,13 @@ def fault_window(a: Analysis, start_ns: int, restored_ns: int, period_s: float) 
     delay_s = (a.steps[first].t_ns - a.steps[first - 1].t_ns) / 1e9
     early = [s for s in a.steps[first:] if s.t_ns < restored_ns and s.active]
     back = next((s for s in a.steps[first:] if s.t_ns >= restored_ns and s.active), None)
-    return {"delay_s": delay_s, "limit_s": (STALE_PERIODS + 1) * period_s + SLACK_S,
-            "stale": bool(a.steps[first].faults & Fault.STALE_INPUT),
-            "active_before_back": len(early),
-            "back_s": None if back is None else (back.t_ns - restored_ns) / 1e9}
+    return {
+        "delay_s": delay_s,
+        "limit_s": (STALE_PERIODS + 1) * period_s + SLACK_S,
+        "stale": bool(a.steps[first].faults & Fault.STALE_INPUT),
+        "active_before_back": len(early),
+        "back_s": None if back is None else (back.t_ns - restored_ns) / 1e9,
+    }
 
 
 @pytest.fixture
@@ -116,36 +123,73 @@ def camera_run(hil_model: Path, vivid_camera: str, tmp_path: Path):
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
     period_s = 1.0 / contract.frame_rate_hz
     vivid.set_controls(vivid_camera, {vivid.MOVEMENT: vivid.MOVE_RIGHT})
-    argv = [sys.executable, "-m", "stlstm.runtime.cli", "--model", str(hil_model),
-            "--camera", vivid_camera, "--camera-format", "YUYV",
-            "--can-interface", "socketcan", "--can-channel", CHANNEL,
-            "--mcap", str(out / "run.mcap"), "--threads", "1", "--duration", "400",
-            "--stale-periods", str(STALE_PERIODS), "--recover-frames", str(RECOVER_FRAMES)]
+    argv = [
+        sys.executable,
+        "-m",
+        "stlstm.runtime.cli",
+        "--model",
+        str(hil_model),
+        "--camera",
+        vivid_camera,
+        "--camera-format",
+        "YUYV",
+        "--can-interface",
+        "socketcan",
+        "--can-channel",
+        CHANNEL,
+        "--mcap",
+        str(out / "run.mcap"),
+        "--threads",
+        "1",
+        "--duration",
+        "400",
+        "--stale-periods",
+        str(STALE_PERIODS),
+        "--recover-frames",
+        str(RECOVER_FRAMES),
+    ]
     timeline, marks = Timeline(), {}
     with can.Bus(interface="socketcan", channel=CHANNEL) as bus:
-        monitor = BusMonitor(bus, CHANNEL, out / "bus.log", dbc.command.frame_id,
-                             int(5 * period_s * 1e9))
+        monitor = BusMonitor(
+            bus, CHANNEL, out / "bus.log", dbc.command.frame_id, int(5 * period_s * 1e9)
+        )
         monitor.start()
         try:
             with open(out / "runtime.log", "wb") as runtime_log:
                 timeline.spawn_ns = time.monotonic_ns()
-                proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=runtime_log,
-                                        stderr=subprocess.STDOUT,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                proc = subprocess.Popen(
+                    argv,
+                    stdin=subprocess.DEVNULL,
+                    stdout=runtime_log,
+                    stderr=subprocess.STDOUT,
+                    env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                )
                 try:
-                    wait_until(monitor.first_command.is_set, STARTUP_TIMEOUT_S,
-                               "waiting for the first command", proc)
+                    wait_until(
+                        monitor.first_command.is_set,
+                        STARTUP_TIMEOUT_S,
+                        "waiting for the first command",
+                        proc,
+                    )
                     timeline.first_command_ns = monitor.frames[0].t_ns
-                    wait_until(lambda: active_after(monitor, dbc, timeline.first_command_ns),
-                               60, "waiting for an active command", proc)
+                    wait_until(
+                        lambda: active_after(monitor, dbc, timeline.first_command_ns),
+                        60,
+                        "waiting for an active command",
+                        proc,
+                    )
                     time.sleep(6.0)  # steady
                     marks["stall_ns"] = time.monotonic_ns()
                     vivid.set_controls(vivid_camera, {vivid.DROPPED: 100})
                     time.sleep(STALL_S)
                     vivid.set_controls(vivid_camera, {vivid.DROPPED: 0})
                     marks["stall_end_ns"] = time.monotonic_ns()
-                    wait_until(lambda: active_after(monitor, dbc, marks["stall_end_ns"]),
-                               BACK_TIMEOUT_S, "active again after the stall", proc)
+                    wait_until(
+                        lambda: active_after(monitor, dbc, marks["stall_end_ns"]),
+                        BACK_TIMEOUT_S,
+                        "active again after the stall",
+                        proc,
+                    )
                     time.sleep(3.0)
                     # from the Disconnect that took (a try the runtime outran may have left
                     # the camera delivering: frames, so active commands, are right until then)
@@ -154,11 +198,19 @@ def camera_run(hil_model: Path, vivid_camera: str, tmp_path: Path):
                     time.sleep(GONE_S)
                     vivid.load()
                     marks["loaded_ns"] = time.monotonic_ns()
-                    vivid.set_controls(vivid_camera, {vivid.MOVEMENT: vivid.MOVE_RIGHT,
-                                                      vivid.TIMESTAMP_SOURCE:
-                                                      vivid.START_OF_EXPOSURE})
-                    wait_until(lambda: active_after(monitor, dbc, marks["loaded_ns"]),
-                               BACK_TIMEOUT_S, "active again after the replug", proc)
+                    vivid.set_controls(
+                        vivid_camera,
+                        {
+                            vivid.MOVEMENT: vivid.MOVE_RIGHT,
+                            vivid.TIMESTAMP_SOURCE: vivid.START_OF_EXPOSURE,
+                        },
+                    )
+                    wait_until(
+                        lambda: active_after(monitor, dbc, marks["loaded_ns"]),
+                        BACK_TIMEOUT_S,
+                        "active again after the replug",
+                        proc,
+                    )
                     time.sleep(3.0)
                     proc.send_signal(signal.SIGTERM)
                     timeline.runtime_rc = proc.wait(timeout=60)
@@ -170,12 +222,20 @@ def camera_run(hil_model: Path, vivid_camera: str, tmp_path: Path):
             timeline.end_ns = time.monotonic_ns()
             monitor.stop()
     log, complete, texts = read_log_tolerant(out / "run.mcap")
-    config = HilConfig(model_path=str(hil_model), out_dir=str(out), bus_down_at_s=None,
-                       stall_at_s=None, kill_at_s=None, stale_periods=STALE_PERIODS,
-                       recover_frames=RECOVER_FRAMES, slack_s=SLACK_S)
+    config = HilConfig(
+        model_path=str(hil_model),
+        out_dir=str(out),
+        bus_down_at_s=None,
+        stall_at_s=None,
+        kill_at_s=None,
+        stale_periods=STALE_PERIODS,
+        recover_frames=RECOVER_FRAMES,
+        slack_s=SLACK_S,
+    )
     recording = Recording(out, 0, contract.frame_rate_hz, None)
-    analysis = Analysis(config, contract, dbc, timeline, recording, monitor.frames,
-                        monitor.silences, log, complete)
+    analysis = Analysis(
+        config, contract, dbc, timeline, recording, monitor.frames, monitor.silences, log, complete
+    )
     analysis.decode_bus()
     return analysis, marks, texts, (out / "runtime.log").read_text(errors="replace")
 
@@ -188,8 +248,14 @@ def test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0(camera_run, vivid_camera: s
     assert a.log_complete  # SIGTERM: the file was finished
 
     # The bench's checks, unchanged.
-    for check in (check_frames, check_counters, check_status, check_rate,
-                  check_bus_equals_log, check_offline):
+    for check in (
+        check_frames,
+        check_counters,
+        check_status,
+        check_rate,
+        check_bus_equals_log,
+        check_offline,
+    ):
         result = check(a)
         report[result.name] = result.detail
         assert result.status == PASS, (result.name, result.detail)
@@ -198,34 +264,50 @@ def test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0(camera_run, vivid_camera: s
 
     # What the camera negotiated, at start-up and in the metadata.
     source = a.log.metadata[METADATA_SOURCE]
-    assert (source["kind"], source["driver"], source["card"], source["fourcc"]) == \
-        ("camera", "vivid", "vivid", "YUYV")
-    assert (source["width_px"], source["height_px"], float(source["rate_hz"])) == \
-        ("320", "180", 1.0 / period_s)
+    assert (source["kind"], source["driver"], source["card"], source["fourcc"]) == (
+        "camera",
+        "vivid",
+        "vivid",
+        "YUYV",
+    )
+    assert (source["width_px"], source["height_px"], float(source["rate_hz"])) == (
+        "320",
+        "180",
+        1.0 / period_s,
+    )
     assert source["timestamps"] == "driver (CLOCK_MONOTONIC)"
     c = a.contract
-    asked_w, asked_h = camera_request(c.input_height_px, c.input_width_px, c.crop_top_frac,
-                                      c.crop_bottom_frac)
-    assert f"stlstm-run: camera {vivid_camera}: vivid (driver vivid, platform:vivid-000): YUYV " \
-           f"320x180 at 4 Hz (asked for {asked_w}x{asked_h} at 4 Hz, format YUYV)" in runtime_log
+    asked_w, asked_h = camera_request(
+        c.input_height_px, c.input_width_px, c.crop_top_frac, c.crop_bottom_frac
+    )
+    assert (
+        f"stlstm-run: camera {vivid_camera}: vivid (driver vivid, platform:vivid-000): YUYV "
+        f"320x180 at 4 Hz (asked for {asked_w}x{asked_h} at 4 Hz, format YUYV)" in runtime_log
+    )
 
     # Each fault: inactive within the fail-safe deadline, never active before the camera is
     # back, active again after.
-    for name, start, restored in (("stall", "stall_ns", "stall_end_ns"),
-                                  ("unplug", "unplug_ns", "loaded_ns")):
+    for name, start, restored in (
+        ("stall", "stall_ns", "stall_end_ns"),
+        ("unplug", "unplug_ns", "loaded_ns"),
+    ):
         w = fault_window(a, marks[start], marks[restored], period_s)
         report[name] = w
         assert w["delay_s"] <= w["limit_s"] and w["stale"], (name, w)
         assert w["active_before_back"] == 0, (name, w)
         assert w["back_s"] is not None and w["back_s"] <= BACK_TIMEOUT_S, (name, w)
     joined = "\n".join(texts)
-    for needle in (f"camera {vivid_camera}: stalled: no frame for",
-                   f"camera {vivid_camera}: lost: gone (unplugged",
-                   f"failed: no such device {vivid_camera}",
-                   "reopened (attempt", "frames again"):
+    for needle in (
+        f"camera {vivid_camera}: stalled: no frame for",
+        f"camera {vivid_camera}: lost: gone (unplugged",
+        f"failed: no such device {vivid_camera}",
+        "reopened (attempt",
+        "frames again",
+    ):
         assert needle in joined, (needle, texts)
-    waits = [float(t.rsplit("reopening in ", 1)[1].split(" s")[0]) for t in texts
-             if "reopening in" in t]
+    waits = [
+        float(t.rsplit("reopening in ", 1)[1].split(" s")[0]) for t in texts if "reopening in" in t
+    ]
     assert waits and max(waits) <= 2.0, waits  # bounded backoff (CameraConfig's 2 s)
 
     # The MCAP's camera frames: one JPEG per frame step, the negotiated size, the pattern
@@ -242,8 +324,11 @@ def test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0(camera_run, vivid_camera: s
     # latency (the CAN send time minus that latency), on the log's epoch clock: one offset.
     timing = {t["seq"]: t for t in a.log.topic(TOPIC_TIMING)}
     tx = [f for f in a.log.topic(TOPIC_CAN_TX) if f["id"] == a.dbc.command.frame_id]
-    capture = [frame["t_mono_ns"] - timing[cmd["seq"]]["latency_ns"]
-               for cmd, frame in zip(sent_commands(a.log), tx) if cmd["kind"] == "frame"]
+    capture = [
+        frame["t_mono_ns"] - timing[cmd["seq"]]["latency_ns"]
+        for cmd, frame in zip(sent_commands(a.log), tx, strict=False)
+        if cmd["kind"] == "frame"
+    ]
     offsets = stamps - np.array(capture[: len(stamps)])
     assert len(capture) == len(stamps) and np.ptp(offsets) < 20e6, np.ptp(offsets)
     valid = [o["steering_deg"] for o in outputs if o["valid"]]

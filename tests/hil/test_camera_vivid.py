@@ -52,15 +52,21 @@ def test_the_listing_shows_vivid_its_nodes_and_formats(vivid_camera: str, capsys
     cams = {c.path: c for c in list_cameras()}
     cam = cams[vivid_camera]
     assert cam.caps is not None
-    assert (cam.caps.driver, cam.caps.card, cam.caps.single_planar_capture) == \
-        ("vivid", "vivid", True)
+    assert (cam.caps.driver, cam.caps.card, cam.caps.single_planar_capture) == (
+        "vivid",
+        "vivid",
+        True,
+    )
     fourccs = [f.fourcc for f in cam.formats]
     assert {"YUYV", "NV12", "RGB3", "BGR3", "GREY"} <= set(fourccs)
     yuyv = next(f for f in cam.formats if f.fourcc == "YUYV")
     assert yuyv.converted and ("320x180", 60.0) in yuyv.sizes and ("3840x2160", 2.0) in yuyv.sizes
-    others = [c for p, c in cams.items() if p != vivid_camera and c.caps and
-              c.caps.driver == "vivid"]
-    assert others and not any(c.caps and c.caps.single_planar_capture for c in others)  # the output node
+    others = [
+        c for p, c in cams.items() if p != vivid_camera and c.caps and c.caps.driver == "vivid"
+    ]
+    assert others and not any(
+        c.caps and c.caps.single_planar_capture for c in others
+    )  # the output node
     assert cli.main(["--list-cameras"]) == 0
     out = capsys.readouterr().out
     assert out == format_camera_list(list(cams.values())) + "\n"
@@ -88,8 +94,10 @@ def test_negotiation_asks_for_the_model_and_takes_what_vivid_gives(vivid_camera:
         frame = frames_from(cam, 1)[0]
         assert frame.image_rgb.shape == (180, 320, 3)
         line = cam.describe()
-    assert line.startswith(f"{vivid_camera}: vivid (driver vivid, platform:vivid-000): NV12 "
-                           f"320x180 at 10 Hz (asked for 32x21 at 10 Hz, format NV12)")
+    assert line.startswith(
+        f"{vivid_camera}: vivid (driver vivid, platform:vivid-000): NV12 "
+        f"320x180 at 10 Hz (asked for 32x21 at 10 Hz, format NV12)"
+    )
 
 
 # What "the same picture" means per family: exact for RGB, a few levels for Y'CbCr (its
@@ -133,9 +141,10 @@ def test_frames_carry_vivids_timestamps(vivid_camera: str) -> None:
                 raws.append(raw)
             return raw
 
-    cam = CameraSource(CameraConfig(device=vivid_camera,
-                                    request=CameraRequest(32, 21, 4.0, "YUYV")),
-                       open_device=Recording)
+    cam = CameraSource(
+        CameraConfig(device=vivid_camera, request=CameraRequest(32, 21, 4.0, "YUYV")),
+        open_device=Recording,
+    )
     with cam:
         frames = frames_from(cam, 5)
         timestamps = cam.negotiated.timestamps
@@ -170,41 +179,73 @@ time.sleep(600)
 
 
 def test_a_busy_camera_is_one_clear_line(vivid_camera: str, tmp_path: Path, capsys) -> None:
-    holder = subprocess.Popen([sys.executable, "-c", HOLDER, vivid_camera],
-                              stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, vivid_camera], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout is not None
         assert holder.stdout.readline().strip() == "streaming"
-        with pytest.raises(SourceError, match=rf"camera {vivid_camera}: busy: another process "
-                                              rf"is capturing from it \(fuser -v "):
+        with pytest.raises(
+            SourceError,
+            match=rf"camera {vivid_camera}: busy: another process "
+            rf"is capturing from it \(fuser -v ",
+        ):
             open_camera(vivid_camera, CameraRequest(32, 21, 4.0))
         model = write_mean_model(tmp_path / "m", frame_rate_hz=4.0)
-        rc = cli.main(["--model", str(model), "--camera", vivid_camera, "--no-mcap",
-                       "--can-interface", "virtual", "--can-channel", "busy"])
+        rc = cli.main(
+            [
+                "--model",
+                str(model),
+                "--camera",
+                vivid_camera,
+                "--no-mcap",
+                "--can-interface",
+                "virtual",
+                "--can-channel",
+                "busy",
+            ]
+        )
         err = capsys.readouterr().err
         assert rc == 1  # a run failure (README "Exit status")
-        assert err.splitlines() == [(f"stlstm-run: error: camera {vivid_camera}: busy: another "
-                                    f"process is capturing from it (fuser -v {vivid_camera} "
-                                    f"names it)")]
+        assert err.splitlines() == [
+            (
+                f"stlstm-run: error: camera {vivid_camera}: busy: another "
+                f"process is capturing from it (fuser -v {vivid_camera} "
+                f"names it)"
+            )
+        ]
     finally:
         holder.kill()
         holder.wait()
 
 
-def test_a_camera_that_is_not_there_is_one_clear_line(vivid_camera: str, tmp_path: Path,
-                                                      capsys) -> None:
+def test_a_camera_that_is_not_there_is_one_clear_line(
+    vivid_camera: str, tmp_path: Path, capsys
+) -> None:
     why = vivid.can_reload()
     if why:
         pytest.skip(why)
     assert vivid.unload()  # nobody holds it: the module goes, and its /dev nodes with it
     try:
         model = write_mean_model(tmp_path / "m", frame_rate_hz=4.0)
-        rc = cli.main(["--model", str(model), "--camera", vivid_camera, "--no-mcap",
-                       "--can-interface", "virtual", "--can-channel", "gone"])
+        rc = cli.main(
+            [
+                "--model",
+                str(model),
+                "--camera",
+                vivid_camera,
+                "--no-mcap",
+                "--can-interface",
+                "virtual",
+                "--can-channel",
+                "gone",
+            ]
+        )
         err = capsys.readouterr().err.splitlines()
         assert rc == 1 and len(err) == 1, err
-        assert err[0].startswith(f"stlstm-run: error: camera {vivid_camera}: no such device "
-                                 f"{vivid_camera} (")
+        assert err[0].startswith(
+            f"stlstm-run: error: camera {vivid_camera}: no such device {vivid_camera} ("
+        )
         if not v4l2.video_nodes():
             assert "no /dev/video* device at all" in err[0]
             assert cli.main(["--list-cameras"]) == 1

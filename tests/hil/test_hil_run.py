@@ -48,10 +48,16 @@ def mean_model(tmp_path: Path) -> Path:
 
 def test_hil_model_is_the_real_tiny_stlstm(hil_model: Path) -> None:
     contract = read_graph_file(hil_model, GRAPH_UNROLLED).contract
-    found = (contract.model, contract.preset, contract.input_height_px, contract.input_width_px,
-             contract.frame_rate_hz)
+    found = (
+        contract.model,
+        contract.preset,
+        contract.input_height_px,
+        contract.input_width_px,
+        contract.frame_rate_hz,
+    )
     assert found == ("stlstm", "tiny", 16, 32, HIL_RATE_HZ), (
-        f"{hil_model}: {found}; rebuild it: .venv/bin/python tools/make_hil_model.py --force")
+        f"{hil_model}: {found}; rebuild it: .venv/bin/python tools/make_hil_model.py --force"
+    )
     assert contract.train_data.startswith("synthetic")  # trained, not a fixture
     for name in (contract.stream_head_file, contract.stream_tail_file):
         assert name and (hil_model.parent / name).is_file(), name
@@ -60,17 +66,30 @@ def test_hil_model_is_the_real_tiny_stlstm(hil_model: Path) -> None:
 def test_bench_passes_the_runtime_through_every_fault(hil_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "hil"
     notes: list[str] = []
-    config = HilConfig(model_path=str(hil_model), out_dir=str(out),
-                         startup_timeout_s=STARTUP_TIMEOUT_S)
+    config = HilConfig(
+        model_path=str(hil_model), out_dir=str(out), startup_timeout_s=STARTUP_TIMEOUT_S
+    )
     assert (config.rate_tolerance, config.max_latency_ms, config.slack_s) == (0.2, None, 0.25)
     report = run_hil(config, note=notes.append)
     by_name = {c.name: c for c in report.checks}
     failed = {c.name: c.detail for c in report.checks if c.status == FAIL}
     assert not failed, failed
     assert report.passed
-    for name in ("startup", "ids_and_checksums", "counters", "status_messages", "command_rate",
-                 "frame_to_can", "bus_equals_log", "offline_inference", "inference_stall",
-                 "source_stall", "log_stall", "runtime_killed", "no_unexpected_silence"):
+    for name in (
+        "startup",
+        "ids_and_checksums",
+        "counters",
+        "status_messages",
+        "command_rate",
+        "frame_to_can",
+        "bus_equals_log",
+        "offline_inference",
+        "inference_stall",
+        "source_stall",
+        "log_stall",
+        "runtime_killed",
+        "no_unexpected_silence",
+    ):
         assert by_name[name].status == PASS, by_name[name]
     assert by_name["runtime_end"].status == SKIP  # SIGKILL: the process cannot speak
     assert by_name["bus_down_up"].status in (PASS, SKIP)  # SKIP: not root (natively)
@@ -102,10 +121,18 @@ def test_bench_passes_the_runtime_through_every_fault(hil_model: Path, tmp_path:
 def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, end: str) -> None:
     """SIGTERM, or the recording's end: the last commands on the real bus are inactive, STATE
     STOPPED, and the process exits 0. A short run with no other fault."""
-    config = HilConfig(model_path=str(hil_model), out_dir=str(tmp_path / "hil"), duration_s=7.0,
-                       bus_down_at_s=None, stall_at_s=None, infer_stall_at_s=None,
-                       log_stall_at_s=None, kill_at_s=4.0 if end == "term" else None,
-                       end_signal="term", startup_timeout_s=STARTUP_TIMEOUT_S)
+    config = HilConfig(
+        model_path=str(hil_model),
+        out_dir=str(tmp_path / "hil"),
+        duration_s=7.0,
+        bus_down_at_s=None,
+        stall_at_s=None,
+        infer_stall_at_s=None,
+        log_stall_at_s=None,
+        kill_at_s=4.0 if end == "term" else None,
+        end_signal="term",
+        startup_timeout_s=STARTUP_TIMEOUT_S,
+    )
     report = run_hil(config)
     by_name = {c.name: c for c in report.checks}
     failed = {c.name: c.detail for c in report.checks if c.status == FAIL}
@@ -118,7 +145,7 @@ def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, 
 
 BROKEN_RUNTIME = """
 import sys, time, can
-# Steering commands at 5 Hz (BROKEN_RATE_HZ) with a wrong checksum and a stuck counter, no status, no log.
+# Steering commands at 5 Hz (BROKEN_RATE_HZ), wrong checksum, stuck counter, no status, no log.
 with can.Bus(interface="socketcan", channel="vcan0") as bus:
     for _ in range(40):
         bus.send(can.Message(arbitration_id=0x2E4, data=bytes([0, 0, 0x11, 0x00]),
@@ -132,8 +159,13 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     script = tmp_path / "broken_runtime.py"
     script.write_text(BROKEN_RUNTIME)
     config = HilConfig(
-        model_path=str(mean_model), out_dir=str(tmp_path / "hil"), duration_s=3.0,
-        bus_down_at_s=None, stall_at_s=None, kill_at_s=2.0, first_active_timeout_s=1.0,
+        model_path=str(mean_model),
+        out_dir=str(tmp_path / "hil"),
+        duration_s=3.0,
+        bus_down_at_s=None,
+        stall_at_s=None,
+        kill_at_s=2.0,
+        first_active_timeout_s=1.0,
         runtime_cmd=(sys.executable, str(script)),
     )  # the in-process faults need the real stlstm-run: skipped here; it never steers, so
     # the kill is timed from its first command (1 s later), while it still sends (8 s)
@@ -153,8 +185,13 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
 
 def test_bench_reports_a_runtime_that_never_starts(mean_model: Path, tmp_path: Path) -> None:
     config = HilConfig(
-        model_path=str(mean_model), out_dir=str(tmp_path / "hil"), duration_s=2.0,
-        bus_down_at_s=None, stall_at_s=None, kill_at_s=None, startup_timeout_s=30.0,
+        model_path=str(mean_model),
+        out_dir=str(tmp_path / "hil"),
+        duration_s=2.0,
+        bus_down_at_s=None,
+        stall_at_s=None,
+        kill_at_s=None,
+        startup_timeout_s=30.0,
         runtime_cmd=(sys.executable, "-c", "import sys; sys.exit('boom: cannot start')"),
     )
     report = run_hil(config)

@@ -15,6 +15,7 @@ Its controls used here (``v4l2-ctl -d /dev/video0 -L`` lists them):
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -118,10 +119,8 @@ def unplug(path: str, tries: int = 20, window_s: float = 1.0) -> tuple[int, int]
     for attempt in range(1, tries + 1):
         if find_vivid() is not None:
             pressed_ns = time.monotonic_ns()
-            try:
+            with contextlib.suppress(OSError):  # already disconnected
                 press_disconnect(path)
-            except OSError:
-                pass  # already disconnected
         deadline = time.monotonic() + window_s
         while time.monotonic() < deadline:
             if unload():

@@ -42,7 +42,8 @@ def audit_writes(out_dir: Path, log_path: Path) -> None:
         if event == "open" and inside(args[0]):
             mode, flags = args[1], args[2]
             writes = (isinstance(mode, str) and any(m in mode for m in WRITE_MODES)) or (
-                isinstance(flags, int) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT))
+                isinstance(flags, int) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT)
+            )
             if writes:
                 log.write(f"open {os.path.basename(args[0])}\n")
         elif event == "os.rename" and inside(args[1]):
@@ -62,8 +63,14 @@ def run_rank(argv: list[str], audit_dir: Path) -> int:
 
 
 def _forked(argv: list[str], audit_dir: Path, rank: int, world: int, port: int) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
-                      LOCAL_WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+        LOCAL_WORLD_SIZE=str(world),
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+    )
     code = run_rank(argv, audit_dir)
     sys.stdout.flush()
     sys.stderr.flush()
@@ -76,15 +83,17 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def fork_ranks(argv: list[str], audit_dir: Path, world: int = 2, timeout_s: float = 600,
-               grace_s: float = 20.0) -> list[int | None]:
+def fork_ranks(
+    argv: list[str], audit_dir: Path, world: int = 2, timeout_s: float = 600, grace_s: float = 20.0
+) -> list[int | None]:
     """Run ``world`` ranks forked from this process; their exit codes, in rank order. As torchrun
     does, a rank that fails takes the others down (after ``grace_s``, time for them to stop on
     their own), and so does a run that outlasts ``timeout_s``."""
     fork = multiprocessing.get_context("fork")
     port = free_port()
-    procs = [fork.Process(target=_forked, args=(argv, audit_dir, r, world, port))
-             for r in range(world)]
+    procs = [
+        fork.Process(target=_forked, args=(argv, audit_dir, r, world, port)) for r in range(world)
+    ]
     for p in procs:
         p.start()
     deadline = time.monotonic() + timeout_s

@@ -60,7 +60,7 @@ def test_photometric_keeps_labels_and_is_one_draw_per_clip():
     out, oy = augment_batch(clips, y, cfg, torch.Generator().manual_seed(3))
     assert torch.equal(oy, y) and out.dtype == torch.uint8 and out.shape == clips.shape
     assert not torch.equal(out, clips)
-    gains = (out.float().mean(dim=(2, 3, 4)) / clips.float().mean(dim=(2, 3, 4)))  # (B, T)
+    gains = out.float().mean(dim=(2, 3, 4)) / clips.float().mean(dim=(2, 3, 4))  # (B, T)
     assert float((gains.max(1).values - gains.min(1).values).max()) < 0.03  # same for T frames
     assert float(gains[:, 0].std()) > 0.02  # but different between clips
 
@@ -74,9 +74,16 @@ def test_bad_settings_are_refused():
 
 def test_smoothed_targets_stay_inside_a_gap_free_stretch():
     t_ms = [0, 50, 100, 150, 200, 1200, 1250, 1300]  # a gap before frame 5
-    drive = Drive("d", np.array(t_ms, np.int64) * 1_000_000,
-                  np.array([0, 0, 3, 0, 0, 9, 9, 0], np.float32), 2, 2, 20.0,
-                  lambda i: np.zeros((2, 2, 3), np.uint8), "steering_wheel_angle")
+    drive = Drive(
+        "d",
+        np.array(t_ms, np.int64) * 1_000_000,
+        np.array([0, 0, 3, 0, 0, 9, 9, 0], np.float32),
+        2,
+        2,
+        20.0,
+        lambda i: np.zeros((2, 2, 3), np.uint8),
+        "steering_wheel_angle",
+    )
     refs = [ClipRef(0, e) for e in (2, 4, 5, 7)]
     np.testing.assert_allclose(smoothed_targets([drive], refs, 1), [3, 0, 9, 0])
     # 3 frames centred: frame 2: (0+3+0)/3; frame 4: (0+0)/2 (frame 5 is past the gap);

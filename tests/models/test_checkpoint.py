@@ -32,8 +32,13 @@ def saved(tmp_path):
     opt.step()
     meta = _meta(data_spec="synthetic:100", epoch=2, metrics={"val_rmse_deg": 1.5})
     path = tmp_path / "a.ckpt"
-    save_checkpoint(path, net, meta, optimizer_state=opt.state_dict(),
-                    train_state={"best_epoch": 2, "torch_rng": torch.arange(4, dtype=torch.uint8)})
+    save_checkpoint(
+        path,
+        net,
+        meta,
+        optimizer_state=opt.state_dict(),
+        train_state={"best_epoch": 2, "torch_rng": torch.arange(4, dtype=torch.uint8)},
+    )
     return path, net, meta
 
 
@@ -41,7 +46,7 @@ def test_round_trip(saved):
     path, net, meta = saved
     loaded, meta2, payload = load_checkpoint(path, model="stlstm", preset="tiny")
     assert meta2 == meta
-    for (k, a), (_, b) in zip(net.state_dict().items(), loaded.state_dict().items()):
+    for (k, a), (_, b) in zip(net.state_dict().items(), loaded.state_dict().items(), strict=False):
         assert torch.equal(a, b), k
     assert "optimizer" in payload and payload["optimizer"]["state"]
     assert payload["train_state"]["best_epoch"] == 2
@@ -62,12 +67,12 @@ def test_missing_and_corrupt_files(tmp_path, saved):
         read_checkpoint(tmp_path / "none.ckpt")
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(CheckpointError, match="junk.ckpt: not a stlstm checkpoint"):
+    with pytest.raises(CheckpointError, match=r"junk.ckpt: not a stlstm checkpoint"):
         read_checkpoint(junk)
     path, _, _ = saved
     truncated = tmp_path / "truncated.ckpt"
     truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    with pytest.raises(CheckpointError, match="truncated.ckpt"):
+    with pytest.raises(CheckpointError, match=r"truncated.ckpt"):
         read_checkpoint(truncated)
 
 
@@ -86,7 +91,7 @@ def test_input_size_mismatch_and_wrong_weights(tmp_path):
         load_checkpoint(path)
     other = tmp_path / "weights.ckpt"
     save_checkpoint(other, build_model("hotz", "tiny"), _meta())  # hotz weights, stlstm header
-    with pytest.raises(CheckpointError, match="weights do not fit stlstm/tiny .*Missing key"):
+    with pytest.raises(CheckpointError, match=r"weights do not fit stlstm/tiny .*Missing key"):
         load_checkpoint(other)
 
 
@@ -97,17 +102,20 @@ def test_weights_that_are_not_finite_are_refused_naming_a_tensor(tmp_path):
         net.state_dict()["dense.weight"].view(-1)[3] = float("nan")
     path = tmp_path / "nan.ckpt"
     save_checkpoint(path, net, _meta())
-    with pytest.raises(CheckpointError, match="weights not finite .* first 'dense.weight'"):
+    with pytest.raises(CheckpointError, match=r"weights not finite .* first 'dense.weight'"):
         load_checkpoint(path)
 
 
 def test_an_unknown_resize_interpolation_is_refused_on_reading(tmp_path):
     # export and eval failed on it later with a KeyError traceback
     path = tmp_path / "interp.ckpt"
-    save_checkpoint(path, build_model("stlstm", "tiny"),
-                    dataclasses.replace(_meta(), resize_interp="lanczos9"))
-    with pytest.raises(CheckpointError, match="header resize_interp 'lanczos9', expected one of "
-                                              "area, linear, nearest"):
+    save_checkpoint(
+        path, build_model("stlstm", "tiny"), dataclasses.replace(_meta(), resize_interp="lanczos9")
+    )
+    with pytest.raises(
+        CheckpointError,
+        match="header resize_interp 'lanczos9', expected one of area, linear, nearest",
+    ):
         read_checkpoint(path)
 
 

@@ -68,7 +68,10 @@ def test_step_with_state_matches_equations(cell):
     h_prev = rng.normal(scale=0.5, size=(N, F, H, W))
     c_prev = rng.normal(scale=1.0, size=(N, F, H, W))
     h_ref, c_ref = reference_step(cell, x, h_prev, c_prev)
-    as_t = lambda a: torch.tensor(a, dtype=torch.float32)
+
+    def as_t(a):
+        return torch.tensor(a, dtype=torch.float32)
+
     with torch.no_grad():
         h, c = cell(as_t(x), (as_t(h_prev), as_t(c_prev)))
     np.testing.assert_allclose(c.numpy(), c_ref, atol=1e-5)

@@ -87,7 +87,7 @@ def test_nan_label_is_named(udacity):
 
 
 def test_ref_outside_drive(udacity):
-    with pytest.raises(DataError, match="clip ending at row 1 .len 3. outside"):
+    with pytest.raises(DataError, match=r"clip ending at row 1 .len 3. outside"):
         ClipDataset(udacity, [ClipRef(0, 1)], GEOM, clip_len=3)
 
 

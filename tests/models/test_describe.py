@@ -22,8 +22,7 @@ def test_json_figures_of_a_ch2_fixture(tmp_path: Path, capsys) -> None:
     f = json.loads(out.read_text())
     labels = np.degrees([ch2_angle_rad(i) for i in range(40)])
     assert (f["frames"], f["drives"], f["clips"]) == (40, 2, 23 + 13)  # 25 + 15 frames
-    assert (f["quantity"], f["unit"], f["sign"]) == ("steering_wheel_angle", "deg",
-                                                     "positive_left")
+    assert (f["quantity"], f["unit"], f["sign"]) == ("steering_wheel_angle", "deg", "positive_left")
     assert f["label_mean_deg"] == pytest.approx(labels.mean(), abs=1e-4)
     assert f["label_min_deg"] == pytest.approx(labels.min(), abs=1e-4)
     assert f["label_max_deg"] == pytest.approx(labels.max(), abs=1e-4)
@@ -72,7 +71,9 @@ def test_plot_or_the_one_line_saying_it_needs_matplotlib(tmp_path: Path, capsys)
     if find_spec("matplotlib") is None:
         assert rc == 2 and not png.exists()
         err = capsys.readouterr().err
-        assert err.startswith("stlstm-data: error: --plot needs matplotlib") and err.count("\n") == 1
+        assert (
+            err.startswith("stlstm-data: error: --plot needs matplotlib") and err.count("\n") == 1
+        )
     else:
         assert rc == 0
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

@@ -35,8 +35,14 @@ from stlstm.models.distributed import (
 from stlstm.models.train import TrainError
 from tests.models.dist_worker import free_port
 
-TORCHRUN_ENV = {"RANK": "3", "WORLD_SIZE": "4", "LOCAL_RANK": "1", "LOCAL_WORLD_SIZE": "2",
-                "MASTER_ADDR": "10.0.0.1", "MASTER_PORT": "29500"}
+TORCHRUN_ENV = {
+    "RANK": "3",
+    "WORLD_SIZE": "4",
+    "LOCAL_RANK": "1",
+    "LOCAL_WORLD_SIZE": "2",
+    "MASTER_ADDR": "10.0.0.1",
+    "MASTER_PORT": "29500",
+}
 
 
 def test_ranks_from_the_environment():
@@ -158,8 +164,17 @@ def _bn_rank(rank: int, port: int, x: np.ndarray, gy: np.ndarray, results) -> No
     xt = torch.from_numpy(x).requires_grad_()
     y = bn(xt)
     (y * torch.from_numpy(gy)).sum().backward()
-    results.put((rank, y.detach().numpy(), _np_of(xt.grad), _np_of(bn.weight.grad),
-                 _np_of(bn.bias.grad), _np_of(bn.running_mean), _np_of(bn.running_var)))
+    results.put(
+        (
+            rank,
+            y.detach().numpy(),
+            _np_of(xt.grad),
+            _np_of(bn.weight.grad),
+            _np_of(bn.bias.grad),
+            _np_of(bn.running_mean),
+            _np_of(bn.running_var),
+        )
+    )
     dist.destroy_process_group()
     os._exit(0)
 
@@ -179,8 +194,12 @@ def test_cpu_sync_batchnorm_over_two_ranks_equals_batchnorm_over_the_whole_batch
     fork = multiprocessing.get_context("fork")
     results = fork.Queue()
     port = free_port()
-    procs = [fork.Process(target=_bn_rank, args=(r, port, x[4 * r : 4 * r + 4],
-                                                 gy[4 * r : 4 * r + 4], results)) for r in (0, 1)]
+    procs = [
+        fork.Process(
+            target=_bn_rank, args=(r, port, x[4 * r : 4 * r + 4], gy[4 * r : 4 * r + 4], results)
+        )
+        for r in (0, 1)
+    ]
     for p in procs:
         p.start()
     got = sorted(results.get(timeout=300) for _ in procs)

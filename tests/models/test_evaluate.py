@@ -29,8 +29,15 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     out = {}
     for model, preset in (("stlstm", "tiny"), ("hotz", "tiny"), ("pilotnet", "paper")):
-        cfg = TrainConfig(model=model, preset=preset, data_spec=DATA, epochs=1,
-                          out_dir=root / model, threads=1, progress=False)
+        cfg = TrainConfig(
+            model=model,
+            preset=preset,
+            data_spec=DATA,
+            epochs=1,
+            out_dir=root / model,
+            threads=1,
+            progress=False,
+        )
         out[model] = (root / model, train(cfg))
     return out
 
@@ -54,8 +61,9 @@ def test_same_targets_for_every_model_and_training_figures_reproduced(runs):
 
 def test_table_json_and_plot(runs, tmp_path, capsys):
     js, png = tmp_path / "eval.json", tmp_path / "fig8.png"
-    code = main(["--data", DATA, *_ckpts(runs), "--json", str(js), "--plot", str(png),
-                 "--threads", "1"])
+    code = main(
+        ["--data", DATA, *_ckpts(runs), "--json", str(js), "--plot", str(png), "--threads", "1"]
+    )
     out = capsys.readouterr().out
     assert code == 0
     lines = [ln for ln in out.splitlines() if ln.startswith("|")]
@@ -82,8 +90,16 @@ def test_split_all_and_duplicate_labels(runs):
 
 
 def test_val_fraction_comes_from_the_checkpoints(runs, tmp_path):
-    other = TrainConfig(model="hotz", preset="tiny", data_spec=DATA, epochs=1,
-                        out_dir=tmp_path / "h", threads=1, progress=False, val_fraction=0.3)
+    other = TrainConfig(
+        model="hotz",
+        preset="tiny",
+        data_spec=DATA,
+        epochs=1,
+        out_dir=tmp_path / "h",
+        threads=1,
+        progress=False,
+        val_fraction=0.3,
+    )
     train(other)
     mixed = (str(runs["stlstm"][0] / "best.ckpt"), str(tmp_path / "h" / "best.ckpt"))
     with pytest.raises(EvalError, match="different val fractions"):
@@ -96,8 +112,10 @@ def test_val_fraction_comes_from_the_checkpoints(runs, tmp_path):
     "make,message",
     [
         (lambda p: str(p / "missing.ckpt"), "no such checkpoint file"),
-        (lambda p: (p / "bad.ckpt").write_bytes(b"junk") and str(p / "bad.ckpt"),
-         "not a stlstm checkpoint"),
+        (
+            lambda p: (p / "bad.ckpt").write_bytes(b"junk") and str(p / "bad.ckpt"),
+            "not a stlstm checkpoint",
+        ),
     ],
 )
 def test_cli_bad_checkpoint(tmp_path, capsys, make, message):
@@ -122,8 +140,11 @@ def _relabelled(src: str, dst, quantity: str) -> str:
 def test_refuses_to_compare_angles_that_mean_different_things(runs, tmp_path, capsys):
     wheel = _ckpts(runs)[0]  # trained on synthetic: the steering-wheel angle
     road = _relabelled(wheel, tmp_path / "road.ckpt", "road_wheel_angle")
-    with pytest.raises(EvalError, match=rf"checkpoint {road} gives the road-wheel angle .*"
-                                        rf"checkpoint {wheel} the steering-wheel angle"):
+    with pytest.raises(
+        EvalError,
+        match=rf"checkpoint {road} gives the road-wheel angle .*"
+        rf"checkpoint {wheel} the steering-wheel angle",
+    ):
         evaluate(EvalConfig(DATA, (wheel, road), threads=1))
     with pytest.raises(EvalError, match=rf"checkpoint {road} .* data {DATA} the steering-wheel"):
         evaluate(EvalConfig(DATA, (road,), threads=1))
@@ -141,14 +162,15 @@ def test_converts_explicitly_with_a_steering_ratio(runs, tmp_path, capsys):
     assert (same.factor, converted.factor) == (1.0, 3.0)
     np.testing.assert_allclose(converted.pred_deg, 3.0 * same.pred_deg, rtol=1e-5)
     assert converted.metrics.rmse_deg == pytest.approx(
-        steering_metrics(3.0 * same.pred_deg, result.true_deg).rmse_deg, rel=1e-5)
+        steering_metrics(3.0 * same.pred_deg, result.true_deg).rmse_deg, rel=1e-5
+    )
     assert "(road-wheel x 3)" in markdown_table(result).splitlines()[3]
     assert result_json(result)["models"][1]["conversion_factor"] == 3.0
 
 
 def test_refuses_a_checkpoint_that_states_no_quantity(runs, tmp_path):
     old = _relabelled(_ckpts(runs)[0], tmp_path / "old.ckpt", "")
-    with pytest.raises(CheckpointError, match="steering quantity .* found none .*retrain"):
+    with pytest.raises(CheckpointError, match=r"steering quantity .* found none .*retrain"):
         evaluate(EvalConfig(DATA, (old,), threads=1))
 
 
@@ -164,8 +186,9 @@ def test_cli_unwritable_outputs_are_refused_before_the_work(tmp_path, capsys, fl
     assert code == 2 and "is a folder" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag, value", [("--batch-size", "0"), ("--val-fraction", "nan"),
-                                         ("--threads", "-1")])
+@pytest.mark.parametrize(
+    "flag, value", [("--batch-size", "0"), ("--val-fraction", "nan"), ("--threads", "-1")]
+)
 def test_cli_bad_numbers_are_one_line(tmp_path, capsys, flag, value):
     assert main(["--data", DATA, str(tmp_path / "x.ckpt"), flag, value]) == 2
     err = capsys.readouterr().err

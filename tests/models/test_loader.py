@@ -50,11 +50,14 @@ def test_ranks_and_workers_cover_every_clip_exactly_once(comma_drives):
     batches = []
     parent = os.getpid()
     for rank in (0, 1):
-        sampler: DistributedSampler[int] = DistributedSampler(streamed, num_replicas=2, rank=rank, shuffle=True, seed=7)
+        sampler: DistributedSampler[int] = DistributedSampler(
+            streamed, num_replicas=2, rank=rank, shuffle=True, seed=7
+        )
         sampler.set_epoch(3)
         by_worker: dict[int, list[int]] = {}
-        for clips, targets, idx, (worker, pid, opened) in clip_loader(streamed, 4, sampler,
-                                                                     workers=2):
+        for clips, targets, idx, (worker, pid, opened) in clip_loader(
+            streamed, 4, sampler, workers=2
+        ):
             assert worker in (0, 1) and pid != parent  # built in a worker process
             assert opened  # ...with that worker's own camera file handles
             by_worker.setdefault(worker, []).extend(idx.tolist())
@@ -74,7 +77,9 @@ def test_epochs_shuffle_differently_and_reproducibly(comma_drives):
     ds = ClipDataset(comma_drives, clip_refs(comma_drives, 3), GEOM, 3, cache=False)
 
     def order(epoch: int) -> list[int]:
-        sampler: DistributedSampler[int] = DistributedSampler(ds, num_replicas=1, rank=0, shuffle=True, seed=7)
+        sampler: DistributedSampler[int] = DistributedSampler(
+            ds, num_replicas=1, rank=0, shuffle=True, seed=7
+        )
         sampler.set_epoch(epoch)
         return [i for _, _, idx in clip_loader(ds, 5, sampler, workers=1) for i in idx.tolist()]
 
@@ -122,9 +127,30 @@ def test_measure_loader(comma_drives):
 
 def test_loader_bench_cli(tmp_path, capsys):
     out = tmp_path / "rates.json"
-    assert main(["--data", "synthetic:60:1", "--preset", "tiny", "--workers", "0,1",
-                 "--batch-size", "4", "--batches", "3", "--step", "--device", "cpu",
-                 "--threads", "1", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--data",
+                "synthetic:60:1",
+                "--preset",
+                "tiny",
+                "--workers",
+                "0,1",
+                "--batch-size",
+                "4",
+                "--batches",
+                "3",
+                "--step",
+                "--device",
+                "cpu",
+                "--threads",
+                "1",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "| workers | clips/s | clips/s per worker |" in text and "training step" in text
     figures = json.loads(out.read_text())

@@ -27,12 +27,15 @@ def test_the_zero_predictor_scores_the_targets_own_size():
     assert steering_metrics(true, true).rmse_deg == 0.0
 
 
-@pytest.mark.parametrize(("pred", "true", "message"), [
-    ([1.0, 2.0], [1.0], "2 predictions for 1 targets"),
-    ([], [], "no samples"),
-    ([1.0, 2.0], [1.0, math.nan], "target row 1 is not finite"),
-    ([math.inf, 2.0], [1.0, 1.0], "prediction 0 is not finite"),
-])
+@pytest.mark.parametrize(
+    ("pred", "true", "message"),
+    [
+        ([1.0, 2.0], [1.0], "2 predictions for 1 targets"),
+        ([], [], "no samples"),
+        ([1.0, 2.0], [1.0, math.nan], "target row 1 is not finite"),
+        ([math.inf, 2.0], [1.0, 1.0], "prediction 0 is not finite"),
+    ],
+)
 def test_inputs_that_cannot_be_compared_are_refused_naming_why(pred, true, message):
     with pytest.raises(MetricsError, match=message):
         steering_metrics(np.array(pred), np.array(true))

@@ -43,20 +43,35 @@ def test_bf16_step_runs_in_bf16_and_its_loss_is_close_to_fp32():
     assert dtypes32 == [torch.float32] and dtypes16 == [torch.bfloat16]  # autocast did run
     assert loss16 == pytest.approx(loss32, rel=BF16_LOSS_RTOL)
     assert loss16 != loss32  # ...in another arithmetic
-    for (name, p32), (_, p16) in zip(net32.named_parameters(), net16.named_parameters()):
+    for (name, _p32), (_, p16) in zip(
+        net32.named_parameters(), net16.named_parameters(), strict=False
+    ):
         assert p16.dtype == torch.float32 and torch.isfinite(p16).all(), name  # weights stay fp32
     torch.manual_seed(0)
     before = build_model("stlstm", "tiny")
     with torch.no_grad():
-        moved = max(float((a - b).abs().max()) for a, b in zip(net16.parameters(),
-                                                              before.parameters()))
+        moved = max(
+            float((a - b).abs().max())
+            for a, b in zip(net16.parameters(), before.parameters(), strict=False)
+        )
     assert moved > 1e-4  # the bf16 step trained
 
 
 def test_bf16_training_writes_fp32_checkpoints(tmp_path):
-    s = train(TrainConfig(model="stlstm", preset="tiny", data_spec="synthetic:200:5", epochs=1,
-                          out_dir=tmp_path, max_train_clips=40, threads=1, progress=False,
-                          precision="bf16", device="cpu"))
+    s = train(
+        TrainConfig(
+            model="stlstm",
+            preset="tiny",
+            data_spec="synthetic:200:5",
+            epochs=1,
+            out_dir=tmp_path,
+            max_train_clips=40,
+            threads=1,
+            progress=False,
+            precision="bf16",
+            device="cpu",
+        )
+    )
     assert s["precision"] == "bf16" and s["device"] == "cpu" and s["world_size"] == 1
     assert json.loads((tmp_path / "metrics.json").read_text())["precision"] == "bf16"
     for name in ("best.ckpt", "last.ckpt"):
@@ -66,10 +81,16 @@ def test_bf16_training_writes_fp32_checkpoints(tmp_path):
 
 
 def test_step_timing():
-    t = step_timing("stlstm", "tiny", batch_size=2, device="cpu", precision="bf16", steps=3,
-                    threads=1)
-    assert (t.model, t.preset, t.device, t.precision, t.threads) == ("stlstm", "tiny", "cpu",
-                                                                     "bf16", 1)
+    t = step_timing(
+        "stlstm", "tiny", batch_size=2, device="cpu", precision="bf16", steps=3, threads=1
+    )
+    assert (t.model, t.preset, t.device, t.precision, t.threads) == (
+        "stlstm",
+        "tiny",
+        "cpu",
+        "bf16",
+        1,
+    )
     assert len(t.step_seconds) == 3 and t.seconds_per_clip > 0
     assert t.peak_memory_bytes > 10**7 and t.peak_memory_kind == "process peak RSS"
 
@@ -89,7 +110,8 @@ def test_cpu_bf16_runs_the_conv3d_in_fp32_at_the_paper_size():
     seen: dict[str, torch.dtype] = {}
     for name in ("conv3d", "dense"):
         net.get_submodule(name).register_forward_hook(
-            lambda _m, _i, out, name=name: seen.__setitem__(name, out.dtype))
+            lambda _m, _i, out, name=name: seen.__setitem__(name, out.dtype)
+        )
     with DistContext(precision="bf16").autocast():
         net(_batch()[0])
     assert seen == {"conv3d": torch.float32, "dense": torch.bfloat16}

@@ -35,8 +35,9 @@ def test_stlstm_tiny_by_hand():
     assert c.stream_head_macs + c.stream_tail_macs == c.macs_per_clip
 
 
-@pytest.mark.parametrize("model,preset", [("stlstm", "tiny"), ("stlstm", "edge"),
-                                          ("pilotnet", "paper")])
+@pytest.mark.parametrize(
+    "model,preset", [("stlstm", "tiny"), ("stlstm", "edge"), ("pilotnet", "paper")]
+)
 def test_params_match_the_built_model(model, preset):
     net = build_model(model, preset)
     assert model_cost(model, preset).params == sum(p.numel() for p in net.parameters())

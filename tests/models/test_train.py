@@ -22,8 +22,15 @@ SMALL = "synthetic:200:5"  # one drive of 200 frames: 158 training clips, 38 val
 
 
 def cfg(tmp_path, **kw) -> TrainConfig:
-    base = {"model": "stlstm", "preset": "tiny", "data_spec": SMALL, "epochs": 1,
-            "out_dir": tmp_path, "threads": 1, "progress": False}
+    base = {
+        "model": "stlstm",
+        "preset": "tiny",
+        "data_spec": SMALL,
+        "epochs": 1,
+        "out_dir": tmp_path,
+        "threads": 1,
+        "progress": False,
+    }
     base.update(kw)
     return TrainConfig(**base)
 
@@ -46,13 +53,25 @@ def test_outputs_written(learned):
     out, s = learned
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics == json.loads(json.dumps(s))
-    for key in ("val_rmse_deg", "val_mae_deg", "model", "preset", "data_spec", "epochs",
-                "seconds", "zero_rmse_deg", "history"):
+    for key in (
+        "val_rmse_deg",
+        "val_mae_deg",
+        "model",
+        "preset",
+        "data_spec",
+        "epochs",
+        "seconds",
+        "zero_rmse_deg",
+        "history",
+    ):
         assert key in metrics, key
     assert (metrics["model"], metrics["preset"], metrics["epochs"]) == ("stlstm", "tiny", 5)
     assert metrics["data_spec"] == "synthetic:800:0"
     assert (metrics["steering_quantity"], metrics["steering_unit"], metrics["steering_sign"]) == (
-        "steering_wheel_angle", "deg", "positive_left")
+        "steering_wheel_angle",
+        "deg",
+        "positive_left",
+    )
     assert len(metrics["history"]) == 5
     best = min(h["val_rmse_deg"] for h in metrics["history"])
     assert metrics["val_rmse_deg"] == pytest.approx(best)
@@ -68,7 +87,10 @@ def test_checkpoints_carry_their_context(learned):
     assert meta.data_spec == "synthetic:800:0" and meta.frame_rate_hz == 20.0
     assert -375.0 <= meta.steering_min_deg < 0.0 < meta.steering_max_deg <= 375.0  # wheel deg
     assert (meta.steering_quantity, meta.steering_unit, meta.steering_sign) == (
-        "steering_wheel_angle", "deg", "positive_left")
+        "steering_wheel_angle",
+        "deg",
+        "positive_left",
+    )
     assert meta.metrics["val_rmse_deg"] == pytest.approx(s["val_rmse_deg"])
     assert meta.epoch == s["best_epoch"] and meta.epochs == 5
     last_meta, payload = read_checkpoint(out / "last.ckpt")
@@ -84,10 +106,11 @@ def test_resume_continues_exactly(tmp_path):
     assert resumed["epochs"] == 2 and len(resumed["history"]) == 2
     timings = ("seconds", "data_wait_seconds")
     assert resumed["history"][0] == straight["history"][0] | {
-        k: resumed["history"][0][k] for k in timings}
+        k: resumed["history"][0][k] for k in timings
+    }
     a, _, _ = load_checkpoint(tmp_path / "a" / "last.ckpt")
     b, _, _ = load_checkpoint(tmp_path / "b" / "last.ckpt")
-    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=False):
         assert torch.allclose(x.float(), y.float(), atol=1e-6), name
     assert resumed["val_rmse_deg"] == pytest.approx(straight["val_rmse_deg"], abs=1e-5)
 
@@ -102,10 +125,18 @@ def test_resume_refuses_another_model_or_preset(tmp_path):
         train(cfg(tmp_path, model="hotz", data_spec="synthetic:210:5", epochs=2, resume=True))
 
 
-@pytest.mark.parametrize("change", [{"val_fraction": 0.5}, {"seed": 5}, {"batch_size": 10},
-                                    {"crop_top_frac": 0.25}, {"max_train_clips": 50},
-                                    {"augment": AugmentConfig(flip=True)},
-                                    {"label_smooth_frames": 3}])
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"val_fraction": 0.5},
+        {"seed": 5},
+        {"batch_size": 10},
+        {"crop_top_frac": 0.25},
+        {"max_train_clips": 50},
+        {"augment": AugmentConfig(flip=True)},
+        {"label_smooth_frames": 3},
+    ],
+)
 def test_resume_refuses_settings_that_change_the_run(tmp_path, change):
     # a resumed run validated on another split (or trained on other targets) mixed its
     # figures with the first epochs' in metrics.json; now it is refused, naming the flag
@@ -134,7 +165,7 @@ def test_resume_of_a_relative_path_from_another_folder_is_other_data(tmp_path, m
 
 def test_existing_run_and_missing_resume(tmp_path):
     train(cfg(tmp_path))
-    with pytest.raises(TrainError, match="last.ckpt exists: pass --resume"):
+    with pytest.raises(TrainError, match=r"last.ckpt exists: pass --resume"):
         train(cfg(tmp_path))
     with pytest.raises(CheckpointError, match="no such checkpoint file to resume from"):
         train(cfg(tmp_path / "empty", resume=True))
@@ -151,8 +182,7 @@ def test_budgets(tmp_path):
     assert s["cut_short_epochs"] == [1] and s["history"][0]["cut_short"]
     # resumed, the cut epoch still counts as done: said, and kept in metrics.json
     said: list[str] = []
-    r = train(cfg(tmp_path, epochs=2, resume=True, max_train_clips=60, batch_size=10),
-              said.append)
+    r = train(cfg(tmp_path, epochs=2, resume=True, max_train_clips=60, batch_size=10), said.append)
     assert r["epochs"] == 2 and r["stopped_by"] is None and r["cut_short_epochs"] == [1]
     assert any("epoch(s) 1 ended early by --max-minutes (1 batches)" in m for m in said)
 
@@ -191,8 +221,10 @@ def _cli(capsys, *args) -> tuple[int, str]:
         (["--model", "stlstm", "--preset", "huge", "--data", SMALL], "unknown preset 'huge'"),
         (["--model", "stlstm", "--preset", "tiny", "--data", "dropbox:x"], "unknown kind"),
         (["--model", "stlstm", "--preset", "tiny", "--data", "synthetic:4"], "empty validation"),
-        (["--model", "stlstm", "--preset", "tiny", "--data", "udacity:/nonexistent/log"],
-         "/nonexistent/log"),
+        (
+            ["--model", "stlstm", "--preset", "tiny", "--data", "udacity:/nonexistent/log"],
+            "/nonexistent/log",
+        ),
     ],
 )
 def test_cli_bad_input(tmp_path, capsys, args, message):
@@ -216,60 +248,152 @@ def test_cli_bad_udacity_files(tmp_path, capsys):
     fields[3] = "nan"
     lines[6] = ", ".join(fields)
     csv.write_text("\n".join(lines) + "\n")
-    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", f"udacity:{csv}",
-                     "--out", str(tmp_path / "o1"))
+    code, err = _cli(
+        capsys,
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        f"udacity:{csv}",
+        "--out",
+        str(tmp_path / "o1"),
+    )
     assert code == 2 and "driving_log.csv: row 7, field steering" in err, err
 
     csv = write_udacity_fixture(tmp_path / "corrupt", n_frames=12)
     image = sorted((tmp_path / "corrupt" / "IMG").glob("*.jpg"))[4]
     image.write_bytes(b"garbage")
-    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", f"udacity:{csv}",
-                     "--val-fraction", "0.25", "--out", str(tmp_path / "o2"))
+    code, err = _cli(
+        capsys,
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        f"udacity:{csv}",
+        "--val-fraction",
+        "0.25",
+        "--out",
+        str(tmp_path / "o2"),
+    )
     assert code == 2 and image.name in err, err
 
     csv = write_udacity_fixture(tmp_path / "cut", n_frames=12)
     image = sorted((tmp_path / "cut" / "IMG").glob("*.jpg"))[5]
     data = image.read_bytes()
     image.write_bytes(data[: len(data) // 3])  # libjpeg would decode it, half grey
-    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", f"udacity:{csv}",
-                     "--val-fraction", "0.25", "--out", str(tmp_path / "o3"))
+    code, err = _cli(
+        capsys,
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        f"udacity:{csv}",
+        "--val-fraction",
+        "0.25",
+        "--out",
+        str(tmp_path / "o3"),
+    )
     assert code == 2 and f"{image.name}: JPEG cut short" in err, err
 
 
-@pytest.mark.parametrize("flag, value", [
-    ("--batch-size", "0"), ("--lr", "nan"), ("--lr", "-1"), ("--epochs", "0"),
-    ("--val-fraction", "1"), ("--seed", "-1"), ("--threads", "0"), ("--max-minutes", "inf"),
-    ("--crop-top-frac", "1.5"), ("--augment-brightness", "1"), ("--augment-contrast", "nan"),
-    ("--augment-saturation", "-0.1"), ("--augment-shift-px", "-2"),
-    ("--augment-shift-deg-per-px", "inf"), ("--label-smooth-frames", "0"), ("--patience", "0"),
-])
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--batch-size", "0"),
+        ("--lr", "nan"),
+        ("--lr", "-1"),
+        ("--epochs", "0"),
+        ("--val-fraction", "1"),
+        ("--seed", "-1"),
+        ("--threads", "0"),
+        ("--max-minutes", "inf"),
+        ("--crop-top-frac", "1.5"),
+        ("--augment-brightness", "1"),
+        ("--augment-contrast", "nan"),
+        ("--augment-saturation", "-0.1"),
+        ("--augment-shift-px", "-2"),
+        ("--augment-shift-deg-per-px", "inf"),
+        ("--label-smooth-frames", "0"),
+        ("--patience", "0"),
+    ],
+)
 def test_cli_bad_numbers_are_one_line_before_any_work(tmp_path, capsys, flag, value):
-    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", SMALL,
-                     "--out", str(tmp_path / "o"), flag, value)
+    code, err = _cli(
+        capsys,
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        SMALL,
+        "--out",
+        str(tmp_path / "o"),
+        flag,
+        value,
+    )
     assert code == 2 and err.count("\n") == 1
     assert err.startswith("stlstm-train: error: argument") and flag in err and value in err
     assert not (tmp_path / "o").exists()
 
 
 def test_cli_crop_fractions_must_leave_part_of_the_frame(tmp_path, capsys):
-    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data", SMALL,
-                     "--out", str(tmp_path / "o"), "--crop-top-frac", "0.6",
-                     "--crop-bottom-frac", "0.5")
+    code, err = _cli(
+        capsys,
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        SMALL,
+        "--out",
+        str(tmp_path / "o"),
+        "--crop-top-frac",
+        "0.6",
+        "--crop-bottom-frac",
+        "0.5",
+    )
     assert code == 2 and err.count("\n") == 1 and "sum to less than 1" in err
 
 
 def test_cli_unwritable_out_is_refused_before_loading_the_data(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     out = tmp_path / "file" / "run"
-    code, err = _cli(capsys, "--model", "stlstm", "--preset", "tiny", "--data",
-                     "udacity:/nonexistent/log", "--out", str(out))
+    code, err = _cli(
+        capsys,
+        "--model",
+        "stlstm",
+        "--preset",
+        "tiny",
+        "--data",
+        "udacity:/nonexistent/log",
+        "--out",
+        str(out),
+    )
     assert code == 2 and err.count("\n") == 1 and str(out) in err
     assert "/nonexistent" not in err  # the data was never looked at
 
 
 def test_cli_trains_and_prints_summary(tmp_path, capsys):
-    code = main(["--model", "pilotnet", "--data", SMALL, "--epochs", "1", "--out", str(tmp_path),
-                 "--threads", "1", "--no-progress", "--seed", "3"])
+    code = main(
+        [
+            "--model",
+            "pilotnet",
+            "--data",
+            SMALL,
+            "--epochs",
+            "1",
+            "--out",
+            str(tmp_path),
+            "--threads",
+            "1",
+            "--no-progress",
+            "--seed",
+            "3",
+        ]
+    )
     captured = capsys.readouterr()
     assert code == 0, captured.err
     summary = json.loads(captured.out)
@@ -281,7 +405,7 @@ def test_cli_trains_and_prints_summary(tmp_path, capsys):
 def test_library_errors_are_typed(tmp_path):
     with pytest.raises(UnknownModelError):
         train(cfg(tmp_path, model="resnet"))
-    with pytest.raises(DataError, match="empty training split|empty validation split"):
+    with pytest.raises(DataError, match=r"empty training split|empty validation split"):
         train(cfg(tmp_path, data_spec="synthetic:4"))
     with pytest.raises(TrainError, match="--epochs"):
         train(replace(cfg(tmp_path), epochs=0))
@@ -296,8 +420,7 @@ def test_early_stopping_on_validation(tmp_path):
 
 def test_recipe_settings_are_recorded(tmp_path):
     aug = AugmentConfig(brightness=0.2, shift_px=2, shift_deg_per_px=0.5)
-    s = train(cfg(tmp_path, model="hotz", augment=aug, label_smooth_frames=5,
-                  crop_top_frac=0.25))
+    s = train(cfg(tmp_path, model="hotz", augment=aug, label_smooth_frames=5, crop_top_frac=0.25))
     assert s["augment"] == asdict(aug) and s["label_smooth_frames"] == 5
     assert s["crop_top_frac"] == 0.25
     _, meta, _ = load_checkpoint(tmp_path / "best.ckpt")

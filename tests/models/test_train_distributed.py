@@ -27,8 +27,23 @@ from tests.models.dist_worker import AUDIT_ENV, NODROP, fork_ranks
 WORKER = Path(__file__).with_name("dist_worker.py")
 REPO = Path(__file__).resolve().parents[2]
 DATA = "synthetic:120:5"  # 94 training clips, 22 validation clips
-ARGS = ["--model", "stlstm", "--preset", NODROP.preset, "--data", DATA, "--max-train-clips", "80",
-        "--batch-size", "20", "--threads", "1", "--no-progress", "--seed", "3"]
+ARGS = [
+    "--model",
+    "stlstm",
+    "--preset",
+    NODROP.preset,
+    "--data",
+    DATA,
+    "--max-train-clips",
+    "80",
+    "--batch-size",
+    "20",
+    "--threads",
+    "1",
+    "--no-progress",
+    "--seed",
+    "3",
+]
 # 2 ranks and 1 process differ only in the order of floating-point sums (gradients averaged
 # over ranks, BatchNorm statistics summed over ranks): after 8 Adam steps the figures agree to
 # TOL_DEG degrees and every weight to TOL_WEIGHT (measured: 1e-8 deg and 8e-6).
@@ -43,9 +58,22 @@ def nodrop(monkeypatch):
 
 
 def _one_process(out: Path, epochs: int, **kw) -> dict:
-    return train(TrainConfig(model="stlstm", preset=NODROP.preset, data_spec=DATA, epochs=epochs,
-                             out_dir=out, max_train_clips=80, batch_size=20, threads=1,
-                             progress=False, seed=3, device="cpu", **kw))
+    return train(
+        TrainConfig(
+            model="stlstm",
+            preset=NODROP.preset,
+            data_spec=DATA,
+            epochs=epochs,
+            out_dir=out,
+            max_train_clips=80,
+            batch_size=20,
+            threads=1,
+            progress=False,
+            seed=3,
+            device="cpu",
+            **kw,
+        )
+    )
 
 
 def _torchrun(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
@@ -53,8 +81,16 @@ def _torchrun(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess, 
     audit = tmp_path / "audit-torchrun"
     audit.mkdir()
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO), **{AUDIT_ENV: str(audit)})
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           str(WORKER), *ARGS, *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        str(WORKER),
+        *ARGS,
+        *args,
+    ]
     proc = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc, _audit(audit)
@@ -95,7 +131,11 @@ def test_two_ranks_train_what_one_process_trains_and_resume(tmp_path, nodrop, ca
     assert proc.stderr.count("epoch 1/1: train loss") == 1  # rank 0 logs, rank 1 does not
     first = json.loads((out / "metrics.json").read_text())
     assert (first["world_size"], first["device"], first["backend"]) == (2, "cpu", "gloo")
-    assert (first["precision"], first["sync_bn"], first["per_rank_batch_size"]) == ("fp32", True, 10)
+    assert (first["precision"], first["sync_bn"], first["per_rank_batch_size"]) == (
+        "fp32",
+        True,
+        10,
+    )
     _close(first["history"][0], ref["history"][0])
     one_epoch = tmp_path / "after-epoch-1"
     shutil.copytree(out, one_epoch)
@@ -129,8 +169,12 @@ def test_two_ranks_train_what_one_process_trains_and_resume(tmp_path, nodrop, ca
     meta, payload = read_checkpoint(out / "best.ckpt")
     assert meta.model == "stlstm" and not any(k.startswith("module.") for k in payload["model"])
     onnx_path = tmp_path / "m.onnx"
-    assert export_main([str(out / "best.ckpt"), "-o", str(onnx_path), "--no-stream",
-                        "--latency-runs", "3"]) == 0
+    assert (
+        export_main(
+            [str(out / "best.ckpt"), "-o", str(onnx_path), "--no-stream", "--latency-runs", "3"]
+        )
+        == 0
+    )
     assert onnx_path.stat().st_size > 10_000
 
 
@@ -142,7 +186,9 @@ def test_an_error_stops_every_rank_and_is_printed_once(tmp_path, nodrop, capfd):
     err = capfd.readouterr().err
     assert codes == [2, 2], err
     lines = [x for x in err.splitlines() if "error" in x]
-    expected = (f"stlstm-train: error: rank 0/2: {out / 'last.ckpt'} exists: pass --resume "
-                "to continue it, or choose another --out")
+    expected = (
+        f"stlstm-train: error: rank 0/2: {out / 'last.ckpt'} exists: pass --resume "
+        "to continue it, or choose another --out"
+    )
     assert lines == [expected]
     assert writes == {0: [], 1: []}

@@ -62,7 +62,9 @@ def test_dbc_documents_the_checksum_and_defines_the_two_messages():
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
     names = {s.name for s in dbc.command.signals}
     assert {"STEER_ANGLE_CMD", "STEER_ACTIVE", "COUNTER", "CHECKSUM"} <= names
-    assert {"STATE", "FAULTS", "LATENCY_MS", "DROPPED_FRAMES"} <= {s.name for s in dbc.status.signals}
+    assert {"STATE", "FAULTS", "LATENCY_MS", "DROPPED_FRAMES"} <= {
+        s.name for s in dbc.status.signals
+    }
     assert dbc.command.get_signal_by_name("STEER_ANGLE_CMD").unit == "deg"
 
 
@@ -80,8 +82,13 @@ def test_command_round_trip_and_checksum():
 
 def test_status_saturates_latency_and_drops():
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
-    data = dbc.encode_status(State.RECOVERING, Fault.STALE_INPUT | Fault.CAN_TX_ERROR,
-                             latency_ms=1e9, dropped=10**9, counter=15)
+    data = dbc.encode_status(
+        State.RECOVERING,
+        Fault.STALE_INPUT | Fault.CAN_TX_ERROR,
+        latency_ms=1e9,
+        dropped=10**9,
+        counter=15,
+    )
     sig = dbc.decode(dbc.status.frame_id, data)
     assert sig["STATE"] == State.RECOVERING and sig["FAULTS"] == 9
     assert sig["LATENCY_MS"] == pytest.approx(6553.5) and sig["DROPPED_FRAMES"] == 65535
@@ -99,8 +106,11 @@ def test_sender_counters_roll_over_per_id_and_frames_arrive():
     finally:
         rx.shutdown()
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
-    steer = [dbc.decode(m.arbitration_id, m.data) for m in frames
-             if m.arbitration_id == dbc.command.frame_id]
+    steer = [
+        dbc.decode(m.arbitration_id, m.data)
+        for m in frames
+        if m.arbitration_id == dbc.command.frame_id
+    ]
     assert [int(s["COUNTER"]) for s in steer] == [i % 16 for i in range(20)]
     assert [s["STEER_ANGLE_CMD"] for s in steer] == pytest.approx([i * 0.5 for i in range(20)])
     status = [m for m in frames if m.arbitration_id == dbc.status.frame_id]
@@ -140,8 +150,9 @@ def test_bus_errors_are_counted_and_the_bus_reopened_with_backoff():
     rx = can.Bus(interface="virtual", channel=channel)
     config = CanConfig(reopen_backoff_initial_s=0.1, reopen_backoff_max_s=0.2)
     try:
-        with CanSender(SteeringDbc(DEFAULT_DBC_PATH), opener, config, clock_ns=lambda: now[0]) \
-                as tx:
+        with CanSender(
+            SteeringDbc(DEFAULT_DBC_PATH), opener, config, clock_ns=lambda: now[0]
+        ) as tx:
             first = tx.send_command(cmd(1.0))
             assert not first.ok and "Transmit buffer full" in str(first.error)
             early = tx.send_command(cmd(1.0))  # within the backoff: not reopened yet
@@ -193,8 +204,11 @@ def test_missing_interface_shows_the_three_vcan_commands(monkeypatch):
     monkeypatch.setattr(can_tx.can, "Bus", no_device)
     with pytest.raises(CanSetupError) as err:
         open_bus({"interface": "socketcan", "channel": "vcan0"})
-    for command in ("sudo modprobe vcan", "sudo ip link add dev vcan0 type vcan",
-                    "sudo ip link set up vcan0"):
+    for command in (
+        "sudo modprobe vcan",
+        "sudo ip link add dev vcan0 type vcan",
+        "sudo ip link set up vcan0",
+    ):
         assert command in str(err.value) and command in VCAN_SETUP
 
 
@@ -203,8 +217,9 @@ def test_unknown_interface_is_a_setup_error():
         open_bus({"interface": "nosuchbus", "channel": "x"})
 
 
-@pytest.mark.parametrize("layout, why", [("0|12@1-", "12 signed bits"),
-                                         ("0|16@1+", "16 unsigned bits")])
+@pytest.mark.parametrize(
+    "layout, why", [("0|12@1-", "12 signed bits"), ("0|16@1+", "16 unsigned bits")]
+)
 def test_a_dbc_whose_bits_cannot_hold_its_declared_angle_range_is_refused(tmp_path, layout, why):
     # the declared [-327.68|327.67] passes every range check, but 12 bits hold only +-20.47 deg
     # and unsigned bits no negative angle: found at start, not when a command first needs it
@@ -222,7 +237,7 @@ def test_a_status_signal_too_narrow_for_the_states_is_refused(tmp_path):
     start_len = line.split(":")[1].split("@")[0].strip()
     path = tmp_path / "state2.dbc"
     path.write_text(text.replace(line, line.replace(start_len, start_len.split("|")[0] + "|2")))
-    with pytest.raises(CanSetupError, match="STEERING_STATUS.STATE cannot encode 4"):
+    with pytest.raises(CanSetupError, match=r"STEERING_STATUS.STATE cannot encode 4"):
         SteeringDbc(path)  # STOPPED = 4 needs 3 bits
 
 
@@ -239,10 +254,14 @@ def test_a_dbc_that_cannot_encode_the_inactive_command_is_refused(tmp_path):
     # ending sends, would have raised instead
     line = next(t for t in DEFAULT_DBC_PATH.read_text().splitlines() if "SG_ STEER_ACTIVE" in t)
     layout = line.split(":")[1].split("[")[0]
-    path = _dbc_with(tmp_path, line, line.replace(layout, layout.replace("(1,0)", "(1,1)"))
-                     .replace("[0|1]", "[1|2]"))
-    with pytest.raises(CanSetupError, match="STEERING_CMD cannot encode its signals' least "
-                                            "values .*STEER_ACTIVE"):
+    path = _dbc_with(
+        tmp_path,
+        line,
+        line.replace(layout, layout.replace("(1,0)", "(1,1)")).replace("[0|1]", "[1|2]"),
+    )
+    with pytest.raises(
+        CanSetupError, match=r"STEERING_CMD cannot encode its signals' least values .*STEER_ACTIVE"
+    ):
         SteeringDbc(path)
 
 

@@ -65,22 +65,27 @@ def run_cli(args, channel):
         frames = drain(rx)
     finally:
         rx.shutdown()
-    return rc, [DBC.decode(m.arbitration_id, m.data) for m in frames
-                if m.arbitration_id == DBC.command.frame_id]
+    return rc, [
+        DBC.decode(m.arbitration_id, m.data)
+        for m in frames
+        if m.arbitration_id == DBC.command.frame_id
+    ]
 
 
 def frame_commands(steering, log):
     """The bus frames of the commands that came from a frame (not a deadline or the end)."""
     kinds = [c["kind"] for c in log.topic(TOPIC_COMMAND)]
     assert len(kinds) == len(steering)
-    return [s for s, k in zip(steering, kinds) if k == "frame"]
+    return [s for s, k in zip(steering, kinds, strict=False) if k == "frame"]
 
 
 def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
     video, mcap = tmp_path / "drive.avi", tmp_path / "run.mcap"
     write_video(video, level_frames(ramp_levels(24), 96, 128))
-    rc, steering = run_cli(["--model", str(model), "--video", str(video), "--fast",
-                            "--mcap", str(mcap), *PERMISSIVE], unique_channel("cli"))
+    rc, steering = run_cli(
+        ["--model", str(model), "--video", str(video), "--fast", "--mcap", str(mcap), *PERMISSIVE],
+        unique_channel("cli"),
+    )
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "frames 24, dropped 0" in out and "runner streaming" in out and str(mcap) in out
@@ -98,8 +103,10 @@ def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
 
     assert {METADATA_CONFIG, METADATA_LOOP, METADATA_MODEL} <= set(log.metadata)
     assert log.metadata[METADATA_CONFIG]["source.kind"] == '"video"'
-    assert log.metadata[METADATA_MODEL]["sha256"] == cli.load_model(
-        model, cli.SessionConfig()).unrolled.sha256
+    assert (
+        log.metadata[METADATA_MODEL]["sha256"]
+        == cli.load_model(model, cli.SessionConfig()).unrolled.sha256
+    )
     assert len([c for c in log.topic(TOPIC_COMMAND) if c["kind"] == "frame"]) == 24
 
     assert replay_main([str(mcap)]) == 0
@@ -108,8 +115,19 @@ def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
 
 def test_replay_fails_beyond_tolerance_with_another_model(tmp_path, model, capsys):
     mcap = tmp_path / "run.mcap"
-    rc, _ = run_cli(["--model", str(model), "--synthetic-frames", "12", "--fast",
-                     "--mcap", str(mcap), "--no-images"], unique_channel("cli"))
+    rc, _ = run_cli(
+        [
+            "--model",
+            str(model),
+            "--synthetic-frames",
+            "12",
+            "--fast",
+            "--mcap",
+            str(mcap),
+            "--no-images",
+        ],
+        unique_channel("cli"),
+    )
     assert rc == 0
     other = write_mean_model(tmp_path / "other", nan_above=0.0)  # NaN on every frame
     assert replay_main([str(mcap), "--model", str(other)]) == 1
@@ -132,8 +150,9 @@ def test_other_recorded_sources(tmp_path, model, kind, capsys):
         arg = str(write_ch2_fixture(tmp_path / "ch2", n_frames=6, size_wh=(640, 480)))
     else:
         arg = str(write_udacity_fixture(tmp_path / "udacity", n_frames=6))
-    rc, steering = run_cli(["--model", str(model), f"--{kind}", arg, "--fast", "--no-mcap"],
-                           unique_channel(kind))
+    rc, steering = run_cli(
+        ["--model", str(model), f"--{kind}", arg, "--fast", "--no-mcap"], unique_channel(kind)
+    )
     assert rc == 0, capsys.readouterr().err
     assert "frames 6," in capsys.readouterr().out
     assert sum(s["STEER_ACTIVE"] for s in steering) >= 1 and not steering[-1]["STEER_ACTIVE"]
@@ -144,9 +163,20 @@ def test_udacity_ch2_plays_at_its_recorded_times(tmp_path, model, capsys):
     test_sources); --fast here, so that a loaded machine drops no frame."""
     root = write_ch2_fixture(tmp_path / "ch2", n_frames=8, gap_at=5, gap_s=0.3)
     mcap = tmp_path / "run.mcap"
-    rc, steering = run_cli(["--model", str(model), "--udacity-ch2", str(root), "--mcap",
-                            str(mcap), "--no-images", "--fast", *PERMISSIVE],
-                           unique_channel("ch2"))
+    rc, steering = run_cli(
+        [
+            "--model",
+            str(model),
+            "--udacity-ch2",
+            str(root),
+            "--mcap",
+            str(mcap),
+            "--no-images",
+            "--fast",
+            *PERMISSIVE,
+        ],
+        unique_channel("ch2"),
+    )
     assert rc == 0, capsys.readouterr().err
     assert len(frame_commands(steering, read_log(mcap))) == 8
     times = [c["frame_t_ns"] for c in read_log(mcap).topic(TOPIC_COMMAND) if c["kind"] == "frame"]
@@ -157,8 +187,10 @@ def test_udacity_ch2_plays_at_its_recorded_times(tmp_path, model, capsys):
 
 def test_road_wheel_model_is_refused_without_a_steering_ratio(tmp_path, capsys):
     model = write_mean_model(tmp_path / "rw", stream=True, steering_quantity="road_wheel_angle")
-    rc, steering = run_cli(["--model", str(model), "--synthetic-frames", "6", "--fast",
-                            "--no-mcap"], unique_channel("rw"))
+    rc, steering = run_cli(
+        ["--model", str(model), "--synthetic-frames", "6", "--fast", "--no-mcap"],
+        unique_channel("rw"),
+    )
     err = capsys.readouterr().err
     assert rc == 2 and steering == [] and err.count("\n") == 1
     assert err.startswith("stlstm-run: error: model ") and "road-wheel angle" in err
@@ -174,26 +206,67 @@ def test_road_wheel_model_is_converted_with_the_steering_ratio(tmp_path, capsys)
     contract = cli.load_model(model, cli.SessionConfig(), stream=False).contract
     offline = offline_outputs(model, contract, [drive.read_frame(i) for i in range(n)])
     assert max(abs(x) for x in offline) > 1.0  # the check below can tell x1 from x4
-    rc, steering = run_cli(["--model", str(model), "--synthetic-frames", str(n),
-                            "--synthetic-seed", "5", "--fast", "--mcap", str(mcap),
-                            "--steering-ratio", "4", *PERMISSIVE], unique_channel("rw"))
+    rc, steering = run_cli(
+        [
+            "--model",
+            str(model),
+            "--synthetic-frames",
+            str(n),
+            "--synthetic-seed",
+            "5",
+            "--fast",
+            "--mcap",
+            str(mcap),
+            "--steering-ratio",
+            "4",
+            *PERMISSIVE,
+        ],
+        unique_channel("rw"),
+    )
     assert rc == 0, capsys.readouterr().err
     got = [s["STEER_ANGLE_CMD"] for s in frame_commands(steering, read_log(mcap))[2:]]
     assert got == pytest.approx([4.0 * x for x in offline], abs=0.0051)
-    outputs = [c["input_deg"] for c in read_log(mcap).topic(TOPIC_COMMAND)
-               if c["kind"] == "frame"][2:]
+    outputs = [c["input_deg"] for c in read_log(mcap).topic(TOPIC_COMMAND) if c["kind"] == "frame"][
+        2:
+    ]
     assert outputs == pytest.approx([4.0 * x for x in offline], abs=1e-4)
     assert replay_main([str(mcap)]) == 0
 
 
 def test_steering_ratio_and_max_angle_are_checked(model, capsys):
     for bad in ("-3", "0", "nan", "1e300"):
-        assert cli.main(["--model", str(model), "--steering-ratio", bad, "--no-mcap",
-                         "--can-interface", "virtual"]) == 2
+        assert (
+            cli.main(
+                [
+                    "--model",
+                    str(model),
+                    "--steering-ratio",
+                    bad,
+                    "--no-mcap",
+                    "--can-interface",
+                    "virtual",
+                ]
+            )
+            == 2
+        )
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and f"--steering-ratio: {bad}: allowed a number in (0, 100]" in err
-    assert cli.main(["--model", str(model), "--max-angle-deg", "400", "--no-mcap",
-                     "--can-interface", "virtual"]) == 2
+        assert (
+            err.count("\n") == 1 and f"--steering-ratio: {bad}: allowed a number in (0, 100]" in err
+        )
+    assert (
+        cli.main(
+            [
+                "--model",
+                str(model),
+                "--max-angle-deg",
+                "400",
+                "--no-mcap",
+                "--can-interface",
+                "virtual",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "max angle 400 deg: beyond what" in err and "+-327.67 deg" in err
 
@@ -204,8 +277,10 @@ def test_corrupt_image_stops_with_a_clear_error_and_a_complete_log(tmp_path, mod
     for i, f in enumerate(level_frames(ramp_levels(8))):
         cv2.imwrite(str(folder / f"{i:04d}.png"), f)
     (folder / "0005.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
-    rc, steering = run_cli(["--model", str(model), "--images", str(folder), "--fast",
-                            "--mcap", str(mcap)], unique_channel("cli"))
+    rc, steering = run_cli(
+        ["--model", str(model), "--images", str(folder), "--fast", "--mcap", str(mcap)],
+        unique_channel("cli"),
+    )
     err = capsys.readouterr().err
     assert rc == 1 and "stlstm-run: error:" in err and "0005.png: PNG cut short" in err
     log = read_log(mcap)
@@ -229,8 +304,17 @@ def test_corrupt_model_file_is_a_clear_error(tmp_path, model, capsys):
 
 
 def test_no_camera_is_a_clear_error(model, capsys):
-    rc = cli.main(["--model", str(model), "--camera", "/dev/video-none", "--no-mcap",
-                   "--can-interface", "virtual"])
+    rc = cli.main(
+        [
+            "--model",
+            str(model),
+            "--camera",
+            "/dev/video-none",
+            "--no-mcap",
+            "--can-interface",
+            "virtual",
+        ]
+    )
     assert rc == 1 and "no such device /dev/video-none" in capsys.readouterr().err
 
 
@@ -244,13 +328,25 @@ def test_default_socketcan_on_a_kernel_without_can(model, monkeypatch, capsys):
     assert "socketcan:vcan0" in err and "--can-interface virtual" in err
 
 
-@pytest.mark.parametrize("flag, value", [
-    ("--recover-frames", "0"), ("--stale-periods", "1e300"), ("--stale-periods", "inf"),
-    ("--rate", "nan"), ("--rate", "-20"), ("--synthetic-seed", "-1"), ("--threads", "-2"),
-    ("--max-rate-deg-s", "0"), ("--max-angle-deg", "nan"), ("--duration", "0"),
-    ("--max-frames", "1.5"), ("--synthetic-frames", "0"), ("--max-log-mb", "0"),
-    ("--min-free-mb", "-1"),
-])
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--recover-frames", "0"),
+        ("--stale-periods", "1e300"),
+        ("--stale-periods", "inf"),
+        ("--rate", "nan"),
+        ("--rate", "-20"),
+        ("--synthetic-seed", "-1"),
+        ("--threads", "-2"),
+        ("--max-rate-deg-s", "0"),
+        ("--max-angle-deg", "nan"),
+        ("--duration", "0"),
+        ("--max-frames", "1.5"),
+        ("--synthetic-frames", "0"),
+        ("--max-log-mb", "0"),
+        ("--min-free-mb", "-1"),
+    ],
+)
 def test_a_bad_number_is_one_line_naming_the_flag_value_and_range(model, capsys, flag, value):
     assert cli.main(["--model", str(model), "--no-mcap", flag, value]) == 2
     err = capsys.readouterr().err
@@ -259,26 +355,45 @@ def test_a_bad_number_is_one_line_naming_the_flag_value_and_range(model, capsys,
 
 
 def test_an_angle_limit_beyond_the_dbc_is_refused(model, capsys):
-    assert cli.main(["--model", str(model), "--no-mcap", "--max-angle-deg", "1000",
-                     "--can-interface", "virtual"]) == 2  # a usage error: beyond the DBC
+    assert (
+        cli.main(
+            [
+                "--model",
+                str(model),
+                "--no-mcap",
+                "--max-angle-deg",
+                "1000",
+                "--can-interface",
+                "virtual",
+            ]
+        )
+        == 2
+    )  # a usage error: beyond the DBC
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "max angle 1000 deg" in err and "327.67" in err
 
 
-@pytest.mark.parametrize("edit, why", [("sign", "steering sign must be"),
-                                       ("no quantity", "states no SteeringQuantity")])
-def test_a_dbc_that_does_not_state_this_runtimes_angle_cannot_start(tmp_path, model, capsys,
-                                                                     edit, why):
+@pytest.mark.parametrize(
+    "edit, why", [("sign", "steering sign must be"), ("no quantity", "states no SteeringQuantity")]
+)
+def test_a_dbc_that_does_not_state_this_runtimes_angle_cannot_start(
+    tmp_path, model, capsys, edit, why
+):
     # the DBC is not usable (exit 1, as the README says), not a usage error (exit 2)
     text = DEFAULT_DBC_PATH.read_text()
     sign = 'STEER_ANGLE_CMD "positive_left"'
     assert sign in text
-    text = (text.replace(sign, 'STEER_ANGLE_CMD "positive_right"') if edit == "sign" else
-            "\n".join(t for t in text.splitlines() if '"SteeringQuantity"' not in t) + "\n")
+    text = (
+        text.replace(sign, 'STEER_ANGLE_CMD "positive_right"')
+        if edit == "sign"
+        else "\n".join(t for t in text.splitlines() if '"SteeringQuantity"' not in t) + "\n"
+    )
     path = tmp_path / "other.dbc"
     path.write_text(text)
-    rc, steering = run_cli(["--model", str(model), "--no-mcap", "--dbc", str(path),
-                            "--max-frames", "3"], unique_channel("cli"))
+    rc, steering = run_cli(
+        ["--model", str(model), "--no-mcap", "--dbc", str(path), "--max-frames", "3"],
+        unique_channel("cli"),
+    )
     err = capsys.readouterr().err
     assert rc == 1 and err.count("\n") == 1 and why in err and str(path) in err and not steering
 
@@ -286,10 +401,14 @@ def test_a_dbc_that_does_not_state_this_runtimes_angle_cannot_start(tmp_path, mo
 @pytest.mark.parametrize("where", ["folder", "under a file", "exists"])
 def test_an_unusable_log_path_is_one_line_before_the_run(tmp_path, model, capsys, where):
     (tmp_path / "file").write_text("x")
-    path = {"folder": tmp_path, "under a file": tmp_path / "file" / "run.mcap",
-            "exists": tmp_path / "file"}[where]
-    rc, steering = run_cli(["--model", str(model), "--mcap", str(path), "--max-frames", "3"],
-                           unique_channel("cli"))
+    path = {
+        "folder": tmp_path,
+        "under a file": tmp_path / "file" / "run.mcap",
+        "exists": tmp_path / "file",
+    }[where]
+    rc, steering = run_cli(
+        ["--model", str(model), "--mcap", str(path), "--max-frames", "3"], unique_channel("cli")
+    )
     err = capsys.readouterr().err
     assert rc == 1 and err.count("\n") == 1 and str(path) in err and not steering
 
@@ -298,8 +417,9 @@ def test_two_runs_in_the_same_second_write_two_logs(tmp_path, model, monkeypatch
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(cli, "default_log_path", lambda: tmp_path / "logs" / "run-x-000.mcap")
     for _ in range(2):
-        rc, _ = run_cli(["--model", str(model), "--synthetic-frames", "5", "--fast"],
-                        unique_channel("cli"))
+        rc, _ = run_cli(
+            ["--model", str(model), "--synthetic-frames", "5", "--fast"], unique_channel("cli")
+        )
         assert rc == 0
     logs = sorted(p.name for p in (tmp_path / "logs").iterdir())
     assert logs == ["run-x-000.mcap", "run-x_2-000.mcap"]
@@ -316,8 +436,10 @@ def _logged_a_frame(mcap) -> bool:
         return False
     try:
         return len(read_log(mcap).topic(TOPIC_MODEL_INPUT)) > 0
-    except Exception:  # noqa: BLE001 - a half-written chunk: not yet
+    except Exception:
         return False
+
+
 def _when_logging(mcap, action) -> threading.Thread:
     """Run ``action`` once ``mcap`` has its first chunk (the run is under way)."""
 
@@ -340,8 +462,10 @@ def test_a_signal_ends_the_run_disengaged(tmp_path, model, capsys, sig):
     """The signal reaches this process (cli.main runs here), a listener sees the bus."""
     mcap = tmp_path / "sig.mcap"
     _when_logging(mcap, lambda: os.kill(os.getpid(), sig))
-    rc, steering = run_cli(["--model", str(model), "--synthetic-frames", "200", "--mcap",
-                            str(mcap), *PERMISSIVE], unique_channel("sig"))
+    rc, steering = run_cli(
+        ["--model", str(model), "--synthetic-frames", "200", "--mcap", str(mcap), *PERMISSIVE],
+        unique_channel("sig"),
+    )
     out = capsys.readouterr().out
     assert rc == 0 and "ended: stopped" in out, out
     assert any(s["STEER_ACTIVE"] for s in steering)  # it was steering
@@ -354,10 +478,26 @@ def test_sigterm_finishes_the_mcap_and_prints_the_summary(tmp_path, model):
     mcap = tmp_path / "term.mcap"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "stlstm.runtime.cli", "--model", str(model),
-         "--can-interface", "virtual", "--can-channel", "term", "--synthetic-frames", "4000",
-         "--mcap", str(mcap)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        [
+            sys.executable,
+            "-m",
+            "stlstm.runtime.cli",
+            "--model",
+            str(model),
+            "--can-interface",
+            "virtual",
+            "--can-channel",
+            "term",
+            "--synthetic-frames",
+            "4000",
+            "--mcap",
+            str(mcap),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         deadline = time.monotonic() + 60
         while not _logged_a_frame(mcap):  # running: a first chunk with a frame is on disk
@@ -389,8 +529,22 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
 
     model = tmp_path / "stlstm-tiny.onnx"
     ckpt = make_checkpoint(tmp_path / "c.ckpt", frame_rate_hz=RATE_HZ)  # a deadline to keep
-    assert export_main([str(ckpt), "-o", str(model), "--latency-runs", "2", "--parity-clips",
-                        "50", "--stream-frames", "100"]) == 0
+    assert (
+        export_main(
+            [
+                str(ckpt),
+                "-o",
+                str(model),
+                "--latency-runs",
+                "2",
+                "--parity-clips",
+                "50",
+                "--stream-frames",
+                "100",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     n = 16
     drive = SyntheticDrive(n_frames=n, seed=5)
@@ -398,15 +552,27 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
     offline = offline_outputs(model, contract, [drive.read_frame(i) for i in range(n)])
     for extra in ([], ["--no-stream"]):
         mcap = tmp_path / f"run{len(extra)}.mcap"
-        rc, steering = run_cli(["--model", str(model), "--synthetic-frames", str(n),
-                                "--synthetic-seed", "5", "--fast", "--mcap", str(mcap),
-                                *PERMISSIVE, *extra], unique_channel("export"))
+        rc, steering = run_cli(
+            [
+                "--model",
+                str(model),
+                "--synthetic-frames",
+                str(n),
+                "--synthetic-seed",
+                "5",
+                "--fast",
+                "--mcap",
+                str(mcap),
+                *PERMISSIVE,
+                *extra,
+            ],
+            unique_channel("export"),
+        )
         out = capsys.readouterr().out
         assert rc == 0 and ("runner unrolled" if extra else "runner streaming") in out
         steering = frame_commands(steering, read_log(mcap))
         assert len(steering) == n and [s["STEER_ACTIVE"] for s in steering[:3]] == [0, 0, 1]
-        assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline,
-                                                                            abs=0.0051)
+        assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline, abs=0.0051)
         assert replay_main([str(mcap)]) == 0
 
 

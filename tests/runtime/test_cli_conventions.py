@@ -24,8 +24,11 @@ from tests.onnx_fixtures import write_mean_model
 from tests.runtime_helpers import unique_channel
 
 # every console script the installed package declares (pyproject's [project.scripts])
-SCRIPTS = {e.name: e for e in importlib.metadata.distribution("stlstm").entry_points
-           if e.group == "console_scripts"}
+SCRIPTS = {
+    e.name: e
+    for e in importlib.metadata.distribution("stlstm").entry_points
+    if e.group == "console_scripts"
+}
 
 
 def test_the_commands_are_found():
@@ -36,9 +39,13 @@ def _needs_torch(script: str) -> bool:
     return SCRIPTS[script].module.startswith(("stlstm.models", "stlstm.export"))
 
 
-@pytest.mark.parametrize("script", [
-    pytest.param(name, marks=[pytest.mark.torch] if _needs_torch(name) else [])
-    for name in sorted(SCRIPTS)])
+@pytest.mark.parametrize(
+    "script",
+    [
+        pytest.param(name, marks=[pytest.mark.torch] if _needs_torch(name) else [])
+        for name in sorted(SCRIPTS)
+    ],
+)
 def test_every_command_has_version(script, capsys):
     main = SCRIPTS[script].load()
     try:
@@ -49,8 +56,9 @@ def test_every_command_has_version(script, capsys):
     assert capsys.readouterr().out.strip() == f"{script} (stlstm {package_version()})"
 
 
-@pytest.mark.parametrize("parser", [cli.build_parser(), harness.build_parser()],
-                         ids=["stlstm-run", "stlstm-hil"])
+@pytest.mark.parametrize(
+    "parser", [cli.build_parser(), harness.build_parser()], ids=["stlstm-run", "stlstm-hil"]
+)
 def test_every_flag_is_documented_with_its_default(parser):
     text = parser.format_help()
     assert "``" not in text and "exit status:" in text
@@ -60,8 +68,9 @@ def test_every_flag_is_documented_with_its_default(parser):
         assert action.help, f"{action.option_strings}: no help"
         shown = action.default not in (None, False, [], argparse.SUPPRESS) and action.nargs != 0
         if shown:
-            assert "default" in parser._get_formatter()._format_action(action), \
+            assert "default" in parser._get_formatter()._format_action(action), (
                 action.option_strings
+            )
 
 
 def test_help_shows_the_values():
@@ -73,9 +82,16 @@ def test_help_shows_the_values():
     assert "exit status: 0 the run ended as asked; 1 it could not start" in text
 
 
-@pytest.mark.parametrize("argv", [["--max-frames", "-3"], ["--duration", "-1"],
-                                  ["--bitrate", "0"], ["--can-arg", "novalue"],
-                                  ["--no-such-flag"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--max-frames", "-3"],
+        ["--duration", "-1"],
+        ["--bitrate", "0"],
+        ["--can-arg", "novalue"],
+        ["--no-such-flag"],
+    ],
+)
 def test_a_usage_error_is_exit_2_one_line(argv, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
@@ -91,14 +107,21 @@ def test_the_bus_is_picked_the_python_can_way(monkeypatch):
     monkeypatch.setattr(can.util, "CONFIG_FILES", [])
     for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(name, raising=False)
-    monkeypatch.setenv("CAN_CONFIG_car", json.dumps({"interface": "virtual", "channel": "car0",
-                                                     "bitrate": 250000}))
+    monkeypatch.setenv(
+        "CAN_CONFIG_car", json.dumps({"interface": "virtual", "channel": "car0", "bitrate": 250000})
+    )
     car = resolve_bus_config(None, None, context="car")
     assert (car["interface"], car["channel"], car["bitrate"]) == ("virtual", "car0", 250000)
     assert resolve_bus_config(None, None)["channel"] == "vcan0"  # no context: not that section
-    given = resolve_bus_config(None, "can1", context="car", bitrate=500000, fd=True,
-                               data_bitrate=2000000,
-                               bus_args=(("receive_own_messages", "true"), ("serial", "1234")))
+    given = resolve_bus_config(
+        None,
+        "can1",
+        context="car",
+        bitrate=500000,
+        fd=True,
+        data_bitrate=2000000,
+        bus_args=(("receive_own_messages", "true"), ("serial", "1234")),
+    )
     assert given["channel"] == "can1" and given["bitrate"] == 500000  # flags win
     assert given["fd"] is True and given["data_bitrate"] == 2000000
     assert given["receive_own_messages"] is True and given["serial"] == 1234  # python-can's cast
@@ -107,8 +130,7 @@ def test_the_bus_is_picked_the_python_can_way(monkeypatch):
 def test_a_run_opens_the_bus_from_its_context_with_the_backend_options(tmp_path, monkeypatch):
     monkeypatch.setattr(can.util, "CONFIG_FILES", [])
     channel = unique_channel("ctx")
-    monkeypatch.setenv("CAN_CONFIG_bench", json.dumps({"interface": "virtual",
-                                                       "channel": channel}))
+    monkeypatch.setenv("CAN_CONFIG_bench", json.dumps({"interface": "virtual", "channel": channel}))
     opened: list[dict] = []
     real_bus = can.Bus
 
@@ -117,12 +139,29 @@ def test_a_run_opens_the_bus_from_its_context_with_the_backend_options(tmp_path,
         return real_bus(**kwargs)
 
     monkeypatch.setattr(can, "Bus", spy)
-    path = write_run_log(tmp_path, frames=4, bus=(
-        "--can-context", "bench", "--bitrate", "500000", "--fd",
-        "--can-arg", "receive_own_messages=false", "--can-arg", "rx_queue_size=64"))
-    assert opened and opened[0] == {"interface": "virtual", "channel": channel,
-                                    "bitrate": 500000, "fd": True,
-                                    "receive_own_messages": False, "rx_queue_size": 64}
+    path = write_run_log(
+        tmp_path,
+        frames=4,
+        bus=(
+            "--can-context",
+            "bench",
+            "--bitrate",
+            "500000",
+            "--fd",
+            "--can-arg",
+            "receive_own_messages=false",
+            "--can-arg",
+            "rx_queue_size=64",
+        ),
+    )
+    assert opened and opened[0] == {
+        "interface": "virtual",
+        "channel": channel,
+        "bitrate": 500000,
+        "fd": True,
+        "receive_own_messages": False,
+        "rx_queue_size": 64,
+    }
     log = read_log(path)
     assert {f["channel"] for f in log.topic("/can/tx")} == {channel}
     assert "500000" in log.metadata[METADATA_CONFIG]["can.resolved"]
@@ -137,12 +176,15 @@ def test_a_dbc_of_ones_own_with_other_ids(tmp_path):
     assert {m["id"] for m in log.topic("/can/STEERING_CMD")} == {512}
 
 
-@pytest.mark.parametrize(("change", "said"), [
-    (("SG_ FAULTS_EXT : 48|8@1+", "SG_ OTHER_BITS : 48|8@1+"), "missing signals FAULTS_EXT"),
-    (("BO_ 741 STEERING_STATUS", "BO_ 741 STEER_STATUS"), "no message STEERING_STATUS"),
-    (("SG_ COUNTER : 20|4@1+", "SG_ COUNTER : 20|3@1+"), "COUNTER is 3 bits"),
-    (("BO_ 741 STEERING_STATUS", "BO_ 740 STEERING_STATUS"), None),
-])
+@pytest.mark.parametrize(
+    ("change", "said"),
+    [
+        (("SG_ FAULTS_EXT : 48|8@1+", "SG_ OTHER_BITS : 48|8@1+"), "missing signals FAULTS_EXT"),
+        (("BO_ 741 STEERING_STATUS", "BO_ 741 STEER_STATUS"), "no message STEERING_STATUS"),
+        (("SG_ COUNTER : 20|4@1+", "SG_ COUNTER : 20|3@1+"), "COUNTER is 3 bits"),
+        (("BO_ 741 STEERING_STATUS", "BO_ 740 STEERING_STATUS"), None),
+    ],
+)
 def test_a_dbc_without_what_the_runtime_needs_is_refused(tmp_path, change, said, capsys):
     dbc = tmp_path / "bad.dbc"
     dbc.write_text(DEFAULT_DBC_PATH.read_text().replace(*change))
@@ -150,8 +192,12 @@ def test_a_dbc_without_what_the_runtime_needs_is_refused(tmp_path, change, said,
         SteeringDbc(dbc)
     assert str(dbc) in str(err.value) and (said is None or said in str(err.value)), err.value
     model = write_mean_model(tmp_path / "m")
-    assert cli.main(["--model", str(model), "--no-mcap", "--can-interface", "virtual",
-                     "--dbc", str(dbc)]) == 1
+    assert (
+        cli.main(
+            ["--model", str(model), "--no-mcap", "--can-interface", "virtual", "--dbc", str(dbc)]
+        )
+        == 1
+    )
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"stlstm-run: error: {dbc}")
 

@@ -17,8 +17,9 @@ def envelope(**kw) -> SafetyEnvelope:
 
 
 def feed(env: SafetyEnvelope, angles, start: int = 0, faults=Fault.NONE):
-    return [env.step(EnvelopeInput((start + i) * PERIOD_NS, a, faults))
-            for i, a in enumerate(angles)]
+    return [
+        env.step(EnvelopeInput((start + i) * PERIOD_NS, a, faults)) for i, a in enumerate(angles)
+    ]
 
 
 def test_clamps_to_the_maximum_angle():
@@ -47,8 +48,9 @@ def test_init_until_the_first_valid_output_then_active():
     assert env.step(EnvelopeInput(2 * PERIOD_NS, 3.0)).state == State.ACTIVE
 
 
-@pytest.mark.parametrize("fault", [Fault.STALE_INPUT, Fault.INFERENCE_ERROR, Fault.CAN_TX_ERROR,
-                                   Fault.SOURCE_ERROR])
+@pytest.mark.parametrize(
+    "fault", [Fault.STALE_INPUT, Fault.INFERENCE_ERROR, Fault.CAN_TX_ERROR, Fault.SOURCE_ERROR]
+)
 def test_hard_fault_is_inactive_then_recovers_after_n_good_frames(fault):
     env = envelope(max_rate_deg_per_s=1e5, recover_after_frames=3)
     feed(env, [1.0, 2.0])
@@ -56,8 +58,12 @@ def test_hard_fault_is_inactive_then_recovers_after_n_good_frames(fault):
     assert not bad.active and bad.state == State.FAULT and bad.faults & fault
     assert bad.angle_deg == 2.0  # held
     after = feed(env, [3.0, 4.0, 5.0, 6.0], start=3)
-    assert [c.state for c in after] == [State.RECOVERING, State.RECOVERING, State.ACTIVE,
-                                        State.ACTIVE]
+    assert [c.state for c in after] == [
+        State.RECOVERING,
+        State.RECOVERING,
+        State.ACTIVE,
+        State.ACTIVE,
+    ]
     assert [c.active for c in after] == [False, False, True, True]
     assert after[2].angle_deg == 5.0  # the limiter followed the model while recovering
 

@@ -77,8 +77,7 @@ PERIOD_S = 1.0 / RATE_HZ
 DEADLINE_S = 1.5 * PERIOD_S  # the default stale_after_periods
 RT = 10 if can_use_realtime() else None
 SLACK_S = 0.6 * PERIOD_S
-PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e5,
-                            recover_after_frames=3)
+PERMISSIVE = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=1e5, recover_after_frames=3)
 HALF_LSB = 0.005
 
 
@@ -108,9 +107,20 @@ def model_at(tmp_path, stream: bool = True, **kw):
     return write_mean_model(tmp_path / "m", stream=stream, frame_rate_hz=RATE_HZ, **kw)
 
 
-def run(tmp_path, model_path, source, *, stream: bool = True, envelope=PERMISSIVE,
-        runner_cls=None, bus_factory=None, opener=None, log_config=None, stop=None,
-        **loop_kw) -> Run:
+def run(
+    tmp_path,
+    model_path,
+    source,
+    *,
+    stream: bool = True,
+    envelope=PERMISSIVE,
+    runner_cls=None,
+    bus_factory=None,
+    opener=None,
+    log_config=None,
+    stop=None,
+    **loop_kw,
+) -> Run:
     channel = unique_channel("loop")
     model = load_model(model_path, SessionConfig(), stream=stream)
     runner = runner_cls(model) if runner_cls else None
@@ -120,10 +130,16 @@ def run(tmp_path, model_path, source, *, stream: bool = True, envelope=PERMISSIV
     cfg = log_config or LogConfig(path=str(mcap))
     try:
         started = time.time()
-        with virtual_sender(channel, bus_factory=factory) as tx, \
-                McapLogger(mcap, cfg, opener=opener or open_new_file,
-                           on_error=(lambda m: stop.set()) if stop is not None else None
-                           ) as logger, source:
+        with (
+            virtual_sender(channel, bus_factory=factory) as tx,
+            McapLogger(
+                mcap,
+                cfg,
+                opener=opener or open_new_file,
+                on_error=(lambda m: stop.set()) if stop is not None else None,
+            ) as logger,
+            source,
+        ):
             config = LoopConfig(envelope=envelope, rt_priority=RT, **loop_kw)
             summary = run_loop(config, source, model, tx, logger, stop=stop, runner=runner)
         frames = []
@@ -132,8 +148,10 @@ def run(tmp_path, model_path, source, *, stream: bool = True, envelope=PERMISSIV
     finally:
         rx.shutdown()
     assert {m.arbitration_id for m in frames} <= DBC.allowed_ids
-    decoded = [(m.arbitration_id, BusFrame(m.timestamp, DBC.decode(m.arbitration_id, m.data)))
-               for m in frames]  # decode raises on a bad checksum
+    decoded = [
+        (m.arbitration_id, BusFrame(m.timestamp, DBC.decode(m.arbitration_id, m.data)))
+        for m in frames
+    ]  # decode raises on a bad checksum
     steering = [f for i, f in decoded if i == DBC.command.frame_id]
     status = [f for i, f in decoded if i == DBC.status.frame_id]
     return Run(summary, steering, status, read_log(mcap), model, started)
@@ -199,8 +217,11 @@ def test_synthetic_drive_end_to_end(tmp_path, stream):
     assert [c["active"] for c in framed] == [0, 0] + [1] * (n - 2)
     offline = offline_outputs(path, r.model.contract, frames)
     sent = {c["seq"]: c for c in commands(r)}
-    angles = [s.signals["STEER_ANGLE_CMD"] for s, c in zip(r.steering, commands(r))
-              if c["kind"] == "frame"][2:]
+    angles = [
+        s.signals["STEER_ANGLE_CMD"]
+        for s, c in zip(r.steering, commands(r), strict=False)
+        if c["kind"] == "frame"
+    ][2:]
     assert angles == pytest.approx(offline, abs=HALF_LSB + 1e-4)
     logged = [o["steering_deg"] for o in r.log.topic(TOPIC_MODEL_OUTPUT)[2:]]
     assert logged == pytest.approx(offline, abs=1e-4)
@@ -223,8 +244,14 @@ def test_a_source_that_never_starts_gets_inactive_commands_from_the_start(tmp_pa
             time.sleep(timeout_s)  # no frame
 
     path = model_at(tmp_path, stream=False)
-    r = run(tmp_path, path, SilentCamera("silent"), stream=False, duration_s=6 * PERIOD_S,
-            first_frame_timeout_s=3 * PERIOD_S)
+    r = run(
+        tmp_path,
+        path,
+        SilentCamera("silent"),
+        stream=False,
+        duration_s=6 * PERIOD_S,
+        first_frame_timeout_s=3 * PERIOD_S,
+    )
     assert r.summary.frames == 0 and not any(f.active for f in r.steering)
     assert commands(r)[0]["kind"] == "deadline"  # the bus hears the runtime before any frame
     assert_never_silent(r)
@@ -281,7 +308,8 @@ def realtime_drive(n: int = 18) -> DriveSource:
 
 @pytest.mark.parametrize("periods", [4.0, 2.4])
 def test_an_inference_stall_gives_inactive_commands_on_time_and_never_the_late_result(
-        tmp_path, periods):
+    tmp_path, periods
+):
     runners = []
 
     def make(model):
@@ -328,8 +356,6 @@ def test_a_streaming_tail_stall_gives_inactive_commands_on_time(tmp_path):
     assert_replay_matches(r)
 
 
-
-
 def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
     go = threading.Event()
     go.set()
@@ -358,12 +384,22 @@ def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
 def test_a_full_disk_stops_logging_not_steering(tmp_path, stop_on_error):
     mcap = tmp_path / "full.mcap"
     stop = threading.Event() if stop_on_error else None
-    cfg = LogConfig(path=str(mcap), flush_period_s=0.1, chunk_size_bytes=4096,
-                    stop_on_error=stop_on_error)
-    source = realtime_drive(16) if not stop_on_error else DriveSource(
-        [make_drive(level_frames(ramp_levels(40)))], rate_hz=0)
-    r = run(tmp_path, model_at(tmp_path), source,
-            opener=lambda p: GatedFile.open(p, space=30_000), log_config=cfg, stop=stop)
+    cfg = LogConfig(
+        path=str(mcap), flush_period_s=0.1, chunk_size_bytes=4096, stop_on_error=stop_on_error
+    )
+    source = (
+        realtime_drive(16)
+        if not stop_on_error
+        else DriveSource([make_drive(level_frames(ramp_levels(40)))], rate_hz=0)
+    )
+    r = run(
+        tmp_path,
+        model_at(tmp_path),
+        source,
+        opener=lambda p: GatedFile.open(p, space=30_000),
+        log_config=cfg,
+        stop=stop,
+    )
     assert r.summary.log is not None and r.summary.log.error is not None
     assert "No space left" in r.summary.log.error
     assert_never_silent(r)
@@ -448,19 +484,34 @@ def test_every_way_out_leaves_the_bus_disengaged(tmp_path, how):
     path = model_at(tmp_path, stream=False)
     n = 40 if how in ("duration", "stop") else 12
     paced = how in ("duration", "stop")
-    source = DriveSource([make_drive(level_frames(ramp_levels(n)), rate_hz=RATE_HZ)],
-                         rate_hz=None if paced else 0)
+    source = DriveSource(
+        [make_drive(level_frames(ramp_levels(n)), rate_hz=RATE_HZ)], rate_hz=None if paced else 0
+    )
     stop = threading.Event()
-    kw = {"max_frames": 8} if how == "max frames" else {"duration_s": 8 * PERIOD_S} \
-        if how == "duration" else {}
+    kw = (
+        {"max_frames": 8}
+        if how == "max frames"
+        else {"duration_s": 8 * PERIOD_S}
+        if how == "duration"
+        else {}
+    )
     if how == "stop":
         threading.Timer(8 * PERIOD_S, stop.set).start()
-    r = run(tmp_path, path, source, stream=False, stop=stop,
-            runner_cls=ExplodingRunner if how == "bug" else None, **kw)
+    r = run(
+        tmp_path,
+        path,
+        source,
+        stream=False,
+        stop=stop,
+        runner_cls=ExplodingRunner if how == "bug" else None,
+        **kw,
+    )
     expected = {"bug": "error", "stop": "stopped"}.get(how, how)
     assert r.summary.end_reason == expected
     if how == "bug":
-        assert "a bug in the runner" in str(r.summary.error) and "a bug in the runner" in log_text(r)
+        assert "a bug in the runner" in str(r.summary.error) and "a bug in the runner" in log_text(
+            r
+        )
     else:
         assert any(f.active for f in r.steering)  # it was steering
     assert_ends_disengaged(r)
@@ -486,8 +537,9 @@ def test_a_second_ctrl_c_during_the_last_commands_does_not_cut_them_short(tmp_pa
     rx = can.Bus(interface="virtual", channel=channel)
     try:
         with virtual_sender(channel) as tx, source, pytest.raises(KeyboardInterrupt):
-            run_loop(LoopConfig(envelope=PERMISSIVE, rt_priority=RT, max_frames=8), source,
-                     model, tx)
+            run_loop(
+                LoopConfig(envelope=PERMISSIVE, rt_priority=RT, max_frames=8), source, model, tx
+            )
         frames = [(m.arbitration_id, DBC.decode(m.arbitration_id, m.data)) for m in drain(rx)]
     finally:
         rx.shutdown()
@@ -582,8 +634,11 @@ def test_a_can_outage_is_survived_and_commands_are_back_soon_after(tmp_path):
     # a retry before the command deadline is the bus's fault, not the input's: CAN_TX_ERROR
     # (inactive), never STALE_INPUT
     cmds = commands(r)
-    retries = [b for a, b in itertools.pairwise(cmds) if b["kind"] == "deadline"
-               and b["t_mono_ns"] - a["t_mono_ns"] < 0.9 * DEADLINE_S * 1e9]
+    retries = [
+        b
+        for a, b in itertools.pairwise(cmds)
+        if b["kind"] == "deadline" and b["t_mono_ns"] - a["t_mono_ns"] < 0.9 * DEADLINE_S * 1e9
+    ]
     assert retries, [(c["kind"], c["t_mono_ns"]) for c in cmds]
     assert all(not c["tick_faults"] & Fault.STALE_INPUT for c in retries), retries
     assert all(c["faults"] & Fault.CAN_TX_ERROR and not c["active"] for c in retries), retries
@@ -594,9 +649,12 @@ def test_a_can_outage_is_survived_and_commands_are_back_soon_after(tmp_path):
 def test_the_rate_limit_holds_in_bus_time_however_fast_the_source(tmp_path):
     levels = [60, 200] * 20  # the output jumps by ~37 deg every frame
     env = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=150.0, recover_after_frames=1)
-    r = run(tmp_path, model_at(tmp_path),
-            DriveSource([make_drive(level_frames(levels), rate_hz=RATE_HZ)], rate_hz=0),
-            envelope=env)
+    r = run(
+        tmp_path,
+        model_at(tmp_path),
+        DriveSource([make_drive(level_frames(levels), rate_hz=RATE_HZ)], rate_hz=0),
+        envelope=env,
+    )
     active = [f for f in r.steering if f.active]
     assert len(active) > 10
     for a, b in itertools.pairwise(active):
@@ -621,15 +679,20 @@ def test_a_recording_slower_than_the_model_is_never_run_as_consecutive(tmp_path)
 def test_nan_model_output_is_inactive_then_recovers(tmp_path):
     path = model_at(tmp_path, stream=False, name="nan.onnx", nan_above=0.6)
     levels = [70] * 10 + [220] * 3 + [70] * 10  # frames 10-12: mean > 0.6 -> NaN
-    r = run(tmp_path, path, DriveSource([make_drive(level_frames(levels))], rate_hz=0),
-            stream=False)
+    r = run(
+        tmp_path, path, DriveSource([make_drive(level_frames(levels))], rate_hz=0), stream=False
+    )
     cmds = commands(r, "frame")
     for c in cmds[10:13]:
         assert c["active"] == 0 and c["faults"] & Fault.NON_FINITE_OUTPUT
         assert c["angle_deg"] is not None  # the held angle, a number on the bus
     assert [o["steering_deg"] for o in r.log.topic(TOPIC_MODEL_OUTPUT)[10:13]] == [None] * 3
-    assert [c["state_name"] for c in cmds[13:17]] == ["RECOVERING", "RECOVERING", "ACTIVE",
-                                                      "ACTIVE"]
+    assert [c["state_name"] for c in cmds[13:17]] == [
+        "RECOVERING",
+        "RECOVERING",
+        "ACTIVE",
+        "ACTIVE",
+    ]
     assert "NON_FINITE_OUTPUT" in log_text(r)
     assert r.summary.fault_steps["NON_FINITE_OUTPUT"] == 3
     assert_replay_matches(r)
@@ -656,9 +719,12 @@ class FlakyRunner(StreamingRunner):
 
 
 def test_inference_errors_are_faults_and_replay_mirrors_the_reset(tmp_path):
-    r = run(tmp_path, model_at(tmp_path),
-            DriveSource([make_drive(level_frames(ramp_levels(30)))], rate_hz=0),
-            runner_cls=FlakyRunner)
+    r = run(
+        tmp_path,
+        model_at(tmp_path),
+        DriveSource([make_drive(level_frames(ramp_levels(30)))], rate_hz=0),
+        runner_cls=FlakyRunner,
+    )
     cmds = commands(r, "frame")
     assert cmds[8]["inference_error"] == "infer" and cmds[8]["active"] == 0
     assert cmds[8]["faults"] & Fault.INFERENCE_ERROR
@@ -680,8 +746,13 @@ class SlowRunner(UnrolledRunner):
 
 def test_dropped_frames_are_counted_and_never_run_as_a_window(tmp_path):
     n = 10
-    r = run(tmp_path, model_at(tmp_path, stream=False), realtime_drive(n), stream=False,
-            runner_cls=SlowRunner)
+    r = run(
+        tmp_path,
+        model_at(tmp_path, stream=False),
+        realtime_drive(n),
+        stream=False,
+        runner_cls=SlowRunner,
+    )
     s = r.summary
     assert s.dropped > 0 and s.frames + s.dropped == n
     statuses = r.log.topic(TOPIC_STATUS)
@@ -698,8 +769,9 @@ def test_dropped_frames_are_counted_and_never_run_as_a_window(tmp_path):
 def test_repeated_timestamps_count_as_stale(tmp_path):
     drive = make_drive(level_frames(ramp_levels(10)))
     drive.timestamps_ns[6] = drive.timestamps_ns[5]  # the same frame time again
-    r = run(tmp_path, model_at(tmp_path, stream=False), DriveSource([drive], rate_hz=0),
-            stream=False)
+    r = run(
+        tmp_path, model_at(tmp_path, stream=False), DriveSource([drive], rate_hz=0), stream=False
+    )
     cmds = commands(r, "frame")
     assert cmds[6]["faults"] & Fault.STALE_INPUT and cmds[6]["active"] == 0
     assert cmds[5]["active"] == 1

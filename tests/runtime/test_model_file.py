@@ -57,14 +57,17 @@ def test_model_without_contract_is_refused(tmp_path):
         load_model(path, CFG)
 
 
-@pytest.mark.parametrize("changes, graph_kw, message", [
-    ({"input_height_px": 20}, {}, r"shape \[.*16, 32, 3\].*implies \[.*20, 32, 3\]"),
-    ({"clip_len": 2}, {}, "shape"),
-    ({"input_name": "frames"}, {}, "graph input is 'clip_u8', contract says 'frames'"),
-    ({"output_name": "angle"}, {}, "contract output 'angle' is not a graph output"),
-    ({"input_layout": "NHWC"}, {}, "layout must be NTHWC"),
-    ({"graph_kind": "stream_head"}, {}, "graph_kind"),
-])
+@pytest.mark.parametrize(
+    "changes, graph_kw, message",
+    [
+        ({"input_height_px": 20}, {}, r"shape \[.*16, 32, 3\].*implies \[.*20, 32, 3\]"),
+        ({"clip_len": 2}, {}, "shape"),
+        ({"input_name": "frames"}, {}, "graph input is 'clip_u8', contract says 'frames'"),
+        ({"output_name": "angle"}, {}, "contract output 'angle' is not a graph output"),
+        ({"input_layout": "NHWC"}, {}, "layout must be NTHWC"),
+        ({"graph_kind": "stream_head"}, {}, "graph_kind"),
+    ],
+)
 def test_contract_contradicting_the_graph_is_refused(tmp_path, changes, graph_kw, message):
     path = tmp_path / "bad.onnx"
     graph_contract = tiny_contract()
@@ -90,11 +93,11 @@ def test_corrupt_files_give_a_clear_error(tmp_path):
     good = write_mean_model(tmp_path).read_bytes()
     truncated = tmp_path / "truncated.onnx"
     truncated.write_bytes(good[: len(good) // 2])
-    with pytest.raises(ModelFileError, match="truncated.onnx: ONNX file truncated or corrupt"):
+    with pytest.raises(ModelFileError, match=r"truncated.onnx: ONNX file truncated or corrupt"):
         load_model(truncated, CFG)
     garbage = tmp_path / "garbage.onnx"
     garbage.write_bytes(b"\xff" * 64)
-    with pytest.raises(ModelFileError, match="garbage.onnx"):
+    with pytest.raises(ModelFileError, match=r"garbage.onnx"):
         load_model(garbage, CFG)
     with pytest.raises(ModelFileError, match="cannot read model file"):
         load_model(tmp_path / "absent.onnx", CFG)
@@ -103,29 +106,35 @@ def test_corrupt_files_give_a_clear_error(tmp_path):
 def test_missing_or_broken_stream_halves(tmp_path):
     path = write_mean_model(tmp_path, stream=True)
     (tmp_path / "mean.stream_tail.onnx").unlink()
-    with pytest.raises(ModelFileError, match="mean.stream_tail.onnx"):
+    with pytest.raises(ModelFileError, match=r"mean.stream_tail.onnx"):
         load_model(path, CFG)
     assert not load_model(path, CFG, stream=False).streaming  # --no-stream still works
 
 
 def test_tail_must_produce_every_state(tmp_path):
     path = write_mean_model(tmp_path, stream=True)
-    contract = tiny_contract(stream_head_file="mean.stream_head.onnx",
-                             stream_tail_file="mean.stream_tail.onnx")
+    contract = tiny_contract(
+        stream_head_file="mean.stream_head.onnx", stream_tail_file="mean.stream_tail.onnx"
+    )
     _, tail = stream_models(contract)
     del tail.graph.output[2]  # next_b_y2 gone
-    set_contract(tail, read_graph_file(tmp_path / "mean.stream_tail.onnx",
-                                       "stream_tail").contract)
+    set_contract(tail, read_graph_file(tmp_path / "mean.stream_tail.onnx", "stream_tail").contract)
     onnx.save(tail, tmp_path / "mean.stream_tail.onnx")
     with pytest.raises(ContractError, match=r"no next_ output for state inputs \['b_y2'\]"):
         load_model(path, CFG)
 
 
 @pytest.mark.parametrize("half", ["head", "tail"])
-@pytest.mark.parametrize("field,value", [
-    ("frame_rate_hz", "10.0"), ("checkpoint_sha256", "f" * 64), ("opset", "18"),
-    ("output_name", "angle"), ("crop_top_frac", "0.25"),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("frame_rate_hz", "10.0"),
+        ("checkpoint_sha256", "f" * 64),
+        ("opset", "18"),
+        ("output_name", "angle"),
+        ("crop_top_frac", "0.25"),
+    ],
+)
 def test_stream_half_contradicting_the_model_is_refused(tmp_path, half, field, value):
     """Every model field of SPLIT_SHARED_FIELDS (the exporter's verify checks the same list)."""
     assert field in SPLIT_SHARED_FIELDS
@@ -152,8 +161,10 @@ def test_flipped_weight_bytes_are_refused_before_any_session(tmp_path):
         data[i] ^= 0x5A
     bad = tmp_path / "flipped.onnx"
     bad.write_bytes(bytes(data))
-    with pytest.raises(ContractError, match="flipped.onnx: the weights do not match the "
-                                            "contract .*damaged or was modified"):
+    with pytest.raises(
+        ContractError,
+        match=r"flipped.onnx: the weights do not match the contract .*damaged or was modified",
+    ):
         load_model(bad, CFG)
 
 
@@ -162,7 +173,7 @@ def test_a_model_without_the_graph_hash_is_refused_and_can_be_stamped(tmp_path):
     model = unrolled_model(None)
     helper.set_model_props(model, tiny_contract().to_metadata())  # as exported before the hash
     onnx.save(model, path)
-    with pytest.raises(ContractError, match="no stlstm.graph_sha256.*stamp_graph_hash.py"):
+    with pytest.raises(ContractError, match=r"no stlstm.graph_sha256.*stamp_graph_hash.py"):
         load_model(path, CFG)
     before = onnx.load(path).graph.SerializeToString()
     assert "stamped" in stamp(path) and "already stamped" in stamp(path)

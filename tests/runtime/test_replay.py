@@ -32,9 +32,23 @@ def logged_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("replay")
     model = write_mean_model(tmp / "model", stream=True)
     mcap = tmp / "run.mcap"
-    rc = cli.main(["--model", str(model), "--synthetic-frames", "20", "--fast", "--mcap",
-                   str(mcap), "--can-interface", "virtual", "--can-channel",
-                   unique_channel("replay"), "--max-rate-deg-s", "20"])
+    rc = cli.main(
+        [
+            "--model",
+            str(model),
+            "--synthetic-frames",
+            "20",
+            "--fast",
+            "--mcap",
+            str(mcap),
+            "--can-interface",
+            "virtual",
+            "--can-channel",
+            unique_channel("replay"),
+            "--max-rate-deg-s",
+            "20",
+        ]
+    )
     assert rc == 0
     return mcap, load_model(model, SessionConfig())
 
@@ -85,7 +99,7 @@ def test_missing_metadata_or_frames_is_a_clear_error(logged_run, tmp_path, capsy
     mcap, model = logged_run
     log = read_log(mcap)
     del log.metadata[METADATA_LOOP]
-    with pytest.raises(ReplayError, match="stlstm.loop_config"):
+    with pytest.raises(ReplayError, match=r"stlstm.loop_config"):
         replay(log, model, DBC)
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"nope")
@@ -93,8 +107,9 @@ def test_missing_metadata_or_frames_is_a_clear_error(logged_run, tmp_path, capsy
     assert "stlstm-replay: error: " in capsys.readouterr().err
 
 
-def test_several_logs_are_each_replayed_and_the_worst_status_is_returned(logged_run, tmp_path,
-                                                                         capsys):
+def test_several_logs_are_each_replayed_and_the_worst_status_is_returned(
+    logged_run, tmp_path, capsys
+):
     # the README's `stlstm-replay logs/run-*.mcap` once logs/ holds more than one run
     mcap, _ = logged_run
     copy = tmp_path / "again.mcap"
@@ -112,8 +127,7 @@ def test_several_logs_are_each_replayed_and_the_worst_status_is_returned(logged_
     assert "--candump writes one log's frames; 2 logs given" in capsys.readouterr().err
 
 
-def test_a_truncated_log_is_replayed_as_far_as_it_goes_and_says_so(logged_run, tmp_path,
-                                                                    capsys):
+def test_a_truncated_log_is_replayed_as_far_as_it_goes_and_says_so(logged_run, tmp_path, capsys):
     mcap, _ = logged_run
     data = mcap.read_bytes()
     cut = tmp_path / "cut.mcap"
@@ -175,9 +189,24 @@ def test_replay_streams_a_log_in_bounded_memory(tmp_path_factory):
     peaks = []
     for frames in (60, 600):
         mcap = tmp / f"run{frames}.mcap"
-        assert cli.main(["--model", str(model), "--synthetic-frames", str(frames), "--fast",
-                         "--mcap", str(mcap), "--can-interface", "virtual", "--can-channel",
-                         unique_channel("long")]) == 0
+        assert (
+            cli.main(
+                [
+                    "--model",
+                    str(model),
+                    "--synthetic-frames",
+                    str(frames),
+                    "--fast",
+                    "--mcap",
+                    str(mcap),
+                    "--can-interface",
+                    "virtual",
+                    "--can-channel",
+                    unique_channel("long"),
+                ]
+            )
+            == 0
+        )
         loaded = load_model(model, SessionConfig())
         tracemalloc.start()
         with LogReader(mcap, skip_topics={TOPIC_IMAGE}) as reader:

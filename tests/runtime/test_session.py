@@ -41,7 +41,7 @@ def test_missing_and_unloadable_files(tmp_path):
         build_session(tmp_path / "nope.onnx", SessionConfig())
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(b"\x08\x07this is no model")
-    with pytest.raises(ModelFileError, match="junk.onnx: onnxruntime cannot load it"):
+    with pytest.raises(ModelFileError, match=r"junk.onnx: onnxruntime cannot load it"):
         build_session(junk, SessionConfig())
 
 
@@ -50,8 +50,9 @@ def test_in_memory_models_and_what_the_profiler_and_exporter_ask_for(tmp_path):
     the memory arena follows the config."""
     data = write_mean_model(tmp_path).read_bytes()
     prefix, optimized = tmp_path / "prof", tmp_path / "optimized.onnx"
-    config = SessionConfig(profile_prefix=str(prefix), optimized_model_path=str(optimized),
-                           mem_arena=False)
+    config = SessionConfig(
+        profile_prefix=str(prefix), optimized_model_path=str(optimized), mem_arena=False
+    )
     assert session_options(config).enable_cpu_mem_arena is False
     assert session_options(SessionConfig()).enable_cpu_mem_arena is True
     session = build_session(data, config)

@@ -46,10 +46,17 @@ def report() -> dict:
 
 def test_contract_is_an_edge_model_of_the_real_footage(unrolled):
     c = unrolled.contract
-    assert (c.model, c.preset, c.graph_kind, c.quantization) == ("stlstm", "edge", "unrolled", "fp32")
+    assert (c.model, c.preset, c.graph_kind, c.quantization) == (
+        "stlstm",
+        "edge",
+        "unrolled",
+        "fp32",
+    )
     assert c.train_data.startswith("udacity-ch2:")
     assert c.frame_rate_hz == pytest.approx(20.0, abs=0.05)  # the drive's recorded rate
-    assert 0.0 < c.crop_top_frac < 1.0  # trained on frames with the sky cropped: the runtime crops too
+    assert (
+        0.0 < c.crop_top_frac < 1.0
+    )  # trained on frames with the sky cropped: the runtime crops too
     assert c.stream_head_file and c.stream_tail_file
     bus = dbc_convention(SteeringDbc(DEFAULT_DBC_PATH).angle_signal, "steering.dbc")
     assert c.steering_convention == bus  # no --steering-ratio for it

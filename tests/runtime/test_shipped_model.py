@@ -33,15 +33,21 @@ MAX_TOTAL_BYTES = 25_000_000
 
 pytestmark = pytest.mark.skipif(
     not MODEL.exists(),
-    reason=f"{MODEL.relative_to(ASSETS.parents[1])} not built yet: run tools/train_shipped_model.sh",
+    reason=f"{MODEL.relative_to(ASSETS.parents[1])} not built yet: "
+    "run tools/train_shipped_model.sh",
 )
 
 
 def predict(model: LoadedModel, clips: np.ndarray) -> np.ndarray:
     """(N,) degrees: the unrolled graph on each clip (batch 1, as the runtime runs it)."""
     c, session = model.contract, model.unrolled.live_session()
-    return np.array([session.run([c.output_name], {c.input_name: clip[None]})[0].reshape(-1)[0]
-                     for clip in clips], np.float64)
+    return np.array(
+        [
+            session.run([c.output_name], {c.input_name: clip[None]})[0].reshape(-1)[0]
+            for clip in clips
+        ],
+        np.float64,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -114,8 +120,9 @@ def test_int8_if_shipped_also_beats_zero(fresh):
     assert rmse < 0.6 * float(np.sqrt(np.mean(targets.astype(np.float64) ** 2)))
 
 
-def split_vs_unrolled(path: Path, unrolled: LoadedModel, frames: list[np.ndarray]
-                      ) -> tuple[float, int]:
+def split_vs_unrolled(
+    path: Path, unrolled: LoadedModel, frames: list[np.ndarray]
+) -> tuple[float, int]:
     """The runner the edge loop builds for ``path`` (load_model + make_runner: the split)
     against its unrolled graph on consecutive preprocessed frames: (max |diff| deg, compared)."""
     stream = make_runner(load_model(path, SessionConfig()))

@@ -23,15 +23,37 @@ from tests.onnx_fixtures import write_mean_model
 
 FRAMES = 12
 # What every report holds, and every benched way (the loop's; torch eager: TORCH_KEYS).
-REQUIRED_KEYS = ("report_version", "command", "machine", "config", "model", "graphs", "ways",
-                 "targets", "ort_profile", "sweep", "plot")
+REQUIRED_KEYS = (
+    "report_version",
+    "command",
+    "machine",
+    "config",
+    "model",
+    "graphs",
+    "ways",
+    "targets",
+    "ort_profile",
+    "sweep",
+    "plot",
+)
 MACHINE_KEYS = ("cpu_model", "cores_used", "onnxruntime", "peak")
 STATS_KEYS = tuple(f.name for f in dataclasses.fields(stats.LatencyStats))
-WAY_KEYS = ("available", "runner", "stages", "service", "end_to_end", "paced", "free_run",
-            "sustained_fps", "max_rate_hz", "peak_rss_mb", "vs_torch", "vs_unrolled",
-            "roofline")
-TORCH_KEYS = ("available", "stages", "threads", "torch", "vs_torch", "vs_unrolled",
-              "peak_rss_mb")
+WAY_KEYS = (
+    "available",
+    "runner",
+    "stages",
+    "service",
+    "end_to_end",
+    "paced",
+    "free_run",
+    "sustained_fps",
+    "max_rate_hz",
+    "peak_rss_mb",
+    "vs_torch",
+    "vs_unrolled",
+    "roofline",
+)
+TORCH_KEYS = ("available", "stages", "threads", "torch", "vs_torch", "vs_unrolled", "peak_rss_mb")
 
 
 def export_tiny(folder: Path) -> tuple[Path, Path]:
@@ -55,8 +77,12 @@ def export_tiny(folder: Path) -> tuple[Path, Path]:
     unrolled = build_graph(net)
     assert isinstance(net, STLSTM)
     head, tail = build_split(fold_stlstm(net))
-    write_contract(unrolled, contract_from_meta(meta, sha, OPSET, stream_head_file=head_name,
-                                                stream_tail_file=tail_name))
+    write_contract(
+        unrolled,
+        contract_from_meta(
+            meta, sha, OPSET, stream_head_file=head_name, stream_tail_file=tail_name
+        ),
+    )
     write_contract(head, contract_from_meta(meta, sha, OPSET, graph_kind=GRAPH_STREAM_HEAD))
     write_contract(tail, contract_from_meta(meta, sha, OPSET, graph_kind=GRAPH_STREAM_TAIL))
     model.write_bytes(unrolled.SerializeToString())
@@ -74,10 +100,26 @@ def tiny_files(tmp_path_factory) -> tuple[Path, Path]:
 def bench_run(tiny_files, tmp_path_factory) -> tuple[int, dict, Path, str]:
     model, ckpt = tiny_files
     out = tmp_path_factory.mktemp("bench-out")
-    argv = ["--model", str(model), "--checkpoint", str(ckpt), "--frames", str(FRAMES),
-            "--warmup", "3", "--rate", "50", "--measure-s", "0.02",
-            "--json", str(out / "bench.json"), "--plot", str(out / "bench.png"),
-            "--ort-profile", str(out / "prof")]
+    argv = [
+        "--model",
+        str(model),
+        "--checkpoint",
+        str(ckpt),
+        "--frames",
+        str(FRAMES),
+        "--warmup",
+        "3",
+        "--rate",
+        "50",
+        "--measure-s",
+        "0.02",
+        "--json",
+        str(out / "bench.json"),
+        "--plot",
+        str(out / "bench.png"),
+        "--ort-profile",
+        str(out / "prof"),
+    ]
     text = io.StringIO()
     affinity = os.sched_getaffinity(0)
     try:
@@ -109,11 +151,17 @@ def test_report_complete(bench_run):
     assert peak["gemm_gflops"] > 0 and peak["read_gb_s"] > 0 and peak["copy_gb_s"] > 0
     assert report["model"]["preset"] == "tiny"
     assert report["command"].startswith("stlstm-bench --model")
-    assert set(report["ways"]) == {bench_ways.WAY_UNROLLED, bench_ways.WAY_STREAMING,
-                                   bench_ways.WAY_INT8_UNROLLED, bench_ways.WAY_INT8_STREAMING,
-                                   bench_ways.WAY_TORCH}
+    assert set(report["ways"]) == {
+        bench_ways.WAY_UNROLLED,
+        bench_ways.WAY_STREAMING,
+        bench_ways.WAY_INT8_UNROLLED,
+        bench_ways.WAY_INT8_STREAMING,
+        bench_ways.WAY_TORCH,
+    }
     assert report["ways"][bench_ways.WAY_INT8_UNROLLED] == {
-        "available": False, "reason": "no INT8 model (export with --int8, or pass --int8 PATH)"}
+        "available": False,
+        "reason": "no INT8 model (export with --int8, or pass --int8 PATH)",
+    }
     assert "way" in text and "ort_streaming" in text  # the table was printed
 
 
@@ -152,7 +200,7 @@ def test_loop_ways(bench_run, way):
         r = w["roofline"][side]
         assert r["flops"] > 0 and r["weight_bytes"] > 0 and r["bound_ms"] > 0
         assert r["bound_by"] in ("compute", "memory")
-        assert 0 < r["fraction_of_roofline"]
+        assert r["fraction_of_roofline"] > 0
 
 
 @pytest.mark.torch  # the tiny ST-LSTM is exported from torch
@@ -173,7 +221,10 @@ def test_graph_costs(bench_run, tiny_files):
     model, _ = tiny_files
     graphs = report["graphs"]
     assert {Path(p).name for p in graphs} == {
-        "tiny.onnx", "tiny.stream_head.onnx", "tiny.stream_tail.onnx"}
+        "tiny.onnx",
+        "tiny.stream_head.onnx",
+        "tiny.stream_tail.onnx",
+    }
     unrolled = graphs[str(model)]
     assert unrolled["mac_flops"] > 0.5 * unrolled["flops"] > 0
     # ~47k parameters in the tiny preset (dense 3*1*14*30 -> 32 dominates), fp32 after folding.
@@ -195,8 +246,10 @@ def test_outputs_written(bench_run):
     times = [s["mean_us_per_run"] for s in top["by_op_type"]]
     assert times == sorted(times, reverse=True)
     targets = report["targets"]
-    assert targets["p99_ms"] is None and set(targets["ways"]) == {bench_ways.WAY_UNROLLED,
-                                                                 bench_ways.WAY_STREAMING}
+    assert targets["p99_ms"] is None and set(targets["ways"]) == {
+        bench_ways.WAY_UNROLLED,
+        bench_ways.WAY_STREAMING,
+    }
     # torch eager ran: each way's speed-up is judged against the 7x target
     assert targets["torch_speedup"] == 7.0
     for name, way in targets["ways"].items():
@@ -231,17 +284,28 @@ def test_stats_and_roofline_units():
     with pytest.raises(stats.StatsError, match="sample 1 is not finite"):
         stats.summarize_ms([1.0, float("nan")], "x")
     # A 3x3 conv of 8 -> 32 channels on 16x32: 2 * (32*16*32) * (8*3*3) FLOPs.
-    flops, cat = roofline.node_flops("Conv", [(1, 8, 16, 32), (32, 8, 3, 3), (32,)],
-                                     [(1, 32, 16, 32)])
+    flops, cat = roofline.node_flops(
+        "Conv", [(1, 8, 16, 32), (32, 8, 3, 3), (32,)], [(1, 32, 16, 32)]
+    )
     assert (flops, cat) == (2 * 32 * 16 * 32 * 72, "mac")
-    assert roofline.node_flops("Gemm", [(1, 1260), (32, 1260)], [(1, 32)]) == (2 * 32 * 1260,
-                                                                                "mac")
+    assert roofline.node_flops("Gemm", [(1, 1260), (32, 1260)], [(1, 32)]) == (2 * 32 * 1260, "mac")
     assert roofline.node_flops("Sigmoid", [(1, 8, 4, 4)], [(1, 8, 4, 4)]) == (128, "elementwise")
     assert roofline.node_flops("Reshape", [(1, 8)], [(8,)]) == (0, "none")
-    peak = roofline.MachinePeak(gemm_gflops=100.0, int8_gops=400.0, read_gb_s=10.0,
-                                copy_gb_s=20.0, gemm_gflops_all=100.0, gemm_gflops_1thread=50.0,
-                                read_gb_s_all=10.0, read_gb_s_1thread=10.0, int8_gops_all=400.0,
-                                int8_gops_1thread=200.0, read_bytes=1 << 20, gemm_n=64, threads=2)
+    peak = roofline.MachinePeak(
+        gemm_gflops=100.0,
+        int8_gops=400.0,
+        read_gb_s=10.0,
+        copy_gb_s=20.0,
+        gemm_gflops_all=100.0,
+        gemm_gflops_1thread=50.0,
+        read_gb_s_all=10.0,
+        read_gb_s_1thread=10.0,
+        int8_gops_all=400.0,
+        int8_gops_1thread=200.0,
+        read_bytes=1 << 20,
+        gemm_n=64,
+        threads=2,
+    )
     p = roofline.roofline_point(flops=10**9, weight_bytes=10**7, latency_ms=20.0, peak=peak)
     assert p.bound_by == "compute" and p.bound_ms == pytest.approx(10.0)
     assert p.fraction_of_roofline == pytest.approx(0.5)
@@ -263,15 +327,30 @@ def test_integer_convolution_flops_are_counted(tmp_path):
         return numpy_helper.from_array(np.array(value, dtype), name)
 
     w = numpy_helper.from_array(np.ones((8, 4, 3, 3), np.int8), "w")
-    inits = [w, scalar("xs", 0.1, np.float32), scalar("xz", 0, np.uint8),
-             numpy_helper.from_array(np.full(8, 0.01, np.float32), "ws"),
-             numpy_helper.from_array(np.zeros(8, np.int8), "wz"), scalar("ys", 0.2, np.float32),
-             scalar("yz", 0, np.uint8)]
-    node = helper.make_node("QLinearConv", ["x", "xs", "xz", "w", "ws", "wz", "ys", "yz"], ["y"],
-                            name="conv", kernel_shape=[3, 3], pads=[1, 1, 1, 1])
+    inits = [
+        w,
+        scalar("xs", 0.1, np.float32),
+        scalar("xz", 0, np.uint8),
+        numpy_helper.from_array(np.full(8, 0.01, np.float32), "ws"),
+        numpy_helper.from_array(np.zeros(8, np.int8), "wz"),
+        scalar("ys", 0.2, np.float32),
+        scalar("yz", 0, np.uint8),
+    ]
+    node = helper.make_node(
+        "QLinearConv",
+        ["x", "xs", "xz", "w", "ws", "wz", "ys", "yz"],
+        ["y"],
+        name="conv",
+        kernel_shape=[3, 3],
+        pads=[1, 1, 1, 1],
+    )
     graph = helper.make_graph(
-        [node], "qconv", [helper.make_tensor_value_info("x", TensorProto.UINT8, [1, 4, 6, 10])],
-        [helper.make_tensor_value_info("y", TensorProto.UINT8, [1, 8, 6, 10])], inits)
+        [node],
+        "qconv",
+        [helper.make_tensor_value_info("x", TensorProto.UINT8, [1, 4, 6, 10])],
+        [helper.make_tensor_value_info("y", TensorProto.UINT8, [1, 8, 6, 10])],
+        inits,
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     onnx.save(model, tmp_path / "qconv.onnx")
     cost = roofline.graph_cost(tmp_path / "qconv.onnx")
@@ -313,13 +392,27 @@ def test_profile_summary_orders_by_time():
     events = [
         {"cat": "Session", "name": "model_run", "dur": 10},
         {"cat": "Session", "name": "model_run", "dur": 10},
-        {"cat": "Node", "name": "c_kernel_time", "dur": 30, "args": {
-            "op_name": "Conv", "input_type_shape": [{"float": [1, 3, 4, 4]},
-                                                    {"float": [8, 3, 3, 3]}],
-            "output_type_shape": [{"float": [1, 8, 4, 4]}], "parameter_size": "864"}},
-        {"cat": "Node", "name": "s_kernel_time", "dur": 50, "args": {
-            "op_name": "Sigmoid", "input_type_shape": [{"float": [1, 8, 4, 4]}],
-            "output_type_shape": [{"float": [1, 8, 4, 4]}]}},
+        {
+            "cat": "Node",
+            "name": "c_kernel_time",
+            "dur": 30,
+            "args": {
+                "op_name": "Conv",
+                "input_type_shape": [{"float": [1, 3, 4, 4]}, {"float": [8, 3, 3, 3]}],
+                "output_type_shape": [{"float": [1, 8, 4, 4]}],
+                "parameter_size": "864",
+            },
+        },
+        {
+            "cat": "Node",
+            "name": "s_kernel_time",
+            "dur": 50,
+            "args": {
+                "op_name": "Sigmoid",
+                "input_type_shape": [{"float": [1, 8, 4, 4]}],
+                "output_type_shape": [{"float": [1, 8, 4, 4]}],
+            },
+        },
         {"cat": "Node", "name": "s_fence_before", "dur": 5, "args": {"op_name": "Sigmoid"}},
     ]
     nodes = ort_profile.parse_events(events)
@@ -335,11 +428,22 @@ def test_windows_match_the_loop_preprocessing():
     from stlstm.runtime.core.contract import ModelContract
 
     contract = ModelContract(
-        model="stlstm", preset="tiny", input_name="clip_u8", input_layout="NTHWC",
-        input_height_px=16, input_width_px=32, color_order="RGB", clip_len=3,
-        frame_rate_hz=20.0, output_name="steering_deg", steering_units="deg",
-        steering_quantity="steering_wheel_angle", steering_sign="positive_left",
-        steering_min_deg=-25.0, steering_max_deg=25.0)
+        model="stlstm",
+        preset="tiny",
+        input_name="clip_u8",
+        input_layout="NTHWC",
+        input_height_px=16,
+        input_width_px=32,
+        color_order="RGB",
+        clip_len=3,
+        frame_rate_hz=20.0,
+        output_name="steering_deg",
+        steering_units="deg",
+        steering_quantity="steering_wheel_angle",
+        steering_sign="positive_left",
+        steering_min_deg=-25.0,
+        steering_max_deg=25.0,
+    )
     images = [np.full((160, 320, 3), v, np.uint8) for v in (10, 20, 30, 40)]
     windows = bench_ways.model_windows(images, contract)
     assert [i for i, _ in windows] == [2, 3]
@@ -355,9 +459,23 @@ def test_the_bench_runs_without_torch_on_any_exported_model(tmp_path):
     model = write_mean_model(tmp_path / "m", stream=True)
     affinity = os.sched_getaffinity(0)
     try:
-        rc = bench.main(["--model", str(model), "--frames", "8", "--warmup", "2", "--rate", "50",
-                         "--measure-s", "0.02", "--json", str(tmp_path / "b.json")],
-                        out=io.StringIO())
+        rc = bench.main(
+            [
+                "--model",
+                str(model),
+                "--frames",
+                "8",
+                "--warmup",
+                "2",
+                "--rate",
+                "50",
+                "--measure-s",
+                "0.02",
+                "--json",
+                str(tmp_path / "b.json"),
+            ],
+            out=io.StringIO(),
+        )
     finally:
         bench_ways.set_affinity(affinity)
     assert rc == 0
@@ -373,15 +491,19 @@ def test_an_int8_model_of_another_checkpoint_or_not_quantized_is_refused(tmp_pat
     # a MODEL.int8.onnx left beside a later fp32 export of another checkpoint was benched as
     # that model's INT8 (the bench compared model and preset only)
     main = write_mean_model(tmp_path, "m.onnx", checkpoint_sha256="a" * 64)
-    write_mean_model(tmp_path, "m.int8.onnx", checkpoint_sha256="b" * 64,
-                     quantization="int8-qlinear")
-    with pytest.raises(bench_ways.BenchError, match="exported from checkpoint sha256 bbbbbbbbbbbb.*not the "
-                                         "same model"):
+    write_mean_model(
+        tmp_path, "m.int8.onnx", checkpoint_sha256="b" * 64, quantization="int8-qlinear"
+    )
+    with pytest.raises(
+        bench_ways.BenchError,
+        match=r"exported from checkpoint sha256 bbbbbbbbbbbb.*not the same model",
+    ):
         bench_ways.plan_ways(str(main), None)
     fp32 = write_mean_model(tmp_path / "f", "x.onnx", checkpoint_sha256="a" * 64)
     with pytest.raises(bench_ways.BenchError, match="not quantized"):
         bench_ways.plan_ways(str(main), str(fp32))
-    write_mean_model(tmp_path, "m.int8.onnx", checkpoint_sha256="a" * 64,
-                     quantization="int8-qlinear")
+    write_mean_model(
+        tmp_path, "m.int8.onnx", checkpoint_sha256="a" * 64, quantization="int8-qlinear"
+    )
     ways, _ = bench_ways.plan_ways(str(main), None)
     assert [w.name for w in ways] == ["ort_unrolled", "ort_int8_unrolled"]

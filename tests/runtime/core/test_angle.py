@@ -1,4 +1,4 @@
-"""One meaning of the angle (stlstm.runtime.core.angle): the DBC states it, conversions are explicit."""
+"""One meaning of the angle (runtime/core/angle.py): the DBC states it, conversions are explicit."""
 
 from __future__ import annotations
 
@@ -27,8 +27,9 @@ WHEEL, ROAD = AngleConvention(STEERING_WHEEL), AngleConvention(ROAD_WHEEL)
 
 def test_the_dbc_states_the_steering_wheel_angle_positive_left():
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
-    assert dbc_convention(dbc.angle_signal, "dbc") == AngleConvention(STEERING_WHEEL, "deg",
-                                                                      SIGN_LEFT)
+    assert dbc_convention(dbc.angle_signal, "dbc") == AngleConvention(
+        STEERING_WHEEL, "deg", SIGN_LEFT
+    )
     comment = dbc.angle_signal.comment
     assert comment is not None
     assert "steering-wheel angle in degrees, positive = left" in comment and "ISO 8855" in comment
@@ -51,8 +52,11 @@ def test_conversion_factors():
     assert conversion_factor(ROAD, ROAD, 15.0, "a", "b") == 1.0  # a ratio is not needed here
     assert conversion_factor(ROAD, WHEEL, 15.0, "a", "b") == 15.0
     assert conversion_factor(WHEEL, ROAD, 15.0, "a", "b") == pytest.approx(1 / 15)
-    with pytest.raises(AngleError, match="a gives the road-wheel angle .* b the steering-wheel "
-                                         "angle .* pass --steering-ratio R"):
+    with pytest.raises(
+        AngleError,
+        match=r"a gives the road-wheel angle .* b the steering-wheel "
+        "angle .* pass --steering-ratio R",
+    ):
         conversion_factor(ROAD, WHEEL, None, "a", "b")
 
 
@@ -63,12 +67,15 @@ def test_steering_ratio_must_be_positive(bad):
     assert check_steering_ratio(None) is None and check_steering_ratio(14.8) == 14.8
 
 
-@pytest.mark.parametrize(("convention", "match"), [
-    (AngleConvention(""), "steering quantity must be one of .* found none"),
-    (AngleConvention("yaw_rate"), "found 'yaw_rate'"),
-    (AngleConvention(STEERING_WHEEL, "rad"), "steering unit must be 'deg', found 'rad'"),
-    (AngleConvention(STEERING_WHEEL, sign="positive_right"), "steering sign must be"),
-])
+@pytest.mark.parametrize(
+    ("convention", "match"),
+    [
+        (AngleConvention(""), "steering quantity must be one of .* found none"),
+        (AngleConvention("yaw_rate"), "found 'yaw_rate'"),
+        (AngleConvention(STEERING_WHEEL, "rad"), "steering unit must be 'deg', found 'rad'"),
+        (AngleConvention(STEERING_WHEEL, sign="positive_right"), "steering sign must be"),
+    ],
+)
 def test_unknown_conventions_are_refused(convention, match):
     with pytest.raises(AngleError, match=match):
         convention.check("x")
@@ -84,6 +91,9 @@ def test_bus_conversion_scales_and_says_so():
 def test_max_angle_must_fit_the_signal():
     signal = SteeringDbc(DEFAULT_DBC_PATH).angle_signal
     assert bus_conversion_for_signal(WHEEL, signal, None, "m", "d", 327.0).factor == 1.0
-    with pytest.raises(AngleError, match=r"max angle 400 deg: beyond what d STEER_ANGLE_CMD "
-                                         r"carries \(\+-327.67 deg\)"):
+    with pytest.raises(
+        AngleError,
+        match=r"max angle 400 deg: beyond what d STEER_ANGLE_CMD "
+        r"carries \(\+-327.67 deg\)",
+    ):
         bus_conversion_for_signal(WHEEL, signal, None, "m", "d", 400.0)

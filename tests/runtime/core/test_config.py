@@ -28,8 +28,12 @@ def test_defaults_are_the_documented_ones():
 
 
 def test_flat_round_trip_of_the_envelope():
-    env = EnvelopeConfig(max_angle_deg=33.0, max_rate_deg_per_s=44.0, stale_after_periods=1.25,
-                         recover_after_frames=7)
+    env = EnvelopeConfig(
+        max_angle_deg=33.0,
+        max_rate_deg_per_s=44.0,
+        stale_after_periods=1.25,
+        recover_after_frames=7,
+    )
     flat = RunConfig(loop=LoopConfig(envelope=env)).to_flat()
     assert all(isinstance(v, str) for v in flat.values())
     assert json.loads(flat["loop.envelope.max_angle_deg"]) == 33.0
@@ -41,19 +45,25 @@ def test_flat_round_trip_of_the_envelope():
     assert from_flat(RunConfig, RunConfig(loop=loop).to_flat()) == RunConfig(loop=loop)
 
 
-@pytest.mark.parametrize("make, field", [
-    (lambda: SessionConfig(graph_optimization="turbo"), "graph_optimization"),
-    (lambda: SourceConfig(kind="radar"), "source kind"),
-    (lambda: SourceConfig(rate_hz=-1.0), "rate_hz"),
-    (lambda: EnvelopeConfig(max_rate_deg_per_s=-1.0), "max_rate_deg_per_s"),
-    (lambda: EnvelopeConfig(stale_after_periods=1e300), r"stale_after_periods 1e\+300: allowed"),
-    (lambda: EnvelopeConfig(stale_after_periods=float("inf")), "stale_after_periods inf"),
-    (lambda: EnvelopeConfig(stale_after_periods=1.0), r"\(1, 2\] frame periods"),
-    (lambda: LoopConfig(max_latency_periods=float("nan")), "max_latency_periods nan"),
-    (lambda: LoopConfig(end_commands=0), "end_commands 0"),
-    (lambda: SourceConfig(synthetic_seed=-1), "synthetic_seed -1"),
-    (lambda: SessionConfig(intra_op_threads=-2), "intra_op_threads -2"),
-])
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda: SessionConfig(graph_optimization="turbo"), "graph_optimization"),
+        (lambda: SourceConfig(kind="radar"), "source kind"),
+        (lambda: SourceConfig(rate_hz=-1.0), "rate_hz"),
+        (lambda: EnvelopeConfig(max_rate_deg_per_s=-1.0), "max_rate_deg_per_s"),
+        (
+            lambda: EnvelopeConfig(stale_after_periods=1e300),
+            r"stale_after_periods 1e\+300: allowed",
+        ),
+        (lambda: EnvelopeConfig(stale_after_periods=float("inf")), "stale_after_periods inf"),
+        (lambda: EnvelopeConfig(stale_after_periods=1.0), r"\(1, 2\] frame periods"),
+        (lambda: LoopConfig(max_latency_periods=float("nan")), "max_latency_periods nan"),
+        (lambda: LoopConfig(end_commands=0), "end_commands 0"),
+        (lambda: SourceConfig(synthetic_seed=-1), "synthetic_seed -1"),
+        (lambda: SessionConfig(intra_op_threads=-2), "intra_op_threads -2"),
+    ],
+)
 def test_bad_values_raise_config_error_naming_the_field(make, field):
     with pytest.raises(ConfigError, match=field):
         make()

@@ -23,7 +23,9 @@ def _exception_classes() -> dict[str, tuple[str, list[str]]]:
         for path in sorted((ROOT / package).rglob("*.py")):
             for node in ast.walk(ast.parse(path.read_text(), str(path))):
                 if isinstance(node, ast.ClassDef):
-                    bases = [b.id if isinstance(b, ast.Name) else ast.unparse(b) for b in node.bases]
+                    bases = [
+                        b.id if isinstance(b, ast.Name) else ast.unparse(b) for b in node.bases
+                    ]
                     out[node.name] = (str(path.relative_to(ROOT)), bases)
     return out
 
@@ -38,10 +40,14 @@ def test_every_error_class_derives_from_the_one_base():
             if name not in errors and errors & set(bases):
                 errors.add(name)
                 changed = True
-    builtin = {n for n, v in vars(__import__("builtins")).items()
-               if isinstance(v, type) and issubclass(v, BaseException)}
-    exceptions = {name for name, (_, bases) in classes.items()
-                  if name in errors or builtin & set(bases)}
+    builtin = {
+        n
+        for n, v in vars(__import__("builtins")).items()
+        if isinstance(v, type) and issubclass(v, BaseException)
+    }
+    exceptions = {
+        name for name, (_, bases) in classes.items() if name in errors or builtin & set(bases)
+    }
     assert {"ContractError", "ExportFailed", "HilError", "TrainError"} <= errors  # seen at all
     outside = {name: classes[name][0] for name in exceptions - errors - NOT_USER_ERRORS}
     assert not outside, f"error classes outside StlstmError: {outside}"

@@ -55,18 +55,27 @@ def test_out_is_written_in_place():
 
 
 def test_the_geometry_is_the_contracts():
-    contract = tiny_contract(input_height_px=24, input_width_px=32, crop_top_frac=0.3,
-                             crop_bottom_frac=0.1, resize_interp="linear", color_order="BGR")
+    contract = tiny_contract(
+        input_height_px=24,
+        input_width_px=32,
+        crop_top_frac=0.3,
+        crop_bottom_frac=0.1,
+        resize_interp="linear",
+        color_order="BGR",
+    )
     assert FrameGeometry.from_contract(contract) == FrameGeometry(24, 32, 0.3, 0.1, "linear", "BGR")
 
 
-@pytest.mark.parametrize("frame,expected", [
-    (np.zeros((8, 8, 3), np.float32), "expected a uint8 array, found float32"),
-    ([[0, 0, 0]], "expected a uint8 array, found list"),
-    (np.zeros((8, 8), np.uint8), r"expected shape \(H, W, 3\), found \(8, 8\)"),
-    (np.zeros((8, 8, 4), np.uint8), r"expected shape \(H, W, 3\), found \(8, 8, 4\)"),
-    (np.zeros((1, 8, 3), np.uint8), r"found \(1, 8, 3\)"),
-])
+@pytest.mark.parametrize(
+    "frame,expected",
+    [
+        (np.zeros((8, 8, 3), np.float32), "expected a uint8 array, found float32"),
+        ([[0, 0, 0]], "expected a uint8 array, found list"),
+        (np.zeros((8, 8), np.uint8), r"expected shape \(H, W, 3\), found \(8, 8\)"),
+        (np.zeros((8, 8, 4), np.uint8), r"expected shape \(H, W, 3\), found \(8, 8, 4\)"),
+        (np.zeros((1, 8, 3), np.uint8), r"found \(1, 8, 3\)"),
+    ],
+)
 def test_a_bad_frame_is_a_frame_error(frame, expected):
     with pytest.raises(FrameError, match=expected):
         preprocess_frame(frame, FrameGeometry(height_px=4, width_px=4))

@@ -10,8 +10,17 @@ from stlstm.runtime.data.base import DataError, Drive
 
 
 def _drive(n: int, rate_hz: float) -> Drive:
-    return Drive("d", np.arange(n, dtype=np.int64), np.zeros(n, np.float32), 4, 4, rate_hz,
-                 lambda i: np.zeros((4, 4, 3), np.uint8), STEERING_WHEEL, source="d.csv rows 1-2")
+    return Drive(
+        "d",
+        np.arange(n, dtype=np.int64),
+        np.zeros(n, np.float32),
+        4,
+        4,
+        rate_hz,
+        lambda i: np.zeros((4, 4, 3), np.uint8),
+        STEERING_WHEEL,
+        source="d.csv rows 1-2",
+    )
 
 
 @pytest.mark.parametrize("rate_hz", [0.02, 0.0, 2e4])

@@ -105,7 +105,7 @@ def test_missing_log_file(tmp_path: Path) -> None:
 
 
 def test_not_a_dataset(tmp_path: Path) -> None:
-    with pytest.raises(DataError, match="not a comma.ai dataset"):
+    with pytest.raises(DataError, match=r"not a comma.ai dataset"):
         load_comma(tmp_path)
 
 
@@ -178,6 +178,9 @@ def test_timestamps_in_milliseconds_are_refused_at_load(tmp_path: Path) -> None:
     root = write_comma_fixture(tmp_path)
     with h5py.File(root / "log" / "tiny.h5", "r+") as f:
         f["times"][...] = f["times"][...] * 1000.0
-    with pytest.raises(DataError, match=r"tiny\.h5 .*frame rate 0\.02 Hz from its timestamps, "
-                                        r"allowed a number in \[0\.1, 200\] Hz"):
+    with pytest.raises(
+        DataError,
+        match=r"tiny\.h5 .*frame rate 0\.02 Hz from its timestamps, "
+        r"allowed a number in \[0\.1, 200\] Hz",
+    ):
         load_comma(root)

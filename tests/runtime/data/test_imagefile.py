@@ -39,12 +39,12 @@ def test_a_cut_png_and_garbage_are_refused(tmp_path):
     path = tmp_path / "cut.png"
     cv2.imwrite(str(path), textured())
     path.write_bytes(path.read_bytes()[:-20])
-    with pytest.raises(DataError, match="cut.png: PNG cut short"):
+    with pytest.raises(DataError, match=r"cut.png: PNG cut short"):
         read_image_rgb(path)
     (tmp_path / "junk.jpg").write_bytes(b"not an image")
-    with pytest.raises(DataError, match="junk.jpg: cannot decode"):
+    with pytest.raises(DataError, match=r"junk.jpg: cannot decode"):
         read_image_rgb(tmp_path / "junk.jpg")
-    with pytest.raises(DataError, match="none.jpg: cannot read image"):
+    with pytest.raises(DataError, match=r"none.jpg: cannot read image"):
         read_image_rgb(tmp_path / "none.jpg")
     assert incomplete_reason(b"\xff\xd8\xff\xe0 no scan") is not None
 

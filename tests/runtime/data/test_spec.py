@@ -49,8 +49,9 @@ def test_bad_spec_names_spec_and_forms(text: str, why: str) -> None:
 def test_load_synthetic() -> None:
     drives = load_drives("synthetic:1600:3")
     assert [len(d) for d in drives] == [1500, 100]
-    assert load_drives(DataSpec("synthetic", n_frames=1600, seed=3))[1].steering_deg[5] == (
-        drives[1].steering_deg[5]
+    assert (
+        load_drives(DataSpec("synthetic", n_frames=1600, seed=3))[1].steering_deg[5]
+        == (drives[1].steering_deg[5])
     )
 
 
@@ -66,5 +67,5 @@ def test_load_comma(tmp_path: Path) -> None:
 
 
 def test_load_missing_path(tmp_path: Path) -> None:
-    with pytest.raises(DataError, match="driving_log.csv"):
+    with pytest.raises(DataError, match=r"driving_log.csv"):
         load_drives(f"udacity:{tmp_path / 'nope'}")

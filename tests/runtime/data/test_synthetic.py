@@ -63,8 +63,9 @@ def test_labels_finite_nonconstant_bounded(drive: SyntheticDrive) -> None:
 
 def test_label_is_the_steering_wheel_angle(drive: SyntheticDrive) -> None:
     """The stated ratio ties the label to the road-wheel angle the bicycle model steers with."""
-    np.testing.assert_allclose(drive.steering_deg, STEERING_RATIO * drive.road_wheel_deg,
-                               rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(
+        drive.steering_deg, STEERING_RATIO * drive.road_wheel_deg, rtol=1e-6, atol=1e-4
+    )
     assert np.abs(drive.road_wheel_deg).max() <= MAX_ROAD_WHEEL_DEG + 1e-6
     assert drive.as_drive().steering_quantity == STEERING_WHEEL
 

@@ -92,7 +92,7 @@ def test_a_frame_listed_twice_is_named(tmp_path: Path) -> None:
     # it used to start a new drive at the repeated row, exit 0 (the README says one line)
     csv_path = write_udacity_fixture(tmp_path, n_frames=6)
     lines = csv_path.read_text().splitlines()
-    csv_path.write_text("\n".join(lines[:4] + [lines[2]] + lines[4:]) + "\n")
+    csv_path.write_text("\n".join([*lines[:4], lines[2], *lines[4:]]) + "\n")
     with pytest.raises(DataError, match=r"driving_log\.csv: row 5: timestamp \d+ already at row 3"):
         load_udacity(csv_path)
 
@@ -120,7 +120,7 @@ def test_frames_read_lazily(tmp_path: Path) -> None:
 
 # --- bad input: one clear DataError naming the file and row -------------------------------
 def test_missing_csv(tmp_path: Path) -> None:
-    with pytest.raises(DataError, match="driving_log.csv"):
+    with pytest.raises(DataError, match=r"driving_log.csv"):
         load_udacity(tmp_path)
 
 

@@ -25,8 +25,9 @@ FORMATS = ("challenge", "interpolated")
 
 
 def _label_file(root: Path) -> Path:
-    return next(p for p in (root / "CH2_final_evaluation.csv", root / "interpolated.csv")
-                if p.is_file())
+    return next(
+        p for p in (root / "CH2_final_evaluation.csv", root / "interpolated.csv") if p.is_file()
+    )
 
 
 def _set_field(csv_path: Path, line: int, column: str, value: str) -> None:
@@ -117,14 +118,22 @@ def test_time_going_backwards_starts_a_new_drive(tmp_path: Path) -> None:
     assert [len(d) for d in load_udacity_ch2(root)] == [4, 4]
 
 
-@pytest.mark.parametrize(("fmt", "column", "value", "message"), [
-    ("challenge", "steering_angle", "abc", r"field steering_angle: expected a number, found 'abc'"),
-    ("challenge", "steering_angle", "nan", r"field steering_angle: expected a finite number"),
-    ("challenge", "steering_angle", "30.0", r"field steering_angle: expected a steering-wheel"),
-    ("challenge", "frame_id", "12x", r"field frame_id: expected an integer"),
-    ("interpolated", "angle", "", r"field angle: expected a number"),
-    ("interpolated", "timestamp", "-5", r"field timestamp: expected a positive"),
-])
+@pytest.mark.parametrize(
+    ("fmt", "column", "value", "message"),
+    [
+        (
+            "challenge",
+            "steering_angle",
+            "abc",
+            r"field steering_angle: expected a number, found 'abc'",
+        ),
+        ("challenge", "steering_angle", "nan", r"field steering_angle: expected a finite number"),
+        ("challenge", "steering_angle", "30.0", r"field steering_angle: expected a steering-wheel"),
+        ("challenge", "frame_id", "12x", r"field frame_id: expected an integer"),
+        ("interpolated", "angle", "", r"field angle: expected a number"),
+        ("interpolated", "timestamp", "-5", r"field timestamp: expected a positive"),
+    ],
+)
 def test_bad_rows_are_named_by_file_and_row(tmp_path: Path, fmt, column, value, message) -> None:
     root = write_ch2_fixture(tmp_path, 6, fmt)
     csv_path = _label_file(root)
@@ -162,8 +171,11 @@ def test_wrong_column_count_and_header(tmp_path: Path) -> None:
     lines = csv_path.read_text().splitlines()
     lines[2] += ",extra"
     csv_path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(DataError, match=r"row 3: expected 3 columns \(frame_id,steering_angle,"
-                                        r"public\), found 4"):
+    with pytest.raises(
+        DataError,
+        match=r"row 3: expected 3 columns \(frame_id,steering_angle,"
+        r"public\), found 4",
+    ):
         load_udacity_ch2(root)
     csv_path.write_text("time,steer\n1,0.1\n")
     with pytest.raises(DataError, match=r"row 1: expected the header frame_id,steering_angle"):
@@ -187,13 +199,13 @@ def test_label_file_resolution(tmp_path: Path) -> None:
     assert len(load_udacity_ch2(root)[0]) == 5
     write_ch2_fixture(tmp_path, 5, "interpolated")
     (root / "labels.csv").rename(root / "CH2_final_evaluation.csv")
-    with pytest.raises(DataError, match="both interpolated.csv and CH2_final_evaluation.csv"):
+    with pytest.raises(DataError, match=r"both interpolated.csv and CH2_final_evaluation.csv"):
         load_udacity_ch2(root)
     with pytest.raises(DataError, match="no such folder"):
         load_udacity_ch2(tmp_path / "nowhere")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(DataError, match="expected one label file .*found none"):
+    with pytest.raises(DataError, match=r"expected one label file .*found none"):
         load_udacity_ch2(empty)
 
 

@@ -50,9 +50,17 @@ def bus_frames(n: int) -> list[RxFrame]:
 
 
 def analysis(frames: list[RxFrame], silences: list[Silence] | None = None) -> Analysis:
-    a = Analysis(HilConfig(), tiny_contract(frame_rate_hz=RATE_HZ), DBC, Timeline(),
-                 Recording(Path("recording"), 0, RATE_HZ, None), frames, silences or [],
-                 LogContents(), log_complete=True)
+    a = Analysis(
+        HilConfig(),
+        tiny_contract(frame_rate_hz=RATE_HZ),
+        DBC,
+        Timeline(),
+        Recording(Path("recording"), 0, RATE_HZ, None),
+        frames,
+        silences or [],
+        LogContents(),
+        log_complete=True,
+    )
     a.decode_bus()
     return a
 
@@ -108,11 +116,22 @@ def steps_frames(steps: list[tuple[int, bool, State, Fault]]) -> list[RxFrame]:
     frames = []
     for i, (t_ns, active, state, faults) in enumerate(steps):
         counter = i % COUNTER_MODULO
-        frames.append(RxFrame(t_ns, DBC.command.frame_id,
-                              DBC.encode_command(Command(1.5, active, state, faults), counter),
-                              False))
-        frames.append(RxFrame(t_ns + 100_000, DBC.status.frame_id,
-                              DBC.encode_status(state, faults, 3.0, 0, counter), False))
+        frames.append(
+            RxFrame(
+                t_ns,
+                DBC.command.frame_id,
+                DBC.encode_command(Command(1.5, active, state, faults), counter),
+                False,
+            )
+        )
+        frames.append(
+            RxFrame(
+                t_ns + 100_000,
+                DBC.status.frame_id,
+                DBC.encode_status(state, faults, 3.0, 0, counter),
+                False,
+            )
+        )
     return frames
 
 
@@ -128,8 +147,13 @@ def test_the_source_stall_is_judged_from_the_frame_before_the_gap_not_an_earlier
     plan[13] = stale
     a = analysis(steps_frames([(t, *p) for t, p in zip(times, plan, strict=True)]))
     a.recording = Recording(Path("recording"), len(plan), RATE_HZ, stall_after_index=stall_at)
-    a.log.add(LogMessage(TOPIC_COMMAND, times[12] - 1_000_000, {
-        "kind": "frame", "frame_index": stall_at, "t_mono_ns": times[12] - 1_000_000}))
+    a.log.add(
+        LogMessage(
+            TOPIC_COMMAND,
+            times[12] - 1_000_000,
+            {"kind": "frame", "frame_index": stall_at, "t_mono_ns": times[12] - 1_000_000},
+        )
+    )
     result = check_stall(a)
     assert result.status == PASS, result.detail
     assert result.values["delay_s"] == pytest.approx(2 * PERIOD_NS / 1e9)

@@ -43,8 +43,9 @@ def test_a_frame_decoded_matches_the_dbc():
     assert body["timestamp"] == {"sec": 1_700_000_000, "nsec": 1}
     assert body["channel"] == "can7" and body["id"] == 0x2E4
     status = DBC.encode_status(State.FAULT, Fault.CAN_TX_ERROR, 12.5, 3, counter=2)
-    sdecoded = TOPICS.decoded(SentFrame(1, DBC.status.frame_id, status, "STEERING_STATUS"),
-                              0, "can7")
+    sdecoded = TOPICS.decoded(
+        SentFrame(1, DBC.status.frame_id, status, "STEERING_STATUS"), 0, "can7"
+    )
     assert sdecoded is not None
     sbody = sdecoded[1]
     assert sbody["STATE"] == 2 and sbody["STATE_name"] == "FAULT"
@@ -60,23 +61,31 @@ def test_a_run_logs_each_frame_at_its_own_send_time_and_channel(tmp_path):
     assert len(commands) >= 12 and all(c["can_sent"] and c["status_sent"] for c in commands)
     assert len(raw) == 2 * len(commands) and len(cmd) == len(status) == len(commands)
     assert {f["channel"] for f in raw} == {cmd[0]["channel"]} and cmd[0]["channel"].startswith(
-        "log")
-    stamps = [(m.value["timestamp"]["sec"] * 10**9 + m.value["timestamp"]["nsec"], m.log_time_ns)
-              for m in log.records if m.topic == "/can/tx"]
+        "log"
+    )
+    stamps = [
+        (m.value["timestamp"]["sec"] * 10**9 + m.value["timestamp"]["nsec"], m.log_time_ns)
+        for m in log.records
+        if m.topic == "/can/tx"
+    ]
     assert all(stamp == log_time for stamp, log_time in stamps)  # log time = send time
     sends = [s for s, _ in stamps]
     assert sends == sorted(sends) and len(set(sends)) == len(sends)  # a command and its status
     mono = [f["t_mono_ns"] for f in raw]
     assert [b - a for a, b in pairwise(sends)] == [b - a for a, b in pairwise(mono)]
-    for frame, decoded in zip([f for f in raw if f["id"] == 0x2E4], cmd):
+    for frame, decoded in zip([f for f in raw if f["id"] == 0x2E4], cmd, strict=False):
         signals = DBC.decode(frame["id"], bytes(frame["data"]))
         assert decoded["STEER_ANGLE_CMD"] == pytest.approx(signals["STEER_ANGLE_CMD"])
         assert decoded["COUNTER"] == signals["COUNTER"]
 
 
 def test_a_logged_frame_back_to_python_can():
-    body = {"timestamp": {"sec": 1_700_000_000, "nsec": 250_000_000}, "id": 0x2E5,
-            "data": [1, 2, 3, 4, 5, 6, 7, 8], "channel": "vcan0"}
+    body = {
+        "timestamp": {"sec": 1_700_000_000, "nsec": 250_000_000},
+        "id": 0x2E5,
+        "data": [1, 2, 3, 4, 5, 6, 7, 8],
+        "channel": "vcan0",
+    }
     msg = logged_frame_message(body, 0, "other")
     assert msg.timestamp == pytest.approx(1_700_000_000.25)
     assert msg.arbitration_id == 0x2E5 and bytes(msg.data) == bytes(range(1, 9))

@@ -35,7 +35,7 @@ def test_python_can_reads_back_every_frame_at_its_send_time(run_log, tmp_path):
     frames = list(can.LogReader(str(out)))
     commands = read_log(run_log).topic("/control/command")
     assert result.frames == len(frames) == len(logged) == 2 * len(commands) >= 30
-    for msg, rec in zip(frames, logged):
+    for msg, rec in zip(frames, logged, strict=False):
         assert msg.arbitration_id == rec["id"] and bytes(msg.data) == bytes(rec["data"])
         assert not msg.is_extended_id and msg.dlc == rec["dlc"]
         sent_s = rec["timestamp"]["sec"] + rec["timestamp"]["nsec"] / 1e9
@@ -63,8 +63,9 @@ def test_replay_writes_it_too(run_log, tmp_path, capsys):
     out = tmp_path / "replay.log"
     assert replay_main([str(run_log), "--candump", str(out)]) == 0
     assert "frames over" in capsys.readouterr().out
-    assert [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(out))] == \
-        [(f["id"], bytes(f["data"])) for f in read_log(run_log).topic("/can/tx")]
+    assert [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(out))] == [
+        (f["id"], bytes(f["data"])) for f in read_log(run_log).topic("/can/tx")
+    ]
     assert replay_main([str(tmp_path / "none.mcap"), "--candump", str(tmp_path / "x.log")]) == 1
     assert not (tmp_path / "x.log").exists()
 
@@ -77,8 +78,11 @@ def test_python_can_player_puts_the_drive_on_a_bus(run_log, tmp_path, monkeypatc
     channel = unique_channel("player")
     rx = can.Bus(interface="virtual", channel=channel)
     try:
-        monkeypatch.setattr(sys, "argv", ["can.player", "-i", "virtual", "-c", channel,
-                                          "--ignore-timestamps", str(out)])
+        monkeypatch.setattr(
+            sys,
+            "argv",
+            ["can.player", "-i", "virtual", "-c", channel, "--ignore-timestamps", str(out)],
+        )
         can.player.main()
         received = []
         while (msg := rx.recv(timeout=0.2)) is not None:
@@ -86,19 +90,27 @@ def test_python_can_player_puts_the_drive_on_a_bus(run_log, tmp_path, monkeypatc
     finally:
         rx.shutdown()
     logged = read_log(run_log).topic("/can/tx")
-    assert [(m.arbitration_id, bytes(m.data)) for m in received] == \
-        [(f["id"], bytes(f["data"])) for f in logged]
+    assert [(m.arbitration_id, bytes(m.data)) for m in received] == [
+        (f["id"], bytes(f["data"])) for f in logged
+    ]
 
 
-@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils not installed "
-                    "(apt-get install can-utils)")
+@pytest.mark.skipif(
+    shutil.which("log2asc") is None, reason="can-utils not installed (apt-get install can-utils)"
+)
 def test_can_utils_reads_it(run_log, tmp_path):
     out = tmp_path / "drive.log"
     export_candump(run_log, out)
     logged = read_log(run_log).topic("/can/tx")
     channel = logged[0]["channel"]
-    done = subprocess.run(["log2asc", "-I", str(out), channel], capture_output=True, text=True,
-                          timeout=60, check=False)
+    done = subprocess.run(
+        ["log2asc", "-I", str(out), channel],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr
-    assert sum(" 2e4 " in line.lower() or " 2e5 " in line.lower()
-               for line in done.stdout.splitlines()) == len(logged)
+    assert sum(
+        " 2e4 " in line.lower() or " 2e5 " in line.lower() for line in done.stdout.splitlines()
+    ) == len(logged)

@@ -49,8 +49,12 @@ def test_every_path_names_a_field_the_recorder_writes():
 def test_the_asked_panels_are_there():
     paths = set(layout_paths(foxglove_layout()))
     assert {"/camera/image", "/model/input"} <= paths  # camera image, model input
-    assert {"/model/output.steering_deg", "/control/command.angle_deg",  # output vs command
-            "/control/command.clamp_max_deg", "/control/command.clamp_min_deg"} <= paths
+    assert {
+        "/model/output.steering_deg",
+        "/control/command.angle_deg",  # output vs command
+        "/control/command.clamp_max_deg",
+        "/control/command.clamp_min_deg",
+    } <= paths
     assert "/control/command.state_name" in paths  # envelope state over time
     assert any(p.startswith("/can/STEERING_CMD.") for p in paths)  # decoded CAN
     assert any(p.startswith("/can/STEERING_STATUS.") for p in paths)

@@ -36,7 +36,8 @@ def test_publish_times(tmp_path):
         image = RawImage.FromString(m.data)
         assert m.publish_time == image.timestamp.ToNanoseconds() < m.log_time  # capture time
     frames = [body for _, body in commands if body["kind"] == "frame"]
-    stamps = sorted(RawImage.FromString(m.data).timestamp.ToNanoseconds()
-                    for m in by_topic["/model/input"])
+    stamps = sorted(
+        RawImage.FromString(m.data).timestamp.ToNanoseconds() for m in by_topic["/model/input"]
+    )
     captures = sorted(body["capture_ns"] + offset for body in frames)
     assert stamps == captures  # the images' times are the frames' capture times

@@ -100,8 +100,7 @@ def test_a_damaged_chunk_ends_the_copy_there(tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
         assert summary is not None
-        chunks = sorted(summary.chunk_indexes,
-                        key=lambda c: c.chunk_start_offset)
+        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     if len(chunks) < 2:
         pytest.skip("the run fit one chunk")
     data = bytearray(path.read_bytes())

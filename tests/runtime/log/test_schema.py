@@ -37,9 +37,16 @@ def test_each_schema_is_json_schema_that_lichtblick_parses(topic):
 
 def test_the_rules_refuse_what_lichtblick_refuses():
     """The check above can fail: a union, null, a typeless field, an empty object."""
-    bad = {"type": "object", "properties": {
-        "a": {"type": ["number", "null"]}, "b": {"type": "null"}, "c": {},
-        "d": {"type": "object"}, "e": {"type": "array", "items": {"type": ["string", "null"]}}}}
+    bad = {
+        "type": "object",
+        "properties": {
+            "a": {"type": ["number", "null"]},
+            "b": {"type": "null"},
+            "c": {},
+            "d": {"type": "object"},
+            "e": {"type": "array", "items": {"type": ["string", "null"]}},
+        },
+    }
     problems = lichtblick_schema_problems(bad)
     assert [p.split(":")[0] for p in problems] == ["a", "b", "c", "d", "e"]
 
@@ -72,8 +79,15 @@ def test_every_message_of_a_run_is_valid_against_its_own_schema(run_log):
 def test_a_message_that_breaks_its_schema_is_caught():
     _, schema = ALL_SCHEMAS["/can/STEERING_CMD"]
     validator = jsonschema.Draft202012Validator(schema)
-    good = {"timestamp": {"sec": 1, "nsec": 2}, "channel": "vcan0", "id": 740,
-            "STEER_ANGLE_CMD": 1.5, "STEER_ACTIVE": 1, "COUNTER": 3, "CHECKSUM": 17}
+    good = {
+        "timestamp": {"sec": 1, "nsec": 2},
+        "channel": "vcan0",
+        "id": 740,
+        "STEER_ANGLE_CMD": 1.5,
+        "STEER_ACTIVE": 1,
+        "COUNTER": 3,
+        "CHECKSUM": 17,
+    }
     assert list(validator.iter_errors(good)) == []
     assert list(validator.iter_errors({**good, "STEER_ANGLE_CMD": None}))  # no null
     assert list(validator.iter_errors({**good, "extra": 1}))  # undeclared field

@@ -18,16 +18,24 @@ from tests.log_fixtures import killed_run_log, write_run_log
 
 ROOT = Path(__file__).resolve().parents[3]
 CHECK = ROOT / "tools" / "viewer_check" / "check.mjs"
-INSTALLED = (ROOT / "tools" / "viewer_check" / "node_modules" / "@foxglove" / "studio-base").is_dir()
+INSTALLED = (
+    ROOT / "tools" / "viewer_check" / "node_modules" / "@foxglove" / "studio-base"
+).is_dir()
 
 pytestmark = pytest.mark.skipif(
     shutil.which("node") is None or not INSTALLED,
-    reason="node or tools/viewer_check's npm packages missing (bash tools/viewer_check.sh)")
+    reason="node or tools/viewer_check's npm packages missing (bash tools/viewer_check.sh)",
+)
 
 
 def viewer_check(*paths: Path) -> list[dict]:
-    done = subprocess.run(["node", str(CHECK), *map(str, paths)], capture_output=True,
-                          text=True, timeout=300, check=False)
+    done = subprocess.run(
+        ["node", str(CHECK), *map(str, paths)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     results = [json.loads(line) for line in done.stdout.splitlines() if line.strip()]
     assert len(results) == len(paths), done.stderr
     assert done.returncode == (0 if all(r["ok"] for r in results) else 1), done.stderr
@@ -43,8 +51,9 @@ def test_a_run_log_and_a_recovered_killed_one_open_with_every_schema_parsed(tmp_
     for result in (ok_run, ok_recovered):
         assert result["ok"], result["problems"]
         assert {"/control/command", "/can/STEERING_CMD", "/camera/image"} <= set(result["topics"])
-        assert all(v.startswith(("parsed by Foxglove", "protobuf")) for v in
-                   result["schemas"].values())
+        assert all(
+            v.startswith(("parsed by Foxglove", "protobuf")) for v in result["schemas"].values()
+        )
         assert len(result["schemas"]) == 10
     # what a user got before recovering: the indexed reader refuses the killed file
     assert not killed_result["ok"] and "cannot read" in killed_result["problems"][0]

@@ -38,16 +38,35 @@ def record(seq: int, raw: float = 1.5) -> StepRecord:
     rng = np.random.default_rng(seq)
     frame = Frame(seq, seq * 50_000_000, rng.integers(0, 256, (40, 80, 3), dtype=np.uint8), 1)
     model_input = rng.integers(0, 256, (16, 32, 3), dtype=np.uint8)
-    percept = Percept(seq, frame, model_input, raw, math.isfinite(raw), Fault.NONE,
-                      events=[("warning", "something happened")])
+    percept = Percept(
+        seq,
+        frame,
+        model_input,
+        raw,
+        math.isfinite(raw),
+        Fault.NONE,
+        events=[("warning", "something happened")],
+    )
     cmd = Command(1.25, True, State.ACTIVE, Fault.NONE)
     sent = TxResult(SentFrame(123, 0x2E4, b"\x01\x02\x03\x04", "STEERING_CMD"))
     return StepRecord(
-        seq=seq, tick=Tick(TICK_FRAME, 1000 + seq, raw, 1, Fault.NONE), percept=percept,
-        decision=Decision(cmd, raw, Fault.NONE), command_tx=sent,
-        status_tx=TxResult(None, "bus down"), before={"state": 1}, color_order="RGB",
-        runner="unrolled", frames=seq + 1, dropped_total=0, can_errors=0, can_reopens=0,
-        log_dropped=0, latency_ns=2_000_000, events=list(percept.events))
+        seq=seq,
+        tick=Tick(TICK_FRAME, 1000 + seq, raw, 1, Fault.NONE),
+        percept=percept,
+        decision=Decision(cmd, raw, Fault.NONE),
+        command_tx=sent,
+        status_tx=TxResult(None, "bus down"),
+        before={"state": 1},
+        color_order="RGB",
+        runner="unrolled",
+        frames=seq + 1,
+        dropped_total=0,
+        can_errors=0,
+        can_reopens=0,
+        log_dropped=0,
+        latency_ns=2_000_000,
+        events=list(percept.events),
+    )
 
 
 def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
@@ -59,12 +78,29 @@ def test_every_topic_with_its_schema_and_the_metadata(tmp_path):
             log.log_timing(i, StepTimings(i, latency_ns=2_000_000))
     contents = read_log(path)
     assert contents.metadata["stlstm.model"]["sha256"] == "ab" * 32
-    counts = {t: len(contents.topic(t)) for t in (TOPIC_IMAGE, TOPIC_MODEL_INPUT,
-              TOPIC_MODEL_OUTPUT, TOPIC_COMMAND, TOPIC_CAN_TX, TOPIC_TIMING, TOPIC_STATUS,
-              TOPIC_LOG)}
-    assert counts == {TOPIC_IMAGE: 3, TOPIC_MODEL_INPUT: 3, TOPIC_MODEL_OUTPUT: 3,
-                      TOPIC_COMMAND: 3, TOPIC_CAN_TX: 3, TOPIC_TIMING: 3, TOPIC_STATUS: 3,
-                      TOPIC_LOG: 3}
+    counts = {
+        t: len(contents.topic(t))
+        for t in (
+            TOPIC_IMAGE,
+            TOPIC_MODEL_INPUT,
+            TOPIC_MODEL_OUTPUT,
+            TOPIC_COMMAND,
+            TOPIC_CAN_TX,
+            TOPIC_TIMING,
+            TOPIC_STATUS,
+            TOPIC_LOG,
+        )
+    }
+    assert counts == {
+        TOPIC_IMAGE: 3,
+        TOPIC_MODEL_INPUT: 3,
+        TOPIC_MODEL_OUTPUT: 3,
+        TOPIC_COMMAND: 3,
+        TOPIC_CAN_TX: 3,
+        TOPIC_TIMING: 3,
+        TOPIC_STATUS: 3,
+        TOPIC_LOG: 3,
+    }
     img = contents.topic(TOPIC_IMAGE)[1]
     assert img.format == "jpeg" and img.data[:2] == b"\xff\xd8"
     raw = contents.topic(TOPIC_MODEL_INPUT)[2]
@@ -106,16 +142,15 @@ def test_a_flush_period_closes_a_chunk_so_a_killed_process_keeps_it(tmp_path):
     assert not complete.truncated and len(complete.topic(TOPIC_COMMAND)) == 4
 
 
-
-
-
-
 def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
     path, go = tmp_path / "stall.mcap", threading.Event()
     go.set()
     # chunks of 1 KiB: every step is a write, so a stalled disk holds the writer at once
-    log = McapLogger(path, LogConfig(path=str(path), queue_records=5, chunk_size_bytes=1024),
-                     opener=lambda p: GatedFile.open(p, gate=go))
+    log = McapLogger(
+        path,
+        LogConfig(path=str(path), queue_records=5, chunk_size_bytes=1024),
+        opener=lambda p: GatedFile.open(p, gate=go),
+    )
     with log:
         go.clear()  # the disk stalls once the file is started
         start = time.monotonic()
@@ -132,8 +167,9 @@ def test_a_stalled_disk_never_blocks_log_step_it_drops_and_counts(tmp_path):
 def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
     path, told = tmp_path / "full.mcap", list[str]()
     cfg = LogConfig(path=str(path), flush_period_s=0.02, chunk_size_bytes=4096)
-    log = McapLogger(path, cfg, opener=lambda p: GatedFile.open(p, space=60_000),
-                     on_error=told.append)
+    log = McapLogger(
+        path, cfg, opener=lambda p: GatedFile.open(p, space=60_000), on_error=told.append
+    )
     with log:
         for i in range(40):
             log.log_step(record(i))
@@ -194,8 +230,9 @@ def test_rotation_writes_numbered_files_that_each_stand_alone(tmp_path):
         for i in range(80):
             rec = record(i)
             assert rec.percept is not None
-            rec.percept.frame.image_rgb = np.random.default_rng(i).integers(0, 256, (160, 320, 3),
-                                                                     dtype=np.uint8)
+            rec.percept.frame.image_rgb = np.random.default_rng(i).integers(
+                0, 256, (160, 320, 3), dtype=np.uint8
+            )
             log.log_step(rec)
     names = [Path(f).name for f in log.stats.files]
     assert len(names) >= 3
@@ -226,8 +263,11 @@ def test_file_names_are_unique_and_an_existing_log_is_never_overwritten(tmp_path
 @pytest.mark.parametrize("where", ["a folder", "under a file", "a device"])
 def test_a_path_that_cannot_be_a_log_is_one_clear_error(tmp_path, where):
     (tmp_path / "file").write_text("x")
-    path = {"a folder": tmp_path, "under a file": tmp_path / "file" / "run.mcap",
-            "a device": Path("/dev/null")}[where]
+    path = {
+        "a folder": tmp_path,
+        "under a file": tmp_path / "file" / "run.mcap",
+        "a device": Path("/dev/null"),
+    }[where]
     with pytest.raises(LogSetupError) as info:
         McapLogger(path, LogConfig(path=str(path))).__enter__()
     text = str(info.value)
@@ -237,7 +277,7 @@ def test_a_path_that_cannot_be_a_log_is_one_clear_error(tmp_path, where):
 def test_reading_a_damaged_file_is_a_clear_error(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"this is not an MCAP file")
-    with pytest.raises(LogReadError, match="bad.mcap: not a readable MCAP file"):
+    with pytest.raises(LogReadError, match=r"bad.mcap: not a readable MCAP file"):
         read_log(bad)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 10)
@@ -246,8 +286,9 @@ def test_reading_a_damaged_file_is_a_clear_error(tmp_path):
         read_log(tmp_path / "none.mcap")
 
 
-@pytest.mark.parametrize("size, why", [(0, r"empty file \(0 bytes\)"),
-                                       (5, "5 bytes, cut inside the MCAP magic")])
+@pytest.mark.parametrize(
+    "size, why", [(0, r"empty file \(0 bytes\)"), (5, "5 bytes, cut inside the MCAP magic")]
+)
 def test_a_file_with_no_log_in_it_is_refused_not_read_as_an_empty_log(tmp_path, size, why):
     # mcap's reader takes both for a log cut short: recover and candump said "0 messages"
     path = tmp_path / "nothing.mcap"

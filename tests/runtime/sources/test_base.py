@@ -27,8 +27,14 @@ class _Counter(FrameSource):
         return frame
 
 
+def _read(source: FrameSource) -> Frame:
+    frame = source.read(1.0)
+    assert frame is not None
+    return frame
+
+
 def _read_all(source: FrameSource) -> list[Frame]:
-    out = []
+    out: list[Frame] = []
     while True:
         try:
             frame = source.read(1.0)
@@ -56,17 +62,17 @@ def test_rate_zero_is_unpaced_and_not_realtime():
 
 def test_a_stalled_source_resumes_at_its_rate_instead_of_bursting():
     source = _Counter(3, rate_hz=100.0)
-    assert source.read(1.0).index == 0
+    assert _read(source).index == 0
     time.sleep(MAX_LAG_NS / 1e9 + 0.05)  # fell behind by more than the allowed lag
     t1 = time.monotonic_ns()
-    assert source.read(1.0).index == 1  # due at once: pacing restarted here
-    assert source.read(1.0).index == 2
+    assert _read(source).index == 1  # due at once: pacing restarted here
+    assert _read(source).index == 2
     assert time.monotonic_ns() - t1 >= 9_000_000  # one period after the restart, not a burst
 
 
 def test_a_frame_of_another_size_or_type_is_refused_naming_it():
     source = _Counter(2, rate_hz=0)
-    source.read(1.0)
+    _read(source)
     with pytest.raises(SourceError, match=r"frame 1: frame is 5x4 \(W x H\), expected 6x4"):
         source._checked(np.zeros((4, 5, 3), np.uint8), "frame 1")
     with pytest.raises(SourceError, match="expected an \\(H, W, 3\\) uint8 RGB frame"):

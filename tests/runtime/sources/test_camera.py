@@ -62,8 +62,11 @@ def yuyv_bytes(rgb: np.ndarray) -> bytes:
 
 def smooth_image(h: int = 24, w: int = 32) -> np.ndarray:
     yy, xx = np.mgrid[0:h, 0:w]
-    return np.stack([40 + 6 * xx, 60 + 5 * yy, 200 - 3 * xx - 2 * yy], -1).clip(0, 255) \
+    return (
+        np.stack([40 + 6 * xx, 60 + 5 * yy, 200 - 3 * xx - 2 * yy], -1)
+        .clip(0, 255)
         .astype(np.uint8)
+    )
 
 
 @dataclass
@@ -95,8 +98,10 @@ class FakeDevice:
         return v4l2.DeviceCaps("fakedrv", self.card, "usb-0000:00:14.0-1", "6.1.0", self.caps)
 
     def formats(self):
-        return [v4l2.FormatDesc(o.fourcc, f"{o.fourcc} desc", o.fourcc in ("MJPG", "JPEG"), False)
-                for o in self.offers]
+        return [
+            v4l2.FormatDesc(o.fourcc, f"{o.fourcc} desc", o.fourcc in ("MJPG", "JPEG"), False)
+            for o in self.offers
+        ]
 
     def _offer(self, fmt):
         return next(o for o in self.offers if o.fourcc == fmt)
@@ -148,8 +153,10 @@ class FakeDevice:
         self.closed = True
 
 
-WEBCAM = [Offer("YUYV", [(160, 120), (320, 240), (640, 480)], [30, 15, 5]),
-          Offer("MJPG", [(320, 240), (1280, 720)], [30])]
+WEBCAM = [
+    Offer("YUYV", [(160, 120), (320, 240), (640, 480)], [30, 15, 5]),
+    Offer("MJPG", [(320, 240), (1280, 720)], [30]),
+]
 
 
 def opener(*devices_or_errors):
@@ -162,6 +169,7 @@ def opener(*devices_or_errors):
             raise item
         item.path = path
         return item
+
     return open_device
 
 
@@ -169,9 +177,10 @@ REQUEST = CameraRequest(200, 66, 20.0)
 
 
 def camera(device, request=REQUEST, **config) -> CameraSource:
-    return CameraSource(CameraConfig(device="/dev/video3", request=request, **config),
-                        open_device=opener(device) if isinstance(device, FakeDevice)
-                        else device)
+    return CameraSource(
+        CameraConfig(device="/dev/video3", request=request, **config),
+        open_device=opener(device) if isinstance(device, FakeDevice) else device,
+    )
 
 
 def read_frames(source, n, timeout_s=5.0):
@@ -226,15 +235,21 @@ def test_what_the_driver_sets_is_what_counts():
 def test_a_forced_format_is_used_or_named_as_missing():
     dev = FakeDevice("", WEBCAM)
     assert negotiate(dev, CameraRequest(200, 66, 20.0, "MJPG")).fourcc == "MJPG"
-    with pytest.raises(SourceError, match=r"does not offer pixel format NV12 \(it offers: "
-                                          r"YUYV, MJPG\)"):
+    with pytest.raises(
+        SourceError,
+        match=r"does not offer pixel format NV12 \(it offers: "
+        r"YUYV, MJPG\)",
+    ):
         negotiate(dev, CameraRequest(200, 66, 20.0, "NV12"))
 
 
 def test_a_camera_without_a_convertible_format_is_a_clear_error():
     dev = FakeDevice("", [Offer("Y10B", [(320, 240)], [30]), Offer("H264", [(320, 240)], [30])])
-    with pytest.raises(SourceError, match=r"none of its pixel formats \(Y10B, H264\) can be "
-                                          r"converted \(stlstm converts: RGB3, "):
+    with pytest.raises(
+        SourceError,
+        match=r"none of its pixel formats \(Y10B, H264\) can be "
+        r"converted \(stlstm converts: RGB3, ",
+    ):
         negotiate(dev, CameraRequest(320, 240, 20.0))
 
 
@@ -272,9 +287,18 @@ def test_packed_rgb_formats_are_exact_in_every_byte_order():
     rgb = smooth_image()
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     a = np.full_like(r, 7)
-    memory = {"RGB3": (r, g, b), "BGR3": (b, g, r), "AR24": (b, g, r, a), "XR24": (b, g, r, a),
-              "AB24": (r, g, b, a), "XB24": (r, g, b, a), "BA24": (a, r, g, b),
-              "BX24": (a, r, g, b), "RA24": (a, b, g, r), "RX24": (a, b, g, r)}
+    memory = {
+        "RGB3": (r, g, b),
+        "BGR3": (b, g, r),
+        "AR24": (b, g, r, a),
+        "XR24": (b, g, r, a),
+        "AB24": (r, g, b, a),
+        "XB24": (r, g, b, a),
+        "BA24": (a, r, g, b),
+        "BX24": (a, r, g, b),
+        "RA24": (a, b, g, r),
+        "RX24": (a, b, g, r),
+    }
     for fourcc, channels in memory.items():
         got = convert_frame(np.stack(channels, -1).tobytes(), fmt_of(fourcc, 32, 24))
         assert np.array_equal(got, rgb), fourcc
@@ -306,8 +330,9 @@ def test_bayer_grey_rgb565_and_jpeg():
     rgb565 = ((r.astype(np.uint16) >> 3) << 11) | ((g.astype(np.uint16) >> 2) << 5) | (b >> 3)
     got = convert_frame(rgb565.astype("<u2").tobytes(), fmt_of("RGBP", 32, 24))
     assert np.abs(got.astype(int) - rgb).max() <= 8
-    _, jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                            [cv2.IMWRITE_JPEG_QUALITY, 95])
+    _, jpeg = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95]
+    )
     got = convert_frame(jpeg.tobytes(), fmt_of("MJPG", 32, 24))
     assert np.abs(got.astype(int) - rgb).mean() < 4.0
 
@@ -342,8 +367,10 @@ def test_a_driver_timestamp_that_is_not_monotonic_falls_back_to_dequeue_time():
         frames = read_frames(cam, 2)
         events = cam.take_events()
     assert len(frames) == 2
-    assert "dequeue time (the driver's timestamps are not CLOCK_MONOTONIC)" in \
-        cam.negotiated.timestamps
+    assert (
+        "dequeue time (the driver's timestamps are not CLOCK_MONOTONIC)"
+        in cam.negotiated.timestamps
+    )
     assert any("frame times are the dequeue time" in text for _, text in events)
 
 
@@ -352,9 +379,15 @@ def test_a_lost_camera_is_reopened_with_bounded_backoff_until_it_returns():
     first = FakeDevice("", WEBCAM, frames=[img, OSError(errno.ENODEV, "gone")])
     gone = OSError(errno.ENOENT, "No such file or directory")
     back = FakeDevice("", WEBCAM, frames=[img, img])
-    cam = CameraSource(CameraConfig(device="/dev/video3", request=CameraRequest(200, 66, 20.0),
-                                    reopen_backoff_initial_s=0.02, reopen_backoff_max_s=0.08),
-                       open_device=opener(first, gone, gone, gone, gone, back))
+    cam = CameraSource(
+        CameraConfig(
+            device="/dev/video3",
+            request=CameraRequest(200, 66, 20.0),
+            reopen_backoff_initial_s=0.02,
+            reopen_backoff_max_s=0.08,
+        ),
+        open_device=opener(first, gone, gone, gone, gone, back),
+    )
     with cam:
         frames = read_frames(cam, 3)
         texts = [text for _, text in cam.take_events()]
@@ -362,8 +395,9 @@ def test_a_lost_camera_is_reopened_with_bounded_backoff_until_it_returns():
     assert "camera /dev/video3: lost: gone (unplugged, or its driver was unloaded)" in texts[0]
     failed = [t for t in texts if "reopen" in t and "failed" in t]
     assert len(failed) == 4 and all("no such device /dev/video3" in t for t in failed)
-    waits = [float(t.rsplit("reopening in ", 1)[1].split(" s")[0]) for t in texts
-             if "reopening in" in t]
+    waits = [
+        float(t.rsplit("reopening in ", 1)[1].split(" s")[0]) for t in texts if "reopening in" in t
+    ]
     assert waits == [0.02, 0.04, 0.08, 0.08, 0.08]  # doubling, bounded
     assert any("reopened (attempt 5" in t for t in texts)
     assert "frames again" in texts[-1]
@@ -373,9 +407,15 @@ def test_a_stalled_camera_is_closed_and_reopened():
     img = smooth_image(240, 320)
     stalled = FakeDevice("", WEBCAM, frames=[img] + [None] * 1000)
     fresh = FakeDevice("", WEBCAM, frames=[img])
-    cam = CameraSource(CameraConfig(device="/dev/video3", request=CameraRequest(200, 66, 20.0),
-                                    stall_timeout_s=0.15, reopen_backoff_initial_s=0.01),
-                       open_device=opener(stalled, fresh))
+    cam = CameraSource(
+        CameraConfig(
+            device="/dev/video3",
+            request=CameraRequest(200, 66, 20.0),
+            stall_timeout_s=0.15,
+            reopen_backoff_initial_s=0.01,
+        ),
+        open_device=opener(stalled, fresh),
+    )
     with cam:
         frames = read_frames(cam, 2)
         texts = [text for _, text in cam.take_events()]
@@ -384,12 +424,17 @@ def test_a_stalled_camera_is_closed_and_reopened():
     assert any("reopened" in t for t in texts)
 
 
-@pytest.mark.parametrize(("error", "expected"), [
-    (OSError(errno.ENOENT, "x"),
-     r"camera /dev/video7: no such device /dev/video7 \(no /dev/video\* device at all"),
-    (OSError(errno.EACCES, "x"), r"permission denied on /dev/video7 \(join the 'video' group"),
-    (OSError(errno.EBUSY, "x"), r"/dev/video7: busy: another process is capturing from it"),
-])
+@pytest.mark.parametrize(
+    ("error", "expected"),
+    [
+        (
+            OSError(errno.ENOENT, "x"),
+            r"camera /dev/video7: no such device /dev/video7 \(no /dev/video\* device at all",
+        ),
+        (OSError(errno.EACCES, "x"), r"permission denied on /dev/video7 \(join the 'video' group"),
+        (OSError(errno.EBUSY, "x"), r"/dev/video7: busy: another process is capturing from it"),
+    ],
+)
 def test_start_up_errors_are_one_clear_line(error, expected, monkeypatch):
     monkeypatch.setattr(v4l2, "video_nodes", lambda dev_dir="/dev": [])
     with pytest.raises(SourceError, match=expected):
@@ -398,8 +443,11 @@ def test_start_up_errors_are_one_clear_line(error, expected, monkeypatch):
 
 def test_a_busy_camera_found_when_setting_the_format():
     dev = FakeDevice("", WEBCAM, fail_set_format=errno.EBUSY)
-    with pytest.raises(SourceError, match=r"/dev/video3: busy: another process is capturing "
-                                          r"from it \(fuser -v /dev/video3 names it\)"):
+    with pytest.raises(
+        SourceError,
+        match=r"/dev/video3: busy: another process is capturing "
+        r"from it \(fuser -v /dev/video3 names it\)",
+    ):
         camera(dev)
     assert dev.closed
 
@@ -411,8 +459,11 @@ def test_a_node_that_is_not_a_camera_is_named():
 
 
 def test_a_real_missing_device_node():
-    with pytest.raises(SourceError, match=r"camera /dev/video-none: no such device "
-                                          r"/dev/video-none"):
+    with pytest.raises(
+        SourceError,
+        match=r"camera /dev/video-none: no such device "
+        r"/dev/video-none",
+    ):
         CameraSource(CameraConfig(device="/dev/video-none"))
 
 
@@ -442,16 +493,16 @@ def test_listing_groups_nodes_and_marks_converted_formats(tmp_path):
     assert "permission denied" in text
     assert "* YUYV" in text and "160x120@30 320x240@30 640x480@30" in text
     assert "also offered, not converted: H264" in text and "* H264" not in text
-    assert text.endswith("1 capture device(s); * = a pixel format stlstm-run converts; "
-                         "sizes as WxH@fastest Hz")
+    assert text.endswith(
+        "1 capture device(s); * = a pixel format stlstm-run converts; sizes as WxH@fastest Hz"
+    )
 
 
 def test_list_cameras_with_none_says_so(monkeypatch, capsys):
     monkeypatch.setattr(cli, "list_cameras", list)
     assert cli.main(["--list-cameras"]) == 1
     assert "no V4L2 camera: there is no /dev/video* device" in capsys.readouterr().out
-    monkeypatch.setattr(cli, "list_cameras", lambda: [CameraListing("/dev/video0", None, [],
-                                                                    "x")])
+    monkeypatch.setattr(cli, "list_cameras", lambda: [CameraListing("/dev/video0", None, [], "x")])
     assert cli.main(["--list-cameras"]) == 0
 
 
@@ -463,22 +514,27 @@ def test_the_loop_logs_camera_events_and_capture_times(tmp_path):
     model = load_model(model_path, SessionConfig(), stream=False)
     img = smooth_image(240, 320)
     delay_ns = 40_000_000
-    dev = FakeDevice("", WEBCAM, frames=[img] * 4 + [OSError(errno.ENODEV, "gone")],
-                     capture_delay_ns=delay_ns)
+    dev = FakeDevice(
+        "", WEBCAM, frames=[img] * 4 + [OSError(errno.ENODEV, "gone")], capture_delay_ns=delay_ns
+    )
     # More frames after the reopen than the run needs: the camera is a realtime source, so the
     # loop's one-slot mailbox may drop a frame when the machine is loaded (the run must still
     # reach max_frames, and ends after duration_s whatever happens).
     back = FakeDevice("", WEBCAM, frames=[img] * 40, capture_delay_ns=delay_ns)
-    cam = CameraSource(CameraConfig(device="/dev/video3", request=CameraRequest(32, 16, 20.0),
-                                    reopen_backoff_initial_s=0.05),
-                       open_device=opener(dev, back))
+    cam = CameraSource(
+        CameraConfig(
+            device="/dev/video3", request=CameraRequest(32, 16, 20.0), reopen_backoff_initial_s=0.05
+        ),
+        open_device=opener(dev, back),
+    )
     channel = unique_channel("cam")
     mcap = tmp_path / "cam.mcap"
     rx = can.Bus(interface="virtual", channel=channel)
     try:
         epoch = 1_700_000_000 * 10**9  # a fixed "wall clock": epoch + monotonic
-        logger = McapLogger(mcap, LogConfig(path=str(mcap)),
-                            clock_ns=lambda: epoch + time.monotonic_ns())
+        logger = McapLogger(
+            mcap, LogConfig(path=str(mcap)), clock_ns=lambda: epoch + time.monotonic_ns()
+        )
         with virtual_sender(channel) as tx, logger as log, cam:
             # the reopen's gap gives inactive deadline commands (the loop's own clock)
             summary = run_loop(LoopConfig(max_frames=8, duration_s=20.0), cam, model, tx, log)

@@ -84,7 +84,9 @@ def test_drive_frame_of_the_wrong_size_names_the_frame():
     frames = level_frames([1, 2, 3], 16, 32)
     frames[2] = np.zeros((10, 32, 3), np.uint8)
     source = DriveSource([make_drive(frames, name="rec")], rate_hz=0)
-    with pytest.raises(SourceError, match=r"rec.rec: frame 2: frame is 32x10 \(W x H\), expected 32x16"):
+    with pytest.raises(
+        SourceError, match=r"rec.rec: frame 2: frame is 32x10 \(W x H\), expected 32x16"
+    ):
         read_all(source)
 
 
@@ -95,8 +97,9 @@ def test_video_source_reads_an_mjpg_avi(tmp_path):
     assert source.recorded_rate_hz == pytest.approx(25.0)
     got = read_all(source)
     assert len(got) == 4 and got[1].t_ns == 40_000_000
-    assert [abs(f.image_rgb.mean() - lvl) < 6 for f, lvl in zip(got, [30, 90, 150, 210])] == \
-        [True] * 4
+    assert [
+        abs(f.image_rgb.mean() - lvl) < 6 for f, lvl in zip(got, [30, 90, 150, 210], strict=False)
+    ] == [True] * 4
 
 
 def test_video_errors(tmp_path):
@@ -104,7 +107,7 @@ def test_video_errors(tmp_path):
         VideoSource(tmp_path / "none.avi")
     bad = tmp_path / "bad.avi"
     bad.write_bytes(b"not a video at all" * 10)
-    with pytest.raises(SourceError, match="bad.avi"):
+    with pytest.raises(SourceError, match=r"bad.avi"):
         read_all(VideoSource(bad, rate_hz=0))
 
 
@@ -116,11 +119,11 @@ def test_image_folder_in_name_order_and_its_errors(tmp_path):
     assert [int(f.image_rgb.mean()) for f in got] == [200, 50, 120]
     assert got[2].t_ns == 200_000_000
     (tmp_path / "f003.png").write_bytes(b"\x89PNG broken")
-    with pytest.raises(SourceError, match="f003.png: cannot decode"):
+    with pytest.raises(SourceError, match=r"f003.png: cannot decode"):
         read_all(ImageFolderSource(tmp_path, 10.0, rate_hz=0))
     (tmp_path / "f003.png").unlink()
     cv2.imwrite(str(tmp_path / "f004.png"), np.zeros((21, 40, 3), np.uint8))
-    with pytest.raises(SourceError, match="f004.png: frame is 40x21"):
+    with pytest.raises(SourceError, match=r"f004.png: frame is 40x21"):
         read_all(ImageFolderSource(tmp_path, 10.0, rate_hz=0))
     (tmp_path / "empty").mkdir()
     with pytest.raises(SourceError, match="no image files"):
@@ -174,7 +177,7 @@ def test_lossless_mailbox_waits_instead_of_dropping():
 def test_mailbox_hands_a_source_error_to_the_reader_of_it():
     box = FrameMailbox()
     box.close(SourceError("x.png: cannot decode"))
-    with pytest.raises(SourceError, match="x.png"):
+    with pytest.raises(SourceError, match=r"x.png"):
         box.get(0.0)
 
 
