@@ -8,7 +8,7 @@ each measured against its alternative at the paper preset's shapes (160x320, 8 f
 - the gate arithmetic: one QLinearAdd / QLinearMul / QLinearSigmoid pass over one gate;
 - the Dense 150,732 -> 512: QGemm (transB) vs MatMulInteger vs MatMulNBits (4-bit).
 
-    .venv/bin/python tools/int8_ops.py [--threads 2] [--runs 30]
+    .venv/bin/python tools/experiments/int8_ops.py [--threads 2] [--runs 30]
 
 Prints the median milliseconds per choice (run it on a quiet machine; compare within one run).
 """

@@ -1,4 +1,4 @@
-"""Training throughput of stlstm-train under torchrun for 1, 2, ... ranks: the README's table.
+"""Training throughput of stlstm-train under torchrun for 1, 2, ... ranks (docs/distributed.md).
 
 Each world size is a real launch, ``python -m torch.distributed.run --standalone
 --nproc_per_node=N -m stlstm.models.train ...`` (gloo on CPU, nccl on CUDA: whatever
@@ -9,7 +9,7 @@ fastest epoch after the first (the first pays for start-up), the time rank 0 wai
 and the speed-up over the first world size, measured in the same invocation, with the machine's
 load average before and after.
 
-Usage: .venv/bin/python tools/ddp_throughput.py [--world-sizes 1,2] [--preset edge]
+Usage: .venv/bin/python tools/experiments/ddp_throughput.py [--world-sizes 1,2] [--preset edge]
        [--data synthetic:300] [--epochs 3] [--batch 20] [--threads 1] [--device cpu]
        [--precision fp32] [--workers 0] [--json FILE]
 """

@@ -1,9 +1,9 @@
 """Does Hotz's CNN collapse to the zero predictor on real footage? Watch its training from inside.
 
-    .venv/bin/python tools/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 OUT.json \\
+    .venv/bin/python tools/experiments/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 OUT.json \\
         [--lr 1e-3] [--batches 300] [--seed 0] [--threads 1]
-    .venv/bin/python tools/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 - \\
-        --simulator-copy runs/ch2-as-sim     # the issue's first probe: CH2 in simulator format
+    .venv/bin/python tools/experiments/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 - \\
+        --simulator-copy runs/ch2-as-sim     # the first probe's input: CH2 in simulator format
 
 Trains ``hotz/paper`` exactly as stlstm-train does (Adam, MSE on degrees, batch 20, the same
 split and preprocessing) for ``--batches`` steps and records, every 10 steps: the training loss,
@@ -13,7 +13,8 @@ that batch (saturated: ELU'(x) = e^x < 0.007, effectively dead), and the same fo
 It also records how far one Adam step moves a Dense-512 unit's pre-activation at the start
 (the first step's mean |delta|). Writes the series as JSON and prints a summary line per record.
 A collapse shows as train_loss staying at the label variance, pred_std_deg near 0 and dead_dense
-near 1; README "Benchmark on real footage" gives what it measured on CH2 (no collapse).
+near 1; docs/training-results.md, "Hotz's CNN does not collapse here", gives what it measured on
+CH2 (no collapse).
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def dead_share(pre: torch.Tensor) -> float:
 
 
 def write_simulator_copy(data: str, out: Path) -> Path:
-    """The issue's first probe: CH2 fed through the simulator loader. Writes ``out/IMG/`` (each
+    """The first probe's input: CH2 fed through the simulator loader. Writes ``out/IMG/`` (each
     frame cropped to the simulator's 2:1 and resized to 320x160, JPEG) and ``driving_log.csv``
     with the label rescaled into the simulator's range (angle / max |angle|, so +-1 = +-25 deg)
     and its sign (positive = right). Returns the CSV."""
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         "--simulator-copy",
         type=Path,
         metavar="DIR",
-        help="only write DATA as the issue's probe saw it (simulator format) to DIR",
+        help="only write DATA as the first probe saw it (simulator format) to DIR",
     )
     a = p.parse_args(argv)
     if a.simulator_copy is not None:

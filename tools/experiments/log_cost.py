@@ -1,6 +1,7 @@
-"""What the log's building blocks cost, per frame, measured on this machine (issue 13's choices).
+"""What the log's building blocks cost, per frame, on this machine
+(the measurements behind the log's design choices).
 
-    .venv/bin/python tools/log_cost.py [--log RUN.mcap] [--json OUT.json]
+    .venv/bin/python tools/experiments/log_cost.py [--log RUN.mcap] [--json OUT.json]
 
 1. The CHECKSUM's CRC-8/SAE-J1850: ``crccheck`` (what ``can_tx.crc8_j1850`` uses) against the
    bit loop it replaced, per 8-byte frame.

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# The README's udacity-sim benchmark: ST-LSTM (edge), Hotz CNN and PilotNet, the same wall-clock
+# docs/training-results.md's udacity-sim benchmark: ST-LSTM (edge), Hotz CNN and PilotNet, the same wall-clock
 # training budget each (5 minutes, one torch thread), the ST-LSTM resumed to 10 minutes, then
 # stlstm-eval over all checkpoints; then the edge-preset study on the synthetic drive.
-# Usage: tools/bench_udacity.sh [UDACITY_DIR] [OUT_DIR]   (defaults: ../shared/data/udacity-sim, runs/udacity)
+# Usage: tools/experiments/bench_udacity.sh [UDACITY_DIR] [OUT_DIR]   (defaults: ../shared/data/udacity-sim, runs/udacity)
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 B=.venv/bin
 DATA="udacity:${1:-../shared/data/udacity-sim}"
 R="${2:-runs/udacity}"
@@ -25,6 +25,6 @@ $B/stlstm-eval --data "$DATA" --threads 1 "$R/stlstm-edge/best.ckpt" "$R/stlstm-
   "$R/hotz-paper/best.ckpt" "$R/pilotnet-paper/best.ckpt" --json "$R/eval.json" --plot "$R/fig8.png" \
   | tee "$R/eval.md"
 echo "=== edge study $(date -Is)"
-$B/python tools/edge_study.py "$R/../edge-study" 2 1200
-$B/python tools/edge_latency.py "$R/../edge-study"
+$B/python tools/experiments/edge_study.py "$R/../edge-study" 2 1200
+$B/python tools/experiments/edge_latency.py "$R/../edge-study"
 echo "=== done $(date -Is)"

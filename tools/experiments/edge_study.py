@@ -3,7 +3,7 @@
 Registers the candidate sizes as extra stlstm presets in this process only, trains each with
 stlstm.models.train.train (same code path as stlstm-train), then times the exported graphs with
 onnxruntime (2 threads): the unrolled 3-frame window and the streaming head (critical path).
-Usage: .venv/bin/python tools/edge_study.py OUT_DIR [EPOCHS [MAX_TRAIN_CLIPS]]
+Usage: .venv/bin/python tools/experiments/edge_study.py OUT_DIR [EPOCHS [MAX_TRAIN_CLIPS]]
 """
 
 import json

@@ -1,11 +1,12 @@
-"""Where bf16's time goes on this CPU: the README's "bf16 does not pay on this CPU" figures.
+"""Where bf16's time goes on this CPU: docs/distributed.md, "bf16 does not pay on this CPU".
 
 1. One ConvLSTM-sized Conv2d (40 -> 64 channels, 3x3, 160x320, batch 4), forward + backward,
    in fp32 and under bf16 autocast (median of 3 after a warm-up).
 2. torch's profiler over one paper-preset training step (``stlstm.models.step.train_step``,
    batch 4) in fp32 and in bf16, each in its own process: the operators' self CPU time, top rows.
 
-Usage: .venv/bin/python tools/bf16_profile.py [--preset paper] [--batch 4] [--threads 1] [--rows 8]
+Usage: .venv/bin/python tools/experiments/bf16_profile.py [--preset paper] [--batch 4]
+       [--threads 1] [--rows 8]
 """
 
 from __future__ import annotations

@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
-# The README's CH2 training-recipe table: each option of stlstm-train for real footage measured
+# docs/training-results.md's CH2 training-recipe table: each option of stlstm-train for real footage measured
 # on its own against one baseline (PilotNet: the fastest model to train, and the one that
 # overfits at once, so the one where an augmentation can show), the same seed, epochs and crop,
 # one torch thread each. The figure is the best validation RMSE over the epochs (metrics.json's
 # val_rmse_deg, best.ckpt's; validation = the last 20 % of the drive, labels as recorded).
 #
-#   tools/ch2_recipe.sh [CH2_DIR] [OUT_DIR]      (defaults: ../shared/data/udacity-ch2, runs/ch2-recipe)
-#   EPOCHS=5 SEED=0 CROP=0.4 NICE=15 JOBS=2 tools/ch2_recipe.sh     # the README's run
+#   tools/experiments/ch2_recipe.sh [CH2_DIR] [OUT_DIR]      (defaults: ../shared/data/udacity-ch2, runs/ch2-recipe)
+#   EPOCHS=5 SEED=0 CROP=0.4 NICE=15 JOBS=2 tools/experiments/ch2_recipe.sh     # the documented run
 #
 # Writes OUT_DIR/<option>/ (checkpoints, metrics.json) and OUT_DIR/recipe.md (the table).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 B=.venv/bin
 DATA="udacity-ch2:${1:-../shared/data/udacity-ch2}"
 R="${2:-runs/ch2-recipe}"

@@ -2,7 +2,8 @@
 chain of onnxruntime passes the INT8 graphs run (``stlstm.export.int8_split``: 15 QLinearAdd /
 QLinearMul / QLinearSigmoid passes over uint8 (1, H*W*F) tensors) against ONE compiled pass
 (numba, when installed: ``pip install numba``; not a dependency of the project), the question
-being whether fusing the cell would bring the paper head near issue 12's 10 ms target.
+being whether fusing the cell would bring the paper head near its 10 ms frame->CAN target
+(docs/int8.md).
 
 The fused pass reads what the INT8 head's cell reads (the convolution's uint8 gates (H*W, 4F),
 the tail's uint8 R per gate and C, the float peephole map) and writes the uint8 H, three ways:
@@ -11,7 +12,7 @@ the tail's uint8 R per gate and C, the float peephole map) and writes the uint8 
 - ``lut``: sigmoid and tanh looked up in 1,024-entry tables (gathers);
 - ``memory``: the same loads, conversions and store without any activation (the floor).
 
-    .venv/bin/python tools/fused_cell.py [--threads 2] [--runs 50]
+    .venv/bin/python tools/experiments/fused_cell.py [--threads 2] [--runs 50]
 
 Prints the median milliseconds of each (run it on a quiet machine; compare within one run).
 """

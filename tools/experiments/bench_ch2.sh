@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
-# The README's real-footage benchmark (Udacity CH2): ST-LSTM (edge), Hotz's CNN and PilotNet
+# docs/training-results.md's real-footage benchmark (Udacity CH2): ST-LSTM (edge), Hotz's CNN and PilotNet
 # trained on udacity-ch2:DIR with the same wall-clock budget each (MINUTES, one torch thread,
 # seed SEED, the top CROP of every frame cropped away), then stlstm-eval over the three
 # checkpoints on the same validation clips (the last 20 % of the drive), with the zero predictor.
 #
-#   tools/bench_ch2.sh [CH2_DIR] [OUT_DIR]   (defaults: ../shared/data/udacity-ch2, runs/ch2)
-#   MINUTES=3 SEED=0 CROP=0.4 NICE=15 tools/bench_ch2.sh      # the README's run
+#   tools/experiments/bench_ch2.sh [CH2_DIR] [OUT_DIR]   (defaults: ../shared/data/udacity-ch2, runs/ch2)
+#   MINUTES=3 SEED=0 CROP=0.4 NICE=15 tools/experiments/bench_ch2.sh      # the documented run
 #
 # Writes OUT_DIR/<model>-<preset>/ (checkpoints, metrics.json, val_plot.png), OUT_DIR/eval.md
 # (the table), OUT_DIR/eval.json and OUT_DIR/fig8.png (predictions against the truth).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 B=.venv/bin
 DATA="udacity-ch2:${1:-../shared/data/udacity-ch2}"
 R="${2:-runs/ch2}"

@@ -1,9 +1,9 @@
-"""Several seeds of the README's CH2 runs side by side, with the mean and the range.
+"""Several seeds of docs/training-results.md's CH2 runs side by side, with the mean and the range.
 
-    python tools/ch2_seeds.py bench runs/ch2-s0 runs/ch2-s1 runs/ch2-s2
-        each DIR from `SEED=s tools/bench_ch2.sh DATA DIR`: stlstm-eval's eval.json
-    python tools/ch2_seeds.py recipe runs/ch2-recipe runs/ch2-recipe-s1 runs/ch2-recipe-s2
-        each DIR from `SEED=s tools/ch2_recipe.sh DATA DIR`: every option's metrics.json
+    python tools/experiments/ch2_seeds.py bench runs/ch2-s0 runs/ch2-s1 runs/ch2-s2
+        each DIR from `SEED=s tools/experiments/bench_ch2.sh DATA DIR`: stlstm-eval's eval.json
+    python tools/experiments/ch2_seeds.py recipe runs/ch2-recipe runs/ch2-recipe-s1 runs/ch2-recipe-s2
+        each DIR from `SEED=s tools/experiments/ch2_recipe.sh DATA DIR`: every option's metrics.json
 
 Prints a Markdown table: per model (bench: RMSE and error std from stlstm-eval) or per option
 (recipe: best validation RMSE, and how many seeds beat that seed's baseline), one column per

@@ -1,6 +1,7 @@
 """Re-time the edge-study graphs: 3 interleaved rounds, the least of the rounds' medians.
 
-Usage: .venv/bin/python tools/edge_latency.py OUT_DIR (the folder tools/edge_study.py wrote)
+Usage: .venv/bin/python tools/experiments/edge_latency.py EDGE_STUDY_OUT_DIR
+       (the folder tools/experiments/edge_study.py wrote)
 """
 
 import json
