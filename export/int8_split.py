@@ -19,7 +19,7 @@ bias in it), one Transpose to gate-major and a flat Split (each gate one contigu
 that have them), sigmoid (i, f, o) and tanh (g and C) as QLinearSigmoid, and the cell
 equations. The frame is widened to 4 channels with a Concat (Pad is ~4x slower on uint8 NHWC)
 and the Conv3D shares run on 16 output channels and are sliced to 3 (QLinearConv with 3 output
-channels is slower than with 16 plus the Slice, ~1.7x; ``tools/int8_ops.py`` measures each).
+channels is slower than with 16 plus the Slice, ~1.7x; ``tools/experiments/int8_ops.py``).
 
 Exact algebra (no approximation beyond the 8-bit rounding itself):
 
@@ -399,7 +399,7 @@ def unpack_4bit(packed: np.ndarray, scales: np.ndarray, k: int) -> np.ndarray:
 
 
 CONV3D_CHANNELS = 16  # the Conv3D shares computed on 16 output channels (3 used): QLinearConv
-#                       runs 3 output channels slower than 16 + a Slice (tools/int8_ops.py)
+#                       runs 3 output channels slower than 16 + a Slice (experiments/int8_ops.py)
 
 
 def _gates(x: np.ndarray) -> list[np.ndarray]:

@@ -1,4 +1,4 @@
-"""The streaming split of the ST-LSTM (design.md, "Streaming without waiting for three steps").
+"""The streaming split of the ST-LSTM (docs/design.md, "Streaming without waiting for 3 steps").
 
 Window t is (x[t-2], x[t-1], x[t]), every window from the zero ConvLSTM state; its step-columns are
 f1(x[t-2]), f2(x[t-2], x[t-1]), f3(...). Two graphs beside ``MODEL.onnx``:

@@ -1,4 +1,4 @@
-"""The ConvLSTM cell of the paper (equations 1-5, with equation 3 as corrected in design.md).
+"""The ConvLSTM cell of the paper (equations 1-5, equation 3 as corrected in docs/design.md).
 
     i_t = sigmoid(W_xi * X_t + W_hi * H_{t-1} + W_ci o C_{t-1} + b_i)          (1)
     f_t = sigmoid(W_xf * X_t + W_hf * H_{t-1} + W_cf o C_{t-1} + b_f)          (2)

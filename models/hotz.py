@@ -1,4 +1,4 @@
-"""George Hotz's comma.ai steering CNN (``train_steering_model.py``), as design.md gives it.
+"""George Hotz's comma.ai steering CNN (``train_steering_model.py``), as docs/design.md gives it.
 
     frame (N, 1, H, W, 3) uint8 RGB, last frame only -> x / 127.5 - 1
       -> Conv 16 8x8 /4 'same' -> ELU -> Conv 32 5x5 /2 'same' -> ELU -> Conv 64 5x5 /2 'same'

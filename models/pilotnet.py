@@ -1,4 +1,4 @@
-"""NVIDIA PilotNet (DAVE-2, Bojarski et al. 2016), as design.md gives it.
+"""NVIDIA PilotNet (DAVE-2, Bojarski et al. 2016), as docs/design.md gives it.
 
     frame (N, 1, 66, 200, 3) uint8 RGB, last frame only -> YUV (BT.601) -> x / 127.5 - 1
       -> Conv 24/36/48 5x5 /2 -> Conv 64/64 3x3 (all 'valid', ELU)          (N, 64, 1, 18)

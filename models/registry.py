@@ -19,7 +19,7 @@ ModelConfig = STLSTMConfig | HotzConfig | PilotNetConfig  # every model's preset
 STLSTM_PRESETS: dict[str, STLSTMConfig] = {
     # The paper's, at the comma dataset's native 160x320.
     "paper": STLSTMConfig("paper", 160, 320),
-    # The edge preset: see README, "Choosing the edge preset", for the measurements.
+    # The edge preset: docs/training-results.md, "Choosing the edge preset", has the measurements.
     "edge": STLSTMConfig("edge", 48, 96, pool=2),
     # For tests and the emulated HIL VM only.
     "tiny": STLSTMConfig("tiny", 16, 32, filters=4, dense_units=32),

@@ -1,4 +1,4 @@
-"""The spatiotemporal LSTM (ST-LSTM) of the paper, sections II-III, as design.md summarises it.
+"""The spatiotemporal LSTM (ST-LSTM) of the paper, sections II-III, as docs/design.md gives it.
 
 clip (N, 3, H, W, 3) uint8 RGB -> x / 127.5 - 1
   -> 4 x [ConvLSTM (kernel 3, 8 filters, peephole cell) -> BatchNorm]     (N, 3, 8, H, W)

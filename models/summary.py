@@ -6,7 +6,7 @@ count follows the code rather than a formula that could drift from it. Element-w
 gates' sigmoids and Hadamard products, BatchNorm, activations) is not counted: it is a few per
 cent of the convolutions'.
 
-For the ST-LSTM the streaming split (design.md, last section) is costed too, from the same
+For the ST-LSTM the streaming split (docs/design.md, "Streaming") is costed too, from the same
 per-call counts: the *head* (critical path, per frame) is one ConvLSTM step with state on each
 layer plus the Conv3D and dense head; the *tail* (after the command) is one zero-state step
 (input convolutions only) plus one step with state on each layer.

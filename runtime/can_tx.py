@@ -66,7 +66,7 @@ class ChecksumError(StlstmError, ValueError):
 def crc8_j1850(data: bytes) -> int:
     """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, MSB first. 0x4B for b"123456789"
     (crccheck's implementation: about the cost of the bit loop it replaced, ~12 us a frame,
-    ``tools/log_cost.py``)."""
+    ``tools/experiments/log_cost.py``)."""
     return int(Crc8SaeJ1850.calc(data))
 
 

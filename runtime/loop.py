@@ -29,8 +29,8 @@ non-blocking put on a bounded queue (``mcap_log``). The policy of each decision 
 ``stop`` event (SIGINT/SIGTERM in ``stlstm-run``), a source error, an exception anywhere, even
 a second Ctrl-C: the control thread sends ``end_commands`` inactive commands (state STOPPED),
 one period apart, before it returns. Only a kill (SIGKILL, a crash of the interpreter) cannot:
-the receiver then sees the rolling counter stop and its own timeout (README, "Failure
-behaviour").
+the receiver then sees the rolling counter stop and its own timeout (docs/failure-behaviour.md,
+"Failure behaviour").
 
 Clocks: every time here is ``time.monotonic_ns()``; a frame's ``t_ns`` is its source's clock.
 """

@@ -5,7 +5,7 @@ output in degrees. ``infer()`` is the critical path (between the frame and the C
 ``after_send()`` runs after the command is on the bus (the streaming tail; nothing for the
 unrolled graph).
 
-Streaming state protocol (design.md, last section; no model knowledge here): the runner keeps
+Streaming state protocol (docs/design.md, "Streaming"; no model knowledge here): the runner keeps
 a dict S of arrays, zeros at start, one per non-frame input of the head and the tail, of the
 dtype and shape the graphs declare (float32, or uint8 for a quantized split). Head: frame + its
 inputs from S -> the steering output. Tail: frame + its inputs from S -> outputs

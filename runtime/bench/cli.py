@@ -84,7 +84,7 @@ from .ways import (
 
 REPORT_VERSION = 1
 PROFILE_FRAMES = 50  # frames of the profiled pass per way
-# The issues' targets (5 and 12): p99 frame -> CAN (ms) per preset, the sustained rate with MCAP
+# The latency targets (docs/latency.md): p99 frame -> CAN (ms) per preset, the sustained rate, MCAP
 # on, the inference speed-up over torch eager (p50).
 P99_TARGET_MS = {"paper": 10.0, "edge": 1.5}
 SUSTAINED_TARGET_FPS = 40.0
@@ -405,7 +405,7 @@ def _compare(results: dict[str, dict[str, Any]], outputs: dict[str, dict[int, fl
 
 
 def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> dict[str, Any]:
-    """The issue's targets, and which way meets them."""
+    """The latency targets, and which way meets them."""
     p99_target = P99_TARGET_MS.get(preset)
     per_way = {}
     for name, res in results.items():

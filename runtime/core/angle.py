@@ -1,4 +1,4 @@
-"""One meaning of the steering angle (design.md, "One meaning of the angle").
+"""One meaning of the steering angle (docs/design.md, "One meaning of the angle").
 
 The bus carries the quantity ``steering.dbc`` defines for ``STEERING_CMD.STEER_ANGLE_CMD``: the
 **steering-wheel angle in degrees, positive = left** (counter-clockwise, ISO 8855; openpilot's

@@ -234,7 +234,7 @@ class LogConfig:
     path: str | None = None
     auto_name: bool = False
     # 64 KiB: a kill loses <= ~0.13 s of a 20 Hz run (256 KiB: ~0.46 s) for ~6 % more bytes
-    # and no measurable writer CPU (tools/log_cost.py)
+    # and no measurable writer CPU (tools/experiments/log_cost.py)
     chunk_size_bytes: int = 64 * 1024
     flush_period_s: float = 1.0  # a killed process loses at most about this much
     jpeg_quality: int = 90

@@ -30,7 +30,7 @@ RESIZE_INTERPS = ("area", "linear", "nearest")  # preprocess.py maps each to Ope
 FRAME_RATE_HZ = Range(0.1, 200, unit="Hz")
 
 # Graph kinds: the single unrolled reference graph, and the two halves of the streaming split
-# (design.md, "Streaming without waiting for three steps").
+# (docs/design.md, "Streaming without waiting for three steps").
 GRAPH_UNROLLED = "unrolled"
 GRAPH_STREAM_HEAD = "stream_head"  # critical path: last ConvLSTM step + Conv3D + dense head
 GRAPH_STREAM_TAIL = "stream_tail"  # after the command is sent: the columns the next windows need
@@ -202,7 +202,7 @@ class ModelContract:
 # What one ONNX file of a model says about itself. Every other field describes the model (its
 # preprocessing, output, origin) and must be the same in the unrolled graph and its streaming
 # halves: the one list the runtime's loader and the exporter's verification both check. A new
-# field that differs per file goes here ("graph_sha256": each file's own hash, issue 9's).
+# field that differs per file goes here ("graph_sha256": each file's own hash).
 PER_GRAPH_FIELDS = frozenset(
     {
         "graph_kind",

@@ -147,7 +147,7 @@ def test_a_wrong_int8_tail_is_detected(int8):
 def test_the_int8_features_track_the_float_ones(int8):
     """The Conv3D output (the dense layer's input) of the integer graph against the float
     reference, over fresh clips: a random model's steering output varies too little to say
-    anything (the issue's point), its features do not."""
+    anything (why the features are compared), its features do not."""
     net, frames, cal, (unrolled, _, _) = int8
     m = onnx.ModelProto()
     m.CopyFrom(unrolled)

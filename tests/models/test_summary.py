@@ -47,7 +47,7 @@ def test_every_preset_listed_and_paper_dominated_by_dense():
     costs = {(c.model, c.preset): c for c in all_costs()}
     assert set(costs) == {(m, p) for m in PRESETS for p in PRESETS[m]}
     paper = costs[("stlstm", "paper")]
-    assert paper.params > 75_000_000  # the flatten -> Dense 512 layer of design.md
+    assert paper.params > 75_000_000  # the flatten -> Dense 512 layer of docs/design.md
     assert costs[("stlstm", "edge")].params < paper.params / 10
 
 

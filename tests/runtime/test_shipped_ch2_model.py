@@ -6,8 +6,8 @@ split clearly better than the zero predictor's.
 
 The footage is not in the repository (tests never read ../shared/data), so the model is judged
 here on what it carries and on synthetic frames for the split's parity; its accuracy on the real
-validation split is the README's CH2 benchmark (``tools/bench_ch2.sh``). Runtime-side only, as on
-the edge: no torch.
+validation split is docs/training-results.md's CH2 benchmark (tools/experiments/bench_ch2.sh).
+Runtime-side only, as on the edge: no torch.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The shipped Foxglove / Lichtblick layout: every panel the issue lists, every message path it
+"""The shipped Foxglove / Lichtblick layout: every panel the docs list, every message path it
 reads a topic and field the recorder writes (checked against the schemas and a real run)."""
 
 from __future__ import annotations
