@@ -2,7 +2,8 @@
 
     python tools/experiments/ch2_seeds.py bench runs/ch2-s0 runs/ch2-s1 runs/ch2-s2
         each DIR from `SEED=s tools/experiments/bench_ch2.sh DATA DIR`: stlstm-eval's eval.json
-    python tools/experiments/ch2_seeds.py recipe runs/ch2-recipe runs/ch2-recipe-s1 runs/ch2-recipe-s2
+    python tools/experiments/ch2_seeds.py recipe \
+        runs/ch2-recipe runs/ch2-recipe-s1 runs/ch2-recipe-s2
         each DIR from `SEED=s tools/experiments/ch2_recipe.sh DATA DIR`: every option's metrics.json
 
 Prints a Markdown table: per model (bench: RMSE and error std from stlstm-eval) or per option

@@ -1,6 +1,7 @@
 """Does Hotz's CNN collapse to the zero predictor on real footage? Watch its training from inside.
 
-    .venv/bin/python tools/experiments/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 OUT.json \\
+    .venv/bin/python tools/experiments/hotz_collapse.py \\
+        udacity-ch2:../shared/data/udacity-ch2 OUT.json \\
         [--lr 1e-3] [--batches 300] [--seed 0] [--threads 1]
     .venv/bin/python tools/experiments/hotz_collapse.py udacity-ch2:../shared/data/udacity-ch2 - \\
         --simulator-copy runs/ch2-as-sim     # the first probe's input: CH2 in simulator format

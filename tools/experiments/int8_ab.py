@@ -5,7 +5,8 @@ values; the calibration is 2 random clips) with ``export/int8_split.py`` as it i
 and as it is now, then times each head and tail in alternation (A, B, A, B, ...) so that a
 drift of the machine hits both alike: the median and the minimum over the rounds.
 
-    .venv/bin/python tools/experiments/int8_ab.py --rev ee519d4 [--preset paper] [--threads 2] [--rounds 5]
+    .venv/bin/python tools/experiments/int8_ab.py --rev ee519d4 \
+        [--preset paper] [--threads 2] [--rounds 5]
         [--runs 20] [--dense-bits 8]
 
 Run it on a quiet machine; only the ratio within one run means anything.
