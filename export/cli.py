@@ -12,9 +12,10 @@ Stages (each refuses to write anything on failure):
   5. write MODEL.onnx (+ MODEL.stream_head.onnx, MODEL.stream_tail.onnx, MODEL.int8.onnx and
      its split MODEL.int8.stream_{head,tail}.onnx), atomically, and verify what was written.
 
-Exit status: 0 done; 1 a check failed (parity, split), nothing written; 2 bad input (not a
-checkpoint, unknown model, other preset, unreadable data, unwritable output); 3 the INT8 model
-lost too much accuracy: the fp32 files are written, the INT8 ones are not.
+Exit status (``stlstm.runtime.core.errors``): 0 done; 1 bad input (not a checkpoint, unknown
+model, other preset, unreadable data, unwritable output); 2 a usage error (a bad flag, flags
+that do not fit the checkpoint); 3 a check failed: parity or the split (nothing written), or
+the INT8 model lost too much accuracy (the fp32 files are written, the INT8 ones are not).
 """
 
 from __future__ import annotations
@@ -45,14 +46,22 @@ from ..models.checkpoint import (
 )
 from ..models.registry import UnknownModelError
 from ..models.stlstm import STLSTM
-from ..runtime.core.cliargs import add_version
+from ..runtime.core.cliargs import (
+    EXIT_CHECK_FAILED,
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    OneLineParser,
+    add_session_args,
+    add_version,
+    entry_point,
+)
 from ..runtime.core.contract import (
     GRAPH_STREAM_HEAD,
     GRAPH_STREAM_TAIL,
     ContractError,
     ModelContract,
 )
-from ..runtime.core.errors import StlstmError, exit_with
+from ..runtime.core.errors import StlstmError
 from ..runtime.data.base import DataError, Drive, label_convention
 from ..runtime.data.spec import ACCEPTED_FORMS, load_drives
 from ..runtime.data.synthetic import synthetic_drives
@@ -90,9 +99,14 @@ from .streaming import build_split, check_split, stream_file_names
 from .verify import ModelFileError, verify_model
 
 PROG = "stlstm-export"
-EXIT_CHECK_FAILED = 1
-EXIT_BAD_INPUT = 2
-EXIT_INT8_REFUSED = 3
+EXIT_BAD_INPUT = EXIT_FAILURE  # 1
+EXIT_INT8_REFUSED = EXIT_CHECK_FAILED  # 3, the fp32 files written (the message says so)
+EXIT_MEANINGS = {
+    EXIT_FAILURE: "bad input (not a checkpoint, unknown model, other preset, "
+    "unreadable data, unwritable output)",
+    EXIT_CHECK_FAILED: "a check failed: parity or the split (nothing written), or "
+    "the INT8 accuracy gate (the fp32 files written, the INT8 ones not)",
+}
 MIN_STREAM_FRAMES = 100
 
 
@@ -159,7 +173,7 @@ Log = Callable[[str], None]
 def check_output_path(path: Path) -> None:
     """Refuse early an output that could not be written (before minutes of checks)."""
     if path.suffix != ".onnx":
-        raise ExportFailed(f"output {path}: expected a file name ending in .onnx", EXIT_BAD_INPUT)
+        raise ExportFailed(f"output {path}: expected a file name ending in .onnx", EXIT_USAGE)
     if path.is_dir():
         raise ExportFailed(f"output {path}: is a directory", EXIT_BAD_INPUT)
     parent = path.parent if str(path.parent) else Path(".")
@@ -182,7 +196,7 @@ def check_no_collision(output: Path, int8_output: Path) -> None:
         raise ExportFailed(
             f"--int8-output {int8_output}: would overwrite {both[0]}, a file of "
             f"the fp32 model {output}; choose another name",
-            EXIT_BAD_INPUT,
+            EXIT_USAGE,
         )
 
 
@@ -209,7 +223,7 @@ def load_inputs(cfg: ExportConfig) -> tuple[nn.Module, CheckpointMeta, ExportDat
             raise ExportFailed(
                 "--int8 needs --data SPEC (calibration and validation clips); the "
                 "checkpoint names no training data",
-                EXIT_BAD_INPUT,
+                EXIT_USAGE,
             )
     if spec is None:
         return net, meta, None
@@ -458,7 +472,7 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     net, meta, data = load_inputs(cfg)
     if cfg.stream and meta.model != "stlstm":
         raise ExportFailed(
-            f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}", EXIT_BAD_INPUT
+            f"--stream: the streaming split is for the ST-LSTM, not {meta.model!r}", EXIT_USAGE
         )
     stream = meta.model == "stlstm" if cfg.stream is None else cfg.stream
     sha = file_sha256(cfg.checkpoint)
@@ -625,11 +639,11 @@ def _op_list(text: str) -> tuple[str, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog=PROG,
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n\n", 1)[1],
+        exit_statuses=EXIT_MEANINGS,
+        epilog=__doc__.split("\n\n")[1],
     )
     add_version(p)
     p.add_argument("checkpoint", type=Path, help="a stlstm checkpoint (stlstm-train's best.ckpt)")
@@ -697,7 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stream-tol-deg", type=float, default=1e-4)
     p.add_argument("--expect-model", help="refuse a checkpoint of another model")
     p.add_argument("--expect-preset", help="refuse a checkpoint of another preset")
-    p.add_argument("--threads", type=_positive_int, default=2, help="onnxruntime threads (2)")
+    add_session_args(p, opt_level=False)
     p.add_argument("--latency-runs", type=_positive_int, default=200)
     p.add_argument("--report", type=Path, help="write what was measured as JSON")
     return p
@@ -708,13 +722,10 @@ def config_from_args(args: argparse.Namespace) -> ExportConfig:
     return ExportConfig(**fields)
 
 
+@entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = config_from_args(args)
-    try:
-        run_export(cfg, log=print)
-    except StlstmError as e:  # ExportFailed with its status; any other with the usual 2
-        return exit_with(PROG, e)
+    run_export(config_from_args(args), log=print)  # ExportFailed & co: the wrapper's one line
     return 0
 
 

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runtime.core.angle import AngleError
-from ..runtime.core.cliargs import add_version
+from ..runtime.core.cliargs import OneLineParser, add_version, entry_point, ranged
+from ..runtime.core.config import Range
 from ..runtime.data.base import DataError, Drive, label_convention
 from ..runtime.data.spec import load_drives, parse_data_spec
 from .clips import clip_refs, gap_after, split_train_val
@@ -272,7 +272,7 @@ def write_plot(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
     p.add_argument(
         "spec",
@@ -283,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE", help="PNG of the label over time with a few frames")
     p.add_argument(
         "--val-fraction",
-        type=float,
+        type=ranged(Range(0, 1, lo_open=True, hi_open=True)),
         default=DEFAULT_VAL_FRACTION,
         help="the split to report (stlstm-train's default: 0.2)",
     )
@@ -296,25 +296,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        spec = str(parse_data_spec(args.spec))
-        drives = load_drives(spec)
-        figures = describe(drives, spec, args.val_fraction, args.near_zero_deg)
-        print(format_figures(figures))
-        if args.plot:  # first: it reads frames, and a failure leaves no --json behind
-            write_plot(args.plot, drives, figures)
-        if args.json:
-            out = Path(args.json)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(figures.to_dict(), indent=2) + "\n")
-    except (DataError, AngleError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror}", file=sys.stderr)
-        return 2
+    spec = str(parse_data_spec(args.spec))  # DataError & co: one line, 1 (the wrapper)
+    drives = load_drives(spec)
+    figures = describe(drives, spec, args.val_fraction, args.near_zero_deg)
+    print(format_figures(figures))
+    if args.plot:  # first: it reads frames, and a failure leaves no --json behind
+        write_plot(args.plot, drives, figures)
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(figures.to_dict(), indent=2) + "\n")
     return 0
 
 

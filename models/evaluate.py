@@ -33,6 +33,7 @@ from ..runtime.core.cliargs import (
     OutputPathError,
     add_version,
     check_writable_file,
+    entry_point,
     ranged,
 )
 from ..runtime.core.config import STEERING_RATIO, Range
@@ -335,6 +336,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+@entry_point("stlstm-eval")
 def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv)

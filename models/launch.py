@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from ..runtime.core.errors import EXIT_ERROR
+from ..runtime.core.errors import EXIT_FAILURE
 
 Main = Callable[[list[str] | None], int]
 # The top-level modules the ``train`` extra brings (pyproject.toml) and the torch side imports.
@@ -21,7 +21,8 @@ TRAIN_INSTALL = "pip install 'stlstm[train]' (torch==2.13.0, onnx, matplotlib, t
 
 
 def launch(prog: str, load: Callable[[], Main], argv: list[str] | None = None) -> int:
-    """Import the command (``load``) and run it; a training-side library missing is one line."""
+    """Import the command (``load``) and run it; a training-side library missing is one line
+    (exit status 1). The command's ``main`` is itself run by ``cliargs.entry_point``."""
     try:
         main = load()
     except ModuleNotFoundError as exc:
@@ -33,7 +34,7 @@ def launch(prog: str, load: Callable[[], Main], argv: list[str] | None = None) -
             f"without the train extra); install it: {TRAIN_INSTALL}",
             file=sys.stderr,
         )
-        return EXIT_ERROR
+        return EXIT_FAILURE  # it cannot start: the policy's 1 (stlstm.runtime.core.errors)
     return main(argv)
 
 

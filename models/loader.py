@@ -31,16 +31,16 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from ..runtime.core.cliargs import add_version
-from ..runtime.core.errors import StlstmError, exit_with
+from ..runtime.core.cliargs import OneLineParser, add_version, entry_point
+from ..runtime.core.errors import StlstmError, UsageError, exit_with
 from .dataset import TARGET_CLIP_LEN, ClipDataset
 
 DEFAULT_PREFETCH_BATCHES = 2
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
-class LoaderError(StlstmError, ValueError):
-    """Loader settings that cannot work (one line, for the CLI)."""
+class LoaderError(UsageError):
+    """Loader settings that cannot work (one line, for the CLI): flags, so exit status 2."""
 
 
 def keep_batch(batch: Any) -> Any:
@@ -153,7 +153,7 @@ def _worker_counts(text: str) -> list[int]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="stlstm-loader-bench",
         description="Clips per second of the training loader (read + preprocess, streamed from "
         "the files, nothing cached) for a few worker counts; with --step, the model's training "
@@ -204,6 +204,7 @@ def _dataset(args: argparse.Namespace) -> ClipDataset:
     )
 
 
+@entry_point("stlstm-loader-bench")
 def main(argv: list[str] | None = None) -> int:
     from .registry import model_spec
     from .step import step_timing

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from torch import nn
 
-from ..runtime.core.errors import StlstmError
+from ..runtime.core.errors import UsageError
 from .hotz import HotzCNN, HotzConfig
 from .pilotnet import PilotNet, PilotNetConfig
 from .stlstm import STLSTM, STLSTMConfig
@@ -41,8 +41,9 @@ PRESETS: dict[str, Mapping[str, ModelConfig]] = {
 DEFAULT_PRESET = {"stlstm": "edge", "hotz": "paper", "pilotnet": "paper"}
 
 
-class UnknownModelError(StlstmError, ValueError):
-    """An unknown model name or preset."""
+class UnknownModelError(UsageError):
+    """An unknown model name or preset (as ``--model``/``--preset`` give it: a usage error,
+    exit status 2; a checkpoint that names one is refused as bad input where it is read)."""
 
 
 @dataclass(frozen=True)

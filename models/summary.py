@@ -26,6 +26,7 @@ from ..runtime.core.cliargs import (
     OutputPathError,
     add_version,
     check_writable_file,
+    entry_point,
 )
 from ..runtime.core.errors import StlstmError, exit_with
 from .registry import (
@@ -167,6 +168,7 @@ def markdown_table(costs: list[ModelCost]) -> str:
     return "\n".join(rows)
 
 
+@entry_point("stlstm-models")
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(
         prog="stlstm-models",

@@ -45,6 +45,7 @@ from ..runtime.core.cliargs import (
     OutputPathError,
     add_version,
     check_writable_dir,
+    entry_point,
     path_arg,
     ranged,
 )
@@ -1004,6 +1005,7 @@ def _with_rank(error: StlstmError) -> StlstmError:
     return labelled
 
 
+@entry_point("stlstm-train")
 def main(argv: list[str] | None = None) -> int:
     try:
         config = parse_args(argv)

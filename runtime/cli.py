@@ -1,25 +1,30 @@
 """``stlstm-run``: steer from a camera or a recording, commands on CAN, everything into MCAP.
 
     stlstm-run                                   # synthetic drive, shipped model, socketcan vcan0
-    stlstm-run --can-interface virtual --max-frames 200
+    stlstm-run -i virtual -c test --max-frames 200
     stlstm-run --video drive.avi --fast --mcap logs/drive.mcap --model m.onnx
     stlstm-run --camera /dev/video0 --duration 60
     stlstm-run --list-cameras
     stlstm-run --udacity-ch2 ../shared/data/udacity-ch2 --model runs/ch2/stlstm-ch2.onnx
 
 Set-up (``run``: load, open, check) and the run itself (``loop.run_loop``) are separate;
-``main`` only parses, catches the typed errors (every ``StlstmError``: one line
-``stlstm-run: error: ...``) and prints the summary. Every numeric flag is checked against its
+``main`` only parses, runs and prints the summary; the one entry-point wrapper
+(``cliargs.entry_point``) turns what stops it into one line ``stlstm-run: error: ...`` and the
+status its kind carries. Every numeric flag is checked against its
 range before anything starts (``config.Range``). SIGINT / SIGTERM end the run cleanly:
 inactive commands on the bus, the MCAP file finished, the summary printed.
 
-The CAN flags follow python-can's (``python -m can.logger``, ``can.player``): the bus is what
-python-can's configuration says (``~/.canrc``, ``CAN_INTERFACE``...; ``--can-context`` picks a
-section), the flags given win over it, ``--can-arg KEY=VALUE`` passes a backend option.
+The CAN flags are python-can's (``python -m can.logger``, ``can.player``:
+``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``; ``stlstm.runtime.core.canargs``): the
+bus is what python-can's configuration says (``~/.canrc``, ``CAN_INTERFACE``...;
+``--can-context`` picks a section), the flags given win over it, ``--can-arg KEY=VALUE`` passes
+a backend option. An interface python-can does not know, or a context section it has nowhere,
+is a usage error at parse time.
 
-Exit status (:data:`EXIT_USAGE`, :data:`EXIT_FAILURE`): 0 the run ended as asked (max frames,
-duration, end of the recording, a signal); 1 it could not start (model refused, source or
-bus not there) or failed while running; 2 a usage error (a bad flag or value).
+Exit status (``stlstm.runtime.core.errors``): 0 the run ended as asked (max frames,
+duration, end of the recording, a first SIGINT/SIGTERM); 1 it could not start (model refused,
+source or bus not there) or failed while running; 2 a usage error (a bad flag or value, flags
+that do not fit the model or the DBC); 130 interrupted (a second signal).
 """
 
 from __future__ import annotations
@@ -36,31 +41,28 @@ import can
 
 from .can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
 from .core import config as cfg
-from .core.angle import AngleError, DbcAngleError
+from .core.canargs import add_can_args
 from .core.cliargs import (
     EXIT_FAILURE,
-    EXIT_USAGE,
     OneLineParser,
+    add_session_args,
     add_version,
+    entry_point,
     fail,
     help_formatter,
-    key_value,
     ranged,
+    session_config_from_args,
 )
 from .core.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
-    GRAPH_OPT_LEVELS,
     CanConfig,
-    ConfigError,
     EnvelopeConfig,
     LogConfig,
     LoopConfig,
     RunConfig,
-    SessionConfig,
     SourceConfig,
 )
-from .core.errors import StlstmError, exit_with
 from .log.layout import write_layout
 from .log.writer import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
 from .loop import RunSummary, model_bus_conversion, run_loop
@@ -70,8 +72,6 @@ from .sources.camera import format_camera_list, list_cameras
 from .sources.files import open_source
 
 PROG = "stlstm-run"
-# Errors that say the flags do not go together (with each other, the model or the DBC): exit 2.
-USAGE_ERRORS = (ConfigError, AngleError)
 
 
 DESCRIPTION = (
@@ -80,18 +80,26 @@ DESCRIPTION = (
 )
 EPILOG = """examples:
   stlstm-run                                  synthetic drive, shipped model, socketcan vcan0
-  stlstm-run --can-interface virtual --max-frames 200
+  stlstm-run -i virtual -c test --max-frames 200
   stlstm-run --video drive.avi --fast --mcap logs/drive.mcap --model m.onnx
   stlstm-run --camera /dev/video0 --duration 60 --can-context car --bitrate 500000
   stlstm-run --write-layout stlstm-layout.json   the Foxglove / Lichtblick layout for its logs
-
-exit status: 0 the run ended as asked; 1 it could not start or failed while running;
-2 a usage error (a bad flag or value)."""
+"""
+EXIT_MEANINGS = {
+    0: "the run ended as asked (max frames, duration, end of the recording, a "
+    "first SIGINT/SIGTERM)",
+    1: "it could not start (model refused, source or bus not there) or failed while running",
+    130: "interrupted (a second SIGINT/SIGTERM; the bus is still left disengaged)",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
-        prog=PROG, description=DESCRIPTION, epilog=EPILOG, formatter_class=help_formatter()
+        prog=PROG,
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=help_formatter(),
+        exit_statuses=EXIT_MEANINGS,
     )
     add_version(p)
     p.add_argument(
@@ -104,18 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="use the unrolled graph even when the model has a streaming split",
     )
-    p.add_argument(
-        "--threads",
-        type=ranged(cfg.THREADS),
-        default=2,
-        help="onnxruntime intra-op threads (0: onnxruntime's default)",
-    )
-    p.add_argument(
-        "--opt-level",
-        choices=GRAPH_OPT_LEVELS,
-        default="all",
-        help="onnxruntime graph optimisation level",
-    )
+    add_session_args(p)
     src = p.add_argument_group("source (one of)").add_mutually_exclusive_group()
     src.add_argument("--synthetic", action="store_true", help="the synthetic drive (default)")
     src.add_argument(
@@ -187,56 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="stop after S seconds (default: no limit)",
     )
-    bus = p.add_argument_group(
-        "CAN bus (python-can; flags given win over python-can's configuration)"
-    )
-    bus.add_argument(
-        "--can-interface",
-        metavar="NAME",
-        help="python-can interface: socketcan, virtual, pcan, kvaser, ... "
-        "(default: python-can's configuration, else socketcan)",
-    )
-    bus.add_argument(
-        "--can-channel",
-        metavar="CHANNEL",
-        help="CAN channel (default: python-can's configuration, else vcan0)",
-    )
-    bus.add_argument(
-        "--can-context",
-        metavar="SECTION",
-        help="the section of python-can's config file (~/.canrc, /etc/can.conf) "
-        "and CAN_CONFIG_<SECTION> to read (default: [default])",
-    )
-    bus.add_argument(
-        "--bitrate",
-        type=ranged(cfg.BITRATE),
-        metavar="BIT/S",
-        help="bus bitrate, for interfaces that set it (default: the interface's "
-        "or python-can's configuration)",
-    )
-    bus.add_argument("--fd", action="store_true", help="open the bus as CAN FD")
-    bus.add_argument(
-        "--data-bitrate",
-        type=ranged(cfg.BITRATE),
-        metavar="BIT/S",
-        help="CAN FD data-phase bitrate (with --fd)",
-    )
-    bus.add_argument(
-        "--can-arg",
-        type=key_value,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a backend option for can.Bus (repeatable; as python-can's "
-        "--bus-kwargs: --can-arg receive_own_messages=true)",
-    )
-    bus.add_argument(
-        "--dbc",
-        metavar="PATH",
-        default=str(DEFAULT_DBC_PATH),
-        help="the steering DBC: STEERING_CMD and STEERING_STATUS with the signals "
-        "the runtime sets, checked by name and layout",
-    )
+    add_can_args(p, dbc_default=str(DEFAULT_DBC_PATH))
     log = p.add_argument_group("log").add_mutually_exclusive_group()
     log.add_argument(
         "--mcap", metavar="PATH", help="MCAP log, a new file (default: logs/run-<time>-000.mcap)"
@@ -330,7 +278,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             synthetic_seed=args.synthetic_seed,
             synthetic_frames=args.synthetic_frames,
         ),
-        session=SessionConfig(intra_op_threads=args.threads, graph_optimization=args.opt_level),
+        session=session_config_from_args(args),
         loop=LoopConfig(
             stream=not args.no_stream,
             max_frames=args.max_frames,
@@ -451,42 +399,22 @@ def _note(text: str) -> None:
     print(f"{PROG}: {text}", file=sys.stderr, flush=True)
 
 
+@entry_point(PROG, failures=(can.CanError,))
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # a bad flag (one line said, exit 2) or --help / --version
-        return int(exc.code or 0)
+    """Parse, set up, run, print the summary; what stops it is one line with the status of
+    its kind (``cliargs.entry_point``: a bad flag 2, a refused model or source 1, a second
+    signal 130)."""
+    args = build_parser().parse_args(argv)
     if args.list_cameras:
         cameras = list_cameras()
         print(format_camera_list(cameras) if cameras else f"{PROG}: {format_camera_list([])}")
         return 0 if cameras else EXIT_FAILURE
     if args.write_layout is not None:
-        try:
-            print(f"{PROG}: wrote {write_layout(args.write_layout)}")
-        except OSError as exc:
-            return fail(PROG, f"{args.write_layout}: {exc.strerror or exc}", EXIT_FAILURE)
+        print(f"{PROG}: wrote {write_layout(args.write_layout)}")
         return 0
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:  # values that do not go together: a usage error
-        exit_with(PROG, exc)
-        return EXIT_USAGE
-    try:
-        with stop_on_signals() as stop:
-            summary = run(config, stop, note=_note)
-    except DbcAngleError as exc:  # the DBC does not state deg / positive_left: not usable
-        exit_with(PROG, exc)
-        return EXIT_FAILURE
-    except USAGE_ERRORS as exc:  # checked at set-up: --max-angle-deg, --steering-ratio vs the DBC
-        exit_with(PROG, exc)
-        return EXIT_USAGE
-    except StlstmError as exc:
-        exit_with(PROG, exc)
-        return EXIT_FAILURE
-    except can.CanError as exc:  # python-can's own, e.g. from a bus that fails to shut down
-        return fail(PROG, f"CAN: {exc}", EXIT_FAILURE)
-    except KeyboardInterrupt:
-        return fail(PROG, "interrupted", EXIT_FAILURE)
+    config = config_from_args(args)
+    with stop_on_signals() as stop:
+        summary = run(config, stop, note=_note)
     print(f"{PROG}: {summary.format()}")
     for warning in summary.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)

@@ -25,10 +25,11 @@ source frame is only logged as JPEG (lossy, for people).
 A log that ends early (a killed run, a full disk) is replayed as far as it goes and said to be
 truncated; one that misses steps (the writer dropped them, or a rotated file that starts
 mid-run) resumes from the controller state logged with each command, the first window's
-outputs after the gap not compared. A damaged chunk is one line (exit 2).
+outputs after the gap not compared. A damaged chunk is one line (exit 1).
 
-It prints the largest differences and exits 1 when one exceeds ``--tol-deg`` (or anything
-else mismatches), 0 when all match, 2 on bad input. The model defaults to the one the log
+It prints the largest differences and exits 3 when one exceeds ``--tol-deg`` (or anything
+else mismatches), 0 when all match, 1 on bad input (a log or model missing or refused), 2 on
+a usage error; several logs: 1 when one could not be replayed, else 3 when one differs. The model defaults to the one the log
 names (``stlstm.model`` metadata); a different file (sha256) is reported.
 """
 
@@ -47,19 +48,21 @@ from .can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from .control import TICK_FRAME, Controller, Decision, Tick
 from .core.angle import AngleError, bus_conversion_for_signal
 from .core.cliargs import (
+    EXIT_CHECK_FAILED,
     EXIT_FAILURE,
     EXIT_USAGE,
     OneLineParser,
+    add_session_args,
     add_version,
+    entry_point,
     fail,
     ranged,
+    session_config_from_args,
 )
 from .core.config import (
     DEFAULT_DBC_PATH,
-    THREADS,
     LoopConfig,
     Range,
-    SessionConfig,
     from_flat,
 )
 from .core.errors import StlstmError, exit_with
@@ -333,7 +336,7 @@ def _diff(a: float | None, b: float | None) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0], exit_statuses=EXIT_MEANINGS)
     add_version(p)
     p.add_argument(
         "log",
@@ -349,9 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_TOL_DEG,
         help=f"largest allowed difference in degrees (default {DEFAULT_TOL_DEG})",
     )
-    p.add_argument(
-        "--threads", type=ranged(THREADS), default=2, help="onnxruntime intra-op threads"
-    )
+    add_session_args(p)
     p.add_argument(
         "--candump",
         metavar="OUT.log",
@@ -373,43 +374,43 @@ def _dbc_for(args: argparse.Namespace, metadata: dict) -> tuple[SteeringDbc, str
     )
 
 
+EXIT_MEANINGS = {
+    0: "every log replayed matches",
+    1: "a log could not be replayed (missing, damaged, its model refused)",
+    EXIT_CHECK_FAILED: "a log differs beyond --tol-deg (or in anything else)",
+}
+
+
+@entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
+    args = build_parser().parse_args(argv)
     if args.candump is not None:
         if len(args.log) != 1:
             return fail(
                 PROG, f"--candump writes one log's frames; {len(args.log)} logs given", EXIT_USAGE
             )
-        try:
-            print(f"{PROG}: {export_candump(args.log[0], args.candump).format()}")
-        except StlstmError as exc:
-            exit_with(PROG, exc)
-            return EXIT_FAILURE
+        print(f"{PROG}: {export_candump(args.log[0], args.candump).format()}")
         return 0
-    status = 0
-    for log in args.log:
-        status = max(
-            status, _replay_one(args, log, f"{PROG}: {log}" if len(args.log) > 1 else PROG)
-        )
-    return status
+    statuses = [
+        _replay_one(args, log, f"{PROG}: {log}" if len(args.log) > 1 else PROG) for log in args.log
+    ]
+    return EXIT_FAILURE if EXIT_FAILURE in statuses else max(statuses)
 
 
 def _replay_one(args: argparse.Namespace, log: str, prefix: str) -> int:
-    """Replay one log; its exit status (0 OK, 1 a mismatch, 2 it could not be replayed)."""
+    """Replay one log; its exit status (0 OK, 3 a mismatch, 1 it could not be replayed)."""
     try:
         metadata = read_metadata(log)
         path = args.model or model_path_from_log(metadata)
         logged_meta = metadata.get(METADATA_MODEL, {})
         stream = logged_meta.get("runner", "unrolled") == "streaming"
-        model = load_model(path, SessionConfig(intra_op_threads=args.threads), stream=stream)
+        model = load_model(path, session_config_from_args(args), stream=stream)
         dbc, note = _dbc_for(args, metadata)
         with LogReader(log, skip_topics={TOPIC_IMAGE}) as reader:
             result = replay(reader, model, dbc, metadata)
-    except StlstmError as exc:
-        return exit_with(prefix, exc)
+    except StlstmError as exc:  # what the log holds is input, not flags: 1 whatever its kind
+        exit_with(prefix, exc)
+        return EXIT_FAILURE
     if note:
         print(f"{prefix}: note: {note}")
     if logged_meta.get("sha256") not in (None, model.unrolled.sha256):
@@ -422,7 +423,7 @@ def _replay_one(args: argparse.Namespace, log: str, prefix: str) -> int:
         print(f"{prefix}: mismatch: {line}")
     if not result.ok(args.tol_deg):
         print(f"{prefix}: FAIL: beyond --tol-deg {args.tol_deg}", file=sys.stderr)
-        return 1
+        return EXIT_CHECK_FAILED
     print(f"{prefix}: OK within {args.tol_deg} deg")
     return 0
 

@@ -34,7 +34,7 @@ def _missing(name: str):
 
 
 def test_a_missing_training_library_is_one_line_naming_it_and_the_install(capsys):
-    assert launch.launch("stlstm-x", _missing("torch.nn"), []) == 2
+    assert launch.launch("stlstm-x", _missing("torch.nn"), []) == 1  # cannot start
     err = capsys.readouterr().err
     assert err.startswith("stlstm-x: error: needs torch, which this install lacks")
     assert "pip install 'stlstm[train]'" in err and err.count("\n") == 1
@@ -71,7 +71,7 @@ def test_each_command_runs_with_torch_or_says_it_needs_it(prog, capsys):
             rc = exit_.code
         assert rc == 0 and capsys.readouterr().out.startswith("usage: ")
     else:
-        assert ENTRIES[prog](["--help"]) == 2
+        assert ENTRIES[prog](["--help"]) == 1
         assert capsys.readouterr().err.startswith(f"{prog}: error: needs torch")
 
 
@@ -81,7 +81,7 @@ def test_the_installed_stlstm_train_script_says_it_needs_torch():
     done = subprocess.run(
         [str(script), "--help"], capture_output=True, text=True, timeout=120, check=False
     )
-    assert done.returncode == 2, done.stderr
+    assert done.returncode == 1, done.stderr
     assert (
         done.stderr.startswith("stlstm-train: error: needs torch")
         and "Traceback" not in done.stderr

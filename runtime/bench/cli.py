@@ -41,13 +41,12 @@ from typing import Any, TextIO
 import can
 import numpy as np
 
-from ..core.cliargs import add_version
+from ..core.cliargs import OneLineParser, add_session_args, add_version, entry_point
 from ..core.config import (
     DEFAULT_MODEL_PATH,
-    GRAPH_OPT_LEVELS,
 )
 from ..core.contract import GRAPH_UNROLLED, ModelContract
-from ..core.errors import StlstmError, exit_with
+from ..core.errors import UsageError
 from ..model_file import read_graph_file
 from . import ort_profile, roofline
 from . import report as bench_report
@@ -260,14 +259,14 @@ def run_bench(
     bench_torch.TorchBenchError (a --checkpoint that cannot be used).
     """
     if config.frames < 5:
-        raise BenchError(f"--frames: at least 5 needed, found {config.frames}")
+        raise UsageError(f"--frames: at least 5 needed, found {config.frames}")
     if config.warmup_frames < 1:
-        raise BenchError(f"--warmup: at least 1 needed, found {config.warmup_frames}")
+        raise UsageError(f"--warmup: at least 1 needed, found {config.warmup_frames}")
     if config.checkpoint is not None and not bench_torch.torch_available():
         raise BenchError("--checkpoint given but torch is not installed")
     cores = pin_cores(config.cores)
     if config.threads is not None and config.threads < 1:
-        raise BenchError(f"--threads: at least 1 needed, found {config.threads}")
+        raise UsageError(f"--threads: at least 1 needed, found {config.threads}")
     threads = config.threads or len(cores)
     contract = read_graph_file(config.model_path, GRAPH_UNROLLED).contract
     rate_hz = config.rate_hz if config.rate_hz is not None else contract.frame_rate_hz
@@ -454,7 +453,7 @@ def _model_dict(path: str, contract: ModelContract) -> dict[str, Any]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
     p.add_argument(
         "--model",
@@ -495,17 +494,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="the INT8 model (default: MODEL.int8.onnx beside --model, if there)",
     )
     p.add_argument("--seed", type=int, default=0, help="synthetic drive seed")
-    p.add_argument("--opt-level", choices=GRAPH_OPT_LEVELS, default="all")
     p.add_argument(
         "--spinning",
         action="store_true",
         help="let onnxruntime's threads spin-wait (the runtime's default: off)",
     )
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="onnxruntime / torch intra-op threads (default: one per core)",
+    add_session_args(
+        p,
+        threads_default=None,
+        threads_help="onnxruntime / torch intra-op threads (default: one per core)",
     )
     p.add_argument("--no-arena", action="store_true", help="enable_cpu_mem_arena = False")
     p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
@@ -558,23 +555,17 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     )
 
 
+@entry_point(PROG, failures=(can.CanError,))
 def main(argv: list[str] | None = None, out: TextIO = sys.stdout) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-        config = config_from_args(args)
-        if not Path(config.model_path).is_file():
-            raise BenchError(
-                f"--model {config.model_path}: no such file (export one with "
-                f"stlstm-export, or pass --model)"
-            )
-        report = run_bench(config, lambda m: print(f"{PROG}: {m}", file=sys.stderr))
-    except StlstmError as exc:
-        return exit_with(PROG, exc)
-    except can.CanError as exc:  # python-can's own, e.g. from the virtual bus of a pass
-        print(f"{PROG}: error: CAN: {exc}", file=sys.stderr)
-        return 2
+    args = build_parser().parse_args(argv)
+    config = config_from_args(args)
+    if not Path(config.model_path).is_file():
+        raise BenchError(
+            f"--model {config.model_path}: no such file (export one with "
+            f"stlstm-export, or pass --model)"
+        )
+    report = run_bench(config, lambda m: print(f"{PROG}: {m}", file=sys.stderr))
     report["command"] = shlex.join([PROG, *argv])
     if config.plot_path is not None:
         report["plot"] = bench_report.write_plot(report, config.plot_path)

@@ -34,7 +34,7 @@ from ..core.config import (
     SessionConfig,
 )
 from ..core.contract import GRAPH_UNROLLED, ModelContract
-from ..core.errors import StlstmError
+from ..core.errors import StlstmError, UsageError
 from ..core.preprocess import FrameGeometry
 from ..data.base import Drive
 from ..data.synthetic import SyntheticDrive
@@ -122,7 +122,7 @@ def pin_cores(cores: tuple[int, ...] | None) -> tuple[int, ...]:
     chosen = tuple(allowed[:2]) if cores is None else tuple(cores)
     bad = [c for c in chosen if c not in allowed]
     if not chosen or bad:
-        raise BenchError(
+        raise UsageError(
             f"--cores: {','.join(map(str, bad)) or '(none)'} not usable; this "
             f"process may use cores {','.join(map(str, allowed))}"
         )
@@ -157,7 +157,7 @@ def parse_cores(text: str) -> tuple[int, ...]:
             elif part.strip():
                 cores.append(int(part))
     except ValueError:
-        raise BenchError(f"--cores: expected a list like 0,1 or 0-3, found {text!r}") from None
+        raise UsageError(f"--cores: expected a list like 0,1 or 0-3, found {text!r}") from None
     return tuple(dict.fromkeys(cores))
 
 

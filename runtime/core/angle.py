@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .errors import StlstmError
+from .errors import EXIT_FAILURE, EXIT_USAGE, StlstmError
 
 STEERING_WHEEL = "steering_wheel_angle"
 ROAD_WHEEL = "road_wheel_angle"
@@ -36,7 +36,12 @@ _WORDS = {STEERING_WHEEL: "steering-wheel angle", ROAD_WHEEL: "road-wheel angle"
 
 
 class AngleError(StlstmError, ValueError):
-    """Angles that mean different things, or a convention this project does not know."""
+    """Angles that mean different things, or a convention this project does not know.
+
+    Raised where the flags (``--steering-ratio``, ``--max-angle-deg``) do not fit the model and
+    the DBC: a usage error (exit status 2); :class:`DbcAngleError` is the DBC's own (1)."""
+
+    exit_status = EXIT_USAGE
 
 
 @dataclass(frozen=True)
@@ -118,6 +123,8 @@ class DbcAngleError(AngleError):
     """The DBC itself does not state this runtime's angle (no quantity or sign attribute, a unit
     or sign other than deg / positive_left): the DBC is not usable, whatever the flags say (a
     command that cannot start: exit 1, where other AngleErrors are usage, exit 2)."""
+
+    exit_status = EXIT_FAILURE
 
 
 def dbc_convention(signal: object, source: str) -> AngleConvention:

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
 from .angle import AngleError, check_steering_ratio
-from .errors import StlstmError
+from .errors import UsageError
 
 _Config = typing.TypeVar("_Config", bound="DataclassInstance")
 
@@ -34,8 +34,9 @@ GRAPH_OPT_LEVELS = ("disable", "basic", "extended", "all")
 SOURCE_KINDS = ("synthetic", "camera", "video", "images", "comma", "udacity", "udacity-ch2")
 
 
-class ConfigError(StlstmError, ValueError):
-    """A configuration value out of its range (the message names the field and the range)."""
+class ConfigError(UsageError):
+    """A configuration value out of its range (the message names the field and the range); the
+    values come from flags, so a usage error (exit status 2)."""
 
 
 @dataclass(frozen=True)

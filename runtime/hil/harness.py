@@ -20,8 +20,9 @@ the replayed envelope, and each fault's promised behaviour).
 It writes into ``--out``: ``bus.log`` (candump ``-L`` format: ``(t) vcan0 2E4#...``),
 ``report.json`` (every check, the numbers, the configuration), ``run.mcap`` and
 ``runtime.log`` (the runtime's own), ``recording/``; prints a table. Exit status
-(:data:`EXIT_BENCH`...): 0 every check passed, 1 a check failed, 2 a usage error (a bad flag or
-value), 3 the bench could not run (no vcan0, a model it refuses, no room for its output).
+(``stlstm.runtime.core.errors``): 0 every check passed, 1 the bench could not run (no vcan0, a
+model it refuses, no room for its output), 2 a usage error (a bad flag or value), 3 a check
+failed (the table and report.json say which).
 
     stlstm-hil --model model.onnx --out runs/hil
     python3 tools/vcan_vm.py -- .venv/bin/stlstm-hil --model model.onnx   # kernel without CAN
@@ -54,15 +55,18 @@ import numpy as np
 from ..can_tx import ChecksumError, SteeringDbc
 from ..core import config as cfg
 from ..core.cliargs import (
+    EXIT_CHECK_FAILED,
     EXIT_FAILURE,
     OneLineParser,
+    add_session_args,
     add_version,
+    entry_point,
     help_formatter,
     ranged,
 )
 from ..core.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
 from ..core.contract import GRAPH_UNROLLED, ContractError
-from ..core.errors import StlstmError, exit_with
+from ..core.errors import StlstmError
 from ..data.synthetic import SyntheticDrive
 from ..data.udacity import UdacityConfig
 from ..log.reader import LogContents, LogMessage, LogReader, LogReadError
@@ -72,8 +76,13 @@ from ..session import ModelFileError
 from .checks import FAIL, PASS, SKIP, Analysis, Check, analyse, fault_table
 
 PROG = "stlstm-hil"
-EXIT_CHECK_FAILED = EXIT_FAILURE  # 1: the bench ran and a check failed
-EXIT_BENCH = 3  # the bench could not run (2 is argparse's usage error)
+EXIT_BENCH = EXIT_FAILURE  # 1: the bench could not run (every command's "could not start")
+EXIT_MEANINGS = {
+    0: "every check passed",
+    EXIT_FAILURE: "the bench could not run (no vcan0, the model refused, no room "
+    "for its output, ...)",
+    EXIT_CHECK_FAILED: "a check failed (the table and report.json say which)",
+}
 
 
 class HilError(StlstmError, RuntimeError):
@@ -737,9 +746,7 @@ POSITIVE_S = Range(0, 3600, lo_open=True, unit="s")
 EPILOG = """examples:
   stlstm-hil --model model.onnx --out runs/hil
   python3 tools/vcan_vm.py -- .venv/bin/stlstm-hil --model model.onnx   (kernel without CAN)
-
-exit status: 0 every check passed; 1 a check failed (the table and report.json say which);
-2 a usage error; 3 the bench could not run (no vcan0, the model refused, ...)."""
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -748,6 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         formatter_class=help_formatter(),
         epilog=EPILOG,
+        exit_statuses=EXIT_MEANINGS,
         description="The hardware-in-the-loop bench: stlstm-run on a real "
         "SocketCAN bus,\nwith bus, inference, source and log-disk faults "
         "injected, checked from the bus\nand the run's log.",
@@ -761,9 +769,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="output folder (bus.log, report.json, run.mcap, runtime.log)",
     )
     p.add_argument(
+        "-c",
         "--channel",
         default=d.channel,
-        help="the SocketCAN channel both stlstm-run and the bench use",
+        help="the SocketCAN channel both stlstm-run and the bench use (python-can's "
+        "-c; the bench is SocketCAN only: it takes the link down and up)",
     )
     p.add_argument(
         "--duration",
@@ -865,12 +875,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="stlstm-run --recover-frames",
     )
-    r.add_argument(
-        "--threads",
-        type=ranged(cfg.THREADS),
-        default=d.threads,
-        metavar="N",
-        help="stlstm-run --threads (onnxruntime threads)",
+    add_session_args(
+        r,
+        threads_default=d.threads,
+        opt_level=False,
+        threads_help="stlstm-run --threads (onnxruntime intra-op threads)",
     )
     c = p.add_argument_group("checks")
     c.add_argument(
@@ -960,16 +969,10 @@ def _print_note(message: str) -> None:
     print(f"{PROG}: {message}", file=sys.stderr, flush=True)
 
 
+@entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # a bad flag (one line said, exit 2) or --help / --version
-        return int(exc.code or 0)
-    try:
-        report = run_hil(config_from_args(args), note=_print_note)
-    except StlstmError as exc:  # HilError and the set-up errors under it
-        exit_with(PROG, exc)
-        return EXIT_BENCH
+    args = build_parser().parse_args(argv)
+    report = run_hil(config_from_args(args), note=_print_note)  # HilError & co: 1 (the wrapper)
     print(report.table())
     verdict = "PASS" if report.passed else "FAIL"
     counts = {s: sum(c.status == s for c in report.checks) for s in (PASS, FAIL, SKIP)}

@@ -4,8 +4,8 @@
     stlstm-log candump logs/run-...-000.mcap drive.log       # its CAN frames for canplayer
     stlstm-log layout stlstm-layout.json                     # the Foxglove / Lichtblick layout
 
-Exit status: 0 done, 1 the work failed (a file that is not MCAP, an output that exists or
-cannot be written: one line on stderr), 2 a usage error.
+Exit status (``stlstm.runtime.core.errors``): 0 done, 1 the work failed (a file missing or
+not MCAP, an output that exists or cannot be written: one line on stderr), 2 a usage error.
 """
 
 from __future__ import annotations
@@ -13,8 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..core.cliargs import OneLineParser, add_version, fail, help_formatter
-from ..core.errors import StlstmError
+from ..core.cliargs import OneLineParser, add_version, entry_point, help_formatter
 from .candump import export_candump
 from .layout import write_layout
 from .recover import recover
@@ -28,7 +27,6 @@ def build_parser() -> argparse.ArgumentParser:
         description="What to do with a run log besides replaying "
         "it: recover a killed run's log,\nexport its CAN frames as a candump "
         "log, write the Foxglove / Lichtblick layout.",
-        epilog="Exit status: 0 done, 1 the work failed, 2 usage error.",
         formatter_class=help_formatter(),
     )
     add_version(p)
@@ -72,22 +70,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # a usage error (one line said) or --help / --version
-        return int(exc.code or 0)
-    try:
-        if args.command == "recover":
-            print(f"{PROG}: {recover(args.log, args.out).format()}")
-        elif args.command == "candump":
-            print(f"{PROG}: {export_candump(args.log, args.out, args.channel).format()}")
-        else:
-            print(f"{PROG}: wrote {write_layout(args.out)}")
-    except StlstmError as exc:
-        return fail(PROG, str(exc), status=1)
-    except OSError as exc:
-        return fail(PROG, f"{exc.filename or ''}: {exc.strerror or exc}", status=1)
+    args = build_parser().parse_args(argv)
+    if args.command == "recover":
+        print(f"{PROG}: {recover(args.log, args.out).format()}")
+    elif args.command == "candump":
+        print(f"{PROG}: {export_candump(args.log, args.out, args.channel).format()}")
+    else:
+        print(f"{PROG}: wrote {write_layout(args.out)}")
     return 0
 
 

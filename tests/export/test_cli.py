@@ -75,7 +75,7 @@ def test_the_steering_quantity_travels_into_every_graph(tmp_path):
 
 def test_a_checkpoint_that_states_no_quantity_is_refused(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", steering_quantity="", steering_sign="")
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), *FAST]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), *FAST]) == 1
     line = _error_line(capsys)
     assert "steering quantity must be one of" in line and "retrain it" in line
     assert not (tmp_path / "m.onnx").exists()
@@ -86,7 +86,7 @@ def test_data_of_another_quantity_is_refused(tmp_path, capsys):
     udacity = write_udacity_fixture(tmp_path / "sim", n_frames=12)  # the road-wheel angle
     assert (
         main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--data", f"udacity:{udacity}", *FAST])
-        == 2
+        == 1
     )
     line = _error_line(capsys)
     assert "labels the road-wheel angle" in line and "predicts the steering-wheel angle" in line
@@ -95,9 +95,9 @@ def test_data_of_another_quantity_is_refused(tmp_path, capsys):
 def test_not_a_checkpoint(tmp_path, capsys):
     bad = tmp_path / "x.ckpt"
     bad.write_bytes(b"hello")
-    assert main([str(bad), "-o", str(tmp_path / "m.onnx")]) == 2
+    assert main([str(bad), "-o", str(tmp_path / "m.onnx")]) == 1
     assert "not a stlstm checkpoint" in _error_line(capsys)
-    assert main([str(tmp_path / "missing.ckpt"), "-o", str(tmp_path / "m.onnx")]) == 2
+    assert main([str(tmp_path / "missing.ckpt"), "-o", str(tmp_path / "m.onnx")]) == 1
     assert "no such checkpoint" in _error_line(capsys)
 
 
@@ -105,31 +105,31 @@ def test_unknown_model(tmp_path, capsys):
     path = tmp_path / "u.ckpt"
     meta = CheckpointMeta("resnet", "tiny", 16, 32, 3)
     save_checkpoint(path, build_model("stlstm", "tiny"), meta)
-    assert main([str(path), "-o", str(tmp_path / "m.onnx")]) == 2
+    assert main([str(path), "-o", str(tmp_path / "m.onnx")]) == 1
     assert "unknown model 'resnet'" in _error_line(capsys)
 
 
 def test_checkpoint_of_another_preset(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt")
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--expect-preset", "edge"]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--expect-preset", "edge"]) == 1
     assert "preset 'tiny', expected 'edge'" in _error_line(capsys)
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--expect-model", "hotz"]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--expect-model", "hotz"]) == 1
     assert "expected 'hotz'" in _error_line(capsys)
     assert not list(tmp_path.glob("*.onnx"))
 
 
 def test_unwritable_output(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt")
-    assert main([str(ckpt), "-o", str(tmp_path / "nope" / "m.onnx")]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "nope" / "m.onnx")]) == 1
     assert "does not exist" in _error_line(capsys)
     (tmp_path / "adir.onnx").mkdir()
-    assert main([str(ckpt), "-o", str(tmp_path / "adir.onnx")]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "adir.onnx")]) == 1
     assert "is a directory" in _error_line(capsys)
     assert main([str(ckpt), "-o", str(tmp_path / "m.txt")]) == 2
     assert "ending in .onnx" in _error_line(capsys)
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    assert main([str(ckpt), "-o", str(blocker / "m.onnx")]) == 2
+    assert main([str(ckpt), "-o", str(blocker / "m.onnx")]) == 1
     _error_line(capsys)
 
 
@@ -153,7 +153,7 @@ def test_an_int8_output_over_the_fp32_files_is_refused_before_anything_is_writte
             ]
         )
         == 2
-    )
+    )  # flags collide
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "would overwrite" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == [ckpt.name]
@@ -167,7 +167,7 @@ def test_stream_for_a_baseline_is_refused(tmp_path, capsys):
 
 def test_bad_data_spec(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt")
-    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--data", "floppy:/dev/fd0"]) == 2
+    assert main([str(ckpt), "-o", str(tmp_path / "m.onnx"), "--data", "floppy:/dev/fd0"]) == 1
     assert "unknown kind 'floppy'" in _error_line(capsys)
 
 
@@ -176,7 +176,7 @@ def test_console_script_exit_status(tmp_path):
     bad.write_bytes(b"hello")
     cmd = [sys.executable, "-m", "stlstm.export.cli", str(bad), "-o", str(tmp_path / "m.onnx")]
     proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
+    assert proc.returncode == 1
     assert proc.stderr.startswith("stlstm-export: error: ") and proc.stdout == ""
 
 

@@ -72,7 +72,7 @@ def test_data_clips_from_a_spec(tmp_path):
 def test_cli_refuses_to_write_on_parity_failure(tmp_path, capsys):
     ckpt = make_checkpoint(tmp_path / "c.ckpt", "hotz", "tiny")
     out = tmp_path / "m.onnx"
-    assert main([str(ckpt), "-o", str(out), "--parity-tol-deg", "0"]) == 1
+    assert main([str(ckpt), "-o", str(out), "--parity-tol-deg", "0"]) == 3  # check failed
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("stlstm-export: error: parity failed")
     assert not list(tmp_path.glob("*.onnx"))

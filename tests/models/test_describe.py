@@ -69,7 +69,7 @@ def test_plot_or_the_one_line_saying_it_needs_matplotlib(tmp_path: Path, capsys)
     png = tmp_path / "s.png"
     rc = main(["synthetic:200:3", "--plot", str(png)])
     if find_spec("matplotlib") is None:
-        assert rc == 2 and not png.exists()
+        assert rc == 1 and not png.exists()  # it cannot do what was asked
         err = capsys.readouterr().err
         assert (
             err.startswith("stlstm-data: error: --plot needs matplotlib") and err.count("\n") == 1
@@ -80,7 +80,7 @@ def test_plot_or_the_one_line_saying_it_needs_matplotlib(tmp_path: Path, capsys)
 
 
 def test_bad_spec_is_one_line(tmp_path: Path, capsys) -> None:
-    assert main([f"udacity-ch2:{tmp_path / 'nowhere'}"]) == 2
+    assert main([f"udacity-ch2:{tmp_path / 'nowhere'}"]) == 1  # a missing input
     err = capsys.readouterr().err
     assert err.startswith("stlstm-data: error: ") and err.count("\n") == 1
     assert main(["synthetic:100", "--val-fraction", "1.5"]) == 2

@@ -148,7 +148,7 @@ def test_refuses_to_compare_angles_that_mean_different_things(runs, tmp_path, ca
         evaluate(EvalConfig(DATA, (wheel, road), threads=1))
     with pytest.raises(EvalError, match=rf"checkpoint {road} .* data {DATA} the steering-wheel"):
         evaluate(EvalConfig(DATA, (road,), threads=1))
-    assert main(["--data", DATA, wheel, road, "--threads", "1"]) == 2
+    assert main(["--data", DATA, wheel, road, "--threads", "1"]) == 1  # inputs that differ
     err = capsys.readouterr().err
     assert err.startswith("stlstm-eval: error: ") and err.count("\n") == 1
     assert "--steering-ratio" in err
@@ -180,10 +180,10 @@ def test_cli_unwritable_outputs_are_refused_before_the_work(tmp_path, capsys, fl
     target = tmp_path / "file" / "out"
     code = main(["--data", DATA, str(tmp_path / "missing.ckpt"), flag, str(target)])
     err = capsys.readouterr().err
-    assert code == 2 and err.count("\n") == 1 and str(target) in err
+    assert code == 1 and err.count("\n") == 1 and str(target) in err  # an output refused
     assert "missing.ckpt" not in err  # refused before the checkpoint was opened
     code = main(["--data", DATA, str(tmp_path / "missing.ckpt"), flag, str(tmp_path)])
-    assert code == 2 and "is a folder" in capsys.readouterr().err
+    assert code == 1 and "is a folder" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

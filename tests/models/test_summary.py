@@ -65,7 +65,7 @@ def test_cli(tmp_path, capsys):
 def test_cli_unwritable_json_is_one_line(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     target = tmp_path / "file" / "costs.json"
-    assert main(["--model", "hotz", "--json", str(target)]) == 2
+    assert main(["--model", "hotz", "--json", str(target)]) == 1  # an output refused
     err = capsys.readouterr().err
     assert err.startswith("stlstm-models: error:") and err.count("\n") == 1
     assert str(target) in err

@@ -229,7 +229,7 @@ def _cli(capsys, *args) -> tuple[int, str]:
 )
 def test_cli_bad_input(tmp_path, capsys, args, message):
     code, err = _cli(capsys, *args, "--out", str(tmp_path))
-    assert code == 2
+    assert code == (2 if "unknown model" in message or "unknown preset" in message else 1)
     assert err.startswith("stlstm-train: error: ") and message in err
     assert err.count("\n") == 1  # one line
 
@@ -259,7 +259,7 @@ def test_cli_bad_udacity_files(tmp_path, capsys):
         "--out",
         str(tmp_path / "o1"),
     )
-    assert code == 2 and "driving_log.csv: row 7, field steering" in err, err
+    assert code == 1 and "driving_log.csv: row 7, field steering" in err, err
 
     csv = write_udacity_fixture(tmp_path / "corrupt", n_frames=12)
     image = sorted((tmp_path / "corrupt" / "IMG").glob("*.jpg"))[4]
@@ -277,7 +277,7 @@ def test_cli_bad_udacity_files(tmp_path, capsys):
         "--out",
         str(tmp_path / "o2"),
     )
-    assert code == 2 and image.name in err, err
+    assert code == 1 and image.name in err, err
 
     csv = write_udacity_fixture(tmp_path / "cut", n_frames=12)
     image = sorted((tmp_path / "cut" / "IMG").glob("*.jpg"))[5]
@@ -296,7 +296,7 @@ def test_cli_bad_udacity_files(tmp_path, capsys):
         "--out",
         str(tmp_path / "o3"),
     )
-    assert code == 2 and f"{image.name}: JPEG cut short" in err, err
+    assert code == 1 and f"{image.name}: JPEG cut short" in err, err
 
 
 @pytest.mark.parametrize(
@@ -372,7 +372,7 @@ def test_cli_unwritable_out_is_refused_before_loading_the_data(tmp_path, capsys)
         "--out",
         str(out),
     )
-    assert code == 2 and err.count("\n") == 1 and str(out) in err
+    assert code == 1 and err.count("\n") == 1 and str(out) in err  # an output refused
     assert "/nonexistent" not in err  # the data was never looked at
 
 

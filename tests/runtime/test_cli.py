@@ -130,7 +130,7 @@ def test_replay_fails_beyond_tolerance_with_another_model(tmp_path, model, capsy
     )
     assert rc == 0
     other = write_mean_model(tmp_path / "other", nan_above=0.0)  # NaN on every frame
-    assert replay_main([str(mcap), "--model", str(other)]) == 1
+    assert replay_main([str(mcap), "--model", str(other)]) == 3  # a check failed
     captured = capsys.readouterr()
     assert "is not the logged model" in captured.out and "FAIL" in captured.err
     assert "model output inf deg" in captured.out

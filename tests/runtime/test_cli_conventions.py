@@ -1,5 +1,6 @@
 """The commands behave like python-can's and can-utils': ``--version`` everywhere, help that
-documents every flag with its default, exit 2 for usage and 1 for a failed run, the bus picked
+documents every flag with its default, exit 2 for usage and 1 for a run that cannot start or
+fails (``stlstm.runtime.core.errors``), the bus picked
 the way python-can picks it (``--can-context``, ``--bitrate``, ``--fd``, ``--can-arg``) and a
 DBC of one's own (``--dbc``), checked by name and layout."""
 
@@ -79,7 +80,8 @@ def test_help_shows_the_values():
     env = EnvelopeConfig()
     assert f"angle signal encodes) (default: {env.max_angle_deg})" in text  # the clamp
     assert f"inactive command (default: {env.stale_after_periods})" in text  # the deadline
-    assert "exit status: 0 the run ended as asked; 1 it could not start" in text
+    assert "exit status: 0 the run ended as asked (max frames" in text
+    assert "1 it could not start (model refused" in text and "130 interrupted" in text
 
 
 @pytest.mark.parametrize(
@@ -205,3 +207,95 @@ def test_a_dbc_without_what_the_runtime_needs_is_refused(tmp_path, change, said,
 def test_backend_option_names_are_checked():
     with pytest.raises(ConfigError, match="not a backend option"):
         CanConfig(bus_args=(("9lives", "1"),))
+
+
+def _one_error_line(capsys) -> str:
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_python_cans_flag_names_and_the_old_ones_give_the_same_bus():
+    parser = cli.build_parser()
+    short = parser.parse_args(
+        ["-i", "virtual", "-c", "x", "-b", "500000", "--fd", "--data_bitrate", "2000000"]
+    )
+    long = parser.parse_args(
+        [
+            "--interface",
+            "virtual",
+            "--channel",
+            "x",
+            "--bitrate",
+            "500000",
+            "--fd",
+            "--data-bitrate",
+            "2000000",
+        ]
+    )
+    old = parser.parse_args(
+        [
+            "--can-interface",
+            "virtual",
+            "--can-channel",
+            "x",
+            "--bitrate",
+            "500000",
+            "--fd",
+            "--data-bitrate",
+            "2000000",
+        ]
+    )
+    assert vars(short) == vars(long) == vars(old)
+    assert (short.can_interface, short.can_channel, short.bitrate) == ("virtual", "x", 500000)
+
+
+def test_stlstm_run_with_python_cans_short_flags(tmp_path, capsys):
+    model = write_mean_model(tmp_path / "m")
+    channel = unique_channel("short")
+    assert (
+        cli.main(
+            [
+                "--model",
+                str(model),
+                "-i",
+                "virtual",
+                "-c",
+                channel,
+                "--max-frames",
+                "20",
+                "--no-mcap",
+                "--fast",
+            ]
+        )
+        == 0
+    ), capsys.readouterr().err
+    assert "frames 20" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flag", ["-i", "--interface", "--can-interface"])
+def test_an_interface_python_can_does_not_know_is_refused_at_parse_time(flag, capsys):
+    assert cli.main([flag, "nosuch", "--no-mcap"]) == 2
+    line = _one_error_line(capsys)
+    assert line.startswith(
+        "stlstm-run: error: argument -i/--interface/--can-interface: "
+        "'nosuch': not a python-can interface"
+    )
+    assert "socketcan" in line and "virtual" in line
+
+
+def test_an_unknown_can_context_is_refused_in_one_line(tmp_path, monkeypatch, capsys):
+    canrc = tmp_path / "canrc"
+    canrc.write_text("[car]\ninterface = virtual\nchannel = car0\n")
+    monkeypatch.setattr(can.util, "CONFIG_FILES", [str(canrc)])
+    monkeypatch.delenv("CAN_CONFIG_nosuch", raising=False)
+    assert cli.main(["--can-context", "nosuch", "--no-mcap"]) == 2
+    line = _one_error_line(capsys)
+    assert "argument --can-context: 'nosuch': no section [nosuch]" in line and str(canrc) in line
+    assert cli.build_parser().parse_args(["--can-context", "car"]).can_context == "car"
+    monkeypatch.setenv("CAN_INTERFACE_bench2", "virtual")  # a context of the environment
+    assert cli.build_parser().parse_args(["--can-context", "bench2"]).can_context == "bench2"
+
+
+def test_the_hil_bench_takes_python_cans_channel_flag():
+    assert harness.build_parser().parse_args(["-c", "vcan7"]).channel == "vcan7"

@@ -103,7 +103,7 @@ def test_missing_metadata_or_frames_is_a_clear_error(logged_run, tmp_path, capsy
         replay(log, model, DBC)
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"nope")
-    assert main([str(junk)]) == 2
+    assert main([str(junk)]) == 1  # bad input
     assert "stlstm-replay: error: " in capsys.readouterr().err
 
 
@@ -119,7 +119,7 @@ def test_several_logs_are_each_replayed_and_the_worst_status_is_returned(
     assert out.count("OK within") == 2 and f"stlstm-replay: {copy}: OK within" in out
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"nope")
-    assert main([str(mcap), str(junk)]) == 2  # the good one is still replayed
+    assert main([str(mcap), str(junk)]) == 1  # the good one is still replayed
     captured = capsys.readouterr()
     assert f"stlstm-replay: {mcap}: OK within" in captured.out
     assert f"stlstm-replay: {junk}: error: " in captured.err
@@ -145,7 +145,7 @@ def test_a_damaged_chunk_is_one_line(logged_run, tmp_path, capsys):
         data[i] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
-    assert main([str(bad)]) == 2
+    assert main([str(bad)]) == 1
     err = capsys.readouterr().err
     assert err.startswith("stlstm-replay: error: ") and err.count("\n") == 1
     assert "bad.mcap: damaged MCAP data near byte" in err
@@ -178,7 +178,7 @@ def test_replay_uses_the_dbc_the_run_logged(logged_run, tmp_path, capsys):
     assert dbc_path_from_log(metadata) == str(DEFAULT_DBC_PATH)
     other = tmp_path / "other.dbc"
     other.write_text(DEFAULT_DBC_PATH.read_text().replace("(0.01,0)", "(0.02,0)", 1))
-    assert main([str(mcap), "--dbc", str(other)]) == 1  # decoded with another scale: differs
+    assert main([str(mcap), "--dbc", str(other)]) == 3  # another scale: differs, a failed check
     assert "FAIL" in capsys.readouterr().err
 
 

@@ -260,7 +260,7 @@ def test_outputs_written(bench_run):
 @pytest.mark.torch  # the tiny ST-LSTM is exported from torch
 def test_bad_input_one_line_error(tiny_files, capsys):
     model, _ = tiny_files
-    assert bench.main(["--model", str(model.with_name("missing.onnx"))]) == 2
+    assert bench.main(["--model", str(model.with_name("missing.onnx"))]) == 1  # input
     err = capsys.readouterr().err.strip()
     assert err.startswith("stlstm-bench: error: --model") and "\n" not in err
     assert bench.main(["--model", str(model), "--cores", "999"]) == 2
@@ -270,7 +270,7 @@ def test_bad_input_one_line_error(tiny_files, capsys):
     from tests.export_fixtures import make_checkpoint
 
     other = make_checkpoint(model.with_name("other.ckpt"), seed=1)
-    assert bench.main(["--model", str(model), "--checkpoint", str(other)]) == 2
+    assert bench.main(["--model", str(model), "--checkpoint", str(other)]) == 1
     assert "not the same weights" in capsys.readouterr().err
 
 

@@ -7,7 +7,7 @@ import ast
 import io
 from pathlib import Path
 
-from stlstm.runtime.core.errors import EXIT_ERROR, StlstmError, exit_with
+from stlstm.runtime.core.errors import EXIT_FAILURE, StlstmError, exit_with
 from stlstm.runtime.hil import harness
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -61,7 +61,7 @@ def test_exit_with_prints_one_line_and_returns_the_status():
     assert exit_with("stlstm-x", Refused("bad input\n  second line\n"), out) == 3
     assert out.getvalue() == "stlstm-x: error: bad input; second line\n"
     out = io.StringIO()
-    assert exit_with("stlstm-x", StlstmError("plain"), out) == EXIT_ERROR == 2
+    assert exit_with("stlstm-x", StlstmError("plain"), out) == EXIT_FAILURE == 1
     assert out.getvalue() == "stlstm-x: error: plain\n"
 
 
@@ -69,6 +69,6 @@ def test_stlstm_hil_reports_a_missing_model_in_one_line(tmp_path, capsys):
     missing = tmp_path / "missing.onnx"
     rc = harness.main(["--model", str(missing), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
-    assert rc == harness.EXIT_BENCH == 3  # the bench could not run (2: a usage error)
+    assert rc == harness.EXIT_BENCH == 1  # the bench could not run: every command's 1
     assert err.startswith("stlstm-hil: error: ") and str(missing) in err
     assert err.count("\n") == 1 and "Traceback" not in err
