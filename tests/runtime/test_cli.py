@@ -16,7 +16,7 @@ import pytest
 
 from stlstm.runtime import cli
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.core.config import DEFAULT_DBC_PATH
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, SessionConfig
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.log.reader import read_log
 from stlstm.runtime.log.writer import (
@@ -97,7 +97,7 @@ def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
     assert len(steering) == 24
     with VideoSource(video, rate_hz=0) as source:
         decoded = [read_frame(source).image_rgb for _ in range(24)]
-    contract = cli.load_model(model, cli.SessionConfig()).contract
+    contract = cli.load_model(model, SessionConfig()).contract
     offline = offline_outputs(model, contract, decoded)
     assert [s["STEER_ANGLE_CMD"] for s in steering[2:]] == pytest.approx(offline, abs=0.0051)
 
@@ -105,7 +105,7 @@ def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
     assert log.metadata[METADATA_CONFIG]["source.kind"] == '"video"'
     assert (
         log.metadata[METADATA_MODEL]["sha256"]
-        == cli.load_model(model, cli.SessionConfig()).unrolled.sha256
+        == cli.load_model(model, SessionConfig()).unrolled.sha256
     )
     assert len([c for c in log.topic(TOPIC_COMMAND) if c["kind"] == "frame"]) == 24
 
@@ -203,7 +203,7 @@ def test_road_wheel_model_is_converted_with_the_steering_ratio(tmp_path, capsys)
     model = write_mean_model(tmp_path / "rw", stream=True, steering_quantity="road_wheel_angle")
     n, mcap = 10, tmp_path / "run.mcap"
     drive = SyntheticDrive(n_frames=n, seed=5)
-    contract = cli.load_model(model, cli.SessionConfig(), stream=False).contract
+    contract = cli.load_model(model, SessionConfig(), stream=False).contract
     offline = offline_outputs(model, contract, [drive.read_frame(i) for i in range(n)])
     assert max(abs(x) for x in offline) > 1.0  # the check below can tell x1 from x4
     rc, steering = run_cli(
@@ -548,7 +548,7 @@ def test_real_exported_tiny_stlstm_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     n = 16
     drive = SyntheticDrive(n_frames=n, seed=5)
-    contract = cli.load_model(model, cli.SessionConfig(), stream=False).contract
+    contract = cli.load_model(model, SessionConfig(), stream=False).contract
     offline = offline_outputs(model, contract, [drive.read_frame(i) for i in range(n)])
     for extra in ([], ["--no-stream"]):
         mcap = tmp_path / f"run{len(extra)}.mcap"
