@@ -37,17 +37,25 @@ from .core.config import (
     DEFAULT_CAN_INTERFACE,
     CanConfig,
 )
+from .core.dbc_names import (  # the DBC's names, written once (re-exported here)
+    ACTIVE_SIGNAL,
+    ANGLE_SIGNAL,
+    CHECKSUM_SIGNAL,
+    COMMAND_MESSAGE,
+    COUNTER_SIGNAL,
+    DROPPED_SIGNAL,
+    FAULTS_EXT_SIGNAL,
+    FAULTS_SIGNAL,
+    LATENCY_SIGNAL,
+    STATE_SIGNAL,
+    STATUS_MESSAGE,
+)
 from .core.errors import StlstmError
 from .envelope import Command, Fault, State
 
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-COMMAND_MESSAGE = "STEERING_CMD"
-STATUS_MESSAGE = "STEERING_STATUS"
-ANGLE_SIGNAL = "STEER_ANGLE_CMD"
-COUNTER_SIGNAL = "COUNTER"
-CHECKSUM_SIGNAL = "CHECKSUM"
 COUNTER_MODULO = 16
 
 VCAN_SETUP = (
@@ -95,8 +103,8 @@ class SteeringDbc:
         self.allowed_ids = frozenset(m.frame_id for m in db.messages)
         self.checksum_byte = {m.frame_id: _checksum_byte(m) for m in db.messages}
         self._angle_range_deg = _signal_range(self.command, ANGLE_SIGNAL)
-        self._latency_max_ms = _signal_range(self.status, "LATENCY_MS")[1]
-        self._dropped_max = int(_signal_range(self.status, "DROPPED_FRAMES")[1])
+        self._latency_max_ms = _signal_range(self.status, LATENCY_SIGNAL)[1]
+        self._dropped_max = int(_signal_range(self.status, DROPPED_SIGNAL)[1])
         self._check_extremes()
 
     def _check_extremes(self) -> None:
@@ -118,7 +126,7 @@ class SteeringDbc:
             )
         self._try_encode(
             self.command,
-            "STEER_ACTIVE",
+            ACTIVE_SIGNAL,
             1,
             partial(self.encode_command, Command(0.0, True, State.ACTIVE, Fault.NONE), 0),
         )
@@ -138,10 +146,10 @@ class SteeringDbc:
         self._try_encode(self.status, None, 0, partial(self.encode_status, **base))
         every_fault = Fault(sum(f.value for f in Fault))
         for name, key, values in (
-            ("STATE", "state", list(State)),
-            ("FAULTS", "faults", [every_fault]),
-            ("LATENCY_MS", "latency_ms", [self._latency_max_ms]),
-            ("DROPPED_FRAMES", "dropped", [self._dropped_max]),
+            (STATE_SIGNAL, "state", list(State)),
+            (FAULTS_SIGNAL, "faults", [every_fault]),
+            (LATENCY_SIGNAL, "latency_ms", [self._latency_max_ms]),
+            (DROPPED_SIGNAL, "dropped", [self._dropped_max]),
             (COUNTER_SIGNAL, "counter", [COUNTER_MODULO - 1]),
         ):
             for value in values:
@@ -182,8 +190,8 @@ class SteeringDbc:
         return self._encode(
             self.command,
             {
-                "STEER_ANGLE_CMD": angle,  # cantools rounds to the 0.01 deg scale
-                "STEER_ACTIVE": int(command.active),
+                ANGLE_SIGNAL: angle,  # cantools rounds to the 0.01 deg scale
+                ACTIVE_SIGNAL: int(command.active),
                 COUNTER_SIGNAL: counter,
             },
         )
@@ -195,11 +203,11 @@ class SteeringDbc:
         return self._encode(
             self.status,
             {
-                "STATE": int(state),
-                "FAULTS": int(faults) & 0xFF,
-                "FAULTS_EXT": (int(faults) >> 8) & 0xFF,
-                "LATENCY_MS": min(max(latency_ms, 0.0), self._latency_max_ms),
-                "DROPPED_FRAMES": min(int(dropped), self._dropped_max),
+                STATE_SIGNAL: int(state),
+                FAULTS_SIGNAL: int(faults) & 0xFF,
+                FAULTS_EXT_SIGNAL: (int(faults) >> 8) & 0xFF,
+                LATENCY_SIGNAL: min(max(latency_ms, 0.0), self._latency_max_ms),
+                DROPPED_SIGNAL: min(int(dropped), self._dropped_max),
                 COUNTER_SIGNAL: counter,
             },
         )
@@ -242,17 +250,17 @@ def _signal_range(message: cantools.database.Message, name: str) -> tuple[float,
 # What the runtime sets or reads in each message: signal -> its bit length (None: any).
 NEEDED_SIGNALS: dict[str, dict[str, int | None]] = {
     COMMAND_MESSAGE: {
-        "STEER_ANGLE_CMD": None,
-        "STEER_ACTIVE": None,
+        ANGLE_SIGNAL: None,
+        ACTIVE_SIGNAL: None,
         COUNTER_SIGNAL: 4,
         CHECKSUM_SIGNAL: 8,
     },
     STATUS_MESSAGE: {
-        "STATE": None,
-        "FAULTS": 8,
-        "FAULTS_EXT": 8,
-        "LATENCY_MS": None,
-        "DROPPED_FRAMES": None,
+        STATE_SIGNAL: None,
+        FAULTS_SIGNAL: 8,
+        FAULTS_EXT_SIGNAL: 8,
+        LATENCY_SIGNAL: None,
+        DROPPED_SIGNAL: None,
         COUNTER_SIGNAL: 4,
         CHECKSUM_SIGNAL: 8,
     },

@@ -65,6 +65,7 @@ from .core.config import (
     Range,
     from_flat,
 )
+from .core.dbc_names import ACTIVE_SIGNAL, ANGLE_SIGNAL, COUNTER_SIGNAL
 from .core.errors import StlstmError, exit_with
 from .envelope import Fault
 from .log.candump import export_candump
@@ -179,7 +180,7 @@ class _Replayer:
         self.last_seq: int | None = None
         self.warmup = 0  # frames after a resume whose outputs are not compared
         self.previous_counter: int | None = None
-        self.half_lsb = dbc.command.get_signal_by_name("STEER_ANGLE_CMD").scale / 2
+        self.half_lsb = dbc.command.get_signal_by_name(ANGLE_SIGNAL).scale / 2
 
     def feed(self, message: LogMessage) -> None:
         if message.topic == TOPIC_MODEL_INPUT:
@@ -292,15 +293,15 @@ class _Replayer:
         except ChecksumError as exc:
             self.result.mismatch(f"/can/tx frame {i}: {exc}")
             return
-        counter = int(signals["COUNTER"])
+        counter = int(signals[COUNTER_SIGNAL])
         previous, self.previous_counter = self.previous_counter, counter
         if previous is not None and counter != (previous + 1) % COUNTER_MODULO:
             self.result.mismatch(f"/can/tx frame {i}: counter {counter} after {previous}")
-        diff = max(abs(signals["STEER_ANGLE_CMD"] - command.angle_deg) - self.half_lsb, 0.0)
+        diff = max(abs(signals[ANGLE_SIGNAL] - command.angle_deg) - self.half_lsb, 0.0)
         self.result.max_can_diff_deg = max(self.result.max_can_diff_deg, diff)
-        if int(signals["STEER_ACTIVE"]) != int(command.active):
+        if int(signals[ACTIVE_SIGNAL]) != int(command.active):
             self.result.mismatch(
-                f"/can/tx frame {i}: active {int(signals['STEER_ACTIVE'])}, "
+                f"/can/tx frame {i}: active {int(signals[ACTIVE_SIGNAL])}, "
                 f"recomputed {int(command.active)}"
             )
 

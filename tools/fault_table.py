@@ -48,6 +48,7 @@ from stlstm.runtime.core.config import (
     LoopConfig,
     SessionConfig,
 )
+from stlstm.runtime.core.dbc_names import ACTIVE_SIGNAL, ANGLE_SIGNAL, STATE_SIGNAL
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
@@ -90,10 +91,10 @@ def drain(bus: can.BusABC) -> Seen:
         signals = DBC.decode(msg.arbitration_id, msg.data)
         if msg.arbitration_id == DBC.command.frame_id:
             seen.t_s.append(msg.timestamp)
-            seen.active.append(bool(signals["STEER_ACTIVE"]))
-            seen.angle.append(float(signals["STEER_ANGLE_CMD"]))
+            seen.active.append(bool(signals[ACTIVE_SIGNAL]))
+            seen.angle.append(float(signals[ANGLE_SIGNAL]))
         else:
-            seen.states.append(int(signals["STATE"]))
+            seen.states.append(int(signals[STATE_SIGNAL]))
     return seen
 
 

@@ -32,6 +32,15 @@ import numpy as np
 from ..can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
 from ..core.config import CanConfig, LogConfig, SessionConfig
 from ..core.contract import ContractError, ModelContract
+from ..core.dbc_names import (
+    ACTIVE_SIGNAL,
+    COMMAND_MESSAGE,
+    COUNTER_SIGNAL,
+    FAULTS_EXT_SIGNAL,
+    FAULTS_SIGNAL,
+    STATE_SIGNAL,
+    STATUS_MESSAGE,
+)
 from ..envelope import HARD_FAULTS, Fault, State
 from ..log.reader import LogContents, raw_image_array
 from ..log.writer import (
@@ -74,17 +83,19 @@ class BusStep:
 
     @property
     def active(self) -> bool:
-        return bool(self.signals["STEER_ACTIVE"])
+        return bool(self.signals[ACTIVE_SIGNAL])
 
     @property
     def faults(self) -> Fault:
         if not self.status:
             return Fault.NONE
-        return Fault(int(self.status["FAULTS"]) | int(self.status.get("FAULTS_EXT", 0)) << 8)
+        return Fault(
+            int(self.status[FAULTS_SIGNAL]) | int(self.status.get(FAULTS_EXT_SIGNAL, 0)) << 8
+        )
 
     @property
     def state(self) -> int | None:
-        return int(self.status["STATE"]) if self.status else None
+        return int(self.status[STATE_SIGNAL]) if self.status else None
 
 
 @dataclass
@@ -174,10 +185,10 @@ def check_frames(a: Analysis) -> Check:
 def check_counters(a: Analysis) -> Check:
     breaks = []
     for name, seq in (
-        ("STEERING_CMD", [s.signals for s in a.steps]),
-        ("STEERING_STATUS", [s.status for s in a.steps if s.status]),
+        (COMMAND_MESSAGE, [s.signals for s in a.steps]),
+        (STATUS_MESSAGE, [s.status for s in a.steps if s.status]),
     ):
-        counters = [int(sig["COUNTER"]) for sig in seq]
+        counters = [int(sig[COUNTER_SIGNAL]) for sig in seq]
         for i in range(1, len(counters)):
             if counters[i] != (counters[i - 1] + 1) % COUNTER_MODULO:
                 breaks.append(f"{name} #{i}: {counters[i]} after {counters[i - 1]}")
@@ -209,9 +220,9 @@ def check_status(a: Analysis) -> Check:
     inconsistent = [
         i
         for i, s in enumerate(a.steps)
-        if s.status is not None and s.active != (int(s.status["STATE"]) == State.ACTIVE)
+        if s.status is not None and s.active != (int(s.status[STATE_SIGNAL]) == State.ACTIVE)
     ]
-    states = sorted({State(int(s.status["STATE"])).name for s in a.steps if s.status})
+    states = sorted({State(int(s.status[STATE_SIGNAL])).name for s in a.steps if s.status})
     values = {
         "missing": missing,
         "orphans": a.orphan_statuses,

@@ -66,6 +66,7 @@ from ..core.cliargs import (
 )
 from ..core.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, Range
 from ..core.contract import GRAPH_UNROLLED, ContractError
+from ..core.dbc_names import ACTIVE_SIGNAL
 from ..core.errors import StlstmError
 from ..data.synthetic import SyntheticDrive
 from ..data.udacity import UdacityConfig
@@ -612,7 +613,7 @@ def run_runtime(
 
 def _active(dbc: SteeringDbc, data: bytes) -> bool:
     try:
-        return bool(dbc.decode(dbc.command.frame_id, data)["STEER_ACTIVE"])
+        return bool(dbc.decode(dbc.command.frame_id, data)[ACTIVE_SIGNAL])
     except (ChecksumError, ValueError, KeyError):
         return False
 
