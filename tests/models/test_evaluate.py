@@ -121,13 +121,13 @@ def test_val_fraction_comes_from_the_checkpoints(runs, tmp_path):
 def test_cli_bad_checkpoint(tmp_path, capsys, make, message):
     code = main(["--data", DATA, make(tmp_path)])
     err = capsys.readouterr().err
-    assert code == 2 and err.startswith("stlstm-eval: error: ") and message in err
+    assert code == 1 and err.startswith("stlstm-eval: error: ") and message in err  # input
 
 
 def test_cli_bad_data(runs, capsys):
     code = main(["--data", "synthetic:0", str(runs["hotz"][0] / "best.ckpt")])
     err = capsys.readouterr().err
-    assert code == 2 and "N must be >= 1" in err
+    assert code == 1 and "N must be >= 1" in err  # a data set that cannot be made
 
 
 def _relabelled(src: str, dst, quantity: str) -> str:
