@@ -29,8 +29,9 @@ outputs after the gap not compared. A damaged chunk is one line (exit 1).
 
 It prints the largest differences and exits 3 when one exceeds ``--tol-deg`` (or anything
 else mismatches), 0 when all match, 1 on bad input (a log or model missing or refused), 2 on
-a usage error; several logs: 1 when one could not be replayed, else 3 when one differs. The model defaults to the one the log
-names (``stlstm.model`` metadata); a different file (sha256) is reported.
+a usage error; several logs: 1 when one could not be replayed, else 3 when one differs. The
+model defaults to the one the log names (``stlstm.model`` metadata); a different file (sha256)
+is reported.
 """
 
 from __future__ import annotations
