@@ -5,7 +5,9 @@
     stlstm-log layout stlstm-layout.json                     # the Foxglove / Lichtblick layout
 
 Exit status (``stlstm.runtime.core.errors``): 0 done, 1 the work failed (a file missing or
-not MCAP, an output that exists or cannot be written: one line on stderr), 2 a usage error.
+not MCAP, an output that exists or cannot be written: one line on stderr), 2 a usage error,
+3 (recover) the recovered file was written but damaged data had to be skipped: what was lost
+is said.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import sys
 
 from ..core.cliargs import OneLineParser, add_version, entry_point, help_formatter
+from ..core.errors import EXIT_CHECK_FAILED
 from .candump import export_candump
 from .layout import write_layout
 from .recover import recover
@@ -28,6 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
         "it: recover a killed run's log,\nexport its CAN frames as a candump "
         "log, write the Foxglove / Lichtblick layout.",
         formatter_class=help_formatter(),
+        exit_statuses={
+            EXIT_CHECK_FAILED: "recover wrote the file but had to skip damaged data "
+            "(what was lost is said)"
+        },
     )
     add_version(p)
     sub = p.add_subparsers(
@@ -39,7 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=help_formatter(),
         description="Copy every complete record of LOG (schemas, channels, metadata, "
         "messages) into OUT, a new chunked and indexed MCAP file that mcap's make_reader, "
-        "Foxglove and Lichtblick open; print how many messages and seconds it kept.",
+        "Foxglove and Lichtblick open; print how many messages and seconds it kept. Damage "
+        "inside LOG is stepped over: the copy goes on at the next valid chunk and says what "
+        "it skipped (exit status 3).",
     )
     rec.add_argument("log", metavar="LOG", help="the MCAP file to recover (left untouched)")
     rec.add_argument("out", metavar="OUT", help="the recovered file (must not exist)")
@@ -74,7 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "recover":
-        print(f"{PROG}: {recover(args.log, args.out).format()}")
+        result = recover(args.log, args.out)
+        print(f"{PROG}: {result.format()}")
+        if not result.complete:
+            return EXIT_CHECK_FAILED
     elif args.command == "candump":
         print(f"{PROG}: {export_candump(args.log, args.out, args.channel).format()}")
     else:

@@ -83,6 +83,7 @@ class LogReader:
         self.truncated = False
         self.messages_read = 0
         self.good_bytes = 0
+        self.records_seen = 0  # Message records parsed by records(), whatever their topic
         self._file: BinaryIO | None = None
 
     def __enter__(self) -> Self:
@@ -123,15 +124,24 @@ class LogReader:
                     self.messages_read += 1
                     yield message
 
-    def records(self) -> Iterator[McapRecord]:
+    def records(self, start_bytes: int = 0) -> Iterator[McapRecord]:
         """Every record of the file as mcap parses it (header, schemas, channels, messages,
         metadata, attachments...; a chunk's records one by one), stopping at the end or at the
         last complete record (``truncated``); ``good_bytes``: how far the file is whole.
-        Metadata records also land in ``metadata``. Raises LogReadError for damage inside."""
+        Metadata records also land in ``metadata``. Raises LogReadError for damage inside.
+
+        ``start_bytes``: read from this offset instead (the start of a record past the magic:
+        ``stlstm-log recover`` goes on there after damage)."""
         if self._file is None:
             raise RuntimeError("LogReader: iterate inside its `with` block")
+        self.truncated = False
+        self._file.seek(start_bytes)
+        self.good_bytes = start_bytes
         records = StreamReader(
-            self._file, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT
+            self._file,
+            validate_crcs=True,
+            skip_magic=start_bytes > 0,
+            record_size_limit=RECORD_SIZE_LIMIT,
         ).records
         while True:
             try:
@@ -155,7 +165,9 @@ class LogReader:
             except Exception as exc:
                 raise LogReadError(self._damaged(exc)) from None
             self.good_bytes = self._file.tell()
-            if isinstance(record, Metadata):
+            if isinstance(record, Message):
+                self.records_seen += 1
+            elif isinstance(record, Metadata):
                 self.metadata[record.name] = dict(record.metadata)
             yield record
 
@@ -186,8 +198,8 @@ class LogReader:
     def _damaged(self, exc: BaseException) -> str:
         where = self._file.tell() if self._file is not None and not self._file.closed else "?"
         return (
-            f"{self.path}: damaged MCAP data near byte {where} after "
-            f"{self.messages_read} messages ({type(exc).__name__}: {exc})"
+            f"{self.path}: damaged MCAP data between bytes {self.good_bytes} and {where}, "
+            f"after {self.records_seen} messages ({type(exc).__name__}: {exc})"
         )
 
 

@@ -148,7 +148,7 @@ def test_a_damaged_chunk_is_one_line(logged_run, tmp_path, capsys):
     assert main([str(bad)]) == 1
     err = capsys.readouterr().err
     assert err.startswith("stlstm-replay: error: ") and err.count("\n") == 1
-    assert "bad.mcap: damaged MCAP data near byte" in err
+    assert "bad.mcap: damaged MCAP data between bytes" in err
 
 
 def test_missing_steps_are_resumed_from_the_logged_controller_state(logged_run):

@@ -6,6 +6,8 @@ from __future__ import annotations
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from stlstm.runtime.log import cli as log_cli
 from stlstm.runtime.log.reader import read_log
@@ -95,7 +97,84 @@ def test_not_mcap_is_one_line(tmp_path, capsys):
     assert err.startswith("stlstm-log: error:") and "\n" not in err
 
 
-def test_a_damaged_chunk_ends_the_copy_there(tmp_path):
+def messages_in_chunks_over(path, start: int, end: int) -> int:
+    """Messages inside the chunks of ``path`` whose bytes overlap ``[start, end)``."""
+    n = 0
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None
+        for c in summary.chunk_indexes:
+            if c.chunk_start_offset < end and start < c.chunk_start_offset + c.chunk_length:
+                f.seek(c.chunk_start_offset)
+                chunk = next(StreamReader(f, skip_magic=True, emit_chunks=True).records)
+                assert isinstance(chunk, Chunk)
+                n += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+    return n
+
+
+@pytest.fixture(scope="module")
+def many_chunks(tmp_path_factory):
+    """A real run's log rewritten into 8 KiB chunks (dozens of them)."""
+    folder = tmp_path_factory.mktemp("chunks")
+    path = write_run_log(folder, frames=40, extra=())
+    out = folder / "chunked.mcap"
+    recover(path, out, chunk_size_bytes=8 * 1024)
+    return out
+
+
+@pytest.mark.parametrize("where", [0.7, 0.3])
+def test_64_flipped_bytes_deep_in_the_log_are_stepped_over(many_chunks, tmp_path, capsys, where):
+    with open(many_chunks, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert len(summary.chunk_indexes) >= 20
+    total = summary.statistics.message_count
+    data = bytearray(many_chunks.read_bytes())
+    at = int(len(data) * where)
+    for i in range(at, at + 64):
+        data[i] ^= 0xFF
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    intact = total - messages_in_chunks_over(many_chunks, at, at + 64)
+
+    out = tmp_path / "out.mcap"
+    result = recover(damaged, out)
+    assert result.skips and not result.complete
+    assert result.messages > 0.95 * intact  # the chunks after the damage are kept
+    assert result.messages <= intact  # nothing invented
+    kept = indexed_messages(out)
+    assert sum(kept.values()) == result.messages
+    assert result.lost_messages == total - result.messages
+    skip = result.skips[0]
+    assert skip.start_byte <= at < skip.end_byte and skip.chunks is not None
+    said = result.format()
+    assert f"kept {result.messages} messages" in said and "DAMAGE skipped" in said
+    assert f"{result.lost_messages} of the source's {total} messages lost" in said
+    # the command: exit 3 (written, data lost), the same line
+    assert log_cli.main(["recover", str(damaged), str(tmp_path / "cli.mcap")]) == 3
+    assert "DAMAGE skipped" in capsys.readouterr().out
+
+
+def test_a_length_field_that_points_past_the_end_is_stepped_over(many_chunks, tmp_path):
+    with open(many_chunks, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    chunk = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[10]
+    data = bytearray(many_chunks.read_bytes())
+    data[chunk.chunk_start_offset + 1 : chunk.chunk_start_offset + 9] = (10**9).to_bytes(
+        8, "little"
+    )
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    result = recover(damaged, tmp_path / "out.mcap")
+    assert len(result.skips) == 1 and result.skips[0].start_byte == chunk.chunk_start_offset
+    lost = messages_in_chunks_over(
+        many_chunks, chunk.chunk_start_offset, chunk.chunk_start_offset + 1
+    )
+    assert result.lost_messages == lost
+
+
+def test_a_damaged_last_chunk_is_skipped_and_said(tmp_path):
     path = write_run_log(tmp_path, frames=30, extra=())
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
@@ -109,6 +188,6 @@ def test_a_damaged_chunk_ends_the_copy_there(tmp_path):
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(bytes(data))
     result = recover(damaged, tmp_path / "out.mcap")
-    assert result.damage is not None and "damaged" in result.format()
+    assert result.skips and "DAMAGE" in result.format() and not result.complete
     assert 0 < result.messages < sum(indexed_messages(path).values())
     indexed_messages(tmp_path / "out.mcap")
