@@ -57,10 +57,15 @@ in-memory chunk index (which grows with every chunk) is bounded by the file size
 **Failures.** Before the first file, a folder with less than ``min_free_mb`` free (or a path
 that cannot be created) raises :class:`LogSetupError` (one line). During the run the free space
 is checked at every flush: below ``min_free_mb`` the file is finished cleanly and logging
-stops; a write error (``ENOSPC``, ``EIO``...) stops logging at once, the file keeping what was
-written (every complete chunk reads back; the reader says it is truncated). Either way the
-run goes on steering; ``on_error(message)`` is called once (the CLI prints it and may stop
-the run) and the message is in ``stats.error``.
+stops. A write error (``ENOSPC``, ``EIO``...: the disk filled between two checks, or another
+program filled it) stops logging at once, and the file is then finished in place
+(``stlstm.runtime.log.seal``): cut after its last complete chunk, with the summary and footer
+appended, so mcap's ``make_reader``, its ``NonSeekingReader`` and the viewers open it. The
+space for that comes from :class:`SpaceReserve` (``RESERVE_BYTES`` held in the log's folder
+from the start, as an unnamed file that disappears with the process) and from the cut-off
+bytes. If even that fails the file stays as the writer left it (``stlstm-log recover`` reads
+it). Either way the run goes on steering; ``on_error(message)`` is called once (the CLI prints
+it and may stop the run) and the message is in ``stats.error``.
 
 A chunk is closed at ``chunk_size_bytes`` or every ``flush_period_s`` (the writer thread's
 clock), so a killed process loses about a second.
@@ -88,6 +93,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import Message as ProtoMessage
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -257,7 +263,33 @@ def json_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
 
 PROTO_TOPICS = _PROTO_TOPICS  # topic -> protobuf class (the reader decodes with it)
 MAX_NAME_TRIES = 100
+RESERVE_BYTES = 4 * 2**20  # room to finish a file after ENOSPC: summary ~ 200 B per chunk
 _STOP = object()
+
+
+class SpaceReserve:
+    """``size`` bytes of disk held in ``folder`` by an unnamed file (``O_TMPFILE``): released
+    to finish a log when the disk is full, and freed by the kernel when the process ends,
+    however it ends. On a file system without ``O_TMPFILE`` it holds nothing (``held`` 0)."""
+
+    def __init__(self, folder: Path, size: int) -> None:
+        self.held = 0
+        self._fd: int | None = None
+        try:
+            fd = os.open(folder, os.O_TMPFILE | os.O_RDWR, 0o600)
+        except (OSError, AttributeError):
+            return
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError:
+            os.close(fd)
+            return
+        self._fd, self.held = fd, size
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fd, self._fd, self.held = self._fd, None, 0
+            os.close(fd)
 
 
 class LogSetupError(StlstmError, OSError):
@@ -401,6 +433,8 @@ class McapLogger:
         self._metadata: dict[str, dict[str, str]] = {}  # written into every file
         self._file_start_bytes = 0
         self._epoch_minus_mono_ns = 0
+        self._registered: list[Schema | Channel] = []  # this file's, for sealing it
+        self._reserve: SpaceReserve | None = None
         self.stats = LogStats()
 
     # -------------------------------------------------------------- the loop's side
@@ -422,6 +456,7 @@ class McapLogger:
                 f"{self.path}: cannot create its folder {folder}: {exc.strerror or exc}"
             ) from None
         self._check_space_at_start(folder)
+        self._reserve = SpaceReserve(folder, RESERVE_BYTES)
         self._open_first()
         self._thread = threading.Thread(target=self._run, name="stlstm-log", daemon=True)
         self._thread.start()
@@ -519,6 +554,8 @@ class McapLogger:
                     f"{self._current}: finishing the file failed: {exc.strerror or exc}",
                     finish=False,
                 )
+        if self._reserve is not None:
+            self._reserve.release()
 
     def _write_item(self, item: tuple) -> None:
         kind = item[0]
@@ -544,12 +581,13 @@ class McapLogger:
         """Stop logging: say why once; ``finish``: the file can still be finished cleanly."""
         if self.stats.error is not None:
             return
-        self.stats.error = message
         with contextlib.suppress(OSError, ValueError):
             if finish:
                 self._finish_file()
             else:
                 self._abandon_file()
+                message += "; " + self._seal_current()
+        self.stats.error = message
         if self._on_error is not None:
             self._on_error(message)
 
@@ -626,18 +664,37 @@ class McapLogger:
             stream,
             chunk_size=self.config.chunk_size_bytes,
             compression=_COMPRESSION[self.config.compression],
+            enable_data_crcs=True,
         )
         writer.start(profile="", library=f"stlstm {package_version()}")
         self._channels = {}
+        self._registered = []
         for topic, (name, schema) in {**json_schemas(), **self._can.schemas()}.items():
-            sid = writer.register_schema(name, "jsonschema", encode_schema(schema))
-            self._channels[topic] = writer.register_channel(topic, "json", sid)
+            self._register(writer, topic, name, "jsonschema", encode_schema(schema), "json")
         for topic, cls in _PROTO_TOPICS.items():
             fds = build_file_descriptor_set(cls).SerializeToString()
-            sid = writer.register_schema(cls.DESCRIPTOR.full_name, "protobuf", fds)
-            self._channels[topic] = writer.register_channel(topic, "protobuf", sid)
+            self._register(writer, topic, cls.DESCRIPTOR.full_name, "protobuf", fds, "protobuf")
         for name, record in self._metadata.items():
             writer.add_metadata(name, record)
+
+    def _register(
+        self,
+        writer: Writer,
+        topic: str,
+        name: str,
+        encoding: str,
+        data: bytes,
+        message_encoding: str,
+    ) -> None:
+        sid = writer.register_schema(name, encoding, data)
+        cid = writer.register_channel(topic, message_encoding, sid)
+        self._channels[topic] = cid
+        self._registered += [
+            Schema(id=sid, name=name, encoding=encoding, data=data),
+            Channel(
+                id=cid, topic=topic, message_encoding=message_encoding, schema_id=sid, metadata={}
+            ),
+        ]
 
     def _file_writer(self) -> Writer:
         if self._writer is None:
@@ -668,7 +725,19 @@ class McapLogger:
         try:
             self.stats.bytes_written += stream.tell()
         finally:
-            stream.close()
+            with contextlib.suppress(OSError):  # its buffer cannot be written either
+                stream.close()
+
+    def _seal_current(self) -> str:
+        """Finish the abandoned file in place (``seal``), with the reserve's room."""
+        from .seal import SealError, seal
+
+        if self._reserve is not None:
+            self._reserve.release()
+        try:
+            return seal(self._current, self._registered).format()
+        except SealError as exc:
+            return f"{exc} (stlstm-log recover copies what it holds)"
 
     # -------------------------------------------------------------- encoding
 

@@ -4,12 +4,14 @@ or full disk, low free space), rotation, unique names, bad paths, reading back."
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import NonSeekingReader, make_reader
 
 from stlstm.runtime.can_tx import SentFrame, TxResult
 from stlstm.runtime.control import TICK_FRAME, Decision, Tick
@@ -17,6 +19,7 @@ from stlstm.runtime.core.config import LogConfig
 from stlstm.runtime.envelope import Command, Fault, State
 from stlstm.runtime.hil.faults import GatedFile
 from stlstm.runtime.log.reader import LogReadError, raw_image_array, read_log, read_metadata
+from stlstm.runtime.log.seal import seal
 from stlstm.runtime.log.writer import (
     TOPIC_CAN_TX,
     TOPIC_COMMAND,
@@ -28,6 +31,7 @@ from stlstm.runtime.log.writer import (
     TOPIC_TIMING,
     LogSetupError,
     McapLogger,
+    SpaceReserve,
 )
 from stlstm.runtime.perception import Percept
 from stlstm.runtime.sources.files import Frame
@@ -177,9 +181,71 @@ def test_a_full_disk_stops_logging_once_and_keeps_the_file_readable(tmp_path):
         wait_until(lambda: log.stats.error is not None)
         assert not log.log_step(record(99))  # refused at once after the error
     assert len(told) == 1 and "No space left" in told[0] and str(path) in told[0]
+    assert "finished in place after its last complete chunk" in told[0]
     assert log.stats.error == told[0] and log.stats.lost >= 1
     partial = read_log(path)
-    assert partial.truncated and 0 < len(partial.topic(TOPIC_COMMAND)) < 40
+    assert not partial.truncated and 0 < len(partial.topic(TOPIC_COMMAND)) < 40
+    # the standard readers open it: indexed (footer, summary, CRCs) and streaming
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        indexed = list(reader.iter_messages(log_time_order=False))
+    with open(path, "rb") as f:
+        streamed = list(NonSeekingReader(f, validate_crcs=True).iter_messages())
+    assert len(indexed) == len(streamed) == summary.statistics.message_count
+    assert len(indexed) == sum(len(v) for v in partial.messages.values())
+    assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 0
+
+
+def test_a_cut_log_is_sealed_after_its_last_complete_chunk_wherever_the_cut(tmp_path):
+    path = tmp_path / "whole.mcap"
+    cfg = LogConfig(path=str(path), flush_period_s=0.02, chunk_size_bytes=2048)
+    with McapLogger(path, cfg) as log:
+        for i in range(12):
+            log.log_step(record(i))
+            log.wait_for_room(1.0)
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) >= 4
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    third = chunks[2]
+    chunk_end = third.chunk_start_offset + third.chunk_length
+    # inside a chunk, just after one (its message indexes cut), after its message indexes
+    for cut in (
+        third.chunk_start_offset + 30,
+        chunk_end + 3,
+        chunk_end + third.message_index_length,
+    ):
+        cut_path = tmp_path / f"cut-{cut}.mcap"
+        cut_path.write_bytes(data[:cut])
+        result = seal(cut_path)
+        expected_chunks = 2 if cut < chunk_end else 3
+        assert result.chunks == expected_chunks and result.cut_bytes <= cut
+        with open(cut_path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            sealed = reader.get_summary()
+            assert sealed is not None and sealed.statistics is not None
+            n = sum(1 for _ in reader.iter_messages())
+        assert n == sealed.statistics.message_count == result.messages > 0
+        assert len(sealed.schemas) == len(summary.schemas)
+    assert seal(path).already_finished  # a finished file is left alone
+    assert path.read_bytes() == data
+
+
+def test_the_space_reserve_holds_disk_until_released(tmp_path):
+    reserve = SpaceReserve(tmp_path, 1 << 20)
+    if reserve.held == 0:
+        pytest.skip("this file system has no O_TMPFILE")
+    assert list(tmp_path.iterdir()) == []  # an unnamed file: nothing to clean up
+    fd = reserve._fd
+    assert fd is not None and os.fstat(fd).st_blocks * 512 >= 1 << 20
+    reserve.release()
+    reserve.release()
+    assert reserve.held == 0
+    with pytest.raises(OSError):
+        os.fstat(fd)
 
 
 def test_after_a_write_error_the_writer_thread_waits_instead_of_spinning(tmp_path):
