@@ -140,9 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--write-layout",
         metavar="FILE.json",
         help="write the Foxglove / Lichtblick layout for stlstm-run's logs "
-        "(README 'Viewing a run') and exit",
+        "(README 'Viewing a run') and exit; an existing file is refused "
+        "without --force",
     )
     srco = p.add_argument_group("source options")
+    srco.add_argument(
+        "--force", action="store_true", help="with --write-layout: replace an existing layout file"
+    )
     srco.add_argument(
         "--camera-format",
         metavar="FOURCC",
@@ -410,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_camera_list(cameras) if cameras else f"{PROG}: {format_camera_list([])}")
         return 0 if cameras else EXIT_FAILURE
     if args.write_layout is not None:
-        print(f"{PROG}: wrote {write_layout(args.write_layout)}")
+        print(f"{PROG}: wrote {write_layout(args.write_layout, force=args.force)}")
         return 0
     config = config_from_args(args)
     with stop_on_signals() as stop:

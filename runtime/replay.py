@@ -203,7 +203,7 @@ class _Replayer:
             percept, angle, tick_faults = self._frame(rec)
         tick = Tick(rec["kind"], rec["t_mono_ns"], angle, rec["capture_ns"], tick_faults)
         decision = self.controller.decide(tick)
-        self.controller.sent(rec["can_sent"], rec["status_sent"], rec["sent_mono_ns"])
+        self.controller.sent(rec["can_sent"], rec["status_sent"], rec["sent_mono_ns"] or 0)
         if percept is not None:
             try:
                 self.perception.replay_after_send(percept)

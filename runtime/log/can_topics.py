@@ -34,8 +34,10 @@ from .schema import (
     Schema,
     array,
     boolean,
+    enum_integer,
     integer,
     message_schema,
+    nanoseconds,
     number,
     string,
     time_value,
@@ -54,7 +56,7 @@ RAW_SCHEMA = message_schema(
     "A CAN frame stlstm-run put on the bus.",
     {
         "timestamp": {**TIME, "description": "wall-clock send time (UNIX epoch)"},
-        "t_mono_ns": integer("send time, time.monotonic_ns() of the runtime"),
+        "t_mono_ns": nanoseconds("send time, time.monotonic_ns() of the runtime"),
         "channel": string("the bus channel it was sent on (python-can's channel, e.g. vcan0)"),
         "id": integer("arbitration ID (11-bit)"),
         "is_extended_id": boolean("29-bit ID (never, for the steering DBC)"),
@@ -74,6 +76,8 @@ def _signal_schema(signal: cantools.database.Signal) -> Schema:
     unit = f" [{signal.unit}]" if signal.unit else ""
     comment = f": {signal.comment}" if signal.comment else ""
     text = f"{signal.name}{unit}{comment}"
+    if signal.choices and _is_integral(signal):
+        return enum_integer({int(k): str(v) for k, v in signal.choices.items()}, text)
     return integer(text) if _is_integral(signal) else number(text)
 
 

@@ -75,7 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
         "envelope state, decoded CAN, latency, log) as JSON; import it in Foxglove or "
         "Lichtblick with Layouts > Import from file.",
     )
-    lay.add_argument("out", metavar="FILE", help="the layout file to write (.json)")
+    lay.add_argument(
+        "out",
+        metavar="FILE",
+        help="the layout file to write (.json; an existing file is refused without --force)",
+    )
+    lay.add_argument("--force", action="store_true", help="replace an existing FILE")
     return p
 
 
@@ -90,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "candump":
         print(f"{PROG}: {export_candump(args.log, args.out, args.channel).format()}")
     else:
-        print(f"{PROG}: wrote {write_layout(args.out)}")
+        print(f"{PROG}: wrote {write_layout(args.out, force=args.force)}")
     return 0
 
 

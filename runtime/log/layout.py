@@ -10,7 +10,8 @@ apps share (``Image``, ``Plot``, ``StateTransitions``, ``RosOut``, ``RawMessages
   (``/control/command``'s limits), and the angle as decoded off the bus;
 - the envelope state over time (and whether the command is active);
 - the decoded CAN signals (``/can/STEERING_CMD``, ``/can/STEERING_STATUS``);
-- latency (frame capture to command sent, in the log and as the status frame carries it);
+- latency (frame capture to command sent, in the log and as the status frame carries it) and
+  the inference and preprocessing stages, all in ms (one unit per axis);
 - the log panel (``/log``: faults, drops, bus trouble).
 
 Every message path here names a topic and field the recorder writes; the tests check each one
@@ -23,6 +24,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from ..core.errors import StlstmError
 from .can_topics import decoded_topic
 
 # The DBC message names the runtime needs (``can_tx.COMMAND_MESSAGE`` / ``STATUS_MESSAGE``; not
@@ -109,7 +111,8 @@ PANELS: dict[str, Panel] = {
         [
             ("/timing.latency_ms", "latency (log)"),
             (f"{STATUS_TOPIC}.LATENCY_MS", "LATENCY_MS (on the bus)"),
-            ("/timing.infer_ns", "inference (ns)"),
+            ("/timing.infer_ms", "inference (ms)"),
+            ("/timing.preprocess_ms", "preprocessing (ms)"),
         ],
         min_y=0,
     ),
@@ -168,8 +171,21 @@ def layout_paths(layout: dict[str, Any]) -> list[str]:
     return out
 
 
-def write_layout(path: str | Path) -> Path:
-    """Write the layout as JSON to ``path`` (replacing a file there)."""
+class LayoutExistsError(StlstmError, FileExistsError):
+    """The layout file exists and ``force`` was not given."""
+
+
+def write_layout(path: str | Path, force: bool = False) -> Path:
+    """Write the layout as JSON to ``path``; an existing file is refused (one line) unless
+    ``force``."""
     path = Path(path)
-    path.write_text(json.dumps(foxglove_layout(), indent=2) + "\n")
+    text = json.dumps(foxglove_layout(), indent=2) + "\n"
+    if force:
+        path.write_text(text)
+        return path
+    try:
+        with open(path, "x") as f:
+            f.write(text)
+    except FileExistsError:
+        raise LayoutExistsError(f"{path}: exists; pass --force to replace it") from None
     return path

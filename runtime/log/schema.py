@@ -13,9 +13,17 @@ non-finite numbers into ``None`` first. Each schema lists its always-present fie
 ``required`` and sets ``additionalProperties: false``, so a standard validator (the tests use
 ``jsonschema``) catches a field the writer forgot to declare. Units are in the descriptions.
 
-Times: ``*_ns`` integers name their clock (``*_mono_ns``: ``time.monotonic_ns()``); a wall-clock
-time is a Foxglove time object ``{sec, nsec}`` (:data:`TIME`, :func:`time_value`): a UNIX-epoch
-nanosecond count does not fit a viewer's float64 exactly (2**53 ns is 104 days).
+Numbers as the viewers type them: Foxglove's parser gives ``number`` and ``integer`` fields the
+type float64, an enum (:func:`enum_integer`: ``oneOf`` of ``const``/``title``) uint32 with its
+names as constants, and Lichtblick may read an ``integer`` as a 32-bit one. So an ``integer``
+field here holds only values in 0..2**32-1 (counters, ids, bit sets, bytes), and a count of
+nanoseconds that can be larger (``*_ns``: monotonic times, stage durations) is a ``number``:
+float64 holds it exactly below 2**53 ns (104 days of uptime), and the JSON text stays the exact
+integer for Python readers.
+
+Times: ``*_ns`` values name their clock (``*_mono_ns``: ``time.monotonic_ns()``); a wall-clock
+time is a Foxglove time object ``{sec, nsec}`` (:data:`TIME`, :func:`time_value`, ``nsec``
+bounded 0..999999999): a UNIX-epoch nanosecond count does not fit a float64 exactly.
 """
 
 from __future__ import annotations
@@ -40,6 +48,19 @@ def number(description: str = "") -> Schema:
 
 def integer(description: str = "") -> Schema:
     return _typed("integer", description)
+
+
+def nanoseconds(description: str) -> Schema:
+    """A nanosecond count that may pass 2**32 (a ``number``: see the module doc)."""
+    return number(f"{description} [ns; exact as float64 below 2**53]")
+
+
+def enum_integer(names: Mapping[int, str], description: str = "") -> Schema:
+    """An integer with named values, in the form the viewers turn into named constants."""
+    return {
+        **_typed("integer", description),
+        "oneOf": [{"const": int(v), "title": str(n)} for v, n in sorted(names.items())],
+    }
 
 
 def boolean(description: str = "") -> Schema:
@@ -67,7 +88,10 @@ def obj(
 
 
 TIME = obj(
-    {"sec": integer("seconds since the UNIX epoch"), "nsec": integer("nanoseconds, 0..999999999")},
+    {
+        "sec": {**integer("seconds since the UNIX epoch"), "minimum": 0, "maximum": 2**32 - 1},
+        "nsec": {**integer("nanoseconds, 0..999999999"), "minimum": 0, "maximum": 999_999_999},
+    },
     "wall-clock time (UNIX epoch), Foxglove's time type",
 )
 

@@ -100,15 +100,18 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from ..core.config import DEFAULT_DBC_PATH, LogConfig
 from ..core.contract import package_version
 from ..core.errors import StlstmError
+from ..envelope import State
 from ..realtime import set_thread_priority
 from .can_topics import TOPIC_CAN_TX, CanTopics
 from .schema import (
     boolean,
     compact,
     encode_schema,
+    enum_integer,
     finite_or_none,
     integer,
     message_schema,
+    nanoseconds,
     number,
     obj,
     string,
@@ -140,17 +143,21 @@ _COMPRESSION = {
 }
 _LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}
 
+_STAGES = ("wait", "preprocess", "infer", "handoff", "envelope", "can", "post", "log")
 # JSON schemas: one plain type per field (``log_schema``), so Foxglove and Lichtblick parse and
 # plot them; a value that does not exist is an absent field (the _OPTIONAL ones), never null.
 _NUM, _INT, _BOOL, _STR = number(), integer(), boolean(), string()
+_STATE = enum_integer({s.value: s.name for s in State}, "envelope state (STEERING_STATUS.STATE)")
+_MONO = nanoseconds("time.monotonic_ns()")
+_DUR = nanoseconds("duration")
 # ``before``: the controller's state before the decision (``Controller.snapshot``); replay
 # restores it. ``last_t_ns`` is absent before the first command.
 _BEFORE = obj(
     {
-        "state": integer("envelope state (STEERING_STATUS.STATE)"),
+        "state": _STATE,
         "angle_deg": number("the rate limiter's angle [deg]"),
         "good_frames": integer("good frames towards going active again"),
-        "last_t_ns": integer("the previous command's bus time (monotonic ns)"),
+        "last_t_ns": nanoseconds("the previous command's bus time, monotonic"),
         "pending": integer("fault bits carried into the next decision"),
     },
     "the controller's state before this decision",
@@ -162,7 +169,7 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         {
             "seq": _INT,
             "frame_index": _INT,
-            "frame_t_ns": _INT,
+            "frame_t_ns": nanoseconds("the source's clock"),
             "steering_deg": _NUM,
             "valid": _BOOL,
             "runner": _STR,
@@ -173,11 +180,11 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         {
             "seq": _INT,
             "kind": _STR,
-            "t_mono_ns": _INT,
-            "capture_ns": _INT,
+            "t_mono_ns": _MONO,
+            "capture_ns": _MONO,
             "tick_faults": _INT,
             "frame_index": _INT,
-            "frame_t_ns": _INT,
+            "frame_t_ns": nanoseconds("the source's clock"),
             "starts_sequence": _BOOL,
             "dropped_since_last": _INT,
             "inference_error": _STR,
@@ -188,12 +195,12 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
             "clamp_min_deg": _NUM,
             "clamp_max_deg": _NUM,
             "active": _INT,
-            "state": _INT,
+            "state": _STATE,
             "state_name": _STR,
             "faults": _INT,
             "can_sent": _BOOL,
             "status_sent": _BOOL,
-            "sent_mono_ns": _INT,
+            "sent_mono_ns": _MONO,
             "before": _BEFORE,
         },
     ),
@@ -202,23 +209,24 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         {
             "seq": _INT,
             "frame_index": _INT,
-            "wait_ns": _INT,
-            "preprocess_ns": _INT,
-            "infer_ns": _INT,
-            "handoff_ns": _INT,
-            "envelope_ns": _INT,
-            "can_ns": _INT,
-            "post_ns": _INT,
-            "log_ns": _INT,
-            "latency_ns": _INT,
+            "wait_ns": _DUR,
+            "preprocess_ns": _DUR,
+            "infer_ns": _DUR,
+            "handoff_ns": _DUR,
+            "envelope_ns": _DUR,
+            "can_ns": _DUR,
+            "post_ns": _DUR,
+            "log_ns": _DUR,
+            "latency_ns": _DUR,
             "latency_ms": _NUM,
+            **{f"{stage}_ms": number(f"{stage} [ms]") for stage in _STAGES},
         },
     ),
     TOPIC_STATUS: (
         "stlstm.Status",
         {
             "seq": _INT,
-            "state": _INT,
+            "state": _STATE,
             "state_name": _STR,
             "faults": _INT,
             "frames": _INT,
@@ -233,7 +241,16 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 _OPTIONAL: dict[str, set[str]] = {  # fields absent when there is no value
     TOPIC_MODEL_OUTPUT: {"steering_deg"},
-    TOPIC_COMMAND: {"input_deg", "inference_error", "angle_deg", "clamp_min_deg", "clamp_max_deg"},
+    TOPIC_COMMAND: {
+        "input_deg",
+        "inference_error",
+        "angle_deg",
+        "clamp_min_deg",
+        "clamp_max_deg",
+        "frame_index",
+        "frame_t_ns",
+        "sent_mono_ns",
+    },
     TOPIC_TIMING: {"latency_ms"},
     TOPIC_STATUS: {"latency_ms"},
 }
@@ -785,8 +802,8 @@ class McapLogger:
                 "t_mono_ns": tick.t_ns,
                 "capture_ns": tick.capture_ns,
                 "tick_faults": int(tick.faults),
-                "frame_index": frame.index if frame is not None else -1,
-                "frame_t_ns": frame.t_ns if frame is not None else 0,
+                "frame_index": frame.index if frame is not None else None,
+                "frame_t_ns": frame.t_ns if frame is not None else None,
                 "starts_sequence": bool(frame is not None and frame.starts_sequence),
                 "dropped_since_last": percept.dropped_since_last if percept is not None else 0,
                 "inference_error": percept.inference_error if percept is not None else None,
@@ -802,9 +819,9 @@ class McapLogger:
                 "faults": int(cmd.faults),
                 "can_sent": rec.command_tx.ok,
                 "status_sent": rec.status_tx.ok,
-                "sent_mono_ns": rec.command_tx.frame.t_ns
-                if rec.command_tx.frame is not None
-                else 0,
+                "sent_mono_ns": (
+                    rec.command_tx.frame.t_ns if rec.command_tx.frame is not None else None
+                ),
                 "before": compact(rec.before),
             },
             decided_ns,
@@ -839,7 +856,10 @@ class McapLogger:
         return mono_ns + self._epoch_minus_mono_ns
 
     def _write_timing(self, t_ns: int, seq: int, timings: StepTimings) -> None:
-        self._json(TOPIC_TIMING, t_ns, {"seq": seq, **timings.as_dict()})
+        body = timings.as_dict()
+        for stage in _STAGES:  # the same durations in ms: one unit per plot axis
+            body[f"{stage}_ms"] = body[f"{stage}_ns"] / 1e6
+        self._json(TOPIC_TIMING, t_ns, {"seq": seq, **body})
 
     def _log_jpeg(self, image_rgb: np.ndarray, t_ns: int, stamp_ns: int) -> None:
         bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)

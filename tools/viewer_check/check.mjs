@@ -4,7 +4,9 @@
 //   footer, summary, chunk indexes, CRCs, every chunk decompressed (@mcap/support's handlers);
 // - Foxglove Studio's own parseJsonSchema (@foxglove/studio-base 1.48.0, the function as shipped
 //   in its bundle) on every jsonschema schema, and every JSON message checked against the
-//   datatypes it gives (a float64 field must hold a number, a string field a string...);
+//   datatypes it gives (a float64 field must hold a number, exact: an integer below 2**53; a
+//   uint32 one -- an enum of oneOf constants -- an integer in 0..2**32-1; a string field a
+//   string...), and every schema's enum constants listed (``enums``);
 // - protobufjs on every protobuf schema (FileDescriptorSet -> Root, as Foxglove does), decoding
 //   every message with it.
 //
@@ -66,8 +68,16 @@ function checkValue(value, typeName, datatypes, path, problems) {
           : field.type === "string" ? typeof item === "string"
           : field.type === "uint8" ? item instanceof Uint8Array || typeof item === "number"
           : false;
+      const fits =
+        !ok || field.isComplex ? true
+          : field.type === "uint32" ? Number.isInteger(item) && item >= 0 && item <= 0xffffffff
+          : field.type === "float64" ? Number.isFinite(item) &&
+            (!Number.isInteger(item) || Math.abs(item) <= Number.MAX_SAFE_INTEGER)
+          : true;
       if (!ok) {
         problems.push(`${where}: ${field.type} expected, found ${JSON.stringify(item)}`);
+      } else if (!fits) {
+        problems.push(`${where}: ${JSON.stringify(item)} does not fit ${field.type}`);
       } else if (field.isComplex) {
         checkValue(item, field.type, datatypes, where, problems);
       }
@@ -79,6 +89,7 @@ async function checkFile(file) {
   const problems = [];
   const topics = {};
   const schemas = {};
+  const enums = {};
   const handle = await open(file, "r");
   try {
     const reader = await McapIndexedReader.Initialize({
@@ -93,6 +104,11 @@ async function checkFile(file) {
         if (schema && schema.encoding === "jsonschema") {
           const parsed = parseJsonSchema(JSON.parse(new TextDecoder().decode(schema.data)), name);
           schemas[name] = "parsed by Foxglove's parseJsonSchema";
+          for (const [typeName, def] of parsed.datatypes) {
+            for (const field of def.definitions) {
+              if (field.isConstant) enums[`${typeName}.${field.name}`] = field.value;
+            }
+          }
           decoders.set(id, (data) => {
             const value = parsed.postprocessValue(JSON.parse(new TextDecoder().decode(data)));
             const before = problems.length;
@@ -137,7 +153,7 @@ async function checkFile(file) {
   } finally {
     await handle.close();
   }
-  return { file, ok: problems.length === 0, topics, schemas, problems };
+  return { file, ok: problems.length === 0, topics, schemas, enums, problems };
 }
 
 const files = process.argv.slice(2);

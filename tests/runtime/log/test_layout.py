@@ -86,3 +86,32 @@ def test_the_commands_write_it(tmp_path, write, capsys):
         assert cli.main(["--write-layout", str(out)]) == 0
     assert json.loads(out.read_text()) == foxglove_layout()
     assert str(out) in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("write", ["stlstm-log", "stlstm-run"])
+def test_an_existing_file_is_refused_without_force(tmp_path, write, capsys):
+    out = tmp_path / "layout.json"
+    out.write_text("mine")
+
+    def run(*extra: str) -> int:
+        if write == "stlstm-log":
+            return log_cli.main(["layout", str(out), *extra])
+        return cli.main(["--write-layout", str(out), *extra])
+
+    assert run() == 1
+    err = capsys.readouterr().err
+    assert "exists" in err and "--force" in err and err.count("\n") == 1
+    assert out.read_text() == "mine"
+    assert run("--force") == 0
+    assert json.loads(out.read_text()) == foxglove_layout()
+
+
+def test_one_unit_per_plot_axis():
+    """No plot mixes ns with ms (or anything with anything): each series' unit from its path."""
+    for panel in foxglove_layout()["configById"].values():
+        units = {
+            p["value"].rsplit("_", 1)[-1]
+            for p in panel.get("paths", [])
+            if p["value"].rsplit("_", 1)[-1] in ("ns", "ms", "s", "MS")
+        }
+        assert len({u.lower() for u in units}) <= 1, panel["foxglovePanelTitle"]

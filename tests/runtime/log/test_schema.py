@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.core.config import DEFAULT_DBC_PATH
+from stlstm.runtime.envelope import State
 from stlstm.runtime.log.can_topics import CanTopics
 from stlstm.runtime.log.schema import compact, finite_or_none, message_schema, number, time_value
 from stlstm.runtime.log.writer import json_schemas
@@ -32,7 +33,63 @@ def test_each_schema_is_json_schema_that_lichtblick_parses(topic):
     assert schema["title"] == name
     assert lichtblick_schema_problems(schema) == []
     text = json.dumps(schema)
-    assert '"null"' not in text and "oneOf" not in text
+    assert '"null"' not in text
+    for prop in _fields(schema):  # an enum: numeric constants with names (Foxglove's form)
+        if "oneOf" in prop:
+            assert prop["type"] == "integer"
+            assert all(isinstance(a["const"], int) and a["title"] for a in prop["oneOf"])
+
+
+def _fields(schema: dict):
+    for prop in schema.get("properties", {}).values():
+        yield prop
+        if prop.get("type") == "object":
+            yield from _fields(prop)
+
+
+def test_the_state_is_a_named_enum_everywhere():
+    for topic, field in (
+        ("/control/command", "state"),
+        ("/status", "state"),
+        ("/can/STEERING_STATUS", "STATE"),
+    ):
+        prop = ALL_SCHEMAS[topic][1]["properties"][field]
+        assert {a["title"]: a["const"] for a in prop["oneOf"]} == {
+            s.name: s.value for s in State
+        }, topic
+    before = ALL_SCHEMAS["/control/command"][1]["properties"]["before"]["properties"]
+    assert [a["title"] for a in before["state"]["oneOf"]][:2] == ["INIT", "ACTIVE"]
+
+
+def test_every_integer_value_of_a_run_fits_uint32_and_sentinels_are_gone(run_log):
+    """What the viewers may type as a 32-bit integer holds one; larger counts are numbers."""
+    with open(run_log, "rb") as f:
+        reader = make_reader(f)
+        checked = 0
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding != "json" or schema is None:
+                continue
+            props = json.loads(schema.data)["properties"]
+            body = json.loads(message.data)
+            for name, value in _flat(props, body):
+                checked += 1
+                assert 0 <= value < 2**32, (channel.topic, name, value)
+            if channel.topic == "/control/command" and body["kind"] != "frame":
+                assert "frame_index" not in body and "frame_t_ns" not in body
+    assert checked > 100
+
+
+def _flat(props: dict, body: dict, where: str = ""):
+    for name, prop in props.items():
+        if name not in body:
+            continue
+        if prop.get("type") == "object":
+            yield from _flat(prop["properties"], body[name], f"{where}{name}.")
+        elif prop.get("type") == "integer":
+            yield f"{where}{name}", body[name]
+        elif prop.get("type") == "array" and prop["items"].get("type") == "integer":
+            for v in body[name]:
+                yield f"{where}{name}[]", v
 
 
 def test_the_rules_refuse_what_lichtblick_refuses():

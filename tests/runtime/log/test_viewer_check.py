@@ -55,8 +55,41 @@ def test_a_run_log_and_a_recovered_killed_one_open_with_every_schema_parsed(tmp_
             v.startswith(("parsed by Foxglove", "protobuf")) for v in result["schemas"].values()
         )
         assert len(result["schemas"]) == 10
+        # the state's names as Foxglove shows them: constants of its message types
+        assert result["enums"]["stlstm.Status.ACTIVE"] == 1
+        assert result["enums"]["stlstm.Command.before.FAULT"] == 2
+        assert result["enums"]["stlstm.can.STEERING_STATUS.STOPPED"] == 4
     # what a user got before recovering: the indexed reader refuses the killed file
     assert not killed_result["ok"] and "cannot read" in killed_result["problems"][0]
+
+
+def test_the_check_refuses_a_value_that_does_not_fit_its_type(tmp_path):
+    """The check can fail: a monotonic ns count in an enum (uint32) field, a float64 that is
+    not exact."""
+    path = tmp_path / "big.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = {
+            "type": "object",
+            "properties": {
+                "state": {"type": "integer", "oneOf": [{"const": 0, "title": "INIT"}]},
+                "t_ns": {"type": "number"},
+            },
+        }
+        sid = writer.register_schema("x.Big", "jsonschema", json.dumps(schema).encode())
+        cid = writer.register_channel("/big", "json", sid)
+        writer.add_message(
+            cid, log_time=1, data=b'{"state": 463000000000, "t_ns": 1}', publish_time=1
+        )
+        writer.add_message(
+            cid, log_time=2, data=b'{"state": 0, "t_ns": 1700000000000000000}', publish_time=2
+        )
+        writer.finish()
+    (result,) = viewer_check(path)
+    assert not result["ok"]
+    assert any("/big.state" in p and "uint32" in p for p in result["problems"])
+    assert any("/big.t_ns" in p and "float64" in p for p in result["problems"])
 
 
 def test_the_check_refuses_a_type_union(tmp_path):

@@ -7,11 +7,14 @@ import math
 import os
 import threading
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import DataEnd
+from mcap.stream_reader import StreamReader
 
 from stlstm.runtime.can_tx import SentFrame, TxResult
 from stlstm.runtime.control import TICK_FRAME, Decision, Tick
@@ -232,6 +235,32 @@ def test_a_cut_log_is_sealed_after_its_last_complete_chunk_wherever_the_cut(tmp_
         assert len(sealed.schemas) == len(summary.schemas)
     assert seal(path).already_finished  # a finished file is left alone
     assert path.read_bytes() == data
+
+
+def data_section_crc(path: Path) -> tuple[int, int]:
+    """(the DataEnd record's CRC, the CRC of the bytes before it)."""
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        records = StreamReader(f).records
+        for record in records:
+            if isinstance(record, DataEnd):
+                end = f.tell() - (1 + 8 + 4)
+                return record.data_section_crc, zlib.crc32(data[:end])
+    raise AssertionError(f"{path}: no DataEnd")
+
+
+def test_the_data_section_has_its_crc_and_a_sealed_file_too(tmp_path):
+    path = tmp_path / "crc.mcap"
+    with McapLogger(path, LogConfig(path=str(path), chunk_size_bytes=2048)) as log:
+        for i in range(6):
+            log.log_step(record(i))
+    stored, computed = data_section_crc(path)
+    assert stored == computed != 0
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    seal(cut)
+    stored, computed = data_section_crc(cut)
+    assert stored == computed != 0
 
 
 def test_the_space_reserve_holds_disk_until_released(tmp_path):
