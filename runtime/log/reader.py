@@ -35,9 +35,9 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Channel, Chunk, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
 
 from ..core.errors import StlstmError
-from .writer import PROTO_TOPICS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -45,7 +45,6 @@ if TYPE_CHECKING:
     from typing_extensions import Self
 
 RECORD_SIZE_LIMIT = 256 * 2**20  # a damaged length field must not make us read gigabytes
-_PROTO_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in PROTO_TOPICS.values()}
 
 
 class LogReadError(StlstmError, ValueError):
@@ -85,6 +84,8 @@ class LogReader:
         self.good_bytes = 0
         self.records_seen = 0  # Message records parsed by records(), whatever their topic
         self._file: BinaryIO | None = None
+        self._protobuf = DecoderFactory()
+        self._decoders: dict[int, Any] = {}  # schema id -> decode(bytes), None: raw bytes
 
     def __enter__(self) -> Self:
         try:
@@ -184,8 +185,8 @@ class LogReader:
         if topic in self.skip_topics or (self.topics is not None and topic not in self.topics):
             return None
         try:
-            value = _decode(channel, schemas.get(channel.schema_id), record.data)
-        except (ValueError, DecodeError) as exc:
+            value = self._decode(channel, schemas.get(channel.schema_id), record.data)
+        except (ValueError, DecodeError, McapError, TypeError) as exc:
             raise LogReadError(
                 f"{self.path}: message {self.messages_read} on {topic} does not decode: {exc}"
             ) from None
@@ -202,17 +203,19 @@ class LogReader:
             f"after {self.records_seen} messages ({type(exc).__name__}: {exc})"
         )
 
-
-def _decode(channel: Channel, schema: Schema | None, data: bytes) -> Any:
-    if channel.message_encoding == "json":
-        value = json.loads(data)
-        if isinstance(value, dict):
-            for name in _json_fields(schema):  # a field left out (no value) reads as None
-                value.setdefault(name, None)
-        return value
-    if schema is not None and schema.name in _PROTO_BY_SCHEMA:
-        return _PROTO_BY_SCHEMA[schema.name].FromString(data)
-    return data
+    def _decode(self, channel: Channel, schema: Schema | None, data: bytes) -> Any:
+        if channel.message_encoding == "json":
+            value = json.loads(data)
+            if isinstance(value, dict):
+                for name in _json_fields(schema):  # a field left out (no value) reads as None
+                    value.setdefault(name, None)
+            return value
+        if schema is None:
+            return data
+        if schema.id not in self._decoders:
+            self._decoders[schema.id] = self._protobuf.decoder_for(channel.message_encoding, schema)
+        decode = self._decoders[schema.id]
+        return data if decode is None else decode(data)
 
 
 @functools.lru_cache(maxsize=256)
