@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -81,5 +82,60 @@ def plot_comparison(
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, format="png")
+    return out
+
+
+CURVES = "curves.png"
+
+
+def plot_training_curves(
+    metrics_path: str | os.PathLike | None, history: Sequence[Any], best_epoch: int
+) -> Path | None:
+    """``curves.png`` beside ``metrics_path`` (``metrics.json``): the train loss (deg^2) and
+    the validation RMSE (deg) per epoch, the best epoch marked. ``history``: the run's
+    ``EpochRecord`` s (``epoch``, ``train_loss``, ``val_rmse_deg``, ``cut_short``). Nothing on
+    a rank without metrics (None) or with no epoch."""
+    if metrics_path is None or not history:
+        return None
+    epochs = [h.epoch for h in history]
+    fig = Figure(figsize=(8, 5.5), dpi=100)
+    FigureCanvasAgg(fig)
+    loss_ax, rmse_ax = fig.subplots(2, 1, sharex=True)
+    loss_ax.plot(epochs, [h.train_loss for h in history], "o-", ms=3, color="tab:blue")
+    loss_ax.set_ylabel("train loss, MSE (deg$^2$)")
+    loss_ax.set_yscale("log" if min(h.train_loss for h in history) > 0 else "linear")
+    rmse = [h.val_rmse_deg for h in history]
+    rmse_ax.plot(epochs, rmse, "o-", ms=3, color="tab:orange", label="validation RMSE")
+    best = [h for h in history if h.epoch == best_epoch]
+    for ax in (loss_ax, rmse_ax):
+        ax.grid(True, alpha=0.3)
+        if best:
+            ax.axvline(best_epoch, color="tab:green", ls="--", lw=1)
+    if best:
+        rmse_ax.plot(
+            [best_epoch],
+            [best[0].val_rmse_deg],
+            "*",
+            ms=14,
+            color="tab:green",
+            label=f"best: epoch {best_epoch}, {best[0].val_rmse_deg:.3f} deg",
+        )
+    cut = [h for h in history if getattr(h, "cut_short", False)]
+    if cut:
+        rmse_ax.plot(
+            [h.epoch for h in cut],
+            [h.val_rmse_deg for h in cut],
+            "x",
+            ms=8,
+            color="tab:red",
+            label="epoch cut short (time budget)",
+        )
+    rmse_ax.set_ylabel("validation RMSE (deg)")
+    rmse_ax.set_xlabel("epoch")
+    rmse_ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"training: {len(history)} epochs", fontsize=11)
+    fig.tight_layout()
+    out = Path(metrics_path).with_name(CURVES)
     fig.savefig(out, format="png")
     return out

@@ -93,7 +93,7 @@ from .loader import (
     clip_loader,
 )
 from .metrics import steering_metrics, zero_predictor_metrics
-from .plots import plot_prediction, stretch_indices
+from .plots import plot_prediction, plot_training_curves, stretch_indices
 from .registry import build_model, model_spec
 from .step import train_step
 
@@ -794,7 +794,7 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
                 "patience": f" [no better val RMSE for {patience} epochs: stopped]",
             }.get(state.stopped_by, "")
         )
-    write_metrics(state)
+    plot_training_curves(write_metrics(state), state.history, state.best_epoch)
     return state
 
 

@@ -111,6 +111,9 @@ class ReplayResult:
     mismatch_count: int = 0
     truncated: bool = False
     resumed: list[str] = field(default_factory=list)  # where replay resumed after missing steps
+    # (seq, live, replayed) per command and per compared frame, NaN where none: --plot draws them
+    command_trace: list[tuple[int, float, float]] = field(default_factory=list)
+    output_trace: list[tuple[int, float, float]] = field(default_factory=list)
 
     def ok(self, tol_deg: float) -> bool:
         worst = max(self.max_output_diff_deg, self.max_command_diff_deg, self.max_can_diff_deg)
@@ -259,6 +262,9 @@ class _Replayer:
             )
         diff = _diff(percept.angle_deg, logged["steering_deg"])
         self.result.max_output_diff_deg = max(self.result.max_output_diff_deg, diff)
+        self.result.output_trace.append(
+            (rec["seq"], _nan(logged["steering_deg"]), _nan(percept.angle_deg))
+        )
         logged_faults = Fault(rec["tick_faults"]) & _PERCEPTION_FAULTS
         if percept.faults & _PERCEPTION_FAULTS != logged_faults:
             self.result.mismatch(
@@ -271,6 +277,9 @@ class _Replayer:
         command = decision.command
         diff = _diff(command.angle_deg, rec["angle_deg"])
         self.result.max_command_diff_deg = max(self.result.max_command_diff_deg, diff)
+        self.result.command_trace.append(
+            (rec["seq"], _nan(rec["angle_deg"]), _nan(command.angle_deg))
+        )
         if int(command.active) != rec["active"] or int(command.state) != rec["state"]:
             self.result.mismatch(
                 f"command {rec['seq']}: active {int(command.active)} state "
@@ -337,6 +346,10 @@ def _diff(a: float | None, b: float | None) -> float:
     return abs(a - b)
 
 
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0], exit_statuses=EXIT_MEANINGS)
     add_version(p)
@@ -360,6 +373,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="OUT.log",
         help="instead of replaying, write the run's CAN frames as a candump -L log "
         "(for canplayer / python -m can.player; = stlstm-log candump LOG OUT.log)",
+    )
+    p.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="also draw the live and replayed output and command and their "
+        "difference (one log; needs matplotlib, the train extra)",
     )
     return p
 
@@ -393,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"{PROG}: {export_candump(args.log[0], args.candump).format()}")
         return 0
+    if args.plot is not None and len(args.log) != 1:
+        return fail(PROG, f"--plot draws one log's replay; {len(args.log)} logs given", EXIT_USAGE)
     statuses = [
         _replay_one(args, log, f"{PROG}: {log}" if len(args.log) > 1 else PROG) for log in args.log
     ]
@@ -421,6 +442,19 @@ def _replay_one(args: argparse.Namespace, log: str, prefix: str) -> int:
             f"the logged model (sha256 {logged_meta['sha256'][:12]})"
         )
     print(f"{prefix}: {result.format()}")
+    if args.plot is not None:
+        from .log.plot import plot_replay
+
+        try:
+            out = plot_replay(
+                args.plot,
+                result.command_trace,
+                result.output_trace,
+                f"{Path(log).name}: live vs replay ({result.commands} commands)",
+            )
+        except StlstmError as exc:
+            return exit_with(prefix, exc)
+        print(f"{prefix}: wrote {out}")
     for line in result.mismatches[:10]:
         print(f"{prefix}: mismatch: {line}")
     if not result.ok(args.tol_deg):

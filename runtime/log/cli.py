@@ -3,6 +3,7 @@
     stlstm-log recover logs/run-...-000.mcap recovered.mcap  # a killed run's log, made whole
     stlstm-log candump logs/run-...-000.mcap drive.log       # its CAN frames for canplayer
     stlstm-log layout stlstm-layout.json                     # the Foxglove / Lichtblick layout
+    stlstm-log plot logs/run-...-000.mcap -o run.png         # steering, latency, state, faults
 
 Exit status (``stlstm.runtime.core.errors``): 0 done, 1 the work failed (a file missing or
 not MCAP, an output that exists or cannot be written: one line on stderr), 2 a usage error,
@@ -81,6 +82,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="the layout file to write (.json; an existing file is refused without --force)",
     )
     lay.add_argument("--force", action="store_true", help="replace an existing FILE")
+    plot = sub.add_parser(
+        "plot",
+        help="draw a run: steering, latency, state and faults over time (PNG)",
+        formatter_class=help_formatter(),
+        description="Draw LOG on one time axis: the model output, the envelope command and "
+        "the angle decoded off the bus; latency per frame; the envelope state; the fault "
+        "bits. Needs matplotlib (the train extra).",
+    )
+    plot.add_argument("log", metavar="LOG", help="an MCAP file written by stlstm-run")
+    plot.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE.png",
+        default=None,
+        help="the picture to write (default: LOG with .png)",
+    )
     return p
 
 
@@ -94,6 +111,14 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_CHECK_FAILED
     elif args.command == "candump":
         print(f"{PROG}: {export_candump(args.log, args.out, args.channel).format()}")
+    elif args.command == "plot":
+        from .plot import plot_run
+
+        out, series = plot_run(args.log, args.output)
+        print(
+            f"{PROG}: wrote {out} ({len(series.command_t)} commands, "
+            f"{len(series.latency_ms)} frames timed)"
+        )
     else:
         print(f"{PROG}: wrote {write_layout(args.out, force=args.force)}")
     return 0

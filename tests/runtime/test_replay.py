@@ -216,3 +216,26 @@ def test_replay_streams_a_log_in_bounded_memory(tmp_path_factory):
         assert result.ok(1e-6) and result.frames == frames
     # 540 more frames would hold > 3 MB of decoded messages if replay kept them
     assert peaks[1] - peaks[0] < 1_000_000, peaks
+
+
+def test_plot_draws_live_against_replay(logged_run, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from matplotlib.image import imread
+
+    mcap, _ = logged_run
+    png = tmp_path / "replay.png"
+    assert main([str(mcap), "--plot", str(png)]) == 0
+    assert f"wrote {png}" in capsys.readouterr().out
+    assert imread(png).shape[:2] == (600, 1000)
+    assert main([str(mcap), str(mcap), "--plot", str(png)]) == 2  # one log only
+    assert "--plot draws one log" in capsys.readouterr().err
+
+
+def test_the_traces_hold_every_command_and_compared_frame(logged_run):
+    mcap, model = logged_run
+    log = read_log(mcap)
+    result = replay(log, model, SteeringDbc(DEFAULT_DBC_PATH), log.metadata)
+    commands = log.topic(TOPIC_COMMAND)
+    assert [r[0] for r in result.command_trace] == [c["seq"] for c in commands]
+    assert not result.resumed and len(result.output_trace) == result.frames > 0
+    assert all(abs(live - again) <= 1e-3 for _, live, again in result.output_trace)
