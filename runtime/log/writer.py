@@ -281,27 +281,34 @@ def json_schemas() -> dict[str, tuple[str, dict[str, Any]]]:
 PROTO_TOPICS = _PROTO_TOPICS  # topic -> protobuf class (the reader decodes with it)
 MAX_NAME_TRIES = 100
 RESERVE_BYTES = 4 * 2**20  # room to finish a file after ENOSPC: summary ~ 200 B per chunk
+MIN_RESERVE_BYTES = 64 * 2**10
 _STOP = object()
 
 
 class SpaceReserve:
     """``size`` bytes of disk held in ``folder`` by an unnamed file (``O_TMPFILE``): released
     to finish a log when the disk is full, and freed by the kernel when the process ends,
-    however it ends. On a file system without ``O_TMPFILE`` it holds nothing (``held`` 0)."""
+    however it ends. At most a quarter of the free space; where that does not fit, a quarter
+    of it, and so on down to ``MIN_RESERVE_BYTES``; on a file system without ``O_TMPFILE`` it holds nothing
+    (``held`` 0)."""
 
     def __init__(self, folder: Path, size: int) -> None:
         self.held = 0
         self._fd: int | None = None
         try:
+            size = min(size, shutil.disk_usage(folder).free // 4)  # never the log's own room
             fd = os.open(folder, os.O_TMPFILE | os.O_RDWR, 0o600)
         except (OSError, AttributeError):
             return
-        try:
-            os.posix_fallocate(fd, 0, size)
-        except OSError:
-            os.close(fd)
+        while size >= MIN_RESERVE_BYTES:  # a small disk: as much as fits, down to 64 KiB
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except OSError:
+                size //= 4
+                continue
+            self._fd, self.held = fd, size
             return
-        self._fd, self.held = fd, size
+        os.close(fd)
 
     def release(self) -> None:
         if self._fd is not None:

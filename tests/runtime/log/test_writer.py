@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
 import threading
 import time
 import zlib
@@ -391,3 +392,40 @@ def test_a_file_with_no_log_in_it_is_refused_not_read_as_an_empty_log(tmp_path, 
     for read in (read_log, read_metadata):
         with pytest.raises(LogReadError, match=f"nothing.mcap: {why}"):
             read(path)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 1 MB file system (tmpfs; needs root, as CI runs): skipped where it cannot mount."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)],
+        capture_output=True,
+        check=False,
+    )
+    if done.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (not root)")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=False)
+
+
+def test_a_real_full_disk_leaves_a_file_the_standard_readers_open(small_disk):
+    path, told = small_disk / "run.mcap", list[str]()
+    cfg = LogConfig(path=str(path), flush_period_s=0.05, chunk_size_bytes=8192, min_free_mb=0)
+    with McapLogger(path, cfg, on_error=told.append) as log:
+        for i in range(400):
+            log.log_step(record(i))
+            log.wait_for_room(1.0)
+            if log.stats.error is not None:
+                break
+    assert len(told) == 1 and "No space left" in told[0], told
+    assert "finished in place" in told[0]
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        n = sum(1 for _ in reader.iter_messages())
+    with open(path, "rb") as f:
+        assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == n
+    assert n == summary.statistics.message_count > 100
