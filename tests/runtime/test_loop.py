@@ -404,7 +404,8 @@ def test_a_full_disk_stops_logging_not_steering(tmp_path, stop_on_error):
     assert "No space left" in r.summary.log.error
     assert_never_silent(r)
     assert_ends_disengaged(r)
-    assert r.log.truncated and r.log.topic(TOPIC_COMMAND)  # what was written reads back
+    assert "finished in place" in r.summary.log.error  # sealed: the standard readers open it
+    assert not r.log.truncated and r.log.topic(TOPIC_COMMAND)  # what was written reads back
     if stop_on_error:
         assert r.summary.end_reason == "stopped" and r.summary.frames < 40
     else:
