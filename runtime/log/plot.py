@@ -189,12 +189,12 @@ def _steering(ax: Any, s: RunSeries) -> None:
         alpha=0.7,
         label="bus (STEER_ANGLE_CMD decoded)",
     )
-    off = [t for t, a in zip(s.command_t, s.command_active) if not a]
+    off = [t for t, a in zip(s.command_t, s.command_active, strict=False) if not a]
     if off:
         lo = ax.get_ylim()[0]
         ax.plot(off, [lo] * len(off), "|", color="tab:red", ms=6, label="inactive command")
     if math.isfinite(s.clamp_deg) and s.output_deg:
-        span = max(abs(v) for v in s.output_deg + [1.0])
+        span = max(abs(v) for v in [*s.output_deg, 1.0])
         if s.clamp_deg <= 3 * span:  # a clamp far outside the data would flatten the plot
             for y in (-s.clamp_deg, s.clamp_deg):
                 ax.axhline(y, ls="--", lw=0.8, color="tab:orange", alpha=0.6)
@@ -207,7 +207,7 @@ def _fault_rows(ax: Any, s: RunSeries) -> None:
     seen = [f for f in bits if any(x & f.value for x in s.faults)]
     rows = seen or bits[:1]
     for row, flag in enumerate(rows):
-        ts = [t for t, x in zip(s.fault_t, s.faults) if x & flag.value]
+        ts = [t for t, x in zip(s.fault_t, s.faults, strict=False) if x & flag.value]
         ax.plot(ts, [row] * len(ts), "|", ms=7, color="tab:red")
     ax.set_yticks(range(len(rows)), [f.name or "" for f in rows], fontsize=7)
     ax.set_ylim(-0.7, len(rows) - 0.3)

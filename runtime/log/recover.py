@@ -295,7 +295,7 @@ def valid_chunk_at(data: bytes | mmap.mmap, at: int, end: int) -> bool:
             plain = lz4.frame.decompress(body)
         else:
             plain = body
-    except Exception:  # noqa: BLE001 - any decompressor error: not a chunk here
+    except Exception:
         return False
     return len(plain) == size and (crc == 0 or zlib.crc32(plain) == crc)
 
@@ -335,7 +335,7 @@ class _SourceSummary:
         try:
             with open(path, "rb") as f:
                 summary = make_reader(f).get_summary()
-        except Exception:  # noqa: BLE001 - no footer, damaged summary: nothing to say
+        except Exception:
             return cls()
         if summary is None:
             return cls()

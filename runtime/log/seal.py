@@ -235,7 +235,7 @@ def _chunk_counts(f: object, index: ChunkIndex) -> dict[int, int] | None:
             if isinstance(record, Message):
                 counts[record.channel_id] += 1
         return dict(counts)
-    except Exception:  # noqa: BLE001 - a damaged chunk: leave it out of the index
+    except Exception:
         return None
 
 
@@ -247,7 +247,7 @@ def _definitions(scan: _Scan, chunk: Chunk) -> None:
                 scan.schemas.setdefault(record.id, record)
             elif isinstance(record, Channel):
                 scan.channels.setdefault(record.id, record)
-    except Exception:  # noqa: BLE001 - a damaged chunk defines nothing we can use
+    except Exception:
         return
 
 

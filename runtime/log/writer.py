@@ -289,8 +289,8 @@ class SpaceReserve:
     """``size`` bytes of disk held in ``folder`` by an unnamed file (``O_TMPFILE``): released
     to finish a log when the disk is full, and freed by the kernel when the process ends,
     however it ends. At most a quarter of the free space; where that does not fit, a quarter
-    of it, and so on down to ``MIN_RESERVE_BYTES``; on a file system without ``O_TMPFILE`` it holds nothing
-    (``held`` 0)."""
+    of it, and so on down to ``MIN_RESERVE_BYTES``; on a file system without ``O_TMPFILE`` it
+    holds nothing (``held`` 0)."""
 
     def __init__(self, folder: Path, size: int) -> None:
         self.held = 0
