@@ -7,12 +7,14 @@ Pure logic over plain data, no I/O and no clock of its own: the control loop and
 - Clamp the angle to ``max_angle_deg``; limit its change to ``max_rate_deg_per_s`` per second
   of **bus time**: ``EnvelopeInput.t_ns`` is the monotonic time of the command being decided
   (before it is sent), and the step allowed is the rate times the time since the previous
-  command that moved the angle *was sent* (:meth:`SafetyEnvelope.sent` tells it when, after
+  command *was sent* (:meth:`SafetyEnvelope.sent` tells it when, after
   the send returned), so between any two frames on the bus the angle changed by at most the
   rate times the time between them, whatever the source's clock says (``--fast``, a slow
-  recording, jitter). A command that was not sent is taken back. The limiter starts at
-  ``start_angle_deg`` and follows every good output, also while inactive, so going active
-  never jumps.
+  recording, jitter). The time is capped at one period (after a gap the angle ramps), and the
+  rate enforced is ``max_rate_deg_per_s x rate_margin`` (:func:`effective_rate_deg_per_s`: a
+  margin for the receiver's jitter). A command that was not sent is taken back. The limiter
+  starts at ``start_angle_deg`` and follows every good output, also while inactive, so going
+  active never jumps.
 - Inactive command (``active`` False, the limiter's angle held) on any hard fault (stale input,
   a missed deadline, a late result, a gap in the frames, a non-finite output, an inference
   error, a failed CAN send, a source error); state FAULT.
@@ -57,6 +59,7 @@ class Fault(IntFlag):
     LATE_RESULT = 512  # a result older than the latency budget when its command was due
     FRAME_GAP = 1024  # the frame does not follow the previous one: window restarted
     LOG_ERROR = 2048  # informational: logging stopped (disk full, write error)
+    BUS_OWNER = 4096  # the bus owner sent inactive by itself (no fresh command, a gap...)
 
 
 def fault_names(faults: Fault) -> list[str]:
@@ -100,6 +103,23 @@ class Command:
     faults: Fault
 
 
+def effective_rate_deg_per_s(config: EnvelopeConfig) -> float:
+    """The rate enforced on the sender's clock: ``max_rate_deg_per_s`` x ``rate_margin`` (the
+    margin is for the receiver's arrival jitter; the bus owner enforces the same)."""
+    return config.max_rate_deg_per_s * config.rate_margin
+
+
+def max_step_dt_s(period_s: float, last_ns: int | None, t_ns: int) -> float:
+    """The time the rate limit lets the angle move over: since ``last_ns`` (when the previous
+    command reached the bus; None: one period), at most one period, so that after a gap (a
+    frozen process, a send that blocked) the angle ramps from where it was instead of jumping
+    by the rate times the gap. Summed over the frames, the angle moves at most the rate times
+    the time between the first and the last frame sent."""
+    if last_ns is None:
+        return period_s
+    return min(max(t_ns - last_ns, 0) * 1e-9, period_s)
+
+
 class SafetyEnvelope:
     """Clamp, rate-limit, fall back to inactive on faults, recover by itself."""
 
@@ -139,7 +159,7 @@ class SafetyEnvelope:
         returned), or not (the limiter goes back to where it was)."""
         if not ok:
             self.angle_deg, self._last_t_ns = self._before
-        elif self._moved:
+        else:  # every command sent counts, moving or not (the bus owner counts the same)
             self._last_t_ns = sent_ns
         self._moved = False
 
@@ -173,8 +193,8 @@ class SafetyEnvelope:
         clamped = min(max(target_deg, -limit), limit)
         if clamped != target_deg:
             bits |= Fault.ANGLE_CLAMPED
-        dt_s = self.period_s if self._last_t_ns is None else max(t_ns - self._last_t_ns, 0) * 1e-09
-        max_step = self.config.max_rate_deg_per_s * dt_s
+        dt_s = max_step_dt_s(self.period_s, self._last_t_ns, t_ns)
+        max_step = effective_rate_deg_per_s(self.config) * dt_s
         step = min(max(clamped - self.angle_deg, -max_step), max_step)
         if step != clamped - self.angle_deg:
             bits |= Fault.RATE_LIMITED

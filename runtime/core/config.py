@@ -163,6 +163,10 @@ class EnvelopeConfig:
     max_rate_deg_per_s: float = 200.0
     stale_after_periods: float = 1.5
     recover_after_frames: int = 5
+    # the limit enforced on the sender's clock is max_rate x rate_margin: a receiver that
+    # checks max_rate on its own arrival times over a 250 ms span sees at most max_rate while
+    # its arrival jitter stays within 250 ms x (1 / margin - 1) / 2 = 31 ms at each end
+    rate_margin: float = 0.8
     start_angle_deg: float = 0.0  # where the rate limiter starts (wheel assumed straight)
 
     def __post_init__(self) -> None:
@@ -170,6 +174,7 @@ class EnvelopeConfig:
         MAX_RATE_DEG_S.check("max_rate_deg_per_s", self.max_rate_deg_per_s)
         DEADLINE_PERIODS.check("stale_after_periods", self.stale_after_periods)
         RECOVER_FRAMES.check("recover_after_frames", self.recover_after_frames)
+        Range(0.1, 1.0).check("rate_margin", self.rate_margin)
         Range(-self.max_angle_deg, self.max_angle_deg, unit="deg").check(
             "start_angle_deg", self.start_angle_deg
         )

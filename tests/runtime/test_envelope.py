@@ -31,13 +31,19 @@ def test_clamps_to_the_maximum_angle():
 
 
 def test_limits_the_rate_of_change_per_second_of_frame_time():
-    env = envelope(max_angle_deg=90.0, max_rate_deg_per_s=20.0)  # 1 deg per 50 ms frame
+    env = envelope(max_angle_deg=90.0, max_rate_deg_per_s=20.0, rate_margin=1.0)  # 1 deg/frame
     cmds = feed(env, [10.0] * 5)
     assert [round(c.angle_deg, 9) for c in cmds] == [1.0, 2.0, 3.0, 4.0, 5.0]
     assert all(c.faults & Fault.RATE_LIMITED for c in cmds)
-    # a frame 0.5 s later may move 10 deg
+    # a frame 0.5 s later moves one period's worth only: after a gap, a ramp (no jump)
     cmd = env.step(EnvelopeInput(14 * PERIOD_NS, 30.0))
-    assert cmd.angle_deg == pytest.approx(15.0)
+    assert cmd.angle_deg == pytest.approx(6.0)
+
+
+def test_the_rate_has_a_margin_for_the_receivers_jitter():
+    env = envelope(max_angle_deg=90.0, max_rate_deg_per_s=20.0)  # margin 0.8: 0.8 deg/frame
+    cmds = feed(env, [10.0] * 3)
+    assert [round(c.angle_deg, 9) for c in cmds] == [0.8, 1.6, 2.4]
 
 
 def test_init_until_the_first_valid_output_then_active():
@@ -91,7 +97,7 @@ def test_bad_configuration_is_refused():
 
 
 def test_the_rate_limit_counts_from_when_the_previous_command_reached_the_bus():
-    env = envelope(max_rate_deg_per_s=100.0)  # 0.1 deg per ms
+    env = envelope(max_rate_deg_per_s=100.0, rate_margin=1.0)  # 0.1 deg per ms
     first = env.step(EnvelopeInput(0, 50.0))  # the first step may move one period: 5 deg
     assert first.angle_deg == pytest.approx(5.0)
     env.sent(True, sent_ns=20_000_000)  # it went out 20 ms after it was decided
