@@ -10,7 +10,8 @@ the runtime sets or reads (:class:`SteeringDbc` checks names and layout, one lin
 wrong).
 
 :class:`CanSender` only ever sends IDs defined in the DBC (anything else raises), and bus
-trouble (``can.CanOperationError``, ``OSError``: interface down, buffer full) never escapes it:
+trouble (``can.CanOperationError``, ``OSError``: interface down, buffer full; any other
+exception a backend's ``send`` raises is bus trouble too) never escapes it:
 the failure is counted, the bus is closed and reopened with exponential backoff capped at
 ``CanConfig.reopen_backoff_max_s`` (100 ms: commands are back that soon after the bus is usable
 again; the control loop tries at ``retry_at_ns``), and the send result says what happened so
@@ -20,6 +21,7 @@ interface or a kernel without CAN into one clear error (:class:`CanSetupError`).
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import time
 from collections.abc import Callable
@@ -385,12 +387,16 @@ def open_bus(bus_config: dict) -> can.BusABC:
 
 @dataclass(frozen=True)
 class SentFrame:
-    """A frame put on the bus: ``t_ns`` is ``time.monotonic_ns()`` right after ``send``."""
+    """A frame put on the bus: ``t_ns`` is ``time.monotonic_ns()`` right after ``send``.
+    ``origin``: "command" (a decided command's frame), "owner" (the bus owner's own: a
+    heartbeat, the inactive command in place of a decided one, STOPPED), "late" (a decided
+    command's frame whose report came after the model process stopped waiting)."""
 
     t_ns: int
     arbitration_id: int
     data: bytes
     name: str
+    origin: str = "command"
 
 
 @dataclass(frozen=True)
@@ -441,8 +447,9 @@ class CanSender:
 
     def close(self) -> None:
         if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
+            bus, self._bus = self._bus, None
+            with contextlib.suppress(Exception):  # a bus that fails to shut down is gone too
+                bus.shutdown()
 
     def send_command(self, command: Command) -> TxResult:
         """Send ``command``; one that does not encode (the DBC is checked at start, so only a
@@ -465,6 +472,23 @@ class CanSender:
             )
         return self.send(frame_id, data)
 
+    def send_decided(
+        self, command: Command, latency_ms: float, dropped: int, seq: int = -1, decided_ns: int = 0
+    ) -> tuple[TxResult, TxResult]:
+        """The command, then its status at once (``seq`` and ``decided_ns`` are for a bus
+        owner, ``owner.link.OwnerLink``, which has the same method)."""
+        del seq, decided_ns
+        command_tx = self.send_command(command)
+        return command_tx, self.send_status(command.state, command.faults, latency_ms, dropped)
+
+    def take_frames(self) -> list[SentFrame]:
+        """Frames sent other than by ``send_decided`` (none here; a bus owner's own)."""
+        return []
+
+    def finish(self) -> list[SentFrame]:
+        """The run is over (a bus owner sends its STOPPED frames and returns them; none here)."""
+        return []
+
     def send_status(self, state: State, faults: Fault, latency_ms: float, dropped: int) -> TxResult:
         frame_id = self.dbc.status.frame_id
         data = self.dbc.encode_status(state, faults, latency_ms, dropped, self._counters[frame_id])
@@ -485,6 +509,8 @@ class CanSender:
             bus.send(msg, timeout=self.config.send_timeout_s)
         except (can.CanError, OSError) as exc:
             return self._failed(f"send 0x{frame_id:X} failed: {exc}")
+        except Exception as exc:  # noqa: BLE001 - a backend's other exception: a CAN fault too
+            return self._failed(f"send 0x{frame_id:X} raised {type(exc).__name__}: {exc}")
         self._counters[frame_id] = (self._counters[frame_id] + 1) % COUNTER_MODULO
         self._backoff_s = self.config.reopen_backoff_initial_s
         self.sent += 1
@@ -509,7 +535,7 @@ class CanSender:
             return f"bus closed after an error, reopening in {wait_ns / 1e6:.0f} ms"
         try:
             self._bus = self._opener()
-        except (CanSetupError, can.CanError, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever the backend raises: retry later
             error = f"reopen failed: {exc}"
             self._failed(error)
             return error

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import can
 
-from .can_tx import CanSender, SteeringDbc, bus_config_for, open_bus
+from .can_tx import SteeringDbc, bus_config_for, open_bus
 from .core import config as cfg
 from .core.canargs import add_can_args
 from .core.cliargs import (
@@ -67,6 +67,8 @@ from .log.layout import write_layout
 from .log.writer import METADATA_CONFIG, METADATA_SOURCE, McapLogger, default_log_path
 from .loop import RunSummary, model_bus_conversion, run_loop
 from .model_file import load_model
+from .owner.link import spawn_owner, start_in_process_owner
+from .owner.process import STOP_SIGNALS
 from .session import ModelFileError
 from .sources.camera import format_camera_list, list_cameras
 from .sources.files import open_source
@@ -261,7 +263,16 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="run the loop's threads under SCHED_FIFO (control N, the others "
         "below; needs root or CAP_SYS_NICE), as a car computer would "
-        "(default: the normal scheduler)",
+        "(default: the normal scheduler); the bus owner process runs at N",
+    )
+    safe.add_argument(
+        "--bus-owner-cpu",
+        type=ranged(cfg.THREADS),
+        action="append",
+        default=[],
+        metavar="CPU",
+        help="pin the bus owner process (the one that holds the CAN bus) to "
+        "this CPU (repeatable; default: not pinned)",
     )
     return p
 
@@ -321,8 +332,12 @@ def run(
     config: RunConfig,
     stop: threading.Event | None = None,
     note: Callable[[str], None] | None = None,
+    owner_cpus: tuple[int, ...] = (),
 ) -> RunSummary:
     """Load, open, run, close. Raises StlstmError (bad model, source, bus, configuration).
+    The bus is held by the bus owner process (``owner.link.spawn_owner``), pinned to
+    ``owner_cpus`` when given; python-can's ``virtual`` bus connects buses of one process
+    only, so with it the same owner runs in a thread here (``start_in_process_owner``).
     ``note`` gets the source's start-up line (a camera: what it negotiated) and its events as
     they happen."""
     model_path = Path(config.model_path)
@@ -342,7 +357,6 @@ def run(
         source = stack.enter_context(open_source(config.source, model.contract, on_event))
         if note is not None and source.describe():
             note(f"{config.source.kind} {source.describe()}")
-        can_tx = stack.enter_context(CanSender(dbc, lambda: open_bus(bus_config), config.can))
         logger = None
         if config.log.path is not None:
             logger = stack.enter_context(
@@ -362,6 +376,25 @@ def run(
                 logger.add_metadata(
                     METADATA_SOURCE, {"kind": config.source.kind, **source.metadata()}
                 )
+        # the bus owner: a process of its own holds the bus (what stops or kills this one
+        # leaves it disengaged); started last, once nothing else can refuse the run (run_loop
+        # has its last frames logged before it returns)
+        period_s = 1.0 / model.contract.frame_rate_hz
+        if bus_config.get("interface") == "virtual":  # an in-process bus: heard here only
+            owner = start_in_process_owner(
+                dbc, lambda: open_bus(bus_config), config.can, config.loop.envelope, period_s
+            )
+        else:
+            owner = spawn_owner(
+                dbc,
+                bus_config,
+                config.can,
+                config.loop.envelope,
+                period_s,
+                config.loop.rt_priority,
+                owner_cpus,
+            )
+        can_tx = stack.enter_context(owner)
         return run_loop(config.loop, source, model, can_tx, logger, stop)
 
 
@@ -383,7 +416,8 @@ def _log_failed(log: LogConfig, stop: threading.Event) -> Callable[[str], None]:
 
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGINT/SIGTERM (a second signal interrupts at once)."""
+    """An event set by SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2 or SIGPIPE (a second
+    signal interrupts at once): each ends the run the same way, disengaged."""
     stop = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
@@ -391,7 +425,7 @@ def stop_on_signals() -> Iterator[threading.Event]:
             raise KeyboardInterrupt
         stop.set()
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
     try:
         yield stop
     finally:
@@ -418,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     config = config_from_args(args)
     with stop_on_signals() as stop:
-        summary = run(config, stop, note=_note)
+        summary = run(config, stop, note=_note, owner_cpus=tuple(args.bus_owner_cpu))
     print(f"{PROG}: {summary.format()}")
     for warning in summary.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)

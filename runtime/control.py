@@ -25,11 +25,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from .can_tx import CanSender, TxResult
 from .core.angle import BusConversion
 from .core.config import LoopConfig
 from .envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
+
+if TYPE_CHECKING:
+    from .owner.link import OwnerLink
 
 TICK_FRAME = "frame"  # a fresh result
 TICK_DEADLINE = "deadline"  # the deadline passed without one
@@ -69,7 +73,7 @@ class Controller:
         self,
         config: LoopConfig,
         period_s: float,
-        can_tx: CanSender | None = None,
+        can_tx: CanSender | OwnerLink | None = None,
         to_bus: BusConversion | None = None,
     ) -> None:
         self.config = config
@@ -120,16 +124,22 @@ class Controller:
             self._pending |= Fault.CAN_TX_ERROR
 
     def send(
-        self, command: Command, latency_ms: float, dropped_total: int
+        self,
+        command: Command,
+        latency_ms: float,
+        dropped_total: int,
+        seq: int = -1,
+        decided_ns: int = 0,
     ) -> tuple[TxResult, TxResult]:
-        """The command, then its status at once; records the outcome (see :meth:`sent`)."""
+        """The command, then its status at once; records the outcome (see :meth:`sent`).
+        ``seq``, ``decided_ns``: the command's sequence number and decision time (monotonic),
+        which a bus owner checks (``owner.link.OwnerLink``: the frames it reports)."""
         if self.can_tx is None:
             raise RuntimeError("Controller.send without a CAN sender (a replay only decides)")
-        command_tx = self.can_tx.send_command(command)
-        sent_ns = command_tx.frame.t_ns if command_tx.frame is not None else 0
-        status_tx = self.can_tx.send_status(
-            command.state, command.faults, latency_ms, dropped_total
+        command_tx, status_tx = self.can_tx.send_decided(
+            command, latency_ms, dropped_total, seq, decided_ns or now_ns()
         )
+        sent_ns = command_tx.frame.t_ns if command_tx.frame is not None else 0
         self.sent(command_tx.ok, status_tx.ok, sent_ns)
         return command_tx, status_tx
 

@@ -43,11 +43,11 @@ import time
 import traceback
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .can_tx import CanSender, SteeringDbc, TxResult
+from .can_tx import CanSender, SentFrame, SteeringDbc, TxResult
 from .control import (
     TICK_DEADLINE,
     TICK_END,
@@ -63,11 +63,15 @@ from .core.preprocess import FrameError
 from .envelope import Fault, State, fault_names
 from .log.writer import METADATA_LOOP, METADATA_MODEL, LogStats, McapLogger
 from .model_file import LoadedModel
+from .owner.wire import Stats
 from .perception import STAGE_AFTER_SEND, STAGE_INFER, Percept, Perception
 from .realtime import CONTROL, WORKER, WRITER, set_thread_priority, thread_priority
 from .runner import Runner
 from .sources.files import EndOfSource, FrameSource, SourceError, SourceReader
 from .steps import StepRecord, StepTimings, TimingRing
+
+if TYPE_CHECKING:
+    from .owner.link import OwnerLink
 
 __all__ = ["STAGE_AFTER_SEND", "STAGE_INFER", "RunSummary", "StepRecord", "StepTimings", "run_loop"]
 
@@ -102,6 +106,7 @@ class RunSummary:
     max_command_gap_ms: float = 0.0
     deadline_late_ms: list[float] = field(default_factory=list)  # bounded like timings
     warnings: list[str] = field(default_factory=list)
+    bus_owner: str = ""  # the bus owner's scheduling (format_owner_stats), when there is one
 
     def latency_ms(self, percentile: float) -> float:
         values = self.timings.column("latency_ns")
@@ -120,7 +125,19 @@ class RunSummary:
             f"gap between commands {self.max_command_gap_ms:.1f} ms, CAN errors "
             f"{self.can_errors} (reopens {self.can_reopens}), fault steps: {faults}; runner "
             f"{self.runner}; ended: {self.end_reason}"
+            + (f"; bus owner: {self.bus_owner}" if self.bus_owner else "")
         )
+
+
+def format_owner_stats(stats: Stats) -> str:
+    """The bus owner's measurements in one line (the run summary's)."""
+    return (
+        f"heartbeats {stats.heartbeats} (woke late p50 {stats.late_p50_ms:.2f} p99 "
+        f"{stats.late_p99_ms:.2f} max {stats.late_max_ms:.2f} ms), hop decision->bus p50 "
+        f"{stats.hop_p50_ms:.3f} p99 {stats.hop_p99_ms:.3f} max {stats.hop_max_ms:.3f} ms "
+        f"over {stats.forwarded} commands, longest gap {stats.max_gap_ms:.1f} ms, reports "
+        f"lost {stats.lost_reports}"
+    )
 
 
 def model_bus_conversion(model: LoadedModel, dbc: SteeringDbc, config: LoopConfig) -> BusConversion:
@@ -305,7 +322,7 @@ class _ControlLoop:
         config: LoopConfig,
         model: LoadedModel,
         perception: Perception,
-        can_tx: CanSender,
+        can_tx: CanSender | OwnerLink,
         logger: McapLogger | None,
         summary: RunSummary,
         source: FrameSource | None = None,
@@ -435,15 +452,15 @@ class _ControlLoop:
         t1 = time.monotonic_ns()
         latency_ns = t1 - tick.capture_ns if tick.capture_ns else 0
         dropped = self.worker.dropped_seen if self.worker is not None else 0
-        command_tx, status_tx = self.controller.send(command, latency_ns / 1e6, dropped)
+        command_tx, status_tx = self.controller.send(
+            command, latency_ns / 1e6, dropped, self.seq, t1
+        )
         t2 = time.monotonic_ns()
         self.last_cmd_ns = t2  # also after a failed send: the next attempt a deadline later
+        owner_frames = self.can_tx.take_frames()  # what a bus owner sent by itself meanwhile
+        self._gaps(owner_frames + ([command_tx.frame] if command_tx.frame is not None else []))
         if command_tx.frame is not None:
             sent_ns = command_tx.frame.t_ns
-            if self.last_sent_ns is not None:
-                gap_ms = (sent_ns - self.last_sent_ns) / 1e6
-                self.summary.max_command_gap_ms = max(self.summary.max_command_gap_ms, gap_ms)
-            self.last_sent_ns = sent_ns
             latency_ns = sent_ns - tick.capture_ns if tick.capture_ns else 0
         if sent is not None:
             sent.handoff_ns, sent.envelope_ns, sent.can_ns = handoff_ns, t1 - t0, t2 - t1
@@ -453,8 +470,28 @@ class _ControlLoop:
         events = list(events or []) + (percept.events if percept is not None else [])
         events += self._tx_events(command_tx, status_tx)
         self._record(
-            tick, decision, percept, command_tx, status_tx, before, latency_ns, events, sent
+            tick,
+            decision,
+            percept,
+            command_tx,
+            status_tx,
+            before,
+            latency_ns,
+            events,
+            sent,
+            owner_frames,
         )
+
+    def _gaps(self, frames: list[SentFrame]) -> None:
+        """The longest time between two command frames on the bus (a bus owner's own too)."""
+        command_id = self.can_tx.dbc.command.frame_id
+        for frame in sorted(frames, key=lambda f: f.t_ns):
+            if frame.arbitration_id != command_id:
+                continue
+            if self.last_sent_ns is not None:
+                gap_ms = (frame.t_ns - self.last_sent_ns) / 1e6
+                self.summary.max_command_gap_ms = max(self.summary.max_command_gap_ms, gap_ms)
+            self.last_sent_ns = frame.t_ns
 
     def _count(self, decision: Decision) -> None:
         self.summary.commands += 1
@@ -477,6 +514,7 @@ class _ControlLoop:
         latency_ns: int,
         events: list[tuple[str, str]],
         sent: _Sent | None,
+        owner_frames: list[SentFrame],
     ) -> None:
         command = decision.command
         if command.state != self._state:
@@ -518,6 +556,7 @@ class _ControlLoop:
             latency_ns=latency_ns,
             log_image=self.config.log_images,
             events=events,
+            owner_frames=owner_frames,
         )
         self.logger.log_step(record)
         if sent is not None:
@@ -527,11 +566,29 @@ class _ControlLoop:
 # ---------------------------------------------------------------------------- the run
 
 
+def _finish_bus(
+    can_tx: CanSender | OwnerLink,
+    control: _ControlLoop,
+    logger: McapLogger | None,
+    summary: RunSummary,
+) -> None:
+    """A bus owner's last frames (STOPPED x2) into the log, its measurements into the
+    summary."""
+    frames = can_tx.take_frames() + can_tx.finish()
+    control._gaps(frames)
+    if logger is not None:
+        logger.log_frames(frames)
+    stats = getattr(can_tx, "stats", None)
+    if stats is not None:
+        summary.bus_owner = format_owner_stats(stats)
+        summary.max_command_gap_ms = max(summary.max_command_gap_ms, stats.max_gap_ms)
+
+
 def run_loop(
     config: LoopConfig,
     source: FrameSource,
     model: LoadedModel,
-    can_tx: CanSender,
+    can_tx: CanSender | OwnerLink,
     logger: McapLogger | None = None,
     stop: threading.Event | None = None,
     runner: Runner | None = None,
@@ -581,6 +638,7 @@ def run_loop(
                 reason = control.run(handoff, stop)
             finally:
                 control.finish()  # disengaged, whatever ended the run (an exception too)
+                _finish_bus(can_tx, control, logger, summary)
                 worker.stop()
                 control.log_source_events()
             summary.dropped = reader.mailbox.dropped

@@ -104,6 +104,7 @@ class ReplayResult:
     frames: int = 0
     commands: int = 0
     can_frames: int = 0
+    owner_frames: int = 0  # of can_frames: the bus owner's own (checked inactive) and late ones
     max_output_diff_deg: float = 0.0
     max_command_diff_deg: float = 0.0
     max_can_diff_deg: float = 0.0  # beyond the DBC's quantisation (half a scale step)
@@ -126,7 +127,8 @@ class ReplayResult:
 
     def format(self) -> str:
         text = (
-            f"frames {self.frames}, commands {self.commands}, CAN frames {self.can_frames}; "
+            f"frames {self.frames}, commands {self.commands}, CAN frames {self.can_frames} "
+            f"({self.owner_frames} the bus owner's own); "
             f"largest difference: model output {self.max_output_diff_deg:.3g} deg, "
             f"command {self.max_command_diff_deg:.3g} deg, CAN {self.max_can_diff_deg:.3g} "
             f"deg (beyond quantisation); mismatches {self.mismatch_count}"
@@ -292,12 +294,16 @@ class _Replayer:
             )
 
     def _can(self, frame: dict) -> None:
+        """A command frame: checksum and counter; a decided command's (origin "command") is
+        the recomputed command; the bus owner's own ("owner") must be inactive; a decided
+        command's reported late ("late") is checked for its checksum and counter only."""
         i = self.result.can_frames
         self.result.can_frames += 1
-        if not self.sent:
+        origin = frame.get("origin", "command")
+        if origin == "command" and not self.sent:
             self.result.mismatch(f"/can/tx frame {i}: no command logged as sent before it")
             return
-        command = self.sent.popleft()
+        command = self.sent.popleft() if origin == "command" else None
         try:
             signals = self.dbc.decode(frame["id"], bytes(frame["data"]))
         except ChecksumError as exc:
@@ -307,6 +313,11 @@ class _Replayer:
         previous, self.previous_counter = self.previous_counter, counter
         if previous is not None and counter != (previous + 1) % COUNTER_MODULO:
             self.result.mismatch(f"/can/tx frame {i}: counter {counter} after {previous}")
+        if command is None:
+            self.result.owner_frames += 1
+            if origin == "owner" and int(signals[ACTIVE_SIGNAL]):
+                self.result.mismatch(f"/can/tx frame {i}: the bus owner's own frame is active")
+            return
         diff = max(abs(signals[ANGLE_SIGNAL] - command.angle_deg) - self.half_lsb, 0.0)
         self.result.max_can_diff_deg = max(self.result.max_can_diff_deg, diff)
         if int(signals[ACTIVE_SIGNAL]) != int(command.active):

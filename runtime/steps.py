@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from .can_tx import TxResult
+    from .can_tx import SentFrame, TxResult
     from .control import Decision, Tick
     from .envelope import Command
     from .perception import Percept
@@ -106,6 +106,8 @@ class StepRecord:
     latency_ns: int
     log_image: bool = True
     events: list[tuple[str, str]] = field(default_factory=list)
+    # frames that went out before this step's, not as a decided command's (the bus owner's)
+    owner_frames: list[SentFrame] = field(default_factory=list)
 
     @property
     def command(self) -> Command:

@@ -64,6 +64,12 @@ RAW_SCHEMA = message_schema(
         "dlc": integer("data length (bytes)"),
         "data": array(integer("byte, 0..255"), "the data bytes"),
         "data_hex": string("the data bytes as hex"),
+        "origin": string(
+            "who put it there: command (a decided command's frame), owner (the bus "
+            "owner's own: heartbeat, the inactive command in place of a decided one, "
+            "STOPPED), late (a decided command's, reported after the runtime stopped "
+            "waiting)"
+        ),
     },
 )
 
@@ -141,6 +147,7 @@ class CanTopics:
             "dlc": len(frame.data),
             "data": list(frame.data),
             "data_hex": frame.data.hex(),
+            "origin": frame.origin,
         }
 
     def decoded(

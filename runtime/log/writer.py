@@ -534,6 +534,10 @@ class McapLogger:
         """Queue a ``foxglove.Log`` record (level: debug, info, warning, error)."""
         return self._queue.put(("event", self._clock_ns(), level, message))
 
+    def log_frames(self, frames: list[SentFrame]) -> bool:
+        """Queue CAN frames sent outside a step (the bus owner's last STOPPED frames)."""
+        return not frames or self._queue.put(("frames", list(frames)), force=True)
+
     def request_priority(self, rt_priority: int) -> None:
         """Run the writer thread under SCHED_FIFO ``rt_priority`` (``realtime``: a thread of
         ours holding the GIL must not wait behind other processes)."""
@@ -588,6 +592,9 @@ class McapLogger:
             self.stats.records += 1
         elif kind == "event":
             self._write_event(item[1], item[2], item[3])
+        elif kind == "frames":
+            for frame in item[1]:
+                self._log_can(frame)
         elif kind == "timing":
             self._write_timing(item[1], item[2], item[3])
         elif kind == "priority":
@@ -833,9 +840,13 @@ class McapLogger:
             },
             decided_ns,
         )
-        for tx in (rec.command_tx, rec.status_tx):
-            if tx is not None and tx.frame is not None:
-                self._log_can(tx.frame)
+        frames = list(rec.owner_frames) + [
+            tx.frame
+            for tx in (rec.command_tx, rec.status_tx)
+            if tx is not None and tx.frame is not None
+        ]
+        for sent in sorted(frames, key=lambda f: f.t_ns):  # as they went out
+            self._log_can(sent)
         status_frame = rec.status_tx.frame if rec.status_tx is not None else None
         self._json(
             TOPIC_STATUS,

@@ -73,10 +73,15 @@ def run_cli(args, channel):
 
 
 def frame_commands(steering, log):
-    """The bus frames of the commands that came from a frame (not a deadline or the end)."""
-    kinds = [c["kind"] for c in log.topic(TOPIC_COMMAND)]
-    assert len(kinds) == len(steering)
-    return [s for s, k in zip(steering, kinds, strict=False) if k == "frame"]
+    """The bus frames of the commands that came from a frame (not a deadline, the end, or
+    the bus owner's own frames: its first heartbeat, its STOPPED x2)."""
+    tx = [f for f in log.topic(TOPIC_CAN_TX) if f["id"] == DBC.command.frame_id]
+    # the log holds exactly the frames the listener heard, in order
+    assert [DBC.decode(f["id"], bytes(f["data"])) for f in tx] == steering
+    decided = [s for s, f in zip(steering, tx, strict=False) if f["origin"] == "command"]
+    sent = [c for c in log.topic(TOPIC_COMMAND) if c["can_sent"]]
+    assert len(sent) == len(decided)
+    return [s for s, c in zip(decided, sent, strict=False) if c["kind"] == "frame"]
 
 
 def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):

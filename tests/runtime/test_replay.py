@@ -59,7 +59,9 @@ def test_golden_replay_reproduces_outputs_commands_and_can_frames(logged_run, ca
     result = replay(log, model, DBC)
     commands = log.topic(TOPIC_COMMAND)
     assert result.ok(1e-6) and result.frames == 20 and result.commands == len(commands)
-    assert result.can_frames == len(commands) > 20  # the deadline's and the end's too
+    # the deadline's and the end's too; and the bus owner's own (checked inactive)
+    assert result.can_frames - result.owner_frames == len(commands) > 20
+    assert result.owner_frames >= 3  # its first heartbeat, its STOPPED x2
     assert any(c["faults"] & 64 for c in log.topic(TOPIC_COMMAND))  # the rate limit acted
     assert main([str(mcap)]) == 0
     assert "largest difference: model output 0 deg" in capsys.readouterr().out

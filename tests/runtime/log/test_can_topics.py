@@ -59,7 +59,11 @@ def test_a_run_logs_each_frame_at_its_own_send_time_and_channel(tmp_path):
     cmd, status = log.topic("/can/STEERING_CMD"), log.topic("/can/STEERING_STATUS")
     commands = log.topic("/control/command")
     assert len(commands) >= 12 and all(c["can_sent"] and c["status_sent"] for c in commands)
-    assert len(raw) == 2 * len(commands) and len(cmd) == len(status) == len(commands)
+    # each command's two frames, and the bus owner's own (its heartbeats, STOPPED x2: a pair
+    # each too)
+    ours = [f for f in raw if f["origin"] == "command"]
+    assert len(ours) == 2 * len(commands) and len(cmd) == len(status) == len(raw) // 2
+    assert {f["origin"] for f in raw} <= {"command", "owner"}
     assert {f["channel"] for f in raw} == {cmd[0]["channel"]} and cmd[0]["channel"].startswith(
         "log"
     )

@@ -34,7 +34,8 @@ def test_python_can_reads_back_every_frame_at_its_send_time(run_log, tmp_path):
     logged = read_log(run_log).topic("/can/tx")
     frames = list(can.LogReader(str(out)))
     commands = read_log(run_log).topic("/control/command")
-    assert result.frames == len(frames) == len(logged) == 2 * len(commands) >= 30
+    decided = [f for f in logged if f["origin"] == "command"]  # the rest: the bus owner's own
+    assert result.frames == len(frames) == len(logged) >= len(decided) == 2 * len(commands) >= 30
     for msg, rec in zip(frames, logged, strict=False):
         assert msg.arbitration_id == rec["id"] and bytes(msg.data) == bytes(rec["data"])
         assert not msg.is_extended_id and msg.dlc == rec["dlc"]

@@ -30,7 +30,11 @@ def test_publish_times(tmp_path):
     for m, body in commands:
         assert m.publish_time == body["t_mono_ns"] + offset  # the decision's bus time
         assert m.publish_time <= sent_at[body["sent_mono_ns"]] <= m.log_time  # then sent, logged
-    status_sends = {m.log_time for m, body in raw if body["name"] == "STEERING_STATUS"}
+    status_sends = {
+        m.log_time
+        for m, body in raw
+        if body["name"] == "STEERING_STATUS" and body["origin"] == "command"
+    }  # a step's status (not the owner's own)
     assert {m.publish_time for m in by_topic["/status"]} == status_sends
     for m in by_topic["/model/input"]:
         image = RawImage.FromString(m.data)

@@ -129,7 +129,7 @@ def test_every_message_of_a_run_is_valid_against_its_own_schema(run_log):
             seen[channel.topic] += 1
     assert set(seen) == set(ALL_SCHEMAS)  # every JSON topic was written, and checked
     # every command (frame, deadline, end) went out: its two frames, decoded
-    assert seen["/can/STEERING_CMD"] == seen["/can/STEERING_STATUS"] == seen["/control/command"]
+    assert seen["/can/STEERING_CMD"] == seen["/can/STEERING_STATUS"] >= seen["/control/command"]
     assert seen["/model/output"] == 24 and seen["/control/command"] >= 24
 
 
