@@ -8,6 +8,8 @@ two of its components, as the fault-injection tests do in-process:
 
 - ``--infer-stall-at-frame N --infer-stall-s S``: the runner's critical-path inference of the
   N-th frame (0-based) sleeps S seconds first;
+- ``--gil-hold-at-frame N --gil-hold-s S``: before the N-th frame's inference, one C call
+  holds the GIL S seconds (:func:`hold_gil`: no thread of the process runs);
 - ``--log-stall-at-frame N --log-stall-s S``: from the N-th frame on, the MCAP file's writes
   block for S seconds (a stalled disk).
 
@@ -19,6 +21,7 @@ lose them. Exit status: stlstm-run's.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import errno
 import functools
 import json
@@ -71,6 +74,9 @@ class StallingRunner:
         if cfg.infer_stall_at_frame is not None and n == cfg.infer_stall_at_frame:
             self._record.began("infer_stall", cfg.infer_stall_s)
             time.sleep(cfg.infer_stall_s)
+        if cfg.gil_hold_at_frame is not None and n == cfg.gil_hold_at_frame:
+            self._record.began("gil_hold", cfg.gil_hold_s)
+            hold_gil(cfg.gil_hold_s)
         return self._runner.infer(window)
 
     def after_send(self, window: FrameWindow) -> None:
@@ -78,6 +84,13 @@ class StallingRunner:
 
     def reset(self) -> None:
         self._runner.reset()
+
+
+def hold_gil(seconds: float) -> None:
+    """One C call that keeps the GIL ``seconds`` long: libc's ``usleep`` through
+    ``ctypes.PyDLL`` (which, unlike ``CDLL``, does not release the GIL around the call): no
+    other thread of this process runs meanwhile."""
+    ctypes.PyDLL(None).usleep(int(seconds * 1e6))
 
 
 class StallingDisk:
@@ -143,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--infer-stall-at-frame", type=int)
     p.add_argument("--infer-stall-s", type=float, default=1.0)
+    p.add_argument("--gil-hold-at-frame", type=int)
+    p.add_argument("--gil-hold-s", type=float, default=0.3)
     p.add_argument("--log-stall-at-frame", type=int)
     p.add_argument("--log-stall-s", type=float, default=1.0)
     p.add_argument("--record", type=Path, help="JSON file of the faults' start times")

@@ -1,0 +1,295 @@
+"""What reaches the bus when the model process is frozen, killed, starved or signalled.
+
+    .venv/bin/python tools/owner_faults.py                 # every fault, a table (20 Hz test model)
+    python -m stlstm.runtime.hil.owner_faults --model M.onnx freeze kill
+
+The real ``stlstm-run`` (a 20 Hz test model, the synthetic drive) with its bus owner on
+python-can's ``udp_multicast`` (a bus between processes on one host), and an independent
+listener in a third process that records each frame's arrival on its own monotonic clock (the
+same clock as the fault's). Once the listener hears ACTIVE commands, the fault:
+
+- ``freeze``: SIGSTOP of the model process, 1 s, SIGCONT; ``kill``: SIGKILL of it;
+- ``gil``: a C call that holds its GIL 300 ms (``runtime.hil.faults``, ``--gil-hold-at-frame``);
+- ``block``: one ``bus.send`` in the owner blocks 1 s, then the frame goes out; ``raise``: one
+  raises ValueError (``runtime.hil.faultbus``, the ``stlstm_faulty`` interface);
+- ``hup``, ``quit``, ``usr1``: that signal to the model process.
+
+Judged on the listener's arrivals: the first inactive command after the fault (ms), the longest
+silence between command frames (ms), ACTIVE frames heard while the model process could not have
+decided them (frozen), whether the last two status frames say STOPPED; and, from the MCAP log
+when one is left, the oldest decision among the ACTIVE frames sent (send - decision, ms) and
+the ACTIVE frames reported late (a send that blocked: the frame left when the driver let it).
+For ``block`` the first inactive command is counted from the blocked send's return.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from ..can_tx import SteeringDbc
+from ..core.config import DEFAULT_DBC_PATH
+from ..envelope import State
+
+FAULTS = ("freeze", "kill", "gil", "block", "raise", "hup", "quit", "usr1")
+SIGNALS = {"hup": signal.SIGHUP, "quit": signal.SIGQUIT, "usr1": signal.SIGUSR1}
+PERIOD_MS = 50.0
+GROUP = "239.74.163.2"  # udp_multicast's IPv4 default group
+
+LISTENER = r"""
+import json, sys, time, signal, can
+out = open(sys.argv[2], "w", buffering=1)
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], port=int(sys.argv[3]))
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+print("ready", flush=True)
+while not stop:
+    m = bus.recv(0.05)
+    if m is not None:
+        out.write(json.dumps([time.monotonic_ns(), m.arbitration_id, bytes(m.data).hex()]) + "\n")
+bus.shutdown()
+"""
+
+
+@dataclass
+class FaultResult:
+    fault: str
+    first_inactive_ms: float  # after the fault's start; inf: none heard
+    max_silence_ms: float  # the longest gap between two command frames, from 1 s before it
+    stale_active: int  # ACTIVE frames heard while the model process could not decide them
+    oldest_active_ms: float | None  # the log's largest send - decision of an ACTIVE frame
+    late_active: int  # ACTIVE command frames the log has as reported late (origin "late")
+    stopped_last: bool  # the last two status frames: STOPPED
+    frames: int
+    exit_status: int | None
+
+
+def _wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > end:
+            raise TimeoutError(what)
+        time.sleep(0.02)
+
+
+def _heard(path: Path) -> list[tuple[int, int, bytes]]:
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                t, frame_id, data = json.loads(line)
+            except ValueError:
+                continue  # a line being written
+            rows.append((int(t), int(frame_id), bytes.fromhex(data)))
+    return rows
+
+
+def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
+    """One fault, measured (see the module doc)."""
+    dbc = SteeringDbc(DEFAULT_DBC_PATH)
+    heard_path, record, mcap = (
+        work / f"{fault}.heard",
+        work / f"{fault}.record",
+        work / f"{fault}.mcap",
+    )
+    for p in (heard_path, record, mcap):
+        p.unlink(missing_ok=True)
+    listener = subprocess.Popen(
+        [sys.executable, "-c", LISTENER, GROUP, str(heard_path), str(port)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert listener.stdout is not None
+    listener.stdout.readline()
+    bus = ["--can-channel", GROUP, "--can-arg", f"port={port}"]
+    if fault in ("block", "raise"):
+        at = "block_at=60" if fault == "block" else "raise_at=60"  # 60 frames: ~1 s of running
+        bus += [
+            "--can-interface",
+            "stlstm_faulty",
+            "--can-arg",
+            "inner=udp_multicast",
+            "--can-arg",
+            at,
+            "--can-arg",
+            "block_s=1.0",
+            "--can-arg",
+            f"record={record}",
+        ]
+    else:
+        bus += ["--can-interface", "udp_multicast"]
+    args = [
+        "--model",
+        str(model),
+        "--synthetic-frames",
+        "4000",
+        "--mcap",
+        str(mcap),
+        "--no-images",
+        *bus,
+    ]
+    if fault == "gil":
+        cmd = [
+            sys.executable,
+            "-m",
+            "stlstm.runtime.hil.faults",
+            "--gil-hold-at-frame",
+            "30",
+            "--gil-hold-s",
+            "0.3",
+            "--record",
+            str(record),
+            "--",
+            *args,
+        ]
+    else:
+        cmd = [sys.executable, "-m", "stlstm.runtime.cli", *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    frozen: tuple[int, int] | None = None
+    try:
+
+        def active_heard() -> bool:
+            return any(
+                fid == dbc.command.frame_id and dbc.decode(fid, d)["STEER_ACTIVE"]
+                for _, fid, d in _heard(heard_path)
+            )
+
+        _wait_for(active_heard, 60, "no ACTIVE command heard")
+        time.sleep(0.3)
+        t_fault = time.monotonic_ns()
+        if fault == "freeze":
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGCONT)
+            frozen = (t_fault, time.monotonic_ns())
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGTERM)
+        elif fault == "kill":
+            proc.send_signal(signal.SIGKILL)
+            time.sleep(0.5)
+        elif fault in SIGNALS:
+            proc.send_signal(SIGNALS[fault])
+        else:  # the fault starts by itself: its record says when
+            _wait_for(record.exists, 20, f"{fault}: the fault did not start")
+            time.sleep(0.05)
+            t_fault = (
+                int(json.loads(record.read_text())["gil_hold"][0])
+                if fault == "gil"
+                else int(record.read_text())
+            )
+            if fault == "block":
+                t_fault += 1_000_000_000  # judged from the blocked send's return
+            time.sleep(1.5)
+            proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+        time.sleep(0.3)  # the owner's STOPPED x2 (a period apart), then the listener stops
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        listener.send_signal(signal.SIGTERM)
+        listener.wait(10)
+    return _judge(fault, _heard(heard_path), dbc, t_fault, frozen, mcap, proc.returncode)
+
+
+def _judge(
+    fault: str,
+    heard: list[tuple[int, int, bytes]],
+    dbc: SteeringDbc,
+    t_fault: int,
+    frozen: tuple[int, int] | None,
+    mcap: Path,
+    code: int | None,
+) -> FaultResult:
+    cmds = [(t, dbc.decode(fid, d)) for t, fid, d in heard if fid == dbc.command.frame_id]
+    status = [dbc.decode(fid, d) for _, fid, d in heard if fid == dbc.status.frame_id]
+    after = [(t, s) for t, s in cmds if t >= t_fault]
+    first = next((t for t, s in after if not s["STEER_ACTIVE"]), None)
+    window = [t for t, _ in cmds if t >= t_fault - 1_000_000_000]
+    silence = max((b - a for a, b in itertools.pairwise(window)), default=0) / 1e6
+    stale = 0
+    if frozen is not None:  # frozen: nothing it decided can be fresh a period into the freeze
+        lo, hi = frozen[0] + int(PERIOD_MS * 1e6), frozen[1]
+        stale = sum(1 for t, s in cmds if lo <= t <= hi and s["STEER_ACTIVE"])
+    stopped = (
+        len(status) >= 2
+        and all(s["STATE"] == State.STOPPED for s in status[-2:])
+        and not any(s["STEER_ACTIVE"] for _, s in cmds[-2:])
+    )
+    oldest, late = _from_log(mcap, dbc)
+    return FaultResult(
+        fault,
+        (first - t_fault) / 1e6 if first is not None else float("inf"),
+        silence,
+        stale,
+        oldest,
+        late,
+        stopped,
+        len(cmds),
+        code,
+    )
+
+
+def _from_log(mcap: Path, dbc: SteeringDbc) -> tuple[float | None, int]:
+    """From the log: the largest (send - decision) of an ACTIVE command sent (None: no log),
+    and the ACTIVE command frames reported late."""
+    if not mcap.exists():
+        return None, 0
+    from ..log.reader import read_log  # the log's reader (mcap)
+
+    try:
+        log = read_log(mcap)
+    except Exception:  # noqa: BLE001 - a log cut short by SIGKILL may not read at all
+        return None, 0
+    sent = [c for c in log.topic("/control/command") if c["active"] and c["can_sent"]]
+    ages = [(c["sent_mono_ns"] - c["t_mono_ns"]) / 1e6 for c in sent]
+    late = sum(
+        1
+        for f in log.topic("/can/tx")
+        if f["id"] == dbc.command.frame_id
+        and f.get("origin") == "late"
+        and dbc.decode(f["id"], bytes(f["data"]))["STEER_ACTIVE"]
+    )
+    return max(ages, default=0.0), late
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("faults", nargs="*", default=list(FAULTS), help=f"of {', '.join(FAULTS)}")
+    p.add_argument("--model", type=Path, required=True, help="an stlstm ONNX model (20 Hz)")
+    p.add_argument("--port", type=int, default=43000 + os.getpid() % 2000)
+    p.add_argument("--json", type=Path, help="write the results here too")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        model = args.model
+        results = [run_fault(f, model, work, args.port + i) for i, f in enumerate(args.faults)]
+    print(
+        "| fault | first inactive after it (ms) | longest silence (ms) | stale ACTIVE heard "
+        "| oldest ACTIVE sent (send - decision, ms) | late ACTIVE | STOPPED x2 last | exit |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in results:
+        oldest = "no log" if r.oldest_active_ms is None else f"{r.oldest_active_ms:.1f}"
+        print(
+            f"| {r.fault} | {r.first_inactive_ms:.1f} | {r.max_silence_ms:.1f} | "
+            f"{r.stale_active} | {oldest} | {r.late_active} | "
+            f"{'yes' if r.stopped_last else 'no'} | {r.exit_status} |"
+        )
+    if args.json is not None:
+        args.json.write_text(json.dumps([asdict(r) for r in results], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
