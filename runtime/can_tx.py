@@ -52,7 +52,7 @@ from .core.dbc_names import (  # the DBC's names, written once (re-exported here
     STATE_SIGNAL,
     STATUS_MESSAGE,
 )
-from .core.errors import StlstmError
+from .core.errors import StlstmError, not_a_regular_file
 from .envelope import Command, Fault, State
 
 if TYPE_CHECKING:
@@ -85,13 +85,26 @@ class SteeringDbc:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        if (why := not_a_regular_file(self.path)) is not None:
+            raise CanSetupError(f"{self.path}: {why}; the DBC is a text file")
+        with contextlib.suppress(OSError):
+            if self.path.stat().st_size == 0:
+                raise CanSetupError(f"{self.path}: an empty file, not a DBC")
         try:
-            db = cantools.database.load_file(str(self.path))
-        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
-            why = " ".join(str(exc).split())  # cantools' messages span lines
-            raise CanSetupError(f"{self.path}: cannot load the DBC: {why}") from None
+            db = cantools.database.load_file(str(self.path), database_format="dbc")
+        except OSError as exc:
+            raise CanSetupError(
+                f"{self.path}: cannot read the DBC: {exc.strerror or exc}"
+            ) from None
+        except Exception as exc:
+            raise CanSetupError(f"{self.path}: not a DBC file ({_one_line(exc)})") from None
         if not isinstance(db, cantools.database.can.Database):
             raise CanSetupError(f"{self.path}: not a CAN database (found {type(db).__name__})")
+        if not db.messages:
+            raise CanSetupError(
+                f"{self.path}: not a DBC file (it defines no message; the "
+                f"runtime needs {COMMAND_MESSAGE} and {STATUS_MESSAGE})"
+            )
         self.db = db
         self.command = _needed_message(self.path, db, COMMAND_MESSAGE)
         self.status = _needed_message(self.path, db, STATUS_MESSAGE)
@@ -239,6 +252,16 @@ class SteeringDbc:
         data = bytearray(message.encode({**signals, CHECKSUM_SIGNAL: 0}))
         data[self.checksum_byte[message.frame_id]] = crc8_j1850(bytes(data))
         return bytes(data)
+
+
+def _one_line(exc: Exception, limit: int = 120) -> str:
+    """An exception's text on one printable line, cut at ``limit`` characters (a parser's
+    message may quote the file's bytes)."""
+    text = " ".join(str(exc).split())
+    text = (
+        "".join(c if c.isascii() and c.isprintable() else "?" for c in text) or type(exc).__name__
+    )
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _signal_range(message: cantools.database.Message, name: str) -> tuple[float, float]:
@@ -509,7 +532,7 @@ class CanSender:
             bus.send(msg, timeout=self.config.send_timeout_s)
         except (can.CanError, OSError) as exc:
             return self._failed(f"send 0x{frame_id:X} failed: {exc}")
-        except Exception as exc:  # noqa: BLE001 - a backend's other exception: a CAN fault too
+        except Exception as exc:
             return self._failed(f"send 0x{frame_id:X} raised {type(exc).__name__}: {exc}")
         self._counters[frame_id] = (self._counters[frame_id] + 1) % COUNTER_MODULO
         self._backoff_s = self.config.reopen_backoff_initial_s
@@ -535,7 +558,7 @@ class CanSender:
             return f"bus closed after an error, reopening in {wait_ns / 1e6:.0f} ms"
         try:
             self._bus = self._opener()
-        except Exception as exc:  # noqa: BLE001 - whatever the backend raises: retry later
+        except Exception as exc:
             error = f"reopen failed: {exc}"
             self._failed(error)
             return error

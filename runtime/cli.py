@@ -57,6 +57,7 @@ from .core.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
     CanConfig,
+    ConfigError,
     EnvelopeConfig,
     LogConfig,
     LoopConfig,
@@ -283,6 +284,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         if getattr(args, name) is not None:
             kind, path = name.replace("_", "-"), getattr(args, name)
     mcap = None if args.no_mcap else (args.mcap or str(default_log_path()))
+    if args.model == "":  # not "the default": a path that went missing in a script
+        raise ConfigError("--model: an empty path (leave the flag out for the shipped model)")
     return RunConfig(
         model_path=args.model or str(DEFAULT_MODEL_PATH),
         source=SourceConfig(

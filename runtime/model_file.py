@@ -40,6 +40,7 @@ from .core.contract import (
     ModelContract,
     check_same_model,
 )
+from .core.errors import not_a_regular_file
 from .session import ModelFileError, build_session, warm_up
 
 STATE_OUTPUT_PREFIX = "next_"  # tail output next_<name> becomes state <name>
@@ -124,6 +125,8 @@ def load_model(path: str | Path, config: SessionConfig, stream: bool = True) -> 
 def read_graph_file(path: str | Path, graph_kind: str) -> GraphFile:
     """Hash ``path`` and parse its contract (no session yet); checks the graph kind."""
     path = Path(path)
+    if (why := not_a_regular_file(path)) is not None:
+        raise ModelFileError(f"{path}: {why}; a model is an .onnx file")
     try:
         with open(path, "rb") as f:
             if os.fstat(f.fileno()).st_size == 0:

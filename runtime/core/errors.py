@@ -23,7 +23,10 @@ The policy (:data:`EXIT_STATUSES`; every ``--help`` ends with it, ``docs/command
 
 from __future__ import annotations
 
+import os
+import stat
 import sys
+from pathlib import Path
 from typing import TextIO
 
 EXIT_OK = 0
@@ -74,3 +77,26 @@ def exit_with(prog: str, exc: StlstmError, stream: TextIO | None = None) -> int:
     """Print ``<prog>: error: <message>`` as one line (to stderr); return the exit status."""
     print(f"{prog}: error: {one_line(str(exc)) or type(exc).__name__}", file=stream or sys.stderr)
     return exc.exit_status
+
+
+_KINDS = (
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISDIR, "a directory"),
+)
+
+
+def not_a_regular_file(path: str | Path) -> str | None:
+    """Why ``path`` is not a regular file ("not a regular file (a FIFO)"), None when it is
+    one or does not exist (opening it then says what is wrong). Checked before opening: an
+    ``open`` of a FIFO waits for its other end forever."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    kind = next((name for test, name in _KINDS if test(mode)), "not a file")
+    return f"not a regular file ({kind})"

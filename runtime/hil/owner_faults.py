@@ -249,7 +249,7 @@ def _from_log(mcap: Path, dbc: SteeringDbc) -> tuple[float | None, int]:
 
     try:
         log = read_log(mcap)
-    except Exception:  # noqa: BLE001 - a log cut short by SIGKILL may not read at all
+    except Exception:
         return None, 0
     sent = [c for c in log.topic("/control/command") if c["active"] and c["can_sent"]]
     ages = [(c["sent_mono_ns"] - c["t_mono_ns"]) / 1e6 for c in sent]

@@ -20,11 +20,12 @@ against the schemas (``tests/runtime/test_foxglove_layout.py``).
 
 from __future__ import annotations
 
+import errno
 import json
 from pathlib import Path
 from typing import Any
 
-from ..core.errors import StlstmError
+from ..core.errors import StlstmError, not_a_regular_file
 from .can_topics import decoded_topic
 
 # The DBC message names the runtime needs (``can_tx.COMMAND_MESSAGE`` / ``STATUS_MESSAGE``; not
@@ -179,6 +180,8 @@ def write_layout(path: str | Path, force: bool = False) -> Path:
     """Write the layout as JSON to ``path``; an existing file is refused (one line) unless
     ``force``."""
     path = Path(path)
+    if (why := not_a_regular_file(path)) is not None:  # a FIFO: opening it would wait forever
+        raise OSError(errno.EINVAL, f"{why}; the layout is written to a file")
     text = json.dumps(foxglove_layout(), indent=2) + "\n"
     if force:
         path.write_text(text)

@@ -1,4 +1,6 @@
-"""The bus owner: the one process that holds the CAN bus (``python -m stlstm.runtime.owner.process``).
+"""The bus owner: the one process that holds the CAN bus.
+
+Run as ``python -m stlstm.runtime.owner.process``.
 
 ``stlstm-run`` starts it (``link.spawn_owner``) with one end of a SOCK_SEQPACKET socketpair
 (``--fd``). It imports python-can, the DBC codec (``can_tx``) and the safety state machine
@@ -226,7 +228,7 @@ class BusOwner:
     def _guarded(self, send: Callable[[], TxResult]) -> TxResult:
         try:
             return send()
-        except Exception as exc:  # noqa: BLE001 - whatever a send raises is a CAN fault
+        except Exception as exc:
             return TxResult(None, f"send raised {type(exc).__name__}: {exc}")
 
     def _report_tx(self, verdict: Verdict, tx: TxResult) -> None:
@@ -305,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         dbc = SteeringDbc(args.dbc)
         bus = json.loads(args.bus)
         can_tx = CanSender(dbc, lambda: open_bus(bus), CanConfig(**json.loads(args.can)))
-    except Exception as exc:  # noqa: BLE001 - said to the model process, which says it
+    except Exception as exc:
         ready(sock, f"{type(exc).__name__}: {exc}" if not str(exc) else str(exc))
         return 1
     ready(sock, "")

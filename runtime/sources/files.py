@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -298,8 +299,14 @@ class SourceReader:
                     self.mailbox.put(frame)
         except EndOfSource:
             self.mailbox.close()
-        except Exception as exc:
+        except SourceError as exc:  # handed to the loop's thread, raised there
             self.mailbox.close(exc)
+        except Exception as exc:
+            what = " ".join(f"{type(self.source).__name__} {self.source.describe()}".split())
+            detail = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            self.mailbox.close(
+                SourceError(f"the source ({what}) failed: {detail}\n{traceback.format_exc()}")
+            )
 
 
 def open_source(

@@ -289,3 +289,25 @@ def test_a_command_that_does_not_encode_goes_out_inactive():
     first, second = (dbc.decode(m.arbitration_id, m.data) for m in frames)
     assert first["STEER_ACTIVE"] == 0 and first["STEER_ANGLE_CMD"] == 0.0
     assert second["STEER_ACTIVE"] == 1 and second["COUNTER"] == first["COUNTER"] + 1
+
+
+@pytest.mark.parametrize(
+    "content", [b"", b"hello world\n", bytes(range(256)) * 4], ids=["empty", "text", "random bytes"]
+)
+def test_a_file_that_is_not_a_dbc_is_one_line(tmp_path, content):
+    path = tmp_path / "steering.dbc"
+    path.write_bytes(content)
+    with pytest.raises(CanSetupError) as err:
+        SteeringDbc(path)
+    text = str(err.value)
+    assert str(path) in text and "\n" not in text and len(text) < 300 and text.isascii()
+
+
+def test_a_device_or_fifo_as_the_dbc_is_refused_without_opening_it(tmp_path):
+    import os
+
+    fifo = tmp_path / "fifo.dbc"
+    os.mkfifo(fifo)
+    for path, kind in ((fifo, "a FIFO"), ("/dev/null", "a character device")):
+        with pytest.raises(CanSetupError, match=f"not a regular file \\({kind}\\)"):
+            SteeringDbc(path)  # would wait forever for a writer if it were opened

@@ -587,3 +587,17 @@ def test_a_contract_frame_rate_out_of_range_is_refused(tmp_path, rate, capsys):
     assert cli.main(["--model", str(model), "--no-mcap", "--can-interface", "virtual"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "stlstm.frame_rate_hz" in err and "[0.1, 200] Hz" in err
+
+
+def test_an_empty_model_path_is_a_usage_error_not_the_shipped_model(capsys):
+    assert cli.main(["--model", "", "--no-mcap", "--can-interface", "virtual"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--model" in err and "empty" in err
+
+
+def test_a_fifo_as_the_layout_file_is_refused_at_once(tmp_path, capsys):
+    fifo = tmp_path / "layout.json"
+    os.mkfifo(fifo)
+    assert cli.main(["--write-layout", str(fifo)]) == 1  # (it waited for a reader before)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a regular file (a FIFO)" in err

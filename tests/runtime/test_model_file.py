@@ -184,3 +184,12 @@ def test_a_model_without_the_graph_hash_is_refused_and_can_be_stamped(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="damaged or modified since"):
         stamp(path)
+
+
+def test_a_fifo_as_the_model_is_refused_without_opening_it(tmp_path):
+    import os
+
+    fifo = tmp_path / "model.onnx"
+    os.mkfifo(fifo)
+    with pytest.raises(ModelFileError, match=r"not a regular file \(a FIFO\)"):
+        load_model(fifo, SessionConfig())
