@@ -52,7 +52,7 @@ from stlstm.runtime.core.dbc_names import ACTIVE_SIGNAL, ANGLE_SIGNAL, STATE_SIG
 from stlstm.runtime.data.base import Drive
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
-from stlstm.runtime.hil.faults import GatedFile
+from stlstm.runtime.hil.faults import GatedFile, StallOnce
 from stlstm.runtime.log.reader import read_log
 from stlstm.runtime.log.writer import TOPIC_COMMAND, McapLogger, default_log_path, open_new_file
 from stlstm.runtime.loop import run_loop
@@ -176,34 +176,6 @@ class Bench:
 # ---------------------------------------------------------------------------- fault wrappers
 
 
-class StallOnce:
-    """The real runner, one stage of one frame stalled (``stage``: infer or tail)."""
-
-    def __init__(self, model, stage: str, at: int, stall_s: float) -> None:
-        self._runner = make_runner(model)
-        self.kind, self.model, self.contract = self._runner.kind, model, model.contract
-        self.stage, self.at, self.stall_s = stage, at, stall_s
-        self.calls = {"infer": 0, "tail": 0}
-        self.started: float | None = None
-
-    def _maybe(self, stage: str) -> None:
-        self.calls[stage] += 1
-        if stage == self.stage and self.calls[stage] == self.at + 1:
-            self.started = time.time()
-            time.sleep(self.stall_s)
-
-    def infer(self, window):
-        self._maybe("infer")
-        return self._runner.infer(window)
-
-    def after_send(self, window):
-        self._maybe("tail")
-        self._runner.after_send(window)
-
-    def reset(self) -> None:
-        self._runner.reset()
-
-
 class OnFrame(DriveSource):
     """A drive that calls ``action(self)`` when it reads frame ``at`` (in the source thread)."""
 
@@ -238,7 +210,7 @@ def ms(x: float | None) -> str:
 
 
 def row_inference_stall(b: Bench, stall_s: float, stage: str = "infer") -> dict:
-    stalling = StallOnce(b.model, stage, 30, stall_s)  # run_loop's Runner: it delegates
+    stalling = StallOnce(make_runner(b.model), stage, 30, stall_s)  # one frame's stage
     _summary, seen, mcap = b.run(DriveSource([b.drive(80)]), runner=stalling)
     start = stalling.started
     last = seen.last_active_before(start)

@@ -29,6 +29,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO, cast
 
@@ -54,6 +55,63 @@ class FaultRecord:
                 self.path.write_text(json.dumps(self.faults))
 
 
+class StallOnce:
+    """A runner (the real one underneath) with one stage of one frame stalled: ``stage``
+    "infer" (the critical path) or "tail" (after the send), of frame ``at`` (0-based), for
+    ``stall_s``, sleeping (``how`` "sleep") or holding the GIL (``how`` "gil", one C call:
+    :func:`hold_gil`). ``started``: when it began (``time.time()``); ``on_start(name, s)``
+    (a :meth:`FaultRecord.began`) is told then. The one stall of the fault tests
+    (tests/runtime/test_loop.py), the fault table (tools/fault_table.py) and the HIL bench
+    (this module's ``main``)."""
+
+    def __init__(
+        self,
+        runner: Runner,
+        stage: str,
+        at: int,
+        stall_s: float,
+        how: str = "sleep",
+        on_start: Callable[[str, float], None] | None = None,
+    ) -> None:
+        if stage not in ("infer", "tail") or how not in ("sleep", "gil"):
+            raise ValueError(f"stall stage {stage!r} / how {how!r}")
+        self._runner = runner
+        self.kind = runner.kind
+        self.model = getattr(runner, "model", None)
+        self.contract = getattr(runner, "contract", None)
+        self.stage, self.at, self.stall_s, self.how = stage, at, stall_s, how
+        self.on_start = on_start
+        self.calls = {"infer": 0, "tail": 0}
+        self.started: float | None = None
+
+    def _maybe(self, stage: str) -> None:
+        self.calls[stage] += 1
+        if stage == self.stage and self.calls[stage] == self.at + 1:
+            self.started = time.time()
+            if self.on_start is not None:
+                self.on_start(
+                    f"{stage}_{'stall' if self.how == 'sleep' else 'gil_hold'}", self.stall_s
+                )
+            if self.how == "gil":
+                hold_gil(self.stall_s)
+            else:
+                time.sleep(self.stall_s)
+
+    def infer(self, window: FrameWindow) -> Inference:
+        self._maybe("infer")
+        return self._runner.infer(window)
+
+    def after_send(self, window: FrameWindow) -> None:
+        self._maybe("tail")
+        self._runner.after_send(window)
+
+    def reset(self) -> None:
+        self._runner.reset()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._runner, name)
+
+
 class StallingRunner:
     """Delegates to the real runner; stalls before one frame's inference, and starts the log
     stall at its frame (the frames are counted here, in the perception thread)."""
@@ -61,6 +119,30 @@ class StallingRunner:
     def __init__(
         self, runner: Runner, config: argparse.Namespace, record: FaultRecord, disk: StallingDisk
     ) -> None:
+        if config.infer_stall_at_frame is not None:
+            runner = cast(
+                Runner,
+                StallOnce(
+                    runner,
+                    "infer",
+                    config.infer_stall_at_frame,
+                    config.infer_stall_s,
+                    "sleep",
+                    lambda _n, s: record.began("infer_stall", s),
+                ),
+            )
+        if config.gil_hold_at_frame is not None:
+            runner = cast(
+                Runner,
+                StallOnce(
+                    runner,
+                    "infer",
+                    config.gil_hold_at_frame,
+                    config.gil_hold_s,
+                    "gil",
+                    lambda _n, s: record.began("gil_hold", s),
+                ),
+            )
         self._runner, self._config, self._record, self._disk = runner, config, record, disk
         self.kind = runner.kind
         self._frames = 0
@@ -71,13 +153,7 @@ class StallingRunner:
         if cfg.log_stall_at_frame is not None and n == cfg.log_stall_at_frame:
             self._record.began("log_stall", cfg.log_stall_s)
             self._disk.stall(cfg.log_stall_s)
-        if cfg.infer_stall_at_frame is not None and n == cfg.infer_stall_at_frame:
-            self._record.began("infer_stall", cfg.infer_stall_s)
-            time.sleep(cfg.infer_stall_s)
-        if cfg.gil_hold_at_frame is not None and n == cfg.gil_hold_at_frame:
-            self._record.began("gil_hold", cfg.gil_hold_s)
-            hold_gil(cfg.gil_hold_s)
-        return self._runner.infer(window)
+        return self._runner.infer(window)  # the stalls: StallOnce, wrapped in __init__
 
     def after_send(self, window: FrameWindow) -> None:
         self._runner.after_send(window)

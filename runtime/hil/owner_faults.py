@@ -156,6 +156,7 @@ def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
         cmd = [sys.executable, "-m", "stlstm.runtime.cli", *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     frozen: tuple[int, int] | None = None
+    t_start = 0
     try:
 
         def active_heard() -> bool:
@@ -166,7 +167,7 @@ def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
 
         _wait_for(active_heard, 60, "no ACTIVE command heard")
         time.sleep(0.3)
-        t_fault = time.monotonic_ns()
+        t_fault = t_start = time.monotonic_ns()
         if fault == "freeze":
             proc.send_signal(signal.SIGSTOP)
             time.sleep(1.0)
@@ -187,6 +188,7 @@ def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
                 if fault == "gil"
                 else int(record.read_text())
             )
+            t_start = t_fault
             if fault == "block":
                 t_fault += 1_000_000_000  # judged from the blocked send's return
             time.sleep(1.5)
@@ -199,23 +201,26 @@ def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
             proc.communicate()
         listener.send_signal(signal.SIGTERM)
         listener.wait(10)
-    return _judge(fault, _heard(heard_path), dbc, t_fault, frozen, mcap, proc.returncode)
+    return _judge(fault, _heard(heard_path), dbc, t_start, t_fault, frozen, mcap, proc.returncode)
 
 
 def _judge(
     fault: str,
     heard: list[tuple[int, int, bytes]],
     dbc: SteeringDbc,
+    t_start: int,
     t_fault: int,
     frozen: tuple[int, int] | None,
     mcap: Path,
     code: int | None,
 ) -> FaultResult:
+    """``t_start``: when the fault began (the silence is measured from 1 s before it);
+    ``t_fault``: what the first inactive command is counted from."""
     cmds = [(t, dbc.decode(fid, d)) for t, fid, d in heard if fid == dbc.command.frame_id]
     status = [dbc.decode(fid, d) for _, fid, d in heard if fid == dbc.status.frame_id]
     after = [(t, s) for t, s in cmds if t >= t_fault]
     first = next((t for t, s in after if not s["STEER_ACTIVE"]), None)
-    window = [t for t, _ in cmds if t >= t_fault - 1_000_000_000]
+    window = [t for t, _ in cmds if t >= t_start - 1_000_000_000]
     silence = max((b - a for a, b in itertools.pairwise(window)), default=0) / 1e6
     stale = 0
     if frozen is not None:  # frozen: nothing it decided can be fresh a period into the freeze

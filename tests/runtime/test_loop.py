@@ -41,7 +41,7 @@ from stlstm.runtime.core.config import (
 from stlstm.runtime.data.base import DataError
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Fault, State
-from stlstm.runtime.hil.faults import GatedFile
+from stlstm.runtime.hil.faults import GatedFile, StallOnce
 from stlstm.runtime.log.reader import LogContents, read_log
 from stlstm.runtime.log.writer import (
     TOPIC_CAN_TX,
@@ -272,34 +272,10 @@ def test_a_source_that_never_starts_gets_inactive_commands_from_the_start(tmp_pa
 # ---------------------------------------------------------------------------- stalls
 
 
-class StallingRunner(StreamingRunner):
-    """The real streaming runner, stalled once: in ``stage`` ("infer" or "tail") of frame
-    ``at``, for ``stall_s``. ``started`` records when (wall clock)."""
-
-    stage, at, stall_s = "infer", 8, 1.0
-
-    def __init__(self, model) -> None:
-        super().__init__(model)
-        self.calls = {"infer": 0, "tail": 0}
-        self.started: float | None = None
-
-    def _maybe_stall(self, stage: str) -> None:
-        self.calls[stage] += 1
-        if stage == self.stage and self.calls[stage] == self.at + 1:
-            self.started = time.time()
-            time.sleep(self.stall_s)
-
-    def infer(self, window):
-        self._maybe_stall("infer")
-        return super().infer(window)
-
-    def after_send(self, window):
-        self._maybe_stall("tail")
-        super().after_send(window)
-
-
 def stalling(stage: str, stall_s: float, at: int = 7):
-    return type("Stalled", (StallingRunner,), {"stage": stage, "stall_s": stall_s, "at": at})
+    """The real streaming runner, stalled once (``hil.faults.StallOnce``): in ``stage``
+    ("infer" or "tail") of frame ``at``, for ``stall_s``; its ``started``: when."""
+    return lambda model: StallOnce(StreamingRunner(model), stage, at, stall_s)
 
 
 def realtime_drive(n: int = 18) -> DriveSource:
