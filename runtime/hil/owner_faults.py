@@ -265,7 +265,7 @@ def _from_log(mcap: Path, dbc: SteeringDbc) -> tuple[float | None, int]:
         and f.get("origin") == "late"
         and dbc.decode(f["id"], bytes(f["data"]))["STEER_ACTIVE"]
     )
-    return max(ages, default=0.0), late
+    return (max(ages) if ages else None), late  # None: no ACTIVE command in what was read
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|---|---|---|---|---|---|")
     for r in results:
-        oldest = "no log" if r.oldest_active_ms is None else f"{r.oldest_active_ms:.1f}"
+        oldest = "-" if r.oldest_active_ms is None else f"{r.oldest_active_ms:.1f}"
         print(
             f"| {r.fault} | {r.first_inactive_ms:.1f} | {r.max_silence_ms:.1f} | "
             f"{r.stale_active} | {oldest} | {r.late_active} | "

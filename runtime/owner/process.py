@@ -12,8 +12,8 @@ process stalls it. Its loop, on its own clock:
   a command that went out ACTIVE but late (a send that blocked) is followed at once by the
   inactive command. Each frame is reported back (``wire.REPORT``) so the model process logs
   what really went out;
-- no command by the heartbeat deadline (1.5 periods after a forwarded command, one period
-  after one of its own): the inactive command, on time;
+- no command by the heartbeat deadline (1.5 periods after the frame that answered the last
+  command, one period after a heartbeat): the inactive command, on time;
 - the channel closes (the model process killed, OOM, crashed), a BYE, or a signal (INT, TERM,
   HUP, QUIT, USR1, USR2, PIPE): STOPPED x2, one period apart, then it exits. Commands it gets
   while stopping go out as STOPPED too.

@@ -24,8 +24,8 @@ A decided command goes out ACTIVE only when all of these hold (else the inactive
   way, on the send times the owner reports, so it asks for no more than this);
 - **not stopped**.
 
-Heartbeat: ``heartbeat_ns`` (1.5 periods) after a forwarded command, one period after a frame
-of the owner's own, an inactive command is due. :meth:`stop`: STOPPED, inactive.
+Heartbeat: ``heartbeat_ns`` (1.5 periods) after the frame that answered a command (forwarded
+or not), one period after a heartbeat, an inactive command is due. :meth:`stop`: STOPPED, inactive.
 
 Nothing here reads a clock, sleeps or does I/O: the unit tests drive it with made-up times, and
 a replay can drive it with the logged ones.
@@ -121,7 +121,7 @@ class OwnerSafety:
         self.angle_deg = config.start_angle_deg  # the last angle actually sent
         self.last_rx_ns: int | None = None  # when the last command arrived
         self.last_tx_ns: int | None = None  # when the last frame was sent
-        self.last_forwarded = False  # the last frame sent was a forwarded command
+        self.last_answered = False  # the last frame sent answered a command (not a heartbeat)
         self.broken = True  # an inactive command must go out first (at start, after a break)
         self.stopped = False
         self.state = State.INIT  # the last state sent (for the owner's own frames)
@@ -154,7 +154,7 @@ class OwnerSafety:
         """When the heartbeat is due (None: nothing sent yet: due at once)."""
         if self.last_tx_ns is None:
             return None
-        wait = self.config.heartbeat_ns if self.last_forwarded else self.config.period_ns
+        wait = self.config.heartbeat_ns if self.last_answered else self.config.period_ns
         return self.last_tx_ns + wait
 
     def on_deadline(self, now_ns: int) -> Verdict:
@@ -177,7 +177,7 @@ class OwnerSafety:
         cmd = verdict.command
         self.angle_deg = cmd.angle_deg
         self.last_tx_ns = sent_ns
-        self.last_forwarded = verdict.forwarded
+        self.last_answered = verdict.seq >= 0
         self.state, self.faults = cmd.state, cmd.faults
         late = verdict.decided_ns and sent_ns - verdict.decided_ns > self.config.fresh_ns
         if late:

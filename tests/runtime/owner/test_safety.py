@@ -119,6 +119,13 @@ def test_the_rate_step_is_capped_at_one_period():
     assert o.on_command(active(3, now, 4.9), now).command.active
 
 
+def test_after_an_inactive_answer_the_heartbeat_waits_1_5_periods_for_the_next_command():
+    o = owner()
+    v = send(o, active(0, 0), 0)  # the first: answered inactive (GAP)
+    assert not v.forwarded and o.due_ns() == P * 3 // 2  # not one period: the next is due then
+    assert send(o, active(1, P), P).forwarded
+
+
 def test_heartbeat_one_and_a_half_periods_after_a_command_then_every_period():
     o = owner()
     t = started(o)
