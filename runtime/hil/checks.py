@@ -537,6 +537,9 @@ def check_stall(a: Analysis) -> Check:
     )
 
 
+KILL_TO_INACTIVE_MS = 100.0  # the bus owner's answer to the model process's SIGKILL
+
+
 def check_kill(a: Analysis) -> Check:
     t, cfg = a.timeline, a.config
     if cfg.kill_at_s is not None and cfg.end_signal == "term":
@@ -554,24 +557,38 @@ def check_kill(a: Analysis) -> Check:
             FAIL,
             f"the runtime ended (exit {t.runtime_rc}) before the kill at {cfg.kill_at_s:g} s",
         )
-    noticed = [s for s in a.silences if s.end_ns is None and s.last_ns <= t.kill_ns]
-    late = a.between(t.kill_ns + int(0.05e9), None)
-    threshold_s = cfg.silence_periods * a.period_s
-    if not noticed:
-        return Check("runtime_killed", FAIL, "the bench did not notice the silence after the kill")
-    detect_s = (noticed[-1].detected_ns - noticed[-1].last_ns) / 1e9
+    # The model process is killed; its bus owner (a process of its own) sees the channel
+    # close: the inactive command within 100 ms, STOPPED x2 last, no ACTIVE command a period
+    # after the kill; then it exits and the bus goes silent.
+    after = a.between(t.kill_ns, None)
+    first = next((s for s in after if not s.active), None)
+    first_ms = None if first is None else (first.t_ns - t.kill_ns) / 1e6
+    active_late = [s for s in after if s.active and s.t_ns > t.kill_ns + int(a.period_s * 1e9)]
+    stopped = len(after) >= 2 and all(s.state == State.STOPPED and not s.active for s in after[-2:])
+    noticed = [s for s in a.silences if s.end_ns is None and s.detected_ns >= t.kill_ns]
     values = {
         "rc": t.runtime_rc,
-        "detected_after_s": detect_s,
-        "threshold_s": threshold_s,
-        "commands_after_kill": len(late),
+        "first_inactive_ms": first_ms,
+        "active_after_kill": len(active_late),
+        "stopped_last": stopped,
+        "commands_after_kill": len(after),
+        "silence_after": bool(noticed),
     }
-    ok = t.runtime_rc == -signal.SIGKILL and not late and detect_s <= threshold_s + cfg.slack_s
+    ok = (
+        t.runtime_rc == -signal.SIGKILL
+        and first_ms is not None
+        and first_ms <= KILL_TO_INACTIVE_MS + cfg.slack_s * 1e3
+        and not active_late
+        and stopped
+        and bool(noticed)
+    )
     return Check(
         "runtime_killed",
         PASS if ok else FAIL,
-        f"SIGKILL (exit {t.runtime_rc}); the bench reported no steering command "
-        f"{detect_s:.2f} s after the last one (threshold {threshold_s:.2f} s)",
+        f"SIGKILL (exit {t.runtime_rc}); the bus owner's first inactive command "
+        f"{'never' if first_ms is None else f'{first_ms:.0f} ms'} after it, "
+        f"{len(active_late)} ACTIVE a period after it, STOPPED x2 last: "
+        f"{'yes' if stopped else 'no'}, then silent: {'yes' if noticed else 'no'}",
         values,
     )
 

@@ -177,8 +177,10 @@ def test_bench_fails_a_broken_runtime(mean_model: Path, tmp_path: Path) -> None:
     assert frames.status == FAIL and frames.values["unknown_ids"] >= 1, frames
     assert frames.values["bad_checksums"] >= 1
     assert by_name["bus_equals_log"].status == FAIL  # no MCAP log at all
-    assert by_name["runtime_killed"].status == PASS, by_name["runtime_killed"]  # killed, and
-    assert by_name["runtime_killed"].values["rc"] == -9  # the silence was noticed
+    # killed, and nothing answered for it: no bus owner disengaged the bus, no STOPPED x2
+    assert by_name["runtime_killed"].status == FAIL, by_name["runtime_killed"]
+    assert by_name["runtime_killed"].values["rc"] == -9
+    assert not by_name["runtime_killed"].values["stopped_last"]
     assert by_name["source_stall"].status == SKIP and by_name["bus_down_up"].status == SKIP
     assert by_name["inference_stall"].status == SKIP and by_name["log_stall"].status == SKIP
 

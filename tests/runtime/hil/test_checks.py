@@ -20,6 +20,7 @@ from stlstm.runtime.hil.checks import (
     check_bus_fault,
     check_counters,
     check_frames,
+    check_kill,
     check_rate,
     check_silences,
     check_stall,
@@ -183,3 +184,54 @@ def test_the_bus_fault_counts_the_commands_sent_while_ip_link_up_was_still_runni
 
     a.timeline.bus_up_start_ns = None  # judged from ip's return only: the report is missed
     assert check_bus_fault(a).status == FAIL
+
+
+def _frame_pair(t_ns: int, counter: int, active: bool, state: State) -> list[RxFrame]:
+    command = DBC.encode_command(Command(1.5, active, state, Fault.NONE), counter)
+    status = DBC.encode_status(state, Fault.NONE, 3.0, 0, counter)
+    return [
+        RxFrame(t_ns, DBC.command.frame_id, command, False),
+        RxFrame(t_ns + 100_000, DBC.status.frame_id, status, False),
+    ]
+
+
+def killed(after: list[tuple[float, bool, State]]) -> Analysis:
+    """20 active commands, SIGKILL of the model process at the 20th, then ``after``
+    (ms after the kill, active, state), then silence."""
+    frames = bus_frames(20)
+    kill_ns = START_NS + 19 * PERIOD_NS + PERIOD_NS // 2
+    for i, (ms, active, state) in enumerate(after):
+        frames += _frame_pair(kill_ns + int(ms * 1e6), (20 + i) % COUNTER_MODULO, active, state)
+    last = frames[-1].t_ns
+    a = analysis(frames, [Silence(last, last + 4 * PERIOD_NS)])
+    a.timeline.kill_ns, a.timeline.runtime_rc = kill_ns, -9
+    a.config = HilConfig(kill_at_s=1.0)
+    return a
+
+
+def test_a_kill_passes_when_the_bus_owner_disengages_and_stops():
+    check = check_kill(
+        killed(
+            [(20.0, False, State.FAULT), (45.0, False, State.STOPPED), (95.0, False, State.STOPPED)]
+        )
+    )
+    assert check.status == PASS, check
+
+
+@pytest.mark.parametrize(
+    "after",
+    [
+        [],  # nothing after the kill: no bus owner
+        [(400.0, False, State.STOPPED), (450.0, False, State.STOPPED)],  # late (beyond the slack)
+        [
+            (20.0, False, State.FAULT),
+            (70.0, True, State.ACTIVE),
+            (90.0, False, State.STOPPED),
+            (140.0, False, State.STOPPED),
+        ],  # an ACTIVE command after it
+        [(20.0, False, State.FAULT), (70.0, False, State.FAULT)],  # no STOPPED at the end
+    ],
+    ids=["silent", "late", "active after", "no stopped"],
+)
+def test_a_kill_fails_without_the_bus_owners_answer(after):
+    assert check_kill(killed(after)).status == FAIL
