@@ -353,6 +353,10 @@ class _ControlLoop:
         self.start_ns = time.monotonic_ns()
         while not (stop is not None and stop.is_set()):
             self.log_source_events()
+            gone = getattr(self.can_tx, "gone", None)  # a bus owner that exited (killed)
+            if gone is not None:
+                self._error(f"bus owner: {gone}; nothing this process sends reaches the bus")
+                return "error"
             now = time.monotonic_ns()
             if duration_ns is not None and now - self.start_ns >= duration_ns:
                 return "duration"

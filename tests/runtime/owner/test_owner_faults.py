@@ -44,3 +44,55 @@ def test_a_send_that_blocks_1_s_is_followed_by_the_inactive_command_at_once(mode
     assert r.late_active <= 1, r  # the frame held in the blocked send, no other
     assert r.oldest_active_ms is None or r.oldest_active_ms <= PERIOD_MS, r
     assert r.stopped_last and r.exit_status == 0, r
+
+
+def test_the_run_ends_with_one_line_when_its_bus_owner_is_killed(model, tmp_path):
+    """Nothing the model process sends reaches the bus any more: it says so and exits 1."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    port = 47000 + os.getpid() % 2000
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "stlstm.runtime.cli",
+            "--model",
+            str(model),
+            "--no-mcap",
+            "--synthetic-frames",
+            "4000",
+            "--can-interface",
+            "udp_multicast",
+            "--can-channel",
+            "239.74.163.2",
+            "--can-arg",
+            f"port={port}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        owner = None
+        end = time.monotonic() + 60
+        while owner is None and time.monotonic() < end:
+            found = subprocess.run(
+                ["pgrep", "-f", f"stlstm.runtime.owner.process.*{port}"],
+                capture_output=True,
+                text=True,
+                check=False,
+            ).stdout.split()
+            owner = int(found[0]) if found else None
+            time.sleep(0.1)
+        assert owner is not None, proc.communicate(timeout=5)
+        time.sleep(1.0)
+        os.kill(owner, signal.SIGKILL)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out + err
+    assert "bus owner" in err and err.strip().count("\n") == 0, err
