@@ -15,7 +15,12 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from ..models.checkpoint import CheckpointMeta, geometry_of, val_fraction_of
+from ..models.checkpoint import (
+    CheckpointMeta,
+    geometry_of,
+    test_fraction_of,
+    val_fraction_of,
+)
 from ..models.clips import clip_targets, read_clip, split_train_val
 from ..runtime.core.preprocess import FrameGeometry, preprocess_frame
 from ..runtime.data.base import Drive
@@ -88,9 +93,12 @@ def data_clips(
     drives: list[Drive] | None = None,
 ) -> LabelledClips:
     """Up to ``count`` clips of ``split`` ("train" | "val", the training side's time split, with
-    the checkpoint's ``val_fraction``), spread evenly over it. Raises DataError for bad data."""
+    the checkpoint's ``val_fraction`` and ``test_fraction``: never its test block), spread evenly
+    over it. Raises DataError for bad data."""
     drives = load_drives(spec) if drives is None else drives
-    train, val = split_train_val(drives, meta.clip_len, val_fraction_of(meta))
+    train, val = split_train_val(
+        drives, meta.clip_len, val_fraction_of(meta), test_fraction_of(meta)
+    )
     refs = val if split == "val" else train
     if len(refs) > count:
         idx = np.linspace(0, len(refs) - 1, count).round().astype(int)

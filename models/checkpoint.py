@@ -98,6 +98,12 @@ def val_fraction_of(meta: CheckpointMeta) -> float:
     return float(meta.metrics.get("val_fraction", DEFAULT_VAL_FRACTION))
 
 
+def test_fraction_of(meta: CheckpointMeta) -> float:
+    """The test block's fraction the checkpoint was trained with (``metrics["test_fraction"]``;
+    0, no test block, for a checkpoint that does not record one)."""
+    return float(meta.metrics.get("test_fraction", 0.0))
+
+
 def save_checkpoint(
     path: str | os.PathLike,
     model: nn.Module,

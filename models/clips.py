@@ -1,14 +1,18 @@
-"""Clips over Drives: index, train/validation split in time, and reading a clip's frames.
+"""Clips over Drives: index, train/validation/test blocks in time, and reading a clip's frames.
 
 A clip is ``clip_len`` consecutive frames of one drive, its target the label at the last frame.
 A clip never crosses a drive boundary or a time gap: consecutive timestamps further apart than
 ``GAP_FACTOR`` x the drive's median period, or not increasing. The split is contiguous in time,
-never interleaved: the last ``val_fraction`` of each drive's frames is validation, the rest is
-training, and no clip straddles the cut (neighbouring frames are nearly identical, so an
-interleaved split would leak).
+never interleaved: per drive, the last ``test_fraction`` of the frames is the test block
+(reported, never used to choose anything), the ``val_fraction`` before it the validation block
+(model selection, early stopping), the rest, first in time, training; no clip straddles a cut
+(neighbouring frames are nearly identical, so an interleaved split would leak). With
+``test_fraction`` 0 there is no test block and the last ``val_fraction`` is validation.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -59,32 +63,78 @@ def _sources(drives: list[Drive]) -> str:
     return shown or "no drives"
 
 
-def split_train_val(
-    drives: list[Drive], clip_len: int, val_fraction: float = 0.2
-) -> tuple[list[ClipRef], list[ClipRef]]:
-    """(train, val) clips: per drive, the last ``val_fraction`` of frames is validation.
+@dataclass(frozen=True)
+class Blocks:
+    """The clips of each block, in drive and time order (``test`` empty without a test block)."""
 
-    Raises DataError when val_fraction is not in (0, 1) or either split would be empty (the
-    message names the data source and what is needed).
-    """
-    _check_clip_len(clip_len)
+    train: list[ClipRef]
+    val: list[ClipRef]
+    test: list[ClipRef]
+
+
+def block_cuts(n_frames: int, val_fraction: float, test_fraction: float) -> tuple[int, int]:
+    """(val_start, test_start) frame indices of a drive of ``n_frames`` frames: training is
+    [0, val_start), validation [val_start, test_start), test [test_start, n_frames)."""
+    test_start = n_frames - round(test_fraction * n_frames)
+    return test_start - round(val_fraction * n_frames), test_start
+
+
+def check_fractions(val_fraction: float, test_fraction: float) -> None:
+    """Raises DataError unless val in (0, 1), test in [0, 1) and val + test < 1."""
     if not 0.0 < val_fraction < 1.0:
         raise DataError(f"val_fraction: expected a value in (0, 1), found {val_fraction}")
+    if not 0.0 <= test_fraction < 1.0:
+        raise DataError(f"test_fraction: expected a value in [0, 1), found {test_fraction}")
+    if val_fraction + test_fraction >= 1.0:
+        raise DataError(
+            f"val_fraction {val_fraction:g} + test_fraction {test_fraction:g} = "
+            f"{val_fraction + test_fraction:g}: the two must sum to less than 1 "
+            f"(frames must remain to train on)"
+        )
+
+
+def split_blocks(
+    drives: list[Drive], clip_len: int, val_fraction: float = 0.2, test_fraction: float = 0.0
+) -> Blocks:
+    """Train, validation and test clips: per drive three contiguous blocks in time.
+
+    Raises DataError for fractions out of range, or when the training or validation block (or,
+    with ``test_fraction`` > 0, the test block) would be empty (naming the data source).
+    """
+    _check_clip_len(clip_len)
+    check_fractions(val_fraction, test_fraction)
     train: list[ClipRef] = []
     val: list[ClipRef] = []
+    test: list[ClipRef] = []
     for k, d in enumerate(drives):
         n = len(d)
-        cut = n - round(val_fraction * n)
-        train.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, 0, cut))
-        val.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, cut, n))
-    for name, refs in (("training", train), ("validation", val)):
+        val_start, test_start = block_cuts(n, val_fraction, test_fraction)
+        train.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, 0, val_start))
+        val.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, val_start, test_start))
+        test.extend(ClipRef(k, int(e)) for e in _valid_ends(d, clip_len, test_start, n))
+    blocks = [("training", train), ("validation", val)]
+    if test_fraction > 0:
+        blocks.append(("test", test))
+    for name, refs in blocks:
         if not refs:
             total = sum(len(d) for d in drives)
             raise DataError(
                 f"{_sources(drives)}: empty {name} split ({len(drives)} drives, {total} frames, "
-                f"clip_len {clip_len}, val_fraction {val_fraction}): need more frames per drive"
+                f"clip_len {clip_len}, val_fraction {val_fraction}, test_fraction "
+                f"{test_fraction}): need more frames per drive"
             )
-    return train, val
+    return Blocks(train, val, test)
+
+
+def split_train_val(
+    drives: list[Drive], clip_len: int, val_fraction: float = 0.2, test_fraction: float = 0.0
+) -> tuple[list[ClipRef], list[ClipRef]]:
+    """(train, val) clips of ``split_blocks`` (the test block left out, never returned here).
+
+    Raises DataError when the fractions are out of range or a block would be empty.
+    """
+    blocks = split_blocks(drives, clip_len, val_fraction, test_fraction)
+    return blocks.train, blocks.val
 
 
 def read_clip(

@@ -27,7 +27,7 @@ from ..runtime.core.cliargs import OneLineParser, add_version, entry_point, rang
 from ..runtime.core.config import Range
 from ..runtime.data.base import DataError, Drive, label_convention
 from ..runtime.data.spec import load_drives, parse_data_spec
-from .clips import clip_refs, gap_after, split_train_val
+from .clips import block_cuts, check_fractions, clip_refs, gap_after, split_blocks
 
 PROG = "stlstm-data"
 CLIP_LEN = 3  # the clips every model trains on (models.dataset.TARGET_CLIP_LEN)
@@ -82,6 +82,9 @@ class DataFigures:
     train_label_std_deg: float | None
     image_sizes: list[str]
     per_drive: list[DriveFigures] = field(default_factory=list)
+    test_fraction: float = 0.0  # the test block, last in each drive (0: none)
+    test_clips: int = 0
+    test_zero_rmse_deg: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -118,10 +121,15 @@ def describe(
     spec: str,
     val_fraction: float = DEFAULT_VAL_FRACTION,
     near_zero_deg: float = DEFAULT_NEAR_ZERO_DEG,
+    test_fraction: float = 0.0,
 ) -> DataFigures:
-    """The figures of ``drives`` (as ``load_drives(spec)`` made them). Raises DataError."""
-    if not 0.0 < val_fraction < 1.0:
-        raise DataError(f"--val-fraction: expected a value in (0, 1), found {val_fraction}")
+    """The figures of ``drives`` (as ``load_drives(spec)`` made them), with the training,
+    validation and (``test_fraction`` > 0) test blocks stlstm-train would cut. Raises
+    DataError."""
+    try:
+        check_fractions(val_fraction, test_fraction)
+    except DataError as e:
+        raise DataError(f"--val-fraction / --test-fraction: {e}") from None
     if not drives or not any(len(d) for d in drives):
         raise DataError(f"{spec}: no frames")
     convention = label_convention(drives)
@@ -132,10 +140,12 @@ def describe(
     per_drive = [_drive_figures(d) for d in drives if len(d)]
     rates = np.concatenate([_rates(d) for d in drives]) if drives else np.zeros(0)
     try:
-        train, val = split_train_val(drives, CLIP_LEN, val_fraction)
+        blocks = split_blocks(drives, CLIP_LEN, val_fraction, test_fraction)
+        train, val, test = blocks.train, blocks.val, blocks.test
     except DataError:
-        train, val = [], []
+        train, val, test = [], [], []
     val_y = np.array([drives[r.drive].steering_deg[r.end] for r in val], np.float64)
+    test_y = np.array([drives[r.drive].steering_deg[r.end] for r in test], np.float64)
     train_y = np.array([drives[r.drive].steering_deg[r.end] for r in train], np.float64)
     duration = sum(f.duration_s for f in per_drive)
     return DataFigures(
@@ -164,19 +174,30 @@ def describe(
         train_label_std_deg=float(train_y.std()) if train_y.size else None,
         image_sizes=sorted({f"{f.image_width_px}x{f.image_height_px}" for f in per_drive}),
         per_drive=per_drive,
+        test_fraction=test_fraction,
+        test_clips=len(test),
+        test_zero_rmse_deg=float(np.sqrt(np.mean(test_y**2))) if test_y.size else None,
     )
 
 
 def format_figures(f: DataFigures) -> str:
     """The human-readable report."""
     q = f"{f.quantity} ({f.unit}, {f.sign})"
-    val = (
-        f"{f.train_clips} training / {f.val_clips} validation clips (last {f.val_fraction:g} "
-        f"of each drive)"
-        if f.val_clips
-        else "no train/validation split (too few frames)"
-    )
+    if not f.val_clips:
+        val = "no train/validation split (too few frames)"
+    elif f.test_fraction > 0:
+        val = (
+            f"blocks in time per drive: {f.train_clips} training / {f.val_clips} validation "
+            f"({f.val_fraction:g}) / {f.test_clips} test clips (last {f.test_fraction:g})"
+        )
+    else:
+        val = (
+            f"{f.train_clips} training / {f.val_clips} validation clips (last "
+            f"{f.val_fraction:g} of each drive; no test block)"
+        )
     zero = f"{f.val_zero_rmse_deg:.3f} deg" if f.val_zero_rmse_deg is not None else "-"
+    if f.test_zero_rmse_deg is not None:
+        zero += f"; on the test clips: RMSE {f.test_zero_rmse_deg:.3f} deg"
     lines = [f"{f.spec}"]
     lines.append(
         f"  frames {f.frames} in {f.drives} drive(s), {f.duration_s:.1f} s at "
@@ -232,14 +253,18 @@ def write_plot(
         ax.plot(
             t, d.steering_deg, color="tab:blue", linewidth=1.0, label="label" if k == 0 else None
         )
-        cut = len(d) - round(figures.val_fraction * len(d))
-        if figures.val_clips and cut < len(d):
+        cut, test_cut = block_cuts(len(d), figures.val_fraction, figures.test_fraction)
+        if figures.val_clips and cut < test_cut:
             ax.axvspan(
                 t[cut],
-                t[-1],
+                t[test_cut - 1],
                 color="tab:orange",
                 alpha=0.12,
                 label="validation" if k == 0 else None,
+            )
+        if figures.test_clips and test_cut < len(d):
+            ax.axvspan(
+                t[test_cut], t[-1], color="tab:green", alpha=0.12, label="test" if k == 0 else None
             )
         for i in range(len(d)):
             if seen + i in wanted:
@@ -288,6 +313,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the split to report (stlstm-train's default: 0.2)",
     )
     p.add_argument(
+        "--test-fraction",
+        type=float,
+        default=0.0,
+        help="the test block, last in each drive, to report (as stlstm-train's "
+        "--test-fraction; default 0: none)",
+    )
+    p.add_argument(
         "--near-zero-deg",
         type=float,
         default=DEFAULT_NEAR_ZERO_DEG,
@@ -301,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     spec = str(parse_data_spec(args.spec))  # DataError & co: one line, 1 (the wrapper)
     drives = load_drives(spec)
-    figures = describe(drives, spec, args.val_fraction, args.near_zero_deg)
+    figures = describe(drives, spec, args.val_fraction, args.near_zero_deg, args.test_fraction)
     print(format_figures(figures))
     if args.plot:  # first: it reads frames, and a failure leaves no --json behind
         write_plot(args.plot, drives, figures)

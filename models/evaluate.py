@@ -1,7 +1,9 @@
 """``stlstm-eval``: compare checkpoints on the same clips (the paper's Fig. 8 and its claim).
 
 Every model is evaluated on the same targets: the clips of ``TARGET_CLIP_LEN`` (3) frames of the
-split (``split_train_val``, as training uses it, or every clip with ``--split all``); a 1-frame
+split (the validation block of ``split_blocks``, as training cut it, or every clip with ``--split
+all``); with a test block (the checkpoints' ``--test-fraction``, or this command's), the table
+gains its columns: the same models on the test block, which chose nothing; a 1-frame
 model (Hotz, PilotNet) sees each clip's last frame. Each checkpoint's frames are preprocessed
 to its own input size, from its own header (crop, interpolation). The table gives RMSE, MAE and
 the error's standard deviation (the paper's "variation") in degrees, next to the zero predictor.
@@ -19,7 +21,7 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,9 +48,10 @@ from .checkpoint import (
     convention_of,
     geometry_of,
     load_checkpoint,
+    test_fraction_of,
     val_fraction_of,
 )
-from .clips import clip_refs, split_train_val
+from .clips import clip_refs, split_blocks
 from .dataset import TARGET_CLIP_LEN, ClipDataset
 from .loader import Batch, clip_loader
 from .metrics import (
@@ -74,6 +77,7 @@ class EvalConfig:
     batch_size: int = EVAL_BATCH
     threads: int | None = None
     steering_ratio: float | None = None  # converts between road- and steering-wheel angles
+    test_fraction: float | None = None  # None: the checkpoints' own (0: no test block)
 
 
 @dataclass
@@ -100,6 +104,18 @@ class EvalResult:
     rate_hz: float
     labels: AngleConvention = field(default_factory=lambda: AngleConvention(""))
     steering_ratio: float | None = None
+    test_fraction: float = 0.0
+    test: TestBlock | None = None  # every model on the test block (split "val" with one)
+
+
+@dataclass
+class TestBlock:
+    """The models of an EvalResult, in its order, scored on the test block."""
+
+    refs: list[ClipRef]
+    true_deg: np.ndarray
+    zero: SteeringMetrics
+    metrics: list[SteeringMetrics]
 
 
 def predict_batches(
@@ -127,19 +143,31 @@ def predict(net: nn.Module, dataset: ClipDataset, batch_size: int = EVAL_BATCH) 
     return out
 
 
-def _val_fraction(config: EvalConfig, metas: Sequence[tuple[str, CheckpointMeta]]) -> float:
-    if config.val_fraction is not None:
-        return config.val_fraction
-    fractions = {p: val_fraction_of(m) for p, m in metas}
+def _fraction(
+    given: float | None,
+    of: Callable[[CheckpointMeta], float],
+    name: str,
+    metas: Sequence[tuple[str, CheckpointMeta]],
+) -> float:
+    if given is not None:
+        return given
+    fractions = {p: of(m) for p, m in metas}
     if len(set(fractions.values())) > 1:
         found = ", ".join(f"{p}: {f}" for p, f in fractions.items())
         raise EvalError(
-            f"checkpoints were trained with different val fractions ({found}); pass --val-fraction"
+            f"checkpoints were trained with different {name} fractions ({found}); "
+            f"pass --{name}-fraction"
         )
     return next(iter(fractions.values()))
 
 
-def eval_refs(drives: list[Drive], split: str, val_fraction: float) -> list[ClipRef]:
+def _val_fraction(config: EvalConfig, metas: Sequence[tuple[str, CheckpointMeta]]) -> float:
+    return _fraction(config.val_fraction, val_fraction_of, "val", metas)
+
+
+def eval_refs(
+    drives: list[Drive], split: str, val_fraction: float, test_fraction: float = 0.0
+) -> list[ClipRef]:
     """The clips every model is scored on. Raises DataError for an empty split."""
     if split == "all":
         refs = clip_refs(drives, TARGET_CLIP_LEN)
@@ -150,7 +178,7 @@ def eval_refs(drives: list[Drive], split: str, val_fraction: float) -> list[Clip
         return refs
     if split != "val":
         raise EvalError(f"--split: expected 'val' or 'all', found {split!r}")
-    return split_train_val(drives, TARGET_CLIP_LEN, val_fraction)[1]
+    return split_blocks(drives, TARGET_CLIP_LEN, val_fraction, test_fraction).val
 
 
 def evaluate(config: EvalConfig) -> EvalResult:
@@ -160,19 +188,54 @@ def evaluate(config: EvalConfig) -> EvalResult:
     if not config.checkpoints:
         raise EvalError("no checkpoint given")
     loaded = [(p, *load_checkpoint(p)[:2]) for p in config.checkpoints]
-    val_fraction = _val_fraction(config, [(p, m) for p, _, m in loaded])
+    metas = [(p, m) for p, _, m in loaded]
+    val_fraction = _val_fraction(config, metas)
+    test_fraction = _fraction(config.test_fraction, test_fraction_of, "test", metas)
     spec = str(parse_data_spec(config.data_spec))
     drives = load_drives(spec)
     labels = label_convention(drives)
     factors = _conversion_factors(loaded, spec, labels, config.steering_ratio)
-    refs = eval_refs(drives, config.split, val_fraction)
+    refs = eval_refs(drives, config.split, val_fraction, test_fraction)
+    results, true = _score(loaded, drives, refs, factors, config.batch_size)
+    test = None
+    if config.split == "val" and test_fraction > 0:
+        test_refs = split_blocks(drives, TARGET_CLIP_LEN, val_fraction, test_fraction).test
+        scored, test_true = _score(loaded, drives, test_refs, factors, config.batch_size)
+        test = TestBlock(
+            test_refs, test_true, zero_predictor_metrics(test_true), [m.metrics for m in scored]
+        )
+    rate = float(drives[refs[0].drive].rate_hz)
+    return EvalResult(
+        spec,
+        config.split,
+        val_fraction,
+        refs,
+        true,
+        zero_predictor_metrics(true),
+        results,
+        rate,
+        labels,
+        config.steering_ratio,
+        test_fraction,
+        test,
+    )
+
+
+def _score(
+    loaded: Sequence[tuple],
+    drives: list[Drive],
+    refs: list[ClipRef],
+    factors: dict[str, float],
+    batch_size: int,
+) -> tuple[list[ModelResult], np.ndarray]:
+    """Every checkpoint on ``refs``: its results, in order, and the targets (deg)."""
     datasets: dict[tuple[FrameGeometry, int], ClipDataset] = {}
     results = []
     for path, net, meta in loaded:
         key = (geometry_of(meta), meta.clip_len)
         if key not in datasets:  # checkpoints of the same input share the preprocessed frames
             datasets[key] = ClipDataset(drives, refs, key[0], meta.clip_len)
-        pred = predict(net, datasets[key], config.batch_size) * np.float32(factors[path])
+        pred = predict(net, datasets[key], batch_size) * np.float32(factors[path])
         metrics = steering_metrics(pred, datasets[key].targets_deg)
         params = sum(p.numel() for p in net.parameters())
         results.append(
@@ -187,20 +250,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
                 factors[path],
             )
         )
-    true = next(iter(datasets.values())).targets_deg
-    rate = float(drives[refs[0].drive].rate_hz)
-    return EvalResult(
-        spec,
-        config.split,
-        val_fraction,
-        refs,
-        true,
-        zero_predictor_metrics(true),
-        results,
-        rate,
-        labels,
-        config.steering_ratio,
-    )
+    return results, next(iter(datasets.values())).targets_deg
 
 
 def _conversion_factors(
@@ -241,11 +291,21 @@ def _labels(result: EvalResult) -> list[str]:
 
 def markdown_table(result: EvalResult) -> str:
     """The comparison table, one row per checkpoint plus the zero predictor."""
-    rows = [
-        "| model | preset | RMSE (deg) | MAE (deg) | error std (deg) | parameters |",
-        "|---|---|---:|---:|---:|---:|",
-    ]
-    for label, m in zip(_labels(result), result.models, strict=False):
+    test = result.test
+    head = "| model | preset | RMSE (deg) | MAE (deg) | error std (deg) |"
+    rule = "|---|---|---:|---:|---:|"
+    if test is not None:  # the validation block's columns are named, then the test block's
+        head = (
+            "| model | preset | val RMSE (deg) | val MAE (deg) | val error std (deg) "
+            "| test RMSE (deg) | test MAE (deg) | test error std (deg) |"
+        )
+        rule += "---:|---:|---:|"
+    rows = [head + " parameters |", rule + "---:|"]
+
+    def cells(x: SteeringMetrics) -> str:
+        return f" {x.rmse_deg:.3f} | {x.mae_deg:.3f} | {x.error_std_deg:.3f} |"
+
+    for k, (label, m) in enumerate(zip(_labels(result), result.models, strict=False)):
         name = label.split("/", 1)[0]
         preset = label.split("/", 1)[1]
         if m.factor != 1.0:
@@ -254,15 +314,10 @@ def markdown_table(result: EvalResult) -> str:
                 if m.factor > 1
                 else f" (steering-wheel / {1 / m.factor:g})"
             )
-        x = m.metrics
-        rows.append(
-            f"| {name} | {preset} | {x.rmse_deg:.3f} | {x.mae_deg:.3f} "
-            f"| {x.error_std_deg:.3f} | {m.params:,} |"
-        )
-    z = result.zero
-    rows.append(
-        f"| zero predictor | – | {z.rmse_deg:.3f} | {z.mae_deg:.3f} | {z.error_std_deg:.3f} | 0 |"
-    )
+        tested = cells(test.metrics[k]) if test is not None else ""
+        rows.append(f"| {name} | {preset} |{cells(m.metrics)}{tested} {m.params:,} |")
+    tested = cells(test.zero) if test is not None else ""
+    rows.append(f"| zero predictor | – |{cells(result.zero)}{tested} 0 |")
     return "\n".join(rows)
 
 
@@ -288,6 +343,11 @@ def result_json(result: EvalResult) -> dict:
             for m in result.models
         ],
         "zero_predictor": result.zero.to_dict(),
+        # the test block (the checkpoints' --test-fraction): the same models, in order
+        "test_fraction": result.test_fraction,
+        "test_clips": len(result.test.refs) if result.test else 0,
+        "test_models": [x.to_dict() for x in result.test.metrics] if result.test else None,
+        "test_zero_predictor": result.test.zero.to_dict() if result.test else None,
     }
 
 
@@ -329,6 +389,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=None,
         help="default: the fraction the checkpoints were trained with",
     )
+    p.add_argument(
+        "--test-fraction",
+        type=ranged(Range(0, 1, hi_open=True)),
+        default=None,
+        help="the test block, last in each drive: the table gains its columns "
+        "(default: the fraction the checkpoints were trained with; 0: none)",
+    )
     p.add_argument("--batch-size", type=ranged(Range(1, 100_000, integer=True)), default=EVAL_BATCH)
     p.add_argument("--threads", type=ranged(Range(1, 1024, integer=True)), default=os.cpu_count())
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON")
@@ -350,6 +417,7 @@ def main(argv: list[str] | None = None) -> int:
         args.batch_size,
         args.threads,
         args.steering_ratio,
+        args.test_fraction,
     )
     try:
         for path, what in ((args.json, "--json file"), (args.plot, "--plot file")):
@@ -362,6 +430,11 @@ def main(argv: list[str] | None = None) -> int:
             f"(val_fraction {result.val_fraction}) of {result.data_spec}; angles: the "
             f"{result.labels.describe()}"
         )
+        if result.test is not None:
+            print(
+                f"test block: {len(result.test.refs)} clips, the last {result.test_fraction:g} "
+                f"of each drive (never used to choose a model or an epoch)"
+            )
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(result_json(result), f, indent=2)

@@ -1,8 +1,11 @@
 """``stlstm-train``: train a model (ST-LSTM, Hotz CNN, PilotNet) on a data spec, as in the paper.
 
-MSE loss on the steering angle in degrees, Adam, batch 20. Clips come from ``split_train_val``
+MSE loss on the steering angle in degrees, Adam, batch 20. Clips come from ``split_blocks``
 with 3-frame clips for every model (a 1-frame model sees each clip's last frame), so all models
-of a data spec share the same validation targets. After each epoch: validation RMSE/MAE in
+of a data spec share the same validation targets. Per drive, three contiguous blocks in time:
+training, validation (``--val-fraction``: the best epoch, early stopping) and, with
+``--test-fraction``, a test block last, scored once after training with best.ckpt's weights and
+reported in metrics.json, never used to choose anything. After each epoch: validation RMSE/MAE in
 degrees, ``DIR/last.ckpt`` (weights, optimizer, history: what ``--resume`` continues from),
 ``DIR/best.ckpt`` (lowest validation RMSE), ``DIR/metrics.json``; ``DIR/val_plot.png`` shows the
 best model over a validation stretch (the paper's Fig. 7).
@@ -63,7 +66,7 @@ from .checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from .clips import split_train_val
+from .clips import split_blocks
 from .dataset import (
     TARGET_CLIP_LEN,
     ClipDataset,
@@ -120,6 +123,7 @@ class TrainConfig:
     lr: float = 1e-3
     batch_size: int = 20  # the paper's; the global batch, split evenly over the ranks
     val_fraction: float = DEFAULT_VAL_FRACTION
+    test_fraction: float = 0.0  # the last share of each drive, scored after training only
     max_train_clips: int | None = None  # a seeded random subset of the training clips
     max_minutes: float | None = None  # training wall-clock budget (preparation excluded)
     resume: bool = False
@@ -180,6 +184,8 @@ class TrainState:
     train_seconds: float = 0.0
     prepare_seconds: float = 0.0
     stopped_by: str = ""
+    test_ds: ClipDataset | None = None  # the test block (--test-fraction), or none
+    test_figures: dict[str, Any] = field(default_factory=dict)  # best.ckpt on it, at the end
 
 
 Log = Callable[[str], None]
@@ -208,10 +214,20 @@ def _subset(refs: list, max_clips: int | None, seed: int) -> list:
 def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipDataset, str]:
     """(drives, train, val, canonical spec); cached in memory without loader workers, streamed
     with. Raises DataError (bad spec, files, empty split)."""
+    drives, train_ds, val_ds, _, data_spec = build_blocks(config)
+    return drives, train_ds, val_ds, data_spec
+
+
+def build_blocks(
+    config: TrainConfig,
+) -> tuple[list[Drive], ClipDataset, ClipDataset, ClipDataset | None, str]:
+    """(drives, train, val, test or None without --test-fraction, canonical spec): the three
+    blocks in time of ``split_blocks``. Raises DataError (bad spec, files, empty block)."""
     spec = model_spec(config.model, config.preset)
     data_spec = str(resolved_spec(config.data_spec))  # absolute: resume and export find it
     drives = load_drives(data_spec)
-    train_refs, val_refs = split_train_val(drives, TARGET_CLIP_LEN, config.val_fraction)
+    blocks = split_blocks(drives, TARGET_CLIP_LEN, config.val_fraction, config.test_fraction)
+    train_refs, val_refs = blocks.train, blocks.val
     train_refs = _subset(train_refs, config.max_train_clips, config.seed)
     geometry = FrameGeometry(
         spec.height_px, spec.width_px, config.crop_top_frac, config.crop_bottom_frac, "area"
@@ -221,7 +237,13 @@ def build_datasets(config: TrainConfig) -> tuple[list[Drive], ClipDataset, ClipD
     if config.label_smooth_frames > 1:  # validation keeps the labels as they are
         train_ds.targets_deg = smoothed_targets(drives, train_refs, config.label_smooth_frames)
     val_ds = ClipDataset(drives, val_refs, geometry, spec.clip_len, cache=cache)
-    return drives, train_ds, val_ds, data_spec
+    # read once, after training: never cached up front, nor counted in the cache's budget
+    test_ds = (
+        ClipDataset(drives, blocks.test, geometry, spec.clip_len, cache=False)
+        if blocks.test
+        else None
+    )
+    return drives, train_ds, val_ds, test_ds, data_spec
 
 
 def initial_meta(
@@ -350,7 +372,7 @@ def setup(config: TrainConfig, ctx: DistContext | None = None, log: Log = _quiet
     seed_everything(config.seed)
     t0 = time.perf_counter()
     with settled(ctx):
-        drives, train_ds, val_ds, data_spec = build_datasets(config)
+        drives, train_ds, val_ds, test_ds, data_spec = build_blocks(config)
         if train_ds.cache:
             check_cache_fits(
                 [train_ds, val_ds], ctx.ranks.local_world_size, available_memory_bytes()
@@ -379,6 +401,7 @@ def setup(config: TrainConfig, ctx: DistContext | None = None, log: Log = _quiet
         augmenter,
         zero.rmse_deg,
         zero.mae_deg,
+        test_ds=test_ds,
     )
     if config.resume:
         _restore(state, config.out_dir / LAST, log)
@@ -391,9 +414,10 @@ def setup(config: TrainConfig, ctx: DistContext | None = None, log: Log = _quiet
         if train_ds.cache
         else f"streamed by {config.workers} loader worker(s) per rank"
     )
+    test = f", {len(test_ds)} test clips (scored after training only)" if test_ds else ""
     log(
         f"{spec.model}/{spec.preset}: {len(train_ds)} training clips, {len(val_ds)} validation "
-        f"clips of {data_spec} ({how}); zero-predictor val RMSE {zero.rmse_deg:.3f} deg; "
+        f"clips{test} of {data_spec} ({how}); zero-predictor val RMSE {zero.rmse_deg:.3f} deg; "
         f"data ready in {state.prepare_seconds:.1f} s"
     )
     log(
@@ -474,6 +498,7 @@ RESUME_FLAGS = {
     "lr": "--lr",
     "batch_size": "--batch-size",
     "val_fraction": "--val-fraction",
+    "test_fraction": "--test-fraction",
     "max_train_clips": "--max-train-clips",
     "crop_top_frac": "--crop-top-frac",
     "crop_bottom_frac": "--crop-bottom-frac",
@@ -641,6 +666,7 @@ def _checkpoint_meta(state: TrainState, record: EpochRecord) -> CheckpointMeta:
             "train_loss": record.train_loss,
             "zero_rmse_deg": state.zero_rmse_deg,
             "val_fraction": state.config.val_fraction,
+            "test_fraction": state.config.test_fraction,
             "train_clips": float(len(state.train_ds)),
             "val_clips": float(len(state.val_ds)),
         },
@@ -717,6 +743,11 @@ def metrics_summary(state: TrainState) -> dict:
         "val_clips": len(state.val_ds),
         "val_fraction": c.val_fraction,
         "max_train_clips": c.max_train_clips,
+        # The test block (--test-fraction): best.ckpt scored on it once training ended (null
+        # before then, and without a test block); it chose nothing
+        "test_fraction": c.test_fraction,
+        "test_clips": len(state.test_ds) if state.test_ds is not None else 0,
+        **{k: state.test_figures.get(k) for k in TEST_KEYS},
         "max_minutes": c.max_minutes,
         "frame_rate_hz": meta.frame_rate_hz,
         "steering_min_deg": meta.steering_min_deg,
@@ -742,6 +773,40 @@ def metrics_summary(state: TrainState) -> dict:
         "package_version": meta.package_version,
         "torch_version": torch.__version__,
         "history": [asdict(h) for h in state.history],
+    }
+
+
+TEST_KEYS = (
+    "test_rmse_deg",
+    "test_mae_deg",
+    "test_error_std_deg",
+    "test_zero_rmse_deg",
+    "test_zero_mae_deg",
+    "test_of_epoch",
+)
+
+
+def score_test_block(state: TrainState) -> None:
+    """On rank 0: best.ckpt's weights (the epoch the validation block chose) on the test block,
+    into ``state.test_figures``; nothing without a test block or a best epoch."""
+    if state.test_ds is None or not state.ctx.is_main or state.best_epoch < 1:
+        return
+    net, _, _ = load_checkpoint(
+        state.config.out_dir / BEST, model=state.config.model, preset=state.config.preset
+    )
+    device = state.ctx.device
+    idx, scored = predict_batches(net.to(device), clip_loader(state.test_ds, EVAL_BATCH), device)
+    pred = np.empty(len(state.test_ds), np.float32)
+    pred[idx] = scored
+    m = steering_metrics(pred, state.test_ds.targets_deg)
+    z = zero_predictor_metrics(state.test_ds.targets_deg)
+    state.test_figures = {
+        "test_rmse_deg": m.rmse_deg,
+        "test_mae_deg": m.mae_deg,
+        "test_error_std_deg": m.error_std_deg,
+        "test_zero_rmse_deg": z.rmse_deg,
+        "test_zero_mae_deg": z.mae_deg,
+        "test_of_epoch": state.best_epoch,
     }
 
 
@@ -794,6 +859,13 @@ def run_epochs(state: TrainState, log: Log = _quiet) -> TrainState:
                 "patience": f" [no better val RMSE for {patience} epochs: stopped]",
             }.get(state.stopped_by, "")
         )
+    score_test_block(state)
+    if state.test_figures:
+        log(
+            f"test block (best epoch {state.best_epoch}, chose nothing): RMSE "
+            f"{state.test_figures['test_rmse_deg']:.3f} deg (zero "
+            f"{state.test_figures['test_zero_rmse_deg']:.3f})"
+        )
     plot_training_curves(write_metrics(state), state.history, state.best_epoch)
     return state
 
@@ -824,6 +896,7 @@ EPOCHS = Range(1, 1_000_000, integer=True)
 LR = Range(0, 10, lo_open=True)
 BATCH_SIZE = Range(1, 100_000, integer=True)
 VAL_FRACTION = Range(0, 1, hi_open=True)
+TEST_FRACTION = Range(0, 1, hi_open=True)
 CLIPS = Range(1, 10**12, integer=True)
 MINUTES = Range(0, 10**7, lo_open=True, unit="min")
 TORCH_THREADS = Range(1, 1024, integer=True)
@@ -865,7 +938,20 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         default=20,
         help="the global batch (default 20, the paper's), split evenly over the ranks",
     )
-    p.add_argument("--val-fraction", type=ranged(VAL_FRACTION), default=DEFAULT_VAL_FRACTION)
+    p.add_argument(
+        "--val-fraction",
+        type=ranged(VAL_FRACTION),
+        default=DEFAULT_VAL_FRACTION,
+        help="share of each drive, before the test block, that picks the best epoch "
+        "and stops early (default 0.2)",
+    )
+    p.add_argument(
+        "--test-fraction",
+        type=ranged(TEST_FRACTION),
+        default=0.0,
+        help="share of each drive, last in time, kept as a test block: best.ckpt is "
+        "scored on it after training, it chooses nothing (default 0: none; e.g. 0.2)",
+    )
     p.add_argument(
         "--max-train-clips", type=ranged(CLIPS), help="train on a seeded subset of this many"
     )
@@ -954,6 +1040,11 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         help="early stopping: stop after N epochs without a better validation RMSE",
     )
     a = p.parse_args(argv)
+    if a.val_fraction + a.test_fraction >= 1.0:
+        p.error(
+            f"--val-fraction {a.val_fraction:g} + --test-fraction {a.test_fraction:g}: the "
+            f"two must sum to less than 1 (frames must remain to train on)"
+        )
     if a.crop_top_frac + a.crop_bottom_frac >= 1.0:
         p.error(
             f"--crop-top-frac {a.crop_top_frac:g} + --crop-bottom-frac "
@@ -970,6 +1061,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         lr=a.lr,
         batch_size=a.batch_size,
         val_fraction=a.val_fraction,
+        test_fraction=a.test_fraction,
         max_train_clips=a.max_train_clips,
         max_minutes=a.max_minutes,
         resume=a.resume,
@@ -1042,6 +1134,8 @@ def main(argv: list[str] | None = None) -> int:
                         "val_rmse_deg",
                         "val_mae_deg",
                         "zero_rmse_deg",
+                        "test_rmse_deg",
+                        "test_zero_rmse_deg",
                         "seconds",
                     )
                 }

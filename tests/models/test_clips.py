@@ -12,6 +12,7 @@ from stlstm.models.clips import (
     clip_targets,
     gap_after,
     read_clip,
+    split_blocks,
     split_train_val,
 )
 from stlstm.runtime.data.base import ClipRef, DataError, Drive
@@ -103,6 +104,50 @@ def test_empty_split_names_source() -> None:
         split_train_val([_regular(6, "tiny")], 3, 0.2)  # 1 val frame < clip_len
     with pytest.raises(DataError, match="val_fraction"):
         split_train_val([_regular(60)], 3, 0.0)
+
+
+def _frames_of(refs: list[ClipRef], drive: int) -> set[int]:
+    return {i for r in refs if r.drive == drive for i in range(r.end - 2, r.end + 1)}
+
+
+def test_three_blocks_contiguous_in_time_and_disjoint() -> None:
+    drives = [_regular(100, "a"), _regular(50, "b")]
+    b = split_blocks(drives, 3, val_fraction=0.2, test_fraction=0.2)
+    for k, n in ((0, 100), (1, 50)):
+        tr, va, te = (_frames_of(x, k) for x in (b.train, b.val, b.test))
+        assert not tr & va and not va & te and not tr & te  # no frame, so no clip, in two blocks
+        assert max(tr) < min(va) and max(va) < min(te)  # train, then validation, then test
+        val_start, test_start = n - round(0.4 * n), n - round(0.2 * n)
+        assert [r.end for r in b.train if r.drive == k] == list(range(2, val_start))
+        assert [r.end for r in b.val if r.drive == k] == list(range(val_start + 2, test_start))
+        assert [r.end for r in b.test if r.drive == k] == list(range(test_start + 2, n))
+    # without a test block, the validation block is the one split_train_val always gave
+    assert split_train_val(drives, 3, 0.2) == (
+        split_blocks(drives, 3, 0.2, 0.0).train,
+        split_blocks(drives, 3, 0.2, 0.0).val,
+    )
+    assert split_blocks(drives, 3, 0.2, 0.0).test == []
+    # with one, the validation block moves before it: it is not the last 20 % any more
+    assert split_train_val(drives, 3, 0.2, 0.2) == (b.train, b.val)
+
+
+def test_blocks_never_cross_a_gap() -> None:
+    t = [50 * i for i in range(30)] + [9000 + 50 * i for i in range(30)]  # one hole at frame 30
+    d = _drive(t)
+    b = split_blocks([d], 3, 0.2, 0.2)
+    assert b.train and b.val and b.test
+    for r in b.train + b.val + b.test:
+        assert not gap_after(d)[r.end - 2 : r.end].any()
+    assert not any(r.end - 2 < 30 <= r.end for r in b.train)  # the clip over the hole is gone
+
+
+def test_empty_or_bad_test_block_refused() -> None:
+    with pytest.raises(DataError, match=r"test:tiny: empty test split"):
+        split_blocks([_regular(20, "tiny")], 3, 0.2, 0.05)  # 1 test frame < clip_len
+    with pytest.raises(DataError, match="sum to less than 1"):
+        split_blocks([_regular(60)], 3, 0.5, 0.5)
+    with pytest.raises(DataError, match="test_fraction"):
+        split_blocks([_regular(60)], 3, 0.2, -0.1)
 
 
 def test_read_clip_frames_and_target() -> None:

@@ -42,6 +42,25 @@ def test_json_figures_of_a_ch2_fixture(tmp_path: Path, capsys) -> None:
     assert "steering_wheel_angle (deg, positive_left)" in text and "frames 40 in 2 drive(s)" in text
 
 
+def test_three_blocks_reported(tmp_path: Path, capsys) -> None:
+    js = tmp_path / "s.json"
+    assert main(["synthetic:200:3", "--test-fraction", "0.2", "--json", str(js)]) == 0
+    f = json.loads(js.read_text())
+    # frames 0-119 training (clip ends 2-119), 120-159 validation (122-159), 160-199 test
+    assert (f["train_clips"], f["val_clips"], f["test_clips"]) == (118, 38, 38)
+    assert f["test_fraction"] == 0.2
+    drives = load_drives("synthetic:200:3")
+    test_labels = drives[0].steering_deg[162:200].astype(np.float64)
+    assert f["test_zero_rmse_deg"] == pytest.approx(np.sqrt(np.mean(test_labels**2)), rel=1e-5)
+    val_labels = drives[0].steering_deg[122:160].astype(np.float64)
+    assert f["val_zero_rmse_deg"] == pytest.approx(np.sqrt(np.mean(val_labels**2)), rel=1e-5)
+    assert (
+        "118 training / 38 validation (0.2) / 38 test clips (last 0.2)" in capsys.readouterr().out
+    )
+    assert main(["synthetic:200:3", "--val-fraction", "0.6", "--test-fraction", "0.5"]) == 2
+    assert "sum to less than 1" in capsys.readouterr().err
+
+
 def test_figures_are_in_the_loaders_convention(tmp_path: Path) -> None:
     """The simulator's ramp -1..+1 (positive right) is +25..-25 deg road-wheel, positive left."""
     csv_path = write_udacity_fixture(tmp_path, n_frames=11)

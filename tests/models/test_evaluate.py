@@ -193,3 +193,38 @@ def test_cli_bad_numbers_are_one_line(tmp_path, capsys, flag, value):
     assert main(["--data", DATA, str(tmp_path / "x.ckpt"), flag, value]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and flag in err and "allowed" in err
+
+
+def test_test_block_column_reproduces_training(tmp_path, capsys):
+    """A checkpoint trained with --test-fraction: eval scores the validation block it was
+    selected on (not the last 20 %, which is now the test block) and the test block, each
+    as training reported it."""
+    cfg = TrainConfig(
+        model="hotz",
+        preset="tiny",
+        data_spec=DATA,
+        epochs=1,
+        out_dir=tmp_path,
+        threads=1,
+        progress=False,
+        test_fraction=0.2,
+    )
+    trained = train(cfg)
+    ck = str(tmp_path / "best.ckpt")
+    result = evaluate(EvalConfig(DATA, (ck,), threads=1))
+    assert result.test is not None and len(result.refs) == len(result.test.refs) == 38
+    assert not {r.end for r in result.refs} & {r.end for r in result.test.refs}
+    assert max(r.end for r in result.refs) < min(r.end for r in result.test.refs) - 2
+    assert result.models[0].metrics.rmse_deg == pytest.approx(trained["val_rmse_deg"], rel=1e-5)
+    assert result.test.metrics[0].rmse_deg == pytest.approx(trained["test_rmse_deg"], rel=1e-5)
+    assert result.test.zero.rmse_deg == pytest.approx(trained["test_zero_rmse_deg"], rel=1e-6)
+    js = tmp_path / "e.json"
+    assert main(["--data", DATA, ck, "--threads", "1", "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "| test RMSE (deg) |" in out.splitlines()[0] and "test block: 38 clips" in out
+    assert f"{trained['test_rmse_deg']:.3f}" in out.splitlines()[2]
+    doc = json.loads(js.read_text())
+    assert doc["test_clips"] == 38 and doc["test_fraction"] == 0.2
+    assert doc["test_models"][0]["rmse_deg"] == pytest.approx(trained["test_rmse_deg"], rel=1e-5)
+    # --test-fraction 0: the validation block moves to the end, no test columns
+    assert evaluate(EvalConfig(DATA, (ck,), threads=1, test_fraction=0.0)).test is None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,6 +136,7 @@ def test_resume_refuses_another_model_or_preset(tmp_path):
         {"max_train_clips": 50},
         {"augment": AugmentConfig(flip=True)},
         {"label_smooth_frames": 3},
+        {"test_fraction": 0.2},
     ],
 )
 def test_resume_refuses_settings_that_change_the_run(tmp_path, change):
@@ -425,3 +427,54 @@ def test_recipe_settings_are_recorded(tmp_path):
     assert s["crop_top_frac"] == 0.25
     _, meta, _ = load_checkpoint(tmp_path / "best.ckpt")
     assert meta.crop_top_frac == 0.25  # the runtime crops as training did
+
+
+def _relabel_test_block(csv: Path, test_fraction: float, value_deg: float) -> None:
+    """Rewrite the steering field of the rows of the test block (the last share of the drive)."""
+    lines = csv.read_text().splitlines()
+    start = len(lines) - round(test_fraction * len(lines))
+    for k in range(start, len(lines)):
+        fields = lines[k].split(", ")
+        fields[3] = f"{value_deg:.6g}"
+        lines[k] = ", ".join(fields)
+    csv.write_text("\n".join(lines) + "\n")
+
+
+def test_test_block_chooses_nothing(tmp_path):
+    """Two drives alike but for the test block's labels: the epochs, their validation figures,
+    the best epoch and best.ckpt's weights are the same; only the test figures differ."""
+    runs = []
+    for name, label in (("a", None), ("b", 0.9)):
+        csv = write_udacity_fixture(tmp_path / name / "drive", n_frames=80)
+        if label is not None:
+            _relabel_test_block(csv, 0.25, label)
+        out = tmp_path / f"run-{name}"
+        s = train(
+            cfg(out, data_spec=f"udacity:{csv}", epochs=3, val_fraction=0.25, test_fraction=0.25)
+        )
+        weights = load_checkpoint(out / "best.ckpt")[0].state_dict()
+        runs.append((s, weights, json.loads((out / "metrics.json").read_text())))
+    (a, wa, ma), (b, wb, mb) = runs
+    assert a["test_clips"] == b["test_clips"] == 18 and a["val_clips"] == 18
+    assert a["train_clips"] == 38
+    strip = [
+        {k: v for k, v in h.items() if k != "seconds" and k != "data_wait_seconds"}
+        for h in a["history"]
+    ]
+    assert strip == [
+        {k: v for k, v in h.items() if k != "seconds" and k != "data_wait_seconds"}
+        for h in b["history"]
+    ]
+    assert a["best_epoch"] == b["best_epoch"] == a["test_of_epoch"] == b["test_of_epoch"]
+    assert a["val_rmse_deg"] == b["val_rmse_deg"]
+    for key, tensor in wa.items():
+        assert torch.equal(tensor, wb[key]), key
+    assert a["test_rmse_deg"] != b["test_rmse_deg"]  # the labels changed the test figures only
+    assert a["test_zero_rmse_deg"] != b["test_zero_rmse_deg"]
+    assert ma["test_rmse_deg"] == a["test_rmse_deg"] and mb["test_fraction"] == 0.25
+    assert not any(k.startswith("test") for h in a["history"] for k in h)  # per epoch: none
+
+
+def test_without_a_test_block_no_test_figures(tmp_path):
+    s = train(cfg(tmp_path))
+    assert s["test_fraction"] == 0.0 and s["test_clips"] == 0 and s["test_rmse_deg"] is None
