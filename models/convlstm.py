@@ -14,11 +14,18 @@ No hidden state lives in the module between calls: a sequence starts from the ze
 recurrence is a plain Python loop over the clip, so tracing unrolls it into plain operations.
 A zero state is passed as ``None``: then W_h* H and the peephole terms vanish exactly, which the
 exporter's streaming split relies on.
+
+``fused_gates`` (off by default: it measured slower, docs/training.md) computes W_x* X + W_h* H as
+one convolution over the channels of X and H side by side, with the two weights concatenated on the
+fly: the same parameters (so every checkpoint loads and the exporter reads them as before), one
+convolution and its backward per step instead of two plus an add (``tools/train_throughput.py``
+measures what that buys).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 GATES = ("i", "f", "c", "o")
@@ -30,7 +37,8 @@ class ConvLSTMCell(nn.Module):
     def __init__(self, in_channels: int, filters: int, kernel: int, height_px: int, width_px: int):
         super().__init__()
         self.filters = filters
-        pad = kernel // 2
+        self.fused_gates = False  # one convolution over [X, H] (module docstring)
+        self.pad = pad = kernel // 2
         self.conv_x = nn.Conv2d(in_channels, 4 * filters, kernel, padding=pad, bias=True)
         self.conv_h = nn.Conv2d(filters, 4 * filters, kernel, padding=pad, bias=False)
         # Peephole (Hadamard) weights, one per cell-state element.
@@ -52,10 +60,15 @@ class ConvLSTMCell(nn.Module):
     def forward(
         self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        gates = self.conv_x(x)
-        if state is not None:
+        if state is None:
+            gates = self.conv_x(x)
+        elif self.fused_gates:
             h_prev, c_prev = state
-            gates = gates + self.conv_h(h_prev)
+            weight = torch.cat([self.conv_x.weight, self.conv_h.weight], dim=1)
+            gates = F.conv2d(torch.cat([x, h_prev], dim=1), weight, self.bias_x, padding=self.pad)
+        else:
+            h_prev, c_prev = state
+            gates = self.conv_x(x) + self.conv_h(h_prev)
         g_i, g_f, g_c, g_o = torch.split(gates, self.filters, dim=1)
         if state is None:  # C_{t-1} = 0: the peephole and forget terms vanish
             c = torch.sigmoid(g_i) * torch.tanh(g_c)

@@ -54,6 +54,10 @@ class STLSTM(nn.Module):
     def __init__(self, config: STLSTMConfig):
         super().__init__()
         self.config = c = config
+        # The clip as contiguous NCHW per step (a copy) rather than the NTHWC input's strided
+        # view, so that every cell's elementwise gate arithmetic, with the peepholes' (F, H, W)
+        # weights, runs on one memory layout (tools/train_throughput.py: lever "contiguous")
+        self.contiguous_input = False
         self.convlstm = nn.ModuleList()
         self.bn = nn.ModuleList()
         in_ch = 3
@@ -78,6 +82,8 @@ class STLSTM(nn.Module):
     def features(self, clip: torch.Tensor) -> torch.Tensor:
         """The 4 ConvLSTM+BN layers: (N, T, H, W, 3) -> (N, T, F, H, W)."""
         x = normalize_u8(clip).permute(0, 1, 4, 2, 3)  # NTHWC -> NTCHW
+        if self.contiguous_input:
+            x = x.contiguous()
         for layer, bn in zip(self.convlstm, self.bn, strict=False):
             y = layer(x)  # (N, T, F, H, W)
             n, t = y.shape[:2]

@@ -120,3 +120,45 @@ def test_forget_bias_initialised_to_one():
     cell = ConvLSTMCell(CIN, F, K, H, W)
     b = cell.bias_x.detach()
     assert torch.all(b[F : 2 * F] == 1.0) and torch.all(b[:F] == 0.0)
+
+
+@pytest.mark.parametrize("lever", ["fused_gates", "contiguous_input"])
+def test_throughput_levers_compute_the_same_step(lever: str) -> None:
+    """The ST-LSTM with the gates as one convolution over [X, H], or its input made contiguous
+    NCHW, gives the output and the gradients of the plain path, from the same parameters."""
+    from stlstm.models.registry import build_model
+    from stlstm.models.stlstm import STLSTM
+
+    torch.manual_seed(0)
+    plain = build_model("stlstm", "tiny").train()
+    lifted = build_model("stlstm", "tiny").train()
+    lifted.load_state_dict(plain.state_dict())
+    with torch.no_grad():  # non-zero peepholes, so every term of the cell is exercised
+        for net in (plain, lifted):
+            for name, p in net.named_parameters():
+                if name.endswith(("w_ci", "w_cf", "w_co")):
+                    p.copy_(torch.linspace(-0.5, 0.5, p.numel()).reshape(p.shape))
+    if lever == "fused_gates":
+        for m in lifted.modules():
+            if isinstance(m, ConvLSTMCell):
+                m.fused_gates = True
+    else:
+        assert isinstance(lifted, STLSTM)
+        lifted.contiguous_input = True
+    clip = torch.randint(0, 256, (4, 3, 16, 32, 3), dtype=torch.uint8)
+    outs = []
+    for net in (plain, lifted):
+        torch.manual_seed(1)  # the same dropout mask
+        y = net(clip)
+        y.square().sum().backward()
+        outs.append(
+            (
+                y.detach(),
+                {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None},
+            )
+        )
+    torch.testing.assert_close(outs[1][0], outs[0][0], rtol=1e-5, atol=1e-5)
+    assert outs[0][1].keys() == outs[1][1].keys()
+    for name, g in outs[0][1].items():
+        torch.testing.assert_close(outs[1][1][name], g, rtol=1e-4, atol=1e-5, msg=name)
+    assert lifted.state_dict().keys() == plain.state_dict().keys()  # checkpoints unchanged
