@@ -384,8 +384,62 @@ def test_int8_gemm_probe_is_a_valid_onnx_model_and_measures():
 
     a = rng.integers(0, 256, (16, 16), dtype=np.uint8)
     y = build_session(model, SessionConfig()).run(None, {"a": a})[0]
-    np.testing.assert_array_equal(y, a.astype(np.int32) @ b.astype(np.int32))
+    assert_u8s8_product(y, a, b)
     assert roofline.measure_int8_gemm_gops(1, n=64, min_time_s=0.01) > 0
+
+
+def assert_u8s8_product(y: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
+    """onnxruntime's u8 x s8 product, judged by what this CPU's kernel is (its own flags):
+    exact where it sums in int32 (VNNI, AMX, ARM, SSE); elsewhere (AVX2 ``vpmaddubsw``) each
+    pair of products saturates at int16, so each output is off by at most K/2 times the
+    largest overshoot of a pair, and never at all where no pair can reach the limit."""
+    from stlstm.runtime.core.cpu import INT16_MAX, read_cpu
+
+    exact = a.astype(np.int64) @ b.astype(np.int64)
+    cpu = read_cpu()
+    if cpu.u8s8_exact:
+        np.testing.assert_array_equal(y, exact, err_msg=cpu.describe())
+        return
+    k = a.shape[1]
+    pair_max = 2 * 255 * 128
+    bound = (k // 2 + k % 2) * (pair_max - INT16_MAX)
+    assert np.abs(y - exact).max() <= bound, cpu.describe()
+    pairs = (
+        a[:, : k - k % 2].reshape(len(a), -1, 2).astype(np.int64)[:, :, None, :]
+        * b[: k - k % 2].reshape(-1, 2, b.shape[1]).transpose(0, 2, 1).astype(np.int64)[None]
+    )
+    safe = np.abs(pairs.sum(axis=-1)).max(axis=1) <= INT16_MAX  # (rows, cols): no pair can
+    np.testing.assert_array_equal(y[safe], exact[safe], err_msg=cpu.describe())
+
+
+def test_u8s8_kernel_is_exact_where_the_cpu_flags_say_and_7bit_weights_everywhere():
+    """The worst case (u8 255 x s8 127) shows the kernel this CPU's flags predict: the exact
+    product where ``u8s8_exact``, a saturated one elsewhere; weights within +-64 (the 7-bit
+    weights the INT8 exporter writes for such CPUs) are exact on every CPU."""
+    pytest.importorskip("onnx")
+    from stlstm.runtime.core.config import SessionConfig
+    from stlstm.runtime.core.cpu import SAFE_WEIGHT_ABS_MAX, read_cpu
+    from stlstm.runtime.session import build_session
+
+    cpu = read_cpu()
+    a = np.full((32, 32), 255, dtype=np.uint8)  # the probe model: a is k x k
+    for w, exact_everywhere in (
+        (127, False),
+        (SAFE_WEIGHT_ABS_MAX, True),
+        (-SAFE_WEIGHT_ABS_MAX, True),
+    ):
+        b = np.full((32, 8), w, dtype=np.int8)
+        y = build_session(roofline.int8_gemm_model(b), SessionConfig()).run(None, {"a": a})[0]
+        exact = a.astype(np.int64) @ b.astype(np.int64)
+        if exact_everywhere or cpu.u8s8_exact:
+            np.testing.assert_array_equal(y, exact, err_msg=f"w={w}: {cpu.describe()}")
+        else:
+            assert np.all(y != exact), f"w={w}: expected saturation on {cpu.describe()}"
+    rng = np.random.default_rng(2)
+    b7 = rng.integers(-SAFE_WEIGHT_ABS_MAX, SAFE_WEIGHT_ABS_MAX + 1, (64, 16), dtype=np.int8)
+    a7 = rng.integers(0, 256, (64, 64), dtype=np.uint8)
+    y7 = build_session(roofline.int8_gemm_model(b7), SessionConfig()).run(None, {"a": a7})[0]
+    np.testing.assert_array_equal(y7, a7.astype(np.int64) @ b7.astype(np.int64))
 
 
 def test_profile_summary_orders_by_time():
