@@ -61,13 +61,20 @@ from ..runtime.core.contract import (
     ContractError,
     ModelContract,
 )
+from ..runtime.core.cpu import read_cpu
 from ..runtime.core.errors import StlstmError
 from ..runtime.data.base import DataError, Drive, label_convention
 from ..runtime.data.spec import ACCEPTED_FORMS, load_drives
 from ..runtime.data.synthetic import synthetic_drives
 from ..runtime.session import zero_feeds
 from .folding import fold_stlstm
-from .int8_split import DENSE_BITS, build_int8, calibrate
+from .int8_split import (
+    DEFAULT_WEIGHT_BITS,
+    DENSE_BITS,
+    WEIGHT_BITS,
+    build_int8,
+    calibrate,
+)
 from .metadata import (
     QUANT_INT8,
     QUANT_INT8_QLINEAR,
@@ -95,6 +102,7 @@ from .quantize import (
     executed_ops,
     quantize_int8,
 )
+from .selftest import selftest_fields
 from .streaming import build_split, check_split, stream_file_names
 from .verify import ModelFileError, verify_model
 
@@ -134,6 +142,8 @@ class ExportConfig:
     int8_val_clips: int = 200
     int8_ops: tuple[str, ...] = DEFAULT_OP_TYPES
     int8_dense_bits: int = 8  # the ST-LSTM's Dense: int8 (QGemm) or 4-bit (MatMulNBits)
+    # 7: exact on every CPU; 8: only where u8 x s8 products add in int32 (VNNI, AMX, ARM dot)
+    int8_weight_bits: int = DEFAULT_WEIGHT_BITS
     parity_clips: int = 64
     parity_tol_deg: float = 1e-3
     stream_frames: int = 120
@@ -162,6 +172,8 @@ class ExportReport:
     latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     int8: dict[str, Any] = field(default_factory=dict)
     op_types: list[str] = field(default_factory=list)
+    # the start-up self-test's contract fields (export/selftest.py): "fp32", and "int8"
+    selftest: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 Log = Callable[[str], None]
@@ -364,7 +376,7 @@ def run_int8(
         folded = fold_stlstm(net)
         try:
             un8, head8, tail8 = build_int8(
-                folded, calibrate(folded, calib.clips), cfg.int8_dense_bits
+                folded, calibrate(folded, calib.clips), cfg.int8_dense_bits, cfg.int8_weight_bits
             )
         except (ExportError, onnx.checker.ValidationError) as e:
             raise ExportFailed(
@@ -372,7 +384,11 @@ def run_int8(
             ) from None
         graphs = {"int8": un8, "int8_stream_head": head8, "int8_stream_tail": tail8}
     else:
-        graphs = {"int8": quantize_int8(fp32, calib.clips, op_types=cfg.int8_ops)}
+        graphs = {
+            "int8": quantize_int8(
+                fp32, calib.clips, op_types=cfg.int8_ops, weight_bits=cfg.int8_weight_bits
+            )
+        }
     rep = compare_int8(
         fp32,
         graphs["int8"],
@@ -388,6 +404,7 @@ def run_int8(
         "tol_deg": cfg.int8_max_rmse_increase_deg,
         "tol_pct": cfg.int8_max_rmse_increase_pct,
         "dense_bits": cfg.int8_dense_bits if isinstance(net, STLSTM) else 8,
+        "weight_bits": cfg.int8_weight_bits,
         "executed_ops": {"unrolled": executed_ops(graphs["int8"], cfg.threads)},
     }
     if "int8_stream_head" in graphs:
@@ -511,6 +528,18 @@ def run_export(cfg: ExportConfig, log: Log) -> ExportReport:
     if cfg.int8:
         assert data is not None, "load_inputs refuses --int8 without data"
         int8, rep.int8 = run_int8(net, unrolled, meta, cfg, data, log)
+    base, quant = selftest_fields(
+        session,
+        contract_from_meta(meta, sha, OPSET),
+        make_session(int8["int8"], cfg.threads) if int8 is not None else None,
+    )
+    rep.selftest = {"fp32": base, **({"int8": quant} if quant is not None else {})}
+    log(
+        f"self-test references: {base['selftest_clips']} clips, tolerance fp32 "
+        f"{base['selftest_tol_deg']:g} deg"
+        + (f", int8 {quant['selftest_tol_deg']:g} deg" if quant is not None else "")
+        + f" (on {read_cpu().describe()})"
+    )
     write_outputs(cfg, meta, sha, rep, unrolled, split, int8, log)
     if cfg.int8 and int8 is None:
         raise ExportFailed(
@@ -540,6 +569,7 @@ def int8_outputs(
     out = []
     head_name = tail_name = ""
     quant = QUANT_INT8
+    weight_bits = int(rep.int8.get("weight_bits", DEFAULT_WEIGHT_BITS))
     if "int8_stream_head" in int8:
         quant = QUANT_INT8_QLINEAR
         extra["int8_dense_bits"] = str(rep.int8.get("dense_bits", 8))
@@ -549,12 +579,10 @@ def int8_outputs(
             ("int8_stream_head", GRAPH_STREAM_HEAD, head_name),
             ("int8_stream_tail", GRAPH_STREAM_TAIL, tail_name),
         ):
-            write_contract(
-                int8[kind],
-                contract_from_meta(
-                    meta, sha, OPSET, graph_kind=graph_kind, quantization=quant, extra=extra
-                ),
+            part = contract_from_meta(
+                meta, sha, OPSET, graph_kind=graph_kind, quantization=quant, extra=extra
             )
+            write_contract(int8[kind], with_changes(part, int8_weight_bits=weight_bits))
             out.append((kind, int8[kind], part_name))
     write_contract(
         int8["int8"],
@@ -562,6 +590,8 @@ def int8_outputs(
             contract,
             quantization=quant,
             extra=extra,
+            int8_weight_bits=weight_bits,
+            **rep.selftest.get("int8", {}),
             stream_head_file=head_name,
             stream_tail_file=tail_name,
         ),
@@ -587,6 +617,8 @@ def write_outputs(
     contract = contract_from_meta(
         meta, sha, OPSET, stream_head_file=head_name, stream_tail_file=tail_name, extra=extra
     )
+    if rep.selftest:
+        contract = with_changes(contract, **rep.selftest["fp32"])
     outputs: list[tuple[str, onnx.ModelProto, str]] = []
     if split is not None:
         for kind, graph, name in (
@@ -694,6 +726,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=8,
         help="the ST-LSTM's Dense weights: 8 (QGemm) or 4 (MatMulNBits, 4-bit blocks "
         "of 32, half the bytes read per frame; the accuracy gate still applies) (8)",
+    )
+    p.add_argument(
+        "--int8-weight-bits",
+        type=int,
+        choices=WEIGHT_BITS,
+        default=DEFAULT_WEIGHT_BITS,
+        help="INT8 weight codes: 7 (|q| <= 63: exact on every CPU, x86 AVX2 without "
+        "VNNI included) or 8 (exact only with VNNI, AMX or ARM dot product; the "
+        f"runtime refuses it elsewhere) ({DEFAULT_WEIGHT_BITS})",
     )
     p.add_argument(
         "--parity-clips",

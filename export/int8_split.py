@@ -272,11 +272,33 @@ class QT:
     q: QParams
 
 
+WEIGHT_BITS = (7, 8)
+# 7-bit weights (|q| <= 63): no pair of u8 x s8 products reaches int16's limit (255 x 63 x 2 =
+# 32,130), so onnxruntime's vpmaddubsw kernels (x86 AVX2 without VNNI) are exact too; 8-bit
+# weights (|q| <= 127) are exact only where the CPU adds the products in int32 (VNNI, AMX, ARM).
+DEFAULT_WEIGHT_BITS = 7
+
+
+def weight_qmax(bits: int) -> int:
+    """The largest |int8 code| of ``bits``-bit symmetric weights."""
+    if bits not in WEIGHT_BITS:
+        raise ExportError(f"weight_bits must be one of {WEIGHT_BITS}, found {bits}")
+    return 2 ** (bits - 1) - 1
+
+
+def quantize_weights(w: np.ndarray, qmax: int) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 codes of ``w`` with one scale per output (first axis), |code| <= qmax."""
+    scale = np.maximum(np.abs(w).reshape(w.shape[0], -1).max(axis=1), 1e-12) / float(qmax)
+    shape = (-1,) + (1,) * (w.ndim - 1)
+    return np.clip(np.round(w / scale.reshape(shape)), -qmax, qmax).astype(np.int8), scale
+
+
 class QGraph:
     """GraphBuilder with the integer ops; scales and zero points as shared initializers."""
 
-    def __init__(self, name: str):
+    def __init__(self, name: str, weight_bits: int = DEFAULT_WEIGHT_BITS):
         self.g = GraphBuilder(name)
+        self.weight_qmax = weight_qmax(weight_bits)
 
     def _scale(self, v: float) -> str:
         v32 = np.float32(v)
@@ -305,8 +327,7 @@ class QGraph:
         bias) between the Transposes onnxruntime cancels."""
         k = w.shape[-1]
         pad = k // 2 if pad is None else pad
-        w_scale = np.maximum(np.abs(w).reshape(w.shape[0], -1).max(axis=1), 1e-12) / 127.0
-        w_q = np.clip(np.round(w / w_scale[:, None, None, None]), -127, 127).astype(np.int8)
+        w_q, w_scale = quantize_weights(w, self.weight_qmax)
         g = self.g
         inputs = [
             g.op("Transpose", [x.name], f"{hint}.nchw", perm=[0, 3, 1, 2]),
@@ -435,13 +456,20 @@ class Int8Builder:
     both (``fused``: their 8F output channels share one scale).
     """
 
-    def __init__(self, folded: FoldedSTLSTM, cal: Calibration, name: str, dense_bits: int = 8):
+    def __init__(
+        self,
+        folded: FoldedSTLSTM,
+        cal: Calibration,
+        name: str,
+        dense_bits: int = 8,
+        weight_bits: int = DEFAULT_WEIGHT_BITS,
+    ):
         if dense_bits not in DENSE_BITS:
             raise ExportError(f"dense_bits must be one of {DENSE_BITS}, found {dense_bits}")
         self.folded, self.cal, self.dense_bits = folded, cal, dense_bits
         self.c = folded.config
         self.cells = int8_cells(folded)
-        self.qg = QGraph(name)
+        self.qg = QGraph(name, weight_bits)
         self.hw = self.c.height_px * self.c.width_px
         self._consts: dict[str, QT] = {}
 
@@ -657,8 +685,7 @@ class Int8Builder:
                 accuracy_level=4,
             )
         else:
-            w_scale = np.maximum(np.abs(w).max(axis=1), 1e-12) / 127.0
-            w_q = np.clip(np.round(w / w_scale[:, None]), -127, 127).astype(np.int8)
+            w_q, w_scale = quantize_weights(w, self.qg.weight_qmax)
             bias = np.round(f.dense_b / (z.q.scale * w_scale)).astype(np.int32)
             d = g.op(
                 "QGemm",
@@ -763,12 +790,15 @@ def _r1(col: list[tuple[QT, Gates | None]], li: int) -> tuple[Gates, QT]:
 
 
 def build_int8_unrolled(
-    folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8
+    folded: FoldedSTLSTM,
+    cal: Calibration,
+    dense_bits: int = 8,
+    weight_bits: int = DEFAULT_WEIGHT_BITS,
 ) -> onnx.ModelProto:
     """clip_u8 (1, 3, H, W, 3) -> steering_deg: three steps from the zero state, the head."""
     _check(folded)
     c = folded.config
-    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_unrolled", dense_bits)
+    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_unrolled", dense_bits, weight_bits)
     g = b.qg.g
     clip = g.input(CLIP_INPUT, UINT8, [1, CLIP_LEN, c.height_px, c.width_px, 3])
     frames = g.ops("Split", [clip], "frame", CLIP_LEN, axis=1)
@@ -791,12 +821,17 @@ def build_int8_unrolled(
     return b.build(f"ST-LSTM {c.preset}, INT8 (integer kernels), unrolled over 3 steps")
 
 
-def build_int8_head(folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8) -> onnx.ModelProto:
+def build_int8_head(
+    folded: FoldedSTLSTM,
+    cal: Calibration,
+    dense_bits: int = 8,
+    weight_bits: int = DEFAULT_WEIGHT_BITS,
+) -> onnx.ModelProto:
     """frame_u8 + b_r{l}{g}, b_c{l}, b_z -> steering_deg: step 3 of every layer, its Conv3D
     share plus b_z, the dense head."""
     _check(folded)
     c = folded.config
-    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_head", dense_bits)
+    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_head", dense_bits, weight_bits)
     g = b.qg.g
     shapes = int8_state_shapes(folded)
     frame = g.input(FRAME_INPUT, UINT8, [1, c.height_px, c.width_px, 3])
@@ -815,12 +850,14 @@ def build_int8_head(folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8)
     return b.build(f"ST-LSTM {c.preset}, INT8 streaming head (see stlstm.export.int8_split)")
 
 
-def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
+def build_int8_tail(
+    folded: FoldedSTLSTM, cal: Calibration, weight_bits: int = DEFAULT_WEIGHT_BITS
+) -> onnx.ModelProto:
     """frame_u8 + a_r{l}{g}, a_c{l}, a_z -> next_a_* (column 1 over the frame, and R of the
     next frame's column-2 step), next_b_* (column 2, R of the head's step 3, and b_z)."""
     _check(folded)
     c = folded.config
-    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_tail")
+    b = Int8Builder(folded, cal, f"stlstm_{c.preset}_int8_stream_tail", weight_bits=weight_bits)
     g = b.qg.g
     n = STATE_OUTPUT_PREFIX
     shapes = int8_state_shapes(folded)
@@ -848,14 +885,18 @@ def build_int8_tail(folded: FoldedSTLSTM, cal: Calibration) -> onnx.ModelProto:
 
 
 def build_int8(
-    folded: FoldedSTLSTM, cal: Calibration, dense_bits: int = 8
+    folded: FoldedSTLSTM,
+    cal: Calibration,
+    dense_bits: int = 8,
+    weight_bits: int = DEFAULT_WEIGHT_BITS,
 ) -> tuple[onnx.ModelProto, onnx.ModelProto, onnx.ModelProto]:
     """(unrolled, head, tail), each checked by onnx.checker (no contract yet); ``dense_bits``
-    8 or 4 (see ``Int8Builder.dense``)."""
+    8 or 4 (see ``Int8Builder.dense``); ``weight_bits`` 7 (exact on every CPU) or 8 (exact only
+    where the CPU adds u8 x s8 products in int32: see ``WEIGHT_BITS``)."""
     graphs = (
-        build_int8_unrolled(folded, cal, dense_bits),
-        build_int8_head(folded, cal, dense_bits),
-        build_int8_tail(folded, cal),
+        build_int8_unrolled(folded, cal, dense_bits, weight_bits),
+        build_int8_head(folded, cal, dense_bits, weight_bits),
+        build_int8_tail(folded, cal, weight_bits),
     )
     for m in graphs:
         onnx.checker.check_model(m)

@@ -81,8 +81,13 @@ def quantize_int8(
     calibration_clips: np.ndarray,
     op_types: tuple[str, ...] = DEFAULT_OP_TYPES,
     per_channel: bool = True,
+    weight_bits: int = 7,
 ) -> onnx.ModelProto:
-    """The QDQ INT8 version of ``model`` (its metadata_props are NOT carried: re-add them)."""
+    """The QDQ INT8 version of ``model`` (its metadata_props are NOT carried: re-add them).
+    ``weight_bits`` 7: onnxruntime's reduce_range (weights within +-64, so no u8 x s8 pair
+    saturates int16 on x86 without VNNI); 8: the full int8 range."""
+    if weight_bits not in (7, 8):
+        raise QuantizeError(f"weight_bits must be 7 or 8, found {weight_bits}")
     if len(calibration_clips) == 0:
         raise QuantizeError("INT8 calibration needs at least one clip")
     with tempfile.TemporaryDirectory(prefix="stlstm-int8-") as tmp:
@@ -96,6 +101,7 @@ def quantize_int8(
             quant_format=QuantFormat.QDQ,
             op_types_to_quantize=list(op_types),
             per_channel=per_channel,
+            reduce_range=weight_bits == 7,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax,

@@ -70,6 +70,7 @@ from .loop import RunSummary, model_bus_conversion, run_loop
 from .model_file import load_model
 from .owner.link import spawn_owner, start_in_process_owner
 from .owner.process import STOP_SIGNALS
+from .selftest import self_tested
 from .session import ModelFileError
 from .sources.camera import format_camera_list, list_cameras
 from .sources.files import open_source
@@ -350,7 +351,7 @@ def run(
             f"or make it: stlstm-train --model stlstm --preset edge --data SPEC --epochs N "
             f"--out runs/edge, then stlstm-export runs/edge/best.ckpt -o {model_path}"
         )
-    model = load_model(model_path, config.session, stream=config.loop.stream)
+    model = self_tested(load_model(model_path, config.session, stream=config.loop.stream), note)
     dbc = SteeringDbc(config.can.dbc_path)
     model_bus_conversion(model, dbc, config.loop)  # refuse a model the bus cannot carry, first
     bus_config = bus_config_for(config.can)

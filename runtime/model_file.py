@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import mmap
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +74,8 @@ class LoadedModel:
     unrolled: GraphFile
     head: GraphFile | None = None
     tail: GraphFile | None = None
+    # the start-up self-test's result on this CPU (runtime/selftest.py), once it ran
+    selftest: dict[str, str] = field(default_factory=dict)
 
     @property
     def contract(self) -> ModelContract:
@@ -93,6 +95,7 @@ class LoadedModel:
             if graph is not None:
                 out[f"{name}.path"] = str(graph.path)
                 out[f"{name}.sha256"] = graph.sha256
+        out.update({f"selftest.{k}": v for k, v in self.selftest.items()})
         return out
 
 

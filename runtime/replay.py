@@ -84,6 +84,7 @@ from .log.writer import (
 from .model_file import LoadedModel, load_model
 from .perception import Percept, Perception
 from .runner import InferenceError
+from .selftest import self_tested
 
 PROG = "stlstm-replay"
 DEFAULT_TOL_DEG = 1e-3
@@ -438,7 +439,10 @@ def _replay_one(args: argparse.Namespace, log: str, prefix: str) -> int:
         path = args.model or model_path_from_log(metadata)
         logged_meta = metadata.get(METADATA_MODEL, {})
         stream = logged_meta.get("runner", "unrolled") == "streaming"
-        model = load_model(path, session_config_from_args(args), stream=stream)
+        model = self_tested(
+            load_model(path, session_config_from_args(args), stream=stream),
+            lambda line: print(f"{prefix}: {line}"),
+        )
         dbc, note = _dbc_for(args, metadata)
         with LogReader(log, skip_topics={TOPIC_IMAGE}) as reader:
             result = replay(reader, model, dbc, metadata)

@@ -109,7 +109,8 @@ def _header(report: dict[str, Any]) -> list[str]:
         )
     ]
     lines.append(
-        f"machine: {mach['cpu_model']}, cores {','.join(map(str, mach['cores_used']))} "
+        f"machine: {mach['cpu_model']} [{','.join(mach.get('cpu_isa', []))}; INT8 "
+        f"{mach.get('int8_kernel', '?')}], cores {','.join(map(str, mach['cores_used']))} "
         f"of {mach['cpus_online']}, onnxruntime {mach['onnxruntime']}, torch "
         f"{mach['torch'] or '-'}, load average {mach['loadavg_1_5_15'][0]:.1f} at the "
         f"start, {mach.get('loadavg_at_end', [math.nan])[0]:.1f} at the end"
@@ -137,6 +138,14 @@ def _header(report: dict[str, Any]) -> list[str]:
         )
     for path, err in report.get("graph_errors", {}).items():
         lines.append(f"graph: {Path(path).name}: not counted ({err})")
+    for name, w in report.get("ways", {}).items():
+        st = w.get("selftest") or {}
+        if st.get("clips", "0") != "0":
+            lines.append(
+                f"self-test: {name}: largest deviation {st['max_dev_deg']} deg over "
+                f"{st['clips']} reference clips (tolerance {st['tol_deg']}) on "
+                f"{st.get('cpu.int8_kernel', '?')} [{st.get('cpu.isa', '')}]"
+            )
     return lines
 
 

@@ -34,6 +34,7 @@ from ..core.config import (
     SessionConfig,
 )
 from ..core.contract import GRAPH_UNROLLED, ModelContract
+from ..core.cpu import read_cpu
 from ..core.errors import StlstmError, UsageError
 from ..core.preprocess import FrameGeometry
 from ..data.base import Drive
@@ -42,6 +43,7 @@ from ..log.reader import read_log
 from ..log.writer import TOPIC_MODEL_OUTPUT, McapLogger
 from ..loop import RunSummary, run_loop
 from ..model_file import LoadedModel, load_model, read_graph_file
+from ..selftest import self_tested
 from ..sources.files import DriveSource
 from ..window import FrameWindow
 from . import torch_eager as bench_torch
@@ -171,6 +173,8 @@ def machine_info(cores: tuple[int, ...]) -> dict[str, Any]:
                 break
     return {
         "cpu_model": model or platform.processor(),
+        "cpu_isa": list(read_cpu().isa),
+        "int8_kernel": read_cpu().int8_kernel,
         "cpus_online": os.cpu_count(),
         "cores_used": list(cores),
         "platform": platform.platform(),
@@ -289,7 +293,7 @@ def load_way(
             intra_op_threads=threads, graph_optimization=opt_level, warmup_runs=warmup_runs
         )
     )
-    return load_model(way.model_path, config, stream=way.stream)
+    return self_tested(load_model(way.model_path, config, stream=way.stream))
 
 
 def sessions_of(model: LoadedModel) -> dict[str, Any]:
@@ -489,6 +493,7 @@ def bench_way(
         "model_path": way.model_path,
         "runner": paced.summary.runner,
         "quantization": model.contract.quantization,
+        "selftest": dict(model.selftest),  # its deviation and this CPU's instruction sets
         "stages": {s: v.to_dict() for s, v in stages.items()},
         "service": service.to_dict(),
         "end_to_end": e2e.to_dict(),

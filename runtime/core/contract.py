@@ -92,6 +92,18 @@ class ModelContract:
     package_version: str = ""
     opset: int = 0
     quantization: str = "fp32"  # "fp32" | "int8-qdq" | "int8-qlinear"
+    # INT8 weight codes: 7 (|q| <= 64: exact on every CPU) or 8 (exact only where the CPU adds
+    # u8 x s8 products in int32: VNNI, AMX, ARM dot product; see runtime/core/cpu.py). 0: not
+    # stated (fp32, or an INT8 file from before this field: 8-bit weights).
+    int8_weight_bits: int = 0
+    # The start-up numeric self-test (runtime/selftest.py): ``selftest_clips`` clips generated
+    # from ``selftest_seed`` (portable integer arithmetic, no RNG library), the fp32 graph's
+    # outputs on them (comma-separated degrees), and the largest deviation allowed on any CPU.
+    # Carried by the unrolled file only; 0 clips: no self-test (an older export).
+    selftest_seed: int = 0
+    selftest_clips: int = 0
+    selftest_ref_deg: str = ""
+    selftest_tol_deg: float = 0.0
     # Streaming split: file names (relative to the unrolled model) of its two halves, if exported.
     stream_head_file: str = ""
     stream_tail_file: str = ""
@@ -213,6 +225,10 @@ PER_GRAPH_FIELDS = frozenset(
         "stream_tail_file",
         "extra",
         "graph_sha256",
+        "selftest_seed",
+        "selftest_clips",
+        "selftest_ref_deg",
+        "selftest_tol_deg",
     }
 )
 SPLIT_SHARED_FIELDS = tuple(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import onnx
+import onnx.numpy_helper
 import pytest
 import torch
 
@@ -48,6 +49,25 @@ def int8(request):
     folded = fold_stlstm(net)
     cal = calibrate(folded, clips_of(frames, 16))
     return net, frames, cal, build_int8(folded, cal)
+
+
+def _weight_codes(model: onnx.ModelProto) -> list[np.ndarray]:
+    inits = {t.name: onnx.numpy_helper.to_array(t) for t in model.graph.initializer}
+    return [inits[n.input[3]] for n in model.graph.node if n.op_type in ("QLinearConv", "QGemm")]
+
+
+def test_weights_are_7bit_by_default_so_no_u8s8_pair_can_saturate(int8):
+    """255 x 63 x 2 < 32,767: onnxruntime's vpmaddubsw kernels (x86 AVX2 without VNNI) are
+    exact on these weights; 8-bit ones use the full range (exact only with VNNI, AMX, ARM)."""
+    net, _, cal, graphs = int8
+    folded = fold_stlstm(net)
+    for g in graphs:
+        codes = _weight_codes(g)
+        assert codes and max(int(np.abs(w.astype(np.int32)).max()) for w in codes) == 63
+    eight = build_int8(folded, cal, weight_bits=8)
+    assert max(int(np.abs(w.astype(np.int32)).max()) for w in _weight_codes(eight[0])) == 127
+    with pytest.raises(ExportError, match="weight_bits must be one of"):
+        build_int8(folded, cal, weight_bits=6)
 
 
 def test_qparams_hold_zero_and_round_trip():
@@ -204,6 +224,17 @@ def test_cli_writes_and_the_runtime_runs_the_int8_split(tmp_path, capsys):
         "m.int8.stream_tail.onnx",
     )
     assert verify_model(tmp_path / "m.onnx").quantization == "fp32"
+    # 7-bit weights by default (exact on every CPU), and the self-test references: the fp32
+    # graph's outputs, reproduced here by both files through the graphs the loop runs
+    from stlstm.runtime.selftest import check_model
+
+    assert c.int8_weight_bits == 7 and c.selftest_clips == 4
+    for name, stream_it in (("m.onnx", True), ("m.int8.onnx", True), ("m.int8.onnx", False)):
+        loaded = load_model(tmp_path / name, SessionConfig(), stream=stream_it)
+        result = check_model(loaded)
+        assert result.clips == 4 and result.max_dev_deg <= loaded.contract.selftest_tol_deg
+    assert load_model(tmp_path / "m.onnx", SessionConfig()).contract.selftest_tol_deg == 1e-3
+    assert "self-test references: 4 clips" in text
     stream = make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig()))
     unrolled = make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig(), stream=False))
     assert isinstance(stream, StreamingRunner)

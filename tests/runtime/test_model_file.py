@@ -10,7 +10,12 @@ from onnx import helper
 
 from stlstm.runtime.core.config import SessionConfig
 from stlstm.runtime.core.contract import SPLIT_SHARED_FIELDS, ContractError
-from stlstm.runtime.model_file import load_model, read_graph_file, read_onnx_metadata
+from stlstm.runtime.model_file import (
+    load_model,
+    read_graph_file,
+    read_onnx_fields,
+    read_onnx_metadata,
+)
 from stlstm.runtime.session import ModelFileError
 from tests.onnx_fixtures import (
     set_contract,
@@ -92,7 +97,10 @@ def test_wrong_input_dtype_is_refused(tmp_path):
 def test_corrupt_files_give_a_clear_error(tmp_path):
     good = write_mean_model(tmp_path).read_bytes()
     truncated = tmp_path / "truncated.onnx"
-    truncated.write_bytes(good[: len(good) // 2])
+    # cut inside the graph field: a cut between two metadata_props entries would be a valid
+    # (shorter) protobuf, which no reader can tell from a whole one
+    start, end = read_onnx_fields(good, "good")[1]
+    truncated.write_bytes(good[: (start + end) // 2])
     with pytest.raises(ModelFileError, match=r"truncated.onnx: ONNX file truncated or corrupt"):
         load_model(truncated, CFG)
     garbage = tmp_path / "garbage.onnx"
