@@ -89,6 +89,34 @@ class UnrolledRunner(Runner):
         return Inference(float(out.reshape(-1)[0]), True)
 
 
+@dataclass(frozen=True)
+class StreamGraphs:
+    """What a ``StreamingRunner`` runs: the two sessions, the clip length, the frame input and
+    the steering output names, and how errors name each half."""
+
+    head: ort.InferenceSession
+    tail: ort.InferenceSession
+    clip_len: int
+    frame_input: str
+    output: str
+    head_src: str = "stream head"
+    tail_src: str = "stream tail"
+
+    @staticmethod
+    def of_model(model: LoadedModel) -> StreamGraphs:
+        if model.head is None or model.tail is None:
+            raise ValueError("StreamingRunner needs a model loaded with its streaming split")
+        return StreamGraphs(
+            model.head.live_session(),
+            model.tail.live_session(),
+            model.contract.clip_len,
+            model.head.contract.input_name,
+            model.head.contract.output_name,
+            str(model.head.path),
+            str(model.tail.path),
+        )
+
+
 class StreamingRunner(Runner):
     """Head on the critical path, tail after the command; the state between them.
 
@@ -100,18 +128,9 @@ class StreamingRunner(Runner):
 
     kind = RUNNER_STREAMING
 
-    def __init__(self, model: LoadedModel) -> None:
-        if model.head is None or model.tail is None:
-            raise ValueError("StreamingRunner needs a model loaded with its streaming split")
-        self._setup(
-            model.head.live_session(),
-            model.tail.live_session(),
-            model.contract.clip_len,
-            model.head.contract.input_name,
-            model.head.contract.output_name,
-            str(model.head.path),
-            str(model.tail.path),
-        )
+    def __init__(self, source: LoadedModel | StreamGraphs) -> None:
+        g = source if isinstance(source, StreamGraphs) else StreamGraphs.of_model(source)
+        self._setup(g.head, g.tail, g.clip_len, g.frame_input, g.output, g.head_src, g.tail_src)
 
     @classmethod
     def from_sessions(
@@ -124,9 +143,7 @@ class StreamingRunner(Runner):
     ) -> StreamingRunner:
         """A runner over two sessions that follow the state protocol; raises ContractError
         (naming "stream head"/"stream tail") when they do not."""
-        runner = cls.__new__(cls)
-        runner._setup(head, tail, clip_len, frame_input, output, "stream head", "stream tail")
-        return runner
+        return cls(StreamGraphs(head, tail, clip_len, frame_input, output))
 
     def _setup(
         self,
