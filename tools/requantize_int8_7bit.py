@@ -34,7 +34,7 @@ def requantize(model: onnx.ModelProto) -> int:
     inits = {t.name: t for t in model.graph.initializer}
     roles: dict[str, str] = {}
     for node in model.graph.node:
-        positions = WEIGHT_INPUTS.get(node.op_type, ())
+        positions: tuple[int, ...] = WEIGHT_INPUTS.get(node.op_type, ())
         if node.op_type == "DequantizeLinear" and node.input[0] in inits:  # QDQ: weight, bias
             kind = inits[node.input[0]].data_type
             if kind == onnx.TensorProto.INT8:

@@ -20,14 +20,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from stamp_graph_hash import metadata_entry
-
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository: tools.*
 from stlstm.export.selftest import selftest_fields
 from stlstm.runtime.core.config import SessionConfig
 from stlstm.runtime.core.contract import KEY_PREFIX
 from stlstm.runtime.core.cpu import read_cpu
 from stlstm.runtime.model_file import load_model
+from tools.stamp_graph_hash import metadata_entry
 
 
 def append_fields(path: Path, fields: dict[str, object]) -> None:

@@ -2,7 +2,6 @@
 
 import hashlib
 import shutil
-import sys
 from pathlib import Path
 
 import can
@@ -21,7 +20,6 @@ from stlstm.runtime.selftest import (
 )
 
 ASSETS = Path(__file__).resolve().parents[2] / "runtime" / "assets"
-REPO = Path(__file__).resolve().parents[2]
 DIGEST = "f160350d71e866d1"  # the bytes of reference_clips(20240607, 2, 3, 8, 16), on x86-64
 AVX2 = CpuInfo("x86_64", "AMD EPYC", frozenset({"sse4_1", "avx2"}))
 VNNI = CpuInfo("x86_64", "Xeon", frozenset({"sse4_1", "avx2", "avx512bw", "avx512_vnni"}))
@@ -50,7 +48,7 @@ def test_reference_clips_are_the_same_bytes_everywhere():
 def test_shipped_models_pass_their_self_test_here(name, stream):
     model = load_model(ASSETS / name, SessionConfig(), stream=stream)
     assert model.contract.selftest_clips >= 4  # the shipped models carry their references
-    lines = []
+    lines: list[str] = []
     tested = self_tested(model, lines.append)
     rec = tested.metadata_record()
     assert float(rec["selftest.max_dev_deg"]) <= model.contract.selftest_tol_deg
@@ -65,8 +63,7 @@ def test_shipped_models_pass_their_self_test_here(name, stream):
 def _with_props(src: Path, dst_dir: Path, **fields: str) -> Path:
     """A copy of the model (and its split files) with contract fields appended (the last
     entry of a key wins, as tools/stamp_selftest.py relies on)."""
-    sys.path.insert(0, str(REPO / "tools"))
-    from stamp_graph_hash import metadata_entry
+    from tools.stamp_graph_hash import metadata_entry
 
     for f in src.parent.glob(src.name.removesuffix(".onnx") + ".*"):
         shutil.copy(f, dst_dir / f.name)
