@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test test-edge test-hil lint typecheck
+.PHONY: setup demo test test-edge test-arm64 test-hil lint typecheck
 
 setup: $(VENV)/.installed
 
@@ -36,6 +36,12 @@ test-edge:
 	  sys.exit('torch is installed: not an edge install' if u.find_spec('torch') else 0)"
 	$(EDGE_VENV)/bin/python -m pytest -q -m "not torch" tests/runtime tests/test_import_graph.py \
 	  tests/test_launch.py
+
+# The aarch64 lane: an arm64 Debian root under qemu-user-static (cached in .arm64/), the edge
+# install from aarch64 wheels, a subset of the edge tests, and x86-recorded logs replayed there
+# through the fp32 and INT8 model. Correctness only: timings under emulation mean nothing.
+test-arm64: setup
+	bash tools/arm64_lane.sh
 
 # Hardware-in-the-loop: natively where vcan0 exists, else inside the qemu VM (tools/vcan_vm.py).
 # The bench test's model (a real ST-LSTM `tiny`) is exported here on the host first.
