@@ -4,14 +4,13 @@
     python tools/requantize_int8_7bit.py runtime/assets/stlstm-edge-ch2.int8.onnx
 
 For shipped INT8 files exported before ``--int8-weight-bits`` (8-bit codes, |q| <= 127, which
-onnxruntime's vpmaddubsw kernels saturate on x86 without VNNI) when their checkpoint is not at
-hand: every QLinearConv and QGemm weight (QDQ: every int8 DequantizeLinear initializer) becomes round(q / 2) clipped to +-63 with twice the
-scale, its int32 bias round(b / 2) (QDQ: with twice its scale); the contract gets
-``int8_weight_bits`` 7 and a new
-``graph_sha256``. The same map on the unrolled graph and its split keeps them equal to the bit.
-A fresh export (``stlstm-export --int8``, 7 bits by default) quantizes from the float weights
-instead, one rounding less. Then stamp the self-test (``tools/stamp_selftest.py``).
-"""
+onnxruntime's vpmaddubsw kernels saturate on x86 without VNNI) when their checkpoint is not at hand:
+every QLinearConv and QGemm weight (QDQ: every int8 DequantizeLinear initializer) becomes round(q /
+2) clipped to +-63 with twice the scale, its int32 bias round(b / 2) (QDQ: with twice its scale);
+the contract gets ``int8_weight_bits`` 7 and a new ``graph_sha256``. The same map on the unrolled
+graph and its split keeps them equal to the bit. A fresh export (``stlstm-export --int8``, 7 bits by
+default) quantizes from the float weights instead, one rounding less. Then stamp the self-test
+(``tools/stamp_selftest.py``)."""
 
 from __future__ import annotations
 
@@ -42,7 +41,7 @@ def requantize(model: onnx.ModelProto) -> int:
             elif kind == onnx.TensorProto.INT32:
                 roles.setdefault(node.input[0], "bias")
                 positions = (-1, 1)
-        for role, pos in zip(("w", "scale", "bias"), positions):
+        for role, pos in zip(("w", "scale", "bias"), positions, strict=False):
             if pos < 0:
                 continue
             if pos < len(node.input) and node.input[pos]:
