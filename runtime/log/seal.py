@@ -26,6 +26,7 @@ from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
@@ -129,7 +130,7 @@ def seal(path: str | Path, known: Iterable[Schema | Channel] = ()) -> SealResult
     )
 
 
-def _scan(f: object, known: Iterable[Schema | Channel]) -> _Scan:
+def _scan(f: BinaryIO, known: Iterable[Schema | Channel]) -> _Scan:
     """Walk the top-level records; stop at the first one that is not whole."""
     scan = _Scan({}, {}, [], [], defaultdict(int))
     for definition in known:
@@ -137,8 +138,8 @@ def _scan(f: object, known: Iterable[Schema | Channel]) -> _Scan:
             scan.schemas[definition.id] = definition
         else:
             scan.channels[definition.id] = definition
-    records = StreamReader(f, emit_chunks=True, record_size_limit=_RECORD_LIMIT).records  # type: ignore[arg-type]
-    tell = f.tell  # type: ignore[attr-defined]
+    records = StreamReader(f, emit_chunks=True, record_size_limit=_RECORD_LIMIT).records
+    tell = f.tell
     start = MAGIC_SIZE
     pending: ChunkIndex | None = None  # the last chunk, until its message indexes are read
     pending_counts: dict[int, int] = {}
@@ -217,15 +218,15 @@ def _commit(scan: _Scan, index: ChunkIndex, counts: dict[int, int]) -> None:
         scan.end_ns = max(scan.end_ns or 0, index.message_end_time)
 
 
-def _chunk_counts(f: object, index: ChunkIndex) -> dict[int, int] | None:
+def _chunk_counts(f: BinaryIO, index: ChunkIndex) -> dict[int, int] | None:
     """Messages per channel inside the chunk at ``index`` (decompressed); None if damaged."""
-    f.seek(index.chunk_start_offset)  # type: ignore[attr-defined]
+    f.seek(index.chunk_start_offset)
     try:
         chunk = next(
             StreamReader(
                 f,
                 skip_magic=True,
-                emit_chunks=True,  # type: ignore[arg-type]
+                emit_chunks=True,
                 record_size_limit=_RECORD_LIMIT,
             ).records
         )

@@ -41,7 +41,7 @@ def test_signal_names_are_written_once():
                 and isinstance(n.body[0], ast.Expr)
             }
             found += [
-                f"{rel}:{n.lineno} {n.value}"
+                f"{rel}:{n.lineno} {n.value!r}"
                 for n in ast.walk(tree)
                 if isinstance(n, ast.Constant)
                 and n.value in names
