@@ -18,7 +18,8 @@ DBC IDs, checksums, counters, statuses, rate, frame→CAN time, bus = log, offli
 the replayed envelope, and each fault's promised behaviour).
 
 It writes into ``--out``: ``bus.log`` (candump ``-L`` format: ``(t) vcan0 2E4#...``),
-``report.json`` (every check, the numbers, the configuration), ``run.mcap`` and
+``report.json`` (every check, the numbers, the configuration), ``run.mcap``, ``run.png`` (the
+run drawn: steering, latency, state and faults over time, when matplotlib is installed) and
 ``runtime.log`` (the runtime's own), ``recording/``; prints a table. Exit status
 (``stlstm.runtime.core.errors``): 0 every check passed, 1 the bench could not run (no vcan0, a
 model it refuses, no room for its output), 2 a usage error (a bad flag or value), 3 a check
@@ -970,11 +971,30 @@ def _print_note(message: str) -> None:
     print(f"{PROG}: {message}", file=sys.stderr, flush=True)
 
 
+def draw_run(run_log: Path, note: Callable[[str], None]) -> Path | None:
+    """``run.png`` beside the bench's ``run.mcap`` (``stlstm-log plot``'s picture: steering,
+    latency, state and faults over time), or None with a note why not (no log, no matplotlib:
+    a picture is never a reason to fail the bench)."""
+    from ..log.plot import plot_run  # matplotlib, lazily, inside
+
+    if not run_log.is_file():
+        note(f"no run picture: {run_log} was not written")
+        return None
+    try:
+        png, _ = plot_run(run_log, run_log.with_suffix(".png"))
+    except StlstmError as exc:
+        note(f"no run picture: {exc}")
+        return None
+    return png
+
+
 @entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     report = run_hil(config_from_args(args), note=_print_note)  # HilError & co: 1 (the wrapper)
     print(report.table())
+    if (png := draw_run(Path(report.files["run.mcap"]), _print_note)) is not None:
+        print(f"{PROG}: the run drawn: {png}")
     verdict = "PASS" if report.passed else "FAIL"
     counts = {s: sum(c.status == s for c in report.checks) for s in (PASS, FAIL, SKIP)}
     print(
