@@ -44,7 +44,10 @@ if TYPE_CHECKING:
     from typing_extensions import Self
 
 REPLY_TIMEOUT_S = 0.02
-START_TIMEOUT_S = 15.0
+# Its start: a Python interpreter importing python-can and cantools, well under a second on a car
+# computer but over 15 s on the HIL VM's emulated CPU. Nothing is sent before it answers (no one
+# holds the bus yet), so waiting long at start-up costs nothing but the wait.
+START_TIMEOUT_S = 120.0
 CLOSE_TIMEOUT_S = 3.0
 NOSIGNAL = socket.MSG_NOSIGNAL  # a peer gone is EPIPE here, never a SIGPIPE (a stop signal)
 SOCKET_BUFFER = 1 << 20  # reports queue here while the model process cannot read (frozen)
