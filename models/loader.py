@@ -84,6 +84,11 @@ def clip_loader(
             "loader workers need a dataset built with cache=False (a worker's "
             "cache would be filled, and lost, in every worker)"
         )
+    if workers > 0:
+        # The workers are forked: a child forked while OpenCV's thread pool runs in this process
+        # hangs in its first call that reconfigures the pool (init_worker's setNumThreads). One
+        # thread here stops the pool before any fork; the workers are the parallelism.
+        cv2.setNumThreads(1)
     return DataLoader(
         dataset,
         batch_size=batch_size,

@@ -159,3 +159,38 @@ def test_loader_bench_cli(tmp_path, capsys):
     assert figures["step"]["seconds_per_clip"] > 0 and figures["step"]["precision"] == "fp32"
     assert main(["--data", "synthetic:60:1", "--workers", "x"]) == 2
     assert "stlstm-loader-bench: error: --workers" in capsys.readouterr().err
+
+
+FORK_AFTER_OPENCV_THREADS = """
+import sys
+import cv2, numpy as np
+from stlstm.models.clips import clip_refs
+from stlstm.models.dataset import ClipDataset
+from stlstm.models.loader import clip_loader
+from stlstm.runtime.core.preprocess import FrameGeometry
+from stlstm.runtime.data.comma import load_comma
+
+cv2.setNumThreads(2)
+big = np.zeros((2000, 2000, 3), np.uint8)
+for _ in range(5):  # OpenCV's thread pool now runs in this process
+    cv2.resize(big, (1000, 1000))
+drives = load_comma(sys.argv[1])
+data = ClipDataset(drives, clip_refs(drives, 3), FrameGeometry(16, 32), 3, cache=False)
+print(sum(len(idx) for _, _, idx in clip_loader(data, 4, workers=2)))
+"""
+
+
+def test_workers_start_after_opencv_ran_threads_in_the_parent(comma_drives, tmp_path):
+    # a forked worker hung in cv2.setNumThreads when the parent had used OpenCV's thread pool
+    import subprocess
+    import sys
+
+    folder = tmp_path  # comma_drives wrote its files here
+    out = subprocess.run(
+        [sys.executable, "-c", FORK_AFTER_OPENCV_THREADS, str(folder)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert int(out.stdout.strip().splitlines()[-1]) == 42
