@@ -330,7 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 @entry_point(PROG)
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.val_fraction + args.test_fraction >= 1.0:  # flags that do not go together: usage
+        parser.error(
+            f"--val-fraction {args.val_fraction:g} + --test-fraction {args.test_fraction:g}: "
+            "the two must sum to less than 1 (frames must remain to train on)"
+        )
     spec = str(parse_data_spec(args.spec))  # DataError & co: one line, 1 (the wrapper)
     drives = load_drives(spec)
     figures = describe(drives, spec, args.val_fraction, args.near_zero_deg, args.test_fraction)
