@@ -326,6 +326,27 @@ def check_latency(a: Analysis) -> Check:
     )
 
 
+def _owner_frames_after_log(a: Analysis, extra: list[RxFrame]) -> int:
+    """How many frames after the log's last are the bus owner's own goodbye, or 0: inactive
+    commands, each status beside them saying STOPPED or ``Fault.BUS_OWNER`` (the owner's STOPPED
+    x2 when the model process has closed the channel, so after the log is finished)."""
+    for frame in extra:
+        try:
+            signals = a.dbc.decode(frame.arbitration_id, frame.data)
+        except (ChecksumError, ValueError, KeyError):
+            return 0
+        if frame.arbitration_id == a.dbc.command.frame_id:
+            if signals[ACTIVE_SIGNAL]:
+                return 0
+        elif frame.arbitration_id == a.dbc.status.frame_id:
+            faults = int(signals[FAULTS_SIGNAL]) | int(signals.get(FAULTS_EXT_SIGNAL, 0)) << 8
+            if int(signals[STATE_SIGNAL]) != State.STOPPED and not faults & Fault.BUS_OWNER:
+                return 0
+        else:
+            return 0
+    return len(extra)
+
+
 def check_bus_equals_log(a: Analysis) -> Check:
     logged = [(f["id"], bytes(f["data"])) for f in a.log.topic(TOPIC_CAN_TX)]
     seen = [(f.arbitration_id, f.data) for f in a.frames]
@@ -346,7 +367,9 @@ def check_bus_equals_log(a: Analysis) -> Check:
         lost_s = (a.frames[-1].t_ns - last_logged_ns) / 1e9
     allowed_s = LogConfig().flush_period_s + 2 * a.period_s + a.config.slack_s
     values.update(lost_s=lost_s, allowed_lost_s=allowed_s)
-    if a.log_complete and len(seen) != n:
+    owner_tail = _owner_frames_after_log(a, a.frames[n:])
+    values["owner_frames_after_log"] = owner_tail
+    if a.log_complete and len(seen) != n + owner_tail:
         return Check(
             "bus_equals_log",
             FAIL,
@@ -481,11 +504,16 @@ def check_stall(a: Analysis) -> Check:
         None,
     )
     since_ns = last_frame["t_mono_ns"] if last_frame is not None else 0
+    # the stall's inactive commands: the runtime's own (STALE_INPUT) or, when its deadline and
+    # the bus owner's heartbeat race, the owner's (BUS_OWNER: it sends inactive by itself)
+    stall_faults = Fault.STALE_INPUT | Fault.BUS_OWNER
     first = next(
         (
             i
             for i in range(1, len(a.steps))
-            if a.steps[i].t_ns >= since_ns and a.steps[i].faults & Fault.STALE_INPUT
+            if a.steps[i].t_ns >= since_ns
+            and a.steps[i].faults & stall_faults
+            and not a.steps[i].active
         ),
         None,
     )
@@ -503,7 +531,7 @@ def check_stall(a: Analysis) -> Check:
             ),
         )
     end = next(
-        (i for i in range(first, len(a.steps)) if not a.steps[i].faults & Fault.STALE_INPUT),
+        (i for i in range(first, len(a.steps)) if not a.steps[i].faults & stall_faults),
         len(a.steps),
     )
     stale = a.steps[first:end]
