@@ -353,6 +353,5 @@ def test_cli_writes_a_4bit_dense_and_says_so(tmp_path, capsys):
     assert isinstance(
         make_runner(load_model(tmp_path / "m.int8.onnx", SessionConfig())), StreamingRunner
     )
-    with pytest.raises(SystemExit):
-        main([*args[:-6], "--int8-dense-bits", "2"])
+    assert main([*args[:-6], "--int8-dense-bits", "2"]) == 2  # a usage error, one line
     assert "invalid choice" in capsys.readouterr().err
