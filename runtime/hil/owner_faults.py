@@ -39,6 +39,7 @@ from pathlib import Path
 
 from ..can_tx import SteeringDbc
 from ..core.config import DEFAULT_DBC_PATH
+from ..core.dbc_names import ACTIVE_SIGNAL, STATE_SIGNAL
 from ..envelope import State
 
 FAULTS = ("freeze", "kill", "gil", "block", "raise", "hup", "quit", "usr1")
@@ -161,7 +162,7 @@ def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
 
         def active_heard() -> bool:
             return any(
-                fid == dbc.command.frame_id and dbc.decode(fid, d)["STEER_ACTIVE"]
+                fid == dbc.command.frame_id and dbc.decode(fid, d)[ACTIVE_SIGNAL]
                 for _, fid, d in _heard(heard_path)
             )
 
@@ -219,17 +220,17 @@ def _judge(
     cmds = [(t, dbc.decode(fid, d)) for t, fid, d in heard if fid == dbc.command.frame_id]
     status = [dbc.decode(fid, d) for _, fid, d in heard if fid == dbc.status.frame_id]
     after = [(t, s) for t, s in cmds if t >= t_fault]
-    first = next((t for t, s in after if not s["STEER_ACTIVE"]), None)
+    first = next((t for t, s in after if not s[ACTIVE_SIGNAL]), None)
     window = [t for t, _ in cmds if t >= t_start - 1_000_000_000]
     silence = max((b - a for a, b in itertools.pairwise(window)), default=0) / 1e6
     stale = 0
     if frozen is not None:  # frozen: nothing it decided can be fresh a period into the freeze
         lo, hi = frozen[0] + int(PERIOD_MS * 1e6), frozen[1]
-        stale = sum(1 for t, s in cmds if lo <= t <= hi and s["STEER_ACTIVE"])
+        stale = sum(1 for t, s in cmds if lo <= t <= hi and s[ACTIVE_SIGNAL])
     stopped = (
         len(status) >= 2
-        and all(s["STATE"] == State.STOPPED for s in status[-2:])
-        and not any(s["STEER_ACTIVE"] for _, s in cmds[-2:])
+        and all(s[STATE_SIGNAL] == State.STOPPED for s in status[-2:])
+        and not any(s[ACTIVE_SIGNAL] for _, s in cmds[-2:])
     )
     oldest, late = _from_log(mcap, dbc)
     return FaultResult(
@@ -263,7 +264,7 @@ def _from_log(mcap: Path, dbc: SteeringDbc) -> tuple[float | None, int]:
         for f in log.topic("/can/tx")
         if f["id"] == dbc.command.frame_id
         and f.get("origin") == "late"
-        and dbc.decode(f["id"], bytes(f["data"]))["STEER_ACTIVE"]
+        and dbc.decode(f["id"], bytes(f["data"]))[ACTIVE_SIGNAL]
     )
     return (max(ages) if ages else None), late  # None: no ACTIVE command in what was read
 

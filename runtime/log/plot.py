@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ..core.dbc_names import ANGLE_SIGNAL, COMMAND_MESSAGE
 from ..core.errors import StlstmError
 from ..envelope import Fault, State
 from .reader import LogReader
@@ -119,9 +120,9 @@ def read_series(path: str | Path) -> RunSeries:
                 s.faults.append(int(v["faults"]) | int(v["tick_faults"]))
                 if v["clamp_max_deg"] is not None:
                     s.clamp_deg = v["clamp_max_deg"]
-            elif m.topic == "/can/STEERING_CMD":
+            elif m.topic == f"/can/{COMMAND_MESSAGE}":
                 s.bus_t.append(t)
-                s.bus_deg.append(v["STEER_ANGLE_CMD"])
+                s.bus_deg.append(v[ANGLE_SIGNAL])
             elif m.topic == "/timing" and v["latency_ms"] is not None:
                 s.latency_t.append(t)
                 s.latency_ms.append(v["latency_ms"])

@@ -184,7 +184,7 @@ def test_an_error_stops_every_rank_and_is_printed_once(tmp_path, nodrop, capfd):
     (out / "last.ckpt").write_bytes(b"x")
     codes, writes = _forked(tmp_path, "error", "--epochs", "1", "--out", str(out))
     err = capfd.readouterr().err
-    assert codes == [2, 2], err
+    assert codes == [1, 1], err  # an error while working: 1 on every rank
     lines = [x for x in err.splitlines() if "error" in x]
     expected = (
         f"stlstm-train: error: rank 0/2: {out / 'last.ckpt'} exists: pass --resume "
