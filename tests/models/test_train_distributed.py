@@ -49,7 +49,7 @@ ARGS = [
 # TOL_DEG degrees and every weight to TOL_WEIGHT (measured: 1e-8 deg and 8e-6).
 TOL_DEG = 1e-4
 TOL_WEIGHT = 1e-4
-OUTPUTS = {"best.ckpt", "last.ckpt", "metrics.json", "val_plot.png"}
+OUTPUTS = {"best.ckpt", "curves.png", "last.ckpt", "metrics.json", "val_plot.png"}
 
 
 @pytest.fixture()
