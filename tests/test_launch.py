@@ -61,9 +61,13 @@ def test_every_torch_side_command_is_installed_through_a_launcher():
     assert not direct, f"import torch before main runs (a traceback on an edge install): {direct}"
 
 
+# stlstm-data reads data sets with the runtime's loaders and numpy only: it runs on an edge install
+NEEDS_NO_TORCH = {"stlstm-data"}
+
+
 @pytest.mark.parametrize("prog", sorted(ENTRIES))
 def test_each_command_runs_with_torch_or_says_it_needs_it(prog, capsys):
-    if HAS_TORCH:
+    if HAS_TORCH or prog in NEEDS_NO_TORCH:
         rc: object
         try:  # --help: argparse exits, or a main that catches its parser's exit returns 0
             rc = ENTRIES[prog](["--help"])
