@@ -43,19 +43,7 @@ from .safety import OwnerConfig, Reason, reason_names
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-REPLY_TIMEOUT_S = 0.02  # at least; half a period when that is longer (reply_timeout_for)
-
-
-def reply_timeout_for(period_s: float) -> float:
-    """How long the model process waits for the owner's report of a command: half a period, at
-    least ``REPLY_TIMEOUT_S``. The owner has already put the command on the bus (or its own in
-    place of it): a report later than this counts as a failed send, which makes the next
-    commands inactive, so on a slow CPU (the HIL VM's emulated one: a few ms of work become
-    tens) a fixed 20 ms turned sound runs into faults. The bus does not wait on it: the owner
-    keeps its own deadline whatever the model process waits for."""
-    return max(REPLY_TIMEOUT_S, 0.5 * period_s)
-
-
+REPLY_TIMEOUT_S = 0.02
 # Its start: a Python interpreter importing python-can and cantools, well under a second on a car
 # computer but over 15 s on the HIL VM's emulated CPU. Nothing is sent before it answers (no one
 # holds the bus yet), so waiting long at start-up costs nothing but the wait.
@@ -373,7 +361,7 @@ def spawn_owner(
         cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True
     )
     theirs.close()
-    link = OwnerLink(dbc, ours, reply_timeout_s=reply_timeout_for(period_s), process=process)
+    link = OwnerLink(dbc, ours, process=process)
     _wait_ready(link, start_timeout_s)
     return link
 
@@ -407,13 +395,7 @@ def start_in_process_owner(
         wake_w.close()
 
     thread = threading.Thread(target=serve, name="stlstm-bus-owner", daemon=True)
-    link = OwnerLink(
-        dbc,
-        ours,
-        reply_timeout_s=reply_timeout_for(period_s),
-        thread=thread,
-        stop_thread=stop_thread,
-    )
+    link = OwnerLink(dbc, ours, thread=thread, stop_thread=stop_thread)
     with contextlib.suppress(OSError):
         theirs.send(
             wire.pack_report(wire.Report(wire.SEQ_READY, wire.ORIGIN_OWNER, 0, b"", 0, 0, "")),

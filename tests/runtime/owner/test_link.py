@@ -76,11 +76,3 @@ def test_fresh_commands_go_out_stale_ones_inactive_and_the_end_is_stopped_twice(
         and not c["STEER_ACTIVE"]
     )
     assert stale_frame["STATE"] == State.FAULT
-
-
-def test_the_report_wait_is_half_a_period_and_never_below_its_floor():
-    from stlstm.runtime.owner.link import REPLY_TIMEOUT_S, reply_timeout_for
-
-    assert reply_timeout_for(0.25) == 0.125  # the HIL's 4 Hz model on an emulated CPU
-    assert reply_timeout_for(0.05) == 0.025  # 20 Hz
-    assert reply_timeout_for(0.01) == REPLY_TIMEOUT_S  # 100 Hz: the floor
