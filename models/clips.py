@@ -79,6 +79,17 @@ def block_cuts(n_frames: int, val_fraction: float, test_fraction: float) -> tupl
     return test_start - round(val_fraction * n_frames), test_start
 
 
+def fraction_flags_error(val_fraction: float, test_fraction: float) -> str | None:
+    """The usage error of ``--val-fraction`` and ``--test-fraction`` that leave no frame to
+    train on (stlstm-train and stlstm-data refuse them in their parsers), or None."""
+    if val_fraction + test_fraction < 1.0:
+        return None
+    return (
+        f"--val-fraction {val_fraction:g} + --test-fraction {test_fraction:g}: the two must "
+        "sum to less than 1 (frames must remain to train on)"
+    )
+
+
 def check_fractions(val_fraction: float, test_fraction: float) -> None:
     """Raises DataError unless val in (0, 1), test in [0, 1) and val + test < 1."""
     if not 0.0 < val_fraction < 1.0:

@@ -27,7 +27,14 @@ from ..runtime.core.cliargs import OneLineParser, add_version, entry_point, rang
 from ..runtime.core.config import Range
 from ..runtime.data.base import DataError, Drive, label_convention
 from ..runtime.data.spec import load_drives, parse_data_spec
-from .clips import block_cuts, check_fractions, clip_refs, gap_after, split_blocks
+from .clips import (
+    block_cuts,
+    check_fractions,
+    clip_refs,
+    fraction_flags_error,
+    gap_after,
+    split_blocks,
+)
 
 PROG = "stlstm-data"
 CLIP_LEN = 3  # the clips every model trains on (models.dataset.TARGET_CLIP_LEN)
@@ -332,11 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.val_fraction + args.test_fraction >= 1.0:  # flags that do not go together: usage
-        parser.error(
-            f"--val-fraction {args.val_fraction:g} + --test-fraction {args.test_fraction:g}: "
-            "the two must sum to less than 1 (frames must remain to train on)"
-        )
+    if (why := fraction_flags_error(args.val_fraction, args.test_fraction)) is not None:
+        parser.error(why)  # flags that do not go together: a usage error
     spec = str(parse_data_spec(args.spec))  # DataError & co: one line, 1 (the wrapper)
     drives = load_drives(spec)
     figures = describe(drives, spec, args.val_fraction, args.near_zero_deg, args.test_fraction)

@@ -66,7 +66,7 @@ from .checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from .clips import split_blocks
+from .clips import fraction_flags_error, split_blocks
 from .dataset import (
     TARGET_CLIP_LEN,
     ClipDataset,
@@ -1040,11 +1040,8 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         help="early stopping: stop after N epochs without a better validation RMSE",
     )
     a = p.parse_args(argv)
-    if a.val_fraction + a.test_fraction >= 1.0:
-        p.error(
-            f"--val-fraction {a.val_fraction:g} + --test-fraction {a.test_fraction:g}: the "
-            f"two must sum to less than 1 (frames must remain to train on)"
-        )
+    if (why := fraction_flags_error(a.val_fraction, a.test_fraction)) is not None:
+        p.error(why)
     if a.crop_top_frac + a.crop_bottom_frac >= 1.0:
         p.error(
             f"--crop-top-frac {a.crop_top_frac:g} + --crop-bottom-frac "
