@@ -8,9 +8,13 @@
 # CORRECTNESS ONLY: every instruction runs under qemu's emulation, so any time the lane prints
 # (the tests', the replay's) says nothing about an ARM car computer's speed.
 #
-# The root (debootstrap bookworm minbase + python3-venv) and its venv are cached under .arm64/
-# (ignored): the root is built once, the venv again only when pyproject.toml changes; the source is
-# copied in fresh every run. Prints the time of each step.
+# Built without running anything emulated but the tests: the root is debootstrap's first stage
+# (host-native: it resolves, downloads and unpacks the packages) with every downloaded package
+# extracted too (dpkg-deb -x; no maintainer script runs, which a Python userland does not need);
+# the aarch64 wheels are installed by the host's pip for the root's Python (--platform, --target),
+# not by an emulated pip. Both are cached under .arm64/ (ignored): the root once, the wheels again
+# when pyproject.toml changes; the project's own wheel and its source are fresh every run. Prints
+# the time of each step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO="$(pwd)"
@@ -25,6 +29,15 @@ export DEBIAN_FRONTEND=noninteractive
 TESTS=(tests/runtime/core tests/runtime/test_selftest.py
        tests/runtime/test_model_file.py tests/runtime/test_runner.py
        tests/runtime/test_shipped_model.py tests/runtime/test_shipped_ch2_model.py)
+# ...but not the shipped model's accuracy on a fresh 900-frame synthetic drive nor the long split
+# parity runs (minutes each under emulation; numerics equal to x86 are what this lane checks, by
+# the self-test and the replays).
+SKIP=(--deselect tests/runtime/test_shipped_model.py::test_beats_the_zero_predictor_on_fresh_clips
+      --deselect tests/runtime/test_shipped_model.py::test_int8_if_shipped_also_beats_zero
+      --deselect tests/runtime/test_shipped_model.py::test_the_shipped_runner_matches_unrolled_on_fresh_frames
+      --deselect tests/runtime/test_shipped_ch2_model.py::test_the_shipped_runner_matches_unrolled)
+# (the last: 100 frames through the CH2 split and its unrolled graph, 13 minutes emulated; the
+# x86 log replays below drive the same split through stlstm-replay)
 REPLAY_FRAMES="${ARM64_REPLAY_FRAMES:-40}"
 
 t_start=$SECONDS
@@ -69,9 +82,12 @@ if [ ! -f "$ROOT/.complete" ]; then
     unmount_root
     rm -rf --one-file-system "$ROOT"
     mkdir -p "$CACHE"
-    step "debootstrap arm64 bookworm from $(mirror)"
-    debootstrap --arch arm64 --variant=minbase --include=python3,python3-venv bookworm \
+    step "debootstrap (first stage) arm64 bookworm from $(mirror)"
+    debootstrap --foreign --arch arm64 --variant=minbase --include=python3 bookworm \
         "$ROOT" "$(mirror)"
+    for deb in "$ROOT"/var/cache/apt/archives/*.deb; do dpkg-deb -x "$deb" "$ROOT"; done
+    rm -f "$ROOT"/var/cache/apt/archives/*.deb
+    mkdir -p "$ROOT/tmp" && chmod 1777 "$ROOT/tmp"
     touch "$ROOT/.complete"
 fi
 cp /etc/ssl/certs/ca-certificates.crt "$ROOT/etc/ssl/certs/ca-certificates.crt" 2>/dev/null \
@@ -81,36 +97,47 @@ took "arm64 root" $t0
 
 unmount_root
 mount -t proc proc "$ROOT/proc"
+# No sysfs: onnxruntime's cpuinfo would read the host's x86 CPU there and crash under qemu;
+# without it, it warns that it cannot read the CPU lists and runs.
 trap unmount_root EXIT
-in_root() { chroot "$ROOT" env -i HOME=/root PATH=/venv/bin:/usr/bin:/bin LANG=C.UTF-8 \
-            PIP_DISABLE_PIP_VERSION_CHECK=1 SSL_CERT_FILE=/etc/ssl/certs/ca-certificates.crt "$@"; }
+in_root() { chroot "$ROOT" /usr/bin/env -i HOME=/root PATH=/usr/bin:/bin LANG=C.UTF-8 \
+            PYTHONPATH=/site/stlstm:/site/deps "$@"; }
 in_root uname -m | grep -qx aarch64 || { step "error: the root does not run as aarch64"; exit 1; }
 
-# 4. The source (tracked and untracked files git does not ignore), and the edge install from
-# aarch64 wheels (no torch), again only when pyproject.toml changed.
+# 4. The source (tracked and untracked files git does not ignore), and the edge install: the
+# aarch64 wheels of the edge dependencies and the test extra (no torch) for the root's CPython
+# 3.11, installed by the host's pip into /site/deps (again only when pyproject.toml changed), and
+# the project's wheel, built here, into /site/stlstm.
 t0=$SECONDS
 rm -rf "$ROOT/src"
 mkdir -p "$ROOT/src"
 git ls-files -co --exclude-standard -z | xargs -0 -I{} sh -c 'test -e "{}" && echo "{}"' \
     | tar -cf - -T - | tar -xf - -C "$ROOT/src"
+wheels="$CACHE/wheel"
+rm -rf "$wheels" "$ROOT/site/stlstm"
+"$PY" -m pip wheel -q --no-deps --no-build-isolation "$ROOT/src" -w "$wheels"
+wheel=$(ls "$wheels"/stlstm-*.whl)
+cross=(--platform manylinux_2_28_aarch64 --platform manylinux_2_17_aarch64
+       --platform manylinux2014_aarch64 --only-binary=:all: --python-version 3.11
+       --implementation cp --abi cp311)
 stamp=$(sha256sum pyproject.toml | cut -c1-16)
-if [ "$(cat "$ROOT/venv/.installed" 2>/dev/null)" != "$stamp" ]; then
-    rm -rf "$ROOT/venv"
-    in_root python3 -m venv /venv
-    in_root /venv/bin/pip install -q --upgrade pip
-    in_root /venv/bin/pip install -q '/src[test]'
-    echo "$stamp" > "$ROOT/venv/.installed"
-else
-    in_root /venv/bin/pip install -q --no-deps --force-reinstall /src
+if [ "$(cat "$ROOT/site/deps/.installed" 2>/dev/null)" != "$stamp" ]; then
+    rm -rf "$ROOT/site/deps"
+    "$PY" -m pip install -q --disable-pip-version-check --target "$ROOT/site/deps" "${cross[@]}" \
+        "$wheel[test]"
+    rm -rf "$ROOT"/site/deps/stlstm "$ROOT"/site/deps/stlstm-*.dist-info
+    echo "$stamp" > "$ROOT/site/deps/.installed"
 fi
-in_root /venv/bin/python -c "import importlib.util as u, sys; \
+"$PY" -m pip install -q --disable-pip-version-check --no-deps --target "$ROOT/site/stlstm" \
+    "${cross[@]}" "$wheel"
+in_root python3 -c "import importlib.util as u, sys; \
     sys.exit('torch is installed: not an edge install' if u.find_spec('torch') else 0)"
 took "edge install" $t0
-in_root /venv/bin/python -m stlstm.runtime.core.cpu
+in_root python3 -m stlstm.runtime.core.cpu
 
 # 5. The stated subset of the edge tests, against the installed package.
 t0=$SECONDS
-in_root sh -c "cd /src && /venv/bin/python -m pytest -q -p no:cacheprovider -m 'not torch' ${TESTS[*]}"
+in_root sh -c "cd /src && python3 -m pytest -q -p no:cacheprovider --durations=5 -m 'not torch' ${SKIP[*]} ${TESTS[*]}"
 took "edge tests (${TESTS[*]})" $t0
 
 # 6. Logs recorded here on x86 (the synthetic drive, fp32 and INT8 shipped CH2 model), replayed
@@ -118,7 +145,7 @@ took "edge tests (${TESTS[*]})" $t0
 # tolerance.
 t0=$SECONDS
 mkdir -p "$ROOT/logs"
-assets_arm=$(in_root /venv/bin/python -c \
+assets_arm=$(in_root python3 -c \
     "import pathlib, stlstm.runtime as r; print(pathlib.Path(r.__file__).parent / 'assets')")
 for model in stlstm-edge-ch2.onnx stlstm-edge-ch2.int8.onnx; do
     log="$ROOT/logs/x86-$model.mcap"
@@ -126,10 +153,10 @@ for model in stlstm-edge-ch2.onnx stlstm-edge-ch2.int8.onnx; do
     "$REPO/.venv/bin/stlstm-run" --model "runtime/assets/$model" --synthetic --fast \
         --max-frames "$REPLAY_FRAMES" --can-interface virtual --can-channel arm64-lane \
         --mcap "$log" >/dev/null
-    tol=$("$PY" -c "import sys; from stlstm.runtime.core.contract import read_contract_file; \
-print(read_contract_file(sys.argv[1]).selftest_tol_deg)" "runtime/assets/$model")
+    tol=$("$PY" -c "import sys, onnx; from stlstm.export.metadata import read_contract; \
+print(read_contract(onnx.load(sys.argv[1]), sys.argv[1]).selftest_tol_deg)" "runtime/assets/$model")
     step "replay of $REPLAY_FRAMES frames recorded on x86 with $model (tolerance $tol deg)"
-    in_root /venv/bin/stlstm-replay --model "$assets_arm/$model" --tol-deg "$tol" \
+    in_root python3 -m stlstm.runtime.replay --model "$assets_arm/$model" --tol-deg "$tol" \
         "/logs/x86-$model.mcap"
 done
 took "x86 log replays" $t0
