@@ -47,7 +47,7 @@ import onnx
 import torch
 import torch.nn.functional as F
 
-from ..runtime.model_file import STATE_OUTPUT_PREFIX
+from ..runtime.stream_spec import STATE_OUTPUT_PREFIX
 from .folding import FoldedSTLSTM, shift_bias_map
 from .metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
 from .onnx_export import ExportError

@@ -40,8 +40,8 @@ import onnxruntime as ort
 
 from ..runtime.core.contract import ContractError
 from ..runtime.core.errors import StlstmError
-from ..runtime.model_file import STATE_OUTPUT_PREFIX
 from ..runtime.runner import StreamingRunner
+from ..runtime.stream_spec import STATE_OUTPUT_PREFIX
 from .folding import FoldedSTLSTM
 from .metadata import CLIP_INPUT, FRAME_INPUT, STEERING_OUTPUT
 from .onnx_export import (

@@ -26,13 +26,9 @@ from ..runtime.core.contract import (
     ModelContract,
     check_same_model,
 )
-from ..runtime.model_file import STATE_DTYPES as RUNTIME_STATE_DTYPES
-from ..runtime.model_file import STATE_OUTPUT_PREFIX
 from ..runtime.session import ModelFileError
+from ..runtime.stream_spec import StreamHalf, TensorSpec, check_stream_protocol
 from .metadata import CLIP_INPUT, FRAME_INPUT, QUANTIZATIONS, read_contract
-
-# The runtime's state dtypes ("tensor(float)" ...) as onnx names them ("float" ...).
-STATE_DTYPES = tuple(t.removeprefix("tensor(").removesuffix(")") for t in RUNTIME_STATE_DTYPES)
 
 
 def _load(path: Path) -> onnx.ModelProto:
@@ -54,13 +50,25 @@ def _load(path: Path) -> onnx.ModelProto:
     return model
 
 
-def _shape(vi: onnx.ValueInfoProto) -> list[int | str]:
+def _shape(vi: onnx.ValueInfoProto) -> list[int | str | None]:
+    """Each dimension: its size, its symbolic name, or None (unknown), as onnxruntime has it."""
     dims = vi.type.tensor_type.shape.dim
-    return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in dims]
+    return [d.dim_value if d.HasField("dim_value") else (d.dim_param or None) for d in dims]
 
 
 def _dtype(vi: onnx.ValueInfoProto) -> str:
     return TensorProto.DataType.Name(vi.type.tensor_type.elem_type).lower()
+
+
+def half_of_model(source: str, model: onnx.ModelProto) -> StreamHalf:
+    """The adapter for onnx: a graph's inputs and outputs as the runtime's ``StreamHalf``
+    (element types named as onnxruntime names them, ``tensor(float)``)."""
+
+    def spec(vi: onnx.ValueInfoProto) -> TensorSpec:
+        return TensorSpec(vi.name, f"tensor({_dtype(vi)})", tuple(_shape(vi)))
+
+    g = model.graph
+    return StreamHalf(source, tuple(map(spec, g.input)), tuple(map(spec, g.output)))
 
 
 def _expect(src: str, what: str, vi: onnx.ValueInfoProto, dtype: str, shape: list[int]) -> None:
@@ -104,10 +112,9 @@ def _check_unrolled(src: str, model: onnx.ModelProto, c: ModelContract) -> None:
     _expect(src, "output", g.output[0], "float", [1, 1])
 
 
-def _check_stream(
-    src: str, model: onnx.ModelProto, c: ModelContract
-) -> dict[str, tuple[list[int | str], str]]:
-    """Checks one half of a split; returns its state inputs {name: shape}."""
+def _check_stream(src: str, model: onnx.ModelProto, c: ModelContract) -> None:
+    """Checks one half of a split against its contract: its frame input and, for the head, its
+    steering output (the states: ``check_stream_protocol``, over both halves)."""
     g = model.graph
     if c.input_layout != INPUT_LAYOUT_FRAME or c.input_name != FRAME_INPUT:
         raise ContractError(
@@ -121,17 +128,8 @@ def _check_stream(
             f"{src}: contract input {c.input_name!r} is not a graph input (found {sorted(inputs)})"
         )
     _expect(
-        src, "input", inputs.pop(c.input_name), "uint8", [1, c.input_height_px, c.input_width_px, 3]
+        src, "input", inputs[c.input_name], "uint8", [1, c.input_height_px, c.input_width_px, 3]
     )
-    states = {}
-    for name, vi in inputs.items():
-        shape = _shape(vi)
-        if _dtype(vi) not in STATE_DTYPES or not all(isinstance(d, int) and d > 0 for d in shape):
-            raise ContractError(
-                f"{src}: state input {name!r} must be static float32 or uint8, "
-                f"found {_dtype(vi)} {shape}"
-            )
-        states[name] = (shape, _dtype(vi))
     outputs = {o.name: o for o in g.output}
     if c.graph_kind == GRAPH_STREAM_HEAD:
         if c.output_name not in outputs:
@@ -140,18 +138,9 @@ def _check_stream(
                 f"(found {sorted(outputs)})"
             )
         _expect(src, "output", outputs[c.output_name], "float", [1, 1])
-    else:
-        for name, vi in outputs.items():
-            if not name.startswith(STATE_OUTPUT_PREFIX):
-                raise ContractError(f"{src}: tail output {name!r} is not next_<state>")
-            if _dtype(vi) not in STATE_DTYPES:
-                raise ContractError(
-                    f"{src}: tail output {name!r} is {_dtype(vi)}, expected float or uint8"
-                )
-    return states
 
 
-def _verify_file(path: Path, kind: str | None) -> tuple[onnx.ModelProto, ModelContract, dict]:
+def _verify_file(path: Path, kind: str | None) -> tuple[onnx.ModelProto, ModelContract]:
     model = _load(path)
     contract = read_contract(model, str(path))
     src = str(path)
@@ -160,50 +149,39 @@ def _verify_file(path: Path, kind: str | None) -> tuple[onnx.ModelProto, ModelCo
             f"{src}: contract graph_kind is {contract.graph_kind!r}, expected {kind!r}"
         )
     _check_common(src, model, contract)
-    states: dict = {}
     if contract.graph_kind == GRAPH_UNROLLED:
         _check_unrolled(src, model, contract)
     else:
-        states = _check_stream(src, model, contract)
-    return model, contract, states
+        _check_stream(src, model, contract)
+    return model, contract
 
 
 def verify_model(path: str | Path, follow_split: bool = True) -> ModelContract:
     """Verify the model at ``path``; returns its contract.
 
     For an unrolled model naming a streaming split (and ``follow_split``), the two halves are
-    verified too: same model fields, and every state the head and tail read is produced by the
-    tail as ``next_<name>`` with the same shape. Raises ModelFileError or ContractError.
+    verified too: same model fields, and the pair follows the runtime's state protocol
+    (``stlstm.runtime.stream_spec.check_stream_protocol``: every state the head and tail read
+    is produced by the tail as ``next_<name>`` of its dtype and shape). Raises ModelFileError
+    or ContractError.
     """
     path = Path(path)
-    _, contract, _ = _verify_file(path, None)
+    _, contract = _verify_file(path, None)
     has_split = bool(contract.stream_head_file or contract.stream_tail_file)
     if contract.graph_kind != GRAPH_UNROLLED or not has_split or not follow_split:
         return contract
     if not (contract.stream_head_file and contract.stream_tail_file):
         raise ContractError(f"{path}: contract names only one half of the streaming split")
-    _, head_c, head_states = _verify_file(
-        path.parent / contract.stream_head_file, GRAPH_STREAM_HEAD
+    head_path = path.parent / contract.stream_head_file
+    tail_path = path.parent / contract.stream_tail_file
+    head, head_c = _verify_file(head_path, GRAPH_STREAM_HEAD)
+    tail, tail_c = _verify_file(tail_path, GRAPH_STREAM_TAIL)
+    for part_path, pc in ((head_path, head_c), (tail_path, tail_c)):
+        check_same_model(contract, pc, str(part_path))
+    check_stream_protocol(
+        half_of_model(str(head_path), head),
+        half_of_model(str(tail_path), tail),
+        FRAME_INPUT,
+        head_c.output_name,
     )
-    tail, tail_c, tail_states = _verify_file(
-        path.parent / contract.stream_tail_file, GRAPH_STREAM_TAIL
-    )
-    for part, pc in ((contract.stream_head_file, head_c), (contract.stream_tail_file, tail_c)):
-        check_same_model(contract, pc, str(path.parent / part))
-    states = {**head_states, **tail_states}
-    produced = {
-        o.name[len(STATE_OUTPUT_PREFIX) :]: (_shape(o), _dtype(o)) for o in tail.graph.output
-    }
-    if set(produced) != set(states):
-        raise ContractError(
-            f"{path.parent / contract.stream_tail_file}: tail produces next_ for "
-            f"{sorted(produced)}, but the halves read {sorted(states)}"
-        )
-    for name, spec in states.items():
-        if produced[name] != spec:
-            raise ContractError(
-                f"{path.parent / contract.stream_tail_file}: next_{name} is "
-                f"{produced[name][1]} {produced[name][0]}, state input {name!r} "
-                f"is {spec[1]} {spec[0]}"
-            )
     return contract

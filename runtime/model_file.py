@@ -26,7 +26,6 @@ import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
 import onnxruntime as ort
 
 from .core.config import SessionConfig
@@ -42,8 +41,8 @@ from .core.contract import (
 )
 from .core.errors import not_a_regular_file
 from .session import ModelFileError, build_session, warm_up
+from .stream_spec import check_stream_protocol, half_of_session
 
-STATE_OUTPUT_PREFIX = "next_"  # tail output next_<name> becomes state <name>
 _MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
 _MODEL_METADATA_FIELD = 14  # onnx.ModelProto.metadata_props (StringStringEntryProto)
 
@@ -231,9 +230,8 @@ def check_unrolled_graph(graph: GraphFile) -> None:
 
 
 def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
-    """Head and tail must follow the state protocol (see ``runner.StreamingRunner``)."""
-    states: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
-    types: dict[str, str] = {}
+    """Each half's frame input and the head's output must be what its contract says, and the
+    pair must follow the state protocol (``stream_spec.check_stream_protocol``)."""
     for graph in (head, tail):
         c, src = graph.contract, str(graph.path)
         if c.input_layout != INPUT_LAYOUT_FRAME:
@@ -248,47 +246,14 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
                 f"(found {sorted(inputs)})"
             )
         want: tuple[str | int, ...] = ("batch", c.input_height_px, c.input_width_px, 3)
-        _check_arg(src, "input", inputs.pop(c.input_name), c.input_name, "tensor(uint8)", want)
-        for name, arg in inputs.items():
-            states[name] = state_spec(src, arg)
-            types[name] = arg.type
+        _check_arg(src, "input", inputs[c.input_name], c.input_name, "tensor(uint8)", want)
     _check_output(str(head.path), head.live_session(), head.contract.output_name)
-    src = str(tail.path)
-    produced = set()
-    for arg in tail.live_session().get_outputs():
-        name = arg.name[len(STATE_OUTPUT_PREFIX) :]
-        if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in states:
-            raise ContractError(f"{src}: tail output {arg.name!r} is not next_<state input>")
-        want = ("batch", *states[name][0][1:])
-        _check_arg(src, "output", arg, arg.name, types[name], want)
-        produced.add(name)
-    missing = sorted(set(states) - produced)
-    if missing:
-        raise ContractError(f"{src}: tail produces no next_ output for state inputs {missing}")
-
-
-# The dtypes a streaming state may have: float32, or uint8 for a quantized split.
-STATE_DTYPES: dict[str, np.dtype] = {
-    "tensor(float)": np.dtype(np.float32),
-    "tensor(uint8)": np.dtype(np.uint8),
-}
-
-
-def state_spec(source: str, arg: ort.NodeArg) -> tuple[tuple[int, ...], np.dtype]:
-    """A state input's (shape, dtype) (a symbolic batch dimension taken as 1).
-
-    It must be float32 or uint8 and otherwise static: the runtime allocates the state.
-    """
-    if arg.type not in STATE_DTYPES:
-        raise ContractError(
-            f"{source}: state input {arg.name!r} must be float32 or uint8, found {arg.type}"
-        )
-    shape = [1 if i == 0 and not isinstance(d, int) else d for i, d in enumerate(arg.shape)]
-    if not all(isinstance(d, int) and d > 0 for d in shape):
-        raise ContractError(
-            f"{source}: state input {arg.name!r} needs a static shape, found {arg.shape}"
-        )
-    return tuple(shape), STATE_DTYPES[arg.type]
+    check_stream_protocol(
+        half_of_session(str(head.path), head.live_session()),
+        half_of_session(str(tail.path), tail.live_session()),
+        head.contract.input_name,
+        head.contract.output_name,
+    )
 
 
 def _with_session(graph: GraphFile, config: SessionConfig) -> GraphFile:

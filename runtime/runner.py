@@ -5,7 +5,8 @@ output in degrees. ``infer()`` is the critical path (between the frame and the C
 ``after_send()`` runs after the command is on the bus (the streaming tail; nothing for the
 unrolled graph).
 
-Streaming state protocol (docs/design.md, "Streaming"; no model knowledge here): the runner keeps
+Streaming state protocol (docs/design.md, "Streaming"; no model knowledge here; checked once,
+in ``stream_spec.check_stream_protocol``, which gives the specs of the states): the runner keeps
 a dict S of arrays, zeros at start, one per non-frame input of the head and the tail, of the
 dtype and shape the graphs declare (float32, or uint8 for a quantized split). Head: frame + its
 inputs from S -> the steering output. Tail: frame + its inputs from S -> outputs
@@ -29,10 +30,10 @@ from dataclasses import dataclass
 import numpy as np
 import onnxruntime as ort
 
-from .core.contract import ContractError
 from .core.errors import StlstmError
-from .model_file import STATE_OUTPUT_PREFIX, LoadedModel, state_spec
+from .model_file import LoadedModel
 from .session import ORT_ERRORS, first_line
+from .stream_spec import STATE_OUTPUT_PREFIX, check_stream_protocol, half_of_session
 from .window import FrameWindow
 
 RUNNER_UNROLLED = "unrolled"
@@ -157,25 +158,10 @@ class StreamingRunner(Runner):
     ) -> None:
         self.clip_len = clip_len
         self._frame_input = frame_input
-        specs: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
-        for session, src in ((head, head_src), (tail, tail_src)):
-            names = [arg.name for arg in session.get_inputs()]
-            if frame_input not in names:
-                raise ContractError(f"{src}: no input {frame_input!r} (found {names})")
-            for arg in session.get_inputs():
-                if arg.name != frame_input:
-                    specs[arg.name] = state_spec(src, arg)
-        if output not in [arg.name for arg in head.get_outputs()]:
-            raise ContractError(f"{head_src}: no output {output!r}")
-        produced = {}
-        for arg in tail.get_outputs():
-            name = arg.name[len(STATE_OUTPUT_PREFIX) :]
-            if not arg.name.startswith(STATE_OUTPUT_PREFIX) or name not in specs:
-                raise ContractError(f"{tail_src}: output {arg.name!r} is not next_<state input>")
-            produced[name] = arg
-        missing = sorted(set(specs) - set(produced))
-        if missing:
-            raise ContractError(f"{tail_src}: no next_ output for state inputs {missing}")
+        specs = check_stream_protocol(
+            half_of_session(head_src, head), half_of_session(tail_src, tail), frame_input, output
+        )
+        produced = [a.name for a in tail.get_outputs()]
         # Two sets of state buffers: the head and the tail read set `_front`, the tail writes
         # the other one, then they swap. Each set is bound to both sessions once (onnxruntime
         # reads and writes the numpy buffers in place, on the CPU provider).
@@ -194,14 +180,9 @@ class StreamingRunner(Runner):
             tb = tail.io_binding()
             for name in tail_states:
                 tb.bind_cpu_input(name, self._buffers[k][name])
-            for name, arg in produced.items():
-                out = self._buffers[1 - k][name]
-                if out.shape != tuple(1 if not isinstance(d, int) else d for d in arg.shape):
-                    raise ContractError(
-                        f"{tail_src}: {arg.name} has shape {arg.shape}, state "
-                        f"input {name!r} has {list(out.shape)}"
-                    )
-                tb.bind_ortvalue_output(arg.name, ort.OrtValue.ortvalue_from_numpy(out))
+            for name in produced:
+                out = self._buffers[1 - k][name.removeprefix(STATE_OUTPUT_PREFIX)]
+                tb.bind_ortvalue_output(name, ort.OrtValue.ortvalue_from_numpy(out))
             self._head_bindings.append(hb)
             self._tail_bindings.append(tb)
         self._head, self._tail = head, tail

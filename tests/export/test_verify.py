@@ -10,8 +10,10 @@ import pytest
 
 from stlstm.export.cli import main
 from stlstm.export.metadata import read_contract, with_changes, write_contract
-from stlstm.export.verify import ModelFileError, verify_model
+from stlstm.export.ortutil import make_session
+from stlstm.export.verify import ModelFileError, half_of_model, verify_model
 from stlstm.runtime.core.contract import ContractError
+from stlstm.runtime.stream_spec import half_of_session
 from tests.export_fixtures import make_checkpoint
 
 
@@ -120,3 +122,44 @@ def test_split_half_missing(model_dir):
     with pytest.raises(ModelFileError, match="stream_tail"):
         verify_model(model_dir / "m.onnx")
     assert verify_model(model_dir / "m.onnx", follow_split=False).model == "stlstm"
+
+
+@pytest.mark.parametrize("half", ["head", "tail"])
+def test_the_onnx_and_onnxruntime_adapters_read_a_half_alike(model_dir, half):
+    """The exporter and the runtime check the same protocol on the same data."""
+    path = model_dir / f"m.stream_{half}.onnx"
+    by_onnx = half_of_model(str(path), onnx.load(str(path)))
+    assert by_onnx == half_of_session(str(path), make_session(str(path)))
+    assert len(by_onnx.inputs) > 1 and by_onnx.outputs
+
+
+def _edit_tail_output(path, index, **changes):
+    m = onnx.load(str(path))
+    out = m.graph.output[index]
+    if "shape" in changes:
+        dims = out.type.tensor_type.shape.dim
+        del dims[:]
+        for d in changes["shape"]:
+            dims.add().dim_value = d
+    if changes.get("drop"):
+        del m.graph.output[index]
+    onnx.save(m, str(path))
+    return out.name
+
+
+def test_a_tail_that_drops_a_state_is_refused(model_dir):
+    tail = model_dir / "m.stream_tail.onnx"
+    name = _edit_tail_output(tail, 0, drop=True)
+    state = name.removeprefix("next_")
+    with pytest.raises(ContractError, match=f"m.stream_tail.onnx: no next_ output .*'{state}'"):
+        verify_model(model_dir / "m.onnx")
+
+
+def test_a_tail_output_of_another_shape_is_refused(model_dir):
+    tail = model_dir / "m.stream_tail.onnx"
+    name = _edit_tail_output(tail, 0, shape=[1, 2, 3])
+    with pytest.raises(
+        ContractError,
+        match=rf"m.stream_tail.onnx: tail output '{name}' has shape \[1, 2, 3\], state input",
+    ):
+        verify_model(model_dir / "m.onnx")
