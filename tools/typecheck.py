@@ -9,6 +9,12 @@ editable install maps them with an import hook that mypy cannot follow. So this 
 under ``build/typecheck/stlstm/`` (mypy's ``mypy_path``), checks them there under their real
 names, and prints mypy's report with the paths of the repository (``runtime/loop.py:12``).
 Exit status: mypy's (0 clean, 1 errors, 2 usage).
+
+Why not a standard mechanism instead: setuptools' ``editable_mode=strict`` builds the same kind
+of link tree (``build/__editable__.stlstm-*/``, a symlink per file), so mypy reports its paths,
+and a new module is missing from it until the next install; ``editable_mode=compat`` puts the
+repository root on ``sys.path``, where there is no ``stlstm`` to import; mypy has no option that
+maps a package name to a folder of another name.
 """
 
 from __future__ import annotations
