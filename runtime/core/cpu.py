@@ -99,6 +99,13 @@ class CpuInfo:
             return "arm-i8mm" if "i8mm" in f else "arm-dotprod" if "asimddp" in f else "arm-neon"
         return self.machine or "unknown"
 
+    @property
+    def cpu_class(self) -> str:
+        """The class of CPU a latency figure holds for: its model and the kernel family
+        onnxruntime picks on it, e.g. "AMD EPYC (x86-avx2)" (figures from one class do not
+        carry to another: see docs/cpus.md)."""
+        return f"{self.model_name or self.machine or 'unknown CPU'} ({self.int8_kernel})"
+
     def describe(self) -> str:
         """One line: the machine, the kernel family and the instruction sets."""
         isa = ",".join(self.isa) or "none of " + ",".join(X86_FLAGS if self.is_x86 else ARM_FLAGS)

@@ -49,3 +49,9 @@ def test_this_machine_reports_its_own_instruction_sets(tmp_path):
         assert cpu.isa, cpu.describe()  # every x86-64 has SSE4.1 here, every aarch64 asimd
     missing = read_cpu(str(tmp_path / "no-cpuinfo"))
     assert missing.machine == platform.machine()
+
+
+def test_the_cpu_class_names_the_model_and_the_kernel_family():
+    assert parse_cpuinfo(EPYC, "x86_64").cpu_class == "AMD EPYC 7B12 (x86-avx2)"
+    assert parse_cpuinfo(SAPPHIRE, "x86_64").cpu_class.endswith("(x86-amx)")
+    assert parse_cpuinfo(NEOVERSE, "aarch64").cpu_class == "aarch64 (arm-i8mm)"  # no model name
