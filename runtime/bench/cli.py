@@ -41,10 +41,8 @@ from typing import Any, TextIO
 import can
 import numpy as np
 
-from ..core.cliargs import OneLineParser, add_session_args, add_version, entry_point
-from ..core.config import (
-    DEFAULT_MODEL_PATH,
-)
+from ..core.cliargs import OneLineParser, add_session_args, add_version, entry_point, ranged
+from ..core.config import DEFAULT_MODEL_PATH, RT_PRIORITY
 from ..core.contract import GRAPH_UNROLLED, ModelContract
 from ..core.errors import UsageError
 from ..model_file import read_graph_file
@@ -66,6 +64,7 @@ from .ways import (
     Way,
     bench_torch_way,
     bench_way,
+    cpu_class,
     load_way,
     machine_info,
     max_abs_diff,
@@ -287,13 +286,15 @@ def run_bench(
     results: dict[str, dict[str, Any]] = {}
     outputs: dict[str, dict[int, float]] = {}
     samples: dict[str, np.ndarray] = {}
+    owner_way = primary_way(ways)
     with _workdir(config.mcap_dir) as workdir:
         for way in ways:
             progress(
                 f"{way.name}: {config.frames} frames paced at {rate_hz:g} Hz, then free-running"
+                + (", then paced through the bus owner" if way is owner_way else "")
             )
             results[way.name], outputs[way.name], samples[way.name] = bench_way(
-                way, config, frames, threads, rate_hz, workdir
+                way, config, frames, threads, rate_hz, workdir, owner_pass=way is owner_way
             )
     results.update({name: {"available": False, "reason": why} for name, why in missing.items()})
     torch_samples = _torch(config, contract, frames, threads, results, outputs, progress)
@@ -335,7 +336,7 @@ def run_bench(
                 way, config, frames, threads, Path(config.ort_profile_dir), costs
             )
     if config.sweep:
-        way = next((w for w in ways if w.name == WAY_STREAMING), ways[0])
+        way = owner_way
         progress(f"{way.name}: session-option sweep ({len(SWEEP_VARIANTS)} variants)")
         report["sweep"] = {
             "way": way.name,
@@ -344,6 +345,12 @@ def run_bench(
     report["machine"]["loadavg_at_end"] = list(os.getloadavg())
     report["samples_for_plot"] = {k: v.tolist() for k, v in samples.items()}
     return report
+
+
+def primary_way(ways: list[Way]) -> Way:
+    """The way the runtime runs by default (the fp32 streaming split, else the unrolled graph):
+    the one swept and the one timed through the bus owner."""
+    return next((w for w in ways if w.name == WAY_STREAMING), ways[0])
 
 
 @contextlib.contextmanager
@@ -421,6 +428,7 @@ def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> 
             "torch_speedup_ok": None if speedup is None else speedup >= TORCH_SPEEDUP_TARGET,
         }
     return {
+        "cpu_class": cpu_class(),
         "preset": preset,
         "p99_ms": p99_target,
         "sustained_fps": SUSTAINED_TARGET_FPS,
@@ -504,6 +512,14 @@ def build_parser() -> argparse.ArgumentParser:
         threads_default=None,
         threads_help="onnxruntime / torch intra-op threads (default: one per core)",
     )
+    p.add_argument(
+        "--rt-priority",
+        type=ranged(RT_PRIORITY),
+        default=None,
+        metavar="N",
+        help="run the loop's threads under SCHED_FIFO, as stlstm-run --rt-priority N does "
+        "(default: the normal scheduler)",
+    )
     p.add_argument("--no-arena", action="store_true", help="enable_cpu_mem_arena = False")
     p.add_argument("--no-images", action="store_true", help="no JPEG frames in the MCAP")
     p.add_argument("--mcap-dir", help="keep the passes' MCAP logs here")
@@ -550,6 +566,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         ort_profile_dir=args.ort_profile_dir,
         sweep=args.sweep,
         measure_s=args.measure_s,
+        rt_priority=args.rt_priority,
         json_path=args.json_path,
         plot_path=args.plot_path,
     )

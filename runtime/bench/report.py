@@ -84,11 +84,19 @@ def _f(x: float | None, fmt: str = "{:.2f}") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
 
 
+def cpu_tag(report: dict[str, Any]) -> str:
+    """The CPU class the figures hold for, as every figure line ends: " [AMD EPYC (x86-avx2)]"."""
+    return f" [{report['machine'].get('cpu_class', '?')}]"
+
+
 def format_report(report: dict[str, Any]) -> str:
-    """The human summary: set-up, one row per way, targets, profile and sweep highlights."""
+    """The human summary: set-up, one row per way, targets, the bus owner's hop, profile and
+    sweep highlights; every line with a figure ends with the CPU class (``cpu_tag``)."""
     lines = _header(report)
     lines += ["", _table(report), ""]
+    lines += _stages(report)
     lines += _targets(report)
+    lines += _owner(report)
     lines += _profile(report)
     lines += _sweep(report)
     plot = report.get("plot")
@@ -123,11 +131,16 @@ def _header(report: dict[str, Any]) -> list[str]:
         f"read {peak['read_gb_s']:.1f} "
         f"GB/s (GEMV over {peak['read_bytes'] / 2**20:.0f} MiB; all threads "
         f"{peak['read_gb_s_all']:.1f}, 1 thread {one_read}), copy "
-        f"{peak['copy_gb_s']:.1f} GB/s"
+        f"{peak['copy_gb_s']:.1f} GB/s" + cpu_tag(report)
     )
     lines.append(
         f"frames: {cfg['frames']} per pass (+{cfg['warmup_frames']} warm-up), paced at "
-        f"{cfg['rate_hz']:g} Hz, MCAP on{'' if cfg['log_images'] else ' (no images)'}"
+        f"{cfg['rate_hz']:g} Hz, MCAP on{'' if cfg['log_images'] else ' (no images)'}, "
+        + (
+            f"SCHED_FIFO {cfg['rt_priority']} for the loop's threads"
+            if cfg.get("rt_priority") is not None
+            else "the normal scheduler"
+        )
     )
     for path, g in report["graphs"].items():
         lines.append(
@@ -164,6 +177,7 @@ _COLUMNS = (
     "RSS MB",
     "x torch",
     "roofline",
+    "cpu class",
 )
 
 
@@ -195,6 +209,7 @@ def _table(report: dict[str, Any]) -> str:
                 _f(roof["fraction_of_roofline"], "{:.0%}") + f" {roof['bound_by'][:3]}"
                 if roof
                 else "-",
+                report["machine"].get("cpu_class", "?"),
             ]
         )
     widths = [
@@ -207,7 +222,8 @@ def _table(report: dict[str, Any]) -> str:
         else:
             out.append(
                 "  ".join(
-                    c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(r)
+                    c.ljust(widths[i]) if i in (0, len(r) - 1) else c.rjust(widths[i])
+                    for i, c in enumerate(r)
                 )
             )
     out.append(
@@ -243,7 +259,57 @@ def _targets(report: dict[str, Any]) -> list[str]:
         steal = report["ways"][name]["paced"].get("host_steal")
         if steal is not None:  # time the hypervisor gave to other machines, in every figure
             parts.append(f"host steal {steal:.1%} during the paced pass")
-        lines.append(f"target {name}: " + ", ".join(parts))
+        lines.append(f"target {name}: " + ", ".join(parts) + cpu_tag(report))
+    return lines
+
+
+_STAGE_LABELS = (
+    ("queue", "queue"),
+    ("preprocess", "preprocess"),
+    ("infer", "inference"),
+    ("handoff", "hand-off"),
+    ("envelope", "envelope"),
+    ("can", "CAN send"),
+    ("after_send", "after send (tail)"),
+    ("log", "log"),
+)
+
+
+def _stages(report: dict[str, Any]) -> list[str]:
+    """Each way's stages, p50 / p99 (ms), and frame -> CAN beyond the inference stage."""
+    lines = []
+    for name, w in report["ways"].items():
+        stages, e2e = w.get("stages"), w.get("end_to_end")
+        if not w.get("available") or not stages or not e2e:
+            continue
+        parts = [
+            f"{label} {stages[k]['p50_ms']:.2f}/{stages[k]['p99_ms']:.2f}"
+            for k, label in _STAGE_LABELS
+            if k in stages
+        ]
+        beyond = e2e["p50_ms"] - stages["infer"]["p50_ms"]
+        lines.append(
+            f"stages {name} (p50/p99 ms): {', '.join(parts)}; frame->CAN beyond inference "
+            f"p50 {beyond:.2f} ms" + cpu_tag(report)
+        )
+    return lines
+
+
+def _owner(report: dict[str, Any]) -> list[str]:
+    """The hop through the bus owner's process, for the way timed through it."""
+    lines = []
+    for name, w in report["ways"].items():
+        hop = w.get("bus_owner")
+        if not hop:
+            continue
+        h, rt, e2e, added = hop["hop_ms"], hop["round_trip"], hop["end_to_end"], hop["added_ms"]
+        lines.append(
+            f"bus owner {name} (a process, paced): hop decision->bus p50 {_f(h['p50'], '{:.3f}')}"
+            f" p99 {_f(h['p99'], '{:.3f}')} ms, round trip decision->report p50 "
+            f"{rt['p50_ms']:.3f} p99 {rt['p99_ms']:.3f} ms, frame->CAN p50 {e2e['p50_ms']:.2f} "
+            f"p99 {e2e['p99_ms']:.2f} ms ({added['p50']:+.2f} / {added['p99']:+.2f} ms against the "
+            f"direct send), {hop['pass']['dropped']} dropped" + cpu_tag(report)
+        )
     return lines
 
 
@@ -275,7 +341,7 @@ def _profile(report: dict[str, Any]) -> list[str]:
                 f"  {way} {part}: {total / 1e3:.2f} ms in nodes: Conv/Gemm "
                 f"{cat['mac'] / total:.0%} (at {_f(p['mac_gflops'], '{:.0f}')} GFLOP/s), "
                 f"elementwise {cat['elementwise'] / total:.0%}, data movement "
-                f"{cat['none'] / total:.0%}"
+                f"{cat['none'] / total:.0%}" + cpu_tag(report)
             )
             lines.append(f"    top: {top}")
             lines.append(f"    profile: {p['file']}")
@@ -292,5 +358,6 @@ def _sweep(report: dict[str, Any]) -> list[str]:
             f"  {r['variant']:<24} inf p50 {r['infer']['p50_ms']:.2f} p99 "
             f"{r['infer']['p99_ms']:.2f}  e2e p99 {r['end_to_end']['p99_ms']:.2f} ms"
             f"  CPU {_f(r['cpu_use_paced'])}  {_f(r['sustained_fps'], '{:.0f}')} fps"
+            + cpu_tag(report)
         )
     return lines

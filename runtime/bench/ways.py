@@ -25,7 +25,7 @@ from typing import Any
 import can
 import numpy as np
 
-from ..can_tx import CanSender, SteeringDbc
+from ..can_tx import CanSender, SteeringDbc, bus_config_for
 from ..core.config import (
     DEFAULT_DBC_PATH,
     CanConfig,
@@ -43,6 +43,7 @@ from ..log.reader import read_log
 from ..log.writer import TOPIC_MODEL_OUTPUT, McapLogger
 from ..loop import RunSummary, run_loop
 from ..model_file import LoadedModel, load_model, read_graph_file
+from ..owner.link import spawn_owner
 from ..selftest import self_tested
 from ..sources.files import DriveSource
 from ..window import FrameWindow
@@ -52,15 +53,22 @@ from .stats import LatencyStats, summarize_ms, summarize_ns
 PROG = "stlstm-bench"
 DEFAULT_FRAMES = 200
 DEFAULT_WARMUP_FRAMES = 10
-STAGES = ("preprocess", "infer", "envelope", "can", "after_send", "log")
+STAGES = ("preprocess", "infer", "handoff", "envelope", "can", "after_send", "log", "queue")
 _STAGE_FIELDS = {
     "preprocess": "preprocess_ns",
     "infer": "infer_ns",
+    "handoff": "handoff_ns",
     "envelope": "envelope_ns",
     "can": "can_ns",
     "after_send": "post_ns",
     "log": "log_ns",
 }
+# The loop's busy time per frame (max Hz): every stage but the hand-off (a wake-up, not work).
+_BUSY_STAGES = ("preprocess", "infer", "envelope", "can", "after_send", "log")
+# frame -> CAN is queue + preprocess + infer + handoff + envelope + can: "queue" is the rest, the
+# frame waiting in the mailbox until the perception thread takes it (behind the previous frame's
+# tail) and the thread wake-ups between
+_ON_PATH = ("preprocess_ns", "infer_ns", "handoff_ns", "envelope_ns", "can_ns")
 
 WAY_UNROLLED = "ort_unrolled"
 WAY_STREAMING = "ort_streaming"
@@ -108,6 +116,7 @@ class BenchConfig:
     ort_profile_dir: str | None = None
     sweep: bool = False  # also try ORT session options on the streaming (else unrolled) way
     measure_s: float = 0.3  # time per machine measurement (GEMM, GEMV, copy; each twice)
+    rt_priority: int | None = None  # LoopConfig.rt_priority of every pass (SCHED_FIFO)
     json_path: str | None = None
     plot_path: str | None = None
 
@@ -173,6 +182,7 @@ def machine_info(cores: tuple[int, ...]) -> dict[str, Any]:
                 break
     return {
         "cpu_model": model or platform.processor(),
+        "cpu_class": read_cpu().cpu_class,
         "cpu_isa": list(read_cpu().isa),
         "int8_kernel": read_cpu().int8_kernel,
         "cpus_online": os.cpu_count(),
@@ -185,6 +195,11 @@ def machine_info(cores: tuple[int, ...]) -> dict[str, Any]:
         "stlstm": _version("stlstm"),
         "loadavg_1_5_15": list(os.getloadavg()),  # > cores: others were running, noisy numbers
     }
+
+
+def cpu_class() -> str:
+    """This machine's CPU class (``CpuInfo.cpu_class``), stated beside every figure."""
+    return read_cpu().cpu_class
 
 
 def _version(dist: str) -> str | None:
@@ -316,6 +331,7 @@ class PassResult:
     mcap_path: str | None
     mcap_messages: int
     host_steal: float | None = None  # share of the machine's CPU time the hypervisor took
+    owner_stats: dict[str, Any] | None = None  # the bus owner's own measurements (wire.Stats)
 
 
 def cpu_jiffies(stat_path: str = "/proc/stat") -> tuple[int, int] | None:
@@ -369,15 +385,39 @@ def run_pass(
     log_images: bool,
     mcap_path: Path | None,
     channel: str,
+    bus_owner: bool = False,
+    rt_priority: int | None = None,
 ) -> PassResult:
-    """The runtime's loop over every frame of ``drive`` at ``rate_hz`` (0: free-running)."""
+    """The runtime's loop over every frame of ``drive`` at ``rate_hz`` (0: free-running).
+
+    ``bus_owner``: the commands go through the bus owner in a process of its own, as on a car
+    (``owner.link.spawn_owner``; its ``virtual`` bus is its own, so nothing is heard here:
+    ``can_commands_received`` is then the commands the owner reported sent). ``rt_priority``:
+    ``LoopConfig.rt_priority`` (SCHED_FIFO for the loop's threads)."""
     # One end command (not two a period apart): the free-running pass's wall time is the
     # frames' own.
     loop_config = LoopConfig(
-        stream=model.streaming, max_frames=len(drive), log_images=log_images, end_commands=1
+        stream=model.streaming,
+        max_frames=len(drive),
+        log_images=log_images,
+        end_commands=1,
+        rt_priority=rt_priority,
     )
     with contextlib.ExitStack() as stack:
         sender, listener, dbc = stack.enter_context(_virtual_can(channel))
+        if bus_owner:
+            can_config = CanConfig(interface="virtual", channel=channel)
+            period_s = 1.0 / model.contract.frame_rate_hz
+            sender = stack.enter_context(
+                spawn_owner(
+                    dbc,
+                    bus_config_for(can_config),
+                    can_config,
+                    loop_config.envelope,
+                    period_s,
+                    rt_priority,
+                )
+            )
         logger = None
         if mcap_path is not None:
             mcap_path.unlink(missing_ok=True)  # the bench's own file from an earlier run
@@ -389,6 +429,9 @@ def run_pass(
         wall_s, cpu_s = time.perf_counter() - t0, _cpu_s() - cpu0
         steal = steal_between(j0, cpu_jiffies())
         received = _drain(listener, dbc.command.frame_id)
+        owner_stats = getattr(sender, "stats", None)
+        if bus_owner:
+            received = getattr(sender, "sent", 0) // 2  # command + status per decided command
     messages = logger.messages if logger is not None else 0  # the writer thread has finished
     if summary.error is not None:
         raise BenchError(f"{model.unrolled.path}: the loop stopped: {summary.error}")
@@ -406,6 +449,7 @@ def run_pass(
         str(mcap_path) if mcap_path else None,
         messages,
         steal,
+        dataclasses.asdict(owner_stats) if owner_stats is not None else None,
     )
 
 
@@ -421,9 +465,14 @@ def stage_stats(
     timings = summary.timings[skip:]
     if not timings:
         raise BenchError(f"no timed frames left after the first {skip}: raise --frames")
-    stages = {s: summarize_ns([getattr(t, _STAGE_FIELDS[s]) for t in timings], s) for s in STAGES}
+    stages = {
+        s: summarize_ns([getattr(t, f) for t in timings], s) for s, f in _STAGE_FIELDS.items()
+    }
+    stages["queue"] = summarize_ns(
+        [max(0, t.latency_ns - sum(getattr(t, f) for f in _ON_PATH)) for t in timings], "queue"
+    )
     service = summarize_ns(
-        [sum(getattr(t, f) for f in _STAGE_FIELDS.values()) for t in timings], "service"
+        [sum(getattr(t, _STAGE_FIELDS[s]) for s in _BUSY_STAGES) for t in timings], "service"
     )
     e2e = summarize_ns([t.latency_ns for t in timings], "end_to_end")
     return stages, service, e2e
@@ -466,14 +515,22 @@ class Frames:
 
 
 def bench_way(
-    way: Way, config: BenchConfig, frames: Frames, threads: int, rate_hz: float, workdir: Path
+    way: Way,
+    config: BenchConfig,
+    frames: Frames,
+    threads: int,
+    rate_hz: float,
+    workdir: Path,
+    owner_pass: bool = False,
 ) -> tuple[dict[str, Any], dict[int, float], np.ndarray]:
-    """One onnxruntime way through the loop: (its report, its outputs, end-to-end ms samples)."""
+    """One onnxruntime way through the loop: (its report, its outputs, end-to-end ms samples).
+    ``owner_pass``: one more paced pass, through the bus owner's process (``bus_owner``)."""
     reset = reset_peak_rss()
     model = load_way(way, threads, config.opt_level, config.tweaks)
     skip = model.contract.clip_len - 1
     channel = f"{PROG}-{os.getpid()}-{way.name}"
-    run_pass(model, frames.warmup, 0.0, config.log_images, None, channel)
+    rt = config.rt_priority
+    run_pass(model, frames.warmup, 0.0, config.log_images, None, channel, rt_priority=rt)
     paced = run_pass(
         model,
         frames.measure,
@@ -481,10 +538,29 @@ def bench_way(
         config.log_images,
         workdir / f"{way.name}.paced.mcap",
         channel,
+        rt_priority=rt,
     )
     free = run_pass(
-        model, frames.measure, 0.0, config.log_images, workdir / f"{way.name}.free.mcap", channel
+        model,
+        frames.measure,
+        0.0,
+        config.log_images,
+        workdir / f"{way.name}.free.mcap",
+        channel,
+        rt_priority=rt,
     )
+    owned = None
+    if owner_pass:
+        owned = run_pass(
+            model,
+            frames.measure,
+            rate_hz,
+            config.log_images,
+            workdir / f"{way.name}.owner.mcap",
+            channel,
+            bus_owner=True,
+            rt_priority=rt,
+        )
     stages, service, e2e = stage_stats(paced.summary, skip)
     free_stages, free_service, _ = stage_stats(free.summary, skip)
     e2e_ms = np.array([t.latency_ns for t in paced.summary.timings[skip:]], np.float64) / 1e6
@@ -492,6 +568,7 @@ def bench_way(
         "available": True,
         "model_path": way.model_path,
         "runner": paced.summary.runner,
+        "cpu_class": cpu_class(),
         "quantization": model.contract.quantization,
         "selftest": dict(model.selftest),  # its deviation and this CPU's instruction sets
         "stages": {s: v.to_dict() for s, v in stages.items()},
@@ -508,10 +585,32 @@ def bench_way(
         "max_rate_hz": {"mean": 1000.0 / service.mean_ms, "p99": service.max_rate_hz()},
         "peak_rss_mb": peak_rss_mb(reset),
         "peak_rss_scope": "way" if reset else "process",
+        "bus_owner": None if owned is None else owner_hop(owned, e2e, skip, rate_hz),
     }
     del model
     gc.collect()
     return report, free.outputs, e2e_ms
+
+
+def owner_hop(
+    owned: PassResult, direct_e2e: LatencyStats, skip: int, rate_hz: float
+) -> dict[str, Any]:
+    """What the hop through the bus owner's process costs: its own decision -> frame sent
+    (``hop``), the round trip the control thread waits (the ``can`` stage: decision -> report
+    back), and frame -> CAN through it against the direct pass's (``added``)."""
+    stages, _, e2e = stage_stats(owned.summary, skip)
+    stats = owned.owner_stats or {}
+    return {
+        "pass": _pass_dict(owned, rate_hz),
+        "hop_ms": {k: stats.get(f"hop_{k}_ms") for k in ("p50", "p99", "max")},
+        "round_trip": stages["can"].to_dict(),
+        "end_to_end": e2e.to_dict(),
+        "added_ms": {
+            "p50": e2e.p50_ms - direct_e2e.p50_ms,
+            "p99": e2e.p99_ms - direct_e2e.p99_ms,
+        },
+        "owner_stats": stats,
+    }
 
 
 def _pass_dict(p: PassResult, rate_hz: float) -> dict[str, Any]:

@@ -163,6 +163,16 @@ def test_report_complete(bench_run):
         "reason": "no INT8 model (export with --int8, or pass --int8 PATH)",
     }
     assert "way" in text and "ort_streaming" in text  # the table was printed
+    cls = report["machine"]["cpu_class"]
+    assert cls and report["targets"]["cpu_class"] == cls
+    figure_lines = [
+        line
+        for line in text.splitlines()
+        if line.startswith(("roofline:", "target ", "stages ", "bus owner ", "ort_"))
+        and "(not run" not in line
+    ]
+    assert any(line.startswith("bus owner ort_streaming") for line in figure_lines)
+    assert figure_lines and all(line.rstrip().endswith((f"[{cls}]", cls)) for line in figure_lines)
 
 
 @pytest.mark.torch  # the tiny ST-LSTM is exported from torch
@@ -191,6 +201,17 @@ def test_loop_ways(bench_run, way):
         assert p["cpu_use"] is not None and p["cpu_use"] > 0
         assert p["host_steal"] is None or 0.0 <= p["host_steal"] <= 1.0
     assert w["free_run"]["frames"] == FRAMES and w["free_run"]["dropped"] == 0
+    assert w["cpu_class"] == report["machine"]["cpu_class"]
+    owner = w["bus_owner"]  # the default way is timed through the bus owner's process too
+    if way != bench_ways.WAY_STREAMING:
+        assert owner is None
+    else:
+        assert owner["pass"]["frames"] + owner["pass"]["dropped"] == FRAMES
+        assert owner["owner_stats"]["forwarded"] >= owner["pass"]["frames"]
+        assert 0 < owner["hop_ms"]["p50"] <= owner["hop_ms"]["p99"]
+        # the round trip the control thread waits contains the owner's hop
+        assert owner["round_trip"]["p50_ms"] >= owner["hop_ms"]["p50"]
+        assert owner["pass"]["can_commands_received"] >= owner["pass"]["frames"]
     assert w["sustained_fps"] > 0 and w["peak_rss_mb"] > 0
     assert w["max_rate_hz"]["p99"] <= w["max_rate_hz"]["mean"]
     assert w["vs_unrolled"]["frames_compared"] == FRAMES - 2
