@@ -332,6 +332,39 @@ def test_a_streaming_tail_stall_gives_inactive_commands_on_time(tmp_path):
     assert_replay_matches(r)
 
 
+def test_a_slow_tail_waits_for_its_command_and_does_not_delay_the_next(tmp_path):
+    """The streaming tail runs once its frame's command is on the bus, and a tail slower than
+    usual but done before the next frame (0.6 periods) costs the next frame nothing: its command
+    is a fresh, active result, its frame -> CAN far below a period (no wait behind the tail)."""
+    stall_s = 0.6 * PERIOD_S
+    starts: list[int] = []
+
+    def make(model):
+        return StallOnce(
+            StreamingRunner(model),
+            "tail",
+            7,
+            stall_s,
+            on_start=lambda *_: starts.append(time.monotonic_ns()),
+        )
+
+    r = run(tmp_path, model_at(tmp_path), realtime_drive(), runner_cls=make)
+    assert len(starts) == 1 and r.summary.dropped == 0
+    timings = list(r.summary.timings)
+    stalled = next(i for i, t in enumerate(timings) if t.post_ns >= stall_s * 1e9)
+    frame_cmds = {c["frame_index"]: c for c in commands(r, "frame")}
+    own = frame_cmds[timings[stalled].frame_index]
+    assert own["active"] and own["sent_mono_ns"] <= starts[0]  # on the bus before the tail
+    after = timings[stalled + 1]
+    nxt = frame_cmds[after.frame_index]
+    assert after.frame_index == timings[stalled].frame_index + 1
+    assert nxt["active"] and not nxt["tick_faults"] and not nxt["input_faults"]
+    assert after.latency_ns < 0.5 * PERIOD_S * 1e9  # generous: the frame did not wait a tail
+    late = [c for c in commands(r, "deadline") if c["t_mono_ns"] > own["sent_mono_ns"]]
+    assert not late[:-1]  # no deadline passed after the stalled frame (but at the very end)
+    assert_replay_matches(r)
+
+
 def test_a_log_write_stall_does_not_touch_the_commands(tmp_path):
     go = threading.Event()
     go.set()
