@@ -37,7 +37,7 @@ test-edge:
 	$(EDGE_VENV)/bin/python -m pytest -q -m "not torch" tests/runtime tests/test_import_graph.py \
 	  tests/test_launch.py
 
-# The aarch64 lane: an arm64 Debian root under qemu-user-static (cached in .arm64/), the edge
+# The aarch64 lane (.ci/run calls it): an arm64 Debian root under qemu-user-static (cached in .arm64/), the edge
 # install from aarch64 wheels, a subset of the edge tests, and x86-recorded logs replayed there
 # through the fp32 and INT8 model. Correctness only: timings under emulation mean nothing.
 test-arm64: setup
