@@ -16,6 +16,8 @@ Its controls used here (``v4l2-ctl -d /dev/video0 -L`` lists them):
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import os
 import shutil
 import subprocess
@@ -88,7 +90,25 @@ def _run(argv: list[str]) -> subprocess.CompletedProcess:
 
 
 def unload() -> bool:
-    """One try at removing the vivid module; False while a handle keeps it in use."""
+    """One try at removing the vivid module; False while a handle keeps it in use.
+
+    The ``delete_module`` system call itself (non-blocking, as rmmod makes it), not an rmmod
+    process: :func:`unplug` must hit the moment the runtime has closed the camera and not yet
+    reopened it, which is its reopen backoff (0.1 s) plus the reopen. Measured in the VM: the
+    camera stayed closed 46 and 141 ms, and one ``busybox rmmod`` took over a second to start,
+    so the module stayed in use through every Disconnect. Anything else (no such call, not
+    permitted, not loaded) goes to ``busybox rmmod`` / ``modprobe -r`` as before."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        delete_module = libc.delete_module
+    except (OSError, AttributeError):
+        delete_module = None
+    if delete_module is not None:
+        delete_module.argtypes = [ctypes.c_char_p, ctypes.c_uint]
+        if delete_module(b"vivid", os.O_NONBLOCK) == 0:
+            return True
+        if ctypes.get_errno() in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EBUSY):
+            return False  # in use
     argv = ["busybox", "rmmod", "vivid"] if _modules_dir() else ["modprobe", "-r", "vivid"]
     return _run(argv).returncode == 0
 
@@ -111,7 +131,8 @@ def load() -> None:
 
 def unplug(path: str, tries: int = 20, window_s: float = 1.0) -> tuple[int, int]:
     """Unplug the camera under whoever holds it: press Disconnect (the holder gets ENODEV and
-    closes it), then unload the module before the holder opens it again. Returns the tries it
+    closes it), then unload the module before the holder opens it again (tried every 5 ms:
+    :func:`unload` is one system call). Returns the tries it
     took and when (monotonic ns) the Disconnect that worked was pressed: the camera was gone
     from then on (an earlier try may have left it delivering); raises RuntimeError when the
     module stayed in use."""
