@@ -67,8 +67,9 @@ t_model=$(elapsed "$t0")
 # 4. The HIL tests inside the VM.
 # KNOWN FAILING since the bus owner became stlstm-run's bus holder, left out here and named in
 # docs/bus-owner.md ("Open in the HIL VM") until fixed: the every-fault bench (its 1 s log stall
-# turns 2-4 of the 4 commands during it inactive in the VM; no unsafe frame) and the camera
-# hot-unplug run (vivid stays in use through 20 disconnects). Every other HIL test runs.
+# turns 2-4 of the 4 commands during it inactive) and the camera hot-unplug run (never active
+# within 60 s). Both: the model process counts an owner's report later than 20 ms as a failed
+# send, and under emulation most are later. Every other HIL test runs.
 KNOWN_FAILING=(
     --deselect tests/hil/test_hil_run.py::test_bench_passes_the_runtime_through_every_fault
     --deselect tests/hil/test_camera_run.py::test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0
