@@ -84,9 +84,13 @@ def _f(x: float | None, fmt: str = "{:.2f}") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
 
 
+def _cpu_class(report: dict[str, Any]) -> str:
+    return str(report["machine"].get("cpu_class", "?"))
+
+
 def cpu_tag(report: dict[str, Any]) -> str:
     """The CPU class the figures hold for, as every figure line ends: " [AMD EPYC (x86-avx2)]"."""
-    return f" [{report['machine'].get('cpu_class', '?')}]"
+    return f" [{_cpu_class(report)}]"
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -209,7 +213,7 @@ def _table(report: dict[str, Any]) -> str:
                 _f(roof["fraction_of_roofline"], "{:.0%}") + f" {roof['bound_by'][:3]}"
                 if roof
                 else "-",
-                report["machine"].get("cpu_class", "?"),
+                _cpu_class(report),
             ]
         )
     widths = [

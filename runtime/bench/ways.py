@@ -46,6 +46,7 @@ from ..model_file import LoadedModel, load_model, read_graph_file
 from ..owner.link import spawn_owner
 from ..selftest import self_tested
 from ..sources.files import DriveSource
+from ..steps import StepTimings
 from ..window import FrameWindow
 from . import torch_eager as bench_torch
 from .stats import LatencyStats, summarize_ms, summarize_ns
@@ -180,11 +181,12 @@ def machine_info(cores: tuple[int, ...]) -> dict[str, Any]:
             if line.startswith("model name"):
                 model = line.split(":", 1)[1].strip()
                 break
+    cpu = read_cpu()
     return {
         "cpu_model": model or platform.processor(),
-        "cpu_class": read_cpu().cpu_class,
-        "cpu_isa": list(read_cpu().isa),
-        "int8_kernel": read_cpu().int8_kernel,
+        "cpu_class": cpu.cpu_class,
+        "cpu_isa": list(cpu.isa),
+        "int8_kernel": cpu.int8_kernel,
         "cpus_online": os.cpu_count(),
         "cores_used": list(cores),
         "platform": platform.platform(),
@@ -428,10 +430,12 @@ def run_pass(
         summary = run_loop(loop_config, source, model, sender, logger)
         wall_s, cpu_s = time.perf_counter() - t0, _cpu_s() - cpu0
         steal = steal_between(j0, cpu_jiffies())
-        received = _drain(listener, dbc.command.frame_id)
-        owner_stats = getattr(sender, "stats", None)
-        if bus_owner:
-            received = getattr(sender, "sent", 0) // 2  # command + status per decided command
+        if bus_owner:  # its virtual bus is its own: what it reported sent
+            received = sender.sent // 2  # command + status per decided command
+            owner_stats = sender.stats
+        else:
+            received = _drain(listener, dbc.command.frame_id)
+            owner_stats = None
     messages = logger.messages if logger is not None else 0  # the writer thread has finished
     if summary.error is not None:
         raise BenchError(f"{model.unrolled.path}: the loop stopped: {summary.error}")
@@ -458,6 +462,12 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
+def queue_ns(t: StepTimings) -> int:
+    """Frame -> CAN less its timed stages on the path (``_ON_PATH``): the frame waiting in the
+    mailbox until the perception thread takes it, and the thread wake-ups between."""
+    return max(0, t.latency_ns - sum(getattr(t, f) for f in _ON_PATH))
+
+
 def stage_stats(
     summary: RunSummary, skip: int
 ) -> tuple[dict[str, LatencyStats], LatencyStats, LatencyStats]:
@@ -468,9 +478,7 @@ def stage_stats(
     stages = {
         s: summarize_ns([getattr(t, f) for t in timings], s) for s, f in _STAGE_FIELDS.items()
     }
-    stages["queue"] = summarize_ns(
-        [max(0, t.latency_ns - sum(getattr(t, f) for f in _ON_PATH)) for t in timings], "queue"
-    )
+    stages["queue"] = summarize_ns([queue_ns(t) for t in timings], "queue")
     service = summarize_ns(
         [sum(getattr(t, _STAGE_FIELDS[s]) for s in _BUSY_STAGES) for t in timings], "service"
     )

@@ -30,6 +30,7 @@ from stlstm.runtime.bench.ways import (
     cpu_class,
     load_way,
     pin_cores,
+    queue_ns,
     render_frames,
     run_pass,
     sub_drive,
@@ -113,7 +114,6 @@ def main(argv: list[str] | None = None) -> int:
                 dropped[v.name] += res.summary.dropped
                 cols = rows[v.name]
                 for t in res.summary.timings[2:]:  # the first two windows not yet full
-                    on_path = t.preprocess_ns + t.infer_ns + t.handoff_ns + t.envelope_ns
                     for key, ns in (
                         ("infer", t.infer_ns),
                         ("e2e", t.latency_ns),
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                         ("pre", t.preprocess_ns),
                         ("handoff", t.handoff_ns),
                         ("can", t.can_ns),
-                        ("queue", max(0, t.latency_ns - on_path - t.can_ns)),
+                        ("queue", queue_ns(t)),
                         ("tail", t.post_ns),
                     ):
                         cols.setdefault(key, []).append(ns / 1e6)
