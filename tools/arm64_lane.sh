@@ -153,8 +153,8 @@ for model in stlstm-edge-ch2.onnx stlstm-edge-ch2.int8.onnx; do
     "$REPO/.venv/bin/stlstm-run" --model "runtime/assets/$model" --synthetic --fast \
         --max-frames "$REPLAY_FRAMES" --can-interface virtual --can-channel arm64-lane \
         --mcap "$log" >/dev/null
-    tol=$("$PY" -c "import sys, onnx; from stlstm.export.metadata import read_contract; \
-print(read_contract(onnx.load(sys.argv[1]), sys.argv[1]).selftest_tol_deg)" "runtime/assets/$model")
+    tol=$("$PY" -c "import sys; from stlstm.runtime.model_file import read_graph_file; \
+print(read_graph_file(sys.argv[1], 'unrolled').contract.selftest_tol_deg)" "runtime/assets/$model")
     step "replay of $REPLAY_FRAMES frames recorded on x86 with $model (tolerance $tol deg)"
     in_root python3 -m stlstm.runtime.replay --model "$assets_arm/$model" --tol-deg "$tol" \
         "/logs/x86-$model.mcap"
