@@ -424,16 +424,30 @@ class SentFrame:
 
 @dataclass(frozen=True)
 class TxResult:
-    """One send attempt: the frame when it went out, else the error (the loop's fault)."""
+    """One send attempt: the frame when it went out, else the error (the loop's fault), else
+    ``pending_ns``: handed to a bus owner, whose report had not come when the wait for it ended
+    at ``pending_ns`` (monotonic). The owner has the command and keeps its own safety; its
+    report goes into the log when it comes (``origin`` "late")."""
 
     frame: SentFrame | None
     error: str | None = None
+    pending_ns: int = 0
 
     @property
     def ok(self) -> bool:
         """Sent as asked (a frame can be on the bus with an error: a stand-in for a command
         that could not be encoded)."""
         return self.frame is not None and self.error is None
+
+    @property
+    def pending(self) -> bool:
+        """With the bus owner, its report not in yet: no frame known, no error."""
+        return self.frame is None and self.error is None and self.pending_ns > 0
+
+    @property
+    def delivered(self) -> bool:
+        """Sent, or with the bus owner: what the envelope counts as sent."""
+        return self.ok or self.pending
 
 
 class CanSender:
@@ -461,6 +475,7 @@ class CanSender:
         self.sent = 0
         self.errors = 0
         self.reopens = 0
+        self.late_reports = 0  # a bus owner's: reports after the wait (none here)
 
     def __enter__(self) -> Self:
         return self
@@ -507,6 +522,11 @@ class CanSender:
     def take_frames(self) -> list[SentFrame]:
         """Frames sent other than by ``send_decided`` (none here; a bus owner's own)."""
         return []
+
+    def take_late(self) -> tuple[bool, int]:
+        """What late reports showed (none here: every send's outcome is known when it
+        returns; a bus owner's can come late, ``OwnerLink.take_late``)."""
+        return False, 0
 
     def finish(self) -> list[SentFrame]:
         """The run is over (a bus owner sends its STOPPED frames and returns them; none here)."""

@@ -17,7 +17,10 @@ The policy, in one place:
   ``DEADLINE_MISSED`` when a frame was being worked on; before the first frame (camera
   start-up, ``first_frame_timeout_s``) an inactive INIT command without a fault.
 - A failed send (command or status) is reported with the next command (``CAN_TX_ERROR``); a
-  command that did not reach the bus is taken back from the rate limiter.
+  command that did not reach the bus is taken back from the rate limiter. A command with the
+  bus owner whose report is late (``TxResult.pending``) counts as sent; a late report showing
+  the owner did not send it as decided is a ``CAN_TX_ERROR`` of the next command
+  (:meth:`Controller.late`).
 - The end of the run, whatever ends it: inactive commands, state STOPPED.
 """
 
@@ -117,11 +120,22 @@ class Controller:
         return Decision(command, angle, faults)
 
     def sent(self, command_ok: bool, status_ok: bool, sent_ns: int) -> None:
-        """What became of the decided command's frames (``sent_ns``: monotonic, after the
-        command's send returned); replay passes the logged outcome."""
+        """What became of the decided command's frames (sent, or with the bus owner;
+        ``sent_ns``: monotonic, after the command's send returned, or when the wait for a late
+        report ended); replay passes the logged outcome."""
         self.envelope.sent(command_ok, sent_ns)
         if not (command_ok and status_ok):
             self._pending |= Fault.CAN_TX_ERROR
+
+    def late(self, refused: bool, reported_ns: int) -> None:
+        """What a bus owner's late reports showed, before the next decision (replay applies
+        what the log says): an earlier command not sent as decided (``refused``: the next
+        command's ``CAN_TX_ERROR``), the time the last command went out (``reported_ns``, 0:
+        none; the rate limit's time base, in place of the end of the wait)."""
+        if refused:
+            self._pending |= Fault.CAN_TX_ERROR
+        if reported_ns:
+            self.envelope.reported(reported_ns)
 
     def send(
         self,
@@ -139,13 +153,18 @@ class Controller:
         command_tx, status_tx = self.can_tx.send_decided(
             command, latency_ms, dropped_total, seq, decided_ns or now_ns()
         )
-        sent_ns = command_tx.frame.t_ns if command_tx.frame is not None else 0
-        self.sent(command_tx.ok, status_tx.ok, sent_ns)
+        self.sent(command_tx.delivered, status_tx.delivered, tx_time_ns(command_tx))
         return command_tx, status_tx
 
     def retry_at_ns(self) -> int | None:
         """When the CAN sender will try its bus again after an error (None: it is open)."""
         return self.can_tx.retry_at_ns() if self.can_tx is not None else None
+
+
+def tx_time_ns(tx: TxResult) -> int:
+    """The time the envelope counts a send at: its frame's, else the end of the wait for a
+    late report (0: not sent)."""
+    return tx.frame.t_ns if tx.frame is not None else tx.pending_ns
 
 
 def now_ns() -> int:

@@ -163,6 +163,11 @@ class SafetyEnvelope:
             self._last_t_ns = sent_ns
         self._moved = False
 
+    def reported(self, sent_ns: int) -> None:
+        """The last command, counted as sent when its report was late, went out at
+        ``sent_ns`` (the bus owner's report): the rate limit's time base from now on."""
+        self._last_t_ns = sent_ns
+
     def stop(self, faults: Fault = Fault.NONE) -> Command:
         """The run is ending: an inactive command, state STOPPED (the angle held)."""
         self.state = State.STOPPED

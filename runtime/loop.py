@@ -98,6 +98,7 @@ class RunSummary:
     dropped: int = 0
     can_errors: int = 0
     can_reopens: int = 0
+    late_reports: int = 0  # frames a bus owner reported after the wait for them (not errors)
     fault_steps: dict[str, int] = field(default_factory=dict)  # fault name -> commands with it
     timings: TimingRing = field(default_factory=lambda: TimingRing(MAX_KEPT_TIMINGS))
     end_reason: str = ""
@@ -123,7 +124,8 @@ class RunSummary:
             f"({self.stale_commands} on the deadline, {self.late_results} late), latency "
             f"p50 {self.latency_ms(50):.2f} ms p99 {self.latency_ms(99):.2f} ms, longest "
             f"gap between commands {self.max_command_gap_ms:.1f} ms, CAN errors "
-            f"{self.can_errors} (reopens {self.can_reopens}), fault steps: {faults}; runner "
+            f"{self.can_errors} (reopens {self.can_reopens}, late reports "
+            f"{self.late_reports}), fault steps: {faults}; runner "
             f"{self.runner}; ended: {self.end_reason}"
             + (f"; bus owner: {self.bus_owner}" if self.bus_owner else "")
         )
@@ -449,6 +451,9 @@ class _ControlLoop:
         handoff_ns: int = 0,
         events: list[tuple[str, str]] | None = None,
     ) -> None:
+        earlier = self.can_tx.take_frames()  # a bus owner's since the last step, late ones too
+        refused, reported_ns = self.can_tx.take_late()
+        self.controller.late(refused, reported_ns)  # before the snapshot: replay resumes after it
         before = self.controller.snapshot()
         t0 = time.monotonic_ns()
         decision = self.controller.decide(tick)
@@ -461,7 +466,7 @@ class _ControlLoop:
         )
         t2 = time.monotonic_ns()
         self.last_cmd_ns = t2  # also after a failed send: the next attempt a deadline later
-        owner_frames = self.can_tx.take_frames()  # what a bus owner sent by itself meanwhile
+        owner_frames = earlier + self.can_tx.take_frames()  # and what it sent meanwhile
         self._gaps(owner_frames + ([command_tx.frame] if command_tx.frame is not None else []))
         if command_tx.frame is not None:
             sent_ns = command_tx.frame.t_ns
@@ -484,6 +489,7 @@ class _ControlLoop:
             events,
             sent,
             owner_frames,
+            (refused, reported_ns),
         )
 
     def _gaps(self, frames: list[SentFrame]) -> None:
@@ -505,7 +511,11 @@ class _ControlLoop:
             self.summary.fault_steps[name] = self.summary.fault_steps.get(name, 0) + 1
 
     def _tx_events(self, command_tx: TxResult, status_tx: TxResult) -> list[tuple[str, str]]:
-        return [("error", f"CAN: {tx.error}") for tx in (command_tx, status_tx) if not tx.ok]
+        return [
+            ("error", f"CAN: {tx.error or 'not sent'}")
+            for tx in (command_tx, status_tx)
+            if not tx.delivered
+        ]
 
     def _record(
         self,
@@ -519,6 +529,7 @@ class _ControlLoop:
         events: list[tuple[str, str]],
         sent: _Sent | None,
         owner_frames: list[SentFrame],
+        late: tuple[bool, int] = (False, 0),
     ) -> None:
         command = decision.command
         if command.state != self._state:
@@ -561,6 +572,8 @@ class _ControlLoop:
             log_image=self.config.log_images,
             events=events,
             owner_frames=owner_frames,
+            owner_refused=late[0],
+            reported_ns=late[1],
         )
         self.logger.log_step(record)
         if sent is not None:
@@ -650,4 +663,5 @@ def run_loop(
         gc.unfreeze()
         summary.end_reason = reason
         summary.can_errors, summary.can_reopens = can_tx.errors, can_tx.reopens
+        summary.late_reports = can_tx.late_reports
     return summary

@@ -89,6 +89,8 @@ from .selftest import self_tested
 PROG = "stlstm-replay"
 DEFAULT_TOL_DEG = 1e-3
 MAX_MISMATCHES_KEPT = 100
+MAX_PENDING_KEPT = 256  # commands awaiting a late report (the owner reports within 0.5 s)
+REPORTED_LATE_MATCH_DEG = 0.01  # a late frame is the pending command it matches this closely
 _PERCEPTION_FAULTS = (
     Fault.FRAME_GAP | Fault.FRAMES_DROPPED | Fault.STALE_INPUT | Fault.INFERENCE_ERROR
 )
@@ -184,6 +186,9 @@ class _Replayer:
         self.inputs: deque = deque()  # /model/input and /model/output of the coming command
         self.outputs: deque = deque()
         self.sent: deque = deque()  # recomputed commands put on the bus, awaiting /can/tx
+        # recomputed commands not known sent (pending with the bus owner, or given up on),
+        # awaiting a "late" frame (in order; the owner may have sent its own instead, or none)
+        self.pending: deque = deque(maxlen=MAX_PENDING_KEPT)
         self.last_seq: int | None = None
         self.warmup = 0  # frames after a resume whose outputs are not compared
         self.previous_counter: int | None = None
@@ -201,7 +206,9 @@ class _Replayer:
 
     def _command(self, rec: dict) -> None:
         if self.last_seq is None or rec["seq"] != self.last_seq + 1:
-            self._resume(rec)
+            self._resume(rec)  # its snapshot has the late reports' news in it
+        else:
+            self.controller.late(rec.get("owner_refused", False), rec.get("reported_mono_ns") or 0)
         self.last_seq = rec["seq"]
         percept, tick_faults = None, Fault(rec["tick_faults"])
         angle = None
@@ -209,7 +216,7 @@ class _Replayer:
             percept, angle, tick_faults = self._frame(rec)
         tick = Tick(rec["kind"], rec["t_mono_ns"], angle, rec["capture_ns"], tick_faults)
         decision = self.controller.decide(tick)
-        self.controller.sent(rec["can_sent"], rec["status_sent"], rec["sent_mono_ns"] or 0)
+        self.controller.sent(*_outcome(rec))
         if percept is not None:
             try:
                 self.perception.replay_after_send(percept)
@@ -221,6 +228,8 @@ class _Replayer:
         self._compare_command(decision, rec)
         if rec["can_sent"]:
             self.sent.append(decision.command)
+        else:  # with the bus owner: its report may come late (also after the link gave up)
+            self.pending.append(decision.command)
 
     def _resume(self, rec: dict) -> None:
         """The first command, or one after missing steps: start from its logged state."""
@@ -297,7 +306,9 @@ class _Replayer:
     def _can(self, frame: dict) -> None:
         """A command frame: checksum and counter; a decided command's (origin "command") is
         the recomputed command; the bus owner's own ("owner") must be inactive; a decided
-        command's reported late ("late") is checked for its checksum and counter only."""
+        command's reported late ("late") is one of the recomputed commands the log does not
+        have as sent, the next in order that it matches (the ones before it: the owner sent
+        its own instead, or nothing)."""
         i = self.result.can_frames
         self.result.can_frames += 1
         origin = frame.get("origin", "command")
@@ -314,9 +325,12 @@ class _Replayer:
         previous, self.previous_counter = self.previous_counter, counter
         if previous is not None and counter != (previous + 1) % COUNTER_MODULO:
             self.result.mismatch(f"/can/tx frame {i}: counter {counter} after {previous}")
+        if origin == "late":
+            self._late(i, signals)
+            return
         if command is None:
             self.result.owner_frames += 1
-            if origin == "owner" and int(signals[ACTIVE_SIGNAL]):
+            if int(signals[ACTIVE_SIGNAL]):
                 self.result.mismatch(f"/can/tx frame {i}: the bus owner's own frame is active")
             return
         diff = max(abs(signals[ANGLE_SIGNAL] - command.angle_deg) - self.half_lsb, 0.0)
@@ -327,11 +341,34 @@ class _Replayer:
                 f"recomputed {int(command.active)}"
             )
 
+    def _late(self, i: int, signals: dict) -> None:
+        self.result.owner_frames += 1
+        active = int(signals[ACTIVE_SIGNAL])
+        while self.pending:
+            command = self.pending.popleft()
+            diff = max(abs(signals[ANGLE_SIGNAL] - command.angle_deg) - self.half_lsb, 0.0)
+            if int(command.active) == active and diff <= REPORTED_LATE_MATCH_DEG:
+                self.result.max_can_diff_deg = max(self.result.max_can_diff_deg, diff)
+                return
+        self.result.mismatch(
+            f"/can/tx frame {i}: reported late, but no command logged as with the bus owner "
+            f"matches it (active {active}, {signals[ANGLE_SIGNAL]:.3f} deg)"
+        )
+
     def finish(self, truncated: bool) -> ReplayResult:
         self.result.truncated = truncated
         if self.sent and not truncated:
             self.result.mismatch(f"{len(self.sent)} commands logged as sent have no /can/tx frame")
         return self.result
+
+
+def _outcome(rec: dict) -> tuple[bool, bool, int]:
+    """The logged send outcome as the controller took it: (command sent or with the bus owner,
+    status the same, the time the envelope counted). Logs before late reports lack the
+    pending fields: nothing was pending then."""
+    command_ok = rec["can_sent"] or rec.get("can_pending", False)
+    status_ok = rec["status_sent"] or rec.get("status_pending", False)
+    return command_ok, status_ok, rec.get("sent_mono_ns") or rec.get("pending_mono_ns") or 0
 
 
 def replay(

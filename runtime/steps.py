@@ -108,6 +108,10 @@ class StepRecord:
     events: list[tuple[str, str]] = field(default_factory=list)
     # frames that went out before this step's, not as a decided command's (the bus owner's)
     owner_frames: list[SentFrame] = field(default_factory=list)
+    # what the bus owner's late reports showed before the decision (Controller.late): an
+    # earlier command not sent as decided; when the last command went out (0: not reported late)
+    owner_refused: bool = False
+    reported_ns: int = 0
 
     @property
     def command(self) -> Command:

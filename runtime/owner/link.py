@@ -8,6 +8,15 @@ frames the owner sent by itself (heartbeats, inactive commands in place of decid
 STOPPED at the end) and late reports are kept for the log (:meth:`OwnerLink.take_frames`), so
 the MCAP records every frame that went out.
 
+A report later than the wait is not a failed send: the command is with the owner, which
+checks it on its own clock (fresh, continuous, within the rate) and sends it or its inactive
+command. The result says so (``TxResult.pending``) and the envelope counts it as sent. What
+the late report shows comes into the next decision (:meth:`OwnerLink.take_late`): the time the
+command actually went out (the rate limit's time base), or that the owner did not send it as
+decided (its inactive one instead, an error): a ``CAN_TX_ERROR`` then. Only an owner silent
+for ``silent_after_s`` (no report of any kind since a command was handed to it that long ago)
+makes the send itself fail.
+
 Two owners behind the same link, running the same ``BusOwner`` loop and ``OwnerSafety``:
 
 - :func:`spawn_owner`: a process of its own (``stlstm-run``): what freezes or kills the model
@@ -44,6 +53,10 @@ if TYPE_CHECKING:
     from typing_extensions import Self
 
 REPLY_TIMEOUT_S = 0.02
+# No report at all this long after a command was handed over: the owner is not working (stuck,
+# starved), a CAN fault. Its reports come within a millisecond on a car computer, and within
+# 120 ms at the 99th percentile on the HIL VM's emulated CPU.
+SILENT_AFTER_S = 0.5
 # Its start: a Python interpreter importing python-can and cantools, well under a second on a car
 # computer but over 15 s on the HIL VM's emulated CPU. Nothing is sent before it answers (no one
 # holds the bus yet), so waiting long at start-up costs nothing but the wait.
@@ -64,19 +77,25 @@ class OwnerLink:
         thread: threading.Thread | None = None,
         stop_thread: Callable[[], None] | None = None,
         reply_timeout_s: float = REPLY_TIMEOUT_S,
+        silent_after_s: float = SILENT_AFTER_S,
     ) -> None:
         self.dbc = dbc
         self.sock = sock
         self.process = process
         self._thread, self._stop_thread = thread, stop_thread
         self.reply_timeout_s = reply_timeout_s
+        self.silent_after_ns = int(silent_after_s * 1e9)
         self.errors = 0
         self.reopens = 0
         self.sent = 0
+        self.late_reports = 0  # frames whose report came after the wait (pending results)
         self.stats: wire.Stats | None = None
         self.gone: str | None = None  # why the owner no longer answers
         self._frames: list[SentFrame] = []  # frames of the owner's own, and late ones
-        self._pending = -1
+        self._unanswered_since_ns: int | None = None  # handed over, no report of any kind since
+        self._refused = False  # a late report showed a command not sent as decided
+        self._late_seq: int | None = None  # the last command sent, when its result was pending
+        self._reported_ns = 0  # when that one went out, once its late report came
         self._finished = False
         self._closed = False
 
@@ -104,12 +123,14 @@ class OwnerLink:
         except OSError as exc:
             self.gone = f"channel closed ({exc.strerror or exc})"
             return self._fail(f"bus owner: {self.gone}")
-        self._pending = seq
-        command_tx, status_tx = self._await(seq)
-        self._pending = -1
+        command_tx, status_tx = self._await(seq, time.monotonic_ns())
+        self._late_seq = seq if command_tx.pending else None
+        self._reported_ns = 0
         for tx in (command_tx, status_tx):
             if tx.ok:
                 self.sent += 1
+            elif tx.pending:
+                self.late_reports += 1
             else:
                 self.errors += 1
         return command_tx, status_tx
@@ -119,6 +140,17 @@ class OwnerLink:
 
     def retry_at_ns(self) -> int | None:
         return None  # the owner keeps its own deadline; the loop's stays as it is
+
+    def take_late(self) -> tuple[bool, int]:
+        """What the late reports since the last call showed, for the next decision: whether a
+        command was not sent as decided (the owner's own inactive command instead, an error:
+        a ``CAN_TX_ERROR``), and when the last command sent went out (monotonic; 0: not
+        reported late). Call after :meth:`take_frames`, which reads what has come."""
+        late = (self._refused, self._reported_ns)
+        self._refused, self._reported_ns = False, 0
+        if late[1]:
+            self._late_seq = None
+        return late
 
     def take_frames(self) -> list[SentFrame]:
         """The frames the owner sent that no command's result carried (its own, late ones),
@@ -165,9 +197,10 @@ class OwnerLink:
         self.errors += 2
         return TxResult(None, error), TxResult(None, error)
 
-    def _await(self, seq: int) -> tuple[TxResult, TxResult]:
-        """The reports for ``seq``, until the status frame's or the timeout."""
-        end = time.monotonic_ns() + int(self.reply_timeout_s * 1e9)
+    def _await(self, seq: int, handed_ns: int) -> tuple[TxResult, TxResult]:
+        """The reports for ``seq`` (handed over at ``handed_ns``), until the status frame's
+        or the timeout: then pending, or failed when the owner has been silent too long."""
+        end = handed_ns + int(self.reply_timeout_s * 1e9)
         command_tx: TxResult | None = None
         status_tx: TxResult | None = None
         while status_tx is None and self.gone is None:
@@ -176,7 +209,7 @@ class OwnerLink:
                 break
             for report in self._read(left / 1e9):
                 if report.seq != seq:
-                    self._keep(report, "late" if report.seq >= 0 else "owner")
+                    self._keep_other(report)
                 elif not report.frame_id or report.frame_id == self.dbc.command.frame_id:
                     if command_tx is not None or report.origin != wire.ORIGIN_FORWARDED:
                         self._keep(report, "owner")  # its own in place of this one, or after
@@ -191,10 +224,20 @@ class OwnerLink:
                         status_tx = TxResult(None, report.error or "not sent")
                 else:
                     status_tx = _tx(report, self.dbc, "command")
-        timeout = f"bus owner: no report within {self.reply_timeout_s * 1e3:.0f} ms"
         if self.gone is not None:
-            timeout = f"bus owner: {self.gone}"
-        return command_tx or TxResult(None, timeout), status_tx or TxResult(None, timeout)
+            gone = TxResult(None, f"bus owner: {self.gone}")
+            return command_tx or gone, status_tx or gone
+        if status_tx is not None and command_tx is not None:
+            return command_tx, status_tx
+        now = time.monotonic_ns()
+        if self._unanswered_since_ns is None:
+            self._unanswered_since_ns = handed_ns
+        silent_ns = now - self._unanswered_since_ns
+        if silent_ns > self.silent_after_ns:
+            late = TxResult(None, f"bus owner: no report for {silent_ns / 1e6:.0f} ms")
+        else:
+            late = TxResult(None, None, pending_ns=now)
+        return command_tx or late, status_tx or late
 
     def _read(self, timeout_s: float) -> list[wire.Report]:
         """Reports waiting (waits up to ``timeout_s`` for the first)."""
@@ -221,6 +264,7 @@ class OwnerLink:
                 msg = wire.unpack(data)
             except ValueError:
                 continue
+            self._unanswered_since_ns = None  # the owner is working
             if isinstance(msg, wire.Stats):
                 self.stats = msg
             elif isinstance(msg, wire.Report):
@@ -229,12 +273,22 @@ class OwnerLink:
 
     def _drain(self, timeout_s: float) -> None:
         for report in self._read(timeout_s):
-            origin = (
-                "owner"
-                if report.origin == wire.ORIGIN_OWNER
-                else ("late" if report.seq >= 0 and report.seq != self._pending else "owner")
-            )
-            self._keep(report, origin)
+            self._keep_other(report)
+
+    def _keep_other(self, report: wire.Report) -> None:
+        """A report of no command being waited for: the owner's own frame, or a late report
+        of a decided command's (which may show it was not sent as decided)."""
+        late = report.seq >= 0
+        if late and (report.error or report.origin == wire.ORIGIN_OWNER):
+            self._refused = True
+        elif (
+            report.seq == self._late_seq
+            and report.origin == wire.ORIGIN_FORWARDED
+            and report.frame_id == self.dbc.command.frame_id
+        ):
+            self._reported_ns = report.sent_ns
+        origin = "late" if late and report.origin == wire.ORIGIN_FORWARDED else "owner"
+        self._keep(report, origin)
 
     def _keep(self, report: wire.Report, origin: str) -> None:
         if report.frame_id and report.seq != wire.SEQ_READY:

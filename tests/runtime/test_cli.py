@@ -158,9 +158,11 @@ def test_other_recorded_sources(tmp_path, model, kind, capsys):
     rc, steering = run_cli(
         ["--model", str(model), f"--{kind}", arg, "--fast", "--no-mcap"], unique_channel(kind)
     )
-    assert rc == 0, capsys.readouterr().err
-    assert "frames 6," in capsys.readouterr().out
-    assert sum(s["STEER_ACTIVE"] for s in steering) >= 1 and not steering[-1]["STEER_ACTIVE"]
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "frames 6," in captured.out
+    active = sum(s["STEER_ACTIVE"] for s in steering)
+    assert active >= 1 and not steering[-1]["STEER_ACTIVE"], captured.out  # the run's summary
 
 
 def test_udacity_ch2_plays_at_its_recorded_times(tmp_path, model, capsys):

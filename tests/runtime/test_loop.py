@@ -30,9 +30,10 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 from stlstm.runtime import loop
-from stlstm.runtime.can_tx import SteeringDbc
+from stlstm.runtime.can_tx import CanSender, SteeringDbc
 from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
+    CanConfig,
     EnvelopeConfig,
     LogConfig,
     LoopConfig,
@@ -56,6 +57,7 @@ from stlstm.runtime.log.writer import (
 )
 from stlstm.runtime.loop import RunSummary, run_loop
 from stlstm.runtime.model_file import LoadedModel, load_model
+from stlstm.runtime.owner.link import OwnerLink, start_in_process_owner
 from stlstm.runtime.replay import replay
 from stlstm.runtime.runner import InferenceError, StreamingRunner, UnrolledRunner
 from stlstm.runtime.sources.files import DriveSource, FrameSource
@@ -119,6 +121,7 @@ def run(
     opener=None,
     log_config=None,
     stop=None,
+    owner_reply_timeout_s=None,
     **loop_kw,
 ) -> Run:
     channel = unique_channel("loop")
@@ -128,10 +131,23 @@ def run(
     mcap = tmp_path / f"{channel}.mcap"
     factory = bus_factory(channel) if bus_factory else None
     cfg = log_config or LogConfig(path=str(mcap))
+    sender: CanSender | OwnerLink
+    if owner_reply_timeout_s is None:
+        sender = virtual_sender(channel, bus_factory=factory)
+    else:  # a bus owner (a thread) holds the bus; the model process waits this long for it
+        link = start_in_process_owner(
+            DBC,
+            factory or (lambda: can.Bus(interface="virtual", channel=channel)),
+            CanConfig(),
+            envelope,
+            1.0 / model.contract.frame_rate_hz,
+        )
+        link.reply_timeout_s = owner_reply_timeout_s
+        sender = link
     try:
         started = time.time()
         with (
-            virtual_sender(channel, bus_factory=factory) as tx,
+            sender as tx,
             McapLogger(
                 mcap,
                 cfg,
@@ -234,6 +250,66 @@ def test_synthetic_drive_end_to_end(tmp_path, stream):
     timings = r.summary.timings
     assert len(timings) == n and all(t.latency_ns > 0 and t.infer_ns > 0 for t in timings)
     assert r.summary.latency_ms(99) >= r.summary.latency_ms(50) > 0
+
+
+def test_reports_the_bus_owner_sends_late_are_not_failed_sends_and_replay_agrees(tmp_path):
+    """Every report after the model process stopped waiting (a wait of 0): each command is
+    with the owner, counted sent; the late report's send time is the rate limit's time base
+    before the next decision, so the owner, checking the rate on its own send times, forwards
+    every ramp step; the log replays, the late frames matched to the commands they carry."""
+    n = 16
+    envelope = EnvelopeConfig(max_angle_deg=300.0, max_rate_deg_per_s=0.5, recover_after_frames=3)
+    drive = SyntheticDrive(n_frames=n, seed=3)
+    source = DriveSource([drive.as_drive()], rate_hz=20)
+    r = run(
+        tmp_path,
+        model_at(tmp_path),
+        source,
+        envelope=envelope,
+        owner_reply_timeout_s=0.0,
+        bus_factory=lambda channel: lambda: SlowBus(channel),  # goes out well after the wait
+    )
+
+    decided = commands(r)
+    assert r.summary.late_reports == 2 * len(decided) and r.summary.can_errors == 0
+    assert all(c["can_pending"] and not c["can_sent"] for c in decided)
+    # the last frame's command may be superseded at the owner by the end's, right behind it
+    # (not waited for): a refusal, so the second end command carries CAN_TX_ERROR; no other
+    running = [c for c in decided if c["kind"] != "end"]
+    assert not any(c["faults"] & Fault.CAN_TX_ERROR for c in running)
+    assert "BUS_OWNER" not in r.summary.fault_steps  # the owner sent none of its own instead
+    assert any(c["faults"] & Fault.RATE_LIMITED for c in running)  # the ramp was limited
+    assert sum(c["reported_mono_ns"] is not None for c in decided[1:]) >= len(decided) - 3
+    heard_active = sum(f.active for f in r.steering)
+    decided_active = sum(c["active"] for c in running)
+    assert decided_active - 1 <= heard_active <= decided_active and heard_active >= n - 3
+    late = [f for f in r.log.topic(TOPIC_CAN_TX) if f.get("origin") == "late"]
+    assert len(late) >= 2 * len(decided) - 2  # each command's frame and status, reported late
+    assert_ends_disengaged(r)
+    assert_replay_matches(r)
+
+    steer = [f for f in late if f["id"] == DBC.command.frame_id]
+    steer[n // 2]["data"] = _with_angle(steer[n // 2]["data"], 5.0)
+    result = replay(r.log, r.model, DBC)
+    assert not result.ok(1.0) and "reported late, but no command" in "\n".join(result.mismatches)
+
+
+class SlowBus(VirtualBus):
+    """A real virtual bus whose command frames take ``DELAY_S`` to send."""
+
+    DELAY_S = 0.005
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id == DBC.command.frame_id:
+            time.sleep(self.DELAY_S)
+        super().send(msg, timeout)
+
+
+def _with_angle(data: list[int], angle_deg: float) -> list[int]:
+    signals = DBC.decode(DBC.command.frame_id, bytes(data))
+    raw = bytearray(DBC.command.encode({**signals, "STEER_ANGLE_CMD": angle_deg, "CHECKSUM": 0}))
+    raw[3] = DBC.checksum(DBC.command.frame_id, bytes(raw))
+    return list(raw)
 
 
 def test_a_source_that_never_starts_gets_inactive_commands_from_the_start(tmp_path):

@@ -3,6 +3,7 @@ what goes out for a fresh, a stale and a gapped command, the reports, and the en
 
 from __future__ import annotations
 
+import socket
 import time
 
 import can
@@ -10,7 +11,8 @@ import can
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.core.config import DEFAULT_DBC_PATH, CanConfig, EnvelopeConfig
 from stlstm.runtime.envelope import Command, Fault, State
-from stlstm.runtime.owner.link import start_in_process_owner
+from stlstm.runtime.owner import wire
+from stlstm.runtime.owner.link import OwnerLink, start_in_process_owner
 from tests.runtime_helpers import unique_channel
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
@@ -76,3 +78,89 @@ def test_fresh_commands_go_out_stale_ones_inactive_and_the_end_is_stopped_twice(
         and not c["STEER_ACTIVE"]
     )
     assert stale_frame["STATE"] == State.FAULT
+
+
+# ---------------------------------------------------------------------------- late reports
+# The owner's end of the channel is the test's: each report arrives exactly when it says.
+
+
+def scripted(silent_after_s: float = 0.5) -> tuple[OwnerLink, socket.socket]:
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    return OwnerLink(DBC, ours, reply_timeout_s=0.01, silent_after_s=silent_after_s), theirs
+
+
+def report(
+    theirs: socket.socket,
+    seq: int,
+    frame_id: int,
+    origin: int = wire.ORIGIN_FORWARDED,
+    error: str = "",
+    sent_ns: int = 0,
+) -> None:
+    data = bytes(8) if frame_id else b""
+    theirs.send(
+        wire.pack_report(
+            wire.Report(seq, origin, frame_id, data, sent_ns or time.monotonic_ns(), 0, error)
+        )
+    )
+
+
+ACTIVE = Command(0.5, True, State.ACTIVE, Fault.NONE)
+CMD, STATUS = DBC.command.frame_id, DBC.status.frame_id
+
+
+def test_a_report_after_the_wait_is_pending_not_a_failed_send():
+    link, theirs = scripted()
+    with link, theirs:
+        command_tx, status_tx = link.send_decided(ACTIVE, 1.0, 0, 0, time.monotonic_ns())
+        assert command_tx.pending and status_tx.pending and command_tx.error is None
+        assert command_tx.delivered and not command_tx.ok
+        assert (link.errors, link.late_reports) == (0, 2)
+        sent_ns = time.monotonic_ns()
+        report(theirs, 0, CMD, sent_ns=sent_ns)
+        report(theirs, 0, STATUS)
+        time.sleep(0.01)
+        frames = link.take_frames()
+        assert [(f.arbitration_id, f.origin) for f in frames] == [(CMD, "late"), (STATUS, "late")]
+        assert link.take_late() == (False, sent_ns)  # when it went out; sent as decided
+        assert link.take_late() == (False, 0)  # said once
+
+
+def test_a_late_report_of_the_owners_own_command_or_an_error_is_a_refusal():
+    link, theirs = scripted()
+    with link, theirs:
+        link.send_decided(ACTIVE, 1.0, 0, 0, time.monotonic_ns())
+        report(theirs, 0, CMD, origin=wire.ORIGIN_OWNER)  # its inactive one instead
+        time.sleep(0.01)
+        assert [f.origin for f in link.take_frames()] == ["owner"]
+        assert link.take_late() == (True, 0)
+        link.send_decided(ACTIVE, 1.0, 0, 1, time.monotonic_ns())
+        report(theirs, 1, 0, error="superseded by a newer command before it could be sent")
+        time.sleep(0.01)
+        assert link.take_frames() == [] and link.take_late() == (True, 0)
+
+
+def test_a_late_report_of_an_older_command_is_not_the_rate_limits_time():
+    link, theirs = scripted()
+    with link, theirs:
+        link.send_decided(ACTIVE, 1.0, 0, 0, time.monotonic_ns())
+        link.send_decided(ACTIVE, 1.0, 0, 1, time.monotonic_ns())
+        report(theirs, 0, CMD)  # seq 0's: seq 1 went out after it
+        time.sleep(0.01)
+        link.take_frames()
+        assert link.take_late() == (False, 0)
+
+
+def test_an_owner_silent_too_long_makes_the_send_fail_until_it_reports_again():
+    link, theirs = scripted(silent_after_s=0.05)
+    with link, theirs:
+        assert link.send_decided(ACTIVE, 1.0, 0, 0, time.monotonic_ns())[0].pending
+        time.sleep(0.06)
+        command_tx, status_tx = link.send_decided(ACTIVE, 1.0, 0, 1, time.monotonic_ns())
+        assert not command_tx.delivered and "no report for" in (command_tx.error or "")
+        assert not status_tx.delivered
+        assert link.errors == 2
+        report(theirs, -1, CMD, origin=wire.ORIGIN_OWNER)  # a heartbeat: it works again
+        time.sleep(0.01)
+        link.take_frames()
+        assert link.send_decided(ACTIVE, 1.0, 0, 2, time.monotonic_ns())[0].pending
