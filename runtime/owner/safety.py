@@ -73,11 +73,12 @@ class OwnerConfig:
 
     @classmethod
     def for_envelope(
-        cls, envelope: EnvelopeConfig, period_s: float, gap_periods: float = 1.25
+        cls, envelope: EnvelopeConfig, period_s: float, gap_periods: float = 1.5
     ) -> OwnerConfig:
         """The owner of a loop with ``envelope`` and frame period ``period_s``: fresh within
-        one period, heartbeat at 1.5 periods, a break after ``gap_periods`` (1.25: one period
-        and a quarter of one for the model process's jitter), the envelope's rate."""
+        one period, heartbeat at 1.5 periods, a break after ``gap_periods`` (1.5: the
+        heartbeat's; the stream breaks where the owner would have had to fill in, not at
+        the jitter of a camera's frames and their inference), the envelope's rate."""
         period_ns = int(period_s * 1e9)
         return cls(
             period_ns=period_ns,

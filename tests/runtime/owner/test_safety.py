@@ -169,3 +169,14 @@ def test_a_non_finite_angle_is_never_sent(angle):
     started(o)
     v = o.on_command(active(2, 2 * P, angle), 2 * P)
     assert not v.command.active and v.command.angle_deg == 0.0
+
+
+def test_the_stream_breaks_after_the_heartbeats_one_and_a_half_periods_not_before():
+    o = owner()
+    t = started(o)
+    late = t + 14 * P // 10  # a camera frame and its inference 0.4 periods late: continuous
+    v = send(o, active(2, late), late)
+    assert v.forwarded and v.command.active
+    gap = late + 16 * P // 10  # 1.6 periods: broken, inactive first
+    v = o.on_command(active(3, gap), gap)
+    assert not v.command.active and v.reason & Reason.GAP
