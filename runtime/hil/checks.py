@@ -34,6 +34,7 @@ from ..core.config import CanConfig, LogConfig, SessionConfig
 from ..core.contract import ContractError, ModelContract
 from ..core.dbc_names import (
     ACTIVE_SIGNAL,
+    ANGLE_SIGNAL,
     COMMAND_MESSAGE,
     COUNTER_SIGNAL,
     FAULTS_EXT_SIGNAL,
@@ -276,25 +277,49 @@ def check_rate(a: Analysis) -> Check:
     )
 
 
-def sent_commands(log: LogContents) -> list[dict]:
-    return [c for c in log.topic(TOPIC_COMMAND) if c["can_sent"]]
+LATE_MATCH_DEG = 0.01  # a frame reported late carries the pending command it matches this closely
+
+
+def frame_commands(a: Analysis) -> list[tuple[BusStep, dict]]:
+    """Each command frame heard on the bus with the decided command it carries, in order: the
+    log's /can/tx command frames are the bus's (``check_bus_equals_log``); one of origin
+    "command" carries the next command logged as sent, one reported "late" the next command
+    not logged as sent that it matches (as ``stlstm-replay``), the bus owner's own none."""
+    commands = a.log.topic(TOPIC_COMMAND)
+    sent = iter([c for c in commands if c["can_sent"]])
+    pending = [c for c in commands if not c["can_sent"]]
+    tx = [f for f in a.log.topic(TOPIC_CAN_TX) if f["id"] == a.dbc.command.frame_id]
+    out: list[tuple[BusStep, dict]] = []
+    for step, frame in zip(a.steps, tx, strict=False):
+        origin = frame.get("origin", "command")
+        cmd: dict | None = None
+        if origin == "command":
+            cmd = next(sent, None)
+        elif origin == "late":
+            angle, active = step.signals[ANGLE_SIGNAL], int(step.signals[ACTIVE_SIGNAL])
+            while pending and cmd is None:
+                c = pending.pop(0)
+                near = c["angle_deg"] is not None and abs(c["angle_deg"] - angle) <= LATE_MATCH_DEG
+                cmd = c if near and int(c["active"]) == active else None
+        if cmd is not None:
+            out.append((step, cmd))
+    return out
 
 
 def check_latency(a: Analysis) -> Check:
-    """Frame capture (runtime) -> bench reception, per frame command, via the log's timings.
+    """Frame capture (runtime) -> bench reception, per frame command (the bus frame that
+    carried it, ``frame_commands``), the capture time from the log.
 
     A result the runtime judged late (``LATE_RESULT``: older than its latency budget when its
     command was due, e.g. the injected inference stall's) was sent inactive by design: counted
     apart, not in the percentiles; an *active* command later than the budget fails."""
     timing = {t["seq"]: t for t in a.log.topic(TOPIC_TIMING)}
-    tx = [f for f in a.log.topic(TOPIC_CAN_TX) if f["id"] == a.dbc.command.frame_id]
     latencies, reported, late, active_late = [], [], 0, []
     budget = a.config.max_latency_ms or a.period_s * 1e3
-    for step, cmd, frame in zip(a.steps, sent_commands(a.log), tx, strict=False):
-        if cmd["kind"] != "frame" or cmd["seq"] not in timing:
+    for step, cmd in frame_commands(a):
+        if cmd["kind"] != "frame" or cmd["seq"] not in timing or not cmd["capture_ns"]:
             continue
-        capture_ns = frame["t_mono_ns"] - timing[cmd["seq"]]["latency_ns"]
-        latency_ms = (step.t_ns - capture_ns) / 1e6
+        latency_ms = (step.t_ns - cmd["capture_ns"]) / 1e6
         if cmd["input_faults"] & Fault.LATE_RESULT:
             late += 1
             continue

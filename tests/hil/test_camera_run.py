@@ -45,7 +45,6 @@ from stlstm.runtime.hil.checks import (
     check_offline,
     check_rate,
     check_status,
-    sent_commands,
 )
 from stlstm.runtime.hil.harness import (
     BusMonitor,
@@ -56,10 +55,9 @@ from stlstm.runtime.hil.harness import (
 )
 from stlstm.runtime.log.writer import (
     METADATA_SOURCE,
-    TOPIC_CAN_TX,
+    TOPIC_COMMAND,
     TOPIC_IMAGE,
     TOPIC_MODEL_OUTPUT,
-    TOPIC_TIMING,
 )
 from stlstm.runtime.model_file import read_graph_file
 from stlstm.runtime.sources.files import camera_request
@@ -105,7 +103,9 @@ def fault_window(a: Analysis, start_ns: int, restored_ns: int, period_s: float) 
     return {
         "delay_s": delay_s,
         "limit_s": (STALE_PERIODS + 1) * period_s + SLACK_S,
-        "stale": bool(a.steps[first].faults & Fault.STALE_INPUT),
+        # the runtime's own deadline (STALE_INPUT) or, sooner, the bus owner's heartbeat at
+        # 1.5 periods (BUS_OWNER: inactive by itself), as the bench's source_stall check
+        "stale": bool(a.steps[first].faults & (Fault.STALE_INPUT | Fault.BUS_OWNER)),
         "active_before_back": len(early),
         "back_s": None if back is None else (back.t_ns - restored_ns) / 1e9,
     }
@@ -321,14 +321,8 @@ def test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0(camera_run, vivid_camera: s
     stamps = np.array([m.timestamp.ToNanoseconds() for m in images])
     assert (np.diff(stamps) > 0).all()
     # Each image's time is its frame's capture time, the start of the logged frame -> CAN
-    # latency (the CAN send time minus that latency), on the log's epoch clock: one offset.
-    timing = {t["seq"]: t for t in a.log.topic(TOPIC_TIMING)}
-    tx = [f for f in a.log.topic(TOPIC_CAN_TX) if f["id"] == a.dbc.command.frame_id]
-    capture = [
-        frame["t_mono_ns"] - timing[cmd["seq"]]["latency_ns"]
-        for cmd, frame in zip(sent_commands(a.log), tx, strict=False)
-        if cmd["kind"] == "frame"
-    ]
+    # latency (the frame command's capture_ns, monotonic), on the log's epoch clock: one offset.
+    capture = [c["capture_ns"] for c in a.log.topic(TOPIC_COMMAND) if c["kind"] == "frame"]
     offsets = stamps - np.array(capture[: len(stamps)])
     assert len(capture) == len(stamps) and np.ptp(offsets) < 20e6, np.ptp(offsets)
     valid = [o["steering_deg"] for o in outputs if o["valid"]]

@@ -21,14 +21,16 @@ from stlstm.runtime.hil.checks import (
     check_counters,
     check_frames,
     check_kill,
+    check_latency,
     check_rate,
     check_silences,
     check_stall,
     check_status,
+    frame_commands,
 )
 from stlstm.runtime.hil.harness import HilConfig, Recording, RxFrame, Silence, Timeline
 from stlstm.runtime.log.reader import LogContents, LogMessage
-from stlstm.runtime.log.writer import TOPIC_COMMAND
+from stlstm.runtime.log.writer import TOPIC_CAN_TX, TOPIC_COMMAND, TOPIC_TIMING
 from tests.onnx_fixtures import tiny_contract
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
@@ -235,3 +237,39 @@ def test_a_kill_passes_when_the_bus_owner_disengages_and_stops():
 )
 def test_a_kill_fails_without_the_bus_owners_answer(after):
     assert check_kill(killed(after)).status == FAIL
+
+
+def test_latency_pairs_each_bus_frame_with_the_command_it_carries_owner_and_late_ones_too():
+    """The owner's first heartbeat, a command sent, one whose report came late, the owner's
+    own inactive one in place of a pending command, then a sent one: each latency is the bus
+    time of the frame that carried the command minus its capture (none for the owner's)."""
+    commands = [  # (seq, angle, active, can_sent, capture offset ms before its bus frame)
+        (0, 1.0, True, True, 10),
+        (1, 2.0, True, False, 20),  # pending: its frame reported late
+        (2, 3.0, True, False, None),  # pending: the owner sent its own instead
+        (3, 4.0, True, True, 30),
+    ]
+    frames, plan = [], [("owner", 0.0, False)]
+    plan += [("command", 1.0, True), ("late", 2.0, True), ("owner", 2.0, False)]
+    plan += [("command", 4.0, True)]
+    log = LogContents()
+    bus_ns = [START_NS + i * PERIOD_NS for i in range(len(plan))]
+    for i, (origin, angle, active) in enumerate(plan):
+        data = DBC.encode_command(Command(angle, active, State.ACTIVE, Fault.NONE), i)
+        status = DBC.encode_status(State.ACTIVE, Fault.NONE, 3.0, 0, i)
+        frames += [RxFrame(bus_ns[i], DBC.command.frame_id, data, False)]
+        frames += [RxFrame(bus_ns[i] + 1, DBC.status.frame_id, status, False)]
+        log.add(LogMessage(TOPIC_CAN_TX, bus_ns[i], {"id": DBC.command.frame_id, "origin": origin}))
+    carried = {0: 1, 1: 2, 3: 4}  # seq -> the bus frame that carried it
+    for seq, angle, active, sent, before_ms in commands:
+        capture = bus_ns[carried[seq]] - before_ms * 1_000_000 if before_ms else bus_ns[0]
+        record = {"seq": seq, "kind": "frame", "angle_deg": angle, "active": int(active)}
+        record |= {"can_sent": sent, "capture_ns": capture, "input_faults": 0}
+        log.add(LogMessage(TOPIC_COMMAND, capture, record))
+        log.add(LogMessage(TOPIC_TIMING, capture, {"seq": seq, "latency_ms": 1.0}))
+    a = analysis(frames)
+    a.log = log
+    assert [c["seq"] for _, c in frame_commands(a)] == [0, 1, 3]
+    result = check_latency(a)
+    assert result.values["frames"] == 3 and result.values["max_ms"] == pytest.approx(30.0)
+    assert result.values["p50_ms"] == pytest.approx(20.0)
