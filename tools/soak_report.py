@@ -1,21 +1,27 @@
 #!/usr/bin/env python3
 """What a soak's logs say over time: per minute, commands, inactive ones, frames dropped (the
-source's mailbox), log steps dropped (the writer's queue); and the memory samples' trend.
+source's mailbox), log steps dropped (the writer's queue); the memory samples' trend; and what
+the independent listener heard: the longest silence between command frames.
 
-    python tools/soak_report.py LOG_DIR [SAMPLES.txt]
+    python tools/soak_report.py LOG_DIR [SAMPLES.txt [HEARD.jsonl]]
 
 Also draws them into LOG_DIR/../soak.png (needs matplotlib; without it, one line says so).
 Reads the run's rotated MCAP files in name order with the runtime's streaming reader (bounded
-memory, whatever their size). The samples file is tools/soak.sh's (t_s rss_mib log_mb files).
+memory, whatever their size). The samples file is tools/soak.sh's (t_s rss_mib log_mb files
+[owner_mib]); the heard file its listener's (one JSON line per frame: arrival monotonic ns,
+arbitration id, data hex).
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from stlstm.runtime.can_tx import SteeringDbc
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH
 from stlstm.runtime.core.errors import StlstmError
 from stlstm.runtime.log.plot import figure, save
 from stlstm.runtime.log.reader import LogReader
@@ -39,6 +45,27 @@ def per_minute(files: list[Path]) -> list[tuple[int, int, int, int, int]]:
                 row[3] += status.get("log_dropped", 0) - last_log
                 last_dropped, last_log = status["dropped_total"], status.get("log_dropped", 0)
     return [(m, v[0], v[1], v[2], v[3]) for m, v in sorted(rows.items())]
+
+
+def silences_ms(heard: Path) -> np.ndarray:
+    """The gaps between the command frames the listener heard (ms, its own clock)."""
+    command_id = SteeringDbc(DEFAULT_DBC_PATH).command.frame_id
+    times = []
+    with heard.open() as f:
+        for line in f:
+            try:
+                t_ns, frame_id, _ = json.loads(line)
+            except ValueError:
+                continue  # the last line, cut by the listener's end
+            if frame_id == command_id:
+                times.append(t_ns)
+    return np.diff(np.asarray(times, dtype=np.int64)) / 1e6
+
+
+def trend_mib_per_h(t_s: np.ndarray, mib: np.ndarray) -> float:
+    """The slope over the second half of the samples (the first half has the warm-up)."""
+    half = len(t_s) // 2
+    return float(np.polyfit(t_s[half:], mib[half:], 1)[0] * 3600)
 
 
 def plot(rows: list[tuple[int, int, int, int, int]], samples: np.ndarray, out: Path) -> Path:
@@ -81,13 +108,30 @@ def main(argv: list[str]) -> int:
         print(f"\nno figure: {exc}")
     if len(argv) > 1 and len(data) >= 4:
         t, rss = data[:, 0], data[:, 1]
-        half = len(t) // 2
-        slope = np.polyfit(t[half:], rss[half:], 1)[0] * 3600
         print(
             f"\nRSS: {rss[0]:.0f} MiB at {t[0]:.0f} s, {rss.max():.0f} MiB peak, "
             f"{rss[-1]:.0f} MiB at {t[-1]:.0f} s; trend over the second half "
-            f"{slope:+.1f} MiB/h; log {data[-1, 2]:.0f} MB in {int(data[-1, 3])} files"
+            f"{trend_mib_per_h(t, rss):+.1f} MiB/h; log {data[-1, 2]:.0f} MB in "
+            f"{int(data[-1, 3])} files"
         )
+        if data.shape[1] > 4 and data[:, 4].max() > 0:
+            seen = data[:, 4] > 0
+            owner = data[seen, 4]
+            print(
+                f"bus owner RSS: {owner[0]:.1f} MiB at {t[seen][0]:.0f} s, {owner.max():.1f} "
+                f"MiB peak; trend over the second half "
+                f"{trend_mib_per_h(t[seen], owner):+.2f} MiB/h"
+            )
+    if len(argv) > 2:
+        gaps = silences_ms(Path(argv[2]))
+        if len(gaps):
+            print(
+                f"listener: {len(gaps) + 1} command frames heard; silence between them p50 "
+                f"{np.percentile(gaps, 50):.1f} ms, p99.9 {np.percentile(gaps, 99.9):.1f} ms, "
+                f"longest {gaps.max():.1f} ms; over 100 ms: {int((gaps > 100).sum())}"
+            )
+        else:
+            print("listener: heard no command frame")
     return 0
 
 
