@@ -65,14 +65,13 @@ t0=$SECONDS
 t_model=$(elapsed "$t0")
 
 # 4. The HIL tests inside the VM.
-# KNOWN FAILING since the bus owner became stlstm-run's bus holder, left out here and named in
-# docs/bus-owner.md ("Open in the HIL VM") until fixed: the every-fault bench (its 1 s log stall
-# turns 2-4 of the 4 commands during it inactive) and the camera hot-unplug run (never active
-# within 60 s). Both: the model process counts an owner's report later than 20 ms as a failed
-# send, and under emulation most are later. Every other HIL test runs.
+# KNOWN FAILING on a slow host, left out here and named in docs/bus-owner.md ("Open in the HIL
+# VM"): the every-fault bench needs the emulated CPU to keep up with its 4 Hz model, and on the
+# 2-core AVX2 EPYC it does not (the runtime's own frame -> CAN p50 81-198 ms of its 250 ms
+# period: late results throughout, so the checks that need steady steering fail). Every other
+# HIL test runs, the camera run on vivid included.
 KNOWN_FAILING=(
     --deselect tests/hil/test_hil_run.py::test_bench_passes_the_runtime_through_every_fault
-    --deselect tests/hil/test_camera_run.py::test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0
 )
 t0=$SECONDS
 set +e
