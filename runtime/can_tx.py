@@ -450,6 +450,22 @@ class TxResult:
         return self.ok or self.pending
 
 
+@dataclass(frozen=True)
+class LateNews:
+    """What a bus owner's late reports showed, for the next decision (``OwnerLink.take_late``).
+
+    ``refused``: a command was not sent as decided (the owner's own inactive command instead,
+    an error): a ``CAN_TX_ERROR``, and the limiter goes on from ``bus_angle_deg``, the angle of
+    the last command frame the owner reported sending, at ``bus_t_ns`` (None: none reported
+    yet). ``reported_ns``: when the last command sent went out, once its late report came
+    (0: not reported late)."""
+
+    refused: bool = False
+    reported_ns: int = 0
+    bus_angle_deg: float | None = None
+    bus_t_ns: int = 0
+
+
 class CanSender:
     """Sends DBC-defined frames; survives bus trouble by closing and reopening with backoff.
 
@@ -523,10 +539,10 @@ class CanSender:
         """Frames sent other than by ``send_decided`` (none here; a bus owner's own)."""
         return []
 
-    def take_late(self) -> tuple[bool, int]:
-        """What late reports showed (none here: every send's outcome is known when it
+    def take_late(self) -> LateNews:
+        """What late reports showed (nothing here: every send's outcome is known when it
         returns; a bus owner's can come late, ``OwnerLink.take_late``)."""
-        return False, 0
+        return LateNews()
 
     def finish(self) -> list[SentFrame]:
         """The run is over (a bus owner sends its STOPPED frames and returns them; none here)."""

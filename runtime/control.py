@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .can_tx import CanSender, TxResult
+from .can_tx import CanSender, LateNews, TxResult
 from .core.angle import BusConversion
 from .core.config import LoopConfig
 from .envelope import Command, EnvelopeInput, Fault, SafetyEnvelope
@@ -127,15 +127,18 @@ class Controller:
         if not (command_ok and status_ok):
             self._pending |= Fault.CAN_TX_ERROR
 
-    def late(self, refused: bool, reported_ns: int) -> None:
+    def late(self, news: LateNews) -> None:
         """What a bus owner's late reports showed, before the next decision (replay applies
-        what the log says): an earlier command not sent as decided (``refused``: the next
-        command's ``CAN_TX_ERROR``), the time the last command went out (``reported_ns``, 0:
-        none; the rate limit's time base, in place of the end of the wait)."""
-        if refused:
+        what the log says): the time the last command went out (the rate limit's time base,
+        in place of the end of the wait); an earlier command not sent as decided: the next
+        command's ``CAN_TX_ERROR``, and the limiter goes on from the angle the owner last sent
+        (else the owner would refuse every command after it by the rate, inactive ones too)."""
+        if news.reported_ns:
+            self.envelope.reported(news.reported_ns)
+        if news.refused:
             self._pending |= Fault.CAN_TX_ERROR
-        if reported_ns:
-            self.envelope.reported(reported_ns)
+            if news.bus_angle_deg is not None:
+                self.envelope.rebase(news.bus_angle_deg, news.bus_t_ns)
 
     def send(
         self,

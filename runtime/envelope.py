@@ -168,6 +168,12 @@ class SafetyEnvelope:
         ``sent_ns`` (the bus owner's report): the rate limit's time base from now on."""
         self._last_t_ns = sent_ns
 
+    def rebase(self, angle_deg: float, sent_ns: int) -> None:
+        """The bus owner did not send what was decided: the angle it last put on the bus, at
+        ``sent_ns``, is where the limiter goes on from (commands counted as sent while their
+        reports were late may have moved it where the owner never went)."""
+        self.angle_deg, self._last_t_ns = angle_deg, sent_ns
+
     def stop(self, faults: Fault = Fault.NONE) -> Command:
         """The run is ending: an inactive command, state STOPPED (the angle held)."""
         self.state = State.STOPPED

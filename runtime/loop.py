@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .can_tx import CanSender, SentFrame, SteeringDbc, TxResult
+from .can_tx import CanSender, LateNews, SentFrame, SteeringDbc, TxResult
 from .control import (
     TICK_DEADLINE,
     TICK_END,
@@ -452,8 +452,8 @@ class _ControlLoop:
         events: list[tuple[str, str]] | None = None,
     ) -> None:
         earlier = self.can_tx.take_frames()  # a bus owner's since the last step, late ones too
-        refused, reported_ns = self.can_tx.take_late()
-        self.controller.late(refused, reported_ns)  # before the snapshot: replay resumes after it
+        late = self.can_tx.take_late()
+        self.controller.late(late)  # before the snapshot: replay resumes after it
         before = self.controller.snapshot()
         t0 = time.monotonic_ns()
         decision = self.controller.decide(tick)
@@ -489,7 +489,7 @@ class _ControlLoop:
             events,
             sent,
             owner_frames,
-            (refused, reported_ns),
+            late,
         )
 
     def _gaps(self, frames: list[SentFrame]) -> None:
@@ -529,7 +529,7 @@ class _ControlLoop:
         events: list[tuple[str, str]],
         sent: _Sent | None,
         owner_frames: list[SentFrame],
-        late: tuple[bool, int] = (False, 0),
+        late: LateNews | None = None,
     ) -> None:
         command = decision.command
         if command.state != self._state:
@@ -572,8 +572,7 @@ class _ControlLoop:
             log_image=self.config.log_images,
             events=events,
             owner_frames=owner_frames,
-            owner_refused=late[0],
-            reported_ns=late[1],
+            late=late or LateNews(),
         )
         self.logger.log_step(record)
         if sent is not None:

@@ -45,7 +45,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .can_tx import COUNTER_MODULO, ChecksumError, SteeringDbc
+from .can_tx import COUNTER_MODULO, ChecksumError, LateNews, SteeringDbc
 from .control import TICK_FRAME, Controller, Decision, Tick
 from .core.angle import AngleError, bus_conversion_for_signal
 from .core.cliargs import (
@@ -208,7 +208,7 @@ class _Replayer:
         if self.last_seq is None or rec["seq"] != self.last_seq + 1:
             self._resume(rec)  # its snapshot has the late reports' news in it
         else:
-            self.controller.late(rec.get("owner_refused", False), rec.get("reported_mono_ns") or 0)
+            self.controller.late(_late_news(rec))
         self.last_seq = rec["seq"]
         percept, tick_faults = None, Fault(rec["tick_faults"])
         angle = None
@@ -369,6 +369,16 @@ def _outcome(rec: dict) -> tuple[bool, bool, int]:
     command_ok = rec["can_sent"] or rec.get("can_pending", False)
     status_ok = rec["status_sent"] or rec.get("status_pending", False)
     return command_ok, status_ok, rec.get("sent_mono_ns") or rec.get("pending_mono_ns") or 0
+
+
+def _late_news(rec: dict) -> LateNews:
+    """The late reports' news the live loop applied before this decision (none in old logs)."""
+    return LateNews(
+        rec.get("owner_refused", False),
+        rec.get("reported_mono_ns") or 0,
+        rec.get("bus_angle_deg"),
+        rec.get("bus_angle_mono_ns") or 0,
+    )
 
 
 def replay(

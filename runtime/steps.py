@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .can_tx import LateNews
+
 if TYPE_CHECKING:
     from .can_tx import SentFrame, TxResult
     from .control import Decision, Tick
@@ -108,10 +110,8 @@ class StepRecord:
     events: list[tuple[str, str]] = field(default_factory=list)
     # frames that went out before this step's, not as a decided command's (the bus owner's)
     owner_frames: list[SentFrame] = field(default_factory=list)
-    # what the bus owner's late reports showed before the decision (Controller.late): an
-    # earlier command not sent as decided; when the last command went out (0: not reported late)
-    owner_refused: bool = False
-    reported_ns: int = 0
+    # what the bus owner's late reports showed before the decision (Controller.late)
+    late: LateNews = field(default_factory=LateNews)
 
     @property
     def command(self) -> Command:

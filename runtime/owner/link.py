@@ -13,7 +13,8 @@ checks it on its own clock (fresh, continuous, within the rate) and sends it or 
 command. The result says so (``TxResult.pending``) and the envelope counts it as sent. What
 the late report shows comes into the next decision (:meth:`OwnerLink.take_late`): the time the
 command actually went out (the rate limit's time base), or that the owner did not send it as
-decided (its inactive one instead, an error): a ``CAN_TX_ERROR`` then. Only an owner silent
+decided (its inactive one instead, an error): a ``CAN_TX_ERROR`` then, and the limiter goes on
+from the angle the owner last put on the bus (a refusal in time says the same). Only an owner silent
 for ``silent_after_s`` (no report of any kind since a command was handed to it that long ago)
 makes the send itself fail.
 
@@ -42,8 +43,9 @@ from typing import TYPE_CHECKING
 
 import can
 
-from ..can_tx import CanSender, CanSetupError, SentFrame, SteeringDbc, TxResult
+from ..can_tx import CanSender, CanSetupError, LateNews, SentFrame, SteeringDbc, TxResult
 from ..core.config import CanConfig, EnvelopeConfig
+from ..core.dbc_names import ANGLE_SIGNAL
 from ..envelope import Command
 from . import wire
 from .process import BusOwner
@@ -96,6 +98,7 @@ class OwnerLink:
         self._refused = False  # a late report showed a command not sent as decided
         self._late_seq: int | None = None  # the last command sent, when its result was pending
         self._reported_ns = 0  # when that one went out, once its late report came
+        self._bus_angle: tuple[float, int] | None = None  # the last command frame reported sent
         self._finished = False
         self._closed = False
 
@@ -141,16 +144,18 @@ class OwnerLink:
     def retry_at_ns(self) -> int | None:
         return None  # the owner keeps its own deadline; the loop's stays as it is
 
-    def take_late(self) -> tuple[bool, int]:
-        """What the late reports since the last call showed, for the next decision: whether a
-        command was not sent as decided (the owner's own inactive command instead, an error:
-        a ``CAN_TX_ERROR``), and when the last command sent went out (monotonic; 0: not
-        reported late). Call after :meth:`take_frames`, which reads what has come."""
-        late = (self._refused, self._reported_ns)
+    def take_late(self) -> LateNews:
+        """What the reports since the last call showed, for the next decision: a command not
+        sent as decided (a late report of the owner's own command or of an error, or a
+        refusal in time), with the angle and time of the last command frame the owner reported
+        sending; when the last command sent went out, once its late report came. Call after
+        :meth:`take_frames`, which reads what has come."""
+        angle, t_ns = self._bus_angle if self._bus_angle is not None else (None, 0)
+        news = LateNews(self._refused, self._reported_ns, angle, t_ns)
         self._refused, self._reported_ns = False, 0
-        if late[1]:
+        if news.reported_ns:
             self._late_seq = None
-        return late
+        return news
 
     def take_frames(self) -> list[SentFrame]:
         """The frames the owner sent that no command's result carried (its own, late ones),
@@ -204,9 +209,7 @@ class OwnerLink:
         command_tx: TxResult | None = None
         status_tx: TxResult | None = None
         while status_tx is None and self.gone is None:
-            left = end - time.monotonic_ns()
-            if left <= 0:
-                break
+            left = max(end - time.monotonic_ns(), 0)  # read once even when the wait is over
             for report in self._read(left / 1e9):
                 if report.seq != seq:
                     self._keep_other(report)
@@ -224,14 +227,18 @@ class OwnerLink:
                         status_tx = TxResult(None, report.error or "not sent")
                 else:
                     status_tx = _tx(report, self.dbc, "command")
+            if left == 0:
+                break
+        if command_tx is not None and command_tx.error:
+            self._refused = True  # not sent as decided: the next decision goes on from the bus
         if self.gone is not None:
             gone = TxResult(None, f"bus owner: {self.gone}")
             return command_tx or gone, status_tx or gone
         if status_tx is not None and command_tx is not None:
             return command_tx, status_tx
         now = time.monotonic_ns()
-        if self._unanswered_since_ns is None:
-            self._unanswered_since_ns = handed_ns
+        if self._unanswered_since_ns is None:  # from the handover, or its command's report
+            self._unanswered_since_ns = handed_ns if command_tx is None else now
         silent_ns = now - self._unanswered_since_ns
         if silent_ns > self.silent_after_ns:
             late = TxResult(None, f"bus owner: no report for {silent_ns / 1e6:.0f} ms")
@@ -268,8 +275,19 @@ class OwnerLink:
             if isinstance(msg, wire.Stats):
                 self.stats = msg
             elif isinstance(msg, wire.Report):
+                self._note_bus_angle(msg)
                 reports.append(msg)
         return reports
+
+    def _note_bus_angle(self, report: wire.Report) -> None:
+        """The angle of each command frame the owner reports sending: where it is."""
+        if report.frame_id != self.dbc.command.frame_id or report.error:
+            return
+        try:
+            angle = float(self.dbc.decode(report.frame_id, report.data)[ANGLE_SIGNAL])
+        except Exception:  # not a frame the owner encoded (cannot be: it uses the same DBC)
+            return
+        self._bus_angle = (angle, report.sent_ns)
 
     def _drain(self, timeout_s: float) -> None:
         for report in self._read(timeout_s):

@@ -3,16 +3,20 @@ what goes out for a fresh, a stale and a gapped command, the reports, and the en
 
 from __future__ import annotations
 
+import copy
 import socket
 import time
 
 import can
+import pytest
 
-from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.core.config import DEFAULT_DBC_PATH, CanConfig, EnvelopeConfig
+from stlstm.runtime.can_tx import LateNews, SteeringDbc
+from stlstm.runtime.control import TICK_FRAME, Controller, Tick
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, CanConfig, EnvelopeConfig, LoopConfig
 from stlstm.runtime.envelope import Command, Fault, State
 from stlstm.runtime.owner import wire
 from stlstm.runtime.owner.link import OwnerLink, start_in_process_owner
+from stlstm.runtime.owner.safety import Incoming, OwnerConfig, OwnerSafety, Reason
 from tests.runtime_helpers import unique_channel
 
 DBC = SteeringDbc(DEFAULT_DBC_PATH)
@@ -96,8 +100,14 @@ def report(
     origin: int = wire.ORIGIN_FORWARDED,
     error: str = "",
     sent_ns: int = 0,
+    angle_deg: float = 0.0,
 ) -> None:
-    data = bytes(8) if frame_id else b""
+    """A report as the owner sends it (the frame its CanSender would have encoded)."""
+    data = b""
+    if frame_id == DBC.command.frame_id:
+        data = DBC.encode_command(Command(angle_deg, False, State.FAULT, Fault.BUS_OWNER), 0)
+    elif frame_id:
+        data = DBC.encode_status(State.FAULT, Fault.BUS_OWNER, 0.0, 0, 0)
     theirs.send(
         wire.pack_report(
             wire.Report(seq, origin, frame_id, data, sent_ns or time.monotonic_ns(), 0, error)
@@ -122,22 +132,66 @@ def test_a_report_after_the_wait_is_pending_not_a_failed_send():
         time.sleep(0.01)
         frames = link.take_frames()
         assert [(f.arbitration_id, f.origin) for f in frames] == [(CMD, "late"), (STATUS, "late")]
-        assert link.take_late() == (False, sent_ns)  # when it went out; sent as decided
-        assert link.take_late() == (False, 0)  # said once
+        late = link.take_late()
+        assert (late.refused, late.reported_ns) == (False, sent_ns)  # when; sent as decided
+        assert link.take_late().reported_ns == 0  # said once
 
 
 def test_a_late_report_of_the_owners_own_command_or_an_error_is_a_refusal():
     link, theirs = scripted()
     with link, theirs:
         link.send_decided(ACTIVE, 1.0, 0, 0, time.monotonic_ns())
-        report(theirs, 0, CMD, origin=wire.ORIGIN_OWNER)  # its inactive one instead
+        own_ns = time.monotonic_ns()
+        report(theirs, 0, CMD, origin=wire.ORIGIN_OWNER, sent_ns=own_ns, angle_deg=0.2)
         time.sleep(0.01)
         assert [f.origin for f in link.take_frames()] == ["owner"]
-        assert link.take_late() == (True, 0)
+        late = link.take_late()  # its inactive one instead, where the bus is
+        assert (late.refused, late.reported_ns, late.bus_t_ns) == (True, 0, own_ns)
+        assert late.bus_angle_deg == pytest.approx(0.2)
         link.send_decided(ACTIVE, 1.0, 0, 1, time.monotonic_ns())
         report(theirs, 1, 0, error="superseded by a newer command before it could be sent")
         time.sleep(0.01)
-        assert link.take_frames() == [] and link.take_late() == (True, 0)
+        assert link.take_frames() == [] and link.take_late().refused
+
+
+def test_a_refusal_in_time_says_where_the_bus_is_too():
+    link, theirs = scripted()
+    with link, theirs:
+        own_ns = time.monotonic_ns()
+        report(theirs, 0, CMD, origin=wire.ORIGIN_OWNER, sent_ns=own_ns, angle_deg=-0.4)
+        report(theirs, 0, STATUS, origin=wire.ORIGIN_OWNER)  # queued: read within the wait
+        command_tx, status_tx = link.send_decided(ACTIVE, 1.0, 0, 0, time.monotonic_ns())
+        assert "inactive command instead" in (command_tx.error or "") and status_tx.ok
+        late = link.take_late()
+        assert late.refused and late.bus_angle_deg == pytest.approx(-0.4)
+        assert late.bus_t_ns == own_ns
+
+
+def test_after_a_refusal_the_model_goes_on_from_the_owners_angle_not_its_own():
+    """Commands counted sent while their reports were late move the model's limiter where the
+    owner never went (it refused them): without the re-base, every later command, inactive ones
+    too, is further from the owner's angle than its rate allows, and it refuses them all."""
+    envelope = EnvelopeConfig(max_rate_deg_per_s=10.0, rate_margin=1.0)  # 0.5 deg a period
+    controller = Controller(LoopConfig(envelope=envelope), PERIOD_S)
+    owner = OwnerSafety(OwnerConfig.for_envelope(envelope, PERIOD_S))
+    period_ns = int(PERIOD_S * 1e9)
+    t = 0
+    for _ in range(8):  # ramping to 4 deg, every send pending; the owner stuck at 0 deg
+        t += period_ns
+        decision = controller.decide(Tick(TICK_FRAME, t, 10.0, t))
+        controller.sent(True, True, t)
+    assert decision.command.angle_deg == pytest.approx(4.0)
+    owner.sent(owner.on_deadline(0), True, 0)  # its last frame: 0 deg
+    news = LateNews(refused=True, bus_angle_deg=owner.angle_deg, bus_t_ns=0)
+    for rebase in (False, True):
+        c = copy.deepcopy(controller)
+        c.late(news if rebase else LateNews(refused=True))  # a refusal either way: inactive
+        t_next = t + period_ns
+        command = c.decide(Tick(TICK_FRAME, t_next, 10.0, t_next)).command
+        o = copy.deepcopy(owner)
+        verdict = o.on_command(Incoming(9, t_next, command), t_next)
+        assert not command.active
+        assert bool(verdict.reason & Reason.RATE) is not rebase, (rebase, command)
 
 
 def test_a_late_report_of_an_older_command_is_not_the_rate_limits_time():
@@ -148,7 +202,8 @@ def test_a_late_report_of_an_older_command_is_not_the_rate_limits_time():
         report(theirs, 0, CMD)  # seq 0's: seq 1 went out after it
         time.sleep(0.01)
         link.take_frames()
-        assert link.take_late() == (False, 0)
+        late = link.take_late()
+        assert (late.refused, late.reported_ns) == (False, 0)
 
 
 def test_an_owner_silent_too_long_makes_the_send_fail_until_it_reports_again():
