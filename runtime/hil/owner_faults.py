@@ -48,7 +48,11 @@ PERIOD_MS = 50.0
 GROUP = "239.74.163.2"  # udp_multicast's IPv4 default group
 
 LISTENER = r"""
-import json, sys, time, signal, can
+import json, os, sys, time, signal, can
+try:  # the observer's arrival times are its own clock's: a loaded machine must not delay them
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+except (OSError, AttributeError):
+    pass
 out = open(sys.argv[2], "w", buffering=1)
 bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], port=int(sys.argv[3]))
 stop = []
@@ -95,8 +99,11 @@ def _heard(path: Path) -> list[tuple[int, int, bytes]]:
     return rows
 
 
-def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
-    """One fault, measured (see the module doc)."""
+def run_fault(
+    fault: str, model: Path, work: Path, port: int, rt_priority: int | None = None
+) -> FaultResult:
+    """One fault, measured (see the module doc). ``rt_priority``: ``stlstm-run
+    --rt-priority`` (its threads and its bus owner under SCHED_FIFO, as on a car)."""
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
     heard_path, record, mcap = (
         work / f"{fault}.heard",
@@ -137,6 +144,7 @@ def run_fault(fault: str, model: Path, work: Path, port: int) -> FaultResult:
         "--mcap",
         str(mcap),
         "--no-images",
+        *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         *bus,
     ]
     if fault == "gil":
@@ -275,11 +283,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, required=True, help="an stlstm ONNX model (20 Hz)")
     p.add_argument("--port", type=int, default=43000 + os.getpid() % 2000)
     p.add_argument("--json", type=Path, help="write the results here too")
+    p.add_argument("--rt-priority", type=int, help="stlstm-run --rt-priority (SCHED_FIFO)")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         model = args.model
-        results = [run_fault(f, model, work, args.port + i) for i, f in enumerate(args.faults)]
+        results = [
+            run_fault(f, model, work, args.port + i, args.rt_priority)
+            for i, f in enumerate(args.faults)
+        ]
     print(
         "| fault | first inactive after it (ms) | longest silence (ms) | stale ACTIVE heard "
         "| oldest ACTIVE sent (send - decision, ms) | late ACTIVE | STOPPED x2 last | exit |"

@@ -1,6 +1,10 @@
 """What reaches the bus when the model process is frozen, killed, starved or signalled, heard by
 an independent listener in another process (python-can udp_multicast), with the real stlstm-run
-and its bus owner process (``stlstm.runtime.hil.owner_faults``, the docs' table)."""
+and its bus owner process (``stlstm.runtime.hil.owner_faults``, the docs' table).
+
+Under SCHED_FIFO where this process may (``--rt-priority``, as on the car; root in CI): the
+100 ms bound on silence leaves the owner 25 ms past its 75 ms heartbeat, which a loaded
+machine's scheduler took from it without (a 100.1 ms silence in CI, the suite running beside)."""
 
 from __future__ import annotations
 
@@ -10,6 +14,9 @@ import pytest
 
 from stlstm.runtime.hil.owner_faults import PERIOD_MS, run_fault
 from tests.onnx_fixtures import write_mean_model
+from tests.runtime_helpers import can_use_realtime
+
+RT = 10 if can_use_realtime() else None
 
 pytest.importorskip("msgpack")  # python-can's udp_multicast needs it
 
@@ -24,7 +31,7 @@ def model(tmp_path_factory):
 @pytest.mark.parametrize("fault", ["freeze", "kill", "gil", "raise", "hup", "quit", "usr1"])
 def test_the_bus_stays_disengaged_whatever_happens_to_the_model_process(fault, model, tmp_path):
     port = 41000 + (os.getpid() * 8 + len(fault) * 131) % 4000
-    r = run_fault(fault, model, tmp_path, port)
+    r = run_fault(fault, model, tmp_path, port, RT)
     assert r.first_inactive_ms <= 100.0, r
     assert r.max_silence_ms <= 100.0, r
     assert r.stale_active == 0, r
@@ -39,7 +46,7 @@ def test_a_send_that_blocks_1_s_is_followed_by_the_inactive_command_at_once(mode
     """The owner's send blocks 1 s in the driver, then its frame goes out: that frame is late
     (the driver held it: nothing in user space can take it back), and the bus is silent for
     the block (one bus, one sender); the command after it is inactive, at once."""
-    r = run_fault("block", model, tmp_path, 45000 + os.getpid() % 4000)
+    r = run_fault("block", model, tmp_path, 45000 + os.getpid() % 4000, RT)
     assert r.first_inactive_ms <= 100.0, r
     assert r.late_active <= 1, r  # the frame held in the blocked send, no other
     assert r.oldest_active_ms is None or r.oldest_active_ms <= PERIOD_MS, r
