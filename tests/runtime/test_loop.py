@@ -292,7 +292,9 @@ def test_reports_the_bus_owner_sends_late_are_not_failed_sends_and_replay_agrees
     assert sum(c["reported_mono_ns"] is not None for c in decided[1:]) >= len(decided) - 3
     heard_active = sum(f.active for f in r.steering)
     decided_active = sum(c["active"] for c in running)
-    assert decided_active - 1 <= heard_active <= decided_active and heard_active >= n - 3
+    # the window filling, the end; and a tolerated refusal costs its recovery's frames
+    floor = n - 3 - len(refused) * (envelope.recover_after_frames + 1)
+    assert decided_active - 1 <= heard_active <= decided_active and heard_active >= floor
     late = [f for f in r.log.topic(TOPIC_CAN_TX) if f.get("origin") == "late"]
     assert len(late) >= 2 * len(decided) - 2  # each command's frame and status, reported late
     assert_ends_disengaged(r)
