@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import signal
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -53,7 +54,7 @@ from ..log.writer import (
     TOPIC_TIMING,
 )
 from ..model_file import load_model
-from ..replay import ReplayError, replay
+from ..replay import REPORTED_LATE_MATCH_DEG, ReplayError, replay
 from ..session import ModelFileError, build_session
 
 if TYPE_CHECKING:  # the bench's plain records (hil imports this module, not the reverse)
@@ -277,9 +278,6 @@ def check_rate(a: Analysis) -> Check:
     )
 
 
-LATE_MATCH_DEG = 0.01  # a frame reported late carries the pending command it matches this closely
-
-
 def frame_commands(a: Analysis) -> list[tuple[BusStep, dict]]:
     """Each command frame heard on the bus with the decided command it carries, in order: the
     log's /can/tx command frames are the bus's (``check_bus_equals_log``); one of origin
@@ -299,7 +297,8 @@ def frame_commands(a: Analysis) -> list[tuple[BusStep, dict]]:
             angle, active = step.signals[ANGLE_SIGNAL], int(step.signals[ACTIVE_SIGNAL])
             while pending and cmd is None:
                 c = pending.pop(0)
-                near = c["angle_deg"] is not None and abs(c["angle_deg"] - angle) <= LATE_MATCH_DEG
+                off = abs(c["angle_deg"] - angle) if c["angle_deg"] is not None else math.inf
+                near = off <= REPORTED_LATE_MATCH_DEG
                 cmd = c if near and int(c["active"]) == active else None
         if cmd is not None:
             out.append((step, cmd))
