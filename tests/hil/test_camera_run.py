@@ -34,7 +34,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.core.config import DEFAULT_DBC_PATH
 from stlstm.runtime.core.contract import GRAPH_UNROLLED
-from stlstm.runtime.envelope import Fault
+from stlstm.runtime.envelope import Fault, fault_names
 from stlstm.runtime.hil.checks import (
     PASS,
     Analysis,
@@ -93,19 +93,27 @@ def active_after(monitor: BusMonitor, dbc: SteeringDbc, t_ns: int) -> bool:
 
 def fault_window(a: Analysis, start_ns: int, restored_ns: int, period_s: float) -> dict:
     """How the commands went through one camera fault: the first inactive command after it
-    began, how long after the last active one, whether any went active before the camera was
-    back, and the first active one after."""
+    began, how long after the last active one, whether the runtime saw the camera's silence
+    before it was back, whether any went active before, and the first active one after.
+
+    The first inactive command may carry another fault (a result that came late on the slow
+    guest just as the camera stopped: ``LATE_RESULT``); the fail-safe time is still measured
+    from the last active command, and the silence must be recognised before the camera is back:
+    the runtime's own deadline (``STALE_INPUT``) or, sooner, the bus owner's heartbeat at 1.5
+    periods (``BUS_OWNER``: inactive by itself), as the bench's source_stall check."""
     first = next((i for i, s in enumerate(a.steps) if s.t_ns >= start_ns and not s.active), None)
     assert first is not None and first > 0, "no inactive command after the fault began"
     delay_s = (a.steps[first].t_ns - a.steps[first - 1].t_ns) / 1e9
-    early = [s for s in a.steps[first:] if s.t_ns < restored_ns and s.active]
+    during = [s for s in a.steps[first:] if s.t_ns < restored_ns]
+    early = [s for s in during if s.active]
+    stale = next((s for s in during if s.faults & (Fault.STALE_INPUT | Fault.BUS_OWNER)), None)
     back = next((s for s in a.steps[first:] if s.t_ns >= restored_ns and s.active), None)
     return {
         "delay_s": delay_s,
         "limit_s": (STALE_PERIODS + 1) * period_s + SLACK_S,
-        # the runtime's own deadline (STALE_INPUT) or, sooner, the bus owner's heartbeat at
-        # 1.5 periods (BUS_OWNER: inactive by itself), as the bench's source_stall check
-        "stale": bool(a.steps[first].faults & (Fault.STALE_INPUT | Fault.BUS_OWNER)),
+        "first_faults": fault_names(a.steps[first].faults),
+        "stale": stale is not None,
+        "stale_after_s": None if stale is None else (stale.t_ns - a.steps[first - 1].t_ns) / 1e9,
         "active_before_back": len(early),
         "back_s": None if back is None else (back.t_ns - restored_ns) / 1e9,
     }
