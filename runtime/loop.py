@@ -200,6 +200,7 @@ class _Sent:
     can_ns: int = 0
     log_ns: int = 0
     latency_ns: int = 0
+    bus_ns: int = 0
     seq: int = -1
 
 
@@ -297,16 +298,17 @@ class _PerceptionThread(threading.Thread):
 
     def _timings(self, percept: Percept, sent: _Sent, wait_ns: int, post_ns: int) -> None:
         timings = StepTimings(
-            percept.frame.index,
-            wait_ns,
-            percept.preprocess_ns,
-            percept.infer_ns,
-            sent.handoff_ns,
-            sent.envelope_ns,
-            sent.can_ns,
-            post_ns,
-            sent.log_ns,
-            sent.latency_ns,
+            frame_index=percept.frame.index,
+            wait_ns=wait_ns,
+            preprocess_ns=percept.preprocess_ns,
+            infer_ns=percept.infer_ns,
+            handoff_ns=sent.handoff_ns,
+            envelope_ns=sent.envelope_ns,
+            can_ns=sent.can_ns,
+            post_ns=post_ns,
+            log_ns=sent.log_ns,
+            latency_ns=sent.latency_ns,
+            bus_ns=sent.bus_ns,
         )
         self.summary.timings.append(timings)
         if self.logger is not None and sent.seq >= 0:
@@ -468,12 +470,14 @@ class _ControlLoop:
         self.last_cmd_ns = t2  # also after a failed send: the next attempt a deadline later
         owner_frames = earlier + self.can_tx.take_frames()  # and what it sent meanwhile
         self._gaps(owner_frames + ([command_tx.frame] if command_tx.frame is not None else []))
+        bus_ns = 0
         if command_tx.frame is not None:
             sent_ns = command_tx.frame.t_ns
             latency_ns = sent_ns - tick.capture_ns if tick.capture_ns else 0
+            bus_ns = max(0, sent_ns - t1)
         if sent is not None:
             sent.handoff_ns, sent.envelope_ns, sent.can_ns = handoff_ns, t1 - t0, t2 - t1
-            sent.latency_ns, sent.seq = latency_ns, self.seq
+            sent.latency_ns, sent.bus_ns, sent.seq = latency_ns, bus_ns, self.seq
             sent.event.set()  # perception may run the tail now
         self._count(decision)
         events = list(events or []) + (percept.events if percept is not None else [])

@@ -29,7 +29,9 @@ __all__ = ["TIMING_FIELDS", "StepRecord", "StepTimings", "TimingRing"]
 @dataclass(frozen=True)
 class StepTimings:
     """One frame's stage durations in ns (monotonic clock); ``latency_ns``: capture -> command
-    sent. ``handoff_ns``: result ready -> the control thread deciding it."""
+    sent. ``handoff_ns``: result ready -> the control thread deciding it. ``bus_ns``: the
+    decision -> its command frame on the bus (sent here, or by the bus owner: its report; 0
+    when no frame is known), the part of ``can_ns`` a receiver waits for."""
 
     frame_index: int = -1
     wait_ns: int = 0
@@ -41,6 +43,7 @@ class StepTimings:
     post_ns: int = 0
     log_ns: int = 0
     latency_ns: int = 0
+    bus_ns: int = 0
 
     def as_dict(self) -> dict[str, float]:
         # vars(), not dataclasses.asdict(): asdict deep-copies every field, on every logged step.

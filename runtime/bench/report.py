@@ -307,12 +307,22 @@ def _owner(report: dict[str, Any]) -> list[str]:
         if not hop:
             continue
         h, rt, e2e, added = hop["hop_ms"], hop["round_trip"], hop["end_to_end"], hop["added_ms"]
+        e2e_added = hop.get("e2e_added_ms")
+        direct = hop.get("direct_to_bus")
+        added_text = (
+            f"added to frame->CAN p50 {added['p50']:+.3f} p99 {added['p99']:+.3f} ms (decision->bus"
+            f" {hop['to_bus']['p50_ms']:.3f} against the direct send's {direct['p50_ms']:.3f} at"
+            f" the median), frame->CAN p50 {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"
+            f" ({e2e_added['p50']:+.2f} / {e2e_added['p99']:+.2f} ms against the direct pass)"
+            if direct is not None and e2e_added is not None
+            else f"frame->CAN p50 {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"
+            f" ({added['p50']:+.2f} / {added['p99']:+.2f} ms against the direct send)"
+        )
         lines.append(
             f"bus owner {name} (a process, paced): hop decision->bus p50 {_f(h['p50'], '{:.3f}')}"
             f" p99 {_f(h['p99'], '{:.3f}')} ms, round trip decision->report p50 "
-            f"{rt['p50_ms']:.3f} p99 {rt['p99_ms']:.3f} ms, frame->CAN p50 {e2e['p50_ms']:.2f} "
-            f"p99 {e2e['p99_ms']:.2f} ms ({added['p50']:+.2f} / {added['p99']:+.2f} ms against the "
-            f"direct send), {hop['pass']['dropped']} dropped" + cpu_tag(report)
+            f"{rt['p50_ms']:.3f} p99 {rt['p99_ms']:.3f} ms, {added_text}, "
+            f"{hop['pass']['dropped']} dropped" + cpu_tag(report)
         )
     return lines
 

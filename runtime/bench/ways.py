@@ -63,6 +63,7 @@ _STAGE_FIELDS = {
     "can": "can_ns",
     "after_send": "post_ns",
     "log": "log_ns",
+    "to_bus": "bus_ns",  # decision -> the command frame on the bus: within "can"
 }
 # The loop's busy time per frame (max Hz): every stage but the hand-off (a wake-up, not work).
 _BUSY_STAGES = ("preprocess", "infer", "envelope", "can", "after_send", "log")
@@ -593,7 +594,9 @@ def bench_way(
         "max_rate_hz": {"mean": 1000.0 / service.mean_ms, "p99": service.max_rate_hz()},
         "peak_rss_mb": peak_rss_mb(reset),
         "peak_rss_scope": "way" if reset else "process",
-        "bus_owner": None if owned is None else owner_hop(owned, e2e, skip, rate_hz),
+        "bus_owner": None
+        if owned is None
+        else owner_hop(owned, e2e, stages["to_bus"], skip, rate_hz),
     }
     del model
     gc.collect()
@@ -601,19 +604,32 @@ def bench_way(
 
 
 def owner_hop(
-    owned: PassResult, direct_e2e: LatencyStats, skip: int, rate_hz: float
+    owned: PassResult,
+    direct_e2e: LatencyStats,
+    direct_to_bus: LatencyStats,
+    skip: int,
+    rate_hz: float,
 ) -> dict[str, Any]:
     """What the hop through the bus owner's process costs: its own decision -> frame sent
     (``hop``), the round trip the control thread waits (the ``can`` stage: decision -> report
-    back), and frame -> CAN through it against the direct pass's (``added``)."""
+    back), decision -> frame on the bus through it against the direct pass's (``added``: what
+    the hop adds to frame -> CAN, the frames' own times, the stages before the decision left
+    out), and the two passes' frame -> CAN (``e2e_added``: inference's pass-to-pass noise in)."""
     stages, _, e2e = stage_stats(owned.summary, skip)
     stats = owned.owner_stats or {}
+    to_bus = stages["to_bus"]
     return {
         "pass": _pass_dict(owned, rate_hz),
         "hop_ms": {k: stats.get(f"hop_{k}_ms") for k in ("p50", "p99", "max")},
         "round_trip": stages["can"].to_dict(),
+        "to_bus": to_bus.to_dict(),
+        "direct_to_bus": direct_to_bus.to_dict(),
         "end_to_end": e2e.to_dict(),
         "added_ms": {
+            "p50": to_bus.p50_ms - direct_to_bus.p50_ms,
+            "p99": to_bus.p99_ms - direct_to_bus.p99_ms,
+        },
+        "e2e_added_ms": {
             "p50": e2e.p50_ms - direct_e2e.p50_ms,
             "p99": e2e.p99_ms - direct_e2e.p99_ms,
         },

@@ -143,7 +143,7 @@ _COMPRESSION = {
 }
 _LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}
 
-_STAGES = ("wait", "preprocess", "infer", "handoff", "envelope", "can", "post", "log")
+_STAGES = ("wait", "preprocess", "infer", "handoff", "envelope", "can", "post", "log", "bus")
 # JSON schemas: one plain type per field (``log_schema``), so Foxglove and Lichtblick parse and
 # plot them; a value that does not exist is an absent field (the _OPTIONAL ones), never null.
 _NUM, _INT, _BOOL, _STR = number(), integer(), boolean(), string()
@@ -226,6 +226,7 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
             "log_ns": _DUR,
             "latency_ns": _DUR,
             "latency_ms": _NUM,
+            "bus_ns": _DUR,
             **{f"{stage}_ms": number(f"{stage} [ms]") for stage in _STAGES},
         },
     ),

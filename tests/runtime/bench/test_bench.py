@@ -211,6 +211,12 @@ def test_loop_ways(bench_run, way):
         assert 0 < owner["hop_ms"]["p50"] <= owner["hop_ms"]["p99"]
         # the round trip the control thread waits contains the owner's hop
         assert owner["round_trip"]["p50_ms"] >= owner["hop_ms"]["p50"]
+        # decision -> frame on the bus: the frames' own times, within the CAN stage, both passes
+        assert 0 < owner["to_bus"]["p50_ms"] <= owner["round_trip"]["p50_ms"]
+        assert 0 < owner["direct_to_bus"]["p50_ms"] <= w["stages"]["can"]["p99_ms"]
+        assert owner["added_ms"]["p50"] == pytest.approx(
+            owner["to_bus"]["p50_ms"] - owner["direct_to_bus"]["p50_ms"]
+        )
         assert owner["pass"]["can_commands_received"] >= owner["pass"]["frames"]
     assert w["sustained_fps"] > 0 and w["peak_rss_mb"] > 0
     assert w["max_rate_hz"]["p99"] <= w["max_rate_hz"]["mean"]
