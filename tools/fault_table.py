@@ -38,7 +38,7 @@ import numpy as np
 from can.interfaces.virtual import VirtualBus
 
 from stlstm.runtime import cli
-from stlstm.runtime.can_tx import CanSender, SteeringDbc
+from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.core.config import (
     DEFAULT_DBC_PATH,
     DEFAULT_MODEL_PATH,
@@ -57,6 +57,7 @@ from stlstm.runtime.log.reader import read_log
 from stlstm.runtime.log.writer import TOPIC_COMMAND, McapLogger, default_log_path, open_new_file
 from stlstm.runtime.loop import run_loop
 from stlstm.runtime.model_file import load_model
+from stlstm.runtime.owner.link import start_in_process_owner
 from stlstm.runtime.runner import make_runner
 from stlstm.runtime.sources.files import DriveSource
 
@@ -149,7 +150,9 @@ class Bench:
         log_path = Path(config.path or mcap)
         try:
             with (
-                CanSender(DBC, opener_bus, CanConfig()) as tx,
+                start_in_process_owner(
+                    DBC, opener_bus, CanConfig(), EnvelopeConfig(), 1.0 / self.rate_hz
+                ) as tx,
                 McapLogger(
                     log_path,
                     config,
@@ -451,7 +454,8 @@ def run_cmd(main, argv: list[str]) -> tuple[int, str]:
     lines = [line for line in err.getvalue().strip().splitlines() if line.strip()]
     errors = [line for line in lines if ": error: " in line]  # not a progress bar's line
     shown = errors[0] if errors else (lines[0] if lines else "")
-    return rc, shown + (f" (+{len(lines) - 1} lines)" if len(lines) > 1 else "")
+    after = len(lines) - lines.index(shown) - 1 if shown else 0  # not the self-test's line
+    return rc, shown + (f" (+{after} lines)" if after else "")
 
 
 def _repo_on_path() -> None:
