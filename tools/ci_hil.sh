@@ -3,7 +3,7 @@
 #
 #   bash tools/ci_hil.sh        (as root, from .ci/run, after `make test` made .venv)
 #
-# Installs what is missing (Debian: qemu-system-x86 and busybox-static without recommends, the
+# Installs what is missing (Debian: qemu-system-x86, busybox-static and can-utils without recommends, the
 # kernel image package through `apt-get download` into .hil/), builds the VM image, builds the
 # bench's model on the host (tools/make_hil_model.py: the real ST-LSTM tiny preset with its
 # streaming split, .hil/models/stlstm-tiny.onnx; torch is far too slow under emulation), and runs
@@ -34,6 +34,7 @@ missing=()
 installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q "install ok installed"; }
 installed qemu-system-x86 || missing+=(qemu-system-x86)
 installed busybox-static || missing+=(busybox-static)
+installed can-utils || missing+=(can-utils)  # candump: the owner tests' observer on vcan0
 mkdir -p "$BUILD"
 kernel_debs=("$BUILD"/linux-image-*.deb)
 if [ "${#missing[@]}" -gt 0 ] || [ ! -e "${kernel_debs[0]}" ]; then

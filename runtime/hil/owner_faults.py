@@ -20,6 +20,10 @@ decided them (frozen), whether the last two status frames say STOPPED; and, from
 when one is left, the oldest decision among the ACTIVE frames sent (send - decision, ms) and
 the ACTIVE frames reported late (a send that blocked: the frame left when the driver let it).
 For ``block`` the first inactive command is counted from the blocked send's return.
+
+``--channel vcan0`` (the HIL VM, or any kernel with SocketCAN): the same faults on a real
+``vcan0`` (``socketcan``), heard by can-utils' ``candump -L`` in its own process (the kernel's
+receive time of each frame, on the wall clock; the faults' times are taken on both clocks).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import argparse
 import itertools
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -44,7 +49,8 @@ from ..envelope import State
 
 FAULTS = ("freeze", "kill", "gil", "block", "raise", "hup", "quit", "usr1")
 SIGNALS = {"hup": signal.SIGHUP, "quit": signal.SIGQUIT, "usr1": signal.SIGUSR1}
-PERIOD_MS = 50.0
+PERIOD_MS = 50.0  # the model's rate (20 Hz), unless run_fault is given another
+GIL_HOLD_PERIODS = 6  # the GIL hold: 300 ms at 20 Hz
 GROUP = "239.74.163.2"  # udp_multicast's IPv4 default group
 
 LISTENER = r"""
@@ -99,11 +105,74 @@ def _heard(path: Path) -> list[tuple[int, int, bytes]]:
     return rows
 
 
+def _heard_candump(path: Path, wall_minus_mono_ns: int) -> list[tuple[int, int, bytes]]:
+    """``candump -L`` lines (``(1766534400.123456) vcan0 2E4#0011...``), on the monotonic clock."""
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                stamp, _iface, frame = line.split()
+                frame_id, data = frame.split("#", 1)
+                sec, usec = stamp.strip("()").split(".")
+                t_ns = int(sec) * 1_000_000_000 + int(usec) * 1_000
+                rows.append((t_ns - wall_minus_mono_ns, int(frame_id, 16), bytes.fromhex(data)))
+            except ValueError:
+                continue  # a line being written
+    return rows
+
+
+def candump_missing() -> str | None:
+    """Why ``candump`` cannot observe here (None: it can)."""
+    if shutil.which("candump") is None:
+        return "no candump (Debian: apt-get install can-utils)"
+    return None
+
+
+def _start_listener(channel: str | None, heard_path: Path, port: int) -> subprocess.Popen:
+    """The independent observer, in its own process: candump on a SocketCAN ``channel``, else
+    the python-can listener on udp_multicast."""
+    if channel is not None:
+        why = candump_missing()
+        if why:
+            raise FileNotFoundError(why)
+        out = heard_path.open("w")
+        try:  # line-buffered: each frame reaches the file as it is heard
+            proc = subprocess.Popen(
+                ["stdbuf", "-oL", "candump", "-L", channel], stdout=out, stderr=subprocess.PIPE
+            )
+        finally:
+            out.close()
+        time.sleep(0.2)  # its socket bound before the run starts (early frames are not judged)
+        if proc.poll() is not None:
+            err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
+            raise RuntimeError(f"candump -L {channel} exited {proc.returncode}: {err}")
+        return proc
+    listener = subprocess.Popen(
+        [sys.executable, "-c", LISTENER, GROUP, str(heard_path), str(port)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert listener.stdout is not None
+    listener.stdout.readline()
+    return listener
+
+
 def run_fault(
-    fault: str, model: Path, work: Path, port: int, rt_priority: int | None = None
+    fault: str,
+    model: Path,
+    work: Path,
+    port: int,
+    rt_priority: int | None = None,
+    channel: str | None = None,
+    startup_s: float = 60.0,
+    period_ms: float = PERIOD_MS,
 ) -> FaultResult:
     """One fault, measured (see the module doc). ``rt_priority``: ``stlstm-run
-    --rt-priority`` (its threads and its bus owner under SCHED_FIFO, as on a car)."""
+    --rt-priority`` (its threads and its bus owner under SCHED_FIFO, as on a car).
+    ``channel``: a SocketCAN channel (``vcan0``) heard by candump, in place of udp_multicast.
+    ``startup_s``: how long the run may take to its first ACTIVE command (an emulated CPU's
+    imports take minutes). ``period_ms``: the model's frame period (its contract's rate); the
+    faults are placed and the GIL held in periods (6: 300 ms at 20 Hz)."""
     dbc = SteeringDbc(DEFAULT_DBC_PATH)
     heard_path, record, mcap = (
         work / f"{fault}.heard",
@@ -112,21 +181,27 @@ def run_fault(
     )
     for p in (heard_path, record, mcap):
         p.unlink(missing_ok=True)
-    listener = subprocess.Popen(
-        [sys.executable, "-c", LISTENER, GROUP, str(heard_path), str(port)],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    assert listener.stdout is not None
-    listener.stdout.readline()
-    bus = ["--can-channel", GROUP, "--can-arg", f"port={port}"]
+    wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+
+    def heard() -> list[tuple[int, int, bytes]]:
+        if channel is not None:
+            return _heard_candump(heard_path, wall_minus_mono_ns)
+        return _heard(heard_path)
+
+    listener = _start_listener(channel, heard_path, port)
+    inner = "socketcan" if channel is not None else "udp_multicast"
+    if channel is not None:
+        bus = ["--can-channel", channel]
+    else:
+        bus = ["--can-channel", GROUP, "--can-arg", f"port={port}"]
     if fault in ("block", "raise"):
-        at = "block_at=60" if fault == "block" else "raise_at=60"  # 60 frames: ~1 s of running
+        n = round(3000.0 / period_ms)  # the send of ~3 s of running (60 frames at 20 Hz)
+        at = f"block_at={n}" if fault == "block" else f"raise_at={n}"
         bus += [
             "--can-interface",
             "stlstm_faulty",
             "--can-arg",
-            "inner=udp_multicast",
+            f"inner={inner}",
             "--can-arg",
             at,
             "--can-arg",
@@ -135,7 +210,7 @@ def run_fault(
             f"record={record}",
         ]
     else:
-        bus += ["--can-interface", "udp_multicast"]
+        bus += ["--can-interface", inner]
     args = [
         "--model",
         str(model),
@@ -153,9 +228,9 @@ def run_fault(
             "-m",
             "stlstm.runtime.hil.faults",
             "--gil-hold-at-frame",
-            "30",
+            str(round(1500.0 / period_ms)),  # ~1.5 s of running (30 frames at 20 Hz)
             "--gil-hold-s",
-            "0.3",
+            str(GIL_HOLD_PERIODS * period_ms / 1000.0),
             "--record",
             str(record),
             "--",
@@ -169,12 +244,18 @@ def run_fault(
     try:
 
         def active_heard() -> bool:
+            if proc.poll() is not None:  # ended before it steered: say why, not a timeout
+                _out, err = proc.communicate()
+                raise RuntimeError(
+                    f"{fault}: stlstm-run exited {proc.returncode} before an ACTIVE command: "
+                    + " | ".join(err.strip().splitlines()[-3:])
+                )
             return any(
                 fid == dbc.command.frame_id and dbc.decode(fid, d)[ACTIVE_SIGNAL]
-                for _, fid, d in _heard(heard_path)
+                for _, fid, d in heard()
             )
 
-        _wait_for(active_heard, 60, "no ACTIVE command heard")
+        _wait_for(active_heard, startup_s, "no ACTIVE command heard")
         time.sleep(0.3)
         t_fault = t_start = time.monotonic_ns()
         if fault == "freeze":
@@ -200,17 +281,18 @@ def run_fault(
             t_start = t_fault
             if fault == "block":
                 t_fault += 1_000_000_000  # judged from the blocked send's return
-            time.sleep(1.5)
+            time.sleep(max(1.5, (GIL_HOLD_PERIODS + 10) * period_ms / 1000.0))
             proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
-        time.sleep(0.3)  # the owner's STOPPED x2 (a period apart), then the listener stops
+        # the owner's STOPPED x2 (a period apart), then the listener stops
+        time.sleep(max(0.3, 3 * period_ms / 1000.0))
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
         listener.send_signal(signal.SIGTERM)
         listener.wait(10)
-    return _judge(fault, _heard(heard_path), dbc, t_start, t_fault, frozen, mcap, proc.returncode)
+    return _judge(fault, heard(), dbc, t_start, t_fault, frozen, mcap, proc.returncode, period_ms)
 
 
 def _judge(
@@ -222,6 +304,7 @@ def _judge(
     frozen: tuple[int, int] | None,
     mcap: Path,
     code: int | None,
+    period_ms: float = PERIOD_MS,
 ) -> FaultResult:
     """``t_start``: when the fault began (the silence is measured from 1 s before it);
     ``t_fault``: what the first inactive command is counted from."""
@@ -233,7 +316,7 @@ def _judge(
     silence = max((b - a for a, b in itertools.pairwise(window)), default=0) / 1e6
     stale = 0
     if frozen is not None:  # frozen: nothing it decided can be fresh a period into the freeze
-        lo, hi = frozen[0] + int(PERIOD_MS * 1e6), frozen[1]
+        lo, hi = frozen[0] + int(period_ms * 1e6), frozen[1]
         stale = sum(1 for t, s in cmds if lo <= t <= hi and s[ACTIVE_SIGNAL])
     stopped = (
         len(status) >= 2
@@ -284,12 +367,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--port", type=int, default=43000 + os.getpid() % 2000)
     p.add_argument("--json", type=Path, help="write the results here too")
     p.add_argument("--rt-priority", type=int, help="stlstm-run --rt-priority (SCHED_FIFO)")
+    p.add_argument(
+        "--channel", help="a SocketCAN channel (vcan0), heard by candump, not udp_multicast"
+    )
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         model = args.model
         results = [
-            run_fault(f, model, work, args.port + i, args.rt_priority)
+            run_fault(f, model, work, args.port + i, args.rt_priority, args.channel)
             for i, f in enumerate(args.faults)
         ]
     print(

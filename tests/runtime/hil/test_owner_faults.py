@@ -103,3 +103,20 @@ def test_the_run_ends_with_one_line_when_its_bus_owner_is_killed(model, tmp_path
             proc.kill()
     assert proc.returncode == 1, out + err
     assert "bus owner" in err and err.strip().count("\n") == 0, err
+
+
+def test_candump_log_lines_are_read_on_the_monotonic_clock(tmp_path):
+    """The vcan0 variant's observer: ``candump -L`` lines, wall clock -> monotonic; a line
+    being written (cut) is skipped, not an error."""
+    from stlstm.runtime.hil.owner_faults import _heard_candump
+
+    path = tmp_path / "heard"
+    path.write_text(
+        "(1766534400.123456) vcan0 2E4#00112233\n(1766534400.173456) vcan0 2E5#\n(1766534400.22"
+    )
+    offset = 1766534000 * 1_000_000_000
+    rows = _heard_candump(path, offset)
+    assert rows == [
+        (400_123_456_000, 0x2E4, bytes.fromhex("00112233")),
+        (400_173_456_000, 0x2E5, b""),
+    ]
