@@ -146,12 +146,13 @@ class Bench:
             if bus_factory
             else (lambda: can.Bus(interface="virtual", channel=channel))
         )
+        loop_config = LoopConfig(rt_priority=self.rt, **loop_kw)
         config = log_config or LogConfig(path=str(mcap))
         log_path = Path(config.path or mcap)
         try:
             with (
                 start_in_process_owner(
-                    DBC, opener_bus, CanConfig(), EnvelopeConfig(), 1.0 / self.rate_hz
+                    DBC, opener_bus, CanConfig(), loop_config.envelope, 1.0 / self.rate_hz
                 ) as tx,
                 McapLogger(
                     log_path,
@@ -162,7 +163,7 @@ class Bench:
                 source,
             ):
                 summary = run_loop(
-                    LoopConfig(rt_priority=self.rt, **loop_kw),
+                    loop_config,
                     source,
                     self.model,
                     tx,

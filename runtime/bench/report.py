@@ -310,9 +310,10 @@ def _owner(report: dict[str, Any]) -> list[str]:
         e2e_added = hop.get("e2e_added_ms")
         direct = hop.get("direct_to_bus")
         added_text = (
-            f"added to frame->CAN p50 {added['p50']:+.3f} p99 {added['p99']:+.3f} ms (decision->bus"
+            f"added to frame->CAN p50 {added['p50']:+.3f} ms (decision->bus"
             f" {hop['to_bus']['p50_ms']:.3f} against the direct send's {direct['p50_ms']:.3f} at"
-            f" the median), frame->CAN p50 {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"
+            f" the median; p99s {added['p99']:+.3f} ms apart), frame->CAN p50"
+            f" {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"
             f" ({e2e_added['p50']:+.2f} / {e2e_added['p99']:+.2f} ms against the direct pass)"
             if direct is not None and e2e_added is not None
             else f"frame->CAN p50 {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"

@@ -479,6 +479,9 @@ def stage_stats(
     stages = {
         s: summarize_ns([getattr(t, f) for t in timings], s) for s, f in _STAGE_FIELDS.items()
     }
+    # decision -> bus only where a frame is known (0: the send failed or its report is late)
+    to_bus = [t.bus_ns for t in timings if t.bus_ns > 0]
+    stages["to_bus"] = summarize_ns(to_bus or [0], "to_bus")
     stages["queue"] = summarize_ns([queue_ns(t) for t in timings], "queue")
     service = summarize_ns(
         [sum(getattr(t, _STAGE_FIELDS[s]) for s in _BUSY_STAGES) for t in timings], "service"

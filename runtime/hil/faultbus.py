@@ -10,6 +10,9 @@ Registered with python-can as the interface ``stlstm_faulty`` (an entry point of
 - ``block_at=N``, ``block_s=S``: the N-th frame's ``send`` (0-based, counting every frame
   sent) blocks S seconds, then the frame goes out (a driver that holds it);
 - ``raise_at=N``: the N-th frame's ``send`` raises ``ValueError`` (not a CAN error);
+- ``when=PATH``: in place of N, the first send once PATH exists (the caller creates it once
+  the run steers; the bus removes it, so the fault happens once), blocking ``block_s``, or
+  raising with ``raise_at=when``;
 - ``record=PATH``: the fault's start (``time.monotonic_ns()``) is written there when it begins.
 
 It imports python-can only (the bus owner process stays small).
@@ -33,12 +36,17 @@ class FaultyBus(can.BusABC):
         inner: str = "udp_multicast",
         block_at: int = -1,
         block_s: float = 0.0,
-        raise_at: int = -1,
+        raise_at: int | str = -1,
         record: str = "",
+        when: str = "",
         **kwargs: Any,
     ) -> None:
         self._inner = can.Bus(interface=inner, channel=channel, **kwargs)
-        self._block_at, self._block_s, self._raise_at = int(block_at), float(block_s), int(raise_at)
+        self._when = Path(when) if when else None
+        self._raises = raise_at == "when"
+        raise_n = -1 if self._raises else int(raise_at)
+        self._block_at, self._block_s, self._raise_at = int(block_at), float(block_s), raise_n
+        self._done = False
         self._record = Path(record) if record else None
         self._sends = 0
         self.channel_info = f"faulty over {inner}:{channel}"
@@ -46,6 +54,13 @@ class FaultyBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         n, self._sends = self._sends, self._sends + 1
+        if self._when is not None and not self._done and self._when.exists():
+            self._done = True
+            self._when.unlink(missing_ok=True)  # once: a bus reopened after the fault is clean
+            self._began()
+            if self._raises:
+                raise ValueError(f"injected: send {n} raises")
+            time.sleep(self._block_s)
         if n == self._raise_at:
             self._began()
             raise ValueError(f"injected: send {n} raises")

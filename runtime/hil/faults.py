@@ -10,6 +10,8 @@ two of its components, as the fault-injection tests do in-process:
   N-th frame (0-based) sleeps S seconds first;
 - ``--gil-hold-at-frame N --gil-hold-s S``: before the N-th frame's inference, one C call
   holds the GIL S seconds (:func:`hold_gil`: no thread of the process runs);
+  ``--gil-hold-when PATH`` in place of the frame: before the first inference after PATH
+  exists (the caller creates it once the run steers: the fault then hits an ACTIVE stream);
 - ``--log-stall-at-frame N --log-stall-s S``: from the N-th frame on, the MCAP file's writes
   block for S seconds (a stalled disk).
 
@@ -72,6 +74,7 @@ class StallOnce:
         stall_s: float,
         how: str = "sleep",
         on_start: Callable[[str, float], None] | None = None,
+        when: Callable[[], bool] | None = None,
     ) -> None:
         if stage not in ("infer", "tail") or how not in ("sleep", "gil"):
             raise ValueError(f"stall stage {stage!r} / how {how!r}")
@@ -81,12 +84,16 @@ class StallOnce:
         self.contract = getattr(runner, "contract", None)
         self.stage, self.at, self.stall_s, self.how = stage, at, stall_s, how
         self.on_start = on_start
+        self.when = when  # in place of ``at``: the first call once it says yes
         self.calls = {"infer": 0, "tail": 0}
         self.started: float | None = None
 
     def _maybe(self, stage: str) -> None:
         self.calls[stage] += 1
-        if stage == self.stage and self.calls[stage] == self.at + 1:
+        if stage != self.stage or self.started is not None:
+            return
+        due = self.when() if self.when is not None else self.calls[stage] == self.at + 1
+        if due:
             self.started = time.time()
             if self.on_start is not None:
                 self.on_start(
@@ -131,16 +138,18 @@ class StallingRunner:
                     lambda _n, s: record.began("infer_stall", s),
                 ),
             )
-        if config.gil_hold_at_frame is not None:
+        if config.gil_hold_at_frame is not None or config.gil_hold_when is not None:
+            trigger = config.gil_hold_when
             runner = cast(
                 Runner,
                 StallOnce(
                     runner,
                     "infer",
-                    config.gil_hold_at_frame,
+                    config.gil_hold_at_frame if config.gil_hold_at_frame is not None else -1,
                     config.gil_hold_s,
                     "gil",
                     lambda _n, s: record.began("gil_hold", s),
+                    (lambda: trigger.exists()) if trigger is not None else None,
                 ),
             )
         self._runner, self._config, self._record, self._disk = runner, config, record, disk
@@ -234,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--infer-stall-s", type=float, default=1.0)
     p.add_argument("--gil-hold-at-frame", type=int)
     p.add_argument("--gil-hold-s", type=float, default=0.3)
+    p.add_argument("--gil-hold-when", type=Path, help="hold once this file exists")
     p.add_argument("--log-stall-at-frame", type=int)
     p.add_argument("--log-stall-s", type=float, default=1.0)
     p.add_argument("--record", type=Path, help="JSON file of the faults' start times")

@@ -16,9 +16,12 @@ same clock as the fault's). Once the listener hears ACTIVE commands, the fault:
 
 Judged on the listener's arrivals: the first inactive command after the fault (ms), the longest
 silence between command frames (ms), ACTIVE frames heard while the model process could not have
-decided them (frozen), whether the last two status frames say STOPPED; and, from the MCAP log
-when one is left, the oldest decision among the ACTIVE frames sent (send - decision, ms) and
-the ACTIVE frames reported late (a send that blocked: the frame left when the driver let it).
+decided them (frozen, holding its GIL, killed), whether the last two status frames say STOPPED,
+whether the stream was ACTIVE when the fault began (the faults that start inside a process,
+``gil``, ``block``, ``raise``, start once the caller has heard it steer: a trigger file); and,
+from the MCAP log when one is left, the oldest decision among the ACTIVE frames sent (send -
+decision, ms) and the ACTIVE frames reported late (a send that blocked: the frame left when the
+driver let it).
 For ``block`` the first inactive command is counted from the blocked send's return.
 
 ``--channel vcan0`` (the HIL VM, or any kernel with SocketCAN): the same faults on a real
@@ -78,11 +81,13 @@ class FaultResult:
     first_inactive_ms: float  # after the fault's start; inf: none heard
     max_silence_ms: float  # the longest gap between two command frames, from 1 s before it
     stale_active: int  # ACTIVE frames heard while the model process could not decide them
+    # (frozen, holding its GIL, or killed: from one period into the fault to its end)
     oldest_active_ms: float | None  # the log's largest send - decision of an ACTIVE frame
     late_active: int  # ACTIVE command frames the log has as reported late (origin "late")
     stopped_last: bool  # the last two status frames: STOPPED
     frames: int
     exit_status: int | None
+    active_before: bool = False  # the last command frame heard before the fault: ACTIVE
 
 
 def _wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -109,7 +114,7 @@ def _heard_candump(path: Path, wall_minus_mono_ns: int) -> list[tuple[int, int, 
     """``candump -L`` lines (``(1766534400.123456) vcan0 2E4#0011...``), on the monotonic clock."""
     rows = []
     if path.exists():
-        for line in path.read_text().splitlines():
+        for line in path.read_text().split("\n")[:-1]:  # complete lines: the last is being written
             try:
                 stamp, _iface, frame = line.split()
                 frame_id, data = frame.split("#", 1)
@@ -135,17 +140,16 @@ def _start_listener(channel: str | None, heard_path: Path, port: int) -> subproc
         why = candump_missing()
         if why:
             raise FileNotFoundError(why)
-        out = heard_path.open("w")
-        try:  # line-buffered: each frame reaches the file as it is heard
+        err_path = heard_path.with_suffix(".candump-err")
+        with heard_path.open("w") as out, err_path.open("w") as err:
+            # line-buffered: each frame reaches the file as it is heard
             proc = subprocess.Popen(
-                ["stdbuf", "-oL", "candump", "-L", channel], stdout=out, stderr=subprocess.PIPE
+                ["stdbuf", "-oL", "candump", "-L", channel], stdout=out, stderr=err
             )
-        finally:
-            out.close()
         time.sleep(0.2)  # its socket bound before the run starts (early frames are not judged)
         if proc.poll() is not None:
-            err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
-            raise RuntimeError(f"candump -L {channel} exited {proc.returncode}: {err}")
+            why = err_path.read_text().strip()
+            raise RuntimeError(f"candump -L {channel} exited {proc.returncode}: {why}")
         return proc
     listener = subprocess.Popen(
         [sys.executable, "-c", LISTENER, GROUP, str(heard_path), str(port)],
@@ -194,18 +198,18 @@ def run_fault(
         bus = ["--can-channel", channel]
     else:
         bus = ["--can-channel", GROUP, "--can-arg", f"port={port}"]
+    trigger = work / f"{fault}.go"  # created once the run steers: the fault starts then
+    trigger.unlink(missing_ok=True)
     if fault in ("block", "raise"):
-        n = round(3000.0 / period_ms)  # the send of ~3 s of running (60 frames at 20 Hz)
-        at = f"block_at={n}" if fault == "block" else f"raise_at={n}"
         bus += [
             "--can-interface",
             "stlstm_faulty",
             "--can-arg",
             f"inner={inner}",
             "--can-arg",
-            at,
+            f"when={trigger}",
             "--can-arg",
-            "block_s=1.0",
+            "block_s=1.0" if fault == "block" else "raise_at=when",
             "--can-arg",
             f"record={record}",
         ]
@@ -227,8 +231,8 @@ def run_fault(
             sys.executable,
             "-m",
             "stlstm.runtime.hil.faults",
-            "--gil-hold-at-frame",
-            str(round(1500.0 / period_ms)),  # ~1.5 s of running (30 frames at 20 Hz)
+            "--gil-hold-when",
+            str(trigger),
             "--gil-hold-s",
             str(GIL_HOLD_PERIODS * period_ms / 1000.0),
             "--record",
@@ -239,7 +243,7 @@ def run_fault(
     else:
         cmd = [sys.executable, "-m", "stlstm.runtime.cli", *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    frozen: tuple[int, int] | None = None
+    frozen: tuple[int, int] | None = None  # when nothing the model process decided is fresh
     t_start = 0
     try:
 
@@ -268,9 +272,11 @@ def run_fault(
         elif fault == "kill":
             proc.send_signal(signal.SIGKILL)
             time.sleep(0.5)
+            frozen = (t_fault, sys.maxsize)  # dead: nothing after it is fresh
         elif fault in SIGNALS:
             proc.send_signal(SIGNALS[fault])
-        else:  # the fault starts by itself: its record says when
+        else:  # the fault starts at its next inference / send: its record says when
+            trigger.touch()
             _wait_for(record.exists, 20, f"{fault}: the fault did not start")
             time.sleep(0.05)
             t_fault = (
@@ -279,6 +285,8 @@ def run_fault(
                 else int(record.read_text())
             )
             t_start = t_fault
+            if fault == "gil":
+                frozen = (t_fault, t_fault + int(GIL_HOLD_PERIODS * period_ms * 1e6))
             if fault == "block":
                 t_fault += 1_000_000_000  # judged from the blocked send's return
             time.sleep(max(1.5, (GIL_HOLD_PERIODS + 10) * period_ms / 1000.0))
@@ -314,6 +322,8 @@ def _judge(
     first = next((t for t, s in after if not s[ACTIVE_SIGNAL]), None)
     window = [t for t, _ in cmds if t >= t_start - 1_000_000_000]
     silence = max((b - a for a, b in itertools.pairwise(window)), default=0) / 1e6
+    before = [s for t, s in cmds if t < t_start]
+    active_before = bool(before) and bool(before[-1][ACTIVE_SIGNAL])
     stale = 0
     if frozen is not None:  # frozen: nothing it decided can be fresh a period into the freeze
         lo, hi = frozen[0] + int(period_ms * 1e6), frozen[1]
@@ -334,6 +344,7 @@ def _judge(
         stopped,
         len(cmds),
         code,
+        active_before,
     )
 
 

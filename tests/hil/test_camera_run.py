@@ -302,6 +302,9 @@ def test_stlstm_run_on_a_real_v4l2_camera_onto_vcan0(camera_run, vivid_camera: s
         w = fault_window(a, marks[start], marks[restored], period_s)
         report[name] = w
         assert w["delay_s"] <= w["limit_s"] and w["stale"], (name, w)
+        # and recognised in time: the stale deadline counts from the command before it, at
+        # most one period after the first inactive one
+        assert w["stale_after_s"] <= w["limit_s"] + period_s, (name, w)
         assert w["active_before_back"] == 0, (name, w)
         assert w["back_s"] is not None and w["back_s"] <= BACK_TIMEOUT_S, (name, w)
     joined = "\n".join(texts)

@@ -53,6 +53,7 @@ def test_vcan0_is_disengaged_whatever_happens_to_the_model_process(
     r = run_fault(fault, model, tmp_path, 0, RT, CHANNEL, STARTUP_S, PERIOD_MS)
     print(r)
     assert r.frames >= 8, r  # candump heard the run: ACTIVE ones, the fault, the end
+    assert r.active_before, r  # the fault hit a steering stream
     assert r.first_inactive_ms <= BOUND_MS, r
     assert r.stale_active == 0, r
     assert r.oldest_active_ms is None or r.oldest_active_ms <= PERIOD_MS, r

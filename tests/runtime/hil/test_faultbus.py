@@ -70,3 +70,20 @@ def test_python_can_opens_it_by_its_interface_name(tmp_path):
         assert isinstance(bus, FaultyBus)
         with pytest.raises(ValueError, match="send 0"):
             bus.send(_msg(0))
+
+
+def test_a_trigger_file_starts_the_fault_once_even_across_a_reopened_bus(tmp_path):
+    """``when=PATH``: the first send after the file appears raises; the bus removes the file,
+    so the bus the owner reopens after that fault sends normally."""
+    go, record = tmp_path / "go", tmp_path / "began"
+    kw = {"inner": "virtual", "raise_at": "when", "when": str(go), "record": str(record)}
+    with FaultyBus("faultbus-when", **kw) as bus:
+        bus.send(_msg(0))
+        assert not record.exists()
+        go.touch()
+        with pytest.raises(ValueError, match="injected"):
+            bus.send(_msg(1))
+        assert record.exists() and not go.exists()
+        bus.send(_msg(2))
+    with FaultyBus("faultbus-when", **kw) as reopened:
+        reopened.send(_msg(3))  # no file: no fault

@@ -32,6 +32,7 @@ def model(tmp_path_factory):
 def test_the_bus_stays_disengaged_whatever_happens_to_the_model_process(fault, model, tmp_path):
     port = 41000 + (os.getpid() * 8 + len(fault) * 131) % 4000
     r = run_fault(fault, model, tmp_path, port, RT)
+    assert r.active_before, r  # the fault hit a steering stream
     assert r.first_inactive_ms <= 100.0, r
     assert r.max_silence_ms <= 100.0, r
     assert r.stale_active == 0, r
@@ -47,6 +48,7 @@ def test_a_send_that_blocks_1_s_is_followed_by_the_inactive_command_at_once(mode
     (the driver held it: nothing in user space can take it back), and the bus is silent for
     the block (one bus, one sender); the command after it is inactive, at once."""
     r = run_fault("block", model, tmp_path, 45000 + os.getpid() % 4000, RT)
+    assert r.active_before, r
     assert r.first_inactive_ms <= 100.0, r
     assert r.late_active <= 1, r  # the frame held in the blocked send, no other
     assert r.oldest_active_ms is None or r.oldest_active_ms <= PERIOD_MS, r
@@ -107,12 +109,13 @@ def test_the_run_ends_with_one_line_when_its_bus_owner_is_killed(model, tmp_path
 
 def test_candump_log_lines_are_read_on_the_monotonic_clock(tmp_path):
     """The vcan0 variant's observer: ``candump -L`` lines, wall clock -> monotonic; a line
-    being written (cut) is skipped, not an error."""
+    being written (the last, without its newline) is not read, wherever it was cut."""
     from stlstm.runtime.hil.owner_faults import _heard_candump
 
     path = tmp_path / "heard"
     path.write_text(
-        "(1766534400.123456) vcan0 2E4#00112233\n(1766534400.173456) vcan0 2E5#\n(1766534400.22"
+        "(1766534400.123456) vcan0 2E4#00112233\n(1766534400.173456) vcan0 2E5#\n"
+        "(1766534400.223456) vcan0 2E4#0011"  # cut inside its data: not read
     )
     offset = 1766534000 * 1_000_000_000
     rows = _heard_candump(path, offset)
