@@ -46,9 +46,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ..can_tx import SteeringDbc
-from ..core.config import DEFAULT_DBC_PATH
-from ..core.dbc_names import ACTIVE_SIGNAL, STATE_SIGNAL
-from ..envelope import State
+from ..core.config import DEFAULT_DBC_PATH, DEFAULT_MODEL_PATH, EnvelopeConfig
+from ..core.dbc_names import ACTIVE_SIGNAL, ANGLE_SIGNAL, FAULTS_SIGNAL, STATE_SIGNAL
+from ..envelope import Fault, State
 
 FAULTS = ("freeze", "kill", "gil", "block", "raise", "hup", "quit", "usr1")
 SIGNALS = {"hup": signal.SIGHUP, "quit": signal.SIGQUIT, "usr1": signal.SIGUSR1}
@@ -371,6 +371,102 @@ def _from_log(mcap: Path, dbc: SteeringDbc) -> tuple[float | None, int]:
     return (max(ages) if ages else None), late  # None: no ACTIVE command in what was read
 
 
+RATE_SPAN_S = 0.25  # a receiver's rate check: the angle's change over any 250 ms span
+
+
+@dataclass
+class RateResult:
+    mode: str  # "20 Hz" (paced) or "--fast"
+    max_rate_deg_s: float  # the largest |change| over a span, per span, on the listener's clock
+    limit_deg_s: float  # --max-rate-deg-s
+    rate_limited: int  # status frames saying RATE_LIMITED: the limiter was binding
+    active: int  # ACTIVE command frames heard
+    frames: int
+    exit_status: int | None
+
+
+def span_rate(cmds: list[tuple[int, bool, float]], span_s: float = RATE_SPAN_S) -> float:
+    """The largest change of the angle between two ACTIVE frames at most ``span_s`` apart (with
+    no inactive frame between them), divided by ``span_s`` (deg/s): a receiver that checks the
+    rate over any such span on its arrival times (``cmds``: time ns, active, angle deg)."""
+    span_ns, worst = int(span_s * 1e9), 0.0
+    for i, (t_i, active_i, a_i) in enumerate(cmds):
+        if not active_i:
+            continue
+        for t_j, active_j, a_j in cmds[i + 1 :]:
+            if t_j - t_i > span_ns or not active_j:
+                break
+            worst = max(worst, abs(a_j - a_i) / span_s)
+    return worst
+
+
+def run_rate(
+    fast: bool | int,
+    work: Path,
+    port: int,
+    rt_priority: int | None = None,
+    model: Path = DEFAULT_MODEL_PATH,
+    frames: int = 300,
+) -> RateResult:
+    """``stlstm-run`` (the shipped model, whose output moves enough on the synthetic drive for
+    the limiter to bind) paced at its 20 Hz or ``--fast``, through its bus owner process on
+    udp_multicast; the rate as a receiver in a third process sees it (:func:`span_rate`)."""
+    dbc = SteeringDbc(DEFAULT_DBC_PATH)
+    mode = "--fast" if fast else "paced (20 Hz)"
+    heard_path = work / f"rate{'-fast' if fast else ''}.heard"
+    heard_path.unlink(missing_ok=True)
+    listener = _start_listener(None, heard_path, port)
+    limit = EnvelopeConfig().max_rate_deg_per_s
+    cmd = [
+        sys.executable,
+        "-m",
+        "stlstm.runtime.cli",
+        "--model",
+        str(model),
+        "--synthetic-frames",
+        str(frames),
+        "--no-mcap",
+        "--max-rate-deg-s",
+        f"{limit:g}",
+        *(["--fast"] if fast else []),
+        *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
+        "--can-interface",
+        "udp_multicast",
+        "--can-channel",
+        GROUP,
+        "--can-arg",
+        f"port={port}",
+    ]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        time.sleep(0.3)  # the owner's STOPPED x2 reach the listener
+    finally:
+        listener.send_signal(signal.SIGTERM)
+        listener.wait(10)
+    heard = _heard(heard_path)
+    cmds = [
+        (t, bool(s[ACTIVE_SIGNAL]), float(s[ANGLE_SIGNAL]))
+        for t, fid, d in heard
+        if fid == dbc.command.frame_id
+        for s in [dbc.decode(fid, d)]
+    ]
+    limited = sum(
+        1
+        for _, fid, d in heard
+        if fid == dbc.status.frame_id
+        and int(dbc.decode(fid, d)[FAULTS_SIGNAL]) & Fault.RATE_LIMITED
+    )
+    return RateResult(
+        mode,
+        span_rate(cmds),
+        limit,
+        limited,
+        sum(1 for _, active, _ in cmds if active),
+        len(cmds),
+        proc.returncode,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("faults", nargs="*", default=list(FAULTS), help=f"of {', '.join(FAULTS)}")
@@ -381,6 +477,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--channel", help="a SocketCAN channel (vcan0), heard by candump, not udp_multicast"
     )
+    p.add_argument(
+        "--rate",
+        action="store_true",
+        help="also the rate a receiver sees over 250 ms spans, at 20 Hz and --fast "
+        "(the shipped model)",
+    )
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -389,6 +491,11 @@ def main(argv: list[str] | None = None) -> int:
             run_fault(f, model, work, args.port + i, args.rt_priority, args.channel)
             for i, f in enumerate(args.faults)
         ]
+        rates = (
+            [run_rate(fast, work, args.port + 50 + fast, args.rt_priority) for fast in (0, 1)]
+            if args.rate
+            else []
+        )
     print(
         "| fault | first inactive after it (ms) | longest silence (ms) | stale ACTIVE heard "
         "| oldest ACTIVE sent (send - decision, ms) | late ACTIVE | STOPPED x2 last | exit |"
@@ -401,8 +508,21 @@ def main(argv: list[str] | None = None) -> int:
             f"{r.stale_active} | {oldest} | {r.late_active} | "
             f"{'yes' if r.stopped_last else 'no'} | {r.exit_status} |"
         )
+    if rates:
+        print()
+        print(
+            "| run | largest change over any 250 ms span (deg/s) | limit (deg/s) "
+            "| RATE_LIMITED status frames | ACTIVE / command frames | exit |"
+        )
+        print("|---|---|---|---|---|---|")
+        for q in rates:
+            print(
+                f"| {q.mode} | {q.max_rate_deg_s:.1f} | {q.limit_deg_s:g} | {q.rate_limited} | "
+                f"{q.active} / {q.frames} | {q.exit_status} |"
+            )
     if args.json is not None:
-        args.json.write_text(json.dumps([asdict(r) for r in results], indent=1))
+        records = [asdict(r) for r in results] + [asdict(q) for q in rates]
+        args.json.write_text(json.dumps(records, indent=1))
     return 0
 
 

@@ -76,8 +76,13 @@ def test_a_trigger_file_starts_the_fault_once_even_across_a_reopened_bus(tmp_pat
     """``when=PATH``: the first send after the file appears raises; the bus removes the file,
     so the bus the owner reopens after that fault sends normally."""
     go, record = tmp_path / "go", tmp_path / "began"
-    kw = {"inner": "virtual", "raise_at": "when", "when": str(go), "record": str(record)}
-    with FaultyBus("faultbus-when", **kw) as bus:
+
+    def open_bus() -> FaultyBus:
+        return FaultyBus(
+            "faultbus-when", inner="virtual", raise_at="when", when=str(go), record=str(record)
+        )
+
+    with open_bus() as bus:
         bus.send(_msg(0))
         assert not record.exists()
         go.touch()
@@ -85,5 +90,5 @@ def test_a_trigger_file_starts_the_fault_once_even_across_a_reopened_bus(tmp_pat
             bus.send(_msg(1))
         assert record.exists() and not go.exists()
         bus.send(_msg(2))
-    with FaultyBus("faultbus-when", **kw) as reopened:
+    with open_bus() as reopened:
         reopened.send(_msg(3))  # no file: no fault

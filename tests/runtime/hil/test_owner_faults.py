@@ -123,3 +123,29 @@ def test_candump_log_lines_are_read_on_the_monotonic_clock(tmp_path):
         (400_123_456_000, 0x2E4, bytes.fromhex("00112233")),
         (400_173_456_000, 0x2E5, b""),
     ]
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["paced", "fast"])
+def test_a_receiver_never_sees_the_angle_faster_than_the_limit_over_250_ms(fast, tmp_path):
+    """The shipped model through its bus owner process, heard in a third process: over any
+    250 ms span of ACTIVE frames, on the listener's arrival times, the angle moves at most
+    ``--max-rate-deg-s`` (the owner's margin absorbs the arrival jitter), with the limiter
+    binding (else the check would say nothing)."""
+    from stlstm.runtime.hil.owner_faults import run_rate
+
+    r = run_rate(fast, tmp_path, 49000 + os.getpid() % 500 + 500 * fast, RT, frames=200)
+    assert r.exit_status == 0, r
+    assert r.active >= 150, r
+    assert r.rate_limited > 0, r
+    assert r.max_rate_deg_s <= r.limit_deg_s, r
+
+
+def test_the_span_rate_is_the_largest_change_within_a_span_of_active_frames():
+    from stlstm.runtime.hil.owner_faults import span_rate
+
+    ms = 1_000_000
+    cmds = [(0, True, 0.0), (100 * ms, True, 10.0), (250 * ms, True, 40.0), (260 * ms, True, 41.0)]
+    assert span_rate(cmds) == pytest.approx(40.0 / 0.25)  # 0 -> 250 ms: 40 deg
+    # 260 ms is past the first frame's span; an inactive frame ends the run
+    assert span_rate([(0, True, 0.0), (260 * ms, True, 50.0)]) == 0.0
+    assert span_rate([(0, True, 0.0), (10 * ms, False, 0.0), (20 * ms, True, 30.0)]) == 0.0
