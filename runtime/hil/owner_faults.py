@@ -24,6 +24,9 @@ decision, ms) and the ACTIVE frames reported late (a send that blocked: the fram
 driver let it).
 For ``block`` the first inactive command is counted from the blocked send's return.
 
+``--rate`` (:func:`run_rate`): also the shipped model paced and ``--fast``, and the largest
+change of the angle over any 250 ms span of ACTIVE frames on the listener's clock.
+
 ``--channel vcan0`` (the HIL VM, or any kernel with SocketCAN): the same faults on a real
 ``vcan0`` (``socketcan``), heard by can-utils' ``candump -L`` in its own process (the kernel's
 receive time of each frame, on the wall clock; the faults' times are taken on both clocks).
