@@ -54,17 +54,14 @@ class FaultyBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         n, self._sends = self._sends, self._sends + 1
+        triggered = False
         if self._when is not None and not self._done and self._when.exists():
-            self._done = True
+            self._done = triggered = True
             self._when.unlink(missing_ok=True)  # once: a bus reopened after the fault is clean
-            self._began()
-            if self._raises:
-                raise ValueError(f"injected: send {n} raises")
-            time.sleep(self._block_s)
-        if n == self._raise_at:
+        if n == self._raise_at or (triggered and self._raises):
             self._began()
             raise ValueError(f"injected: send {n} raises")
-        if n == self._block_at:
+        if n == self._block_at or (triggered and not self._raises):
             self._began()
             time.sleep(self._block_s)
         self._inner.send(msg, timeout)

@@ -149,7 +149,7 @@ class StallingRunner:
                     config.gil_hold_s,
                     "gil",
                     lambda _n, s: record.began("gil_hold", s),
-                    (lambda: trigger.exists()) if trigger is not None else None,
+                    trigger.exists if trigger is not None else None,
                 ),
             )
         self._runner, self._config, self._record, self._disk = runner, config, record, disk
