@@ -307,22 +307,15 @@ def _owner(report: dict[str, Any]) -> list[str]:
         if not hop:
             continue
         h, rt, e2e, added = hop["hop_ms"], hop["round_trip"], hop["end_to_end"], hop["added_ms"]
-        e2e_added = hop.get("e2e_added_ms")
-        direct = hop.get("direct_to_bus")
-        added_text = (
-            f"added to frame->CAN p50 {added['p50']:+.3f} ms (decision->bus"
-            f" {hop['to_bus']['p50_ms']:.3f} against the direct send's {direct['p50_ms']:.3f} at"
-            f" the median; p99s {added['p99']:+.3f} ms apart), frame->CAN p50"
-            f" {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"
-            f" ({e2e_added['p50']:+.2f} / {e2e_added['p99']:+.2f} ms against the direct pass)"
-            if direct is not None and e2e_added is not None
-            else f"frame->CAN p50 {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms"
-            f" ({added['p50']:+.2f} / {added['p99']:+.2f} ms against the direct send)"
-        )
+        e2e_added, direct = hop["e2e_added_ms"], hop["direct_to_bus"]
         lines.append(
             f"bus owner {name} (a process, paced): hop decision->bus p50 {_f(h['p50'], '{:.3f}')}"
             f" p99 {_f(h['p99'], '{:.3f}')} ms, round trip decision->report p50 "
-            f"{rt['p50_ms']:.3f} p99 {rt['p99_ms']:.3f} ms, {added_text}, "
+            f"{rt['p50_ms']:.3f} p99 {rt['p99_ms']:.3f} ms, added to frame->CAN p50 "
+            f"{added['p50']:+.3f} ms (decision->bus {hop['to_bus']['p50_ms']:.3f} against the "
+            f"direct send's {direct['p50_ms']:.3f} at the median; p99s {added['p99']:+.3f} ms "
+            f"apart), frame->CAN p50 {e2e['p50_ms']:.2f} p99 {e2e['p99_ms']:.2f} ms "
+            f"({e2e_added['p50']:+.2f} / {e2e_added['p99']:+.2f} ms against the direct pass), "
             f"{hop['pass']['dropped']} dropped" + cpu_tag(report)
         )
     return lines
