@@ -3,9 +3,9 @@
 #
 #   bash tools/ci_hil.sh        (as root, from .ci/run, after `make test` made .venv)
 #
-# Installs what is missing (Debian: qemu-system-x86, busybox-static and can-utils without recommends, the
-# kernel image package through `apt-get download` into .hil/), builds the VM image, builds the
-# bench's model on the host (tools/make_hil_model.py: the real ST-LSTM tiny preset with its
+# Installs what is missing (Debian: qemu-system-x86, busybox-static and can-utils without
+# recommends, the kernel image package through `apt-get download` into .hil/), builds the VM
+# image, builds the bench's model on the host (tools/make_hil_model.py: the real ST-LSTM tiny preset with its
 # streaming split, .hil/models/stlstm-tiny.onnx; torch is far too slow under emulation), and runs
 # `pytest tests/hil` in the VM with STLSTM_HIL_MODEL naming that model (the VM has vcan0 and the
 # kernel's vivid camera, /dev/video0: the camera tests run stlstm-run --camera on it). Fails when

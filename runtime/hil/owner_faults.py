@@ -129,6 +129,11 @@ def _heard_candump(path: Path, wall_minus_mono_ns: int) -> list[tuple[int, int, 
     return rows
 
 
+def _udp_channel(port: int) -> list[str]:
+    """stlstm-run's bus arguments for the listener's udp_multicast group and port."""
+    return ["--can-channel", GROUP, "--can-arg", f"port={port}"]
+
+
 def candump_missing() -> str | None:
     """Why ``candump`` cannot observe here (None: it can)."""
     if shutil.which("candump") is None:
@@ -197,10 +202,7 @@ def run_fault(
 
     listener = _start_listener(channel, heard_path, port)
     inner = "socketcan" if channel is not None else "udp_multicast"
-    if channel is not None:
-        bus = ["--can-channel", channel]
-    else:
-        bus = ["--can-channel", GROUP, "--can-arg", f"port={port}"]
+    bus = ["--can-channel", channel] if channel is not None else _udp_channel(port)
     trigger = work / f"{fault}.go"  # created once the run steers: the fault starts then
     trigger.unlink(missing_ok=True)
     if fault in ("block", "raise"):
@@ -435,10 +437,7 @@ def run_rate(
         *(["--rt-priority", str(rt_priority)] if rt_priority is not None else []),
         "--can-interface",
         "udp_multicast",
-        "--can-channel",
-        GROUP,
-        "--can-arg",
-        f"port={port}",
+        *_udp_channel(port),
     ]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
