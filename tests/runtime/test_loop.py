@@ -296,7 +296,9 @@ def test_reports_the_bus_owner_sends_late_are_not_failed_sends_and_replay_agrees
     floor = n - 3 - len(refused) * (envelope.recover_after_frames + 1)
     assert decided_active - 1 <= heard_active <= decided_active and heard_active >= floor
     late = [f for f in r.log.topic(TOPIC_CAN_TX) if f.get("origin") == "late"]
-    assert len(late) >= 2 * len(decided) - 2  # each command's frame and status, reported late
+    # each command's frame and status, reported late; but the end's superseded command's and
+    # a tolerated refusal's (the owner's own frames in their place)
+    assert len(late) >= 2 * (len(decided) - 1 - len(refused))
     assert_ends_disengaged(r)
     assert_replay_matches(r)
 
