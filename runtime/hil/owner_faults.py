@@ -264,8 +264,15 @@ def run_fault(
                 for _, fid, d in heard()
             )
 
+        def steering_now() -> bool:  # the last command frame heard is ACTIVE
+            cmds = [d for _, fid, d in heard() if fid == dbc.command.frame_id]
+            return bool(cmds) and bool(dbc.decode(dbc.command.frame_id, cmds[-1])[ACTIVE_SIGNAL])
+
         _wait_for(active_heard, startup_s, "no ACTIVE command heard")
-        time.sleep(0.3)
+        time.sleep(0.3)  # past the first: a stream, not one frame
+        # a slow machine's stream may go inactive between (a late result): the fault is placed
+        # while it steers, or it tests nothing
+        _wait_for(steering_now, startup_s, "the stream did not stay ACTIVE")
         t_fault = t_start = time.monotonic_ns()
         if fault == "freeze":
             proc.send_signal(signal.SIGSTOP)
