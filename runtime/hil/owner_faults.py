@@ -252,27 +252,24 @@ def run_fault(
     t_start = 0
     try:
 
-        def active_heard() -> bool:
-            if proc.poll() is not None:  # ended before it steered: say why, not a timeout
+        def active_flags() -> list[bool]:
+            if proc.poll() is not None:  # ended before the fault: say why, not a timeout
                 _out, err = proc.communicate()
                 raise RuntimeError(
-                    f"{fault}: stlstm-run exited {proc.returncode} before an ACTIVE command: "
+                    f"{fault}: stlstm-run exited {proc.returncode} before the fault: "
                     + " | ".join(err.strip().splitlines()[-3:])
                 )
-            return any(
-                fid == dbc.command.frame_id and dbc.decode(fid, d)[ACTIVE_SIGNAL]
+            return [
+                bool(dbc.decode(fid, d)[ACTIVE_SIGNAL])
                 for _, fid, d in heard()
-            )
+                if fid == dbc.command.frame_id
+            ]
 
-        def steering_now() -> bool:  # the last command frame heard is ACTIVE
-            cmds = [d for _, fid, d in heard() if fid == dbc.command.frame_id]
-            return bool(cmds) and bool(dbc.decode(dbc.command.frame_id, cmds[-1])[ACTIVE_SIGNAL])
-
-        _wait_for(active_heard, startup_s, "no ACTIVE command heard")
+        _wait_for(lambda: any(active_flags()), startup_s, "no ACTIVE command heard")
         time.sleep(0.3)  # past the first: a stream, not one frame
         # a slow machine's stream may go inactive between (a late result): the fault is placed
-        # while it steers, or it tests nothing
-        _wait_for(steering_now, startup_s, "the stream did not stay ACTIVE")
+        # while it steers (the last command frame heard ACTIVE), or it tests nothing
+        _wait_for(lambda: active_flags()[-1], startup_s, "the stream did not stay ACTIVE")
         t_fault = t_start = time.monotonic_ns()
         if fault == "freeze":
             proc.send_signal(signal.SIGSTOP)

@@ -107,6 +107,16 @@ def test_the_run_ends_with_one_line_when_its_bus_owner_is_killed(model, tmp_path
     assert "bus owner" in err and err.strip().count("\n") == 0, err
 
 
+def test_a_run_that_ends_before_the_fault_is_reported_with_its_error_not_a_timeout(tmp_path):
+    """stlstm-run refusing its model ends the measurement at once, naming why."""
+    bad = tmp_path / "not-a-model.onnx"
+    bad.write_bytes(b"not onnx")
+    with pytest.raises(
+        RuntimeError, match=r"freeze: stlstm-run exited 1 before the fault: .*not an ONNX model"
+    ):
+        run_fault("freeze", bad, tmp_path, 49000 + os.getpid() % 900, None, startup_s=60)
+
+
 def test_candump_log_lines_are_read_on_the_monotonic_clock(tmp_path):
     """The vcan0 variant's observer: ``candump -L`` lines, wall clock -> monotonic; a line
     being written (the last, without its newline) is not read, wherever it was cut."""
