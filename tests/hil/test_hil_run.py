@@ -127,17 +127,20 @@ def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, 
     (host-dependent), and a result decided within its period reached the bus 254.9 ms after its
     frame once (the owner hop, emulated). The runtime sends nothing older than a period active
     (``LATE_RESULT`` at the decision); two periods on the bus still fails a late frame sent
-    active."""
+    active.
+
+    It steers 8 s before the SIGTERM (32 periods): the rate check needs 5 intervals between
+    steady commands, and a slow emulated guest gave only 2 in the 4 s it once had."""
     config = HilConfig(
         model_path=str(hil_model),
         out_dir=str(tmp_path / "hil"),
         max_latency_ms=2 * 1000.0 / HIL_RATE_HZ,
-        duration_s=7.0,
+        duration_s=11.0,
         bus_down_at_s=None,
         stall_at_s=None,
         infer_stall_at_s=None,
         log_stall_at_s=None,
-        kill_at_s=4.0 if end == "term" else None,
+        kill_at_s=8.0 if end == "term" else None,
         end_signal="term",
         startup_timeout_s=STARTUP_TIMEOUT_S,
     )

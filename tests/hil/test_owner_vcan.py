@@ -30,6 +30,7 @@ CHANNEL = "vcan0"
 PERIOD_MS = 250.0  # 4 Hz
 BOUND_MS = 2.0 * PERIOD_MS  # the heartbeat's 1.5 periods + half a period
 STARTUP_S = 300.0  # spawn -> first ACTIVE command: imports under emulation, a loaded host
+ATTEMPTS = 3  # runs until one whose stream was ACTIVE when the fault began
 RT = 10 if can_use_realtime() else None
 REQUIRED = os.environ.get("STLSTM_HIL_REQUIRED") == "1"  # as tests/hil/conftest.py
 
@@ -50,13 +51,21 @@ def model(tmp_path_factory) -> Path:
 def test_vcan0_is_disengaged_whatever_happens_to_the_model_process(
     fault: str, model: Path, tmp_path: Path
 ) -> None:
-    r = run_fault(fault, model, tmp_path, 0, RT, CHANNEL, STARTUP_S, PERIOD_MS)
-    print(r)
-    assert r.frames >= 8, r  # candump heard the run: ACTIVE ones, the fault, the end
+    """A run whose stream had already gone inactive when the fault began (the emulated guest
+    misses a period now and then: a late result) tests nothing, so it is run again, up to
+    ATTEMPTS times; what reaches the bus is judged on every run all the same."""
+    for attempt in range(ATTEMPTS):
+        work = tmp_path / f"run{attempt}"
+        work.mkdir()
+        r = run_fault(fault, model, work, 0, RT, CHANNEL, STARTUP_S, PERIOD_MS)
+        print(r)
+        assert r.frames >= 8, r  # candump heard the run: ACTIVE ones, the fault, the end
+        assert r.stale_active == 0, r
+        assert r.oldest_active_ms is None or r.oldest_active_ms <= PERIOD_MS, r
+        assert r.late_active == 0, r
+        assert r.stopped_last, r
+        assert r.exit_status == (-9 if fault == "kill" else 0), r
+        if r.active_before:
+            break
     assert r.active_before, r  # the fault hit a steering stream
     assert r.first_inactive_ms <= BOUND_MS, r
-    assert r.stale_active == 0, r
-    assert r.oldest_active_ms is None or r.oldest_active_ms <= PERIOD_MS, r
-    assert r.late_active == 0, r
-    assert r.stopped_last, r
-    assert r.exit_status == (-9 if fault == "kill" else 0), r
