@@ -1,4 +1,4 @@
-"""What the edge streaming split's time is made of on this CPU, two measurements in one run:
+"""What the edge streaming split's time is made of on this CPU, three measurements in one run:
 
 1. **threads**: the head and the tail, each at 1 and 2 intra-op threads, alternating run by run
    and paced (10 ms idle between runs, so the pool's threads sleep as they do in the loop);
@@ -25,7 +25,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnxruntime as ort
-from onnx import TensorProto, helper
 
 from stlstm.runtime.can_tx import SteeringDbc
 from stlstm.runtime.core.config import DEFAULT_DBC_PATH
@@ -77,6 +76,8 @@ def threads_ab(model: Path, runs: int) -> None:
 
 def _chain(op: str, length: int) -> bytes:
     """``length`` ``op`` nodes one after the other (a Mul multiplies by the input ``y``)."""
+    from onnx import TensorProto, helper  # the train / test extras' (an edge install has none)
+
     names = ["x", "y"] if op == "Mul" else ["x"]
     nodes, value = [], "x"
     for k in range(length):
@@ -98,11 +99,19 @@ def _run_us(session: ort.InferenceSession, feeds: dict[str, np.ndarray], number:
 
 def one_op(number: int = 1000) -> None:
     rng = np.random.default_rng(0)
-    a, b = rng.random(GATE_SHAPE, dtype=np.float32), rng.random(GATE_SHAPE, dtype=np.float32)
+    a = rng.random(GATE_SHAPE, dtype=np.float32)
+    b = rng.uniform(0.95, 1.05, GATE_SHAPE).astype(np.float32)  # a chain of 16 stays normal
     out = np.empty_like(a)
+
+    def numpy_sigmoid() -> None:  # in place: one pass each, no temporaries
+        np.negative(a, out=out)
+        np.exp(out, out=out)
+        np.add(out, 1.0, out=out)
+        np.reciprocal(out, out=out)
+
     numpy_ops = {
         "Mul": lambda: np.multiply(a, b, out=out),
-        "Sigmoid": lambda: np.divide(1.0, 1.0 + np.exp(-a, out=out), out=out),
+        "Sigmoid": numpy_sigmoid,
         "Tanh": lambda: np.tanh(a, out=out),
     }
     for op, numpy_op in numpy_ops.items():
