@@ -27,21 +27,19 @@ import numpy as np
 import onnxruntime as ort
 
 from stlstm.runtime.can_tx import SteeringDbc
-from stlstm.runtime.core.config import DEFAULT_DBC_PATH
+from stlstm.runtime.core.config import DEFAULT_DBC_PATH, SessionConfig
 from stlstm.runtime.core.preprocess import FrameGeometry, preprocess_frame
 from stlstm.runtime.data.synthetic import SyntheticDrive
 from stlstm.runtime.envelope import Command, Fault, State
+from stlstm.runtime.session import build_session
 
 GATE_SHAPE = [1, 8, 48, 96]  # the edge head's ConvLSTM gate (8 filters at 48x96)
 CHAIN = 16
 
 
 def _session(model: bytes | str, threads: int) -> ort.InferenceSession:
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # the runtime's
-    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+    """The runtime's own session, its options but the intra-op threads at their defaults."""
+    return build_session(model, SessionConfig(intra_op_threads=threads))
 
 
 def _feeds(session: ort.InferenceSession, rng: np.random.Generator) -> dict[str, np.ndarray]:
