@@ -108,6 +108,9 @@ class RunSummary:
     deadline_late_ms: list[float] = field(default_factory=list)  # bounded like timings
     warnings: list[str] = field(default_factory=list)
     bus_owner: str = ""  # the bus owner's scheduling (format_owner_stats), when there is one
+    # the tail's frame-only part on its own thread (SessionConfig.tail_thread): its runs, and
+    # those the next tail ran inline since the thread had not
+    tail_early: dict[str, int] | None = None
 
     def latency_ms(self, percentile: float) -> float:
         values = self.timings.column("latency_ns")
@@ -128,6 +131,12 @@ class RunSummary:
             f"{self.late_reports}), fault steps: {faults}; runner "
             f"{self.runner}; ended: {self.end_reason}"
             + (f"; bus owner: {self.bus_owner}" if self.bus_owner else "")
+            + (
+                f"; tail thread: {self.tail_early['runs']} parts, "
+                f"{self.tail_early['inline']} run inline"
+                if self.tail_early
+                else ""
+            )
         )
 
 
@@ -664,6 +673,9 @@ def run_loop(
             summary.dropped = reader.mailbox.dropped
     finally:
         gc.unfreeze()
+        summary.tail_early = getattr(perception.runner, "early_stats", None)
+        if runner is None:  # made here: its thread ends with the run
+            perception.runner.close()
         summary.end_reason = reason
         summary.can_errors, summary.can_reopens = can_tx.errors, can_tx.reopens
         summary.late_reports = can_tx.late_reports

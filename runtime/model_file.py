@@ -41,7 +41,8 @@ from .core.contract import (
 )
 from .core.errors import not_a_regular_file
 from .session import ModelFileError, build_session, warm_up
-from .stream_spec import check_stream_protocol, half_of_session
+from .stream_spec import STATE_OUTPUT_PREFIX, check_stream_protocol, half_of_session
+from .tail_split import split_tail
 
 _MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
 _MODEL_METADATA_FIELD = 14  # onnx.ModelProto.metadata_props (StringStringEntryProto)
@@ -73,6 +74,8 @@ class LoadedModel:
     unrolled: GraphFile
     head: GraphFile | None = None
     tail: GraphFile | None = None
+    # the tail's frame-only part and the rest, as sessions of their own (SessionConfig.tail_thread)
+    tail_parts: tuple[ort.InferenceSession, ort.InferenceSession] | None = None
     # the start-up self-test's result on this CPU (runtime/selftest.py), once it ran
     selftest: dict[str, str] = field(default_factory=dict)
 
@@ -115,9 +118,10 @@ def load_model(path: str | Path, config: SessionConfig, stream: bool = True) -> 
         head = _with_session(head, config)
         tail = _with_session(tail, config)
         check_stream_graphs(head, tail)
-        for part in (head, tail):
-            warm_up(part.live_session(), config.warmup_runs)
-        return LoadedModel(unrolled=unrolled, head=head, tail=tail)
+        parts = _tail_parts(head, tail, config) if config.tail_thread else None
+        for session in (head.live_session(), tail.live_session(), *(parts or ())):
+            warm_up(session, config.warmup_runs)
+        return LoadedModel(unrolled=unrolled, head=head, tail=tail, tail_parts=parts)
     unrolled = _with_session(unrolled, config)
     check_unrolled_graph(unrolled)
     warm_up(unrolled.live_session(), config.warmup_runs)
@@ -253,6 +257,36 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
         half_of_session(str(tail.path), tail.live_session()),
         head.contract.input_name,
         head.contract.output_name,
+    )
+
+
+def _tail_parts(
+    head: GraphFile, tail: GraphFile, config: SessionConfig
+) -> tuple[ort.InferenceSession, ort.InferenceSession] | None:
+    """The verified tail's frame-only part (one intra-op thread: it has a thread of its own)
+    and the rest, as sessions; None when the tail has no such part. What the next head reads
+    stays in the rest."""
+    frame_input = head.contract.input_name
+    head_reads = frozenset(
+        STATE_OUTPUT_PREFIX + a.name
+        for a in head.live_session().get_inputs()
+        if a.name != frame_input
+    )
+    data = tail.path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != tail.sha256:
+        raise ContractError(f"{tail.path}: the file changed after it was verified; refusing it")
+    parts = split_tail(data, frame_input, str(tail.path), head_reads)
+    if parts is None:
+        return None
+    prefix = config.profile_prefix
+    early_config = replace(config, intra_op_threads=1)
+    if prefix is not None:  # one profile file per session
+        early_config = replace(early_config, profile_prefix=f"{prefix}stream_tail_early")
+        config = replace(config, profile_prefix=f"{prefix}stream_tail_rest")
+    source = str(tail.path)
+    return (
+        build_session(parts.early, early_config, f"{source} (frame-only part)"),
+        build_session(parts.rest, config, f"{source} (rest)"),
     )
 
 

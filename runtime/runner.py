@@ -19,13 +19,27 @@ exporter's split check and the shipped-model test all drive it. Its state lives 
 preallocated sets of buffers bound to the sessions once (``io_binding``): the tail writes the
 next state straight into the set the head and the tail read on the next frame, so no array is
 allocated or copied per frame.
+
+With ``StreamGraphs.early`` (the tail's frame-only outputs as a graph of their own:
+``tail_split``), the tail is run in two: the rest (what the next head reads) after the command as
+before, and the frame-only part on a thread of its own (:class:`_EarlyWorker`, under
+``SCHED_IDLE``: it runs when the loop's threads leave a core idle), while the next head runs. The
+next tail needs it: when it is not done by then, it is stopped (onnxruntime's
+``RunOptions.terminate``) and run again at once on the calling thread, so the chain is never
+longer than the whole tail's. The states it writes are the tail's, into the same buffers, so the
+protocol and every output are the same.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import math
+import os
+import threading
+import weakref
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import onnxruntime as ort
@@ -33,7 +47,12 @@ import onnxruntime as ort
 from .core.errors import StlstmError
 from .model_file import LoadedModel
 from .session import ORT_ERRORS, first_line
-from .stream_spec import STATE_OUTPUT_PREFIX, check_stream_protocol, half_of_session
+from .stream_spec import (
+    STATE_OUTPUT_PREFIX,
+    StreamHalf,
+    check_stream_protocol,
+    half_of_session,
+)
 from .window import FrameWindow
 
 RUNNER_UNROLLED = "unrolled"
@@ -67,6 +86,9 @@ class Runner(ABC):
 
     def reset(self) -> None:
         """Forget all state (the next outputs are invalid until the window refills)."""
+
+    def close(self) -> None:
+        """Stop any thread of the runner's own (it is not used after)."""
 
 
 class UnrolledRunner(Runner):
@@ -102,12 +124,14 @@ class StreamGraphs:
     output: str
     head_src: str = "stream head"
     tail_src: str = "stream tail"
+    # the tail's frame-only part (``tail_split``): then ``tail`` is the rest of it
+    early: ort.InferenceSession | None = None
 
     @staticmethod
     def of_model(model: LoadedModel) -> StreamGraphs:
         if model.head is None or model.tail is None:
             raise ValueError("StreamingRunner needs a model loaded with its streaming split")
-        return StreamGraphs(
+        graphs = StreamGraphs(
             model.head.live_session(),
             model.tail.live_session(),
             model.contract.clip_len,
@@ -116,6 +140,10 @@ class StreamGraphs:
             str(model.head.path),
             str(model.tail.path),
         )
+        if model.tail_parts is None:
+            return graphs
+        early, rest = model.tail_parts
+        return replace(graphs, tail=rest, early=early)
 
 
 class StreamingRunner(Runner):
@@ -131,7 +159,12 @@ class StreamingRunner(Runner):
 
     def __init__(self, source: LoadedModel | StreamGraphs) -> None:
         g = source if isinstance(source, StreamGraphs) else StreamGraphs.of_model(source)
-        self._setup(g.head, g.tail, g.clip_len, g.frame_input, g.output, g.head_src, g.tail_src)
+        self._setup(
+            g.head, g.tail, g.clip_len, g.frame_input, g.output, g.head_src, g.tail_src, g.early
+        )
+        self._early: _EarlyWorker | None = None
+        if g.early is not None:
+            self._early = _EarlyWorker(g.early, self._buffers, frame_input=g.frame_input)
 
     @classmethod
     def from_sessions(
@@ -155,11 +188,21 @@ class StreamingRunner(Runner):
         output: str,
         head_src: str,
         tail_src: str,
+        early: ort.InferenceSession | None = None,
     ) -> None:
         self.clip_len = clip_len
         self._frame_input = frame_input
+        tail_half = half_of_session(tail_src, tail)
+        if early is not None:  # the protocol is the whole tail's: both parts together
+            extra = half_of_session(tail_src, early)
+            known = {t.name for t in tail_half.inputs}
+            tail_half = StreamHalf(
+                tail_src,
+                tail_half.inputs + tuple(t for t in extra.inputs if t.name not in known),
+                tail_half.outputs + extra.outputs,
+            )
         specs = check_stream_protocol(
-            half_of_session(head_src, head), half_of_session(tail_src, tail), frame_input, output
+            half_of_session(head_src, head), tail_half, frame_input, output
         )
         produced = [a.name for a in tail.get_outputs()]
         # Two sets of state buffers: the head and the tail read set `_front`, the tail writes
@@ -186,12 +229,16 @@ class StreamingRunner(Runner):
             self._head_bindings.append(hb)
             self._tail_bindings.append(tb)
         self._head, self._tail = head, tail
+        self._tail_reads_frame = frame_input in {a.name for a in tail.get_inputs()}
         self._front = 0
         self._frames_in_state = 0
 
     @property
     def state(self) -> dict[str, np.ndarray]:
-        """The current state arrays (what the next head and tail runs read), by name."""
+        """The current state arrays (what the next head and tail runs read), by name; waits
+        for the frame-only part of the tail still running (raises InferenceError if it failed)."""
+        if self._early is not None:
+            self._early.finish()
         return self._buffers[self._front]
 
     @property
@@ -218,8 +265,13 @@ class StreamingRunner(Runner):
         state is then one frame behind: the caller resets the runner (``perception.Perception``
         does, in one place, and replay mirrors it there)."""
         binding = self._tail_bindings[self._front]
+        batch = self._batch(frame)
+        if self._early is not None:
+            self._early.finish()  # the previous frame's part: this tail reads it
+            self._early.start(batch, 1 - self._front)  # this frame's, into the next state
         try:
-            binding.bind_cpu_input(self._frame_input, self._batch(frame))
+            if self._tail_reads_frame:  # the rest of a split tail may not
+                binding.bind_cpu_input(self._frame_input, batch)
             self._tail.run_with_iobinding(binding)
         except ORT_ERRORS as exc:  # the caller resets (perception.Perception: one place)
             raise InferenceError(f"stream tail: {first_line(exc)}") from exc
@@ -238,11 +290,147 @@ class StreamingRunner(Runner):
     def after_send(self, window: FrameWindow) -> None:
         self.advance(window.newest)
 
+    @property
+    def early_stats(self) -> dict[str, int] | None:
+        """The frame-only part's runs: ``runs``, and ``inline``: those not done when the next
+        tail needed them, so stopped and run on the caller's thread; None without it."""
+        return None if self._early is None else dict(self._early.stats)
+
+    def close(self) -> None:
+        """Stop the frame-only part's thread (the runner is not used after)."""
+        if self._early is not None:
+            self._early.close()
+
     def reset(self) -> None:
+        if self._early is not None:
+            self._early.discard()  # it writes into the buffers about to be zeroed
         for buffers in self._buffers:
             for value in buffers.values():
                 value.fill(0)
         self._frames_in_state = 0
+
+
+_LIVE_WORKERS: weakref.WeakSet[_EarlyWorker] = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_live_workers() -> None:
+    """A part still running as the interpreter ends would outlive its session: stop it."""
+    for worker in list(_LIVE_WORKERS):
+        worker.discard()
+
+
+class _EarlyWorker:
+    """The tail's frame-only part on a thread of its own, one frame at a time.
+
+    ``start(frame, k)`` copies the frame (the window's slot is overwritten by the next push)
+    and runs the part into state set ``k``; ``finish()`` returns once it is done, raising
+    InferenceError if it failed. The thread asks for ``SCHED_IDLE`` (any thread may lower its
+    own priority); when ``finish`` finds the run still going, it stops it and runs it on the
+    calling thread, at that thread's priority, since an unprivileged thread cannot raise another
+    one's priority back.
+    """
+
+    def __init__(
+        self,
+        session: ort.InferenceSession,
+        buffers: list[dict[str, np.ndarray]],
+        frame_input: str,
+    ) -> None:
+        self._session = session
+        frame_arg = next(a for a in session.get_inputs() if a.name == frame_input)
+        self._frame = np.zeros([d if isinstance(d, int) else 1 for d in frame_arg.shape], np.uint8)
+        self._bindings = []
+        for k in range(2):
+            binding = session.io_binding()
+            binding.bind_cpu_input(frame_input, self._frame)
+            for arg in session.get_outputs():
+                out = buffers[k][arg.name.removeprefix(STATE_OUTPUT_PREFIX)]
+                binding.bind_ortvalue_output(arg.name, ort.OrtValue.ortvalue_from_numpy(out))
+            self._bindings.append(binding)
+        self.stats = {"runs": 0, "inline": 0}
+        self._cond = threading.Condition()
+        self._job: int | None = None  # the state set of the run asked for and not yet done
+        self._running = False
+        self._options: ort.RunOptions | None = None
+        self._error: str | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._serve, name="stlstm-tail-early", daemon=True)
+        self._thread.start()
+        _LIVE_WORKERS.add(self)
+
+    def start(self, frame: np.ndarray, k: int) -> None:
+        with self._cond:
+            np.copyto(self._frame, frame)
+            self._job, self._error = k, None
+            self.stats["runs"] += 1
+            self._cond.notify_all()
+
+    def finish(self) -> None:
+        with self._cond:
+            if self._job is None:
+                return self._raise_error()
+            if self._running and self._options is not None:
+                self._options.terminate = True  # it checks between nodes
+            k = self._job
+            self._job = None  # the thread will not start it, or gives up its run
+            while self._running:
+                self._cond.wait()
+        self.stats["inline"] += 1
+        self._error = None
+        self._run(k)  # on this thread: the next tail reads it now
+        self._raise_error()
+
+    def discard(self) -> None:
+        """Forget the pending run (the state is about to be reset)."""
+        with self._cond:
+            if self._running and self._options is not None:
+                self._options.terminate = True
+            self._job, self._error = None, None
+            while self._running:
+                self._cond.wait()
+            self._error = None
+
+    def close(self) -> None:
+        self.discard()
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(5.0)
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise InferenceError(f"stream tail (frame-only part): {error}")
+
+    def _run(self, k: int, options: ort.RunOptions | None = None) -> bool:
+        """One run into state set ``k``; False when it was stopped (``options.terminate``)."""
+        try:
+            self._session.run_with_iobinding(self._bindings[k], options)
+        except ORT_ERRORS as exc:
+            if options is not None and options.terminate:
+                return False
+            self._error = first_line(exc)
+        return True
+
+    def _serve(self) -> None:
+        with contextlib.suppress(OSError, AttributeError):  # not Linux: normal priority
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        while True:
+            with self._cond:
+                while self._job is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                k, self._running = self._job, True
+                self._options = options = ort.RunOptions()
+            assert k is not None
+            done = self._run(k, options)
+            with self._cond:
+                self._running, self._options = False, None
+                if done and self._job == k:
+                    self._job = None  # finished before anyone asked for it
+                self._cond.notify_all()
 
 
 def make_runner(model: LoadedModel) -> Runner:

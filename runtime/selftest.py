@@ -104,11 +104,14 @@ def run_clips(model: LoadedModel, clips: np.ndarray) -> np.ndarray:
     out = np.empty(len(clips))
     if model.streaming:
         runner = StreamingRunner(model)
-        for i, clip in enumerate(clips):
-            runner.reset()
-            for frame in clip[:-1]:
-                runner.advance(frame)
-            out[i] = runner.steer(clip[-1]).angle_deg
+        try:
+            for i, clip in enumerate(clips):
+                runner.reset()
+                for frame in clip[:-1]:
+                    runner.advance(frame)
+                out[i] = runner.steer(clip[-1]).angle_deg
+        finally:
+            runner.close()
         return out
     session = model.unrolled.live_session()
     for i, clip in enumerate(clips):

@@ -560,6 +560,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         tweaks=OrtTweaks(
             allow_spinning=True if args.spinning else None,
             mem_arena=False if args.no_arena else None,
+            tail_thread=True if args.tail_thread else None,
         ),
         log_images=not args.no_images,
         mcap_dir=args.mcap_dir,

@@ -91,6 +91,7 @@ class OrtTweaks:
     allow_spinning: bool | None = None  # SessionConfig.allow_spinning (the runtime: off)
     mem_arena: bool | None = None  # SessionConfig.mem_arena (the runtime: on)
     profile_prefix: str | None = None  # SessionConfig.profile_prefix (the way's name appended)
+    tail_thread: bool | None = None  # SessionConfig.tail_thread (the runtime: off)
 
     def applied(self, config: SessionConfig) -> SessionConfig:
         """``config`` with every tweak that is set."""

@@ -192,10 +192,12 @@ def add_session_args(
     threads_default: int | None = SessionConfig.intra_op_threads,
     threads_help: str = THREADS_HELP,
     opt_level: bool = True,
+    tail_thread: bool = True,
 ) -> None:
     """The onnxruntime session flags, written once: ``--threads`` (intra-op threads, in the
-    configuration's range ``config.THREADS``) and, with ``opt_level``, ``--opt-level`` (the
-    graph optimisation level). :func:`session_config_from_args` makes the
+    configuration's range ``config.THREADS``), with ``opt_level`` ``--opt-level`` (the graph
+    optimisation level) and with ``tail_thread`` ``--tail-thread`` (the streaming tail's
+    frame-only part on its own thread). :func:`session_config_from_args` makes the
     :class:`SessionConfig` from them."""
     parser.add_argument(
         "--threads", type=ranged(THREADS), default=threads_default, metavar="N", help=threads_help
@@ -207,6 +209,14 @@ def add_session_args(
             default=SessionConfig.graph_optimization,
             help="onnxruntime graph optimisation level",
         )
+    if tail_thread:
+        parser.add_argument(
+            "--tail-thread",
+            action="store_true",
+            help="run the streaming tail's frame-only part (column 1 of the next windows) on a "
+            "thread of its own at SCHED_IDLE, beside the next head; stopped and run inline "
+            "when the next tail needs it first",
+        )
 
 
 def session_config_from_args(args: argparse.Namespace, **fields: Any) -> SessionConfig:
@@ -214,6 +224,8 @@ def session_config_from_args(args: argparse.Namespace, **fields: Any) -> Session
     given: dict[str, Any] = {"intra_op_threads": args.threads}
     if hasattr(args, "opt_level"):
         given["graph_optimization"] = args.opt_level
+    if getattr(args, "tail_thread", False):
+        given["tail_thread"] = True
     return SessionConfig(**{**given, **fields})
 
 

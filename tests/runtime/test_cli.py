@@ -84,16 +84,28 @@ def frame_commands(steering, log):
     return [s for s, c in zip(decided, sent, strict=False) if c["kind"] == "frame"]
 
 
-def test_video_file_end_to_end_and_replay(tmp_path, model, capsys):
+@pytest.mark.parametrize("tail_thread", [[], ["--tail-thread"]], ids=["inline", "tail-thread"])
+def test_video_file_end_to_end_and_replay(tmp_path, model, capsys, tail_thread):
     video, mcap = tmp_path / "drive.avi", tmp_path / "run.mcap"
     write_video(video, level_frames(ramp_levels(24), 96, 128))
     rc, steering = run_cli(
-        ["--model", str(model), "--video", str(video), "--fast", "--mcap", str(mcap), *PERMISSIVE],
+        [
+            "--model",
+            str(model),
+            "--video",
+            str(video),
+            "--fast",
+            "--mcap",
+            str(mcap),
+            *PERMISSIVE,
+            *tail_thread,
+        ],
         unique_channel("cli"),
     )
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "frames 24, dropped 0" in out and "runner streaming" in out and str(mcap) in out
+    assert ("tail thread: 24 parts" in out) == bool(tail_thread), out
     counters = [int(s["COUNTER"]) for s in steering]
     assert counters == [i % 16 for i in range(len(steering))]
     assert not any(s["STEER_ACTIVE"] for s in steering[-2:])  # the end: disengaged

@@ -75,3 +75,112 @@ def test_ort_failure_becomes_inference_error(tmp_path):
         wrong.push(f)
     with pytest.raises(InferenceError, match="unrolled graph"):
         runner.infer(wrong)
+
+
+# ---------------------------------------------------------------- the tail's frame-only part
+
+
+SHIPPED_SPLITS = ["stlstm-edge.onnx", "stlstm-edge-ch2.int8.onnx"]
+
+
+def shipped(name: str, tail_thread: bool):
+    from stlstm.runtime.core.config import DEFAULT_MODEL_PATH
+
+    return load_model(DEFAULT_MODEL_PATH.parent / name, SessionConfig(tail_thread=tail_thread))
+
+
+def model_frames(model, n: int, seed: int = 3) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    c = model.contract
+    return [
+        rng.integers(0, 256, (c.input_height_px, c.input_width_px, 3), dtype=np.uint8)
+        for _ in range(n)
+    ]
+
+
+def drive(runner: StreamingRunner, frames_: list[np.ndarray], reset_at: int = -1) -> list[float]:
+    out = []
+    for i, f in enumerate(frames_):
+        if i == reset_at:
+            runner.reset()
+        out.append(runner.steer(f).angle_deg)
+        runner.advance(f)
+    return out
+
+
+@pytest.mark.parametrize("name", SHIPPED_SPLITS)
+def test_the_tail_thread_gives_the_same_steering_bit_for_bit(name):
+    plain, threaded = shipped(name, False), shipped(name, True)
+    assert plain.tail_parts is None and threaded.tail_parts is not None
+    fs = model_frames(plain, 14)
+    runner = StreamingRunner(threaded)
+    try:
+        got = drive(runner, fs, reset_at=9)  # a reset while the part may still run
+        stats = runner.early_stats
+    finally:
+        runner.close()
+    assert got == drive(StreamingRunner(plain), fs, reset_at=9)
+    assert stats is not None and stats["runs"] == len(fs)
+
+
+def test_a_part_the_thread_has_not_run_is_run_by_the_next_tail(monkeypatch):
+    from stlstm.runtime import runner as runner_module
+
+    # a thread that never gets the CPU (SCHED_IDLE on a busy machine): every part is run inline
+    monkeypatch.setattr(runner_module._EarlyWorker, "_serve", lambda self: None)
+    plain, threaded = shipped(SHIPPED_SPLITS[0], False), shipped(SHIPPED_SPLITS[0], True)
+    fs = model_frames(plain, 6)
+    runner = StreamingRunner(threaded)
+    assert drive(runner, fs) == drive(StreamingRunner(plain), fs)
+    assert runner.early_stats == {"runs": 6, "inline": 5}  # the last one nobody needed yet
+
+
+def test_a_part_still_running_is_stopped_and_run_inline(monkeypatch):
+    import threading
+
+    from stlstm.runtime import runner as runner_module
+
+    started, release = threading.Event(), threading.Event()
+    real_run = runner_module._EarlyWorker._run
+
+    def slow_run(self, k, options=None):  # the thread's run blocks until it is told to stop
+        if options is not None:
+            started.set()
+            while not options.terminate:
+                release.wait(0.001)
+            return False
+        return real_run(self, k, options)
+
+    monkeypatch.setattr(runner_module._EarlyWorker, "_run", slow_run)
+    plain, threaded = shipped(SHIPPED_SPLITS[0], False), shipped(SHIPPED_SPLITS[0], True)
+    fs = model_frames(plain, 5)
+    runner = StreamingRunner(threaded)
+    want = drive(StreamingRunner(plain), fs)
+    got = []
+    for f in fs:
+        got.append(runner.steer(f).angle_deg)
+        runner.advance(f)
+        assert started.wait(5.0)  # the thread is inside its run when the next tail needs it
+        started.clear()
+    assert got == want
+    assert runner.early_stats == {"runs": 5, "inline": 4}
+    runner.close()
+
+
+def test_a_failing_part_fails_the_next_tail(monkeypatch):
+    from stlstm.runtime import runner as runner_module
+
+    def failing_run(self, k, options=None):
+        self._error = "bad column"
+        return True
+
+    monkeypatch.setattr(runner_module._EarlyWorker, "_run", failing_run)
+    runner = StreamingRunner(shipped(SHIPPED_SPLITS[0], True))
+    f = model_frames(runner_model := shipped(SHIPPED_SPLITS[0], False), 2)
+    del runner_model
+    runner.steer(f[0])
+    runner.advance(f[0])
+    runner.steer(f[1])
+    with pytest.raises(InferenceError, match=r"frame-only part\): bad column"):
+        runner.advance(f[1])
+    runner.close()

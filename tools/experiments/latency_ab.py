@@ -6,7 +6,8 @@ alike. Per variant, the pooled frames' inference, frame -> CAN and its stages, a
 
 Variants (the fp32 streaming split of ``--model``, MCAP with JPEG frames on, 20 Hz, 2 cores):
 threads per session (head+tail), the graph optimisation level (``extended``: no NCHWc layout),
-SCHED_FIFO for the loop's threads, the bus owner's process in the path. Prints a Markdown table
+SCHED_FIFO for the loop's threads, the bus owner's process in the path, the tail's frame-only
+part on a thread of its own (`--tail-thread`). Prints a Markdown table
 with the CPU class and the load average at the start and the end.
 """
 
@@ -47,6 +48,7 @@ class Variant:
     opt_level: str = "all"
     rt_priority: int | None = None
     bus_owner: bool = False
+    tail_thread: bool = False  # the tail's frame-only part on its own thread (--tail-thread)
 
 
 VARIANTS = {
@@ -59,17 +61,20 @@ VARIANTS = {
         Variant("SCHED_FIFO", rt_priority=10),
         Variant("1+1 SCHED_FIFO", 1, 1, rt_priority=10),
         Variant("bus owner", bus_owner=True),
+        Variant("tail thread", tail_thread=True),
+        Variant("tail thread 1+1", 1, 1, tail_thread=True),
     )
 }
 
 
 def build(v: Variant, model_path: str) -> LoadedModel:
     way = Way(WAY_STREAMING, model_path, True)
-    head = load_way(way, v.head_threads, v.opt_level, OrtTweaks())
+    tweaks = OrtTweaks(tail_thread=True if v.tail_thread else None)
+    head = load_way(way, v.head_threads, v.opt_level, tweaks)
     if v.tail_threads == v.head_threads:
         return head
-    tail = load_way(way, v.tail_threads, v.opt_level, OrtTweaks())
-    return dataclasses.replace(head, tail=tail.tail)
+    tail = load_way(way, v.tail_threads, v.opt_level, tweaks)
+    return dataclasses.replace(head, tail=tail.tail, tail_parts=tail.tail_parts)
 
 
 def pct(values: list[float], q: float) -> float:
