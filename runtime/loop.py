@@ -37,6 +37,7 @@ Clocks: every time here is ``time.monotonic_ns()``; a frame's ``t_ns`` is its so
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import threading
 import time
@@ -674,8 +675,10 @@ def run_loop(
     finally:
         gc.unfreeze()
         summary.tail_early = getattr(perception.runner, "early_stats", None)
-        if runner is None:  # made here: its thread ends with the run
-            perception.runner.close()
+        close = getattr(perception.runner, "close", None)
+        if runner is None and close is not None:  # made here: its thread ends with the run
+            with contextlib.suppress(Exception):  # never in place of the run's own outcome
+                close()
         summary.end_reason = reason
         summary.can_errors, summary.can_reopens = can_tx.errors, can_tx.reopens
         summary.late_reports = can_tx.late_reports

@@ -26,6 +26,7 @@ import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import onnxruntime as ort
 
 from .core.config import SessionConfig
@@ -40,7 +41,7 @@ from .core.contract import (
     check_same_model,
 )
 from .core.errors import not_a_regular_file
-from .session import ModelFileError, build_session, warm_up
+from .session import ModelFileError, build_session, warm_up, zero_feeds
 from .stream_spec import STATE_OUTPUT_PREFIX, check_stream_protocol, half_of_session
 from .tail_split import split_tail
 
@@ -262,10 +263,10 @@ def check_stream_graphs(head: GraphFile, tail: GraphFile) -> None:
 
 def _tail_parts(
     head: GraphFile, tail: GraphFile, config: SessionConfig
-) -> tuple[ort.InferenceSession, ort.InferenceSession] | None:
+) -> tuple[ort.InferenceSession, ort.InferenceSession]:
     """The verified tail's frame-only part (one intra-op thread: it has a thread of its own)
-    and the rest, as sessions; None when the tail has no such part. What the next head reads
-    stays in the rest."""
+    and the rest, as sessions, checked to give the tail's outputs bit for bit. What the next
+    head reads stays in the rest. Raises ContractError when the tail cannot be split so."""
     frame_input = head.contract.input_name
     head_reads = frozenset(
         STATE_OUTPUT_PREFIX + a.name
@@ -277,17 +278,46 @@ def _tail_parts(
         raise ContractError(f"{tail.path}: the file changed after it was verified; refusing it")
     parts = split_tail(data, frame_input, str(tail.path), head_reads)
     if parts is None:
-        return None
+        raise ContractError(
+            f"{tail.path}: --tail-thread: no output of this tail depends on the frame alone "
+            f"(or its graph has subgraphs); run without --tail-thread"
+        )
     prefix = config.profile_prefix
-    early_config = replace(config, intra_op_threads=1)
+    early_config = replace(config, intra_op_threads=1, optimized_model_path=None)
+    rest_config = replace(config, optimized_model_path=None)
     if prefix is not None:  # one profile file per session
-        early_config = replace(early_config, profile_prefix=f"{prefix}stream_tail_early")
-        config = replace(config, profile_prefix=f"{prefix}stream_tail_rest")
+        kind = tail.contract.graph_kind
+        early_config = replace(early_config, profile_prefix=f"{prefix}{kind}_early")
+        rest_config = replace(rest_config, profile_prefix=f"{prefix}{kind}_rest")
     source = str(tail.path)
-    return (
-        build_session(parts.early, early_config, f"{source} (frame-only part)"),
-        build_session(parts.rest, config, f"{source} (rest)"),
-    )
+    early = build_session(parts.early, early_config, f"{source} (frame-only part)")
+    rest = build_session(parts.rest, rest_config, f"{source} (rest)")
+    _check_parts(tail, early, rest)
+    return early, rest
+
+
+def _check_parts(tail: GraphFile, early: ort.InferenceSession, rest: ort.InferenceSession) -> None:
+    """The two parts on a random frame and state give every output of the whole tail, bit for
+    bit (each part is optimised on its own: a fusion the cut allowed would show here)."""
+    whole = tail.live_session()
+    rng = np.random.default_rng(0)
+    feeds = zero_feeds(whole)
+    for name, value in feeds.items():
+        if value.dtype == np.uint8:
+            feeds[name] = rng.integers(0, 256, value.shape, dtype=np.uint8)
+        else:
+            feeds[name] = rng.standard_normal(value.shape).astype(value.dtype)
+    want = dict(zip([a.name for a in whole.get_outputs()], whole.run(None, feeds), strict=True))
+    for part in (early, rest):
+        names = [a.name for a in part.get_outputs()]
+        got = part.run(names, {a.name: feeds[a.name] for a in part.get_inputs()})
+        for name, value in zip(names, got, strict=True):
+            if not np.array_equal(value, want[name]):
+                diff = float(np.max(np.abs(value.astype(np.float64) - want[name])))
+                raise ContractError(
+                    f"{tail.path}: --tail-thread: its split gives {name} {diff:.3g} away from "
+                    f"the whole tail's; run without --tail-thread"
+                )
 
 
 def _with_session(graph: GraphFile, config: SessionConfig) -> GraphFile:

@@ -22,20 +22,17 @@ allocated or copied per frame.
 
 With ``StreamGraphs.early`` (the tail's frame-only outputs as a graph of their own:
 ``tail_split``), the tail is run in two: the rest (what the next head reads) after the command as
-before, and the frame-only part on a thread of its own (:class:`_EarlyWorker`, under
-``SCHED_IDLE``: it runs when the loop's threads leave a core idle), while the next head runs. The
-next tail needs it: when it is not done by then, it is stopped (onnxruntime's
-``RunOptions.terminate``) and run again at once on the calling thread, so the chain is never
-longer than the whole tail's. The states it writes are the tail's, into the same buffers, so the
-protocol and every output are the same.
+before, and the frame-only part on a thread of its own (:class:`_EarlyWorker`, at the priority
+of the thread that runs the tail), beside the rest and the next head. The next tail needs it:
+when it is not done by then, it is stopped (onnxruntime's ``RunOptions.terminate``) and run at
+once on the calling thread. The states it writes are the tail's, into the same buffers, so the
+protocol and every output are the same (checked bit for bit when the model is loaded).
 """
 
 from __future__ import annotations
 
 import atexit
-import contextlib
 import math
-import os
 import threading
 import weakref
 from abc import ABC, abstractmethod
@@ -266,15 +263,17 @@ class StreamingRunner(Runner):
         does, in one place, and replay mirrors it there)."""
         binding = self._tail_bindings[self._front]
         batch = self._batch(frame)
-        if self._early is not None:
-            self._early.finish()  # the previous frame's part: this tail reads it
-            self._early.start(batch, 1 - self._front)  # this frame's, into the next state
         try:
+            if self._early is not None:
+                self._early.finish()  # the previous frame's part: this tail reads it
+                self._early.start(batch, 1 - self._front)  # this frame's, into the next state
             if self._tail_reads_frame:  # the rest of a split tail may not
                 binding.bind_cpu_input(self._frame_input, batch)
             self._tail.run_with_iobinding(binding)
         except ORT_ERRORS as exc:  # the caller resets (perception.Perception: one place)
             raise InferenceError(f"stream tail: {first_line(exc)}") from exc
+        except TypeError as exc:  # a frame np.copyto refuses (shape, dtype)
+            raise InferenceError(f"stream tail: {exc}") from exc
         self._front = 1 - self._front
         self._frames_in_state += 1
 
@@ -325,10 +324,14 @@ class _EarlyWorker:
 
     ``start(frame, k)`` copies the frame (the window's slot is overwritten by the next push)
     and runs the part into state set ``k``; ``finish()`` returns once it is done, raising
-    InferenceError if it failed. The thread asks for ``SCHED_IDLE`` (any thread may lower its
-    own priority); when ``finish`` finds the run still going, it stops it and runs it on the
-    calling thread, at that thread's priority, since an unprivileged thread cannot raise another
-    one's priority back.
+    InferenceError if it failed. When ``finish`` finds the run not done, it stops it
+    (``RunOptions.terminate``: onnxruntime checks it between nodes, so the wait is at most one
+    node) and runs it on the calling thread.
+
+    The thread is made by the first ``start``, so it inherits the scheduling of the thread that
+    runs the tail (the perception thread: SCHED_FIFO under ``--rt-priority``, like every thread
+    of the loop). Not lower: a Python thread takes the GIL between its runs, and one kept off the
+    CPU while it holds it would stall the control thread.
     """
 
     def __init__(
@@ -355,15 +358,21 @@ class _EarlyWorker:
         self._options: ort.RunOptions | None = None
         self._error: str | None = None
         self._closed = False
-        self._thread = threading.Thread(target=self._serve, name="stlstm-tail-early", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
         _LIVE_WORKERS.add(self)
 
     def start(self, frame: np.ndarray, k: int) -> None:
         with self._cond:
-            np.copyto(self._frame, frame)
+            if self._closed:
+                raise InferenceError("stream tail (frame-only part): its thread was closed")
+            np.copyto(self._frame, frame, casting="no")
             self._job, self._error = k, None
             self.stats["runs"] += 1
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._serve, name="stlstm-tail-early", daemon=True
+                )
+                self._thread.start()
             self._cond.notify_all()
 
     def finish(self) -> None:
@@ -371,13 +380,13 @@ class _EarlyWorker:
             if self._job is None:
                 return self._raise_error()
             if self._running and self._options is not None:
-                self._options.terminate = True  # it checks between nodes
+                self._options.terminate = True
             k = self._job
             self._job = None  # the thread will not start it, or gives up its run
             while self._running:
                 self._cond.wait()
-        self.stats["inline"] += 1
-        self._error = None
+            self.stats["inline"] += 1
+            self._error = None
         self._run(k)  # on this thread: the next tail reads it now
         self._raise_error()
 
@@ -386,7 +395,7 @@ class _EarlyWorker:
         with self._cond:
             if self._running and self._options is not None:
                 self._options.terminate = True
-            self._job, self._error = None, None
+            self._job = None
             while self._running:
                 self._cond.wait()
             self._error = None
@@ -396,7 +405,8 @@ class _EarlyWorker:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        self._thread.join(5.0)
+        if self._thread is not None:
+            self._thread.join(5.0)
 
     def _raise_error(self) -> None:
         if self._error is not None:
@@ -411,11 +421,11 @@ class _EarlyWorker:
             if options is not None and options.terminate:
                 return False
             self._error = first_line(exc)
+        except Exception as exc:  # anything else fails the part, not the thread
+            self._error = f"{type(exc).__name__}: {exc}"
         return True
 
     def _serve(self) -> None:
-        with contextlib.suppress(OSError, AttributeError):  # not Linux: normal priority
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         while True:
             with self._cond:
                 while self._job is None and not self._closed:
@@ -424,13 +434,16 @@ class _EarlyWorker:
                     return
                 k, self._running = self._job, True
                 self._options = options = ort.RunOptions()
-            assert k is not None
-            done = self._run(k, options)
-            with self._cond:
-                self._running, self._options = False, None
-                if done and self._job == k:
-                    self._job = None  # finished before anyone asked for it
-                self._cond.notify_all()
+            done = False
+            try:
+                assert k is not None
+                done = self._run(k, options)
+            finally:
+                with self._cond:
+                    self._running, self._options = False, None
+                    if done and self._job == k:
+                        self._job = None  # finished before anyone asked for it
+                    self._cond.notify_all()
 
 
 def make_runner(model: LoadedModel) -> Runner:

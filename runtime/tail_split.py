@@ -25,9 +25,9 @@ from .session import ModelFileError
 _MODEL_GRAPH, _MODEL_METADATA = 7, 14
 _GRAPH_NODE, _GRAPH_INITIALIZER, _GRAPH_INPUT, _GRAPH_OUTPUT = 1, 5, 11, 12
 _GRAPH_VALUE_INFO, _GRAPH_SPARSE_INITIALIZER = 13, 15
-_NODE_INPUT, _NODE_OUTPUT, _NODE_OP_TYPE = 1, 2, 4
+_NODE_INPUT, _NODE_OUTPUT, _NODE_ATTRIBUTE = 1, 2, 5
+_ATTRIBUTE_GRAPH, _ATTRIBUTE_GRAPHS = 6, 11  # a subgraph reads outer names: not walked here
 _TENSOR_NAME, _VALUE_INFO_NAME = 8, 1
-_CONTROL_FLOW = frozenset({"If", "Loop", "Scan"})  # subgraphs read outer names: not walked
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ def _strings(message: bytes, number: int, source: str) -> list[str]:
 
 def _name(message: bytes, number: int, source: str) -> str:
     names = _strings(message, number, source)
-    return names[0] if names else ""
+    return names[-1] if names else ""  # protobuf: the last one of a singular field counts
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,18 @@ class _Node:
     raw: bytes
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
-    op_type: str
+    has_subgraph: bool
+
+
+def _node(f: _Field, source: str) -> _Node:
+    parts = _split_fields(f.value, source)
+    attributes = [_split_fields(p.value, source) for p in parts if p.number == _NODE_ATTRIBUTE]
+    return _Node(
+        f.raw,
+        tuple(p.value.decode() for p in parts if p.number == _NODE_INPUT),
+        tuple(p.value.decode() for p in parts if p.number == _NODE_OUTPUT),
+        any(a.number in (_ATTRIBUTE_GRAPH, _ATTRIBUTE_GRAPHS) for attr in attributes for a in attr),
+    )
 
 
 def _graph(model: bytes, source: str) -> tuple[list[_Field], int]:
@@ -136,26 +147,16 @@ def split_tail(
 ) -> TailParts | None:
     """The tail ``model`` in its frame-only part and the rest; None when there is nothing to
     split (no output depends on ``frame_input`` alone, or every one does, or the graph has
-    control flow or sparse initializers, which this walk does not follow). Outputs in
+    subgraphs, sparse initializers or nodes out of order, which this walk does not follow).
+    The rest keeps every input of the tail. Outputs in
     ``read_next`` (what the next head reads) stay in the rest, frame-only or not: the part may
     still run when the next head does."""
     fields, gi = _graph(model, source)
     graph = _split_fields(fields[gi].value, source)
     if any(f.number == _GRAPH_SPARSE_INITIALIZER for f in graph):
         return None
-    nodes = []
-    for f in graph:
-        if f.number == _GRAPH_NODE:
-            parts = _split_fields(f.value, source)
-            nodes.append(
-                _Node(
-                    f.raw,
-                    tuple(p.value.decode() for p in parts if p.number == _NODE_INPUT),
-                    tuple(p.value.decode() for p in parts if p.number == _NODE_OUTPUT),
-                    next((p.value.decode() for p in parts if p.number == _NODE_OP_TYPE), ""),
-                )
-            )
-    if any(n.op_type in _CONTROL_FLOW for n in nodes):
+    nodes = [_node(f, source) for f in graph if f.number == _GRAPH_NODE]
+    if any(n.has_subgraph for n in nodes):
         return None
     constants = {
         _name(f.value, _TENSOR_NAME, source) for f in graph if f.number == _GRAPH_INITIALIZER
@@ -170,18 +171,20 @@ def split_tail(
     for n in constants:
         reads[n] = frozenset()
     for node in nodes:
-        used = frozenset().union(*(reads.get(i, frozenset()) for i in node.inputs if i))
+        if any(i and i not in reads for i in node.inputs):
+            return None  # read before it is made: not in the order this walk needs
+        used = frozenset().union(*(reads[i] for i in node.inputs if i))
         for o in node.outputs:
             reads[o] = used
-    early = tuple(
-        o for o in outputs if o not in read_next and reads.get(o, frozenset()) <= {frame_input}
-    )
+    if any(o not in reads for o in outputs):
+        return None
+    early = tuple(o for o in outputs if o not in read_next and reads[o] == {frame_input})
     rest = tuple(o for o in outputs if o not in early)
     if not early or not rest:
         return None
     return TailParts(
         _submodel(fields, gi, graph, nodes, early, source),
-        _submodel(fields, gi, graph, nodes, rest, source),
+        _submodel(fields, gi, graph, nodes, rest, source, keep_inputs=True),
         early,
         rest,
     )
@@ -194,6 +197,7 @@ def _submodel(
     nodes: list[_Node],
     outputs: tuple[str, ...],
     source: str,
+    keep_inputs: bool = False,
 ) -> bytes:
     """The model with a graph of only what ``outputs`` need, every kept field as it was, and
     without the file's metadata (its contract, whose hash is the whole graph's)."""
@@ -204,6 +208,10 @@ def _submodel(
             kept_nodes.add(k)
             needed.update(i for i in nodes[k].inputs if i)
     node_raw = {nodes[k].raw for k in kept_nodes}
+    if keep_inputs:  # an initializer may also be listed as a graph input (IR < 4)
+        needed.update(
+            _name(f.value, _VALUE_INFO_NAME, source) for f in graph if f.number == _GRAPH_INPUT
+        )
     body = bytearray()
     for f in graph:
         keep = True
@@ -211,7 +219,9 @@ def _submodel(
             keep = f.raw in node_raw
         elif f.number == _GRAPH_INITIALIZER:
             keep = _name(f.value, _TENSOR_NAME, source) in needed
-        elif f.number in (_GRAPH_INPUT, _GRAPH_VALUE_INFO):
+        elif f.number == _GRAPH_INPUT:
+            keep = keep_inputs or _name(f.value, _VALUE_INFO_NAME, source) in needed
+        elif f.number == _GRAPH_VALUE_INFO:
             keep = _name(f.value, _VALUE_INFO_NAME, source) in needed
         elif f.number == _GRAPH_OUTPUT:
             keep = _name(f.value, _VALUE_INFO_NAME, source) in outputs

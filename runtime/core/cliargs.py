@@ -214,8 +214,8 @@ def add_session_args(
             "--tail-thread",
             action="store_true",
             help="run the streaming tail's frame-only part (column 1 of the next windows) on a "
-            "thread of its own at SCHED_IDLE, beside the next head; stopped and run inline "
-            "when the next tail needs it first",
+            "thread of its own, beside the rest of the tail and the next head; stopped and run "
+            "inline when the next tail needs it first",
         )
 
 

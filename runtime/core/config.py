@@ -123,8 +123,9 @@ class SessionConfig:
     # steal the cores the next frame needs.
     allow_spinning: bool = False
     mem_arena: bool = True  # onnxruntime's CPU memory arena (enable_cpu_mem_arena)
-    # The streaming tail's frame-only part on a thread of its own at SCHED_IDLE, beside the next
-    # head (runtime/tail_split.py, runner.StreamingRunner), on one intra-op thread.
+    # The streaming tail's frame-only part on a thread of its own (the perception thread's
+    # priority, one intra-op thread) beside the rest and the next head (runtime/tail_split.py,
+    # runner.StreamingRunner).
     tail_thread: bool = False
     # For the profiler, the bench and the exporter (None: off): onnxruntime's per-operator
     # profile written with this file prefix, and the optimised graph it runs written here.

@@ -170,6 +170,9 @@ class StallingRunner:
     def reset(self) -> None:
         self._runner.reset()
 
+    def close(self) -> None:
+        self._runner.close()
+
 
 def hold_gil(seconds: float) -> None:
     """One C call that keeps the GIL ``seconds`` long: libc's ``usleep`` through

@@ -126,7 +126,7 @@ def test_the_tail_thread_gives_the_same_steering_bit_for_bit(name):
 def test_a_part_the_thread_has_not_run_is_run_by_the_next_tail(monkeypatch):
     from stlstm.runtime import runner as runner_module
 
-    # a thread that never gets the CPU (SCHED_IDLE on a busy machine): every part is run inline
+    # a thread that never gets the CPU (a busy machine): every part is run inline by the next tail
     monkeypatch.setattr(runner_module._EarlyWorker, "_serve", lambda self: None)
     plain, threaded = shipped(SHIPPED_SPLITS[0], False), shipped(SHIPPED_SPLITS[0], True)
     fs = model_frames(plain, 6)
@@ -184,3 +184,49 @@ def test_a_failing_part_fails_the_next_tail(monkeypatch):
     with pytest.raises(InferenceError, match=r"frame-only part\): bad column"):
         runner.advance(f[1])
     runner.close()
+
+
+def test_a_part_that_raises_something_else_fails_the_next_tail_and_the_thread_goes_on(
+    monkeypatch,
+):
+    from stlstm.runtime import runner as runner_module
+
+    calls = []
+    real_run = runner_module._EarlyWorker._run
+
+    def run_once_failing(self, k, options=None):
+        calls.append(k)
+        if len(calls) == 1:
+            self._session = None  # run_with_iobinding on None: an AttributeError in the thread
+        out = real_run(self, k, options)
+        self._session = session
+        return out
+
+    model = shipped(SHIPPED_SPLITS[0], True)
+    session = model.tail_parts[0]
+    monkeypatch.setattr(runner_module._EarlyWorker, "_run", run_once_failing)
+    runner = StreamingRunner(model)
+    fs = model_frames(model, 4)
+    runner.steer(fs[0])
+    runner.advance(fs[0])
+    runner.steer(fs[1])
+    with pytest.raises(InferenceError, match="frame-only part\\): AttributeError"):
+        runner.advance(fs[1])
+    runner.reset()  # what Perception does; then the thread serves the next frames
+    got = drive(runner, fs)
+    runner.close()
+    assert got == drive(StreamingRunner(shipped(SHIPPED_SPLITS[0], False)), fs)
+
+
+def test_a_split_that_does_not_give_the_tails_outputs_is_refused(monkeypatch):
+    from stlstm.runtime import model_file
+    from stlstm.runtime.core.config import DEFAULT_MODEL_PATH
+    from stlstm.runtime.core.contract import ContractError
+    from stlstm.runtime.tail_split import split_tail
+
+    other = DEFAULT_MODEL_PATH.parent / "stlstm-edge-ch2.stream_tail.onnx"  # same shapes
+    other_parts = split_tail(other.read_bytes(), "frame_u8", str(other))
+
+    monkeypatch.setattr(model_file, "split_tail", lambda *a, **k: other_parts)
+    with pytest.raises(ContractError, match="--tail-thread: its split gives next_a_"):
+        shipped(SHIPPED_SPLITS[0], True)

@@ -96,3 +96,31 @@ def test_what_the_next_head_reads_stays_in_the_rest_even_when_it_reads_the_frame
     assert kept is not None
     assert kept.early_outputs == ("next_a_y",)
     assert set(kept.rest_outputs) == {"next_b_y1", "next_b_y2"}
+
+
+def test_a_graph_with_a_subgraph_is_not_split():
+    from onnx import TensorProto, helper
+
+    frame = helper.make_tensor_value_info("frame_u8", TensorProto.UINT8, [1, 2])
+    state = helper.make_tensor_value_info("a_x", TensorProto.FLOAT, [1])
+    outs = [
+        helper.make_tensor_value_info(n, TensorProto.FLOAT, [1]) for n in ("next_a_x", "next_b_x")
+    ]
+    branch = helper.make_graph(
+        [helper.make_node("Identity", ["a_x"], ["y"])],  # reads an outer name
+        "branch",
+        [],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
+    )
+    nodes = [
+        helper.make_node("Cast", ["frame_u8"], ["f"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMean", ["f"], ["next_a_x"], keepdims=0),
+        helper.make_node("Constant", [], ["c"], value=helper.make_tensor("v", 9, [], [True])),
+        helper.make_node("If", ["c"], ["next_b_x"], then_branch=branch, else_branch=branch),
+    ]
+    model = helper.make_model(helper.make_graph(nodes, "g", [frame, state], outs))
+    assert split_tail(model.SerializeToString(), "frame_u8", "m.onnx") is None
+    nodes[3] = helper.make_node("Identity", ["a_x"], ["next_b_x"])  # the same, without one
+    model = helper.make_model(helper.make_graph(nodes, "g", [frame, state], outs))
+    parts = split_tail(model.SerializeToString(), "frame_u8", "m.onnx")
+    assert parts is not None and parts.early_outputs == ("next_a_x",)
