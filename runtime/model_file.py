@@ -41,9 +41,8 @@ from .core.contract import (
     check_same_model,
 )
 from .core.errors import not_a_regular_file
-from .session import ModelFileError, build_session, warm_up, zero_feeds
+from .session import ModelFileError, build_session, random_feeds, warm_up
 from .stream_spec import STATE_OUTPUT_PREFIX, check_stream_protocol, half_of_session
-from .tail_split import split_tail
 
 _MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
 _MODEL_METADATA_FIELD = 14  # onnx.ModelProto.metadata_props (StringStringEntryProto)
@@ -189,14 +188,14 @@ def read_onnx_fields(
     pos, end, has_graph = 0, len(data), False
     graph_span = (0, 0)
     while pos < end:
-        key, pos = _varint(data, pos, source)
+        key, pos = read_varint(data, pos, source)
         field_no, wire = key >> 3, key & 7
         if wire == 0:
-            _, pos = _varint(data, pos, source)
+            _, pos = read_varint(data, pos, source)
         elif wire == 1 or wire == 5:
             pos += 8 if wire == 1 else 4
         elif wire == 2:
-            length, pos = _varint(data, pos, source)
+            length, pos = read_varint(data, pos, source)
             if pos + length > end:
                 break
             if field_no == _MODEL_METADATA_FIELD:
@@ -273,6 +272,8 @@ def _tail_parts(
         for a in head.live_session().get_inputs()
         if a.name != frame_input
     )
+    from .tail_split import split_tail  # here: it reads varints with this module's reader
+
     data = tail.path.read_bytes()
     if hashlib.sha256(data).hexdigest() != tail.sha256:
         raise ContractError(f"{tail.path}: the file changed after it was verified; refusing it")
@@ -300,13 +301,7 @@ def _check_parts(tail: GraphFile, early: ort.InferenceSession, rest: ort.Inferen
     """The two parts on a random frame and state give every output of the whole tail, bit for
     bit (each part is optimised on its own: a fusion the cut allowed would show here)."""
     whole = tail.live_session()
-    rng = np.random.default_rng(0)
-    feeds = zero_feeds(whole)
-    for name, value in feeds.items():
-        if value.dtype == np.uint8:
-            feeds[name] = rng.integers(0, 256, value.shape, dtype=np.uint8)
-        else:
-            feeds[name] = rng.standard_normal(value.shape).astype(value.dtype)
+    feeds = random_feeds(whole, seed=0)
     want = dict(zip([a.name for a in whole.get_outputs()], whole.run(None, feeds), strict=True))
     for part in (early, rest):
         names = [a.name for a in part.get_outputs()]
@@ -359,7 +354,8 @@ def _check_arg(
         )
 
 
-def _varint(data: bytes | mmap.mmap, pos: int, source: str) -> tuple[int, int]:
+def read_varint(data: bytes | mmap.mmap, pos: int, source: str) -> tuple[int, int]:
+    """The protobuf varint at ``pos`` and the position after it; raises ModelFileError."""
     result = shift = 0
     while True:
         if pos >= len(data):
@@ -379,10 +375,10 @@ def _string_pair(entry: bytes, source: str) -> tuple[str, str]:
     out = {1: "", 2: ""}
     pos = 0
     while pos < len(entry):
-        key, pos = _varint(entry, pos, source)
+        key, pos = read_varint(entry, pos, source)
         if key & 7 != 2:
             raise ModelFileError(f"{source}: malformed metadata_props entry")
-        length, pos = _varint(entry, pos, source)
+        length, pos = read_varint(entry, pos, source)
         out[key >> 3] = entry[pos : pos + length].decode("utf-8", errors="replace")
         pos += length
     return out[1], out[2]

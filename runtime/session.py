@@ -119,6 +119,19 @@ def zero_feeds(session: ort.InferenceSession) -> dict[str, np.ndarray]:
     return feeds
 
 
+def random_feeds(session: ort.InferenceSession, seed: int) -> dict[str, np.ndarray]:
+    """Seeded random arrays for every input of ``session``: uint8 codes over their whole range,
+    other types standard normal (symbolic dimensions taken as 1)."""
+    rng = np.random.default_rng(seed)
+    feeds = zero_feeds(session)
+    for name, value in feeds.items():
+        if value.dtype == np.uint8:
+            feeds[name] = rng.integers(0, 256, value.shape, dtype=np.uint8)
+        else:
+            feeds[name] = rng.standard_normal(value.shape).astype(value.dtype)
+    return feeds
+
+
 def warm_up(session: ort.InferenceSession, runs: int) -> None:
     """Run ``session`` ``runs`` times on zeros, so the first real frame pays no set-up cost."""
     feeds = zero_feeds(session)

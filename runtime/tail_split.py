@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .model_file import read_varint
 from .session import ModelFileError
 
 _MODEL_GRAPH, _MODEL_METADATA = 7, 14
@@ -41,34 +42,21 @@ class TailParts:
     rest_outputs: tuple[str, ...]
 
 
-def _varint(data: bytes, pos: int, source: str) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        if pos >= len(data) or shift > 63:
-            raise ModelFileError(f"{source}: ONNX file truncated or corrupt (at byte {pos})")
-        byte = data[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if not byte & 0x80:
-            return result, pos
-        shift += 7
-
-
 def _fields(data: bytes, source: str) -> list[tuple[int, int, int, int]]:
     """Every top-level field of a message: (field number, wire type, start of the field's
     bytes including its key, start of its value); the value runs to the next start."""
     out, pos = [], 0
     while pos < len(data):
         start = pos
-        key, pos = _varint(data, pos, source)
+        key, pos = read_varint(data, pos, source)
         number, wire = key >> 3, key & 7
         value = pos
         if wire == 0:
-            _, pos = _varint(data, pos, source)
+            _, pos = read_varint(data, pos, source)
         elif wire in (1, 5):
             pos += 8 if wire == 1 else 4
         elif wire == 2:
-            length, value = _varint(data, pos, source)
+            length, value = read_varint(data, pos, source)
             pos = value + length
         else:
             raise ModelFileError(f"{source}: not an ONNX model (bad protobuf at byte {pos})")

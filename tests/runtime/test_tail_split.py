@@ -7,7 +7,7 @@ import onnxruntime as ort
 import pytest
 
 from stlstm.runtime.core.config import DEFAULT_MODEL_PATH
-from stlstm.runtime.session import ModelFileError, zero_feeds
+from stlstm.runtime.session import ModelFileError, random_feeds
 from stlstm.runtime.tail_split import split_tail
 
 ASSETS_DIR = DEFAULT_MODEL_PATH.parent
@@ -18,17 +18,6 @@ def session(model: bytes | str) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
-
-
-def random_feeds(s: ort.InferenceSession, seed: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    feeds = zero_feeds(s)
-    for name, value in feeds.items():
-        if value.dtype == np.uint8:
-            feeds[name] = rng.integers(0, 256, value.shape, dtype=np.uint8)
-        else:
-            feeds[name] = rng.standard_normal(value.shape).astype(value.dtype)
-    return feeds
 
 
 @pytest.mark.parametrize("name", TAILS)
