@@ -44,6 +44,7 @@ import numpy as np
 from ..core.cliargs import OneLineParser, add_session_args, add_version, entry_point, ranged
 from ..core.config import DEFAULT_MODEL_PATH, RT_PRIORITY
 from ..core.contract import GRAPH_UNROLLED, ModelContract
+from ..core.cpu import read_cpu
 from ..core.errors import UsageError
 from ..model_file import read_graph_file
 from . import ort_profile, roofline
@@ -82,9 +83,14 @@ from .ways import (
 
 REPORT_VERSION = 1
 PROFILE_FRAMES = 50  # frames of the profiled pass per way
-# The latency targets (docs/latency.md): p99 frame -> CAN (ms) per preset, the sustained rate, MCAP
-# on, the inference speed-up over torch eager (p50).
-P99_TARGET_MS = {"paper": 10.0, "edge": 1.5}
+# The latency targets (docs/latency.md): p99 frame -> CAN (ms) per CPU class and preset, the
+# sustained rate, MCAP on, the inference speed-up over torch eager (p50). The p99 targets were set
+# per class: AVX-512 x86 (VNNI, AMX) and AVX2-only x86; other CPUs are held to the AVX2 ones.
+P99_TARGET_MS = {
+    "x86-avx512": {"paper": 10.0, "edge": 1.5},
+    "x86-avx2": {"paper": 50.0, "edge": 3.0},
+}
+AVX512_KERNELS = ("x86-amx", "x86-avx512-vnni", "x86-avx512bw")
 SUSTAINED_TARGET_FPS = 40.0
 TORCH_SPEEDUP_TARGET = 7.0
 
@@ -410,9 +416,15 @@ def _compare(results: dict[str, dict[str, Any]], outputs: dict[str, dict[int, fl
         }
 
 
+def p99_target_class(int8_kernel: str) -> str:
+    """The class of p99 targets a CPU is held to, by onnxruntime's integer kernel family."""
+    return "x86-avx512" if int8_kernel in AVX512_KERNELS else "x86-avx2"
+
+
 def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> dict[str, Any]:
-    """The latency targets, and which way meets them."""
-    p99_target = P99_TARGET_MS.get(preset)
+    """The latency targets of this CPU's class, and which way meets them."""
+    target_class = p99_target_class(read_cpu().int8_kernel)
+    p99_target = P99_TARGET_MS[target_class].get(preset)
     per_way = {}
     for name, res in results.items():
         if not res.get("available") or "end_to_end" not in res:
@@ -430,6 +442,7 @@ def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> 
     return {
         "cpu_class": cpu_class(),
         "preset": preset,
+        "p99_target_class": target_class,
         "p99_ms": p99_target,
         "sustained_fps": SUSTAINED_TARGET_FPS,
         "torch_speedup": TORCH_SPEEDUP_TARGET,

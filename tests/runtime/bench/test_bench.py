@@ -588,3 +588,26 @@ def test_an_int8_model_of_another_checkpoint_or_not_quantized_is_refused(tmp_pat
     )
     ways, _ = bench_ways.plan_ways(str(main), None)
     assert [w.name for w in ways] == ["ort_unrolled", "ort_int8_unrolled"]
+
+
+@pytest.mark.parametrize(
+    ("flags", "edge_ms", "paper_ms"),
+    [
+        ("fpu sse4_1 avx2", 3.0, 50.0),  # AVX2-only x86 (the EPYC)
+        ("fpu avx2 avx512f avx512bw avx512_vnni amx_int8", 1.5, 10.0),  # Sapphire Rapids
+    ],
+)
+def test_the_p99_target_is_the_one_set_for_this_cpus_class(monkeypatch, flags, edge_ms, paper_ms):
+    from stlstm.runtime.core.cpu import parse_cpuinfo
+
+    text = f"processor\t: 0\nmodel name\t: a CPU\nflags\t\t: {flags}\n"
+    monkeypatch.setattr(bench, "read_cpu", lambda: parse_cpuinfo(text, "x86_64"))
+    way = {
+        "available": True,
+        "end_to_end": {"p99_ms": 2.0},
+        "sustained_fps": 50.0,
+        "paced": {"dropped": 0},
+    }
+    edge = bench.targets("edge", {"w": way}, 20.0)
+    assert edge["p99_ms"] == edge_ms and edge["ways"]["w"]["p99_ok"] == (edge_ms >= 2.0)
+    assert bench.targets("paper", {"w": way}, 20.0)["p99_ms"] == paper_ms
