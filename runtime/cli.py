@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="use the unrolled graph even when the model has a streaming split",
     )
-    add_session_args(p)
+    add_session_args(p, tail_thread=True)
     src = p.add_argument_group("source (one of)").add_mutually_exclusive_group()
     src.add_argument("--synthetic", action="store_true", help="the synthetic drive (default)")
     src.add_argument(

@@ -426,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_TOL_DEG,
         help=f"largest allowed difference in degrees (default {DEFAULT_TOL_DEG})",
     )
-    add_session_args(p, tail_thread=False)  # offline: the tail in order, as it was run
+    add_session_args(p)
     p.add_argument(
         "--candump",
         metavar="OUT.log",

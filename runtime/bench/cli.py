@@ -524,6 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
         p,
         threads_default=None,
         threads_help="onnxruntime / torch intra-op threads (default: one per core)",
+        tail_thread=True,
     )
     p.add_argument(
         "--rt-priority",

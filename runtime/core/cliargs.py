@@ -192,7 +192,7 @@ def add_session_args(
     threads_default: int | None = SessionConfig.intra_op_threads,
     threads_help: str = THREADS_HELP,
     opt_level: bool = True,
-    tail_thread: bool = True,
+    tail_thread: bool = False,
 ) -> None:
     """The onnxruntime session flags, written once: ``--threads`` (intra-op threads, in the
     configuration's range ``config.THREADS``), with ``opt_level`` ``--opt-level`` (the graph

@@ -881,7 +881,6 @@ def build_parser() -> argparse.ArgumentParser:
         r,
         threads_default=d.threads,
         opt_level=False,
-        tail_thread=False,
         threads_help="stlstm-run --threads (onnxruntime intra-op threads)",
     )
     c = p.add_argument_group("checks")
