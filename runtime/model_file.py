@@ -41,8 +41,10 @@ from .core.contract import (
     check_same_model,
 )
 from .core.errors import not_a_regular_file
+from .protowire import read_varint
 from .session import ModelFileError, build_session, random_feeds, warm_up
 from .stream_spec import STATE_OUTPUT_PREFIX, check_stream_protocol, half_of_session
+from .tail_split import split_tail
 
 _MODEL_GRAPH_FIELD = 7  # onnx.ModelProto.graph
 _MODEL_METADATA_FIELD = 14  # onnx.ModelProto.metadata_props (StringStringEntryProto)
@@ -272,8 +274,6 @@ def _tail_parts(
         for a in head.live_session().get_inputs()
         if a.name != frame_input
     )
-    from .tail_split import split_tail  # here: it reads varints with this module's reader
-
     data = tail.path.read_bytes()
     if hashlib.sha256(data).hexdigest() != tail.sha256:
         raise ContractError(f"{tail.path}: the file changed after it was verified; refusing it")
@@ -352,22 +352,6 @@ def _check_arg(
             f"{source}: graph {what} {name!r} has shape {list(found)}, "
             f"the contract implies {list(want)}"
         )
-
-
-def read_varint(data: bytes | mmap.mmap, pos: int, source: str) -> tuple[int, int]:
-    """The protobuf varint at ``pos`` and the position after it; raises ModelFileError."""
-    result = shift = 0
-    while True:
-        if pos >= len(data):
-            raise ModelFileError(f"{source}: ONNX file truncated or corrupt (at byte {pos})")
-        byte = data[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if not byte & 0x80:
-            return result, pos
-        shift += 7
-        if shift > 63:
-            raise ModelFileError(f"{source}: not an ONNX model (bad varint at byte {pos})")
 
 
 def _string_pair(entry: bytes, source: str) -> tuple[str, str]:

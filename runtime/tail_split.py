@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .model_file import read_varint
+from .protowire import read_varint
 from .session import ModelFileError
 
 _MODEL_GRAPH, _MODEL_METADATA = 7, 14

@@ -219,7 +219,7 @@ def test_a_part_that_raises_something_else_fails_the_next_tail_and_the_thread_go
 
 
 def test_a_split_that_does_not_give_the_tails_outputs_is_refused(monkeypatch):
-    from stlstm.runtime import tail_split
+    from stlstm.runtime import model_file
     from stlstm.runtime.core.config import DEFAULT_MODEL_PATH
     from stlstm.runtime.core.contract import ContractError
     from stlstm.runtime.tail_split import split_tail
@@ -227,6 +227,6 @@ def test_a_split_that_does_not_give_the_tails_outputs_is_refused(monkeypatch):
     other = DEFAULT_MODEL_PATH.parent / "stlstm-edge-ch2.stream_tail.onnx"  # same shapes
     other_parts = split_tail(other.read_bytes(), "frame_u8", str(other))
 
-    monkeypatch.setattr(tail_split, "split_tail", lambda *a, **k: other_parts)
+    monkeypatch.setattr(model_file, "split_tail", lambda *a, **k: other_parts)
     with pytest.raises(ContractError, match="--tail-thread: its split gives next_a_"):
         shipped(SHIPPED_SPLITS[0], True)
