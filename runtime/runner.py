@@ -226,7 +226,6 @@ class StreamingRunner(Runner):
             self._head_bindings.append(hb)
             self._tail_bindings.append(tb)
         self._head, self._tail = head, tail
-        self._tail_reads_frame = frame_input in {a.name for a in tail.get_inputs()}
         self._front = 0
         self._frames_in_state = 0
 
@@ -267,8 +266,7 @@ class StreamingRunner(Runner):
             if self._early is not None:
                 self._early.finish()  # the previous frame's part: this tail reads it
                 self._early.start(batch, 1 - self._front)  # this frame's, into the next state
-            if self._tail_reads_frame:  # the rest of a split tail may not
-                binding.bind_cpu_input(self._frame_input, batch)
+            binding.bind_cpu_input(self._frame_input, batch)  # the rest keeps every input
             self._tail.run_with_iobinding(binding)
         except ORT_ERRORS as exc:  # the caller resets (perception.Perception: one place)
             raise InferenceError(f"stream tail: {first_line(exc)}") from exc
