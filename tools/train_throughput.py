@@ -16,6 +16,8 @@ Levers (``--levers``, comma-separated; ``baseline`` is always timed):
   decode         no frame cache: every batch decodes its JPEGs and resizes them in the process
   workers2       no frame cache, 2 DataLoader workers decoding ahead (stlstm-train --workers 2)
   fused          the gates as one convolution over [X, H] (ConvLSTMCell.fused_gates)
+  manual         equations (1)-(5) as one autograd Function with a hand-written backward
+                 (ConvLSTMCell.manual_gates: tanh through sigmoid, no split/cat)
   channels_last  weights (and so activations) in channels_last memory format
   fused_cl       fused + channels_last
   contiguous     each step's input as contiguous NCHW (STLSTM.contiguous_input), not the NTHWC
@@ -62,13 +64,14 @@ ALL_LEVERS = (
     "decode",
     "workers2",
     "fused",
+    "manual",
     "channels_last",
     "fused_cl",
     "contiguous",
     "bf16",
     "compile",
 )
-DEFAULT_LEVERS = ("decode", "workers2", "fused", "channels_last", "fused_cl", "contiguous", "bf16")
+DEFAULT_LEVERS = tuple(n for n in ALL_LEVERS if n != "compile")  # compiling takes minutes
 
 
 @dataclass
@@ -77,6 +80,7 @@ class Lever:
     cache: bool = True
     workers: int = 0
     fused: bool = False
+    manual: bool = False
     channels_last: bool = False
     precision: str = "fp32"
     compile: bool = False
@@ -88,6 +92,7 @@ LEVERS = {
     "decode": Lever("decode", cache=False),
     "workers2": Lever("workers2", cache=False, workers=2),
     "fused": Lever("fused", fused=True),
+    "manual": Lever("manual", manual=True),
     "channels_last": Lever("channels_last", channels_last=True),
     "fused_cl": Lever("fused_cl", fused=True, channels_last=True),
     "contiguous": Lever("contiguous", contiguous=True),
@@ -118,6 +123,7 @@ def _build(lever: Lever, preset: str, dataset: ClipDataset, seed: int) -> Run:
     for m in net.modules():
         if isinstance(m, ConvLSTMCell):
             m.fused_gates = lever.fused
+            m.manual_gates = lever.manual
     if isinstance(net, STLSTM):
         net.contiguous_input = lever.contiguous
     prepare_for_precision(net, ctx.device, lever.precision)

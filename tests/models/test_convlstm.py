@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from stlstm.models.convlstm import ConvLSTMCell, ConvLSTMLayer
 
@@ -122,7 +123,7 @@ def test_forget_bias_initialised_to_one():
     assert torch.all(b[F : 2 * F] == 1.0) and torch.all(b[:F] == 0.0)
 
 
-@pytest.mark.parametrize("lever", ["fused_gates", "contiguous_input"])
+@pytest.mark.parametrize("lever", ["fused_gates", "manual_gates", "contiguous_input"])
 def test_throughput_levers_compute_the_same_step(lever: str) -> None:
     """The ST-LSTM with the gates as one convolution over [X, H], or its input made contiguous
     NCHW, gives the output and the gradients of the plain path, from the same parameters."""
@@ -138,10 +139,10 @@ def test_throughput_levers_compute_the_same_step(lever: str) -> None:
             for name, p in net.named_parameters():
                 if name.endswith(("w_ci", "w_cf", "w_co")):
                     p.copy_(torch.linspace(-0.5, 0.5, p.numel()).reshape(p.shape))
-    if lever == "fused_gates":
+    if lever in ("fused_gates", "manual_gates"):
         for m in lifted.modules():
             if isinstance(m, ConvLSTMCell):
-                m.fused_gates = True
+                setattr(m, lever, True)
     else:
         assert isinstance(lifted, STLSTM)
         lifted.contiguous_input = True
@@ -162,3 +163,58 @@ def test_throughput_levers_compute_the_same_step(lever: str) -> None:
     for name, g in outs[0][1].items():
         torch.testing.assert_close(outs[1][1][name], g, rtol=1e-4, atol=1e-5, msg=name)
     assert lifted.state_dict().keys() == plain.state_dict().keys()  # checkpoints unchanged
+
+
+@pytest.mark.parametrize("zero_state", [False, True])
+def test_gate_update_backward_is_the_gradient_of_its_forward(zero_state: bool) -> None:
+    """GateUpdate's hand-written backward against finite differences (float64), from a zero
+    state and from a non-zero one, and its forward against equations (1)-(5) written out."""
+    from stlstm.models.convlstm import GateUpdate
+
+    gen = torch.Generator().manual_seed(4)
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen, dtype=torch.float64, requires_grad=True)
+
+    gates, c_prev = rand(2, 4 * 3, 4, 5), None if zero_state else rand(2, 3, 4, 5)
+    w_ci, w_cf, w_co = rand(3, 4, 5), rand(3, 4, 5), rand(3, 4, 5)
+    inputs = (gates, c_prev, w_ci, w_cf, w_co)
+    assert torch.autograd.gradcheck(GateUpdate.apply, inputs)  # type: ignore[arg-type]
+    g_i, g_f, g_c, g_o = gates.detach().split(3, dim=1)
+    c0 = torch.zeros_like(g_i) if c_prev is None else c_prev.detach()
+    i = torch.sigmoid(g_i + w_ci.detach() * c0)
+    f = torch.sigmoid(g_f + w_cf.detach() * c0)
+    c = f * c0 + i * torch.tanh(g_c)
+    h = torch.sigmoid(g_o + w_co.detach() * c) * torch.tanh(c)
+    h_got, c_got = GateUpdate.apply(gates, c_prev, w_ci, w_cf, w_co)
+    torch.testing.assert_close(c_got, c)
+    torch.testing.assert_close(h_got, h)
+
+
+def test_manual_gates_run_only_in_training_and_never_in_a_trace() -> None:
+    """The switch takes GateUpdate only for a training step; evaluation (what the exporter runs)
+    and tracing keep the plain path, bit for bit."""
+    torch.manual_seed(5)
+    cell = ConvLSTMCell(CIN, F, K, H, W)
+    cell.manual_gates = True
+    x, h0, c0 = torch.randn(N, CIN, H, W), torch.randn(N, F, H, W), torch.randn(N, F, H, W)
+    h, _ = cell(x, (h0, c0))
+    assert type(h.grad_fn).__name__ == "GateUpdateBackward"
+    cell.eval()
+    h_eval, _ = cell(x, (h0, c0))
+    assert type(h_eval.grad_fn).__name__ != "GateUpdateBackward"
+    cell.manual_gates = False
+    torch.testing.assert_close(cell(x, (h0, c0))[0], h_eval, rtol=0, atol=0)
+
+    class Step(nn.Module):
+        def __init__(self, cell: ConvLSTMCell):
+            super().__init__()
+            self.cell = cell
+
+        def forward(self, a: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+            return self.cell(a, (h, c))[0]
+
+    cell.train()
+    cell.manual_gates = True
+    traced = torch.jit.trace(Step(cell), (x, h0, c0))
+    assert "prim::PythonOp" not in [n.kind() for n in traced.inlined_graph.nodes()]
