@@ -139,20 +139,18 @@ class GateUpdate(torch.autograd.Function):
     @staticmethod
     def backward(
         ctx: torch.autograd.function.FunctionCtx,
-        dh: torch.Tensor | None,
-        dc_out: torch.Tensor | None,
+        dh: torch.Tensor,
+        dc_out: torch.Tensor,
     ) -> tuple[torch.Tensor | None, ...]:
+        # (autograd materialises an unused output's gradient as zeros: neither is None)
         i, f, t, o, tc, c, w_ci, w_cf, w_co, *rest = ctx.saved_tensors  # type: ignore[attr-defined]
         c_prev = rest[0] if rest else None
         n_f = w_ci.shape[0]
-        if dh is None:
-            dh = torch.zeros_like(c)
         dgates = c.new_empty((c.shape[0], 4 * n_f, *c.shape[2:]))
         dgi, dgf, dgc, dgo = dgates.split(n_f, dim=1)
         torch.mul(dh * tc, o * (1.0 - o), out=dgo)  # (4) through o
         dc = dh * o * (1.0 - tc * tc)  # (5) through tanh(C_t)
-        if dc_out is not None:
-            dc += dc_out
+        dc += dc_out
         dc.addcmul_(dgo, w_co)  # (4)'s peephole
         torch.mul(dc * t, i * (1.0 - i), out=dgi)  # (3) through i
         torch.mul(dc * i, 1.0 - t * t, out=dgc)  # (3) through tanh(g_c)

@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlstm.runtime.core.config import EnvelopeConfig
 from stlstm.runtime.core.contract import GRAPH_UNROLLED
 from stlstm.runtime.envelope import State
 from stlstm.runtime.hil.harness import FAIL, PASS, SKIP, HilConfig, read_log_tolerant, run_hil
@@ -137,7 +136,7 @@ def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, 
     run, 176 ms in the next, 2 and 4 steady intervals in one CI run): when too few commands
     were steady to time (the check's "only N intervals"), what the actuator side promises is
     checked instead: a command on the bus within every deadline, active or not
-    (``_assert_periodic``)."""
+    (``_assert_periodic``), after at least two steady commands in a row."""
     config = HilConfig(
         model_path=str(hil_model),
         out_dir=str(tmp_path / "hil"),
@@ -155,8 +154,9 @@ def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, 
     by_name = {c.name: c for c in report.checks}
     failed = {c.name: c.detail for c in report.checks if c.status == FAIL}
     if failed.get("command_rate", "").startswith("only "):
-        del failed["command_rate"]
-        _assert_periodic(tmp_path / "hil" / "bus.log", config.slack_s)
+        steady = int(failed.pop("command_rate").split()[1])
+        assert steady >= 1, "no two steady commands in a row: the runtime never steered"
+        _assert_periodic(tmp_path / "hil" / "bus.log", config)
     assert not failed, failed
     assert by_name["runtime_end"].status == PASS, by_name["runtime_end"]
     assert by_name["runtime_end"].values["last_states"] == [State.STOPPED, State.STOPPED]
@@ -164,16 +164,17 @@ def test_bench_sees_every_clean_end_disengaged(hil_model: Path, tmp_path: Path, 
         assert by_name["runtime_end"].values["signal_to_stopped_s"] <= 1.5 / HIL_RATE_HZ + 0.25
 
 
-def _assert_periodic(bus_log: Path, slack_s: float) -> None:
+def _assert_periodic(bus_log: Path, config: HilConfig) -> None:
     """Every steering command frame candump heard, active or not, came within the command
-    deadline of the one before (``stale_after_periods`` periods, plus the bench's slack)."""
+    deadline of the one before: the ``--stale-periods`` the bench runs stlstm-run with, plus
+    the bench's slack (its own deadline checks' bound)."""
     times_s = [
         float(line[1 : line.index(")")])
         for line in bus_log.read_text().splitlines()
         if " 2E4#" in line
     ]
     gaps_s = np.diff(times_s)
-    limit_s = EnvelopeConfig().stale_after_periods / HIL_RATE_HZ + slack_s
+    limit_s = config.stale_periods / HIL_RATE_HZ + config.slack_s
     warnings.warn(
         f"too few steady commands to time their rate (the emulated guest ran late); checked "
         f"{len(gaps_s)} command intervals on the bus against the deadline instead",
