@@ -26,8 +26,8 @@ step as ``GateUpdate``, an autograd Function with its own backward: tanh(x) as 2
 (one transcendental kernel instead of a slower one), the sigmoids of i, f and the candidate as
 one call, and a backward of plain products over the saved activations that writes the four
 gates' gradients into one tensor (no split backward's concatenation). It runs only while
-training in fp32; evaluation, export and tracing take the plain path below, whose results it
-equals to float rounding (``tests/models/test_convlstm.py``).
+training in fp32; evaluation, export and tracing take the plain path (``gate_update``), whose
+results it equals to float rounding (``tests/models/test_convlstm.py``).
 """
 
 from __future__ import annotations
@@ -69,29 +69,41 @@ class ConvLSTMCell(nn.Module):
     def forward(
         self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        c_prev = None if state is None else state[1]
         if state is None:
             gates = self.conv_x(x)
         elif self.fused_gates:
-            h_prev, c_prev = state
             weight = torch.cat([self.conv_x.weight, self.conv_h.weight], dim=1)
-            gates = F.conv2d(torch.cat([x, h_prev], dim=1), weight, self.bias_x, padding=self.pad)
+            gates = F.conv2d(torch.cat([x, state[0]], dim=1), weight, self.bias_x, padding=self.pad)
         else:
-            h_prev, c_prev = state
-            gates = self.conv_x(x) + self.conv_h(h_prev)
-        c_in = None if state is None else state[1]
-        if self.manual_gates and _manual_applies(gates, c_in, self):
-            h, c = GateUpdate.apply(gates, c_in, self.w_ci, self.w_cf, self.w_co)
+            gates = self.conv_x(x) + self.conv_h(state[0])
+        peepholes = (self.w_ci, self.w_cf, self.w_co)
+        if self.manual_gates and _manual_applies(gates, c_prev, self):
+            h, c = GateUpdate.apply(gates, c_prev, *peepholes)
             return h, c
-        g_i, g_f, g_c, g_o = torch.split(gates, self.filters, dim=1)
-        if state is None:  # C_{t-1} = 0: the peephole and forget terms vanish
-            c = torch.sigmoid(g_i) * torch.tanh(g_c)
-        else:
-            i = torch.sigmoid(g_i + self.w_ci * c_prev)  # (1)
-            f = torch.sigmoid(g_f + self.w_cf * c_prev)  # (2)
-            c = f * c_prev + i * torch.tanh(g_c)  # (3), corrected
-        o = torch.sigmoid(g_o + self.w_co * c)  # (4)
-        h = o * torch.tanh(c)  # (5)
-        return h, c
+        return gate_update(gates, c_prev, *peepholes, filters=self.filters)
+
+
+def gate_update(
+    gates: torch.Tensor,
+    c_prev: torch.Tensor | None,
+    w_ci: torch.Tensor,
+    w_cf: torch.Tensor,
+    w_co: torch.Tensor,
+    filters: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Equations (1)-(5), the plain path: the gates' pre-activations (N, 4F, H, W) in order i, f,
+    c, o and C_{t-1} (N, F, H, W) or None (the zero state) -> H_t, C_t."""
+    g_i, g_f, g_c, g_o = torch.split(gates, filters, dim=1)
+    if c_prev is None:  # C_{t-1} = 0: the peephole and forget terms vanish
+        c = torch.sigmoid(g_i) * torch.tanh(g_c)
+    else:
+        i = torch.sigmoid(g_i + w_ci * c_prev)  # (1)
+        f = torch.sigmoid(g_f + w_cf * c_prev)  # (2)
+        c = f * c_prev + i * torch.tanh(g_c)  # (3), corrected
+    o = torch.sigmoid(g_o + w_co * c)  # (4)
+    h = o * torch.tanh(c)  # (5)
+    return h, c
 
 
 def _manual_applies(gates: torch.Tensor, c_prev: torch.Tensor | None, cell: ConvLSTMCell) -> bool:

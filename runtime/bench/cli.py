@@ -65,7 +65,6 @@ from .ways import (
     Way,
     bench_torch_way,
     bench_way,
-    cpu_class,
     load_way,
     machine_info,
     max_abs_diff,
@@ -423,7 +422,8 @@ def p99_target_class(int8_kernel: str) -> str:
 
 def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> dict[str, Any]:
     """The latency targets of this CPU's class, and which way meets them."""
-    target_class = p99_target_class(read_cpu().int8_kernel)
+    cpu = read_cpu()
+    target_class = p99_target_class(cpu.int8_kernel)
     p99_target = P99_TARGET_MS[target_class].get(preset)
     per_way = {}
     for name, res in results.items():
@@ -440,7 +440,7 @@ def targets(preset: str, results: dict[str, dict[str, Any]], rate_hz: float) -> 
             "torch_speedup_ok": None if speedup is None else speedup >= TORCH_SPEEDUP_TARGET,
         }
     return {
-        "cpu_class": cpu_class(),
+        "cpu_class": cpu.cpu_class,
         "preset": preset,
         "p99_target_class": target_class,
         "p99_ms": p99_target,

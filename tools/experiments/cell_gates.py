@@ -24,7 +24,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from stlstm.models.convlstm import GateUpdate
+from stlstm.models.convlstm import GateUpdate, gate_update
 from stlstm.runtime.core.cpu import read_cpu
 
 Fn = Callable[..., tuple[torch.Tensor, torch.Tensor]]
@@ -37,12 +37,8 @@ def eager(
     w_cf: torch.Tensor,
     w_co: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    g_i, g_f, g_c, g_o = torch.split(gates, w_ci.shape[0], dim=1)
-    i = torch.sigmoid(g_i + w_ci * c_prev)
-    f = torch.sigmoid(g_f + w_cf * c_prev)
-    c = f * c_prev + i * torch.tanh(g_c)
-    h = torch.sigmoid(g_o + w_co * c) * torch.tanh(c)
-    return h, c
+    """The cell's plain path, as ``ConvLSTMCell.forward`` runs it."""
+    return gate_update(gates, c_prev, w_ci, w_cf, w_co, filters=w_ci.shape[0])
 
 
 def main() -> None:
